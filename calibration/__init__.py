@@ -1,0 +1,1 @@
+"""Calibration of UWB node offsets C_i^k and range biases."""

@@ -1,0 +1,1 @@
+"""Device drivers: bytes to typed measurement records and back (floor 1)."""

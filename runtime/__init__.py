@@ -1,0 +1,1 @@
+"""Estimator pipeline, configuration and the on-robot service."""

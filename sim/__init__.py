@@ -1,0 +1,1 @@
+"""Simulator: robots, paths and sensor models that emit the bytes real devices emit."""
