@@ -1,0 +1,39 @@
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+
+from runtime.geometry import between, compose, inverse, transform_points, wrap_angle
+
+coord = st.floats(-50, 50, allow_nan=False)
+angle = st.floats(-10, 10, allow_nan=False)
+pose = st.tuples(coord, coord, angle).map(np.array)
+
+
+def test_wrap_angle_range():
+    a = wrap_angle(np.linspace(-20, 20, 1001))
+    assert np.all(a >= -np.pi) and np.all(a < np.pi)
+    assert wrap_angle(np.pi) == -np.pi
+
+
+@given(pose, pose)
+def test_between_inverts_compose(a, b):
+    np.testing.assert_allclose(between(a, compose(a, b))[:2], b[:2], atol=1e-9)
+    assert abs(wrap_angle(between(a, compose(a, b))[2] - b[2])) < 1e-9
+
+
+@given(pose)
+def test_inverse(a):
+    np.testing.assert_allclose(compose(a, inverse(a)), [0, 0, 0], atol=1e-9)
+
+
+def test_quarter_turn_ccw():
+    # Robot at origin facing +y (θ = π/2): a point 1 m ahead is at world (0, 1);
+    # a point 1 m to the left is at world (-1, 0).
+    p = transform_points([0, 0, np.pi / 2], [[1, 0, 0.3], [0, 1, 0.3]])
+    np.testing.assert_allclose(p, [[0, 1, 0.3], [-1, 0, 0.3]], atol=1e-12)
+
+
+def test_stacked():
+    a = np.array([[1, 2, 0.3], [0, -1, -2.0]])
+    b = np.array([[0.5, 0, 1.0], [2, 2, 3.0]])
+    np.testing.assert_allclose(compose(a, b)[1], compose(a[1], b[1]))
