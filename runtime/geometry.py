@@ -54,3 +54,58 @@ def transform_points(pose: ArrayLike, points: ArrayLike) -> FloatArray:
     out[..., 0] = pose[..., 0] + c * pts[..., 0] - s * pts[..., 1]
     out[..., 1] = pose[..., 1] + s * pts[..., 0] + c * pts[..., 1]
     return out
+
+
+def node_ranges(
+    pose_i_j: ArrayLike,
+    nodes_i: ArrayLike,
+    nodes_j: ArrayLike,
+    idx_i: ArrayLike,
+    idx_j: ArrayLike,
+) -> FloatArray:
+    """Predicted ranges d(x, C_i^k, C_j^l) of Eq. 1 for node pairs (idx_i[m], idx_j[m]).
+
+    ``pose_i_j`` is T_i_j, shape (3,) or a stack (..., 3) (e.g. particles). ``nodes_i`` (K, 3)
+    and ``nodes_j`` (L, 3) are node positions in their robot's body frame with z measured from
+    the floor (body height + node z offset), so robots at different heights are handled.
+    Returns shape (..., M).
+    """
+    pose = np.asarray(pose_i_j, dtype=float)
+    a = np.asarray(nodes_i, dtype=float)[np.asarray(idx_i)]  # (M, 3) in frame i
+    b = np.asarray(nodes_j, dtype=float)[np.asarray(idx_j)]  # (M, 3) in frame j
+    c = np.cos(pose[..., 2])[..., None]
+    s = np.sin(pose[..., 2])[..., None]
+    dx = pose[..., 0, None] + c * b[:, 0] - s * b[:, 1] - a[:, 0]
+    dy = pose[..., 1, None] + s * b[:, 0] + c * b[:, 1] - a[:, 1]
+    dz = b[:, 2] - a[:, 2]
+    return np.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+def node_ranges_jacobian(
+    pose_i_j: ArrayLike,
+    nodes_i: ArrayLike,
+    nodes_j: ArrayLike,
+    idx_i: ArrayLike,
+    idx_j: ArrayLike,
+) -> tuple[FloatArray, FloatArray]:
+    """Predicted ranges and their Jacobian with respect to (x, y, θ) of a single T_i_j.
+
+    Returns ``(ranges (M,), jacobian (M, 3))``. Where a predicted range is zero the row is
+    zero (the gradient is undefined there).
+    """
+    pose = np.asarray(pose_i_j, dtype=float)
+    a = np.asarray(nodes_i, dtype=float)[np.asarray(idx_i)]
+    b = np.asarray(nodes_j, dtype=float)[np.asarray(idx_j)]
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    rbx = c * b[:, 0] - s * b[:, 1]
+    rby = s * b[:, 0] + c * b[:, 1]
+    dx = pose[0] + rbx - a[:, 0]
+    dy = pose[1] + rby - a[:, 1]
+    dz = b[:, 2] - a[:, 2]
+    r = np.sqrt(dx * dx + dy * dy + dz * dz)
+    inv = np.divide(1.0, r, out=np.zeros_like(r), where=r > 0)
+    jac = np.empty((r.size, 3))
+    jac[:, 0] = dx * inv
+    jac[:, 1] = dy * inv
+    jac[:, 2] = (-dx * rby + dy * rbx) * inv
+    return r, jac

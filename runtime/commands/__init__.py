@@ -1,0 +1,1 @@
+"""``relpose`` subcommands, one module each (see runtime/cli.py)."""
