@@ -1,0 +1,271 @@
+"""Records to epochs: time alignment of ranges and odometry.
+
+The batcher is pure: time advances only with the timestamps it is given (``host_time_ns`` of
+the records, or an explicit :meth:`EpochBatcher.advance_to` from the service's clock), so live
+runs, replays and simulations batch identically.
+
+Epoch k ends at ``t_k = t_0 + k * period``; it holds every range whose ``host_time_ns`` lies in
+``[t_k - period, t_k)`` and, per robot, the odometry increment from ``t_(k-1)`` to ``t_k``.
+Odometry poses are interpolated linearly (θ on the circle) between samples; where no sample at
+or after ``t_k`` exists yet the increment stops at the newest sample and the rest is carried
+into the next epoch, so increments always add up to the odometry's own motion. An epoch is
+emitted once data ``latency_ns`` past its end has been seen (or time advanced past it); a
+record older than the last emitted epoch is counted as late and dropped.
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections import Counter, defaultdict
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.records import OdometrySample, RangeSample
+from runtime.geometry import between, wrap_angle
+
+
+@dataclass(frozen=True, slots=True)
+class RangeBatch:
+    """The ranges between the nodes of two robots ``a < b`` in one epoch.
+
+    ``node_a[m]`` is on robot a and ``node_b[m]`` on robot b whichever node measured;
+    ``measured_by_a[m]`` says which direction the range was measured in.
+    """
+
+    node_a: np.ndarray
+    node_b: np.ndarray
+    range_m: np.ndarray
+    measured_by_a: np.ndarray
+    host_time_ns: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class OdometryIncrement:
+    """Motion of one robot between two epoch times, in the body frame at the earlier one."""
+
+    delta: np.ndarray  # (dx_m, dy_m, dtheta_rad)
+    covariance: np.ndarray | None  # 3x3, None when the source gave none
+    discontinuity: bool
+    duration_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class Epoch:
+    """Everything measured in one epoch, ready for the estimator."""
+
+    index: int
+    t_ns: int
+    ranges: Mapping[tuple[str, str], RangeBatch]
+    odometry: Mapping[str, OdometryIncrement | None]
+
+    @property
+    def t_s(self) -> float:
+        return self.t_ns * 1e-9
+
+
+@dataclass
+class _OdometryTrack:
+    times_ns: list[int] = field(default_factory=list)
+    poses: list[np.ndarray] = field(default_factory=list)
+    covariances: list[np.ndarray | None] = field(default_factory=list)
+    breaks: list[bool] = field(default_factory=list)  # break *before* sample i
+    consumed_ns: int | None = None  # odometry time up to which increments were emitted
+
+
+class EpochBatcher:
+    """Group time-stamped records into fixed-period epochs (see module docstring)."""
+
+    def __init__(
+        self,
+        node_robot: Mapping[int, str],
+        odometry_robots: Iterable[str] = (),
+        *,
+        period_ns: int = 20_000_000,
+        latency_ns: int = 40_000_000,
+        start_ns: int | None = None,
+    ) -> None:
+        if period_ns <= 0:
+            raise ValueError("period_ns must be positive")
+        self.node_robot = dict(node_robot)
+        self.period_ns = int(period_ns)
+        self.latency_ns = int(latency_ns)
+        self._next_end_ns: int | None = None if start_ns is None else start_ns + self.period_ns
+        self._index = 0
+        self._ranges: list[tuple[int, RangeSample]] = []  # (host_time_ns, sample)
+        self._odometry = {robot: _OdometryTrack() for robot in odometry_robots}
+        self._newest_ns: int | None = None
+        self.counters: Counter[str] = Counter()
+
+    # -- input ---------------------------------------------------------------------------
+    def add_range(self, sample: RangeSample) -> list[Epoch]:
+        """Add one range; return the epochs this completes."""
+        t = sample.host_time_ns
+        if self._is_late(t):
+            self.counters["late_ranges"] += 1
+            return self._see(t)
+        self._ranges.append((t, sample))
+        self.counters["ranges"] += 1
+        return self._see(t)
+
+    def add_odometry(self, robot: str, sample: OdometrySample) -> list[Epoch]:
+        """Add one odometry sample of ``robot``; return the epochs this completes."""
+        track = self._odometry.get(robot)
+        t = sample.host_time_ns
+        if track is None:
+            self.counters["odometry_unknown_robot"] += 1
+            return self._see(t)
+        if track.times_ns and t <= track.times_ns[-1]:
+            self.counters["odometry_out_of_order"] += 1
+            return self._see(t)
+        if track.consumed_ns is not None and t <= track.consumed_ns:
+            self.counters["late_odometry"] += 1
+            return self._see(t)
+        pose = np.array([sample.x_m, sample.y_m, sample.theta_rad], dtype=float)
+        if not np.all(np.isfinite(pose)):
+            self.counters["odometry_invalid"] += 1
+            return self._see(t)
+        cov = None if sample.covariance is None else np.asarray(sample.covariance).reshape(3, 3)
+        track.times_ns.append(t)
+        track.poses.append(pose)
+        track.covariances.append(cov)
+        track.breaks.append(bool(sample.discontinuity))
+        self.counters["odometry"] += 1
+        return self._see(t)
+
+    def advance_to(self, now_ns: int) -> list[Epoch]:
+        """Advance time without data (the live service calls this on its clock)."""
+        return self._see(now_ns)
+
+    def flush(self) -> list[Epoch]:
+        """Emit every epoch that has data, e.g. at the end of a replay."""
+        if self._newest_ns is None:
+            return []
+        return self._see(self._newest_ns + self.latency_ns + self.period_ns)
+
+    # -- internals -----------------------------------------------------------------------
+    def _is_late(self, t_ns: int) -> bool:
+        return self._next_end_ns is not None and t_ns < self._next_end_ns - self.period_ns
+
+    def _see(self, t_ns: int) -> list[Epoch]:
+        if self._newest_ns is None or t_ns > self._newest_ns:
+            self._newest_ns = t_ns
+        if self._next_end_ns is None:
+            self._next_end_ns = t_ns - t_ns % self.period_ns + self.period_ns
+        epochs: list[Epoch] = []
+        while self._newest_ns >= self._next_end_ns + self.latency_ns:
+            epochs.append(self._emit(self._next_end_ns))
+            self._next_end_ns += self.period_ns
+        return epochs
+
+    def _emit(self, end_ns: int) -> Epoch:
+        self._ranges.sort(key=lambda item: item[0])
+        split = bisect.bisect_left(self._ranges, end_ns, key=lambda item: item[0])
+        batch, self._ranges = self._ranges[:split], self._ranges[split:]
+        epoch = Epoch(
+            index=self._index,
+            t_ns=end_ns,
+            ranges=self._group_ranges(batch),
+            odometry={
+                robot: self._increment(track, end_ns) for robot, track in self._odometry.items()
+            },
+        )
+        self._index += 1
+        self.counters["epochs"] += 1
+        return epoch
+
+    def _group_ranges(
+        self, batch: list[tuple[int, RangeSample]]
+    ) -> dict[tuple[str, str], RangeBatch]:
+        rows: dict[tuple[str, str], list[tuple[int, int, float, bool, int]]] = defaultdict(list)
+        for t, s in batch:
+            ra = self.node_robot.get(s.local_node_id)
+            rb = self.node_robot.get(s.peer_node_id)
+            if ra is None or rb is None:
+                self.counters["ranges_unknown_node"] += 1
+                continue
+            if ra == rb:
+                self.counters["ranges_intra_robot"] += 1
+                continue
+            if ra < rb:
+                rows[(ra, rb)].append((s.local_node_id, s.peer_node_id, s.range_m, True, t))
+            else:
+                rows[(rb, ra)].append((s.peer_node_id, s.local_node_id, s.range_m, False, t))
+        out = {}
+        for pair, r in sorted(rows.items()):
+            a, b, rng, by_a, t = zip(*r, strict=True)
+            out[pair] = RangeBatch(
+                node_a=np.array(a, dtype=np.int64),
+                node_b=np.array(b, dtype=np.int64),
+                range_m=np.array(rng, dtype=float),
+                measured_by_a=np.array(by_a, dtype=bool),
+                host_time_ns=np.array(t, dtype=np.int64),
+            )
+        return out
+
+    def _increment(self, track: _OdometryTrack, end_ns: int) -> OdometryIncrement | None:
+        """Odometry motion from the previous epoch to ``end_ns`` (None without data).
+
+        No increment spans a discontinuity: the chain restarts at the newest break sample in
+        the interval and the increment is flagged.
+        """
+        if not track.times_ns:
+            return None
+        times = track.times_ns
+        if track.consumed_ns is None:
+            track.consumed_ns = times[0]  # the first increment starts at the first sample
+        start = track.consumed_ns
+        stop = min(end_ns, times[-1])
+        i1 = bisect.bisect_right(times, stop)
+        if i1 < len(times) and times[i1 - 1] != stop and track.breaks[i1]:
+            stop = times[i1 - 1]  # never interpolate towards a sample after a break
+        if stop <= start:
+            return OdometryIncrement(np.zeros(3), None, False, 0.0)
+        i0 = bisect.bisect_right(times, start)
+        breaks = [i for i in range(i0, i1) if track.breaks[i]]
+        if breaks:
+            start = times[breaks[-1]]
+        delta = between(self._pose_at(track, start), self._pose_at(track, stop))
+        cov = self._covariance(track, start, stop, i0, i1)
+        track.consumed_ns = stop
+        self._trim(track)
+        return OdometryIncrement(delta, cov, bool(breaks), (stop - start) * 1e-9)
+
+    @staticmethod
+    def _pose_at(track: _OdometryTrack, t_ns: int) -> np.ndarray:
+        i = bisect.bisect_left(track.times_ns, t_ns)
+        if i < len(track.times_ns) and track.times_ns[i] == t_ns:
+            return track.poses[i]
+        p0, p1 = track.poses[i - 1], track.poses[i]
+        t0, t1 = track.times_ns[i - 1], track.times_ns[i]
+        a = (t_ns - t0) / (t1 - t0)
+        theta = p0[2] + a * float(wrap_angle(p1[2] - p0[2]))
+        return np.array([*(p0[:2] + a * (p1[:2] - p0[:2])), theta])
+
+    @staticmethod
+    def _covariance(
+        track: _OdometryTrack, start: int, stop: int, i0: int, i1: int
+    ) -> np.ndarray | None:
+        """Sum of the sample covariances overlapping (start, stop], pro rata by time."""
+        total = np.zeros((3, 3))
+        seen = False
+        for i in range(max(i0, 1), min(i1 + 1, len(track.times_ns))):
+            cov = track.covariances[i]
+            if cov is None:
+                continue
+            t0, t1 = track.times_ns[i - 1], track.times_ns[i]
+            overlap = min(t1, stop) - max(t0, start)
+            if overlap > 0:
+                total += cov * (overlap / (t1 - t0))
+                seen = True
+        return total if seen else None
+
+    @staticmethod
+    def _trim(track: _OdometryTrack) -> None:
+        """Drop samples no longer needed for interpolation (memory stays flat)."""
+        assert track.consumed_ns is not None
+        keep = max(bisect.bisect_right(track.times_ns, track.consumed_ns) - 1, 0)
+        if keep:
+            del track.times_ns[:keep], track.poses[:keep]
+            del track.covariances[:keep], track.breaks[:keep]

@@ -1,0 +1,123 @@
+import numpy as np
+
+from drivers.records import OdometrySample, RangeSample
+from runtime.batching import EpochBatcher
+from runtime.geometry import compose
+
+MS = 1_000_000
+
+
+def rng_sample(local, peer, r, t_ns):
+    return RangeSample(local, peer, r, -80.0, -78.0, None, None, t_ns)
+
+
+def odo(t_ns, pose, disc=False, cov=None):
+    return OdometrySample(t_ns * 1e-9, *pose, 0.0, 0.0, 0.0, cov, disc, t_ns)
+
+
+def run(batcher, events):
+    epochs = []
+    for kind, *args in events:
+        epochs += batcher.add_range(*args) if kind == "r" else batcher.add_odometry(*args)
+    return epochs + batcher.flush()
+
+
+def test_ranges_grouped_by_pair_and_direction():
+    b = EpochBatcher({0: "a", 1: "a", 10: "b", 20: "c"}, period_ns=20 * MS, latency_ns=0)
+    epochs = run(
+        b,
+        [
+            ("r", rng_sample(0, 10, 1.0, 1 * MS)),
+            ("r", rng_sample(10, 1, 1.1, 2 * MS)),  # measured by b's node
+            ("r", rng_sample(20, 0, 3.0, 3 * MS)),
+            ("r", rng_sample(0, 1, 0.3, 4 * MS)),  # intra-robot: dropped, counted
+            ("r", rng_sample(0, 99, 0.3, 5 * MS)),  # unknown node
+            ("r", rng_sample(0, 10, 1.2, 25 * MS)),  # next epoch
+        ],
+    )
+    assert [e.t_ns for e in epochs] == [20 * MS, 40 * MS]
+    ab = epochs[0].ranges[("a", "b")]
+    np.testing.assert_array_equal(ab.node_a, [0, 1])
+    np.testing.assert_array_equal(ab.node_b, [10, 10])
+    np.testing.assert_array_equal(ab.measured_by_a, [True, False])
+    ac = epochs[0].ranges[("a", "c")]
+    np.testing.assert_array_equal(ac.node_a, [0])
+    assert not ac.measured_by_a[0]
+    assert list(epochs[1].ranges) == [("a", "b")]
+    assert b.counters["ranges_intra_robot"] == 1
+    assert b.counters["ranges_unknown_node"] == 1
+
+
+def test_late_ranges_are_dropped_and_counted():
+    b = EpochBatcher({0: "a", 10: "b"}, period_ns=20 * MS, latency_ns=0)
+    out = b.add_range(rng_sample(0, 10, 1.0, 1 * MS))
+    out += b.add_range(rng_sample(0, 10, 1.0, 45 * MS))  # emits epochs ending 20 and 40 ms
+    assert [e.t_ns for e in out] == [20 * MS, 40 * MS]
+    assert b.add_range(rng_sample(0, 10, 1.0, 10 * MS)) == []
+    assert b.counters["late_ranges"] == 1
+
+
+def test_latency_holds_epoch_for_out_of_order_data():
+    b = EpochBatcher({0: "a", 10: "b"}, period_ns=20 * MS, latency_ns=30 * MS)
+    assert b.add_range(rng_sample(0, 10, 1.0, 1 * MS)) == []
+    assert b.add_range(rng_sample(0, 10, 2.0, 30 * MS)) == []
+    assert b.add_range(rng_sample(0, 10, 3.0, 15 * MS)) == []  # out of order, still in time
+    out = b.add_range(rng_sample(0, 10, 4.0, 51 * MS))
+    assert len(out) == 1
+    np.testing.assert_array_equal(out[0].ranges[("a", "b")].range_m, [1.0, 3.0])
+
+
+def test_odometry_increments_compose_to_motion_and_interpolate():
+    # Robot drives a circle arc; samples at 50 ms, epochs every 20 ms.
+    b = EpochBatcher({}, ["a"], period_ns=20 * MS, latency_ns=0)
+    poses = [np.array([np.sin(0.1 * k), 1 - np.cos(0.1 * k), 0.1 * k]) for k in range(21)]
+    events = [("o", "a", odo(50 * MS * k, p)) for k, p in enumerate(poses)]
+    epochs = run(b, events)
+    total = np.zeros(3)
+    for e in epochs:
+        inc = e.odometry["a"]
+        if inc is not None:
+            total = compose(total, inc.delta)
+    np.testing.assert_allclose(total, poses[-1], atol=1e-9)
+    # An epoch ending between samples carries an interpolated increment (0.4 of a sample).
+    first = next(e.odometry["a"] for e in epochs if e.odometry["a"].duration_s > 0)
+    assert abs(first.delta[2] - 0.04) < 1e-9
+
+
+def test_no_increment_spans_a_discontinuity():
+    b = EpochBatcher({}, ["a"], period_ns=100 * MS, latency_ns=0)
+    events = [
+        ("o", "a", odo(0, (0, 0, 0))),
+        ("o", "a", odo(40 * MS, (0.4, 0, 0))),
+        ("o", "a", odo(60 * MS, (50.0, 7.0, 0.0), disc=True)),  # reset
+        ("o", "a", odo(90 * MS, (50.3, 7.0, 0.0))),
+        ("o", "a", odo(250 * MS, (51.0, 7.0, 0.0))),
+    ]
+    epochs = run(b, events)
+    inc = epochs[0].odometry["a"]
+    assert inc.discontinuity
+    # Only the motion after the reset sample: 0.3 m, then 10 of the 160 ms towards 51.0.
+    np.testing.assert_allclose(inc.delta, [0.3 + 0.7 * 10 / 160, 0, 0], atol=1e-9)
+    assert not epochs[1].odometry["a"].discontinuity
+
+
+def test_break_after_epoch_end_is_not_interpolated_towards():
+    b = EpochBatcher({}, ["a"], period_ns=100 * MS, latency_ns=0)
+    events = [
+        ("o", "a", odo(0, (0, 0, 0))),
+        ("o", "a", odo(80 * MS, (0.8, 0, 0))),
+        ("o", "a", odo(120 * MS, (90.0, 0, 0), disc=True)),
+        ("o", "a", odo(300 * MS, (90.5, 0, 0))),
+    ]
+    epochs = run(b, events)
+    np.testing.assert_allclose(epochs[0].odometry["a"].delta, [0.8, 0, 0], atol=1e-12)
+    assert epochs[1].odometry["a"].discontinuity
+
+
+def test_memory_stays_bounded():
+    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=0)
+    for k in range(5000):
+        b.add_range(rng_sample(0, 10, 1.0, k * 10 * MS))
+        b.add_odometry("a", odo(k * 10 * MS + 5 * MS, (0.001 * k, 0, 0)))
+    assert len(b._ranges) < 10
+    assert len(b._odometry["a"].times_ns) < 10
