@@ -14,7 +14,7 @@ import sys
 from collections.abc import Sequence
 
 # Modules that add top-level subcommands, in the order ``relpose --help`` lists them.
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("runtime.commands.config_check",)
 
 # Modules that add ``relpose bench <target>`` targets.
 BENCH_MODULES: tuple[str, ...] = ()

@@ -1,0 +1,540 @@
+"""The fleet configuration: one YAML file describing robots, nodes, devices and the pipeline.
+
+Schema (see ``docs/config.md``)::
+
+    local_robot: r1                  # optional: the robot this computer runs on
+    robots:
+      - id: r1
+        body_height_m: 0.30          # height of the body origin above the floor
+        calibration: cal/r1.yaml     # optional, resolved relative to this file
+        nodes:
+          - {id: 0, offset_m: [0.25, 0.25, 0.05]}   # C_i^k, body frame x fwd, y left, z up
+    devices:
+      - name: uwb0
+        driver: linktrack            # linktrack | mavlink | serial-odometry
+        url: /dev/uwb0
+        baudrate: 921600
+        robot: r1
+        node_id: 0                   # linktrack only, optional: the node behind this port
+        options: {}                  # passed to the driver's decoder factory
+    estimator: {epoch_period_s: 0.02, ...}
+    outputs: {...}
+    recording: {...}
+
+Every error is a :class:`ConfigError` naming the file, the line (1-based) and the key path,
+located through PyYAML's compose tree (node marks).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from numpy.typing import NDArray
+
+DRIVER_NAMES: tuple[str, ...] = ("linktrack", "mavlink", "serial-odometry")
+ESTIMATOR_DEFAULTS: dict[str, Any] = {"epoch_period_s": 0.02}
+_TOP_KEYS = ("local_robot", "robots", "devices", "estimator", "outputs", "recording")
+_ROBOT_KEYS = ("id", "body_height_m", "calibration", "nodes")
+_NODE_KEYS = ("id", "offset_m")
+_DEVICE_KEYS = ("name", "driver", "url", "baudrate", "robot", "node_id", "options")
+
+
+class ConfigError(ValueError):
+    """A configuration error located in its file: ``str()`` reads "FILE:LINE: KEY: message"."""
+
+    def __init__(self, file: str, line: int, key: str, message: str) -> None:
+        self.file = file
+        self.line = line
+        self.key = key
+        self.message = message
+        super().__init__(f"{file}:{line}: {key}: {message}")
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (ConfigError, (self.file, self.line, self.key, self.message))
+
+
+@dataclass(frozen=True, slots=True)
+class NodeConfig:
+    """One UWB node: its id and its 3-D offset C_i^k in the robot's body frame (metres).
+
+    ``offset_m`` is ``None`` only for robots whose offsets come from a calibration file.
+    """
+
+    id: int
+    offset_m: tuple[float, float, float] | None
+
+
+@dataclass(frozen=True, slots=True)
+class RobotConfig:
+    """One robot: id, body height above the floor and its nodes."""
+
+    id: str
+    body_height_m: float
+    nodes: tuple[NodeConfig, ...]
+    calibration: Path | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class DeviceConfig:
+    """One input port: a driver, its URL, the robot it is mounted on and driver options."""
+
+    name: str
+    driver: str
+    url: str
+    baudrate: int | None
+    robot: str
+    options: dict[str, Any] = field(default_factory=dict)
+    node_id: int | None = None
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    """The validated fleet configuration."""
+
+    robots: dict[str, RobotConfig]
+    devices: tuple[DeviceConfig, ...]
+    estimator: dict[str, Any]
+    outputs: dict[str, Any]
+    recording: dict[str, Any]
+    source: str = "<string>"
+    local_robot: str | None = None
+
+    def node_positions(self, robot_id: str) -> tuple[tuple[int, ...], NDArray[np.float64]]:
+        """Node ids and their (K, 3) body-frame positions with z measured from the floor.
+
+        z = body height + node z offset, as :func:`runtime.geometry.node_ranges` expects.
+        """
+        robot = self.robots[robot_id]
+        if any(n.offset_m is None for n in robot.nodes):
+            raise ValueError(
+                f"robot {robot_id!r}: node offsets come from calibration file "
+                f"{robot.calibration}; load it first"
+            )
+        ids = tuple(n.id for n in robot.nodes)
+        pos = np.array([n.offset_m for n in robot.nodes], dtype=float).reshape(-1, 3)
+        pos[:, 2] += robot.body_height_m
+        return ids, pos
+
+    def robot_of_node(self, node_id: int) -> str:
+        """The id of the robot carrying node ``node_id`` (KeyError if none does)."""
+        for robot in self.robots.values():
+            if any(n.id == node_id for n in robot.nodes):
+                return robot.id
+        raise KeyError(f"node {node_id} belongs to no robot")
+
+    def devices_of(self, robot_id: str) -> tuple[DeviceConfig, ...]:
+        """The devices mounted on one robot, in file order."""
+        return tuple(d for d in self.devices if d.robot == robot_id)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form that :func:`parse_fleet_config` reads back to an equal config."""
+        out: dict[str, Any] = {}
+        if self.local_robot is not None:
+            out["local_robot"] = self.local_robot
+        out["robots"] = [robot_to_dict(r) for r in self.robots.values()]
+        out["devices"] = [device_to_dict(d) for d in self.devices]
+        out["estimator"] = dict(self.estimator)
+        out["outputs"] = dict(self.outputs)
+        out["recording"] = dict(self.recording)
+        return out
+
+    def to_yaml(self) -> str:
+        """The config as YAML text."""
+        return dump_yaml(self.to_dict())
+
+
+def robot_to_dict(robot: RobotConfig) -> dict[str, Any]:
+    """Plain-data form of one robot entry."""
+    out: dict[str, Any] = {"id": robot.id, "body_height_m": robot.body_height_m}
+    if robot.calibration is not None:
+        out["calibration"] = str(robot.calibration)
+    nodes = []
+    for n in robot.nodes:
+        entry: dict[str, Any] = {"id": n.id}
+        if n.offset_m is not None:
+            entry["offset_m"] = [float(v) for v in n.offset_m]
+        nodes.append(entry)
+    out["nodes"] = nodes
+    return out
+
+
+def device_to_dict(dev: DeviceConfig) -> dict[str, Any]:
+    """Plain-data form of one device entry."""
+    out: dict[str, Any] = {"name": dev.name, "driver": dev.driver, "url": dev.url}
+    if dev.baudrate is not None:
+        out["baudrate"] = dev.baudrate
+    out["robot"] = dev.robot
+    if dev.node_id is not None:
+        out["node_id"] = dev.node_id
+    out["options"] = dict(dev.options)
+    return out
+
+
+class _FlowListDumper(yaml.SafeDumper):
+    """Dumps short lists of scalars in flow style ([x, y, z]) for readability."""
+
+
+def _represent_list(dumper: yaml.SafeDumper, data: list[Any]) -> yaml.Node:
+    flow = len(data) <= 4 and all(isinstance(v, int | float | str) for v in data)
+    return dumper.represent_sequence("tag:yaml.org,2002:seq", data, flow_style=flow)
+
+
+_FlowListDumper.add_representer(list, _represent_list)
+
+
+def dump_yaml(data: Any) -> str:
+    """YAML text of plain data, key order kept, short scalar lists in flow style."""
+    return yaml.dump(data, Dumper=_FlowListDumper, sort_keys=False, default_flow_style=False)
+
+
+# --- located access to the compose tree -----------------------------------------------------
+
+
+class YamlTree:
+    """Typed, located access to a composed YAML document, raising :class:`ConfigError`.
+
+    Reused by the simulator's scenario files so that both report errors the same way.
+    """
+
+    def __init__(self, text: str, source: str) -> None:
+        self.source = source
+        try:
+            self.root: yaml.Node | None = yaml.compose(text, Loader=yaml.SafeLoader)
+        except yaml.MarkedYAMLError as exc:
+            mark = exc.problem_mark or exc.context_mark
+            line = mark.line + 1 if mark is not None else 1
+            raise ConfigError(source, line, "<yaml>", f"syntax error: {exc.problem}") from None
+        except yaml.YAMLError as exc:
+            raise ConfigError(source, 1, "<yaml>", f"syntax error: {exc}") from None
+        self._constructor = yaml.SafeLoader("")
+
+    def error(self, node: yaml.Node | None, key: str, message: str) -> ConfigError:
+        """A ConfigError at ``node``'s line."""
+        line = node.start_mark.line + 1 if node is not None else 1
+        return ConfigError(self.source, line, key, message)
+
+    def mapping(
+        self,
+        node: yaml.Node | None,
+        key: str,
+        allowed: tuple[str, ...] | None,
+        required: tuple[str, ...] = (),
+    ) -> dict[str, tuple[yaml.Node, yaml.Node]]:
+        """Keys of a mapping node -> (key node, value node); unknown/duplicate/missing keys fail.
+
+        ``allowed=None`` accepts any string key.
+        """
+        if not isinstance(node, yaml.MappingNode):
+            raise self.error(node, key, f"expected a mapping, got {_kind(node)}")
+        out: dict[str, tuple[yaml.Node, yaml.Node]] = {}
+        for knode, vnode in node.value:
+            name = self.scalar(knode, key)
+            if not isinstance(name, str):
+                raise self.error(knode, key, f"keys must be strings, got {name!r}")
+            sub = _join(key, name)
+            if name in out:
+                raise self.error(knode, sub, "duplicate key")
+            if allowed is not None and name not in allowed:
+                raise self.error(knode, sub, f"unknown key (allowed: {', '.join(allowed)})")
+            out[name] = (knode, vnode)
+        for name in required:
+            if name not in out:
+                raise self.error(node, _join(key, name), "missing required key")
+        return out
+
+    def sequence(self, node: yaml.Node | None, key: str) -> list[yaml.Node]:
+        """Items of a sequence node."""
+        if not isinstance(node, yaml.SequenceNode):
+            raise self.error(node, key, f"expected a list, got {_kind(node)}")
+        return list(node.value)
+
+    def scalar(self, node: yaml.Node | None, key: str) -> Any:
+        """The Python value of a scalar node (YAML 1.1 safe types)."""
+        if not isinstance(node, yaml.ScalarNode):
+            raise self.error(node, key, f"expected a scalar, got {_kind(node)}")
+        return self._constructor.construct_object(node, deep=True)
+
+    def plain(self, node: yaml.Node | None, key: str) -> Any:
+        """The Python value of any node (mappings, lists, scalars), for free-form sections."""
+        if node is None:
+            return None
+        if isinstance(node, yaml.MappingNode):
+            items = self.mapping(node, key, None).items()
+            return {k: self.plain(v, _join(key, k)) for k, (_, v) in items}
+        if isinstance(node, yaml.SequenceNode):
+            return [self.plain(v, f"{key}[{i}]") for i, v in enumerate(node.value)]
+        return self.scalar(node, key)
+
+    def string(self, node: yaml.Node | None, key: str) -> str:
+        """A non-empty string."""
+        value = self.scalar(node, key)
+        if not isinstance(value, str) or not value:
+            raise self.error(node, key, f"expected a non-empty string, got {value!r}")
+        return value
+
+    def integer(self, node: yaml.Node | None, key: str, *, minimum: int | None = None) -> int:
+        """An integer (booleans rejected), optionally bounded below."""
+        value = self.scalar(node, key)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.error(node, key, f"expected an integer, got {value!r}")
+        if minimum is not None and value < minimum:
+            raise self.error(node, key, f"must be >= {minimum}, got {value}")
+        return value
+
+    def number(
+        self,
+        node: yaml.Node | None,
+        key: str,
+        *,
+        minimum: float | None = None,
+        positive: bool = False,
+    ) -> float:
+        """A finite float (integers accepted), optionally >= minimum or > 0."""
+        value = self.scalar(node, key)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.error(node, key, f"expected a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise self.error(node, key, f"must be finite, got {value}")
+        if positive and value <= 0.0:
+            raise self.error(node, key, f"must be > 0, got {value}")
+        if minimum is not None and value < minimum:
+            raise self.error(node, key, f"must be >= {minimum}, got {value}")
+        return value
+
+    def vector(self, node: yaml.Node | None, key: str, length: int) -> tuple[float, ...]:
+        """A list of ``length`` finite numbers."""
+        items = self.sequence(node, key)
+        if len(items) != length:
+            raise self.error(node, key, f"expected {length} numbers, got {len(items)}")
+        return tuple(self.number(v, f"{key}[{i}]") for i, v in enumerate(items))
+
+    def boolean(self, node: yaml.Node | None, key: str) -> bool:
+        """A boolean."""
+        value = self.scalar(node, key)
+        if not isinstance(value, bool):
+            raise self.error(node, key, f"expected true or false, got {value!r}")
+        return value
+
+    def choice(self, node: yaml.Node | None, key: str, choices: tuple[str, ...]) -> str:
+        """One of a fixed set of strings."""
+        value = self.scalar(node, key)
+        if value not in choices:
+            raise self.error(node, key, f"expected one of {', '.join(choices)}, got {value!r}")
+        return str(value)
+
+
+def _kind(node: yaml.Node | None) -> str:
+    if node is None:
+        return "nothing"
+    if isinstance(node, yaml.MappingNode):
+        return "a mapping"
+    if isinstance(node, yaml.SequenceNode):
+        return "a list"
+    return f"{node.value!r}" if node.value else "an empty value"
+
+
+def _join(prefix: str, name: str) -> str:
+    return f"{prefix}.{name}" if prefix else name
+
+
+# --- schema ---------------------------------------------------------------------------------
+
+
+def parse_robots(
+    tree: YamlTree, node: yaml.Node, key: str, base_dir: Path | None
+) -> dict[str, RobotConfig]:
+    """Parse a list of robot entries (shared by fleet configs and simulator scenarios).
+
+    Robot ids and node ids must be unique across the whole list. ``calibration`` paths are
+    resolved relative to ``base_dir`` when given.
+    """
+    robots: dict[str, RobotConfig] = {}
+    node_owner: dict[int, str] = {}
+    for i, rnode in enumerate(tree.sequence(node, key)):
+        rkey = f"{key}[{i}]"
+        m = tree.mapping(rnode, rkey, _ROBOT_KEYS, required=("id", "body_height_m"))
+        rid = tree.string(m["id"][1], f"{rkey}.id")
+        if rid in robots:
+            raise tree.error(m["id"][1], f"{rkey}.id", f"duplicate robot id {rid!r}")
+        height = tree.number(m["body_height_m"][1], f"{rkey}.body_height_m", minimum=0.0)
+        calibration: Path | None = None
+        if "calibration" in m:
+            cal = Path(tree.string(m["calibration"][1], f"{rkey}.calibration"))
+            calibration = cal if cal.is_absolute() or base_dir is None else base_dir / cal
+        if "nodes" not in m:
+            if calibration is None:
+                raise tree.error(rnode, f"{rkey}.nodes", "missing (give nodes or calibration)")
+            node_items: list[yaml.Node] = []
+        else:
+            node_items = tree.sequence(m["nodes"][1], f"{rkey}.nodes")
+            if not node_items and calibration is None:
+                raise tree.error(m["nodes"][1], f"{rkey}.nodes", "a robot needs at least one node")
+        nodes = []
+        for k, nnode in enumerate(node_items):
+            nkey = f"{rkey}.nodes[{k}]"
+            nm = tree.mapping(nnode, nkey, _NODE_KEYS, required=("id",))
+            nid = tree.integer(nm["id"][1], f"{nkey}.id", minimum=0)
+            if nid in node_owner:
+                raise tree.error(
+                    nm["id"][1],
+                    f"{nkey}.id",
+                    f"duplicate node id {nid} (already on robot {node_owner[nid]!r})",
+                )
+            node_owner[nid] = rid
+            if "offset_m" in nm:
+                offset = tree.vector(nm["offset_m"][1], f"{nkey}.offset_m", 3)
+            elif calibration is None:
+                raise tree.error(nnode, f"{nkey}.offset_m", "missing (no calibration file given)")
+            else:
+                offset = None
+            nodes.append(NodeConfig(id=nid, offset_m=offset))  # type: ignore[arg-type]
+        robots[rid] = RobotConfig(rid, height, tuple(nodes), calibration)
+    if not robots:
+        raise tree.error(node, key, "at least one robot is required")
+    return robots
+
+
+def _parse_devices(
+    tree: YamlTree, node: yaml.Node, robots: Mapping[str, RobotConfig]
+) -> tuple[DeviceConfig, ...]:
+    devices: list[DeviceConfig] = []
+    names: set[str] = set()
+    urls: dict[str, str] = {}
+    for i, dnode in enumerate(tree.sequence(node, "devices")):
+        key = f"devices[{i}]"
+        m = tree.mapping(dnode, key, _DEVICE_KEYS, required=("name", "driver", "url"))
+        name = tree.string(m["name"][1], f"{key}.name")
+        if name in names:
+            raise tree.error(m["name"][1], f"{key}.name", f"duplicate device name {name!r}")
+        names.add(name)
+        driver = tree.choice(m["driver"][1], f"{key}.driver", DRIVER_NAMES)
+        url = tree.string(m["url"][1], f"{key}.url")
+        if url in urls:
+            raise tree.error(m["url"][1], f"{key}.url", f"URL already used by {urls[url]!r}")
+        urls[url] = name
+        baud = (
+            tree.integer(m["baudrate"][1], f"{key}.baudrate", minimum=1)
+            if "baudrate" in m
+            else None
+        )
+        if "robot" not in m:
+            raise tree.error(dnode, f"{key}.robot", "device without a robot")
+        robot = tree.string(m["robot"][1], f"{key}.robot")
+        if robot not in robots:
+            raise tree.error(
+                m["robot"][1],
+                f"{key}.robot",
+                f"unknown robot {robot!r} (known: {', '.join(robots)})",
+            )
+        node_id = None
+        if "node_id" in m:
+            if driver != "linktrack":
+                raise tree.error(m["node_id"][0], f"{key}.node_id", "only linktrack devices")
+            node_id = tree.integer(m["node_id"][1], f"{key}.node_id", minimum=0)
+            owned = {n.id for n in robots[robot].nodes}
+            if owned and node_id not in owned:
+                raise tree.error(
+                    m["node_id"][1],
+                    f"{key}.node_id",
+                    f"node {node_id} is not a node of robot {robot!r} (its nodes: {sorted(owned)})",
+                )
+        options: dict[str, Any] = {}
+        if "options" in m and m["options"][1].tag != "tag:yaml.org,2002:null":
+            tree.mapping(m["options"][1], f"{key}.options", None)
+            options = tree.plain(m["options"][1], f"{key}.options")
+        devices.append(DeviceConfig(name, driver, url, baud, robot, options, node_id))
+    return tuple(devices)
+
+
+def _free_mapping(tree: YamlTree, m: Mapping[str, tuple[yaml.Node, yaml.Node]], key: str) -> dict:
+    if key not in m or m[key][1].tag == "tag:yaml.org,2002:null":
+        return {}
+    tree.mapping(m[key][1], key, None)
+    return tree.plain(m[key][1], key)
+
+
+def parse_fleet_config(text: str, source: str = "<string>") -> FleetConfig:
+    """Parse and validate fleet YAML text; ``source`` names the file in errors.
+
+    Relative calibration paths are resolved against ``source``'s directory when ``source`` is
+    a path.
+    """
+    tree = YamlTree(text, source)
+    if tree.root is None:
+        raise ConfigError(source, 1, "robots", "empty configuration")
+    m = tree.mapping(tree.root, "", _TOP_KEYS, required=("robots",))
+    base_dir = Path(source).parent if not source.startswith("<") else None
+    robots = parse_robots(tree, m["robots"][1], "robots", base_dir)
+    devices = _parse_devices(tree, m["devices"][1], robots) if "devices" in m else ()
+    local_robot = None
+    if "local_robot" in m:
+        local_robot = tree.string(m["local_robot"][1], "local_robot")
+        if local_robot not in robots:
+            raise tree.error(m["local_robot"][1], "local_robot", f"unknown robot {local_robot!r}")
+    estimator = dict(ESTIMATOR_DEFAULTS)
+    estimator.update(_free_mapping(tree, m, "estimator"))
+    if "estimator" in m and m["estimator"][1].tag != "tag:yaml.org,2002:null":
+        em = tree.mapping(m["estimator"][1], "estimator", None)
+        if "epoch_period_s" in em:
+            tree.number(em["epoch_period_s"][1], "estimator.epoch_period_s", positive=True)
+    return FleetConfig(
+        robots=robots,
+        devices=devices,
+        estimator=estimator,
+        outputs=_free_mapping(tree, m, "outputs"),
+        recording=_free_mapping(tree, m, "recording"),
+        source=source,
+        local_robot=local_robot,
+    )
+
+
+def load_fleet_config(path: str | Path) -> FleetConfig:
+    """Load and validate a fleet YAML file (errors name this path)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(str(path), 0, "<file>", f"cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(str(path), 1, "<file>", f"not UTF-8 text at byte {exc.start}") from None
+    return parse_fleet_config(text, str(path))
+
+
+def iter_nodes(config: FleetConfig) -> Iterator[tuple[str, NodeConfig]]:
+    """(robot id, node) for every node of the fleet, in file order."""
+    for robot in config.robots.values():
+        for n in robot.nodes:
+            yield robot.id, n
+
+
+def _node_text(n: NodeConfig) -> str:
+    if n.offset_m is None:
+        return f"{n.id}@calibration"
+    x, y, z = n.offset_m
+    return f"{n.id}@({x:+.3f},{y:+.3f},{z:+.3f})"
+
+
+def summary_lines(config: FleetConfig) -> list[str]:
+    """A human-readable summary of robots, nodes and devices (``relpose config check``)."""
+    lines = [f"{config.source}: {len(config.robots)} robots, {len(config.devices)} devices"]
+    for r in config.robots.values():
+        extra = f", calibration {r.calibration}" if r.calibration else ""
+        local = " [local]" if r.id == config.local_robot else ""
+        lines.append(
+            f"robot {r.id}{local}: body height {r.body_height_m:.3f} m, {len(r.nodes)} nodes"
+            f"{extra}: " + " ".join(_node_text(n) for n in r.nodes)
+        )
+    for d in config.devices:
+        baud = f" @{d.baudrate}" if d.baudrate else ""
+        node = f" node {d.node_id}" if d.node_id is not None else ""
+        lines.append(f"device {d.name}: {d.driver} {d.url}{baud} on {d.robot}{node}")
+    period = config.estimator.get("epoch_period_s")
+    lines.append(f"estimator: epoch period {period} s, {len(config.estimator)} keys")
+    return lines
