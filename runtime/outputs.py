@@ -1,0 +1,166 @@
+"""Output writers: JSON lines (file, UDP), CSV, and TUM trajectories that evo reads.
+
+Every writer takes :class:`~runtime.estimator.estimates.PairEstimate` lists, one call per
+epoch. File writers can be reopened (SIGHUP, log rotation) and flush on close.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import socket
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import IO, Protocol
+
+from runtime.estimator.estimates import PairEstimate
+
+CSV_COLUMNS = (
+    "t",
+    "robot_i",
+    "robot_j",
+    "x",
+    "y",
+    "theta",
+    *(f"cov_{a}{b}" for a in ("x", "y", "t") for b in ("x", "y", "t")),
+    "stage",
+    "quality",
+)
+
+
+class Output(Protocol):
+    def write(self, estimates: Sequence[PairEstimate]) -> None: ...
+    def reopen(self) -> None: ...
+    def close(self) -> None: ...
+
+
+class _FileOutput:
+    """A file opened for append, reopened by :meth:`reopen` (after log rotation)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file: IO[str] = self._open()
+
+    def _open(self) -> IO[str]:
+        return open(self.path, "a", encoding="utf-8", newline="")
+
+    def reopen(self) -> None:
+        self._file.close()
+        self._file = self._open()
+
+    def close(self) -> None:
+        self._file.flush()
+        self._file.close()
+
+
+class JsonLinesOutput(_FileOutput):
+    """One JSON object per estimate and line."""
+
+    def write(self, estimates: Sequence[PairEstimate]) -> None:
+        for e in estimates:
+            self._file.write(json.dumps(e.to_json(), allow_nan=False) + "\n")
+        self._file.flush()
+
+
+class CsvOutput(_FileOutput):
+    """``t,robot_i,robot_j,x,y,theta`` plus covariance, stage and quality columns."""
+
+    def __init__(self, path: str | Path) -> None:
+        super().__init__(path)
+        self._writer = csv.writer(self._file)
+        if self._file.tell() == 0:
+            self._writer.writerow(CSV_COLUMNS)
+
+    def reopen(self) -> None:
+        super().reopen()
+        self._writer = csv.writer(self._file)
+        if self._file.tell() == 0:
+            self._writer.writerow(CSV_COLUMNS)
+
+    def write(self, estimates: Sequence[PairEstimate]) -> None:
+        for e in estimates:
+            self._writer.writerow(
+                [
+                    f"{e.t_s:.6f}",
+                    e.robot_i,
+                    e.robot_j,
+                    f"{e.x_m:.6f}",
+                    f"{e.y_m:.6f}",
+                    f"{e.theta_rad:.6f}",
+                    *(f"{c:.9g}" for c in e.covariance),
+                    e.stage,
+                    "|".join(e.quality),
+                ]
+            )
+
+
+class TumOutput:
+    """One TUM file per (robot_i, robot_j, stage): ``t x y z qx qy qz qw`` (evo's format)."""
+
+    def __init__(self, directory: str | Path, stages: Iterable[str] | None = None) -> None:
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.stages = None if stages is None else set(stages)
+        self._files: dict[tuple[str, str, str], IO[str]] = {}
+
+    def path_for(self, robot_i: str, robot_j: str, stage: str) -> Path:
+        return self.directory / f"T_{robot_i}_{robot_j}.{stage}.tum"
+
+    def write(self, estimates: Sequence[PairEstimate]) -> None:
+        for e in estimates:
+            if self.stages is not None and e.stage not in self.stages:
+                continue
+            key = (e.robot_i, e.robot_j, e.stage)
+            f = self._files.get(key)
+            if f is None:
+                f = self._files[key] = open(self.path_for(*key), "a", encoding="utf-8")
+            qz, qw = math.sin(e.theta_rad / 2), math.cos(e.theta_rad / 2)
+            f.write(f"{e.t_s:.6f} {e.x_m:.6f} {e.y_m:.6f} 0 0 0 {qz:.9f} {qw:.9f}\n")
+        for f in self._files.values():
+            f.flush()
+
+    def reopen(self) -> None:
+        self.close()
+
+    def close(self) -> None:
+        for f in self._files.values():
+            f.close()
+        self._files.clear()
+
+
+class UdpOutput:
+    """One JSON datagram per epoch: ``{"estimates": [...]}`` to host:port (localhost default).
+
+    A datagram that would exceed ``max_datagram`` bytes is split into several.
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 27183, max_datagram: int = 60000):
+        self.address = (host, int(port))
+        self.max_datagram = max_datagram
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.dropped = 0
+
+    def write(self, estimates: Sequence[PairEstimate]) -> None:
+        if not estimates:
+            return
+        items = [e.to_json() for e in estimates]
+        chunks = [items]
+        while chunks:
+            part = chunks.pop(0)
+            data = json.dumps({"estimates": part}, allow_nan=False).encode()
+            if len(data) > self.max_datagram and len(part) > 1:
+                half = len(part) // 2
+                chunks[:0] = [part[:half], part[half:]]
+                continue
+            try:
+                self._sock.sendto(data, self.address)
+            except OSError:
+                self.dropped += 1  # nobody listening, buffer full: never block the pipeline
+
+    def reopen(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self._sock.close()

@@ -1,0 +1,64 @@
+import csv
+import json
+import math
+import socket
+
+import numpy as np
+
+from runtime.estimator.estimates import PairEstimate
+from runtime.outputs import CSV_COLUMNS, CsvOutput, JsonLinesOutput, TumOutput, UdpOutput
+
+
+def est(t_s, theta=0.5, stage="pf"):
+    cov = tuple(np.diag([0.01, 0.02, 0.003]).ravel())
+    return PairEstimate(int(t_s * 1e9), "1", "2", stage, 1.5, -0.25, theta, cov, ("X",))
+
+
+def test_jsonl_and_reopen_after_rotation(tmp_path):
+    path = tmp_path / "est.jsonl"
+    out = JsonLinesOutput(path)
+    out.write([est(1.0)])
+    path.rename(tmp_path / "est.jsonl.1")  # logrotate moves the file, then SIGHUP
+    out.reopen()
+    out.write([est(2.0), est(2.0, stage="window")])
+    out.close()
+    old = [json.loads(x) for x in (tmp_path / "est.jsonl.1").read_text().splitlines()]
+    new = [json.loads(x) for x in path.read_text().splitlines()]
+    assert [o["t_s"] for o in old] == [1.0]
+    assert [(o["t_s"], o["stage"]) for o in new] == [(2.0, "pf"), (2.0, "window")]
+    assert new[0]["covariance"][4] == 0.02 and new[0]["quality"] == ["X"]
+
+
+def test_csv_columns(tmp_path):
+    out = CsvOutput(tmp_path / "e.csv")
+    out.write([est(0.5)])
+    out.close()
+    with open(tmp_path / "e.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert tuple(rows[0]) == CSV_COLUMNS
+    assert float(rows[0]["x"]) == 1.5 and float(rows[0]["cov_yy"]) == 0.02
+    assert rows[0]["stage"] == "pf"
+
+
+def test_tum_quaternion_encodes_heading(tmp_path):
+    out = TumOutput(tmp_path)
+    out.write([est(3.0, theta=-2.0)])
+    out.close()
+    fields = (tmp_path / "T_1_2.pf.tum").read_text().split()
+    assert len(fields) == 8
+    qz, qw = float(fields[6]), float(fields[7])
+    assert math.isclose(2 * math.atan2(qz, qw), -2.0, abs_tol=1e-8)
+
+
+def test_udp_datagram_received_and_split():
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(2)
+    out = UdpOutput("127.0.0.1", rx.getsockname()[1], max_datagram=700)
+    out.write([est(float(k)) for k in range(6)])
+    got = []
+    while len(got) < 6:
+        got += json.loads(rx.recv(65536))["estimates"]
+    assert [g["t_s"] for g in got] == [float(k) for k in range(6)]
+    out.close()
+    rx.close()
