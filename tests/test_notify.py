@@ -1,0 +1,40 @@
+import os
+import socket
+
+from runtime.notify import Notifier
+
+
+def test_notifier_sends_datagrams(tmp_path):
+    path = str(tmp_path / "notify.sock")
+    rx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    rx.bind(path)
+    rx.settimeout(2)
+    n = Notifier(
+        {"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "4000000", "WATCHDOG_PID": str(os.getpid())}
+    )
+    assert n.enabled and n.watchdog_interval_s == 2.0
+    assert n.ready("uwb 3/3")
+    assert rx.recv(4096) == b"READY=1\nSTATUS=uwb 3/3"
+    assert n.watchdog()
+    assert rx.recv(4096) == b"WATCHDOG=1"
+    n.close()
+    rx.close()
+
+
+def test_abstract_socket_and_disabled():
+    name = f"relpose-test-{os.getpid()}"
+    rx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    rx.bind("\0" + name)
+    rx.settimeout(2)
+    n = Notifier({"NOTIFY_SOCKET": "@" + name})
+    assert n.status("ok") and rx.recv(100) == b"STATUS=ok"
+    rx.close()
+    off = Notifier({})
+    assert not off.enabled and not off.ready("x") and off.watchdog_interval_s is None
+    # A watchdog meant for another process is not ours.
+    assert (
+        Notifier(
+            {"NOTIFY_SOCKET": "/x", "WATCHDOG_USEC": "1000", "WATCHDOG_PID": "1"}
+        ).watchdog_interval_s
+        is None
+    )
