@@ -1,0 +1,170 @@
+"""Accuracy of relative-pose estimates against ground truth (``relpose eval``).
+
+Truth is a world pose track per robot; the true T_i_j at an estimate's time is
+``between(T_w_i(t), T_w_j(t))`` with the tracks interpolated linearly (θ on the circle).
+Errors: translation ‖t̂ − t‖ in metres and rotation |wrap(θ̂ − θ)| in degrees, summarized as
+mean ± std (the paper's tables) and RMSE.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections import defaultdict
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from runtime.geometry import between, wrap_angle
+
+
+@dataclass(frozen=True)
+class TruthTrack:
+    """World poses of one robot: ``times_s`` (N,) increasing, ``poses`` (N, 3)."""
+
+    times_s: np.ndarray
+    poses: np.ndarray
+
+    def pose_at(self, t_s: np.ndarray) -> np.ndarray:
+        """Interpolated poses at ``t_s``; NaN outside the track's time span."""
+        t = np.asarray(t_s, dtype=float)
+        out = np.full((t.size, 3), np.nan)
+        inside = (t >= self.times_s[0]) & (t <= self.times_s[-1])
+        if not inside.any():
+            return out
+        ti = t[inside]
+        out[inside, 0] = np.interp(ti, self.times_s, self.poses[:, 0])
+        out[inside, 1] = np.interp(ti, self.times_s, self.poses[:, 1])
+        unwrapped = np.unwrap(self.poses[:, 2])
+        out[inside, 2] = wrap_angle(np.interp(ti, self.times_s, unwrapped))
+        return out
+
+
+@dataclass(frozen=True)
+class ErrorStats:
+    """Error summary of one set of estimates."""
+
+    n: int
+    trans_mean_m: float
+    trans_std_m: float
+    trans_rmse_m: float
+    rot_mean_deg: float
+    rot_std_deg: float
+    rot_rmse_deg: float
+
+    @classmethod
+    def from_errors(cls, trans_m: np.ndarray, rot_rad: np.ndarray) -> ErrorStats:
+        rot = np.degrees(np.asarray(rot_rad, dtype=float))
+        tr = np.asarray(trans_m, dtype=float)
+        if tr.size == 0:
+            return cls(0, *(float("nan"),) * 6)
+        return cls(
+            int(tr.size),
+            float(tr.mean()),
+            float(tr.std()),
+            float(np.sqrt(np.mean(tr**2))),
+            float(rot.mean()),
+            float(rot.std()),
+            float(np.sqrt(np.mean(rot**2))),
+        )
+
+
+@dataclass(frozen=True)
+class EstimateRows:
+    """Estimates loaded from the replay CSV."""
+
+    t_s: np.ndarray
+    robot_i: np.ndarray
+    robot_j: np.ndarray
+    poses: np.ndarray
+    stage: np.ndarray
+
+
+def load_estimates_csv(path: str | Path) -> EstimateRows:
+    """Read ``t,robot_i,robot_j,x,y,theta[,...,stage]`` (stage defaults to ``final``)."""
+    path = Path(path)
+    with open(path, newline="", encoding="utf-8") as f:
+        reader = csv.DictReader(f)
+        missing = {"t", "robot_i", "robot_j", "x", "y", "theta"} - set(reader.fieldnames or [])
+        if missing:
+            raise ValueError(f"{path}: line 1: missing columns {sorted(missing)}")
+        t, ri, rj, poses, stage = [], [], [], [], []
+        for line, row in enumerate(reader, start=2):
+            try:
+                t.append(float(row["t"]))
+                poses.append((float(row["x"]), float(row["y"]), float(row["theta"])))
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"{path}: line {line}: {exc}") from None
+            ri.append(row["robot_i"])
+            rj.append(row["robot_j"])
+            stage.append(row.get("stage") or "final")
+    return EstimateRows(
+        np.array(t, dtype=float),
+        np.array(ri, dtype=object),
+        np.array(rj, dtype=object),
+        np.array(poses, dtype=float).reshape(-1, 3),
+        np.array(stage, dtype=object),
+    )
+
+
+def relative_pose_errors(est: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Translation (m) and absolute rotation (rad) errors of T̂_i_j against T_i_j, row-wise."""
+    trans = np.linalg.norm(est[:, :2] - truth[:, :2], axis=1)
+    rot = np.abs(wrap_angle(est[:, 2] - truth[:, 2]))
+    return trans, rot
+
+
+def evaluate(
+    rows: EstimateRows, truth: Mapping[str, TruthTrack]
+) -> dict[tuple[str, str, str], ErrorStats]:
+    """Error statistics per (stage, robot_i, robot_j), plus (stage, "all", "all")."""
+    groups: dict[tuple[str, str, str], list[int]] = defaultdict(list)
+    for k in range(rows.t_s.size):
+        groups[(rows.stage[k], rows.robot_i[k], rows.robot_j[k])].append(k)
+    per_stage: dict[str, list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
+    out: dict[tuple[str, str, str], ErrorStats] = {}
+    for (stage, ri, rj), idx in sorted(groups.items()):
+        if ri not in truth or rj not in truth:
+            continue
+        t = rows.t_s[idx]
+        true_rel = between(truth[ri].pose_at(t), truth[rj].pose_at(t))
+        ok = np.all(np.isfinite(true_rel), axis=1)
+        trans, rot = relative_pose_errors(rows.poses[idx][ok], true_rel[ok])
+        out[(stage, ri, rj)] = ErrorStats.from_errors(trans, rot)
+        per_stage[stage].append((trans, rot))
+    for stage, parts in per_stage.items():
+        trans = np.concatenate([p[0] for p in parts])
+        rot = np.concatenate([p[1] for p in parts])
+        out[(stage, "all", "all")] = ErrorStats.from_errors(trans, rot)
+    return out
+
+
+def truth_from_messages(messages: Iterable[tuple[str, int, dict]]) -> dict[str, TruthTrack]:
+    """Build truth tracks from ``/truth/<robot>`` JSON messages (x, y, theta)."""
+    acc: dict[str, list[tuple[float, float, float, float]]] = defaultdict(list)
+    for topic, time_ns, obj in messages:
+        robot = topic.rsplit("/", 1)[-1]
+        acc[robot].append((time_ns * 1e-9, obj["x"], obj["y"], obj["theta"]))
+    tracks = {}
+    for robot, samples in acc.items():
+        a = np.array(sorted(samples), dtype=float)
+        tracks[robot] = TruthTrack(a[:, 0], a[:, 1:4])
+    return tracks
+
+
+def format_table(stats: Mapping[tuple[str, str, str], ErrorStats]) -> str:
+    """A Markdown table: mean ± std and RMSE per stage and pair."""
+    lines = [
+        "| stage | pair | n | trans. error (m) | trans. RMSE (m) | rot. error (°) "
+        "| rot. RMSE (°) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (stage, ri, rj), s in stats.items():
+        pair = "all" if ri == "all" else f"T_{ri}_{rj}"
+        lines.append(
+            f"| {stage} | {pair} | {s.n} | {s.trans_mean_m:.3f} ± {s.trans_std_m:.3f} | "
+            f"{s.trans_rmse_m:.3f} | {s.rot_mean_deg:.2f} ± {s.rot_std_deg:.2f} | "
+            f"{s.rot_rmse_deg:.2f} |"
+        )
+    return "\n".join(lines)
