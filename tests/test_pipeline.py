@@ -1,0 +1,124 @@
+"""The pipeline on synthetic epochs: two and three robots, noisy ranges and odometry."""
+
+import numpy as np
+import pytest
+
+from runtime.batching import Epoch, OdometryIncrement, RangeBatch
+from runtime.estimator.pipeline import Pipeline, PipelineOptions, RobotNodes
+from runtime.geometry import between, node_ranges, wrap_angle
+
+SQUARE = np.array([[0.25, 0.25], [-0.25, 0.25], [-0.25, -0.25], [0.25, -0.25]])
+
+
+def robot(first_id, height=0.3):
+    return RobotNodes(tuple(range(first_id, first_id + 4)), np.c_[SQUARE, np.full(4, height)])
+
+
+def make_epochs(robots, paths, rng, sigma_r=0.05, drop_pair_after=None):
+    """Epochs from world paths {robot: (T, 3)}, all node pairs ranged once per epoch."""
+    ids = sorted(robots)
+    n = len(next(iter(paths.values())))
+    epochs = []
+    for k in range(n):
+        ranges = {}
+        for ai, a in enumerate(ids):
+            for b in ids[ai + 1 :]:
+                if drop_pair_after is not None and k >= drop_pair_after:
+                    continue
+                rel = between(paths[a][k], paths[b][k])
+                ia, ib = np.meshgrid(np.arange(4), np.arange(4), indexing="ij")
+                ia, ib = ia.ravel(), ib.ravel()
+                r = node_ranges(rel, robots[a].positions, robots[b].positions, ia, ib)
+                r = r + rng.normal(0, sigma_r, r.size)
+                ranges[(a, b)] = RangeBatch(
+                    np.array(robots[a].ids)[ia],
+                    np.array(robots[b].ids)[ib],
+                    r,
+                    np.ones(r.size, bool),
+                    np.zeros(r.size, np.int64),
+                )
+        odometry = {}
+        for r_id in ids:
+            if k == 0:
+                odometry[r_id] = None
+                continue
+            delta = between(paths[r_id][k - 1], paths[r_id][k])
+            noisy = delta + rng.normal(0, [0.002, 0.002, 0.001])
+            odometry[r_id] = OdometryIncrement(noisy, np.diag([4e-6, 4e-6, 1e-6]), False, 0.1)
+        epochs.append(Epoch(k, int((k + 1) * 1e8), ranges, odometry))
+    return epochs
+
+
+def circle(n, centre, radius, phase=0.0, speed=0.02):
+    a = phase + speed * np.arange(n)
+    return np.c_[centre[0] + radius * np.cos(a), centre[1] + radius * np.sin(a), a + np.pi / 2]
+
+
+def errors(out, paths, stage, pair):
+    a, b = pair
+    tr, rot = [], []
+    for e in out:
+        if e.stage == stage and (e.robot_i, e.robot_j) == pair:
+            k = round(e.t_ns / 1e8) - 1
+            true = between(paths[a][k], paths[b][k])
+            tr.append(np.hypot(e.x_m - true[0], e.y_m - true[1]))
+            rot.append(abs(wrap_angle(e.theta_rad - true[2])))
+    return np.array(tr), np.array(rot)
+
+
+@pytest.fixture
+def two_robot_case():
+    rng = np.random.default_rng(7)
+    robots = {"a": robot(0), "b": robot(10)}
+    n = 200
+    paths = {"a": np.zeros((n, 3)), "b": circle(n, (4.0, 1.0), 2.0)}
+    return robots, paths, make_epochs(robots, paths, rng)
+
+
+def test_window_improves_on_ranging(two_robot_case):
+    robots, paths, epochs = two_robot_case
+    pipe = Pipeline(robots, PipelineOptions(stages=("ranging", "window"), range_sigma_m=0.05))
+    out = [e for ep in epochs for e in pipe.process(ep)]
+    tr_r, rot_r = errors(out, paths, "ranging", ("a", "b"))
+    tr_w, rot_w = errors(out, paths, "window", ("a", "b"))
+    assert tr_r.size == 200 and tr_w.size == 200
+    assert tr_r.mean() < 0.3
+    assert tr_w[30:].mean() < 0.8 * tr_r[30:].mean()
+    assert rot_w[30:].mean() < 0.8 * rot_r[30:].mean()
+
+
+def test_deterministic(two_robot_case):
+    robots, _, epochs = two_robot_case
+    runs = []
+    for _ in range(2):
+        pipe = Pipeline(robots, PipelineOptions(stages=("ranging", "window")), seed=3)
+        runs.append([e for ep in epochs[:60] for e in pipe.process(ep)])
+    assert runs[0] == runs[1]
+
+
+def test_three_robots_all_pairs_and_odometry_only_fallback():
+    rng = np.random.default_rng(11)
+    robots = {"1": robot(0), "2": robot(10, 0.5), "3": robot(20)}
+    n = 120
+    paths = {
+        "1": circle(n, (0, 0), 1.0),
+        "2": circle(n, (5, 0), 1.5, phase=1.0),
+        "3": circle(n, (0, 5), 1.0, phase=2.0, speed=-0.02),
+    }
+    epochs = make_epochs(robots, paths, rng, drop_pair_after=90)
+    pipe = Pipeline(robots, PipelineOptions(stages=("ranging", "window"), range_sigma_m=0.05))
+    out = [e for ep in epochs for e in pipe.process(ep)]
+    pairs = {(e.robot_i, e.robot_j) for e in out if e.stage == "window"}
+    assert pairs == {("1", "2"), ("1", "3"), ("2", "3")}
+    late = [e for e in out if e.stage == "window" and e.t_ns > 95e8]
+    assert late and all("no_ranging" in e.quality for e in late)
+    # Without ranges the window propagates with odometry: the error stays small and the
+    # covariance grows.
+    tr, _ = errors(out, paths, "window", ("1", "2"))
+    assert tr[-1] < 0.3
+    cov = [
+        e.covariance[0]
+        for e in out
+        if e.stage == "window" and e.robot_j == "2" and e.robot_i == "1"
+    ]
+    assert cov[-1] > cov[89]
