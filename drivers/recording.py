@@ -1,0 +1,587 @@
+"""The relpose recording format: raw port bytes and JSON channels in an MCAP container.
+
+Format ``relpose-recording`` version 1 (documented in ``docs/recording.md``):
+
+- MCAP header profile ``relpose``; a metadata record ``relpose.recording`` with ``format``,
+  ``format_version`` and the user's metadata; the fleet configuration YAML as the attachment
+  ``fleet.yaml`` (media type ``application/yaml``). Both are written when the file is opened,
+  before any chunk, so a crashed recording still carries them.
+- One channel ``/raw/<device>`` per port, message encoding ``application/octet-stream`` and no
+  schema; every message is one read of the port exactly as it arrived, ``log_time`` (and
+  ``publish_time``) = host receive time (``time.monotonic_ns()``). Channel metadata: ``device``,
+  ``robot``, ``driver``, ``port``, ``baudrate``, ``options`` (JSON).
+- JSON channels (``/truth/<robot>``, ``/estimate/...``): message encoding ``json`` with a
+  ``jsonschema`` schema, so Foxglove and the ``mcap`` CLI show and plot them.
+- Chunked, zstd-compressed; a chunk is closed at ``chunk_bytes`` or every ``flush_interval_s``
+  so that a killed writer loses at most that much. :class:`RecordingReader` reads files with
+  or without a summary: a truncated file yields every complete chunk.
+
+Replays push the recorded chunks through the same decoders as a live run
+(:func:`decode_recording`).
+"""
+
+from __future__ import annotations
+
+import heapq
+import io
+import json
+import logging
+import os
+import re
+import struct
+import threading
+import time
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Attachment, Channel, Chunk, Message, Metadata
+from mcap.stream_reader import breakup_chunk
+from mcap.writer import CompressionType, Writer
+
+from drivers.base import make_decoder
+
+log = logging.getLogger(__name__)
+
+FORMAT_NAME = "relpose-recording"
+FORMAT_VERSION = "1"
+PROFILE = "relpose"
+METADATA_NAME = "relpose.recording"
+CONFIG_ATTACHMENT = "fleet.yaml"
+RAW_ENCODING = "application/octet-stream"
+RAW_PREFIX = "/raw/"
+
+# JSON channel schemas by topic prefix (longest match wins); later issues add their own.
+JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
+    "/truth/": (
+        "relpose.Pose2D",
+        {
+            "title": "relpose.Pose2D",
+            "description": "Planar pose in the world frame: metres, radians (x fwd, y left, CCW)",
+            "type": "object",
+            "properties": {
+                "x": {"type": "number"},
+                "y": {"type": "number"},
+                "theta": {"type": "number"},
+            },
+            "required": ["x", "y", "theta"],
+        },
+    ),
+    "": ("relpose.Json", {"title": "relpose.Json", "type": "object"}),
+}
+
+_MAGIC = b"\x89MCAP0\r\n"
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": None}
+_RESERVED_METADATA = ("format", "format_version")
+_DEVICE_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+class RecordingError(ValueError):
+    """A recording cannot be written or read as asked; the message names file and offset."""
+
+
+@dataclass(frozen=True)
+class DeviceInfo:
+    """One recorded port: its name (topic ``/raw/<name>``), driver and where it was read."""
+
+    name: str
+    driver: str
+    robot: str
+    port: str
+    baudrate: int | None = None
+    options: dict[str, Any] = field(default_factory=dict)
+
+    def channel_metadata(self) -> dict[str, str]:
+        """The MCAP channel metadata of this device (all values strings)."""
+        return {
+            "device": self.name,
+            "robot": self.robot,
+            "driver": self.driver,
+            "port": self.port,
+            "baudrate": "" if self.baudrate is None else str(self.baudrate),
+            "options": json.dumps(self.options, sort_keys=True),
+        }
+
+    @classmethod
+    def from_channel(cls, channel: Channel, source: str) -> DeviceInfo:
+        """Rebuild from a ``/raw/`` channel; raises RecordingError naming the bad key."""
+        meta = channel.metadata
+        try:
+            baud = meta.get("baudrate", "")
+            options = json.loads(meta.get("options") or "{}")
+            if not isinstance(options, dict):
+                raise ValueError("options is not a JSON object")
+            return cls(
+                name=meta.get("device") or channel.topic[len(RAW_PREFIX) :],
+                driver=meta["driver"],
+                robot=meta.get("robot", ""),
+                port=meta.get("port", ""),
+                baudrate=int(baud) if baud else None,
+                options=options,
+            )
+        except (KeyError, ValueError) as exc:
+            raise RecordingError(
+                f"{source}: channel {channel.topic!r}: bad device metadata: {exc}"
+            ) from exc
+
+
+def part_path(path: str | os.PathLike[str], index: int) -> Path:
+    """The file of part ``index`` of a rotated recording: ``run.mcap`` -> ``run-0003.mcap``."""
+    p = Path(path)
+    return p.with_name(f"{p.stem}-{index:04d}{p.suffix or '.mcap'}")
+
+
+def recording_files(path: str | os.PathLike[str]) -> list[Path]:
+    """The files of a recording: ``path`` itself, or its rotated parts in order."""
+    p = Path(path)
+    if p.exists():
+        return [p]
+    pattern = re.compile(re.escape(p.stem) + r"-(\d{4,})" + re.escape(p.suffix or ".mcap") + "$")
+    parts = sorted((int(m.group(1)), q) for q in p.parent.iterdir() if (m := pattern.match(q.name)))
+    if not parts:
+        raise RecordingError(f"{p}: no such recording (nor rotated parts {part_path(p, 0).name})")
+    return [q for _, q in parts]
+
+
+class RecordingWriter:
+    """Write a recording (thread-safe): raw chunks of every device plus JSON channels.
+
+    ``chunk_bytes`` bounds the uncompressed chunk size, ``flush_interval_s`` closes a chunk and
+    flushes the file at least that often (measured on the host's monotonic clock), so a killed
+    writer loses at most that much data. With ``rotate_bytes`` the recording is split into
+    self-contained parts ``<stem>-0000.mcap``, ``<stem>-0001.mcap``, ... each started once the
+    previous one reached that size; :class:`RecordingReader` given ``<stem>.mcap`` reads them all.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        metadata: dict[str, str] | None = None,
+        config_yaml: str | None = None,
+        compression: str = "zstd",
+        chunk_bytes: int = 256 * 1024,
+        flush_interval_s: float = 1.0,
+        rotate_bytes: int | None = None,
+    ) -> None:
+        if compression not in _COMPRESSION:
+            raise RecordingError(f"{path}: compression must be one of {sorted(_COMPRESSION)}")
+        meta = dict(metadata or {})
+        for key, value in meta.items():
+            if key in _RESERVED_METADATA:
+                raise RecordingError(f"{path}: metadata key {key!r} is reserved")
+            if not isinstance(key, str) or not isinstance(value, str):
+                raise RecordingError(f"{path}: metadata {key!r}: keys and values must be str")
+        if rotate_bytes is not None and rotate_bytes <= 0:
+            raise RecordingError(f"{path}: rotate_bytes must be positive")
+        self.path = Path(path)
+        self._metadata = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, **meta}
+        self._config_yaml = config_yaml
+        self._compression = _COMPRESSION[compression]
+        self._chunk_bytes = chunk_bytes
+        self._flush_interval_s = flush_interval_s
+        self._rotate_bytes = rotate_bytes
+        self._lock = threading.Lock()
+        self._devices: dict[str, DeviceInfo] = {}
+        self._json_topics: list[str] = []
+        self._channel_ids: dict[str, int] = {}
+        self._schema_ids: dict[str, int] = {}
+        self._part = 0
+        self._closed = False
+        self.files: list[Path] = []
+        self._open_part()
+
+    # -- file handling ------------------------------------------------------------------------
+
+    def _open_part(self) -> None:
+        target = self.path if self._rotate_bytes is None else part_path(self.path, self._part)
+        self._file = open(target, "wb")
+        self.files.append(target)
+        writer_kwargs: dict[str, Any] = {"chunk_size": self._chunk_bytes}
+        if self._compression is None:
+            writer_kwargs["compression"] = CompressionType.NONE
+        else:
+            writer_kwargs["compression"] = self._compression
+        self._writer = Writer(self._file, **writer_kwargs)
+        self._writer.start(profile=PROFILE, library=f"relpose/{FORMAT_VERSION}")
+        part_meta = dict(self._metadata)
+        if self._rotate_bytes is not None:
+            part_meta["part"] = str(self._part)
+        self._writer.add_metadata(METADATA_NAME, part_meta)
+        if self._config_yaml is not None:
+            now_ns = time.time_ns()
+            self._writer.add_attachment(
+                create_time=now_ns,
+                log_time=now_ns,
+                name=CONFIG_ATTACHMENT,
+                media_type="application/yaml",
+                data=self._config_yaml.encode("utf-8"),
+            )
+        self._channel_ids = {}
+        self._schema_ids = {}
+        for info in self._devices.values():
+            self._register_device(info)
+        for topic in self._json_topics:
+            self._register_json(topic)
+        self._file.flush()
+        self._last_flush_s = time.monotonic()
+
+    def _close_part(self) -> None:
+        self._writer.finish()
+        self._file.close()
+
+    def _register_device(self, info: DeviceInfo) -> None:
+        self._channel_ids[RAW_PREFIX + info.name] = self._writer.register_channel(
+            topic=RAW_PREFIX + info.name,
+            message_encoding=RAW_ENCODING,
+            schema_id=0,
+            metadata=info.channel_metadata(),
+        )
+
+    def _register_json(self, topic: str) -> None:
+        prefix = max((p for p in JSON_SCHEMAS if topic.startswith(p)), key=len)
+        name, schema = JSON_SCHEMAS[prefix]
+        if name not in self._schema_ids:
+            self._schema_ids[name] = self._writer.register_schema(
+                name=name, encoding="jsonschema", data=json.dumps(schema).encode()
+            )
+        self._channel_ids[topic] = self._writer.register_channel(
+            topic=topic, message_encoding="json", schema_id=self._schema_ids[name]
+        )
+
+    def _after_message(self) -> None:
+        now_s = time.monotonic()
+        if now_s - self._last_flush_s >= self._flush_interval_s:
+            self._writer.flush()  # closes the chunk in progress and flushes the file
+            self._last_flush_s = now_s
+            if self._rotate_bytes is not None and self._file.tell() >= self._rotate_bytes:
+                self._close_part()
+                self._part += 1
+                self._open_part()
+        else:
+            self._file.flush()  # completed chunks reach the OS right away
+
+    # -- public API ---------------------------------------------------------------------------
+
+    def add_device(
+        self,
+        name: str,
+        *,
+        driver: str,
+        robot: str,
+        port: str,
+        baudrate: int | None = None,
+        options: dict[str, Any] | None = None,
+    ) -> None:
+        """Declare a port; its raw chunks go to channel ``/raw/<name>``."""
+        if not _DEVICE_NAME.match(name):
+            raise RecordingError(f"{self.path}: device name {name!r}: use [A-Za-z0-9_.-] only")
+        info = DeviceInfo(name, driver, robot, port, baudrate, dict(options or {}))
+        with self._lock:
+            self._check_open()
+            if name in self._devices:
+                raise RecordingError(f"{self.path}: device {name!r} added twice")
+            self._devices[name] = info
+            self._register_device(info)
+
+    def write_chunk(self, device: str, host_time_ns: int, data: bytes) -> None:
+        """Record one read of a port as it arrived, stamped with its host receive time."""
+        with self._lock:
+            self._check_open()
+            try:
+                channel_id = self._channel_ids[RAW_PREFIX + device]
+            except KeyError:
+                raise RecordingError(f"{self.path}: unknown device {device!r}") from None
+            self._writer.add_message(channel_id, host_time_ns, bytes(data), host_time_ns)
+            self._after_message()
+
+    def write_json(self, topic: str, time_ns: int, obj: dict[str, Any]) -> None:
+        """Record one JSON object on ``topic`` (e.g. ``/truth/r1`` with x, y, theta)."""
+        if not topic.startswith("/") or topic.startswith(RAW_PREFIX):
+            raise RecordingError(
+                f"{self.path}: JSON topic {topic!r} must start with '/', not {RAW_PREFIX!r}"
+            )
+        try:
+            data = json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+        except (TypeError, ValueError) as exc:
+            raise RecordingError(
+                f"{self.path}: topic {topic}: not JSON-serializable: {exc}"
+            ) from exc
+        with self._lock:
+            self._check_open()
+            if topic not in self._channel_ids:
+                self._json_topics.append(topic)
+                self._register_json(topic)
+            self._writer.add_message(self._channel_ids[topic], time_ns, data, time_ns)
+            self._after_message()
+
+    def flush(self) -> None:
+        """Close the chunk in progress and flush everything to the OS."""
+        with self._lock:
+            self._check_open()
+            self._writer.flush()
+            self._last_flush_s = time.monotonic()
+
+    def close(self) -> None:
+        """Finish the file (summary, indexes, footer); idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._close_part()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RecordingError(f"{self.path}: recording is closed")
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass
+class _ChunkRef:
+    """Where a chunk's compressed body sits in a file (read lazily)."""
+
+    file_index: int
+    offset: int  # of the chunk record
+    start_ns: int
+    header: tuple[int, int, int, int, str, int]  # start, end, size, crc, compression, length
+    data_offset: int
+
+
+class RecordingReader:
+    """Read a recording (one file, or the rotated parts of ``path``), with or without summary.
+
+    The file is scanned record by record; a truncated tail (no footer) stops the scan at the
+    last complete record and is reported in :attr:`truncated_at`. A chunk that fails to
+    decompress or its CRC is skipped and counted in :attr:`corrupt_chunks`; nothing raises on
+    bad bytes after the MCAP magic.
+    """
+
+    def __init__(self, path: str | os.PathLike[str] | Sequence[str | os.PathLike[str]]) -> None:
+        if isinstance(path, str | os.PathLike):
+            self.files = recording_files(path)
+        else:
+            self.files = [Path(p) for p in path]
+        self.metadata: dict[str, str] = {}
+        self.config_yaml: str | None = None
+        self.devices: dict[str, DeviceInfo] = {}
+        self.truncated_at: dict[str, int] = {}  # file -> byte offset of the incomplete record
+        self._corrupt: set[tuple[int, int]] = set()  # (file, offset) of skipped chunks
+        self._chunks: list[_ChunkRef] = []
+        self._loose: list[tuple[int, int, Message]] = []  # (file, offset, message) outside chunks
+        self._topics: dict[tuple[int, int], str] = {}  # (file, channel id) -> topic
+        self._channels: dict[str, Channel] = {}
+        for index, file in enumerate(self.files):
+            self._scan(index, file)
+            if not any(i == index for i, _ in self._topics):
+                # No channel records outside the chunks (a crashed writer left no summary):
+                # the channels are inside the chunks.
+                for ref in self._chunks:
+                    if ref.file_index == index:
+                        self._chunk_records(ref)
+        for topic, channel in self._channels.items():
+            if topic.startswith(RAW_PREFIX) and channel.message_encoding == RAW_ENCODING:
+                info = DeviceInfo.from_channel(channel, str(self.files[0]))
+                self.devices[info.name] = info
+        version = self.metadata.get("format_version")
+        if self.metadata.get("format") != FORMAT_NAME:
+            log.warning(
+                "%s: not a %s file (metadata %s)", self.files[0], FORMAT_NAME, METADATA_NAME
+            )
+        elif version != FORMAT_VERSION:
+            log.warning(
+                "%s: format version %s, this reader knows %s",
+                self.files[0],
+                version,
+                FORMAT_VERSION,
+            )
+
+    # -- scanning -----------------------------------------------------------------------------
+
+    def _scan(self, index: int, file: Path) -> None:
+        size = file.stat().st_size
+        with open(file, "rb") as fh:
+            if fh.read(len(_MAGIC)) != _MAGIC:
+                raise RecordingError(f"{file}: not an MCAP file (bad magic at byte 0)")
+            offset = len(_MAGIC)
+            while True:
+                head = fh.read(9)
+                if len(head) < 9:
+                    self.truncated_at[str(file)] = offset
+                    break
+                opcode, length = struct.unpack("<BQ", head)
+                if offset + 9 + length > size:
+                    self.truncated_at[str(file)] = offset
+                    break
+                if opcode == Opcode.FOOTER:
+                    break
+                if opcode == Opcode.CHUNK:
+                    fixed = fh.read(8 + 8 + 8 + 4 + 4)
+                    start, end, usize, crc, clen = struct.unpack("<QQQII", fixed)
+                    compression = fh.read(clen).decode("utf-8", "replace")
+                    (dlen,) = struct.unpack("<Q", fh.read(8))
+                    data_offset = offset + 9 + 32 + clen + 8
+                    self._chunks.append(
+                        _ChunkRef(
+                            index,
+                            offset,
+                            start,
+                            (start, end, usize, crc, compression, dlen),
+                            data_offset,
+                        )
+                    )
+                elif opcode in (Opcode.CHANNEL, Opcode.METADATA, Opcode.ATTACHMENT, Opcode.MESSAGE):
+                    self._parse_top_level(index, file, offset, opcode, fh.read(length))
+                fh.seek(offset + 9 + length)
+                offset += 9 + length
+        if str(file) in self.truncated_at:
+            log.warning(
+                "%s: truncated at byte %d (no footer); reading the %d complete chunks",
+                file,
+                self.truncated_at[str(file)],
+                sum(1 for c in self._chunks if c.file_index == index),
+            )
+
+    def _parse_top_level(
+        self, index: int, file: Path, offset: int, opcode: int, body: bytes
+    ) -> None:
+        stream = ReadDataStream(io.BytesIO(body))
+        try:
+            if opcode == Opcode.CHANNEL:
+                self._add_channel(index, Channel.read(stream))
+            elif opcode == Opcode.METADATA:
+                meta = Metadata.read(stream)
+                if meta.name == METADATA_NAME:
+                    self.metadata.update(meta.metadata)
+            elif opcode == Opcode.ATTACHMENT:
+                att = Attachment.read(stream)
+                if att.name == CONFIG_ATTACHMENT and self.config_yaml is None:
+                    self.config_yaml = att.data.decode("utf-8", "replace")
+            else:
+                self._loose.append((index, offset, Message.read(stream, len(body))))
+        except Exception as exc:  # malformed record body: count and skip
+            log.warning("%s: bad record (opcode 0x%02x) at byte %d: %s", file, opcode, offset, exc)
+
+    def _add_channel(self, index: int, channel: Channel) -> None:
+        self._topics[(index, channel.id)] = channel.topic
+        self._channels.setdefault(channel.topic, channel)
+
+    def _chunk_records(self, ref: _ChunkRef) -> list[Any]:
+        start, end, usize, crc, compression, dlen = ref.header
+        file = self.files[ref.file_index]
+        with open(file, "rb") as fh:
+            fh.seek(ref.data_offset)
+            data = fh.read(dlen)
+        chunk = Chunk(
+            compression=compression,
+            data=data,
+            message_start_time=start,
+            message_end_time=end,
+            uncompressed_crc=crc,
+            uncompressed_size=usize,
+        )
+        try:
+            records = breakup_chunk(chunk, validate_crc=True)
+        except Exception as exc:
+            if (ref.file_index, ref.offset) not in self._corrupt:
+                self._corrupt.add((ref.file_index, ref.offset))
+                log.warning("%s: skipping corrupt chunk at byte %d: %s", file, ref.offset, exc)
+            return []
+        for rec in records:
+            if isinstance(rec, Channel):
+                self._add_channel(ref.file_index, rec)
+        return records
+
+    # -- messages -----------------------------------------------------------------------------
+
+    def _messages(self, wanted: set[str] | None) -> Iterator[tuple[str, int, bytes]]:
+        """(topic, log_time_ns, data) in log-time order; ties keep file order."""
+        refs = sorted(self._chunks, key=lambda r: (r.start_ns, r.file_index, r.offset))
+        heap: list[tuple[int, int, int, int, str, bytes]] = []
+        for file_index, offset, msg in self._loose:
+            topic = self._topics.get((file_index, msg.channel_id))
+            if topic is not None and (wanted is None or topic in wanted):
+                heap.append((msg.log_time, file_index, offset, 0, topic, msg.data))
+        heapq.heapify(heap)
+        i = 0
+        while i < len(refs) or heap:
+            while i < len(refs) and (not heap or refs[i].start_ns <= heap[0][0]):
+                ref = refs[i]
+                i += 1
+                for k, rec in enumerate(self._chunk_records(ref)):
+                    if not isinstance(rec, Message):
+                        continue
+                    topic = self._topics.get((ref.file_index, rec.channel_id))
+                    if topic is not None and (wanted is None or topic in wanted):
+                        heapq.heappush(
+                            heap, (rec.log_time, ref.file_index, ref.offset, k, topic, rec.data)
+                        )
+            if heap:
+                log_time, _, _, _, topic, data = heapq.heappop(heap)
+                yield topic, log_time, data
+
+    def chunks(self, devices: Iterable[str] | None = None) -> Iterator[tuple[str, int, bytes]]:
+        """``(device, host_time_ns, data)`` of the raw channels in log-time order."""
+        names = set(self.devices) if devices is None else set(devices)
+        unknown = names - set(self.devices)
+        if unknown:
+            raise RecordingError(
+                f"{self.files[0]}: unknown devices {sorted(unknown)} "
+                f"(recorded: {sorted(self.devices)})"
+            )
+        wanted = {RAW_PREFIX + name for name in names}
+        for topic, log_time, data in self._messages(wanted):
+            yield topic[len(RAW_PREFIX) :], log_time, bytes(data)
+
+    def json_messages(self, topic_prefix: str) -> Iterator[tuple[str, int, dict[str, Any]]]:
+        """``(topic, time_ns, obj)`` of the JSON channels under ``topic_prefix``, in time
+        order; a message that is not a JSON object is logged and skipped."""
+        wanted = {
+            t
+            for t, c in self._channels.items()
+            if t.startswith(topic_prefix) and c.message_encoding == "json"
+        }
+        for topic, log_time, data in self._messages(wanted):
+            try:
+                obj = json.loads(data)
+            except ValueError as exc:
+                log.warning("%s: topic %s at %d: bad JSON: %s", self.files[0], topic, log_time, exc)
+                continue
+            if isinstance(obj, dict):
+                yield topic, log_time, obj
+
+    @property
+    def corrupt_chunks(self) -> int:
+        """How many chunks were skipped because they failed to decompress or their CRC."""
+        return len(self._corrupt)
+
+    @property
+    def topics(self) -> list[str]:
+        """Every channel topic in the recording."""
+        return sorted(self._channels)
+
+
+def decode_recording(
+    reader: RecordingReader, devices: Iterable[str] | None = None
+) -> Iterator[tuple[str, int, Any]]:
+    """``(device, host_time_ns, item)`` for every item decoded from the recorded bytes.
+
+    One decoder per device from ``drivers.base.make_decoder(info.driver, info.options)``, fed
+    the chunks in log-time order exactly as the live run fed them.
+    """
+    names = list(reader.devices) if devices is None else list(devices)
+    decoders = {
+        name: make_decoder(reader.devices[name].driver, reader.devices[name].options)
+        for name in names
+        if name in reader.devices
+    }
+    for device, host_time_ns, data in reader.chunks(names):
+        for item in decoders[device].feed(data, host_time_ns):
+            yield device, host_time_ns, item
