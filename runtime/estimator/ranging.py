@@ -1,0 +1,551 @@
+"""Eq. 1 of Cao et al.: the relative pose of one robot pair in one epoch from UWB ranges.
+
+T̄_i_j = argmin_x Σ_k,l ρ((r_ik,jl − d(x, C_i^k, C_j^l)) / σ), x = (x, y, θ) = T_i_j, the pose
+of robot j in robot i's frame. Node positions are 3-D (z from the floor), poses planar. The
+paper solves the plain squared loss with g2o; here a hand-rolled Levenberg-Marquardt with the
+analytic Jacobian and iteratively reweighted least squares (IRLS) for a robust loss ρ, a cold
+initialisation (multilateration + 2-D Procrustes, and a coarse grid), and quality flags. Pure:
+no I/O, no clock, no randomness. See docs/method.md.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntFlag
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from runtime.geometry import inverse, wrap_angle
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+INFINITE_COVARIANCE: FloatArray = np.full((3, 3), np.inf)
+INFINITE_COVARIANCE.setflags(write=False)
+
+
+class RangingQuality(IntFlag):
+    """Quality flags of one per-epoch solve (combinable)."""
+
+    OK = 0
+    TOO_FEW_RANGES = 1  # fewer than 3 valid ranges: no pose
+    ILL_CONDITIONED = 2  # Jacobi-scaled condition number of JᵀWJ above the threshold
+    NOT_CONVERGED = 4  # iteration limit reached before the step/cost tolerance
+    OUTLIERS_REJECTED = 8  # some ranges have |standardized residual| > outlier_sigma
+    NO_PRIOR_INIT = 16  # solved from the cold initialisation (no or rejected warm start)
+    MIRROR_AMBIGUOUS = 32  # a distinct local minimum fits almost as well as the best
+    INVALID_RANGES_DROPPED = 64  # NaN, non-positive, beyond max, bad sigma or bad node index
+    WARM_START_REJECTED = 128  # the warm-started solve fit badly; the cold init won
+    SINGULAR = 256  # information matrix not invertible: covariance is infinite
+
+
+@dataclass(frozen=True, slots=True)
+class RangingOptions:
+    """Tuning of :func:`solve_relative_pose`; the defaults suit LinkTrack ranges."""
+
+    loss: Literal["huber", "cauchy", "linear"] = "huber"
+    loss_scale: float = 2.0  # k of the loss, in units of σ
+    max_range_m: float = 100.0
+    max_iterations: int = 50
+    step_tolerance: float = 1e-6  # on max |δ| (m, rad)
+    ill_conditioned_threshold: float = 1e6
+    outlier_sigma: float = 4.0
+    warm_restart_sigma: float = 3.0  # RMS standardized residual that triggers the cold init
+    ambiguity_chi2: float = 4.0  # Δχ² below which a distinct minimum counts as ambiguous
+    covariance_scaling: Literal["sigma", "residual"] = "sigma"
+    grid_bearings: int = 32
+    grid_headings: int = 32
+    refine_candidates: int = 4
+
+
+DEFAULT_OPTIONS = RangingOptions()
+
+
+@dataclass(frozen=True, slots=True)
+class RelativePoseResult:
+    """Outcome of one per-epoch solve of Eq. 1.
+
+    ``pose`` is T_i_j = (x_m, y_m, theta_rad), or ``None`` when no solve was possible
+    (TOO_FEW_RANGES). ``covariance`` is 3×3 in (x, y, θ); all-infinite when ``pose`` is None
+    or the information matrix is singular. ``cost`` is the robust cost Σρ(u) and ``chi2``
+    Σu² with u = (measured − predicted)/σ at the solution; ``rms_residual_m`` is the plain
+    RMS of measured − predicted over the ranges used.
+    """
+
+    pose: FloatArray | None
+    covariance: FloatArray
+    cost: float
+    chi2: float
+    rms_residual_m: float
+    n_ranges: int
+    n_dropped: int
+    n_outliers: int
+    iterations: int
+    condition_number: float
+    flags: RangingQuality
+
+    @property
+    def ok(self) -> bool:
+        """True when a pose with a finite covariance was found."""
+        return self.pose is not None and bool(np.all(np.isfinite(self.covariance)))
+
+
+class _Problem:
+    """Pre-gathered node coordinates of the valid ranges of one solve (xy as complex)."""
+
+    __slots__ = ("a", "b", "dz2", "n", "r", "w_sigma")
+
+    def __init__(self, a: FloatArray, b: FloatArray, r: FloatArray, inv_sigma: FloatArray):
+        self.a = a[:, 0] + 1j * a[:, 1]
+        self.b = b[:, 0] + 1j * b[:, 1]
+        self.dz2 = (b[:, 2] - a[:, 2]) ** 2
+        self.r = r
+        self.w_sigma = inv_sigma
+        self.n = r.size
+
+    def residuals(self, pose: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Standardized residuals u = (r − d(x))/σ of Eq. 1 and the Jacobian (3, M) of d/σ."""
+        rot = self.b * complex(math.cos(pose[2]), math.sin(pose[2]))
+        delta = rot - (self.a - complex(pose[0], pose[1]))
+        d = np.sqrt((delta * delta.conj()).real + self.dz2)
+        g = self.w_sigma / np.maximum(d, 1e-12)
+        jac = np.empty((3, self.n))
+        dg = delta * g
+        jac[0] = dg.real
+        jac[1] = dg.imag
+        jac[2] = (dg * rot.conj()).imag
+        return (self.r - d) * self.w_sigma, jac
+
+    def costs(self, poses: FloatArray, loss: str, k: float) -> FloatArray:
+        """Robust cost of a stack of poses (P, 3), vectorized (for the cold-init grid)."""
+        e = np.exp(1j * poses[:, 2])[:, None]
+        t = (poses[:, 0] + 1j * poses[:, 1])[:, None]
+        delta = e * self.b + t - self.a
+        u = (self.r - np.sqrt((delta * delta.conj()).real + self.dz2)) * self.w_sigma
+        return _rho(u, loss, k).sum(axis=-1)
+
+
+def _rho(u: FloatArray, loss: str, k: float) -> FloatArray:
+    """Robust loss ρ(u) with ρ(u) ≈ u²/2 near zero."""
+    if loss == "huber":
+        au = np.abs(u)
+        m = np.minimum(au, k)
+        return m * (au - 0.5 * m)
+    if loss == "cauchy":
+        return 0.5 * k * k * np.log1p((u / k) ** 2)
+    return 0.5 * u * u
+
+
+def _weights(u: FloatArray, loss: str, k: float) -> FloatArray:
+    """IRLS weights ρ'(u)/u."""
+    if loss == "huber":
+        return k / np.maximum(np.abs(u), k)
+    if loss == "cauchy":
+        return 1.0 / (1.0 + (u / k) ** 2)
+    return np.ones_like(u)
+
+
+def _solve3(h: FloatArray, g: FloatArray) -> tuple[float, float, float] | None:
+    """Solve the 3×3 symmetric positive definite system h·x = g by Cholesky (scalar code)."""
+    (a00, a01, a02), (_, a11, a12), (_, _, a22) = h.tolist()
+    b0, b1, b2 = g.tolist()
+    if a00 <= 0.0:
+        return None
+    l00 = math.sqrt(a00)
+    l10, l20 = a01 / l00, a02 / l00
+    t = a11 - l10 * l10
+    if t <= 0.0:
+        return None
+    l11 = math.sqrt(t)
+    l21 = (a12 - l20 * l10) / l11
+    t = a22 - l20 * l20 - l21 * l21
+    if t <= 0.0:
+        return None
+    l22 = math.sqrt(t)
+    y0 = b0 / l00
+    y1 = (b1 - l10 * y0) / l11
+    y2 = (b2 - l20 * y0 - l21 * y1) / l22
+    x2 = y2 / l22
+    x1 = (y1 - l21 * x2) / l11
+    x0 = (y0 - l10 * x1 - l20 * x2) / l00
+    return x0, x1, x2
+
+
+@dataclass(frozen=True, slots=True)
+class _Fit:
+    pose: FloatArray
+    cost: float
+    iterations: int
+    converged: bool
+
+
+def _levenberg_marquardt(prob: _Problem, pose0: FloatArray, opt: RangingOptions) -> _Fit:
+    """Minimize Σρ(u) of Eq. 1 from pose0 by IRLS-weighted Levenberg-Marquardt."""
+    loss, k = opt.loss, opt.loss_scale
+    pose = np.array(pose0, dtype=float)
+    u, jac = prob.residuals(pose)
+    cost = float(_rho(u, loss, k).sum())
+    lam = 1e-6
+    eye = np.eye(3)
+    for it in range(1, opt.max_iterations + 1):
+        jw = jac * _weights(u, loss, k)
+        h = jw @ jac.T
+        g = jw @ u
+        damp = eye * (np.maximum(np.diag(h), 1e-12) * lam)
+        while True:
+            step = _solve3(h + damp, g)
+            if step is None:
+                lam *= 10.0
+                damp = damp * 10.0
+                if lam > 1e12:
+                    return _Fit(_wrapped(pose), cost, it, False)
+                continue
+            cand = pose + step
+            u_new, jac_new = prob.residuals(cand)
+            cost_new = float(_rho(u_new, loss, k).sum())
+            if cost_new <= cost:
+                break
+            lam *= 10.0
+            damp = damp * 10.0
+            if lam > 1e12:
+                return _Fit(_wrapped(pose), cost, it, True)
+        small = max(abs(step[0]), abs(step[1]), abs(step[2])) < opt.step_tolerance
+        decrease = cost - cost_new
+        pose, u, jac, cost = cand, u_new, jac_new, cost_new
+        lam = max(lam * 0.1, 1e-9)
+        if small or decrease <= 1e-9 * cost:
+            return _Fit(_wrapped(pose), cost, it, True)
+    return _Fit(_wrapped(pose), cost, opt.max_iterations, False)
+
+
+def _wrapped(pose: FloatArray) -> FloatArray:
+    pose[2] = float(wrap_angle(pose[2]))
+    return pose
+
+
+def _multilaterate(
+    anchors: FloatArray, targets: FloatArray, dist: FloatArray
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Linearized 2-D trilateration of each target node from the anchor nodes.
+
+    ``dist`` (K, L) holds the mean range between anchor k and target l (NaN when missing);
+    the known heights turn ranges into horizontal distances. Returns the targets' xy in the
+    anchors' frame (L, 2) and which targets had ≥ 3 non-collinear anchors.
+    """
+    n_t = targets.shape[0]
+    out = np.full((n_t, 2), np.nan)
+    ok = np.zeros(n_t, dtype=bool)
+    for l_idx in range(n_t):
+        m = np.isfinite(dist[:, l_idx])
+        if m.sum() < 3:
+            continue
+        a = anchors[m]
+        h2 = np.maximum(dist[m, l_idx] ** 2 - (targets[l_idx, 2] - a[:, 2]) ** 2, 0.0)
+        axy = a[:, :2]
+        mean_a = axy.mean(axis=0)
+        sq = (axy * axy).sum(axis=1)
+        lhs = -2.0 * (axy - mean_a)
+        rhs = h2 - h2.mean() - (sq - sq.mean())
+        ata = lhs.T @ lhs
+        if np.linalg.cond(ata) > 1e8:
+            continue
+        out[l_idx] = np.linalg.solve(ata, lhs.T @ rhs)
+        ok[l_idx] = True
+    return out, ok
+
+
+def _procrustes_2d(body_xy: FloatArray, frame_xy: FloatArray) -> FloatArray:
+    """Kabsch fit of the proper rotation and translation mapping body_xy onto frame_xy."""
+    cb = body_xy.mean(axis=0)
+    cf = frame_xy.mean(axis=0)
+    p = body_xy - cb
+    q = frame_xy - cf
+    theta = math.atan2(float(np.sum(p[:, 0] * q[:, 1] - p[:, 1] * q[:, 0])), float(np.sum(p * q)))
+    c, s = math.cos(theta), math.sin(theta)
+    t = cf - np.array([c * cb[0] - s * cb[1], s * cb[0] + c * cb[1]])
+    return np.array([t[0], t[1], theta])
+
+
+def _mirror(points: FloatArray, origin: FloatArray, through: FloatArray) -> FloatArray:
+    """Reflect points across the line from ``origin`` through ``through``."""
+    d = through - origin
+    n = math.hypot(float(d[0]), float(d[1]))
+    if n < 1e-9:
+        return points.copy()
+    e = d / n
+    rel = points - origin
+    along = rel @ e
+    return origin + 2.0 * along[:, None] * e[None, :] - rel
+
+
+def _procrustes_candidates(
+    nodes_i: FloatArray, nodes_j: FloatArray, idx_i: IntArray, idx_j: IntArray, r: FloatArray
+) -> list[FloatArray]:
+    """Cold-init candidates: multilaterate each robot's nodes in the other's frame, fit the
+    layout by 2-D Procrustes, and add the mirror images across the line of sight."""
+    k_n, l_n = nodes_i.shape[0], nodes_j.shape[0]
+    sums = np.zeros((k_n, l_n))
+    counts = np.zeros((k_n, l_n))
+    np.add.at(sums, (idx_i, idx_j), r)
+    np.add.at(counts, (idx_i, idx_j), 1.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        dist = np.where(counts > 0, sums / counts, np.nan)
+    out: list[FloatArray] = []
+    pj, ok_j = _multilaterate(nodes_i, nodes_j, dist)
+    if ok_j.sum() >= 2:
+        body, pts = nodes_j[ok_j, :2], pj[ok_j]
+        centre_i = nodes_i[:, :2].mean(axis=0)
+        out.append(_procrustes_2d(body, pts))
+        out.append(_procrustes_2d(body, _mirror(pts, centre_i, pts.mean(axis=0))))
+    pi, ok_i = _multilaterate(nodes_j, nodes_i, dist.T)
+    if ok_i.sum() >= 2:
+        body, pts = nodes_i[ok_i, :2], pi[ok_i]
+        centre_j = nodes_j[:, :2].mean(axis=0)
+        out.append(inverse(_procrustes_2d(body, pts)))
+        out.append(inverse(_procrustes_2d(body, _mirror(pts, centre_j, pts.mean(axis=0)))))
+    return out
+
+
+def _grid_candidates(
+    prob: _Problem, nodes_i: FloatArray, nodes_j: FloatArray, opt: RangingOptions
+) -> FloatArray:
+    """Coarse grid over bearing φ and heading θ at two centre distances (polar x, y)."""
+    h = np.sqrt(np.maximum(prob.r**2 - prob.dz2, 0.0))
+    rho0 = float(np.mean(h))
+    spread = float(
+        np.mean(np.hypot(*(nodes_i[:, :2] - nodes_i[:, :2].mean(0)).T))
+        + np.mean(np.hypot(*(nodes_j[:, :2] - nodes_j[:, :2].mean(0)).T))
+    )
+    rhos = np.array([rho0, max(rho0 - 0.5 * spread, 0.05)])
+    phi = np.linspace(-np.pi, np.pi, opt.grid_bearings, endpoint=False)
+    th = np.linspace(-np.pi, np.pi, opt.grid_headings, endpoint=False)
+    rr, pp, tt = np.meshgrid(rhos, phi, th, indexing="ij")
+    # centre of robot j's nodes at distance rho from the centre of robot i's nodes
+    ci = nodes_i[:, :2].mean(axis=0)
+    cj = nodes_j[:, :2].mean(axis=0)
+    c, s = np.cos(tt), np.sin(tt)
+    x = ci[0] + rr * np.cos(pp) - (c * cj[0] - s * cj[1])
+    y = ci[1] + rr * np.sin(pp) - (s * cj[0] + c * cj[1])
+    return np.stack([x.ravel(), y.ravel(), tt.ravel()], axis=-1)
+
+
+def _distinct(a: FloatArray, b: FloatArray) -> bool:
+    return bool(math.hypot(a[0] - b[0], a[1] - b[1]) > 0.05 or abs(wrap_angle(a[2] - b[2])) > 0.05)
+
+
+def _cold_start(
+    prob: _Problem,
+    nodes_i: FloatArray,
+    nodes_j: FloatArray,
+    idx_i: IntArray,
+    idx_j: IntArray,
+    opt: RangingOptions,
+) -> tuple[_Fit, _Fit | None, int]:
+    """Global search: candidates from Procrustes and the grid, refine the best few by LM.
+
+    Returns the best fit, the best fit distinct from it (for the ambiguity flag) and the
+    total number of LM iterations.
+    """
+    cands = _procrustes_candidates(nodes_i, nodes_j, idx_i, idx_j, prob.r)
+    grid = _grid_candidates(prob, nodes_i, nodes_j, opt)
+    if cands:
+        grid = np.concatenate([np.asarray(cands), grid])
+    cost = prob.costs(grid, opt.loss, opt.loss_scale)
+    chosen: list[FloatArray] = []
+    for g_idx in np.argsort(cost):
+        cand = grid[g_idx]
+        if all(_distinct(cand, c) for c in chosen):
+            chosen.append(cand)
+            if len(chosen) >= opt.refine_candidates:
+                break
+    fits: list[_Fit] = []
+    iterations = 0
+    for cand in chosen:
+        fit = _levenberg_marquardt(prob, cand, opt)
+        iterations += fit.iterations
+        fits.append(fit)
+    fits.sort(key=lambda f: f.cost)
+    best = fits[0]
+    runner = next((f for f in fits[1:] if _distinct(f.pose, best.pose)), None)
+    return best, runner, iterations
+
+
+def index_ranges(
+    ids_i: ArrayLike,
+    ids_j: ArrayLike,
+    local_node_ids: ArrayLike,
+    peer_node_ids: ArrayLike,
+    ranges_m: ArrayLike,
+) -> tuple[IntArray, IntArray, FloatArray, int]:
+    """Map directed ranges (measuring node → peer node, ids) to node indices of robots i, j.
+
+    A range measured by j's node l to i's node k is the same distance as one measured by k to
+    l, so both directions map to (idx_i, idx_j). Returns ``(idx_i, idx_j, ranges_m,
+    n_unmatched)``; ranges whose two nodes are not one on each robot are left out and counted.
+    """
+    ids_i = np.asarray(ids_i).ravel()
+    ids_j = np.asarray(ids_j).ravel()
+    loc = np.asarray(local_node_ids).ravel()
+    peer = np.asarray(peer_node_ids).ravel()
+    r = np.asarray(ranges_m, dtype=float).ravel()
+
+    def lookup(ids: np.ndarray, query: np.ndarray) -> IntArray:
+        order = np.argsort(ids, kind="stable")
+        pos = np.searchsorted(ids[order], query)
+        pos = np.minimum(pos, max(ids.size - 1, 0))
+        hit = ids[order][pos] == query if ids.size else np.zeros(query.shape, bool)
+        return np.where(hit, order[pos], -1)
+
+    li, pj = lookup(ids_i, loc), lookup(ids_j, peer)
+    lj, pi = lookup(ids_j, loc), lookup(ids_i, peer)
+    fwd = (li >= 0) & (pj >= 0)
+    rev = ~fwd & (lj >= 0) & (pi >= 0)
+    idx_i = np.concatenate([li[fwd], pi[rev]]).astype(np.intp)
+    idx_j = np.concatenate([pj[fwd], lj[rev]]).astype(np.intp)
+    out_r = np.concatenate([r[fwd], r[rev]])
+    return idx_i, idx_j, out_r, int(r.size - fwd.sum() - rev.sum())
+
+
+def _scaled_condition(h: FloatArray) -> float:
+    """Condition number of the information after Jacobi (diagonal) scaling: unit-free."""
+    d = np.diag(h)
+    if not np.all(np.isfinite(h)) or np.any(d <= 1e-300):
+        return math.inf
+    s = 1.0 / np.sqrt(d)
+    ev = np.linalg.eigvalsh(h * s[:, None] * s[None, :])
+    return math.inf if ev[0] <= ev[-1] * 1e-15 else float(ev[-1] / ev[0])
+
+
+def solve_relative_pose(
+    nodes_i: ArrayLike,
+    nodes_j: ArrayLike,
+    idx_i: ArrayLike,
+    idx_j: ArrayLike,
+    ranges_m: ArrayLike,
+    sigma_m: float | ArrayLike = 0.1,
+    *,
+    initial_guess: ArrayLike | None = None,
+    options: RangingOptions = DEFAULT_OPTIONS,
+) -> RelativePoseResult:
+    """Solve Eq. 1 for T_i_j from the ranges of one epoch; never raises on bad ranges.
+
+    ``nodes_i`` (K, 3), ``nodes_j`` (L, 3): node positions in each body frame, z from the
+    floor. Range m is between node ``idx_i[m]`` of robot i and ``idx_j[m]`` of robot j,
+    whichever of them measured it (see :func:`index_ranges`); ``sigma_m`` is a scalar or
+    per-range standard deviation. NaN, non-positive or beyond-``max_range_m`` ranges, bad
+    sigmas and out-of-range indices are dropped and counted. ``initial_guess`` (x, y, θ) warm
+    starts the solve; when the warm solve ends with an RMS standardized residual above
+    ``warm_restart_sigma`` the cold initialisation is tried and the lower cost kept.
+    Mismatched array lengths are a programming error and raise ``ValueError``.
+    """
+    opt = options
+    ni = np.asarray(nodes_i, dtype=float).reshape(-1, 3)
+    nj = np.asarray(nodes_j, dtype=float).reshape(-1, 3)
+    ii = np.asarray(idx_i).ravel()
+    jj = np.asarray(idx_j).ravel()
+    r = np.asarray(ranges_m, dtype=float).ravel()
+    m_all = r.size
+    sig = np.asarray(sigma_m, dtype=float).ravel()
+    if not (ii.size == jj.size == m_all) or sig.size not in (1, m_all):
+        raise ValueError(
+            f"solve_relative_pose: idx_i ({ii.size}), idx_j ({jj.size}), ranges_m ({m_all}) "
+            f"and sigma_m ({sig.size}, or 1) must have the same length"
+        )
+    sig = np.broadcast_to(sig, (m_all,))
+    flags = RangingQuality.OK
+    with np.errstate(invalid="ignore"):
+        valid = (
+            np.isfinite(r)
+            & (r > 0.0)
+            & (r <= opt.max_range_m)
+            & np.isfinite(sig)
+            & (sig > 0.0)
+            & (ii >= 0)
+            & (ii < ni.shape[0])
+            & (jj >= 0)
+            & (jj < nj.shape[0])
+        )
+    if valid.any():
+        valid[valid] &= np.all(np.isfinite(ni[ii[valid]]), axis=1) & np.all(
+            np.isfinite(nj[jj[valid]]), axis=1
+        )
+    n_dropped = int(m_all - valid.sum())
+    if n_dropped:
+        flags |= RangingQuality.INVALID_RANGES_DROPPED
+    ii, jj = ii[valid].astype(np.intp), jj[valid].astype(np.intp)
+    r, sig = r[valid], sig[valid]
+    n = int(r.size)
+    if n < 3:
+        return RelativePoseResult(
+            None,
+            INFINITE_COVARIANCE,
+            math.nan,
+            math.nan,
+            math.nan,
+            n,
+            n_dropped,
+            0,
+            0,
+            math.inf,
+            flags | RangingQuality.TOO_FEW_RANGES,
+        )
+    prob = _Problem(ni[ii], nj[jj], r, 1.0 / sig)
+
+    fit: _Fit | None = None
+    runner: _Fit | None = None
+    iterations = 0
+    guess = None if initial_guess is None else np.asarray(initial_guess, dtype=float).ravel()
+    if guess is not None and guess.size == 3 and np.all(np.isfinite(guess)):
+        fit = _levenberg_marquardt(prob, guess, opt)
+        iterations = fit.iterations
+        u, _ = prob.residuals(fit.pose)
+        if math.sqrt(float(np.mean(u * u))) > opt.warm_restart_sigma or not fit.converged:
+            cold, runner, it_cold = _cold_start(prob, ni, nj, ii, jj, opt)
+            iterations += it_cold
+            if cold.cost < fit.cost - 1e-9 and _distinct(cold.pose, fit.pose):
+                flags |= RangingQuality.WARM_START_REJECTED | RangingQuality.NO_PRIOR_INIT
+                fit = cold
+            else:
+                runner = cold if _distinct(cold.pose, fit.pose) else runner
+    else:
+        flags |= RangingQuality.NO_PRIOR_INIT
+        fit, runner, iterations = _cold_start(prob, ni, nj, ii, jj, opt)
+    if not fit.converged:
+        flags |= RangingQuality.NOT_CONVERGED
+
+    u, jac = prob.residuals(fit.pose)
+    chi2 = float(u @ u)
+    info = (jac * _weights(u, opt.loss, opt.loss_scale)) @ jac.T
+    cond = _scaled_condition(info)
+    if cond > opt.ill_conditioned_threshold:
+        flags |= RangingQuality.ILL_CONDITIONED
+    if math.isfinite(cond) and cond < 1e14:
+        cov = np.linalg.inv(info)
+        if opt.covariance_scaling == "residual" and n > 3:
+            cov = cov * max(1.0, chi2 / (n - 3))
+        cov = 0.5 * (cov + cov.T)
+    else:
+        flags |= RangingQuality.SINGULAR
+        cov = INFINITE_COVARIANCE
+    n_out = int(np.sum(np.abs(u) > opt.outlier_sigma))
+    if n_out:
+        flags |= RangingQuality.OUTLIERS_REJECTED
+    if runner is not None and runner.cost - fit.cost < 0.5 * opt.ambiguity_chi2:
+        flags |= RangingQuality.MIRROR_AMBIGUOUS
+    resid_m = u / prob.w_sigma
+    return RelativePoseResult(
+        fit.pose,
+        cov,
+        fit.cost,
+        chi2,
+        float(math.sqrt(np.mean(resid_m * resid_m))),
+        n,
+        n_dropped,
+        n_out,
+        iterations,
+        cond,
+        flags,
+    )
