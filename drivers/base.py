@@ -40,7 +40,10 @@ class StreamDecoder(Protocol):
 
 
 # driver name -> "module:factory"; the factory takes the driver options from the config.
-DRIVERS: dict[str, str] = {}
+DRIVERS: dict[str, str] = {
+    "mavlink": "drivers.mavlink_odometry:MavlinkOdometryDecoder",
+    "serial-odometry": "drivers.serial_odometry:SerialOdometryDecoder",
+}
 
 
 def make_decoder(driver: str, options: Mapping[str, Any] | None = None) -> StreamDecoder:

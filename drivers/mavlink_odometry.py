@@ -1,0 +1,564 @@
+"""MAVLink 2 odometry (PX4, ArduPilot) as a streaming decoder, plus the matching encoder.
+
+Bytes from a serial port, UDP datagrams, a recording or a ``.tlog`` go through pymavlink's
+parser object (no mavutil connection); the decoder keeps one configured message set:
+
+- ``"odometry"``: ODOMETRY (#331), pose from ``x, y, q`` in ``frame_id``;
+- ``"local_position_ned"``: LOCAL_POSITION_NED (#32) paired with ATTITUDE (#30) yaw;
+- ``"wheel_distance"``: WHEEL_DISTANCE (#9000), differential drive from two wheel indices.
+
+NED/FRD is converted to the planar convention (x forward, y left, θ counter-clockwise) as in
+``docs/odometry-mavlink.md``: X = x_ned, Y = -y_ned, θ = -ψ. Increments are in the previous
+body frame; a reset counter change, a time step backwards or a gap above ``max_gap_s`` is a
+discontinuity (zero increment, flagged). MAVLink 1 frames and messages unknown to ``common``
+are counted and diagnosed (:meth:`MavlinkOdometryDecoder.problems`), never raised.
+
+Importing this module sets ``MAVLINK20=1`` and the ``common`` dialect once for the process.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+os.environ["MAVLINK20"] = "1"
+import contextlib
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink2
+
+from drivers.records import OdometrySample
+from drivers.serial_odometry import (
+    Continuity,
+    OdometryItem,
+    diff_drive_increment,
+    odometry_item_json,
+    parse_covariance,
+    wheel_travel,
+)
+from runtime.geometry import between, compose, wrap_angle
+
+mavutil.set_dialect("common")
+
+log = logging.getLogger(__name__)
+
+MESSAGE_SETS = ("odometry", "local_position_ned", "wheel_distance")
+_WANTED = {
+    "odometry": ("ODOMETRY",),
+    "local_position_ned": ("LOCAL_POSITION_NED", "ATTITUDE"),
+    "wheel_distance": ("WHEEL_DISTANCE",),
+}
+# ODOMETRY frame_id -> sign of y and yaw when mapping to the planar z-up frame.
+_NED_LIKE = {
+    mavlink2.MAV_FRAME_LOCAL_NED,
+    mavlink2.MAV_FRAME_LOCAL_FRD,
+    mavlink2.MAV_FRAME_BODY_NED,
+}
+_ZUP = {mavlink2.MAV_FRAME_LOCAL_ENU, mavlink2.MAV_FRAME_LOCAL_FLU}
+# ODOMETRY child_frame_id whose velocities are body FRD (covariance flip S = diag(1, -1, -1)).
+_BODY_FRD = {mavlink2.MAV_FRAME_BODY_FRD, mavlink2.MAV_FRAME_BODY_NED}
+_RESYNC_REASONS = ("invalid MAVLink CRC", "invalid MAVLink message length", "invalid incompat")
+_V1_MARKER = 0xFE
+# planar block (x, y, yaw) of a 21-float upper-triangle 6x6 covariance (spec §5.5)
+_COV_IDX = ((0, 1, 5), (1, 6, 10), (5, 10, 20))
+_S = np.diag([1.0, -1.0, -1.0])
+
+
+def frame_name(frame: int) -> str:
+    """MAV_FRAME name of a value, e.g. 1 -> ``MAV_FRAME_LOCAL_NED``."""
+    entry = mavlink2.enums["MAV_FRAME"].get(frame)
+    return entry.name if entry is not None else f"MAV_FRAME_{frame}"
+
+
+def quaternion_yaw(q: Sequence[float]) -> float:
+    """ZYX yaw ψ of a quaternion in MAVLink order (w, x, y, z): atan2(2(wz+xy), 1-2(y²+z²))."""
+    w, x, y, z = (float(v) for v in q)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def ned_to_planar(x_ned: float, y_ned: float, yaw_ned: float) -> np.ndarray:
+    """NED position and yaw to the planar frame (X north, Y west, θ CCW): (x, -y, -ψ)."""
+    return np.array([x_ned, -y_ned, float(wrap_angle(-yaw_ned))])
+
+
+def planar_to_ned(x_m: float, y_m: float, theta_rad: float) -> tuple[float, float, float]:
+    """Inverse of :func:`ned_to_planar`: (x_ned, y_ned, ψ)."""
+    return x_m, -y_m, float(wrap_angle(-theta_rad))
+
+
+def planar_covariance(cov21: Sequence[float]) -> np.ndarray | None:
+    """3x3 (x, y, yaw) block of a MAVLink 21-float covariance; ``None`` if unknown (NaN)."""
+    if not cov21 or math.isnan(cov21[0]):
+        return None
+    m = np.array([[cov21[k] for k in row] for row in _COV_IDX], dtype=float)
+    return m if np.all(np.isfinite(m)) else None
+
+
+class MavlinkOdometryDecoder:
+    """Streaming MAVLink 2 odometry decoder (driver ``"mavlink"``).
+
+    Options: ``message_set`` (one of :data:`MESSAGE_SETS`); ``system_id``/``component_id``
+    (``None``: accept any; set them when the link carries several systems); ``wheel_base_m`` and
+    ``wheel_indices`` (left, right) for ``wheel_distance``; ``max_gap_s``; ``default_covariance``
+    (increment covariance, 3 variances or 9 row-major floats) used when the message has none;
+    ``attitude_max_age_s``: largest time difference for pairing ATTITUDE with
+    LOCAL_POSITION_NED.
+    """
+
+    driver = "mavlink"
+
+    def __init__(
+        self,
+        message_set: str = "odometry",
+        system_id: int | None = None,
+        component_id: int | None = None,
+        wheel_base_m: float | None = None,
+        wheel_indices: Sequence[int] = (0, 1),
+        max_gap_s: float = 0.5,
+        default_covariance: Sequence[float] | None = None,
+        attitude_max_age_s: float = 0.1,
+    ) -> None:
+        if message_set not in MESSAGE_SETS:
+            raise ValueError(f"message_set: expected one of {MESSAGE_SETS}, got {message_set!r}")
+        idx = tuple(int(i) for i in wheel_indices)
+        if len(idx) != 2 or min(idx) < 0 or max(idx) > 15 or idx[0] == idx[1]:
+            raise ValueError(f"wheel_indices: expected two distinct indices 0..15, got {idx}")
+        if message_set == "wheel_distance" and (wheel_base_m is None or not wheel_base_m > 0):
+            raise ValueError("wheel_base_m: required and > 0 for message_set 'wheel_distance'")
+        self.message_set = message_set
+        self.system_id = system_id
+        self.component_id = component_id
+        self.wheel_base_m = None if wheel_base_m is None else float(wheel_base_m)
+        self.wheel_indices = idx
+        self.attitude_max_age_s = float(attitude_max_age_s)
+        self._default_cov = parse_covariance(default_covariance) or None
+        self._continuity = Continuity(max_gap_s)
+        self._mav = mavlink2.MAVLink(None)
+        self._mav.robust_parsing = True
+        self._wanted = _WANTED[message_set]
+        self._last_pose: np.ndarray | None = None
+        self._pose = np.zeros(3)
+        self._last_reset: int | None = None
+        self._last_wheels: tuple[float, float] | None = None
+        self._attitude: tuple[float, float] | None = None  # (t_s, yaw_ned)
+        self._pending_lpn: tuple[float, float, float, int] | None = None  # (t_s, x, y, host ns)
+        self._unknown_ids: set[int] = set()
+        self._crc_ids: set[int] = set()
+        self._bad_frames: set[tuple[int, int]] = set()
+        self._seen: dict[str, int] = {}
+        self._warned: set[str] = set()
+        self._counts: dict[str, int] = {
+            "bytes": 0,
+            "messages": 0,
+            "samples": 0,
+            "discontinuities": 0,
+            "bytes_discarded": 0,
+            "crc_errors": 0,
+            "length_errors": 0,
+            "mavlink1_frames": 0,
+            "unknown_msgid": 0,
+            "filtered_source": 0,
+            "unsupported_frame": 0,
+            "wheel_count_short": 0,
+            "unpaired": 0,
+            "duplicate_time": 0,
+        }
+
+    # -- StreamDecoder ---------------------------------------------------------------------
+
+    def feed(self, chunk: bytes, host_time_ns: int) -> list[OdometryItem]:
+        """Consume bytes (a serial chunk or one datagram); return the odometry items."""
+        self._counts["bytes"] += len(chunk)
+        out: list[OdometryItem] = []
+        mav = self._mav
+        msg = mav.parse_char(chunk)
+        while msg is not None:
+            try:
+                self._handle(msg, host_time_ns, out)
+            except Exception as exc:  # a decoder never raises out of feed
+                self._counts["handler_errors"] = self._counts.get("handler_errors", 0) + 1
+                self._warn_once("handler", f"skipped a {msg.get_type()} message: {exc!r}")
+            msg = mav.parse_char(b"")
+        return out
+
+    def measurements(self, item: OdometryItem, host_time_ns: int) -> list[OdometrySample]:
+        """The odometry sample carried by an item."""
+        return [item.sample]
+
+    def to_json(self, item: OdometryItem) -> dict[str, Any]:
+        """JSON form: t, x, y, theta, dx, dy, dtheta (+ discontinuity, covariance)."""
+        return odometry_item_json(item)
+
+    def counters(self) -> dict[str, int]:
+        """Bytes, messages, samples, CRC errors, MAVLink 1 frames, unknown ids, ..."""
+        out = dict(self._counts)
+        for name, n in self._seen.items():
+            out[f"rx_{name}"] = n
+        return out
+
+    def problems(self) -> list[str]:
+        """Human-readable diagnosis of what is wrong with the stream so far."""
+        keys = ("v1", "dialect", "crc", "frame", "wheels", "source", "nothing")
+        return [text for text in (self._problem(k) for k in keys) if text]
+
+    def _problem(self, key: str) -> str | None:
+        c = self._counts
+        if key == "v1" and c["mavlink1_frames"]:
+            return (
+                f"received {c['mavlink1_frames']} MAVLink 1 frames (start byte 0xFE); the driver "
+                "needs MAVLink 2: set the autopilot port to MAVLink 2 (ArduPilot "
+                "SERIALn_PROTOCOL=2, PX4 MAV_PROTO_VER=2)"
+            )
+        if key == "dialect" and c["unknown_msgid"]:
+            ids = ", ".join(str(i) for i in sorted(self._unknown_ids)[:10])
+            return (
+                f"received {c['unknown_msgid']} frames with message ids unknown to the MAVLink 2 "
+                f"'common' dialect (ids {ids}): the sender uses another dialect; those messages "
+                "are ignored"
+            )
+        if key == "crc" and c["crc_errors"]:
+            ids = ", ".join(str(i) for i in sorted(self._crc_ids)[:10])
+            return (
+                f"{c['crc_errors']} frames failed the CRC check (message ids {ids}): line noise, a "
+                "wrong baud rate, or a dialect whose message definitions differ from 'common'"
+            )
+        if key == "frame" and c["unsupported_frame"]:
+            pairs = ", ".join(
+                f"{frame_name(a)}/{frame_name(b)}" for a, b in sorted(self._bad_frames)
+            )
+            return (
+                f"{c['unsupported_frame']} ODOMETRY messages with unsupported frame_id/"
+                f"child_frame_id {pairs}; supported frame_id: LOCAL_NED, LOCAL_FRD, BODY_NED, "
+                "LOCAL_ENU, LOCAL_FLU"
+            )
+        if key == "wheels" and c["wheel_count_short"]:
+            return (
+                f"{c['wheel_count_short']} WHEEL_DISTANCE messages report fewer wheels than "
+                f"wheel_indices {self.wheel_indices} need"
+            )
+        if key == "source" and c["filtered_source"] and not c["samples"]:
+            return (
+                f"{c['filtered_source']} wanted messages came from other systems/components than "
+                f"system_id={self.system_id} component_id={self.component_id}"
+            )
+        if key == "nothing" and c["messages"] and not c["samples"]:
+            seen = ", ".join(f"{k}x{v}" for k, v in sorted(self._seen.items()))
+            return (
+                f"no {' + '.join(self._wanted)} messages decoded (message_set "
+                f"{self.message_set!r}); received: {seen}"
+            )
+        return None
+
+    def mark_discontinuity(self, reason: str = "marked") -> None:
+        """Make the next sample a discontinuity (call after a reconnect)."""
+        self._continuity.mark(reason)
+        self._pending_lpn = None
+
+    # -- internals -------------------------------------------------------------------------
+
+    def _warn_once(self, key: str, text: str | None = None) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            log.warning("mavlink: %s", text or self._problem(key))
+
+    def _handle(self, msg: Any, host_time_ns: int, out: list[OdometryItem]) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self._bad_data(msg)
+            return
+        buf = msg.get_msgbuf()
+        if buf and buf[0] == _V1_MARKER:
+            self._counts["mavlink1_frames"] += 1
+            self._warn_once("v1")
+            return
+        if kind.startswith("UNKNOWN_"):
+            self._counts["unknown_msgid"] += 1
+            self._unknown_ids.add(int(kind[len("UNKNOWN_") :]))
+            self._warn_once("dialect")
+            return
+        self._counts["messages"] += 1
+        self._seen[kind] = self._seen.get(kind, 0) + 1
+        if kind not in self._wanted:
+            return
+        if (self.system_id is not None and msg.get_srcSystem() != self.system_id) or (
+            self.component_id is not None and msg.get_srcComponent() != self.component_id
+        ):
+            self._counts["filtered_source"] += 1
+            return
+        if kind == "ODOMETRY":
+            self._odometry(msg, host_time_ns, out)
+        elif kind == "ATTITUDE":
+            self._attitude_msg(msg, out)
+        elif kind == "LOCAL_POSITION_NED":
+            self._local_position(msg, host_time_ns, out)
+        else:
+            self._wheel_distance(msg, host_time_ns, out)
+
+    def _bad_data(self, msg: Any) -> None:
+        reason = str(msg.reason)
+        data = bytes(msg.data)
+        if reason.startswith(_RESYNC_REASONS):
+            # byte-granular resync: rescan from the byte after the rejected start byte
+            if reason.startswith("invalid MAVLink CRC"):
+                self._counts["crc_errors"] += 1
+                with contextlib.suppress(IndexError, ValueError):
+                    self._crc_ids.add(int(reason.split("msgID ")[1].split()[0]))
+            else:
+                self._counts["length_errors"] += 1
+            self._counts["bytes_discarded"] += 1
+            mav = self._mav
+            mav.buf = bytearray(data[1:]) + mav.buf[mav.buf_index :]
+            mav.buf_index = 0
+        else:
+            self._counts["bytes_discarded"] += len(data)
+
+    def _covariance(self, cov: np.ndarray | None) -> tuple[float, ...] | None:
+        if cov is None:
+            return self._default_cov
+        return tuple(float(v) for v in cov.ravel())
+
+    def _emit(
+        self,
+        source: str,
+        t_s: float,
+        pose: np.ndarray | None,
+        inc: np.ndarray | None,
+        cov: np.ndarray | None,
+        host_time_ns: int,
+        extra_reason: str | None,
+        out: list[OdometryItem],
+    ) -> None:
+        """Apply the continuity rule; ``pose`` for absolute sources, ``inc`` for wheels."""
+        if (
+            self._continuity.last_t_s == t_s
+            and self._continuity.marked is None
+            and not extra_reason
+        ):
+            self._counts["duplicate_time"] += 1
+            return
+        if extra_reason:
+            self._continuity.mark(extra_reason)
+        reason = self._continuity.check(t_s)
+        if pose is not None:
+            step = between(self._last_pose, pose) if self._last_pose is not None else None
+            self._last_pose = pose
+            self._pose = pose
+        else:
+            step = inc
+            if reason is None and inc is not None:
+                self._pose = compose(self._pose, inc)
+        if reason is not None or step is None:
+            reason = reason or "start"
+            step = np.zeros(3)
+            self._counts["discontinuities"] += 1
+        self._counts["samples"] += 1
+        sample = OdometrySample(
+            t_s=t_s,
+            x_m=float(self._pose[0]),
+            y_m=float(self._pose[1]),
+            theta_rad=float(self._pose[2]),
+            dx_m=float(step[0]),
+            dy_m=float(step[1]),
+            dtheta_rad=float(step[2]),
+            covariance=self._covariance(cov),
+            discontinuity=reason is not None,
+            host_time_ns=host_time_ns,
+        )
+        out.append(OdometryItem(sample, source, reason))
+
+    def _odometry(self, msg: Any, host_time_ns: int, out: list[OdometryItem]) -> None:
+        frame, child = int(msg.frame_id), int(msg.child_frame_id)
+        psi = quaternion_yaw(msg.q)
+        if frame in _NED_LIKE:
+            pose = ned_to_planar(msg.x, msg.y, psi)
+        elif frame in _ZUP:
+            pose = np.array([msg.x, msg.y, float(wrap_angle(psi))])
+        else:
+            self._counts["unsupported_frame"] += 1
+            self._bad_frames.add((frame, child))
+            self._warn_once("frame")
+            return
+        if not np.all(np.isfinite(pose)):
+            self._counts["non_finite"] = self._counts.get("non_finite", 0) + 1
+            return
+        reset = int(msg.reset_counter)
+        extra = None
+        if self._last_reset is not None and reset != self._last_reset:
+            extra = "reset_counter"
+        self._last_reset = reset
+        t_s = msg.time_usec * 1e-6
+        cov = None
+        vcov = planar_covariance(msg.velocity_covariance)
+        last_t = self._continuity.last_t_s
+        if vcov is not None and last_t is not None and t_s > last_t:
+            # increment ≈ body velocity · dt: Σ_inc = dt² · S Σ_v S (FRD -> FLU flip)
+            dt = t_s - last_t
+            if child in _BODY_FRD:
+                cov = dt * dt * (_S @ vcov @ _S)
+            elif child in (mavlink2.MAV_FRAME_LOCAL_FLU,):
+                cov = dt * dt * vcov
+        self._emit("ODOMETRY", t_s, pose, None, cov, host_time_ns, extra, out)
+
+    def _attitude_msg(self, msg: Any, out: list[OdometryItem]) -> None:
+        t_s = msg.time_boot_ms * 1e-3
+        self._attitude = (t_s, float(msg.yaw))
+        pend = self._pending_lpn
+        if pend is not None:
+            self._pending_lpn = None
+            if abs(pend[0] - t_s) <= self.attitude_max_age_s:
+                pose = ned_to_planar(pend[1], pend[2], float(msg.yaw))
+                self._emit("LOCAL_POSITION_NED", pend[0], pose, None, None, pend[3], None, out)
+            else:
+                self._counts["unpaired"] += 1
+
+    def _local_position(self, msg: Any, host_time_ns: int, out: list[OdometryItem]) -> None:
+        t_s = msg.time_boot_ms * 1e-3
+        att = self._attitude
+        if att is not None and abs(att[0] - t_s) <= self.attitude_max_age_s:
+            pose = ned_to_planar(msg.x, msg.y, att[1])
+            self._emit("LOCAL_POSITION_NED", t_s, pose, None, None, host_time_ns, None, out)
+            return
+        if self._pending_lpn is not None:
+            self._counts["unpaired"] += 1
+        self._pending_lpn = (t_s, float(msg.x), float(msg.y), host_time_ns)
+
+    def _wheel_distance(self, msg: Any, host_time_ns: int, out: list[OdometryItem]) -> None:
+        left_i, right_i = self.wheel_indices
+        if int(msg.count) <= max(left_i, right_i):
+            self._counts["wheel_count_short"] += 1
+            self._warn_once("wheels")
+            return
+        wheels = (float(msg.distance[left_i]), float(msg.distance[right_i]))
+        last, self._last_wheels = self._last_wheels, wheels
+        inc = None
+        if last is not None:
+            assert self.wheel_base_m is not None
+            inc = np.array(
+                diff_drive_increment(wheels[0] - last[0], wheels[1] - last[1], self.wheel_base_m)
+            )
+        self._emit("WHEEL_DISTANCE", msg.time_usec * 1e-6, None, inc, None, host_time_ns, None, out)
+
+
+class MavlinkOdometryEncoder:
+    """Encode a planar trajectory as MAVLink 2 odometry bytes (simulator, fake autopilot).
+
+    ``encode(t_s, x_m, y_m, theta_rad)`` returns the bytes of one epoch: one ODOMETRY
+    (LOCAL_NED pose, BODY_FRD twist), or ATTITUDE followed by LOCAL_POSITION_NED, or one
+    WHEEL_DISTANCE (cumulative wheel travel of a differential drive of ``wheel_base_m``).
+    Velocities not given are finite differences of consecutive calls.
+    """
+
+    def __init__(
+        self,
+        message_set: str = "odometry",
+        system_id: int = 1,
+        component_id: int = 1,
+        *,
+        wheel_base_m: float | None = None,
+        wheel_indices: Sequence[int] = (0, 1),
+    ) -> None:
+        if message_set not in MESSAGE_SETS:
+            raise ValueError(f"message_set: expected one of {MESSAGE_SETS}, got {message_set!r}")
+        if message_set == "wheel_distance" and (wheel_base_m is None or not wheel_base_m > 0):
+            raise ValueError("wheel_base_m: required and > 0 for message_set 'wheel_distance'")
+        self.message_set = message_set
+        self.wheel_base_m = wheel_base_m
+        self.wheel_indices = tuple(int(i) for i in wheel_indices)
+        self._mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self._last: tuple[float, np.ndarray] | None = None
+        self._wheels = [0.0] * 16
+
+    def _pack(self, msg: Any) -> bytes:
+        buf = msg.pack(self._mav)
+        self._mav.seq = (self._mav.seq + 1) % 256
+        return bytes(buf)
+
+    def heartbeat(self) -> bytes:
+        """A HEARTBEAT of a ground rover running a generic autopilot."""
+        return self._pack(
+            self._mav.heartbeat_encode(
+                mavlink2.MAV_TYPE_GROUND_ROVER,
+                mavlink2.MAV_AUTOPILOT_GENERIC,
+                0,
+                0,
+                mavlink2.MAV_STATE_ACTIVE,
+            )
+        )
+
+    def encode(
+        self,
+        t_s: float,
+        x_m: float,
+        y_m: float,
+        theta_rad: float,
+        *,
+        v_mps: float | None = None,
+        omega_radps: float | None = None,
+        reset_counter: int = 0,
+        velocity_variance: Sequence[float] | None = None,
+    ) -> bytes:
+        """Bytes of one epoch at time ``t_s`` for the planar pose (x, y, θ) of the robot.
+
+        ``velocity_variance`` (var v_forward, var v_left, var ω) fills the ODOMETRY velocity
+        covariance (FRD signs); without it the covariance is marked unknown (NaN first).
+        """
+        pose = np.array([x_m, y_m, theta_rad], dtype=float)
+        inc = np.zeros(3)
+        dt = 0.0
+        if self._last is not None:
+            dt = t_s - self._last[0]
+            inc = between(self._last[1], pose)
+        self._last = (t_s, pose)
+        v = v_mps if v_mps is not None else (inc[0] / dt if dt > 0 else 0.0)
+        w = omega_radps if omega_radps is not None else (inc[2] / dt if dt > 0 else 0.0)
+        x_n, y_n, psi = planar_to_ned(x_m, y_m, theta_rad)
+        mav = self._mav
+        if self.message_set == "odometry":
+            q = [math.cos(psi / 2.0), 0.0, 0.0, math.sin(psi / 2.0)]
+            unknown = [math.nan] + [0.0] * 20
+            vcov = unknown
+            if velocity_variance is not None:
+                vcov = [0.0] * 21
+                vcov[0], vcov[6], vcov[20] = (float(s) for s in velocity_variance)
+            return self._pack(
+                mav.odometry_encode(
+                    round(t_s * 1e6),
+                    mavlink2.MAV_FRAME_LOCAL_NED,
+                    mavlink2.MAV_FRAME_BODY_FRD,
+                    x_n,
+                    y_n,
+                    0.0,
+                    q,
+                    v,
+                    0.0,
+                    0.0,
+                    0.0,
+                    0.0,
+                    -w,
+                    unknown,
+                    vcov,
+                    reset_counter=reset_counter % 256,
+                    estimator_type=mavlink2.MAV_ESTIMATOR_TYPE_NAIVE,
+                )
+            )
+        if self.message_set == "local_position_ned":
+            t_ms = round(t_s * 1e3) & 0xFFFFFFFF
+            v_north = v * math.cos(theta_rad)
+            v_east = -v * math.sin(theta_rad)
+            return self._pack(mav.attitude_encode(t_ms, 0.0, 0.0, psi, 0.0, 0.0, -w)) + self._pack(
+                mav.local_position_ned_encode(t_ms, x_n, y_n, 0.0, v_north, v_east, 0.0)
+            )
+        assert self.wheel_base_m is not None
+        d_left, d_right = wheel_travel(inc[0], inc[1], inc[2], self.wheel_base_m)
+        self._wheels[self.wheel_indices[0]] += d_left
+        self._wheels[self.wheel_indices[1]] += d_right
+        return self._pack(
+            mav.wheel_distance_encode(
+                round(t_s * 1e6), max(self.wheel_indices) + 1, list(self._wheels)
+            )
+        )
