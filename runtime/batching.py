@@ -9,8 +9,12 @@ Epoch k ends at ``t_k = t_0 + k * period``; it holds every range whose ``host_ti
 Odometry poses are interpolated linearly (θ on the circle) between samples; where no sample at
 or after ``t_k`` exists yet the increment stops at the newest sample and the rest is carried
 into the next epoch, so increments always add up to the odometry's own motion. An epoch is
-emitted once data ``latency_ns`` past its end has been seen (or time advanced past it); a
-record older than the last emitted epoch is counted as late and dropped.
+emitted once data ``latency_ns`` past its end has been seen (or time advanced past it), or
+earlier, as soon as every active ranging node (one heard within the last ``active_epochs``
+periods) has reported in it: LinkTrack nodes send one frame per update, so a complete epoch
+need not wait for the latency bound. The first epoch always waits (the active set is not
+known yet). A record older than the last emitted
+epoch is counted as late and dropped.
 """
 
 from __future__ import annotations
@@ -85,6 +89,8 @@ class EpochBatcher:
         period_ns: int = 20_000_000,
         latency_ns: int = 40_000_000,
         start_ns: int | None = None,
+        early_close: bool = True,
+        active_epochs: int = 5,
     ) -> None:
         if period_ns <= 0:
             raise ValueError("period_ns must be positive")
@@ -96,17 +102,26 @@ class EpochBatcher:
         self._ranges: list[tuple[int, RangeSample]] = []  # (host_time_ns, sample)
         self._odometry = {robot: _OdometryTrack() for robot in odometry_robots}
         self._newest_ns: int | None = None
+        self.early_close = early_close
+        self.active_epochs = int(active_epochs)
+        self._node_last_ns: dict[int, int] = {}  # node -> newest range time received
+        self._open_nodes: set[int] = set()  # nodes with a range in the open epoch
         self.counters: Counter[str] = Counter()
 
     # -- input ---------------------------------------------------------------------------
     def add_range(self, sample: RangeSample) -> list[Epoch]:
         """Add one range; return the epochs this completes."""
         t = sample.host_time_ns
+        self._start_clock(t)
         if self._is_late(t):
             self.counters["late_ranges"] += 1
             return self._see(t)
         self._ranges.append((t, sample))
         self.counters["ranges"] += 1
+        if t < self._next_end_ns:
+            self._open_nodes.add(sample.local_node_id)
+        if t > self._node_last_ns.get(sample.local_node_id, -1):
+            self._node_last_ns[sample.local_node_id] = t
         return self._see(t)
 
     def add_odometry(self, robot: str, sample: OdometrySample) -> list[Epoch]:
@@ -145,19 +160,33 @@ class EpochBatcher:
         return self._see(self._newest_ns + self.latency_ns + self.period_ns)
 
     # -- internals -----------------------------------------------------------------------
+    def _start_clock(self, t_ns: int) -> None:
+        if self._next_end_ns is None:
+            self._next_end_ns = t_ns - t_ns % self.period_ns + self.period_ns
+
     def _is_late(self, t_ns: int) -> bool:
         return self._next_end_ns is not None and t_ns < self._next_end_ns - self.period_ns
 
     def _see(self, t_ns: int) -> list[Epoch]:
         if self._newest_ns is None or t_ns > self._newest_ns:
             self._newest_ns = t_ns
-        if self._next_end_ns is None:
-            self._next_end_ns = t_ns - t_ns % self.period_ns + self.period_ns
+        self._start_clock(t_ns)
+        assert self._next_end_ns is not None
         epochs: list[Epoch] = []
-        while self._newest_ns >= self._next_end_ns + self.latency_ns:
+        while self._newest_ns >= self._next_end_ns + self.latency_ns or self._complete():
             epochs.append(self._emit(self._next_end_ns))
             self._next_end_ns += self.period_ns
+            self._open_nodes = {s.local_node_id for t, s in self._ranges if t < self._next_end_ns}
         return epochs
+
+    def _complete(self) -> bool:
+        """Every active node has reported in the open epoch (see the module docstring)."""
+        if not self.early_close or not self._open_nodes or self._index == 0:
+            return False
+        assert self._newest_ns is not None
+        oldest = self._newest_ns - self.active_epochs * self.period_ns
+        active = {n for n, t in self._node_last_ns.items() if t >= oldest}
+        return bool(active) and active <= self._open_nodes
 
     def _emit(self, end_ns: int) -> Epoch:
         self._ranges.sort(key=lambda item: item[0])

@@ -49,7 +49,7 @@ def test_ranges_grouped_by_pair_and_direction():
 
 
 def test_late_ranges_are_dropped_and_counted():
-    b = EpochBatcher({0: "a", 10: "b"}, period_ns=20 * MS, latency_ns=0)
+    b = EpochBatcher({0: "a", 10: "b"}, period_ns=20 * MS, latency_ns=0, early_close=False)
     out = b.add_range(rng_sample(0, 10, 1.0, 1 * MS))
     out += b.add_range(rng_sample(0, 10, 1.0, 45 * MS))  # emits epochs ending 20 and 40 ms
     assert [e.t_ns for e in out] == [20 * MS, 40 * MS]
@@ -58,7 +58,7 @@ def test_late_ranges_are_dropped_and_counted():
 
 
 def test_latency_holds_epoch_for_out_of_order_data():
-    b = EpochBatcher({0: "a", 10: "b"}, period_ns=20 * MS, latency_ns=30 * MS)
+    b = EpochBatcher({0: "a", 10: "b"}, period_ns=20 * MS, latency_ns=30 * MS, early_close=False)
     assert b.add_range(rng_sample(0, 10, 1.0, 1 * MS)) == []
     assert b.add_range(rng_sample(0, 10, 2.0, 30 * MS)) == []
     assert b.add_range(rng_sample(0, 10, 3.0, 15 * MS)) == []  # out of order, still in time
@@ -121,3 +121,34 @@ def test_memory_stays_bounded():
         b.add_odometry("a", odo(k * 10 * MS + 5 * MS, (0.001 * k, 0, 0)))
     assert len(b._ranges) < 10
     assert len(b._odometry["a"].times_ns) < 10
+
+
+def test_epoch_closes_early_once_every_active_node_reported():
+    b = EpochBatcher({0: "a", 1: "a", 10: "b"}, period_ns=20 * MS, latency_ns=30 * MS)
+    out = []
+    for k in range(3):
+        for node, peer, dt in ((0, 10, 5), (1, 10, 6), (10, 0, 15)):
+            out += b.add_range(rng_sample(node, peer, 1.0, (k * 20 + dt) * MS))
+    # Epoch 0 waits for the latency bound (no active set known yet); it teaches the set
+    # {0, 1, 10}, and epochs 1 and 2 then close as soon as their last node has reported.
+    assert [e.t_ns for e in out] == [20 * MS, 40 * MS, 60 * MS]
+    out += b.add_range(rng_sample(0, 10, 1.0, 65 * MS))
+    out += b.add_range(rng_sample(1, 10, 1.0, 66 * MS))
+    assert len(out) == 3  # node 10 has not reported in this epoch yet
+    out += b.add_range(rng_sample(10, 1, 1.0, 67 * MS))
+    assert len(out) == 4 and out[-1].t_ns == 80 * MS
+    assert b.counters["late_ranges"] == 0
+
+
+def test_silent_node_drops_out_of_the_active_set():
+    b = EpochBatcher({0: "a", 10: "b"}, period_ns=20 * MS, latency_ns=60 * MS, active_epochs=2)
+    out = []
+    for k in range(4):
+        out += b.add_range(rng_sample(0, 10, 1.0, (k * 20 + 1) * MS))
+        out += b.add_range(rng_sample(10, 0, 1.0, (k * 20 + 2) * MS))
+    # Node 10 is unplugged: after two silent periods epochs close on node 0 alone, well
+    # before the 60 ms latency bound.
+    for k in range(4, 12):
+        out += b.add_range(rng_sample(0, 10, 1.0, (k * 20 + 1) * MS))
+    assert [e.t_ns // MS for e in out] == list(range(20, 260, 20))
+    assert b.counters["late_ranges"] == 0
