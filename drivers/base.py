@@ -41,6 +41,7 @@ class StreamDecoder(Protocol):
 
 # driver name -> "module:factory"; the factory takes the driver options from the config.
 DRIVERS: dict[str, str] = {
+    "linktrack": "drivers.linktrack:NLinkReader",
     "mavlink": "drivers.mavlink_odometry:MavlinkOdometryDecoder",
     "serial-odometry": "drivers.serial_odometry:SerialOdometryDecoder",
 }
