@@ -1,0 +1,273 @@
+"""Ports by URL and PortReader on real ptys, loop:// and a registered source."""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+import serial
+
+from drivers import ports
+from drivers.fake import FakeSerialDevice
+from drivers.ports import PortBusyError, PortError, PortReader, open_port, register_source
+
+
+def wait_for(condition: Callable[[], bool], timeout_s: float = 10.0) -> None:
+    """Poll until the condition holds; fail the test if it never does."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not reached")
+        time.sleep(0.005)
+
+
+class Collector:
+    """Thread-safe on_chunk sink."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.data = bytearray()
+        self.times: list[int] = []
+
+    def __call__(self, data: bytes, host_time_ns: int) -> None:
+        with self.lock:
+            self.data.extend(data)
+            self.times.append(host_time_ns)
+
+    def size(self) -> int:
+        with self.lock:
+            return len(self.data)
+
+
+def test_loop_url_round_trip_through_reader() -> None:
+    sink = Collector()
+    states: list[tuple[str, bool]] = []
+    reader = PortReader("loop://", sink, name="loop", on_state=lambda n, c: states.append((n, c)))
+    with reader:
+        wait_for(lambda: reader.stats()["connected"])
+        reader.write(b"\xaa\x01payload")
+        wait_for(lambda: sink.size() == 9)
+    assert bytes(sink.data) == b"\xaa\x01payload"
+    assert sink.times == sorted(sink.times)
+    assert states == [("loop", True), ("loop", False)]
+    stats = reader.stats()
+    assert stats["opens"] == 1 and stats["outages"] == 0 and stats["bytes"] == 9
+    assert stats["last_rx_ns"] == sink.times[-1]
+    assert not reader.alive
+
+
+def test_exclusive_open_gives_clear_error(tmp_path: Path) -> None:
+    with FakeSerialDevice(tmp_path / "uwb0") as dev:
+        first = open_port(dev.path)
+        try:
+            with pytest.raises(PortBusyError, match=r"already open.*exclusive"):
+                open_port(dev.path)
+        finally:
+            first.close()
+        open_port(dev.path).close()  # free again once the first opener closed
+
+
+def test_missing_port_error_names_url(tmp_path: Path) -> None:
+    url = str(tmp_path / "nothing")
+    with pytest.raises(PortError, match="nothing: cannot open port"):
+        open_port(url)
+
+
+def test_unplug_replug_loses_no_byte_sent_while_connected(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.INFO, logger="drivers.ports")
+    sink = Collector()
+    sent = bytearray()
+    with FakeSerialDevice(tmp_path / "uwb-link") as dev:
+        reader = PortReader(dev.path, sink, name="uwb0", backoff_s=(0.02, 0.1))
+        reader.start()
+        try:
+            for session in range(2):
+                wait_for(lambda: reader.stats()["connected"])
+                for i in range(50):
+                    block = bytes([session, i]) * 100
+                    dev.write(block)
+                    sent.extend(block)
+                wait_for(lambda: sink.size() == len(sent))
+                if session == 0:
+                    dev.unplug()
+                    assert not (tmp_path / "uwb-link").exists()
+                    # stay unplugged over several failed reopen attempts
+                    wait_for(lambda: reader.stats()["open_failures"] >= 3)
+                    dev.replug()
+        finally:
+            reader.stop()
+    assert bytes(sink.data) == bytes(sent)
+    stats = reader.stats()
+    assert stats["opens"] == 2 and stats["outages"] == 1 and stats["open_failures"] >= 3
+    warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and "lost" in warnings[0].getMessage()
+    assert sum("reconnected" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_initial_absence_logs_once_then_opens(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.INFO, logger="drivers.ports")
+    link = tmp_path / "late"
+    sink = Collector()
+    reader = PortReader(str(link), sink, name="late", backoff_s=(0.02, 0.05))
+    reader.start()
+    try:
+        wait_for(lambda: reader.stats()["open_failures"] >= 3)
+        with FakeSerialDevice(link) as dev:
+            wait_for(lambda: reader.stats()["connected"])
+            dev.write(b"abc")
+            wait_for(lambda: sink.size() == 3)
+    finally:
+        reader.stop()
+    warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and "cannot open" in warnings[0].getMessage()
+
+
+def test_stop_interrupts_backoff_and_reads(tmp_path: Path) -> None:
+    # Backing off (port absent, long cap): stop still ends the thread well within 0.5 s.
+    reader = PortReader(str(tmp_path / "absent"), Collector(), backoff_s=(5.0, 30.0))
+    reader.start()
+    wait_for(lambda: reader.stats()["open_failures"] >= 1)
+    reader.stop(timeout_s=0.5)
+    assert not reader.alive
+    # Connected and idle in a read.
+    with FakeSerialDevice() as dev:
+        reader = PortReader(dev.path, Collector())
+        reader.start()
+        wait_for(lambda: reader.stats()["connected"])
+        reader.stop(timeout_s=0.5)
+        assert not reader.alive
+        assert not reader.stats()["connected"]
+
+
+def test_write_when_disconnected_raises(tmp_path: Path) -> None:
+    reader = PortReader(str(tmp_path / "absent"), Collector())
+    with pytest.raises(PortError, match="not connected"):
+        reader.write(b"x")
+
+
+def test_no_frame_hint_and_recovery(caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO, logger="drivers.ports")
+    frames = [0]
+    reader = PortReader(
+        "loop://", lambda d, t: None, no_frame_timeout_s=0.2, frames_probe=lambda: frames[0]
+    )
+    with reader:
+        wait_for(lambda: reader.stats()["connected"])
+        while not reader.stats()["no_frame_warning"]:
+            reader.write(b"\x00\xff garbage")
+            time.sleep(0.02)
+        for _ in range(5):  # more garbage: still only one warning
+            reader.write(b"\x00\xff garbage")
+            time.sleep(0.02)
+        frames[0] = 1
+        reader.write(b"frame")
+        wait_for(lambda: not reader.stats()["no_frame_warning"])
+    hints = [r.getMessage() for r in caplog.records if "no valid frame" in r.getMessage()]
+    assert len(hints) == 1
+    assert "wrong baud rate or wrong output frame setting?" in hints[0]
+
+
+def test_no_frame_hint_not_raised_while_frames_advance() -> None:
+    count = [0]
+
+    def on_chunk(data: bytes, t: int) -> None:
+        count[0] += 1  # every chunk "decodes" a frame
+
+    reader = PortReader("loop://", on_chunk, no_frame_timeout_s=0.05, frames_probe=lambda: count[0])
+    with reader:
+        wait_for(lambda: reader.stats()["connected"])
+        for _ in range(20):
+            reader.write(b"ok")
+            time.sleep(0.01)
+        wait_for(lambda: reader.stats()["chunks"] >= 1)
+    assert not reader.stats()["no_frame_warning"]
+
+
+def test_callback_error_does_not_end_thread(caplog: pytest.LogCaptureFixture) -> None:
+    got: list[bytes] = []
+
+    def on_chunk(data: bytes, t: int) -> None:
+        if b"\xee" in data:
+            raise ValueError("boom")
+        got.append(data)
+
+    with PortReader("loop://", on_chunk) as reader:
+        wait_for(lambda: reader.stats()["connected"])
+        reader.write(b"\xee")
+        wait_for(lambda: reader.stats()["callback_errors"] == 1)
+        reader.write(b"good")
+        wait_for(lambda: b"".join(got) == b"good")
+        assert reader.alive
+
+
+class _QueueSource:
+    """A registered non-serial source: bytes from a queue; an exception models loss."""
+
+    def __init__(self, q: queue.Queue[bytes | Exception]) -> None:
+        self.q = q
+        self.written = bytearray()
+        self.closed = False
+
+    def read(self, n: int) -> bytes:
+        try:
+            item = self.q.get(timeout=0.05)
+        except queue.Empty:
+            return b""
+        if isinstance(item, Exception):
+            raise item
+        return item
+
+    def write(self, data: bytes) -> int:
+        self.written.extend(data)
+        return len(data)
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_registered_source_and_reconnect(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(ports, "_SOURCES", dict(ports._SOURCES))
+    q: queue.Queue[bytes | Exception] = queue.Queue()
+    opened: list[tuple[str, int, _QueueSource]] = []
+
+    def opener(url: str, baudrate: int) -> _QueueSource:
+        src = _QueueSource(q)
+        opened.append((url, baudrate, src))
+        return src
+
+    register_source("testq:", opener)
+    sink = Collector()
+    with PortReader("testq:a", sink, baudrate=57600, backoff_s=(0.01, 0.02)) as reader:
+        q.put(b"one")
+        wait_for(lambda: sink.size() == 3)
+        q.put(OSError("link down"))
+        wait_for(lambda: reader.stats()["opens"] == 2)
+        q.put(b"two")
+        wait_for(lambda: sink.size() == 6)
+        reader.write(b"cmd")
+    assert bytes(sink.data) == b"onetwo"
+    assert [(u, b) for u, b, _ in opened] == [("testq:a", 57600), ("testq:a", 57600)]
+    assert opened[0][2].closed and opened[1][2].written == b"cmd"
+    assert reader.stats()["outages"] == 1
+
+
+def test_spy_url_wraps_a_pty(tmp_path: Path) -> None:
+    dump = tmp_path / "spy.txt"
+    with FakeSerialDevice() as dev:
+        port = open_port(f"spy://{dev.path}?file={dump}")
+        try:
+            dev.write(b"\x55\x04")
+            assert port.read(2) == b"\x55\x04"
+        finally:
+            port.close()
+    assert isinstance(port, serial.SerialBase)
+    assert "55 04" in dump.read_text()
