@@ -1,0 +1,102 @@
+"""FakeSerialDevice: a real pty that pyserial opens like a tty; timing, unplug, replug."""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+import pytest
+import serial
+
+from drivers.fake import FakeSerialDevice
+
+
+def read_exactly(port: serial.Serial, n: int, timeout_s: float = 5.0) -> bytes:
+    deadline = time.monotonic() + timeout_s
+    out = bytearray()
+    while len(out) < n and time.monotonic() < deadline:
+        out.extend(port.read(n - len(out)))
+    return bytes(out)
+
+
+def test_bytes_both_ways_raw_mode() -> None:
+    with FakeSerialDevice() as dev:
+        port = serial.Serial(dev.path, 921600, timeout=0.1)
+        try:
+            # every byte value passes unchanged: raw mode, no CR/LF translation or echo
+            payload = bytes(range(256)) * 4
+            dev.write(payload)
+            assert read_exactly(port, len(payload)) == payload
+            port.write(b"\x54\x00\r\n\x03")
+            assert dev.read(64, timeout_s=2.0) == b"\x54\x00\r\n\x03"
+            assert dev.read(64, timeout_s=0.05) == b""  # nothing echoed back
+        finally:
+            port.close()
+
+
+def test_play_keeps_order_and_original_timing() -> None:
+    chunks = [(1_000_000_000 + i * 100_000_000, bytes([i]) * 10) for i in range(5)]
+    with FakeSerialDevice() as dev:
+        port = serial.Serial(dev.path, timeout=0.1)
+        try:
+            start = time.monotonic()
+            assert dev.play(chunks, speed=2.0) == 50
+            elapsed = time.monotonic() - start
+            assert read_exactly(port, 50) == b"".join(d for _, d in chunks)
+            # 0.4 s of recorded spacing at speed 2 cannot finish before 0.2 s
+            assert elapsed >= 0.2
+            assert dev.play(chunks, speed=math.inf) == 50
+            assert read_exactly(port, 50) == b"".join(d for _, d in chunks)
+        finally:
+            port.close()
+        with pytest.raises(ValueError, match="speed"):
+            dev.play(chunks, speed=0)
+
+
+def test_unplug_gives_read_error_and_replug_repoints_symlink(tmp_path: Path) -> None:
+    link = tmp_path / "usb-Nooploop-if00"
+    dev = FakeSerialDevice(link)
+    try:
+        assert dev.path == str(link)
+        first_slave = os.readlink(link)
+        port = serial.Serial(dev.path, timeout=0.5)
+        dev.unplug()
+        assert not link.exists() and not dev.plugged
+        with pytest.raises(serial.SerialException):
+            port.read(1)
+        with pytest.raises(OSError):
+            dev.write(b"x")
+        dev.replug()  # the old slave is still held open, so the new pty gets a new number
+        assert dev.plugged and os.readlink(link) == dev.slave_path != first_slave
+        port.close()
+        port = serial.Serial(dev.path, timeout=0.5)
+        dev.write(b"back")
+        assert read_exactly(port, 4) == b"back"
+        port.close()
+        with pytest.raises(RuntimeError, match="already plugged"):
+            dev.replug()
+    finally:
+        dev.close()
+    assert not link.exists()
+
+
+def test_without_link_path_replug_gives_new_slave() -> None:
+    with FakeSerialDevice() as dev:
+        old = dev.path
+        port = serial.Serial(old, timeout=0.1)  # holding the old slave keeps its number busy
+        dev.unplug()
+        dev.replug()
+        assert dev.path != old and Path(dev.path).exists()
+        port.close()
+
+
+def test_write_times_out_when_host_does_not_read() -> None:
+    with FakeSerialDevice() as dev:
+        port = serial.Serial(dev.path, timeout=0.1)  # open but never read
+        try:
+            with pytest.raises(TimeoutError, match="host not reading"):
+                dev.write(b"\x00" * 4_000_000, timeout_s=0.2)
+        finally:
+            port.close()
