@@ -507,6 +507,32 @@ class MavlinkOdometryEncoder:
         ``velocity_variance`` (var v_forward, var v_left, var ω) fills the ODOMETRY velocity
         covariance (FRD signs); without it the covariance is marked unknown (NaN first).
         """
+        return b"".join(
+            self.encode_messages(
+                t_s,
+                x_m,
+                y_m,
+                theta_rad,
+                v_mps=v_mps,
+                omega_radps=omega_radps,
+                reset_counter=reset_counter,
+                velocity_variance=velocity_variance,
+            )
+        )
+
+    def encode_messages(
+        self,
+        t_s: float,
+        x_m: float,
+        y_m: float,
+        theta_rad: float,
+        *,
+        v_mps: float | None = None,
+        omega_radps: float | None = None,
+        reset_counter: int = 0,
+        velocity_variance: Sequence[float] | None = None,
+    ) -> list[bytes]:
+        """Like :meth:`encode`, one packet per list entry (one UDP datagram each)."""
         pose = np.array([x_m, y_m, theta_rad], dtype=float)
         inc = np.zeros(3)
         dt = 0.0
@@ -525,40 +551,47 @@ class MavlinkOdometryEncoder:
             if velocity_variance is not None:
                 vcov = [0.0] * 21
                 vcov[0], vcov[6], vcov[20] = (float(s) for s in velocity_variance)
-            return self._pack(
-                mav.odometry_encode(
-                    round(t_s * 1e6),
-                    mavlink2.MAV_FRAME_LOCAL_NED,
-                    mavlink2.MAV_FRAME_BODY_FRD,
-                    x_n,
-                    y_n,
-                    0.0,
-                    q,
-                    v,
-                    0.0,
-                    0.0,
-                    0.0,
-                    0.0,
-                    -w,
-                    unknown,
-                    vcov,
-                    reset_counter=reset_counter % 256,
-                    estimator_type=mavlink2.MAV_ESTIMATOR_TYPE_NAIVE,
+            return [
+                self._pack(
+                    mav.odometry_encode(
+                        round(t_s * 1e6),
+                        mavlink2.MAV_FRAME_LOCAL_NED,
+                        mavlink2.MAV_FRAME_BODY_FRD,
+                        x_n,
+                        y_n,
+                        0.0,
+                        q,
+                        v,
+                        0.0,
+                        0.0,
+                        0.0,
+                        0.0,
+                        -w,
+                        unknown,
+                        vcov,
+                        reset_counter=reset_counter % 256,
+                        estimator_type=mavlink2.MAV_ESTIMATOR_TYPE_NAIVE,
+                    )
                 )
-            )
+            ]
         if self.message_set == "local_position_ned":
             t_ms = round(t_s * 1e3) & 0xFFFFFFFF
             v_north = v * math.cos(theta_rad)
             v_east = -v * math.sin(theta_rad)
-            return self._pack(mav.attitude_encode(t_ms, 0.0, 0.0, psi, 0.0, 0.0, -w)) + self._pack(
-                mav.local_position_ned_encode(t_ms, x_n, y_n, 0.0, v_north, v_east, 0.0)
-            )
+            return [
+                self._pack(mav.attitude_encode(t_ms, 0.0, 0.0, psi, 0.0, 0.0, -w)),
+                self._pack(
+                    mav.local_position_ned_encode(t_ms, x_n, y_n, 0.0, v_north, v_east, 0.0)
+                ),
+            ]
         assert self.wheel_base_m is not None
         d_left, d_right = wheel_travel(inc[0], inc[1], inc[2], self.wheel_base_m)
         self._wheels[self.wheel_indices[0]] += d_left
         self._wheels[self.wheel_indices[1]] += d_right
-        return self._pack(
-            mav.wheel_distance_encode(
-                round(t_s * 1e6), max(self.wheel_indices) + 1, list(self._wheels)
+        return [
+            self._pack(
+                mav.wheel_distance_encode(
+                    round(t_s * 1e6), max(self.wheel_indices) + 1, list(self._wheels)
+                )
             )
-        )
+        ]

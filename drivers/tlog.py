@@ -1,0 +1,156 @@
+"""MAVLink ``.tlog`` telemetry logs to and from relpose recordings.
+
+A ``.tlog`` is a sequence of records: an 8-byte big-endian UNIX time in microseconds (the two
+low bits are a link number, kept zero here) followed by one raw MAVLink packet
+(``mavlink-odometry.md`` §9.3). The file is parsed here rather than through
+``mavutil.mavlink_connection`` (which executes files under ``/bin/`` paths and cannot skip
+damaged records). Importing writes one recording device (driver ``mavlink``) whose chunks are
+the packets, stamped with the logged time; exporting parses a device's raw chunks with the
+pymavlink parser and writes every valid packet with its chunk time.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+os.environ["MAVLINK20"] = "1"
+from pymavlink.dialects.v20 import common as mavlink2
+
+from drivers.recording import RecordingReader, RecordingWriter
+
+_TS = struct.Struct(">Q")
+_V1, _V2 = 0xFE, 0xFD
+# plausible UNIX times: 1990 .. 2200, used to resynchronise after a damaged record
+_MIN_US, _MAX_US = 631_152_000 * 10**6, 7_258_118_400 * 10**6
+
+
+class TlogError(ValueError):
+    """A tlog or recording cannot be converted; the message names the file."""
+
+
+def _packet_length(buf: bytes | memoryview, off: int) -> int:
+    """Length of the MAVLink packet starting at ``off`` (0 if the header is incomplete)."""
+    if off + 3 > len(buf):
+        return 0
+    magic, length = buf[off], buf[off + 1]
+    if magic == _V2:
+        return 12 + length + (13 if buf[off + 2] & 0x01 else 0)
+    if magic == _V1:
+        return 8 + length
+    return 0
+
+
+def iter_tlog(
+    path: str | os.PathLike[str], counters: dict[str, int] | None = None
+) -> Iterator[tuple[int, bytes]]:
+    """Yield ``(unix_time_ns, packet)`` for every valid record of a ``.tlog``.
+
+    Never raises on bad bytes: a damaged record (bad start byte, CRC, implausible time) is
+    counted in ``counters["bad_records"]`` and skipped by rescanning from the next byte;
+    bytes skipped are counted in ``counters["bytes_skipped"]``.
+    """
+    stats = counters if counters is not None else {}
+    for key in ("records", "bad_records", "bytes_skipped"):
+        stats.setdefault(key, 0)
+    data = Path(path).read_bytes()
+    mav = mavlink2.MAVLink(None)
+    mav.robust_parsing = True
+    off, end = 0, len(data)
+    resyncing = False
+    while off + 8 < end:
+        (stamp,) = _TS.unpack_from(data, off)
+        n = _packet_length(data, off + 8)
+        ok = _MIN_US <= stamp <= _MAX_US and n and off + 8 + n <= end
+        if ok:
+            packet = data[off + 8 : off + 8 + n]
+            msg = mav.parse_char(packet)
+            ok = msg is not None and msg.get_type() != "BAD_DATA" and mav.buf_len() == 0
+            if not ok:  # drop whatever the parser kept of it
+                mav.buf, mav.buf_index = bytearray(), 0
+                mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        if not ok:
+            if not resyncing:
+                stats["bad_records"] += 1
+                resyncing = True
+            stats["bytes_skipped"] += 1
+            off += 1
+            continue
+        resyncing = False
+        stats["records"] += 1
+        yield (stamp & ~3) * 1000, packet
+        off += 8 + n
+    if off < end:  # a truncated last record
+        stats["bad_records"] += 0 if resyncing else 1
+        stats["bytes_skipped"] += end - off
+
+
+def import_tlog(
+    tlog_path: str | os.PathLike[str],
+    recording_path: str | os.PathLike[str],
+    *,
+    device: str = "autopilot",
+    robot: str = "robot1",
+    options: dict[str, Any] | None = None,
+    config_yaml: str | None = None,
+) -> dict[str, int]:
+    """Write a recording with one ``mavlink`` device holding the tlog's packets.
+
+    The recording's time base is the tlog's UNIX time (metadata ``time_base=unix``); the
+    device ``options`` are the decoder options (message set, system id, ...). Returns the
+    counters of :func:`iter_tlog`.
+    """
+    counters: dict[str, int] = {}
+    meta = {"source": f"tlog:{Path(tlog_path).name}", "time_base": "unix"}
+    with RecordingWriter(recording_path, metadata=meta, config_yaml=config_yaml) as rec:
+        rec.add_device(
+            device, driver="mavlink", robot=robot, port=str(tlog_path), options=options or {}
+        )
+        for time_ns, packet in iter_tlog(tlog_path, counters):
+            rec.write_chunk(device, time_ns, packet)
+    return counters
+
+
+def export_tlog(
+    recording_path: str | os.PathLike[str],
+    tlog_path: str | os.PathLike[str],
+    *,
+    device: str | None = None,
+    unix_offset_ns: int = 0,
+) -> dict[str, int]:
+    """Write the valid MAVLink packets of one recording device to a ``.tlog``.
+
+    ``device`` defaults to the recording's only ``mavlink`` device. Each packet gets the host
+    time of the chunk that completed it plus ``unix_offset_ns`` (0 for recordings made by
+    :func:`import_tlog`; for live recordings, whose time base is the host's monotonic clock,
+    pass the wall-clock offset if it matters). Returns ``{"packets", "bad_data"}``.
+    """
+    reader = RecordingReader(recording_path)
+    if device is None:
+        names = [n for n, d in reader.devices.items() if d.driver == "mavlink"]
+        if len(names) != 1:
+            raise TlogError(
+                f"{recording_path}: {len(names)} mavlink devices ({', '.join(names) or 'none'}); "
+                "name one with device="
+            )
+        device = names[0]
+    if device not in reader.devices:
+        raise TlogError(f"{recording_path}: no device {device!r} (has {sorted(reader.devices)})")
+    mav = mavlink2.MAVLink(None)
+    mav.robust_parsing = True
+    stats = {"packets": 0, "bad_data": 0}
+    with open(tlog_path, "wb") as out:
+        for _, time_ns, data in reader.chunks([device]):
+            stamp_us = ((time_ns + unix_offset_ns) // 1000) & ~3
+            msg = mav.parse_char(data)
+            while msg is not None:
+                if msg.get_type() == "BAD_DATA":
+                    stats["bad_data"] += 1
+                else:
+                    out.write(_TS.pack(stamp_us) + bytes(msg.get_msgbuf()))
+                    stats["packets"] += 1
+                msg = mav.parse_char(b"")
+    return stats
