@@ -1,0 +1,331 @@
+"""``relpose decode SOURCE`` and ``relpose bench decode``.
+
+SOURCE is a raw byte file, a recording (MCAP, recognised by its magic) or a port URL / device
+path. Items are decoded by any driver of :data:`drivers.base.DRIVERS`; with ``--jsonl`` every
+item becomes one JSON line on stdout (the driver's ``to_json``), and a summary of the
+decoder counters goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import queue
+import signal
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from typing import Any, TextIO
+
+from drivers.base import DRIVERS, StreamDecoder, make_decoder
+
+log = logging.getLogger("relpose.decode")
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+RAW_CHUNK_BYTES = 65536
+
+
+class _Output:
+    """Writes one line per decoded item; remembers a closed stdout (``| head``)."""
+
+    def __init__(self, stream: TextIO, jsonl: bool) -> None:
+        self.stream = stream
+        self.jsonl = jsonl
+        self.closed = False
+        self.items = 0
+
+    def emit(self, decoder: StreamDecoder, item: Any, host_time_ns: int, device: str) -> None:
+        obj = decoder.to_json(item)
+        if device:
+            obj = {"device": device, **obj}
+        obj["host_time_ns"] = host_time_ns
+        line = json.dumps(obj, separators=(",", ":")) if self.jsonl else _readable(obj)
+        self.items += 1
+        try:
+            self.stream.write(line + "\n")
+        except BrokenPipeError:
+            self.closed = True
+
+
+def _readable(obj: dict[str, Any]) -> str:
+    """One human-readable line: scalar fields as key=value, lists as their length."""
+    parts = []
+    for key, value in obj.items():
+        if key.startswith("reserved"):
+            continue
+        if isinstance(value, list):
+            scalars = all(isinstance(v, int | float) for v in value)
+            parts.append(
+                f"{key}={value}" if scalars and len(value) <= 8 else f"{key}[{len(value)}]"
+            )
+        elif isinstance(value, dict):
+            parts.append(f"{key}={{...}}")
+        else:
+            parts.append(f"{key}={value}")
+    return " ".join(parts)
+
+
+def _summary(name: str, decoder: StreamDecoder, extra: dict[str, Any] | None = None) -> None:
+    counters = {k: v for k, v in decoder.counters().items() if v or not k.startswith("frames_")}
+    counters.update(extra or {})
+    text = " ".join(f"{k}={v}" for k, v in counters.items())
+    print(f"relpose decode: {name}: {text}", file=sys.stderr)
+
+
+def _options(args: argparse.Namespace) -> dict[str, Any] | None:
+    if args.driver_options is None:
+        return None
+    try:
+        options = json.loads(args.driver_options)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--driver-options: not JSON: {exc}") from None
+    if not isinstance(options, dict):
+        raise ValueError("--driver-options: must be a JSON object")
+    return options
+
+
+def _decode_raw(path: str, decoder: StreamDecoder, out: _Output) -> None:
+    with open(path, "rb") as fh:
+        while not out.closed:
+            data = fh.read(RAW_CHUNK_BYTES)
+            if not data:
+                break
+            host_time_ns = time.monotonic_ns()
+            for item in decoder.feed(data, host_time_ns):
+                out.emit(decoder, item, host_time_ns, "")
+    _summary(path, decoder)
+
+
+def _decode_recording(path: str, args: argparse.Namespace, out: _Output) -> None:
+    from drivers.recording import RecordingReader
+
+    reader = RecordingReader(path)
+    names = list(reader.devices) if not args.device else args.device
+    missing = [n for n in names if n not in reader.devices]
+    if missing:
+        raise ValueError(
+            f"{path}: no device {', '.join(missing)} (recorded: {', '.join(reader.devices)})"
+        )
+    options = _options(args)
+    decoders = {
+        name: make_decoder(
+            args.driver or reader.devices[name].driver,
+            reader.devices[name].options if options is None else options,
+        )
+        for name in names
+    }
+    for device, host_time_ns, data in reader.chunks(names):
+        decoder = decoders[device]
+        for item in decoder.feed(data, host_time_ns):
+            out.emit(decoder, item, host_time_ns, device)
+        if out.closed:
+            break
+    for name, decoder in decoders.items():
+        _summary(f"{path} [{name}]", decoder)
+    if reader.corrupt_chunks or reader.truncated_at:
+        print(
+            f"relpose decode: {path}: corrupt_chunks={reader.corrupt_chunks} "
+            f"truncated_at={reader.truncated_at}",
+            file=sys.stderr,
+        )
+
+
+def _decode_port(url: str, args: argparse.Namespace, decoder: StreamDecoder, out: _Output) -> None:
+    from drivers.ports import PortReader
+
+    chunks: queue.Queue[tuple[bytes, int]] = queue.Queue()
+    stop = False
+
+    def on_term(signum: int, frame: Any) -> None:
+        nonlocal stop
+        stop = True
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    probe: Callable[[], int] | None = None
+    if hasattr(decoder, "frames_total"):
+        probe = lambda: decoder.frames_total  # noqa: E731
+    port = PortReader(
+        url,
+        lambda data, t: chunks.put((data, t)),
+        baudrate=args.baudrate,
+        name=url,
+        frames_probe=probe,
+    )
+    deadline = None if args.seconds is None else time.monotonic() + args.seconds
+    port.start()
+    try:
+        while not stop and not out.closed:
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            try:
+                data, host_time_ns = chunks.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            for item in decoder.feed(data, host_time_ns):
+                out.emit(decoder, item, host_time_ns, "")
+            out.stream.flush()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        port.stop()
+        signal.signal(signal.SIGTERM, previous)
+        while not chunks.empty():  # bytes read before the stop are still decoded
+            data, host_time_ns = chunks.get_nowait()
+            for item in decoder.feed(data, host_time_ns):
+                out.emit(decoder, item, host_time_ns, "")
+    stats = port.stats()
+    _summary(url, decoder, {k: stats[k] for k in ("opens", "outages") if k in stats})
+
+
+def _run_decode(args: argparse.Namespace) -> int:
+    source = args.source
+    out = _Output(sys.stdout, args.jsonl)
+    try:
+        if os.path.isfile(source):
+            with open(source, "rb") as fh:
+                magic = fh.read(len(MCAP_MAGIC))
+            if magic == MCAP_MAGIC:
+                _decode_recording(source, args, out)
+            else:
+                _decode_raw(source, make_decoder(args.driver or "linktrack", _options(args)), out)
+        elif os.path.exists(source) or ":" in source:
+            decoder = make_decoder(args.driver or "linktrack", _options(args))
+            _decode_port(source, args, decoder, out)
+        else:
+            raise ValueError(f"{source}: no such file, device or port URL")
+    except (ValueError, OSError) as exc:
+        print(f"relpose decode: error: {exc}", file=sys.stderr)
+        return 2
+    if out.closed:  # stdout went away (e.g. `| head`): not an error
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``relpose decode``."""
+    p = subparsers.add_parser(
+        "decode", help="decode a raw byte file, a recording or a port to typed items"
+    )
+    p.add_argument("source", metavar="SOURCE", help="raw byte file, MCAP recording or port URL")
+    p.add_argument(
+        "--driver",
+        choices=sorted(DRIVERS),
+        default=None,
+        help="decoder (default: linktrack; recordings: the driver recorded per device)",
+    )
+    p.add_argument("--jsonl", action="store_true", help="one JSON object per item on stdout")
+    p.add_argument(
+        "--driver-options",
+        metavar="JSON",
+        default=None,
+        help='decoder options as a JSON object, e.g. \'{"kinds": ["node_frame3"]}\'',
+    )
+    p.add_argument("--device", action="append", help="recordings: only this device (repeatable)")
+    p.add_argument("--baudrate", type=int, default=921600, help="ports: baud rate")
+    p.add_argument(
+        "--seconds", type=float, default=None, help="ports: stop after this many seconds"
+    )
+    p.set_defaults(func=_run_decode)
+
+
+# --------------------------------------------------------------------------------------------
+# relpose bench decode
+
+
+def _bench_stream(megabytes: float, peers: int, seed: int) -> tuple[bytes, int]:
+    """A NodeFrame2 stream of at least ``megabytes`` MB with ``peers`` peers per frame."""
+    import numpy as np
+
+    from drivers.linktrack import encode_node_frame2
+
+    rng = np.random.default_rng(seed)
+    frames = [
+        encode_node_frame2(
+            i % 8,
+            [
+                (
+                    p,
+                    float(rng.uniform(0.2, 30.0)),
+                    float(rng.integers(140, 200)) / -2,
+                    float(rng.integers(140, 200)) / -2,
+                )
+                for p in range(peers)
+            ],
+            local_time_ms=20 * i,
+            system_time_ms=20 * i + 7,
+        )
+        for i in range(2000)
+    ]
+    block = b"".join(frames)
+    copies = max(1, int(megabytes * 1e6 / len(block) + 0.999))
+    return block * copies, len(frames) * copies
+
+
+def _run_bench(args: argparse.Namespace) -> int:
+    from drivers.linktrack import NLinkReader
+
+    stream, n_frames = _bench_stream(args.megabytes, args.peers, seed=1)
+    step = args.chunk_bytes
+    chunks = [stream[o : o + step] for o in range(0, len(stream), step)]
+    seconds = []
+    for _ in range(args.repeat):
+        reader = NLinkReader()
+        decoded = 0
+        t0 = time.perf_counter()
+        for chunk in chunks:
+            decoded += len(reader.feed(chunk, 0))
+        seconds.append(time.perf_counter() - t0)
+        if decoded != n_frames:
+            print(f"bench decode: decoded {decoded} of {n_frames} frames", file=sys.stderr)
+            return 1
+    reader = NLinkReader()
+    samples = 0
+    t0 = time.perf_counter()
+    for chunk in chunks:
+        for frame in reader.feed(chunk, 0):
+            samples += len(reader.measurements(frame, 0))
+    with_samples_s = time.perf_counter() - t0
+    median_s = statistics.median(seconds)
+    result = {
+        "target": "decode",
+        "frame": "node_frame2",
+        "peers_per_frame": args.peers,
+        "frame_bytes": len(stream) // n_frames,
+        "bytes": len(stream),
+        "frames": n_frames,
+        "chunk_bytes": step,
+        "repeat": args.repeat,
+        "median_s": round(median_s, 4),
+        "mb_per_s": round(len(stream) / median_s / 1e6, 2),
+        "frames_per_s": round(n_frames / median_s, 1),
+        "mb_per_s_with_range_samples": round(len(stream) / with_samples_s / 1e6, 2),
+        "range_samples_per_s": round(samples / with_samples_s, 1),
+        "saturated_921600_baud_mb_per_s": 0.0922,
+    }
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(
+            f"decode NodeFrame2 x{args.peers} peers: {result['mb_per_s']} MB/s, "
+            f"{result['frames_per_s']:.0f} frames/s (median of {args.repeat} x "
+            f"{len(stream) / 1e6:.1f} MB in {step}-byte chunks); with range samples "
+            f"{result['mb_per_s_with_range_samples']} MB/s"
+        )
+    return 0
+
+
+def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
+    """Add ``relpose bench decode``."""
+    p = bench_subparsers.add_parser(
+        "decode", help="LinkTrack decode throughput on a NodeFrame2 stream (one core)"
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--megabytes", type=float, default=20.0, help="stream size per repetition")
+    p.add_argument("--repeat", type=int, default=5, help="repetitions (the median is reported)")
+    p.add_argument("--chunk-bytes", type=int, default=4096, help="bytes per feed() call")
+    p.add_argument("--peers", type=int, default=12, help="peers per NodeFrame2")
+    p.set_defaults(func=_run_bench)
