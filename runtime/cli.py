@@ -14,10 +14,10 @@ import sys
 from collections.abc import Sequence
 
 # Modules that add top-level subcommands, in the order ``relpose --help`` lists them.
-COMMAND_MODULES: tuple[str, ...] = ("runtime.commands.config_check",)
+COMMAND_MODULES: tuple[str, ...] = ("runtime.commands.config_check", "runtime.commands.decode")
 
 # Modules that add ``relpose bench <target>`` targets.
-BENCH_MODULES: tuple[str, ...] = ()
+BENCH_MODULES: tuple[str, ...] = ("runtime.commands.decode",)
 
 
 def build_parser() -> argparse.ArgumentParser:
