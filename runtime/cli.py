@@ -14,10 +14,17 @@ import sys
 from collections.abc import Sequence
 
 # Modules that add top-level subcommands, in the order ``relpose --help`` lists them.
-COMMAND_MODULES: tuple[str, ...] = ("runtime.commands.config_check", "runtime.commands.decode")
+COMMAND_MODULES: tuple[str, ...] = (
+    "runtime.commands.run",
+    "runtime.commands.replay",
+    "runtime.commands.eval",
+    "runtime.commands.config_check",
+    "runtime.commands.decode",
+    "runtime.commands.experiment",
+)
 
 # Modules that add ``relpose bench <target>`` targets.
-BENCH_MODULES: tuple[str, ...] = ("runtime.commands.decode",)
+BENCH_MODULES: tuple[str, ...] = ("runtime.commands.decode", "runtime.commands.experiment")
 
 
 def build_parser() -> argparse.ArgumentParser:
