@@ -1,0 +1,412 @@
+"""The MCAP recording format: round trip, standard-reader compatibility, truncation and crash
+safety, rotation, and replay through the real decoders equal to the live run."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from mcap.reader import make_reader
+
+from drivers import base
+from drivers.fake import FakeSerialDevice
+from drivers.linktrack import NLinkReader, decode_frame, encode_node_frame3
+from drivers.ports import PortReader
+from drivers.recording import (
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    RecordingError,
+    RecordingReader,
+    RecordingWriter,
+    decode_recording,
+    part_path,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG_YAML = "robots:\n  r1:\n    body_height_m: 0.2\n"
+
+
+class LineDecoder:
+    """A tiny StreamDecoder for tests: one item per newline-terminated line."""
+
+    driver = "test-lines"
+
+    def __init__(self, upper: bool = False) -> None:
+        self.upper = upper
+        self.buf = b""
+        self.lines = 0
+
+    def feed(self, chunk: bytes, host_time_ns: int) -> list[bytes]:
+        self.buf += chunk
+        *lines, self.buf = self.buf.split(b"\n")
+        self.lines += len(lines)
+        return [line.upper() if self.upper else line for line in lines]
+
+    def measurements(self, item: Any, host_time_ns: int) -> list[Any]:
+        return []
+
+    def to_json(self, item: bytes) -> dict[str, Any]:
+        return {"line": item.decode()}
+
+    def counters(self) -> dict[str, int]:
+        return {"lines": self.lines}
+
+
+@pytest.fixture
+def line_driver(monkeypatch: pytest.MonkeyPatch) -> str:
+    monkeypatch.setitem(base.DRIVERS, "test-lines", f"{__name__}:LineDecoder")
+    return "test-lines"
+
+
+def wait_for(condition: Any, timeout_s: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not reached")
+        time.sleep(0.005)
+
+
+def test_round_trip_devices_chunks_json_metadata_config(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    rng = random.Random(1)
+    sent: list[tuple[str, int, bytes]] = []
+    with RecordingWriter(path, metadata={"site": "lab"}, config_yaml=CONFIG_YAML) as w:
+        w.add_device(
+            "uwb0",
+            driver="linktrack",
+            robot="r1",
+            port="/dev/ttyACM0",
+            baudrate=921600,
+            options={"kinds": ["node_frame2"]},
+        )
+        w.add_device("odom", driver="mavlink", robot="r1", port="udpin:0.0.0.0:14550")
+        for i in range(300):
+            dev = "uwb0" if i % 3 else "odom"
+            data = rng.randbytes(rng.randint(1, 300))
+            sent.append((dev, 10_000 + i * 1000, data))
+            w.write_chunk(dev, 10_000 + i * 1000, data)
+            if i % 30 == 0:
+                w.write_json(
+                    "/truth/r1", 10_000 + i * 1000, {"x": i * 0.1, "y": -1.0, "theta": 0.5}
+                )
+        w.write_json("/estimate/r1/r2", 99, {"x": 1.0, "y": 2.0, "theta": 0.0, "stage": "pf"})
+    r = RecordingReader(path)
+    assert r.metadata == {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "site": "lab"}
+    assert r.config_yaml == CONFIG_YAML
+    assert r.devices["uwb0"].driver == "linktrack" and r.devices["uwb0"].baudrate == 921600
+    assert r.devices["uwb0"].options == {"kinds": ["node_frame2"]}
+    assert r.devices["odom"].port == "udpin:0.0.0.0:14550" and r.devices["odom"].baudrate is None
+    assert list(r.chunks()) == sent
+    assert list(r.chunks(["odom"])) == [s for s in sent if s[0] == "odom"]
+    truth = list(r.json_messages("/truth/"))
+    assert len(truth) == 10 and truth[1] == (
+        "/truth/r1",
+        40_000,
+        {"x": 3.0, "y": -1.0, "theta": 0.5},
+    )
+    assert [t for t, _, _ in r.json_messages("/estimate/")] == ["/estimate/r1/r2"]
+    assert r.truncated_at == {} and r.corrupt_chunks == 0
+    with pytest.raises(RecordingError, match="unknown devices"):
+        list(r.chunks(["nope"]))
+
+
+def test_opens_in_the_standard_mcap_reader(tmp_path: Path) -> None:
+    path = tmp_path / "std.mcap"
+    with RecordingWriter(path, config_yaml=CONFIG_YAML) as w:
+        w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
+        for i in range(100):
+            w.write_chunk("uwb0", i, b"\x55\x04" * 10)
+        w.write_json("/truth/r1", 5, {"x": 0.0, "y": 0.0, "theta": 0.0})
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count == 101
+        channels = {c.topic: c for c in summary.channels.values()}
+        assert channels["/raw/uwb0"].message_encoding == "application/octet-stream"
+        assert channels["/raw/uwb0"].metadata["driver"] == "linktrack"
+        truth = channels["/truth/r1"]
+        assert truth.message_encoding == "json"
+        assert summary.schemas[truth.schema_id].encoding == "jsonschema"
+        assert json.loads(summary.schemas[truth.schema_id].data)["required"] == ["x", "y", "theta"]
+        assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
+        assert reader.get_header().profile == "relpose"
+        assert [a.name for a in reader.iter_attachments()] == ["fleet.yaml"]
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert meta["relpose.recording"]["format"] == FORMAT_NAME
+
+
+def test_chunks_come_in_log_time_order_across_overlapping_chunks(tmp_path: Path) -> None:
+    path = tmp_path / "order.mcap"
+    rng = random.Random(7)
+    # two devices written by different threads stamp slightly out of order
+    times = [10_000 + 1_000 * i + rng.randint(-2_500, 2_500) for i in range(2000)]
+    with RecordingWriter(path, chunk_bytes=2_000, compression="lz4") as w:
+        w.add_device("a", driver="x", robot="r1", port="loop://")
+        w.add_device("b", driver="x", robot="r2", port="loop://")
+        for i, t in enumerate(times):
+            w.write_chunk("ab"[i % 2], t, i.to_bytes(4, "little"))
+    got = list(RecordingReader(path).chunks())
+    assert [t for _, t, _ in got] == sorted(times)
+    assert sorted(int.from_bytes(d, "little") for _, _, d in got) == list(range(2000))
+
+
+def test_truncated_file_yields_every_complete_chunk(tmp_path: Path) -> None:
+    path = tmp_path / "cut.mcap"
+    sizes: list[int] = []
+    with RecordingWriter(path, config_yaml=CONFIG_YAML, chunk_bytes=1 << 20) as w:
+        w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
+        for k in range(8):
+            for i in range(25):
+                w.write_chunk("uwb0", k * 1000 + i, bytes([k, i]) * 40)
+            w.flush()  # exactly 25 messages per chunk
+            sizes.append(path.stat().st_size)
+    full = path.read_bytes()
+    expected = list(RecordingReader(path).chunks())
+    assert len(expected) == 200
+    for k, size in enumerate(sizes[:-1]):
+        # the next chunk record starts right after this flush; its message indexes follow it
+        assert full[size] == 0x06
+        chunk_end = size + 9 + int.from_bytes(full[size + 1 : size + 9], "little")
+        cuts = {size: k + 1, size + 1: k + 1, size + 20: k + 1, (size + chunk_end) // 2: k + 1}
+        cuts[chunk_end - 1] = k + 1
+        cuts[chunk_end] = k + 2  # chunk complete, its message indexes cut off
+        for cut, n_chunks in cuts.items():
+            cut_path = tmp_path / f"cut-{k}-{cut}.mcap"
+            cut_path.write_bytes(full[:cut])
+            r = RecordingReader(cut_path)
+            assert list(r.chunks()) == expected[: 25 * n_chunks], (k, cut)
+            assert r.truncated_at[str(cut_path)] <= cut
+            assert r.config_yaml == CONFIG_YAML and set(r.devices) == {"uwb0"}
+    header_only = tmp_path / "header.mcap"
+    header_only.write_bytes(full[: sizes[0] // 2])
+    assert list(RecordingReader(header_only).chunks()) == []
+
+
+_CHILD = """
+import sys
+from drivers.recording import RecordingWriter
+w = RecordingWriter(sys.argv[1], config_yaml="a: 1\\n", flush_interval_s=3600)
+w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
+i = 0
+while True:
+    w.write_chunk("uwb0", i, i.to_bytes(8, "little") * 16)
+    i += 1
+    if i % 50 == 0:
+        w.flush()
+        print(i, flush=True)
+"""
+
+
+def test_kill_9_keeps_every_flushed_chunk(tmp_path: Path) -> None:
+    path = tmp_path / "crash.mcap"
+    child = subprocess.Popen(
+        [sys.executable, "-c", _CHILD, str(path)], cwd=REPO, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert child.stdout is not None
+        flushed = 0
+        while flushed < 500:
+            flushed = int(child.stdout.readline())
+    finally:
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait()
+    r = RecordingReader(path)
+    got = list(r.chunks())
+    assert len(got) >= 500 and len(got) % 50 == 0
+    assert got == [("uwb0", i, i.to_bytes(8, "little") * 16) for i in range(len(got))]
+    assert r.config_yaml == "a: 1\n" and str(path) in r.truncated_at
+
+
+def test_corrupt_chunk_is_counted_and_skipped(tmp_path: Path) -> None:
+    path = tmp_path / "bad.mcap"
+    with RecordingWriter(path, compression="none", chunk_bytes=1 << 20) as w:
+        w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
+        for k in range(3):
+            for i in range(10):
+                w.write_chunk("uwb0", k * 100 + i, b"ABCDEFGH%d" % k)
+            w.flush()
+    data = bytearray(path.read_bytes())
+    where = data.index(b"ABCDEFGH1")  # a message inside the second chunk
+    data[where] ^= 0xFF
+    path.write_bytes(bytes(data))
+    r = RecordingReader(path)
+    got = list(r.chunks())
+    assert [t for _, t, _ in got] == list(range(10)) + list(range(200, 210))
+    assert r.corrupt_chunks == 1
+
+
+def test_not_an_mcap_file(tmp_path: Path) -> None:
+    path = tmp_path / "x.mcap"
+    path.write_bytes(b"\xaa\x55 not mcap at all")
+    with pytest.raises(RecordingError, match=r"x\.mcap: not an MCAP file \(bad magic at byte 0\)"):
+        RecordingReader(path)
+
+
+def test_writer_rejects_bad_use(tmp_path: Path) -> None:
+    with pytest.raises(RecordingError, match="reserved"):
+        RecordingWriter(tmp_path / "a.mcap", metadata={"format": "mine"})
+    with RecordingWriter(tmp_path / "b.mcap") as w:
+        w.add_device("uwb0", driver="linktrack", robot="r1", port="p")
+        with pytest.raises(RecordingError, match="added twice"):
+            w.add_device("uwb0", driver="linktrack", robot="r1", port="p")
+        with pytest.raises(RecordingError, match="unknown device 'uwb1'"):
+            w.write_chunk("uwb1", 0, b"x")
+        with pytest.raises(RecordingError, match="not JSON-serializable"):
+            w.write_json("/truth/r1", 0, {"x": float("nan")})
+        with pytest.raises(RecordingError, match="must start with"):
+            w.write_json("/raw/uwb0", 0, {})
+    with pytest.raises(RecordingError, match="closed"):
+        w.write_chunk("uwb0", 0, b"x")
+
+
+def test_rotation_parts_read_as_one_recording(tmp_path: Path) -> None:
+    path = tmp_path / "long.mcap"
+    rng = random.Random(3)
+    sent = []
+    with RecordingWriter(
+        path, config_yaml=CONFIG_YAML, rotate_bytes=20_000, flush_interval_s=0.0
+    ) as w:
+        w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
+        for i in range(400):
+            data = rng.randbytes(200)  # incompressible
+            sent.append(("uwb0", i, data))
+            w.write_chunk("uwb0", i, data)
+            if i % 40 == 0:
+                w.write_json("/truth/r1", i, {"x": 0.0, "y": 0.0, "theta": 0.0})
+    assert len(w.files) >= 3 and w.files[0] == part_path(path, 0)
+    assert not path.exists()
+    for part in w.files:  # each part is a self-contained recording
+        single = RecordingReader([part])
+        assert set(single.devices) == {"uwb0"} and single.config_yaml == CONFIG_YAML
+    r = RecordingReader(path)
+    assert list(r.chunks()) == sent
+    assert len(list(r.json_messages("/truth/"))) == 10
+    assert r.metadata["format"] == FORMAT_NAME
+
+
+def test_decode_recording_uses_driver_options(tmp_path: Path, line_driver: str) -> None:
+    path = tmp_path / "lines.mcap"
+    with RecordingWriter(path) as w:
+        w.add_device("a", driver=line_driver, robot="r1", port="loop://", options={"upper": True})
+        w.add_device("b", driver=line_driver, robot="r2", port="loop://")
+        w.write_chunk("a", 1, b"he")
+        w.write_chunk("b", 2, b"one\ntw")
+        w.write_chunk("a", 3, b"llo\nwor")
+        w.write_chunk("b", 4, b"o\n")
+    r = RecordingReader(path)
+    assert list(decode_recording(r)) == [("b", 2, b"one"), ("a", 3, b"HELLO"), ("b", 4, b"two")]
+    assert list(decode_recording(r, ["a"])) == [("a", 3, b"HELLO")]
+
+
+def _record_live(
+    tmp_path: Path, driver: str, make_live: Any, script: Any
+) -> tuple[list[tuple[int, Any]], Path, PortReader]:
+    """Run a PortReader on a fake device into a live decoder and a recording at once."""
+    path = tmp_path / "live.mcap"
+    live = make_live()
+    decoded: list[tuple[int, Any]] = []
+    lock = threading.Lock()
+    writer = RecordingWriter(path, flush_interval_s=0.05)
+    dev = FakeSerialDevice(tmp_path / "uwb-link")
+    writer.add_device("uwb0", driver=driver, robot="r1", port=dev.path, baudrate=921600)
+
+    def on_chunk(data: bytes, host_time_ns: int) -> None:
+        writer.write_chunk("uwb0", host_time_ns, data)
+        with lock:
+            decoded.extend((host_time_ns, item) for item in live.feed(data, host_time_ns))
+
+    reader = PortReader(dev.path, on_chunk, name="uwb0", backoff_s=(0.02, 0.05))
+    reader.start()
+    try:
+        script(dev, reader, live)
+    finally:
+        reader.stop()
+        dev.close()
+        writer.close()
+    return decoded, path, reader
+
+
+def test_replay_equals_live_decoding_line_driver(tmp_path: Path, line_driver: str) -> None:
+    rng = random.Random(5)
+    lines = [b"line %d %s" % (i, rng.randbytes(8).hex().encode()) for i in range(300)]
+
+    def script(dev: FakeSerialDevice, reader: PortReader, live: LineDecoder) -> None:
+        wait_for(lambda: reader.stats()["connected"])
+        blob = b"".join(line + b"\n" for line in lines)
+        pos = 0
+        while pos < len(blob):
+            n = rng.randint(1, 64)
+            dev.write(blob[pos : pos + n])
+            pos += n
+        wait_for(lambda: live.lines == len(lines))
+
+    decoded, path, _ = _record_live(tmp_path, line_driver, LineDecoder, script)
+    assert [item for _, item in decoded] == lines
+    replay = [(t, item) for _, t, item in decode_recording(RecordingReader(path))]
+    assert replay == decoded
+
+
+def test_pty_end_to_end_linktrack_unplug_replug_loses_no_frame(tmp_path: Path) -> None:
+    """Issue 2 acceptance: real NodeFrame3 frames through a pty with unplug and replug lose no
+    frame sent while connected, and the recording replays to exactly the live frames."""
+    rng = random.Random(11)
+    sent: list[bytes] = []
+
+    def frames(session: int, n: int) -> list[bytes]:
+        out = []
+        for k in range(n):
+            peers = [
+                (pid, round(rng.uniform(0.3, 30.0), 3), -rng.uniform(80, 95), -rng.uniform(75, 90))
+                for pid in rng.sample(range(2, 40), rng.randint(1, 6))
+            ]
+            out.append(
+                encode_node_frame3(
+                    1,
+                    peers,
+                    local_time_ms=session * 100_000 + 20 * k,
+                    system_time_ms=5_000 + 20 * k,
+                    voltage_v=4.9,
+                )
+            )
+        return out
+
+    def script(dev: FakeSerialDevice, reader: PortReader, live: NLinkReader) -> None:
+        for session in range(3):
+            wait_for(lambda: reader.stats()["connected"])
+            batch = frames(session, 150)
+            for frame in batch:
+                if rng.random() < 0.2:
+                    dev.write(rng.randbytes(rng.randint(1, 30)))  # line noise between frames
+                dev.write(frame)
+            sent.extend(batch)
+            wait_for(lambda: live.frames_total == len(sent))
+            if session < 2:
+                failures = reader.stats()["open_failures"]
+                dev.unplug()
+                # replug only after the reader noticed and failed to reopen twice
+                wait_for(
+                    lambda: (
+                        not reader.stats()["connected"]
+                        and reader.stats()["open_failures"] >= failures + 2
+                    )  # noqa: B023
+                )
+                dev.replug()
+
+    decoded, path, reader = _record_live(tmp_path, "linktrack", NLinkReader, script)
+    assert [item for _, item in decoded] == [decode_frame(b) for b in sent]
+    assert reader.stats()["outages"] == 2 and reader.stats()["opens"] == 3
+    rec = RecordingReader(path)
+    replay = [(t, item) for _, t, item in decode_recording(rec)]
+    assert replay == decoded
+    samples = [s for t, f in replay for s in NLinkReader().measurements(f, t)]
+    assert len(samples) == sum(len(f.peers) for _, f in decoded)
+    assert all(s.local_node_id == 1 and s.host_time_ns > 0 for s in samples)
