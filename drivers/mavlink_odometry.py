@@ -63,7 +63,7 @@ _ZUP = {mavlink2.MAV_FRAME_LOCAL_ENU, mavlink2.MAV_FRAME_LOCAL_FLU}
 # ODOMETRY child_frame_id whose velocities are body FRD (covariance flip S = diag(1, -1, -1)).
 _BODY_FRD = {mavlink2.MAV_FRAME_BODY_FRD, mavlink2.MAV_FRAME_BODY_NED}
 _RESYNC_REASONS = ("invalid MAVLink CRC", "invalid MAVLink message length", "invalid incompat")
-_V1_MARKER = 0xFE
+_V1_MARKER, _V2_MARKER = 0xFE, 0xFD
 # planar block (x, y, yaw) of a 21-float upper-triangle 6x6 covariance (spec §5.5)
 _COV_IDX = ((0, 1, 5), (1, 6, 10), (5, 10, 20))
 _S = np.diag([1.0, -1.0, -1.0])
@@ -277,6 +277,12 @@ class MavlinkOdometryDecoder:
             self._warn_once("v1")
             return
         if kind.startswith("UNKNOWN_"):
+            mav = self._mav
+            if mav.buf_len() and mav.buf[mav.buf_index] not in (_V1_MARKER, _V2_MARKER):
+                # no CRC can vouch for an unknown id: if no packet follows it, it was a false
+                # start byte in noise, so rescan from the byte after it
+                self._resync(bytes(buf))
+                return
             self._counts["unknown_msgid"] += 1
             self._unknown_ids.add(int(kind[len("UNKNOWN_") :]))
             self._warn_once("dialect")
@@ -310,12 +316,17 @@ class MavlinkOdometryDecoder:
                     self._crc_ids.add(int(reason.split("msgID ")[1].split()[0]))
             else:
                 self._counts["length_errors"] += 1
-            self._counts["bytes_discarded"] += 1
-            mav = self._mav
-            mav.buf = bytearray(data[1:]) + mav.buf[mav.buf_index :]
-            mav.buf_index = 0
+            self._resync(data)
         else:
             self._counts["bytes_discarded"] += len(data)
+
+    def _resync(self, frame: bytes) -> None:
+        """Drop the start byte of a rejected frame and rescan the rest of it."""
+        self._counts["bytes_discarded"] += 1
+        mav = self._mav
+        mav.buf = bytearray(frame[1:]) + mav.buf[mav.buf_index :]
+        mav.buf_index = 0
+        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
 
     def _covariance(self, cov: np.ndarray | None) -> tuple[float, ...] | None:
         if cov is None:

@@ -1,0 +1,544 @@
+"""MAVLink odometry driver: message sets, frame conversion, discontinuities, diagnosis, UDP."""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import struct
+import threading
+import time
+
+os.environ["MAVLINK20"] = "1"  # before any pymavlink import (mavlink-odometry.md §3)
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pymavlink import mavutil
+from pymavlink.dialects.v10 import common as mavlink1
+from pymavlink.dialects.v20 import ardupilotmega
+from pymavlink.dialects.v20 import common as mavlink2
+
+from drivers.base import make_decoder
+from drivers.mavlink_odometry import (
+    MavlinkOdometryDecoder,
+    MavlinkOdometryEncoder,
+    ned_to_planar,
+    quaternion_yaw,
+)
+from drivers.net_sources import UdpSource
+from drivers.ports import PortReader, open_port
+from drivers.recording import RecordingReader, decode_recording
+from drivers.serial_odometry import arc_increment
+from drivers.tlog import export_tlog, import_tlog, iter_tlog
+from runtime.geometry import between, compose
+
+UNKNOWN_COV = [math.nan] + [0.0] * 20
+
+
+@pytest.fixture(scope="module", autouse=True)
+def mavlink2_common():
+    """MAVLink 2 + common for the whole process, as the driver package sets it."""
+    os.environ["MAVLINK20"] = "1"
+    mavutil.set_dialect("common")
+    assert mavutil.mavlink.WIRE_PROTOCOL_VERSION == "2.0"
+    yield
+
+
+def _enc(sysid: int = 1, compid: int = 1) -> mavlink2.MAVLink:
+    return mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+
+
+def _yaw_q(psi: float) -> list[float]:
+    return [math.cos(psi / 2), 0.0, 0.0, math.sin(psi / 2)]
+
+
+def _odometry(enc, t_s, x, y, psi, reset=0, vcov=None, frame=None) -> bytes:
+    return enc.odometry_encode(
+        round(t_s * 1e6),
+        frame if frame is not None else mavlink2.MAV_FRAME_LOCAL_NED,
+        mavlink2.MAV_FRAME_BODY_FRD,
+        x,
+        y,
+        0.0,
+        _yaw_q(psi),
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        UNKNOWN_COV,
+        vcov if vcov is not None else UNKNOWN_COV,
+        reset_counter=reset,
+    ).pack(enc)
+
+
+def _decode_all(dec, data: bytes, host_time_ns: int = 0):
+    return [it.sample for it in dec.feed(data, host_time_ns)]
+
+
+# ------------------------------------------------------------------------------ conversion
+
+
+def test_worked_check_of_the_spec_heading_east_moving_east_is_forward():
+    a = ned_to_planar(0.0, 0.0, math.pi / 2)
+    b = ned_to_planar(0.0, 1.0, math.pi / 2)
+    np.testing.assert_allclose(between(a, b), [1.0, 0.0, 0.0], atol=1e-12)
+    assert a[2] == pytest.approx(-math.pi / 2)
+
+
+def test_quaternion_yaw_matches_pymavlink_euler_convention():
+    from pymavlink.quaternion import Quaternion
+
+    for psi in (-3.0, -1.0, 0.0, 0.5, 2.9):
+        q = Quaternion([0.1, -0.05, psi])  # roll, pitch, yaw
+        assert quaternion_yaw(list(q.q)) == pytest.approx(psi, abs=1e-9)
+
+
+def _ned_square(side_m: float = 2.0, step_m: float = 0.25, turn_steps: int = 6):
+    """(north, east, yaw) poses of a closed square with four right turns (clockwise from
+    above): yaw increases in NED."""
+    poses = [(0.0, 0.0, 0.0)]
+    n = e = psi = 0.0
+    for _ in range(4):
+        for _ in range(round(side_m / step_m)):
+            n += step_m * math.cos(psi)
+            e += step_m * math.sin(psi)
+            poses.append((n, e, psi))
+        for _ in range(turn_steps):
+            psi = math.remainder(psi + (math.pi / 2) / turn_steps, 2 * math.pi)
+            poses.append((n, e, psi))
+    return poses
+
+
+def _square_bytes(message_set: str, wheel_base_m: float = 0.4) -> bytes:
+    """The NED square encoded directly with pymavlink (independent of our encoder)."""
+    enc = _enc()
+    out = bytearray()
+    left = right = 0.0
+    prev = None
+    for k, (n, e, psi) in enumerate(_ned_square()):
+        t = 0.1 * k
+        if message_set == "odometry":
+            out += _odometry(enc, t, n, e, psi)
+        elif message_set == "local_position_ned":
+            ms = round(t * 1000)
+            out += enc.attitude_encode(ms, 0.0, 0.0, psi, 0.0, 0.0, 0.0).pack(enc)
+            out += enc.local_position_ned_encode(ms, n, e, 0.0, 0.0, 0.0, 0.0).pack(enc)
+        else:
+            if prev is not None:
+                ds = math.hypot(n - prev[0], e - prev[1])
+                dpsi = math.remainder(psi - prev[2], 2 * math.pi)  # + = right turn
+                left += ds + 0.5 * wheel_base_m * dpsi
+                right += ds - 0.5 * wheel_base_m * dpsi
+            out += enc.wheel_distance_encode(round(t * 1e6), 2, [left, right] + [0.0] * 14).pack(
+                enc
+            )
+        prev = (n, e, psi)
+    return bytes(out)
+
+
+@pytest.mark.parametrize("message_set", ["odometry", "local_position_ned", "wheel_distance"])
+def test_closed_square_in_ned_returns_to_origin_turning_clockwise(message_set):
+    dec = MavlinkOdometryDecoder(message_set, wheel_base_m=0.4, max_gap_s=1.0)
+    samples = _decode_all(dec, _square_bytes(message_set))
+    assert len(samples) == len(_ned_square())
+    assert samples[0].discontinuity and not any(s.discontinuity for s in samples[1:])
+    pose = np.array([samples[0].x_m, samples[0].y_m, samples[0].theta_rad])
+    for s in samples[1:]:
+        pose = compose(pose, [s.dx_m, s.dy_m, s.dtheta_rad])
+    np.testing.assert_allclose(pose, [samples[0].x_m, samples[0].y_m, 0.0], atol=1e-5)
+    turns = [s.dtheta_rad for s in samples if abs(s.dtheta_rad) > 1e-6]
+    assert len(turns) == 24 and all(d < 0 for d in turns)  # right turns are negative dθ
+    assert sum(turns) == pytest.approx(-2 * math.pi, abs=1e-5)
+    # first leg is straight ahead; after the first right turn the robot drives towards -y
+    leg = round(2.0 / 0.25)
+    assert samples[1].dx_m == pytest.approx(0.25, abs=1e-6) and abs(samples[1].dy_m) < 1e-6
+    if message_set != "wheel_distance":
+        after_turn = samples[leg + 6 + 2]
+        assert after_turn.y_m < samples[leg + 6].y_m - 0.2  # moving right = towards -y
+
+
+# ------------------------------------------------------------------------------ round trips
+
+
+def _trajectory(n: int = 60):
+    """A smooth planar path of circular arcs with left and right turns (x fwd, y left, θ CCW)."""
+    poses = [np.zeros(3)]
+    for k in range(1, n):
+        v, w = 0.3, 0.8 * math.sin(0.2 * k)
+        poses.append(compose(poses[-1], arc_increment(v * 0.05, w * 0.05)))
+    return [(0.05 * k, *p) for k, p in enumerate(poses)]
+
+
+@pytest.mark.parametrize("message_set", ["odometry", "local_position_ned", "wheel_distance"])
+def test_round_trip_through_encoder_and_decoder(message_set):
+    traj = _trajectory()
+    enc = MavlinkOdometryEncoder(message_set, system_id=3, component_id=7, wheel_base_m=0.35)
+    dec = MavlinkOdometryDecoder(message_set, system_id=3, component_id=7, wheel_base_m=0.35)
+    samples = []
+    for k, (t, x, y, th) in enumerate(traj):
+        samples += _decode_all(dec, enc.encode(t, x, y, th), 1000 + k)
+    assert len(samples) == len(traj)
+    assert [s.host_time_ns for s in samples] == [1000 + k for k in range(len(traj))]
+    for s, (t, x, y, th), prev in zip(samples[1:], traj[1:], traj, strict=False):
+        np.testing.assert_allclose(
+            [s.dx_m, s.dy_m, s.dtheta_rad], between(prev[1:], (x, y, th)), atol=2e-6
+        )
+        assert s.t_s == pytest.approx(t, abs=1e-3)
+        if message_set != "wheel_distance":  # absolute sources report the source's pose
+            np.testing.assert_allclose([s.x_m, s.y_m, s.theta_rad], [x, y, th], atol=2e-6)
+    assert dec.problems() == []
+
+
+def test_lpn_before_attitude_is_paired_when_attitude_arrives():
+    enc = _enc()
+    dec = MavlinkOdometryDecoder("local_position_ned")
+    assert dec.feed(enc.local_position_ned_encode(100, 1.0, 2.0, 0, 0, 0, 0).pack(enc), 5) == []
+    (item,) = dec.feed(enc.attitude_encode(100, 0, 0, 0.3, 0, 0, 0).pack(enc), 6)
+    s = item.sample
+    assert (s.x_m, s.y_m, s.theta_rad) == pytest.approx((1.0, -2.0, -0.3), abs=1e-6)
+    assert s.host_time_ns == 5
+
+
+def test_odometry_enu_and_flu_frames_are_used_unflipped_and_others_diagnosed():
+    enc = _enc()
+    dec = MavlinkOdometryDecoder("odometry")
+    (s,) = _decode_all(dec, _odometry(enc, 0.0, 1.0, 2.0, 0.4, frame=21))
+    assert (s.x_m, s.y_m, s.theta_rad) == pytest.approx((1.0, 2.0, 0.4), abs=1e-6)
+    assert _decode_all(dec, _odometry(enc, 0.1, 1.0, 2.0, 0.4, frame=12)) == []
+    assert dec.counters()["unsupported_frame"] == 1
+    assert "MAV_FRAME_BODY_FRD" in " ".join(dec.problems())
+
+
+# ------------------------------------------------------------------------------ covariance
+
+
+def test_covariance_from_velocity_covariance_else_default_else_none():
+    enc = _enc()
+    vcov = [0.0] * 21
+    vcov[0], vcov[1], vcov[5], vcov[6], vcov[10], vcov[20] = 0.04, 0.01, 0.002, 0.09, 0.003, 0.25
+    dec = MavlinkOdometryDecoder("odometry", default_covariance=[1e-4, 2e-4, 3e-4])
+    _decode_all(dec, _odometry(enc, 0.0, 0, 0, 0, vcov=vcov))
+    (s,) = _decode_all(dec, _odometry(enc, 0.5, 0.1, 0, 0, vcov=vcov))
+    cov = np.array(s.covariance).reshape(3, 3)
+    sign = np.array([[1, -1, -1], [-1, 1, 1], [-1, 1, 1]])  # S Σ S, S = diag(1, -1, -1)
+    expect = (
+        0.25 * sign * np.array([[0.04, 0.01, 0.002], [0.01, 0.09, 0.003], [0.002, 0.003, 0.25]])
+    )
+    np.testing.assert_allclose(cov, expect, rtol=1e-6)
+    (s2,) = _decode_all(dec, _odometry(enc, 0.6, 0.2, 0, 0))
+    assert s2.covariance == pytest.approx((1e-4, 0, 0, 0, 2e-4, 0, 0, 0, 3e-4))
+    plain = MavlinkOdometryDecoder("odometry")
+    assert _decode_all(plain, _odometry(enc, 0.0, 0, 0, 0))[0].covariance is None
+    with pytest.raises(ValueError, match="default_covariance"):
+        MavlinkOdometryDecoder(default_covariance=[1.0, 2.0])
+
+
+# ------------------------------------------------------------------------------ discontinuities
+
+
+def test_reset_counter_change_including_wrap_is_a_discontinuity():
+    enc = _enc()
+    dec = MavlinkOdometryDecoder("odometry")
+    data = b"".join(
+        [
+            _odometry(enc, 0.0, 0.0, 0.0, 0.0, reset=255),
+            _odometry(enc, 0.1, 0.1, 0.0, 0.0, reset=255),
+            _odometry(enc, 0.2, 5.0, 3.0, 1.0, reset=0),  # estimator reset: jump, counter wraps
+            _odometry(enc, 0.3, 5.1, 3.0, 1.0, reset=0),
+        ]
+    )
+    items = dec.feed(data, 0)
+    assert [it.reason for it in items] == ["start", None, "reset_counter", None]
+    jump = items[2].sample
+    assert jump.discontinuity and (jump.dx_m, jump.dy_m, jump.dtheta_rad) == (0.0, 0.0, 0.0)
+    assert (jump.x_m, jump.y_m) == pytest.approx((5.0, -3.0))
+    np.testing.assert_allclose(
+        [items[3].sample.dx_m, items[3].sample.dy_m],
+        [0.1 * math.cos(1.0), 0.1 * math.sin(1.0)],  # re-anchored on the post-reset pose
+        atol=1e-6,
+    )
+    assert dec.to_json(items[2])["discontinuity"] is True
+    assert dec.to_json(items[2])["discontinuity_reason"] == "reset_counter"
+    assert "discontinuity" not in dec.to_json(items[3])
+
+
+@pytest.mark.parametrize("message_set", ["odometry", "local_position_ned", "wheel_distance"])
+def test_gap_and_time_backwards_are_discontinuities(message_set):
+    enc = MavlinkOdometryEncoder(message_set, wheel_base_m=0.3)
+    dec = MavlinkOdometryDecoder(message_set, wheel_base_m=0.3, max_gap_s=0.5)
+    times = [0.0, 0.1, 0.2, 1.0, 1.1, 0.5, 0.6]  # gap of 0.8 s, then a reboot (time back)
+    items = []
+    for i, t in enumerate(times):
+        items += dec.feed(enc.encode(t, 0.1 * i, 0.0, 0.0), i)
+    assert [it.reason for it in items] == ["start", None, None, "gap", None, "time_backwards", None]
+    for it in items:
+        if it.sample.discontinuity:
+            assert (it.sample.dx_m, it.sample.dy_m, it.sample.dtheta_rad) == (0.0, 0.0, 0.0)
+        else:
+            assert it.sample.dx_m == pytest.approx(0.1, abs=1e-6)
+    assert dec.counters()["discontinuities"] == 3
+
+
+def test_mark_discontinuity_after_reconnect():
+    enc = MavlinkOdometryEncoder("odometry")
+    dec = MavlinkOdometryDecoder("odometry")
+    dec.feed(enc.encode(0.0, 0, 0, 0), 0)
+    dec.mark_discontinuity("reconnect")
+    (it,) = dec.feed(enc.encode(0.1, 0.1, 0, 0), 1)
+    assert it.reason == "reconnect" and it.sample.dx_m == 0.0
+
+
+# ------------------------------------------------------------------------------ diagnosis
+
+
+def test_mavlink1_stream_is_diagnosed_by_name_and_never_raises(caplog):
+    v1 = mavlink1.MAVLink(None, srcSystem=1, srcComponent=1)
+    data = b"".join(
+        bytes(v1.attitude_encode(10 * k, 0, 0, 0.1, 0, 0, 0).pack(v1))
+        + bytes(v1.local_position_ned_encode(10 * k, 0.1 * k, 0, 0, 0, 0, 0).pack(v1))
+        for k in range(5)
+    )
+    assert data[0] == 0xFE
+    dec = MavlinkOdometryDecoder("local_position_ned")
+    with caplog.at_level("WARNING"):
+        assert dec.feed(data, 0) == []
+    assert dec.counters()["mavlink1_frames"] == 10
+    (problem,) = dec.problems()
+    assert "MAVLink 1" in problem and "0xFE" in problem and "needs MAVLink 2" in problem
+    assert sum("MAVLink 1" in r.message for r in caplog.records) == 1  # logged once
+
+
+def test_wrong_dialect_is_diagnosed_and_wanted_messages_still_decode():
+    apm = ardupilotmega.MAVLink(None, srcSystem=1, srcComponent=1)
+    ahrs = bytes(apm.ahrs_encode(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).pack(apm))  # id 163
+    dec = MavlinkOdometryDecoder("odometry")
+    assert dec.feed(ahrs * 3, 0) == []
+    problems = dec.problems()
+    assert any("unknown to the MAVLink 2 'common' dialect" in p and "163" in p for p in problems)
+    assert dec.counters()["unknown_msgid"] == 3
+    enc = _enc()
+    assert len(dec.feed(_odometry(enc, 0.0, 0, 0, 0) + ahrs, 1)) == 1
+
+
+def test_wanted_messages_missing_names_what_arrived():
+    enc = _enc()
+    dec = MavlinkOdometryDecoder("wheel_distance", wheel_base_m=0.3)
+    dec.feed(_odometry(enc, 0.0, 0, 0, 0), 0)
+    (problem,) = dec.problems()
+    assert "no WHEEL_DISTANCE messages" in problem and "ODOMETRY" in problem
+
+
+def test_wheel_count_too_small_is_diagnosed():
+    enc = _enc()
+    dec = MavlinkOdometryDecoder("wheel_distance", wheel_base_m=0.3, wheel_indices=(1, 2))
+    dec.feed(enc.wheel_distance_encode(0, 2, [0.0] * 16).pack(enc), 0)
+    assert dec.counters()["wheel_count_short"] == 1
+    assert "wheel_indices (1, 2)" in dec.problems()[0]
+
+
+def test_filter_by_source_system_and_component():
+    a, b, c = _enc(1, 1), _enc(2, 1), _enc(2, 5)
+    data = b"".join(
+        _odometry(e, 0.1 * k, 0.1 * k * (i + 1), 0, 0)
+        for k in range(4)
+        for i, e in enumerate((a, b, c))
+    )
+    dec = MavlinkOdometryDecoder("odometry", system_id=2, component_id=1)
+    samples = _decode_all(dec, data)
+    assert len(samples) == 4 and samples[-1].x_m == pytest.approx(0.6)
+    assert dec.counters()["filtered_source"] == 8
+
+
+# ------------------------------------------------------------------------------ bad bytes
+
+
+def test_corrupted_packet_is_counted_and_the_stream_resynchronises():
+    enc = _enc()
+    good = [_odometry(enc, 0.1 * k, 0.1 * k, 0, 0) for k in range(4)]
+    bad = bytearray(good[1])
+    bad[20] ^= 0xFF
+    # a stray 0xFD with a long length field in front of a valid packet must not swallow it
+    data = b"\x00\xfd\xff\x00" + good[0] + bytes(bad) + good[2] + good[3]
+    dec = MavlinkOdometryDecoder("odometry")
+    samples = _decode_all(dec, data)
+    assert [round(s.x_m, 3) for s in samples] == [0.0, 0.2, 0.3]
+    c = dec.counters()
+    assert c["crc_errors"] >= 1 and c["bytes_discarded"] > 0
+    assert any("CRC" in p for p in dec.problems())
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.binary(max_size=600), st.integers(min_value=1, max_value=64))
+def test_feed_never_raises_and_chunking_does_not_matter(noise, size):
+    enc = MavlinkOdometryEncoder("odometry")
+    packets = b"".join(enc.encode(0.1 * k, 0.1 * k, 0, 0) for k in range(3))
+    stream = noise + packets
+    whole = MavlinkOdometryDecoder("odometry")
+    ref = _decode_all(whole, stream)
+    split = MavlinkOdometryDecoder("odometry")
+    got = []
+    for i in range(0, len(stream), size):
+        got += _decode_all(split, stream[i : i + size])
+    assert [(s.t_s, s.x_m) for s in got] == [(s.t_s, s.x_m) for s in ref]
+
+
+def test_make_decoder_with_config_options():
+    dec = make_decoder(
+        "mavlink",
+        {"message_set": "wheel_distance", "wheel_base_m": 0.3, "wheel_indices": [2, 3]},
+    )
+    assert isinstance(dec, MavlinkOdometryDecoder) and dec.wheel_indices == (2, 3)
+    with pytest.raises(ValueError, match="message_set"):
+        make_decoder("mavlink", {"message_set": "gps"})
+    with pytest.raises(ValueError, match="wheel_base_m"):
+        make_decoder("mavlink", {"message_set": "wheel_distance"})
+
+
+# ------------------------------------------------------------------------------ UDP with pymavlink
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _collect(url: str, decoder) -> tuple[PortReader, list, threading.Lock]:
+    items: list = []
+    lock = threading.Lock()
+
+    def on_chunk(data: bytes, host_time_ns: int) -> None:
+        with lock:
+            items.extend(decoder.feed(data, host_time_ns))
+
+    reader = PortReader(url, on_chunk, name="odom")
+    reader.start()
+    return reader, items, lock
+
+
+def _wait(pred, timeout_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return pred()
+
+
+def test_udpin_end_to_end_with_pymavlink_sender():
+    port = _free_udp_port()
+    dec = MavlinkOdometryDecoder("odometry", system_id=1)
+    reader, items, lock = _collect(f"udpin:127.0.0.1:{port}", dec)
+    try:
+        assert _wait(lambda: reader.stats()["connected"])
+        ap = mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{port}", source_system=1, source_component=1, dialect="common"
+        )
+        for k in range(20):
+            ap.mav.odometry_send(
+                k * 20_000,
+                1,
+                12,
+                0.01 * k,
+                0.0,
+                0.0,
+                [1, 0, 0, 0],
+                0.5,
+                0,
+                0,
+                0,
+                0,
+                0,
+                UNKNOWN_COV,
+                UNKNOWN_COV,
+            )
+        assert _wait(lambda: len(items) == 20)
+        ap.close()
+    finally:
+        reader.stop()
+    with lock:
+        assert [round(it.sample.x_m, 3) for it in items] == [0.01 * k for k in range(20)]
+        assert all(it.sample.dx_m == pytest.approx(0.01, abs=1e-6) for it in items[1:])
+
+
+def test_udpout_sends_heartbeat_so_a_listening_autopilot_replies():
+    ap = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=1, dialect="common")
+    port = ap.port.getsockname()[1]
+    dec = MavlinkOdometryDecoder("local_position_ned")
+    reader, items, _ = _collect(f"udpout:127.0.0.1:{port}", dec)
+    try:
+        hb = ap.recv_match(type="HEARTBEAT", blocking=True, timeout=5.0)
+        assert hb is not None and hb.get_srcComponent() == 191
+        for k in range(5):
+            ap.mav.attitude_send(100 * k, 0, 0, 0.0, 0, 0, 0)
+            ap.mav.local_position_ned_send(100 * k, 0.1 * k, 0, 0, 0, 0, 0)
+        assert _wait(lambda: len(items) == 5)
+    finally:
+        reader.stop()
+        ap.close()
+
+
+def test_tcp_source_reads_and_raises_on_close():
+    srv = socket.create_server(("127.0.0.1", 0))
+    port = srv.getsockname()[1]
+    enc = MavlinkOdometryEncoder("odometry")
+    src = open_port(f"tcp:127.0.0.1:{port}")
+    conn, _ = srv.accept()
+    conn.sendall(enc.encode(0.0, 1.0, 0, 0))
+    dec = MavlinkOdometryDecoder("odometry")
+    got = []
+    assert _wait(lambda: bool(got.extend(dec.feed(src.read(4096), 0)) or got))
+    conn.close()
+    with pytest.raises(ConnectionError):
+        for _ in range(100):
+            src.read(4096)
+    src.close()
+    srv.close()
+
+
+def test_udp_source_url_errors_name_the_url():
+    with pytest.raises(ValueError, match="udpin:nohost"):
+        UdpSource("udpin:nohost")
+    with pytest.raises(ValueError, match="port 'x'"):
+        UdpSource("udpout:127.0.0.1:x")
+
+
+# ------------------------------------------------------------------------------ tlog
+
+
+def _write_tlog(path, packets_with_time) -> bytes:
+    blob = b"".join(struct.pack(">Q", t_us) + p for t_us, p in packets_with_time)
+    path.write_bytes(blob)
+    return blob
+
+
+def test_tlog_import_decode_export_round_trip(tmp_path):
+    enc = MavlinkOdometryEncoder("odometry", system_id=4)
+    t0_us = 1_750_000_000_000_000
+    packets = [(t0_us + k * 20_000, enc.encode(0.02 * k, 0.01 * k, 0, 0)) for k in range(30)]
+    tlog = tmp_path / "run.tlog"
+    blob = _write_tlog(tlog, packets)
+    damaged = tmp_path / "damaged.tlog"
+    cut = len(struct.pack(">Q", 0) + packets[0][1])
+    damaged.write_bytes(blob[:cut] + b"\x01\x02garbage" + blob[cut:] + blob[:5])
+    counters: dict[str, int] = {}
+    assert len(list(iter_tlog(damaged, counters))) == 30
+    assert counters["bad_records"] == 2 and counters["bytes_skipped"] == 9 + 5
+
+    rec = tmp_path / "run.mcap"
+    stats = import_tlog(tlog, rec, device="ap", robot="r4", options={"system_id": 4})
+    assert stats["records"] == 30
+    reader = RecordingReader(rec)
+    assert reader.devices["ap"].driver == "mavlink"
+    decoded = list(decode_recording(reader))
+    assert len(decoded) == 30
+    assert decoded[5][1] == (t0_us + 5 * 20_000) * 1000
+    assert decoded[-1][2].sample.x_m == pytest.approx(0.29)
+
+    out = tmp_path / "back.tlog"
+    assert export_tlog(rec, out)["packets"] == 30
+    assert out.read_bytes() == blob
