@@ -557,6 +557,13 @@ class RecordingReader:
             if isinstance(obj, dict):
                 yield topic, log_time, obj
 
+    def time_range_ns(self) -> tuple[int, int]:
+        """First and last message log time over all channels (from the chunk headers, without
+        decompressing); ``(0, 0)`` for a recording without messages."""
+        starts = [r.header[0] for r in self._chunks] + [m.log_time for _, _, m in self._loose]
+        ends = [r.header[1] for r in self._chunks] + [m.log_time for _, _, m in self._loose]
+        return (min(starts), max(ends)) if starts else (0, 0)
+
     @property
     def corrupt_chunks(self) -> int:
         """How many chunks were skipped because they failed to decompress or their CRC."""

@@ -115,6 +115,7 @@ def test_round_trip_devices_chunks_json_metadata_config(tmp_path: Path) -> None:
     )
     assert [t for t, _, _ in r.json_messages("/estimate/")] == ["/estimate/r1/r2"]
     assert r.truncated_at == {} and r.corrupt_chunks == 0
+    assert r.time_range_ns() == (99, 10_000 + 299 * 1000)
     with pytest.raises(RecordingError, match="unknown devices"):
         list(r.chunks(["nope"]))
 
@@ -397,7 +398,7 @@ def test_pty_end_to_end_linktrack_unplug_replug_loses_no_frame(tmp_path: Path) -
                     lambda: (
                         not reader.stats()["connected"]
                         and reader.stats()["open_failures"] >= failures + 2
-                    )  # noqa: B023
+                    )
                 )
                 dev.replug()
 
