@@ -395,9 +395,8 @@ def test_pty_end_to_end_linktrack_unplug_replug_loses_no_frame(tmp_path: Path) -
                 dev.unplug()
                 # replug only after the reader noticed and failed to reopen twice
                 wait_for(
-                    lambda: (
-                        not reader.stats()["connected"]
-                        and reader.stats()["open_failures"] >= failures + 2
+                    lambda f=failures: (
+                        not reader.stats()["connected"] and reader.stats()["open_failures"] >= f + 2
                     )
                 )
                 dev.replug()
