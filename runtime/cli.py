@@ -19,12 +19,17 @@ COMMAND_MODULES: tuple[str, ...] = (
     "runtime.commands.replay",
     "runtime.commands.eval",
     "runtime.commands.config_check",
+    "runtime.commands.sim",
     "runtime.commands.decode",
     "runtime.commands.experiment",
 )
 
 # Modules that add ``relpose bench <target>`` targets.
-BENCH_MODULES: tuple[str, ...] = ("runtime.commands.decode", "runtime.commands.experiment")
+BENCH_MODULES: tuple[str, ...] = (
+    "runtime.commands.decode",
+    "runtime.commands.experiment",
+    "runtime.commands.bench_sim",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,36 @@
+"""``relpose run --config FILE``: the on-robot service."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from runtime.config import ConfigError, load_fleet_config
+from runtime.service import Service, ServiceConfigError
+from runtime.session import NodeIdMismatch
+
+log = logging.getLogger("relpose.run")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="run the service on the configured devices")
+    p.add_argument("--config", required=True, help="fleet configuration YAML")
+    p.add_argument("--seed", type=int, default=0, help="estimator random seed")
+    p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        config = load_fleet_config(args.config)
+        service = Service(config, seed=args.seed)
+    except (ConfigError, ServiceConfigError, ValueError, OSError) as exc:
+        print(f"relpose run: {exc}", file=sys.stderr)
+        return 2
+    service.install_signal_handlers()
+    try:
+        return service.run(duration_s=args.duration)
+    except NodeIdMismatch as exc:
+        print(f"relpose run: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,369 @@
+"""The on-robot service (``relpose run``): port threads, the session, outputs, health.
+
+Imperative shell around :class:`runtime.session.Session`: one :class:`drivers.ports.PortReader`
+thread per device pushes ``(device, host_time_ns, bytes)`` into one bounded queue; the main
+thread records the raw bytes, feeds the session, writes the estimates, and reports health
+(log line, sd_notify ``STATUS=``, ``WATCHDOG=1`` only while healthy). SIGTERM/SIGINT stop it
+cleanly (outputs and the recording flushed), SIGHUP reopens the output files.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.ports import PortReader
+from drivers.recording import RecordingWriter
+from runtime.config import FleetConfig
+from runtime.estimator.estimates import PairEstimate
+from runtime.notify import Notifier
+from runtime.outputs import CsvOutput, JsonLinesOutput, Output, TumOutput, UdpOutput
+from runtime.session import Session
+
+log = logging.getLogger("relpose.service")
+
+OUTPUT_KEYS = ("jsonl", "csv", "tum", "udp", "stages")
+RECORDING_KEYS = ("path", "rotate_bytes", "chunk_bytes", "flush_interval_s")
+
+
+class ServiceConfigError(ValueError):
+    """An ``outputs`` or ``recording`` entry that cannot be used (names file and key)."""
+
+
+def _state_path(value: str) -> Path:
+    """Relative output paths live in systemd's StateDirectory when there is one."""
+    path = Path(value)
+    state = os.environ.get("STATE_DIRECTORY")
+    return path if path.is_absolute() or not state else Path(state.split(":")[0]) / path
+
+
+def build_outputs(config: FleetConfig) -> tuple[list[Output], tuple[str, ...] | None]:
+    """Output writers from the config's ``outputs`` mapping, and the stages they receive."""
+    spec = config.outputs
+    for key in spec:
+        if key not in OUTPUT_KEYS:
+            raise ServiceConfigError(
+                f"{config.source}: outputs.{key}: unknown key (known: {', '.join(OUTPUT_KEYS)})"
+            )
+    outputs: list[Output] = []
+    if "jsonl" in spec:
+        outputs.append(JsonLinesOutput(_state_path(str(spec["jsonl"]))))
+    if "csv" in spec:
+        outputs.append(CsvOutput(_state_path(str(spec["csv"]))))
+    if "tum" in spec:
+        outputs.append(TumOutput(_state_path(str(spec["tum"]))))
+    if "udp" in spec:
+        udp = spec["udp"]
+        if isinstance(udp, dict):
+            outputs.append(UdpOutput(str(udp.get("host", "127.0.0.1")), int(udp["port"])))
+        else:
+            host, _, port = str(udp).rpartition(":")
+            if not port.isdigit():
+                raise ServiceConfigError(f"{config.source}: outputs.udp: expected HOST:PORT")
+            outputs.append(UdpOutput(host or "127.0.0.1", int(port)))
+    stages = tuple(spec["stages"]) if "stages" in spec else None
+    return outputs, stages
+
+
+def build_recording(config: FleetConfig) -> RecordingWriter | None:
+    """The raw-input recording from the config's ``recording`` mapping (None if absent)."""
+    spec = config.recording
+    for key in spec:
+        if key not in RECORDING_KEYS:
+            raise ServiceConfigError(
+                f"{config.source}: recording.{key}: unknown key "
+                f"(known: {', '.join(RECORDING_KEYS)})"
+            )
+    if "path" not in spec:
+        return None
+    path = _state_path(str(spec["path"]))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    writer = RecordingWriter(
+        path,
+        config_yaml=config.to_yaml(),
+        metadata={"source": "relpose run", "config_file": config.source},
+        rotate_bytes=spec.get("rotate_bytes"),
+        chunk_bytes=int(spec.get("chunk_bytes", 256 * 1024)),
+        flush_interval_s=float(spec.get("flush_interval_s", 1.0)),
+    )
+    for d in config.devices:
+        writer.add_device(
+            d.name, driver=d.driver, robot=d.robot, port=d.url, baudrate=d.baudrate,
+            options=d.options,
+        )  # fmt: skip
+    return writer
+
+
+@dataclass
+class Health:
+    """What the service knows about itself, refreshed every report period."""
+
+    started_ns: int
+    epochs: int = 0
+    estimates: int = 0
+    dropped_chunks: int = 0
+    last_epoch_ns: int | None = None  # monotonic time the newest estimate was written
+    last_data_ns: int | None = None  # monotonic time of the newest decoded measurement
+    latencies_ms: list[float] = field(default_factory=list)
+
+    def latency_percentiles(self) -> tuple[float, float]:
+        if not self.latencies_ms:
+            return float("nan"), float("nan")
+        p50, p99 = np.percentile(self.latencies_ms, [50, 99])
+        return float(p50), float(p99)
+
+
+class Service:
+    """Run the fleet configuration on live ports until stopped."""
+
+    def __init__(
+        self,
+        config: FleetConfig,
+        *,
+        seed: int = 0,
+        outputs: Sequence[Output] | None = None,
+        output_stages: Sequence[str] | None = None,
+        notifier: Notifier | None = None,
+        queue_size: int = 10000,
+        report_period_s: float = 1.0,
+        max_data_age_s: float = 2.0,
+        device_timeout_s: float = 1.0,
+        on_report: Callable[[str], None] | None = None,
+    ) -> None:
+        self.config = config
+        self.session = Session(config, seed=seed, strict_node_ids=True)
+        if outputs is None:
+            built, stages = build_outputs(config)
+            self.outputs = built
+            self.output_stages = stages if output_stages is None else tuple(output_stages)
+        else:
+            self.outputs = list(outputs)
+            self.output_stages = None if output_stages is None else tuple(output_stages)
+        self.recording = build_recording(config)
+        self.notifier = notifier or Notifier()
+        self.report_period_ns = int(report_period_s * 1e9)
+        self.max_data_age_ns = int(max_data_age_s * 1e9)
+        self.device_timeout_ns = int(device_timeout_s * 1e9)
+        self.on_report = on_report
+        self._queue: queue.Queue[tuple[str, int, bytes]] = queue.Queue(maxsize=queue_size)
+        self._stop = threading.Event()
+        self._reopen = threading.Event()
+        self.health = Health(time.monotonic_ns())
+        self.readers: dict[str, PortReader] = {}
+        for d in config.devices:
+            self.readers[d.name] = PortReader(
+                d.url,
+                self._make_callback(d.name),
+                baudrate=d.baudrate or 921600,
+                name=d.name,
+                frames_probe=self._frames_probe(d.name),
+            )
+        self._ready = False
+
+    # -- threads -----------------------------------------------------------------------------
+    def _make_callback(self, device: str) -> Callable[[bytes, int], None]:
+        def on_chunk(data: bytes, host_time_ns: int) -> None:
+            try:
+                self._queue.put_nowait((device, host_time_ns, data))
+            except queue.Full:
+                self.health.dropped_chunks += 1
+
+        return on_chunk
+
+    def _frames_probe(self, device: str) -> Callable[[], int]:
+        state = self.session.devices[device]
+
+        def probe() -> int:
+            return state.decoder.counters().get("frames_total", state.measurements)
+
+        return probe
+
+    def stop(self) -> None:
+        """Ask the main loop to finish (signal-safe)."""
+        self._stop.set()
+
+    def reopen_outputs(self) -> None:
+        """Ask the main loop to reopen output files (SIGHUP)."""
+        self._reopen.set()
+
+    def install_signal_handlers(self) -> None:
+        signal.signal(signal.SIGTERM, lambda *_: self.stop())
+        signal.signal(signal.SIGINT, lambda *_: self.stop())
+        signal.signal(signal.SIGHUP, lambda *_: self.reopen_outputs())
+
+    # -- main loop ---------------------------------------------------------------------------
+    def run(self, duration_s: float | None = None) -> int:
+        """Run until :meth:`stop` (or ``duration_s``); return the exit code."""
+        for reader in self.readers.values():
+            reader.start()
+        deadline = None if duration_s is None else time.monotonic_ns() + int(duration_s * 1e9)
+        next_report = time.monotonic_ns() + self.report_period_ns
+        last_ping = 0
+        code = 0
+        try:
+            while not self._stop.is_set():
+                now = time.monotonic_ns()
+                if deadline is not None and now >= deadline:
+                    break
+                self._drain(timeout_s=0.005)
+                self._emit(self.session.advance_to(time.monotonic_ns()))
+                if self._reopen.is_set():
+                    self._reopen.clear()
+                    for out in self.outputs:
+                        out.reopen()
+                    log.info("outputs reopened")
+                now = time.monotonic_ns()
+                if not self._ready and self._all_open() and self.health.epochs > 0:
+                    self._ready = True
+                    self.notifier.ready(self.summary())
+                    log.info("ready: %s", self.summary())
+                interval = self.notifier.watchdog_interval_s
+                if interval and self.healthy(now) and now - last_ping >= interval * 1e9:
+                    self.notifier.watchdog()
+                    last_ping = now
+                if now >= next_report:
+                    next_report = now + self.report_period_ns
+                    self._report()
+        except Exception as exc:  # a bug must not leave the outputs unflushed
+            log.exception("service failed: %s", exc)
+            code = 1
+        finally:
+            self.notifier.stopping()
+            self._shutdown()
+        return code
+
+    def _drain(self, timeout_s: float) -> None:
+        try:
+            item = self._queue.get(timeout=timeout_s)
+        except queue.Empty:
+            return
+        while True:
+            device, t, data = item
+            if self.recording is not None:
+                self.recording.write_chunk(device, t, data)
+            before = self.session.devices[device].measurements
+            self._emit(self.session.feed(device, t, data))
+            if self.session.devices[device].measurements != before:
+                self.health.last_data_ns = t
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return
+
+    def _emit(self, estimates: list[PairEstimate]) -> None:
+        if not estimates:
+            return
+        now = time.monotonic_ns()
+        degraded = self._degraded_robots(now)
+        if degraded:
+            estimates = [
+                _degrade(e) if e.robot_i in degraded or e.robot_j in degraded else e
+                for e in estimates
+            ]
+        chosen = (
+            estimates
+            if self.output_stages is None
+            else [e for e in estimates if e.stage in self.output_stages]
+        )
+        for out in self.outputs:
+            out.write(chosen)
+        epochs = {e.t_ns for e in estimates}
+        self.health.epochs += len(epochs)
+        self.health.estimates += len(chosen)
+        self.health.last_epoch_ns = now
+        newest = self.health.last_data_ns
+        if newest is not None:
+            self.health.latencies_ms.append((now - newest) / 1e6)
+            del self.health.latencies_ms[:-1000]
+
+    def _degraded_robots(self, now_ns: int) -> set[str]:
+        out = set()
+        for name, state in self.session.devices.items():
+            last = state.last_measurement_ns
+            if last is None or now_ns - last > self.device_timeout_ns:
+                out.add(self.session.devices[name].config.robot)
+        return out
+
+    def _all_open(self) -> bool:
+        return all(r.stats()["opens"] > 0 for r in self.readers.values())
+
+    def healthy(self, now_ns: int) -> bool:
+        """All reader threads alive and an estimate from fresh data within the age limit."""
+        if not all(r.alive for r in self.readers.values()):
+            return False
+        last_data, last_epoch = self.health.last_data_ns, self.health.last_epoch_ns
+        return (
+            last_data is not None
+            and last_epoch is not None
+            and now_ns - last_data <= self.max_data_age_ns
+            and now_ns - last_epoch <= self.max_data_age_ns
+        )
+
+    def device_health(self) -> dict[str, dict[str, Any]]:
+        """Per device: connected, rate, last-seen age, decoder counters."""
+        now = time.monotonic_ns()
+        out = {}
+        elapsed = max((now - self.health.started_ns) / 1e9, 1e-9)
+        for name, state in self.session.devices.items():
+            stats = self.readers[name].stats()
+            last = state.last_measurement_ns
+            out[name] = {
+                "connected": stats["connected"],
+                "outages": stats["outages"],
+                "measurements_per_s": state.measurements / elapsed,
+                "last_seen_age_s": None if last is None else (now - last) / 1e9,
+                "decoder": state.decoder.counters(),
+                "no_frame_warning": stats["no_frame_warning"],
+            }
+        return out
+
+    def summary(self) -> str:
+        """One line for STATUS= and the log."""
+        now = time.monotonic_ns()
+        devs = self.device_health()
+        up = sum(1 for d in devs.values() if d["connected"])
+        fresh = sum(
+            1
+            for d in devs.values()
+            if d["last_seen_age_s"] is not None
+            and d["last_seen_age_s"] * 1e9 < self.device_timeout_ns
+        )
+        p50, p99 = self.health.latency_percentiles()
+        state = "ok" if self.healthy(now) else "degraded"
+        return (
+            f"{state}: devices {up}/{len(devs)} open, {fresh} fresh; epochs {self.health.epochs}; "
+            f"latency p50 {p50:.1f} ms p99 {p99:.1f} ms; dropped {self.health.dropped_chunks}"
+        )
+
+    def _report(self) -> None:
+        line = self.summary()
+        self.notifier.status(line)
+        if self.on_report is not None:
+            self.on_report(line)
+        else:
+            log.info("%s", line)
+
+    def _shutdown(self) -> None:
+        for reader in self.readers.values():
+            reader.stop(timeout_s=0.5)
+        self._drain(timeout_s=0.0)
+        self._emit(self.session.flush())
+        for out in self.outputs:
+            out.close()
+        if self.recording is not None:
+            self.recording.close()
+        log.info("stopped: %s", self.summary())
+
+
+def _degrade(e: PairEstimate) -> PairEstimate:
+    return replace(e, degraded=True)

@@ -1,0 +1,189 @@
+"""End to end: fake LinkTrack nodes on ptys → ``relpose run`` subprocess → outputs, notify."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.fake import FakeSerialDevice
+from runtime.geometry import between
+from tests.fleet_fixtures import circle_path, fleet_config, fleet_yaml, linktrack_chunks
+
+REPO = Path(__file__).resolve().parents[1]
+NODES = (0, 1, 2, 3, 10, 11, 12, 13)
+
+
+class Feeder(threading.Thread):
+    """Writes each epoch's frames to the ptys in real time; can pause and skip nodes."""
+
+    def __init__(self, devices, chunks, period_s=0.02):
+        super().__init__(daemon=True)
+        self.devices, self.period_s = devices, period_s
+        self.by_epoch: dict[int, list] = {}
+        for d, t, data in chunks:
+            self.by_epoch.setdefault(t // 20_000_000, []).append((d, data))
+        self.paused = threading.Event()
+        self.muted: set[str] = set()
+        self.stop = threading.Event()
+        self.epochs_sent = 0
+
+    def run(self):
+        start = time.monotonic()
+        for k in sorted(self.by_epoch):
+            if self.stop.is_set():
+                return
+            delay = start + k * self.period_s - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            if self.paused.is_set():
+                continue
+            for d, data in self.by_epoch[k]:
+                dev = self.devices[d]
+                if d not in self.muted and dev.plugged:
+                    with contextlib.suppress(OSError):  # unplugged meanwhile
+                        dev.write(data, timeout_s=0.5)
+            self.epochs_sent += 1
+
+
+@pytest.fixture
+def notify_socket(tmp_path):
+    path = str(tmp_path / "notify.sock")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(path)
+    sock.settimeout(0.1)
+    yield path, sock
+    sock.close()
+
+
+def drain(sock) -> list[str]:
+    out = []
+    while True:
+        try:
+            out += sock.recv(65536).decode().split("\n")
+        except (TimeoutError, BlockingIOError):
+            return out
+
+
+def start_service(config_path: Path, notify_path: str) -> subprocess.Popen:
+    env = dict(os.environ, NOTIFY_SOCKET=notify_path, WATCHDOG_USEC="600000")
+    env.pop("STATE_DIRECTORY", None)
+    return subprocess.Popen(
+        [sys.executable, "-m", "runtime.cli", "run", "--config", str(config_path)],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def wait_for(predicate, timeout_s: float) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+@pytest.mark.timeout(120)
+def test_service_end_to_end(tmp_path, notify_socket):
+    notify_path, notify = notify_socket
+    devices = {f"uwb{n}": FakeSerialDevice(tmp_path / f"uwb{n}") for n in NODES}
+    out_jsonl = tmp_path / "out" / "est.jsonl"
+    extra = (
+        f"outputs: {{jsonl: '{out_jsonl}', stages: [window]}}\n"
+        f"recording: {{path: '{tmp_path / 'rec' / 'raw.mcap'}', flush_interval_s: 0.2}}\n"
+    )
+    cfg_text = fleet_yaml({n: str(devices[f"uwb{n}"].path) for n in NODES}, extra)
+    cfg_path = tmp_path / "fleet.yaml"
+    cfg_path.write_text(cfg_text)
+    config = fleet_config()
+    n_epochs = 600  # 12 s at 50 Hz
+    a, b = circle_path(n_epochs)
+    feeder = Feeder(devices, linktrack_chunks(config, a, b, np.random.default_rng(0)))
+    proc = start_service(cfg_path, notify_path)
+    messages: list[str] = []
+    try:
+        feeder.start()
+        assert wait_for(lambda: "READY=1" in (messages.extend(drain(notify)) or messages), 20), (
+            proc.stderr.read() if proc.poll() is not None else messages
+        )
+        assert wait_for(lambda: "WATCHDOG=1" in (messages.extend(drain(notify)) or messages), 5)
+        assert any(m.startswith("STATUS=") for m in messages)
+
+        # Stalled input: the pipeline gets no fresh data, so the watchdog pings stop ...
+        feeder.paused.set()
+        time.sleep(2.5)  # max_data_age_s = 2 s
+        drain(notify)
+        time.sleep(1.0)
+        assert "WATCHDOG=1" not in drain(notify)
+        # ... and resume when data flows again.
+        feeder.paused.clear()
+        assert wait_for(lambda: "WATCHDOG=1" in drain(notify), 5)
+
+        # Unplug one node and plug it back: the service reopens it and keeps estimating.
+        devices["uwb2"].unplug()
+        time.sleep(0.5)
+        devices["uwb2"].replug()
+        time.sleep(1.5)
+
+        proc.send_signal(signal.SIGTERM)
+        t0 = time.monotonic()
+        code = proc.wait(timeout=10)
+        stop_s = time.monotonic() - t0
+    finally:
+        feeder.stop.set()
+        if proc.poll() is None:
+            proc.kill()
+        for dev in devices.values():
+            dev.close()
+    stderr = proc.stderr.read()
+    assert code == 0, stderr
+    assert stop_s < 2.0
+    assert "STOPPING=1" in messages + drain(notify)
+    assert stderr.count("uwb2") >= 1  # the outage was logged
+
+    estimates = [json.loads(line) for line in out_jsonl.read_text().splitlines()]
+    assert len(estimates) > 300
+    assert {e["stage"] for e in estimates} == {"window"}
+    # Accuracy against truth: the feeder's epoch k started at wall time k * 20 ms; match each
+    # estimate to the truth of the epoch nearest in estimate order (times are host clock).
+    errs = []
+    rel = [between(a[k], b[k]) for k in range(n_epochs)]
+    true_xy = np.array([r[:2] for r in rel])
+    for e in estimates[50:]:
+        errs.append(np.min(np.hypot(true_xy[:, 0] - e["x_m"], true_xy[:, 1] - e["y_m"])))
+    assert np.median(errs) < 0.1
+
+    # The recording replays through the same pipeline.
+    replay_out = tmp_path / "replay.csv"
+    rc = subprocess.run(
+        [sys.executable, "-m", "runtime.cli", "replay", str(tmp_path / "rec" / "raw.mcap"),
+         "--out", str(replay_out), "--no-progress"],
+        cwd=REPO, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert rc.returncode == 0, rc.stderr
+    assert len(replay_out.read_text().splitlines()) > 300
+
+
+def test_bad_config_names_file_line_and_key(tmp_path):
+    cfg = tmp_path / "fleet.yaml"
+    cfg.write_text(fleet_yaml().replace("body_height_m: 0.3", "body_hieght_m: 0.3", 1))
+    proc = subprocess.run(
+        [sys.executable, "-m", "runtime.cli", "run", "--config", str(cfg)],
+        cwd=REPO, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 2
+    assert f"{cfg}:3:" in proc.stderr and "body_hieght_m" in proc.stderr
