@@ -12,7 +12,7 @@ from __future__ import annotations
 import struct
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, fields, is_dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 from drivers.records import RangeSample
 
@@ -77,8 +77,7 @@ class NLinkError(ValueError):
 # Records
 
 
-@dataclass(frozen=True, slots=True)
-class RangePeer:
+class RangePeer(NamedTuple):
     """One peer block of NodeFrame3 (u8 id) or NodeFrame5 (u32 id): a range to that peer."""
 
     role: int
@@ -88,8 +87,7 @@ class RangePeer:
     rx_rssi_db: float
 
 
-@dataclass(frozen=True, slots=True)
-class NodeFrame2Peer:
+class NodeFrame2Peer(NamedTuple):
     """One 13-byte NodeFrame2 peer block; ``system_time_ms`` is the per-block u32 (spec 5.3)."""
 
     role: int
@@ -101,8 +99,7 @@ class NodeFrame2Peer:
     reserved: bytes = bytes(2)
 
 
-@dataclass(frozen=True, slots=True)
-class AoaPeer:
+class AoaPeer(NamedTuple):
     """One 11-byte AoA NodeFrame0 block: range and angle of arrival (degrees, as sent)."""
 
     role: int
@@ -114,8 +111,7 @@ class AoaPeer:
     reserved: bytes = bytes(2)
 
 
-@dataclass(frozen=True, slots=True)
-class NodeData:
+class NodeData(NamedTuple):
     """One data block of NodeFrame0 (u8 id) or NodeFrame6 (u32 id)."""
 
     role: int
@@ -123,8 +119,7 @@ class NodeData:
     data: bytes
 
 
-@dataclass(frozen=True, slots=True)
-class NodeFrame1Node:
+class NodeFrame1Node(NamedTuple):
     """One 20-byte NodeFrame1 block: a tag position."""
 
     role: int
@@ -133,16 +128,14 @@ class NodeFrame1Node:
     reserved: bytes = bytes(9)
 
 
-@dataclass(frozen=True, slots=True)
-class NodeFrame4Anchor:
+class NodeFrame4Anchor(NamedTuple):
     """One anchor distance inside a NodeFrame4 tag block."""
 
     id: int
     range_m: float
 
 
-@dataclass(frozen=True, slots=True)
-class NodeFrame4Tag:
+class NodeFrame4Tag(NamedTuple):
     """One NodeFrame4 tag block (5 + 4 m bytes)."""
 
     id: int
@@ -151,8 +144,7 @@ class NodeFrame4Tag:
     reserved: bytes = bytes(2)
 
 
-@dataclass(frozen=True, slots=True)
-class AnchorSlot:
+class AnchorSlot(NamedTuple):
     """One 27-byte AnchorFrame0 tag slot; ``id == 0xFF`` marks an empty slot."""
 
     id: int = 0xFF
@@ -527,6 +519,9 @@ def _encode_nf1(f: NodeFrame1) -> bytes:
     return _finish_variable(body, 28 + 20 * 255)
 
 
+# NamedTuple._make builds a block record without the Python-level __new__ (decode hot path).
+_make_nf2_peer = NodeFrame2Peer._make
+_make_range_peer = RangePeer._make
 _NF2_HEAD = struct.Struct("<BBI3B" + "HbHbHb" * 2 + "9s3f3f12s3h4f4sI10sHB")
 _NF2_BLOCK = struct.Struct("<BBHbBBI2s")
 assert _NF2_HEAD.size == 115 and _NF2_BLOCK.size == 13
@@ -538,7 +533,7 @@ def _decode_nf2(b: bytes) -> NodeFrame2:
     _expect_stride(b, 119, 13, n, 118)
     peers = tuple(
         [
-            NodeFrame2Peer(role, pid, (lo + (hi << 16)) / 1000, fp / -2, rx / -2, t, res)
+            _make_nf2_peer((role, pid, (lo + (hi << 16)) / 1000, fp / -2, rx / -2, t, res))
             for role, pid, lo, hi, fp, rx, t, res in _NF2_BLOCK.iter_unpack(b[119:-1])
         ]
     )
@@ -594,7 +589,7 @@ def _decode_nf3(b: bytes) -> NodeFrame3:
     _expect_stride(b, 21, 7, n, 20)
     peers = tuple(
         [
-            RangePeer(r, i, (lo + (hi << 16)) / 1000, fp / -2, rx / -2)
+            _make_range_peer((r, i, (lo + (hi << 16)) / 1000, fp / -2, rx / -2))
             for r, i, lo, hi, fp, rx in _NF3_BLOCK.iter_unpack(b[21:-1])
         ]
     )
@@ -628,7 +623,7 @@ def _decode_nf5(b: bytes) -> NodeFrame5:
     _expect_stride(b, 24, 10, n, 23)
     peers = tuple(
         [
-            RangePeer(r, i, (lo + (hi << 16)) / 1000, fp / -2, rx / -2)
+            _make_range_peer((r, i, (lo + (hi << 16)) / 1000, fp / -2, rx / -2))
             for r, i, lo, hi, fp, rx in _NF5_BLOCK.iter_unpack(b[24:-1])
         ]
     )
@@ -1034,6 +1029,8 @@ def encode_node_frame2(
 def _jsonable(value: Any) -> Any:
     if is_dataclass(value):
         return {f.name: _jsonable(getattr(value, f.name)) for f in fields(value)}
+    if hasattr(value, "_fields"):
+        return {name: _jsonable(v) for name, v in zip(value._fields, value, strict=True)}
     if isinstance(value, bytes):
         return value.hex()
     if isinstance(value, tuple):

@@ -271,14 +271,15 @@ def _run_bench(args: argparse.Namespace) -> int:
     stream, n_frames = _bench_stream(args.megabytes, args.peers, seed=1)
     step = args.chunk_bytes
     chunks = [stream[o : o + step] for o in range(0, len(stream), step)]
-    seconds = []
+    seconds, cpu_seconds = [], []
     for _ in range(args.repeat):
         reader = NLinkReader()
         decoded = 0
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         for chunk in chunks:
             decoded += len(reader.feed(chunk, 0))
         seconds.append(time.perf_counter() - t0)
+        cpu_seconds.append(time.thread_time() - c0)
         if decoded != n_frames:
             print(f"bench decode: decoded {decoded} of {n_frames} frames", file=sys.stderr)
             return 1
@@ -290,6 +291,7 @@ def _run_bench(args: argparse.Namespace) -> int:
             samples += len(reader.measurements(frame, 0))
     with_samples_s = time.perf_counter() - t0
     median_s = statistics.median(seconds)
+    median_cpu_s = statistics.median(cpu_seconds)
     result = {
         "target": "decode",
         "frame": "node_frame2",
@@ -302,6 +304,8 @@ def _run_bench(args: argparse.Namespace) -> int:
         "median_s": round(median_s, 4),
         "mb_per_s": round(len(stream) / median_s / 1e6, 2),
         "frames_per_s": round(n_frames / median_s, 1),
+        "median_cpu_s": round(median_cpu_s, 4),
+        "mb_per_s_cpu": round(len(stream) / median_cpu_s / 1e6, 2),
         "mb_per_s_with_range_samples": round(len(stream) / with_samples_s / 1e6, 2),
         "range_samples_per_s": round(samples / with_samples_s, 1),
         "saturated_921600_baud_mb_per_s": 0.0922,
@@ -312,7 +316,8 @@ def _run_bench(args: argparse.Namespace) -> int:
         print(
             f"decode NodeFrame2 x{args.peers} peers: {result['mb_per_s']} MB/s, "
             f"{result['frames_per_s']:.0f} frames/s (median of {args.repeat} x "
-            f"{len(stream) / 1e6:.1f} MB in {step}-byte chunks); with range samples "
+            f"{len(stream) / 1e6:.1f} MB in {step}-byte chunks; {result['mb_per_s_cpu']} MB "
+            f"per CPU second); with range samples "
             f"{result['mb_per_s_with_range_samples']} MB/s"
         )
     return 0
