@@ -1,0 +1,185 @@
+"""Serial wheel-odometry line protocol: checksum, pose and ticks sentences, bad input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from drivers.base import make_decoder
+from drivers.serial_odometry import (
+    SerialOdometryDecoder,
+    arc_increment,
+    diff_drive_increment,
+    encode_pose_sentence,
+    encode_ticks_sentence,
+    nmea_checksum,
+    wheel_travel,
+)
+from runtime.geometry import between, compose
+
+
+def _samples(dec, data: bytes, host_time_ns: int = 0):
+    return [it.sample for it in dec.feed(data, host_time_ns)]
+
+
+def test_checksum_matches_a_published_nmea_sentence():
+    # NMEA 0183 example sentence with its published checksum
+    assert nmea_checksum(b"GPGLL,4916.45,N,12311.12,W,225444,A,") == 0x1D
+
+
+def test_sentence_format():
+    line = encode_pose_sentence(1.5, 0.25, -0.5, 0.1)
+    assert line.startswith(b"$ODPOS,1.500000,0.250000,-0.500000,0.100000*")
+    assert line.endswith(b"\r\n") and len(line) < 128
+    body, check = line[1:-2].split(b"*")
+    assert int(check, 16) == nmea_checksum(body)
+    assert encode_ticks_sentence(2.0, -5, 7).startswith(b"$ODTCK,2.000000,-5,7*")
+
+
+def test_pose_sentences_give_pose_and_increments_in_previous_body_frame():
+    poses = [(0.0, 0.0, 0.0), (0.1, 0.0, 0.1), (0.19, 0.02, 0.3), (0.25, 0.08, 0.6)]
+    data = b"".join(
+        encode_pose_sentence(0.05 * k, *p, v=0.2, omega=0.5) for k, p in enumerate(poses)
+    )
+    dec = SerialOdometryDecoder(default_covariance=[1e-4, 1e-4, 1e-3])
+    samples = _samples(dec, data, 42)
+    assert len(samples) == 4 and samples[0].discontinuity
+    for s, p, q in zip(samples[1:], poses, poses[1:], strict=False):
+        np.testing.assert_allclose([s.dx_m, s.dy_m, s.dtheta_rad], between(p, q), atol=1e-5)
+        np.testing.assert_allclose([s.x_m, s.y_m, s.theta_rad], q, atol=1e-6)
+        assert s.covariance == pytest.approx((1e-4, 0, 0, 0, 1e-4, 0, 0, 0, 1e-3))
+        assert s.host_time_ns == 42
+    js = dec.to_json(dec.feed(encode_pose_sentence(0.2, 0.3, 0.1, 0.7), 0)[0])
+    assert {"t", "x", "y", "theta", "dx", "dy", "dtheta"} <= set(js)
+    assert "discontinuity" not in js
+
+
+def test_garbage_partial_lines_and_bad_checksums_are_counted_and_skipped():
+    good = [encode_pose_sentence(0.1 * k, 0.1 * k, 0.0, 0.0) for k in range(5)]
+    bad = bytearray(good[2])
+    bad[10] = ord("9") if bad[10] != ord("9") else ord("8")  # corrupt a digit
+    data = (
+        b"\x00\xffnoise"
+        + good[0]
+        + b"$ODPOS,0.05,0.0"  # partial line: cut off by the next '$'
+        + good[1]
+        + bytes(bad)
+        + b"$ODPOS,0.25,0.0,0.0*ZZ\r\n"  # malformed checksum field
+        + b"$ODXYZ,1*"
+        + f"{nmea_checksum(b'ODXYZ,1'):02X}".encode()
+        + b"\r\n"
+        + good[3]
+        + b"$ODPOS,"
+        + b"9" * 200  # overlong, never terminated
+        + b"\n"
+        + good[4]
+    )
+    dec = SerialOdometryDecoder()
+    samples = _samples(dec, data)
+    assert [round(s.t_s, 3) for s in samples] == [0.0, 0.1, 0.3, 0.4]
+    c = dec.counters()
+    assert c["garbage_bytes"] == 7
+    assert c["partial_lines"] == 1
+    assert c["bad_checksum"] == 1
+    assert c["malformed"] == 1
+    assert c["unknown_sentence"] == 1
+    assert c["overlong_lines"] == 1
+    assert samples[2].dx_m == pytest.approx(0.2)  # no gap rule hit at 0.2 s < 0.5 s
+    assert any("checksum" in p for p in dec.problems())
+
+
+def test_ticks_integrate_straight_turn_and_arc():
+    tpm, base = 2000.0, 0.3
+    dec = SerialOdometryDecoder(source="ticks", ticks_per_m=tpm, wheel_base_m=base)
+    lines = [encode_ticks_sentence(0.0, 100, 100)]
+    # 1 m straight in 10 steps, then a quarter turn in place (left), then 1 m straight
+    left = right = 100
+    t = 0.0
+    for _ in range(10):
+        left += 200
+        right += 200
+        t += 0.1
+        lines.append(encode_ticks_sentence(t, left, right))
+    quarter = round((math.pi / 2) * base / 2 * tpm)  # each wheel travels b/2 · π/2
+    for _ in range(5):
+        left -= quarter // 5
+        right += quarter // 5
+        t += 0.1
+        lines.append(encode_ticks_sentence(t, left, right))
+    for _ in range(10):
+        left += 200
+        right += 200
+        t += 0.1
+        lines.append(encode_ticks_sentence(t, left, right))
+    samples = _samples(dec, b"".join(lines))
+    assert len(samples) == 26 and samples[0].discontinuity
+    last = samples[-1]
+    turned = 2 * (quarter // 5) * 5 / tpm / base
+    assert last.theta_rad == pytest.approx(turned, abs=1e-9)
+    assert last.x_m == pytest.approx(1.0 + math.cos(turned), abs=1e-9)
+    assert last.y_m == pytest.approx(math.sin(turned), abs=1e-9)
+    pose = np.zeros(3)
+    for s in samples[1:]:
+        pose = compose(pose, [s.dx_m, s.dy_m, s.dtheta_rad])
+    np.testing.assert_allclose(pose, [last.x_m, last.y_m, last.theta_rad], atol=1e-9)
+
+
+def test_ticks_wrap_around_with_counter_width():
+    dec = SerialOdometryDecoder(source="ticks", ticks_per_m=1000, wheel_base_m=0.3, ticks_bits=16)
+    data = encode_ticks_sentence(0.0, 65500, 65500) + encode_ticks_sentence(0.1, 64, 64)
+    s = _samples(dec, data)[-1]
+    assert s.dx_m == pytest.approx(0.1) and s.dtheta_rad == pytest.approx(0.0)
+
+
+def test_arc_model_inverse_and_exact_circle():
+    for dx, dth in ((0.1, 0.0), (0.1, 0.3), (-0.05, -0.2), (0.0, 0.5)):
+        inc = arc_increment(dx, dth)
+        d_left, d_right = wheel_travel(*inc, 0.4)
+        np.testing.assert_allclose(diff_drive_increment(d_left, d_right, 0.4), inc, atol=1e-12)
+    # a full circle of radius 1 m in 8 arcs returns to the start
+    pose = np.zeros(3)
+    for _ in range(8):
+        pose = compose(pose, arc_increment(2 * math.pi / 8, 2 * math.pi / 8))
+    np.testing.assert_allclose(pose, [0, 0, 0], atol=1e-12)
+
+
+def test_gap_and_time_backwards_are_discontinuities_and_duplicates_dropped():
+    dec = SerialOdometryDecoder(max_gap_s=0.5)
+    times = [0.0, 0.1, 0.1, 1.0, 1.1, 0.2, 0.3]
+    data = b"".join(encode_pose_sentence(t, 0.1 * i, 0, 0) for i, t in enumerate(times))
+    items = dec.feed(data, 0)
+    assert [it.reason for it in items] == ["start", None, "gap", None, "time_backwards", None]
+    assert dec.counters()["duplicate_time"] == 1
+    assert all(it.sample.dx_m == 0 for it in items if it.sample.discontinuity)
+    assert dec.to_json(items[2])["discontinuity_reason"] == "gap"
+
+
+def test_wrong_source_option_is_diagnosed():
+    dec = SerialOdometryDecoder(source="pose")
+    dec.feed(encode_ticks_sentence(0.0, 1, 2), 0)
+    assert "source" in dec.problems()[0]
+    with pytest.raises(ValueError, match="ticks_per_m"):
+        SerialOdometryDecoder(source="ticks", wheel_base_m=0.3)
+    with pytest.raises(ValueError, match="source"):
+        make_decoder("serial-odometry", {"source": "imu"})
+    assert make_decoder(
+        "serial-odometry", {"source": "ticks", "ticks_per_m": 10, "wheel_base_m": 1}
+    )
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.binary(max_size=300), st.integers(min_value=1, max_value=40))
+def test_never_raises_and_chunking_does_not_matter(noise, size):
+    lines = b"".join(encode_pose_sentence(0.1 * k, 0.1 * k, 0.0, 0.0) for k in range(4))
+    stream = noise + b"\n" + lines
+    ref = [s.t_s for s in _samples(SerialOdometryDecoder(), stream)]
+    dec = SerialOdometryDecoder()
+    got = []
+    for i in range(0, len(stream), size):
+        got += [s.t_s for s in _samples(dec, stream[i : i + size])]
+    assert got == ref
+    assert ref[-3:] == pytest.approx([0.1, 0.2, 0.3])
