@@ -9,7 +9,9 @@ reported one is
 with a constant scale λ = 1 + scale_sigma·s, a constant heading drift δ ~ N(0,
 heading_drift_rad_per_m²) per metre travelled, σ_t = noise_frac·|(dx, dy)| and
 σ_θ = noise_rad_per_rad·|dθ| + noise_rad_per_m·|(dx, dy)| (a robot at rest reports no motion,
-as wheel odometry does). Reported increments are composed from the origin: the odometry frame
+as wheel odometry does). For wheel formats (``wheel_distance``, ``ticks``) the error is
+applied to the arc length instead, and the increment is the chord of the perturbed arc (wheels
+cannot report sideways motion). Reported increments are composed from the origin: the odometry frame
 is the robot's start pose.
 """
 
@@ -38,6 +40,14 @@ class OdometryTrack:
     pose: FloatArray  # (M, 3) reported pose in the odometry frame (starts at 0)
     scale: float  # λ
     heading_drift_rad_per_m: float  # δ
+
+
+WHEEL_FORMATS = ("wheel_distance", "ticks")
+
+
+def _sinc_half(dtheta: FloatArray) -> FloatArray:
+    """sin(dθ/2)/(dθ/2): chord length over arc length of a circular arc turning by dθ."""
+    return np.sinc(np.asarray(dtheta) / (2.0 * np.pi))
 
 
 def integrate_increments(increments: FloatArray) -> FloatArray:
@@ -76,8 +86,16 @@ def simulate_odometry(
     sigma_t = model.noise_frac * dist
     sigma_th = model.noise_rad_per_rad * np.abs(true_inc[:, 2]) + model.noise_rad_per_m * dist
     inc = np.empty_like(true_inc)
-    inc[:, :2] = scale * true_inc[:, :2] + sigma_t[:, None] * e
     inc[:, 2] = true_inc[:, 2] + drift * dist + sigma_th * f
+    if model.format in WHEEL_FORMATS:
+        # wheels only measure arcs: perturb the arc length, rebuild the chord of the new arc
+        ds = dist / _sinc_half(true_inc[:, 2]) * np.sign(true_inc[:, 0])
+        ds = scale * ds + sigma_t * e[:, 0]
+        chord = ds * _sinc_half(inc[:, 2])
+        inc[:, 0] = chord * np.cos(0.5 * inc[:, 2])
+        inc[:, 1] = chord * np.sin(0.5 * inc[:, 2])
+    else:
+        inc[:, :2] = scale * true_inc[:, :2] + sigma_t[:, None] * e
     return OdometryTrack(
         robot=robot,
         t_s=t,
