@@ -1,0 +1,557 @@
+"""Eq. 2: the sliding-window pose graph of all robots, a fixed-lag smoother on gtsam.
+
+Every robot has one ``Pose2`` variable per epoch in a common, arbitrary world frame. Factors:
+
+- odometry ``BetweenFactorPose2(x_i^(t-1), x_i^t, m_i^t)`` with the increment's covariance
+  (the odometry term of Eq. 2);
+- relative-pose constraints ``BetweenFactorPose2(x_i^t, x_j^t, T̄_i_j^t)`` from Eq. 1 with their
+  covariance (the pose-constraint term of Eq. 2), optionally with a robust (Huber/Cauchy) loss;
+- a weak random-walk between factor when a robot has no odometry for an interval (its
+  standard deviation grows linearly with the elapsed time: a speed bound), so its poses stay
+  connected;
+- the gauge: a tight prior on the reference robot's first pose, and a weak prior on the first
+  pose of every other chain (a robot's first epoch, after a discontinuity or after
+  ``reset_robot``), which keeps every linear system well posed while the data dominate it.
+
+Poses leaving the window of ``w`` epochs are marginalized by gtsam's
+``IncrementalFixedLagSmoother`` (iSAM2): their information stays in the window as a dense
+prior on the oldest remaining poses, so the tight gauge prior is carried along too.
+
+The output T̂_i_j = x_i^-1 · x_j of the latest epoch and its covariance come from the joint
+marginal of (x_i^t, x_j^t) propagated through ``between``. All covariances at the interface
+(inputs and outputs) are in the (x, y, θ) coordinates of the pose they belong to; inside,
+gtsam works in the tangent space of the right perturbation ``T · Exp(ξ)``. The first-order
+map between the two is ``J = blkdiag(R(θ), 1)``.
+
+The estimator is pure: no I/O, no clock, no randomness. ``update`` never raises on bad input;
+bad items are counted in :meth:`SlidingWindowEstimator.counters` and skipped.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import gtsam
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from runtime.geometry import between, wrap_angle
+
+FloatArray = NDArray[np.float64]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class Increment:
+    """Odometry of one robot between two epochs, in the body frame at the earlier one.
+
+    Field names match ``runtime.batching.OdometryIncrement`` so either can be passed.
+    ``covariance`` (3x3, order dx, dy, dθ) may be ``None``: the estimator's default is used.
+    """
+
+    delta: FloatArray  # (dx_m, dy_m, dtheta_rad)
+    covariance: FloatArray | None = None
+    discontinuity: bool = False
+
+
+class Constraint(NamedTuple):
+    """A relative-pose measurement T_i_j (pose of j in i's frame) with its 3x3 covariance."""
+
+    robot_i: str
+    robot_j: str
+    pose_i_j: FloatArray
+    covariance: FloatArray
+
+
+class RelativeEstimate(NamedTuple):
+    """Estimated T_i_j and its 3x3 covariance in the (x, y, θ) coordinates of T_i_j."""
+
+    pose_i_j: FloatArray
+    covariance: FloatArray
+
+
+def coordinate_jacobian(theta_rad: float) -> FloatArray:
+    """d(x, y, θ)/dξ of ``T · Exp(ξ)`` at ξ = 0: blkdiag(R(θ), 1)."""
+    c, s = math.cos(theta_rad), math.sin(theta_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def tangent_covariance(pose: ArrayLike, covariance_xyt: ArrayLike) -> FloatArray:
+    """Covariance in (x, y, θ) coordinates of ``pose`` → covariance of its right perturbation."""
+    jac = coordinate_jacobian(float(np.asarray(pose)[2]))
+    cov = jac.T @ np.asarray(covariance_xyt, dtype=float) @ jac
+    return 0.5 * (cov + cov.T)
+
+
+def coordinate_covariance(pose: ArrayLike, covariance_tangent: ArrayLike) -> FloatArray:
+    """Covariance of the right perturbation of ``pose`` → covariance in its (x, y, θ)."""
+    jac = coordinate_jacobian(float(np.asarray(pose)[2]))
+    cov = jac @ np.asarray(covariance_tangent, dtype=float) @ jac.T
+    return 0.5 * (cov + cov.T)
+
+
+def adjoint(pose: ArrayLike) -> FloatArray:
+    """Adjoint of an SE(2) element (x, y, θ) acting on tangent vectors (vx, vy, ω)."""
+    x, y, theta = (float(v) for v in np.asarray(pose, dtype=float))
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s, y], [s, c, -x], [0.0, 0.0, 1.0]])
+
+
+def relative_from_joint(
+    pose_i: ArrayLike, pose_j: ArrayLike, joint_tangent_cov: ArrayLike
+) -> RelativeEstimate:
+    """T_i_j = x_i^-1 · x_j with covariance from the 6x6 joint marginal of (x_i, x_j).
+
+    With right perturbations x_i·Exp(a), x_j·Exp(b): T_i_j·Exp(b − Ad(T_i_j^-1)·a), so the
+    tangent covariance is J Σ Jᵀ with J = [−Ad(T_i_j^-1), I], then mapped to (x, y, θ).
+    """
+    t_ij = between(pose_i, pose_j)
+    jac = np.hstack([-adjoint(between(pose_j, pose_i)), np.eye(3)])
+    cov_t = jac @ np.asarray(joint_tangent_cov, dtype=float) @ jac.T
+    return RelativeEstimate(t_ij, coordinate_covariance(t_ij, cov_t))
+
+
+def relative_poses_batch(
+    pose_i: FloatArray,
+    pose_j: FloatArray,
+    joint_tangent_cov: FloatArray,
+    idx_i: NDArray[np.intp],
+    idx_j: NDArray[np.intp],
+) -> tuple[FloatArray, FloatArray]:
+    """Vectorized :func:`relative_from_joint` for P pairs.
+
+    ``pose_i``/``pose_j`` (P, 3); ``joint_tangent_cov`` (3N, 3N) over the N robots' tangent
+    spaces; ``idx_i``/``idx_j`` (P,) the robots' block indices. Returns (P, 3) and (P, 3, 3).
+    """
+    t_ij = between(pose_i, pose_j)
+    t_ji = between(pose_j, pose_i)
+    c, s = np.cos(t_ji[:, 2]), np.sin(t_ji[:, 2])
+    p = t_ij.shape[0]
+    jac = np.zeros((p, 3, 6))
+    jac[:, 0, 0], jac[:, 0, 1], jac[:, 0, 2] = -c, s, -t_ji[:, 1]
+    jac[:, 1, 0], jac[:, 1, 1], jac[:, 1, 2] = -s, -c, t_ji[:, 0]
+    jac[:, 2, 2] = -1.0
+    jac[:, :, 3:] = np.eye(3)
+    blocks = joint_tangent_cov.reshape(-1, 3, joint_tangent_cov.shape[0] // 3, 3)
+    sel = np.empty((p, 6, 6))
+    sel[:, :3, :3] = blocks[idx_i, :, idx_i, :]
+    sel[:, :3, 3:] = blocks[idx_i, :, idx_j, :]
+    sel[:, 3:, :3] = blocks[idx_j, :, idx_i, :]
+    sel[:, 3:, 3:] = blocks[idx_j, :, idx_j, :]
+    cov_t = jac @ sel @ jac.transpose(0, 2, 1)
+    cc, ss = np.cos(t_ij[:, 2]), np.sin(t_ij[:, 2])
+    rot = np.zeros((p, 3, 3))
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = cc, -ss, ss, cc
+    rot[:, 2, 2] = 1.0
+    cov = rot @ cov_t @ rot.transpose(0, 2, 1)
+    return t_ij, 0.5 * (cov + cov.transpose(0, 2, 1))
+
+
+def invert_relative(estimate: RelativeEstimate) -> RelativeEstimate:
+    """T_j_i = T_i_j^-1 with its covariance (first order), both in (x, y, θ) coordinates."""
+    pose = np.asarray(estimate.pose_i_j, dtype=float)
+    inv = between(pose, np.zeros(3))
+    cov_t = tangent_covariance(pose, estimate.covariance)
+    ad = adjoint(pose)  # Exp(ξ)^-1 · T^-1 = T^-1 · Exp(−Ad(T)·ξ)
+    return RelativeEstimate(inv, coordinate_covariance(inv, ad @ cov_t @ ad.T))
+
+
+def _pose2(pose: ArrayLike) -> gtsam.Pose2:
+    x, y, theta = (float(v) for v in np.asarray(pose, dtype=float))
+    return gtsam.Pose2(x, y, theta)
+
+
+def _vec(pose: gtsam.Pose2) -> FloatArray:
+    return np.array([pose.x(), pose.y(), pose.theta()])
+
+
+def _valid_pose(value: Any) -> FloatArray | None:
+    try:
+        arr = np.asarray(value, dtype=float).reshape(3)
+    except (TypeError, ValueError):
+        return None
+    return arr if np.all(np.isfinite(arr)) else None
+
+
+def _valid_covariance(value: Any) -> FloatArray | None:
+    """A symmetric positive-definite 3x3 matrix, or None."""
+    try:
+        cov = np.asarray(value, dtype=float).reshape(3, 3)
+    except (TypeError, ValueError):
+        return None
+    if not np.all(np.isfinite(cov)):
+        return None
+    cov = 0.5 * (cov + cov.T)
+    try:
+        np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        return None
+    return cov
+
+
+class SlidingWindowEstimator:
+    """Fixed-lag pose graph of Eq. 2 over the last ``window`` epochs of all robots.
+
+    Parameters (SI units):
+        robot_ids: the robots, in the order that defines the output pairs (i before j).
+        window: number of epochs kept as variables; older ones are marginalized.
+        reference: robot whose first pose carries the tight gauge prior (default: the first).
+        robust: ``None``, ``"huber"`` or ``"cauchy"`` loss on the relative-pose constraints,
+            with threshold ``robust_k`` in standard deviations.
+        odometry_sigma: (σ_xy m, σ_xy m, σ_θ rad) per increment when it has no covariance.
+        random_walk_speed: (m/s, rad/s): the σ per second of elapsed time of the between
+            factor that links a robot's poses when it has no odometry for an interval.
+        weak_prior_sigma: (m, rad) of the prior on the first pose of a non-reference chain.
+        gauge_sigma: (m, rad) of the tight prior on the reference robot's first pose.
+        stale_reset_s: a robot whose last constraint is older than this is re-initialized
+            (``reset_robot``) when a constraint arrives again; ``None`` disables it.
+        relinearize_threshold: iSAM2 relinearization threshold (tangent units).
+        extra_iterations: additional iSAM2 iterations per epoch (each relinearizes).
+        factorization: iSAM2's "QR" (default: stable when a 100 m weak prior anchors a chain of
+            centimetre odometry, an information ratio of 1e8 where Cholesky reports an
+            indeterminate system) or "CHOLESKY".
+    """
+
+    def __init__(
+        self,
+        robot_ids: Sequence[str],
+        window: int,
+        *,
+        reference: str | None = None,
+        robust: str | None = "huber",
+        robust_k: float = 3.0,
+        odometry_sigma: tuple[float, float, float] = (0.01, 0.01, 0.005),
+        random_walk_speed: tuple[float, float] = (0.5, 1.0),
+        weak_prior_sigma: tuple[float, float] = (100.0, 10.0),
+        gauge_sigma: tuple[float, float] = (1e-6, 1e-6),
+        stale_reset_s: float | None = 60.0,
+        relinearize_threshold: float = 0.01,
+        extra_iterations: int = 0,
+        factorization: str = "QR",
+    ) -> None:
+        self.robot_ids: tuple[str, ...] = tuple(robot_ids)
+        if len(self.robot_ids) < 1 or len(set(self.robot_ids)) != len(self.robot_ids):
+            raise ValueError(f"robot_ids must be distinct and non-empty: {robot_ids!r}")
+        if window < 1:
+            raise ValueError(f"window must be >= 1 epoch, got {window}")
+        if robust not in (None, "huber", "cauchy"):
+            raise ValueError(f"robust must be None, 'huber' or 'cauchy', got {robust!r}")
+        self.reference = self.robot_ids[0] if reference is None else reference
+        if self.reference not in self.robot_ids:
+            raise ValueError(f"reference {self.reference!r} is not one of {self.robot_ids}")
+        self.window = int(window)
+        self.robust = robust
+        self.robust_k = float(robust_k)
+        self.odometry_sigma = tuple(float(v) for v in odometry_sigma)
+        self.random_walk_speed = tuple(float(v) for v in random_walk_speed)
+        self.weak_prior_sigma = tuple(float(v) for v in weak_prior_sigma)
+        self.gauge_sigma = tuple(float(v) for v in gauge_sigma)
+        self.stale_reset_s = stale_reset_s
+        self.relinearize_threshold = float(relinearize_threshold)
+        self.extra_iterations = int(extra_iterations)
+        if factorization not in ("QR", "CHOLESKY"):
+            raise ValueError(f"factorization must be 'QR' or 'CHOLESKY', got {factorization!r}")
+        self.factorization = factorization
+        self._index = {r: n for n, r in enumerate(self.robot_ids)}
+        self._counters: dict[str, int] = {}
+        self._start()
+
+    # ------------------------------------------------------------------ state
+    def _start(self) -> None:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.relinearize_threshold)
+        params.relinearizeSkip = 1
+        params.setFactorization(self.factorization)
+        # Lag in epochs: keys with epoch index > k − (w − 0.5) stay, i.e. exactly w epochs.
+        self._smoother = gtsam.IncrementalFixedLagSmoother(self.window - 0.5, params)
+        self._epoch = -1
+        self._last_t_s: float | None = None
+        self._key: dict[str, int] = {}  # latest variable of each robot
+        self._estimate: dict[str, FloatArray] = {}
+        self._gauge_set = False
+        self._pending_reset: set[str] = set()
+        self._last_constraint_t: dict[str, float] = {}
+        self._output: dict[tuple[str, str], RelativeEstimate] = {}
+
+    def _count(self, name: str, n: int = 1) -> None:
+        self._counters[name] = self._counters.get(name, 0) + n
+
+    def counters(self) -> dict[str, int]:
+        """Diagnostics: epochs, skipped inputs by reason, resets, solver failures."""
+        return dict(self._counters)
+
+    def reset_robot(self, robot: str) -> None:
+        """Start a new chain for ``robot`` at its next epoch: no odometry link, weak prior only.
+
+        Its old poses stay in the window (and their constraints with them) until they leave it;
+        the new chain is initialized from the first constraint that reaches it.
+        """
+        if robot in self._index:
+            self._pending_reset.add(robot)
+            self._count("robot_resets")
+
+    def _key_of(self, robot: str) -> int:
+        return (self._epoch + 1) * len(self.robot_ids) + self._index[robot]
+
+    # ---------------------------------------------------------------- factors
+    def _noise(self, cov_tangent: FloatArray) -> gtsam.noiseModel.Base:
+        return gtsam.noiseModel.Gaussian.Covariance(cov_tangent)
+
+    def _robust(self, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
+        if self.robust == "huber":
+            return gtsam.noiseModel.Robust.Create(
+                gtsam.noiseModel.mEstimator.Huber.Create(self.robust_k), base
+            )
+        if self.robust == "cauchy":
+            return gtsam.noiseModel.Robust.Create(
+                gtsam.noiseModel.mEstimator.Cauchy.Create(self.robust_k), base
+            )
+        return base
+
+    def _prior_noise(self, sigma: tuple[float, ...]) -> gtsam.noiseModel.Base:
+        return gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma[0], sigma[0], sigma[1]]))
+
+    def _odometry(
+        self, robot: str, inc: Any, dt_s: float
+    ) -> tuple[str, FloatArray | None, FloatArray | None]:
+        """Classify an odometry item: ("chain"|"odometry"|"walk", delta, tangent covariance)."""
+        if inc is None:
+            return "walk", None, None
+        if bool(getattr(inc, "discontinuity", False)):
+            self._count("odometry_discontinuities")
+            return "chain", None, None
+        delta = _valid_pose(getattr(inc, "delta", None))
+        if delta is None:
+            self._count("odometry_invalid")
+            return "walk", None, None
+        raw_cov = getattr(inc, "covariance", None)
+        if raw_cov is None:
+            cov = np.diag(np.square(self.odometry_sigma))
+        else:
+            cov = _valid_covariance(raw_cov)
+            if cov is None:
+                self._count("odometry_invalid")
+                return "walk", None, None
+        return "odometry", delta, tangent_covariance(delta, cov)
+
+    def _constraints(self, constraints: Iterable[Any]) -> list[Constraint]:
+        good: list[Constraint] = []
+        for item in constraints or ():
+            try:
+                robot_i, robot_j, pose, cov = item
+            except (TypeError, ValueError):
+                self._count("constraints_invalid")
+                continue
+            pose = _valid_pose(pose)
+            cov = _valid_covariance(cov)
+            if robot_i not in self._index or robot_j not in self._index or robot_i == robot_j:
+                self._count("constraints_unknown_robot")
+            elif pose is None or cov is None:
+                self._count("constraints_invalid")
+            else:
+                good.append(Constraint(robot_i, robot_j, pose, cov))
+        return good
+
+    # ----------------------------------------------------------------- update
+    def update(
+        self,
+        t_s: float,
+        odometry: Mapping[str, Any],
+        constraints: Iterable[Any],
+    ) -> dict[tuple[str, str], RelativeEstimate]:
+        """One epoch at time ``t_s``: add its factors, smooth, return T̂_i_j for all pairs i < j.
+
+        ``odometry[robot]`` is the increment since the previous epoch (an :class:`Increment`
+        or anything with ``delta``, ``covariance``, ``discontinuity``) or ``None``;
+        ``constraints`` are ``(robot_i, robot_j, T_i_j, covariance)`` from Eq. 1. A time that
+        does not advance is ignored (counted) and the previous output is returned.
+        """
+        try:
+            t_s = float(t_s)
+        except (TypeError, ValueError):
+            t_s = math.nan
+        if not math.isfinite(t_s) or (self._last_t_s is not None and t_s <= self._last_t_s):
+            self._count("time_not_advancing")
+            return dict(self._output)
+        try:
+            odometry = dict(odometry or {})
+        except (TypeError, ValueError):
+            self._count("odometry_invalid")
+            odometry = {}
+        unknown = [r for r in odometry if r not in self._index]
+        if unknown:
+            self._count("odometry_unknown_robot", len(unknown))
+        good = self._constraints(constraints)
+        self._stale_resets(t_s, good)
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        stamps = gtsam.FixedLagSmootherKeyTimestampMap()
+        try:
+            self._add_epoch(graph, values, stamps, t_s, odometry, good)
+            self._add_extra_factors(graph, t_s)
+            self._solve(graph, values, stamps)
+        except RuntimeError as exc:  # gtsam: indeterminant system, ...: restart cleanly
+            log.warning("window solver failed (%s); restarting the window", exc)
+            self._count("solver_failures")
+            counters = self._counters
+            self._start()
+            self._counters = counters
+            return {}
+        self._last_t_s = t_s
+        self._count("epochs")
+        for c in good:
+            self._last_constraint_t[c.robot_i] = t_s
+            self._last_constraint_t[c.robot_j] = t_s
+        self._output = self._relative_poses()
+        return dict(self._output)
+
+    def _stale_resets(self, t_s: float, good: list[Constraint]) -> None:
+        if self.stale_reset_s is None:
+            return
+        for robot in {r for c in good for r in (c.robot_i, c.robot_j)}:
+            last = self._last_constraint_t.get(robot)
+            if last is not None and t_s - last > self.stale_reset_s and robot in self._key:
+                self.reset_robot(robot)
+                self._count("stale_resets")
+
+    def _add_epoch(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        stamps: gtsam.FixedLagSmootherKeyTimestampMap,
+        t_s: float,
+        odometry: dict[str, Any],
+        good: list[Constraint],
+    ) -> None:
+        dt_s = 0.0 if self._last_t_s is None else t_s - self._last_t_s
+        new_key: dict[str, int] = {}
+        initial: dict[str, FloatArray] = {}
+        chain_start: list[str] = []
+        for robot in self.robot_ids:
+            key = self._key_of(robot)
+            new_key[robot] = key
+            stamps.insert((key, float(self._epoch + 1)))
+            kind, delta, cov_t = self._odometry(robot, odometry.get(robot), dt_s)
+            if robot not in self._key or robot in self._pending_reset:
+                kind = "chain"
+            prev = self._key.get(robot)
+            if kind == "odometry":
+                graph.add(gtsam.BetweenFactorPose2(prev, key, _pose2(delta), self._noise(cov_t)))
+                initial[robot] = _compose(self._estimate[robot], delta)
+            elif kind == "walk":
+                sig_xy = max(self.random_walk_speed[0] * dt_s, 1e-4)
+                sig_th = max(self.random_walk_speed[1] * dt_s, 1e-4)
+                graph.add(
+                    gtsam.BetweenFactorPose2(
+                        prev,
+                        key,
+                        gtsam.Pose2(),
+                        self._prior_noise((sig_xy, sig_th)),
+                    )
+                )
+                initial[robot] = self._estimate[robot].copy()
+                self._count("odometry_missing")
+            else:
+                chain_start.append(robot)
+        self._pending_reset.clear()
+        self._initialize(chain_start, initial, good)
+        for robot in chain_start:
+            key = new_key[robot]
+            if robot == self.reference and not self._gauge_set:
+                sigma = self.gauge_sigma
+                self._gauge_set = True
+            else:
+                sigma = self.weak_prior_sigma
+            graph.add(gtsam.PriorFactorPose2(key, _pose2(initial[robot]), self._prior_noise(sigma)))
+        for robot in self.robot_ids:
+            values.insert(new_key[robot], _pose2(initial[robot]))
+        for c in good:
+            cov_t = tangent_covariance(c.pose_i_j, c.covariance)
+            graph.add(
+                gtsam.BetweenFactorPose2(
+                    new_key[c.robot_i],
+                    new_key[c.robot_j],
+                    _pose2(c.pose_i_j),
+                    self._robust(self._noise(cov_t)),
+                )
+            )
+        self._epoch += 1
+        self._key = new_key
+
+    def _initialize(
+        self, chain_start: list[str], initial: dict[str, FloatArray], good: list[Constraint]
+    ) -> None:
+        """Initial values of new chains: breadth-first through this epoch's constraints."""
+        if self.reference in chain_start and not self._gauge_set:
+            initial[self.reference] = np.zeros(3)
+        pending = [r for r in chain_start if r not in initial]
+        while pending:
+            progress = False
+            for c in good:
+                if c.robot_i in initial and c.robot_j in pending:
+                    initial[c.robot_j] = _compose(initial[c.robot_i], c.pose_i_j)
+                elif c.robot_j in initial and c.robot_i in pending:
+                    initial[c.robot_i] = _compose(initial[c.robot_j], _inverse(c.pose_i_j))
+                else:
+                    continue
+                pending = [r for r in pending if r not in initial]
+                progress = True
+            if not progress:
+                break
+        for robot in pending:  # unreachable: keep the last estimate (or the origin)
+            initial[robot] = self._estimate.get(robot, np.zeros(3)).copy()
+
+    def _add_extra_factors(self, graph: gtsam.NonlinearFactorGraph, t_s: float) -> None:
+        """Hook for variants that add factors on the new poses (see tight_window.py)."""
+
+    def _solve(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        stamps: gtsam.FixedLagSmootherKeyTimestampMap,
+    ) -> None:
+        self._smoother.update(graph, values, stamps)
+        for _ in range(self.extra_iterations):
+            self._smoother.update()
+        est = self._smoother.calculateEstimate()
+        self._estimate = {r: _vec(est.atPose2(k)) for r, k in self._key.items()}
+
+    def _joint_tangent_cov(self) -> FloatArray:
+        """Joint marginal covariance (3N, 3N) of the latest poses, blocks in robot order."""
+        keys = [self._key[r] for r in self.robot_ids]
+        return np.asarray(self._smoother.getISAM2().jointMarginalCovariance(keys).fullMatrix())
+
+    def _relative_poses(self) -> dict[tuple[str, str], RelativeEstimate]:
+        """T̂_i_j of every pair i < j with the covariance of :func:`relative_from_joint`."""
+        full = self._joint_tangent_cov()
+        n = len(self.robot_ids)
+        a_idx, b_idx = np.triu_indices(n, k=1)
+        if a_idx.size == 0:
+            return {}
+        est = np.array([self._estimate[r] for r in self.robot_ids])
+        poses, covs = relative_poses_batch(est[a_idx], est[b_idx], full, a_idx, b_idx)
+        return {
+            (self.robot_ids[a], self.robot_ids[b]): RelativeEstimate(poses[m], covs[m])
+            for m, (a, b) in enumerate(zip(a_idx, b_idx, strict=True))
+        }
+
+    def poses(self) -> dict[str, FloatArray]:
+        """Latest pose of every robot in the window's (gauge-dependent) world frame."""
+        return {r: p.copy() for r, p in self._estimate.items()}
+
+
+def _compose(a: FloatArray, b: FloatArray) -> FloatArray:
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array(
+        [a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], float(wrap_angle(a[2] + b[2]))]
+    )
+
+
+def _inverse(a: FloatArray) -> FloatArray:
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array([-c * a[0] - s * a[1], s * a[0] - c * a[1], float(wrap_angle(-a[2]))])

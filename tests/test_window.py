@@ -1,0 +1,309 @@
+"""Sliding-window pose graph (Eq. 2) and its tightly-coupled variant, on synthetic trajectories."""
+
+from __future__ import annotations
+
+import itertools
+
+import gtsam
+import numpy as np
+import pytest
+
+from runtime.estimator.window import (
+    Increment,
+    RelativeEstimate,
+    SlidingWindowEstimator,
+    invert_relative,
+    relative_from_joint,
+)
+from runtime.geometry import between, compose, wrap_angle
+
+ODO_SIGMA = np.array([0.01, 0.01, 0.005])
+CON_SIGMA = np.array([0.08, 0.08, 0.04])
+
+
+def trajectories(n: int, robots: int = 2, dt_s: float = 0.1) -> dict[str, np.ndarray]:
+    """Smooth curving paths, robot r starting at (1.5 r, 0.8 r, 0.4 r)."""
+    out = {}
+    for r in range(robots):
+        pose = np.array([1.5 * r, 0.8 * r, 0.4 * r])
+        path = [pose]
+        for k in range(n - 1):
+            pose = compose(pose, [0.2 * dt_s, 0.0, 0.4 * np.sin(0.07 * k + r) * dt_s])
+            path.append(pose)
+        out[str(r + 1)] = np.array(path)
+    return out
+
+
+def make_data(paths, rng=None, constraint_epochs=None):
+    """Per-epoch (t_s, odometry, constraints) with optional noise from rng."""
+    ids = list(paths)
+    n = len(paths[ids[0]])
+    data = []
+    for k in range(n):
+        odo = {}
+        for r in ids:
+            if k == 0:
+                odo[r] = None
+                continue
+            d = between(paths[r][k - 1], paths[r][k])
+            if rng is not None:
+                d = d + rng.normal(0.0, ODO_SIGMA)
+            odo[r] = Increment(d, np.diag(ODO_SIGMA**2))
+        cons = []
+        if constraint_epochs is None or k in constraint_epochs:
+            for a in range(len(ids)):
+                for b in range(a + 1, len(ids)):
+                    t = between(paths[ids[a]][k], paths[ids[b]][k])
+                    if rng is not None:
+                        t = t + rng.normal(0.0, CON_SIGMA)
+                    cons.append((ids[a], ids[b], t, np.diag(CON_SIGMA**2)))
+        data.append((0.1 * k, odo, cons))
+    return data
+
+
+def pose_error(est: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    e = np.asarray(est) - truth
+    e[2] = wrap_angle(e[2])
+    return e
+
+
+def run(est: SlidingWindowEstimator, data):
+    outs = []
+    for t_s, odo, cons in data:
+        outs.append(est.update(t_s, odo, cons))
+    return outs
+
+
+def test_noise_free_two_robots_recovers_truth():
+    paths = trajectories(60)
+    est = SlidingWindowEstimator(["1", "2"], window=10, robust=None)
+    outs = run(est, make_data(paths, constraint_epochs=set(range(0, 60, 3))))
+    for k, out in enumerate(outs):
+        truth = between(paths["1"][k], paths["2"][k])
+        np.testing.assert_allclose(pose_error(out[("1", "2")].pose_i_j, truth), 0.0, atol=1e-6)
+    assert est.counters()["epochs"] == 60
+
+
+def test_gauge_invariance_of_relative_poses():
+    paths = trajectories(50, robots=3)
+    data = make_data(paths, rng=np.random.default_rng(3))
+    a = run(SlidingWindowEstimator(["1", "2", "3"], window=8, reference="1"), data)[-1]
+    b = run(
+        SlidingWindowEstimator(["1", "2", "3"], window=8, reference="3", gauge_sigma=(1e-3, 1e-3)),
+        data,
+    )[-1]
+    for pair in a:
+        np.testing.assert_allclose(a[pair].pose_i_j, b[pair].pose_i_j, atol=1e-5)
+        np.testing.assert_allclose(a[pair].covariance, b[pair].covariance, rtol=1e-3, atol=1e-9)
+
+
+def batch_solution(data, ids, reference):
+    """Full-batch LM over every epoch with the same factors; latest relative pose + cov."""
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    n = len(ids)
+    keys = {}
+    for k, (_t, odo, cons) in enumerate(data):
+        for m, r in enumerate(ids):
+            keys[(k, r)] = k * n + m
+            values.insert(k * n + m, gtsam.Pose2())
+            if k == 0:
+                sig = [1e-6, 1e-6, 1e-6] if r == reference else [100.0, 100.0, 10.0]
+                graph.add(
+                    gtsam.PriorFactorPose2(
+                        keys[(k, r)], gtsam.Pose2(), gtsam.noiseModel.Diagonal.Sigmas(sig)
+                    )
+                )
+            else:
+                d = odo[r].delta
+                graph.add(
+                    gtsam.BetweenFactorPose2(
+                        keys[(k - 1, r)],
+                        keys[(k, r)],
+                        gtsam.Pose2(*d),
+                        gtsam.noiseModel.Diagonal.Sigmas(ODO_SIGMA),
+                    )
+                )
+        for ri, rj, t, cov in cons:
+            graph.add(
+                gtsam.BetweenFactorPose2(
+                    keys[(k, ri)],
+                    keys[(k, rj)],
+                    gtsam.Pose2(*t),
+                    gtsam.noiseModel.Gaussian.Covariance(cov),
+                )
+            )
+    # initialize from odometry and the first constraints, then solve
+    init = gtsam.Values()
+    last = len(data) - 1
+    for k in range(len(data)):
+        for r in ids:
+            if k == 0:
+                p = np.zeros(3)
+                for ri, rj, t, _c in data[0][2]:
+                    if ri == reference and rj == r:
+                        p = t
+            else:
+                q = init.atPose2(keys[(k - 1, r)])
+                p = compose([q.x(), q.y(), q.theta()], data[k][1][r].delta)
+            init.insert(keys[(k, r)], gtsam.Pose2(*p))
+    result = gtsam.LevenbergMarquardtOptimizer(graph, init).optimize()
+    marg = gtsam.Marginals(graph, result)
+    out = {}
+    for a in range(n):
+        for b in range(a + 1, n):
+            ka, kb = keys[(last, ids[a])], keys[(last, ids[b])]
+            joint = marg.jointMarginalCovariance([ka, kb]).fullMatrix()
+            pa, pb = result.atPose2(ka), result.atPose2(kb)
+            out[(ids[a], ids[b])] = relative_from_joint(
+                [pa.x(), pa.y(), pa.theta()], [pb.x(), pb.y(), pb.theta()], joint
+            )
+    return out
+
+
+@pytest.mark.parametrize("window", [40, 6])
+def test_fixed_lag_equals_full_batch(window):
+    """Marginalization keeps information: a short window ends where the full batch does."""
+    ids = ["1", "2", "3"]
+    paths = trajectories(40, robots=3)
+    data = make_data(paths, rng=np.random.default_rng(11), constraint_epochs=set(range(0, 40, 4)))
+    batch = batch_solution(data, ids, "1")
+    est = SlidingWindowEstimator(ids, window=window, robust=None, extra_iterations=2)
+    out = run(est, data)[-1]
+    for pair, ref in batch.items():
+        np.testing.assert_allclose(pose_error(out[pair].pose_i_j, ref.pose_i_j), 0.0, atol=2e-4)
+        np.testing.assert_allclose(out[pair].covariance, ref.covariance, rtol=0.02, atol=1e-7)
+
+
+def test_marginalized_constraint_still_informs_estimate():
+    """Constraints only in the first 3 epochs, window 3: at epoch 30 they are long gone."""
+    paths = trajectories(31)
+    data = make_data(paths, constraint_epochs={0, 1, 2})
+    est = SlidingWindowEstimator(["1", "2"], window=3, robust=None)
+    out = run(est, data)
+    final = out[-1][("1", "2")]
+    np.testing.assert_allclose(
+        pose_error(final.pose_i_j, between(paths["1"][30], paths["2"][30])), 0.0, atol=1e-6
+    )
+    # dropped (not marginalized) constraints would leave only the 100 m weak prior
+    assert np.sqrt(final.covariance[0, 0]) < 0.5
+    assert np.sqrt(final.covariance[2, 2]) < 0.2
+
+
+def test_odometry_only_epochs_grow_covariance():
+    paths = trajectories(40)
+    data = make_data(paths, rng=np.random.default_rng(5), constraint_epochs=set(range(10)))
+    est = SlidingWindowEstimator(["1", "2"], window=15)
+    traces = [np.trace(o[("1", "2")].covariance) for o in run(est, data)]
+    growing = traces[10:]
+    assert all(b > a for a, b in itertools.pairwise(growing))
+    assert traces[-1] > 2.0 * traces[9]
+
+
+def test_missing_odometry_is_a_random_walk_that_stays_connected():
+    paths = trajectories(30)
+    data = make_data(paths, constraint_epochs=set(range(10)))
+    for k in range(10, 30):  # robot 2 loses odometry, no constraints either
+        data[k][1]["2"] = None
+    est = SlidingWindowEstimator(["1", "2"], window=8, random_walk_speed=(0.5, 1.0))
+    outs = run(est, data)
+    sig = [np.sqrt(o[("1", "2")].covariance[0, 0]) for o in outs[10:]]
+    assert all(b > a for a, b in itertools.pairwise(sig))
+    assert sig[-1] < 50.0  # connected: far below the 100 m weak prior
+    assert est.counters()["odometry_missing"] == 20
+
+
+def test_nees_is_consistent_on_simulation():
+    ids = ["1", "2", "3"]
+    paths = trajectories(150, robots=3)
+    data = make_data(paths, rng=np.random.default_rng(21))
+    est = SlidingWindowEstimator(ids, window=30, robust=None)
+    nees = []
+    for k, out in enumerate(run(est, data)):
+        if k < 30:
+            continue
+        for (i, j), (pose, cov) in out.items():
+            e = pose_error(pose, between(paths[i][k], paths[j][k]))
+            nees.append(e @ np.linalg.solve(cov, e))
+    # mean of χ²(3) samples: 3; wide band since successive epochs are correlated
+    assert 2.2 < np.mean(nees) < 3.9
+    assert np.mean(np.array(nees) > 7.81) < 0.10  # 95 % point of χ²(3)
+
+
+def test_bad_input_is_counted_never_raised():
+    paths = trajectories(5)
+    data = make_data(paths)
+    est = SlidingWindowEstimator(["1", "2"], window=4)
+    est.update(*data[0])
+    _t, odo, cons = data[1]
+    bad = [
+        ("1", "9", cons[0][2], cons[0][3]),
+        ("1", "2", [np.nan, 0.0, 0.0], cons[0][3]),
+        ("1", "2", cons[0][2], -np.eye(3)),
+        ("1", "1", cons[0][2], cons[0][3]),
+        "garbage",
+    ]
+    odo = dict(odo, **{"7": Increment(np.zeros(3))})
+    odo["2"] = Increment(np.array([np.inf, 0.0, 0.0]))
+    out = est.update(0.1, odo, cons + bad)
+    assert ("1", "2") in out
+    c = est.counters()
+    assert c["constraints_unknown_robot"] == 2
+    assert c["constraints_invalid"] == 3
+    assert c["odometry_invalid"] == 1
+    assert c["odometry_unknown_robot"] == 1
+    # time going backwards or standing still: ignored, counted, previous output returned
+    again = est.update(0.1, data[2][1], data[2][2])
+    back = est.update(0.05, data[2][1], data[2][2])
+    assert est.counters()["time_not_advancing"] == 2
+    np.testing.assert_array_equal(again[("1", "2")].pose_i_j, out[("1", "2")].pose_i_j)
+    np.testing.assert_array_equal(back[("1", "2")].pose_i_j, out[("1", "2")].pose_i_j)
+    est.update(float("nan"), {}, [])
+    assert est.counters()["time_not_advancing"] == 3
+
+
+def test_reset_robot_reinitializes_without_prior():
+    paths = trajectories(20)
+    data = make_data(paths)
+    est = SlidingWindowEstimator(["1", "2"], window=10, robust=None)
+    run(est, data[:10])
+    # robot 2 is carried away (kidnapped): its constraints now say something else entirely
+    moved = {k: compose(paths["2"][k], [3.0, -2.0, 2.5]) for k in range(10, 20)}
+    est.reset_robot("2")
+    for k in range(10, 20):
+        t = between(paths["1"][k], moved[k])
+        odo = dict(data[k][1])
+        if k > 10:
+            odo["2"] = Increment(between(moved[k - 1], moved[k]), np.diag(ODO_SIGMA**2))
+        out = est.update(0.1 * k, odo, [("1", "2", t, np.diag(CON_SIGMA**2))])
+        np.testing.assert_allclose(pose_error(out[("1", "2")].pose_i_j, t), 0.0, atol=1e-6)
+    assert est.counters()["robot_resets"] == 1
+
+
+def test_discontinuity_starts_a_new_chain():
+    paths = trajectories(12)
+    data = make_data(paths, constraint_epochs={0, 1, 2, 8, 9, 10, 11})
+    data[6][1]["2"] = Increment(np.zeros(3), None, discontinuity=True)
+    est = SlidingWindowEstimator(["1", "2"], window=20, robust=None)
+    outs = run(est, data)
+    # between the break and the next constraint, robot 2 is unknown (weak prior only)
+    assert np.sqrt(outs[7][("1", "2")].covariance[0, 0]) > 10.0
+    truth = between(paths["1"][11], paths["2"][11])
+    np.testing.assert_allclose(pose_error(outs[11][("1", "2")].pose_i_j, truth), 0.0, atol=1e-5)
+    assert est.counters()["odometry_discontinuities"] == 1
+
+
+def test_invert_relative_matches_numeric_jacobian():
+    pose = np.array([1.2, -0.7, 0.9])
+    a = np.array([[0.04, 0.01, 0.002], [0.01, 0.09, -0.003], [0.002, -0.003, 0.01]])
+    inv = invert_relative(RelativeEstimate(pose, a))
+    np.testing.assert_allclose(inv.pose_i_j, between(pose, np.zeros(3)), atol=1e-12)
+    jac = np.empty((3, 3))
+    h = 1e-6
+    for c in range(3):
+        d = np.zeros(3)
+        d[c] = h
+        jac[:, c] = pose_error(between(pose + d, np.zeros(3)), between(pose - d, np.zeros(3))) / (
+            2 * h
+        )
+    np.testing.assert_allclose(inv.covariance, jac @ a @ jac.T, atol=1e-8)
