@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import bisect
 from collections import Counter, defaultdict
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -111,18 +111,31 @@ class EpochBatcher:
     # -- input ---------------------------------------------------------------------------
     def add_range(self, sample: RangeSample) -> list[Epoch]:
         """Add one range; return the epochs this completes."""
-        t = sample.host_time_ns
-        self._start_clock(t)
-        if self._is_late(t):
-            self.counters["late_ranges"] += 1
-            return self._see(t)
-        self._ranges.append((t, sample))
-        self.counters["ranges"] += 1
-        if t < self._next_end_ns:
-            self._open_nodes.add(sample.local_node_id)
-        if t > self._node_last_ns.get(sample.local_node_id, -1):
-            self._node_last_ns[sample.local_node_id] = t
-        return self._see(t)
+        return self.add_ranges((sample,))
+
+    def add_ranges(self, samples: Sequence[RangeSample]) -> list[Epoch]:
+        """Add the ranges of one frame (or any batch); return the epochs they complete."""
+        if not samples:
+            return []
+        newest = max(s.host_time_ns for s in samples)
+        self._start_clock(min(s.host_time_ns for s in samples))
+        assert self._next_end_ns is not None
+        open_start = self._next_end_ns - self.period_ns
+        accepted = 0
+        for sample in samples:
+            t = sample.host_time_ns
+            node = sample.local_node_id
+            if t < open_start:
+                self.counters["late_ranges"] += 1
+                continue
+            self._ranges.append((t, sample))
+            accepted += 1
+            if t < self._next_end_ns:
+                self._open_nodes.add(node)
+            if t > self._node_last_ns.get(node, -1):
+                self._node_last_ns[node] = t
+        self.counters["ranges"] += accepted
+        return self._see(newest)
 
     def add_odometry(self, robot: str, sample: OdometrySample) -> list[Epoch]:
         """Add one odometry sample of ``robot``; return the epochs this completes."""

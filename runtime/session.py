@@ -98,8 +98,9 @@ class Session:
         state.last_rx_ns = host_time_ns
         out: list[PairEstimate] = []
         for item in state.decoder.feed(data, host_time_ns):
-            for m in state.decoder.measurements(item, host_time_ns):
-                out += self._route(state, m)
+            measurements = state.decoder.measurements(item, host_time_ns)
+            if measurements:
+                out += self._route(state, measurements)
         return out
 
     def feed_all(self, chunks: Iterable[tuple[str, int, bytes]]) -> list[PairEstimate]:
@@ -117,25 +118,31 @@ class Session:
         """Emit the epochs still held back (end of a replay)."""
         return self._run(self.batcher.flush())
 
-    def _route(self, state: DeviceState, m: Any) -> list[PairEstimate]:
-        state.measurements += 1
-        state.last_measurement_ns = m.host_time_ns
-        if isinstance(m, RangeSample):
+    def _route(self, state: DeviceState, measurements: list[Any]) -> list[PairEstimate]:
+        """Hand the measurements of one decoded item to the batcher."""
+        state.measurements += len(measurements)
+        state.last_measurement_ns = measurements[-1].host_time_ns
+        ranges = [m for m in measurements if isinstance(m, RangeSample)]
+        out: list[PairEstimate] = []
+        if ranges:
             expected = state.config.node_id
-            if expected is not None and m.local_node_id != expected:
+            local = ranges[0].local_node_id
+            if expected is not None and local != expected:
                 self.counters["node_id_mismatch"] += 1
                 if self.strict_node_ids:
                     raise NodeIdMismatch(
                         f"device {state.config.name} ({state.config.url}): frames report node "
-                        f"id {m.local_node_id}, the configuration says {expected}"
+                        f"id {local}, the configuration says {expected}"
                     )
-                return []
-            state.node_id_seen = m.local_node_id
-            return self._run(self.batcher.add_range(m))
-        if isinstance(m, OdometrySample):
-            return self._run(self.batcher.add_odometry(state.config.robot, m))
-        self.counters["measurements_unknown_type"] += 1
-        return []
+            else:
+                state.node_id_seen = local
+                out += self._run(self.batcher.add_ranges(ranges))
+        for m in measurements:
+            if isinstance(m, OdometrySample):
+                out += self._run(self.batcher.add_odometry(state.config.robot, m))
+            elif not isinstance(m, RangeSample):
+                self.counters["measurements_unknown_type"] += 1
+        return out
 
     def _run(self, epochs: list) -> list[PairEstimate]:
         out: list[PairEstimate] = []
