@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -271,3 +272,30 @@ def test_spy_url_wraps_a_pty(tmp_path: Path) -> None:
             port.close()
     assert isinstance(port, serial.SerialBase)
     assert "55 04" in dump.read_text()
+
+
+def test_socket_url_reconnects_after_server_closes() -> None:
+    """A simulator serving bytes over TCP: EOF counts as an outage and the reader reconnects."""
+    server = socket.create_server(("127.0.0.1", 0))
+    port_no = server.getsockname()[1]
+    sink = Collector()
+    reader = PortReader(f"socket://127.0.0.1:{port_no}", sink, backoff_s=(0.02, 0.05))
+
+    def serve() -> None:
+        for opens, payload in ((1, b"first-connection"), (2, b"second-connection")):
+            conn, _ = server.accept()
+            with conn:
+                # pyserial discards what arrives while it opens (reset_input_buffer): send once
+                # the reader reports the connection
+                wait_for(lambda n=opens: reader.stats()["opens"] == n)
+                conn.sendall(payload)
+                wait_for(lambda p=payload: bytes(sink.data).endswith(p))
+        server.close()
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    with reader:
+        wait_for(lambda: sink.size() == 33)
+        thread.join(5.0)
+    assert bytes(sink.data) == b"first-connectionsecond-connection"
+    assert reader.stats()["outages"] >= 1 and reader.stats()["opens"] == 2
