@@ -72,11 +72,14 @@ class SquarePath:
 
 
 def sample_times(duration_s: float, rate_hz: float, t0_s: float = 0.0) -> list[float]:
-    """Epoch times t0, t0 + 1/rate, ... up to and including ``t0 + duration_s``."""
+    """Epoch times t0, t0 + 1/rate, ... and ``t0 + duration_s`` itself (the end of the path)."""
     if not rate_hz > 0:
         raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
     n = math.floor(duration_s * rate_hz + 1e-9)
-    return [t0_s + k / rate_hz for k in range(n + 1)]
+    times = [t0_s + k / rate_hz for k in range(n + 1)]
+    if duration_s - n / rate_hz > 1e-9:
+        times.append(t0_s + duration_s)
+    return times
 
 
 class _PtyFake(ABC):
@@ -154,11 +157,7 @@ class FakeAutopilot(_PtyFake):
         x, y, th = self.trajectory(t_s)
         reset = sum(1 for r in self._resets if r <= t_s)
         packets = self.encoder.encode_messages(t_s, x, y, th, reset_counter=reset)
-        k = round(t_s * self.rate_hz)
-        if (
-            self._hb_period_s < math.inf
-            and k % max(1, round(self._hb_period_s * self.rate_hz)) == 0
-        ):
+        if self._hb_every and round(t_s * self.rate_hz) % self._hb_every == 0:
             packets.insert(0, self.encoder.heartbeat())
         return packets
 

@@ -18,6 +18,7 @@ Importing this module sets ``MAVLINK20=1`` and the ``common`` dialect once for t
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -26,12 +27,12 @@ from typing import Any
 
 import numpy as np
 
-os.environ["MAVLINK20"] = "1"
-import contextlib
-
+os.environ["MAVLINK20"] = "1"  # before pymavlink is imported (mavlink-odometry.md §3)
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
+# imported for its side effect: registers udpin:/udpout:/tcp: with drivers.ports
+import drivers.net_sources  # noqa: F401
 from drivers.records import OdometrySample
 from drivers.serial_odometry import (
     Continuity,
