@@ -148,10 +148,16 @@ def _weights(u: FloatArray, loss: str, k: float) -> FloatArray:
     return np.ones_like(u)
 
 
-def _solve3(h: FloatArray, g: FloatArray) -> tuple[float, float, float] | None:
-    """Solve the 3×3 symmetric positive definite system h·x = g by Cholesky (scalar code)."""
-    (a00, a01, a02), (_, a11, a12), (_, _, a22) = h.tolist()
-    b0, b1, b2 = g.tolist()
+def _solve3(h: list[list[float]], g: list[float], lam: float) -> tuple[float, float, float] | None:
+    """Solve (h + lam·diag(h))·x = g for a 3×3 symmetric h by Cholesky (scalar code).
+
+    Returns None when the damped matrix is not positive definite.
+    """
+    (a00, a01, a02), (_, a11, a12), (_, _, a22) = h
+    b0, b1, b2 = g
+    a00 += lam * max(a00, 1e-12)
+    a11 += lam * max(a11, 1e-12)
+    a22 += lam * max(a22, 1e-12)
     if a00 <= 0.0:
         return None
     l00 = math.sqrt(a00)
@@ -180,6 +186,8 @@ class _Fit:
     cost: float
     iterations: int
     converged: bool
+    u: FloatArray  # standardized residuals at pose
+    jac: FloatArray  # (3, M) Jacobian of d/σ at pose (before the final angle wrap)
 
 
 def _levenberg_marquardt(prob: _Problem, pose0: FloatArray, opt: RangingOptions) -> _Fit:
@@ -189,36 +197,28 @@ def _levenberg_marquardt(prob: _Problem, pose0: FloatArray, opt: RangingOptions)
     u, jac = prob.residuals(pose)
     cost = float(_rho(u, loss, k).sum())
     lam = 1e-6
-    eye = np.eye(3)
     for it in range(1, opt.max_iterations + 1):
         jw = jac * _weights(u, loss, k)
-        h = jw @ jac.T
-        g = jw @ u
-        damp = eye * (np.maximum(np.diag(h), 1e-12) * lam)
+        h = (jw @ jac.T).tolist()
+        g = (jw @ u).tolist()
         while True:
-            step = _solve3(h + damp, g)
-            if step is None:
-                lam *= 10.0
-                damp = damp * 10.0
-                if lam > 1e12:
-                    return _Fit(_wrapped(pose), cost, it, False)
-                continue
-            cand = pose + step
-            u_new, jac_new = prob.residuals(cand)
-            cost_new = float(_rho(u_new, loss, k).sum())
-            if cost_new <= cost:
-                break
+            step = _solve3(h, g, lam)
+            if step is not None:
+                cand = pose + step
+                u_new, jac_new = prob.residuals(cand)
+                cost_new = float(_rho(u_new, loss, k).sum())
+                if cost_new <= cost:
+                    break
             lam *= 10.0
-            damp = damp * 10.0
             if lam > 1e12:
-                return _Fit(_wrapped(pose), cost, it, True)
+                return _Fit(_wrapped(pose), cost, it, step is not None, u, jac)
         small = max(abs(step[0]), abs(step[1]), abs(step[2])) < opt.step_tolerance
         decrease = cost - cost_new
         pose, u, jac, cost = cand, u_new, jac_new, cost_new
         lam = max(lam * 0.1, 1e-9)
         if small or decrease <= 1e-9 * cost:
-            return _Fit(_wrapped(pose), cost, it, True)
-    return _Fit(_wrapped(pose), cost, opt.max_iterations, False)
+            return _Fit(_wrapped(pose), cost, it, True, u, jac)
+    return _Fit(_wrapped(pose), cost, opt.max_iterations, False, u, jac)
 
 
 def _wrapped(pose: FloatArray) -> FloatArray:
@@ -409,14 +409,42 @@ def index_ranges(
     return idx_i, idx_j, out_r, int(r.size - fwd.sum() - rev.sum())
 
 
-def _scaled_condition(h: FloatArray) -> float:
+def _eigvals_sym3(m: list[list[float]]) -> tuple[float, float]:
+    """Smallest and largest eigenvalue of a symmetric 3×3 matrix (trigonometric method)."""
+    (a, b, c), (_, d, e), (_, _, f) = m
+    p1 = b * b + c * c + e * e
+    q = (a + d + f) / 3.0
+    p2 = (a - q) ** 2 + (d - q) ** 2 + (f - q) ** 2 + 2.0 * p1
+    if p2 <= 1e-300:
+        return q, q
+    p = math.sqrt(p2 / 6.0)
+    ia, id_, if_ = (a - q) / p, (d - q) / p, (f - q) / p
+    ib, ic, ie = b / p, c / p, e / p
+    det = ia * (id_ * if_ - ie * ie) - ib * (ib * if_ - ie * ic) + ic * (ib * ie - id_ * ic)
+    phi = math.acos(min(1.0, max(-1.0, 0.5 * det))) / 3.0
+    hi = q + 2.0 * p * math.cos(phi)
+    lo = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+    return lo, hi
+
+
+def _scaled_condition(h: list[list[float]]) -> float:
     """Condition number of the information after Jacobi (diagonal) scaling: unit-free."""
-    d = np.diag(h)
-    if not np.all(np.isfinite(h)) or np.any(d <= 1e-300):
+    d = (h[0][0], h[1][1], h[2][2])
+    if not all(math.isfinite(x) for row in h for x in row) or min(d) <= 1e-300:
         return math.inf
-    s = 1.0 / np.sqrt(d)
-    ev = np.linalg.eigvalsh(h * s[:, None] * s[None, :])
-    return math.inf if ev[0] <= ev[-1] * 1e-15 else float(ev[-1] / ev[0])
+    s = [1.0 / math.sqrt(x) for x in d]
+    scaled = [[h[r][c] * s[r] * s[c] for c in range(3)] for r in range(3)]
+    lo, hi = _eigvals_sym3(scaled)
+    return math.inf if lo <= hi * 1e-15 else hi / lo
+
+
+def _inverse3(m: list[list[float]]) -> FloatArray:
+    """Inverse of a symmetric positive definite 3×3 matrix by the adjugate (exactly symmetric)."""
+    (a, b, c), (_, d, e), (_, _, f) = m
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    return np.array([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]) / det
 
 
 def solve_relative_pose(
@@ -454,24 +482,23 @@ def solve_relative_pose(
             f"solve_relative_pose: idx_i ({ii.size}), idx_j ({jj.size}), ranges_m ({m_all}) "
             f"and sigma_m ({sig.size}, or 1) must have the same length"
         )
-    sig = np.broadcast_to(sig, (m_all,))
     flags = RangingQuality.OK
+    k_n, l_n = ni.shape[0], nj.shape[0]
     with np.errstate(invalid="ignore"):
-        valid = (
-            np.isfinite(r)
-            & (r > 0.0)
-            & (r <= opt.max_range_m)
-            & np.isfinite(sig)
-            & (sig > 0.0)
-            & (ii >= 0)
-            & (ii < ni.shape[0])
-            & (jj >= 0)
-            & (jj < nj.shape[0])
+        valid = np.isfinite(r) & (r > 0.0) & (r <= opt.max_range_m)
+        if sig.size == 1:
+            s0 = float(sig[0])
+            if not (math.isfinite(s0) and s0 > 0.0):
+                valid[:] = False
+        else:
+            valid &= np.isfinite(sig) & (sig > 0.0)
+    if m_all and (ii.min() < 0 or ii.max() >= k_n or jj.min() < 0 or jj.max() >= l_n):
+        valid &= (ii >= 0) & (ii < k_n) & (jj >= 0) & (jj < l_n)
+    if valid.any() and not (np.isfinite(ni).all() and np.isfinite(nj).all()):
+        valid[valid] &= np.isfinite(ni[ii[valid]]).all(axis=1) & np.isfinite(nj[jj[valid]]).all(
+            axis=1
         )
-    if valid.any():
-        valid[valid] &= np.all(np.isfinite(ni[ii[valid]]), axis=1) & np.all(
-            np.isfinite(nj[jj[valid]]), axis=1
-        )
+    sig = np.full(m_all, sig[0]) if sig.size == 1 else sig
     n_dropped = int(m_all - valid.sum())
     if n_dropped:
         flags |= RangingQuality.INVALID_RANGES_DROPPED
@@ -501,8 +528,8 @@ def solve_relative_pose(
     if guess is not None and guess.size == 3 and np.all(np.isfinite(guess)):
         fit = _levenberg_marquardt(prob, guess, opt)
         iterations = fit.iterations
-        u, _ = prob.residuals(fit.pose)
-        if math.sqrt(float(np.mean(u * u))) > opt.warm_restart_sigma or not fit.converged:
+        u = fit.u
+        if math.sqrt(float(u @ u) / n) > opt.warm_restart_sigma or not fit.converged:
             cold, runner, it_cold = _cold_start(prob, ni, nj, ii, jj, opt)
             iterations += it_cold
             if cold.cost < fit.cost - 1e-9 and _distinct(cold.pose, fit.pose):
@@ -516,17 +543,16 @@ def solve_relative_pose(
     if not fit.converged:
         flags |= RangingQuality.NOT_CONVERGED
 
-    u, jac = prob.residuals(fit.pose)
+    u, jac = fit.u, fit.jac
     chi2 = float(u @ u)
-    info = (jac * _weights(u, opt.loss, opt.loss_scale)) @ jac.T
+    info = ((jac * _weights(u, opt.loss, opt.loss_scale)) @ jac.T).tolist()
     cond = _scaled_condition(info)
     if cond > opt.ill_conditioned_threshold:
         flags |= RangingQuality.ILL_CONDITIONED
-    if math.isfinite(cond) and cond < 1e14:
-        cov = np.linalg.inv(info)
+    if cond < 1e14:
+        cov = _inverse3(info)
         if opt.covariance_scaling == "residual" and n > 3:
-            cov = cov * max(1.0, chi2 / (n - 3))
-        cov = 0.5 * (cov + cov.T)
+            cov *= max(1.0, chi2 / (n - 3))
     else:
         flags |= RangingQuality.SINGULAR
         cov = INFINITE_COVARIANCE
@@ -541,7 +567,7 @@ def solve_relative_pose(
         cov,
         fit.cost,
         chi2,
-        float(math.sqrt(np.mean(resid_m * resid_m))),
+        math.sqrt(float(resid_m @ resid_m) / n),
         n,
         n_dropped,
         n_out,
