@@ -97,13 +97,10 @@ def _follow(
                 w_d = max(-w_max, min(w_max, HEADING_GAIN * err))
         v += max(-a_max * dt, min(a_max * dt, v_d - v))
         w += max(-aw_max * dt, min(aw_max * dt, w_d - w))
-        # exact unicycle step over dt with constant (v, w)
-        if abs(w) > 1e-9:
-            x += v / w * (math.sin(th + w * dt) - math.sin(th))
-            y -= v / w * (math.cos(th + w * dt) - math.cos(th))
-        else:
-            x += v * dt * math.cos(th)
-            y += v * dt * math.sin(th)
+        # exact unicycle step over dt with constant (v, w): a chord of the arc
+        chord = 2.0 * v * math.sin(0.5 * w * dt) / w if abs(w) > 1e-12 else v * dt
+        x += chord * math.cos(th + 0.5 * w * dt)
+        y += chord * math.sin(th + 0.5 * w * dt)
         th = math.remainder(th + w * dt, 2 * math.pi)
     return pose, vel[:, 0], vel[:, 1]
 
