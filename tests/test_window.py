@@ -307,3 +307,102 @@ def test_invert_relative_matches_numeric_jacobian():
             2 * h
         )
     np.testing.assert_allclose(inv.covariance, jac @ a @ jac.T, atol=1e-8)
+
+
+# ---------------------------------------------------------------- tightly-coupled variant
+NODES = np.array(
+    [[0.25, 0.25, 0.30], [-0.25, 0.25, 0.30], [-0.25, -0.25, 0.45], [0.25, -0.25, 0.30]]
+)
+
+
+def test_range_factor_jacobian_matches_numeric():
+    from runtime.estimator.tight_window import PairRanges, _range_error_factory
+
+    idx_i, idx_j = np.array([0, 1, 2, 3, 0]), np.array([1, 2, 3, 0, 2])
+    pr = PairRanges("1", "2", NODES, NODES * 1.3, idx_i, idx_j, np.full(5, 2.0), 0.05)
+    fn = _range_error_factory(pr, None)
+    factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(5), [0, 1], fn)
+    xi, xj = gtsam.Pose2(0.3, -0.2, 0.7), gtsam.Pose2(2.1, 1.4, -2.0)
+    values = gtsam.Values()
+    values.insert(0, xi)
+    values.insert(1, xj)
+    lin = factor.linearize(values)
+    a, _b = lin.jacobian()
+    h = 1e-6
+    numeric = np.empty((5, 6))
+    for c in range(6):
+        d = np.zeros(6)
+        d[c] = h
+        plus, minus = gtsam.Values(), gtsam.Values()
+        plus.insert(0, xi.retract(d[:3]))
+        plus.insert(1, xj.retract(d[3:]))
+        minus.insert(0, xi.retract(-d[:3]))
+        minus.insert(1, xj.retract(-d[3:]))
+        numeric[:, c] = (factor.unwhitenedError(plus) - factor.unwhitenedError(minus)) / (2 * h)
+    np.testing.assert_allclose(a, numeric, atol=1e-6)
+
+
+def _two_range_data(paths, n_ranges):
+    from runtime.estimator.tight_window import PairRanges
+    from runtime.geometry import node_ranges
+
+    out = []
+    for k in range(len(paths["1"])):
+        if not n_ranges:
+            out.append([])
+            continue
+        t = between(paths["1"][k], paths["2"][k])
+        idx_i = np.array([(k + m) % 4 for m in range(n_ranges)])
+        idx_j = np.array([(2 * k + 3 * m + 1) % 4 for m in range(n_ranges)])
+        r = node_ranges(t, NODES, NODES, idx_i, idx_j)
+        out.append([PairRanges("1", "2", NODES, NODES, idx_i, idx_j, r, 0.05)])
+    return out
+
+
+def test_tight_window_uses_pairs_with_two_ranges():
+    from runtime.estimator.tight_window import TightWindowEstimator
+
+    paths = trajectories(60)
+    data = make_data(paths, rng=np.random.default_rng(8), constraint_epochs={0})
+    results = {}
+    for n_ranges in (0, 2):
+        ranges = _two_range_data(paths, n_ranges)
+        est = TightWindowEstimator(["1", "2"], window=20)
+        for (t_s, odo, cons), rs in zip(data, ranges, strict=True):
+            out = est.update(t_s, odo, cons, rs)
+        results[n_ranges] = out[("1", "2")]
+        if n_ranges:
+            assert est.counters()["ranges_used"] == 2 * 60
+    truth = between(paths["1"][-1], paths["2"][-1])
+    err2 = np.abs(pose_error(results[2].pose_i_j, truth))
+    err0 = np.abs(pose_error(results[0].pose_i_j, truth))
+    assert np.hypot(err2[0], err2[1]) < 0.05 and err2[2] < 0.05
+    assert np.trace(results[2].covariance[:2, :2]) < 0.25 * np.trace(results[0].covariance[:2, :2])
+    assert np.hypot(err2[0], err2[1]) < np.hypot(err0[0], err0[1])
+
+
+def test_tight_window_noise_free_recovers_truth_and_counts_bad_ranges():
+    from runtime.estimator.tight_window import PairRanges, TightWindowEstimator
+
+    paths = trajectories(25)
+    data = make_data(paths, constraint_epochs={0})
+    ranges = _two_range_data(paths, 4)
+    est = TightWindowEstimator(["1", "2"], window=10, range_robust=None)
+    for k, ((t_s, odo, cons), rs) in enumerate(zip(data, ranges, strict=True)):
+        pr = rs[0]
+        bad = PairRanges(
+            "1",
+            "2",
+            NODES,
+            NODES,
+            np.append(pr.idx_i, [0, 9]),
+            np.append(pr.idx_j, [1, 1]),
+            np.append(pr.range_m, [np.nan, 2.0]),
+            0.05,
+        )
+        out = est.update(t_s, odo, cons, [bad, ("1", "7", NODES, NODES, [0], [0], [1.0], 0.1)])
+        truth = between(paths["1"][k], paths["2"][k])
+        np.testing.assert_allclose(pose_error(out[("1", "2")].pose_i_j, truth), 0.0, atol=1e-5)
+    c = est.counters()
+    assert c["ranges_invalid"] == 2 * 25
+    assert c["ranges_unknown_robot"] == 25

@@ -257,6 +257,7 @@ class SlidingWindowEstimator:
         if factorization not in ("QR", "CHOLESKY"):
             raise ValueError(f"factorization must be 'QR' or 'CHOLESKY', got {factorization!r}")
         self.factorization = factorization
+        self.use_constraint_factors = True  # the tightly-coupled variant may use them to init only
         self._index = {r: n for n, r in enumerate(self.robot_ids)}
         self._counters: dict[str, int] = {}
         self._start()
@@ -470,7 +471,7 @@ class SlidingWindowEstimator:
             graph.add(gtsam.PriorFactorPose2(key, _pose2(initial[robot]), self._prior_noise(sigma)))
         for robot in self.robot_ids:
             values.insert(new_key[robot], _pose2(initial[robot]))
-        for c in good:
+        for c in good if self.use_constraint_factors else ():
             cov_t = tangent_covariance(c.pose_i_j, c.covariance)
             graph.add(
                 gtsam.BetweenFactorPose2(

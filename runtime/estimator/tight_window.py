@@ -1,0 +1,195 @@
+"""Tightly-coupled variant of Eq. 2: the UWB ranges enter the window directly.
+
+Instead of (or besides) the per-epoch relative pose T̄_i_j of Eq. 1, every range
+r_(i^k, j^l) between node k of robot i and node l of robot j becomes a residual
+``d(x_i^-1 · x_j, C_i^k, C_j^l) − r`` on the two robots' poses of that epoch, with the 3-D node
+offsets of both robots (planar poses, node heights from the floor: ``runtime.geometry``).
+A pair with one or two ranges, too few for Eq. 1, still constrains the window.
+
+The ranges of one pair and epoch form one ``gtsam.CustomFactor`` with an analytic Jacobian
+(``node_ranges_jacobian`` chained through ``between``): one Python callback per pair and
+linearization instead of one per range. The robust option is a per-range Huber weight applied
+inside the callback (iteratively reweighted least squares; iSAM2 takes Gauss-Newton steps, so
+at convergence this is the Huber M-estimate per range, not per factor).
+
+New chains (first epoch, discontinuity, reset) are initialized from Eq. 1 constraints when the
+caller passes them (ranges alone give no unique initial value); by default those constraints
+only initialize and do not enter as factors, so the ranges are not counted twice.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from typing import Any, NamedTuple
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+from runtime.estimator.window import (
+    RelativeEstimate,
+    SlidingWindowEstimator,
+    adjoint,
+    coordinate_jacobian,
+)
+from runtime.geometry import node_ranges_jacobian
+
+FloatArray = NDArray[np.float64]
+
+
+class PairRanges(NamedTuple):
+    """The ranges between the nodes of robots i and j in one epoch.
+
+    ``nodes_i`` (K, 3) and ``nodes_j`` (L, 3) are node positions in each robot's body frame
+    with z from the floor; range m is between ``nodes_i[idx_i[m]]`` and ``nodes_j[idx_j[m]]``
+    (either direction of measurement), with standard deviation ``sigma_m`` (scalar or (M,)).
+    """
+
+    robot_i: str
+    robot_j: str
+    nodes_i: FloatArray
+    nodes_j: FloatArray
+    idx_i: NDArray[np.intp]
+    idx_j: NDArray[np.intp]
+    range_m: FloatArray
+    sigma_m: FloatArray | float
+
+
+def valid_pair_ranges(item: Any, robots: Iterable[str]) -> tuple[PairRanges | None, int, str]:
+    """Check one pair's ranges; keep the good ones.
+
+    Returns ``(clean or None, number of ranges dropped, reason)``: non-finite, non-positive
+    ranges or sigmas and node indices out of range are dropped.
+    """
+    try:
+        robot_i, robot_j, nodes_i, nodes_j, idx_i, idx_j, range_m, sigma_m = item
+        nodes_i = np.asarray(nodes_i, dtype=float).reshape(-1, 3)
+        nodes_j = np.asarray(nodes_j, dtype=float).reshape(-1, 3)
+        idx_i = np.asarray(idx_i, dtype=np.intp).reshape(-1)
+        idx_j = np.asarray(idx_j, dtype=np.intp).reshape(-1)
+        range_m = np.asarray(range_m, dtype=float).reshape(-1)
+        sigma = np.broadcast_to(np.asarray(sigma_m, dtype=float), range_m.shape).copy()
+    except (TypeError, ValueError):
+        return None, 0, "ranges_invalid"
+    robots = set(robots)
+    if robot_i not in robots or robot_j not in robots or robot_i == robot_j:
+        return None, range_m.size, "ranges_unknown_robot"
+    if not (idx_i.size == idx_j.size == range_m.size):
+        return None, range_m.size, "ranges_invalid"
+    ok = (
+        np.isfinite(range_m)
+        & (range_m > 0.0)
+        & np.isfinite(sigma)
+        & (sigma > 0.0)
+        & (idx_i >= 0)
+        & (idx_i < nodes_i.shape[0])
+        & (idx_j >= 0)
+        & (idx_j < nodes_j.shape[0])
+    )
+    if not (np.all(np.isfinite(nodes_i)) and np.all(np.isfinite(nodes_j))):
+        return None, range_m.size, "ranges_invalid"
+    dropped = int(range_m.size - np.count_nonzero(ok))
+    if not np.any(ok):
+        return None, dropped, "ranges_invalid"
+    clean = PairRanges(
+        robot_i, robot_j, nodes_i, nodes_j, idx_i[ok], idx_j[ok], range_m[ok], sigma[ok]
+    )
+    return clean, dropped, "ranges_invalid"
+
+
+def _range_error_factory(ranges: PairRanges, huber_k: float | None):
+    """The CustomFactor callback: residuals d(T_i_j) − r (whitened outside) and Jacobians."""
+    nodes_i, nodes_j = ranges.nodes_i, ranges.nodes_j
+    idx_i, idx_j = ranges.idx_i, ranges.idx_j
+    measured = ranges.range_m
+    sigma = np.asarray(ranges.sigma_m, dtype=float)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jac: list | None) -> FloatArray:
+        ki, kj = this.keys()
+        xi, xj = values.atPose2(ki), values.atPose2(kj)
+        t = xi.between(xj)
+        t_vec = np.array([t.x(), t.y(), t.theta()])
+        predicted, d_dt = node_ranges_jacobian(t_vec, nodes_i, nodes_j, idx_i, idx_j)
+        err = predicted - measured
+        scale = None
+        if huber_k is not None:
+            z = np.abs(err) / sigma
+            scale = np.sqrt(np.minimum(1.0, huber_k / np.maximum(z, 1e-12)))
+            err = err * scale
+        if jac is not None:
+            # T_i_j · Exp(ξ_j − Ad(T_i_j^-1) ξ_i); (x, y, θ) of T moves by blkdiag(R, 1) ξ_T
+            d_dxi_t = d_dt @ coordinate_jacobian(t_vec[2])
+            inv = t.inverse()
+            h_i = -d_dxi_t @ adjoint([inv.x(), inv.y(), inv.theta()])
+            h_j = d_dxi_t
+            if scale is not None:
+                h_i = h_i * scale[:, None]
+                h_j = h_j * scale[:, None]
+            jac[0] = h_i
+            jac[1] = h_j
+        return err
+
+    return error
+
+
+class TightWindowEstimator(SlidingWindowEstimator):
+    """Eq. 2 with range factors between node positions instead of Eq. 1 constraints.
+
+    Same parameters as :class:`SlidingWindowEstimator`, plus ``constraint_factors``
+    (whether Eq. 1 constraints passed to :meth:`update` also enter as factors; they always
+    serve to initialize new chains) and ``range_robust`` (``"huber"`` or ``None``) with
+    ``range_huber_k`` in standard deviations.
+    """
+
+    def __init__(
+        self,
+        robot_ids: Iterable[str],
+        window: int,
+        *,
+        constraint_factors: bool = False,
+        range_robust: str | None = "huber",
+        range_huber_k: float = 2.5,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(tuple(robot_ids), window, **kwargs)
+        if range_robust not in (None, "huber"):
+            raise ValueError(f"range_robust must be None or 'huber', got {range_robust!r}")
+        self.use_constraint_factors = bool(constraint_factors)
+        self.range_huber_k = float(range_huber_k) if range_robust == "huber" else None
+        self._pending_ranges: list[PairRanges] = []
+
+    def update(  # type: ignore[override]
+        self,
+        t_s: float,
+        odometry: Mapping[str, Any],
+        constraints: Iterable[Any] = (),
+        ranges: Iterable[Any] = (),
+    ) -> dict[tuple[str, str], RelativeEstimate]:
+        """One epoch: odometry, optional Eq. 1 constraints (initialization), pair ranges.
+
+        ``ranges`` holds :class:`PairRanges` items (or 8-tuples in that order). Returns
+        T̂_i_j for every pair i < j, as :meth:`SlidingWindowEstimator.update`.
+        """
+        pending = []
+        for item in ranges or ():
+            clean, dropped, reason = valid_pair_ranges(item, self.robot_ids)
+            if dropped:
+                self._count(reason, dropped)
+            if clean is not None:
+                pending.append(clean)
+        self._pending_ranges = pending
+        try:
+            return super().update(t_s, odometry, constraints)
+        finally:
+            self._pending_ranges = []
+
+    def _add_extra_factors(self, graph: gtsam.NonlinearFactorGraph, t_s: float) -> None:
+        for pr in self._pending_ranges:
+            noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(pr.sigma_m, dtype=float))
+            keys = [self._key[pr.robot_i], self._key[pr.robot_j]]
+            graph.add(gtsam.CustomFactor(noise, keys, _range_error_factory(pr, self.range_huber_k)))
+            self._count("range_factors")
+            self._count("ranges_used", int(pr.range_m.size))
+        for pr in self._pending_ranges:
+            self._last_constraint_t[pr.robot_i] = t_s
+            self._last_constraint_t[pr.robot_j] = t_s
