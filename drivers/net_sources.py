@@ -13,6 +13,8 @@ with :func:`drivers.ports.register_source`, so :func:`drivers.ports.open_port` a
   HEARTBEAT (onboard computer, component 191) on open and once a second while reading.
 - ``tcp:HOST:PORT`` connects out (ArduPilot SITL listens on 5760); a closed connection raises
   ``ConnectionError`` so that the reader reopens it.
+- ``tlog:PATH[?speed=S]`` replays a telemetry log once with its logged timing
+  (:class:`drivers.tlog.TlogSource`).
 
 ``read`` returns ``b""`` on timeout and raises ``OSError`` when the source is lost.
 """
@@ -197,11 +199,19 @@ def open_tcp(url: str, baudrate: int = 0) -> TcpSource:
     return TcpSource(url)
 
 
+def open_tlog(url: str, baudrate: int = 0) -> object:
+    """Opener of ``tlog:PATH[?speed=S]``: a telemetry log replayed as a live link."""
+    from drivers.tlog import TlogSource
+
+    return TlogSource(url)
+
+
 def register() -> None:
-    """Register ``udpin:``, ``udpout:`` and ``tcp:`` with :mod:`drivers.ports`."""
+    """Register ``udpin:``, ``udpout:``, ``tcp:`` and ``tlog:`` with :mod:`drivers.ports`."""
     ports.register_source("udpin:", open_udp)
     ports.register_source("udpout:", open_udp)
     ports.register_source("tcp:", open_tcp)
+    ports.register_source("tlog:", open_tlog)
 
 
 register()

@@ -11,8 +11,10 @@ pymavlink parser and writes every valid packet with its chunk time.
 
 from __future__ import annotations
 
+import math
 import os
 import struct
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -154,3 +156,64 @@ def export_tlog(
                     stats["packets"] += 1
                 msg = mav.parse_char(b"")
     return stats
+
+
+class TlogSource:
+    """A ``.tlog`` replayed as a live byte source: ``tlog:PATH`` or ``tlog:PATH?speed=S``.
+
+    Each ``read`` returns the next packet once it is due (logged time spacing divided by
+    ``speed``; ``speed=inf`` as fast as read), ``b""`` while waiting and after the end of the
+    file, so a :class:`drivers.ports.PortReader` replays it once like an autopilot link.
+    """
+
+    def __init__(self, url: str, *, timeout_s: float = 0.05) -> None:
+        if not url.startswith("tlog:"):
+            raise ValueError(f"{url}: not a tlog: URL")
+        path, _, query = url[len("tlog:") :].partition("?")
+        speed = 1.0
+        for part in filter(None, query.split("&")):
+            key, _, value = part.partition("=")
+            if key != "speed":
+                raise ValueError(f"{url}: unknown parameter {key!r} (known: speed)")
+            try:
+                speed = float(value)
+            except ValueError:
+                raise ValueError(f"{url}: speed {value!r} is not a number") from None
+            if not speed > 0:
+                raise ValueError(f"{url}: speed must be > 0")
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"{url}: no such file {path!r}")
+        self.url = url
+        self.speed = speed
+        self.timeout_s = timeout_s
+        self.counters: dict[str, int] = {}
+        self._records = iter_tlog(path, self.counters)
+        self._next: tuple[int, bytes] | None = next(self._records, None)
+        self._t0_ns = self._next[0] if self._next else 0
+        self._start_s = time.monotonic()
+        self.finished = self._next is None
+
+    def read(self, size: int = 65536) -> bytes:
+        """The next due packet, or ``b""`` after waiting up to ``timeout_s``."""
+        if self._next is None:
+            self.finished = True
+            time.sleep(self.timeout_s)
+            return b""
+        time_ns, packet = self._next
+        if not math.isinf(self.speed):
+            wait_s = self._start_s + (time_ns - self._t0_ns) / 1e9 / self.speed - time.monotonic()
+            if wait_s > self.timeout_s:
+                time.sleep(self.timeout_s)
+                return b""
+            if wait_s > 0:
+                time.sleep(wait_s)
+        self._next = next(self._records, None)
+        return packet
+
+    def write(self, data: bytes) -> int:
+        """A log cannot be written to: the bytes are dropped."""
+        return 0
+
+    def close(self) -> None:
+        """Stop the replay."""
+        self._next = None

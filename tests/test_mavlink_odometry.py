@@ -542,3 +542,51 @@ def test_tlog_import_decode_export_round_trip(tmp_path):
     out = tmp_path / "back.tlog"
     assert export_tlog(rec, out)["packets"] == 30
     assert out.read_bytes() == blob
+
+
+def test_tlog_url_replays_through_the_port_reader(tmp_path):
+    enc = MavlinkOdometryEncoder("odometry")
+    t0_us = 1_750_000_000_000_000
+    tlog = tmp_path / "ap.tlog"
+    _write_tlog(
+        tlog, [(t0_us + k * 20_000, enc.encode(0.02 * k, 0.01 * k, 0, 0)) for k in range(25)]
+    )
+    dec = MavlinkOdometryDecoder("odometry")
+    reader, items, lock = _collect(f"tlog:{tlog}?speed=10", dec)
+    try:
+        assert _wait(lambda: len(items) == 25)
+    finally:
+        reader.stop()
+    with lock:
+        assert items[-1].sample.x_m == pytest.approx(0.24)
+        # replayed with the logged spacing / 10: 24 intervals of 2 ms at least
+        assert items[-1].sample.host_time_ns - items[0].sample.host_time_ns >= 40_000_000
+    with pytest.raises(ValueError, match="unknown parameter 'rate'"):
+        open_port(f"tlog:{tlog}?rate=2")
+
+
+def test_relpose_decode_jsonl_of_a_mavlink_recording(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    enc = MavlinkOdometryEncoder("wheel_distance", wheel_base_m=0.3)
+    tlog = tmp_path / "w.tlog"
+    t0_us = 1_750_000_000_000_000
+    _write_tlog(
+        tlog, [(t0_us + k * 50_000, enc.encode(0.05 * k, 0.01 * k, 0, 0)) for k in range(10)]
+    )
+    rec = tmp_path / "w.mcap"
+    import_tlog(tlog, rec, options={"message_set": "wheel_distance", "wheel_base_m": 0.3})
+    proc = subprocess.run(
+        [sys.executable, "-m", "runtime.cli", "decode", str(rec), "--jsonl"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
+    lines = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert len(lines) == 10
+    assert {"t", "x", "y", "theta", "dx", "dy", "dtheta"} <= set(lines[1])
+    assert lines[0]["discontinuity"] is True and "discontinuity" not in lines[1]
+    assert lines[-1]["x"] == pytest.approx(0.09) and lines[3]["dx"] == pytest.approx(0.01)
