@@ -29,6 +29,8 @@ BENCH_MODULES: tuple[str, ...] = (
     "runtime.commands.decode",
     "runtime.commands.experiment",
     "runtime.commands.bench_sim",
+    "runtime.commands.bench_service",
+    "runtime.commands.bench_odometry",
 )
 
 

@@ -1,0 +1,176 @@
+"""``relpose bench replay`` and ``relpose bench latency``: the service's speed.
+
+- replay: a simulated session (default: the paper's test case 2, 3 robots x 4 nodes, 50 Hz,
+  10 minutes) pushed through :class:`runtime.session.Session` in-process as fast as possible;
+  ``realtime_factor`` = session duration / wall time (simulation time excluded).
+- latency: the same kind of session played in real time into pty fake devices, read by a
+  ``relpose run`` subprocess that sends its estimates over UDP; latency = arrival of an epoch's
+  estimate on the UDP socket − completion of the write of the epoch's last byte to its pty.
+  Both sides use CLOCK_MONOTONIC, which Linux shares between processes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from drivers.fake import FakeSerialDevice
+from runtime.session import Session
+from sim.scenario import load_scenario
+from sim.session import simulate
+
+
+def register_bench(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("replay", help="replay speed of a simulated session (realtime factor)")
+    p.add_argument("--scenario", default="paper_tc2")
+    p.add_argument("--duration", type=float, default=600.0, help="session length, s")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=bench_replay)
+    q = sub.add_parser("latency", help="bytes on ptys to estimate on UDP, through relpose run")
+    q.add_argument("--scenario", default="paper_tc2")
+    q.add_argument("--seconds", type=float, default=20.0, help="how long to play")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=bench_latency)
+
+
+def _time_ordered(session) -> list[tuple[str, int, bytes]]:
+    chunks = [(t, name, data) for name, d in session.devices.items() for t, data in d.chunks]
+    chunks.sort(key=lambda c: c[0])
+    return [(name, t, data) for t, name, data in chunks]
+
+
+def bench_replay(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario).with_duration(args.duration)
+    sim = simulate(scenario, seed=args.seed)
+    chunks = _time_ordered(sim)
+    session = Session(sim.fleet_config("/dev/null"))
+    start = time.perf_counter()
+    cpu0 = time.process_time()
+    estimates = session.feed_all(chunks)
+    wall = time.perf_counter() - start
+    cpu = time.process_time() - cpu0
+    epochs = session.pipeline.counters["epochs"]
+    result = {
+        "scenario": scenario.name,
+        "duration_s": scenario.duration_s,
+        "robots": len(scenario.robots),
+        "chunks": len(chunks),
+        "epochs": epochs,
+        "estimates": len(estimates),
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "realtime_factor": scenario.duration_s / wall,
+        "ms_per_epoch": 1e3 * wall / max(epochs, 1),
+    }
+    _print(result, args.json, "realtime factor {realtime_factor:.1f} ({ms_per_epoch:.2f} ms/epoch)")
+    return 0
+
+
+def bench_latency(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario).with_duration(args.seconds + 2.0)
+    with tempfile.TemporaryDirectory(prefix="relpose-bench-") as tmp:
+        tmpdir = Path(tmp)
+        sim = simulate(scenario, seed=args.seed, device_dir=tmpdir / "dev")
+        (tmpdir / "dev").mkdir()
+        devices = {n: FakeSerialDevice(tmpdir / "dev" / n) for n in sim.devices}
+        rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        rx.bind(("127.0.0.1", 0))
+        rx.settimeout(0.2)
+        outputs = {"udp": f"127.0.0.1:{rx.getsockname()[1]}", "stages": ["window"]}
+        config = replace(sim.fleet_config(tmpdir / "dev"), outputs=outputs)
+        (tmpdir / "fleet.yaml").write_text(config.to_yaml())
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "runtime.cli", "run", "--config", str(tmpdir / "fleet.yaml")],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        )
+        writes: list[int] = []  # monotonic ns when each chunk's write completed
+        received: list[tuple[int, int]] = []  # (receive ns, estimate epoch t_ns)
+
+        def listen() -> None:
+            while proc.poll() is None or not stop.is_set():
+                try:
+                    data = rx.recv(65536)
+                except TimeoutError:
+                    if stop.is_set():
+                        return
+                    continue
+                now = time.monotonic_ns()
+                for e in json.loads(data)["estimates"]:
+                    received.append((now, round(e["t_s"] * 1e9)))
+
+        stop = threading.Event()
+        listener = threading.Thread(target=listen, daemon=True)
+        listener.start()
+        time.sleep(2.0)  # let the service open its ports
+        chunks = _time_ordered(sim)
+        t_first = chunks[0][1]
+        start = time.monotonic_ns()
+        for name, t, data in chunks:
+            due = start + (t - t_first)
+            delay = (due - time.monotonic_ns()) / 1e9
+            if delay > 0:
+                time.sleep(delay)
+            devices[name].write(data)
+            writes.append(time.monotonic_ns())
+            if (t - t_first) / 1e9 > args.seconds:
+                break
+        time.sleep(0.5)
+        stop.set()
+        proc.terminate()
+        proc.wait(timeout=10)
+        listener.join(timeout=2)
+        for dev in devices.values():
+            dev.close()
+    lat = _latencies(np.array(writes, dtype=np.int64), received, sim_period_ns(scenario))
+    result = {
+        "scenario": scenario.name,
+        "seconds": args.seconds,
+        "estimates_received": len(received),
+        "epochs_measured": int(lat.size),
+        "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
+        "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
+        "latency_ms_max": float(lat.max()) if lat.size else None,
+    }
+    _print(result, args.json, "latency p50 {latency_ms_p50:.2f} ms, p99 {latency_ms_p99:.2f} ms")
+    return 0 if lat.size else 1
+
+
+def sim_period_ns(scenario) -> int:
+    return round(1e9 / scenario.uwb.rate_hz)
+
+
+def _latencies(writes: np.ndarray, received: list[tuple[int, int]], period_ns: int) -> np.ndarray:
+    """Per epoch: first receive time − last write completed in the epoch before it arrived."""
+    first: dict[int, int] = {}
+    for now, t_ns in received:
+        first.setdefault(t_ns, now)
+    out = []
+    for t_ns, now in first.items():
+        lo = np.searchsorted(writes, t_ns - period_ns)
+        hi = np.searchsorted(writes, min(t_ns, now), side="right")
+        if hi > lo:
+            out.append((now - writes[hi - 1]) / 1e6)
+    return np.array(out)
+
+
+def _print(result: dict, as_json: bool, fmt: str) -> None:
+    if as_json:
+        print(json.dumps(result))
+    else:
+        print(fmt.format(**result))
