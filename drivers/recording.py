@@ -76,6 +76,7 @@ JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
 _MAGIC = b"\x89MCAP0\r\n"
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": None}
 _RESERVED_METADATA = ("format", "format_version")
+_MAX_CHUNK_BYTES = 1 << 30  # an uncompressed size above this is taken as a corrupt header
 _DEVICE_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 
@@ -388,7 +389,11 @@ class RecordingReader:
                         self._chunk_records(ref)
         for topic, channel in self._channels.items():
             if topic.startswith(RAW_PREFIX) and channel.message_encoding == RAW_ENCODING:
-                info = DeviceInfo.from_channel(channel, str(self.files[0]))
+                try:
+                    info = DeviceInfo.from_channel(channel, str(self.files[0]))
+                except RecordingError as exc:
+                    log.warning("%s; device skipped", exc)
+                    continue
                 self.devices[info.name] = info
         version = self.metadata.get("format_version")
         if self.metadata.get("format") != FORMAT_NAME:
@@ -423,20 +428,12 @@ class RecordingReader:
                 if opcode == Opcode.FOOTER:
                     break
                 if opcode == Opcode.CHUNK:
-                    fixed = fh.read(8 + 8 + 8 + 4 + 4)
-                    start, end, usize, crc, clen = struct.unpack("<QQQII", fixed)
-                    compression = fh.read(clen).decode("utf-8", "replace")
-                    (dlen,) = struct.unpack("<Q", fh.read(8))
-                    data_offset = offset + 9 + 32 + clen + 8
-                    self._chunks.append(
-                        _ChunkRef(
-                            index,
-                            offset,
-                            start,
-                            (start, end, usize, crc, compression, dlen),
-                            data_offset,
-                        )
-                    )
+                    ref = self._chunk_ref(index, offset, length, fh.read(min(length, 4096)))
+                    if ref is None:
+                        self._corrupt.add((index, offset))
+                        log.warning("%s: skipping malformed chunk header at byte %d", file, offset)
+                    else:
+                        self._chunks.append(ref)
                 elif opcode in (Opcode.CHANNEL, Opcode.METADATA, Opcode.ATTACHMENT, Opcode.MESSAGE):
                     self._parse_top_level(index, file, offset, opcode, fh.read(length))
                 fh.seek(offset + 9 + length)
@@ -448,6 +445,21 @@ class RecordingReader:
                 self.truncated_at[str(file)],
                 sum(1 for c in self._chunks if c.file_index == index),
             )
+
+    @staticmethod
+    def _chunk_ref(index: int, offset: int, length: int, head: bytes) -> _ChunkRef | None:
+        """The chunk header fields, or None when they do not fit the record length."""
+        if len(head) < 32:
+            return None
+        start, end, usize, crc, clen = struct.unpack_from("<QQQII", head)
+        if len(head) < 32 + clen + 8:
+            return None
+        compression = head[32 : 32 + clen].decode("utf-8", "replace")
+        (dlen,) = struct.unpack_from("<Q", head, 32 + clen)
+        if 32 + clen + 8 + dlen != length or usize > _MAX_CHUNK_BYTES:
+            return None
+        header = (start, end, usize, crc, compression, dlen)
+        return _ChunkRef(index, offset, start, header, offset + 9 + 32 + clen + 8)
 
     def _parse_top_level(
         self, index: int, file: Path, offset: int, opcode: int, body: bytes

@@ -15,6 +15,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from drivers import base
@@ -410,3 +412,59 @@ def test_pty_end_to_end_linktrack_unplug_replug_loses_no_frame(tmp_path: Path) -
     samples = [s for t, f in replay for s in NLinkReader().measurements(f, t)]
     assert len(samples) == sum(len(f.peers) for _, f in decoded)
     assert all(s.local_node_id == 1 and s.host_time_ns > 0 for s in samples)
+
+
+def _small_recording(path: Path) -> bytes:
+    with RecordingWriter(path, config_yaml=CONFIG_YAML, chunk_bytes=600, compression="zstd") as w:
+        w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0", options={"a": 1})
+        for i in range(60):
+            w.write_chunk("uwb0", 1000 + i, bytes([i]) * 37)
+            if i % 7 == 0:
+                w.write_json("/truth/r1", 1000 + i, {"x": 1.0, "y": 2.0, "theta": 3.0})
+    return path.read_bytes()
+
+
+@settings(
+    max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(data=st.data())
+def test_damaged_files_never_raise(tmp_path: Path, data: st.DataObject) -> None:
+    """Flipped bytes anywhere after the magic and truncation at any offset: the reader counts and
+    skips, every yielded raw chunk is one that was written."""
+    original = _small_recording(tmp_path / "orig.mcap")
+    written = {(1000 + i, bytes([i]) * 37) for i in range(60)}
+    damaged = bytearray(original)
+    for _ in range(data.draw(st.integers(0, 8))):
+        pos = data.draw(st.integers(8, len(damaged) - 1))
+        damaged[pos] = data.draw(st.integers(0, 255))
+    damaged = damaged[: data.draw(st.integers(8, len(damaged)))]
+    path = tmp_path / "damaged.mcap"
+    path.write_bytes(bytes(damaged))
+    r = RecordingReader(path)
+    got = list(r.chunks())
+    assert {(t, d) for _, t, d in got} <= written
+    list(r.json_messages("/"))
+
+
+def test_concurrent_writers_keep_per_device_order(tmp_path: Path) -> None:
+    """One thread per port writes into the same recording (as the service does)."""
+    path = tmp_path / "threads.mcap"
+    names = [f"dev{k}" for k in range(4)]
+    with RecordingWriter(path, chunk_bytes=4096, flush_interval_s=0.01) as w:
+        for name in names:
+            w.add_device(name, driver="linktrack", robot="r1", port="loop://")
+
+        def pump(name: str) -> None:
+            for i in range(500):
+                w.write_chunk(name, time.monotonic_ns(), f"{name}:{i};".encode())
+
+        threads = [threading.Thread(target=pump, args=(n,)) for n in names]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    got = list(RecordingReader(path).chunks())
+    assert len(got) == 2000
+    assert [t for _, t, _ in got] == sorted(t for _, t, _ in got)
+    for name in names:
+        assert [d for n, _, d in got if n == name] == [f"{name}:{i};".encode() for i in range(500)]
