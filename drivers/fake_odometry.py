@@ -196,13 +196,14 @@ class UdpFakeAutopilot:
         self.epochs_sent = 0
         self.datagrams_sent = 0
         self.late_epochs = 0
+        self.start_monotonic_s: float | None = None  # when run() began: epoch t is due then + t
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
 
     def run(self, speed: float = 1.0) -> int:
         """Send all epochs; returns the number of odometry epochs sent."""
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-            start = time.monotonic()
+            start = self.start_monotonic_s = time.monotonic()
             for t in sample_times(self.duration_s, self.rate_hz):
                 if self._stop.is_set():
                     break
