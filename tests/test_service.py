@@ -187,3 +187,36 @@ def test_bad_config_names_file_line_and_key(tmp_path):
     )  # fmt: skip
     assert proc.returncode == 2
     assert f"{cfg}:3:" in proc.stderr and "body_hieght_m" in proc.stderr
+
+
+@pytest.mark.timeout(120)
+def test_kill_9_during_recording_leaves_a_replayable_file(tmp_path, notify_socket):
+    notify_path, notify = notify_socket
+    devices = {f"uwb{n}": FakeSerialDevice(tmp_path / f"uwb{n}") for n in NODES}
+    rec = tmp_path / "rec" / "raw.mcap"
+    extra = f"recording: {{path: '{rec}', flush_interval_s: 0.2, chunk_bytes: 4096}}\n"
+    cfg_path = tmp_path / "fleet.yaml"
+    cfg_path.write_text(fleet_yaml({n: str(devices[f"uwb{n}"].path) for n in NODES}, extra))
+    a, b = circle_path(400)
+    feeder = Feeder(devices, linktrack_chunks(fleet_config(), a, b, np.random.default_rng(9)))
+    proc = start_service(cfg_path, notify_path)
+    try:
+        feeder.start()
+        assert wait_for(lambda: "READY=1" in drain(notify), 20)
+        time.sleep(3.0)
+        proc.kill()  # SIGKILL: no flush, no footer
+        proc.wait(timeout=10)
+    finally:
+        feeder.stop.set()
+        for dev in devices.values():
+            dev.close()
+    out = tmp_path / "replay.csv"
+    rc = subprocess.run(
+        [sys.executable, "-m", "runtime.cli", "replay", str(rec), "--out", str(out),
+         "--no-progress"],
+        cwd=REPO, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert rc.returncode == 0, rc.stderr
+    rows = out.read_text().splitlines()
+    # About 3 s of data at 50 Hz for one pair, minus at most the unflushed last 0.2 s.
+    assert len(rows) > 100, rc.stderr
