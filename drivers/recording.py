@@ -74,8 +74,12 @@ JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
 }
 
 _MAGIC = b"\x89MCAP0\r\n"
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": None}
-_RESERVED_METADATA = ("format", "format_version")
+_COMPRESSION = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
+_RESERVED_METADATA = ("format", "format_version", "part")
 _MAX_CHUNK_BYTES = 1 << 30  # an uncompressed size above this is taken as a corrupt header
 _DEVICE_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
@@ -201,12 +205,9 @@ class RecordingWriter:
         target = self.path if self._rotate_bytes is None else part_path(self.path, self._part)
         self._file = open(target, "wb")
         self.files.append(target)
-        writer_kwargs: dict[str, Any] = {"chunk_size": self._chunk_bytes}
-        if self._compression is None:
-            writer_kwargs["compression"] = CompressionType.NONE
-        else:
-            writer_kwargs["compression"] = self._compression
-        self._writer = Writer(self._file, **writer_kwargs)
+        self._writer = Writer(
+            self._file, chunk_size=self._chunk_bytes, compression=self._compression
+        )
         self._writer.start(profile=PROFILE, library=f"relpose/{FORMAT_VERSION}")
         part_meta = dict(self._metadata)
         if self._rotate_bytes is not None:
@@ -258,12 +259,12 @@ class RecordingWriter:
         if now_s - self._last_flush_s >= self._flush_interval_s:
             self._writer.flush()  # closes the chunk in progress and flushes the file
             self._last_flush_s = now_s
-            if self._rotate_bytes is not None and self._file.tell() >= self._rotate_bytes:
-                self._close_part()
-                self._part += 1
-                self._open_part()
         else:
             self._file.flush()  # completed chunks reach the OS right away
+        if self._rotate_bytes is not None and self._file.tell() >= self._rotate_bytes:
+            self._close_part()
+            self._part += 1
+            self._open_part()
 
     # -- public API ---------------------------------------------------------------------------
 

@@ -276,7 +276,7 @@ def test_rotation_parts_read_as_one_recording(tmp_path: Path) -> None:
     rng = random.Random(3)
     sent = []
     with RecordingWriter(
-        path, config_yaml=CONFIG_YAML, rotate_bytes=20_000, flush_interval_s=0.0
+        path, config_yaml=CONFIG_YAML, rotate_bytes=20_000, chunk_bytes=4_000
     ) as w:
         w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
         for i in range(400):
