@@ -103,6 +103,14 @@ class Session:
                 out += self._route(state, measurements)
         return out
 
+    def feed_measurements(self, device: str, measurements: list[Any]) -> list[PairEstimate]:
+        """Push already-decoded records of ``device`` (e.g. received over the fleet link)."""
+        state = self.devices.get(device)
+        if state is None:
+            self.counters["measurements_unknown_device"] += 1
+            return []
+        return self._route(state, list(measurements)) if measurements else []
+
     def feed_all(self, chunks: Iterable[tuple[str, int, bytes]]) -> list[PairEstimate]:
         """Feed ``(device, host_time_ns, data)`` chunks in order, then flush."""
         out: list[PairEstimate] = []
