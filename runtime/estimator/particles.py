@@ -1,0 +1,415 @@
+"""Eq. 3-6 (Algorithm 1): a particle filter per robot, updated with relative poses.
+
+Each robot carries S weighted particles of its planar pose in a common frame. The gauge: the
+reference robot (default: the first) is not filtered; its pose is its odometry-propagated pose
+(a single deterministic particle, starting at the origin), so every other robot's particles
+live in a frame attached to the reference's dead reckoning. Relative poses are gauge-invariant,
+so this choice only fixes the frame; the reference's odometry noise ends up in its peers'
+motion noise.
+
+- Prediction (Eq. 4): ``x^(s) ← x^(s) · (dx, dy, dθ)`` then additive noise N(0, σ_d²) on x
+  and y and N(0, σ_θ²) on θ. For dy = 0 and dx ≥ 0 this is exactly Eq. 4
+  (Δd = √(dx² + dy²) along θ^(t-1)); composing the full increment also handles lateral motion
+  and reversing, which Eq. 4 would move forwards. Without odometry for an interval the particles
+  diffuse with a speed bound (σ = max_speed · dt).
+- Update (Eq. 5-6): for a measurement T_i_j (T̄ of Eq. 1 or T̂ of Eq. 2: the caller chooses what
+  it passes), robot i's particles are weighted by the likelihood of T_i_j given
+  ``x_i^(s)^-1 · x̂_j`` with x̂_j the peer's current mean, and robot j's by that of T_j_i. With
+  ``lambda_is="variance"`` (Eq. 6 as written) d² = (Δx² + Δy²)/λ_d + Δθ²/λ_θ; with ``"std"``
+  (the text of Eq. 5) the λ are squared. With ``use_covariance`` the Mahalanobis distance uses
+  the measurement's covariance plus the peer's particle covariance instead.
+- Resampling: systematic, when the effective sample size falls below ``ess_threshold · S``,
+  then optional roughening (Gordon et al. 1993) against sample impoverishment.
+
+Pure: randomness only from the ``numpy.random.Generator`` passed in.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from runtime.estimator.window import (
+    Constraint,
+    RelativeEstimate,
+    _inverse,
+    _valid_covariance,
+    _valid_pose,
+)
+from runtime.geometry import compose
+
+FloatArray = NDArray[np.float64]
+
+
+_TWO_PI = 2.0 * math.pi
+
+
+def _wrap(theta: FloatArray) -> FloatArray:
+    """wrap_angle for the hot path (floor instead of the slower float modulo)."""
+    return theta - _TWO_PI * np.floor((theta + math.pi) * (1.0 / _TWO_PI))
+
+
+def _compose_stack(a: FloatArray, b: FloatArray) -> FloatArray:
+    """a · b for a (S, 3) and b (3,) or (S, 3)."""
+    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[:, 0] = a[:, 0] + c * b[..., 0] - s * b[..., 1]
+    out[:, 1] = a[:, 1] + s * b[..., 0] + c * b[..., 1]
+    out[:, 2] = _wrap(a[:, 2] + b[..., 2])
+    return out
+
+
+def _between_stack(a: FloatArray, b: FloatArray) -> FloatArray:
+    """a^-1 · b for a (S, 3) or (1, 3) and b (3,) or (S, 3)."""
+    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
+    dx = b[..., 0] - a[:, 0]
+    dy = b[..., 1] - a[:, 1]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[:, 0] = c * dx + s * dy
+    out[:, 1] = c * dy - s * dx
+    out[:, 2] = _wrap(b[..., 2] - a[:, 2])
+    return out
+
+
+def systematic_resample(weights: FloatArray, rng: np.random.Generator) -> NDArray[np.intp]:
+    """Systematic resampling: indices drawn at (u + k)/S with one uniform u.
+
+    Same algorithm as ``filterpy.monte_carlo.systematic_resample``, which draws u from numpy's
+    global random state (forbidden here) and loops in Python; this one takes the Generator.
+    """
+    n = weights.shape[0]
+    positions = (rng.random() + np.arange(n)) / n
+    cumulative = np.cumsum(weights)
+    cumulative[-1] = 1.0
+    return np.searchsorted(cumulative, positions, side="right").astype(np.intp)
+
+
+def effective_sample_size(weights: FloatArray) -> float:
+    """ESS = 1 / Σ w² of normalized weights."""
+    return float(1.0 / np.sum(weights * weights))
+
+
+def weighted_pose_stats(samples: FloatArray, weights: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Weighted mean (circular mean for θ) and covariance of pose samples (S, 3)."""
+    mean = weights @ samples
+    mean[2] = math.atan2(weights @ np.sin(samples[:, 2]), weights @ np.cos(samples[:, 2]))
+    dev = samples - mean
+    dev[:, 2] = _wrap(dev[:, 2])
+    cov = (dev.T * weights) @ dev
+    return mean, 0.5 * (cov + cov.T)
+
+
+def _as_measurements(measurements: Any) -> Iterable[Any]:
+    """Accept a list of (i, j, T, cov) or a window output {(i, j): (T, cov)}."""
+    if isinstance(measurements, Mapping):
+        return [(i, j, v[0], v[1]) for (i, j), v in measurements.items()]
+    return measurements or ()
+
+
+class RelativeParticleFilter:
+    """Particle filter of Eq. 3-6 over all robots; outputs T_i_j for every pair i < j.
+
+    Parameters (defaults from the paper, Sect. IV-A): ``particles`` S = 500, ``sigma_d_m``
+    σ_d = 0.1, ``sigma_theta_rad`` σ_θ = 0.05 (per prediction step), ``lambda_d`` = 1.0,
+    ``lambda_theta`` = 0.1 read as ``lambda_is`` ("variance": Eq. 6, or "std": Eq. 5).
+    ``use_covariance`` replaces λ by the measurement covariance (+ the peer's particle
+    covariance). ``ess_threshold`` is a fraction of S. ``roughening`` is Gordon's K (0 = off).
+    ``max_speed`` (m/s, rad/s) bounds the diffusion without odometry. ``init_spread`` scales the
+    measurement covariance (or λ) of the Gaussian a new robot's particles are drawn from.
+    """
+
+    def __init__(
+        self,
+        robot_ids: Sequence[str],
+        rng: np.random.Generator,
+        *,
+        particles: int = 500,
+        sigma_d_m: float = 0.1,
+        sigma_theta_rad: float = 0.05,
+        lambda_d: float = 1.0,
+        lambda_theta: float = 0.1,
+        lambda_is: str = "variance",
+        use_covariance: bool = False,
+        ess_threshold: float = 0.5,
+        roughening: float = 0.0,
+        max_speed: tuple[float, float] = (0.5, 1.0),
+        init_spread: float = 1.0,
+        reference: str | None = None,
+    ) -> None:
+        self.robot_ids = tuple(robot_ids)
+        if not self.robot_ids or len(set(self.robot_ids)) != len(self.robot_ids):
+            raise ValueError(f"robot_ids must be distinct and non-empty: {robot_ids!r}")
+        if lambda_is not in ("variance", "std"):
+            raise ValueError(f"lambda_is must be 'variance' or 'std', got {lambda_is!r}")
+        if particles < 1:
+            raise ValueError(f"particles must be >= 1, got {particles}")
+        self.reference = self.robot_ids[0] if reference is None else reference
+        if self.reference not in self.robot_ids:
+            raise ValueError(f"reference {self.reference!r} is not one of {self.robot_ids}")
+        self.rng = rng
+        self.n_particles = int(particles)
+        self.sigma_d_m = float(sigma_d_m)
+        self.sigma_theta_rad = float(sigma_theta_rad)
+        var_d = lambda_d if lambda_is == "variance" else lambda_d**2
+        var_t = lambda_theta if lambda_is == "variance" else lambda_theta**2
+        self.lambda_cov = np.diag([var_d, var_d, var_t]).astype(float)
+        self.use_covariance = bool(use_covariance)
+        self.ess_threshold = float(ess_threshold)
+        self.roughening = float(roughening)
+        self.max_speed = (float(max_speed[0]), float(max_speed[1]))
+        self.init_spread = float(init_spread)
+        self._counters: dict[str, int] = {}
+        self._ref_pose = np.zeros(3)
+        self._particles: dict[str, FloatArray] = {}  # robot -> (S, 3), initialized robots
+        self._log_w: dict[str, FloatArray] = {}
+        self._last_t_s: float | None = None
+
+    # --------------------------------------------------------------- plumbing
+    def _count(self, name: str, n: int = 1) -> None:
+        self._counters[name] = self._counters.get(name, 0) + n
+
+    def counters(self) -> dict[str, int]:
+        """Diagnostics: epochs, resamplings, initializations, skipped inputs by reason."""
+        return dict(self._counters)
+
+    def reset_robot(self, robot: str) -> None:
+        """Forget a robot's particles; it is re-initialized from its next measurement."""
+        if robot == self.reference:
+            self._ref_pose = np.zeros(3)
+            self._particles.clear()
+            self._log_w.clear()
+        else:
+            self._particles.pop(robot, None)
+            self._log_w.pop(robot, None)
+        self._count("robot_resets")
+
+    def initialized(self, robot: str) -> bool:
+        """Whether a robot has a pose belief (the reference always has)."""
+        return robot == self.reference or robot in self._particles
+
+    def weights(self, robot: str) -> FloatArray:
+        """Normalized particle weights of a non-reference robot."""
+        return _normalize(self._log_w[robot])
+
+    def particles(self, robot: str) -> FloatArray:
+        """Particle poses (S, 3) of a robot (the reference: its single pose, repeated)."""
+        if robot == self.reference:
+            return np.broadcast_to(self._ref_pose, (self.n_particles, 3)).copy()
+        return self._particles[robot].copy()
+
+    # ------------------------------------------------------------- prediction
+    def predict(self, odometry: Mapping[str, Any], dt_s: float) -> None:
+        """Motion model of Eq. 4 for every robot over ``dt_s`` seconds."""
+        odometry = odometry or {}
+        for robot in self.robot_ids:
+            delta = self._delta(odometry.get(robot))
+            if robot == self.reference:
+                if delta is not None:
+                    self._ref_pose = compose(self._ref_pose, delta)
+                continue
+            parts = self._particles.get(robot)
+            if parts is None:
+                continue
+            if delta is None:
+                sig_xy = max(self.sigma_d_m, self.max_speed[0] * dt_s)
+                sig_th = max(self.sigma_theta_rad, self.max_speed[1] * dt_s)
+            else:
+                parts = _compose_stack(parts, delta)
+                sig_xy, sig_th = self.sigma_d_m, self.sigma_theta_rad
+            noise = self.rng.standard_normal((self.n_particles, 3))
+            parts[:, :2] += sig_xy * noise[:, :2]
+            parts[:, 2] = _wrap(parts[:, 2] + sig_th * noise[:, 2])
+            self._particles[robot] = parts
+
+    def _delta(self, inc: Any) -> FloatArray | None:
+        if inc is None:
+            return None
+        if bool(getattr(inc, "discontinuity", False)):
+            self._count("odometry_discontinuities")
+            return None
+        delta = _valid_pose(getattr(inc, "delta", inc))
+        if delta is None:
+            self._count("odometry_invalid")
+        return delta
+
+    # ----------------------------------------------------------------- update
+    def _mean(self, robot: str) -> tuple[FloatArray, FloatArray]:
+        if robot == self.reference:
+            return self._ref_pose.copy(), np.zeros((3, 3))
+        return weighted_pose_stats(self._particles[robot], _normalize(self._log_w[robot]))
+
+    def _valid(self, measurements: Any) -> list[Constraint]:
+        good: list[Constraint] = []
+        for item in _as_measurements(measurements):
+            try:
+                robot_i, robot_j, pose, cov = item
+            except (TypeError, ValueError):
+                self._count("measurements_invalid")
+                continue
+            pose = _valid_pose(pose)
+            cov = _valid_covariance(cov) if self.use_covariance or cov is not None else None
+            if robot_i not in self.robot_ids or robot_j not in self.robot_ids:
+                self._count("measurements_unknown_robot")
+            elif robot_i == robot_j or pose is None or (cov is None and self.use_covariance):
+                self._count("measurements_invalid")
+            else:
+                good.append(Constraint(robot_i, robot_j, pose, cov))
+        return good
+
+    def _initialize(self, robot: str, origin: FloatArray, pose_o_r: FloatArray, cov: Any) -> None:
+        """Draw a new robot's particles around origin · T_origin_robot."""
+        base = self.lambda_cov if cov is None or not self.use_covariance else cov
+        chol = np.linalg.cholesky(base * self.init_spread**2 + 1e-12 * np.eye(3))
+        local = pose_o_r + self.rng.standard_normal((self.n_particles, 3)) @ chol.T
+        self._particles[robot] = compose(origin, local)
+        self._log_w[robot] = np.zeros(self.n_particles)
+        self._count("initializations")
+
+    def initialize_from(self, constraints: Iterable[Constraint]) -> None:
+        """Initialize robots reachable through a constraint from an initialized peer."""
+        for m in constraints:
+            if self.initialized(m.robot_i) and not self.initialized(m.robot_j):
+                self._initialize(m.robot_j, self._mean(m.robot_i)[0], m.pose_i_j, m.covariance)
+            elif self.initialized(m.robot_j) and not self.initialized(m.robot_i):
+                cov = None if m.covariance is None else _inverse_cov(m.pose_i_j, m.covariance)
+                self._initialize(m.robot_i, self._mean(m.robot_j)[0], _inverse(m.pose_i_j), cov)
+
+    def update(self, measurements: Any) -> None:
+        """Weight update of Eq. 5-6 with relative poses, then resampling when ESS is low.
+
+        ``measurements``: ``(robot_i, robot_j, T_i_j, covariance)`` items or a window output
+        mapping. Peers' means are taken once, before any weight changes (order-independent).
+        """
+        good = self._valid(measurements)
+        self.initialize_from(good)
+        means = {r: self._mean(r) for r in self.robot_ids if self.initialized(r)}
+        for m in good:
+            if m.robot_i not in means or m.robot_j not in means:
+                self._count("measurements_uninitialized")
+                continue
+            self._weigh(m.robot_i, m.robot_j, m.pose_i_j, m.covariance, means)
+            self._weigh(m.robot_j, m.robot_i, _inverse(m.pose_i_j), m.covariance, means, True)
+        for robot in list(self._particles):
+            self._maybe_resample(robot)
+
+    def _weigh(
+        self,
+        robot: str,
+        peer: str,
+        t_r_p: FloatArray,
+        cov: FloatArray | None,
+        means: dict[str, tuple[FloatArray, FloatArray]],
+        inverted: bool = False,
+    ) -> None:
+        """log w += −½ d²(T_r_p, x_r^(s)^-1 · x̂_p)  (Eq. 5-6)."""
+        if robot == self.reference:
+            return
+        parts = self._particles[robot]
+        peer_mean, peer_cov = means[peer]
+        pred = _between_stack(parts, peer_mean)  # (S, 3): T_r_p per particle
+        err = t_r_p - pred
+        err[:, 2] = _wrap(err[:, 2])
+        if self.use_covariance and cov is not None:
+            meas_cov = cov
+            if inverted:  # covariance of T_j_i from that of T_i_j (first order)
+                meas_cov = _inverse_cov(_inverse(t_r_p), cov)
+            c = math.cos(means[robot][0][2])
+            s = math.sin(means[robot][0][2])
+            rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+            total = meas_cov + rot @ peer_cov @ rot.T
+        else:
+            total = self.lambda_cov
+        info = np.linalg.inv(total)
+        d2 = ((err @ info) * err).sum(axis=1)
+        self._log_w[robot] = self._log_w[robot] - 0.5 * d2
+
+    def _maybe_resample(self, robot: str) -> None:
+        w = _normalize(self._log_w[robot])
+        if effective_sample_size(w) >= self.ess_threshold * self.n_particles:
+            self._log_w[robot] = np.log(np.maximum(w, 1e-300))
+            return
+        idx = systematic_resample(w, self.rng)
+        parts = self._particles[robot][idx]
+        if self.roughening > 0.0:
+            spread = np.ptp(parts, axis=0)
+            spread[2] = min(spread[2], math.pi)
+            sigma = self.roughening * spread * self.n_particles ** (-1.0 / 3.0)
+            parts = parts + self.rng.standard_normal(parts.shape) * sigma
+            parts[:, 2] = _wrap(parts[:, 2])
+        self._particles[robot] = parts
+        self._log_w[robot] = np.zeros(self.n_particles)
+        self._count("resamples")
+
+    # ----------------------------------------------------------------- output
+    def estimates(self) -> dict[tuple[str, str], RelativeEstimate]:
+        """T_i_j for every pair i < j whose robots are initialized: particle mean, covariance.
+
+        Samples pair particle s of i with particle s of j (independent filters), weighted by
+        the product of their weights; θ uses the circular mean.
+        """
+        out: dict[tuple[str, str], RelativeEstimate] = {}
+        for a, ri in enumerate(self.robot_ids):
+            for rj in self.robot_ids[a + 1 :]:
+                if not (self.initialized(ri) and self.initialized(rj)):
+                    continue
+                samples = _between_stack(self._samples(ri), self._samples(rj))
+                w = self._sample_weights(ri) * self._sample_weights(rj)
+                mean, cov = weighted_pose_stats(samples, w / w.sum())
+                out[(ri, rj)] = RelativeEstimate(mean, cov)
+        return out
+
+    def _samples(self, robot: str) -> FloatArray:
+        if robot == self.reference:
+            return self._ref_pose[None, :]
+        return self._particles[robot]
+
+    def _sample_weights(self, robot: str) -> FloatArray:
+        if robot == self.reference:
+            return np.ones(1)
+        return _normalize(self._log_w[robot])
+
+    def step(
+        self, t_s: float, odometry: Mapping[str, Any], measurements: Any
+    ) -> dict[tuple[str, str], RelativeEstimate]:
+        """Algorithm 1 for one epoch: predict with odometry, update, resample, estimate.
+
+        A time that does not advance is counted and skipped (the current estimates are
+        returned). Never raises on bad input.
+        """
+        try:
+            t_s = float(t_s)
+        except (TypeError, ValueError):
+            t_s = math.nan
+        if not math.isfinite(t_s) or (self._last_t_s is not None and t_s <= self._last_t_s):
+            self._count("time_not_advancing")
+            return self.estimates()
+        dt_s = 0.0 if self._last_t_s is None else t_s - self._last_t_s
+        self._last_t_s = t_s
+        self.predict(odometry, dt_s)
+        self.update(measurements)
+        self._count("epochs")
+        return self.estimates()
+
+
+def _normalize(log_w: FloatArray) -> FloatArray:
+    w = np.exp(log_w - np.max(log_w))
+    return w / w.sum()
+
+
+def _inverse_cov(pose_i_j: FloatArray, cov_i_j: FloatArray) -> FloatArray:
+    """Covariance in (x, y, θ) of T_j_i = T_i_j^-1 given that of T_i_j (first order)."""
+    x, y, theta = pose_i_j
+    c, s = math.cos(theta), math.sin(theta)
+    # T_j_i = (−Rᵀ t, −θ): d/dt = −Rᵀ, d/dθ = (−dRᵀ/dθ t, −1)
+    jac = np.array(
+        [
+            [-c, -s, s * x - c * y],
+            [s, -c, c * x + s * y],
+            [0.0, 0.0, -1.0],
+        ]
+    )
+    return jac @ cov_i_j @ jac.T

@@ -1,0 +1,149 @@
+"""Baseline [10] of the paper: the particle filter weighted directly by the UWB ranges.
+
+Same robots, gauge, motion model (Eq. 4), resampling and output as
+:class:`runtime.estimator.particles.RelativeParticleFilter`; only the update differs. For a
+pair (i, j) with ranges r_m between nodes ``idx_i[m]`` of i and ``idx_j[m]`` of j, robot i's
+particles are weighted by
+
+    log w^(s) += −Σ_m ρ((r_m − d(x_i^(s)^-1 · x̂_j, C_i^k, C_j^l)) / σ_m)
+
+with ``runtime.geometry.node_ranges`` on the particle stack (3-D node offsets), x̂_j the peer's
+current mean, and ρ the Huber loss (robust against NLOS outliers; ``huber_k=None`` gives the
+plain Gaussian ½z²). Symmetrically for robot j with x̂_i. The peer's position uncertainty is
+added to σ_m² (its mean horizontal variance).
+
+Initialization without a prior: a robot's particles are spread on a ring around an
+initialized peer at the mean measured range (± its spread plus ``ring_sigma_m``), with uniform
+bearing and heading; or, if the caller passes Eq. 1 constraints, from those.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from runtime.estimator.particles import (
+    RelativeParticleFilter,
+    _between_stack,
+    _compose_stack,
+)
+from runtime.estimator.tight_window import PairRanges, valid_pair_ranges
+from runtime.estimator.window import RelativeEstimate
+from runtime.geometry import node_ranges
+
+FloatArray = NDArray[np.float64]
+
+
+class RangeParticleFilter(RelativeParticleFilter):
+    """PF of reference [10]: Eq. 4 motion, weights from the UWB ranges (robust Gaussian).
+
+    Extra parameters: ``huber_k`` (standard deviations, ``None`` = Gaussian), ``ring_sigma_m``
+    (radial spread of the ring initialization). Everything else as the parent.
+    """
+
+    def __init__(
+        self,
+        robot_ids: Iterable[str],
+        rng: np.random.Generator,
+        *,
+        huber_k: float | None = 3.0,
+        ring_sigma_m: float = 0.3,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(tuple(robot_ids), rng, **kwargs)
+        self.huber_k = None if huber_k is None else float(huber_k)
+        self.ring_sigma_m = float(ring_sigma_m)
+
+    def _ring_initialize(self, robot: str, peer: str, ranges: PairRanges) -> None:
+        """Particles on a ring of the measured range around the peer, bearing/heading uniform."""
+        centre = self._mean(peer)[0]
+        radius_m = float(np.mean(ranges.range_m))
+        spread_m = float(np.std(ranges.range_m)) + self.ring_sigma_m
+        n = self.n_particles
+        radius = np.abs(radius_m + spread_m * self.rng.standard_normal(n))
+        bearing = self.rng.uniform(-math.pi, math.pi, n)
+        local = np.column_stack(
+            [
+                radius * np.cos(bearing),
+                radius * np.sin(bearing),
+                self.rng.uniform(-math.pi, math.pi, n),
+            ]
+        )
+        self._particles[robot] = _compose_stack(np.broadcast_to(centre, (n, 3)), local)
+        self._log_w[robot] = np.zeros(n)
+        self._count("ring_initializations")
+
+    def update_ranges(self, ranges: Iterable[Any]) -> None:
+        """Weight update from pair ranges, then resampling when the ESS is low."""
+        good: list[PairRanges] = []
+        for item in ranges or ():
+            clean, dropped, reason = valid_pair_ranges(item, self.robot_ids)
+            if dropped:
+                self._count(reason, dropped)
+            if clean is not None:
+                good.append(clean)
+        for pr in good:
+            if self.initialized(pr.robot_i) and not self.initialized(pr.robot_j):
+                self._ring_initialize(pr.robot_j, pr.robot_i, pr)
+            elif self.initialized(pr.robot_j) and not self.initialized(pr.robot_i):
+                self._ring_initialize(pr.robot_i, pr.robot_j, pr)
+        means = {r: self._mean(r) for r in self.robot_ids if self.initialized(r)}
+        for pr in good:
+            if pr.robot_i not in means or pr.robot_j not in means:
+                self._count("ranges_uninitialized")
+                continue
+            for robot, peer, first in (
+                (pr.robot_i, pr.robot_j, True),
+                (pr.robot_j, pr.robot_i, False),
+            ):
+                if robot == self.reference:
+                    continue
+                parts = self._particles[robot]
+                peer_mean, peer_cov = means[peer]
+                if first:  # T_i_j per particle of i
+                    t_ij = _between_stack(parts, peer_mean)
+                else:  # T_i_j = x̂_i^-1 · x_j^(s)
+                    t_ij = _between_stack(peer_mean[None, :], parts)
+                predicted = node_ranges(t_ij, pr.nodes_i, pr.nodes_j, pr.idx_i, pr.idx_j)
+                var = np.square(pr.sigma_m) + 0.5 * (peer_cov[0, 0] + peer_cov[1, 1])
+                z = (pr.range_m - predicted) / np.sqrt(var)
+                self._log_w[robot] = self._log_w[robot] - _loss(z, self.huber_k).sum(axis=1)
+        for robot in list(self._particles):
+            self._maybe_resample(robot)
+
+    def step(  # type: ignore[override]
+        self,
+        t_s: float,
+        odometry: Mapping[str, Any],
+        ranges: Iterable[Any],
+        initial: Any = None,
+    ) -> dict[tuple[str, str], RelativeEstimate]:
+        """One epoch: predict (Eq. 4), initialize from ``initial`` constraints if given, weigh by
+        the ranges, resample, estimate. Never raises on bad input."""
+        try:
+            t_s = float(t_s)
+        except (TypeError, ValueError):
+            t_s = math.nan
+        if not math.isfinite(t_s) or (self._last_t_s is not None and t_s <= self._last_t_s):
+            self._count("time_not_advancing")
+            return self.estimates()
+        dt_s = 0.0 if self._last_t_s is None else t_s - self._last_t_s
+        self._last_t_s = t_s
+        self.predict(odometry, dt_s)
+        if initial is not None:
+            self.initialize_from(self._valid(initial))
+        self.update_ranges(ranges)
+        self._count("epochs")
+        return self.estimates()
+
+
+def _loss(z: FloatArray, huber_k: float | None) -> FloatArray:
+    """Huber ρ(z) (or ½z² when ``huber_k`` is None), elementwise."""
+    if huber_k is None:
+        return 0.5 * z * z
+    a = np.abs(z)
+    return np.where(a <= huber_k, 0.5 * z * z, huber_k * a - 0.5 * huber_k * huber_k)

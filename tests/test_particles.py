@@ -1,0 +1,232 @@
+"""Particle filter of Eq. 3-6 and the range-weighted baseline [10], on synthetic trajectories."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from runtime.estimator.particles import (
+    RelativeParticleFilter,
+    effective_sample_size,
+    systematic_resample,
+    weighted_pose_stats,
+)
+from runtime.estimator.range_pf import RangeParticleFilter
+from runtime.estimator.tight_window import PairRanges
+from runtime.estimator.window import Increment, RelativeEstimate
+from runtime.geometry import between, compose, node_ranges, wrap_angle
+
+ODO_SIGMA = np.array([0.01, 0.01, 0.005])
+MEAS_SIGMA = np.array([0.1, 0.1, 0.05])
+NODES = np.array(
+    [[0.25, 0.25, 0.30], [-0.25, 0.25, 0.30], [-0.25, -0.25, 0.40], [0.25, -0.25, 0.30]]
+)
+IDX_I, IDX_J = (a.ravel() for a in np.meshgrid(range(4), range(4), indexing="ij"))
+
+
+def trajectories(n: int, robots: int = 3, dt_s: float = 0.1) -> dict[str, np.ndarray]:
+    out = {}
+    for r in range(robots):
+        pose = np.array([1.5 * r, 0.8 * r, 0.4 * r])
+        path = [pose]
+        for k in range(n - 1):
+            pose = compose(pose, [0.2 * dt_s, 0.0, 0.4 * np.sin(0.07 * k + r) * dt_s])
+            path.append(pose)
+        out[str(r + 1)] = np.array(path)
+    return out
+
+
+def epochs(paths, rng):
+    """(t_s, odometry, relative-pose measurements, pair ranges) per epoch."""
+    ids = list(paths)
+    for k in range(len(paths[ids[0]])):
+        odo = {
+            r: None
+            if k == 0
+            else Increment(between(paths[r][k - 1], paths[r][k]) + rng.normal(0.0, ODO_SIGMA))
+            for r in ids
+        }
+        meas, ranges = [], []
+        for a in range(len(ids)):
+            for b in range(a + 1, len(ids)):
+                t = between(paths[ids[a]][k], paths[ids[b]][k])
+                meas.append(
+                    (ids[a], ids[b], t + rng.normal(0.0, MEAS_SIGMA), np.diag(MEAS_SIGMA**2))
+                )
+                r = node_ranges(t, NODES, NODES, IDX_I, IDX_J) + rng.normal(0.0, 0.05, 16)
+                ranges.append(PairRanges(ids[a], ids[b], NODES, NODES, IDX_I, IDX_J, r, 0.05))
+        yield 0.1 * k, odo, meas, ranges
+
+
+def errors(paths, k, out):
+    errs = []
+    for (i, j), (pose, cov) in out.items():
+        e = pose - between(paths[i][k], paths[j][k])
+        e[2] = wrap_angle(e[2])
+        errs.append((e, cov))
+    return errs
+
+
+def test_pf_converges_on_synthetic_trajectory():
+    paths = trajectories(200)
+    pf = RelativeParticleFilter(list(paths), np.random.default_rng(1))
+    trans, rot = [], []
+    for k, (t_s, odo, meas, _r) in enumerate(epochs(paths, np.random.default_rng(2))):
+        out = pf.step(t_s, odo, meas)
+        assert set(out) == {("1", "2"), ("1", "3"), ("2", "3")}
+        if k >= 50:
+            for e, _c in errors(paths, k, out):
+                trans.append(np.hypot(e[0], e[1]))
+                rot.append(abs(e[2]))
+    assert np.mean(trans) < 0.10
+    assert np.mean(rot) < 0.05
+    assert pf.counters()["resamples"] > 0
+
+
+def test_pf_with_measurement_covariance_is_consistent():
+    paths = trajectories(200)
+    pf = RelativeParticleFilter(
+        list(paths),
+        np.random.default_rng(4),
+        use_covariance=True,
+        sigma_d_m=0.02,
+        sigma_theta_rad=0.01,
+        roughening=0.1,
+    )
+    nees = []
+    for k, (t_s, odo, meas, _r) in enumerate(epochs(paths, np.random.default_rng(5))):
+        out = pf.step(t_s, odo, meas)
+        if k >= 50:
+            nees += [e @ np.linalg.solve(c, e) for e, c in errors(paths, k, out)]
+    assert 1.5 < np.mean(nees) < 5.0
+
+
+def test_same_seed_same_output_other_seed_differs():
+    paths = trajectories(40)
+    data = list(epochs(paths, np.random.default_rng(7)))
+
+    def run(seed):
+        pf = RelativeParticleFilter(list(paths), np.random.default_rng(seed), particles=200)
+        return [pf.step(t, o, m) for t, o, m, _r in data][-1]
+
+    a, b, c = run(3), run(3), run(4)
+    for pair in a:
+        np.testing.assert_array_equal(a[pair].pose_i_j, b[pair].pose_i_j)
+        np.testing.assert_array_equal(a[pair].covariance, b[pair].covariance)
+    assert any(not np.array_equal(a[p].pose_i_j, c[p].pose_i_j) for p in a)
+
+
+def _initialized_pair(seed=0, **kw):
+    pf = RelativeParticleFilter(["1", "2"], np.random.default_rng(seed), particles=300, **kw)
+    pf.step(0.0, {}, [("1", "2", np.array([2.0, 0.0, 0.0]), np.diag(MEAS_SIGMA**2))])
+    return pf
+
+
+def test_resampling_triggers_by_effective_sample_size():
+    pf = _initialized_pair(ess_threshold=0.5)
+    before = pf.counters().get("resamples", 0)
+    # a sharp, offset measurement makes the weights degenerate: ESS collapses, resample
+    pf.step(0.1, {}, [("1", "2", np.array([2.3, 0.1, 0.05]), np.diag(MEAS_SIGMA**2))])
+    assert pf.counters()["resamples"] == before + 1
+    np.testing.assert_allclose(pf.weights("2"), 1.0 / 300)
+    # never below a zero threshold: weights are kept instead
+    pf0 = _initialized_pair(ess_threshold=0.0)
+    pf0.step(0.1, {}, [("1", "2", np.array([2.3, 0.1, 0.05]), np.diag(MEAS_SIGMA**2))])
+    assert pf0.counters().get("resamples", 0) == 0
+    assert effective_sample_size(pf0.weights("2")) < 150
+
+
+@pytest.mark.parametrize("lambda_is", ["variance", "std"])
+def test_update_follows_eq_5_6_with_chosen_lambda_reading(lambda_is):
+    pf = _initialized_pair(ess_threshold=0.0, lambda_is=lambda_is, lambda_d=0.5, lambda_theta=0.1)
+    parts = pf.particles("2")
+    w0 = pf.weights("2")
+    t_hat = np.array([2.1, -0.1, 0.03])
+    pf.update([("1", "2", t_hat, None)])
+    # robot 2 is weighted in its own frame (Algorithm 1: robot i uses T_i_j): T̂_2_1 vs x_2^-1 x_1
+    pred = between(parts, np.zeros(3))
+    e = between(t_hat, np.zeros(3)) - pred
+    e[:, 2] = wrap_angle(e[:, 2])
+    ld, lt = (0.5, 0.1) if lambda_is == "variance" else (0.25, 0.01)
+    d2 = (e[:, 0] ** 2 + e[:, 1] ** 2) / ld + e[:, 2] ** 2 / lt
+    expected = w0 * np.exp(-0.5 * (d2 - d2.min()))
+    np.testing.assert_allclose(pf.weights("2"), expected / expected.sum(), rtol=1e-9)
+
+
+def test_accepts_window_output_mapping_like_constraint_list():
+    cov = np.diag(MEAS_SIGMA**2)
+    a, b = _initialized_pair(seed=9), _initialized_pair(seed=9)
+    t = np.array([2.05, 0.02, 0.01])
+    a.step(0.1, {}, [("1", "2", t, cov)])
+    b.step(0.1, {}, {("1", "2"): RelativeEstimate(t, cov)})
+    np.testing.assert_array_equal(a.particles("2"), b.particles("2"))
+
+
+def test_systematic_resample_counts_follow_weights():
+    rng = np.random.default_rng(0)
+    w = rng.random(400) ** 3
+    w /= w.sum()
+    idx = systematic_resample(w, rng)
+    counts = np.bincount(idx, minlength=400)
+    assert counts.sum() == 400
+    assert np.all(np.abs(counts - 400 * w) <= 1.0 + 1e-9)
+
+
+def test_circular_mean_across_the_wrap():
+    samples = np.array([[0.0, 0.0, np.pi - 0.01], [0.0, 0.0, -np.pi + 0.01]])
+    mean, cov = weighted_pose_stats(samples, np.array([0.5, 0.5]))
+    assert abs(wrap_angle(mean[2] - np.pi)) < 1e-9
+    assert cov[2, 2] == pytest.approx(1e-4)
+
+
+def test_bad_input_counted_and_reset_reinitializes():
+    pf = _initialized_pair()
+    cov = np.diag(MEAS_SIGMA**2)
+    pf.step(
+        0.1,
+        {"1": Increment(np.array([np.nan, 0, 0])), "2": "junk"},
+        [("1", "9", np.zeros(3), cov), ("1", "2", [np.inf, 0, 0], cov), 42],
+    )
+    pf.step(0.05, {}, [])
+    c = pf.counters()
+    assert c["measurements_unknown_robot"] == 1
+    assert c["measurements_invalid"] == 2
+    assert c["odometry_invalid"] == 2
+    assert c["time_not_advancing"] == 1
+    pf.reset_robot("2")
+    assert not pf.initialized("2") and ("1", "2") not in pf.estimates()
+    out = pf.step(0.2, {}, [("1", "2", np.array([-3.0, 1.0, 2.0]), cov)])
+    assert np.hypot(*(out[("1", "2")].pose_i_j[:2] - [-3.0, 1.0])) < 1.0
+
+
+def test_range_pf_baseline_tracks_from_ring_initialization():
+    paths = trajectories(200, robots=2)
+    pf = RangeParticleFilter(
+        list(paths), np.random.default_rng(3), sigma_d_m=0.02, sigma_theta_rad=0.02, roughening=0.2
+    )
+    trans, rot = [], []
+    for k, (t_s, odo, _m, ranges) in enumerate(epochs(paths, np.random.default_rng(6))):
+        if k % 10 == 5:  # an NLOS outlier on one range every 10 epochs
+            r = ranges[0].range_m.copy()
+            r[3] += 2.0
+            ranges = [ranges[0]._replace(range_m=r)]
+        out = pf.step(t_s, odo, ranges)
+        if k >= 100:
+            for e, _c in errors(paths, k, out):
+                trans.append(np.hypot(e[0], e[1]))
+                rot.append(abs(e[2]))
+    assert pf.counters()["ring_initializations"] == 1
+    assert np.mean(trans) < 0.10
+    assert np.mean(rot) < 0.10
+
+
+def test_range_pf_counts_bad_ranges_and_uses_initial_constraints():
+    pf = RangeParticleFilter(["1", "2"], np.random.default_rng(0), particles=200)
+    t = np.array([2.0, 0.5, 0.3])
+    r = node_ranges(t, NODES, NODES, IDX_I, IDX_J)
+    r[0] = -1.0
+    pr = PairRanges("1", "2", NODES, NODES, IDX_I, IDX_J, r, 0.05)
+    out = pf.step(0.0, {}, [pr], initial=[("1", "2", t, np.diag(MEAS_SIGMA**2))])
+    assert pf.counters()["ranges_invalid"] == 1
+    assert pf.counters()["initializations"] == 1 and "ring_initializations" not in pf.counters()
+    assert np.hypot(*(out[("1", "2")].pose_i_j[:2] - t[:2])) < 0.2
