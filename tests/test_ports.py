@@ -15,6 +15,7 @@ import serial
 
 from drivers import ports
 from drivers.fake import FakeSerialDevice
+from drivers.linktrack import NLinkReader, encode_node_frame3
 from drivers.ports import PortBusyError, PortError, PortReader, open_port, register_source
 
 
@@ -299,3 +300,31 @@ def test_socket_url_reconnects_after_server_closes() -> None:
         thread.join(5.0)
     assert bytes(sink.data) == b"first-connectionsecond-connection"
     assert reader.stats()["outages"] >= 1 and reader.stats()["opens"] == 2
+
+
+def test_no_frame_hint_with_real_linktrack_decoder(caplog: pytest.LogCaptureFixture) -> None:
+    """Bytes at the wrong baud rate look like noise: hint; real NodeFrame3 frames clear it."""
+    caplog.set_level(logging.INFO, logger="drivers.ports")
+    decoder = NLinkReader()
+    with FakeSerialDevice() as dev:
+        reader = PortReader(
+            dev.path,
+            lambda data, t: decoder.feed(data, t),
+            name="uwb0",
+            no_frame_timeout_s=0.2,
+            frames_probe=lambda: decoder.frames_total,
+        )
+        with reader:
+            wait_for(lambda: reader.stats()["connected"])
+            noise = bytes([0x80, 0x00, 0xF8, 0x78]) * 8  # what a baud mismatch tends to give
+            while not reader.stats()["no_frame_warning"]:
+                dev.write(noise)
+                time.sleep(0.02)
+            assert decoder.frames_total == 0
+            frame = encode_node_frame3(
+                1, [(2, 1.5, -80.0, -78.0)], local_time_ms=1, system_time_ms=1
+            )
+            dev.write(frame)
+            wait_for(lambda: not reader.stats()["no_frame_warning"])
+    assert decoder.frames_total == 1
+    assert sum("wrong baud rate" in r.getMessage() for r in caplog.records) == 1
