@@ -22,8 +22,12 @@ from typing import Self
 
 from drivers.fake import FakeSerialDevice
 from drivers.mavlink_odometry import MavlinkOdometryEncoder
-from drivers.serial_odometry import encode_pose_sentence, encode_ticks_sentence, wheel_travel
-from runtime.geometry import between
+from drivers.serial_odometry import (
+    encode_pose_sentence,
+    encode_ticks_sentence,
+    pose_between,
+    wheel_travel,
+)
 
 PoseFn = Callable[[float], tuple[float, float, float]]
 
@@ -275,7 +279,7 @@ class FakeWheelBoard(_PtyFake):
         dt = 0.0
         if self._last is not None:
             dt = t_s - self._last[0]
-            inc = tuple(between(self._last[1], pose))
+            inc = pose_between(self._last[1], pose)
         self._last = (t_s, pose)
         if self.mode == "pose":
             v = inc[0] / dt if dt > 0 else 0.0

@@ -35,14 +35,18 @@ from pymavlink.dialects.v20 import common as mavlink2
 import drivers.net_sources  # noqa: F401
 from drivers.records import OdometrySample
 from drivers.serial_odometry import (
+    ZERO,
     Continuity,
     OdometryItem,
+    Pose,
     diff_drive_increment,
     odometry_item_json,
     parse_covariance,
+    pose_between,
+    pose_compose,
     wheel_travel,
+    wrap,
 )
-from runtime.geometry import between, compose, wrap_angle
 
 mavutil.set_dialect("common")
 
@@ -82,14 +86,14 @@ def quaternion_yaw(q: Sequence[float]) -> float:
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
-def ned_to_planar(x_ned: float, y_ned: float, yaw_ned: float) -> np.ndarray:
+def ned_to_planar(x_ned: float, y_ned: float, yaw_ned: float) -> Pose:
     """NED position and yaw to the planar frame (X north, Y west, θ CCW): (x, -y, -ψ)."""
-    return np.array([x_ned, -y_ned, float(wrap_angle(-yaw_ned))])
+    return (float(x_ned), -float(y_ned), wrap(-yaw_ned))
 
 
 def planar_to_ned(x_m: float, y_m: float, theta_rad: float) -> tuple[float, float, float]:
     """Inverse of :func:`ned_to_planar`: (x_ned, y_ned, ψ)."""
-    return x_m, -y_m, float(wrap_angle(-theta_rad))
+    return x_m, -y_m, wrap(-theta_rad)
 
 
 def planar_covariance(cov21: Sequence[float]) -> np.ndarray | None:
@@ -142,8 +146,8 @@ class MavlinkOdometryDecoder:
         self._mav = mavlink2.MAVLink(None)
         self._mav.robust_parsing = True
         self._wanted = _WANTED[message_set]
-        self._last_pose: np.ndarray | None = None
-        self._pose = np.zeros(3)
+        self._last_pose: Pose | None = None
+        self._pose: Pose = ZERO
         self._last_reset: int | None = None
         self._last_wheels: tuple[float, float] | None = None
         self._attitude: tuple[float, float] | None = None  # (t_s, yaw_ned)
@@ -338,8 +342,8 @@ class MavlinkOdometryDecoder:
         self,
         source: str,
         t_s: float,
-        pose: np.ndarray | None,
-        inc: np.ndarray | None,
+        pose: Pose | None,
+        inc: Pose | None,
         cov: np.ndarray | None,
         host_time_ns: int,
         extra_reason: str | None,
@@ -357,16 +361,16 @@ class MavlinkOdometryDecoder:
             self._continuity.mark(extra_reason)
         reason = self._continuity.check(t_s)
         if pose is not None:
-            step = between(self._last_pose, pose) if self._last_pose is not None else None
+            step = pose_between(self._last_pose, pose) if self._last_pose is not None else None
             self._last_pose = pose
             self._pose = pose
         else:
             step = inc
             if reason is None and inc is not None:
-                self._pose = compose(self._pose, inc)
+                self._pose = pose_compose(self._pose, inc)
         if reason is not None or step is None:
             reason = reason or "start"
-            step = np.zeros(3)
+            step = ZERO
             self._counts["discontinuities"] += 1
         self._counts["samples"] += 1
         sample = OdometrySample(
@@ -389,13 +393,13 @@ class MavlinkOdometryDecoder:
         if frame in _NED_LIKE:
             pose = ned_to_planar(msg.x, msg.y, psi)
         elif frame in _ZUP:
-            pose = np.array([msg.x, msg.y, float(wrap_angle(psi))])
+            pose = (float(msg.x), float(msg.y), wrap(psi))
         else:
             self._counts["unsupported_frame"] += 1
             self._bad_frames.add((frame, child))
             self._warn_once("frame")
             return
-        if not np.all(np.isfinite(pose)):
+        if not all(math.isfinite(v) for v in pose):
             self._counts["non_finite"] = self._counts.get("non_finite", 0) + 1
             return
         reset = int(msg.reset_counter)
@@ -450,9 +454,7 @@ class MavlinkOdometryDecoder:
         inc = None
         if last is not None:
             assert self.wheel_base_m is not None
-            inc = np.array(
-                diff_drive_increment(wheels[0] - last[0], wheels[1] - last[1], self.wheel_base_m)
-            )
+            inc = diff_drive_increment(wheels[0] - last[0], wheels[1] - last[1], self.wheel_base_m)
         self._emit("WHEEL_DISTANCE", msg.time_usec * 1e-6, None, inc, None, host_time_ns, None, out)
 
 
@@ -482,7 +484,7 @@ class MavlinkOdometryEncoder:
         self.wheel_base_m = wheel_base_m
         self.wheel_indices = tuple(int(i) for i in wheel_indices)
         self._mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
-        self._last: tuple[float, np.ndarray] | None = None
+        self._last: tuple[float, Pose] | None = None
         self._wheels = [0.0] * 16
 
     def _pack(self, msg: Any) -> bytes:
@@ -545,12 +547,12 @@ class MavlinkOdometryEncoder:
         velocity_variance: Sequence[float] | None = None,
     ) -> list[bytes]:
         """Like :meth:`encode`, one packet per list entry (one UDP datagram each)."""
-        pose = np.array([x_m, y_m, theta_rad], dtype=float)
-        inc = np.zeros(3)
+        pose = (float(x_m), float(y_m), float(theta_rad))
+        inc = ZERO
         dt = 0.0
         if self._last is not None:
             dt = t_s - self._last[0]
-            inc = between(self._last[1], pose)
+            inc = pose_between(self._last[1], pose)
         self._last = (t_s, pose)
         v = v_mps if v_mps is not None else (inc[0] / dt if dt > 0 else 0.0)
         w = omega_radps if omega_radps is not None else (inc[2] / dt if dt > 0 else 0.0)

@@ -25,7 +25,6 @@ from typing import Any
 import numpy as np
 
 from drivers.records import OdometrySample
-from runtime.geometry import between, compose, wrap_angle
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +34,28 @@ MAX_LINE_BYTES = 128
 
 
 # --------------------------------------------------------------------------- shared pieces
+
+Pose = tuple[float, float, float]
+ZERO: Pose = (0.0, 0.0, 0.0)
+_TWO_PI = 2.0 * math.pi
+
+
+def wrap(theta_rad: float) -> float:
+    """Wrap an angle to [-π, π) (scalar twin of :func:`runtime.geometry.wrap_angle`)."""
+    return (theta_rad + math.pi) % _TWO_PI - math.pi
+
+
+def pose_compose(a: Pose, b: Pose) -> Pose:
+    """SE(2) product a · b on scalars (the decoders' hot path; numpy is slower per call)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], wrap(a[2] + b[2]))
+
+
+def pose_between(a: Pose, b: Pose) -> Pose:
+    """a^-1 · b: the increment from pose a to pose b in a's frame (mavlink-odometry.md §7)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return (c * dx + s * dy, -s * dx + c * dy, wrap(b[2] - a[2]))
 
 
 @dataclass(frozen=True, slots=True)
@@ -238,8 +259,8 @@ class SerialOdometryDecoder:
         self._max_line = int(max_line_bytes)
         self._continuity = Continuity(max_gap_s)
         self._buf = bytearray()
-        self._pose = np.zeros(3)
-        self._last_pose: np.ndarray | None = None
+        self._pose: Pose = ZERO
+        self._last_pose: Pose | None = None
         self._last_ticks: tuple[int, int] | None = None
         self._counts: dict[str, int] = {
             "bytes": 0,
@@ -364,7 +385,7 @@ class SerialOdometryDecoder:
                 vals = [float(f) for f in fields[1:]]
                 if not all(math.isfinite(v) for v in vals):
                     raise ValueError
-                return self._pose_sample(vals[0], np.array(vals[1:4]), host_time_ns)
+                return self._pose_sample(vals[0], (vals[1], vals[2], wrap(vals[3])), host_time_ns)
             if len(fields) != 4:
                 raise ValueError
             t_s = float(fields[1])
@@ -382,11 +403,9 @@ class SerialOdometryDecoder:
             return True
         return False
 
-    def _emit(
-        self, t_s: float, inc: np.ndarray, reason: str | None, host_time_ns: int
-    ) -> OdometryItem:
+    def _emit(self, t_s: float, inc: Pose, reason: str | None, host_time_ns: int) -> OdometryItem:
         if reason is not None:
-            inc = np.zeros(3)
+            inc = ZERO
             self._counts["discontinuities"] += 1
         self._counts["samples"] += 1
         sample = OdometrySample(
@@ -405,12 +424,11 @@ class SerialOdometryDecoder:
             sample, POSE_SENTENCE if self.source == "pose" else TICKS_SENTENCE, reason
         )
 
-    def _pose_sample(self, t_s: float, pose: np.ndarray, host_time_ns: int) -> OdometryItem | None:
+    def _pose_sample(self, t_s: float, pose: Pose, host_time_ns: int) -> OdometryItem | None:
         if self._duplicate(t_s):
             return None
         reason = self._continuity.check(t_s)
-        pose[2] = float(wrap_angle(pose[2]))
-        inc = between(self._last_pose, pose) if self._last_pose is not None else np.zeros(3)
+        inc = pose_between(self._last_pose, pose) if self._last_pose is not None else ZERO
         self._last_pose = pose
         self._pose = pose
         return self._emit(t_s, inc, reason, host_time_ns)
@@ -423,17 +441,15 @@ class SerialOdometryDecoder:
         reason = self._continuity.check(t_s)
         last, self._last_ticks = self._last_ticks, (left, right)
         if reason is not None or last is None:
-            return self._emit(t_s, np.zeros(3), reason or "start", host_time_ns)
+            return self._emit(t_s, ZERO, reason or "start", host_time_ns)
         d_left, d_right = left - last[0], right - last[1]
         if self._tick_mod is not None:
             half = self._tick_mod // 2
             d_left = (d_left + half) % self._tick_mod - half
             d_right = (d_right + half) % self._tick_mod - half
         assert self.ticks_per_m is not None and self.wheel_base_m is not None
-        inc = np.array(
-            diff_drive_increment(
-                d_left / self.ticks_per_m, d_right / self.ticks_per_m, self.wheel_base_m
-            )
+        inc = diff_drive_increment(
+            d_left / self.ticks_per_m, d_right / self.ticks_per_m, self.wheel_base_m
         )
-        self._pose = compose(self._pose, inc)
+        self._pose = pose_compose(self._pose, inc)
         return self._emit(t_s, inc, None, host_time_ns)
