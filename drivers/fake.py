@@ -86,7 +86,8 @@ class FakeSerialDevice:
                 select.select([], [master], [], min(remaining, 0.05))
 
     def read(self, max_bytes: int, timeout_s: float) -> bytes:
-        """Host-to-device bytes (commands written by the driver); ``b""`` on timeout."""
+        """Host-to-device bytes (commands written by the driver); ``b""`` on timeout,
+        ``OSError`` when unplugged."""
         master = self._require_master()
         ready, _, _ = select.select([master], [], [], timeout_s)
         if not ready:
