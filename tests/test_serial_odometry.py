@@ -183,3 +183,10 @@ def test_never_raises_and_chunking_does_not_matter(noise, size):
         got += [s.t_s for s in _samples(dec, stream[i : i + size])]
     assert got == ref
     assert ref[-3:] == pytest.approx([0.1, 0.2, 0.3])
+
+
+def test_documented_example_sentence_decodes():
+    line = b"$ODPOS,12.340000,1.250000,-0.500000,0.785398,0.200000,0.100000*56\r\n"
+    assert line == encode_pose_sentence(12.34, 1.25, -0.5, 0.785398, v=0.2, omega=0.1)
+    (s,) = _samples(SerialOdometryDecoder(), line)
+    assert (s.t_s, s.x_m, s.y_m, s.theta_rad) == pytest.approx((12.34, 1.25, -0.5, 0.785398))
