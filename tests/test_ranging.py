@@ -82,6 +82,26 @@ def test_cold_init_finds_global_optimum_murp_hexagon_with_height_difference():
     assert misses <= 1
 
 
+@pytest.mark.parametrize("loss", ["huber", "cauchy"])
+def test_cold_init_reaches_the_basin_of_the_truth_with_noise(loss):
+    # With noise the optimum is unknown, but the cold start must do at least as well as LM
+    # started from the true pose.
+    rng = np.random.default_rng(9)
+    opt = RangingOptions(loss=loss)
+    for n in range(60):
+        if n % 2:
+            ni, nj = square_layout(rng.uniform(0.3, 0.7), 0.3), square_layout(0.5, 0.3)
+            ii, jj = all_pairs(4, 4)
+        else:
+            ni, nj = hexagon(1.75), hexagon(0.5)
+            ii, jj = all_pairs(6, 6)
+        truth = random_pose(rng, 1.0, 15.0)
+        r = node_ranges(truth, ni, nj, ii, jj) + rng.normal(0.0, 0.1, ii.size)
+        cold = solve_relative_pose(ni, nj, ii, jj, r, 0.1, options=opt)
+        from_truth = solve_relative_pose(ni, nj, ii, jj, r, 0.1, initial_guess=truth, options=opt)
+        assert cold.cost <= from_truth.cost + 1e-6
+
+
 def test_cold_init_from_a_few_ranges_only():
     # Only 5 of 16 ranges: still 3 unknowns, solvable.
     ni = nj = square_layout(0.5, 0.3)
