@@ -184,3 +184,17 @@ def test_udp_fake_autopilot_to_udpin_source():
     last = sink.items[-1].sample
     _assert_pose(last, PATH(2.0), 1e-5)
     assert ap.datagrams_sent == 2 * 101 + 3  # ATTITUDE + LPN per epoch, 1 Hz heartbeat
+
+
+def test_bench_mavlink_udp_command_runs_and_reports_no_loss():
+    import json
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "runtime.cli", "bench", "mavlink-udp", "--json"]
+    cmd += ["--robots", "2", "--seconds", "0.5", "--message-set", "wheel_distance"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    result = json.loads(proc.stdout)
+    assert result["epochs_sent"] == 2 * 26
+    assert result["samples_received"] == result["epochs_sent"] and result["lost"] == 0
+    assert proc.returncode == 0

@@ -190,3 +190,22 @@ def test_documented_example_sentence_decodes():
     assert line == encode_pose_sentence(12.34, 1.25, -0.5, 0.785398, v=0.2, omega=0.1)
     (s,) = _samples(SerialOdometryDecoder(), line)
     assert (s.t_s, s.x_m, s.y_m, s.theta_rad) == pytest.approx((12.34, 1.25, -0.5, 0.785398))
+
+
+def test_relpose_decode_jsonl_of_a_raw_wheel_board_capture(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    raw = tmp_path / "board.raw"
+    ticks = [(0.05 * k, 100 * k, 100 * k + 3 * k) for k in range(8)]
+    raw.write_bytes(b"noise" + b"".join(encode_ticks_sentence(*t) for t in ticks))
+    opts = json.dumps({"source": "ticks", "ticks_per_m": 1000, "wheel_base_m": 0.3})
+    cmd = [sys.executable, "-m", "runtime.cli", "decode", str(raw), "--jsonl"]
+    cmd += ["--driver", "serial-odometry", "--driver-options", opts]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60, check=True)
+    lines = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert len(lines) == 8 and lines[0]["discontinuity"] is True
+    assert lines[1]["dtheta"] == pytest.approx(0.003 / 0.3)
+    assert lines[1]["dx"] == pytest.approx(0.1015, abs=1e-4)
+    assert "garbage_bytes=5" in proc.stderr
