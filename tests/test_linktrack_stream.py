@@ -350,3 +350,58 @@ def test_no_frame_progress_is_visible_from_two_counters() -> None:
     assert reader.bytes_total == 1024 and reader.frames_total == 0
     reader.feed(NF3_DR, 0)
     assert reader.frames_total == 1
+
+
+# header, fixed part (offset of the first block), block size, offset of the count byte
+STRIDED = {
+    "node_frame1": (b"\x55\x03", 27, 20, 26),
+    "node_frame2": (b"\x55\x04", 119, 13, 118),
+    "node_frame3": (b"\x55\x05", 21, 7, 20),
+    "aoa_node_frame0": (b"\x55\x07", 21, 11, 20),
+    "node_frame5": (b"\x55\x08", 24, 10, 23),
+}
+
+
+def has_nan(value: object) -> bool:
+    if isinstance(value, float):
+        return value != value
+    if isinstance(value, tuple):
+        return any(has_nan(v) for v in value)
+    if hasattr(value, "__dataclass_fields__"):
+        return any(has_nan(getattr(value, name)) for name in value.__dataclass_fields__)
+    return False
+
+
+@SETTINGS
+@given(kind=st.sampled_from(sorted(STRIDED)), n=st.integers(0, 20), body=st.binary(min_size=400))
+def test_every_valid_strided_frame_round_trips_exactly(kind, n, body) -> None:
+    """Reserved bytes and raw fields survive: bytes -> record -> the same bytes."""
+    header, fixed, block, count_at = STRIDED[kind]
+    length = fixed + 1 + n * block
+    frame = bytearray((body * (length // len(body) + 1))[: length - 1])
+    frame[0:2] = header
+    frame[2:4] = length.to_bytes(2, "little")
+    frame[count_at] = n
+    frame.append(sum(frame) & 0xFF)
+    record = decode_frame(bytes(frame))
+    assert record.kind == kind
+    if not has_nan(record):  # a signalling NaN in a float field comes back quieted
+        assert encode_frame(record) == bytes(frame)
+
+
+@SETTINGS
+@given(size=st.sampled_from([128, 896]), body=st.binary(min_size=896, max_size=896))
+def test_every_valid_fixed_length_frame_round_trips_exactly(size, body) -> None:
+    frame = bytearray(body[:size])
+    if size == 896:
+        frame[0:2], frame[-1] = b"\x55\x00", 0xEE
+    else:
+        frame[0:2] = b"\x55\x01"
+        frame[-1] = sum(frame[:-1]) & 0xFF
+    record = decode_frame(bytes(frame))
+    if not has_nan(record):
+        assert encode_frame(record) == bytes(frame)
+    frame[0:2] = b"\x54\x00"
+    frame = frame[:128]
+    frame[-1] = sum(frame[:-1]) & 0xFF
+    assert encode_frame(decode_frame(bytes(frame))) == bytes(frame)
