@@ -7,6 +7,7 @@ import os
 import socket
 import threading
 import time
+from pathlib import Path
 
 os.environ["MAVLINK20"] = "1"
 
@@ -26,6 +27,8 @@ from drivers.serial_odometry import SerialOdometryDecoder
 from runtime.geometry import wrap_angle
 
 PATH = SquarePath(side_m=1.0, speed_mps=1.0, turn_rate_radps=2.0, clockwise=True)
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _wait(pred, timeout_s: float = 10.0) -> bool:
@@ -193,7 +196,7 @@ def test_bench_mavlink_udp_command_runs_and_reports_no_loss():
 
     cmd = [sys.executable, "-m", "runtime.cli", "bench", "mavlink-udp", "--json"]
     cmd += ["--robots", "2", "--seconds", "0.5", "--message-set", "wheel_distance"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(cmd, capture_output=True, cwd=REPO, text=True, timeout=60)
     result = json.loads(proc.stdout)
     assert result["epochs_sent"] == 2 * 26
     assert result["samples_received"] == result["epochs_sent"] and result["lost"] == 0

@@ -8,6 +8,7 @@ import socket
 import struct
 import threading
 import time
+from pathlib import Path
 
 os.environ["MAVLINK20"] = "1"  # before any pymavlink import (mavlink-odometry.md §3)
 
@@ -35,6 +36,8 @@ from drivers.tlog import export_tlog, import_tlog, iter_tlog
 from runtime.geometry import between, compose
 
 UNKNOWN_COV = [math.nan] + [0.0] * 20
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -581,6 +584,7 @@ def test_relpose_decode_jsonl_of_a_mavlink_recording(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "runtime.cli", "decode", str(rec), "--jsonl"],
         capture_output=True,
+        cwd=REPO,
         text=True,
         timeout=60,
         check=True,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +21,8 @@ from drivers.serial_odometry import (
     wheel_travel,
 )
 from runtime.geometry import between, compose
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _samples(dec, data: bytes, host_time_ns: int = 0):
@@ -203,7 +206,7 @@ def test_relpose_decode_jsonl_of_a_raw_wheel_board_capture(tmp_path):
     opts = json.dumps({"source": "ticks", "ticks_per_m": 1000, "wheel_base_m": 0.3})
     cmd = [sys.executable, "-m", "runtime.cli", "decode", str(raw), "--jsonl"]
     cmd += ["--driver", "serial-odometry", "--driver-options", opts]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60, check=True)
+    proc = subprocess.run(cmd, capture_output=True, cwd=REPO, text=True, timeout=60, check=True)
     lines = [json.loads(line) for line in proc.stdout.splitlines()]
     assert len(lines) == 8 and lines[0]["discontinuity"] is True
     assert lines[1]["dtheta"] == pytest.approx(0.003 / 0.3)
