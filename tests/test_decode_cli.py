@@ -135,6 +135,10 @@ def test_bad_sources_are_clear_errors(tmp_path: Path) -> None:
     raw.write_bytes(b"\x00")
     bad = relpose("decode", str(raw), "--driver-options", "[1]")
     assert bad.returncode == 2 and "--driver-options" in bad.stderr
+    unknown = relpose("decode", str(raw), "--driver-options", '{"speed": 2}')
+    assert unknown.returncode == 2 and "driver 'linktrack': bad options" in unknown.stderr
+    kinds = relpose("decode", str(raw), "--driver-options", '{"kinds": ["node_frame9"]}')
+    assert kinds.returncode == 2 and "node_frame9" in kinds.stderr
 
 
 def test_driver_choices_come_from_the_registry() -> None:

@@ -87,6 +87,14 @@ def _options(args: argparse.Namespace) -> dict[str, Any] | None:
     return options
 
 
+def _decoder(driver: str, options: dict[str, Any] | None) -> StreamDecoder:
+    """``make_decoder`` with a wrong option name reported as a ValueError naming the driver."""
+    try:
+        return make_decoder(driver, options)
+    except TypeError as exc:
+        raise ValueError(f"driver {driver!r}: bad options {options}: {exc}") from None
+
+
 def _decode_raw(path: str, decoder: StreamDecoder, out: _Output) -> None:
     with open(path, "rb") as fh:
         while not out.closed:
@@ -111,7 +119,7 @@ def _decode_recording(path: str, args: argparse.Namespace, out: _Output) -> None
         )
     options = _options(args)
     decoders = {
-        name: make_decoder(
+        name: _decoder(
             args.driver or reader.devices[name].driver,
             reader.devices[name].options if options is None else options,
         )
@@ -190,9 +198,9 @@ def _run_decode(args: argparse.Namespace) -> int:
             if magic == MCAP_MAGIC:
                 _decode_recording(source, args, out)
             else:
-                _decode_raw(source, make_decoder(args.driver or "linktrack", _options(args)), out)
+                _decode_raw(source, _decoder(args.driver or "linktrack", _options(args)), out)
         elif os.path.exists(source) or ":" in source:
-            decoder = make_decoder(args.driver or "linktrack", _options(args))
+            decoder = _decoder(args.driver or "linktrack", _options(args))
             _decode_port(source, args, decoder, out)
         else:
             raise ValueError(f"{source}: no such file, device or port URL")
