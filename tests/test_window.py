@@ -280,17 +280,33 @@ def test_reset_robot_reinitializes_without_prior():
     assert est.counters()["robot_resets"] == 1
 
 
-def test_discontinuity_starts_a_new_chain():
+def test_discontinuity_starts_a_new_chain_at_the_next_constraint():
     paths = trajectories(12)
     data = make_data(paths, constraint_epochs={0, 1, 2, 8, 9, 10, 11})
     data[6][1]["2"] = Increment(np.zeros(3), None, discontinuity=True)
     est = SlidingWindowEstimator(["1", "2"], window=20, robust=None)
     outs = run(est, data)
-    # between the break and the next constraint, robot 2 is unknown (weak prior only)
-    assert np.sqrt(outs[7][("1", "2")].covariance[0, 0]) > 10.0
+    # from the break to the next constraint robot 2 is outside the graph: no estimate
+    assert ("1", "2") in outs[5]
+    assert all(("1", "2") not in outs[k] for k in (6, 7))
+    for k in (8, 11):
+        truth = between(paths["1"][k], paths["2"][k])
+        np.testing.assert_allclose(pose_error(outs[k][("1", "2")].pose_i_j, truth), 0.0, atol=1e-6)
+    c = est.counters()
+    assert c["odometry_discontinuities"] == 1 and c["chains_restarted"] == 1
+    assert c["gauge_priors"] == 1
+
+
+def test_every_chain_broken_takes_a_new_gauge():
+    paths = trajectories(12)
+    data = make_data(paths, constraint_epochs={0, 1, 2, 8, 9, 10, 11})
+    for r in ("1", "2"):
+        data[5][1][r] = Increment(np.zeros(3), None, discontinuity=True)
+    est = SlidingWindowEstimator(["1", "2"], window=4, robust=None)
+    outs = run(est, data)
+    assert est.counters()["gauge_priors"] == 2
     truth = between(paths["1"][11], paths["2"][11])
-    np.testing.assert_allclose(pose_error(outs[11][("1", "2")].pose_i_j, truth), 0.0, atol=1e-5)
-    assert est.counters()["odometry_discontinuities"] == 1
+    np.testing.assert_allclose(pose_error(outs[11][("1", "2")].pose_i_j, truth), 0.0, atol=1e-6)
 
 
 def test_invert_relative_matches_numeric_jacobian():

@@ -12,9 +12,10 @@ linearization instead of one per range. The robust option is a per-range Huber w
 inside the callback (iteratively reweighted least squares; iSAM2 takes Gauss-Newton steps, so
 at convergence this is the Huber M-estimate per range, not per factor).
 
-New chains (first epoch, discontinuity, reset) are initialized from Eq. 1 constraints when the
-caller passes them (ranges alone give no unique initial value); by default those constraints
-only initialize and do not enter as factors, so the ranges are not counted twice.
+A robot enters the window only through an Eq. 1 constraint that links it to a robot already in
+it (ranges alone give no unique initial value; see window.py): that linking constraint enters as
+a factor, the others only with ``constraint_factors=True``, so the ranges are not counted twice.
+Ranges of a pair with a robot outside the window are counted (``ranges_unanchored``) and skipped.
 """
 
 from __future__ import annotations
@@ -185,11 +186,13 @@ class TightWindowEstimator(SlidingWindowEstimator):
 
     def _add_extra_factors(self, graph: gtsam.NonlinearFactorGraph, t_s: float) -> None:
         for pr in self._pending_ranges:
+            if pr.robot_i not in self._key or pr.robot_j not in self._key:
+                self._count("ranges_unanchored", int(pr.range_m.size))
+                continue
             noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(pr.sigma_m, dtype=float))
             keys = [self._key[pr.robot_i], self._key[pr.robot_j]]
             graph.add(gtsam.CustomFactor(noise, keys, _range_error_factory(pr, self.range_huber_k)))
             self._count("range_factors")
             self._count("ranges_used", int(pr.range_m.size))
-        for pr in self._pending_ranges:
             self._last_constraint_t[pr.robot_i] = t_s
             self._last_constraint_t[pr.robot_j] = t_s

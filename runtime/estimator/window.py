@@ -9,9 +9,16 @@ Every robot has one ``Pose2`` variable per epoch in a common, arbitrary world fr
 - a weak random-walk between factor when a robot has no odometry for an interval (its
   standard deviation grows linearly with the elapsed time: a speed bound), so its poses stay
   connected;
-- the gauge: a tight prior on the reference robot's first pose, and a weak prior on the first
-  pose of every other chain (a robot's first epoch, after a discontinuity or after
-  ``reset_robot``), which keeps every linear system well posed while the data dominate it.
+- the gauge: one tight prior, on the reference robot's first pose in the graph.
+
+A robot enters the graph (starts a chain) only when a constraint links it to a robot already
+in it, with no prior: its initial value is composed through that constraint. Until then (its
+first epochs, after an odometry discontinuity, after ``reset_robot``) it is dead-reckoned
+outside the graph and its pairs are absent from the output. So every variable is connected to
+the gauge and no weak "unknown" priors are needed (a 100 m prior against millimetre odometry is
+an information ratio that iSAM2's Cholesky reports as an indeterminate system). When no robot
+is in the graph at all, the gauge prior goes on the reference robot (or the first robot with a
+constraint) at its dead-reckoned pose.
 
 Poses leaving the window of ``w`` epochs are marginalized by gtsam's
 ``IncrementalFixedLagSmoother`` (iSAM2): their information stays in the window as a dense
@@ -206,15 +213,12 @@ class SlidingWindowEstimator:
         odometry_sigma: (σ_xy m, σ_xy m, σ_θ rad) per increment when it has no covariance.
         random_walk_speed: (m/s, rad/s): the σ per second of elapsed time of the between
             factor that links a robot's poses when it has no odometry for an interval.
-        weak_prior_sigma: (m, rad) of the prior on the first pose of a non-reference chain.
         gauge_sigma: (m, rad) of the tight prior on the reference robot's first pose.
         stale_reset_s: a robot whose last constraint is older than this is re-initialized
             (``reset_robot``) when a constraint arrives again; ``None`` disables it.
         relinearize_threshold: iSAM2 relinearization threshold (tangent units).
         extra_iterations: additional iSAM2 iterations per epoch (each relinearizes).
-        factorization: iSAM2's "QR" (default: stable when a 100 m weak prior anchors a chain of
-            centimetre odometry, an information ratio of 1e8 where Cholesky reports an
-            indeterminate system) or "CHOLESKY".
+        factorization: iSAM2's "CHOLESKY" (default, about twice as fast) or "QR".
     """
 
     def __init__(
@@ -227,12 +231,11 @@ class SlidingWindowEstimator:
         robust_k: float = 3.0,
         odometry_sigma: tuple[float, float, float] = (0.01, 0.01, 0.005),
         random_walk_speed: tuple[float, float] = (0.5, 1.0),
-        weak_prior_sigma: tuple[float, float] = (100.0, 10.0),
-        gauge_sigma: tuple[float, float] = (1e-6, 1e-6),
+        gauge_sigma: tuple[float, float] = (1e-3, 1e-3),
         stale_reset_s: float | None = 60.0,
         relinearize_threshold: float = 0.01,
         extra_iterations: int = 0,
-        factorization: str = "QR",
+        factorization: str = "CHOLESKY",
     ) -> None:
         self.robot_ids: tuple[str, ...] = tuple(robot_ids)
         if len(self.robot_ids) < 1 or len(set(self.robot_ids)) != len(self.robot_ids):
@@ -249,7 +252,6 @@ class SlidingWindowEstimator:
         self.robust_k = float(robust_k)
         self.odometry_sigma = tuple(float(v) for v in odometry_sigma)
         self.random_walk_speed = tuple(float(v) for v in random_walk_speed)
-        self.weak_prior_sigma = tuple(float(v) for v in weak_prior_sigma)
         self.gauge_sigma = tuple(float(v) for v in gauge_sigma)
         self.stale_reset_s = stale_reset_s
         self.relinearize_threshold = float(relinearize_threshold)
@@ -274,7 +276,9 @@ class SlidingWindowEstimator:
         self._last_t_s: float | None = None
         self._key: dict[str, int] = {}  # latest variable of each robot
         self._estimate: dict[str, FloatArray] = {}
-        self._gauge_set = False
+        self._gauge: tuple[str, FloatArray] | None = None  # pending gauge prior
+        self._gauge_used = False
+        self._ever_anchored: set[str] = set()
         self._pending_reset: set[str] = set()
         self._last_constraint_t: dict[str, float] = {}
         self._output: dict[tuple[str, str], RelativeEstimate] = {}
@@ -287,10 +291,11 @@ class SlidingWindowEstimator:
         return dict(self._counters)
 
     def reset_robot(self, robot: str) -> None:
-        """Start a new chain for ``robot`` at its next epoch: no odometry link, weak prior only.
+        """Take ``robot`` out of the graph from its next epoch: no odometry link, no prior.
 
         Its old poses stay in the window (and their constraints with them) until they leave it;
-        the new chain is initialized from the first constraint that reaches it.
+        a new chain starts at the first constraint that links it to a robot in the graph, with
+        its initial value composed through that constraint.
         """
         if robot in self._index:
             self._pending_reset.add(robot)
@@ -432,80 +437,105 @@ class SlidingWindowEstimator:
         dt_s = 0.0 if self._last_t_s is None else t_s - self._last_t_s
         new_key: dict[str, int] = {}
         initial: dict[str, FloatArray] = {}
-        chain_start: list[str] = []
         for robot in self.robot_ids:
+            kind, delta, cov_t = self._odometry(robot, odometry.get(robot), dt_s)
+            prev = self._key.get(robot)
+            guess = self._estimate.get(robot, np.zeros(3))
+            if delta is not None:
+                guess = _compose(guess, delta)
+            self._estimate[robot] = guess  # dead reckoning while a robot is unanchored
+            if prev is None or robot in self._pending_reset or kind == "chain":
+                continue  # not in the graph until a constraint anchors a new chain
             key = self._key_of(robot)
             new_key[robot] = key
-            stamps.insert((key, float(self._epoch + 1)))
-            kind, delta, cov_t = self._odometry(robot, odometry.get(robot), dt_s)
-            if robot not in self._key or robot in self._pending_reset:
-                kind = "chain"
-            prev = self._key.get(robot)
+            initial[robot] = guess
             if kind == "odometry":
                 graph.add(gtsam.BetweenFactorPose2(prev, key, _pose2(delta), self._noise(cov_t)))
-                initial[robot] = _compose(self._estimate[robot], delta)
-            elif kind == "walk":
+            else:
                 sig_xy = max(self.random_walk_speed[0] * dt_s, 1e-4)
                 sig_th = max(self.random_walk_speed[1] * dt_s, 1e-4)
+                noise = self._prior_noise((sig_xy, sig_th))
+                graph.add(gtsam.BetweenFactorPose2(prev, key, gtsam.Pose2(), noise))
+                self._count("odometry_missing")
+        self._pending_reset.clear()
+        linking: list[Constraint] = []
+        for robot in self._anchor(new_key, initial, good, linking):
+            new_key[robot] = self._key_of(robot)
+        for robot, key in new_key.items():
+            values.insert(key, _pose2(initial[robot]))
+            stamps.insert((key, float(self._epoch + 1)))
+        # the constraints that link a new chain always enter; the others unless disabled
+        for c in good if self.use_constraint_factors else linking:
+            if c.robot_i in new_key and c.robot_j in new_key:
+                cov_t = tangent_covariance(c.pose_i_j, c.covariance)
                 graph.add(
                     gtsam.BetweenFactorPose2(
-                        prev,
-                        key,
-                        gtsam.Pose2(),
-                        self._prior_noise((sig_xy, sig_th)),
+                        new_key[c.robot_i],
+                        new_key[c.robot_j],
+                        _pose2(c.pose_i_j),
+                        self._robust(self._noise(cov_t)),
                     )
                 )
-                initial[robot] = self._estimate[robot].copy()
-                self._count("odometry_missing")
-            else:
-                chain_start.append(robot)
-        self._pending_reset.clear()
-        self._initialize(chain_start, initial, good)
-        for robot in chain_start:
-            key = new_key[robot]
-            if robot == self.reference and not self._gauge_set:
-                sigma = self.gauge_sigma
-                self._gauge_set = True
-            else:
-                sigma = self.weak_prior_sigma
-            graph.add(gtsam.PriorFactorPose2(key, _pose2(initial[robot]), self._prior_noise(sigma)))
-        for robot in self.robot_ids:
-            values.insert(new_key[robot], _pose2(initial[robot]))
-        for c in good if self.use_constraint_factors else ():
-            cov_t = tangent_covariance(c.pose_i_j, c.covariance)
-            graph.add(
-                gtsam.BetweenFactorPose2(
-                    new_key[c.robot_i],
-                    new_key[c.robot_j],
-                    _pose2(c.pose_i_j),
-                    self._robust(self._noise(cov_t)),
-                )
-            )
+        if self._gauge is not None:
+            robot, pose = self._gauge
+            noise = self._prior_noise(self.gauge_sigma)
+            graph.add(gtsam.PriorFactorPose2(new_key[robot], _pose2(pose), noise))
+            self._gauge = None
+        unanchored = sum(1 for c in good if c.robot_i not in new_key or c.robot_j not in new_key)
+        if unanchored:
+            self._count("constraints_unanchored", unanchored)
         self._epoch += 1
         self._key = new_key
+        for robot, pose in initial.items():
+            self._estimate[robot] = pose
 
-    def _initialize(
-        self, chain_start: list[str], initial: dict[str, FloatArray], good: list[Constraint]
-    ) -> None:
-        """Initial values of new chains: breadth-first through this epoch's constraints."""
-        if self.reference in chain_start and not self._gauge_set:
-            initial[self.reference] = np.zeros(3)
-        pending = [r for r in chain_start if r not in initial]
-        while pending:
+    def _anchor(
+        self,
+        anchored: dict[str, int],
+        initial: dict[str, FloatArray],
+        good: list[Constraint],
+        linking: list[Constraint],
+    ) -> list[str]:
+        """New chains joining the graph this epoch, breadth-first through the constraints.
+
+        A robot outside the graph joins when a constraint links it to a robot in the graph
+        (initial value composed through that constraint, no prior). When no robot is in the
+        graph (start, or every chain broken), the gauge prior is put on the reference robot if
+        a constraint involves it, else on the first robot (in ``robot_ids`` order) that has one.
+        The constraints through which robots joined are appended to ``linking``.
+        """
+        joined: list[str] = []
+        if not anchored and good:
+            involved = {r for c in good for r in (c.robot_i, c.robot_j)}
+            root = next(r for r in (self.reference, *self.robot_ids) if r in involved)
+            pose = np.zeros(3) if not self._gauge_used else self._estimate[root].copy()
+            initial[root] = pose
+            self._gauge = (root, pose)
+            self._gauge_used = True
+            joined.append(root)
+            self._count("gauge_priors")
+        inside = set(anchored) | set(joined)
+        progress = True
+        while progress:
             progress = False
             for c in good:
-                if c.robot_i in initial and c.robot_j in pending:
+                if c.robot_i in inside and c.robot_j not in inside:
                     initial[c.robot_j] = _compose(initial[c.robot_i], c.pose_i_j)
-                elif c.robot_j in initial and c.robot_i in pending:
+                    new = c.robot_j
+                elif c.robot_j in inside and c.robot_i not in inside:
                     initial[c.robot_i] = _compose(initial[c.robot_j], _inverse(c.pose_i_j))
+                    new = c.robot_i
                 else:
                     continue
-                pending = [r for r in pending if r not in initial]
+                linking.append(c)
+                inside.add(new)
+                joined.append(new)
                 progress = True
-            if not progress:
-                break
-        for robot in pending:  # unreachable: keep the last estimate (or the origin)
-            initial[robot] = self._estimate.get(robot, np.zeros(3)).copy()
+        for robot in joined:
+            if robot in self._ever_anchored:
+                self._count("chains_restarted")
+            self._ever_anchored.add(robot)
+        return joined
 
     def _add_extra_factors(self, graph: gtsam.NonlinearFactorGraph, t_s: float) -> None:
         """Hook for variants that add factors on the new poses (see tight_window.py)."""
@@ -520,30 +550,30 @@ class SlidingWindowEstimator:
         for _ in range(self.extra_iterations):
             self._smoother.update()
         est = self._smoother.calculateEstimate()
-        self._estimate = {r: _vec(est.atPose2(k)) for r, k in self._key.items()}
+        self._estimate.update({r: _vec(est.atPose2(k)) for r, k in self._key.items()})
 
-    def _joint_tangent_cov(self) -> FloatArray:
-        """Joint marginal covariance (3N, 3N) of the latest poses, blocks in robot order."""
-        keys = [self._key[r] for r in self.robot_ids]
+    def _joint_tangent_cov(self, robots: Sequence[str]) -> FloatArray:
+        """Joint marginal covariance (3n, 3n) of the robots' latest poses, in their order."""
+        keys = [self._key[r] for r in robots]
         return np.asarray(self._smoother.getISAM2().jointMarginalCovariance(keys).fullMatrix())
 
     def _relative_poses(self) -> dict[tuple[str, str], RelativeEstimate]:
         """T̂_i_j of every pair i < j with the covariance of :func:`relative_from_joint`."""
-        full = self._joint_tangent_cov()
-        n = len(self.robot_ids)
-        a_idx, b_idx = np.triu_indices(n, k=1)
+        robots = [r for r in self.robot_ids if r in self._key]
+        a_idx, b_idx = np.triu_indices(len(robots), k=1)
         if a_idx.size == 0:
             return {}
-        est = np.array([self._estimate[r] for r in self.robot_ids])
+        full = self._joint_tangent_cov(robots)
+        est = np.array([self._estimate[r] for r in robots])
         poses, covs = relative_poses_batch(est[a_idx], est[b_idx], full, a_idx, b_idx)
         return {
-            (self.robot_ids[a], self.robot_ids[b]): RelativeEstimate(poses[m], covs[m])
+            (robots[a], robots[b]): RelativeEstimate(poses[m], covs[m])
             for m, (a, b) in enumerate(zip(a_idx, b_idx, strict=True))
         }
 
     def poses(self) -> dict[str, FloatArray]:
-        """Latest pose of every robot in the window's (gauge-dependent) world frame."""
-        return {r: p.copy() for r, p in self._estimate.items()}
+        """Latest pose of every robot in the graph, in the window's (gauge-dependent) frame."""
+        return {r: self._estimate[r].copy() for r in self._key}
 
 
 def _compose(a: FloatArray, b: FloatArray) -> FloatArray:
