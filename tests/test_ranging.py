@@ -156,6 +156,8 @@ def test_both_directions_and_index_ranges():
     )
     res = solve_relative_pose(ni, nj, idx_i, idx_j, ranges, 0.05)
     assert res.n_ranges == 32
+    none = index_ranges([], ids_j, local, peer, rr)
+    assert none[0].size == 0 and none[3] == rr.size
     # Each pair measured once exact and once +1 cm: the solution fits the mean.
     assert res.rms_residual_m == pytest.approx(0.005, abs=5e-4)
 

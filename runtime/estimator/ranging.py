@@ -23,9 +23,6 @@ from runtime.geometry import inverse, wrap_angle
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
-INFINITE_COVARIANCE: FloatArray = np.full((3, 3), np.inf)
-INFINITE_COVARIANCE.setflags(write=False)
-
 
 class RangingQuality(IntFlag):
     """Quality flags of one per-epoch solve (combinable)."""
@@ -384,7 +381,8 @@ def index_ranges(
 
     A range measured by j's node l to i's node k is the same distance as one measured by k to
     l, so both directions map to (idx_i, idx_j). Returns ``(idx_i, idx_j, ranges_m,
-    n_unmatched)``; ranges whose two nodes are not one on each robot are left out and counted.
+    n_unmatched)`` with the ranges measured from i's side first, then those from j's side;
+    ranges whose two nodes are not one on each robot are left out and counted.
     """
     ids_i = np.asarray(ids_i).ravel()
     ids_j = np.asarray(ids_j).ravel()
@@ -393,11 +391,11 @@ def index_ranges(
     r = np.asarray(ranges_m, dtype=float).ravel()
 
     def lookup(ids: np.ndarray, query: np.ndarray) -> IntArray:
+        if ids.size == 0:
+            return np.full(query.shape, -1, dtype=np.intp)
         order = np.argsort(ids, kind="stable")
-        pos = np.searchsorted(ids[order], query)
-        pos = np.minimum(pos, max(ids.size - 1, 0))
-        hit = ids[order][pos] == query if ids.size else np.zeros(query.shape, bool)
-        return np.where(hit, order[pos], -1)
+        pos = np.minimum(np.searchsorted(ids[order], query), ids.size - 1)
+        return np.where(ids[order][pos] == query, order[pos], -1)
 
     li, pj = lookup(ids_i, loc), lookup(ids_j, peer)
     lj, pi = lookup(ids_j, loc), lookup(ids_i, peer)
@@ -508,7 +506,7 @@ def solve_relative_pose(
     if n < 3:
         return RelativePoseResult(
             None,
-            INFINITE_COVARIANCE,
+            np.full((3, 3), np.inf),
             math.nan,
             math.nan,
             math.nan,
@@ -555,7 +553,7 @@ def solve_relative_pose(
             cov *= max(1.0, chi2 / (n - 3))
     else:
         flags |= RangingQuality.SINGULAR
-        cov = INFINITE_COVARIANCE
+        cov = np.full((3, 3), np.inf)
     n_out = int(np.sum(np.abs(u) > opt.outlier_sigma))
     if n_out:
         flags |= RangingQuality.OUTLIERS_REJECTED
