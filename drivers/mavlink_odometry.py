@@ -23,6 +23,7 @@ import logging
 import math
 import os
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -104,6 +105,27 @@ def planar_covariance(cov21: Sequence[float]) -> np.ndarray | None:
     return m if np.all(np.isfinite(m)) else None
 
 
+def read_signing_key(path: str | os.PathLike[str]) -> bytes:
+    """The 32-byte MAVLink 2 signing key in ``path``: 32 raw bytes or 64 hex digits.
+
+    The key is a secret: keep it out of the fleet YAML (e.g. a systemd credential) and never
+    log it; errors name the file, not the content.
+    """
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise ValueError(f"signing_key_file: cannot read {path}: {exc.strerror}") from None
+    if len(raw) == 32:
+        return raw
+    text = raw.strip()
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text.decode("ascii"))
+        except (UnicodeDecodeError, ValueError):
+            pass
+    raise ValueError(f"signing_key_file: {path}: expected 32 raw bytes or 64 hex digits")
+
+
 class MavlinkOdometryDecoder:
     """Streaming MAVLink 2 odometry decoder (driver ``"mavlink"``).
 
@@ -112,7 +134,8 @@ class MavlinkOdometryDecoder:
     ``wheel_indices`` (left, right) for ``wheel_distance``; ``max_gap_s``; ``default_covariance``
     (increment covariance, 3 variances or 9 row-major floats) used when the message has none;
     ``attitude_max_age_s``: largest time difference for pairing ATTITUDE with
-    LOCAL_POSITION_NED.
+    LOCAL_POSITION_NED; ``signing_key_file``: verify MAVLink 2 signatures with this key
+    (:func:`read_signing_key`), rejecting unsigned packets unless ``allow_unsigned``.
     """
 
     driver = "mavlink"
@@ -127,6 +150,8 @@ class MavlinkOdometryDecoder:
         max_gap_s: float = 0.5,
         default_covariance: Sequence[float] | None = None,
         attitude_max_age_s: float = 0.1,
+        signing_key_file: str | None = None,
+        allow_unsigned: bool = False,
     ) -> None:
         if message_set not in MESSAGE_SETS:
             raise ValueError(f"message_set: expected one of {MESSAGE_SETS}, got {message_set!r}")
@@ -145,6 +170,10 @@ class MavlinkOdometryDecoder:
         self._continuity = Continuity(max_gap_s)
         self._mav = mavlink2.MAVLink(None)
         self._mav.robust_parsing = True
+        if signing_key_file is not None:
+            self._mav.signing.secret_key = read_signing_key(signing_key_file)
+            if allow_unsigned:
+                self._mav.signing.allow_unsigned_callback = lambda mav, msg_id: True
         self._wanted = _WANTED[message_set]
         self._last_pose: Pose | None = None
         self._pose: Pose = ZERO
@@ -172,6 +201,7 @@ class MavlinkOdometryDecoder:
             "wheel_count_short": 0,
             "unpaired": 0,
             "duplicate_time": 0,
+            "signature_rejected": 0,
         }
 
     # -- StreamDecoder ---------------------------------------------------------------------
@@ -208,7 +238,7 @@ class MavlinkOdometryDecoder:
 
     def problems(self) -> list[str]:
         """Human-readable diagnosis of what is wrong with the stream so far."""
-        keys = ("v1", "dialect", "crc", "frame", "wheels", "source", "nothing")
+        keys = ("v1", "dialect", "crc", "signing", "frame", "wheels", "source", "nothing")
         return [text for text in (self._problem(k) for k in keys) if text]
 
     def _problem(self, key: str) -> str | None:
@@ -250,6 +280,12 @@ class MavlinkOdometryDecoder:
             return (
                 f"{c['filtered_source']} wanted messages came from other systems/components than "
                 f"system_id={self.system_id} component_id={self.component_id}"
+            )
+        if key == "signing" and c["signature_rejected"]:
+            return (
+                f"{c['signature_rejected']} packets rejected by MAVLink 2 signing (unsigned, "
+                "signed with another key, or a replayed timestamp): check signing_key_file and "
+                "that the autopilot signs its link"
             )
         if key == "nothing" and c["messages"] and not c["samples"]:
             seen = ", ".join(f"{k}x{v}" for k, v in sorted(self._seen.items()))
@@ -322,6 +358,9 @@ class MavlinkOdometryDecoder:
             else:
                 self._counts["length_errors"] += 1
             self._resync(data)
+        elif reason == "Invalid signature":
+            self._counts["signature_rejected"] += 1
+            self._warn_once("signing")
         else:
             self._counts["bytes_discarded"] += len(data)
 
@@ -464,7 +503,9 @@ class MavlinkOdometryEncoder:
     ``encode(t_s, x_m, y_m, theta_rad)`` returns the bytes of one epoch: one ODOMETRY
     (LOCAL_NED pose, BODY_FRD twist), or ATTITUDE followed by LOCAL_POSITION_NED, or one
     WHEEL_DISTANCE (cumulative wheel travel of a differential drive of ``wheel_base_m``).
-    Velocities not given are finite differences of consecutive calls.
+    Velocities not given are finite differences of consecutive calls. With ``signing_key``
+    every packet is MAVLink 2 signed (link ``signing_link_id``, timestamps from
+    ``signing_timestamp`` up).
     """
 
     def __init__(
@@ -475,6 +516,9 @@ class MavlinkOdometryEncoder:
         *,
         wheel_base_m: float | None = None,
         wheel_indices: Sequence[int] = (0, 1),
+        signing_key: bytes | None = None,
+        signing_link_id: int = 0,
+        signing_timestamp: int = 0,
     ) -> None:
         if message_set not in MESSAGE_SETS:
             raise ValueError(f"message_set: expected one of {MESSAGE_SETS}, got {message_set!r}")
@@ -484,6 +528,13 @@ class MavlinkOdometryEncoder:
         self.wheel_base_m = wheel_base_m
         self.wheel_indices = tuple(int(i) for i in wheel_indices)
         self._mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        if signing_key is not None:
+            if len(signing_key) != 32:
+                raise ValueError("signing_key: must be 32 bytes")
+            self._mav.signing.secret_key = signing_key
+            self._mav.signing.sign_outgoing = True
+            self._mav.signing.link_id = signing_link_id
+            self._mav.signing.timestamp = signing_timestamp  # 10 µs units since 2015-01-01
         self._last: tuple[float, Pose] | None = None
         self._wheels = [0.0] * 16
 

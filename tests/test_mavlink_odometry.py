@@ -594,3 +594,26 @@ def test_relpose_decode_jsonl_of_a_mavlink_recording(tmp_path):
     assert {"t", "x", "y", "theta", "dx", "dy", "dtheta"} <= set(lines[1])
     assert lines[0]["discontinuity"] is True and "discontinuity" not in lines[1]
     assert lines[-1]["x"] == pytest.approx(0.09) and lines[3]["dx"] == pytest.approx(0.01)
+
+
+def test_signed_stream_is_verified_and_unsigned_or_foreign_packets_rejected(tmp_path):
+    key = bytes(range(32))
+    key_file = tmp_path / "mavlink.key"
+    key_file.write_text(key.hex() + "\n")
+    signed = MavlinkOdometryEncoder("odometry", signing_key=key, signing_link_id=3)
+    data = b"".join(signed.encode(0.1 * k, 0.1 * k, 0, 0) for k in range(3))
+    assert data[2] & 0x01  # incompat flag: signed
+    dec = MavlinkOdometryDecoder("odometry", signing_key_file=str(key_file))
+    assert len(dec.feed(data, 0)) == 3
+    unsigned = MavlinkOdometryEncoder("odometry")
+    foreign = MavlinkOdometryEncoder("odometry", signing_key=bytes(32), signing_timestamp=10**9)
+    assert dec.feed(unsigned.encode(0.4, 0.4, 0, 0) + foreign.encode(0.5, 0.5, 0, 0), 0) == []
+    assert dec.counters()["signature_rejected"] == 2
+    assert "rejected by MAVLink 2 signing" in " ".join(dec.problems())
+    lenient = MavlinkOdometryDecoder(
+        "odometry", signing_key_file=str(key_file), allow_unsigned=True
+    )
+    assert len(lenient.feed(unsigned.encode(0.0, 0, 0, 0), 0)) == 1
+    (tmp_path / "short.key").write_bytes(b"abc")
+    with pytest.raises(ValueError, match=r"short\.key"):
+        MavlinkOdometryDecoder(signing_key_file=str(tmp_path / "short.key"))
