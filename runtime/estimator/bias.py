@@ -30,7 +30,7 @@ from runtime.estimator.ranging import (
     RelativePoseResult,
     solve_relative_pose,
 )
-from runtime.geometry import transform_points
+from runtime.geometry import transform_points, wrap_angle
 
 FloatArray = NDArray[np.float64]
 
@@ -175,14 +175,19 @@ def solve_with_bias(
     initial_guess: ArrayLike | None = None,
     options: RangingOptions = DEFAULT_OPTIONS,
     fixed_point_iterations: int = 2,
+    fixed_point_tolerance: tuple[float, float] = (0.02, 0.02),
 ) -> RelativePoseResult:
     """Eq. 1 on bias-corrected ranges; with a facing term, re-correct at the estimate and
-    re-solve warm-started ``fixed_point_iterations`` times.
+    re-solve warm-started, at most ``fixed_point_iterations`` times.
 
     The first correction uses ``initial_guess`` for the facing term when given, else the
-    constant part only. Flags of the first solve (e.g. NO_PRIOR_INIT) are kept; iterations
-    are summed. Arguments as :func:`runtime.estimator.ranging.solve_relative_pose`, plus the
-    node ids ``ids_i`` (K,), ``ids_j`` (L,) that the model is keyed by.
+    constant part only. The iteration stops early when the estimate is within
+    ``fixed_point_tolerance`` (m, rad) of the pose the bias was evaluated at: with a good
+    warm start one solve suffices (with MURP-sized coefficients, |a| ≈ 0.06 m, the facing
+    bias moves by < 1 cm per 0.1 rad). Flags of the first solve (e.g. NO_PRIOR_INIT) are
+    kept; iterations are summed. Arguments as
+    :func:`runtime.estimator.ranging.solve_relative_pose`, plus the node ids ``ids_i`` (K,),
+    ``ids_j`` (L,) that the model is keyed by.
     """
     ni = np.asarray(nodes_i, dtype=float)
     nj = np.asarray(nodes_j, dtype=float)
@@ -210,11 +215,18 @@ def solve_with_bias(
         return res
     first_flags = res.flags & (RangingQuality.NO_PRIOR_INIT | RangingQuality.WARM_START_REJECTED)
     iterations = res.iterations
+    bias_pose = guess
+    tol_m, tol_rad = fixed_point_tolerance
     for _ in range(fixed_point_iterations):
         if res.pose is None:
             break
+        if bias_pose is not None:
+            d = res.pose - bias_pose
+            if math.hypot(d[0], d[1]) < tol_m and abs(float(wrap_angle(d[2]))) < tol_rad:
+                break
+        bias_pose = res.pose
         res = solve_relative_pose(
-            ni, nj, ii, jj, corrected(res.pose), sigma_m, initial_guess=res.pose, options=options
+            ni, nj, ii, jj, corrected(bias_pose), sigma_m, initial_guess=bias_pose, options=options
         )
         iterations += res.iterations
     return dataclasses.replace(res, iterations=iterations, flags=res.flags | first_flags)
