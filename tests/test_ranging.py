@@ -217,9 +217,10 @@ def test_invalid_ranges_are_dropped_and_counted():
     jj[4] = 7  # unknown node index
     sigma = np.full(16, 0.05)
     sigma[5] = np.inf
-    res = solve_relative_pose(ni, nj, ii, jj, r, sigma)
+    res = solve_relative_pose(ni, nj, ii, jj, r, sigma, initial_guess=[np.nan, 0.0, 0.0])
     assert res.n_dropped == 6 and res.n_ranges == 10
     assert res.flags & RangingQuality.INVALID_RANGES_DROPPED
+    assert res.flags & RangingQuality.NO_PRIOR_INIT  # a non-finite guess is no guess
     assert pose_error(res.pose, truth)[0] < 1e-4
 
 
