@@ -229,9 +229,22 @@ class MavlinkOdometryDecoder:
         """JSON form: t, x, y, theta, dx, dy, dtheta (+ discontinuity, covariance)."""
         return odometry_item_json(item)
 
+    @property
+    def bytes_total(self) -> int:
+        """Bytes fed so far."""
+        return self._counts["bytes"]
+
+    @property
+    def frames_total(self) -> int:
+        """Well-formed MAVLink frames so far, usable or not (for the port layer's
+        "bytes but no frames: wrong baud rate?" hint)."""
+        c = self._counts
+        return c["messages"] + c["mavlink1_frames"] + c["unknown_msgid"] + c["signature_rejected"]
+
     def counters(self) -> dict[str, int]:
         """Bytes, messages, samples, CRC errors, MAVLink 1 frames, unknown ids, ..."""
         out = dict(self._counts)
+        out["frames_total"] = self.frames_total
         for name, n in self._seen.items():
             out[f"rx_{name}"] = n
         return out
@@ -446,7 +459,7 @@ class MavlinkOdometryDecoder:
         if self._last_reset is not None and reset != self._last_reset:
             extra = "reset_counter"
         self._last_reset = reset
-        t_s = msg.time_usec * 1e-6
+        t_s = msg.time_usec / 1e6
         cov = None
         vcov = planar_covariance(msg.velocity_covariance)
         last_t = self._continuity.last_t_s
@@ -460,7 +473,7 @@ class MavlinkOdometryDecoder:
         self._emit("ODOMETRY", t_s, pose, None, cov, host_time_ns, extra, out)
 
     def _attitude_msg(self, msg: Any, out: list[OdometryItem]) -> None:
-        t_s = msg.time_boot_ms * 1e-3
+        t_s = msg.time_boot_ms / 1e3
         self._attitude = (t_s, float(msg.yaw))
         pend = self._pending_lpn
         if pend is not None:
@@ -472,7 +485,7 @@ class MavlinkOdometryDecoder:
                 self._counts["unpaired"] += 1
 
     def _local_position(self, msg: Any, host_time_ns: int, out: list[OdometryItem]) -> None:
-        t_s = msg.time_boot_ms * 1e-3
+        t_s = msg.time_boot_ms / 1e3
         att = self._attitude
         if att is not None and abs(att[0] - t_s) <= self.attitude_max_age_s:
             pose = ned_to_planar(msg.x, msg.y, att[1])
@@ -494,7 +507,7 @@ class MavlinkOdometryDecoder:
         if last is not None:
             assert self.wheel_base_m is not None
             inc = diff_drive_increment(wheels[0] - last[0], wheels[1] - last[1], self.wheel_base_m)
-        self._emit("WHEEL_DISTANCE", msg.time_usec * 1e-6, None, inc, None, host_time_ns, None, out)
+        self._emit("WHEEL_DISTANCE", msg.time_usec / 1e6, None, inc, None, host_time_ns, None, out)
 
 
 class MavlinkOdometryEncoder:

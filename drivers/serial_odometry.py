@@ -324,9 +324,19 @@ class SerialOdometryDecoder:
         """JSON form: t, x, y, theta, dx, dy, dtheta (+ discontinuity, covariance)."""
         return odometry_item_json(item)
 
+    @property
+    def bytes_total(self) -> int:
+        """Bytes fed so far."""
+        return self._counts["bytes"]
+
+    @property
+    def frames_total(self) -> int:
+        """Valid lines so far (for the port layer's "bytes but no frames" hint)."""
+        return self._counts["lines"]
+
     def counters(self) -> dict[str, int]:
         """Lines, samples, garbage bytes, partial/overlong lines, checksum failures, ..."""
-        return dict(self._counts)
+        return {**self._counts, "frames_total": self.frames_total}
 
     def problems(self) -> list[str]:
         """Human-readable diagnosis of what is wrong with the stream so far."""

@@ -617,3 +617,14 @@ def test_signed_stream_is_verified_and_unsigned_or_foreign_packets_rejected(tmp_
     (tmp_path / "short.key").write_bytes(b"abc")
     with pytest.raises(ValueError, match=r"short\.key"):
         MavlinkOdometryDecoder(signing_key_file=str(tmp_path / "short.key"))
+
+
+def test_frames_total_advances_on_any_well_formed_frame_not_on_noise():
+    dec = MavlinkOdometryDecoder("odometry")
+    dec.feed(bytes(range(256)) * 2, 0)
+    assert dec.frames_total == 0 and dec.bytes_total == 512
+    v1 = mavlink1.MAVLink(None, srcSystem=1, srcComponent=1)
+    dec.feed(bytes(v1.attitude_encode(0, 0, 0, 0, 0, 0, 0).pack(v1)), 0)
+    enc = _enc()
+    dec.feed(_odometry(enc, 0.0, 0, 0, 0), 0)
+    assert dec.frames_total == 2 and dec.counters()["frames_total"] == 2

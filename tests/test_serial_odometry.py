@@ -212,3 +212,10 @@ def test_relpose_decode_jsonl_of_a_raw_wheel_board_capture(tmp_path):
     assert lines[1]["dtheta"] == pytest.approx(0.003 / 0.3)
     assert lines[1]["dx"] == pytest.approx(0.1015, abs=1e-4)
     assert "garbage_bytes=5" in proc.stderr
+
+
+def test_frames_total_counts_valid_lines_only():
+    dec = SerialOdometryDecoder()
+    dec.feed(b"\x00garbage\r\n$ODPOS,1*00\r\n" + encode_pose_sentence(0.0, 0, 0, 0), 0)
+    assert dec.frames_total == 1 and dec.counters()["frames_total"] == 1
+    assert dec.bytes_total > 0
