@@ -128,6 +128,14 @@ def test_decode_from_a_pty_loses_nothing_while_connected() -> None:
     assert "checksum_failures=0" in err
 
 
+def test_bytes_without_frames_give_a_hint(tmp_path: Path) -> None:
+    raw = tmp_path / "wrong_baud.bin"
+    raw.write_bytes(bytes(range(256)) * 8)
+    run = relpose("decode", str(raw), "--jsonl")
+    assert run.returncode == 0 and run.stdout == ""
+    assert "2048 bytes but no valid frame" in run.stderr and "baud rate" in run.stderr
+
+
 def test_bad_sources_are_clear_errors(tmp_path: Path) -> None:
     run = relpose("decode", str(tmp_path / "missing.bin"))
     assert run.returncode == 2 and "no such file, device or port URL" in run.stderr

@@ -69,10 +69,20 @@ def _readable(obj: dict[str, Any]) -> str:
 
 
 def _summary(name: str, decoder: StreamDecoder, extra: dict[str, Any] | None = None) -> None:
-    counters = {k: v for k, v in decoder.counters().items() if v or not k.startswith("frames_")}
+    raw = decoder.counters()
+    # Per-kind frame counters only where non-zero, to keep the line short.
+    counters = {
+        k: v for k, v in raw.items() if v or k == "frames_total" or not k.startswith("frames_")
+    }
     counters.update(extra or {})
     text = " ".join(f"{k}={v}" for k, v in counters.items())
     print(f"relpose decode: {name}: {text}", file=sys.stderr)
+    if raw.get("bytes_total") and raw.get("frames_total") == 0:
+        print(
+            f"relpose decode: {name}: {raw['bytes_total']} bytes but no valid frame: wrong "
+            f"driver ({decoder.driver}), wrong baud rate or wrong output frame setting?",
+            file=sys.stderr,
+        )
 
 
 def _options(args: argparse.Namespace) -> dict[str, Any] | None:
