@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -167,3 +168,25 @@ def test_bench_decode(as_json: bool) -> None:
         assert result["frames"] * result["frame_bytes"] == result["bytes"]
     else:
         assert run.stdout.startswith("decode NodeFrame2 x12 peers: ")
+
+
+def test_decode_from_a_port_stops_cleanly_on_sigterm() -> None:
+    with FakeSerialDevice() as dev:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "runtime.cli", "decode", dev.path, "--jsonl"],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            for k in range(100):
+                dev.write(dr_frame(k))
+                time.sleep(0.02)
+            proc.send_signal(signal.SIGTERM)
+            out, err = proc.communicate(timeout=30)
+        finally:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert len(out.splitlines()) >= 10
+    assert "relpose decode: " in err and "frames_total=" in err and "opens=1" in err
