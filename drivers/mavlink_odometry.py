@@ -126,6 +126,76 @@ def read_signing_key(path: str | os.PathLike[str]) -> bytes:
     raise ValueError(f"signing_key_file: {path}: expected 32 raw bytes or 64 hex digits")
 
 
+class MavlinkFrameParser:
+    """pymavlink's MAVLink 2 ``common`` parser with byte-granular resynchronisation.
+
+    pymavlink drops a whole frame when its CRC or length fails, and trusts the length byte of
+    a frame whose message id it does not know. This parser instead rescans from the byte after
+    a rejected start byte, and treats an unknown-id frame that no start byte follows as a false
+    start in noise. :meth:`feed` returns well-formed messages (MAVLink 1 frames and
+    ``UNKNOWN_<id>`` messages included) and counts the rest; it never raises.
+    """
+
+    def __init__(self, signing_key: bytes | None = None, allow_unsigned: bool = False) -> None:
+        self._mav = mavlink2.MAVLink(None)
+        self._mav.robust_parsing = True
+        if signing_key is not None:
+            self._mav.signing.secret_key = signing_key
+            if allow_unsigned:
+                self._mav.signing.allow_unsigned_callback = lambda mav, msg_id: True
+        self.crc_ids: set[int] = set()
+        self.counts: dict[str, int] = {
+            "bytes_discarded": 0,
+            "crc_errors": 0,
+            "length_errors": 0,
+            "signature_rejected": 0,
+        }
+
+    def feed(self, chunk: bytes) -> list[Any]:
+        """The well-formed messages completed by ``chunk``, in stream order."""
+        out = []
+        mav = self._mav
+        msg = mav.parse_char(chunk)
+        while msg is not None:
+            kind = msg.get_type()
+            if kind == "BAD_DATA":
+                self._bad_data(msg)
+            elif (
+                kind.startswith("UNKNOWN_")
+                and mav.buf_len()
+                and mav.buf[mav.buf_index] not in (_V1_MARKER, _V2_MARKER)
+            ):
+                self._resync(bytes(msg.get_msgbuf()))
+            else:
+                out.append(msg)
+            msg = mav.parse_char(b"")
+        return out
+
+    def _bad_data(self, msg: Any) -> None:
+        reason = str(msg.reason)
+        data = bytes(msg.data)
+        if reason.startswith(_RESYNC_REASONS):
+            if reason.startswith("invalid MAVLink CRC"):
+                self.counts["crc_errors"] += 1
+                with contextlib.suppress(IndexError, ValueError):
+                    self.crc_ids.add(int(reason.split("msgID ")[1].split()[0]))
+            else:
+                self.counts["length_errors"] += 1
+            self._resync(data)
+        elif reason == "Invalid signature":
+            self.counts["signature_rejected"] += 1
+        else:
+            self.counts["bytes_discarded"] += len(data)
+
+    def _resync(self, frame: bytes) -> None:
+        """Drop the start byte of a rejected frame and rescan the rest of it."""
+        self.counts["bytes_discarded"] += 1
+        mav = self._mav
+        mav.buf = bytearray(frame[1:]) + mav.buf[mav.buf_index :]
+        mav.buf_index = 0
+        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+
+
 class MavlinkOdometryDecoder:
     """Streaming MAVLink 2 odometry decoder (driver ``"mavlink"``).
 
@@ -168,12 +238,8 @@ class MavlinkOdometryDecoder:
         self.attitude_max_age_s = float(attitude_max_age_s)
         self._default_cov = parse_covariance(default_covariance) or None
         self._continuity = Continuity(max_gap_s)
-        self._mav = mavlink2.MAVLink(None)
-        self._mav.robust_parsing = True
-        if signing_key_file is not None:
-            self._mav.signing.secret_key = read_signing_key(signing_key_file)
-            if allow_unsigned:
-                self._mav.signing.allow_unsigned_callback = lambda mav, msg_id: True
+        key = None if signing_key_file is None else read_signing_key(signing_key_file)
+        self._parser = MavlinkFrameParser(key, allow_unsigned)
         self._wanted = _WANTED[message_set]
         self._last_pose: Pose | None = None
         self._pose: Pose = ZERO
@@ -182,7 +248,6 @@ class MavlinkOdometryDecoder:
         self._attitude: tuple[float, float] | None = None  # (t_s, yaw_ned)
         self._pending_lpn: tuple[float, float, float, int] | None = None  # (t_s, x, y, host ns)
         self._unknown_ids: set[int] = set()
-        self._crc_ids: set[int] = set()
         self._bad_frames: set[tuple[int, int]] = set()
         self._seen: dict[str, int] = {}
         self._warned: set[str] = set()
@@ -191,9 +256,6 @@ class MavlinkOdometryDecoder:
             "messages": 0,
             "samples": 0,
             "discontinuities": 0,
-            "bytes_discarded": 0,
-            "crc_errors": 0,
-            "length_errors": 0,
             "mavlink1_frames": 0,
             "unknown_msgid": 0,
             "filtered_source": 0,
@@ -201,7 +263,6 @@ class MavlinkOdometryDecoder:
             "wheel_count_short": 0,
             "unpaired": 0,
             "duplicate_time": 0,
-            "signature_rejected": 0,
         }
 
     # -- StreamDecoder ---------------------------------------------------------------------
@@ -210,15 +271,18 @@ class MavlinkOdometryDecoder:
         """Consume bytes (a serial chunk or one datagram); return the odometry items."""
         self._counts["bytes"] += len(chunk)
         out: list[OdometryItem] = []
-        mav = self._mav
-        msg = mav.parse_char(chunk)
-        while msg is not None:
+        parser = self._parser.counts
+        crc, signing = parser["crc_errors"], parser["signature_rejected"]
+        for msg in self._parser.feed(chunk):
             try:
                 self._handle(msg, host_time_ns, out)
             except Exception as exc:  # a decoder never raises out of feed
                 self._counts["handler_errors"] = self._counts.get("handler_errors", 0) + 1
                 self._warn_once("handler", f"skipped a {msg.get_type()} message: {exc!r}")
-            msg = mav.parse_char(b"")
+        if parser["signature_rejected"] != signing:
+            self._warn_once("signing")
+        if parser["crc_errors"] != crc and parser["crc_errors"] >= 10:
+            self._warn_once("crc")
         return out
 
     def measurements(self, item: OdometryItem, host_time_ns: int) -> list[OdometrySample]:
@@ -239,12 +303,12 @@ class MavlinkOdometryDecoder:
         """Well-formed MAVLink frames so far, usable or not (for the port layer's
         "bytes but no frames: wrong baud rate?" hint)."""
         c = self._counts
-        return c["messages"] + c["mavlink1_frames"] + c["unknown_msgid"] + c["signature_rejected"]
+        rejected = self._parser.counts["signature_rejected"]
+        return c["messages"] + c["mavlink1_frames"] + c["unknown_msgid"] + rejected
 
     def counters(self) -> dict[str, int]:
         """Bytes, messages, samples, CRC errors, MAVLink 1 frames, unknown ids, ..."""
-        out = dict(self._counts)
-        out["frames_total"] = self.frames_total
+        out = {**self._counts, **self._parser.counts, "frames_total": self.frames_total}
         for name, n in self._seen.items():
             out[f"rx_{name}"] = n
         return out
@@ -255,7 +319,7 @@ class MavlinkOdometryDecoder:
         return [text for text in (self._problem(k) for k in keys) if text]
 
     def _problem(self, key: str) -> str | None:
-        c = self._counts
+        c = self.counters()
         if key == "v1" and c["mavlink1_frames"]:
             return (
                 f"received {c['mavlink1_frames']} MAVLink 1 frames (start byte 0xFE); the driver "
@@ -270,7 +334,7 @@ class MavlinkOdometryDecoder:
                 "are ignored"
             )
         if key == "crc" and c["crc_errors"]:
-            ids = ", ".join(str(i) for i in sorted(self._crc_ids)[:10])
+            ids = ", ".join(str(i) for i in sorted(self._parser.crc_ids)[:10])
             return (
                 f"{c['crc_errors']} frames failed the CRC check (message ids {ids}): line noise, a "
                 "wrong baud rate, or a dialect whose message definitions differ from 'common'"
@@ -322,21 +386,12 @@ class MavlinkOdometryDecoder:
 
     def _handle(self, msg: Any, host_time_ns: int, out: list[OdometryItem]) -> None:
         kind = msg.get_type()
-        if kind == "BAD_DATA":
-            self._bad_data(msg)
-            return
         buf = msg.get_msgbuf()
         if buf and buf[0] == _V1_MARKER:
             self._counts["mavlink1_frames"] += 1
             self._warn_once("v1")
             return
         if kind.startswith("UNKNOWN_"):
-            mav = self._mav
-            if mav.buf_len() and mav.buf[mav.buf_index] not in (_V1_MARKER, _V2_MARKER):
-                # no CRC can vouch for an unknown id: if no packet follows it, it was a false
-                # start byte in noise, so rescan from the byte after it
-                self._resync(bytes(buf))
-                return
             self._counts["unknown_msgid"] += 1
             self._unknown_ids.add(int(kind[len("UNKNOWN_") :]))
             self._warn_once("dialect")
@@ -358,32 +413,6 @@ class MavlinkOdometryDecoder:
             self._local_position(msg, host_time_ns, out)
         else:
             self._wheel_distance(msg, host_time_ns, out)
-
-    def _bad_data(self, msg: Any) -> None:
-        reason = str(msg.reason)
-        data = bytes(msg.data)
-        if reason.startswith(_RESYNC_REASONS):
-            # byte-granular resync: rescan from the byte after the rejected start byte
-            if reason.startswith("invalid MAVLink CRC"):
-                self._counts["crc_errors"] += 1
-                with contextlib.suppress(IndexError, ValueError):
-                    self._crc_ids.add(int(reason.split("msgID ")[1].split()[0]))
-            else:
-                self._counts["length_errors"] += 1
-            self._resync(data)
-        elif reason == "Invalid signature":
-            self._counts["signature_rejected"] += 1
-            self._warn_once("signing")
-        else:
-            self._counts["bytes_discarded"] += len(data)
-
-    def _resync(self, frame: bytes) -> None:
-        """Drop the start byte of a rejected frame and rescan the rest of it."""
-        self._counts["bytes_discarded"] += 1
-        mav = self._mav
-        mav.buf = bytearray(frame[1:]) + mav.buf[mav.buf_index :]
-        mav.buf_index = 0
-        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
 
     def _covariance(self, cov: np.ndarray | None) -> tuple[float, ...] | None:
         if cov is None:

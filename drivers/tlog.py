@@ -19,9 +19,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-os.environ["MAVLINK20"] = "1"
-from pymavlink.dialects.v20 import common as mavlink2
-
+from drivers.mavlink_odometry import MavlinkFrameParser
 from drivers.recording import RecordingReader, RecordingWriter
 
 _TS = struct.Struct(">Q")
@@ -59,8 +57,7 @@ def iter_tlog(
     for key in ("records", "bad_records", "bytes_skipped"):
         stats.setdefault(key, 0)
     data = Path(path).read_bytes()
-    mav = mavlink2.MAVLink(None)
-    mav.robust_parsing = True
+    parser = MavlinkFrameParser()
     off, end = 0, len(data)
     resyncing = False
     while off + 8 < end:
@@ -69,11 +66,10 @@ def iter_tlog(
         ok = _MIN_US <= stamp <= _MAX_US and n and off + 8 + n <= end
         if ok:
             packet = data[off + 8 : off + 8 + n]
-            msg = mav.parse_char(packet)
-            ok = msg is not None and msg.get_type() != "BAD_DATA" and mav.buf_len() == 0
-            if not ok:  # drop whatever the parser kept of it
-                mav.buf, mav.buf_index = bytearray(), 0
-                mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+            msgs = parser.feed(packet)
+            ok = len(msgs) == 1 and bytes(msgs[0].get_msgbuf()) == packet
+            if not ok:  # start afresh: the parser may hold part of the damaged record
+                parser = MavlinkFrameParser()
         if not ok:
             if not resyncing:
                 stats["bad_records"] += 1
@@ -128,7 +124,8 @@ def export_tlog(
     ``device`` defaults to the recording's only ``mavlink`` device. Each packet gets the host
     time of the chunk that completed it plus ``unix_offset_ns`` (0 for recordings made by
     :func:`import_tlog`; for live recordings, whose time base is the host's monotonic clock,
-    pass the wall-clock offset if it matters). Returns ``{"packets", "bad_data"}``.
+    pass the wall-clock offset if it matters). Bytes that are not a valid packet are skipped
+    with the decoder's resync. Returns ``{"packets", "bytes_discarded", "crc_errors", ...}``.
     """
     reader = RecordingReader(recording_path)
     if device is None:
@@ -141,21 +138,15 @@ def export_tlog(
         device = names[0]
     if device not in reader.devices:
         raise TlogError(f"{recording_path}: no device {device!r} (has {sorted(reader.devices)})")
-    mav = mavlink2.MAVLink(None)
-    mav.robust_parsing = True
-    stats = {"packets": 0, "bad_data": 0}
+    parser = MavlinkFrameParser()
+    packets = 0
     with open(tlog_path, "wb") as out:
         for _, time_ns, data in reader.chunks([device]):
             stamp_us = ((time_ns + unix_offset_ns) // 1000) & ~3
-            msg = mav.parse_char(data)
-            while msg is not None:
-                if msg.get_type() == "BAD_DATA":
-                    stats["bad_data"] += 1
-                else:
-                    out.write(_TS.pack(stamp_us) + bytes(msg.get_msgbuf()))
-                    stats["packets"] += 1
-                msg = mav.parse_char(b"")
-    return stats
+            for msg in parser.feed(data):
+                out.write(_TS.pack(stamp_us) + bytes(msg.get_msgbuf()))
+                packets += 1
+    return {"packets": packets, **parser.counts}
 
 
 class TlogSource:

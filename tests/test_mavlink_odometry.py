@@ -628,3 +628,49 @@ def test_frames_total_advances_on_any_well_formed_frame_not_on_noise():
     enc = _enc()
     dec.feed(_odometry(enc, 0.0, 0, 0, 0), 0)
     assert dec.frames_total == 2 and dec.counters()["frames_total"] == 2
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.tuples(*[st.floats(-50, 50)] * 2, st.floats(-math.pi, math.pi)),
+    st.tuples(*[st.floats(-50, 50)] * 2, st.floats(-math.pi, math.pi)),
+)
+def test_planar_increment_is_the_frd_increment_with_y_and_yaw_negated(a, b):
+    """In FRD body axes the step is R(ψa)^T (p_b - p_a); FLU flips its y and the yaw."""
+    enc = _enc()
+    dec = MavlinkOdometryDecoder("odometry")
+    _decode_all(dec, _odometry(enc, 0.0, *a))
+    (s,) = _decode_all(dec, _odometry(enc, 0.1, *b))
+    c, sn = math.cos(a[2]), math.sin(a[2])
+    dn, de = b[0] - a[0], b[1] - a[1]
+    fwd, right = c * dn + sn * de, -sn * dn + c * de
+    dpsi = math.remainder(b[2] - a[2], 2 * math.pi)
+    assert s.dx_m == pytest.approx(fwd, abs=1e-3)  # float32 positions on the wire
+    assert s.dy_m == pytest.approx(-right, abs=1e-3)
+    assert math.remainder(s.dtheta_rad + dpsi, 2 * math.pi) == pytest.approx(0.0, abs=1e-5)
+
+
+def test_tlog_export_of_a_serial_recording_with_split_packets(tmp_path):
+    from drivers.recording import RecordingWriter
+
+    enc = MavlinkOdometryEncoder("local_position_ned")
+    stream = b"".join(enc.encode(0.02 * k, 0.01 * k, 0, 0) for k in range(20))
+    rec = tmp_path / "live.mcap"
+    with RecordingWriter(rec) as w:
+        w.add_device(
+            "ap",
+            driver="mavlink",
+            robot="r1",
+            port="/dev/ttyAMA0",
+            baudrate=57600,
+            options={"message_set": "local_position_ned"},
+        )
+        noisy = b"\x00\xfd\x05" + stream  # line noise with a false start byte first
+        for i, off in enumerate(range(0, len(noisy), 37)):  # reads that split packets
+            w.write_chunk("ap", 1_000_000 * i, noisy[off : off + 37])
+    out = tmp_path / "live.tlog"
+    stats = export_tlog(rec, out, unix_offset_ns=1_700_000_000 * 10**9)
+    assert stats["packets"] == 40 and stats["bytes_discarded"] == 3
+    records = list(iter_tlog(out))
+    assert len(records) == 40 and b"".join(p for _, p in records) == stream
+    assert all(t >= 1_700_000_000 * 10**9 for t, _ in records)
