@@ -351,13 +351,9 @@ Frame = (
 # --------------------------------------------------------------------------------------------
 # Primitive helpers (spec 2.4)
 
-_B = struct.Struct("<B")
-_H = struct.Struct("<H")
-_I24X3 = struct.Struct("<HbHbHb")
 _F3 = struct.Struct("<3f")
 _F4 = struct.Struct("<4f")
 _H3 = struct.Struct("<3h")
-_B3 = struct.Struct("<3B")
 
 
 def _checksum(data: bytes | bytearray) -> int:
