@@ -9,6 +9,7 @@ reader turns them into directed :class:`drivers.records.RangeSample` records.
 
 from __future__ import annotations
 
+import math
 import struct
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, fields, is_dataclass
@@ -1031,14 +1032,17 @@ def _jsonable(value: Any) -> Any:
         return value.hex()
     if isinstance(value, tuple):
         return [_jsonable(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None  # NaN/inf in an IMU float: JSON has no literal for them
     return value
 
 
 def frame_to_json(frame: Frame) -> dict[str, Any]:
     """The ``relpose decode --jsonl`` object of a frame: ``kind`` then every field.
 
-    Reserved bytes and NodeFrame0/6 data appear as hex strings; ranging frames list their
-    peers under ``peers`` with ``role, id, range_m, fp_rssi_db, rx_rssi_db``.
+    Reserved bytes and NodeFrame0/6 data appear as hex strings, non-finite floats as null;
+    ranging frames list their peers under ``peers`` with ``role, id, range_m, fp_rssi_db,
+    rx_rssi_db``.
     """
     return {"kind": frame.kind, **_jsonable(frame)}
 

@@ -441,6 +441,8 @@ def test_to_json_has_the_cli_contract_keys() -> None:
     }
     nf0 = reader.to_json(decode_frame(NF0))
     assert nf0["nodes"][0]["data"] == "112233445566778899"
+    nan_imu = NodeFrame2(imu_gyro=(float("nan"), 0.0, float("inf")))
+    assert reader.to_json(nan_imu)["imu_gyro"] == [None, 0.0, None]
 
 
 def test_decode_frame_errors_name_the_byte() -> None:
