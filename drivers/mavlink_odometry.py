@@ -59,7 +59,7 @@ _WANTED = {
     "local_position_ned": ("LOCAL_POSITION_NED", "ATTITUDE"),
     "wheel_distance": ("WHEEL_DISTANCE",),
 }
-# ODOMETRY frame_id -> sign of y and yaw when mapping to the planar z-up frame.
+# ODOMETRY frame_id converted with the NED flip (x, -y, -ψ), and those already z-up.
 _NED_LIKE = {
     mavlink2.MAV_FRAME_LOCAL_NED,
     mavlink2.MAV_FRAME_LOCAL_FRD,
@@ -263,6 +263,8 @@ class MavlinkOdometryDecoder:
             "wheel_count_short": 0,
             "unpaired": 0,
             "duplicate_time": 0,
+            "handler_errors": 0,
+            "non_finite": 0,
         }
 
     # -- StreamDecoder ---------------------------------------------------------------------
@@ -277,7 +279,7 @@ class MavlinkOdometryDecoder:
             try:
                 self._handle(msg, host_time_ns, out)
             except Exception as exc:  # a decoder never raises out of feed
-                self._counts["handler_errors"] = self._counts.get("handler_errors", 0) + 1
+                self._counts["handler_errors"] += 1
                 self._warn_once("handler", f"skipped a {msg.get_type()} message: {exc!r}")
         if parser["signature_rejected"] != signing:
             self._warn_once("signing")
@@ -431,6 +433,10 @@ class MavlinkOdometryDecoder:
         out: list[OdometryItem],
     ) -> None:
         """Apply the continuity rule; ``pose`` for absolute sources, ``inc`` for wheels."""
+        values = pose if pose is not None else inc
+        if values is not None and not all(math.isfinite(v) for v in values):
+            self._counts["non_finite"] += 1  # e.g. NaN position before the EKF has converged
+            return
         if (
             self._continuity.last_t_s == t_s
             and self._continuity.marked is None
@@ -479,9 +485,6 @@ class MavlinkOdometryDecoder:
             self._counts["unsupported_frame"] += 1
             self._bad_frames.add((frame, child))
             self._warn_once("frame")
-            return
-        if not all(math.isfinite(v) for v in pose):
-            self._counts["non_finite"] = self._counts.get("non_finite", 0) + 1
             return
         reset = int(msg.reset_counter)
         extra = None

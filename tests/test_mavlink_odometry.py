@@ -674,3 +674,15 @@ def test_tlog_export_of_a_serial_recording_with_split_packets(tmp_path):
     records = list(iter_tlog(out))
     assert len(records) == 40 and b"".join(p for _, p in records) == stream
     assert all(t >= 1_700_000_000 * 10**9 for t, _ in records)
+
+
+def test_non_finite_positions_are_counted_and_skipped():
+    enc = _enc()
+    dec = MavlinkOdometryDecoder("local_position_ned")
+    data = enc.attitude_encode(0, 0, 0, 0, 0, 0, 0).pack(enc)
+    data += enc.local_position_ned_encode(0, math.nan, 0, 0, 0, 0, 0).pack(enc)
+    data += enc.attitude_encode(20, 0, 0, 0, 0, 0, 0).pack(enc)
+    data += enc.local_position_ned_encode(20, 1.0, 0, 0, 0, 0, 0).pack(enc)
+    samples = _decode_all(dec, bytes(data))
+    assert len(samples) == 1 and samples[0].x_m == 1.0 and samples[0].discontinuity
+    assert dec.counters()["non_finite"] == 1
