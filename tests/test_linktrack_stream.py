@@ -405,3 +405,15 @@ def test_every_valid_fixed_length_frame_round_trips_exactly(size, body) -> None:
     frame = frame[:128]
     frame[-1] = sum(frame[:-1]) & 0xFF
     assert encode_frame(decode_frame(bytes(frame))) == bytes(frame)
+
+
+@SETTINGS
+@given(
+    parts=st.lists(st.one_of(noise, variable_frame.map(encode_frame)), max_size=12),
+    cuts=st.lists(st.integers(0, 20000), max_size=40),
+)
+def test_output_does_not_depend_on_chunking(parts, cuts) -> None:
+    stream = b"".join(parts)
+    whole = NLinkReader().feed(stream, 0)
+    assert feed_all(NLinkReader(), chunked(stream, cuts)) == whole
+    assert feed_all(NLinkReader(), [stream[i : i + 1] for i in range(len(stream))]) == whole
