@@ -15,6 +15,7 @@ from collections.abc import Sequence
 
 # Modules that add top-level subcommands, in the order ``relpose --help`` lists them.
 COMMAND_MODULES: tuple[str, ...] = (
+    "runtime.commands.demo",
     "runtime.commands.run",
     "runtime.commands.replay",
     "runtime.commands.eval",
@@ -22,6 +23,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "runtime.commands.sim",
     "runtime.commands.decode",
     "runtime.commands.experiment",
+    "runtime.commands.fleet",
 )
 
 # Modules that add ``relpose bench <target>`` targets.

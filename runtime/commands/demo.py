@@ -1,0 +1,149 @@
+"""``relpose demo``: a simulated three-robot fleet behind pty fake devices, read by the service.
+
+The simulator produces the exact bytes of every UWB node and odometry port; one thread per
+device plays them into a pty with their original timing; the real :class:`Service` reads the
+ptys, estimates, and prints a line per second. At the end the estimates are scored against the
+simulator's truth (Markdown table) and the trajectories are plotted to a PNG.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from drivers.fake import FakeSerialDevice
+from runtime.estimator.estimates import STAGES
+from runtime.evaluation import EstimateRows, TruthTrack, evaluate, format_table
+from runtime.geometry import between
+from runtime.service import Service
+from sim.scenario import load_scenario
+from sim.session import simulate, truth_messages
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="simulated 3-robot fleet on ptys through the real service")
+    p.add_argument("--seconds", type=float, default=30.0, help="how long the fleet drives")
+    p.add_argument("--scenario", default="paper_tc2", help="simulator preset or file")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--out", default="out/demo", help="directory for estimates, table and plot")
+    p.set_defaults(func=main)
+
+
+def _player(device: FakeSerialDevice, chunks, t_first_ns: int, start_ns: int, stop) -> None:
+    for t, data in chunks:
+        due = start_ns + (t - t_first_ns)
+        while not stop.is_set() and (delay := (due - time.monotonic_ns()) / 1e9) > 0:
+            time.sleep(min(delay, 0.05))
+        if stop.is_set():
+            return
+        try:
+            device.write(data, timeout_s=1.0)
+        except OSError:
+            return
+
+
+def _load_jsonl(path: Path, offset_ns: int) -> EstimateRows:
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return EstimateRows(
+        np.array([r["t_s"] + offset_ns * 1e-9 for r in rows], dtype=float),
+        np.array([r["robot_i"] for r in rows], dtype=object),
+        np.array([r["robot_j"] for r in rows], dtype=object),
+        np.array([[r["x_m"], r["y_m"], r["theta_rad"]] for r in rows], dtype=float).reshape(-1, 3),
+        np.array([r["stage"] for r in rows], dtype=object),
+    )
+
+
+def _truth(sim) -> dict[str, TruthTrack]:
+    acc: dict[str, list] = {}
+    for t_ns, topic, pose in truth_messages(sim):
+        acc.setdefault(topic.rsplit("/", 1)[-1], []).append(
+            (t_ns * 1e-9, pose["x"], pose["y"], pose["theta"])
+        )
+    return {
+        r: TruthTrack(np.array(v)[:, 0], np.array(v)[:, 1:4])
+        for r, v in ((r, sorted(v)) for r, v in acc.items())
+    }
+
+
+def plot(rows: EstimateRows, truth: dict[str, TruthTrack], path: Path, stage: str) -> None:
+    """Estimated and true T_i_j positions of every pair, one panel each."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pairs = sorted({(i, j) for i, j in zip(rows.robot_i, rows.robot_j, strict=True)})
+    fig, axes = plt.subplots(1, len(pairs), figsize=(5 * len(pairs), 5), squeeze=False)
+    for ax, (ri, rj) in zip(axes[0], pairs, strict=True):
+        sel = (rows.robot_i == ri) & (rows.robot_j == rj) & (rows.stage == stage)
+        t = rows.t_s[sel]
+        true = between(truth[ri].pose_at(t), truth[rj].pose_at(t))
+        ax.plot(true[:, 0], true[:, 1], "k-", lw=2, label="truth")
+        ax.plot(rows.poses[sel, 0], rows.poses[sel, 1], "C1.", ms=2, label=stage)
+        ax.set_title(f"T_{ri}_{rj}: robot {rj} in robot {ri}'s frame")
+        ax.set_xlabel("x (m, forward)")
+        ax.set_ylabel("y (m, left)")
+        ax.axis("equal")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(args: argparse.Namespace) -> int:
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scenario = load_scenario(args.scenario).with_duration(args.seconds + 1.0)
+    print(f"simulating {scenario.name}: {len(scenario.robots)} robots, {args.seconds:.0f} s ...")
+    with tempfile.TemporaryDirectory(prefix="relpose-demo-") as tmp:
+        dev_dir = Path(tmp)
+        sim = simulate(scenario, seed=args.seed, device_dir=dev_dir)
+        jsonl = (out_dir / "estimates.jsonl").absolute()
+        jsonl.unlink(missing_ok=True)
+        config = replace(sim.fleet_config(dev_dir), outputs={"jsonl": str(jsonl)})
+        devices = {name: FakeSerialDevice(dev_dir / name) for name in sim.devices}
+        print(f"{len(devices)} fake devices on ptys in {dev_dir}; starting the service")
+        service = Service(config, seed=args.seed, on_report=lambda line: print(line, flush=True))
+        t_first = min(d.chunks[0][0] for d in sim.devices.values() if d.chunks)
+        start_ns = time.monotonic_ns() + 1_000_000_000  # give the ports a second to open
+        stop = threading.Event()
+        players = [
+            threading.Thread(
+                target=_player,
+                args=(devices[name], d.chunks, t_first, start_ns, stop),
+                daemon=True,
+            )
+            for name, d in sim.devices.items()
+        ]
+        for p in players:
+            p.start()
+        try:
+            code = service.run(duration_s=args.seconds + 1.5)
+        finally:
+            stop.set()
+            for p in players:
+                p.join(timeout=2)
+            for dev in devices.values():
+                dev.close()
+    if code != 0:
+        return code
+    # Live estimates carry host monotonic times; map them back to the simulator's time base.
+    rows = _load_jsonl(jsonl, t_first - start_ns)
+    truth = _truth(sim)
+    stats = evaluate(rows, truth)
+    table = format_table(stats)
+    (out_dir / "accuracy.md").write_text(table + "\n")
+    final = max(set(rows.stage), key=STAGES.index)
+    plot(rows, truth, out_dir / "trajectories.png", final)
+    print("\naccuracy against the simulator's truth:\n" + table)
+    print(f"\nwrote {jsonl}, {out_dir / 'accuracy.md'}, {out_dir / 'trajectories.png'}")
+    sys.stdout.flush()
+    return 0
