@@ -40,7 +40,6 @@ from runtime.estimator.window import (
     _valid_covariance,
     _valid_pose,
 )
-from runtime.geometry import compose
 
 FloatArray = NDArray[np.float64]
 
@@ -54,24 +53,24 @@ def _wrap(theta: FloatArray) -> FloatArray:
 
 
 def _compose_stack(a: FloatArray, b: FloatArray) -> FloatArray:
-    """a · b for a (S, 3) and b (3,) or (S, 3)."""
-    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
+    """a · b for pose stacks (..., 3) that broadcast against each other."""
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[:, 0] = a[:, 0] + c * b[..., 0] - s * b[..., 1]
-    out[:, 1] = a[:, 1] + s * b[..., 0] + c * b[..., 1]
-    out[:, 2] = _wrap(a[:, 2] + b[..., 2])
+    out[..., 0] = a[..., 0] + c * b[..., 0] - s * b[..., 1]
+    out[..., 1] = a[..., 1] + s * b[..., 0] + c * b[..., 1]
+    out[..., 2] = _wrap(a[..., 2] + b[..., 2])
     return out
 
 
 def _between_stack(a: FloatArray, b: FloatArray) -> FloatArray:
-    """a^-1 · b for a (S, 3) or (1, 3) and b (3,) or (S, 3)."""
-    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
-    dx = b[..., 0] - a[:, 0]
-    dy = b[..., 1] - a[:, 1]
+    """a^-1 · b for pose stacks (..., 3) that broadcast against each other."""
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    dx = b[..., 0] - a[..., 0]
+    dy = b[..., 1] - a[..., 1]
     out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[:, 0] = c * dx + s * dy
-    out[:, 1] = c * dy - s * dx
-    out[:, 2] = _wrap(b[..., 2] - a[:, 2])
+    out[..., 0] = c * dx + s * dy
+    out[..., 1] = c * dy - s * dx
+    out[..., 2] = _wrap(b[..., 2] - a[..., 2])
     return out
 
 
@@ -94,13 +93,25 @@ def effective_sample_size(weights: FloatArray) -> float:
 
 
 def weighted_pose_stats(samples: FloatArray, weights: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Weighted mean (circular mean for θ) and covariance of pose samples (S, 3)."""
-    mean = weights @ samples
-    mean[2] = math.atan2(weights @ np.sin(samples[:, 2]), weights @ np.cos(samples[:, 2]))
-    dev = samples - mean
-    dev[:, 2] = _wrap(dev[:, 2])
-    cov = (dev.T * weights) @ dev
-    return mean, 0.5 * (cov + cov.T)
+    """Weighted mean (circular mean for θ) and covariance of pose samples (..., S, 3).
+
+    ``weights`` (..., S) are normalized along S. Returns (..., 3) and (..., 3, 3).
+    """
+    mean = np.einsum("...s,...sk->...k", weights, samples)
+    mean[..., 2] = np.arctan2(
+        np.einsum("...s,...s->...", weights, np.sin(samples[..., 2])),
+        np.einsum("...s,...s->...", weights, np.cos(samples[..., 2])),
+    )
+    dev = samples - mean[..., None, :]
+    dev[..., 2] = _wrap(dev[..., 2])
+    cov = np.swapaxes(dev * weights[..., None], -1, -2) @ dev
+    return mean, 0.5 * (cov + np.swapaxes(cov, -1, -2))
+
+
+def _normalize(log_w: FloatArray) -> FloatArray:
+    """Normalized weights from log-weights along the last axis."""
+    w = np.exp(log_w - np.max(log_w, axis=-1, keepdims=True))
+    return w / w.sum(axis=-1, keepdims=True)
 
 
 def _as_measurements(measurements: Any) -> Iterable[Any]:
@@ -120,6 +131,10 @@ class RelativeParticleFilter:
     covariance). ``ess_threshold`` is a fraction of S. ``roughening`` is Gordon's K (0 = off).
     ``max_speed`` (m/s, rad/s) bounds the diffusion without odometry. ``init_spread`` scales the
     measurement covariance (or λ) of the Gaussian a new robot's particles are drawn from.
+
+    All robots' particles are one (N, S, 3) array (the reference's row holds its single pose S
+    times, with uniform weights) so that prediction, the update of every measurement and the
+    pair estimates are each one vectorized numpy expression.
     """
 
     def __init__(
@@ -157,15 +172,20 @@ class RelativeParticleFilter:
         var_d = lambda_d if lambda_is == "variance" else lambda_d**2
         var_t = lambda_theta if lambda_is == "variance" else lambda_theta**2
         self.lambda_cov = np.diag([var_d, var_d, var_t]).astype(float)
+        self._lambda_info = np.linalg.inv(self.lambda_cov)
         self.use_covariance = bool(use_covariance)
         self.ess_threshold = float(ess_threshold)
         self.roughening = float(roughening)
         self.max_speed = (float(max_speed[0]), float(max_speed[1]))
         self.init_spread = float(init_spread)
         self._counters: dict[str, int] = {}
-        self._ref_pose = np.zeros(3)
-        self._particles: dict[str, FloatArray] = {}  # robot -> (S, 3), initialized robots
-        self._log_w: dict[str, FloatArray] = {}
+        self._index = {r: n for n, r in enumerate(self.robot_ids)}
+        self._ref = self._index[self.reference]
+        n = len(self.robot_ids)
+        self._P = np.zeros((n, self.n_particles, 3))  # particle poses of every robot
+        self._logw = np.zeros((n, self.n_particles))
+        self._init = np.zeros(n, dtype=bool)
+        self._init[self._ref] = True
         self._last_t_s: float | None = None
 
     # --------------------------------------------------------------- plumbing
@@ -177,53 +197,68 @@ class RelativeParticleFilter:
         return dict(self._counters)
 
     def reset_robot(self, robot: str) -> None:
-        """Forget a robot's particles; it is re-initialized from its next measurement."""
+        """Forget a robot's belief; it is re-initialized from its next measurement.
+
+        Resetting the reference restarts everyone (the frame is the reference's odometry).
+        """
+        if robot not in self._index:
+            return
         if robot == self.reference:
-            self._ref_pose = np.zeros(3)
-            self._particles.clear()
-            self._log_w.clear()
+            self._P[:] = 0.0
+            self._logw[:] = 0.0
+            self._init[:] = False
+            self._init[self._ref] = True
         else:
-            self._particles.pop(robot, None)
-            self._log_w.pop(robot, None)
+            self._init[self._index[robot]] = False
         self._count("robot_resets")
 
     def initialized(self, robot: str) -> bool:
         """Whether a robot has a pose belief (the reference always has)."""
-        return robot == self.reference or robot in self._particles
+        return bool(self._init[self._index[robot]])
 
     def weights(self, robot: str) -> FloatArray:
-        """Normalized particle weights of a non-reference robot."""
-        return _normalize(self._log_w[robot])
+        """Normalized particle weights of a robot."""
+        return _normalize(self._logw[self._index[robot]])
 
     def particles(self, robot: str) -> FloatArray:
         """Particle poses (S, 3) of a robot (the reference: its single pose, repeated)."""
-        if robot == self.reference:
-            return np.broadcast_to(self._ref_pose, (self.n_particles, 3)).copy()
-        return self._particles[robot].copy()
+        return self._P[self._index[robot]].copy()
+
+    def _filtered(self) -> NDArray[np.bool_]:
+        """Rows that are filtered: initialized and not the reference."""
+        rows = self._init.copy()
+        rows[self._ref] = False
+        return rows
 
     # ------------------------------------------------------------- prediction
     def predict(self, odometry: Mapping[str, Any], dt_s: float) -> None:
         """Motion model of Eq. 4 for every robot over ``dt_s`` seconds."""
         odometry = odometry or {}
-        for robot in self.robot_ids:
-            delta = self._delta(odometry.get(robot))
-            if robot == self.reference:
-                if delta is not None:
-                    self._ref_pose = compose(self._ref_pose, delta)
-                continue
-            parts = self._particles.get(robot)
-            if parts is None:
-                continue
-            if delta is None:
-                sig_xy = max(self.sigma_d_m, self.max_speed[0] * dt_s)
-                sig_th = max(self.sigma_theta_rad, self.max_speed[1] * dt_s)
-            else:
-                parts = _compose_stack(parts, delta)
-                sig_xy, sig_th = self.sigma_d_m, self.sigma_theta_rad
-            noise = self.rng.standard_normal((self.n_particles, 3))
-            parts[:, :2] += sig_xy * noise[:, :2]
-            parts[:, 2] = _wrap(parts[:, 2] + sig_th * noise[:, 2])
-            self._particles[robot] = parts
+        n = len(self.robot_ids)
+        delta = np.zeros((n, 3))
+        has = np.zeros(n, dtype=bool)
+        for robot in odometry:
+            if robot not in self._index:
+                self._count("odometry_unknown_robot")
+        for row, robot in enumerate(self.robot_ids):
+            d = self._delta(odometry.get(robot))
+            if d is not None:
+                delta[row], has[row] = d, True
+        move = has & self._init
+        if np.any(move):
+            self._P[move] = _compose_stack(self._P[move], delta[move][:, None, :])
+        rows = np.flatnonzero(self._filtered())
+        if rows.size == 0:
+            return
+        sig_xy = np.where(has[rows], self.sigma_d_m, max(self.sigma_d_m, self.max_speed[0] * dt_s))
+        sig_th = np.where(
+            has[rows], self.sigma_theta_rad, max(self.sigma_theta_rad, self.max_speed[1] * dt_s)
+        )
+        noise = self.rng.standard_normal((rows.size, self.n_particles, 3))
+        parts = self._P[rows]
+        parts[..., :2] += sig_xy[:, None, None] * noise[..., :2]
+        parts[..., 2] = _wrap(parts[..., 2] + sig_th[:, None] * noise[..., 2])
+        self._P[rows] = parts
 
     def _delta(self, inc: Any) -> FloatArray | None:
         if inc is None:
@@ -238,9 +273,8 @@ class RelativeParticleFilter:
 
     # ----------------------------------------------------------------- update
     def _mean(self, robot: str) -> tuple[FloatArray, FloatArray]:
-        if robot == self.reference:
-            return self._ref_pose.copy(), np.zeros((3, 3))
-        return weighted_pose_stats(self._particles[robot], _normalize(self._log_w[robot]))
+        row = self._index[robot]
+        return weighted_pose_stats(self._P[row], _normalize(self._logw[row]))
 
     def _valid(self, measurements: Any) -> list[Constraint]:
         good: list[Constraint] = []
@@ -251,8 +285,8 @@ class RelativeParticleFilter:
                 self._count("measurements_invalid")
                 continue
             pose = _valid_pose(pose)
-            cov = _valid_covariance(cov) if self.use_covariance or cov is not None else None
-            if robot_i not in self.robot_ids or robot_j not in self.robot_ids:
+            cov = _valid_covariance(cov) if cov is not None else None
+            if robot_i not in self._index or robot_j not in self._index:
                 self._count("measurements_unknown_robot")
             elif robot_i == robot_j or pose is None or (cov is None and self.use_covariance):
                 self._count("measurements_invalid")
@@ -265,8 +299,10 @@ class RelativeParticleFilter:
         base = self.lambda_cov if cov is None or not self.use_covariance else cov
         chol = np.linalg.cholesky(base * self.init_spread**2 + 1e-12 * np.eye(3))
         local = pose_o_r + self.rng.standard_normal((self.n_particles, 3)) @ chol.T
-        self._particles[robot] = compose(origin, local)
-        self._log_w[robot] = np.zeros(self.n_particles)
+        row = self._index[robot]
+        self._P[row] = _compose_stack(origin, local)
+        self._logw[row] = 0.0
+        self._init[row] = True
         self._count("initializations")
 
     def initialize_from(self, constraints: Iterable[Constraint]) -> None:
@@ -278,99 +314,121 @@ class RelativeParticleFilter:
                 cov = None if m.covariance is None else _inverse_cov(m.pose_i_j, m.covariance)
                 self._initialize(m.robot_i, self._mean(m.robot_j)[0], _inverse(m.pose_i_j), cov)
 
+    def _all_stats(self) -> tuple[FloatArray, FloatArray]:
+        """Mean and covariance of every robot's particles, (N, 3) and (N, 3, 3)."""
+        return weighted_pose_stats(self._P, _normalize(self._logw))
+
     def update(self, measurements: Any) -> None:
         """Weight update of Eq. 5-6 with relative poses, then resampling when ESS is low.
 
         ``measurements``: ``(robot_i, robot_j, T_i_j, covariance)`` items or a window output
-        mapping. Peers' means are taken once, before any weight changes (order-independent).
+        mapping. Robot i's particles are weighed with T_i_j against x_i^(s)^-1 · x̂_j and robot
+        j's with T_j_i against x_j^(s)^-1 · x̂_i (Algorithm 1: each robot in its own frame); the
+        peers' means x̂ are taken once, before any weight changes (order-independent).
         """
         good = self._valid(measurements)
         self.initialize_from(good)
-        means = {r: self._mean(r) for r in self.robot_ids if self.initialized(r)}
+        means, covs = self._all_stats()
+        rows, peers, poses, infos = [], [], [], []
         for m in good:
-            if m.robot_i not in means or m.robot_j not in means:
+            i, j = self._index[m.robot_i], self._index[m.robot_j]
+            if not (self._init[i] and self._init[j]):
                 self._count("measurements_uninitialized")
                 continue
-            self._weigh(m.robot_i, m.robot_j, m.pose_i_j, m.covariance, means)
-            self._weigh(m.robot_j, m.robot_i, _inverse(m.pose_i_j), m.covariance, means, True)
-        for robot in list(self._particles):
-            self._maybe_resample(robot)
+            t_ji = _inverse(m.pose_i_j)
+            for row, peer, pose, cov in (
+                (i, j, m.pose_i_j, m.covariance),
+                (
+                    j,
+                    i,
+                    t_ji,
+                    None if m.covariance is None else _inverse_cov(m.pose_i_j, m.covariance),
+                ),
+            ):
+                if row == self._ref:
+                    continue
+                rows.append(row)
+                peers.append(peer)
+                poses.append(pose)
+                infos.append(self._information(cov, means[row], covs[peer]))
+        if rows:
+            self._weigh(np.asarray(rows), means[np.asarray(peers)], np.asarray(poses), infos)
+        for row in np.flatnonzero(self._filtered()):
+            self._maybe_resample(int(row))
 
     def _weigh(
-        self,
-        robot: str,
-        peer: str,
-        t_r_p: FloatArray,
-        cov: FloatArray | None,
-        means: dict[str, tuple[FloatArray, FloatArray]],
-        inverted: bool = False,
+        self, rows: NDArray[np.intp], peer_means: FloatArray, poses: FloatArray, infos: list
     ) -> None:
-        """log w += −½ d²(T_r_p, x_r^(s)^-1 · x̂_p)  (Eq. 5-6)."""
-        if robot == self.reference:
-            return
-        parts = self._particles[robot]
-        peer_mean, peer_cov = means[peer]
-        pred = _between_stack(parts, peer_mean)  # (S, 3): T_r_p per particle
-        err = t_r_p - pred
-        err[:, 2] = _wrap(err[:, 2])
-        if self.use_covariance and cov is not None:
-            meas_cov = cov
-            if inverted:  # covariance of T_j_i from that of T_i_j (first order)
-                meas_cov = _inverse_cov(_inverse(t_r_p), cov)
-            c = math.cos(means[robot][0][2])
-            s = math.sin(means[robot][0][2])
-            rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-            total = meas_cov + rot @ peer_cov @ rot.T
+        """log w_r^(s) −= ½ d²(T_r_p, x_r^(s)^-1 · x̂_p) of Eq. 5-6, all directions at once."""
+        theta = self._P[:, :, 2]
+        cos, sin = np.cos(theta)[rows], np.sin(theta)[rows]  # (D, S)
+        parts = self._P[rows]
+        dx = peer_means[:, None, 0] - parts[..., 0]
+        dy = peer_means[:, None, 1] - parts[..., 1]
+        ex = poses[:, None, 0] - (cos * dx + sin * dy)
+        ey = poses[:, None, 1] - (cos * dy - sin * dx)
+        et = _wrap(poses[:, None, 2] - (peer_means[:, None, 2] - parts[..., 2]))
+        if all(info is self._lambda_info for info in infos):
+            info = self._lambda_info
+            d2 = (ex * ex + ey * ey) * info[0, 0] + et * et * info[2, 2]
         else:
-            total = self.lambda_cov
-        info = np.linalg.inv(total)
-        d2 = ((err @ info) * err).sum(axis=1)
-        self._log_w[robot] = self._log_w[robot] - 0.5 * d2
+            i = np.asarray(infos)[:, :, :, None]  # (D, 3, 3, 1) against (D, S)
+            d2 = (
+                i[:, 0, 0] * ex * ex
+                + i[:, 1, 1] * ey * ey
+                + i[:, 2, 2] * et * et
+                + 2.0 * (i[:, 0, 1] * ex * ey + i[:, 0, 2] * ex * et + i[:, 1, 2] * ey * et)
+            )
+        scatter = np.zeros((self._logw.shape[0], rows.size))
+        scatter[rows, np.arange(rows.size)] = -0.5  # sums each robot's directions (BLAS)
+        self._logw += scatter @ d2
 
-    def _maybe_resample(self, robot: str) -> None:
-        w = _normalize(self._log_w[robot])
+    def _information(
+        self, cov: FloatArray | None, mean_r: FloatArray, peer_cov: FloatArray
+    ) -> FloatArray:
+        """Information matrix of the d² of Eq. 6: λ, or (Σ_meas + peer covariance)^-1."""
+        if not self.use_covariance or cov is None:
+            return self._lambda_info
+        c, s = math.cos(mean_r[2]), math.sin(mean_r[2])
+        rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # d(x_r^-1 x_p)/d x_p
+        return np.linalg.inv(cov + rot @ peer_cov @ rot.T)
+
+    def _maybe_resample(self, row: int) -> None:
+        w = _normalize(self._logw[row])
         if effective_sample_size(w) >= self.ess_threshold * self.n_particles:
-            self._log_w[robot] = np.log(np.maximum(w, 1e-300))
+            self._logw[row] = np.log(np.maximum(w, 1e-300))
             return
-        idx = systematic_resample(w, self.rng)
-        parts = self._particles[robot][idx]
+        parts = self._P[row][systematic_resample(w, self.rng)]
         if self.roughening > 0.0:
             spread = np.ptp(parts, axis=0)
             spread[2] = min(spread[2], math.pi)
             sigma = self.roughening * spread * self.n_particles ** (-1.0 / 3.0)
             parts = parts + self.rng.standard_normal(parts.shape) * sigma
             parts[:, 2] = _wrap(parts[:, 2])
-        self._particles[robot] = parts
-        self._log_w[robot] = np.zeros(self.n_particles)
+        self._P[row] = parts
+        self._logw[row] = 0.0
         self._count("resamples")
 
     # ----------------------------------------------------------------- output
     def estimates(self) -> dict[tuple[str, str], RelativeEstimate]:
         """T_i_j for every pair i < j whose robots are initialized: particle mean, covariance.
 
-        Samples pair particle s of i with particle s of j (independent filters), weighted by
-        the product of their weights; θ uses the circular mean.
+        Pairs particle s of i with particle s of j (independent filters), weighted by the
+        product of their weights; θ uses the circular mean.
         """
-        out: dict[tuple[str, str], RelativeEstimate] = {}
-        for a, ri in enumerate(self.robot_ids):
-            for rj in self.robot_ids[a + 1 :]:
-                if not (self.initialized(ri) and self.initialized(rj)):
-                    continue
-                samples = _between_stack(self._samples(ri), self._samples(rj))
-                w = self._sample_weights(ri) * self._sample_weights(rj)
-                mean, cov = weighted_pose_stats(samples, w / w.sum())
-                out[(ri, rj)] = RelativeEstimate(mean, cov)
-        return out
-
-    def _samples(self, robot: str) -> FloatArray:
-        if robot == self.reference:
-            return self._ref_pose[None, :]
-        return self._particles[robot]
-
-    def _sample_weights(self, robot: str) -> FloatArray:
-        if robot == self.reference:
-            return np.ones(1)
-        return _normalize(self._log_w[robot])
+        rows = np.flatnonzero(self._init)
+        a_idx, b_idx = np.triu_indices(rows.size, k=1)
+        if a_idx.size == 0:
+            return {}
+        a, b = rows[a_idx], rows[b_idx]
+        samples = _between_stack(self._P[a], self._P[b])
+        w = _normalize(self._logw)
+        wp = w[a] * w[b]
+        means, covs = weighted_pose_stats(samples, wp / wp.sum(axis=1, keepdims=True))
+        return {
+            (self.robot_ids[i], self.robot_ids[j]): RelativeEstimate(means[m], covs[m])
+            for m, (i, j) in enumerate(zip(a, b, strict=True))
+        }
 
     def step(
         self, t_s: float, odometry: Mapping[str, Any], measurements: Any
@@ -393,11 +451,6 @@ class RelativeParticleFilter:
         self.update(measurements)
         self._count("epochs")
         return self.estimates()
-
-
-def _normalize(log_w: FloatArray) -> FloatArray:
-    w = np.exp(log_w - np.max(log_w))
-    return w / w.sum()
 
 
 def _inverse_cov(pose_i_j: FloatArray, cov_i_j: FloatArray) -> FloatArray:

@@ -73,8 +73,10 @@ class RangeParticleFilter(RelativeParticleFilter):
                 self.rng.uniform(-math.pi, math.pi, n),
             ]
         )
-        self._particles[robot] = _compose_stack(np.broadcast_to(centre, (n, 3)), local)
-        self._log_w[robot] = np.zeros(n)
+        row = self._index[robot]
+        self._P[row] = _compose_stack(centre, local)
+        self._logw[row] = 0.0
+        self._init[row] = True
         self._count("ring_initializations")
 
     def update_ranges(self, ranges: Iterable[Any]) -> None:
@@ -91,29 +93,25 @@ class RangeParticleFilter(RelativeParticleFilter):
                 self._ring_initialize(pr.robot_j, pr.robot_i, pr)
             elif self.initialized(pr.robot_j) and not self.initialized(pr.robot_i):
                 self._ring_initialize(pr.robot_i, pr.robot_j, pr)
-        means = {r: self._mean(r) for r in self.robot_ids if self.initialized(r)}
+        means, covs = self._all_stats()
         for pr in good:
-            if pr.robot_i not in means or pr.robot_j not in means:
+            i, j = self._index[pr.robot_i], self._index[pr.robot_j]
+            if not (self._init[i] and self._init[j]):
                 self._count("ranges_uninitialized")
                 continue
-            for robot, peer, first in (
-                (pr.robot_i, pr.robot_j, True),
-                (pr.robot_j, pr.robot_i, False),
-            ):
-                if robot == self.reference:
+            for row, peer in ((i, j), (j, i)):
+                if row == self._ref:
                     continue
-                parts = self._particles[robot]
-                peer_mean, peer_cov = means[peer]
-                if first:  # T_i_j per particle of i
-                    t_ij = _between_stack(parts, peer_mean)
+                if row == i:  # T_i_j per particle of i
+                    t_ij = _between_stack(self._P[row], means[peer])
                 else:  # T_i_j = x̂_i^-1 · x_j^(s)
-                    t_ij = _between_stack(peer_mean[None, :], parts)
+                    t_ij = _between_stack(means[peer], self._P[row])
                 predicted = node_ranges(t_ij, pr.nodes_i, pr.nodes_j, pr.idx_i, pr.idx_j)
-                var = np.square(pr.sigma_m) + 0.5 * (peer_cov[0, 0] + peer_cov[1, 1])
+                var = np.square(pr.sigma_m) + 0.5 * (covs[peer, 0, 0] + covs[peer, 1, 1])
                 z = (pr.range_m - predicted) / np.sqrt(var)
-                self._log_w[robot] = self._log_w[robot] - _loss(z, self.huber_k).sum(axis=1)
-        for robot in list(self._particles):
-            self._maybe_resample(robot)
+                self._logw[row] -= _loss(z, self.huber_k).sum(axis=1)
+        for row in np.flatnonzero(self._filtered()):
+            self._maybe_resample(int(row))
 
     def step(  # type: ignore[override]
         self,

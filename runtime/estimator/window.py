@@ -186,18 +186,21 @@ def _valid_pose(value: Any) -> FloatArray | None:
 
 
 def _valid_covariance(value: Any) -> FloatArray | None:
-    """A symmetric positive-definite 3x3 matrix, or None."""
+    """A symmetric positive-definite 3x3 matrix (symmetrized), or None.
+
+    Positive definiteness by Sylvester's criterion on the leading minors: exact for symmetric
+    matrices and much cheaper than a Cholesky call on the hot path.
+    """
     try:
         cov = np.asarray(value, dtype=float).reshape(3, 3)
     except (TypeError, ValueError):
         return None
-    if not np.all(np.isfinite(cov)):
-        return None
     cov = 0.5 * (cov + cov.T)
-    try:
-        np.linalg.cholesky(cov)
-    except np.linalg.LinAlgError:
-        return None
+    (a, b, c), (_, d, e), (_, _, f) = cov.tolist()
+    minor2 = a * d - b * b
+    det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d)
+    if not (a > 0.0 and minor2 > 0.0 and det > 0.0 and math.isfinite(det)):
+        return None  # also rejects NaN (comparisons are False) and infinities
     return cov
 
 
