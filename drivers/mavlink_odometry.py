@@ -132,7 +132,9 @@ class MavlinkFrameParser:
     pymavlink drops a whole frame when its CRC or length fails, and trusts the length byte of
     a frame whose message id it does not know. This parser instead rescans from the byte after
     a rejected start byte, and treats an unknown-id frame that no start byte follows as a false
-    start in noise. :meth:`feed` returns well-formed messages (MAVLink 1 frames and
+    start in noise. An unknown-id frame at the very end of the input is held back until the
+    next byte decides (:meth:`flush` releases it), so the result does not depend on how the
+    stream is chunked. :meth:`feed` returns well-formed messages (MAVLink 1 frames and
     ``UNKNOWN_<id>`` messages included) and counts the rest; it never raises.
     """
 
@@ -144,6 +146,7 @@ class MavlinkFrameParser:
             if allow_unsigned:
                 self._mav.signing.allow_unsigned_callback = lambda mav, msg_id: True
         self.crc_ids: set[int] = set()
+        self._held: Any = None  # unknown-id frame waiting for the byte after it
         self.counts: dict[str, int] = {
             "bytes_discarded": 0,
             "crc_errors": 0,
@@ -155,21 +158,34 @@ class MavlinkFrameParser:
         """The well-formed messages completed by ``chunk``, in stream order."""
         out = []
         mav = self._mav
+        if self._held is not None and chunk:
+            held, self._held = self._held, None
+            if chunk[0] in (_V1_MARKER, _V2_MARKER):
+                out.append(held)
+            else:  # the parser buffer was empty when the frame was held
+                self.counts["bytes_discarded"] += 1
+                chunk = bytes(held.get_msgbuf())[1:] + chunk
         msg = mav.parse_char(chunk)
         while msg is not None:
             kind = msg.get_type()
             if kind == "BAD_DATA":
                 self._bad_data(msg)
-            elif (
-                kind.startswith("UNKNOWN_")
-                and mav.buf_len()
-                and mav.buf[mav.buf_index] not in (_V1_MARKER, _V2_MARKER)
-            ):
-                self._resync(bytes(msg.get_msgbuf()))
+            elif kind.startswith("UNKNOWN_"):
+                if not mav.buf_len():
+                    self._held = msg
+                elif mav.buf[mav.buf_index] in (_V1_MARKER, _V2_MARKER):
+                    out.append(msg)
+                else:
+                    self._resync(bytes(msg.get_msgbuf()))
             else:
                 out.append(msg)
             msg = mav.parse_char(b"")
         return out
+
+    def flush(self) -> list[Any]:
+        """At the end of the input: release a held unknown-id frame."""
+        held, self._held = self._held, None
+        return [] if held is None else [held]
 
     def _bad_data(self, msg: Any) -> None:
         reason = str(msg.reason)

@@ -66,7 +66,7 @@ def iter_tlog(
         ok = _MIN_US <= stamp <= _MAX_US and n and off + 8 + n <= end
         if ok:
             packet = data[off + 8 : off + 8 + n]
-            msgs = parser.feed(packet)
+            msgs = parser.feed(packet) + parser.flush()
             ok = len(msgs) == 1 and bytes(msgs[0].get_msgbuf()) == packet
             if not ok:  # start afresh: the parser may hold part of the damaged record
                 parser = MavlinkFrameParser()
@@ -139,13 +139,16 @@ def export_tlog(
     if device not in reader.devices:
         raise TlogError(f"{recording_path}: no device {device!r} (has {sorted(reader.devices)})")
     parser = MavlinkFrameParser()
-    packets = 0
+    packets = stamp_us = 0
     with open(tlog_path, "wb") as out:
         for _, time_ns, data in reader.chunks([device]):
             stamp_us = ((time_ns + unix_offset_ns) // 1000) & ~3
             for msg in parser.feed(data):
                 out.write(_TS.pack(stamp_us) + bytes(msg.get_msgbuf()))
                 packets += 1
+        for msg in parser.flush():
+            out.write(_TS.pack(stamp_us) + bytes(msg.get_msgbuf()))
+            packets += 1
     return {"packets": packets, **parser.counts}
 
 

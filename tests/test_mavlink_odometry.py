@@ -322,9 +322,10 @@ def test_wrong_dialect_is_diagnosed_and_wanted_messages_still_decode():
     assert dec.feed(ahrs * 3, 0) == []
     problems = dec.problems()
     assert any("unknown to the MAVLink 2 'common' dialect" in p and "163" in p for p in problems)
-    assert dec.counters()["unknown_msgid"] == 3
     enc = _enc()
     assert len(dec.feed(_odometry(enc, 0.0, 0, 0, 0) + ahrs, 1)) == 1
+    # the unknown frame ending a chunk is counted once the next chunk shows a packet follows
+    assert dec.counters()["unknown_msgid"] == 3  # and the last one is held back
 
 
 def test_wanted_messages_missing_names_what_arrived():
