@@ -77,9 +77,10 @@ def _summary(name: str, decoder: StreamDecoder, extra: dict[str, Any] | None = N
     counters.update(extra or {})
     text = " ".join(f"{k}={v}" for k, v in counters.items())
     print(f"relpose decode: {name}: {text}", file=sys.stderr)
-    if raw.get("bytes_total") and raw.get("frames_total") == 0:
+    seen = raw.get("bytes_total", raw.get("bytes", 0))
+    if seen and raw.get("frames_total") == 0:
         print(
-            f"relpose decode: {name}: {raw['bytes_total']} bytes but no valid frame: wrong "
+            f"relpose decode: {name}: {seen} bytes but no valid frame: wrong "
             f"driver ({decoder.driver}), wrong baud rate or wrong output frame setting?",
             file=sys.stderr,
         )
