@@ -1,0 +1,345 @@
+"""One fleet member process (``relpose fleet run``): robot role, hub role, or both.
+
+Robot role: one :class:`drivers.ports.PortReader` thread per local device (the devices of
+``robot`` in the fleet config); the main thread decodes the chunks, maps the monotonic
+arrival stamps to the common time base (``t_real = t_mono + (realtime - monotonic)``, the
+offset sampled at start and refreshed every second), and publishes the records and a health
+report. Received estimates go to the config's outputs.
+
+Hub role: accepted measurement messages are queued by the link's callbacks and fed by the
+main thread to a :class:`runtime.fleet.hub.Hub` in arrival order; its estimates go to the
+outputs and are published on ``relpose/<fleet>/estimates/<robot_i>/<robot_j>``. With role
+``both`` the local records reach the hub directly and the member ignores its own messages.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import signal
+import threading
+import time
+from collections import Counter, defaultdict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from drivers.base import StreamDecoder, make_decoder
+from drivers.ports import PortReader
+from drivers.records import OdometrySample, RangeSample
+from runtime.config import FleetConfig
+from runtime.estimator.estimates import PairEstimate
+from runtime.fleet.auth import Opened
+from runtime.fleet.codec import (
+    CodecError,
+    DeviceHealth,
+    RobotHealth,
+    decode_estimates,
+    encode_estimates,
+    encode_health,
+    encode_odometry,
+    encode_ranges,
+)
+from runtime.fleet.hub import Hub
+from runtime.fleet.link import FleetLink, check_id, estimate_key, measurement_key
+from runtime.notify import Notifier
+from runtime.outputs import Output
+
+log = logging.getLogger("relpose.fleet")
+
+ROLES = ("robot", "hub", "both")
+
+
+@dataclass(frozen=True)
+class NodeOptions:
+    """How one member joins the fleet."""
+
+    fleet: str
+    robot: str
+    role: str
+    key: bytes
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    latency_s: float = 0.1
+    device_timeout_s: float = 1.0
+    window_s: float = 5.0
+    clock_limit_s: float = 0.05
+    report_period_s: float = 1.0
+    status_path: Path | None = None
+    seed: int = 0
+
+
+class FleetNode:
+    """Runs one member until stopped; see the module docstring."""
+
+    def __init__(
+        self,
+        config: FleetConfig,
+        options: NodeOptions,
+        outputs: Sequence[Output] = (),
+        *,
+        notifier: Notifier | None = None,
+    ) -> None:
+        if options.role not in ROLES:
+            raise ValueError(f"role {options.role!r}: expected one of {', '.join(ROLES)}")
+        if options.robot not in config.robots:
+            raise ValueError(
+                f"{config.source}: robot {options.robot!r} is not in the config "
+                f"(robots: {', '.join(config.robots)})"
+            )
+        for r in config.robots:
+            check_id(r, "robot id")
+        self.config = config
+        self.options = options
+        self.outputs = list(outputs)
+        self.notifier = notifier or Notifier()
+        self.started_ns = time.monotonic_ns()
+        self._queue: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=100000)
+        self._stop = threading.Event()
+        self.counters: Counter[str] = Counter()
+        self._real_minus_mono_ns = time.time_ns() - time.monotonic_ns()
+        self.hub = (
+            Hub(config, seed=options.seed, latency_s=options.latency_s,
+                device_timeout_s=options.device_timeout_s)
+            if options.role in ("hub", "both") else None
+        )  # fmt: skip
+        local = config.devices_of(options.robot) if options.role != "hub" else ()
+        self.decoders: dict[str, StreamDecoder] = {
+            d.name: make_decoder(d.driver, d.options) for d in local
+        }
+        self.device_measurements: Counter[str] = Counter()
+        self.device_last_ns: dict[str, int] = {}
+        self.readers = {
+            d.name: PortReader(d.url, self._on_chunk(d.name), baudrate=d.baudrate or 921600,
+                               name=d.name)
+            for d in local
+        }  # fmt: skip
+        self.received_estimates: dict[tuple[str, str, str], PairEstimate] = {}
+        self.link = FleetLink(
+            options.fleet, options.robot, options.key, listen=options.listen,
+            connect=options.connect, window_s=options.window_s,
+            clock_limit_s=options.clock_limit_s,
+        )  # fmt: skip
+        fleet = options.fleet
+        both = options.role == "both"
+        if self.hub is not None:
+            self.link.subscribe(f"relpose/{fleet}/*/*", self._enqueue("meas"), remote_only=both)
+        if options.role != "hub":
+            self.link.subscribe(
+                f"relpose/{fleet}/estimates/*/*", self._enqueue("est"), remote_only=both
+            )
+
+    # -- threads (ports, zenoh) --------------------------------------------------------------
+    def _on_chunk(self, device: str) -> Callable[[bytes, int], None]:
+        def on_chunk(data: bytes, host_time_ns: int) -> None:
+            self._put(("chunk", device, host_time_ns, data))
+
+        return on_chunk
+
+    def _enqueue(self, tag: str) -> Callable[[str, Opened, int], None]:
+        def handler(key_expr: str, opened: Opened, received_ns: int) -> None:
+            self._put((tag, key_expr, opened, received_ns))
+
+        return handler
+
+    def _put(self, item: tuple[Any, ...]) -> None:
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            self.counters["queue_full"] += 1
+
+    def stop(self) -> None:
+        """Ask the main loop to finish (signal-safe)."""
+        self._stop.set()
+
+    def install_signal_handlers(self) -> None:
+        signal.signal(signal.SIGTERM, lambda *_: self.stop())
+        signal.signal(signal.SIGINT, lambda *_: self.stop())
+
+    # -- main loop ---------------------------------------------------------------------------
+    def run(self, duration_s: float | None = None) -> int:
+        """Run until :meth:`stop` (or ``duration_s``); return the exit code."""
+        for reader in self.readers.values():
+            reader.start()
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        next_report = time.monotonic()
+        self.notifier.ready(f"fleet {self.options.fleet} member {self.options.robot} started")
+        code = 0
+        try:
+            while not self._stop.is_set():
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+                self._drain(timeout_s=0.005)
+                if self.hub is not None:
+                    self._emit(self.hub.advance(time.time_ns()))
+                if time.monotonic() >= next_report:
+                    next_report = time.monotonic() + self.options.report_period_s
+                    self._real_minus_mono_ns = time.time_ns() - time.monotonic_ns()
+                    self._report()
+        except Exception as exc:  # a bug must not leave outputs unflushed
+            log.exception("fleet member failed: %s", exc)
+            code = 1
+        finally:
+            self.notifier.stopping()
+            self._shutdown()
+        return code
+
+    def _drain(self, timeout_s: float) -> None:
+        try:
+            item = self._queue.get(timeout=timeout_s)
+        except queue.Empty:
+            return
+        while True:
+            tag = item[0]
+            if tag == "chunk":
+                self._local_chunk(item[1], item[2], item[3])
+            elif tag == "meas":
+                self._remote_measurement(item[1], item[2], item[3])
+            else:
+                self._remote_estimates(item[1], item[2])
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return
+
+    def _local_chunk(self, device: str, mono_ns: int, data: bytes) -> None:
+        decoder = self.decoders[device]
+        real_ns = mono_ns + self._real_minus_mono_ns
+        fleet, robot = self.options.fleet, self.options.robot
+        for item in decoder.feed(data, real_ns):
+            records = decoder.measurements(item, real_ns)
+            ranges = [m for m in records if isinstance(m, RangeSample)]
+            odometry = [m for m in records if isinstance(m, OdometrySample)]
+            for kind, group, encode in (
+                ("ranges", ranges, encode_ranges),
+                ("odometry", odometry, encode_odometry),
+            ):
+                if not group:
+                    continue
+                self.device_measurements[device] += len(group)
+                self.device_last_ns[device] = time.monotonic_ns()
+                try:
+                    payload = encode(device, group)
+                except (ValueError, OverflowError) as exc:
+                    self.counters["unencodable"] += 1
+                    log.debug("%s: cannot encode %s: %s", device, kind, exc)
+                    continue
+                self.link.put(measurement_key(fleet, robot, kind), payload)
+                if self.hub is not None:
+                    self._emit(self.hub.feed(robot, device, group, time.time_ns()))
+
+    def _remote_measurement(self, key_expr: str, opened: Opened, received_ns: int) -> None:
+        parts = key_expr.split("/")
+        if len(parts) != 4 or parts[2] != opened.publisher:
+            self.counters["publisher_key_mismatch"] += 1
+            return
+        assert self.hub is not None
+        self._emit(self.hub.receive(opened.publisher, parts[3], opened.payload, received_ns))
+
+    def _remote_estimates(self, key_expr: str, opened: Opened) -> None:
+        try:
+            estimates = decode_estimates(opened.payload)
+        except CodecError:
+            self.counters["undecodable_estimates"] += 1
+            return
+        self.counters["estimates_received"] += len(estimates)
+        for e in estimates:
+            self.received_estimates[(e.robot_i, e.robot_j, e.stage)] = e
+        for out in self.outputs:
+            out.write(estimates)
+
+    def _emit(self, estimates: list[PairEstimate]) -> None:
+        if not estimates:
+            return
+        for out in self.outputs:
+            out.write(estimates)
+        by_pair: dict[tuple[str, str], list[PairEstimate]] = defaultdict(list)
+        for e in estimates:
+            by_pair[(e.robot_i, e.robot_j)].append(e)
+        for (ri, rj), group in by_pair.items():
+            self.link.put(estimate_key(self.options.fleet, ri, rj), encode_estimates(group))
+
+    # -- health ------------------------------------------------------------------------------
+    def robot_health(self) -> RobotHealth:
+        """This member's health report (published on ``relpose/<fleet>/<robot>/health``)."""
+        now = time.monotonic_ns()
+        devices = tuple(
+            DeviceHealth(
+                name,
+                bool(reader.stats()["connected"]),
+                self.device_measurements[name],
+                None
+                if name not in self.device_last_ns
+                else (now - self.device_last_ns[name]) / 1e9,
+            )
+            for name, reader in self.readers.items()
+        )
+        return RobotHealth(
+            self.options.robot, (now - self.started_ns) / 1e9, devices, self.link.published,
+            self.link.publish_errors,
+        )  # fmt: skip
+
+    def status(self) -> dict[str, Any]:
+        """JSON-ready state of this member (the ``--status`` file)."""
+        health = self.robot_health()
+        out: dict[str, Any] = {
+            "fleet": self.options.fleet,
+            "robot": self.options.robot,
+            "role": self.options.role,
+            "pid": os.getpid(),
+            "uptime_s": health.uptime_s,
+            "peers": self.link.peers(),
+            "published": self.link.published,
+            "publish_errors": self.link.publish_errors,
+            "auth": dict(self.link.verifier.counters),
+            "clock_offset_s": self.link.clock.offsets_s(),
+            "clock_flagged": sorted(self.link.clock.flagged()),
+            "counters": dict(self.counters),
+            "devices": {
+                d.name: {
+                    "connected": d.connected,
+                    "measurements": d.measurements,
+                    "last_seen_age_s": d.last_seen_age_s,
+                }
+                for d in health.devices
+            },
+            "received_estimates": len(self.received_estimates),
+        }
+        if self.hub is not None:
+            out["hub"] = self.hub.status(time.time_ns())
+        return out
+
+    def _report(self) -> None:
+        if self.options.role != "hub":
+            self.link.put(
+                measurement_key(self.options.fleet, self.options.robot, "health"),
+                encode_health(self.robot_health()),
+            )
+        status = self.status()
+        flagged = status["clock_flagged"]
+        if flagged:
+            log.warning("clock offset above %.3f s: %s", self.options.clock_limit_s, flagged)
+        line = (
+            f"peers {status['peers']}; published {status['published']}; auth {status['auth']}"
+            + (f"; hub estimates {status['hub']['estimates']}" if self.hub is not None else "")
+        )
+        self.notifier.status(line)
+        if self.options.status_path is not None:
+            tmp = self.options.status_path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(status, indent=1))
+            os.replace(tmp, self.options.status_path)
+
+    def _shutdown(self) -> None:
+        for reader in self.readers.values():
+            reader.stop(timeout_s=0.5)
+        self._drain(timeout_s=0.0)
+        if self.hub is not None:
+            self._emit(self.hub.session.flush())
+        if self.options.status_path is not None:
+            self._report()
+        for out in self.outputs:
+            out.close()
+        self.link.close()

@@ -1,0 +1,215 @@
+"""Fleet link end to end: three `relpose fleet run` processes on loopback, fake devices."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from runtime.config import dump_yaml
+from sim.live import LiveSimulation
+from sim.scenario import load_scenario
+from sim.session import Session, simulate
+
+REPO = Path(__file__).resolve().parents[1]
+FLEET = "testfleet"
+
+
+def free_ports(n: int) -> list[int]:
+    """Ports free on 127.0.0.1 right now (bound together so they differ)."""
+    socks = [socket.socket() for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def make_session(duration_s: float, seed: int, device_dir: Path) -> Session:
+    """paper_tc2 (three robots, four nodes each, odometry) for ``duration_s``."""
+    return simulate(load_scenario("paper_tc2").with_duration(duration_s), seed, device_dir)
+
+
+def write_key(path: Path) -> Path:
+    path.write_text("00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff\n")
+    path.chmod(0o600)
+    return path
+
+
+@dataclass
+class Member:
+    """One ``relpose fleet run`` process and its files."""
+
+    robot: str
+    role: str
+    port: int
+    config: Path
+    status: Path
+    jsonl: Path
+    log: Path
+    peers: list[int] = field(default_factory=list)
+    proc: subprocess.Popen | None = None
+
+    def start(self, key: Path) -> None:
+        cmd = [
+            sys.executable, "-m", "runtime.cli", "fleet", "run", "--config", str(self.config),
+            "--robot", self.robot, "--role", self.role, "--key", str(key), "--fleet", FLEET,
+            "--listen", f"tcp/127.0.0.1:{self.port}", "--status", str(self.status),
+        ]  # fmt: skip
+        for p in self.peers:
+            cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
+        self.status.unlink(missing_ok=True)
+        env = dict(os.environ, PYTHONPATH=str(REPO))
+        env.pop("NOTIFY_SOCKET", None)
+        with self.log.open("ab") as log:
+            self.proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=log)
+
+    def read_status(self) -> dict | None:
+        try:
+            return json.loads(self.status.read_text())
+        except (OSError, ValueError):
+            return None
+
+    def stop(self) -> int | None:
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGCONT)
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        return self.proc.returncode
+
+    def estimates(self) -> list[dict]:
+        if not self.jsonl.exists():
+            return []
+        out = []
+        for line in self.jsonl.read_text().splitlines():
+            try:
+                out.append(json.loads(line))
+            except ValueError:  # a line cut by kill -9
+                continue
+        return out
+
+
+def make_members(
+    session: Session, device_dir: Path, tmp: Path, roles: dict[str, str]
+) -> list[Member]:
+    """One member per robot, each with its own config (outputs) and a port on 127.0.0.1."""
+    ports = free_ports(len(roles))
+    members = []
+    for (robot, role), port in zip(roles.items(), ports, strict=True):
+        data = session.fleet_config(device_dir).to_dict()
+        jsonl = tmp / f"{robot}.jsonl"
+        data["outputs"] = {"jsonl": str(jsonl)}
+        cfg = tmp / f"{robot}.yaml"
+        cfg.write_text(dump_yaml(data))
+        status, log = tmp / f"{robot}.status.json", tmp / f"{robot}.log"
+        m = Member(robot, role, port, cfg, status, jsonl, log)
+        m.peers = [p for p in ports if p != port]
+        members.append(m)
+    return members
+
+
+def wait_for(predicate, timeout_s: float, what: str, members: list[Member]) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        for m in members:
+            if m.proc is not None and m.proc.poll() is not None:
+                raise AssertionError(f"{m.robot} exited early:\n{m.log.read_text()[-3000:]}")
+        time.sleep(0.1)
+    logs = "\n".join(f"--- {m.robot}\n{m.log.read_text()[-1500:]}" for m in members)
+    raise AssertionError(f"timed out waiting for {what}\n{logs}")
+
+
+def connected(members: list[Member], n_peers: int) -> bool:
+    for m in members:
+        st = m.read_status()
+        if st is None or st["peers"] < n_peers:
+            return False
+    return True
+
+
+# --- tests ------------------------------------------------------------------------------------
+
+
+def replay_estimates(session: Session, device_dir: Path) -> list:
+    """The single-process replay of the same session (all devices in one Session)."""
+    from runtime.session import Session as Runtime
+
+    chunks = sorted(
+        ((name, t, data) for name, d in session.devices.items() for t, data in d.chunks),
+        key=lambda c: c[1],
+    )
+    return Runtime(session.fleet_config(device_dir)).feed_all(chunks)
+
+
+def test_three_processes_match_single_process_replay(tmp_path):
+    device_dir = tmp_path / "dev"
+    session = make_session(12.0, 3, device_dir)
+    key = write_key(tmp_path / "fleet.key")
+    members = make_members(
+        session, device_dir, tmp_path, {"robot1": "both", "robot2": "robot", "robot3": "robot"}
+    )
+    try:
+        with LiveSimulation(session, device_dir) as live:
+            for m in members:
+                m.start(key)
+            wait_for(lambda: connected(members, 2), 30, "three members connected", members)
+            start_real_ns = time.time_ns()
+            live.start()
+            assert live.wait(live.duration_s() + 10)
+            time.sleep(0.5)
+        hub_status = members[0].read_status()
+    finally:
+        codes = [m.stop() for m in members]
+    assert codes == [0, 0, 0]
+    assert hub_status["auth"]["accepted"] > 0
+    assert hub_status["auth"]["bad_mac"] == hub_status["auth"]["replayed"] == 0
+    assert hub_status["clock_flagged"] == []
+    t0_sim_ns = min(d.chunks[0][0] for d in session.devices.values() if d.chunks)
+    shift_ns = start_real_ns - t0_sim_ns
+    ref = replay_estimates(session, device_dir)
+    # Tolerance (docs/fleet.md): live arrival times differ from the simulated ones by the pty
+    # and scheduling jitter, so a few ranges fall into neighbouring epochs.
+    for stage, median_m, p95_m in (("window", 0.05, 0.15), ("ranging", 0.25, 0.8)):
+        for source in members:  # the hub's own output and what each robot received
+            diffs, matched, total = compare(source.estimates(), ref, stage, shift_ns)
+            assert total > 1500 and matched >= 0.95 * total, (source.robot, stage, matched)
+            p50, p95 = np.percentile(diffs, [50, 95])
+            assert p50 <= median_m and p95 <= p95_m, (source.robot, stage, p50, p95)
+
+
+def compare(live: list[dict], ref: list, stage: str, shift_ns: int) -> tuple[np.ndarray, int, int]:
+    """Position differences of ``stage`` estimates matched by pair and nearest epoch time."""
+    by_pair: dict[tuple[str, str], list[dict]] = {}
+    for e in live:
+        if e["stage"] == stage:
+            by_pair.setdefault((e["robot_i"], e["robot_j"]), []).append(e)
+    diffs, total = [], 0
+    for pair, rows in by_pair.items():
+        t_live = np.array([round(r["t_s"] * 1e9) - shift_ns for r in rows])
+        xy_live = np.array([[r["x_m"], r["y_m"]] for r in rows])
+        for e in ref:
+            if e.stage != stage or (e.robot_i, e.robot_j) != pair:
+                continue
+            total += 1
+            k = int(np.argmin(np.abs(t_live - e.t_ns)))
+            if abs(t_live[k] - e.t_ns) <= 30_000_000:
+                diffs.append(float(np.hypot(*(xy_live[k] - (e.x_m, e.y_m)))))
+    return np.array(diffs), len(diffs), total
