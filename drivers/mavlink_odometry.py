@@ -131,10 +131,10 @@ class MavlinkFrameParser:
 
     pymavlink drops a whole frame when its CRC or length fails, and trusts the length byte of
     a frame whose message id it does not know. This parser instead rescans from the byte after
-    a rejected start byte, and treats an unknown-id frame that no start byte follows as a false
-    start in noise. An unknown-id frame at the very end of the input is held back until the
-    next byte decides (:meth:`flush` releases it), so the result does not depend on how the
-    stream is chunked. :meth:`feed` returns well-formed messages (MAVLink 1 frames and
+    a rejected start byte, and treats an unknown-id or MAVLink 1 frame that no start byte
+    follows as a false start in noise. Such a frame at the very end of the input is held back
+    until the next byte decides (:meth:`flush` releases it), so the result does not depend on
+    how the stream is chunked. :meth:`feed` returns well-formed messages (MAVLink 1 frames and
     ``UNKNOWN_<id>`` messages included) and counts the rest; it never raises.
     """
 
@@ -170,7 +170,10 @@ class MavlinkFrameParser:
             kind = msg.get_type()
             if kind == "BAD_DATA":
                 self._bad_data(msg)
-            elif kind.startswith("UNKNOWN_"):
+            elif kind.startswith("UNKNOWN_") or msg.get_msgbuf()[0] == _V1_MARKER:
+                # nothing vouches for these: an unknown id has no CRC extra to check, and a
+                # 16-bit MAVLink 1 CRC passes by chance in noise. Accept them only when a
+                # start byte follows (back-to-back frames), else rescan from the next byte.
                 if not mav.buf_len():
                     self._held = msg
                 elif mav.buf[mav.buf_index] in (_V1_MARKER, _V2_MARKER):

@@ -309,7 +309,10 @@ def test_mavlink1_stream_is_diagnosed_by_name_and_never_raises(caplog):
     dec = MavlinkOdometryDecoder("local_position_ned")
     with caplog.at_level("WARNING"):
         assert dec.feed(data, 0) == []
-    assert dec.counters()["mavlink1_frames"] == 10
+        # the last frame is held until the next byte shows that another frame follows
+        assert dec.counters()["mavlink1_frames"] == 9
+        assert dec.feed(data, 0) == []
+    assert dec.counters()["mavlink1_frames"] == 19
     (problem,) = dec.problems()
     assert "MAVLink 1" in problem and "0xFE" in problem and "needs MAVLink 2" in problem
     assert sum("MAVLink 1" in r.message for r in caplog.records) == 1  # logged once
