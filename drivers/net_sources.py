@@ -159,7 +159,9 @@ class UdpSource:
 class TcpSource:
     """A TCP client connection (``tcp:HOST:PORT``)."""
 
-    def __init__(self, url: str, *, timeout_s: float = 0.05, connect_timeout_s: float = 2.0):
+    def __init__(
+        self, url: str, *, timeout_s: float = 0.05, connect_timeout_s: float = 2.0
+    ) -> None:
         scheme, host, port = parse_host_port(url)
         if scheme != "tcp":
             raise ValueError(f"{url}: not a tcp: URL")
