@@ -1,0 +1,408 @@
+"""Tables I and II of Cao et al., rerun on the simulator's paper presets through the pipeline.
+
+A scenario is simulated (:func:`sim.session.simulate`), its device bytes are decoded and batched
+by :class:`runtime.session.Session` (the real decoders and batcher) and the epochs are kept, so
+that every method of a table runs on the same epochs:
+
+- "odometry": dead reckoning of every robot from its true initial pose with the odometry the
+  devices report (the paper's "Odometry" row);
+- "ranging" (Eq. 1), "window_<w>" (Eq. 2, loosely coupled, window of w epochs), "tight",
+  "range_pf" (reference [10]) and "pf" (Eq. 3-6 with the optimized pose, window 30): the
+  estimates of :class:`runtime.estimator.pipeline.Pipeline` for those stages.
+
+Errors: translation ‖t̂ − t‖ (m) and rotation |wrap(θ̂ − θ)| (deg) per epoch, summarized as
+mean ± std, which is what the paper's tables show although its text says "MSE". Table I is
+about T_robot2_robot1 (robot1 in the static robot2's frame); Table II pools all three pairs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+
+from runtime.batching import Epoch
+from runtime.config import FleetConfig
+from runtime.estimator.estimates import PairEstimate
+from runtime.estimator.pipeline import Pipeline, PipelineOptions, RobotNodes
+from runtime.evaluation import ErrorStats, TruthTrack, relative_pose_errors
+from runtime.experiments.stages import StageConfig, StageRunner, percentiles
+from runtime.geometry import between, compose, inverse
+from runtime.session import Session
+from sim.scenario import Scenario, load_scenario
+from sim.session import HOST_BASE_NS, simulate
+from sim.session import Session as SimSession
+
+SPACINGS_M = (0.3, 0.5, 0.7)
+TABLE_I_WINDOWS = (5, 30, 80, 160)
+PF_WINDOW = 30
+
+# Table I of the paper: spacing -> method -> ((trans. mean, std) m, (rot. mean, std) deg).
+PAPER_TABLE_I: dict[float, dict[str, tuple[tuple[float, float], tuple[float, float]]]] = {
+    0.3: {
+        "odometry": ((0.96, 0.43), (10.01, 4.54)),
+        "ranging": ((0.48, 0.26), (7.57, 5.57)),
+        "window_5": ((0.42, 0.18), (7.02, 5.53)),
+        "window_30": ((0.38, 0.14), (4.46, 2.24)),
+        "window_80": ((0.33, 0.11), (2.99, 2.33)),
+        "window_160": ((0.37, 0.18), (3.49, 1.86)),
+        "range_pf": ((0.35, 0.20), (5.31, 3.91)),
+        "pf": ((0.25, 0.10), (2.91, 2.76)),
+    },
+    0.5: {
+        "odometry": ((0.79, 0.32), (6.27, 3.54)),
+        "ranging": ((0.39, 0.24), (5.27, 4.34)),
+        "window_5": ((0.35, 0.17), (4.77, 4.15)),
+        "window_30": ((0.33, 0.13), (3.75, 2.36)),
+        "window_80": ((0.30, 0.10), (2.55, 2.06)),
+        "window_160": ((0.30, 0.14), (2.91, 1.76)),
+        "range_pf": ((0.49, 0.23), (6.26, 3.84)),
+        "pf": ((0.22, 0.10), (2.70, 2.27)),
+    },
+    0.7: {
+        "odometry": ((0.62, 0.23), (3.71, 2.38)),
+        "ranging": ((0.37, 0.22), (5.05, 3.63)),
+        "window_5": ((0.33, 0.18), (4.69, 3.95)),
+        "window_30": ((0.32, 0.13), (3.19, 2.63)),
+        "window_80": ((0.30, 0.12), (2.35, 2.56)),
+        "window_160": ((0.31, 0.15), (3.09, 2.34)),
+        "range_pf": ((0.35, 0.22), (4.84, 3.12)),
+        "pf": ((0.25, 0.09), (2.02, 1.47)),
+    },
+}
+
+# Table II of the paper: method -> (trans. m, rot. deg, consumed time ms or None); no std given.
+PAPER_TABLE_II: dict[str, tuple[float, float, float | None]] = {
+    "odometry": (1.466, 22.076, None),
+    "ranging": (0.528, 7.413, 21.0),
+    "window_30": (0.424, 5.648, 41.0),
+    "range_pf": (0.534, 7.234, 44.0),
+    "pf": (0.312, 4.903, 86.0),
+}
+
+LABELS: dict[str, str] = {
+    "odometry": "Odometry",
+    "ranging": "Pose est. with ranging (Eq. 1)",
+    "window_5": "Pose opt. with odom. (w=5)",
+    "window_30": "Pose opt. with odom. (w=30)",
+    "window_80": "Pose opt. with odom. (w=80)",
+    "window_160": "Pose opt. with odom. (w=160)",
+    "tight": "Tightly-coupled window (w=30)",
+    "range_pf": "PF with UWB rangings [10]",
+    "pf": "PF with optimized pose (Eq. 3-6)",
+}
+
+TABLE_I_METHODS = (
+    "odometry",
+    "ranging",
+    "window_5",
+    "window_30",
+    "window_80",
+    "window_160",
+    "tight",
+    "range_pf",
+    "pf",
+)
+TABLE_II_METHODS = ("odometry", "ranging", "window_30", "tight", "range_pf", "pf")
+
+# Which timed stage gives a Table II method's consumed time.
+_TIMED_STAGE = {"ranging": "ranging", "window_30": "window", "tight": "tight"}
+_TIMED_STAGE |= {"range_pf": "range_pf", "pf": "pf"}
+
+
+@dataclass(frozen=True)
+class MethodRow:
+    """One row of a table: our error statistics beside the paper's."""
+
+    method: str
+    n: int
+    trans_mean_m: float
+    trans_std_m: float
+    rot_mean_deg: float
+    rot_std_deg: float
+    paper_trans_m: tuple[float, float | None] | None = None
+    paper_rot_deg: tuple[float, float | None] | None = None
+    ms_per_epoch_p50: float | None = None
+    ms_per_epoch_p99: float | None = None
+    paper_ms: float | None = None
+
+    @property
+    def label(self) -> str:
+        return LABELS.get(self.method, self.method)
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-ready dict (NaN as None)."""
+        out: dict[str, Any] = {"method": self.method, "label": self.label}
+        for f in fields(self):
+            if f.name == "method":
+                continue
+            v = getattr(self, f.name)
+            out[f.name] = None if isinstance(v, float) and not math.isfinite(v) else v
+        return out
+
+
+@dataclass
+class RecordedRun:
+    """A simulated scenario decoded into epochs, with its truth and odometry tracks."""
+
+    scenario: Scenario
+    seed: int
+    sim: SimSession
+    config: FleetConfig
+    robots: dict[str, RobotNodes]
+    epochs: list[Epoch]
+    truth: dict[str, TruthTrack]
+    odometry: dict[str, TruthTrack]
+
+
+class _EpochRecorder:
+    """Stands in for the Session's pipeline: keeps every epoch the batcher emits."""
+
+    def __init__(self) -> None:
+        self.epochs: list[Epoch] = []
+
+    def process(self, epoch: Epoch) -> list[PairEstimate]:
+        self.epochs.append(epoch)
+        return []
+
+
+def _time_ordered(sim: SimSession) -> list[tuple[str, int, bytes]]:
+    chunks = [(t, name, data) for name, d in sim.devices.items() for t, data in d.chunks]
+    chunks.sort(key=lambda c: c[0])
+    return [(name, t, data) for t, name, data in chunks]
+
+
+def record(scenario: Scenario, seed: int) -> RecordedRun:
+    """Simulate ``scenario`` and decode its device bytes into epochs through a real Session."""
+    sim = simulate(scenario, seed=seed)
+    config = sim.fleet_config("/dev/null")
+    session = Session(config, seed=seed)
+    robots = dict(session.pipeline.robots)
+    recorder = _EpochRecorder()
+    session.pipeline = recorder  # type: ignore[assignment]
+    session.feed_all(_time_ordered(sim))
+    base_s = HOST_BASE_NS * 1e-9
+    truth = {r: TruthTrack(base_s + tr.t_s, tr.pose) for r, tr in sim.trajectories.items()}
+    odometry = {r: TruthTrack(base_s + o.t_s, o.pose) for r, o in sim.odometry.items()}
+    return RecordedRun(scenario, seed, sim, config, robots, recorder.epochs, truth, odometry)
+
+
+def pipeline_options(**values: Any) -> PipelineOptions:
+    """PipelineOptions with the given fields; fields this Pipeline does not have are dropped."""
+    known = {f.name for f in fields(PipelineOptions)}
+    return replace(PipelineOptions(), **{k: v for k, v in values.items() if k in known})
+
+
+def run_pipeline(run: RecordedRun, options: PipelineOptions, seed: int) -> list[PairEstimate]:
+    """All epochs of ``run`` through a fresh :class:`Pipeline`."""
+    pipe = Pipeline(run.robots, options, seed=seed)
+    out: list[PairEstimate] = []
+    for epoch in run.epochs:
+        out += pipe.process(epoch)
+    return out
+
+
+@dataclass(frozen=True)
+class Track:
+    """Estimates of T_i_j of one method for one pair: times (host s) and poses (N, 3)."""
+
+    t_s: np.ndarray
+    poses: np.ndarray
+
+
+def tracks_by_method(
+    estimates: list[PairEstimate], rename: dict[str, str]
+) -> dict[str, dict[tuple[str, str], Track]]:
+    """Group pipeline estimates as method -> (robot_i, robot_j) -> track; stage names are
+    mapped through ``rename`` (stages not in it are dropped)."""
+    acc: dict[str, dict[tuple[str, str], list[tuple[float, float, float, float]]]] = {}
+    for e in estimates:
+        method = rename.get(e.stage)
+        if method is None:
+            continue
+        acc.setdefault(method, {}).setdefault((e.robot_i, e.robot_j), []).append(
+            (e.t_s, e.x_m, e.y_m, e.theta_rad)
+        )
+    out: dict[str, dict[tuple[str, str], Track]] = {}
+    for method, pairs in acc.items():
+        out[method] = {}
+        for pair, rows in pairs.items():
+            a = np.asarray(rows, dtype=float)
+            out[method][pair] = Track(a[:, 0], a[:, 1:4])
+    return out
+
+
+def odometry_tracks(run: RecordedRun) -> dict[tuple[str, str], Track]:
+    """Dead reckoning T_i_j at every epoch from the true poses at the first epoch.
+
+    T̂_w_r(t) = T_w_r(t0) · O_r(t0)^-1 · O_r(t), with O_r the reported odometry pose and t0
+    the first epoch that every robot's odometry covers.
+    """
+    t = np.array([e.t_s for e in run.epochs])
+    ids = sorted(run.robots)
+    first = max(run.odometry[r].times_s[0] for r in ids)
+    last = min(run.odometry[r].times_s[-1] for r in ids)
+    t = t[(t >= first) & (t <= last)]
+    world = {}
+    for r in ids:
+        start = run.truth[r].pose_at(t[:1])[0]
+        odo = run.odometry[r].pose_at(t)
+        world[r] = compose(start, between(np.broadcast_to(odo[0], odo.shape), odo))
+    out = {}
+    for n, a in enumerate(ids):
+        for b in ids[n + 1 :]:
+            rel = between(world[a], world[b])
+            ok = np.all(np.isfinite(rel), axis=1)
+            out[(a, b)] = Track(t[ok], rel[ok])
+    return out
+
+
+def pair_errors(
+    track: Track, truth: dict[str, TruthTrack], pair: tuple[str, str]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Times, translation errors (m) and rotation errors (rad) of a track of T_i_j."""
+    true = between(truth[pair[0]].pose_at(track.t_s), truth[pair[1]].pose_at(track.t_s))
+    ok = np.all(np.isfinite(true), axis=1)
+    trans, rot = relative_pose_errors(track.poses[ok], true[ok])
+    return track.t_s[ok], trans, rot
+
+
+def inverted(track: Track) -> Track:
+    """The track of T_j_i from that of T_i_j."""
+    return Track(track.t_s, inverse(track.poses))
+
+
+@dataclass
+class TableResult:
+    """A table's rows plus what the plots need (tracks and errors per method)."""
+
+    name: str
+    rows: list[MethodRow]
+    tracks: dict[str, dict[tuple[str, str], Track]]
+    run: RecordedRun
+    missing: list[str]
+    timing_ms: dict[str, dict[str, float]] = field(default_factory=dict)
+
+
+def _stats(tracks: dict[tuple[str, str], Track], truth: dict[str, TruthTrack]) -> ErrorStats:
+    parts = [pair_errors(tr, truth, pair) for pair, tr in sorted(tracks.items())]
+    trans = np.concatenate([p[1] for p in parts]) if parts else np.empty(0)
+    rot = np.concatenate([p[2] for p in parts]) if parts else np.empty(0)
+    return ErrorStats.from_errors(trans, rot)
+
+
+def _row(method: str, stats: ErrorStats, **paper: Any) -> MethodRow:
+    return MethodRow(
+        method,
+        stats.n,
+        stats.trans_mean_m,
+        stats.trans_std_m,
+        stats.rot_mean_deg,
+        stats.rot_std_deg,
+        **paper,
+    )
+
+
+def _all_methods(
+    run: RecordedRun, windows: tuple[int, ...], seed: int
+) -> dict[str, dict[tuple[str, str], Track]]:
+    """Every method of the tables on one recorded run."""
+    main = pipeline_options(
+        stages=("ranging", "window", "tight", "range_pf", "pf"), window=PF_WINDOW, particles=500
+    )
+    rename = {"ranging": "ranging", "window": f"window_{PF_WINDOW}"}
+    rename |= {"tight": "tight", "range_pf": "range_pf", "pf": "pf"}
+    methods = tracks_by_method(run_pipeline(run, main, seed), rename)
+    for w in windows:
+        if w == PF_WINDOW:
+            continue
+        opts = pipeline_options(stages=("ranging", "window"), window=w)
+        methods |= tracks_by_method(run_pipeline(run, opts, seed), {"window": f"window_{w}"})
+    methods["odometry"] = odometry_tracks(run)
+    return methods
+
+
+def table1(
+    spacing_m: float,
+    *,
+    duration_s: float | None = None,
+    seed: int = 0,
+    windows: tuple[int, ...] = TABLE_I_WINDOWS,
+) -> TableResult:
+    """Table I for one node spacing: every method's error of T_robot2_robot1."""
+    scenario = load_scenario(f"paper_tc1_{spacing_m}")
+    if duration_s is not None:
+        scenario = scenario.with_duration(duration_s)
+    run = record(scenario, seed)
+    methods = _all_methods(run, windows, seed)
+    # robot1 with respect to robot2, as the paper reports it
+    tracks = {
+        m: {("robot2", "robot1"): inverted(t[("robot1", "robot2")])}
+        for m, t in methods.items()
+        if ("robot1", "robot2") in t
+    }
+    paper = PAPER_TABLE_I[spacing_m]
+    wanted = [m for m in TABLE_I_METHODS if not m.startswith("window_") or int(m[7:]) in windows]
+    rows = [
+        _row(
+            m,
+            _stats(tracks[m], run.truth),
+            paper_trans_m=paper[m][0] if m in paper else None,
+            paper_rot_deg=paper[m][1] if m in paper else None,
+        )
+        for m in wanted
+        if m in tracks
+    ]
+    return TableResult(
+        f"table1_{spacing_m}", rows, tracks, run, [m for m in wanted if m not in tracks]
+    )
+
+
+def table2(
+    *,
+    duration_s: float | None = None,
+    seed: int = 0,
+    timing_epochs: int = 3000,
+) -> TableResult:
+    """Table II: errors pooled over the three pairs, and per-epoch time per stage.
+
+    The time of a stage is measured by :class:`StageRunner` on the first ``timing_epochs``
+    epochs of the same run (one core, no threads).
+    """
+    scenario = load_scenario("paper_tc2")
+    if duration_s is not None:
+        scenario = scenario.with_duration(duration_s)
+    run = record(scenario, seed)
+    tracks = _all_methods(run, (PF_WINDOW,), seed)
+    runner = StageRunner(
+        run.robots,
+        StageConfig(stages=("ranging", "window", "tight", "range_pf", "pf"), window=PF_WINDOW),
+        seed=seed,
+    )
+    for epoch in run.epochs[:timing_epochs]:
+        runner.process(epoch)
+    skip = min(PF_WINDOW, len(runner.total_ms) // 2)
+    rows = []
+    for m in TABLE_II_METHODS:
+        if m not in tracks:
+            continue
+        paper = PAPER_TABLE_II.get(m)
+        stage = _TIMED_STAGE.get(m)
+        timing = percentiles(runner.times_ms[stage], skip) if stage else None
+        rows.append(
+            _row(
+                m,
+                _stats(tracks[m], run.truth),
+                paper_trans_m=None if paper is None else (paper[0], None),
+                paper_rot_deg=None if paper is None else (paper[1], None),
+                ms_per_epoch_p50=None if timing is None else timing["p50"],
+                ms_per_epoch_p99=None if timing is None else timing["p99"],
+                paper_ms=None if paper is None else paper[2],
+            )
+        )
+    timing = {s: percentiles(t, skip) for s, t in runner.times_ms.items()}
+    timing["total"] = percentiles(runner.total_ms, skip)
+    missing = [m for m in TABLE_II_METHODS if m not in tracks]
+    return TableResult("table2", rows, tracks, run, missing, timing)
