@@ -13,8 +13,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from runtime.config import dump_yaml
+from runtime.fleet.auth import Signer
+from runtime.fleet.link import measurement_key, zenoh_config
 from sim.live import LiveSimulation
 from sim.scenario import load_scenario
 from sim.session import Session, simulate
@@ -213,3 +216,98 @@ def compare(live: list[dict], ref: list, stage: str, shift_ns: int) -> tuple[np.
             if abs(t_live[k] - e.t_ns) <= 30_000_000:
                 diffs.append(float(np.hypot(*(xy_live[k] - (e.x_m, e.y_m)))))
     return np.array(diffs), len(diffs), total
+
+
+def estimates_of(rows: list[dict], robot: str, t0_s: float, t1_s: float) -> list[dict]:
+    return [r for r in rows if robot in (r["robot_i"], r["robot_j"]) and t0_s <= r["t_s"] < t1_s]
+
+
+def test_rogue_messages_pause_and_restarts(tmp_path):
+    device_dir = tmp_path / "dev"
+    session = make_session(26.0, 5, device_dir)
+    key = write_key(tmp_path / "fleet.key")
+    members = make_members(
+        session, device_dir, tmp_path, {"robot1": "both", "robot2": "robot", "robot3": "robot"}
+    )
+    hub, r2, r3 = members
+    ranges_key = measurement_key(FLEET, "robot2", "ranges")
+    captured: list[bytes] = []
+    rogue = zenoh.open(zenoh_config([], [f"tcp/127.0.0.1:{m.port}" for m in members]))
+    sub = rogue.declare_subscriber(ranges_key, lambda s: captured.append(s.payload.to_bytes()))
+    try:
+        with LiveSimulation(session, device_dir) as live:
+            for m in members:
+                m.start(key)
+            wait_for(lambda: connected(members, 2), 30, "three members connected", members)
+            live.start()
+            wait_for(lambda: len(captured) > 10, 10, "robot2 traffic", members)
+            # unauthenticated, wrong key, tampered, replayed: all on robot2's ranges key
+            genuine = captured[5]
+            tampered = bytearray(genuine)
+            tampered[-40] ^= 0x01  # a payload byte
+            forged = Signer(b"not the fleet key, 32 bytes long", "robot2").seal(ranges_key, genuine)
+            for message in (b"plain payload", forged, bytes(tampered), genuine, genuine):
+                rogue.put(ranges_key, message)
+            wait_for(
+                lambda: (hub.read_status() or {}).get("auth", {}).get("replayed", 0) >= 2,
+                5, "replays counted", members,
+            )  # fmt: skip
+            auth = hub.read_status()["auth"]
+            assert auth["unauthenticated"] == 1 and auth["bad_mac"] == 2, auth
+
+            # pause robot3: its pairs degrade, then recover
+            time.sleep(1.0)
+            r3.proc.send_signal(signal.SIGSTOP)
+            paused_s = time.time()
+            wait_for(
+                lambda: "robot3" in (hub.read_status() or {}).get("hub", {}).get("degraded", []),
+                5, "robot3 degraded", members,
+            )  # fmt: skip
+            time.sleep(1.0)
+            r3.proc.send_signal(signal.SIGCONT)
+            resumed_s = time.time()
+
+            # kill -9 robot2 and restart it: it rejoins, the hub hears it again
+            time.sleep(2.0)
+            r2.proc.kill()
+            r2.proc.wait(5)
+            killed_s = time.time()
+            time.sleep(1.5)
+            r2.start(key)
+            wait_for(lambda: (r2.read_status() or {}).get("received_estimates", 0) > 0, 20,
+                     "restarted robot2 receives estimates", members)  # fmt: skip
+            rejoined_s = time.time()
+            time.sleep(2.0)
+
+            # kill -9 the hub and restart it: it recovers, robots receive estimates again
+            hub.proc.kill()
+            hub.proc.wait(5)
+            time.sleep(1.0)
+            hub.start(key)
+            hub_restart_s = time.time()
+            wait_for(lambda: (hub.read_status() or {}).get("hub", {}).get("estimates", 0) > 100,
+                     20, "restarted hub estimates", members)  # fmt: skip
+            time.sleep(1.5)
+            end_s = time.time()
+    finally:
+        sub.undeclare()
+        rogue.close()
+        for m in members:
+            m.stop()
+    rows = hub.estimates()
+    pause = estimates_of(rows, "robot3", paused_s + 1.3, resumed_s - 0.1)
+    assert pause and all(r["degraded"] for r in pause)
+    after = estimates_of(rows, "robot3", resumed_s + 1.0, killed_s)
+    assert after and not any(r["degraded"] for r in after)
+    down = estimates_of(rows, "robot2", killed_s + 1.3, killed_s + 1.5)
+    assert all(r["degraded"] for r in down)
+    back = estimates_of(rows, "robot2", rejoined_s + 0.5, rejoined_s + 2.0)
+    assert back and not any(r["degraded"] for r in back)
+    recovered = [r for r in rows if hub_restart_s < r["t_s"] < end_s and r["stage"] == "window"]
+    assert {(r["robot_i"], r["robot_j"]) for r in recovered} == {
+        ("robot1", "robot2"),
+        ("robot1", "robot3"),
+        ("robot2", "robot3"),
+    }
+    received = [r for r in r3.estimates() if r["t_s"] > hub_restart_s]
+    assert received, "robot3 receives the restarted hub's estimates"
