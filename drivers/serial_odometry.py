@@ -95,7 +95,9 @@ def odometry_item_json(item: OdometryItem) -> dict[str, Any]:
     return out
 
 
-def parse_covariance(value: Sequence[float] | None, key: str = "default_covariance") -> tuple:
+def parse_covariance(
+    value: Sequence[float] | None, key: str = "default_covariance"
+) -> tuple[float, ...]:
     """Normalise a configured increment covariance to 9 row-major floats (dx, dy, dθ order).
 
     Accepts ``None`` (no covariance), 3 variances (a diagonal) or 9 row-major floats. Raises
