@@ -1,0 +1,244 @@
+"""MURP (Fishberg et al., RA-L 2024) trials as arrays: poses, window-mean ranges, odometry.
+
+Layout of a trial folder (see ``shared/data/murp/README.md``): ``DIR/NN/NN_base-A_targ-B_win-1_
+step-1.csv`` for every ordered pair of agents A != B, one row per 1-second window. Column
+``i_j`` is the window-mean range from base antenna i to target antenna j, ``i_j_t`` the true
+range from motion capture. World poses are ``A_x, A_y, A_z, A_yaw`` (metres, degrees); the
+precomputed relative pose columns are not used (they drift in moving trials).
+
+Node ids are ``6*(agent-1) + (antenna-1)``. The loader is pure: it reads the CSV files and
+returns numpy arrays; nothing here writes recordings.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from runtime.geometry import between, compose, wrap_angle
+
+FloatArray = NDArray[np.float64]
+
+AGENTS: tuple[int, ...] = (1, 2, 3)
+ANTENNAS_PER_AGENT = 6
+
+# Body-frame antenna offsets (x, y) in metres of the MURP README ("Antenna layout"), identical
+# on every agent, z offset 0 relative to the body origin whose height is the agent's A_z.
+README_LAYOUT_XY_M: FloatArray = np.array(
+    [
+        [0.284, 0.160],
+        [0.006, 0.320],
+        [-0.271, 0.160],
+        [-0.271, -0.160],
+        [0.006, -0.320],
+        [0.284, -0.160],
+    ]
+)
+
+# Odometry noise model of the README ("Odometry (synthesized; the dataset has none)").
+ODOM_SCALE_SIGMA = 0.02
+ODOM_SIGMA_T_BASE_M = 0.02
+ODOM_SIGMA_T_REL = 0.05
+ODOM_SIGMA_THETA_BASE_RAD = 0.005
+ODOM_SIGMA_THETA_REL = 0.05
+
+
+class MurpFormatError(ValueError):
+    """A MURP CSV file is missing, lacks a column, or holds a value that is not a number."""
+
+
+def node_id(agent: int, antenna: int) -> int:
+    """Node id of 1-based ``antenna`` on 1-based ``agent``: ``6*(agent-1) + (antenna-1)``."""
+    return ANTENNAS_PER_AGENT * (agent - 1) + (antenna - 1)
+
+
+def trial_file(directory: str | Path, trial: int, base: int, target: int) -> Path:
+    """Path of the CSV of one ordered agent pair of a trial."""
+    name = f"{trial:02d}_base-{base}_targ-{target}_win-1_step-1.csv"
+    return Path(directory) / f"{trial:02d}" / name
+
+
+@dataclass(frozen=True)
+class MurpTrial:
+    """One MURP trial as arrays over N windows.
+
+    ``poses_w[a-1]`` (N, 3) is agent a's world pose (x, y, yaw in radians) per window,
+    ``heights_m[a-1]`` (N,) its body-origin height. ``range_m[(A, B)]`` (N, 6, 6) holds the
+    window-mean ranges from base antenna i (axis 1) to target antenna j (axis 2), NaN where the
+    file has no value; ``range_std_m`` and ``true_range_m`` likewise.
+    """
+
+    trial: int
+    t_s: FloatArray
+    poses_w: FloatArray
+    heights_m: FloatArray
+    range_m: dict[tuple[int, int], FloatArray]
+    range_std_m: dict[tuple[int, int], FloatArray]
+    true_range_m: dict[tuple[int, int], FloatArray]
+
+    @property
+    def n_windows(self) -> int:
+        """Number of 1-second windows."""
+        return int(self.t_s.size)
+
+    def truth(self, base: int, target: int) -> FloatArray:
+        """Ground truth T_A_B = T_A^-1 · T_B per window, shape (N, 3)."""
+        return between(self.poses_w[base - 1], self.poses_w[target - 1])
+
+    def directed_ranges(
+        self, base: int, target: int, *, true: bool = False
+    ) -> tuple[NDArray[np.int64], NDArray[np.int64], FloatArray]:
+        """Flattened directed ranges of one ordered pair: (local node ids (36,), peer node
+        ids (36,), ranges (N, 36)) with local = base agent's antenna."""
+        table = (self.true_range_m if true else self.range_m)[(base, target)]
+        i, j = np.meshgrid(np.arange(6), np.arange(6), indexing="ij")
+        local = ANTENNAS_PER_AGENT * (base - 1) + i.ravel()
+        peer = ANTENNAS_PER_AGENT * (target - 1) + j.ravel()
+        return local, peer, table.reshape(table.shape[0], -1)
+
+
+def _read_csv(path: Path) -> tuple[list[str], FloatArray]:
+    if not path.is_file():
+        raise MurpFormatError(f"{path}: missing MURP file")
+    with path.open(newline="") as fh:
+        reader = csv.reader(fh)
+        try:
+            header = next(reader)
+        except StopIteration:
+            raise MurpFormatError(f"{path}:1: empty file, expected a CSV header") from None
+        rows: list[list[float]] = []
+        for line_no, row in enumerate(reader, start=2):
+            if not row:
+                continue
+            if len(row) != len(header):
+                raise MurpFormatError(
+                    f"{path}:{line_no}: {len(row)} fields, the header has {len(header)}"
+                )
+            values = []
+            for name, text in zip(header, row, strict=True):
+                try:
+                    values.append(float(text) if text.strip() else math.nan)
+                except ValueError:
+                    raise MurpFormatError(
+                        f"{path}:{line_no}: column {name!r}: not a number: {text!r}"
+                    ) from None
+            rows.append(values)
+    if not rows:
+        raise MurpFormatError(f"{path}: no data rows")
+    return header, np.asarray(rows, dtype=float)
+
+
+def _column(path: Path, header: list[str], data: FloatArray, name: str) -> FloatArray:
+    try:
+        return data[:, header.index(name)]
+    except ValueError:
+        raise MurpFormatError(f"{path}:1: missing column {name!r}") from None
+
+
+def _range_table(path: Path, header: list[str], data: FloatArray, suffix: str) -> FloatArray:
+    out = np.empty((data.shape[0], 6, 6))
+    for i in range(6):
+        for j in range(6):
+            out[:, i, j] = _column(path, header, data, f"{i + 1}_{j + 1}{suffix}")
+    return out
+
+
+def load_trial(directory: str | Path, trial: int) -> MurpTrial:
+    """Load trial ``trial`` from ``directory`` (which holds the ``NN/`` folders).
+
+    Agent poses are taken from the files where the agent is the base; every file of the trial
+    must share the same window times. Raises :class:`MurpFormatError` naming file, line and
+    column on bad input.
+    """
+    t_s: FloatArray | None = None
+    t_source: Path | None = None
+    poses: dict[int, FloatArray] = {}
+    heights: dict[int, FloatArray] = {}
+    rng_m: dict[tuple[int, int], FloatArray] = {}
+    std_m: dict[tuple[int, int], FloatArray] = {}
+    true_m: dict[tuple[int, int], FloatArray] = {}
+    for base in AGENTS:
+        for target in AGENTS:
+            if base == target:
+                continue
+            path = trial_file(directory, trial, base, target)
+            header, data = _read_csv(path)
+            t = _column(path, header, data, "t")
+            if t_s is None:
+                t_s, t_source = t, path
+            elif t.shape != t_s.shape or not np.allclose(t, t_s):
+                raise MurpFormatError(
+                    f"{path}: window times differ from {t_source} "
+                    f"({t.size} rows against {t_s.size})"
+                )
+            if np.any(np.diff(t) <= 0):
+                raise MurpFormatError(f"{path}: column 't' is not strictly increasing")
+            if base not in poses:
+                x = _column(path, header, data, "A_x")
+                y = _column(path, header, data, "A_y")
+                yaw = np.radians(_column(path, header, data, "A_yaw"))
+                poses[base] = np.stack([x, y, wrap_angle(yaw)], axis=-1)
+                heights[base] = _column(path, header, data, "A_z")
+            rng_m[(base, target)] = _range_table(path, header, data, "")
+            std_m[(base, target)] = _range_table(path, header, data, "_std")
+            true_m[(base, target)] = _range_table(path, header, data, "_t")
+    assert t_s is not None
+    return MurpTrial(
+        trial=trial,
+        t_s=t_s,
+        poses_w=np.stack([poses[a] for a in AGENTS]),
+        heights_m=np.stack([heights[a] for a in AGENTS]),
+        range_m=rng_m,
+        range_std_m=std_m,
+        true_range_m=true_m,
+    )
+
+
+def true_increments(poses_w: ArrayLike) -> FloatArray:
+    """u_k = T_{k-1}^-1 · T_k, k = 1..N-1, in the body frame of epoch k-1 (dθ wrapped)."""
+    poses = np.asarray(poses_w, dtype=float)
+    return between(poses[:-1], poses[1:])
+
+
+def odometry_sigmas(increments: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """σ_t = 0.02 m + 0.05·|(dx, dy)| and σ_θ = 0.005 rad + 0.05·|dθ| of the MURP README."""
+    u = np.asarray(increments, dtype=float)
+    sigma_t = ODOM_SIGMA_T_BASE_M + ODOM_SIGMA_T_REL * np.hypot(u[..., 0], u[..., 1])
+    sigma_theta = ODOM_SIGMA_THETA_BASE_RAD + ODOM_SIGMA_THETA_REL * np.abs(u[..., 2])
+    return sigma_t, sigma_theta
+
+
+def synthesize_odometry(poses_w: ArrayLike, trial: int, agent: int) -> FloatArray:
+    """Reported odometry increments (N-1, 3) by the MURP README's fixed model.
+
+    ``rng = default_rng(1000*trial + agent)``; draws s, then e (N-1, 2), then f (N-1,);
+    λ = 1 + 0.02·s; (dx', dy') = λ·(dx, dy) + σ_t·e_k; dθ' = wrap(dθ + σ_θ·f_k), with σ_t and
+    σ_θ evaluated at the true increment.
+    """
+    u = true_increments(poses_w)
+    n = u.shape[0]
+    rng = np.random.default_rng(1000 * trial + agent)
+    s = rng.standard_normal()
+    e = rng.standard_normal((n, 2))
+    f = rng.standard_normal(n)
+    scale = 1.0 + ODOM_SCALE_SIGMA * s
+    sigma_t, sigma_theta = odometry_sigmas(u)
+    out = np.empty_like(u)
+    out[:, :2] = scale * u[:, :2] + sigma_t[:, None] * e
+    out[:, 2] = wrap_angle(u[:, 2] + sigma_theta * f)
+    return out
+
+
+def integrate_increments(start_pose: ArrayLike, increments: ArrayLike) -> FloatArray:
+    """Odometry-frame poses (N, 3) from a start pose and N-1 body-frame increments."""
+    inc = np.asarray(increments, dtype=float)
+    poses = np.empty((inc.shape[0] + 1, 3))
+    poses[0] = np.asarray(start_pose, dtype=float)
+    for k in range(inc.shape[0]):
+        poses[k + 1] = compose(poses[k], inc[k])
+    return poses
