@@ -100,8 +100,8 @@ def parse_covariance(
 ) -> tuple[float, ...]:
     """Normalise a configured increment covariance to 9 row-major floats (dx, dy, dθ order).
 
-    Accepts ``None`` (no covariance), 3 variances (a diagonal) or 9 row-major floats. Raises
-    ``ValueError`` naming ``key`` for anything else.
+    Accepts ``None`` (no covariance: returns ``()``), 3 variances (a diagonal) or 9 row-major
+    floats. Raises ``ValueError`` naming ``key`` for anything else.
     """
     if value is None:
         return ()
