@@ -230,3 +230,33 @@ def test_range_pf_counts_bad_ranges_and_uses_initial_constraints():
     assert pf.counters()["ranges_invalid"] == 1
     assert pf.counters()["initializations"] == 1 and "ring_initializations" not in pf.counters()
     assert np.hypot(*(out[("1", "2")].pose_i_j[:2] - t[:2])) < 0.2
+
+
+def test_pf_on_window_output_with_covariance_scale_stays_consistent():
+    """T̂ from Eq. 2 fed every epoch is correlated; covariance_scale keeps the PF honest."""
+    from runtime.estimator.window import SlidingWindowEstimator
+
+    paths = trajectories(200)
+    ids = list(paths)
+    nees = {}
+    for scale in (1.0, 10.0):
+        pf = RelativeParticleFilter(
+            ids,
+            np.random.default_rng(1),
+            use_covariance=True,
+            sigma_d_m=0.02,
+            sigma_theta_rad=0.01,
+            covariance_scale=scale,
+        )
+        win = SlidingWindowEstimator(ids, window=30)
+        values, trans = [], []
+        for k, (t_s, odo, meas, _r) in enumerate(epochs(paths, np.random.default_rng(3))):
+            out = pf.step(t_s, odo, win.update(t_s, odo, meas))
+            if k >= 50:
+                for e, c in errors(paths, k, out):
+                    values.append(e @ np.linalg.solve(c, e))
+                    trans.append(np.hypot(e[0], e[1]))
+        nees[scale] = np.mean(values)
+        assert np.mean(trans) < 0.08
+    assert nees[1.0] > 6.0  # overconfident: the same information counted every epoch
+    assert 1.5 < nees[10.0] < 5.5

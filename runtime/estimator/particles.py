@@ -131,6 +131,10 @@ class RelativeParticleFilter:
     covariance). ``ess_threshold`` is a fraction of S. ``roughening`` is Gordon's K (0 = off).
     ``max_speed`` (m/s, rad/s) bounds the diffusion without odometry. ``init_spread`` scales the
     measurement covariance (or λ) of the Gaussian a new robot's particles are drawn from.
+    ``covariance_scale`` multiplies the measurement covariance in the likelihood: T̂ from the
+    window is correlated over epochs and already contains the odometry, so feeding it every
+    epoch as an independent measurement is overconfident; a scale near the window length w
+    compensates (measured in docs/method-window-pf.md).
 
     All robots' particles are one (N, S, 3) array (the reference's row holds its single pose S
     times, with uniform weights) so that prediction, the update of every measurement and the
@@ -153,6 +157,7 @@ class RelativeParticleFilter:
         roughening: float = 0.0,
         max_speed: tuple[float, float] = (0.5, 1.0),
         init_spread: float = 1.0,
+        covariance_scale: float = 1.0,
         reference: str | None = None,
     ) -> None:
         self.robot_ids = tuple(robot_ids)
@@ -178,6 +183,7 @@ class RelativeParticleFilter:
         self.roughening = float(roughening)
         self.max_speed = (float(max_speed[0]), float(max_speed[1]))
         self.init_spread = float(init_spread)
+        self.covariance_scale = float(covariance_scale)
         self._counters: dict[str, int] = {}
         self._index = {r: n for n, r in enumerate(self.robot_ids)}
         self._ref = self._index[self.reference]
@@ -391,7 +397,7 @@ class RelativeParticleFilter:
             return self._lambda_info
         c, s = math.cos(mean_r[2]), math.sin(mean_r[2])
         rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # d(x_r^-1 x_p)/d x_p
-        return np.linalg.inv(cov + rot @ peer_cov @ rot.T)
+        return np.linalg.inv(self.covariance_scale * cov + rot @ peer_cov @ rot.T)
 
     def _maybe_resample(self, row: int) -> None:
         w = _normalize(self._logw[row])
