@@ -135,7 +135,7 @@ def _u32(value: int | None, what: str) -> int:
 
 
 def encode_ranges(device: str, samples: Sequence[RangeSample]) -> bytes:
-    """The ranges of one decoded frame of ``device`` (33 bytes per range)."""
+    """The ranges of one decoded frame of ``device`` (32 bytes per range)."""
     w = _Writer(Kind.RANGES)
     w.string(device)
     w.pack(_COUNT, len(samples))
@@ -173,7 +173,7 @@ def decode_ranges(data: bytes) -> tuple[str, list[RangeSample]]:
 
 
 def encode_odometry(device: str, samples: Sequence[OdometrySample]) -> bytes:
-    """Odometry samples of ``device`` (66 bytes each, 72 more with a covariance)."""
+    """Odometry samples of ``device`` (65 bytes each, 72 more with a covariance)."""
     w = _Writer(Kind.ODOMETRY)
     w.string(device)
     w.pack(_COUNT, len(samples))
