@@ -26,7 +26,7 @@ from runtime.estimator.ranging import RangingOptions, solve_relative_pose
 from runtime.geometry import node_ranges
 
 # Modules adding ``relpose experiment <name>`` through ``register_experiment(sub)``.
-EXPERIMENT_MODULES: tuple[str, ...] = ()
+EXPERIMENT_MODULES: tuple[str, ...] = ("runtime.commands.experiment_tables",)
 
 
 def _pose_from_args(args: argparse.Namespace) -> np.ndarray:

@@ -406,3 +406,75 @@ def table2(
     timing["total"] = percentiles(runner.total_ms, skip)
     missing = [m for m in TABLE_II_METHODS if m not in tracks]
     return TableResult("table2", rows, tracks, run, missing, timing)
+
+
+def _pm(mean: float, std: float | None, digits: int) -> str:
+    if mean is None or not math.isfinite(mean):
+        return "—"
+    if std is None or not math.isfinite(std):
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def _paper(value: tuple[float, float | None] | None, digits: int) -> str:
+    return "—" if value is None else _pm(value[0], value[1], digits)
+
+
+def format_table1(results: dict[float, TableResult]) -> str:
+    """Markdown: Table I with our mean ± std beside the paper's for every spacing."""
+    spacings = list(results)
+    head = "| approach |" + "".join(
+        f" {s} m trans. ours (m) | paper | rot. ours (°) | paper |" for s in spacings
+    )
+    lines = [head, "|---|" + "---|---|---|---|" * len(spacings)]
+    methods = [m for m in TABLE_I_METHODS if any(m in r.tracks for r in results.values())]
+    for m in methods:
+        cells = []
+        for s in spacings:
+            row = next((r for r in results[s].rows if r.method == m), None)
+            if row is None:
+                cells += ["—", "—", "—", "—"]
+                continue
+            cells += [
+                _pm(row.trans_mean_m, row.trans_std_m, 3),
+                _paper(row.paper_trans_m, 2),
+                _pm(row.rot_mean_deg, row.rot_std_deg, 2),
+                _paper(row.paper_rot_deg, 2),
+            ]
+        lines.append(f"| {LABELS[m]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def ranging_ratios(results: dict[float, TableResult]) -> dict[float, tuple[float, float]]:
+    """Our per-epoch ranging error over the paper's (translation, rotation), per spacing."""
+    out = {}
+    for s, r in results.items():
+        row = next((x for x in r.rows if x.method == "ranging"), None)
+        if row is not None and row.paper_trans_m and row.paper_rot_deg:
+            out[s] = (
+                row.trans_mean_m / row.paper_trans_m[0],
+                row.rot_mean_deg / row.paper_rot_deg[0],
+            )
+    return out
+
+
+def format_table2(result: TableResult) -> str:
+    """Markdown: Table II, our mean ± std and per-epoch stage time beside the paper's."""
+    lines = [
+        "| approach | trans. ours (m) | paper | rot. ours (°) | paper "
+        "| time ours p50 / p99 (ms) | paper (ms) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for row in result.rows:
+        ours_ms = (
+            "—"
+            if row.ms_per_epoch_p50 is None
+            else f"{row.ms_per_epoch_p50:.2f} / {row.ms_per_epoch_p99:.2f}"
+        )
+        paper_ms = "—" if row.paper_ms is None else f"{row.paper_ms:.0f}"
+        lines.append(
+            f"| {row.label} | {_pm(row.trans_mean_m, row.trans_std_m, 3)} | "
+            f"{_paper(row.paper_trans_m, 3)} | {_pm(row.rot_mean_deg, row.rot_std_deg, 2)} | "
+            f"{_paper(row.paper_rot_deg, 3)} | {ours_ms} | {paper_ms} |"
+        )
+    return "\n".join(lines)
