@@ -33,6 +33,7 @@ BENCH_MODULES: tuple[str, ...] = (
     "runtime.commands.bench_sim",
     "runtime.commands.bench_service",
     "runtime.commands.bench_odometry",
+    "runtime.commands.bench_fleet",
 )
 
 
