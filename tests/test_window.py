@@ -190,6 +190,20 @@ def test_marginalized_constraint_still_informs_estimate():
     assert np.sqrt(final.covariance[2, 2]) < 0.2
 
 
+@pytest.mark.parametrize(("window", "every"), [(5, 1), (5, 2), (6, 3)])
+def test_window_holds_between_w_and_w_plus_m_epochs(window, every):
+    paths = trajectories(25)
+    est = SlidingWindowEstimator(["1", "2"], window=window, marginalize_every=every)
+    sizes = []
+    for k, item in enumerate(make_data(paths)):
+        est.update(*item)
+        if k >= window + every:
+            sizes.append(est.epochs_in_window())
+    assert min(sizes) >= window and max(sizes) <= window + every
+    if every == 1:
+        assert set(sizes) == {window}
+
+
 def test_odometry_only_epochs_grow_covariance():
     paths = trajectories(40)
     data = make_data(paths, rng=np.random.default_rng(5), constraint_epochs=set(range(10)))

@@ -221,7 +221,10 @@ class SlidingWindowEstimator:
             (``reset_robot``) when a constraint arrives again; ``None`` disables it.
         relinearize_threshold: iSAM2 relinearization threshold (tangent units).
         extra_iterations: additional iSAM2 iterations per epoch (each relinearizes).
-        factorization: iSAM2's "CHOLESKY" (default, about twice as fast) or "QR".
+        factorization: iSAM2's "CHOLESKY" (default) or "QR".
+        marginalize_every: M, marginalize M epochs at a time (window between w and w + M
+            epochs). M = 2 (default) lowers the median cost: iSAM2's joint-marginal query is
+            cheap between marginalizations (measured in docs/method-window-pf.md).
     """
 
     def __init__(
@@ -239,6 +242,7 @@ class SlidingWindowEstimator:
         relinearize_threshold: float = 0.01,
         extra_iterations: int = 0,
         factorization: str = "CHOLESKY",
+        marginalize_every: int = 2,
     ) -> None:
         self.robot_ids: tuple[str, ...] = tuple(robot_ids)
         if len(self.robot_ids) < 1 or len(set(self.robot_ids)) != len(self.robot_ids):
@@ -262,6 +266,9 @@ class SlidingWindowEstimator:
         if factorization not in ("QR", "CHOLESKY"):
             raise ValueError(f"factorization must be 'QR' or 'CHOLESKY', got {factorization!r}")
         self.factorization = factorization
+        if marginalize_every < 1:
+            raise ValueError(f"marginalize_every must be >= 1, got {marginalize_every}")
+        self.marginalize_every = int(marginalize_every)
         self.use_constraint_factors = True  # the tightly-coupled variant may use them to init only
         self._index = {r: n for n, r in enumerate(self.robot_ids)}
         self._counters: dict[str, int] = {}
@@ -273,8 +280,11 @@ class SlidingWindowEstimator:
         params.setRelinearizeThreshold(self.relinearize_threshold)
         params.relinearizeSkip = 1
         params.setFactorization(self.factorization)
-        # Lag in epochs: keys with epoch index > k − (w − 0.5) stay, i.e. exactly w epochs.
-        self._smoother = gtsam.IncrementalFixedLagSmoother(self.window - 0.5, params)
+        # Timestamps are epoch blocks of M = marginalize_every (M·⌊k/M⌋), so M epochs leave
+        # together; with this lag the window always holds at least w epochs (at most w + M).
+        # M = 1 keeps exactly w.
+        m = self.marginalize_every
+        self._smoother = gtsam.IncrementalFixedLagSmoother(self.window + m - 1.5, params)
         self._epoch = -1
         self._last_t_s: float | None = None
         self._key: dict[str, int] = {}  # latest variable of each robot
@@ -466,7 +476,8 @@ class SlidingWindowEstimator:
             new_key[robot] = self._key_of(robot)
         for robot, key in new_key.items():
             values.insert(key, _pose2(initial[robot]))
-            stamps.insert((key, float(self._epoch + 1)))
+            block = (self._epoch + 1) // self.marginalize_every * self.marginalize_every
+            stamps.insert((key, float(block)))
         # the constraints that link a new chain always enter; the others unless disabled
         for c in good if self.use_constraint_factors else linking:
             if c.robot_i in new_key and c.robot_j in new_key:
@@ -573,6 +584,11 @@ class SlidingWindowEstimator:
             (robots[a], robots[b]): RelativeEstimate(poses[m], covs[m])
             for m, (a, b) in enumerate(zip(a_idx, b_idx, strict=True))
         }
+
+    def epochs_in_window(self) -> int:
+        """Number of epochs whose poses are variables of the smoother now."""
+        n = len(self.robot_ids)
+        return len({int(key) // n for key in self._smoother.timestamps()})
 
     def poses(self) -> dict[str, FloatArray]:
         """Latest pose of every robot in the graph, in the window's (gauge-dependent) frame."""
