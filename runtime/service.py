@@ -155,7 +155,8 @@ class Service:
         self.max_data_age_ns = int(max_data_age_s * 1e9)
         self.device_timeout_ns = int(device_timeout_s * 1e9)
         self.on_report = on_report
-        self._queue: queue.Queue[tuple[str, int, bytes]] = queue.Queue(maxsize=queue_size)
+        # (device, host_time_ns, bytes); bytes None marks a disconnect of that device.
+        self._queue: queue.Queue[tuple[str, int, bytes | None]] = queue.Queue(maxsize=queue_size)
         self._stop = threading.Event()
         self._reopen = threading.Event()
         self.health = Health(time.monotonic_ns())
@@ -166,6 +167,7 @@ class Service:
                 self._make_callback(d.name),
                 baudrate=d.baudrate or 921600,
                 name=d.name,
+                on_state=self._on_state,
                 frames_probe=self._frames_probe(d.name),
             )
         self._ready = False
@@ -179,6 +181,14 @@ class Service:
                 self.health.dropped_chunks += 1
 
         return on_chunk
+
+    def _on_state(self, device: str, connected: bool) -> None:
+        """Reader thread: a disconnect goes through the queue so it stays in stream order."""
+        if not connected:
+            try:
+                self._queue.put_nowait((device, time.monotonic_ns(), None))
+            except queue.Full:
+                self.health.dropped_chunks += 1
 
     def _frames_probe(self, device: str) -> Callable[[], int]:
         state = self.session.devices[device]
@@ -249,16 +259,29 @@ class Service:
             return
         while True:
             device, t, data = item
+            if data is None:
+                self.session.disconnected(device)
+                if self.recording is not None:
+                    self.recording.write_json(f"/events/{device}", t, {"event": "disconnected"})
+                item = self._next_item()
+                if item is None:
+                    return
+                continue
             if self.recording is not None:
                 self.recording.write_chunk(device, t, data)
             before = self.session.devices[device].measurements
             self._emit(self.session.feed(device, t, data))
             if self.session.devices[device].measurements != before:
                 self.health.last_data_ns = t
-            try:
-                item = self._queue.get_nowait()
-            except queue.Empty:
+            item = self._next_item()
+            if item is None:
                 return
+
+    def _next_item(self) -> tuple[str, int, bytes | None] | None:
+        try:
+            return self._queue.get_nowait()
+        except queue.Empty:
+            return None
 
     def _emit(self, estimates: list[PairEstimate]) -> None:
         if not estimates:

@@ -103,6 +103,14 @@ class Session:
                 out += self._route(state, measurements)
         return out
 
+    def disconnected(self, device: str) -> None:
+        """A port was lost: odometry must not integrate across the gap (drivers that can)."""
+        state = self.devices.get(device)
+        mark = getattr(state.decoder, "mark_discontinuity", None) if state else None
+        if mark is not None:
+            mark("reconnect")
+        self.counters["disconnects"] += 1
+
     def feed_measurements(self, device: str, measurements: list[Any]) -> list[PairEstimate]:
         """Push already-decoded records of ``device`` (e.g. received over the fleet link)."""
         state = self.devices.get(device)
