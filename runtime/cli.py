@@ -34,6 +34,7 @@ BENCH_MODULES: tuple[str, ...] = (
     "runtime.commands.bench_service",
     "runtime.commands.bench_odometry",
     "runtime.commands.bench_fleet",
+    "runtime.commands.bench_pipeline",
 )
 
 

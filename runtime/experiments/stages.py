@@ -4,7 +4,8 @@
 Pipeline` does (Eq. 1 per pair with a warm start from the last fused estimate, the Eq. 2
 window fed by the usable Eq. 1 results, the tightly-coupled window fed by the ranges, the
 Eq. 3-6 particle filter fed by the window's T̂, and the range-weighted PF of reference [10])
-and measures the CPU time of each per epoch with ``time.perf_counter_ns``. It serves
+and measures the time of each per epoch: this thread's CPU time by default (the cost of the
+epoch on a core of its own, unaffected by other load), or the elapsed time. It serves
 ``relpose bench pipeline`` and the consumed-time column of Table II; accuracy figures come
 from the real :class:`Pipeline`.
 """
@@ -30,6 +31,10 @@ from runtime.estimator.ranging import (
 from runtime.estimator.tight_window import PairRanges, TightWindowEstimator
 from runtime.estimator.window import Constraint, SlidingWindowEstimator
 
+# "cpu": this thread's CPU time (what the epoch costs, unaffected by other processes on a
+# shared machine); "wall": elapsed time (includes preemption).
+CLOCKS = {"cpu": time.thread_time_ns, "wall": time.perf_counter_ns}
+
 # Stages the runner can time, in the order they run within an epoch.
 TIMED_STAGES = ("ranging", "window", "tight", "range_pf", "pf")
 
@@ -51,11 +56,19 @@ class StageRunner:
     """Run the configured stages on epochs, recording milliseconds per stage per epoch."""
 
     def __init__(
-        self, robots: Mapping[str, RobotNodes], config: StageConfig, *, seed: int = 0
+        self,
+        robots: Mapping[str, RobotNodes],
+        config: StageConfig,
+        *,
+        seed: int = 0,
+        clock: str = "cpu",
     ) -> None:
         unknown = [s for s in config.stages if s not in TIMED_STAGES]
         if unknown:
             raise ValueError(f"unknown stage {unknown[0]!r}; known: {', '.join(TIMED_STAGES)}")
+        if clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {', '.join(CLOCKS)}, got {clock!r}")
+        self._clock = CLOCKS[clock]
         self.config = config
         self.robots = dict(sorted(robots.items()))
         ids = list(self.robots)
@@ -90,31 +103,31 @@ class StageRunner:
     def process(self, epoch: Epoch) -> dict[str, float]:
         """Run one epoch through every stage; return the milliseconds each took."""
         out: dict[str, float] = {}
-        t0 = time.perf_counter_ns()
+        t0 = self._clock()
         constraints, pair_ranges = self._ranging(epoch)
-        t1 = time.perf_counter_ns()
+        t1 = self._clock()
         out["ranging"] = (t1 - t0) * 1e-6
         odometry = {r: epoch.odometry.get(r) for r in self.robots}
         window_out = None
         if self._window is not None:
-            t0 = time.perf_counter_ns()
+            t0 = self._clock()
             window_out = self._window.update(epoch.t_s, odometry, constraints)
-            out["window"] = (time.perf_counter_ns() - t0) * 1e-6
+            out["window"] = (self._clock() - t0) * 1e-6
             for pair, rel in window_out.items():
                 if np.all(np.isfinite(rel.pose_i_j)):
                     self._last[pair] = np.asarray(rel.pose_i_j, dtype=float)
         if self._tight is not None:
-            t0 = time.perf_counter_ns()
+            t0 = self._clock()
             self._tight.update(epoch.t_s, odometry, constraints, pair_ranges)
-            out["tight"] = (time.perf_counter_ns() - t0) * 1e-6
+            out["tight"] = (self._clock() - t0) * 1e-6
         if self._range_pf is not None:
-            t0 = time.perf_counter_ns()
+            t0 = self._clock()
             self._range_pf.step(epoch.t_s, odometry, pair_ranges, initial=constraints)
-            out["range_pf"] = (time.perf_counter_ns() - t0) * 1e-6
+            out["range_pf"] = (self._clock() - t0) * 1e-6
         if self._pf is not None and window_out is not None:
-            t0 = time.perf_counter_ns()
+            t0 = self._clock()
             self._pf.step(epoch.t_s, odometry, window_out)
-            out["pf"] = (time.perf_counter_ns() - t0) * 1e-6
+            out["pf"] = (self._clock() - t0) * 1e-6
         for stage, ms in out.items():
             self.times_ms[stage].append(ms)
         self.total_ms.append(sum(out.values()))
