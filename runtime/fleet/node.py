@@ -4,7 +4,8 @@ Robot role: one :class:`drivers.ports.PortReader` thread per local device (the d
 ``robot`` in the fleet config); the main thread decodes the chunks, maps the monotonic
 arrival stamps to the common time base (``t_real = t_mono + (realtime - monotonic)``, the
 offset sampled at start and refreshed every second), and publishes the records and a health
-report. Received estimates go to the config's outputs.
+report. Received estimates go to the config's outputs, from one hub at a time: the first by
+id among the hubs heard within the device timeout (the others are counted, not written).
 
 Hub role: accepted measurement messages are queued by the link's callbacks and fed by the
 main thread to a :class:`runtime.fleet.hub.Hub` in arrival order; its estimates go to the
@@ -99,6 +100,7 @@ class FleetNode:
         self.started_ns = time.monotonic_ns()
         self._queue: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=100000)
         self._stop = threading.Event()
+        self._reopen = threading.Event()
         self.counters: Counter[str] = Counter()
         self._real_minus_mono_ns = time.time_ns() - time.monotonic_ns()
         self.hub = (
@@ -127,10 +129,10 @@ class FleetNode:
         both = options.role == "both"
         if self.hub is not None:
             self.link.subscribe(f"relpose/{fleet}/*/*", self._enqueue("meas"), remote_only=both)
-        if options.role != "hub":
-            self.link.subscribe(
-                f"relpose/{fleet}/estimates/*/*", self._enqueue("est"), remote_only=both
-            )
+        if options.role == "robot":  # a hub has every estimate itself
+            self.link.subscribe(f"relpose/{fleet}/estimates/*/*", self._enqueue("est"))
+        self.hubs_heard_ns: dict[str, int] = {}  # hub -> monotonic time of its last estimates
+        self.last_estimate_ns: int | None = None  # monotonic time estimates were last written
 
     # -- threads (ports, zenoh) --------------------------------------------------------------
     def _on_chunk(self, device: str) -> Callable[[bytes, int], None]:
@@ -158,6 +160,7 @@ class FleetNode:
     def install_signal_handlers(self) -> None:
         signal.signal(signal.SIGTERM, lambda *_: self.stop())
         signal.signal(signal.SIGINT, lambda *_: self.stop())
+        signal.signal(signal.SIGHUP, lambda *_: self._reopen.set())
 
     # -- main loop ---------------------------------------------------------------------------
     def run(self, duration_s: float | None = None) -> int:
@@ -168,6 +171,7 @@ class FleetNode:
         next_report = time.monotonic()
         self.notifier.ready(f"fleet {self.options.fleet} member {self.options.robot} started")
         code = 0
+        last_ping = 0
         try:
             while not self._stop.is_set():
                 if deadline is not None and time.monotonic() >= deadline:
@@ -175,6 +179,15 @@ class FleetNode:
                 self._drain(timeout_s=0.005)
                 if self.hub is not None:
                     self._emit(self.hub.advance(time.time_ns()))
+                if self._reopen.is_set():
+                    self._reopen.clear()
+                    for out in self.outputs:
+                        out.reopen()
+                interval = self.notifier.watchdog_interval_s
+                now_ns = time.monotonic_ns()
+                if interval and self.healthy(now_ns) and now_ns - last_ping >= interval * 1e9:
+                    self.notifier.watchdog()
+                    last_ping = now_ns
                 if time.monotonic() >= next_report:
                     next_report = time.monotonic() + self.options.report_period_s
                     self._real_minus_mono_ns = time.time_ns() - time.monotonic_ns()
@@ -239,23 +252,35 @@ class FleetNode:
         assert self.hub is not None
         self._emit(self.hub.receive(opened.publisher, parts[3], opened.payload, received_ns))
 
+    def current_hub(self, now_ns: int) -> str | None:
+        """The hub whose estimates are written: the first by id among those heard lately."""
+        live = [h for h, t in self.hubs_heard_ns.items() if now_ns - t <= self._timeout_ns]
+        return min(live) if live else None
+
     def _remote_estimates(self, key_expr: str, opened: Opened) -> None:
         try:
             estimates = decode_estimates(opened.payload)
         except CodecError:
             self.counters["undecodable_estimates"] += 1
             return
+        now = time.monotonic_ns()
+        self.hubs_heard_ns[opened.publisher] = now
+        if opened.publisher != self.current_hub(now):
+            self.counters["estimates_other_hub"] += len(estimates)
+            return
         self.counters["estimates_received"] += len(estimates)
         for e in estimates:
             self.received_estimates[(e.robot_i, e.robot_j, e.stage)] = e
         for out in self.outputs:
             out.write(estimates)
+        self.last_estimate_ns = now
 
     def _emit(self, estimates: list[PairEstimate]) -> None:
         if not estimates:
             return
         for out in self.outputs:
             out.write(estimates)
+        self.last_estimate_ns = time.monotonic_ns()
         by_pair: dict[tuple[str, str], list[PairEstimate]] = defaultdict(list)
         for e in estimates:
             by_pair[(e.robot_i, e.robot_j)].append(e)
@@ -263,6 +288,19 @@ class FleetNode:
             self.link.put(estimate_key(self.options.fleet, ri, rj), encode_estimates(group))
 
     # -- health ------------------------------------------------------------------------------
+    @property
+    def _timeout_ns(self) -> int:
+        return int(self.options.device_timeout_s * 1e9)
+
+    def healthy(self, now_ns: int) -> bool:
+        """Readers alive, local data fresh (robot roles), estimates fresh (all roles)."""
+        age_ns = 2 * self._timeout_ns
+        if not all(r.alive for r in self.readers.values()):
+            return False
+        if self.readers and not any(now_ns - t <= age_ns for t in self.device_last_ns.values()):
+            return False
+        return self.last_estimate_ns is not None and now_ns - self.last_estimate_ns <= age_ns
+
     def robot_health(self) -> RobotHealth:
         """This member's health report (published on ``relpose/<fleet>/<robot>/health``)."""
         now = time.monotonic_ns()
@@ -307,6 +345,8 @@ class FleetNode:
                 for d in health.devices
             },
             "received_estimates": len(self.received_estimates),
+            "current_hub": self.current_hub(time.monotonic_ns()),
+            "healthy": self.healthy(time.monotonic_ns()),
         }
         if self.hub is not None:
             out["hub"] = self.hub.status(time.time_ns())
