@@ -24,6 +24,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "runtime.commands.decode",
     "runtime.commands.experiment",
     "runtime.commands.fleet",
+    "runtime.commands.dataset",
 )
 
 # Modules that add ``relpose bench <target>`` targets.

@@ -154,3 +154,65 @@ def test_real_trial_01_truth_matches_true_ranges() -> None:
     # base/target files are near transposes of each other
     d = tr.range_m[(1, 2)] - tr.range_m[(2, 1)].transpose(0, 2, 1)
     assert np.nanmean(np.abs(d)) < 0.01
+
+
+def test_dataset_murp_cli_writes_recording_and_fleet(synthetic, tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from drivers.recording import RecordingReader, decode_recording
+    from drivers.records import RangeSample
+    from runtime.config import load_fleet_config
+
+    root, poses = synthetic
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "runtime.cli",
+            "dataset",
+            "murp",
+            str(root),
+            "--trial",
+            "7",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[1],
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    fleet = load_fleet_config(out / "fleet.yaml")
+    assert sorted(fleet.robots) == ["1", "2", "3"]
+    ids, pos = fleet.node_positions("2")
+    assert ids == tuple(range(6, 12))
+    np.testing.assert_allclose(pos[:, :2], README_LAYOUT_XY_M)
+    np.testing.assert_allclose(pos[:, 2], 0.5)
+    assert fleet.robot_of_node(17) == "3"
+
+    tr = load_trial(root, 7)
+    reader = RecordingReader(out / "recording.mcap")
+    ranges: dict[tuple[int, int, int], float] = {}
+    odo: dict[str, list] = {"1": [], "2": [], "3": []}
+    from drivers.base import make_decoder
+
+    decoders = {n: make_decoder(i.driver, i.options) for n, i in reader.devices.items()}
+    for dev, t_ns, item in decode_recording(reader):
+        for m in decoders[dev].measurements(item, t_ns):
+            if isinstance(m, RangeSample):
+                ranges[(t_ns, m.local_node_id, m.peer_node_id)] = m.range_m
+            else:
+                odo[reader.devices[dev].robot].append(m)
+    # one NodeFrame2 per node per window, 12 peers each, ranges to the millimetre
+    assert len(ranges) == 5 * 18 * 12
+    assert ranges[(2_000_000_000, 7, 13)] == pytest.approx(tr.range_m[(2, 3)][2, 1, 1], abs=6e-4)
+    assert ranges[(0, 13, 0)] == pytest.approx(tr.range_m[(3, 1)][0, 1, 0], abs=6e-4)
+    # odometry increments are the README model's (to the sentence's 1e-6 precision)
+    inc = np.array([[s.dx_m, s.dy_m, s.dtheta_rad] for s in odo["2"][1:]])
+    np.testing.assert_allclose(inc, synthesize_odometry(tr.poses_w[1], 7, 2), atol=1e-5)
+    truth = list(reader.json_messages("/truth/3"))
+    assert len(truth) == 5 and truth[4][1] == 4_000_000_000
+    assert truth[4][2]["x"] == pytest.approx(poses[3][4, 0])

@@ -7,7 +7,8 @@ range from motion capture. World poses are ``A_x, A_y, A_z, A_yaw`` (metres, deg
 precomputed relative pose columns are not used (they drift in moving trials).
 
 Node ids are ``6*(agent-1) + (antenna-1)``. The loader is pure: it reads the CSV files and
-returns numpy arrays; nothing here writes recordings.
+returns numpy arrays. :func:`write_trial_recording` (the ``relpose dataset murp`` command) then
+turns a trial into a relpose recording and fleet config through the drivers' encoders.
 """
 
 from __future__ import annotations
@@ -20,6 +21,10 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from drivers.linktrack import encode_node_frame2
+from drivers.recording import RecordingWriter
+from drivers.serial_odometry import encode_pose_sentence
+from runtime.config import DeviceConfig, FleetConfig, NodeConfig, RobotConfig
 from runtime.geometry import between, compose, wrap_angle
 
 FloatArray = NDArray[np.float64]
@@ -242,3 +247,135 @@ def integrate_increments(start_pose: ArrayLike, increments: ArrayLike) -> FloatA
     for k in range(inc.shape[0]):
         poses[k + 1] = compose(poses[k], inc[k])
     return poses
+
+
+# MURP has no RSSI; frames carry this level (dB) for both fp_rssi and rx_rssi.
+NO_RSSI_DB = 0.0
+# The odometry board's gap limit: MURP windows are 1 s apart, so allow more than that.
+ODOMETRY_MAX_GAP_S = 2.5
+
+
+def uwb_device_name(agent: int, node: int) -> str:
+    """Device name of one node's port in a MURP recording."""
+    return f"{agent}-uwb{node}"
+
+
+def odometry_device_name(agent: int) -> str:
+    """Device name of one agent's odometry port in a MURP recording."""
+    return f"{agent}-odom"
+
+
+def fleet_config(trial: MurpTrial, device_dir: str | Path) -> FleetConfig:
+    """Fleet config of a MURP trial: robots "1", "2", "3" with six nodes each at the README
+    layout (z offset 0, body height = the agent's median motion-capture height), one LinkTrack
+    device per node and one serial-odometry (pose sentence) device per robot."""
+    device_dir = Path(device_dir)
+    robots: dict[str, RobotConfig] = {}
+    devices: list[DeviceConfig] = []
+    for a in AGENTS:
+        nodes = tuple(
+            NodeConfig(node_id(a, k + 1), (float(x), float(y), 0.0))
+            for k, (x, y) in enumerate(README_LAYOUT_XY_M)
+        )
+        robots[str(a)] = RobotConfig(str(a), float(np.median(trial.heights_m[a - 1])), nodes)
+        for n in nodes:
+            name = uwb_device_name(a, n.id)
+            devices.append(
+                DeviceConfig(name, "linktrack", str(device_dir / name), 921600, str(a), {}, n.id)
+            )
+        name = odometry_device_name(a)
+        devices.append(
+            DeviceConfig(
+                name,
+                "serial-odometry",
+                str(device_dir / name),
+                115200,
+                str(a),
+                {"source": "pose", "max_gap_s": ODOMETRY_MAX_GAP_S},
+            )
+        )
+    return FleetConfig(
+        robots=robots,
+        devices=tuple(devices),
+        estimator={"epoch_period_s": 1.0},
+        outputs={},
+        recording={},
+    )
+
+
+def node_frames(trial: MurpTrial, k: int) -> dict[int, bytes]:
+    """One NodeFrame2 per node for window k: each node reports its window-mean ranges to the
+    other agents' nodes (NaN ranges left out); device times are ms from trial start."""
+    t_ms = round(float(trial.t_s[k]) * 1000.0)
+    out: dict[int, bytes] = {}
+    for a in AGENTS:
+        for i in range(ANTENNAS_PER_AGENT):
+            peers = []
+            for b in AGENTS:
+                if b == a:
+                    continue
+                row = trial.range_m[(a, b)][k, i]
+                for j in range(ANTENNAS_PER_AGENT):
+                    if np.isfinite(row[j]) and row[j] >= 0.0:
+                        peers.append((node_id(b, j + 1), float(row[j]), NO_RSSI_DB, NO_RSSI_DB))
+            out[node_id(a, i + 1)] = encode_node_frame2(
+                node_id(a, i + 1), peers, local_time_ms=t_ms, system_time_ms=t_ms
+            )
+    return out
+
+
+def write_trial_recording(
+    trial: MurpTrial, out_dir: str | Path, device_dir: str | Path | None = None
+) -> tuple[Path, Path]:
+    """Write ``out_dir/recording.mcap`` and ``out_dir/fleet.yaml`` for a MURP trial.
+
+    Per window t (host_time_ns = t·1e9, seconds from trial start): one NodeFrame2 per node,
+    one ``$ODPOS`` pose sentence per agent with the odometry synthesized by the README model
+    (:func:`synthesize_odometry`, integrated from the origin), and ground truth on
+    ``/truth/<agent>`` ({"x", "y", "theta", "z"}, world frame). Returns both paths.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    device_dir = Path(device_dir) if device_dir is not None else (out_dir / "dev").absolute()
+    config = fleet_config(trial, device_dir)
+    header = f"# relpose fleet config written by `relpose dataset murp`, trial {trial.trial:02d}\n"
+    text = header + config.to_yaml()
+    fleet_path = out_dir / "fleet.yaml"
+    fleet_path.write_text(text, encoding="utf-8")
+    odometry = {
+        a: integrate_increments(
+            np.zeros(3), synthesize_odometry(trial.poses_w[a - 1], trial.trial, a)
+        )
+        for a in AGENTS
+    }
+    rec_path = out_dir / "recording.mcap"
+    metadata = {
+        "generator": "relpose dataset murp",
+        "dataset": "MURP",
+        "trial": f"{trial.trial:02d}",
+    }
+    with RecordingWriter(
+        rec_path, metadata=metadata, config_yaml=text, flush_interval_s=math.inf
+    ) as writer:
+        for dev in config.devices:
+            writer.add_device(
+                dev.name,
+                driver=dev.driver,
+                robot=dev.robot,
+                port=dev.url,
+                baudrate=dev.baudrate,
+                options=dev.options,
+            )
+        for k in range(trial.n_windows):
+            t_ns = round(float(trial.t_s[k]) * 1e9)
+            for a in AGENTS:
+                x, y, th = trial.poses_w[a - 1, k].tolist()
+                z = float(trial.heights_m[a - 1, k])
+                writer.write_json(f"/truth/{a}", t_ns, {"x": x, "y": y, "theta": th, "z": z})
+            for a in AGENTS:
+                ox, oy, oth = odometry[a][k].tolist()
+                sentence = encode_pose_sentence(float(trial.t_s[k]), ox, oy, oth)
+                writer.write_chunk(odometry_device_name(a), t_ns, sentence)
+            for nid, frame in node_frames(trial, k).items():
+                writer.write_chunk(uwb_device_name(nid // ANTENNAS_PER_AGENT + 1, nid), t_ns, frame)
+    return rec_path, fleet_path

@@ -1,0 +1,33 @@
+"""``relpose dataset murp DIR --trial NN --out OUTDIR``: import a public data set."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from runtime.datasets.murp import MurpFormatError, load_trial, write_trial_recording
+
+
+def _murp(args: argparse.Namespace) -> int:
+    try:
+        trial = load_trial(args.dir, args.trial)
+    except MurpFormatError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    rec, fleet = write_trial_recording(trial, args.out, args.device_dir)
+    print(f"trial {trial.trial:02d}: {trial.n_windows} windows -> {rec}, {fleet}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``relpose dataset murp``."""
+    dataset = subparsers.add_parser("dataset", help="import a public data set as a recording")
+    sub = dataset.add_subparsers(dest="dataset", metavar="DATASET", required=True)
+    murp = sub.add_parser("murp", help="MURP trial -> OUTDIR/recording.mcap + OUTDIR/fleet.yaml")
+    murp.add_argument("dir", help="folder holding the MURP NN/ trial folders")
+    murp.add_argument("--trial", type=int, required=True, help="trial number, e.g. 13")
+    murp.add_argument("--out", required=True, help="output folder")
+    murp.add_argument(
+        "--device-dir", default=None, help="device URLs in fleet.yaml (default OUTDIR/dev)"
+    )
+    murp.set_defaults(func=_murp)
