@@ -1,0 +1,176 @@
+"""The paper's tables on short simulated runs, their figures, and ``relpose bench pipeline``."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.commands.bench_pipeline import polygon_nodes, synthetic_epochs
+from runtime.experiments.stages import StageConfig, StageRunner
+from runtime.experiments.tables import (
+    PAPER_TABLE_I,
+    format_table1,
+    format_table2,
+    table1,
+    table2,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _relpose(*args: str) -> subprocess.CompletedProcess:
+    proc = subprocess.run(
+        [sys.executable, "-m", "runtime.cli", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+@pytest.fixture(scope="module")
+def tc1():
+    return table1(0.5, duration_s=40.0, seed=3, windows=(5, 30))
+
+
+def test_table1_rows_shape_and_paper_values(tc1):
+    methods = [r.method for r in tc1.rows]
+    assert methods[:4] == ["odometry", "ranging", "window_5", "window_30"]
+    epochs = len(tc1.run.epochs)
+    assert epochs == pytest.approx(40.0 * 50, rel=0.02)
+    for row in tc1.rows:
+        assert row.n > 0.9 * epochs, row.method
+        assert math.isfinite(row.trans_mean_m) and math.isfinite(row.rot_std_deg)
+        assert row.paper_trans_m == PAPER_TABLE_I[0.5][row.method][0]
+    # pipeline stages that produced nothing are listed, not silently dropped
+    assert set(tc1.missing) | set(methods) >= {"ranging", "window_5", "window_30", "pf"}
+    assert ("robot2", "robot1") in tc1.tracks["ranging"]
+
+
+def test_table1_window_beats_ranging(tc1):
+    rows = {r.method: r for r in tc1.rows}
+    assert rows["window_30"].trans_mean_m <= rows["ranging"].trans_mean_m
+    assert rows["window_30"].rot_mean_deg < rows["ranging"].rot_mean_deg
+    assert rows["window_30"].trans_std_m < rows["ranging"].trans_std_m
+    # the per-epoch ranging error of the paper preset is of the paper's order (±50 % here)
+    assert 0.5 < rows["ranging"].trans_mean_m / PAPER_TABLE_I[0.5]["ranging"][0][0] < 1.5
+
+
+def test_table1_markdown_and_figures(tc1, tmp_path):
+    from runtime.experiments.plots import write_figures
+
+    text = format_table1({0.5: tc1})
+    lines = text.splitlines()
+    assert lines[0].count("|") == 6
+    ranging = [line for line in lines if line.startswith("| Pose est. with ranging")]
+    assert len(ranging) == 1 and "| 0.39 ± 0.24 |" in ranging[0]
+    paths = write_figures(tc1, tmp_path)
+    assert [p.name for p in paths] == [
+        "table1_0.5_trajectories.png",
+        "table1_0.5_translation.png",
+        "table1_0.5_rotation.png",
+    ]
+    for p in paths:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert p.stat().st_size > 10_000
+
+
+def test_table2_json_cli_rows_and_timing(tmp_path):
+    out = _relpose(
+        "experiment",
+        "table2",
+        "--duration",
+        "12",
+        "--timing-epochs",
+        "150",
+        "--json",
+        "--out",
+        str(tmp_path),
+    )
+    data = json.loads(out.stdout)
+    rows = {r["method"]: r for r in data["rows"]}
+    assert {"odometry", "ranging", "window_30"} <= set(rows)
+    assert rows["ranging"]["paper_trans_m"][0] == 0.528
+    assert rows["ranging"]["paper_ms"] == 21.0
+    assert rows["ranging"]["ms_per_epoch_p50"] > 0
+    assert rows["odometry"]["ms_per_epoch_p50"] is None
+    assert rows["window_30"]["n"] > 0
+    assert data["timing_ms"]["total"]["p50"] >= data["timing_ms"]["ranging"]["p50"]
+    assert len(data["figures"]) == 3 and all(Path(f).exists() for f in data["figures"])
+
+
+def test_table2_markdown_has_time_column():
+    result = table2(duration_s=6.0, seed=1, timing_epochs=60)
+    text = format_table2(result)
+    ranging = next(line for line in text.splitlines() if line.startswith("| Pose est."))
+    cells = [c.strip() for c in ranging.strip("|").split("|")]
+    assert cells[-1] == "21"
+    assert "/" in cells[-2]
+
+
+def test_polygon_nodes_side():
+    for k, side in ((3, 0.4), (4, 0.5), (6, 0.3)):
+        pts = polygon_nodes(k, side)
+        gaps = np.linalg.norm(pts - np.roll(pts, 1, axis=0), axis=1)
+        np.testing.assert_allclose(gaps, side)
+
+
+def test_stage_runner_times_every_stage_and_tracks_truth():
+    fleet, epochs = synthetic_epochs(2, 4, 40, np.random.default_rng(0))
+    runner = StageRunner(fleet, StageConfig(stages=("ranging", "window", "range_pf", "pf")))
+    for e in epochs:
+        ms = runner.process(e)
+    assert set(ms) == {"ranging", "window", "range_pf", "pf"}
+    assert all(len(v) == 40 for v in runner.times_ms.values())
+    assert len(runner.total_ms) == 40
+    with pytest.raises(ValueError, match="unknown stage 'bogus'"):
+        StageRunner(fleet, StageConfig(stages=("bogus",)))
+
+
+def test_bench_pipeline_prints_keys():
+    out = _relpose(
+        "bench",
+        "pipeline",
+        "--robots",
+        "3",
+        "--nodes",
+        "4",
+        "--window",
+        "30",
+        "--particles",
+        "500",
+        "--epochs",
+        "30",
+        "--warmup",
+        "5",
+        "--json",
+        "--scaling",
+        "--scaling-epochs",
+        "3",
+    )
+    data = json.loads(out.stdout)
+    for stage in ("ranging", "window", "pf", "total"):
+        assert data[f"{stage}_ms_p50"] > 0
+        assert data[f"{stage}_ms_p99"] >= data[f"{stage}_ms_p50"]
+    for stage in ("ranging", "window", "pf"):
+        assert data["total_ms_p50"] >= data[f"{stage}_ms_p50"]
+    assert [row["robots"] for row in data["scaling"]] == list(range(2, 11))
+    assert all(isinstance(row["fits_50hz_one_core"], bool) for row in data["scaling"])
+
+
+def test_bench_pipeline_rejects_unknown_stage():
+    proc = subprocess.run(
+        [sys.executable, "-m", "runtime.cli", "bench", "pipeline", "--stages", "ranging,nope"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode != 0
+    assert "unknown stage 'nope'" in proc.stderr
