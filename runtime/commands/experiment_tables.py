@@ -46,25 +46,27 @@ def _run_table1(args: argparse.Namespace) -> int:
     wall_s = time.perf_counter() - start
     ratios = ranging_ratios(results)
     any_run = next(iter(results.values()))
+    out = {
+        "table": "table1",
+        "seed": args.seed,
+        "duration_s": any_run.run.scenario.duration_s,
+        "spacings": {
+            str(s): {
+                "rows": [row.to_json() for row in r.rows],
+                "missing": r.missing,
+                "epochs": len(r.run.epochs),
+            }
+            for s, r in results.items()
+        },
+        "ranging_ratio_to_paper": {
+            str(s): {"translation": t, "rotation": r} for s, (t, r) in ratios.items()
+        },
+        "figures": figures,
+        "wall_s": wall_s,
+    }
+    if args.json_out is not None:
+        args.json_out.write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
     if args.json:
-        out = {
-            "table": "table1",
-            "seed": args.seed,
-            "duration_s": any_run.run.scenario.duration_s,
-            "spacings": {
-                str(s): {
-                    "rows": [row.to_json() for row in r.rows],
-                    "missing": r.missing,
-                    "epochs": len(r.run.epochs),
-                }
-                for s, r in results.items()
-            },
-            "ranging_ratio_to_paper": {
-                str(s): {"translation": t, "rotation": r} for s, (t, r) in ratios.items()
-            },
-            "figures": figures,
-            "wall_s": wall_s,
-        }
         print(json.dumps(out, indent=2))
         return 0
     print(
@@ -91,18 +93,20 @@ def _run_table2(args: argparse.Namespace) -> int:
     figures = _figures(result, args)
     wall_s = time.perf_counter() - start
     total = result.timing_ms.get("total", {})
+    out = {
+        "table": "table2",
+        "seed": args.seed,
+        "duration_s": result.run.scenario.duration_s,
+        "epochs": len(result.run.epochs),
+        "rows": [row.to_json() for row in result.rows],
+        "missing": result.missing,
+        "timing_ms": result.timing_ms,
+        "figures": figures,
+        "wall_s": wall_s,
+    }
+    if args.json_out is not None:
+        args.json_out.write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
     if args.json:
-        out = {
-            "table": "table2",
-            "seed": args.seed,
-            "duration_s": result.run.scenario.duration_s,
-            "epochs": len(result.run.epochs),
-            "rows": [row.to_json() for row in result.rows],
-            "missing": result.missing,
-            "timing_ms": result.timing_ms,
-            "figures": figures,
-            "wall_s": wall_s,
-        }
         print(json.dumps(out, indent=2))
         return 0
     print(
@@ -131,6 +135,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("out/experiments"), help="PNG directory")
     p.add_argument("--no-plots", action="store_true", help="do not write PNG figures")
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
+    p.add_argument("--json-out", type=Path, default=None, help="also write the JSON to a file")
 
 
 def register_experiment(sub: argparse._SubParsersAction) -> None:
