@@ -1,0 +1,171 @@
+"""Fleet hub and link in-process: real decoders, real Session, real Zenoh sessions on loopback."""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from drivers.base import make_decoder
+from drivers.records import RangeSample
+from runtime.cli import main as cli_main
+from runtime.commands.bench_fleet import bench_fleet
+from runtime.fleet.codec import DeviceHealth, RobotHealth, encode_health, encode_ranges
+from runtime.fleet.hub import Hub
+from runtime.fleet.link import FleetLink, check_id, estimate_key, measurement_key, zenoh_config
+from runtime.session import Session
+from tests.fleet_fixtures import circle_path, fleet_config, linktrack_chunks
+
+KEY = bytes(range(32))
+
+
+def free_ports(n: int) -> list[int]:
+    socks = [socket.socket() for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def encoded_messages(config, chunks):
+    """What the robots would publish: (publisher, kind, payload) per decoded frame."""
+    decoders = {d.name: make_decoder(d.driver, d.options) for d in config.devices}
+    robot_of = {d.name: d.robot for d in config.devices}
+    out = []
+    for device, t, data in chunks:
+        for item in decoders[device].feed(data, t):
+            records = decoders[device].measurements(item, t)
+            if records:
+                out.append((robot_of[device], "ranges", encode_ranges(device, records), t))
+    return out
+
+
+def test_hub_matches_a_direct_session_on_the_same_records():
+    config = fleet_config(extra="estimator: {latency_s: 0.1}\n")
+    a, b = circle_path(150)
+    chunks = linktrack_chunks(config, a, b, np.random.default_rng(4))
+    direct = Session(config).feed_all(chunks)
+    hub = Hub(config, latency_s=0.1)
+    got = []
+    for publisher, kind, payload, t in encoded_messages(config, chunks):
+        got += hub.receive(publisher, kind, payload, t)
+    got += hub.session.flush()
+    assert len(got) == len(direct) > 200
+    for e, d in zip(got, direct, strict=True):
+        assert (e.t_ns, e.robot_i, e.robot_j, e.stage) == (d.t_ns, d.robot_i, d.robot_j, d.stage)
+        assert abs(e.x_m - d.x_m) < 1e-4 and abs(e.y_m - d.y_m) < 1e-4  # float32 ranges
+        assert not e.degraded
+
+
+def test_hub_rejects_foreign_devices_and_bad_payloads_and_marks_silent_robots():
+    config = fleet_config()
+    hub = Hub(config, device_timeout_s=1.0)
+    rng = RangeSample(0, 10, 3.0, -80, -78, 0, 0, 1_000_000_000)
+    assert hub.receive("b", "ranges", encode_ranges("uwb0", [rng]), 0) == []  # uwb0 is a's
+    assert hub.receive("a", "ranges", b"\x01\x01garbage", 0) == []
+    assert hub.receive("a", "ranges", encode_ranges("uwb99", [rng]), 0) == []
+    assert hub.receive("a", "status", b"", 0) == []
+    health = RobotHealth("a", 3.0, (DeviceHealth("uwb0", True, 5, 0.25),), 7, 0)
+    hub.receive("a", "health", encode_health(health), 0)
+    hub.receive("b", "health", encode_health(health), 0)  # b claiming to be a
+    assert dict(hub.counters) == {
+        "foreign_device": 1, "undecodable": 1, "unknown_device": 1, "unknown_kind": 1,
+        "foreign_health": 1,
+    }  # fmt: skip
+    assert hub.health == {"a": health}
+    a, b = circle_path(200)
+    chunks = linktrack_chunks(config, a, b, np.random.default_rng(1))
+    messages = encoded_messages(config, chunks)
+    out = []
+    for publisher, kind, payload, t in messages:
+        if publisher == "b" and 1_000_000_000 <= t < 2_500_000_000:
+            continue  # b silent for 1.5 s: a keeps ranging to it, b is degraded
+        out += [(t, e) for e in hub.receive(publisher, kind, payload, t)]
+    silent = [e for t, e in out if 2_050_000_000 <= t < 2_450_000_000]
+    assert silent and all(e.degraded for e in silent)
+    assert not any(e.degraded for t, e in out if t < 1_950_000_000)
+    recovered = [e for t, e in out if t > 2_550_000_000]
+    assert recovered and not any(e.degraded for e in recovered)
+    assert hub.status(3_900_000_000)["degraded"] == []
+
+
+def test_link_delivers_signed_messages_and_flags_a_skewed_clock():
+    p_hub, p_fast, p_ok = free_ports(3)
+    hub = FleetLink("t", "hub", KEY, listen=[f"tcp/127.0.0.1:{p_hub}"], clock_limit_s=0.05)
+    got = []
+    hub.subscribe("relpose/t/*/ranges", lambda k, o, r: got.append((k, o.publisher, o.payload)))
+    fast = FleetLink(
+        "t", "fast", KEY, listen=[f"tcp/127.0.0.1:{p_fast}"],
+        connect=[f"tcp/127.0.0.1:{p_hub}"], clock_ns=lambda: time.time_ns() + 200_000_000,
+    )  # fmt: skip
+    ok = FleetLink(
+        "t", "ok", KEY, listen=[f"tcp/127.0.0.1:{p_ok}"], connect=[f"tcp/127.0.0.1:{p_hub}"]
+    )
+    try:
+        deadline = time.monotonic() + 10
+        while hub.peers() < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.3)
+        for k in range(20):
+            fast.put(measurement_key("t", "fast", "ranges"), b"f%d" % k)
+            ok.put(measurement_key("t", "ok", "ranges"), b"o%d" % k)
+            time.sleep(0.01)
+        ok.session.put(measurement_key("t", "ok", "ranges"), b"unsigned")
+        deadline = time.monotonic() + 5
+        while len(got) < 40 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.2)
+    finally:
+        for link in (fast, ok, hub):
+            link.close()
+    assert sorted({(k, p) for k, p, _ in got}) == [
+        ("relpose/t/fast/ranges", "fast"), ("relpose/t/ok/ranges", "ok"),
+    ]  # fmt: skip
+    assert [p for _, pub, p in got if pub == "ok"] == [b"o%d" % k for k in range(20)]
+    assert hub.verifier.counters["unauthenticated"] == 1
+    assert hub.clock.flagged() == {"fast"}
+    assert hub.clock.offset_s("fast") == pytest.approx(0.2, abs=0.02)
+
+
+def test_key_expressions_and_config_validation():
+    assert measurement_key("f", "r1", "odometry") == "relpose/f/r1/odometry"
+    assert estimate_key("f", "r1", "r2") == "relpose/f/estimates/r1/r2"
+    with pytest.raises(ValueError, match="unknown measurement kind"):
+        measurement_key("f", "r1", "raw")
+    with pytest.raises(ValueError, match=r"robot id 'a/b'"):
+        check_id("a/b", "robot id")
+    with pytest.raises(ValueError, match="zenoh endpoint 'localhost'"):
+        zenoh_config(["localhost"], [])
+
+
+def test_cli_refuses_an_exposed_key_and_an_unknown_robot(tmp_path, capsys):
+    cfg = tmp_path / "fleet.yaml"
+    cfg.write_text(
+        "robots:\n  - {id: a, body_height_m: 0.3, nodes: [{id: 0, offset_m: [0, 0, 0]}]}\n"
+        "devices: []\n"
+    )
+    key = tmp_path / "fleet.key"
+    assert cli_main(["fleet", "keygen", "--out", str(key)]) == 0
+    assert key.stat().st_mode & 0o777 == 0o600
+    assert cli_main(["fleet", "keygen", "--out", str(key)]) == 2  # never overwrites
+    key.chmod(0o644)
+    base = ["fleet", "run", "--config", str(cfg), "--key", str(key), "--duration", "0.1"]
+    assert cli_main([*base, "--robot", "a"]) == 2
+    assert "fleet.key: mode 0644" in capsys.readouterr().err
+    key.chmod(0o600)
+    assert cli_main([*base, "--robot", "zz"]) == 2
+    assert "robot 'zz' is not in the config" in capsys.readouterr().err
+
+
+def test_bench_fleet_delivers_everything_at_small_scale():
+    result = bench_fleet(robots=2, rate_hz=20.0, seconds=0.5, nodes=2)
+    assert result["peers_connected"] == 2
+    assert result["sent"] == 2 * 10 * 3
+    assert result["received"] == result["sent"] and result["lost"] == 0
+    assert result["rejected"] == 0
+    assert result["records_per_s"] > 0
