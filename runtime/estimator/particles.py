@@ -97,15 +97,29 @@ def weighted_pose_stats(samples: FloatArray, weights: FloatArray) -> tuple[Float
 
     ``weights`` (..., S) are normalized along S. Returns (..., 3) and (..., 3, 3).
     """
-    mean = np.einsum("...s,...sk->...k", weights, samples)
+    w_row = weights[..., None, :]
+    mean = (w_row @ samples)[..., 0, :]
+    theta = samples[..., 2:3]
     mean[..., 2] = np.arctan2(
-        np.einsum("...s,...s->...", weights, np.sin(samples[..., 2])),
-        np.einsum("...s,...s->...", weights, np.cos(samples[..., 2])),
+        (w_row @ np.sin(theta))[..., 0, 0], (w_row @ np.cos(theta))[..., 0, 0]
     )
     dev = samples - mean[..., None, :]
     dev[..., 2] = _wrap(dev[..., 2])
     cov = np.swapaxes(dev * weights[..., None], -1, -2) @ dev
     return mean, 0.5 * (cov + np.swapaxes(cov, -1, -2))
+
+
+def _stats_cm(
+    x: FloatArray, y: FloatArray, t: FloatArray, w: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`weighted_pose_stats` for component-major samples x, y, θ of shape (P, S)."""
+    samples = np.stack([x, y, t], axis=1)  # (P, 3, S)
+    mean = (samples @ w[..., None])[..., 0]
+    mean[:, 2] = np.arctan2((w * np.sin(t)).sum(axis=-1), (w * np.cos(t)).sum(axis=-1))
+    dev = samples - mean[..., None]
+    dev[:, 2] = _wrap(dev[:, 2])
+    cov = (dev * w[:, None, :]) @ dev.transpose(0, 2, 1)
+    return mean, 0.5 * (cov + cov.transpose(0, 2, 1))
 
 
 def _normalize(log_w: FloatArray) -> FloatArray:
@@ -136,9 +150,10 @@ class RelativeParticleFilter:
     epoch as an independent measurement is overconfident; a scale near the window length w
     compensates (measured in docs/method-window-pf.md).
 
-    All robots' particles are one (N, S, 3) array (the reference's row holds its single pose S
-    times, with uniform weights) so that prediction, the update of every measurement and the
-    pair estimates are each one vectorized numpy expression.
+    All robots' particles are one component-major (3, N, S) array (x, y, θ planes; the
+    reference's row holds its single pose S times, with uniform weights) so that prediction,
+    the update of every measurement and the pair estimates are each one vectorized numpy
+    expression on contiguous planes.
     """
 
     def __init__(
@@ -188,7 +203,7 @@ class RelativeParticleFilter:
         self._index = {r: n for n, r in enumerate(self.robot_ids)}
         self._ref = self._index[self.reference]
         n = len(self.robot_ids)
-        self._P = np.zeros((n, self.n_particles, 3))  # particle poses of every robot
+        self._X = np.zeros((3, n, self.n_particles))  # x, y, θ planes of every robot
         self._logw = np.zeros((n, self.n_particles))
         self._init = np.zeros(n, dtype=bool)
         self._init[self._ref] = True
@@ -210,7 +225,7 @@ class RelativeParticleFilter:
         if robot not in self._index:
             return
         if robot == self.reference:
-            self._P[:] = 0.0
+            self._X[:] = 0.0
             self._logw[:] = 0.0
             self._init[:] = False
             self._init[self._ref] = True
@@ -228,7 +243,7 @@ class RelativeParticleFilter:
 
     def particles(self, robot: str) -> FloatArray:
         """Particle poses (S, 3) of a robot (the reference: its single pose, repeated)."""
-        return self._P[self._index[robot]].copy()
+        return self._X[:, self._index[robot], :].T.copy()
 
     def _filtered(self) -> NDArray[np.bool_]:
         """Rows that are filtered: initialized and not the reference."""
@@ -250,9 +265,11 @@ class RelativeParticleFilter:
             d = self._delta(odometry.get(robot))
             if d is not None:
                 delta[row], has[row] = d, True
-        move = has & self._init
-        if np.any(move):
-            self._P[move] = _compose_stack(self._P[move], delta[move][:, None, :])
+        x, y, t = self._X  # rows without odometry have a zero delta: unchanged
+        c, s = np.cos(t), np.sin(t)
+        x += c * delta[:, 0, None] - s * delta[:, 1, None]
+        y += s * delta[:, 0, None] + c * delta[:, 1, None]
+        t[:] = _wrap(t + delta[:, 2, None])
         rows = np.flatnonzero(self._filtered())
         if rows.size == 0:
             return
@@ -260,11 +277,10 @@ class RelativeParticleFilter:
         sig_th = np.where(
             has[rows], self.sigma_theta_rad, max(self.sigma_theta_rad, self.max_speed[1] * dt_s)
         )
-        noise = self.rng.standard_normal((rows.size, self.n_particles, 3))
-        parts = self._P[rows]
-        parts[..., :2] += sig_xy[:, None, None] * noise[..., :2]
-        parts[..., 2] = _wrap(parts[..., 2] + sig_th[:, None] * noise[..., 2])
-        self._P[rows] = parts
+        noise = self.rng.standard_normal((3, rows.size, self.n_particles))
+        x[rows] += sig_xy[:, None] * noise[0]
+        y[rows] += sig_xy[:, None] * noise[1]
+        t[rows] = _wrap(t[rows] + sig_th[:, None] * noise[2])
 
     def _delta(self, inc: Any) -> FloatArray | None:
         if inc is None:
@@ -280,7 +296,9 @@ class RelativeParticleFilter:
     # ----------------------------------------------------------------- update
     def _mean(self, robot: str) -> tuple[FloatArray, FloatArray]:
         row = self._index[robot]
-        return weighted_pose_stats(self._P[row], _normalize(self._logw[row]))
+        x, y, t = self._X[:, row : row + 1]
+        mean, cov = _stats_cm(x, y, t, _normalize(self._logw[row : row + 1]))
+        return mean[0], cov[0]
 
     def _valid(self, measurements: Any) -> list[Constraint]:
         good: list[Constraint] = []
@@ -306,7 +324,7 @@ class RelativeParticleFilter:
         chol = np.linalg.cholesky(base * self.init_spread**2 + 1e-12 * np.eye(3))
         local = pose_o_r + self.rng.standard_normal((self.n_particles, 3)) @ chol.T
         row = self._index[robot]
-        self._P[row] = _compose_stack(origin, local)
+        self._X[:, row] = _compose_stack(origin, local).T
         self._logw[row] = 0.0
         self._init[row] = True
         self._count("initializations")
@@ -322,7 +340,8 @@ class RelativeParticleFilter:
 
     def _all_stats(self) -> tuple[FloatArray, FloatArray]:
         """Mean and covariance of every robot's particles, (N, 3) and (N, 3, 3)."""
-        return weighted_pose_stats(self._P, _normalize(self._logw))
+        x, y, t = self._X
+        return _stats_cm(x, y, t, _normalize(self._logw))
 
     def update(self, measurements: Any) -> None:
         """Weight update of Eq. 5-6 with relative poses, then resampling when ESS is low.
@@ -366,14 +385,13 @@ class RelativeParticleFilter:
         self, rows: NDArray[np.intp], peer_means: FloatArray, poses: FloatArray, infos: list
     ) -> None:
         """log w_r^(s) −= ½ d²(T_r_p, x_r^(s)^-1 · x̂_p) of Eq. 5-6, all directions at once."""
-        theta = self._P[:, :, 2]
-        cos, sin = np.cos(theta)[rows], np.sin(theta)[rows]  # (D, S)
-        parts = self._P[rows]
-        dx = peer_means[:, None, 0] - parts[..., 0]
-        dy = peer_means[:, None, 1] - parts[..., 1]
+        x, y, t = self._X
+        cos, sin = np.cos(t)[rows], np.sin(t)[rows]  # (D, S)
+        dx = peer_means[:, None, 0] - x[rows]
+        dy = peer_means[:, None, 1] - y[rows]
         ex = poses[:, None, 0] - (cos * dx + sin * dy)
         ey = poses[:, None, 1] - (cos * dy - sin * dx)
-        et = _wrap(poses[:, None, 2] - (peer_means[:, None, 2] - parts[..., 2]))
+        et = _wrap(poses[:, None, 2] - (peer_means[:, None, 2] - t[rows]))
         if all(info is self._lambda_info for info in infos):
             info = self._lambda_info
             d2 = (ex * ex + ey * ey) * info[0, 0] + et * et * info[2, 2]
@@ -404,14 +422,14 @@ class RelativeParticleFilter:
         if effective_sample_size(w) >= self.ess_threshold * self.n_particles:
             self._logw[row] = np.log(np.maximum(w, 1e-300))
             return
-        parts = self._P[row][systematic_resample(w, self.rng)]
+        parts = self._X[:, row][:, systematic_resample(w, self.rng)]  # (3, S)
         if self.roughening > 0.0:
-            spread = np.ptp(parts, axis=0)
+            spread = np.ptp(parts, axis=1)
             spread[2] = min(spread[2], math.pi)
             sigma = self.roughening * spread * self.n_particles ** (-1.0 / 3.0)
-            parts = parts + self.rng.standard_normal(parts.shape) * sigma
-            parts[:, 2] = _wrap(parts[:, 2])
-        self._P[row] = parts
+            parts = parts + self.rng.standard_normal(parts.shape) * sigma[:, None]
+            parts[2] = _wrap(parts[2])
+        self._X[:, row] = parts
         self._logw[row] = 0.0
         self._count("resamples")
 
@@ -427,10 +445,14 @@ class RelativeParticleFilter:
         if a_idx.size == 0:
             return {}
         a, b = rows[a_idx], rows[b_idx]
-        samples = _between_stack(self._P[a], self._P[b])
+        x, y, t = self._X
+        c, s = np.cos(t[a]), np.sin(t[a])
+        dx, dy = x[b] - x[a], y[b] - y[a]
         w = _normalize(self._logw)
         wp = w[a] * w[b]
-        means, covs = weighted_pose_stats(samples, wp / wp.sum(axis=1, keepdims=True))
+        means, covs = _stats_cm(
+            c * dx + s * dy, c * dy - s * dx, _wrap(t[b] - t[a]), wp / wp.sum(axis=1, keepdims=True)
+        )
         return {
             (self.robot_ids[i], self.robot_ids[j]): RelativeEstimate(means[m], covs[m])
             for m, (i, j) in enumerate(zip(a, b, strict=True))

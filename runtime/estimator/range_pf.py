@@ -74,7 +74,7 @@ class RangeParticleFilter(RelativeParticleFilter):
             ]
         )
         row = self._index[robot]
-        self._P[row] = _compose_stack(centre, local)
+        self._X[:, row] = _compose_stack(centre, local).T
         self._logw[row] = 0.0
         self._init[row] = True
         self._count("ring_initializations")
@@ -102,10 +102,11 @@ class RangeParticleFilter(RelativeParticleFilter):
             for row, peer in ((i, j), (j, i)):
                 if row == self._ref:
                     continue
+                parts = self._X[:, row].T  # (S, 3)
                 if row == i:  # T_i_j per particle of i
-                    t_ij = _between_stack(self._P[row], means[peer])
+                    t_ij = _between_stack(parts, means[peer])
                 else:  # T_i_j = x̂_i^-1 · x_j^(s)
-                    t_ij = _between_stack(means[peer], self._P[row])
+                    t_ij = _between_stack(means[peer], parts)
                 predicted = node_ranges(t_ij, pr.nodes_i, pr.nodes_j, pr.idx_i, pr.idx_j)
                 var = np.square(pr.sigma_m) + 0.5 * (covs[peer, 0, 0] + covs[peer, 1, 1])
                 z = (pr.range_m - predicted) / np.sqrt(var)
