@@ -62,6 +62,7 @@ class RobotHealth:
 
 _HEAD = struct.Struct("<BB")
 _COUNT = struct.Struct("<H")
+_U8 = struct.Struct("<B")
 _RANGE = struct.Struct("<HHfffIIq")  # ids, range, fp/rx rssi, local/system ms, host ns
 _ODOM = struct.Struct("<d3d3dBq")  # t, pose, increment, flags, host ns
 _COV = struct.Struct("<9d")
@@ -107,7 +108,7 @@ class _Reader:
         return out
 
     def string(self) -> str:
-        (n,) = self.unpack(struct.Struct("<B"))
+        (n,) = self.unpack(_U8)
         start, end = self.pos, self.pos + n
         if end > len(self.data):
             raise CodecError(start, f"truncated string of {n} bytes")
@@ -243,7 +244,7 @@ def encode_estimates(estimates: Sequence[PairEstimate]) -> bytes:
             _ESTIMATE, e.t_ns, STAGES.index(e.stage), e.x_m, e.y_m, e.theta_rad, *e.covariance,
             int(e.degraded),
         )  # fmt: skip
-        w.pack(struct.Struct("<B"), len(e.quality))
+        w.pack(_U8, len(e.quality))
         for flag in e.quality:
             w.string(flag)
     return w.bytes()
@@ -261,7 +262,7 @@ def decode_estimates(data: bytes) -> list[PairEstimate]:
         if stage >= len(STAGES):
             raise CodecError(at + 8, f"unknown stage index {stage}")
         cov, degraded = tuple(rest[:9]), bool(rest[9])
-        (nq,) = r.unpack(struct.Struct("<B"))
+        (nq,) = r.unpack(_U8)
         quality = tuple(r.string() for _ in range(nq))
         out.append(PairEstimate(t, ri, rj, STAGES[stage], x, y, th, cov, quality, degraded))
     r.done()

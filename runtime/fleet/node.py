@@ -293,12 +293,17 @@ class FleetNode:
         return int(self.options.device_timeout_s * 1e9)
 
     def healthy(self, now_ns: int) -> bool:
-        """Readers alive, local data fresh (robot roles), estimates fresh (all roles)."""
+        """Readers alive and local data fresh (robot roles); the hub's estimates fresh (hubs).
+
+        A robot stays healthy without estimates: a silent hub must not get robots restarted.
+        """
         age_ns = 2 * self._timeout_ns
         if not all(r.alive for r in self.readers.values()):
             return False
         if self.readers and not any(now_ns - t <= age_ns for t in self.device_last_ns.values()):
             return False
+        if self.hub is None:
+            return True
         return self.last_estimate_ns is not None and now_ns - self.last_estimate_ns <= age_ns
 
     def robot_health(self) -> RobotHealth:
