@@ -335,9 +335,7 @@ class SlidingWindowEstimator:
     def _prior_noise(self, sigma: tuple[float, ...]) -> gtsam.noiseModel.Base:
         return gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma[0], sigma[0], sigma[1]]))
 
-    def _odometry(
-        self, robot: str, inc: Any, dt_s: float
-    ) -> tuple[str, FloatArray | None, FloatArray | None]:
+    def _odometry(self, inc: Any) -> tuple[str, FloatArray | None, FloatArray | None]:
         """Classify an odometry item: ("chain"|"odometry"|"walk", delta, tangent covariance)."""
         if inc is None:
             return "walk", None, None
@@ -451,7 +449,7 @@ class SlidingWindowEstimator:
         new_key: dict[str, int] = {}
         initial: dict[str, FloatArray] = {}
         for robot in self.robot_ids:
-            kind, delta, cov_t = self._odometry(robot, odometry.get(robot), dt_s)
+            kind, delta, cov_t = self._odometry(odometry.get(robot))
             prev = self._key.get(robot)
             guess = self._estimate.get(robot, np.zeros(3))
             if delta is not None:
