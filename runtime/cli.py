@@ -25,6 +25,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "runtime.commands.experiment",
     "runtime.commands.fleet",
     "runtime.commands.dataset",
+    "runtime.commands.calibrate",
 )
 
 # Modules that add ``relpose bench <target>`` targets.

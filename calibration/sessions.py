@@ -1,0 +1,197 @@
+"""Calibration sessions in recordings: segment markers, ranges and known poses.
+
+A calibration recording holds the raw device chunks (decoded through the same drivers as a
+live run), optional ground truth on ``/truth/<robot>`` ({"x", "y", "theta"} in the world
+frame, optional body height "z") and optional segment markers on :data:`SEGMENT_TOPIC`
+written by ``relpose calibrate record``::
+
+    {"index": 3, "event": "start" | "end", "label": "pose 3 of 6",
+     "poses": {"r1": [x, y, theta], ...}}       # optional: tape-measured world poses
+
+Each range sample becomes one row of :class:`calibration.solve.RangeObservations` with the
+relative pose T_i_j of its two robots at that time (segment poses when the marker gives them,
+else the nearest truth message within ``max_truth_gap_s``).
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections import Counter
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calibration.solve import RangeObservations, make_observations
+from drivers.base import make_decoder
+from drivers.recording import RecordingReader, decode_recording
+from drivers.records import RangeSample
+from runtime.config import FleetConfig
+from runtime.geometry import between
+
+SEGMENT_TOPIC = "/calibration/segment"
+Pose = tuple[float, float, float]
+
+
+@dataclass
+class SessionStats:
+    """What was used and what was skipped while reading a session."""
+
+    ranges: int = 0
+    used: int = 0
+    skipped: Counter[str] = field(default_factory=Counter)
+    segments: int = 0
+
+
+@dataclass(frozen=True)
+class _Segment:
+    index: int
+    start_ns: int
+    end_ns: int
+    poses: Mapping[str, tuple[float, float, float]]
+
+
+def _segments(reader: RecordingReader) -> list[_Segment]:
+    open_: dict[int, tuple[int, dict]] = {}
+    out: list[_Segment] = []
+    for _, t_ns, obj in reader.json_messages(SEGMENT_TOPIC):
+        idx = int(obj.get("index", len(out)))
+        if obj.get("event") == "start":
+            open_[idx] = (t_ns, obj)
+        elif obj.get("event") == "end" and idx in open_:
+            t0, start = open_.pop(idx)
+            raw = start.get("poses") or obj.get("poses") or {}
+            poses = {str(r): (float(p[0]), float(p[1]), float(p[2])) for r, p in raw.items()}
+            out.append(_Segment(idx, t0, t_ns, poses))
+    return out
+
+
+class _Truth:
+    def __init__(self, reader: RecordingReader) -> None:
+        self.t: dict[str, list[int]] = {}
+        self.pose: dict[str, list[tuple[float, float, float]]] = {}
+        self.z: dict[str, list[float | None]] = {}
+        for topic, t_ns, obj in reader.json_messages("/truth/"):
+            rid = topic[len("/truth/") :]
+            self.t.setdefault(rid, []).append(t_ns)
+            self.pose.setdefault(rid, []).append(
+                (float(obj["x"]), float(obj["y"]), float(obj["theta"]))
+            )
+            self.z.setdefault(rid, []).append(float(obj["z"]) if "z" in obj else None)
+
+    def at(
+        self, rid: str, t_ns: int, gap_ns: int
+    ) -> tuple[tuple[float, float, float], float | None] | None:
+        times = self.t.get(rid)
+        if not times:
+            return None
+        k = bisect.bisect_left(times, t_ns)
+        best = min(
+            (c for c in (k - 1, k) if 0 <= c < len(times)), key=lambda c: abs(times[c] - t_ns)
+        )
+        if abs(times[best] - t_ns) > gap_ns:
+            return None
+        return self.pose[rid][best], self.z[rid][best]
+
+
+def session_observations(
+    reader: RecordingReader,
+    config: FleetConfig,
+    *,
+    max_truth_gap_s: float = 0.05,
+    include_intra_robot: bool = True,
+) -> tuple[RangeObservations, SessionStats]:
+    """Range rows of a calibration recording at their known relative poses.
+
+    With segment markers only ranges inside a segment are used and ``group`` is the segment
+    index; without markers every truth time is its own group. Samples whose nodes are not in
+    the config, or with no pose known, are counted in ``stats.skipped`` and left out.
+    """
+    stats = SessionStats()
+    segments = _segments(reader)
+    stats.segments = len(segments)
+    starts = [s.start_ns for s in segments]
+    truth = _Truth(reader)
+    gap_ns = int(max_truth_gap_s * 1e9)
+    robot_of: dict[int, str] = {}
+    for rid, robot in config.robots.items():
+        for n in robot.nodes:
+            robot_of[n.id] = rid
+    height = {rid: r.body_height_m for rid, r in config.robots.items()}
+    decoders = {name: make_decoder(i.driver, i.options) for name, i in reader.devices.items()}
+    rows: dict[str, list] = {k: [] for k in ("local", "peer", "r", "pose", "dz", "group")}
+    for dev, t_ns, item in decode_recording(reader):
+        for m in decoders[dev].measurements(item, t_ns):
+            if not isinstance(m, RangeSample):
+                continue
+            stats.ranges += 1
+            ra, rb = robot_of.get(m.local_node_id), robot_of.get(m.peer_node_id)
+            if ra is None or rb is None:
+                stats.skipped["unknown node id"] += 1
+                continue
+            if ra == rb and not include_intra_robot:
+                stats.skipped["intra-robot"] += 1
+                continue
+            group = int(t_ns // max(gap_ns, 1))
+            seg = None
+            if segments:
+                k = bisect.bisect_right(starts, t_ns) - 1
+                if k < 0 or t_ns > segments[k].end_ns:
+                    stats.skipped["outside segments"] += 1
+                    continue
+                seg = segments[k]
+                group = seg.index
+            if ra == rb:
+                pose, dz = (0.0, 0.0, 0.0), 0.0
+            elif seg is not None and ra in seg.poses and rb in seg.poses:
+                pose = tuple(between(seg.poses[ra], seg.poses[rb]).tolist())
+                dz = height[rb] - height[ra]
+            else:
+                ta, tb = truth.at(ra, t_ns, gap_ns), truth.at(rb, t_ns, gap_ns)
+                if ta is None or tb is None:
+                    stats.skipped["no known pose"] += 1
+                    continue
+                pose = tuple(between(ta[0], tb[0]).tolist())
+                za = ta[1] if ta[1] is not None else height[ra]
+                zb = tb[1] if tb[1] is not None else height[rb]
+                dz = zb - za
+            rows["local"].append(m.local_node_id)
+            rows["peer"].append(m.peer_node_id)
+            rows["r"].append(m.range_m)
+            rows["pose"].append(pose)
+            rows["dz"].append(dz)
+            rows["group"].append(group)
+    if not rows["r"]:
+        obs = make_observations([], [], [], np.zeros((0, 3)), [], [])
+    else:
+        obs = make_observations(
+            rows["local"],
+            rows["peer"],
+            rows["r"],
+            np.array(rows["pose"]),
+            rows["dz"],
+            rows["group"],
+        )
+    stats.used = obs.size
+    return obs, stats
+
+
+def median_per_group(obs: RangeObservations) -> RangeObservations:
+    """One row per (group, directed pair): the median range and pose (field practice 4.3,
+    step 2: the median per pair and static pose)."""
+    if obs.size == 0:
+        return obs
+    keys = np.stack([obs.group, obs.local_node, obs.peer_node], axis=1)
+    uniq, inv = np.unique(keys, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    order = np.argsort(inv, kind="stable")
+    bounds = np.searchsorted(inv[order], np.arange(uniq.shape[0] + 1))
+    r = np.empty(uniq.shape[0])
+    pose = np.empty((uniq.shape[0], 3))
+    dz = np.empty(uniq.shape[0])
+    for k in range(uniq.shape[0]):
+        idx = order[bounds[k] : bounds[k + 1]]
+        r[k] = np.median(obs.range_m[idx])
+        pose[k] = np.median(obs.pose_local_peer[idx], axis=0)
+        dz[k] = np.median(obs.dz_m[idx])
+    return make_observations(uniq[:, 1], uniq[:, 2], r, pose, dz, uniq[:, 0])

@@ -1,0 +1,308 @@
+"""``relpose calibrate record|solve|check``: node offsets C_i^k and per-node range biases."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from calibration.check import (
+    ResidualStats,
+    calibrations_from_result,
+    positions_and_biases,
+    range_residuals,
+    residual_report,
+)
+from calibration.files import (
+    Calibration,
+    CalibrationError,
+    apply_calibration,
+    file_sha256,
+    load_calibration,
+    save_calibration,
+    stamp,
+)
+from calibration.problem import config_problem
+from calibration.record import DEFAULT_PROMPT, record_session
+from calibration.sessions import median_per_group, session_observations
+from calibration.solve import (
+    IdentifiabilityError,
+    RangeObservations,
+    concat_observations,
+    solve_static_session,
+)
+from drivers.recording import RecordingError, RecordingReader
+from runtime.config import ConfigError, FleetConfig, load_fleet_config, parse_fleet_config
+
+
+def _config(reader: RecordingReader, path: str | None) -> FleetConfig:
+    if path is not None:
+        return load_fleet_config(path)
+    if reader.config_yaml:
+        return parse_fleet_config(reader.config_yaml, f"{reader.files[0]}:config")
+    raise ValueError(f"{reader.files[0]}: no embedded fleet config; pass --config")
+
+
+def _read(
+    paths: list[str], config_path: str | None, static: bool
+) -> tuple[FleetConfig, RangeObservations, list[str]]:
+    config: FleetConfig | None = None
+    parts = []
+    lines = []
+    for k, path in enumerate(paths):
+        reader = RecordingReader(path)
+        cfg = _config(reader, config_path)
+        config = config or cfg
+        obs, stats = session_observations(reader, cfg)
+        if static:
+            obs = RangeObservations(
+                obs.local_node,
+                obs.peer_node,
+                obs.range_m,
+                obs.pose_local_peer,
+                obs.dz_m,
+                obs.group if stats.segments else np.zeros_like(obs.group),
+            )
+            obs = median_per_group(obs)
+        obs = RangeObservations(
+            obs.local_node,
+            obs.peer_node,
+            obs.range_m,
+            obs.pose_local_peer,
+            obs.dz_m,
+            obs.group + (k << 40),
+        )
+        skipped = ", ".join(f"{n} {why}" for why, n in stats.skipped.items()) or "none skipped"
+        lines.append(
+            f"{path}: {stats.ranges} ranges, {stats.segments} segments, {obs.size} rows ({skipped})"
+        )
+        parts.append(obs)
+    assert config is not None
+    return config, concat_observations(parts), lines
+
+
+def _solve(args: argparse.Namespace) -> int:
+    try:
+        config, obs, lines = _read(args.recordings, args.config, args.static)
+        robots = args.robots.split(",") if args.robots else sorted(config.robots)
+        x_axis = [int(v) for v in args.x_axis_nodes.split(",")] if args.x_axis_nodes else []
+        problem = config_problem(
+            config,
+            robots,
+            shared_layout=args.shared_layout,
+            origin_at_centroid=args.origin_centroid,
+            x_axis_positions=x_axis,
+            initial=args.initial,
+            estimate_offsets=not args.fix_offsets,
+            estimate_bias=not args.no_bias,
+        )
+        result = solve_static_session(obs, problem, loss=args.loss, f_scale_m=args.f_scale)
+    except IdentifiabilityError as exc:
+        print(f"error: cannot calibrate: {exc}", file=sys.stderr)
+        return 3
+    except (ConfigError, RecordingError, ValueError, KeyError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for line in lines:
+        print(line)
+    method = "static-session, per-node constant bias" + (
+        ", offsets fixed" if args.fix_offsets else ", planar offsets"
+    )
+    if args.shared_layout:
+        method += ", layout shared by all robots"
+    cals = calibrations_from_result(
+        result,
+        {rid: [n.id for n in config.robots[rid].nodes] for rid in robots},
+        z_offset_m=problem.z_offset_m,
+        method=method,
+        source_recording=";".join(str(Path(p)) for p in args.recordings),
+        source_sha256=";".join(file_sha256(p) for p in args.recordings),
+        estimated_offsets=not args.fix_offsets,
+        estimated_bias=not args.no_bias,
+    )
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for rid, cal in cals.items():
+        path = out / f"{rid}.yaml"
+        save_calibration(stamp(cal), path)
+        print(f"robot {rid}: {path}")
+        for n in cal.nodes:
+            x, y, z = n.offset_in_body_frame_m
+            sx, sy, _ = n.offset_std_m
+            print(
+                f"  node {n.id:3d}: offset ({x:+.3f}, {y:+.3f}, {z:+.3f}) m "
+                f"± ({sx:.3f}, {sy:.3f}), bias {n.range_bias_m:+.3f} ± {n.range_bias_std_m:.3f} m"
+            )
+    report = residual_report(obs, result.residuals_m)
+    _write_pairs(out / "residuals.csv", report.per_pair)
+    print(
+        f"residuals: rmse {result.rmse_m:.4f} m (inliers), median |r| {result.median_abs_m:.4f} m,"
+        f" {result.n_samples} rows; per pair in {out / 'residuals.csv'}"
+    )
+    return 0
+
+
+def _write_pairs(path: Path, per_pair: dict[tuple[int, int], ResidualStats]) -> None:
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["local_node", "peer_node", "n", "mean_m", "rmse_m", "median_abs_m"])
+        for (a, b), s in sorted(per_pair.items()):
+            w.writerow([a, b, s.n, f"{s.mean_m:.5f}", f"{s.rmse_m:.5f}", f"{s.median_abs_m:.5f}"])
+
+
+def _stats_dict(s: ResidualStats, res: np.ndarray | None = None) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "n": s.n,
+        "mean_m": s.mean_m,
+        "rmse_m": s.rmse_m,
+        "median_abs_m": s.median_abs_m,
+    }
+    if res is not None:
+        keep = np.abs(res) < 0.5
+        out["rmse_below_0.5m_m"] = float(np.sqrt(np.mean(res[keep] ** 2))) if keep.any() else None
+        out["n_below_0.5m"] = int(keep.sum())
+    return out
+
+
+def _check(args: argparse.Namespace) -> int:
+    try:
+        config, obs, _ = _read([args.recording], args.config, static=False)
+        cals: list[Calibration] = []
+        if args.calibration:
+            cals = [load_calibration(p) for p in args.calibration]
+        else:
+            cals = [
+                load_calibration(r.calibration) for r in config.robots.values() if r.calibration
+            ]
+        if not cals:
+            raise ValueError("no calibration: pass --calibration or reference one in the config")
+        for cal in cals:
+            if cal.robot_id not in config.robots:
+                raise CalibrationError(f"calibration for unknown robot {cal.robot_id!r}")
+            apply_calibration(config.robots[cal.robot_id], cal)
+    except (ConfigError, RecordingError, CalibrationError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    pos, bias = positions_and_biases(cals)
+    known = np.isin(obs.local_node, list(pos)) & np.isin(obs.peer_node, list(pos))
+    obs = obs.select(known)
+    after = range_residuals(obs, pos, bias)
+    report = residual_report(obs, after)
+    out: dict[str, Any] = {"recording": args.recording, "after": _stats_dict(report.overall, after)}
+    nominal = {
+        n.id: n.offset_m for r in config.robots.values() for n in r.nodes if n.offset_m is not None
+    }
+    if all(k in nominal for k in pos):
+        before = range_residuals(obs, nominal)
+        out["before"] = _stats_dict(residual_report(obs, before).overall, before)
+    out["per_node"] = {str(k): _stats_dict(s) for k, s in report.per_node.items()}
+    if args.per_pair:
+        out["per_pair"] = {f"{a}->{b}": _stats_dict(s) for (a, b), s in report.per_pair.items()}
+    if args.json:
+        print(json.dumps(out, indent=1))
+        return 0
+    print(f"{args.recording}: {obs.size} ranges")
+    for key in ("before", "after"):
+        if key in out:
+            s = out[key]
+            label = "configured offsets, no bias" if key == "before" else "calibrated"
+            print(
+                f"  {key:6s} ({label}): rmse {s['rmse_m']:.4f} m, rmse(|r|<0.5 m) "
+                f"{s['rmse_below_0.5m_m']:.4f} m, median |r| {s['median_abs_m']:.4f} m, "
+                f"mean {s['mean_m']:+.4f} m"
+            )
+    print("  node      n   mean_m   rmse_m  median_abs_m")
+    for k, s in sorted(report.per_node.items()):
+        print(f"  {k:4d} {s.n:6d} {s.mean_m:+8.4f} {s.rmse_m:8.4f} {s.median_abs_m:8.4f}")
+    if args.per_pair:
+        print("  pair         n   mean_m   rmse_m  median_abs_m")
+        for (a, b), s in sorted(report.per_pair.items()):
+            print(
+                f"  {a:3d}->{b:<3d} {s.n:6d} {s.mean_m:+8.4f} {s.rmse_m:8.4f} {s.median_abs_m:8.4f}"
+            )
+    return 0
+
+
+def _record(args: argparse.Namespace) -> int:
+    try:
+        config = load_fleet_config(args.config)
+        poses = None
+        if args.poses:
+            poses = yaml.safe_load(Path(args.poses).read_text())
+            if not isinstance(poses, list):
+                raise ValueError(f"{args.poses}: expected a list of {{robot: [x, y, theta]}}")
+    except (ConfigError, OSError, ValueError, yaml.YAMLError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+    def operator(message: str) -> None:
+        print(message, file=sys.stderr, flush=True)
+        sys.stdin.readline()
+
+    try:
+        stats = record_session(
+            config,
+            args.out,
+            segments=args.segments,
+            segment_s=args.segment_s,
+            operator=operator,
+            prompt=args.prompt,
+            poses=poses,
+            config_yaml=Path(args.config).read_text(),
+        )
+    except (RecordingError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for name, s in stats.items():
+        print(f"{name}: {s['bytes']} bytes in {s['chunks']} chunks, {s['outages']} outages")
+    print(f"recorded {args.segments} segments to {args.out}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``relpose calibrate record|solve|check``."""
+    cal = subparsers.add_parser("calibrate", help="node offsets and range biases: record, solve")
+    sub = cal.add_subparsers(dest="calibrate_command", metavar="ACTION", required=True)
+
+    rec = sub.add_parser("record", help="capture a calibration session with operator prompts")
+    rec.add_argument("--config", required=True, help="fleet YAML (the ports to record)")
+    rec.add_argument("--out", required=True, help="recording to write (.mcap)")
+    rec.add_argument("--segments", type=int, default=6, help="number of static poses")
+    rec.add_argument("--segment-s", type=float, default=10.0, help="seconds per segment")
+    rec.add_argument("--prompt", default=DEFAULT_PROMPT, help="prompt ({index}, {count})")
+    rec.add_argument("--poses", help="YAML list, per segment {robot: [x, y, theta]} (world)")
+    rec.set_defaults(func=_record)
+
+    sol = sub.add_parser("solve", help="estimate offsets and biases, write one YAML per robot")
+    sol.add_argument("recordings", nargs="+", help="calibration recording(s) (.mcap)")
+    sol.add_argument("--config", help="fleet YAML (default: the one in the first recording)")
+    sol.add_argument("--out", required=True, help="folder for <robot>.yaml and residuals.csv")
+    sol.add_argument("--robots", help="comma-separated robot ids (default: all)")
+    sol.add_argument(
+        "--static", action="store_true", help="each segment (or recording) is one static pose"
+    )
+    sol.add_argument(
+        "--shared-layout", action="store_true", help="k-th node of every robot: one offset"
+    )
+    sol.add_argument("--origin-centroid", action="store_true", help="origin = node centroid")
+    sol.add_argument("--x-axis-nodes", help="1-based node positions whose mean lies on +x")
+    sol.add_argument("--initial", choices=("config", "zero"), default="config")
+    sol.add_argument("--fix-offsets", action="store_true", help="biases only")
+    sol.add_argument("--no-bias", action="store_true", help="offsets only")
+    sol.add_argument("--loss", default="soft_l1", help="scipy least_squares loss")
+    sol.add_argument("--f-scale", type=float, default=0.05, help="robust loss scale (m)")
+    sol.set_defaults(func=_solve)
+
+    chk = sub.add_parser("check", help="residuals of a calibration per node and per pair")
+    chk.add_argument("recording", help="recording with ranges and known poses")
+    chk.add_argument("--config", help="fleet YAML (default: the one in the recording)")
+    chk.add_argument("--calibration", nargs="+", help="calibration YAML(s) (default: config's)")
+    chk.add_argument("--per-pair", action="store_true", help="also list every directed pair")
+    chk.add_argument("--json", action="store_true", help="print JSON")
+    chk.set_defaults(func=_check)
