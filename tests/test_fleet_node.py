@@ -1,0 +1,147 @@
+"""Two fleet members in one process: pty fake devices, Zenoh on loopback, systemd notify."""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from drivers.fake import FakeSerialDevice
+from runtime.fleet.node import FleetNode, NodeOptions
+from runtime.notify import Notifier
+from tests.fleet_fixtures import circle_path, fleet_config, linktrack_chunks
+
+KEY = bytes(range(32))
+NODES = (0, 1, 2, 3, 10, 11, 12, 13)
+
+
+class Collect:
+    """An output that keeps what it is given."""
+
+    def __init__(self) -> None:
+        self.estimates: list = []
+        self.reopened = 0
+
+    def write(self, estimates) -> None:
+        self.estimates += list(estimates)
+
+    def reopen(self) -> None:
+        self.reopened += 1
+
+    def close(self) -> None:
+        pass
+
+
+def free_ports(n: int) -> list[int]:
+    socks = [socket.socket() for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def wait_for(predicate, timeout_s: float) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def drain(sock) -> list[str]:
+    out = []
+    while True:
+        try:
+            out += sock.recv(65536).decode().split("\n")
+        except (TimeoutError, BlockingIOError):
+            return out
+
+
+@pytest.mark.timeout(120)
+def test_robot_and_hub_members_in_one_process(tmp_path):
+    devices = {n: FakeSerialDevice(tmp_path / f"uwb{n}") for n in NODES}
+    config = fleet_config({n: str(d.path) for n, d in devices.items()})
+    a, b = circle_path(2000)
+    chunks = linktrack_chunks(config, a, b, np.random.default_rng(2))
+    notify_path = str(tmp_path / "notify.sock")
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify.bind(notify_path)
+    notify.settimeout(0.1)
+    p_a, p_b = free_ports(2)
+    common = {"fleet": "t", "key": KEY, "report_period_s": 0.2}
+    out_a, out_b = Collect(), Collect()
+    node_a = FleetNode(
+        config,
+        NodeOptions(robot="a", role="robot", listen=(f"tcp/127.0.0.1:{p_a}",),
+                    connect=(f"tcp/127.0.0.1:{p_b}",), **common),
+        [out_a],
+        notifier=Notifier({"NOTIFY_SOCKET": notify_path, "WATCHDOG_USEC": "400000"}),
+    )  # fmt: skip
+    node_b = FleetNode(
+        config,
+        NodeOptions(robot="b", role="both", listen=(f"tcp/127.0.0.1:{p_b}",),
+                    connect=(f"tcp/127.0.0.1:{p_a}",), status_path=tmp_path / "b.json",
+                    **common),
+        [out_b],
+    )  # fmt: skip
+    threads = [threading.Thread(target=n.run, daemon=True) for n in (node_a, node_b)]
+    muted = threading.Event()
+    stop = threading.Event()
+
+    def feed() -> None:
+        start = time.monotonic()
+        for k in range(2000):
+            if stop.is_set():
+                return
+            delay = start + k * 0.02 - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            for dev, _t, data in chunks[16 * k : 16 * (k + 1)]:
+                if muted.is_set() and int(dev[3:]) < 10:
+                    continue
+                with contextlib.suppress(OSError, TimeoutError):
+                    devices[int(dev[3:])].write(data, timeout_s=0.5)
+
+    feeder = threading.Thread(target=feed, daemon=True)
+    try:
+        for t in threads:
+            t.start()
+        assert wait_for(lambda: node_b.link.peers() == 1, 10)
+        feeder.start()
+        assert wait_for(lambda: len(out_a.estimates) > 50, 20), node_b.status()
+        messages = drain(notify)
+        assert "READY=1" in messages
+        assert wait_for(lambda: "WATCHDOG=1" in drain(notify), 3)
+        muted.set()  # robot a's devices go quiet: its watchdog stops
+        time.sleep(2.5)
+        drain(notify)
+        assert wait_for(lambda: "WATCHDOG=1" in drain(notify), 1) is False
+        muted.clear()
+        assert wait_for(lambda: "WATCHDOG=1" in drain(notify), 5)
+    finally:
+        stop.set()
+        for n in (node_a, node_b):
+            n.stop()
+        for t in threads:
+            t.join(10)
+        for d in devices.values():
+            d.close()
+        notify.close()
+    # robot a received what hub b computed, from b only
+    assert node_a.current_hub(time.monotonic_ns()) in (None, "b")
+    sent = {(e.t_ns, e.stage) for e in out_b.estimates}
+    got = {(e.t_ns, e.stage) for e in out_a.estimates}
+    assert got and got <= sent
+    assert {e.stage for e in out_a.estimates} == {"ranging", "window"}
+    window = [e for e in out_b.estimates if e.stage == "window" and not e.degraded]
+    assert any(e.degraded for e in out_b.estimates)  # while a was quiet
+    assert len(window) > 100
+    assert node_b.status()["auth"]["accepted"] > 0
