@@ -174,3 +174,43 @@ def test_bench_pipeline_rejects_unknown_stage():
     )
     assert proc.returncode != 0
     assert "unknown stage 'nope'" in proc.stderr
+
+
+SHARED = Path(__file__).resolve().parents[2] / "shared"
+MURP = SHARED / "data" / "murp"
+
+
+def test_evaluate_recording_scores_every_stage_and_pair(tmp_path):
+    from runtime.experiments.murp import evaluate_recording
+    from sim.scenario import load_scenario
+    from sim.session import simulate, write_session
+
+    sim = simulate(load_scenario("paper_tc2").with_duration(8.0), seed=2)
+    rec, _ = write_session(sim, tmp_path / "run")
+    ev = evaluate_recording(rec, stages=("ranging", "window"), window=30)
+    assert ev.epochs == pytest.approx(8.0 * 50, rel=0.02)
+    got = {(r.stage, r.robot_i, r.robot_j): r for r in ev.results}
+    pairs = [("robot1", "robot2"), ("robot1", "robot3"), ("robot2", "robot3"), ("all", "all")]
+    assert set(got) == {(s, *p) for s in ("ranging", "window") for p in pairs}
+    for r in got.values():
+        assert r.missing_after_window == 0
+        assert 0.0 < r.stats.trans_mean_m < 1.5
+    assert got[("window", "all", "all")].stats.n == 3 * got[("window", "robot1", "robot2")].stats.n
+    assert ev.final_stage() == "window"
+
+
+@pytest.mark.skipif(not (MURP / "13").is_dir(), reason="MURP data not present")
+def test_murp_trial13_cli_all_pairs():
+    out = _relpose("experiment", "murp", str(MURP), "--trials", "13", "--json")
+    data = json.loads(out.stdout)
+    (ev,) = data["evaluations"]
+    rows = {(r["stage"], r["robot_i"], r["robot_j"]): r for r in ev["results"]}
+    for pair in (("1", "2"), ("1", "3"), ("2", "3")):
+        assert rows[("ranging", *pair)]["n"] > 150
+        assert rows[("ranging", *pair)]["missing_after_window"] == 0
+    # scored at the measurement time, the per-epoch solve is at the README's level (≈0.45 m)
+    assert rows[("ranging", "all", "all")]["trans_mean_m"] < 0.6
+    assert (
+        rows[("window", "all", "all")]["rot_mean_deg"]
+        < rows[("ranging", "all", "all")]["rot_mean_deg"]
+    )

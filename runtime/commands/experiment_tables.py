@@ -1,9 +1,10 @@
-"""``relpose experiment table1`` and ``relpose experiment table2``: the paper's tables rerun.
+"""``relpose experiment table1|table2|murp``: the paper's tables rerun, and MURP trials.
 
 Both simulate the paper presets (``paper_tc1_<spacing>``, ``paper_tc2``) with a fixed seed,
 decode the device bytes through :class:`runtime.session.Session`, run every method and print
 Markdown with our figures beside the paper's (``--json``: the same rows as JSON), and write PNG
-figures (trajectories, translation and rotation error over time) into ``--out``.
+figures (trajectories, translation and rotation error over time) into ``--out``. ``murp``
+converts MURP trials and scores every stage and pair (:mod:`runtime.experiments.murp`).
 """
 
 from __future__ import annotations
@@ -129,6 +130,57 @@ def _run_table2(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_murp(args: argparse.Namespace) -> int:
+    from runtime.experiments.murp import GOAL_ROT_DEG, GOAL_TRANS_M, evaluate_trials, format_results
+
+    try:
+        evaluations = evaluate_trials(
+            args.directory, tuple(args.trials), window=args.window, seed=args.seed
+        )
+    except (OSError, ValueError) as exc:
+        print(f"relpose experiment murp: {exc}", file=sys.stderr)
+        return 2
+    final = {ev.name: ev.final_stage() for ev in evaluations}
+    goals = {}
+    for ev in evaluations:
+        overall = next(
+            (r for r in ev.results if r.stage == final[ev.name] and r.robot_i == "all"), None
+        )
+        goals[ev.name] = overall is not None and (
+            overall.stats.trans_mean_m <= GOAL_TRANS_M
+            and overall.stats.rot_mean_deg <= GOAL_ROT_DEG
+            and overall.missing_after_window == 0
+        )
+    if args.json:
+        out = {
+            "trials": args.trials,
+            "seed": args.seed,
+            "evaluations": [
+                {
+                    "name": ev.name,
+                    "epochs": ev.epochs,
+                    "window": ev.window,
+                    "final_stage": final[ev.name],
+                    "meets_goal": goals[ev.name],
+                    "results": [r.to_json() for r in ev.results],
+                }
+                for ev in evaluations
+            ],
+        }
+        print(json.dumps(out, indent=2))
+        return 0
+    print(f"MURP trials {' '.join(map(str, args.trials))}, seed {args.seed}; mean ± std")
+    print()
+    print(format_results(evaluations))
+    print()
+    for name, ok in goals.items():
+        print(
+            f"{name}: final stage {final[name]}: goal (≤ {GOAL_TRANS_M} m, ≤ {GOAL_ROT_DEG}°, "
+            f"none missing) {'met' if ok else 'not met'}"
+        )
+    return 0
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=None, help="seconds (default: preset's)")
     p.add_argument("--seed", type=int, default=0, help="simulation and filter seed")
@@ -139,7 +191,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def register_experiment(sub: argparse._SubParsersAction) -> None:
-    """Add ``experiment table1`` and ``experiment table2``."""
+    """Add ``experiment table1``, ``experiment table2`` and ``experiment murp``."""
     p = sub.add_parser("table1", help="paper Table I: test case 1, three node spacings")
     _common(p)
     p.add_argument(
@@ -153,3 +205,10 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
         "--timing-epochs", type=int, default=3000, help="epochs timed per stage (from the start)"
     )
     q.set_defaults(func=_run_table2)
+    m = sub.add_parser("murp", help="MURP trials through every stage, all pairs, vs truth")
+    m.add_argument("directory", type=Path, help="MURP folder holding the NN/ trial folders")
+    m.add_argument("--trials", type=int, nargs="+", default=[13, 14, 15])
+    m.add_argument("--window", type=int, default=None, help="window epochs (default: config)")
+    m.add_argument("--seed", type=int, default=0, help="filter seed")
+    m.add_argument("--json", action="store_true", help="print JSON")
+    m.set_defaults(func=_run_murp)

@@ -18,6 +18,7 @@ about T_robot2_robot1 (robot1 in the static robot2's frame); Table II pools all 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -174,19 +175,28 @@ def _time_ordered(sim: SimSession) -> list[tuple[str, int, bytes]]:
     return [(name, t, data) for t, name, data in chunks]
 
 
+def decode_epochs(
+    config: FleetConfig, chunks: Iterable[tuple[str, int, bytes]]
+) -> tuple[dict[str, RobotNodes], list[Epoch]]:
+    """Raw ``(device, host_time_ns, bytes)`` chunks → epochs, through a real :class:`Session`
+    (its decoders and batcher; its pipeline is replaced by a recorder)."""
+    session = Session(config)
+    robots = dict(session.pipeline.robots)
+    recorder = _EpochRecorder()
+    session.pipeline = recorder  # type: ignore[assignment]
+    session.feed_all(chunks)
+    return robots, recorder.epochs
+
+
 def record(scenario: Scenario, seed: int) -> RecordedRun:
     """Simulate ``scenario`` and decode its device bytes into epochs through a real Session."""
     sim = simulate(scenario, seed=seed)
     config = sim.fleet_config("/dev/null")
-    session = Session(config, seed=seed)
-    robots = dict(session.pipeline.robots)
-    recorder = _EpochRecorder()
-    session.pipeline = recorder  # type: ignore[assignment]
-    session.feed_all(_time_ordered(sim))
+    robots, epochs = decode_epochs(config, _time_ordered(sim))
     base_s = HOST_BASE_NS * 1e-9
     truth = {r: TruthTrack(base_s + tr.t_s, tr.pose) for r, tr in sim.trajectories.items()}
     odometry = {r: TruthTrack(base_s + o.t_s, o.pose) for r, o in sim.odometry.items()}
-    return RecordedRun(scenario, seed, sim, config, robots, recorder.epochs, truth, odometry)
+    return RecordedRun(scenario, seed, sim, config, robots, epochs, truth, odometry)
 
 
 def pipeline_options(**values: Any) -> PipelineOptions:
@@ -195,11 +205,13 @@ def pipeline_options(**values: Any) -> PipelineOptions:
     return replace(PipelineOptions(), **{k: v for k, v in values.items() if k in known})
 
 
-def run_pipeline(run: RecordedRun, options: PipelineOptions, seed: int) -> list[PairEstimate]:
-    """All epochs of ``run`` through a fresh :class:`Pipeline`."""
-    pipe = Pipeline(run.robots, options, seed=seed)
+def run_pipeline(
+    robots: dict[str, RobotNodes], epochs: list[Epoch], options: PipelineOptions, seed: int
+) -> list[PairEstimate]:
+    """All ``epochs`` through a fresh :class:`Pipeline`."""
+    pipe = Pipeline(robots, options, seed=seed)
     out: list[PairEstimate] = []
-    for epoch in run.epochs:
+    for epoch in epochs:
         out += pipe.process(epoch)
     return out
 
@@ -314,12 +326,13 @@ def _all_methods(
     )
     rename = {"ranging": "ranging", "window": f"window_{PF_WINDOW}"}
     rename |= {"tight": "tight", "range_pf": "range_pf", "pf": "pf"}
-    methods = tracks_by_method(run_pipeline(run, main, seed), rename)
+    methods = tracks_by_method(run_pipeline(run.robots, run.epochs, main, seed), rename)
     for w in windows:
         if w == PF_WINDOW:
             continue
         opts = pipeline_options(stages=("ranging", "window"), window=w)
-        methods |= tracks_by_method(run_pipeline(run, opts, seed), {"window": f"window_{w}"})
+        estimates = run_pipeline(run.robots, run.epochs, opts, seed)
+        methods |= tracks_by_method(estimates, {"window": f"window_{w}"})
     methods["odometry"] = odometry_tracks(run)
     return methods
 
