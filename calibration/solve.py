@@ -32,6 +32,8 @@ DEFAULT_LOSS = "soft_l1"
 DEFAULT_F_SCALE_M = 0.05
 # Relative singular value below which a parameter direction counts as unobservable.
 RANK_TOLERANCE = 1e-6
+# A parameter whose standard deviation exceeds this (m) counts as not determined.
+DEFAULT_MAX_STD_M = 0.02
 
 
 class IdentifiabilityError(ValueError):
@@ -245,24 +247,20 @@ def _robust_scale(res: FloatArray) -> float:
     return 1.4826 * mad
 
 
-def _describe_null(
-    null: FloatArray, names: list[str], obs: RangeObservations, problem: StaticProblem
-) -> str:
-    """A message naming what an unobservable parameter direction needs."""
-    lead = [names[i] for i in np.argsort(-np.abs(null))[:4]]
+def _describe(lead: list[str], obs: RangeObservations) -> str:
+    """A message naming what the undetermined parameters ``lead`` need."""
     n_groups = int(np.unique(obs.group).size)
-    headings = np.unique(np.round(obs.pose_local_peer[:, 2], 2)).size
     if any(n.startswith("offset") for n in lead):
         return (
-            f"session lacks pose diversity for the node offsets ({', '.join(lead)} are not "
-            f"determined; {n_groups} static poses with {headings} distinct relative headings): "
-            "need at least 2 poses with distinct relative headings per robot pair and "
-            "non-collinear bearings, or an operator reference (origin at the layout centroid, "
-            "the node on +x)"
+            f"session lacks pose diversity for the node offsets ({', '.join(lead)} not "
+            f"determined; {n_groups} static pose(s)): need at least 2 poses with distinct "
+            "relative headings per robot pair and non-collinear bearings (e.g. a robot "
+            "rotating in place), or fewer unknowns (an operator reference: origin at the "
+            "layout centroid and the node on +x; or fixed offsets)"
         )
     return (
-        f"session lacks geometry for the biases ({', '.join(lead)} are not determined): need "
-        "at least 2 static poses at distinct distances, or fewer unknowns (--no-bias)"
+        f"session lacks geometry for the biases ({', '.join(lead)} not determined): need "
+        "at least 2 static poses at distinct distances, or fewer unknowns (no bias)"
     )
 
 
@@ -272,13 +270,15 @@ def solve_static_session(
     *,
     loss: str = DEFAULT_LOSS,
     f_scale_m: float = DEFAULT_F_SCALE_M,
+    max_std_m: float | None = DEFAULT_MAX_STD_M,
 ) -> CalibrationResult:
     """Robust least squares for planar node offsets C^k and per-node biases b_k (Eq. 1 range
     model plus b_k + b_l) from ranges at known relative poses.
 
     Only rows whose both nodes are in ``problem.nodes`` are used. Raises
-    :class:`IdentifiabilityError` when the pair graph cannot separate the biases or the
-    Jacobian at the solution is rank deficient.
+    :class:`IdentifiabilityError` when the pair graph cannot separate the biases, the
+    Jacobian at the solution is rank deficient, or a parameter's standard deviation exceeds
+    ``max_std_m`` (ill-conditioned geometry; ``None`` disables that check).
     """
     nodes = list(problem.nodes)
     keep = np.isin(obs.local_node, nodes) & np.isin(obs.peer_node, nodes)
@@ -357,7 +357,8 @@ def solve_static_session(
         full = np.concatenate([basis @ null[:n_off], null[n_off:]])
         names = [f"offset[slot {slots[i // 2]}].{'xy'[i % 2]}" for i in range(2 * len(slots))]
         names += [f"bias[node {n}]" for n in nodes[:n_bias]]
-        raise IdentifiabilityError(_describe_null(full, names, obs, problem))
+        lead = [names[i] for i in np.argsort(-np.abs(full))[:4]]
+        raise IdentifiabilityError(_describe(lead, obs))
     res = residual(sol.x)
     sigma = max(_robust_scale(res), 1e-4)
     inl = np.abs(res) <= 3.0 * sigma
@@ -371,6 +372,16 @@ def solve_static_session(
         counts[a] += 1
         counts[b] += 1
     r_in = res[inl]
+    if max_std_m is not None:
+        stds = np.concatenate([std_v.ravel() if n_off else np.zeros(0), std_b[:n_bias]])
+        if stds.size and np.max(stds) > max_std_m:
+            names = [f"offset[slot {slots[i // 2]}].{'xy'[i % 2]}" for i in range(2 * len(slots))]
+            names = (names if n_off else []) + [f"bias[node {n}]" for n in nodes[:n_bias]]
+            worst = int(np.argmax(stds))
+            raise IdentifiabilityError(
+                f"{names[worst]} is determined only to ±{stds[worst]:.3g} m (limit "
+                f"{max_std_m} m); the " + _describe([names[worst]], obs)
+            )
     node_slot = {n: slot_col[problem.slot(n)] for n in nodes}
     return CalibrationResult(
         offsets_xy_m={n: (float(xy[k, 0]), float(xy[k, 1])) for n, k in node_slot.items()},

@@ -32,6 +32,7 @@ from calibration.problem import config_problem
 from calibration.record import DEFAULT_PROMPT, record_session
 from calibration.sessions import median_per_group, session_observations
 from calibration.solve import (
+    DEFAULT_MAX_STD_M,
     IdentifiabilityError,
     RangeObservations,
     concat_observations,
@@ -102,7 +103,9 @@ def _solve(args: argparse.Namespace) -> int:
             estimate_offsets=not args.fix_offsets,
             estimate_bias=not args.no_bias,
         )
-        result = solve_static_session(obs, problem, loss=args.loss, f_scale_m=args.f_scale)
+        result = solve_static_session(
+            obs, problem, loss=args.loss, f_scale_m=args.f_scale, max_std_m=args.max_std
+        )
     except IdentifiabilityError as exc:
         print(f"error: cannot calibrate: {exc}", file=sys.stderr)
         return 3
@@ -297,6 +300,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sol.add_argument("--no-bias", action="store_true", help="offsets only")
     sol.add_argument("--loss", default="soft_l1", help="scipy least_squares loss")
     sol.add_argument("--f-scale", type=float, default=0.05, help="robust loss scale (m)")
+    sol.add_argument(
+        "--max-std",
+        type=float,
+        default=DEFAULT_MAX_STD_M,
+        help="refuse a solve whose offset or bias std exceeds this (m)",
+    )
     sol.set_defaults(func=_solve)
 
     chk = sub.add_parser("check", help="residuals of a calibration per node and per pair")
