@@ -122,3 +122,47 @@ def test_three_robots_all_pairs_and_odometry_only_fallback():
         if e.stage == "window" and e.robot_j == "2" and e.robot_i == "1"
     ]
     assert cov[-1] > cov[89]
+
+
+def test_every_stage_tracks_and_can_be_timed(two_robot_case):
+    robots, paths, epochs = two_robot_case
+    stages = ("odometry", "ranging", "window", "tight", "range_pf", "pf")
+    clock_ns = iter(range(0, 10**12, 1000))
+    pipe = Pipeline(
+        robots,
+        PipelineOptions(stages=stages, range_sigma_m=0.05, particles=300),
+        seed=1,
+        clock=lambda: next(clock_ns),
+    )
+    out = []
+    for ep in epochs:
+        out += pipe.process(ep)
+        assert set(pipe.stage_ms) == set(stages)
+    for stage, limit in (
+        ("odometry", 0.5),
+        ("ranging", 0.3),
+        ("window", 0.2),
+        ("tight", 0.3),
+        ("range_pf", 0.5),
+        ("pf", 0.4),
+    ):
+        tr, _ = errors(out, paths, stage, ("a", "b"))
+        assert tr.size > 150, stage
+        assert tr[50:].mean() < limit, (stage, tr[50:].mean())
+
+
+def test_pf_fed_by_ranging_follows_algorithm_1(two_robot_case):
+    robots, paths, epochs = two_robot_case
+    opts = PipelineOptions(stages=("pf",), pf_input="ranging", range_sigma_m=0.05, particles=300)
+    pipe = Pipeline(robots, opts, seed=2)
+    assert pipe._window is None
+    out = [e for ep in epochs for e in pipe.process(ep)]
+    tr, _ = errors(out, paths, "pf", ("a", "b"))
+    assert tr.size > 150 and tr[50:].mean() < 0.4
+
+
+def test_unknown_option_names_the_key():
+    with pytest.raises(KeyError, match=r"estimator\.windw"):
+        PipelineOptions.from_mapping({"windw": 3})
+    with pytest.raises(KeyError, match=r"unknown stage 'pff'"):
+        PipelineOptions.from_mapping({"stages": ["pff"]})

@@ -1,29 +1,44 @@
 """The estimator pipeline for N robots (Algorithm 1): Eq. 1 → Eq. 2 → Eq. 3-6 per epoch.
 
+Stages (``PipelineOptions.stages``, any subset, each emitting its own estimates):
+
+- ``ranging``: Eq. 1 per robot pair with ranges (:mod:`runtime.estimator.ranging`), warm
+  started from the pair's last fused estimate;
+- ``window``: Eq. 2, the fixed-lag pose graph fed by the usable Eq. 1 results
+  (:mod:`runtime.estimator.window`);
+- ``tight``: Eq. 2 with the ranges themselves in the window (:mod:`.tight_window`);
+- ``pf``: Eq. 3-6 fed by the window's T̂ (or Eq. 1's T̄ with ``pf_input="ranging"``,
+  Algorithm 1's reading) (:mod:`.particles`);
+- ``range_pf``: the particle filter weighted directly by the ranges, the paper's ref. [10];
+- ``odometry``: dead reckoning of every pair from its first Eq. 1 fix.
+
 Pure and deterministic: it consumes :class:`runtime.batching.Epoch` objects and returns
-:class:`PairEstimate` lists; the same epochs and seed give identical output.
+:class:`PairEstimate` lists; the same epochs and seed give identical output. An optional
+``clock`` (a callable returning nanoseconds, injected by benchmarks) times each stage.
 """
 
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields, replace
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
 from runtime.batching import Epoch
 from runtime.estimator.estimates import STAGES, PairEstimate
+from runtime.estimator.particles import RelativeParticleFilter
+from runtime.estimator.range_pf import RangeParticleFilter
 from runtime.estimator.ranging import (
     RangingOptions,
     RangingQuality,
     index_ranges,
     solve_relative_pose,
 )
-from runtime.estimator.window import Constraint, SlidingWindowEstimator
-
-INFINITE = (float("inf"),) * 9
+from runtime.estimator.tight_window import PairRanges, TightWindowEstimator
+from runtime.estimator.window import Constraint, RelativeEstimate, SlidingWindowEstimator
+from runtime.geometry import compose, inverse, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -38,11 +53,20 @@ class RobotNodes:
 class PipelineOptions:
     """Estimator parameters (the fleet config's ``estimator`` mapping)."""
 
-    stages: tuple[str, ...] = ("ranging", "window")
+    stages: tuple[str, ...] = ("ranging", "window", "pf")
     range_sigma_m: float = 0.1
     window: int = 30
     window_robust: str | None = "huber"
     odometry_sigma: tuple[float, float, float] = (0.01, 0.01, 0.005)
+    particles: int = 500
+    pf_input: str = "window"  # "window" (T̂, the text) or "ranging" (T̄, Algorithm 1)
+    sigma_d_m: float = 0.1
+    sigma_theta_rad: float = 0.05
+    lambda_d: float = 1.0
+    lambda_theta: float = 0.1
+    lambda_is: str = "variance"
+    pf_use_covariance: bool = False
+    pf_covariance_scale: float = 1.0
     ranging: RangingOptions = field(default_factory=RangingOptions)
 
     @classmethod
@@ -65,11 +89,17 @@ class PipelineOptions:
         unknown = [s for s in opts.stages if s not in STAGES]
         if unknown:
             raise KeyError(f"estimator.stages: unknown stage {unknown[0]!r}")
+        if opts.pf_input not in ("window", "ranging"):
+            raise KeyError(f"estimator.pf_input: {opts.pf_input!r} (window or ranging)")
         return opts
 
 
 def _flag_names(flags: RangingQuality) -> tuple[str, ...]:
     return tuple(f.name.lower() for f in RangingQuality if f.value and f in flags and f.name)
+
+
+def _finite(rel: RelativeEstimate) -> bool:
+    return bool(np.all(np.isfinite(rel.pose_i_j)))
 
 
 class Pipeline:
@@ -81,8 +111,9 @@ class Pipeline:
         options: PipelineOptions | None = None,
         *,
         seed: int = 0,
+        clock: Callable[[], int] | None = None,
     ) -> None:
-        self.options = options or PipelineOptions()
+        self.options = opts = options or PipelineOptions()
         self.robots = dict(sorted(robots.items()))
         ids = list(self.robots)
         self.pairs: tuple[tuple[str, str], ...] = tuple(
@@ -90,101 +121,225 @@ class Pipeline:
         )
         self.rng = np.random.default_rng(seed)
         self.counters: Counter[str] = Counter()
-        self._last: dict[tuple[str, str], np.ndarray] = {}
-        self._window = (
-            SlidingWindowEstimator(
+        self.clock = clock
+        self.stage_ms: dict[str, float] = {}  # per-stage time of the last epoch (with clock)
+        stages = set(opts.stages)
+        win = {"robust": opts.window_robust, "odometry_sigma": opts.odometry_sigma}
+        needs_window = "window" in stages or ("pf" in stages and opts.pf_input == "window")
+        self._window = SlidingWindowEstimator(ids, opts.window, **win) if needs_window else None
+        self._tight = TightWindowEstimator(ids, opts.window, **win) if "tight" in stages else None
+        pf_args = {
+            "particles": opts.particles,
+            "sigma_d_m": opts.sigma_d_m,
+            "sigma_theta_rad": opts.sigma_theta_rad,
+            "lambda_d": opts.lambda_d,
+            "lambda_theta": opts.lambda_theta,
+            "lambda_is": opts.lambda_is,
+        }
+        self._pf = (
+            RelativeParticleFilter(
                 ids,
-                self.options.window,
-                robust=self.options.window_robust,
-                odometry_sigma=self.options.odometry_sigma,
+                self.rng,
+                use_covariance=opts.pf_use_covariance,
+                covariance_scale=opts.pf_covariance_scale,
+                **pf_args,
             )
-            if "window" in self.options.stages
+            if "pf" in stages
             else None
         )
+        self._range_pf = (
+            RangeParticleFilter(ids, self.rng, **pf_args) if "range_pf" in stages else None
+        )
+        self._last: dict[tuple[str, str], np.ndarray] = {}  # warm starts for Eq. 1
+        self._dead_reckoning: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
 
+    # -- one epoch ---------------------------------------------------------------------------
     def process(self, epoch: Epoch) -> list[PairEstimate]:
         """Run one epoch; return the estimates of every stage that produced one."""
+        stages = self.options.stages
         out: list[PairEstimate] = []
+        odometry = {r: epoch.odometry.get(r) for r in self.robots}
+        tick = self._tick()
+
+        constraints, pair_ranges, ranged = self._ranging(epoch, out)
+        tick("ranging")
+        window_out = None
+        if self._window is not None:
+            window_out = self._window.update(epoch.t_s, odometry, constraints)
+            for pair, rel in window_out.items():
+                if _finite(rel):
+                    self._last[pair] = np.asarray(rel.pose_i_j, dtype=float)
+            if "window" in stages:
+                self._emit(out, epoch.t_ns, "window", window_out, ranged)
+            tick("window")
+        if self._tight is not None:
+            tight_out = self._tight.update(epoch.t_s, odometry, constraints, pair_ranges)
+            self._emit(out, epoch.t_ns, "tight", tight_out, ranged)
+            tick("tight")
+        if self._range_pf is not None:
+            rpf_out = self._range_pf.step(epoch.t_s, odometry, pair_ranges, initial=constraints)
+            self._emit(out, epoch.t_ns, "range_pf", rpf_out, ranged)
+            tick("range_pf")
+        if self._pf is not None:
+            source = window_out if self.options.pf_input == "window" else constraints
+            pf_out = self._pf.step(epoch.t_s, odometry, source if source is not None else [])
+            self._emit(out, epoch.t_ns, "pf", pf_out, ranged)
+            tick("pf")
+        if "odometry" in stages:
+            self._odometry(epoch.t_ns, odometry, constraints, out)
+            tick("odometry")
+        self.counters["epochs"] += 1
+        return out
+
+    def _tick(self) -> Callable[[str], None]:
+        """A stage timer (no-op without a clock)."""
+        self.stage_ms = {}
+        if self.clock is None:
+            return lambda stage: None
+        clock = self.clock
+        last = [clock()]
+
+        def tick(stage: str) -> None:
+            now = clock()
+            self.stage_ms[stage] = (now - last[0]) * 1e-6
+            last[0] = now
+
+        return tick
+
+    def _emit(
+        self,
+        out: list[PairEstimate],
+        t_ns: int,
+        stage: str,
+        estimates: Mapping[tuple[str, str], RelativeEstimate],
+        ranged: set[tuple[str, str]],
+    ) -> None:
+        for (a, b), rel in estimates.items():
+            if not _finite(rel):
+                continue
+            out.append(
+                PairEstimate(
+                    t_ns,
+                    a,
+                    b,
+                    stage,
+                    *map(float, rel.pose_i_j),
+                    tuple(map(float, np.ravel(rel.covariance))),
+                    () if (a, b) in ranged else ("no_ranging",),
+                )
+            )
+
+    def _ranging(
+        self, epoch: Epoch, out: list[PairEstimate]
+    ) -> tuple[list[Constraint], list[PairRanges], set[tuple[str, str]]]:
+        """Eq. 1 for every pair with ranges; usable results become window constraints."""
         constraints: list[Constraint] = []
+        pair_ranges: list[PairRanges] = []
+        ranged: set[tuple[str, str]] = set()
+        sigma = self.options.range_sigma_m
         for pair in self.pairs:
             batch = epoch.ranges.get(pair)
             if batch is None:
                 continue
-            est, constraint = self._ranging(epoch.t_ns, pair, batch)
-            if est is not None and "ranging" in self.options.stages:
-                out.append(est)
-            if constraint is not None:
-                constraints.append(constraint)
-        if self._window is not None:
-            odometry = {r: epoch.odometry.get(r) for r in self.robots}
-            for (a, b), rel in self._window.update(epoch.t_s, odometry, constraints).items():
-                if not np.all(np.isfinite(rel.pose_i_j)):
-                    continue
-                self._last[(a, b)] = np.asarray(rel.pose_i_j, dtype=float)
+            a, b = pair
+            ra, rb = self.robots[a], self.robots[b]
+            idx_a, idx_b, ranges, unmatched = index_ranges(
+                ra.ids, rb.ids, batch.node_a, batch.node_b, batch.range_m
+            )
+            self.counters["ranges_unmatched"] += unmatched
+            pair_ranges.append(
+                PairRanges(a, b, ra.positions, rb.positions, idx_a, idx_b, ranges, sigma)
+            )
+            result = solve_relative_pose(
+                ra.positions,
+                rb.positions,
+                idx_a,
+                idx_b,
+                ranges,
+                sigma,
+                initial_guess=self._last.get(pair),
+                options=self.options.ranging,
+            )
+            flags = _flag_names(result.flags)
+            for name in flags:
+                self.counters[f"ranging_{name}"] += 1
+            if result.pose is None:
+                continue
+            ranged.add(pair)
+            if self._window is None:
+                self._last[pair] = result.pose
+            if "ranging" in self.options.stages:
+                cov = tuple(map(float, result.covariance.ravel()))
+                out.append(
+                    PairEstimate(epoch.t_ns, a, b, "ranging", *map(float, result.pose), cov, flags)
+                )
+            if result.ok and not result.flags & RangingQuality.MIRROR_AMBIGUOUS:
+                constraints.append(Constraint(a, b, result.pose, result.covariance))
+        return constraints, pair_ranges, ranged
+
+    def _odometry(
+        self,
+        t_ns: int,
+        odometry: Mapping[str, Any],
+        constraints: Sequence[Constraint],
+        out: list[PairEstimate],
+    ) -> None:
+        """Dead reckoning T_i_j ← u_i^-1 · T_i_j · u_j from each pair's first Eq. 1 fix."""
+        started = set()
+        for c in constraints:
+            if (c.robot_i, c.robot_j) not in self._dead_reckoning:
+                pose, cov = np.asarray(c.pose_i_j, float), np.asarray(c.covariance, float)
+                self._dead_reckoning[(c.robot_i, c.robot_j)] = (pose, cov)
+                started.add((c.robot_i, c.robot_j))
+        for (a, b), (pose, cov) in list(self._dead_reckoning.items()):
+            if (a, b) in started:
                 out.append(
                     PairEstimate(
-                        epoch.t_ns,
-                        a,
-                        b,
-                        "window",
-                        *map(float, rel.pose_i_j),
-                        tuple(map(float, np.ravel(rel.covariance))),
-                        ()
-                        if (a, b) in {(c.robot_i, c.robot_j) for c in constraints}
-                        else ("no_ranging",),
+                        t_ns, a, b, "odometry", *map(float, pose), tuple(map(float, cov.ravel()))
                     )
                 )
-        self.counters["epochs"] += 1
-        return out
-
-    def _ranging(
-        self, t_ns: int, pair: tuple[str, str], batch: Any
-    ) -> tuple[PairEstimate | None, Constraint | None]:
-        """Eq. 1 for one pair; the result feeds the window as a constraint when usable."""
-        a, b = pair
-        ra, rb = self.robots[a], self.robots[b]
-        idx_a, idx_b, ranges, unmatched = index_ranges(
-            ra.ids, rb.ids, batch.node_a, batch.node_b, batch.range_m
-        )
-        self.counters["ranges_unmatched"] += unmatched
-        result = solve_relative_pose(
-            ra.positions,
-            rb.positions,
-            idx_a,
-            idx_b,
-            ranges,
-            self.options.range_sigma_m,
-            initial_guess=self._last.get(pair),
-            options=self.options.ranging,
-        )
-        flags = _flag_names(result.flags)
-        for name in flags:
-            self.counters[f"ranging_{name}"] += 1
-        if result.pose is None:
-            return None, None
-        if "window" not in self.options.stages:
-            self._last[pair] = result.pose
-        cov = tuple(map(float, result.covariance.ravel()))
-        est = PairEstimate(t_ns, a, b, "ranging", *map(float, result.pose), cov, flags)
-        usable = result.ok and not result.flags & RangingQuality.MIRROR_AMBIGUOUS
-        constraint = Constraint(a, b, result.pose, result.covariance) if usable else None
-        return est, constraint
+                continue
+            ua, ub = odometry.get(a), odometry.get(b)
+            da = np.zeros(3) if ua is None else np.asarray(ua.delta, float)
+            db = np.zeros(3) if ub is None else np.asarray(ub.delta, float)
+            new = compose(compose(inverse(da), pose), db)
+            qa = _increment_cov(ua, self.options.odometry_sigma)
+            qb = _increment_cov(ub, self.options.odometry_sigma)
+            ja, jt, jb = _relative_jacobians(da, pose, db)
+            cov = jt @ cov @ jt.T + ja @ qa @ ja.T + jb @ qb @ jb.T
+            self._dead_reckoning[(a, b)] = (new, cov)
+            out.append(
+                PairEstimate(
+                    t_ns, a, b, "odometry", *map(float, new), tuple(map(float, cov.ravel()))
+                )
+            )
 
 
-def pipeline_for(
-    node_ids: Mapping[str, Sequence[int]],
-    node_positions: Mapping[str, np.ndarray],
-    options: PipelineOptions | None = None,
-    *,
-    seed: int = 0,
-    stages: Sequence[str] | None = None,
-) -> Pipeline:
-    """Convenience constructor from per-robot id lists and position arrays."""
-    robots = {
-        r: RobotNodes(tuple(int(i) for i in node_ids[r]), np.asarray(node_positions[r], float))
-        for r in node_ids
-    }
-    opts = options or PipelineOptions()
-    if stages is not None:
-        opts = replace(opts, stages=tuple(stages))
-    return Pipeline(robots, opts, seed=seed)
+def _increment_cov(inc: Any, sigma: tuple[float, float, float]) -> np.ndarray:
+    if inc is not None and getattr(inc, "covariance", None) is not None:
+        return np.asarray(inc.covariance, float).reshape(3, 3)
+    return np.diag(np.square(sigma)) if inc is not None else np.zeros((3, 3))
+
+
+def _relative_jacobians(
+    da: np.ndarray, pose: np.ndarray, db: np.ndarray, eps: float = 1e-6
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Numeric Jacobians of u_a^-1 · T · u_b with respect to u_a, T and u_b (3x3 each)."""
+
+    def f(x: np.ndarray, t: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return compose(compose(inverse(x), t), y)
+
+    base = f(da, pose, db)
+    jacs = []
+    for which in range(3):
+        j = np.empty((3, 3))
+        for k in range(3):
+            d = np.zeros(3)
+            d[k] = eps
+            args = [da, pose, db]
+            args[which] = args[which] + d
+            diff = f(*args) - base
+            diff[2] = wrap_angle(diff[2])
+            j[:, k] = diff / eps
+        jacs.append(j)
+    return jacs[0], jacs[1], jacs[2]
