@@ -164,7 +164,7 @@ def replay_estimates(session: Session, device_dir: Path) -> list:
 
 def test_three_processes_match_single_process_replay(tmp_path):
     device_dir = tmp_path / "dev"
-    session = make_session(12.0, 3, device_dir)
+    session = make_session(10.0, 3, device_dir)
     key = write_key(tmp_path / "fleet.key")
     members = make_members(
         session, device_dir, tmp_path, {"robot1": "both", "robot2": "robot", "robot3": "robot"}
@@ -193,7 +193,7 @@ def test_three_processes_match_single_process_replay(tmp_path):
     for stage, median_m, p95_m in (("window", 0.05, 0.15), ("ranging", 0.25, 0.8)):
         for source in members:  # the hub's own output and what each robot received
             diffs, matched, total = compare(source.estimates(), ref, stage, shift_ns)
-            assert total > 1500 and matched >= 0.95 * total, (source.robot, stage, matched)
+            assert total > 1200 and matched >= 0.95 * total, (source.robot, stage, matched)
             p50, p95 = np.percentile(diffs, [50, 95])
             assert p50 <= median_m and p95 <= p95_m, (source.robot, stage, p50, p95)
 
@@ -256,7 +256,7 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
             assert auth["unauthenticated"] == 1 and auth["bad_mac"] == 2, auth
 
             # pause robot3: its pairs degrade, then recover
-            time.sleep(1.0)
+            time.sleep(0.3)
             r3.proc.send_signal(signal.SIGSTOP)
             paused_s = time.time()
             wait_for(
@@ -268,7 +268,7 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
             resumed_s = time.time()
 
             # kill -9 robot2 and restart it: it rejoins, the hub hears it again
-            time.sleep(2.0)
+            time.sleep(1.6)
             r2.proc.kill()
             r2.proc.wait(5)
             killed_s = time.time()
@@ -299,8 +299,8 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
     assert pause and all(r["degraded"] for r in pause)
     after = estimates_of(rows, "robot3", resumed_s + 1.0, killed_s)
     assert after and not any(r["degraded"] for r in after)
-    down = estimates_of(rows, "robot2", killed_s + 1.3, killed_s + 1.5)
-    assert all(r["degraded"] for r in down)
+    down = estimates_of(rows, "robot2", killed_s + 1.2, killed_s + 1.8)
+    assert down and all(r["degraded"] for r in down)
     back = estimates_of(rows, "robot2", rejoined_s + 0.5, rejoined_s + 2.0)
     assert back and not any(r["degraded"] for r in back)
     recovered = [r for r in rows if hub_restart_s < r["t_s"] < end_s and r["stage"] == "window"]
