@@ -195,3 +195,12 @@ def test_clock_monitor_flags_offsets_above_the_limit():
     assert off["slow"] == pytest.approx(-0.120, abs=0.0005)
     assert mon.flagged() == {"fast", "slow"}
     assert mon.offset_s("never") is None
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=120), st.booleans())
+def test_verifier_never_raises_on_arbitrary_bytes(data, with_magic):
+    message = (b"RZ\x01" + data) if with_magic else data
+    v = Verifier(KEY, clock_ns=FakeClock())
+    assert v.open(KE, message) is None
+    assert v.counters["unauthenticated"] + v.counters["bad_mac"] == 1
