@@ -1,0 +1,150 @@
+"""relpose calibrate solve|check|record end to end: real recordings, subprocesses and ptys."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calibration.files import load_calibration
+from calibration.record import record_session
+from calibration.sessions import SEGMENT_TOPIC, session_observations
+from drivers.fake import FakeSerialDevice
+from drivers.linktrack import encode_node_frame2
+from drivers.recording import RecordingReader
+from runtime.config import parse_fleet_config
+from tests.test_murp import synthetic  # noqa: F401  (fixture)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _relpose(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "runtime.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        check=False,
+    )
+
+
+@pytest.fixture()
+def murp_recording(synthetic, tmp_path: Path) -> Path:  # noqa: F811
+    root, _ = synthetic
+    out = tmp_path / "rec"
+    proc = _relpose("dataset", "murp", str(root), "--trial", "7", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    return out / "recording.mcap"
+
+
+def test_solve_biases_then_check(murp_recording: Path, tmp_path: Path) -> None:
+    # the synthetic trial reads every range 0.1 m long: per-node biases of 0.05 m each
+    cal_dir = tmp_path / "cal"
+    proc = _relpose(
+        "calibrate", "solve", str(murp_recording), "--fix-offsets", "--out", str(cal_dir)
+    )
+    assert proc.returncode == 0, proc.stderr
+    for rid in ("1", "2", "3"):
+        cal = load_calibration(cal_dir / f"{rid}.yaml")
+        assert cal.robot_id == rid and len(cal.nodes) == 6
+        for n in cal.nodes:
+            assert n.range_bias_m == pytest.approx(0.05, abs=0.002)
+        assert len(cal.source_sha256) == 64
+    assert (cal_dir / "residuals.csv").read_text().startswith("local_node,peer_node,n,")
+    proc = _relpose(
+        "calibrate",
+        "check",
+        str(murp_recording),
+        "--json",
+        "--per-pair",
+        "--calibration",
+        *(str(cal_dir / f"{r}.yaml") for r in "123"),
+    )
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["before"]["rmse_m"] == pytest.approx(0.1, abs=0.002)
+    assert out["after"]["rmse_m"] < 0.003
+    assert set(out["per_node"]) == {str(n) for n in range(18)}
+    assert out["per_pair"]["0->6"]["n"] == 5
+
+
+def test_two_robots_cannot_separate_biases(murp_recording: Path, tmp_path: Path) -> None:
+    proc = _relpose(
+        "calibrate",
+        "solve",
+        str(murp_recording),
+        "--robots",
+        "2,3",
+        "--fix-offsets",
+        "--out",
+        str(tmp_path / "c"),
+    )
+    assert proc.returncode == 3
+    assert "odd cycle" in proc.stderr and "need at least 3 robots" in proc.stderr
+
+
+def test_check_refuses_mismatched_calibration(murp_recording: Path, tmp_path: Path) -> None:
+    cal_dir = tmp_path / "cal"
+    assert (
+        _relpose(
+            "calibrate", "solve", str(murp_recording), "--fix-offsets", "--out", str(cal_dir)
+        ).returncode
+        == 0
+    )
+    text = (cal_dir / "2.yaml").read_text().replace("- id: 11", "- id: 99")
+    (cal_dir / "2.yaml").write_text(text)
+    proc = _relpose(
+        "calibrate", "check", str(murp_recording), "--calibration", str(cal_dir / "2.yaml")
+    )
+    assert proc.returncode == 2
+    assert "missing [11], unexpected [99]" in proc.stderr
+
+
+def test_record_segments_over_a_pty(tmp_path: Path) -> None:
+    with FakeSerialDevice() as dev_a:
+        fleet = parse_fleet_config(
+            f"""
+robots:
+  - {{id: a, body_height_m: 0.3, nodes: [{{id: 0, offset_m: [0, 0, 0]}}]}}
+  - {{id: b, body_height_m: 0.3, nodes: [{{id: 1, offset_m: [0, 0, 0]}}]}}
+devices:
+  - {{name: uwb0, driver: linktrack, url: {dev_a.path}, robot: a, node_id: 0}}
+""",
+            "fleet.yaml",
+        )
+        prompts: list[str] = []
+
+        def operator(message: str) -> None:
+            prompts.append(message)
+            time.sleep(0.3)  # the port is open and read by now
+            for k in range(3):
+                dev_a.write(
+                    encode_node_frame2(
+                        0, [(1, 2.0 + k * 0.01, -80.0, -78.0)], local_time_ms=k, system_time_ms=k
+                    )
+                )
+
+        out = tmp_path / "cal.mcap"
+        poses = [{"a": [0, 0, 0], "b": [2, 0, 0]}, {"a": [0, 0, 0], "b": [0, 3, 1.0]}]
+        stats = record_session(
+            fleet, out, segments=2, segment_s=0.4, operator=operator, poses=poses
+        )
+    assert prompts == [
+        "pose 1 of 2: robots at the marked spots, press Enter",
+        "pose 2 of 2: robots at the marked spots, press Enter",
+    ]
+    assert stats["uwb0"]["bytes"] > 0
+    reader = RecordingReader(out)
+    markers = [m for _, _, m in reader.json_messages(SEGMENT_TOPIC)]
+    assert [m["event"] for m in markers] == ["start", "end", "start", "end"]
+    obs, st = session_observations(reader, fleet)
+    assert st.segments == 2 and obs.size >= 4
+    # ranges in segment 1 carry that segment's tape-measured relative pose
+    seg1 = obs.group == 1
+    assert seg1.any()
+    np.testing.assert_allclose(obs.pose_local_peer[seg1][0], [0, 3, 1.0])
