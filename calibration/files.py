@@ -29,7 +29,7 @@ from typing import Any
 
 import yaml
 
-from runtime.config import NodeConfig, RobotConfig, dump_yaml
+from runtime.config import FleetConfig, NodeConfig, RobotConfig, dump_yaml
 from runtime.estimator.bias import RangeBiasModel
 
 SCHEMA = "relpose.calibration/v1"
@@ -269,3 +269,24 @@ def combined_bias_model(calibrations: Iterable[Calibration]) -> RangeBiasModel:
     for cal in calibrations:
         node_m.update({n.id: n.range_bias_m for n in cal.nodes})
     return RangeBiasModel(node_m=node_m)
+
+
+def resolve_calibrations(config: FleetConfig) -> tuple[FleetConfig, dict[str, Calibration]]:
+    """Load every robot's referenced calibration and apply it (the runtime's entry point).
+
+    Returns the config with the calibrated node offsets and the calibrations by robot id
+    (their per-node biases: :func:`combined_bias_model`). Raises :class:`CalibrationError`
+    naming the file on a missing or malformed file or an id mismatch.
+    """
+    robots = dict(config.robots)
+    cals: dict[str, Calibration] = {}
+    for rid, robot in config.robots.items():
+        if robot.calibration is None:
+            continue
+        cal = load_calibration(robot.calibration)
+        try:
+            robots[rid] = apply_calibration(robot, cal)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{robot.calibration}: {exc}") from None
+        cals[rid] = cal
+    return dataclasses.replace(config, robots=robots), cals

@@ -15,6 +15,7 @@ from calibration.files import (
     combined_bias_model,
     load_calibration,
     parse_calibration,
+    resolve_calibrations,
     save_calibration,
     stamp,
 )
@@ -85,3 +86,18 @@ def test_apply_fills_offsets_and_refuses_mismatch(tmp_path: Path) -> None:
         apply_calibration(robot, _cal(ids=(1, 8)))
     with pytest.raises(CalibrationError, match="calibration is for robot 'r2'"):
         apply_calibration(robot, _cal(robot="r2"))
+
+
+def test_resolve_calibrations_from_fleet_reference(tmp_path: Path) -> None:
+    (tmp_path / "cal").mkdir()
+    fleet = parse_fleet_config(FLEET, str(tmp_path / "fleet.yaml"))
+    with pytest.raises(CalibrationError, match="cannot read"):
+        resolve_calibrations(fleet)
+    save_calibration(_cal(), tmp_path / "cal" / "r1.yaml")
+    done, cals = resolve_calibrations(fleet)
+    ids, pos = done.node_positions("r1")
+    assert ids == (1, 7) and pos[1, 0] == pytest.approx(0.7) and pos[1, 2] == pytest.approx(0.35)
+    assert set(cals) == {"r1"}
+    save_calibration(_cal(ids=(1, 2)), tmp_path / "cal" / "r1.yaml")
+    with pytest.raises(CalibrationError, match=r"r1\.yaml: robot 'r1': calibration node ids"):
+        resolve_calibrations(fleet)
