@@ -10,6 +10,7 @@ Run: ``python -m sim.paper_noise [--duration S] [--seed N]``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 
@@ -29,12 +30,13 @@ PAPER_TABLE_I: dict[float, tuple[float, float]] = {
 
 
 def pure_uwb_errors(
-    session: Session, robot_i: str, robot_j: str, sigma_m: float = 0.1
+    session: Session, robot_i: str, robot_j: str, sigma_m: float = 0.1, stride: int = 1
 ) -> tuple[float, float, int]:
     """Mean per-epoch |Δt| (m) and |Δθ| (deg) of Eq. 1 solves of T_i_j, and the epoch count.
 
     Epoch n pools frame n of every node of both robots (ranges in both directions); truth is
-    interpolated at the epoch's mean frame time.
+    interpolated at the epoch's mean frame time. ``stride`` > 1 solves every stride-th epoch
+    only, without warm start (each solve then starts cold, as after a gap).
     """
     lay = session.uwb.layout
     nodes = {n.node_id: n for n in session.uwb.nodes}
@@ -51,7 +53,7 @@ def pure_uwb_errors(
     n_epochs = min(nodes[i].t_s.size for i in ids_i + ids_j)
     trans, rot = [], []
     guess = None
-    for n in range(n_epochs):
+    for n in range(0, n_epochs, stride):
         idx_i, idx_j, ranges = [], [], []
         for a, ia in enumerate(ids_i):
             for b, jb in enumerate(ids_j):
@@ -64,7 +66,7 @@ def pure_uwb_errors(
         res = solve_relative_pose(pts_i, pts_j, idx_i, idx_j, ranges, sigma_m, initial_guess=guess)
         if res.pose is None:
             continue
-        guess = res.pose
+        guess = res.pose if stride == 1 else None
         t = np.mean([nodes[i].t_s[n] for i in ids_i + ids_j])
         truth = between(session.trajectories[robot_i].at(t), session.trajectories[robot_j].at(t))
         trans.append(float(np.hypot(*(res.pose[:2] - truth[:2]))))
@@ -77,11 +79,17 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=300.0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--stride", type=int, default=1, help="solve every N-th epoch only")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="FIELD=VALUE", help="override a uwb field"
+    )
     args = p.parse_args(argv)
+    overrides = {k: float(v) for k, v in (item.split("=", 1) for item in args.set)}
     for spacing, (t_paper, r_paper) in PAPER_TABLE_I.items():
         sc = load_scenario(f"paper_tc1_{spacing}").with_duration(args.duration)
+        sc = dataclasses.replace(sc, uwb=dataclasses.replace(sc.uwb, **overrides))
         session = simulate(sc, seed=args.seed)
-        t_m, r_deg, n = pure_uwb_errors(session, "robot2", "robot1")
+        t_m, r_deg, n = pure_uwb_errors(session, "robot2", "robot1", stride=args.stride)
         print(
             json.dumps(
                 {

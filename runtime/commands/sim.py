@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 
 from runtime.config import ConfigError
+from sim.live import LiveSimulation
 from sim.scenario import load_scenario, preset_names
 from sim.session import simulate, write_session
 
@@ -28,6 +30,19 @@ def _run(args: argparse.Namespace) -> int:
         f"{len(session.devices)} devices, {frames} chunks in {time.perf_counter() - t0:.1f} s"
     )
     print(f"wrote {rec} and {fleet}")
+    if args.live:
+        device_dir = args.device_dir or (Path(args.out) / "dev").absolute()
+        with LiveSimulation(session, device_dir, speed=args.speed) as live:
+            print(
+                f"playing {len(live.devices)} fake devices under {device_dir} "
+                f"for {live.duration_s():.0f} s (Ctrl-C stops)",
+                flush=True,
+            )
+            live.start()
+            try:
+                live.wait()
+            except KeyboardInterrupt:
+                return 130
     return 0
 
 
@@ -45,4 +60,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="directory of the fake device paths in fleet.yaml (default OUT/dev)",
     )
+    p.add_argument(
+        "--live", action="store_true", help="then play the devices live on ptys under DEVICE_DIR"
+    )
+    p.add_argument("--speed", type=float, default=1.0, help="live playback speed factor")
     p.set_defaults(func=_run)
