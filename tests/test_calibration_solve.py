@@ -148,3 +148,27 @@ def test_gauge_fixes_a_shared_layout_at_one_heading() -> None:
     res = solve_static_session(obs, StaticProblem(**base, gauges=(gauge,)))
     for n in range(3):
         assert np.hypot(*np.subtract(res.offsets_xy_m[n], layout[n])) < 0.01
+
+
+@needs_murp
+def test_murp_trial_01_biases_reduce_range_error_on_trial_08() -> None:
+    import dataclasses
+
+    from calibration.murp import murp_problem, trial_observations
+    from runtime.datasets.murp import README_LAYOUT_XY_M, load_trial
+
+    static = trial_observations(load_trial(MURP_DIR, 1), median_static=True)
+    assert static.size == 216  # 6 directed agent pairs x 36 antenna pairs, one static pose
+    # the free layout is not determined by one collinear, common-heading static pose
+    with pytest.raises(IdentifiabilityError, match="lacks pose diversity"):
+        solve_static_session(static, murp_problem(README_LAYOUT_XY_M), loss="cauchy")
+    problem = dataclasses.replace(murp_problem(README_LAYOUT_XY_M), estimate_offsets=False)
+    res = solve_static_session(static, problem, loss="cauchy")
+    # agent 1 (elevated) reads long, the ground robots short (README "What to expect")
+    assert np.mean([res.bias_m[n] for n in range(6)]) > 0.05
+    assert np.mean([res.bias_m[n] for n in range(6, 18)]) < 0
+    pos = {n: (*README_LAYOUT_XY_M[n % 6], 0.0) for n in range(18)}
+    moving = trial_observations(load_trial(MURP_DIR, 8))
+    before = range_residuals(moving, pos)
+    after = range_residuals(moving, pos, res.bias_m)
+    assert np.sqrt(np.mean(after**2)) < 0.9 * np.sqrt(np.mean(before**2))
