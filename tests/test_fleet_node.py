@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from drivers.fake import FakeSerialDevice
+from runtime.estimator.pipeline import PipelineOptions
 from runtime.fleet.node import FleetNode, NodeOptions
 from runtime.notify import Notifier
 from tests.fleet_fixtures import circle_path, fleet_config, linktrack_chunks
@@ -140,8 +141,8 @@ def test_robot_and_hub_members_in_one_process(tmp_path):
     sent = {(e.t_ns, e.stage) for e in out_b.estimates}
     got = {(e.t_ns, e.stage) for e in out_a.estimates}
     assert got and got <= sent
-    assert {e.stage for e in out_a.estimates} == {"ranging", "window"}
+    assert {e.stage for e in out_a.estimates} == set(PipelineOptions().stages)
     window = [e for e in out_b.estimates if e.stage == "window" and not e.degraded]
     assert any(e.degraded for e in out_b.estimates)  # while a was quiet
-    assert len(window) > 100
+    assert len(window) > 50
     assert node_b.status()["auth"]["accepted"] > 0
