@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -118,22 +119,32 @@ devices:
             "fleet.yaml",
         )
         prompts: list[str] = []
+        stop = threading.Event()
+
+        def node() -> None:  # the fake node ranges continuously, as a real one does
+            k = 0
+            while not stop.is_set():
+                frame = encode_node_frame2(
+                    0, [(1, 2.0 + k * 0.001, -80.0, -78.0)], local_time_ms=k, system_time_ms=k
+                )
+                dev_a.write(frame)
+                k += 1
+                time.sleep(0.02)
 
         def operator(message: str) -> None:
             prompts.append(message)
-            time.sleep(0.3)  # the port is open and read by now
-            for k in range(3):
-                dev_a.write(
-                    encode_node_frame2(
-                        0, [(1, 2.0 + k * 0.01, -80.0, -78.0)], local_time_ms=k, system_time_ms=k
-                    )
-                )
 
+        streamer = threading.Thread(target=node, daemon=True)
+        streamer.start()
         out = tmp_path / "cal.mcap"
         poses = [{"a": [0, 0, 0], "b": [2, 0, 0]}, {"a": [0, 0, 0], "b": [0, 3, 1.0]}]
-        stats = record_session(
-            fleet, out, segments=2, segment_s=0.4, operator=operator, poses=poses
-        )
+        try:
+            stats = record_session(
+                fleet, out, segments=2, segment_s=0.5, operator=operator, poses=poses
+            )
+        finally:
+            stop.set()
+            streamer.join()
     assert prompts == [
         "pose 1 of 2: robots at the marked spots, press Enter",
         "pose 2 of 2: robots at the marked spots, press Enter",
@@ -143,8 +154,9 @@ devices:
     markers = [m for _, _, m in reader.json_messages(SEGMENT_TOPIC)]
     assert [m["event"] for m in markers] == ["start", "end", "start", "end"]
     obs, st = session_observations(reader, fleet)
-    assert st.segments == 2 and obs.size >= 4
-    # ranges in segment 1 carry that segment's tape-measured relative pose
-    seg1 = obs.group == 1
-    assert seg1.any()
-    np.testing.assert_allclose(obs.pose_local_peer[seg1][0], [0, 3, 1.0])
+    assert st.segments == 2
+    # ranges in each segment carry that segment's tape-measured relative pose
+    seg0, seg1 = obs.group == 0, obs.group == 1
+    assert seg0.any() and seg1.any()
+    np.testing.assert_allclose(obs.pose_local_peer[seg0], [[2, 0, 0]] * int(seg0.sum()))
+    np.testing.assert_allclose(obs.pose_local_peer[seg1], [[0, 3, 1.0]] * int(seg1.sum()))
