@@ -38,6 +38,13 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=bench_replay)
+    m = sub.add_parser("memory", help="resident memory over an accelerated long replay")
+    m.add_argument("--scenario", default="paper_tc2")
+    m.add_argument("--minutes", type=float, default=60.0, help="simulated run length")
+    m.add_argument("--segment", type=float, default=300.0, help="simulated segment, s")
+    m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--json", action="store_true")
+    m.set_defaults(func=bench_memory)
     q = sub.add_parser("latency", help="bytes on ptys to estimate on UDP, through relpose run")
     q.add_argument("--scenario", default="paper_tc2")
     q.add_argument("--seconds", type=float, default=20.0, help="how long to play")
@@ -76,6 +83,37 @@ def bench_replay(args: argparse.Namespace) -> int:
         "ms_per_epoch": 1e3 * wall / max(epochs, 1),
     }
     _print(result, args.json, "realtime factor {realtime_factor:.1f} ({ms_per_epoch:.2f} ms/epoch)")
+    return 0
+
+
+def _rss_mib() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def bench_memory(args: argparse.Namespace) -> int:
+    """One simulated segment replayed back to back (times shifted) for ``--minutes``."""
+    scenario = load_scenario(args.scenario).with_duration(args.segment)
+    sim = simulate(scenario, seed=args.seed)
+    chunks = _time_ordered(sim)
+    span_ns = chunks[-1][1] - chunks[0][1] + 1_000_000_000
+    session = Session(sim.fleet_config("/dev/null"))
+    repeats = max(1, round(args.minutes * 60 / args.segment))
+    rss = []
+    start = time.perf_counter()
+    for k in range(repeats):
+        shift = k * span_ns
+        for name, t, data in chunks:
+            session.feed(name, t + shift, data)
+        rss.append(_rss_mib())
+    wall = time.perf_counter() - start
+    result = {
+        "simulated_minutes": repeats * args.segment / 60,
+        "wall_s": wall,
+        "rss_mib": rss,
+        "rss_growth_mib_after_first_segment": rss[-1] - rss[0],
+    }
+    _print(result, args.json, "RSS {rss_mib} MiB over {simulated_minutes:.0f} simulated minutes")
     return 0
 
 
