@@ -213,7 +213,7 @@ def _levenberg_marquardt(prob: _Problem, pose0: FloatArray, opt: RangingOptions)
         decrease = cost - cost_new
         pose, u, jac, cost = cand, u_new, jac_new, cost_new
         lam = max(lam * 0.1, 1e-9)
-        if small or decrease <= 1e-9 * cost:
+        if small or decrease <= 1e-8 * cost:
             return _Fit(_wrapped(pose), cost, it, True, u, jac)
     return _Fit(_wrapped(pose), cost, opt.max_iterations, False, u, jac)
 
