@@ -161,14 +161,15 @@ def solve_rotation(
     node_id: ArrayLike,
     range_m: ArrayLike,
     *,
-    dz_m: float = 0.0,
+    dz_m: float | ArrayLike = 0.0,
     bearing_rad: float | None = None,
     loss: str = DEFAULT_LOSS,
     f_scale_m: float = DEFAULT_F_SCALE_M,
 ) -> RotationResult:
     """Fit r_t = || p - R(θ_t) · C^k || (3-D with height difference ``dz_m``) for a robot
     rotating in place about its body origin; ``heading_rad`` θ_t from odometry, p the static
-    peer node at (D cos β, D sin β) in the frame of the robot at heading zero.
+    peer node at (D cos β, D sin β) in the frame of the robot at heading zero; ``dz_m`` the
+    height of the static node above each on-board node (scalar or per row).
 
     Ranges must be bias-corrected beforehand (a constant bias is confounded with D). Without
     ``bearing_rad`` the bearing is fixed to 0 (only relative node angles are determined).
@@ -177,8 +178,9 @@ def solve_rotation(
     th = np.asarray(heading_rad, dtype=float).ravel()
     nid = np.asarray(node_id, dtype=np.int64).ravel()
     r = np.asarray(range_m, dtype=float).ravel()
+    dz = np.broadcast_to(np.asarray(dz_m, dtype=float), r.shape)
     ok = np.isfinite(th) & np.isfinite(r)
-    th, nid, r = th[ok], nid[ok], r[ok]
+    th, nid, r, dz = th[ok], nid[ok], r[ok], dz[ok]
     ids = tuple(int(n) for n in np.unique(nid))
     col = np.searchsorted(np.array(ids), nid)
     for k, n in enumerate(ids):
@@ -209,7 +211,7 @@ def solve_rotation(
         c, s = np.cos(th), np.sin(th)
         ex = px - (c * cx - s * cy)
         ey = py - (s * cx + c * cy)
-        return np.sqrt(ex * ex + ey * ey + dz_m * dz_m) - r
+        return np.sqrt(ex * ex + ey * ey + dz * dz) - r
 
     sol = least_squares(residual, np.array(x0), loss=loss, f_scale=f_scale_m)
     xy = np.stack([sol.x[1::2], sol.x[2::2]], axis=1)

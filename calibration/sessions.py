@@ -25,7 +25,7 @@ import numpy as np
 from calibration.solve import RangeObservations, make_observations
 from drivers.base import make_decoder
 from drivers.recording import RecordingReader, decode_recording
-from drivers.records import RangeSample
+from drivers.records import OdometrySample, RangeSample
 from runtime.config import FleetConfig
 from runtime.geometry import between
 
@@ -195,3 +195,75 @@ def median_per_group(obs: RangeObservations) -> RangeObservations:
         pose[k] = np.median(obs.pose_local_peer[idx], axis=0)
         dz[k] = np.median(obs.dz_m[idx])
     return make_observations(uniq[:, 1], uniq[:, 2], r, pose, dz, uniq[:, 0])
+
+
+@dataclass(frozen=True)
+class RotationRows:
+    """Ranges between a rotating robot's nodes and one static node, with the rotating
+    robot's heading (odometry) at each range and the static node's height above each
+    on-board node."""
+
+    heading_rad: np.ndarray
+    node_id: np.ndarray
+    range_m: np.ndarray
+    dz_m: np.ndarray
+
+
+def rotation_rows(
+    reader: RecordingReader,
+    config: FleetConfig,
+    robot: str,
+    static_node: int,
+    *,
+    max_gap_s: float = 0.5,
+) -> tuple[RotationRows, SessionStats]:
+    """Rows for :func:`calibration.methods.solve_rotation` from a recording: every range
+    between ``robot``'s nodes and ``static_node`` (either direction), with the heading of the
+    nearest odometry sample of ``robot`` within ``max_gap_s``."""
+    stats = SessionStats()
+    robot_of = {n.id: rid for rid, r in config.robots.items() for n in r.nodes}
+    if static_node not in robot_of:
+        raise ValueError(f"static node {static_node} belongs to no robot of the config")
+    static_robot = robot_of[static_node]
+    if static_robot == robot:
+        raise ValueError(f"static node {static_node} is on the rotating robot {robot!r}")
+    z_of = {
+        n.id: r.body_height_m + (n.offset_m[2] if n.offset_m else 0.0)
+        for r in config.robots.values()
+        for n in r.nodes
+    }
+    decoders = {name: make_decoder(i.driver, i.options) for name, i in reader.devices.items()}
+    odo_t: list[int] = []
+    odo_th: list[float] = []
+    ranges: list[tuple[int, int, float]] = []
+    for dev, t_ns, item in decode_recording(reader):
+        for m in decoders[dev].measurements(item, t_ns):
+            if isinstance(m, OdometrySample):
+                if reader.devices[dev].robot == robot:
+                    odo_t.append(t_ns)
+                    odo_th.append(m.theta_rad)
+            elif isinstance(m, RangeSample):
+                stats.ranges += 1
+                pair = {m.local_node_id, m.peer_node_id}
+                if static_node not in pair:
+                    continue
+                other = (pair - {static_node}).pop() if len(pair) == 2 else None
+                if other is None or robot_of.get(other) != robot:
+                    continue
+                ranges.append((t_ns, other, m.range_m))
+    gap_ns = int(max_gap_s * 1e9)
+    rows: list[tuple[float, int, float, float]] = []
+    for t_ns, node, r in ranges:
+        k = bisect.bisect_left(odo_t, t_ns)
+        near = [c for c in (k - 1, k) if 0 <= c < len(odo_t)]
+        if not near:
+            stats.skipped["no odometry"] += 1
+            continue
+        best = min(near, key=lambda c: abs(odo_t[c] - t_ns))
+        if abs(odo_t[best] - t_ns) > gap_ns:
+            stats.skipped["no odometry"] += 1
+            continue
+        rows.append((odo_th[best], node, r, z_of[static_node] - z_of[node]))
+    stats.used = len(rows)
+    arr = np.array(rows, dtype=float).reshape(-1, 4)
+    return RotationRows(arr[:, 0], arr[:, 1].astype(np.int64), arr[:, 2], arr[:, 3]), stats

@@ -160,3 +160,106 @@ devices:
     assert seg0.any() and seg1.any()
     np.testing.assert_allclose(obs.pose_local_peer[seg0], [[2, 0, 0]] * int(seg0.sum()))
     np.testing.assert_allclose(obs.pose_local_peer[seg1], [[0, 3, 1.0]] * int(seg1.sum()))
+
+
+LAYOUT_A = np.array([[0.3, 0.0], [0.0, 0.25], [-0.3, 0.05], [0.0, -0.3]])
+STATIC_B = 3.0 * np.array([np.cos(np.radians(30)), np.sin(np.radians(30))])
+
+
+@pytest.fixture(scope="module")
+def rotation_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Robot a (nodes 0-3) turns once in place at the origin next to static node 10 of robot
+    b; a's nodes range node 10 and each other; a's odometry reports the heading."""
+    from drivers.recording import RecordingWriter
+    from drivers.serial_odometry import encode_pose_sentence
+
+    out = tmp_path_factory.mktemp("rot") / "rot.mcap"
+    fleet = """
+robots:
+  - id: a
+    body_height_m: 0.3
+    nodes: [{id: 0, offset_m: [0, 0, 0]}, {id: 1, offset_m: [0, 0, 0]},
+            {id: 2, offset_m: [0, 0, 0]}, {id: 3, offset_m: [0, 0, 0]}]
+  - {id: b, body_height_m: 0.3, nodes: [{id: 10, offset_m: [0, 0, 0]}]}
+devices:
+  - {name: a-uwb, driver: linktrack, url: /dev/null, robot: a}
+  - {name: a-odom, driver: serial-odometry, url: /dev/zero, robot: a}
+"""
+    with RecordingWriter(out, config_yaml=fleet) as w:
+        w.add_device("a-uwb", driver="linktrack", robot="a", port="/dev/null")
+        w.add_device("a-odom", driver="serial-odometry", robot="a", port="/dev/null")
+        for k in range(120):
+            th = 2 * np.pi * k / 100
+            t_ns = k * 50_000_000
+            c, s = np.cos(th), np.sin(th)
+            world = LAYOUT_A @ np.array([[c, s], [-s, c]])
+            w.write_chunk("a-odom", t_ns, encode_pose_sentence(k * 0.05, 0.0, 0.0, th))
+            for i in range(4):
+                peers = [(10, float(np.linalg.norm(STATIC_B - world[i])), -80.0, -78.0)]
+                peers += [
+                    (j, float(np.linalg.norm(LAYOUT_A[i] - LAYOUT_A[j])), -80.0, -78.0)
+                    for j in range(4)
+                    if j != i
+                ]
+                frame = encode_node_frame2(i, peers, local_time_ms=k * 50, system_time_ms=k * 50)
+                w.write_chunk("a-uwb", t_ns, frame)
+    return out
+
+
+def test_solve_rotation_in_place(rotation_recording: Path, tmp_path: Path) -> None:
+    proc = _relpose(
+        "calibrate",
+        "solve",
+        str(rotation_recording),
+        "--method",
+        "rotation",
+        "--rotating-robot",
+        "a",
+        "--static-node",
+        "10",
+        "--bearing-deg",
+        "30",
+        "--out",
+        str(tmp_path),
+    )
+    assert proc.returncode == 0, proc.stderr
+    cal = load_calibration(tmp_path / "a.yaml")
+    xy = np.array([n.offset_in_body_frame_m[:2] for n in cal.nodes])
+    np.testing.assert_allclose(xy, LAYOUT_A, atol=0.01)
+    assert "rotation in place next to node 10" in cal.method
+
+
+def test_solve_intra_robot_layout(rotation_recording: Path, tmp_path: Path) -> None:
+    proc = _relpose(
+        "calibrate",
+        "solve",
+        str(rotation_recording),
+        "--method",
+        "intra",
+        "--robots",
+        "a",
+        "--no-bias",
+        "--x-axis-nodes",
+        "1",
+        "--left-node",
+        "2",
+        "--out",
+        str(tmp_path),
+    )
+    assert proc.returncode == 0, proc.stderr
+    cal = load_calibration(tmp_path / "a.yaml")
+    xy = np.array([n.offset_in_body_frame_m[:2] for n in cal.nodes])
+    np.testing.assert_allclose(xy, LAYOUT_A, atol=0.01)
+    # four nodes cannot give per-node biases from their six pairs
+    proc = _relpose(
+        "calibrate",
+        "solve",
+        str(rotation_recording),
+        "--method",
+        "intra",
+        "--robots",
+        "a",
+        "--out",
+        str(tmp_path / "b"),
+    )
+    assert proc.returncode == 3 and "need at least 7 nodes" in proc.stderr

@@ -22,15 +22,17 @@ from calibration.check import (
 from calibration.files import (
     Calibration,
     CalibrationError,
+    NodeCalibration,
     apply_calibration,
     file_sha256,
     load_calibration,
     save_calibration,
     stamp,
 )
+from calibration.methods import solve_intra_robot, solve_rotation
 from calibration.problem import config_problem
 from calibration.record import DEFAULT_PROMPT, record_session
-from calibration.sessions import median_per_group, session_observations
+from calibration.sessions import median_per_group, rotation_rows, session_observations
 from calibration.solve import (
     DEFAULT_MAX_STD_M,
     IdentifiabilityError,
@@ -88,11 +90,19 @@ def _read(
     return config, concat_observations(parts), lines
 
 
+def _positions(text: str | None) -> list[int]:
+    return [int(v) for v in text.split(",")] if text else []
+
+
 def _solve(args: argparse.Namespace) -> int:
+    if args.method == "intra":
+        return _solve_intra(args)
+    if args.method == "rotation":
+        return _solve_rotation(args)
     try:
         config, obs, lines = _read(args.recordings, args.config, args.static)
         robots = args.robots.split(",") if args.robots else sorted(config.robots)
-        x_axis = [int(v) for v in args.x_axis_nodes.split(",")] if args.x_axis_nodes else []
+        x_axis = _positions(args.x_axis_nodes)
         problem = config_problem(
             config,
             robots,
@@ -124,12 +134,22 @@ def _solve(args: argparse.Namespace) -> int:
         {rid: [n.id for n in config.robots[rid].nodes] for rid in robots},
         z_offset_m=problem.z_offset_m,
         method=method,
-        source_recording=";".join(str(Path(p)) for p in args.recordings),
-        source_sha256=";".join(file_sha256(p) for p in args.recordings),
+        source_recording=_sources(args.recordings)[0],
+        source_sha256=_sources(args.recordings)[1],
         estimated_offsets=not args.fix_offsets,
         estimated_bias=not args.no_bias,
     )
-    out = Path(args.out)
+    _write_calibrations(Path(args.out), cals)
+    report = residual_report(obs, result.residuals_m)
+    _write_pairs(Path(args.out) / "residuals.csv", report.per_pair)
+    print(
+        f"residuals: rmse {result.rmse_m:.4f} m (inliers), median |r| {result.median_abs_m:.4f} m,"
+        f" {result.n_samples} rows; per pair in {Path(args.out) / 'residuals.csv'}"
+    )
+    return 0
+
+
+def _write_calibrations(out: Path, cals: dict[str, Calibration]) -> None:
     out.mkdir(parents=True, exist_ok=True)
     for rid, cal in cals.items():
         path = out / f"{rid}.yaml"
@@ -142,12 +162,120 @@ def _solve(args: argparse.Namespace) -> int:
                 f"  node {n.id:3d}: offset ({x:+.3f}, {y:+.3f}, {z:+.3f}) m "
                 f"± ({sx:.3f}, {sy:.3f}), bias {n.range_bias_m:+.3f} ± {n.range_bias_std_m:.3f} m"
             )
-    report = residual_report(obs, result.residuals_m)
-    _write_pairs(out / "residuals.csv", report.per_pair)
-    print(
-        f"residuals: rmse {result.rmse_m:.4f} m (inliers), median |r| {result.median_abs_m:.4f} m,"
-        f" {result.n_samples} rows; per pair in {out / 'residuals.csv'}"
+
+
+def _sources(paths: list[str]) -> tuple[str, str]:
+    return ";".join(str(Path(p)) for p in paths), ";".join(file_sha256(p) for p in paths)
+
+
+def _solve_intra(args: argparse.Namespace) -> int:
+    try:
+        config, obs, lines = _read(args.recordings, args.config, static=False)
+        robots = args.robots.split(",") if args.robots else sorted(config.robots)
+        cals: dict[str, Calibration] = {}
+        src, sha = _sources(args.recordings)
+        for rid in robots:
+            nodes = config.robots[rid].nodes
+            ids = [n.id for n in nodes]
+            mask = np.isin(obs.local_node, ids) & np.isin(obs.peer_node, ids)
+            x_axis = [ids[p - 1] for p in _positions(args.x_axis_nodes) or [1]]
+            left = _positions(args.left_node)
+            z = {n.id: (n.offset_m[2] if n.offset_m else 0.0) for n in nodes}
+            result = solve_intra_robot(
+                ids,
+                obs.local_node[mask],
+                obs.peer_node[mask],
+                obs.range_m[mask],
+                x_axis_nodes=x_axis,
+                left_node=ids[left[0] - 1] if left else None,
+                z_offset_m=z,
+                estimate_bias=not args.no_bias,
+                loss=args.loss,
+                f_scale_m=args.f_scale,
+            )
+            cals.update(
+                calibrations_from_result(
+                    result,
+                    {rid: ids},
+                    z_offset_m=z,
+                    method="intra-robot: MDS + robust refinement, origin at the node centroid",
+                    source_recording=src,
+                    source_sha256=sha,
+                    estimated_bias=not args.no_bias,
+                )
+            )
+    except IdentifiabilityError as exc:
+        print(f"error: cannot calibrate: {exc}", file=sys.stderr)
+        return 3
+    except (ConfigError, RecordingError, ValueError, KeyError, IndexError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for line in lines:
+        print(line)
+    _write_calibrations(Path(args.out), cals)
+    return 0
+
+
+def _solve_rotation(args: argparse.Namespace) -> int:
+    if args.rotating_robot is None or args.static_node is None:
+        print("error: --method rotation needs --rotating-robot and --static-node", file=sys.stderr)
+        return 2
+    try:
+        reader = RecordingReader(args.recordings[0])
+        config = _config(reader, args.config)
+        rows, stats = rotation_rows(reader, config, args.rotating_robot, args.static_node)
+        bias: dict[int, float] = {}
+        for path in args.bias_from or []:
+            bias.update({n.id: n.range_bias_m for n in load_calibration(path).nodes})
+        corr = np.array([bias.get(int(n), 0.0) for n in rows.node_id])
+        corr += bias.get(args.static_node, 0.0)
+        bearing = None if args.bearing_deg is None else float(np.radians(args.bearing_deg))
+        res = solve_rotation(
+            rows.heading_rad,
+            rows.node_id,
+            rows.range_m - corr,
+            dz_m=rows.dz_m,
+            bearing_rad=bearing,
+            loss=args.loss,
+            f_scale_m=args.f_scale,
+        )
+    except IdentifiabilityError as exc:
+        print(f"error: cannot calibrate: {exc}", file=sys.stderr)
+        return 3
+    except (ConfigError, RecordingError, CalibrationError, ValueError, KeyError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{args.recordings[0]}: {stats.ranges} ranges, {stats.used} to node {args.static_node}")
+    robot = config.robots[args.rotating_robot]
+    nan = float("nan")
+    by_id = dict(zip(res.node_ids, res.offsets_xy_m.tolist(), strict=True))
+    nodes = []
+    for n in robot.nodes:
+        if n.id not in by_id:
+            print(f"error: no ranges from node {n.id} to the static node", file=sys.stderr)
+            return 3
+        x, y = by_id[n.id]
+        z = n.offset_m[2] if n.offset_m else 0.0
+        counts = int(np.sum(rows.node_id == n.id))
+        b = bias.get(n.id, 0.0)
+        nodes.append(NodeCalibration(n.id, (x, y, z), (nan, nan, nan), b, nan, counts))
+    ref = "the given bearing" if bearing is not None else "the static node's bearing (relative)"
+    src, sha = _sources(args.recordings[:1])
+    cal = Calibration(
+        robot_id=robot.id,
+        nodes=tuple(nodes),
+        method=(
+            f"rotation in place next to node {args.static_node}; angles from {ref}; biases "
+            + ("from " + ", ".join(args.bias_from) if args.bias_from else "not estimated (0)")
+        ),
+        residual_rmse_m=res.rmse_m,
+        residual_median_abs_m=nan,
+        n_samples=res.n_samples,
+        source_recording=src,
+        source_sha256=sha,
     )
+    _write_calibrations(Path(args.out), {robot.id: cal})
+    print(f"static node at {res.distance_m:.3f} m, bearing {np.degrees(res.bearing_rad):.1f}°")
     return 0
 
 
@@ -286,6 +414,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sol.add_argument("recordings", nargs="+", help="calibration recording(s) (.mcap)")
     sol.add_argument("--config", help="fleet YAML (default: the one in the first recording)")
     sol.add_argument("--out", required=True, help="folder for <robot>.yaml and residuals.csv")
+    sol.add_argument(
+        "--method",
+        choices=("static", "intra", "rotation"),
+        default="static",
+        help="static: known poses; intra: ranges among a robot's own nodes; rotation: in place",
+    )
     sol.add_argument("--robots", help="comma-separated robot ids (default: all)")
     sol.add_argument(
         "--static", action="store_true", help="each segment (or recording) is one static pose"
@@ -295,6 +429,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     sol.add_argument("--origin-centroid", action="store_true", help="origin = node centroid")
     sol.add_argument("--x-axis-nodes", help="1-based node positions whose mean lies on +x")
+    sol.add_argument("--left-node", help="intra: 1-based position of a node with y > 0")
+    sol.add_argument("--rotating-robot", help="rotation: the robot turning in place")
+    sol.add_argument("--static-node", type=int, help="rotation: id of the static peer node")
+    sol.add_argument("--bearing-deg", type=float, help="rotation: static node bearing at θ=0")
+    sol.add_argument("--bias-from", nargs="+", help="rotation: correct ranges by these biases")
     sol.add_argument("--initial", choices=("config", "zero"), default="config")
     sol.add_argument("--fix-offsets", action="store_true", help="biases only")
     sol.add_argument("--no-bias", action="store_true", help="offsets only")
