@@ -65,33 +65,16 @@ def trial_observations(trial: MurpTrial, *, median_static: bool = False) -> Rang
 
 
 def murp_problem(
-    initial_xy_m: Sequence[tuple[float, float]],
-    *,
-    shared_layout: bool = True,
-    estimate_bias: bool = True,
+    initial_xy_m: Sequence[tuple[float, float]], *, estimate_bias: bool = True
 ) -> StaticProblem:
-    """The MURP unknowns: 18 nodes, planar offsets per antenna slot (shared across agents when
-    ``shared_layout``), per-node biases; gauge of the README (origin at the hexagon centre,
-    antennas 1 and 6 symmetric about +x). ``initial_xy_m`` per antenna 1..6."""
+    """The MURP unknowns: 18 nodes, one planar offset per antenna index shared by the three
+    agents (identical layout, README), per-node biases; gauge of the README (origin at the
+    hexagon centre, antennas 1 and 6 symmetric about +x). ``initial_xy_m`` per antenna 1..6."""
     nodes = tuple(node_id(a, k) for a in AGENTS for k in range(1, ANTENNAS_PER_AGENT + 1))
-    if shared_layout:
-        slot_of_node = {n: n % ANTENNAS_PER_AGENT for n in nodes}
-        gauges = (MURP_GAUGE,)
-        init = {k: tuple(map(float, initial_xy_m[k])) for k in range(ANTENNAS_PER_AGENT)}
-    else:
-        slot_of_node = {n: n for n in nodes}
-        gauges = tuple(
-            Gauge(
-                slots=tuple(node_id(a, k) for k in range(1, 7)),
-                x_axis_slots=(node_id(a, 1), node_id(a, 6)),
-            )
-            for a in AGENTS
-        )
-        init = {n: tuple(map(float, initial_xy_m[n % 6])) for n in nodes}
     return StaticProblem(
         nodes=nodes,
-        initial_xy_m=init,
-        slot_of_node=slot_of_node,
-        gauges=gauges,
+        initial_xy_m={k: tuple(map(float, initial_xy_m[k])) for k in range(ANTENNAS_PER_AGENT)},
+        slot_of_node={n: n % ANTENNAS_PER_AGENT for n in nodes},
+        gauges=(MURP_GAUGE,),
         estimate_bias=estimate_bias,
     )
