@@ -120,13 +120,14 @@ class Gauge:
 
     ``origin_at_centroid``: the body origin is the centroid of the slots (e.g. MURP: origin at
     the hexagon centre). ``x_axis_slots``: the mean of these slots lies on the +x axis (MURP:
-    antennas 1 and 6). ``left_slot``: a slot with y > 0 (resolves the mirror of MDS).
+    antennas 1 and 6). The mirror (which side is left) is not a continuous gauge: with known
+    poses the data fix it; for intra-robot layouts :func:`calibration.methods.solve_intra_robot`
+    resolves it before the solve.
     """
 
     slots: tuple[int, ...]
     origin_at_centroid: bool = True
     x_axis_slots: tuple[int, ...] = ()
-    left_slot: int | None = None
 
 
 @dataclass(frozen=True)
