@@ -97,9 +97,10 @@ class OdometryModel:
 UWB_PRESETS: dict[str, dict[str, Any]] = {
     "ideal": {"noise_m": 0.0, "nlos_mean_m": 0.0, "jitter_s": 0.0, "split_rate": 0.0},
     "default": {},
+    # tuned against Table I with sim.paper_noise (docs/sim.md)
     "paper": {
-        "noise_m": 0.04,
-        "multipath_sigma_m": 0.08,
+        "noise_m": 0.045,
+        "multipath_sigma_m": 0.09,
         "multipath_length_m": 0.7,
         "common_offset_m": 0.2,
         "nlos_mean_m": 0.0,

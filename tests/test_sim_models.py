@@ -128,7 +128,7 @@ def test_nlos_and_paper_error_statistics() -> None:
     assert nlos.size > 100 and los.size > 1000
     mean_nlos = s.scenario.uwb.nlos_mean_m
     assert nlos.mean() - np.median(los) == pytest.approx(mean_nlos, rel=0.25)
-    # paper preset: common offset 0.2 m, spread sqrt(0.04² + 0.08²) over time and pairs
+    # paper preset: common offset 0.2 m, spread sqrt(0.045² + 0.09²) over time and pairs
     p = simulate(load_scenario("paper_tc1_0.5").with_duration(120.0), seed=2)
     node = p.uwb.nodes[0]
     cross = [j for j, r in enumerate(p.uwb.layout.robot_ids) if r != node.robot]
@@ -137,7 +137,7 @@ def test_nlos_and_paper_error_statistics() -> None:
     assert 0.05 < e.std() < 0.15
     # the multipath part is correlated in time (the robot moves slowly), the white part not
     de = np.diff(e, axis=0)
-    assert de.std() == pytest.approx(np.sqrt(2) * 0.04, rel=0.2)
+    assert de.std() == pytest.approx(np.sqrt(2) * p.scenario.uwb.noise_m, rel=0.2)
 
 
 def test_static_robot_odometry_reports_no_motion() -> None:

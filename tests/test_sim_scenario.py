@@ -47,7 +47,7 @@ def _err(old: str, new: str) -> ConfigError:
 
 def test_base_scenario_is_valid() -> None:
     sc = parse_scenario(BASE, "scn.yaml")
-    assert sc.uwb.common_offset_m == 0.2 and sc.uwb.multipath_sigma_m == 0.08
+    assert sc.uwb.common_offset_m == 0.2 and sc.uwb.multipath_sigma_m == 0.09
     assert sc.paths["a"].waypoints == ((5.0, 1.0), (5.0, 5.0))
     assert sc.robots["b"].nodes[0].id == 2
 
