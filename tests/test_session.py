@@ -72,3 +72,56 @@ def test_node_id_mismatch_names_the_port():
     lenient = Session(config)
     lenient.feed_all(wrong)
     assert lenient.counters["node_id_mismatch"] > 0
+
+
+def test_calibration_file_corrects_node_biases(tmp_path):
+    from calibration.files import Calibration, NodeCalibration, save_calibration
+    from tests.fleet_fixtures import SQUARE, fleet_yaml
+
+    bias = {10: 0.15, 11: -0.10, 12: 0.20, 13: 0.05}  # per node of robot b
+    nodes = tuple(
+        NodeCalibration(10 + k, (x, y, 0.0), (0.001,) * 3, bias[10 + k], 0.005, 100)
+        for k, (x, y) in enumerate(SQUARE)
+    )
+    save_calibration(
+        Calibration("b", nodes, "static", 0.01, 0.01, 400, "x.mcap", "0" * 64), tmp_path / "b.yaml"
+    )
+    text = fleet_yaml().replace("  - id: b\n", "  - id: b\n    calibration: b.yaml\n")
+    (tmp_path / "fleet.yaml").write_text(text)
+    from runtime.config import load_fleet_config
+
+    config = load_fleet_config(tmp_path / "fleet.yaml")
+    a, b = circle_path(120)
+    chunks = linktrack_chunks(fleet_config(), a, b, np.random.default_rng(8), sigma_m=0.01)
+    # Every range to or from a node of robot b reads long by that node's bias.
+    from drivers.linktrack import decode_frame, encode_node_frame3
+
+    biased = []
+    for d, t, data in chunks:
+        f = decode_frame(data)
+        peers = [
+            (
+                p.id,
+                p.range_m + bias.get(p.id, 0.0) + bias.get(f.id, 0.0),
+                p.fp_rssi_db,
+                p.rx_rssi_db,
+            )
+            for p in f.peers
+        ]
+        frame = encode_node_frame3(
+            f.id, peers, local_time_ms=f.local_time_ms, system_time_ms=f.system_time_ms
+        )
+        biased.append((d, t, frame))
+
+    def mean_error(session):
+        errs = []
+        for e in session.feed_all(biased):
+            if e.stage == "ranging":
+                k = round(e.t_ns / 20e6) - 1
+                true = between(a[k], b[k])
+                errs.append(np.hypot(e.x_m - true[0], e.y_m - true[1]) + abs(e.theta_rad - true[2]))
+        return np.mean(errs)
+
+    calibrated = Session(config)
+    assert calibrated.calibrations and calibrated.pipeline.bias is not None
+    assert mean_error(calibrated) < 0.3 * mean_error(Session(fleet_config()))

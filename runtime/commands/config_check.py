@@ -5,16 +5,19 @@ from __future__ import annotations
 import argparse
 import sys
 
+from calibration.files import CalibrationError, resolve_calibrations
 from runtime.config import ConfigError, load_fleet_config, summary_lines
 
 
 def _check(args: argparse.Namespace) -> int:
     try:
-        config = load_fleet_config(args.file)
-    except ConfigError as exc:
+        config, calibrations = resolve_calibrations(load_fleet_config(args.file))
+    except (ConfigError, CalibrationError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print("\n".join(summary_lines(config)))
+    for robot, cal in sorted(calibrations.items()):
+        print(f"calibration {robot}: {config.robots[robot].calibration} ({len(cal.nodes)} nodes)")
     return 0
 
 

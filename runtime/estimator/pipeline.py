@@ -12,7 +12,8 @@ Stages (``PipelineOptions.stages``, any subset, each emitting its own estimates)
 - ``range_pf``: the particle filter weighted directly by the ranges, the paper's ref. [10];
 - ``odometry``: dead reckoning of every pair from its first Eq. 1 fix.
 
-Pure and deterministic: it consumes :class:`runtime.batching.Epoch` objects and returns
+Ranges are corrected by a calibrated :class:`RangeBiasModel` before every stage when one is
+given. Pure and deterministic: it consumes :class:`runtime.batching.Epoch` objects and returns
 :class:`PairEstimate` lists; the same epochs and seed give identical output. An optional
 ``clock`` (a callable returning nanoseconds, injected by benchmarks) times each stage.
 """
@@ -27,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from runtime.batching import Epoch
+from runtime.estimator.bias import RangeBiasModel
 from runtime.estimator.estimates import STAGES, PairEstimate
 from runtime.estimator.particles import RelativeParticleFilter
 from runtime.estimator.range_pf import RangeParticleFilter
@@ -112,8 +114,10 @@ class Pipeline:
         *,
         seed: int = 0,
         clock: Callable[[], int] | None = None,
+        bias: RangeBiasModel | None = None,
     ) -> None:
         self.options = opts = options or PipelineOptions()
+        self.bias = bias
         self.robots = dict(sorted(robots.items()))
         ids = list(self.robots)
         self.pairs: tuple[tuple[str, str], ...] = tuple(
@@ -247,6 +251,11 @@ class Pipeline:
                 ra.ids, rb.ids, batch.node_a, batch.node_b, batch.range_m
             )
             self.counters["ranges_unmatched"] += unmatched
+            if self.bias is not None:
+                ids_a, ids_b = np.asarray(ra.ids), np.asarray(rb.ids)
+                ranges = self.bias.correct(
+                    ids_a[idx_a], ids_b[idx_b], ranges, pose_guess=self._last.get(pair)
+                )
             pair_ranges.append(
                 PairRanges(a, b, ra.positions, rb.positions, idx_a, idx_b, ranges, sigma)
             )
