@@ -158,8 +158,10 @@ def test_duplicate_yaml_key_is_rejected() -> None:
 
 
 def test_config_check_cli(tmp_path: Path) -> None:
+    # config check also loads referenced calibration files (calibration/files.py): leave none
     good = tmp_path / "good.yaml"
-    good.write_text(VALID)
+    text = _replace("    calibration: cal/r2.yaml\n", "")
+    good.write_text(text.replace("{id: 7}", "{id: 7, offset_m: [0, 0, 0]}"))
     bad = tmp_path / "bad.yaml"
     bad.write_text(_replace("driver: mavlink", "driver: ros"))
     run = [sys.executable, "-m", "runtime.cli", "config", "check"]
