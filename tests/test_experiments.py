@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from runtime.commands.bench_pipeline import polygon_nodes, synthetic_epochs
-from runtime.experiments.stages import StageConfig, StageRunner
+from runtime.estimator.pipeline import PipelineOptions
+from runtime.experiments.stages import StageRunner
 from runtime.experiments.tables import (
     PAPER_TABLE_I,
     format_table1,
@@ -47,7 +48,8 @@ def test_table1_rows_shape_and_paper_values(tc1):
     for row in tc1.rows:
         assert row.n > 0.9 * epochs, row.method
         assert math.isfinite(row.trans_mean_m) and math.isfinite(row.rot_std_deg)
-        assert row.paper_trans_m == PAPER_TABLE_I[0.5][row.method][0]
+        paper = PAPER_TABLE_I[0.5].get(row.method)
+        assert row.paper_trans_m == (None if paper is None else paper[0])
     # pipeline stages that produced nothing are listed, not silently dropped
     assert set(tc1.missing) | set(methods) >= {"ranging", "window_5", "window_30", "pf"}
     assert ("robot2", "robot1") in tc1.tracks["ranging"]
@@ -87,8 +89,6 @@ def test_table2_json_cli_rows_and_timing(tmp_path):
         "table2",
         "--duration",
         "12",
-        "--timing-epochs",
-        "150",
         "--json",
         "--out",
         str(tmp_path),
@@ -106,7 +106,7 @@ def test_table2_json_cli_rows_and_timing(tmp_path):
 
 
 def test_table2_markdown_has_time_column():
-    result = table2(duration_s=6.0, seed=1, timing_epochs=60)
+    result = table2(duration_s=6.0, seed=1)
     text = format_table2(result)
     ranging = next(line for line in text.splitlines() if line.startswith("| Pose est."))
     cells = [c.strip() for c in ranging.strip("|").split("|")]
@@ -121,16 +121,19 @@ def test_polygon_nodes_side():
         np.testing.assert_allclose(gaps, side)
 
 
-def test_stage_runner_times_every_stage_and_tracks_truth():
+def test_stage_runner_times_every_stage():
     fleet, epochs = synthetic_epochs(2, 4, 40, np.random.default_rng(0))
-    runner = StageRunner(fleet, StageConfig(stages=("ranging", "window", "range_pf", "pf")))
+    runner = StageRunner(fleet, PipelineOptions(stages=("ranging", "range_pf", "pf")))
     for e in epochs:
-        ms = runner.process(e)
-    assert set(ms) == {"ranging", "window", "range_pf", "pf"}
+        out = runner.process(e)
+    # the window runs (and is timed) to feed the PF although it emits nothing itself
+    assert runner.timed_stages == ("ranging", "window", "range_pf", "pf")
+    assert {e.stage for e in out} == {"ranging", "range_pf", "pf"}
     assert all(len(v) == 40 for v in runner.times_ms.values())
     assert len(runner.total_ms) == 40
-    with pytest.raises(ValueError, match="unknown stage 'bogus'"):
-        StageRunner(fleet, StageConfig(stages=("bogus",)))
+    assert all(t > 0 for t in runner.total_ms)
+    with pytest.raises(ValueError, match="clock must be one of"):
+        StageRunner(fleet, PipelineOptions(), clock="sundial")
 
 
 def test_bench_pipeline_prints_keys():

@@ -3,9 +3,10 @@
 Synthetic epochs are built in memory: N robots with K nodes each (a regular polygon of
 ``--spacing`` side for K ≥ 3, 0.3 m up), driving circles, every node ranging every node of the
 other robots in both directions with Gaussian noise, odometry increments with noise, 50 Hz.
-Each epoch goes through :class:`runtime.experiments.stages.StageRunner` (the stages built as the
-pipeline builds them), timing each stage. The process is pinned to one CPU
-(``sched_setaffinity``) so that no library thread pool can spread the work; no threads are used.
+Each epoch goes through the real :class:`runtime.estimator.pipeline.Pipeline` with its
+injected clock (:class:`runtime.experiments.stages.StageRunner`), timing each stage. The process
+is pinned to one CPU (``sched_setaffinity``) so that no library thread pool can spread the
+work; no threads are used.
 Stage times are this thread's CPU time by default (``--clock wall`` for elapsed time): on a
 machine shared with other work, CPU time is what an epoch costs a core of its own.
 ``--scaling`` repeats the run for 2 to 10 robots and says whether the total per-epoch time fits
@@ -23,8 +24,9 @@ import time
 import numpy as np
 
 from runtime.batching import Epoch, OdometryIncrement, RangeBatch
-from runtime.estimator.pipeline import RobotNodes
-from runtime.experiments.stages import TIMED_STAGES, StageConfig, StageRunner, percentiles
+from runtime.estimator.estimates import STAGES
+from runtime.estimator.pipeline import PipelineOptions, RobotNodes
+from runtime.experiments.stages import StageRunner, percentiles
 from runtime.geometry import between, node_ranges
 
 RATE_HZ = 50.0
@@ -101,7 +103,7 @@ def _pin_one_core() -> int | None:
 def measure(
     robots: int,
     nodes: int,
-    config: StageConfig,
+    options: PipelineOptions,
     epochs: int,
     warmup: int,
     seed: int,
@@ -111,7 +113,7 @@ def measure(
     fleet, data = synthetic_epochs(
         robots, nodes, epochs + warmup, np.random.default_rng(seed), spacing_m=0.5
     )
-    runner = StageRunner(fleet, config, seed=seed, clock=clock)
+    runner = StageRunner(fleet, options, seed=seed, clock=clock)
     cpu0 = time.process_time()
     wall0 = time.perf_counter()
     for epoch in data:
@@ -137,10 +139,10 @@ def measure(
 def bench_pipeline(args: argparse.Namespace) -> int:
     cpu = _pin_one_core()
     stages = tuple(s.strip() for s in args.stages.split(",") if s.strip())
-    bad = [s for s in stages if s not in TIMED_STAGES]
+    bad = [s for s in stages if s not in STAGES]
     if bad:
-        raise SystemExit(f"--stages: unknown stage {bad[0]!r}; known: {', '.join(TIMED_STAGES)}")
-    config = StageConfig(stages=stages, window=args.window, particles=args.particles)
+        raise SystemExit(f"--stages: unknown stage {bad[0]!r}; known: {', '.join(STAGES)}")
+    options = PipelineOptions(stages=stages, window=args.window, particles=args.particles)
     result: dict = {
         "stages": list(stages),
         "window": args.window,
@@ -151,11 +153,11 @@ def bench_pipeline(args: argparse.Namespace) -> int:
         "clock": args.clock,
     }
     result |= measure(
-        args.robots, args.nodes, config, args.epochs, args.warmup, args.seed, args.clock
+        args.robots, args.nodes, options, args.epochs, args.warmup, args.seed, args.clock
     )
     if args.scaling:
         result["scaling"] = [
-            measure(n, args.nodes, config, args.scaling_epochs, args.warmup, args.seed, args.clock)
+            measure(n, args.nodes, options, args.scaling_epochs, args.warmup, args.seed, args.clock)
             for n in range(2, 11)
         ]
     if args.json:
@@ -200,7 +202,7 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--stages",
         default="ranging,window,pf",
-        help=f"comma-separated, of {','.join(TIMED_STAGES)} (ranging always runs)",
+        help=f"comma-separated, of {','.join(STAGES)} (ranging always runs)",
     )
     p.add_argument("--epochs", type=int, default=1000, help="timed epochs")
     p.add_argument("--warmup", type=int, default=50, help="epochs run before timing")

@@ -90,7 +90,7 @@ def _run_table1(args: argparse.Namespace) -> int:
 
 def _run_table2(args: argparse.Namespace) -> int:
     start = time.perf_counter()
-    result = table2(duration_s=args.duration, seed=args.seed, timing_epochs=args.timing_epochs)
+    result = table2(duration_s=args.duration, seed=args.seed)
     figures = _figures(result, args)
     wall_s = time.perf_counter() - start
     total = result.timing_ms.get("total", {})
@@ -201,9 +201,6 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_table1)
     q = sub.add_parser("table2", help="paper Table II: test case 2, three robots, stage times")
     _common(q)
-    q.add_argument(
-        "--timing-epochs", type=int, default=3000, help="epochs timed per stage (from the start)"
-    )
     q.set_defaults(func=_run_table2)
     m = sub.add_parser("murp", help="MURP trials through every stage, all pairs, vs truth")
     m.add_argument("directory", type=Path, help="MURP folder holding the NN/ trial folders")

@@ -29,7 +29,7 @@ from runtime.config import FleetConfig
 from runtime.estimator.estimates import PairEstimate
 from runtime.estimator.pipeline import Pipeline, PipelineOptions, RobotNodes
 from runtime.evaluation import ErrorStats, TruthTrack, relative_pose_errors
-from runtime.experiments.stages import StageConfig, StageRunner, percentiles
+from runtime.experiments.stages import StageRunner, percentiles
 from runtime.geometry import between, compose, inverse
 from runtime.session import Session
 from sim.scenario import Scenario, load_scenario
@@ -319,14 +319,19 @@ def _row(method: str, stats: ErrorStats, **paper: Any) -> MethodRow:
 
 def _all_methods(
     run: RecordedRun, windows: tuple[int, ...], seed: int
-) -> dict[str, dict[tuple[str, str], Track]]:
-    """Every method of the tables on one recorded run."""
+) -> tuple[dict[str, dict[tuple[str, str], Track]], StageRunner]:
+    """Every method of the tables on one recorded run, and the clocked run of the main
+    pipeline (all stages, window 30) with its per-stage times."""
     main = pipeline_options(
         stages=("ranging", "window", "tight", "range_pf", "pf"), window=PF_WINDOW, particles=500
     )
     rename = {"ranging": "ranging", "window": f"window_{PF_WINDOW}"}
     rename |= {"tight": "tight", "range_pf": "range_pf", "pf": "pf"}
-    methods = tracks_by_method(run_pipeline(run.robots, run.epochs, main, seed), rename)
+    runner = StageRunner(run.robots, main, seed=seed)
+    estimates: list[PairEstimate] = []
+    for epoch in run.epochs:
+        estimates += runner.process(epoch)
+    methods = tracks_by_method(estimates, rename)
     for w in windows:
         if w == PF_WINDOW:
             continue
@@ -334,7 +339,7 @@ def _all_methods(
         estimates = run_pipeline(run.robots, run.epochs, opts, seed)
         methods |= tracks_by_method(estimates, {"window": f"window_{w}"})
     methods["odometry"] = odometry_tracks(run)
-    return methods
+    return methods, runner
 
 
 def table1(
@@ -349,7 +354,7 @@ def table1(
     if duration_s is not None:
         scenario = scenario.with_duration(duration_s)
     run = record(scenario, seed)
-    methods = _all_methods(run, windows, seed)
+    methods, _ = _all_methods(run, windows, seed)
     # robot1 with respect to robot2, as the paper reports it
     tracks = {
         m: {("robot2", "robot1"): inverted(t[("robot1", "robot2")])}
@@ -373,29 +378,17 @@ def table1(
     )
 
 
-def table2(
-    *,
-    duration_s: float | None = None,
-    seed: int = 0,
-    timing_epochs: int = 3000,
-) -> TableResult:
+def table2(*, duration_s: float | None = None, seed: int = 0) -> TableResult:
     """Table II: errors pooled over the three pairs, and per-epoch time per stage.
 
-    The time of a stage is measured by :class:`StageRunner` on the first ``timing_epochs``
-    epochs of the same run (one core, no threads).
+    Stage times are this thread's CPU time per epoch in the clocked run of the pipeline with
+    every stage (:class:`StageRunner`), after the first window of epochs.
     """
     scenario = load_scenario("paper_tc2")
     if duration_s is not None:
         scenario = scenario.with_duration(duration_s)
     run = record(scenario, seed)
-    tracks = _all_methods(run, (PF_WINDOW,), seed)
-    runner = StageRunner(
-        run.robots,
-        StageConfig(stages=("ranging", "window", "tight", "range_pf", "pf"), window=PF_WINDOW),
-        seed=seed,
-    )
-    for epoch in run.epochs[:timing_epochs]:
-        runner.process(epoch)
+    tracks, runner = _all_methods(run, (PF_WINDOW,), seed)
     skip = min(PF_WINDOW, len(runner.total_ms) // 2)
     rows = []
     for m in TABLE_II_METHODS:
@@ -403,7 +396,7 @@ def table2(
             continue
         paper = PAPER_TABLE_II.get(m)
         stage = _TIMED_STAGE.get(m)
-        timing = percentiles(runner.times_ms[stage], skip) if stage else None
+        timing = percentiles(runner.times_ms[stage], skip) if stage in runner.times_ms else None
         rows.append(
             _row(
                 m,
