@@ -104,6 +104,16 @@ class FleetConfig:
     recording: dict[str, Any]
     source: str = "<string>"
     local_robot: str | None = None
+    # Line of every key below estimator/outputs/recording ("estimator.window" -> 12), so that
+    # the modules that interpret those free-form sections can report located errors.
+    key_lines: dict[str, int] = field(default_factory=dict, compare=False, repr=False)
+
+    def error(self, key: str, message: str) -> ConfigError:
+        """A :class:`ConfigError` at ``key`` (dotted path), or at its nearest located parent."""
+        probe = key
+        while probe and probe not in self.key_lines:
+            probe = probe.rpartition(".")[0]
+        return ConfigError(self.source, self.key_lines.get(probe, 1), key, message)
 
     def node_positions(self, robot_id: str) -> tuple[tuple[int, ...], NDArray[np.float64]]:
         """Node ids and their (K, 3) body-frame positions with z measured from the floor.
@@ -453,11 +463,27 @@ def _parse_devices(
     return tuple(devices)
 
 
-def _free_mapping(tree: YamlTree, m: Mapping[str, tuple[yaml.Node, yaml.Node]], key: str) -> dict:
+def _free_mapping(
+    tree: YamlTree,
+    m: Mapping[str, tuple[yaml.Node, yaml.Node]],
+    key: str,
+    lines: dict[str, int],
+) -> dict:
     if key not in m or m[key][1].tag == "tag:yaml.org,2002:null":
         return {}
     tree.mapping(m[key][1], key, None)
+    lines[key] = m[key][0].start_mark.line + 1
+    _record_lines(m[key][1], key, lines)
     return tree.plain(m[key][1], key)
+
+
+def _record_lines(node: yaml.Node, prefix: str, lines: dict[str, int]) -> None:
+    """Record the line of every mapping key below ``node`` under its dotted path."""
+    if isinstance(node, yaml.MappingNode):
+        for knode, vnode in node.value:
+            path = f"{prefix}.{knode.value}"
+            lines[path] = knode.start_mark.line + 1
+            _record_lines(vnode, path, lines)
 
 
 def parse_fleet_config(text: str, source: str = "<string>") -> FleetConfig:
@@ -478,8 +504,9 @@ def parse_fleet_config(text: str, source: str = "<string>") -> FleetConfig:
         local_robot = tree.string(m["local_robot"][1], "local_robot")
         if local_robot not in robots:
             raise tree.error(m["local_robot"][1], "local_robot", f"unknown robot {local_robot!r}")
+    lines: dict[str, int] = {}
     estimator = dict(ESTIMATOR_DEFAULTS)
-    estimator.update(_free_mapping(tree, m, "estimator"))
+    estimator.update(_free_mapping(tree, m, "estimator", lines))
     if "estimator" in m and m["estimator"][1].tag != "tag:yaml.org,2002:null":
         em = tree.mapping(m["estimator"][1], "estimator", None)
         if "epoch_period_s" in em:
@@ -488,10 +515,11 @@ def parse_fleet_config(text: str, source: str = "<string>") -> FleetConfig:
         robots=robots,
         devices=devices,
         estimator=estimator,
-        outputs=_free_mapping(tree, m, "outputs"),
-        recording=_free_mapping(tree, m, "recording"),
+        outputs=_free_mapping(tree, m, "outputs", lines),
+        recording=_free_mapping(tree, m, "recording", lines),
         source=source,
         local_robot=local_robot,
+        key_lines=lines,
     )
 
 

@@ -36,10 +36,6 @@ OUTPUT_KEYS = ("jsonl", "csv", "tum", "udp", "stages")
 RECORDING_KEYS = ("path", "rotate_bytes", "chunk_bytes", "flush_interval_s")
 
 
-class ServiceConfigError(ValueError):
-    """An ``outputs`` or ``recording`` entry that cannot be used (names file and key)."""
-
-
 def _state_path(value: str) -> Path:
     """Relative output paths live in systemd's StateDirectory when there is one."""
     path = Path(value)
@@ -47,14 +43,31 @@ def _state_path(value: str) -> Path:
     return path if path.is_absolute() or not state else Path(state.split(":")[0]) / path
 
 
+def check_sections(config: FleetConfig) -> None:
+    """Validate the ``outputs`` and ``recording`` mappings (located ConfigError)."""
+    for section, known in (("outputs", OUTPUT_KEYS), ("recording", RECORDING_KEYS)):
+        for key in getattr(config, section):
+            if key not in known:
+                raise config.error(f"{section}.{key}", f"unknown key (known: {', '.join(known)})")
+    udp = config.outputs.get("udp")
+    if isinstance(udp, dict):
+        if "port" not in udp:
+            raise config.error("outputs.udp", "needs a port")
+    elif udp is not None and not str(udp).rpartition(":")[2].isdigit():
+        raise config.error("outputs.udp", "expected HOST:PORT or {host, port}")
+    stages = config.outputs.get("stages")
+    if stages is not None and not isinstance(stages, list):
+        raise config.error("outputs.stages", "expected a list of stage names")
+    for key in ("rotate_bytes", "chunk_bytes"):
+        value = config.recording.get(key)
+        if value is not None and (not isinstance(value, int) or value <= 0):
+            raise config.error(f"recording.{key}", "expected a positive integer")
+
+
 def build_outputs(config: FleetConfig) -> tuple[list[Output], tuple[str, ...] | None]:
     """Output writers from the config's ``outputs`` mapping, and the stages they receive."""
+    check_sections(config)
     spec = config.outputs
-    for key in spec:
-        if key not in OUTPUT_KEYS:
-            raise ServiceConfigError(
-                f"{config.source}: outputs.{key}: unknown key (known: {', '.join(OUTPUT_KEYS)})"
-            )
     outputs: list[Output] = []
     if "jsonl" in spec:
         outputs.append(JsonLinesOutput(_state_path(str(spec["jsonl"]))))
@@ -68,8 +81,6 @@ def build_outputs(config: FleetConfig) -> tuple[list[Output], tuple[str, ...] | 
             outputs.append(UdpOutput(str(udp.get("host", "127.0.0.1")), int(udp["port"])))
         else:
             host, _, port = str(udp).rpartition(":")
-            if not port.isdigit():
-                raise ServiceConfigError(f"{config.source}: outputs.udp: expected HOST:PORT")
             outputs.append(UdpOutput(host or "127.0.0.1", int(port)))
     stages = tuple(spec["stages"]) if "stages" in spec else None
     return outputs, stages
@@ -77,13 +88,8 @@ def build_outputs(config: FleetConfig) -> tuple[list[Output], tuple[str, ...] | 
 
 def build_recording(config: FleetConfig) -> RecordingWriter | None:
     """The raw-input recording from the config's ``recording`` mapping (None if absent)."""
+    check_sections(config)
     spec = config.recording
-    for key in spec:
-        if key not in RECORDING_KEYS:
-            raise ServiceConfigError(
-                f"{config.source}: recording.{key}: unknown key "
-                f"(known: {', '.join(RECORDING_KEYS)})"
-            )
     if "path" not in spec:
         return None
     path = _state_path(str(spec["path"]))

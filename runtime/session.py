@@ -42,12 +42,15 @@ class NodeIdMismatch(RuntimeError):
 
 
 def pipeline_options(config: FleetConfig) -> PipelineOptions:
-    """The estimator options of a fleet config (epoch keys belong to the batcher)."""
+    """The estimator options of a fleet config; a bad key is a located ConfigError."""
     est = {k: v for k, v in config.estimator.items() if k not in _BATCHER_KEYS}
     try:
         return PipelineOptions.from_mapping(est)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"{config.source}: estimator: {exc}") from None
+    except KeyError as exc:
+        key = str(exc.args[0]).split(":")[0]
+        raise config.error(key, f"unknown or invalid ({exc.args[0]})") from None
+    except (TypeError, ValueError) as exc:
+        raise config.error("estimator", str(exc)) from None
 
 
 _BATCHER_KEYS = ("epoch_period_s", "latency_s")

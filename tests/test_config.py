@@ -37,7 +37,7 @@ devices:
     robot: r1
     options: {message_set: odometry}
 estimator:
-  window_size: 30
+  window: 30
 outputs:
   jsonl: out.jsonl
 """
@@ -49,7 +49,7 @@ def test_valid_config_parses_and_round_trips(tmp_path: Path) -> None:
     cfg = load_fleet_config(path)
     assert list(cfg.robots) == ["r1", "r2"]
     assert cfg.robots["r2"].calibration == tmp_path / "cal" / "r2.yaml"
-    assert cfg.estimator == {"epoch_period_s": 0.02, "window_size": 30}
+    assert cfg.estimator == {"epoch_period_s": 0.02, "window": 30}
     assert cfg.devices[1].options == {"message_set": "odometry"}
     assert cfg.robot_of_node(7) == "r2"
     ids, pos = cfg.node_positions("r1")
@@ -124,7 +124,7 @@ def _replace(old: str, new: str) -> str:
         (_replace("driver: mavlink", "driver: ros"), 21, "devices[1].driver", "one of"),
         (_replace("baudrate: 921600", "baudrate: fast"), 17, "devices[0].baudrate", "integer"),
         (
-            _replace("  window_size: 30", "  epoch_period_s: -1"),
+            _replace("  window: 30", "  epoch_period_s: -1"),
             26,
             "estimator.epoch_period_s",
             "> 0",

@@ -39,3 +39,26 @@ def test_mismatched_node_ids_are_refused(tmp_path):
     proc = write(tmp_path, (10, 11, 12, 14))
     assert proc.returncode == 2
     assert "b.yaml" in proc.stderr and "14" in proc.stderr
+
+
+def test_config_check_locates_errors_in_free_sections(tmp_path):
+    cases = {
+        "estimator:\n  windw: 30\n": ("estimator.windw", 2),
+        "estimator:\n  stages: [ranging, pff]\n": ("estimator.stages", 2),
+        "outputs:\n  jsonl: e.jsonl\n  udpp: 1\n": ("outputs.udpp", 3),
+        "recording:\n  path: r.mcap\n  rotate_bytes: -5\n": ("recording.rotate_bytes", 3),
+    }
+    for extra, (key, offset) in cases.items():
+        text = fleet_yaml()
+        line = text.count("\n") + offset
+        cfg = tmp_path / "fleet.yaml"
+        cfg.write_text(text + extra)
+        proc = subprocess.run(
+            [sys.executable, "-m", "runtime.cli", "config", "check", str(cfg)],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert proc.returncode == 2, extra
+        assert f"{cfg}:{line}: {key}" in proc.stderr, (extra, proc.stderr)

@@ -7,11 +7,15 @@ import sys
 
 from calibration.files import CalibrationError, resolve_calibrations
 from runtime.config import ConfigError, load_fleet_config, summary_lines
+from runtime.service import check_sections
+from runtime.session import pipeline_options
 
 
 def _check(args: argparse.Namespace) -> int:
     try:
         config, calibrations = resolve_calibrations(load_fleet_config(args.file))
+        pipeline_options(config)
+        check_sections(config)
     except (ConfigError, CalibrationError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

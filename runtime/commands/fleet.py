@@ -11,7 +11,7 @@ import zenoh
 from runtime.config import ConfigError, load_fleet_config
 from runtime.fleet.auth import KeyFileError, credential_path, load_key, write_key
 from runtime.fleet.node import ROLES, FleetNode, NodeOptions
-from runtime.service import ServiceConfigError, build_outputs
+from runtime.service import build_outputs
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -58,7 +58,7 @@ def main_run(args: argparse.Namespace) -> int:
         )  # fmt: skip
         outputs, _ = build_outputs(config)
         node = FleetNode(config, options, outputs)
-    except (ConfigError, ServiceConfigError, ValueError, OSError, zenoh.ZError) as exc:
+    except (ConfigError, ValueError, OSError, zenoh.ZError) as exc:
         print(f"relpose fleet run: {exc}", file=sys.stderr)
         return 2
     node.install_signal_handlers()

@@ -6,8 +6,9 @@ import argparse
 import logging
 import sys
 
+from calibration.files import CalibrationError
 from runtime.config import ConfigError, load_fleet_config
-from runtime.service import Service, ServiceConfigError
+from runtime.service import Service
 from runtime.session import NodeIdMismatch
 
 log = logging.getLogger("relpose.run")
@@ -25,7 +26,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         config = load_fleet_config(args.config)
         service = Service(config, seed=args.seed)
-    except (ConfigError, ServiceConfigError, ValueError, OSError) as exc:
+    except (ConfigError, CalibrationError, ValueError, OSError) as exc:
         print(f"relpose run: {exc}", file=sys.stderr)
         return 2
     service.install_signal_handlers()
