@@ -28,7 +28,7 @@ located through PyYAML's compose tree (node marks).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -533,13 +533,6 @@ def load_fleet_config(path: str | Path) -> FleetConfig:
     except UnicodeDecodeError as exc:
         raise ConfigError(str(path), 1, "<file>", f"not UTF-8 text at byte {exc.start}") from None
     return parse_fleet_config(text, str(path))
-
-
-def iter_nodes(config: FleetConfig) -> Iterator[tuple[str, NodeConfig]]:
-    """(robot id, node) for every node of the fleet, in file order."""
-    for robot in config.robots.values():
-        for n in robot.nodes:
-            yield robot.id, n
 
 
 def _node_text(n: NodeConfig) -> str:
