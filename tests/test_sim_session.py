@@ -220,3 +220,15 @@ def test_every_preset_loads_and_runs_briefly() -> None:
     for name in names:
         session = simulate(load_scenario(name).with_duration(1.0), seed=0)
         assert all(d.chunks for d in session.devices.values()), name
+
+
+def test_bench_sim_prints_json() -> None:
+    import json
+
+    cmd = [sys.executable, "-m", "runtime.cli", "bench", "sim", "--json", "--duration", "2"]
+    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert (out["robots"], out["nodes"], out["uwb_rate_hz"]) == (3, 12, 50.0)
+    assert out["uwb_frames"] == 12 * 100
+    assert out["total_s"] >= out["simulate_s"] > 0
