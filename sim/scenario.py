@@ -151,7 +151,12 @@ _TOP = (
 
 
 def _dataclass_fields(
-    tree: YamlTree, node: yaml.Node, key: str, cls: type, base: dict[str, Any], skip: tuple = ()
+    tree: YamlTree,
+    node: yaml.Node,
+    key: str,
+    cls: type,
+    base: dict[str, Any],
+    skip: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """Read scalar fields of a model dataclass, typed after the defaults, onto ``base``."""
     names = tuple(f.name for f in dataclasses.fields(cls))

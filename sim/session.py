@@ -101,7 +101,12 @@ def _linktrack_encoder(frame: str) -> Any:
 
 
 def _host_times(
-    t_s: np.ndarray, sizes: np.ndarray, baud: int, latency_s: float, jitter_s: float, rng
+    t_s: np.ndarray,
+    sizes: np.ndarray,
+    baud: int,
+    latency_s: float,
+    jitter_s: float,
+    rng: np.random.Generator,
 ) -> np.ndarray:
     """Host receive times (ns) of frames sampled at ``t_s``: transmission + latency + jitter,
     kept strictly increasing (a serial port delivers in order)."""
