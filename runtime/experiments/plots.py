@@ -20,6 +20,14 @@ from runtime.geometry import compose
 
 # Methods drawn, in legend order (those a run did not produce are left out).
 PLOTTED = ("odometry", "ranging", "window_30", "tight", "range_pf", "pf")
+COLORS = {
+    "odometry": "tab:blue",
+    "ranging": "tab:orange",
+    "window_30": "tab:green",
+    "tight": "tab:purple",
+    "range_pf": "tab:gray",
+    "pf": "tab:red",
+}
 
 
 def _pairs(result: TableResult) -> list[tuple[str, str]]:
@@ -43,7 +51,7 @@ def plot_trajectories(result: TableResult, path: str | Path) -> Path:
             if track is None:
                 continue
             world = compose(truth[ri].pose_at(track.t_s), track.poses)
-            ax.plot(world[:, 0], world[:, 1], lw=0.8, label=LABELS[method])
+            ax.plot(world[:, 0], world[:, 1], lw=0.8, color=COLORS[method], label=LABELS[method])
         xi = truth[ri].pose_at(t_all[:1])[0]
         ax.plot(xi[0], xi[1], "ks", ms=6, label=f"{ri} (start)")
         ax.set_title(f"{rj} seen from {ri}")
@@ -70,7 +78,7 @@ def plot_errors(result: TableResult, path: str | Path, kind: str) -> Path:
                 continue
             t, trans, rot = pair_errors(track, result.run.truth, pair)
             y = trans if kind == "translation" else np.degrees(rot)
-            ax.plot(t - t0, y, lw=0.7, label=LABELS[method])
+            ax.plot(t - t0, y, lw=0.7, color=COLORS[method], label=LABELS[method])
         ax.set_ylabel("translation error (m)" if kind == "translation" else "rotation error (°)")
         ax.set_title(f"T_{pair[0]}_{pair[1]}")
         ax.grid(True, alpha=0.3)
