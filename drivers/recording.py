@@ -171,6 +171,7 @@ class RecordingWriter:
         chunk_bytes: int = 256 * 1024,
         flush_interval_s: float = 1.0,
         rotate_bytes: int | None = None,
+        attachment_time_ns: int | None = None,
     ) -> None:
         if compression not in _COMPRESSION:
             raise RecordingError(f"{path}: compression must be one of {sorted(_COMPRESSION)}")
@@ -189,6 +190,9 @@ class RecordingWriter:
         self._chunk_bytes = chunk_bytes
         self._flush_interval_s = flush_interval_s
         self._rotate_bytes = rotate_bytes
+        # Time stamped on the config attachment: the wall clock unless given (a simulator
+        # passes its own time base so that the same seed writes the same bytes).
+        self._attachment_time_ns = attachment_time_ns
         self._lock = threading.Lock()
         self._devices: dict[str, DeviceInfo] = {}
         self._json_topics: list[str] = []
@@ -214,7 +218,9 @@ class RecordingWriter:
             part_meta["part"] = str(self._part)
         self._writer.add_metadata(METADATA_NAME, part_meta)
         if self._config_yaml is not None:
-            now_ns = time.time_ns()
+            now_ns = (
+                time.time_ns() if self._attachment_time_ns is None else self._attachment_time_ns
+            )
             self._writer.add_attachment(
                 create_time=now_ns,
                 log_time=now_ns,

@@ -346,7 +346,11 @@ def write_session(
         index.append(ti)
     order = np.lexsort((np.array(index), np.array(kinds), np.array(times, dtype=np.int64)))
     with RecordingWriter(
-        rec_path, metadata=metadata, config_yaml=text, flush_interval_s=math.inf
+        rec_path,
+        metadata=metadata,
+        config_yaml=text,
+        flush_interval_s=math.inf,
+        attachment_time_ns=HOST_BASE_NS,
     ) as writer:
         for name in names:
             c = session.devices[name].config

@@ -144,6 +144,7 @@ def test_same_seed_same_bytes(tmp_path: Path) -> None:
     c = write_session(simulate(sc, seed=8), tmp_path / "c", device_dir="/dev/x")
     assert _content_hash(a[0]) == _content_hash(b[0]) != _content_hash(c[0])
     assert a[1].read_bytes() == b[1].read_bytes()
+    assert a[0].read_bytes() == b[0].read_bytes()  # the whole file, byte for byte
     # the raw device bytes are identical chunk by chunk
     sa, sb = simulate(sc, seed=7), simulate(sc, seed=7)
     assert all(sa.devices[n].chunks == sb.devices[n].chunks for n in sa.devices)

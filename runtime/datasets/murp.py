@@ -355,7 +355,11 @@ def write_trial_recording(
         "trial": f"{trial.trial:02d}",
     }
     with RecordingWriter(
-        rec_path, metadata=metadata, config_yaml=text, flush_interval_s=math.inf
+        rec_path,
+        metadata=metadata,
+        config_yaml=text,
+        flush_interval_s=math.inf,
+        attachment_time_ns=0,
     ) as writer:
         for dev in config.devices:
             writer.add_device(
