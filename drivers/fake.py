@@ -97,9 +97,18 @@ class FakeSerialDevice:
         except (BlockingIOError, OSError):
             return b""
 
-    def play(self, chunks: Iterable[tuple[int, bytes]], speed: float = 1.0) -> int:
+    def play(
+        self,
+        chunks: Iterable[tuple[int, bytes]],
+        speed: float = 1.0,
+        *,
+        drop_while_unplugged: bool = False,
+    ) -> int:
         """Write ``(time_ns, data)`` chunks with their original spacing divided by ``speed``
-        (``math.inf``: as fast as the host drains the pty); returns the bytes written."""
+        (``math.inf``: as fast as the host drains the pty); returns the bytes written.
+
+        With ``drop_while_unplugged`` the chunks due while the device is unplugged are lost,
+        as a real device's output is, and playback goes on after :meth:`replug`."""
         if not speed > 0:
             raise ValueError(f"speed must be > 0, got {speed}")
         start_s = time.monotonic()
@@ -113,7 +122,14 @@ class FakeSerialDevice:
                 delay_s = due_s - time.monotonic()
                 if delay_s > 0:
                     time.sleep(delay_s)
-            self.write(data)
+            if drop_while_unplugged and not self.plugged:
+                continue
+            try:
+                self.write(data)
+            except OSError:
+                if drop_while_unplugged and not self.plugged:
+                    continue
+                raise
             total += len(data)
         return total
 

@@ -2,6 +2,7 @@
 
 Each device plays its chunks (from a :class:`sim.session.Session` or a recording) with the
 original timing, all devices sharing one start instant so that their relative timing is kept.
+A device unplugged meanwhile loses the chunks due while it is out and resumes after replug.
 The fake devices sit at ``device_dir/<device name>``, the URLs the session's fleet config
 names, so ``relpose run --config fleet.yaml`` reads them like real hardware.
 """
@@ -83,7 +84,7 @@ class LiveSimulation:
     def _play(self, name: str) -> None:
         try:
             self.bytes_written[name] = self.devices[name].play(
-                self._timed(self._chunks[name]), speed=self.speed
+                self._timed(self._chunks[name]), speed=self.speed, drop_while_unplugged=True
             )
         except (OSError, TimeoutError) as exc:
             if not self._stop.is_set():

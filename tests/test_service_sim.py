@@ -2,49 +2,29 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
-from drivers.fake import FakeSerialDevice
 from drivers.recording import RecordingReader
+from sim.live import LiveSimulation
 from sim.scenario import load_scenario
 from sim.session import simulate
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def play(devices, sim, start_ns, stop):
-    chunks = sorted(
-        ((t, name, data) for name, d in sim.devices.items() for t, data in d.chunks),
-        key=lambda c: c[0],
-    )
-    t_first = chunks[0][0]
-    for t, name, data in chunks:
-        due = start_ns + (t - t_first)
-        while (delay := (due - time.monotonic_ns()) / 1e9) > 0 and not stop.is_set():
-            time.sleep(min(delay, 0.02))
-        if stop.is_set():
-            return
-        dev = devices[name]
-        if dev.plugged:
-            with contextlib.suppress(OSError):
-                dev.write(data, timeout_s=0.5)
-
-
 @pytest.mark.timeout(120)
 def test_autopilot_unplug_and_replug(tmp_path):
     scenario = load_scenario("paper_tc2").with_duration(12.0)
     sim = simulate(scenario, seed=3, device_dir=tmp_path / "dev")
-    (tmp_path / "dev").mkdir()
-    devices = {name: FakeSerialDevice(tmp_path / "dev" / name) for name in sim.devices}
+    live = LiveSimulation(sim, tmp_path / "dev")
+    devices = live.devices
     rec = tmp_path / "raw.mcap"
     config = replace(
         sim.fleet_config(tmp_path / "dev"),
@@ -63,12 +43,9 @@ def test_autopilot_unplug_and_replug(tmp_path):
         stderr=subprocess.PIPE,
         text=True,
     )
-    stop = threading.Event()
-    player = threading.Thread(
-        target=play, args=(devices, sim, time.monotonic_ns() + 1_500_000_000, stop), daemon=True
-    )
-    player.start()
     try:
+        time.sleep(1.5)  # let the service open its ports
+        live.start()
         time.sleep(5.0)
         devices[odom].unplug()
         time.sleep(1.0)
@@ -78,11 +55,9 @@ def test_autopilot_unplug_and_replug(tmp_path):
         proc.terminate()
         code = proc.wait(timeout=10)
     finally:
-        stop.set()
         if proc.poll() is None:
             proc.kill()
-        for dev in devices.values():
-            dev.close()
+        live.close()
     stderr = proc.stderr.read()
     assert code == 0, stderr[-3000:]
     assert odom in stderr  # outage logged with the device name

@@ -1,9 +1,10 @@
 """``relpose demo``: a simulated three-robot fleet behind pty fake devices, read by the service.
 
-The simulator produces the exact bytes of every UWB node and odometry port; one thread per
-device plays them into a pty with their original timing; the real :class:`Service` reads the
-ptys, estimates, and prints a line per second. At the end the estimates are scored against the
-simulator's truth (Markdown table) and the trajectories are plotted to a PNG.
+The simulator produces the exact bytes of every UWB node and odometry port;
+:class:`sim.live.LiveSimulation` plays them into ptys with their original timing; the real
+:class:`Service` reads the ptys, estimates, and prints a line per second. At the end the
+estimates are scored against the simulator's truth (Markdown table) and the trajectories are
+plotted to a PNG.
 """
 
 from __future__ import annotations
@@ -19,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.fake import FakeSerialDevice
 from runtime.estimator.estimates import STAGES
 from runtime.evaluation import EstimateRows, TruthTrack, evaluate, format_table
 from runtime.geometry import between
 from runtime.service import Service
+from sim.live import LiveSimulation
 from sim.scenario import load_scenario
 from sim.session import simulate, truth_messages
 
@@ -35,19 +36,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--out", default="out/demo", help="directory for estimates, table and plot")
     p.set_defaults(func=main)
-
-
-def _player(device: FakeSerialDevice, chunks, t_first_ns: int, start_ns: int, stop) -> None:
-    for t, data in chunks:
-        due = start_ns + (t - t_first_ns)
-        while not stop.is_set() and (delay := (due - time.monotonic_ns()) / 1e9) > 0:
-            time.sleep(min(delay, 0.05))
-        if stop.is_set():
-            return
-        try:
-            device.write(data, timeout_s=1.0)
-        except OSError:
-            return
 
 
 def _load_jsonl(path: Path, offset_ns: int) -> EstimateRows:
@@ -109,34 +97,27 @@ def main(args: argparse.Namespace) -> int:
         jsonl = (out_dir / "estimates.jsonl").absolute()
         jsonl.unlink(missing_ok=True)
         config = replace(sim.fleet_config(dev_dir), outputs={"jsonl": str(jsonl)})
-        devices = {name: FakeSerialDevice(dev_dir / name) for name in sim.devices}
-        print(f"{len(devices)} fake devices on ptys in {dev_dir}; starting the service")
+        live = LiveSimulation(sim, dev_dir)
+        print(f"{len(live.devices)} fake devices on ptys in {dev_dir}; starting the service")
         service = Service(config, seed=args.seed, on_report=lambda line: print(line, flush=True))
         t_first = min(d.chunks[0][0] for d in sim.devices.values() if d.chunks)
-        start_ns = time.monotonic_ns() + 1_000_000_000  # give the ports a second to open
-        stop = threading.Event()
-        players = [
-            threading.Thread(
-                target=_player,
-                args=(devices[name], d.chunks, t_first, start_ns, stop),
-                daemon=True,
-            )
-            for name, d in sim.devices.items()
-        ]
-        for p in players:
-            p.start()
+        started: list[int] = []
+
+        def begin() -> None:  # once the service has had a second to open its ports
+            started.append(time.monotonic_ns())
+            live.start()
+
+        timer = threading.Timer(1.0, begin)
+        timer.start()
         try:
             code = service.run(duration_s=args.seconds + 1.5)
         finally:
-            stop.set()
-            for p in players:
-                p.join(timeout=2)
-            for dev in devices.values():
-                dev.close()
+            timer.cancel()
+            live.close()
     if code != 0:
         return code
     # Live estimates carry host monotonic times; map them back to the simulator's time base.
-    rows = _load_jsonl(jsonl, t_first - start_ns)
+    rows = _load_jsonl(jsonl, t_first - started[0])
     truth = _truth(sim)
     stats = evaluate(rows, truth)
     table = format_table(stats)
