@@ -35,7 +35,6 @@ from runtime.estimator.range_pf import RangeParticleFilter
 from runtime.estimator.ranging import (
     RangingOptions,
     RangingQuality,
-    index_ranges,
     solve_relative_pose,
 )
 from runtime.estimator.tight_window import PairRanges, TightWindowEstimator
@@ -154,6 +153,7 @@ class Pipeline:
         self._range_pf = (
             RangeParticleFilter(ids, self.rng, **pf_args) if "range_pf" in stages else None
         )
+        self._index = {r: _node_index(nodes.ids) for r, nodes in self.robots.items()}
         self._last: dict[tuple[str, str], np.ndarray] = {}  # warm starts for Eq. 1
         self._dead_reckoning: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
 
@@ -247,10 +247,13 @@ class Pipeline:
                 continue
             a, b = pair
             ra, rb = self.robots[a], self.robots[b]
-            idx_a, idx_b, ranges, unmatched = index_ranges(
-                ra.ids, rb.ids, batch.node_a, batch.node_b, batch.range_m
-            )
-            self.counters["ranges_unmatched"] += unmatched
+            # The batcher puts robot a's node first whichever node measured.
+            idx_a, idx_b = self._index[a](batch.node_a), self._index[b](batch.node_b)
+            known = (idx_a >= 0) & (idx_b >= 0)
+            ranges = batch.range_m
+            if not known.all():
+                self.counters["ranges_unmatched"] += int((~known).sum())
+                idx_a, idx_b, ranges = idx_a[known], idx_b[known], ranges[known]
             if self.bias is not None:
                 ids_a, ids_b = np.asarray(ra.ids), np.asarray(rb.ids)
                 ranges = self.bias.correct(
@@ -322,6 +325,17 @@ class Pipeline:
                     t_ns, a, b, "odometry", *map(float, new), tuple(map(float, cov.ravel()))
                 )
             )
+
+
+def _node_index(ids: Sequence[int]) -> Callable[[np.ndarray], np.ndarray]:
+    """Node id array -> index into the robot's node array (-1 for an id it does not have)."""
+    table = np.full(max(ids, default=-1) + 2, -1, dtype=np.intp)
+    table[list(ids)] = np.arange(len(ids))
+
+    def lookup(node_ids: np.ndarray) -> np.ndarray:
+        return table[np.clip(node_ids, -1, table.size - 1)]
+
+    return lookup
 
 
 def _increment_cov(inc: Any, sigma: tuple[float, float, float]) -> np.ndarray:
