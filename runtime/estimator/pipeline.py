@@ -20,6 +20,7 @@ given. Pure and deterministic: it consumes :class:`runtime.batching.Epoch` objec
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
@@ -219,19 +220,12 @@ class Pipeline:
         ranged: set[tuple[str, str]],
     ) -> None:
         for (a, b), rel in estimates.items():
-            if not _finite(rel):
+            x, y, theta = np.asarray(rel.pose_i_j, dtype=float).tolist()
+            if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(theta)):
                 continue
-            out.append(
-                PairEstimate(
-                    t_ns,
-                    a,
-                    b,
-                    stage,
-                    *map(float, rel.pose_i_j),
-                    tuple(map(float, np.ravel(rel.covariance))),
-                    () if (a, b) in ranged else ("no_ranging",),
-                )
-            )
+            cov = tuple(np.asarray(rel.covariance, dtype=float).ravel().tolist())
+            quality = () if (a, b) in ranged else ("no_ranging",)
+            out.append(PairEstimate(t_ns, a, b, stage, x, y, theta, cov, quality))
 
     def _ranging(
         self, epoch: Epoch, out: list[PairEstimate]
@@ -281,10 +275,9 @@ class Pipeline:
             if self._window is None:
                 self._last[pair] = result.pose
             if "ranging" in self.options.stages:
-                cov = tuple(map(float, result.covariance.ravel()))
-                out.append(
-                    PairEstimate(epoch.t_ns, a, b, "ranging", *map(float, result.pose), cov, flags)
-                )
+                cov = tuple(result.covariance.ravel().tolist())
+                x, y, theta = result.pose.tolist()
+                out.append(PairEstimate(epoch.t_ns, a, b, "ranging", x, y, theta, cov, flags))
             if result.ok and not result.flags & RangingQuality.MIRROR_AMBIGUOUS:
                 constraints.append(Constraint(a, b, result.pose, result.covariance))
         return constraints, pair_ranges, ranged
