@@ -165,6 +165,7 @@ def test_bench_pipeline_prints_keys():
         assert data["total_ms_p50"] >= data[f"{stage}_ms_p50"]
     assert [row["robots"] for row in data["scaling"]] == list(range(2, 11))
     assert all(isinstance(row["fits_50hz_one_core"], bool) for row in data["scaling"])
+    assert data["ten_robots_fit_50hz_one_core"] is data["scaling"][-1]["fits_50hz_one_core"]
 
 
 def test_bench_pipeline_rejects_unknown_stage():

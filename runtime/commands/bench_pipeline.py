@@ -160,6 +160,7 @@ def bench_pipeline(args: argparse.Namespace) -> int:
             measure(n, args.nodes, options, args.scaling_epochs, args.warmup, args.seed, args.clock)
             for n in range(2, 11)
         ]
+        result["ten_robots_fit_50hz_one_core"] = result["scaling"][-1]["fits_50hz_one_core"]
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
@@ -189,6 +190,8 @@ def bench_pipeline(args: argparse.Namespace) -> int:
                 f"| {row['total_ms_p99']:.2f} | {row['total_ms_mean']:.2f} "
                 f"| {row['max_rate_hz']:.0f} | {'yes' if row['fits_50hz_one_core'] else 'no'} |"
             )
+        fits = "fit" if result["ten_robots_fit_50hz_one_core"] else "do not fit"
+        print(f"10 robots at 50 Hz {fits} within one core (mean per-epoch time ≤ 20 ms)")
     return 0
 
 
