@@ -53,7 +53,7 @@ def pipeline_options(config: FleetConfig) -> PipelineOptions:
         raise config.error("estimator", str(exc)) from None
 
 
-_BATCHER_KEYS = ("epoch_period_s", "latency_s")
+_BATCHER_KEYS = ("latency_s",)  # epoch_period_s is read by both
 
 
 class Session:

@@ -23,12 +23,12 @@ from __future__ import annotations
 import math
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
 
-from runtime.batching import Epoch
+from runtime.batching import Epoch, OdometryIncrement
 from runtime.estimator.bias import RangeBiasModel
 from runtime.estimator.estimates import STAGES, PairEstimate
 from runtime.estimator.particles import RelativeParticleFilter
@@ -59,7 +59,9 @@ class PipelineOptions:
     range_sigma_m: float = 0.1
     window: int = 30
     window_robust: str | None = "huber"
-    odometry_sigma: tuple[float, float, float] = (0.01, 0.01, 0.005)
+    # Odometry noise where the source gives no covariance: a random walk of σ·√(duration)
+    # in (dx m, dy m, dθ rad) per increment (about 2 mm and 1 mrad per 20 ms epoch).
+    odometry_sigma_per_sqrt_s: tuple[float, float, float] = (0.014, 0.014, 0.007)
     particles: int = 500
     pf_input: str = "window"  # "window" (T̂, the text) or "ranging" (T̄, Algorithm 1)
     sigma_d_m: float = 0.1
@@ -69,6 +71,11 @@ class PipelineOptions:
     lambda_is: str = "variance"
     pf_use_covariance: bool = False
     pf_covariance_scale: float = 1.0
+    # Eq. 1 errors are correlated over time (multipath changes only as the robots move), so
+    # consecutive epochs are not independent: the window sees each Eq. 1 covariance inflated
+    # by the number of epochs in this correlation time (1 epoch: the paper's independence).
+    ranging_correlation_s: float = 4.0
+    epoch_period_s: float = 0.02
     ranging: RangingOptions = field(default_factory=RangingOptions)
 
     @classmethod
@@ -128,7 +135,7 @@ class Pipeline:
         self.clock = clock
         self.stage_ms: dict[str, float] = {}  # per-stage time of the last epoch (with clock)
         stages = set(opts.stages)
-        win = {"robust": opts.window_robust, "odometry_sigma": opts.odometry_sigma}
+        win = {"robust": opts.window_robust}
         needs_window = "window" in stages or ("pf" in stages and opts.pf_input == "window")
         self._window = SlidingWindowEstimator(ids, opts.window, **win) if needs_window else None
         self._tight = TightWindowEstimator(ids, opts.window, **win) if "tight" in stages else None
@@ -155,6 +162,7 @@ class Pipeline:
             RangeParticleFilter(ids, self.rng, **pf_args) if "range_pf" in stages else None
         )
         self._index = {r: _node_index(nodes.ids) for r, nodes in self.robots.items()}
+        self._decorrelation = max(1.0, opts.ranging_correlation_s / opts.epoch_period_s)
         self._last: dict[tuple[str, str], np.ndarray] = {}  # warm starts for Eq. 1
         self._dead_reckoning: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
 
@@ -163,10 +171,10 @@ class Pipeline:
         """Run one epoch; return the estimates of every stage that produced one."""
         stages = self.options.stages
         out: list[PairEstimate] = []
-        odometry = {r: epoch.odometry.get(r) for r in self.robots}
+        odometry = {r: self._with_covariance(epoch.odometry.get(r)) for r in self.robots}
         tick = self._tick()
 
-        constraints, pair_ranges, ranged = self._ranging(epoch, out)
+        constraints, pair_ranges, ranged = self._ranging(epoch, odometry, out)
         tick("ranging")
         window_out = None
         if self._window is not None:
@@ -195,6 +203,18 @@ class Pipeline:
             tick("odometry")
         self.counters["epochs"] += 1
         return out
+
+    def _with_covariance(self, inc: OdometryIncrement | None) -> OdometryIncrement | None:
+        """The increment with the configured noise where its source gave no covariance.
+
+        The noise grows with the epoch period at least: an increment cut short because the
+        odometry lags (down to zero length) leaves the rest of the motion to the next one.
+        """
+        if inc is None or inc.covariance is not None:
+            return inc
+        duration = max(inc.duration_s, self.options.epoch_period_s)
+        sigma = np.asarray(self.options.odometry_sigma_per_sqrt_s) * math.sqrt(duration)
+        return replace(inc, covariance=np.diag(np.maximum(sigma, 1e-6) ** 2))
 
     def _tick(self) -> Callable[[str], None]:
         """A stage timer (no-op without a clock)."""
@@ -228,9 +248,16 @@ class Pipeline:
             out.append(PairEstimate(t_ns, a, b, stage, x, y, theta, cov, quality))
 
     def _ranging(
-        self, epoch: Epoch, out: list[PairEstimate]
+        self,
+        epoch: Epoch,
+        odometry: Mapping[str, OdometryIncrement | None],
+        out: list[PairEstimate],
     ) -> tuple[list[Constraint], list[PairRanges], set[tuple[str, str]]]:
-        """Eq. 1 for every pair with ranges; usable results become window constraints."""
+        """Eq. 1 for every pair with ranges; usable results become window constraints.
+
+        A constraint's covariance is inflated for the temporal correlation of Eq. 1 errors
+        only while both robots have odometry to carry the information between epochs.
+        """
         constraints: list[Constraint] = []
         pair_ranges: list[PairRanges] = []
         ranged: set[tuple[str, str]] = set()
@@ -279,7 +306,9 @@ class Pipeline:
                 x, y, theta = result.pose.tolist()
                 out.append(PairEstimate(epoch.t_ns, a, b, "ranging", x, y, theta, cov, flags))
             if result.ok and not result.flags & RangingQuality.MIRROR_AMBIGUOUS:
-                constraints.append(Constraint(a, b, result.pose, result.covariance))
+                both = odometry.get(a) is not None and odometry.get(b) is not None
+                scale = self._decorrelation if both else 1.0
+                constraints.append(Constraint(a, b, result.pose, result.covariance * scale))
         return constraints, pair_ranges, ranged
 
     def _odometry(
@@ -308,8 +337,8 @@ class Pipeline:
             da = np.zeros(3) if ua is None else np.asarray(ua.delta, float)
             db = np.zeros(3) if ub is None else np.asarray(ub.delta, float)
             new = compose(compose(inverse(da), pose), db)
-            qa = _increment_cov(ua, self.options.odometry_sigma)
-            qb = _increment_cov(ub, self.options.odometry_sigma)
+            qa = _increment_cov(ua)
+            qb = _increment_cov(ub)
             ja, jt, jb = _relative_jacobians(da, pose, db)
             cov = jt @ cov @ jt.T + ja @ qa @ ja.T + jb @ qb @ jb.T
             self._dead_reckoning[(a, b)] = (new, cov)
@@ -331,10 +360,11 @@ def _node_index(ids: Sequence[int]) -> Callable[[np.ndarray], np.ndarray]:
     return lookup
 
 
-def _increment_cov(inc: Any, sigma: tuple[float, float, float]) -> np.ndarray:
-    if inc is not None and getattr(inc, "covariance", None) is not None:
-        return np.asarray(inc.covariance, float).reshape(3, 3)
-    return np.diag(np.square(sigma)) if inc is not None else np.zeros((3, 3))
+def _increment_cov(inc: OdometryIncrement | None) -> np.ndarray:
+    """3x3 covariance of an increment (filled in by :meth:`Pipeline._with_covariance`)."""
+    if inc is None or inc.covariance is None:
+        return np.zeros((3, 3))
+    return np.asarray(inc.covariance, float).reshape(3, 3)
 
 
 def _relative_jacobians(
