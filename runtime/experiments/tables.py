@@ -26,6 +26,7 @@ import numpy as np
 
 from runtime.batching import Epoch
 from runtime.config import FleetConfig
+from runtime.estimator.bias import RangeBiasModel, fit_constant_bias
 from runtime.estimator.estimates import PairEstimate
 from runtime.estimator.pipeline import Pipeline, PipelineOptions, RobotNodes
 from runtime.evaluation import ErrorStats, TruthTrack, relative_pose_errors
@@ -93,6 +94,8 @@ LABELS: dict[str, str] = {
     "tight": "Tightly-coupled window (w=30)",
     "range_pf": "PF with UWB rangings [10]",
     "pf": "PF with optimized pose (Eq. 3-6)",
+    "window_cal": "Ours: window (w=30), calibrated range bias",
+    "pf_cal": "Ours: PF with optimized pose, calibrated range bias",
 }
 
 TABLE_I_METHODS = (
@@ -105,8 +108,19 @@ TABLE_I_METHODS = (
     "tight",
     "range_pf",
     "pf",
+    "window_cal",
+    "pf_cal",
 )
-TABLE_II_METHODS = ("odometry", "ranging", "window_30", "tight", "range_pf", "pf")
+TABLE_II_METHODS = (
+    "odometry",
+    "ranging",
+    "window_30",
+    "tight",
+    "range_pf",
+    "pf",
+    "window_cal",
+    "pf_cal",
+)
 
 # Which timed stage gives a Table II method's consumed time.
 _TIMED_STAGE = {"ranging": "ranging", "window_30": "window", "tight": "tight"}
@@ -339,7 +353,33 @@ def _all_methods(
         estimates = run_pipeline(run.robots, run.epochs, opts, seed)
         methods |= tracks_by_method(estimates, {"window": f"window_{w}"})
     methods["odometry"] = odometry_tracks(run)
+    opts = pipeline_options(stages=("window", "pf"), window=PF_WINDOW, particles=500)
+    pipe = Pipeline(run.robots, opts, seed=seed, bias=calibration_bias(run.scenario, seed))
+    estimates = [e for epoch in run.epochs for e in pipe.process(epoch)]
+    methods |= tracks_by_method(estimates, {"window": "window_cal", "pf": "pf_cal"})
     return methods, runner
+
+
+CALIBRATION_S = 60.0
+
+
+def calibration_bias(scenario: Scenario, seed: int) -> RangeBiasModel:
+    """Constant range bias per node pair, measured as a calibration would measure it.
+
+    A separate ``CALIBRATION_S`` session of the same scenario with another seed (its own
+    multipath field and noise) is compared with its ground truth, as motion capture or
+    tape-measured poses allow (docs/calibration.md); nothing of the evaluated run is used.
+    """
+    cal = simulate(scenario.with_duration(CALIBRATION_S), seed=seed + 1000)
+    ids = np.asarray(cal.uwb.layout.node_ids)
+    local, peer, err = [], [], []
+    for node in cal.uwb.nodes:
+        ok = node.valid & np.isfinite(node.measured_m)
+        rows, cols = np.nonzero(ok)
+        local.append(np.full(rows.size, node.node_id))
+        peer.append(ids[cols])
+        err.append(node.measured_m[ok] - node.true_m[ok])
+    return fit_constant_bias(np.concatenate(local), np.concatenate(peer), np.concatenate(err))
 
 
 def table1(
@@ -362,7 +402,11 @@ def table1(
         if ("robot1", "robot2") in t
     }
     paper = PAPER_TABLE_I[spacing_m]
-    wanted = [m for m in TABLE_I_METHODS if not m.startswith("window_") or int(m[7:]) in windows]
+    wanted = [
+        m
+        for m in TABLE_I_METHODS
+        if not m[7:].isdigit() or int(m[7:]) in windows  # window_<w>: only the sizes asked for
+    ]
     rows = [
         _row(
             m,
