@@ -209,3 +209,42 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--seed", type=int, default=0, help="filter seed")
     m.add_argument("--json", action="store_true", help="print JSON")
     m.set_defaults(func=_run_murp)
+    n = sub.add_parser("nees", help="covariance consistency (NEES) of each stage on a preset")
+    n.add_argument("--scenario", default="paper_tc2")
+    n.add_argument("--duration", type=float, default=120.0)
+    n.add_argument("--seed", type=int, default=0)
+    n.add_argument("--stages", nargs="+", default=["ranging", "window", "pf"])
+    n.add_argument("--decorrelation", type=float, default=4.0, help="s between independent epochs")
+    n.add_argument("--calibrated", action="store_true", help="with the calibrated range bias")
+    n.add_argument("--json", action="store_true")
+    n.set_defaults(func=_run_nees)
+
+
+def _run_nees(args: argparse.Namespace) -> int:
+    from runtime.estimator.pipeline import Pipeline
+    from runtime.experiments.consistency import nees
+    from runtime.experiments.tables import calibration_bias, pipeline_options, record
+    from sim.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    if args.duration is not None:
+        scenario = scenario.with_duration(args.duration)
+    run = record(scenario, args.seed)
+    stages = tuple(args.stages)
+    bias = calibration_bias(scenario, args.seed) if args.calibrated else None
+    pipe = Pipeline(run.robots, pipeline_options(stages=stages), seed=args.seed, bias=bias)
+    estimates = [e for epoch in run.epochs for e in pipe.process(epoch)]
+    results = [nees(estimates, run.truth, s, decorrelation_s=args.decorrelation) for s in stages]
+    if args.json:
+        print(json.dumps([r.__dict__ | {"consistent": r.consistent} for r in results]))
+        return 0
+    cal = ", calibrated range bias" if args.calibrated else ""
+    print(f"NEES on {scenario.name}, seed {args.seed}{cal} (χ²(3): mean 3)")
+    print("| stage | estimates | independent | mean NEES | 95 % bounds | consistent |")
+    print("|---|---|---|---|---|---|")
+    for r in results:
+        print(
+            f"| {r.stage} | {r.n} | {r.n_independent} | {r.mean:.2f} | "
+            f"{r.lower_95:.2f} … {r.upper_95:.2f} | {'yes' if r.consistent else 'no'} |"
+        )
+    return 0
