@@ -13,33 +13,50 @@ from numpy.typing import ArrayLike, NDArray
 FloatArray = NDArray[np.float64]
 
 
+_TWO_PI = 2.0 * np.pi
+
+
 def wrap_angle(theta: ArrayLike) -> FloatArray:
-    """Wrap angles to [-π, π)."""
-    return (np.asarray(theta, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
+    """Wrap angles to [-π, π) (floor form: faster than the float modulo on the hot path)."""
+    t = np.asarray(theta, dtype=float)
+    return t - _TWO_PI * np.floor((t + np.pi) * (1.0 / _TWO_PI))
 
 
 def compose(a: ArrayLike, b: ArrayLike) -> FloatArray:
-    """SE(2) product a · b (b expressed in a's frame)."""
+    """SE(2) product a · b (b expressed in a's frame); stacks broadcast against each other."""
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    x = a[..., 0] + c * b[..., 0] - s * b[..., 1]
-    y = a[..., 1] + s * b[..., 0] + c * b[..., 1]
-    return np.stack([x, y, wrap_angle(a[..., 2] + b[..., 2])], axis=-1)
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 0] + c * b[..., 0] - s * b[..., 1]
+    out[..., 1] = a[..., 1] + s * b[..., 0] + c * b[..., 1]
+    out[..., 2] = wrap_angle(a[..., 2] + b[..., 2])
+    return out
 
 
 def inverse(a: ArrayLike) -> FloatArray:
     """SE(2) inverse a^-1."""
     a = np.asarray(a, dtype=float)
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    x = -c * a[..., 0] - s * a[..., 1]
-    y = s * a[..., 0] - c * a[..., 1]
-    return np.stack([x, y, wrap_angle(-a[..., 2])], axis=-1)
+    out = np.empty(a.shape)
+    out[..., 0] = -c * a[..., 0] - s * a[..., 1]
+    out[..., 1] = s * a[..., 0] - c * a[..., 1]
+    out[..., 2] = wrap_angle(-a[..., 2])
+    return out
 
 
 def between(a: ArrayLike, b: ArrayLike) -> FloatArray:
     """a^-1 · b: the pose of b in a's frame (``T_i_j = between(T_w_i, T_w_j)``)."""
-    return compose(inverse(a), b)
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    dx = b[..., 0] - a[..., 0]
+    dy = b[..., 1] - a[..., 1]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = c * dx + s * dy
+    out[..., 1] = c * dy - s * dx
+    out[..., 2] = wrap_angle(b[..., 2] - a[..., 2])
+    return out
 
 
 def transform_points(pose: ArrayLike, points: ArrayLike) -> FloatArray:

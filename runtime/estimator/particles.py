@@ -36,42 +36,12 @@ from numpy.typing import NDArray
 from runtime.estimator.window import (
     Constraint,
     RelativeEstimate,
-    _inverse,
     _valid_covariance,
     _valid_pose,
 )
+from runtime.geometry import compose, inverse, wrap_angle
 
 FloatArray = NDArray[np.float64]
-
-
-_TWO_PI = 2.0 * math.pi
-
-
-def _wrap(theta: FloatArray) -> FloatArray:
-    """wrap_angle for the hot path (floor instead of the slower float modulo)."""
-    return theta - _TWO_PI * np.floor((theta + math.pi) * (1.0 / _TWO_PI))
-
-
-def _compose_stack(a: FloatArray, b: FloatArray) -> FloatArray:
-    """a · b for pose stacks (..., 3) that broadcast against each other."""
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = a[..., 0] + c * b[..., 0] - s * b[..., 1]
-    out[..., 1] = a[..., 1] + s * b[..., 0] + c * b[..., 1]
-    out[..., 2] = _wrap(a[..., 2] + b[..., 2])
-    return out
-
-
-def _between_stack(a: FloatArray, b: FloatArray) -> FloatArray:
-    """a^-1 · b for pose stacks (..., 3) that broadcast against each other."""
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    dx = b[..., 0] - a[..., 0]
-    dy = b[..., 1] - a[..., 1]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = c * dx + s * dy
-    out[..., 1] = c * dy - s * dx
-    out[..., 2] = _wrap(b[..., 2] - a[..., 2])
-    return out
 
 
 def systematic_resample(weights: FloatArray, rng: np.random.Generator) -> NDArray[np.intp]:
@@ -104,7 +74,7 @@ def weighted_pose_stats(samples: FloatArray, weights: FloatArray) -> tuple[Float
         (w_row @ np.sin(theta))[..., 0, 0], (w_row @ np.cos(theta))[..., 0, 0]
     )
     dev = samples - mean[..., None, :]
-    dev[..., 2] = _wrap(dev[..., 2])
+    dev[..., 2] = wrap_angle(dev[..., 2])
     cov = np.swapaxes(dev * weights[..., None], -1, -2) @ dev
     return mean, 0.5 * (cov + np.swapaxes(cov, -1, -2))
 
@@ -117,7 +87,7 @@ def _stats_cm(
     mean = (samples @ w[..., None])[..., 0]
     mean[:, 2] = np.arctan2((w * np.sin(t)).sum(axis=-1), (w * np.cos(t)).sum(axis=-1))
     dev = samples - mean[..., None]
-    dev[:, 2] = _wrap(dev[:, 2])
+    dev[:, 2] = wrap_angle(dev[:, 2])
     cov = (dev * w[:, None, :]) @ dev.transpose(0, 2, 1)
     return mean, 0.5 * (cov + cov.transpose(0, 2, 1))
 
@@ -269,7 +239,7 @@ class RelativeParticleFilter:
         c, s = np.cos(t), np.sin(t)
         x += c * delta[:, 0, None] - s * delta[:, 1, None]
         y += s * delta[:, 0, None] + c * delta[:, 1, None]
-        t[:] = _wrap(t + delta[:, 2, None])
+        t[:] = wrap_angle(t + delta[:, 2, None])
         rows = np.flatnonzero(self._filtered())
         if rows.size == 0:
             return
@@ -280,7 +250,7 @@ class RelativeParticleFilter:
         noise = self.rng.standard_normal((3, rows.size, self.n_particles))
         x[rows] += sig_xy[:, None] * noise[0]
         y[rows] += sig_xy[:, None] * noise[1]
-        t[rows] = _wrap(t[rows] + sig_th[:, None] * noise[2])
+        t[rows] = wrap_angle(t[rows] + sig_th[:, None] * noise[2])
 
     def _delta(self, inc: Any) -> FloatArray | None:
         if inc is None:
@@ -324,7 +294,7 @@ class RelativeParticleFilter:
         chol = np.linalg.cholesky(base * self.init_spread**2 + 1e-12 * np.eye(3))
         local = pose_o_r + self.rng.standard_normal((self.n_particles, 3)) @ chol.T
         row = self._index[robot]
-        self._X[:, row] = _compose_stack(origin, local).T
+        self._X[:, row] = compose(origin, local).T
         self._logw[row] = 0.0
         self._init[row] = True
         self._count("initializations")
@@ -336,7 +306,7 @@ class RelativeParticleFilter:
                 self._initialize(m.robot_j, self._mean(m.robot_i)[0], m.pose_i_j, m.covariance)
             elif self.initialized(m.robot_j) and not self.initialized(m.robot_i):
                 cov = None if m.covariance is None else _inverse_cov(m.pose_i_j, m.covariance)
-                self._initialize(m.robot_i, self._mean(m.robot_j)[0], _inverse(m.pose_i_j), cov)
+                self._initialize(m.robot_i, self._mean(m.robot_j)[0], inverse(m.pose_i_j), cov)
 
     def _all_stats(self) -> tuple[FloatArray, FloatArray]:
         """Mean and covariance of every robot's particles, (N, 3) and (N, 3, 3)."""
@@ -360,7 +330,7 @@ class RelativeParticleFilter:
             if not (self._init[i] and self._init[j]):
                 self._count("measurements_uninitialized")
                 continue
-            t_ji = _inverse(m.pose_i_j)
+            t_ji = inverse(m.pose_i_j)
             for row, peer, pose, cov in (
                 (i, j, m.pose_i_j, m.covariance),
                 (
@@ -391,7 +361,7 @@ class RelativeParticleFilter:
         dy = peer_means[:, None, 1] - y[rows]
         ex = poses[:, None, 0] - (cos * dx + sin * dy)
         ey = poses[:, None, 1] - (cos * dy - sin * dx)
-        et = _wrap(poses[:, None, 2] - (peer_means[:, None, 2] - t[rows]))
+        et = wrap_angle(poses[:, None, 2] - (peer_means[:, None, 2] - t[rows]))
         if all(info is self._lambda_info for info in infos):
             info = self._lambda_info
             d2 = (ex * ex + ey * ey) * info[0, 0] + et * et * info[2, 2]
@@ -428,7 +398,7 @@ class RelativeParticleFilter:
             spread[2] = min(spread[2], math.pi)
             sigma = self.roughening * spread * self.n_particles ** (-1.0 / 3.0)
             parts = parts + self.rng.standard_normal(parts.shape) * sigma[:, None]
-            parts[2] = _wrap(parts[2])
+            parts[2] = wrap_angle(parts[2])
         self._X[:, row] = parts
         self._logw[row] = 0.0
         self._count("resamples")
@@ -451,7 +421,10 @@ class RelativeParticleFilter:
         w = _normalize(self._logw)
         wp = w[a] * w[b]
         means, covs = _stats_cm(
-            c * dx + s * dy, c * dy - s * dx, _wrap(t[b] - t[a]), wp / wp.sum(axis=1, keepdims=True)
+            c * dx + s * dy,
+            c * dy - s * dx,
+            wrap_angle(t[b] - t[a]),
+            wp / wp.sum(axis=1, keepdims=True),
         )
         return {
             (self.robot_ids[i], self.robot_ids[j]): RelativeEstimate(means[m], covs[m])

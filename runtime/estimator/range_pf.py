@@ -26,14 +26,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from runtime.estimator.particles import (
-    RelativeParticleFilter,
-    _between_stack,
-    _compose_stack,
-)
+from runtime.estimator.particles import RelativeParticleFilter
 from runtime.estimator.tight_window import PairRanges, valid_pair_ranges
 from runtime.estimator.window import RelativeEstimate
-from runtime.geometry import node_ranges
+from runtime.geometry import between, compose, node_ranges
 
 FloatArray = NDArray[np.float64]
 
@@ -74,7 +70,7 @@ class RangeParticleFilter(RelativeParticleFilter):
             ]
         )
         row = self._index[robot]
-        self._X[:, row] = _compose_stack(centre, local).T
+        self._X[:, row] = compose(centre, local).T
         self._logw[row] = 0.0
         self._init[row] = True
         self._count("ring_initializations")
@@ -103,10 +99,8 @@ class RangeParticleFilter(RelativeParticleFilter):
                 if row == self._ref:
                     continue
                 parts = self._X[:, row].T  # (S, 3)
-                if row == i:  # T_i_j per particle of i
-                    t_ij = _between_stack(parts, means[peer])
-                else:  # T_i_j = x̂_i^-1 · x_j^(s)
-                    t_ij = _between_stack(means[peer], parts)
+                # T_i_j per particle of i, or T_i_j = x̂_i^-1 · x_j^(s) for particles of j
+                t_ij = between(parts, means[peer]) if row == i else between(means[peer], parts)
                 predicted = node_ranges(t_ij, pr.nodes_i, pr.nodes_j, pr.idx_i, pr.idx_j)
                 var = np.square(pr.sigma_m) + 0.5 * (covs[peer, 0, 0] + covs[peer, 1, 1])
                 z = (pr.range_m - predicted) / np.sqrt(var)

@@ -46,7 +46,7 @@ import gtsam
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from runtime.geometry import between, wrap_angle
+from runtime.geometry import between, compose, inverse
 
 FloatArray = NDArray[np.float64]
 
@@ -453,7 +453,7 @@ class SlidingWindowEstimator:
             prev = self._key.get(robot)
             guess = self._estimate.get(robot, np.zeros(3))
             if delta is not None:
-                guess = _compose(guess, delta)
+                guess = compose(guess, delta)
             self._estimate[robot] = guess  # dead reckoning while a robot is unanchored
             if prev is None or robot in self._pending_reset or kind == "chain":
                 continue  # not in the graph until a constraint anchors a new chain
@@ -532,10 +532,10 @@ class SlidingWindowEstimator:
             progress = False
             for c in good:
                 if c.robot_i in inside and c.robot_j not in inside:
-                    initial[c.robot_j] = _compose(initial[c.robot_i], c.pose_i_j)
+                    initial[c.robot_j] = compose(initial[c.robot_i], c.pose_i_j)
                     new = c.robot_j
                 elif c.robot_j in inside and c.robot_i not in inside:
-                    initial[c.robot_i] = _compose(initial[c.robot_j], _inverse(c.pose_i_j))
+                    initial[c.robot_i] = compose(initial[c.robot_j], inverse(c.pose_i_j))
                     new = c.robot_i
                 else:
                     continue
@@ -591,15 +591,3 @@ class SlidingWindowEstimator:
     def poses(self) -> dict[str, FloatArray]:
         """Latest pose of every robot in the graph, in the window's (gauge-dependent) frame."""
         return {r: self._estimate[r].copy() for r in self._key}
-
-
-def _compose(a: FloatArray, b: FloatArray) -> FloatArray:
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return np.array(
-        [a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], float(wrap_angle(a[2] + b[2]))]
-    )
-
-
-def _inverse(a: FloatArray) -> FloatArray:
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return np.array([-c * a[0] - s * a[1], s * a[0] - c * a[1], float(wrap_angle(-a[2]))])
