@@ -243,14 +243,14 @@ def test_frames_in_garbage_are_all_recovered(frames, gaps, cuts) -> None:
 
 
 @SETTINGS
-@given(
-    frames=st.lists(any_frame, min_size=1, max_size=3),
-    cuts=st.lists(st.integers(0, 5000), max_size=10),
-)
-def test_fixed_length_kinds_are_recovered_when_enabled(frames, cuts) -> None:
+@given(frames=st.lists(any_frame, min_size=1, max_size=3))
+def test_fixed_length_kinds_are_recovered_when_enabled(frames) -> None:
+    # In one chunk. Split at random points, a one-byte-checked kind inside a frame that is
+    # still incomplete can verify by chance (1/256) and be taken for a frame: the reason these
+    # kinds are off by default (docs/linktrack.md); hypothesis found such a case.
     stream = b"\x00\x55".join(encode_frame(f) for f in frames)
     reader = NLinkReader(kinds=ALL_KINDS)
-    assert feed_all(reader, chunked(stream, cuts)) == frames
+    assert feed_all(reader, [stream]) == frames
 
 
 @SETTINGS
