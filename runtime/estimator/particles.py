@@ -439,19 +439,24 @@ class RelativeParticleFilter:
         A time that does not advance is counted and skipped (the current estimates are
         returned). Never raises on bad input.
         """
+        if self._advance(t_s, odometry):
+            self.update(measurements)
+            self._count("epochs")
+        return self.estimates()
+
+    def _advance(self, t_s: float, odometry: Mapping[str, Any]) -> bool:
+        """Predict to ``t_s`` (Eq. 4); False (counted) when the time does not advance."""
         try:
             t_s = float(t_s)
         except (TypeError, ValueError):
             t_s = math.nan
         if not math.isfinite(t_s) or (self._last_t_s is not None and t_s <= self._last_t_s):
             self._count("time_not_advancing")
-            return self.estimates()
+            return False
         dt_s = 0.0 if self._last_t_s is None else t_s - self._last_t_s
         self._last_t_s = t_s
         self.predict(odometry, dt_s)
-        self.update(measurements)
-        self._count("epochs")
-        return self.estimates()
+        return True
 
 
 def _inverse_cov(pose_i_j: FloatArray, cov_i_j: FloatArray) -> FloatArray:

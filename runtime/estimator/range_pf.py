@@ -117,20 +117,11 @@ class RangeParticleFilter(RelativeParticleFilter):
     ) -> dict[tuple[str, str], RelativeEstimate]:
         """One epoch: predict (Eq. 4), initialize from ``initial`` constraints if given, weigh by
         the ranges, resample, estimate. Never raises on bad input."""
-        try:
-            t_s = float(t_s)
-        except (TypeError, ValueError):
-            t_s = math.nan
-        if not math.isfinite(t_s) or (self._last_t_s is not None and t_s <= self._last_t_s):
-            self._count("time_not_advancing")
-            return self.estimates()
-        dt_s = 0.0 if self._last_t_s is None else t_s - self._last_t_s
-        self._last_t_s = t_s
-        self.predict(odometry, dt_s)
-        if initial is not None:
-            self.initialize_from(self._valid(initial))
-        self.update_ranges(ranges)
-        self._count("epochs")
+        if self._advance(t_s, odometry):
+            if initial is not None:
+                self.initialize_from(self._valid(initial))
+            self.update_ranges(ranges)
+            self._count("epochs")
         return self.estimates()
 
 
