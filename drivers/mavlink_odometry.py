@@ -38,10 +38,10 @@ from drivers.records import OdometrySample
 from drivers.serial_odometry import (
     ZERO,
     Continuity,
+    OdometryDecoderBase,
     OdometryItem,
     Pose,
     diff_drive_increment,
-    odometry_item_json,
     parse_covariance,
     pose_between,
     pose_compose,
@@ -215,7 +215,7 @@ class MavlinkFrameParser:
         mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
 
 
-class MavlinkOdometryDecoder:
+class MavlinkOdometryDecoder(OdometryDecoderBase):
     """Streaming MAVLink 2 odometry decoder (driver ``"mavlink"``).
 
     Options: ``message_set`` (one of :data:`MESSAGE_SETS`); ``system_id``/``component_id``
@@ -305,19 +305,6 @@ class MavlinkOdometryDecoder:
         if parser["crc_errors"] != crc and parser["crc_errors"] >= 10:
             self._warn_once("crc")
         return out
-
-    def measurements(self, item: OdometryItem, host_time_ns: int) -> list[OdometrySample]:
-        """The odometry sample carried by an item."""
-        return [item.sample]
-
-    def to_json(self, item: OdometryItem) -> dict[str, Any]:
-        """JSON form: t, x, y, theta, dx, dy, dtheta (+ discontinuity, covariance)."""
-        return odometry_item_json(item)
-
-    @property
-    def bytes_total(self) -> int:
-        """Bytes fed so far."""
-        return self._counts["bytes"]
 
     @property
     def frames_total(self) -> int:

@@ -221,7 +221,26 @@ def encode_ticks_sentence(t_s: float, left_ticks: int, right_ticks: int) -> byte
 # --------------------------------------------------------------------------- decoder
 
 
-class SerialOdometryDecoder:
+class OdometryDecoderBase:
+    """What the odometry decoders share: items carry one sample; ``_counts["bytes"]``."""
+
+    _counts: dict[str, int]
+
+    def measurements(self, item: OdometryItem, host_time_ns: int) -> list[OdometrySample]:
+        """The odometry sample carried by an item."""
+        return [item.sample]
+
+    def to_json(self, item: OdometryItem) -> dict[str, Any]:
+        """JSON form: t, x, y, theta, dx, dy, dtheta (+ discontinuity, covariance)."""
+        return odometry_item_json(item)
+
+    @property
+    def bytes_total(self) -> int:
+        """Bytes fed so far."""
+        return self._counts["bytes"]
+
+
+class SerialOdometryDecoder(OdometryDecoderBase):
     """Streaming decoder of the ODPOS/ODTCK line protocol (driver ``"serial-odometry"``).
 
     Options (from the device ``options`` of the fleet config):
@@ -317,19 +336,6 @@ class SerialOdometryDecoder:
             if item is not None:
                 out.append(item)
         return out
-
-    def measurements(self, item: OdometryItem, host_time_ns: int) -> list[OdometrySample]:
-        """The odometry sample carried by an item."""
-        return [item.sample]
-
-    def to_json(self, item: OdometryItem) -> dict[str, Any]:
-        """JSON form: t, x, y, theta, dx, dy, dtheta (+ discontinuity, covariance)."""
-        return odometry_item_json(item)
-
-    @property
-    def bytes_total(self) -> int:
-        """Bytes fed so far."""
-        return self._counts["bytes"]
 
     @property
     def frames_total(self) -> int:
