@@ -35,6 +35,15 @@ def _figures(result: TableResult, args: argparse.Namespace) -> list[str]:
     return [str(p) for p in write_figures(result, args.out)]
 
 
+def _write_json(out: dict, args: argparse.Namespace) -> bool:
+    """Write ``--json-out``; print JSON and return True with ``--json``."""
+    if args.json_out is not None:
+        args.json_out.write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
+    if args.json:
+        print(json.dumps(out, indent=2))
+    return bool(args.json)
+
+
 def _run_table1(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     results: dict[float, TableResult] = {}
@@ -65,10 +74,7 @@ def _run_table1(args: argparse.Namespace) -> int:
         "figures": figures,
         "wall_s": wall_s,
     }
-    if args.json_out is not None:
-        args.json_out.write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
-    if args.json:
-        print(json.dumps(out, indent=2))
+    if _write_json(out, args):
         return 0
     print(
         f"Table I (test case 1, T_robot2_robot1), seed {args.seed}, "
@@ -105,10 +111,7 @@ def _run_table2(args: argparse.Namespace) -> int:
         "figures": figures,
         "wall_s": wall_s,
     }
-    if args.json_out is not None:
-        args.json_out.write_text(json.dumps(out, indent=2) + "\n", encoding="utf-8")
-    if args.json:
-        print(json.dumps(out, indent=2))
+    if _write_json(out, args):
         return 0
     print(
         f"Table II (test case 2, all three pairs pooled), seed {args.seed}, "
