@@ -1,8 +1,9 @@
 """Versioned per-robot calibration files (YAML) and their use by the runtime.
 
 One file per robot (field practice 4.6): node ids, node offsets C_i^k in the body frame with
-standard deviations, per-node range biases, residual
-statistics, sample counts, creation date, tool version and the source recording's SHA-256.
+standard deviations, per-node range biases, optional per-robot-pair affine corrections
+(:mod:`calibration.affine`), residual statistics, sample counts, creation date, tool version
+and the source recording's SHA-256.
 Key names carry the frame and the unit; the range model is written into the file::
 
     schema: relpose.calibration/v1
@@ -29,7 +30,8 @@ from typing import Any
 
 import yaml
 
-from runtime.config import FleetConfig, NodeConfig, RobotConfig, dump_yaml
+from calibration.affine import MAX_ABS_SCALE, AffineBiasModel, PairAffine, affine_table
+from runtime.config import ConfigError, FleetConfig, NodeConfig, RobotConfig, YamlTree, dump_yaml
 from runtime.estimator.bias import RangeBiasModel
 
 SCHEMA = "relpose.calibration/v1"
@@ -38,7 +40,25 @@ CONVENTIONS = {
     "offset": "offset_in_body_frame_m = position of the node in the robot body frame (C_i^k)",
     "range_model": "measured = |p_k - p_l| + range_bias_m[k] + range_bias_m[l]",
     "transform_naming": "T_a_b = pose of b in frame a",
+    "pair_affine": (
+        "for every range between a node k of robot_local and a node l of robot_peer, measured by"
+        " either robot: corrected_range_m = measured_range_m - range_bias_m[k] - range_bias_m[l]"
+        " - (range_scale * measured_range_m + range_offset_m)"
+    ),
 }
+AFFINE_KEY = "pair_affine_corrections"
+_AFFINE_FIELDS = (
+    "robot_local",
+    "robot_peer",
+    "range_scale",
+    "range_offset_m",
+    "range_scale_std",
+    "range_offset_std_m",
+    "n_samples",
+    "center_distance_span_m",
+    "rmse_before_m",
+    "rmse_after_m",
+)
 
 
 class CalibrationError(ValueError):
@@ -90,6 +110,7 @@ class Calibration:
     created_utc: str = ""
     tool_version: str = ""
     notes: str = ""
+    pair_affine: tuple[PairAffine, ...] = ()
 
     @property
     def node_ids(self) -> tuple[int, ...]:
@@ -121,6 +142,21 @@ class Calibration:
                 }
                 for n in self.nodes
             ],
+            AFFINE_KEY: [
+                {
+                    "robot_local": p.robot_local,
+                    "robot_peer": p.robot_peer,
+                    "range_scale": num(p.range_scale),
+                    "range_offset_m": num(p.range_offset_m),
+                    "range_scale_std": num(p.range_scale_std),
+                    "range_offset_std_m": num(p.range_offset_std_m),
+                    "n_samples": p.n_samples,
+                    "center_distance_span_m": num(p.center_distance_span_m),
+                    "rmse_before_m": num(p.rmse_before_m),
+                    "rmse_after_m": num(p.rmse_after_m),
+                }
+                for p in self.pair_affine
+            ],
             "residuals": {
                 "range_rmse_m": num(self.residual_rmse_m),
                 "range_median_abs_m": num(self.residual_median_abs_m),
@@ -134,8 +170,8 @@ class Calibration:
         return dump_yaml(self.to_dict())
 
     def bias_model(self) -> RangeBiasModel:
-        """The per-node biases as the estimator's :class:`RangeBiasModel`."""
-        return RangeBiasModel(node_m={n.id: n.range_bias_m for n in self.nodes})
+        """The per-node biases (and pair affine terms) as the estimator's bias model."""
+        return combined_bias_model([self])
 
 
 def stamp(cal: Calibration) -> Calibration:
@@ -211,6 +247,7 @@ def parse_calibration(text: str, source: str = "<string>") -> Calibration:
     res = tree.get("residuals") or {}
     tool = tree.get("tool") or {}
     src = tree.get("source") or {}
+    affine = _parse_affine(text, source, str(robot_id)) if tree.get(AFFINE_KEY) else ()
     return Calibration(
         robot_id=str(robot_id),
         nodes=tuple(nodes),
@@ -225,7 +262,67 @@ def parse_calibration(text: str, source: str = "<string>") -> Calibration:
         created_utc=str(tree.get("created_utc", "")),
         tool_version=str(tool.get("version", "")),
         notes=str(tree.get("notes", "")),
+        pair_affine=affine,
     )
+
+
+def _parse_affine(text: str, source: str, robot_id: str) -> tuple[PairAffine, ...]:
+    """The ``pair_affine_corrections`` list; errors name the file, the line and the key."""
+    try:
+        yt = YamlTree(text, source)
+        top = yt.mapping(yt.root, "", None)
+        out: list[PairAffine] = []
+        peers: set[str] = set()
+        for k, item in enumerate(yt.sequence(top[AFFINE_KEY][1], AFFINE_KEY)):
+            where = f"{AFFINE_KEY}[{k}]"
+            m = yt.mapping(item, where, _AFFINE_FIELDS, _AFFINE_FIELDS[:4])
+
+            def opt(name: str, m: dict = m, where: str = where) -> float:
+                if name not in m or yt.scalar(m[name][1], f"{where}.{name}") is None:
+                    return math.nan
+                return yt.number(m[name][1], f"{where}.{name}", minimum=0.0)
+
+            local = str(yt.scalar(m["robot_local"][1], f"{where}.robot_local"))
+            peer = str(yt.scalar(m["robot_peer"][1], f"{where}.robot_peer"))
+            if local != robot_id:
+                raise yt.error(
+                    m["robot_local"][1],
+                    f"{where}.robot_local",
+                    f"must be this file's robot_id {robot_id!r}, got {local!r}",
+                )
+            if peer == local or peer in peers:
+                why = "equals robot_local" if peer == local else "duplicate pair"
+                raise yt.error(m["robot_peer"][1], f"{where}.robot_peer", f"{why}: {peer!r}")
+            peers.add(peer)
+            scale = yt.number(m["range_scale"][1], f"{where}.range_scale")
+            if abs(scale) >= MAX_ABS_SCALE:
+                raise yt.error(
+                    m["range_scale"][1],
+                    f"{where}.range_scale",
+                    f"|range_scale| must be below {MAX_ABS_SCALE}, got {scale}",
+                )
+            n_node = m.get("n_samples")
+            out.append(
+                PairAffine(
+                    robot_local=local,
+                    robot_peer=peer,
+                    range_scale=scale,
+                    range_offset_m=yt.number(m["range_offset_m"][1], f"{where}.range_offset_m"),
+                    range_scale_std=opt("range_scale_std"),
+                    range_offset_std_m=opt("range_offset_std_m"),
+                    n_samples=(
+                        0
+                        if n_node is None
+                        else yt.integer(n_node[1], f"{where}.n_samples", minimum=0)
+                    ),
+                    center_distance_span_m=opt("center_distance_span_m"),
+                    rmse_before_m=opt("rmse_before_m"),
+                    rmse_after_m=opt("rmse_after_m"),
+                )
+            )
+    except ConfigError as exc:
+        raise CalibrationError(str(exc)) from None
+    return tuple(out)
 
 
 def load_calibration(path: str | Path) -> Calibration:
@@ -264,11 +361,26 @@ def apply_calibration(robot_config: RobotConfig, calibration: Calibration) -> Ro
 
 
 def combined_bias_model(calibrations: Iterable[Calibration]) -> RangeBiasModel:
-    """One :class:`RangeBiasModel` with the node biases of several robots."""
+    """One bias model with the node biases of several robots; with pair affine corrections
+    an :class:`calibration.affine.AffineBiasModel` (its ``correct`` applies them).
+
+    Raises :class:`CalibrationError` when two robots' files give different corrections for
+    the same robot pair.
+    """
     node_m: dict[int, float] = {}
+    robot_of: dict[int, str] = {}
+    affine: list[PairAffine] = []
     for cal in calibrations:
         node_m.update({n.id: n.range_bias_m for n in cal.nodes})
-    return RangeBiasModel(node_m=node_m)
+        robot_of.update(dict.fromkeys(cal.node_ids, cal.robot_id))
+        affine.extend(cal.pair_affine)
+    if not affine:
+        return RangeBiasModel(node_m=node_m)
+    try:
+        table = affine_table(affine, robot_of)
+    except ValueError as exc:
+        raise CalibrationError(f"{AFFINE_KEY}: {exc}") from None
+    return AffineBiasModel(node_m=node_m, affine=table)
 
 
 def resolve_calibrations(config: FleetConfig) -> tuple[FleetConfig, dict[str, Calibration]]:
@@ -289,4 +401,9 @@ def resolve_calibrations(config: FleetConfig) -> tuple[FleetConfig, dict[str, Ca
         except CalibrationError as exc:
             raise CalibrationError(f"{robot.calibration}: {exc}") from None
         cals[rid] = cal
+    try:  # the pair corrections in two robots' files must agree
+        combined_bias_model(cals.values())
+    except CalibrationError as exc:
+        files = ", ".join(str(config.robots[rid].calibration) for rid in cals)
+        raise CalibrationError(f"{files}: {exc}") from None
     return dataclasses.replace(config, robots=robots), cals

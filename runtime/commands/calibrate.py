@@ -4,14 +4,23 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import yaml
 
+from calibration.affine import (
+    DEFAULT_MIN_SPAN_M,
+    PairAffine,
+    affine_table,
+    fit_pair_affine,
+    pair_key,
+)
 from calibration.check import (
     ResidualStats,
     calibrations_from_result,
@@ -35,6 +44,7 @@ from calibration.record import DEFAULT_PROMPT, record_session
 from calibration.sessions import median_per_group, rotation_rows, session_observations
 from calibration.solve import (
     DEFAULT_MAX_STD_M,
+    CalibrationResult,
     IdentifiabilityError,
     RangeObservations,
     concat_observations,
@@ -129,6 +139,19 @@ def _solve(args: argparse.Namespace) -> int:
     )
     if args.shared_layout:
         method += ", layout shared by all robots"
+    affine: dict[tuple[str, str], PairAffine] = {}
+    if args.per_pair_affine or args.per_pair_offset:
+        try:
+            affine = _fit_affine(args, config, obs, result, problem.z_offset_m)
+        except IdentifiabilityError as exc:
+            print(f"error: cannot calibrate the pair affine correction: {exc}", file=sys.stderr)
+            return 3
+        except (ConfigError, RecordingError, ValueError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        method += ", per-robot-pair " + ("affine" if args.per_pair_affine else "offset")
+        if args.affine_from:
+            method += " from " + ", ".join(args.affine_from)
     cals = calibrations_from_result(
         result,
         {rid: [n.id for n in config.robots[rid].nodes] for rid in robots},
@@ -139,7 +162,20 @@ def _solve(args: argparse.Namespace) -> int:
         estimated_offsets=not args.fix_offsets,
         estimated_bias=not args.no_bias,
     )
+    for rid, cal in cals.items():
+        mine = tuple(
+            p.seen_from(rid) for p in affine.values() if rid in (p.robot_local, p.robot_peer)
+        )
+        cals[rid] = dataclasses.replace(cal, pair_affine=mine)
     _write_calibrations(Path(args.out), cals)
+    for p in affine.values():
+        print(
+            f"pair {p.robot_local}-{p.robot_peer}: range_scale {p.range_scale:+.5f} ± "
+            f"{p.range_scale_std:.5f}, range_offset {p.range_offset_m:+.4f} ± "
+            f"{p.range_offset_std_m:.4f} m on {p.n_samples} ranges (centre distance span "
+            f"{p.center_distance_span_m:.2f} m); rmse(|r|<0.5 m) {p.rmse_before_m:.4f} -> "
+            f"{p.rmse_after_m:.4f} m"
+        )
     report = residual_report(obs, result.residuals_m)
     _write_pairs(Path(args.out) / "residuals.csv", report.per_pair)
     print(
@@ -147,6 +183,38 @@ def _solve(args: argparse.Namespace) -> int:
         f" {result.n_samples} rows; per pair in {Path(args.out) / 'residuals.csv'}"
     )
     return 0
+
+
+def _fit_affine(
+    args: argparse.Namespace,
+    config: FleetConfig,
+    obs: RangeObservations,
+    result: CalibrationResult,
+    z_offset_m: Mapping[int, float],
+) -> dict[tuple[str, str], PairAffine]:
+    """Fit the per-robot-pair correction on the residuals of the per-node solve, over the
+    solve's rows or over the ``--affine-from`` recordings."""
+    if args.affine_from:
+        _, obs, lines = _read(args.affine_from, args.config, static=False)
+        for line in lines:
+            print(line)
+    pos = {n: (x, y, float(z_offset_m.get(n, 0.0))) for n, (x, y) in result.offsets_xy_m.items()}
+    obs = obs.select(np.isin(obs.local_node, list(pos)) & np.isin(obs.peer_node, list(pos)))
+    robot_of = {n.id: rid for rid, r in config.robots.items() for n in r.nodes}
+    local = [robot_of[int(n)] for n in obs.local_node]
+    peer = [robot_of[int(n)] for n in obs.peer_node]
+    cross = np.array([a != b for a, b in zip(local, peer, strict=True)], dtype=bool)
+    return fit_pair_affine(
+        range_residuals(obs, pos, result.bias_m)[cross],
+        obs.range_m[cross],
+        [r for r, c in zip(local, cross, strict=True) if c],
+        [r for r, c in zip(peer, cross, strict=True) if c],
+        np.hypot(obs.pose_local_peer[cross, 0], obs.pose_local_peer[cross, 1]),
+        estimate_scale=bool(args.per_pair_affine),
+        min_span_m=args.affine_min_span,
+        loss=args.loss,
+        f_scale_m=args.f_scale,
+    )
 
 
 def _write_calibrations(out: Path, cals: dict[str, Calibration]) -> None:
@@ -323,15 +391,26 @@ def _check(args: argparse.Namespace) -> int:
     pos, bias = positions_and_biases(cals)
     known = np.isin(obs.local_node, list(pos)) & np.isin(obs.peer_node, list(pos))
     obs = obs.select(known)
-    after = range_residuals(obs, pos, bias)
+    robot_of = {n.id: rid for rid, r in config.robots.items() for n in r.nodes}
+    try:
+        table = affine_table([p for c in cals for p in c.pair_affine], robot_of)
+    except ValueError as exc:
+        print(f"error: pair_affine_corrections: {exc}", file=sys.stderr)
+        return 2
+    node_only = range_residuals(obs, pos, bias)
+    after = node_only - table.correction(obs.local_node, obs.peer_node, obs.range_m)
     report = residual_report(obs, after)
     out: dict[str, Any] = {"recording": args.recording, "after": _stats_dict(report.overall, after)}
+    if table.terms:
+        out["after_node_bias_only"] = _stats_dict(ResidualStats.of(node_only), node_only)
     nominal = {
         n.id: n.offset_m for r in config.robots.values() for n in r.nodes if n.offset_m is not None
     }
+    before = None
     if all(k in nominal for k in pos):
         before = range_residuals(obs, nominal)
         out["before"] = _stats_dict(residual_report(obs, before).overall, before)
+    out["per_robot_pair"] = _robot_pairs(obs, robot_of, before, node_only, after, table.terms)
     out["per_node"] = {str(k): _stats_dict(s) for k, s in report.per_node.items()}
     if args.per_pair:
         out["per_pair"] = {f"{a}->{b}": _stats_dict(s) for (a, b), s in report.per_pair.items()}
@@ -339,15 +418,26 @@ def _check(args: argparse.Namespace) -> int:
         print(json.dumps(out, indent=1))
         return 0
     print(f"{args.recording}: {obs.size} ranges")
-    for key in ("before", "after"):
+    labels = {
+        "before": "configured offsets, no bias",
+        "after_node_bias_only": "calibrated, per-node bias only",
+        "after": "calibrated" + (" with the pair affine terms" if table.terms else ""),
+    }
+    for key, label in labels.items():
         if key in out:
             s = out[key]
-            label = "configured offsets, no bias" if key == "before" else "calibrated"
             print(
                 f"  {key:6s} ({label}): rmse {s['rmse_m']:.4f} m, rmse(|r|<0.5 m) "
                 f"{s['rmse_below_0.5m_m']:.4f} m, median |r| {s['median_abs_m']:.4f} m, "
                 f"mean {s['mean_m']:+.4f} m"
             )
+    print("  robot pair        n  scale     offset_m  rmse before / node bias / after (m)")
+    for key, p in out["per_robot_pair"].items():
+        rm = [p[k]["rmse_m"] if k in p else float("nan") for k in ("before", "node_bias", "after")]
+        print(
+            f"  {key:12s} {p['n']:7d} {p['range_scale']:+.5f} {p['range_offset_m']:+8.4f}   "
+            f"{rm[0]:.4f} / {rm[1]:.4f} / {rm[2]:.4f}"
+        )
     print("  node      n   mean_m   rmse_m  median_abs_m")
     for k, s in sorted(report.per_node.items()):
         print(f"  {k:4d} {s.n:6d} {s.mean_m:+8.4f} {s.rmse_m:8.4f} {s.median_abs_m:8.4f}")
@@ -358,6 +448,32 @@ def _check(args: argparse.Namespace) -> int:
                 f"  {a:3d}->{b:<3d} {s.n:6d} {s.mean_m:+8.4f} {s.rmse_m:8.4f} {s.median_abs_m:8.4f}"
             )
     return 0
+
+
+def _robot_pairs(
+    obs: RangeObservations,
+    robot_of: Mapping[int, str],
+    before: np.ndarray | None,
+    node_only: np.ndarray,
+    after: np.ndarray,
+    terms: Mapping[tuple[str, str], tuple[float, float]],
+) -> dict[str, Any]:
+    """Residual statistics per undirected robot pair, with its affine term (0 if none)."""
+    pairs = [
+        pair_key(robot_of[int(a)], robot_of[int(b)])
+        for a, b in zip(obs.local_node, obs.peer_node, strict=True)
+    ]
+    out: dict[str, Any] = {}
+    for pair in sorted(set(pairs)):
+        m = np.array([p == pair for p in pairs], dtype=bool)
+        scale, offset = terms.get(pair, (0.0, 0.0))
+        entry: dict[str, Any] = {"n": int(m.sum()), "range_scale": scale, "range_offset_m": offset}
+        if before is not None:
+            entry["before"] = _stats_dict(ResidualStats.of(before[m]), before[m])
+        entry["node_bias"] = _stats_dict(ResidualStats.of(node_only[m]), node_only[m])
+        entry["after"] = _stats_dict(ResidualStats.of(after[m]), after[m])
+        out[f"{pair[0]}-{pair[1]}"] = entry
+    return out
 
 
 def _record(args: argparse.Namespace) -> int:
@@ -444,6 +560,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=float,
         default=DEFAULT_MAX_STD_M,
         help="refuse a solve whose offset or bias std exceeds this (m)",
+    )
+    pair = sol.add_mutually_exclusive_group()
+    pair.add_argument(
+        "--per-pair-affine",
+        action="store_true",
+        help="static: also fit r − (a·r + c) per robot pair on the per-node residuals",
+    )
+    pair.add_argument(
+        "--per-pair-offset",
+        action="store_true",
+        help="static: also fit a constant c per robot pair (a = 0) on the per-node residuals",
+    )
+    sol.add_argument(
+        "--affine-from",
+        nargs="+",
+        help="fit the pair correction on these recordings (default: the solve's rows)",
+    )
+    sol.add_argument(
+        "--affine-min-span",
+        type=float,
+        default=DEFAULT_MIN_SPAN_M,
+        help="refuse a range scale when the robot-centre distance spans less (m)",
     )
     sol.set_defaults(func=_solve)
 
