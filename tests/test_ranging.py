@@ -20,9 +20,11 @@ from runtime.estimator.bias import (
 from runtime.estimator.crlb import all_pairs, crlb_covariance, square_layout
 from runtime.estimator.ranging import (
     RangingOptions,
+    RangingProblem,
     RangingQuality,
     index_ranges,
     solve_relative_pose,
+    solve_relative_poses,
 )
 from runtime.geometry import between, node_ranges, wrap_angle
 
@@ -85,7 +87,7 @@ def test_cold_init_finds_global_optimum_murp_hexagon_with_height_difference():
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])
 def test_cold_init_reaches_the_basin_of_the_truth_with_noise(loss):
     # With noise the optimum is unknown, but the cold start must do at least as well as LM
-    # started from the true pose.
+    # started from the true pose (to the solver's tolerance: a 1 mm / 1 mrad last step).
     rng = np.random.default_rng(9)
     opt = RangingOptions(loss=loss)
     for n in range(60):
@@ -99,7 +101,7 @@ def test_cold_init_reaches_the_basin_of_the_truth_with_noise(loss):
         r = node_ranges(truth, ni, nj, ii, jj) + rng.normal(0.0, 0.1, ii.size)
         cold = solve_relative_pose(ni, nj, ii, jj, r, 0.1, options=opt)
         from_truth = solve_relative_pose(ni, nj, ii, jj, r, 0.1, initial_guess=truth, options=opt)
-        assert cold.cost <= from_truth.cost + 1e-6
+        assert cold.cost <= from_truth.cost * (1.0 + 1e-5)
 
 
 def test_cold_init_from_a_few_ranges_only():
@@ -399,3 +401,39 @@ def test_murp_trial13_pair_2_3_per_epoch_solve():
     corrected = np.mean(errors["bias"], axis=0)
     assert raw[0] < 0.6 and math.degrees(raw[1]) < 10.0
     assert corrected[0] < raw[0]
+
+
+def test_batched_solves_match_single_solves_and_isolate_bad_problems():
+    # Several pairs in one call: same results as one by one, whatever the others contain
+    # (a warm start in the wrong half-plane, too few ranges, different lengths).
+    rng = np.random.default_rng(21)
+    problems, truths = [], []
+    ni, nj = square_layout(0.5, 0.3), hexagon(0.5)
+    ii, jj = all_pairs(4, 6)
+    for n in range(6):
+        keep = rng.random(ii.size) < (0.2 if n == 4 else 0.8)
+        truth = random_pose(rng, 2.0, 12.0)
+        r = node_ranges(truth, ni, nj, ii, jj) + rng.normal(0.0, 0.1, ii.size)
+        guess = truth + rng.normal(0.0, 0.2, 3)
+        if n == 2:
+            guess = np.array([-truth[0], -truth[1], truth[2] + np.pi])
+        problems.append(RangingProblem(ni, nj, ii[keep], jj[keep], r[keep], 0.1, guess))
+        truths.append(truth)
+    problems.append(RangingProblem(ni, nj, ii[:2], jj[:2], r[:2], 0.1, truths[0]))
+    batched = solve_relative_poses(problems)
+    assert batched[-1].pose is None and batched[-1].flags & RangingQuality.TOO_FEW_RANGES
+    assert pose_error(batched[2].pose, truths[2])[0] < 0.5
+    for p, b in zip(problems, batched, strict=True):
+        one = solve_relative_pose(
+            p.nodes_i,
+            p.nodes_j,
+            p.idx_i,
+            p.idx_j,
+            p.ranges_m,
+            p.sigma_m,
+            initial_guess=p.initial_guess,
+        )
+        assert b.flags == one.flags and b.n_ranges == one.n_ranges
+        if one.pose is not None:
+            np.testing.assert_allclose(b.pose, one.pose, atol=1e-9)
+            np.testing.assert_allclose(b.covariance, one.covariance, rtol=1e-9)

@@ -35,8 +35,9 @@ from runtime.estimator.particles import RelativeParticleFilter
 from runtime.estimator.range_pf import RangeParticleFilter
 from runtime.estimator.ranging import (
     RangingOptions,
+    RangingProblem,
     RangingQuality,
-    solve_relative_pose,
+    solve_relative_poses,
 )
 from runtime.estimator.tight_window import PairRanges, TightWindowEstimator
 from runtime.estimator.window import Constraint, RelativeEstimate, SlidingWindowEstimator
@@ -262,6 +263,8 @@ class Pipeline:
         pair_ranges: list[PairRanges] = []
         ranged: set[tuple[str, str]] = set()
         sigma = self.options.range_sigma_m
+        solved: list[tuple[str, str]] = []
+        problems: list[RangingProblem] = []
         for pair in self.pairs:
             batch = epoch.ranges.get(pair)
             if batch is None:
@@ -283,24 +286,22 @@ class Pipeline:
             pair_ranges.append(
                 PairRanges(a, b, ra.positions, rb.positions, idx_a, idx_b, ranges, sigma)
             )
-            result = solve_relative_pose(
-                ra.positions,
-                rb.positions,
-                idx_a,
-                idx_b,
-                ranges,
-                sigma,
-                initial_guess=self._last.get(pair),
-                options=self.options.ranging,
+            solved.append(pair)
+            problems.append(
+                RangingProblem(
+                    ra.positions, rb.positions, idx_a, idx_b, ranges, sigma, self._last.get(pair)
+                )
             )
+        results = solve_relative_poses(problems, self.options.ranging) if problems else []
+        for (a, b), result in zip(solved, results, strict=True):
             flags = _flag_names(result.flags)
             for name in flags:
                 self.counters[f"ranging_{name}"] += 1
             if result.pose is None:
                 continue
-            ranged.add(pair)
+            ranged.add((a, b))
             if self._window is None:
-                self._last[pair] = result.pose
+                self._last[(a, b)] = result.pose
             if "ranging" in self.options.stages:
                 cov = tuple(result.covariance.ravel().tolist())
                 x, y, theta = result.pose.tolist()

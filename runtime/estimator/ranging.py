@@ -11,6 +11,7 @@ no I/O, no clock, no randomness. See docs/method.md.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntFlag
 from typing import Literal
@@ -47,7 +48,9 @@ class RangingOptions:
     loss_scale: float = 2.0  # k of the loss, in units of σ
     max_range_m: float = 100.0
     max_iterations: int = 50
-    step_tolerance: float = 1e-6  # on max |δ| (m, rad)
+    # On max |δ| (m, rad). IRLS converges linearly (each step about a tenth of the last), so
+    # stopping at a 1 mm / 1 mrad step leaves about 0.1 mm: far below the ranging noise.
+    step_tolerance: float = 1e-3
     ill_conditioned_threshold: float = 1e6
     outlier_sigma: float = 4.0
     warm_restart_sigma: float = 3.0  # RMS standardized residual that triggers the cold init
@@ -103,19 +106,6 @@ class _Problem:
         self.w_sigma = inv_sigma
         self.n = r.size
 
-    def residuals(self, pose: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Standardized residuals u = (r − d(x))/σ of Eq. 1 and the Jacobian (3, M) of d/σ."""
-        rot = self.b * complex(math.cos(pose[2]), math.sin(pose[2]))
-        delta = rot - (self.a - complex(pose[0], pose[1]))
-        d = np.sqrt((delta * delta.conj()).real + self.dz2)
-        g = self.w_sigma / np.maximum(d, 1e-12)
-        jac = np.empty((3, self.n))
-        dg = delta * g
-        jac[0] = dg.real
-        jac[1] = dg.imag
-        jac[2] = (dg * rot.conj()).imag
-        return (self.r - d) * self.w_sigma, jac
-
     def costs(self, poses: FloatArray, loss: str, k: float) -> FloatArray:
         """Robust cost of a stack of poses (P, 3), vectorized (for the cold-init grid)."""
         e = np.exp(1j * poses[:, 2])[:, None]
@@ -123,6 +113,37 @@ class _Problem:
         delta = e * self.b + t - self.a
         u = (self.r - np.sqrt((delta * delta.conj()).real + self.dz2)) * self.w_sigma
         return _rho(u, loss, k).sum(axis=-1)
+
+
+class _Batch:
+    """P problems of Eq. 1 stacked and zero-padded to a common length M (padding: σ⁻¹ = 0)."""
+
+    __slots__ = ("a", "b", "dz2", "r", "w")
+
+    def __init__(self, problems: Sequence[_Problem]) -> None:
+        m = max(p.n for p in problems)
+        size = (len(problems), m)
+        self.a = np.zeros(size, dtype=complex)
+        self.b = np.zeros(size, dtype=complex)
+        self.dz2 = np.ones(size)
+        self.r = np.zeros(size)
+        self.w = np.zeros(size)
+        for row, p in enumerate(problems):
+            n = p.n
+            self.a[row, :n], self.b[row, :n], self.dz2[row, :n] = p.a, p.b, p.dz2
+            self.r[row, :n], self.w[row, :n] = p.r, p.w_sigma
+
+    def residuals(self, poses: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Standardized residuals u = (r − d(x))/σ (P, M) and the Jacobian of d/σ (P, 3, M)."""
+        rot = self.b * np.exp(1j * poses[:, 2])[:, None]
+        delta = rot + ((poses[:, 0] + 1j * poses[:, 1])[:, None] - self.a)
+        d = np.sqrt(delta.real**2 + delta.imag**2 + self.dz2)
+        dg = delta * (self.w / np.maximum(d, 1e-12))
+        jac = np.empty((poses.shape[0], 3, d.shape[1]))
+        jac[:, 0] = dg.real
+        jac[:, 1] = dg.imag
+        jac[:, 2] = (dg * rot.conj()).imag
+        return (self.r - d) * self.w, jac
 
 
 def _rho(u: FloatArray, loss: str, k: float) -> FloatArray:
@@ -145,36 +166,36 @@ def _weights(u: FloatArray, loss: str, k: float) -> FloatArray:
     return np.ones_like(u)
 
 
-def _solve3(h: list[list[float]], g: list[float], lam: float) -> tuple[float, float, float] | None:
-    """Solve (h + lam·diag(h))·x = g for a 3×3 symmetric h by Cholesky (scalar code).
+def _normal_equations(
+    u: FloatArray, jac: FloatArray, loss: str, k: float
+) -> tuple[FloatArray, FloatArray]:
+    """IRLS information JᵀWJ (P, 3, 3) and gradient JᵀWu (P, 3)."""
+    jw = jac * _weights(u, loss, k)[:, None, :]
+    return jw @ jac.transpose(0, 2, 1), (jw @ u[:, :, None])[:, :, 0]
 
-    Returns None when the damped matrix is not positive definite.
+
+def _solve3(h: FloatArray, g: FloatArray, lam: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Solve (h + lam·diag(h))·x = g for P symmetric 3×3 h (LAPACK, batched).
+
+    Returns the steps (P, 3) and which damped systems were solvable (others: a zero step).
     """
-    (a00, a01, a02), (_, a11, a12), (_, _, a22) = h
-    b0, b1, b2 = g
-    a00 += lam * max(a00, 1e-12)
-    a11 += lam * max(a11, 1e-12)
-    a22 += lam * max(a22, 1e-12)
-    if a00 <= 0.0:
-        return None
-    l00 = math.sqrt(a00)
-    l10, l20 = a01 / l00, a02 / l00
-    t = a11 - l10 * l10
-    if t <= 0.0:
-        return None
-    l11 = math.sqrt(t)
-    l21 = (a12 - l20 * l10) / l11
-    t = a22 - l20 * l20 - l21 * l21
-    if t <= 0.0:
-        return None
-    l22 = math.sqrt(t)
-    y0 = b0 / l00
-    y1 = (b1 - l10 * y0) / l11
-    y2 = (b2 - l20 * y0 - l21 * y1) / l22
-    x2 = y2 / l22
-    x1 = (y1 - l21 * x2) / l11
-    x0 = (y0 - l10 * x1 - l20 * x2) / l00
-    return x0, x1, x2
+    diag = np.einsum("pii->pi", h)
+    damped = h + (lam[:, None] * np.maximum(diag, 1e-12))[:, :, None] * _EYE3
+    try:
+        step = np.linalg.solve(damped, g[:, :, None])[:, :, 0]
+    except np.linalg.LinAlgError:  # a singular system somewhere in the batch: one by one
+        step = np.zeros_like(g)
+        for row in range(g.shape[0]):
+            try:
+                step[row] = np.linalg.solve(damped[row], g[row])
+            except np.linalg.LinAlgError:
+                step[row] = np.nan
+    ok = np.isfinite(step).all(axis=1)
+    step[~ok] = 0.0
+    return step, ok
+
+
+_EYE3 = np.eye(3)
 
 
 @dataclass(frozen=True, slots=True)
@@ -184,43 +205,61 @@ class _Fit:
     iterations: int
     converged: bool
     u: FloatArray  # standardized residuals at pose
-    jac: FloatArray  # (3, M) Jacobian of d/σ at pose (before the final angle wrap)
+    info: FloatArray  # (3, 3) IRLS information JᵀWJ at pose
 
 
-def _levenberg_marquardt(prob: _Problem, pose0: FloatArray, opt: RangingOptions) -> _Fit:
-    """Minimize Σρ(u) of Eq. 1 from pose0 by IRLS-weighted Levenberg-Marquardt."""
+def _levenberg_marquardt(
+    problems: Sequence[_Problem], poses0: FloatArray, opt: RangingOptions
+) -> list[_Fit]:
+    """Minimize Σρ(u) of Eq. 1 for P problems at once, from poses0 (P, 3), by IRLS-weighted
+    Levenberg-Marquardt with a damping factor per problem."""
     loss, k = opt.loss, opt.loss_scale
-    pose = np.array(pose0, dtype=float)
-    u, jac = prob.residuals(pose)
-    cost = float(_rho(u, loss, k).sum())
-    lam = 1e-6
-    for it in range(1, opt.max_iterations + 1):
-        jw = jac * _weights(u, loss, k)
-        h = (jw @ jac.T).tolist()
-        g = (jw @ u).tolist()
-        while True:
-            step = _solve3(h, g, lam)
-            if step is not None:
-                cand = pose + step
-                u_new, jac_new = prob.residuals(cand)
-                cost_new = float(_rho(u_new, loss, k).sum())
-                if cost_new <= cost:
-                    break
-            lam *= 10.0
-            if lam > 1e12:
-                return _Fit(_wrapped(pose), cost, it, step is not None, u, jac)
-        small = max(abs(step[0]), abs(step[1]), abs(step[2])) < opt.step_tolerance
+    batch = _Batch(problems)
+    pose = np.array(poses0, dtype=float).reshape(-1, 3)
+    n = pose.shape[0]
+    u, jac = batch.residuals(pose)
+    cost = _rho(u, loss, k).sum(axis=1)
+    h, g = _normal_equations(u, jac, loss, k)
+    lam = np.full(n, 1e-6)
+    iterations = np.zeros(n, dtype=int)
+    converged = np.zeros(n, dtype=bool)
+    active = np.ones(n, dtype=bool)
+    while active.any():
+        step, ok = _solve3(h, g, lam)
+        cand = pose + step
+        u_new, jac_new = batch.residuals(cand)
+        cost_new = _rho(u_new, loss, k).sum(axis=1)
+        acc = active & ok & (cost_new <= cost)
+        rej = active & ~acc
         decrease = cost - cost_new
-        pose, u, jac, cost = cand, u_new, jac_new, cost_new
-        lam = max(lam * 0.1, 1e-9)
-        if small or decrease <= 1e-8 * cost:
-            return _Fit(_wrapped(pose), cost, it, True, u, jac)
-    return _Fit(_wrapped(pose), cost, opt.max_iterations, False, u, jac)
-
-
-def _wrapped(pose: FloatArray) -> FloatArray:
-    pose[2] = float(wrap_angle(pose[2]))
-    return pose
+        if acc.all():
+            pose, u, jac, cost = cand, u_new, jac_new, cost_new
+        else:
+            pose[acc], u[acc], jac[acc] = cand[acc], u_new[acc], jac_new[acc]
+            cost[acc] = cost_new[acc]
+        iterations += acc
+        lam = np.where(acc, np.maximum(lam * 0.1, 1e-9), np.where(rej, lam * 10.0, lam))
+        small = np.abs(step).max(axis=1) < opt.step_tolerance
+        done = acc & (small | (decrease <= 1e-8 * cost))
+        gave_up = rej & (lam > 1e12)
+        converged |= done | (gave_up & ok)
+        active &= ~(done | gave_up | (iterations >= opt.max_iterations))
+        if acc.all():
+            h, g = _normal_equations(u, jac, loss, k)
+        elif acc.any():
+            h[acc], g[acc] = _normal_equations(u[acc], jac[acc], loss, k)
+    pose[:, 2] = wrap_angle(pose[:, 2])
+    return [
+        _Fit(
+            pose[row],
+            float(cost[row]),
+            int(iterations[row]),
+            bool(converged[row]),
+            u[row, : p.n],
+            h[row],
+        )
+        for row, p in enumerate(problems)
+    ]
 
 
 def _multilaterate(
@@ -358,12 +397,8 @@ def _cold_start(
             chosen.append(cand)
             if len(chosen) >= opt.refine_candidates:
                 break
-    fits: list[_Fit] = []
-    iterations = 0
-    for cand in chosen:
-        fit = _levenberg_marquardt(prob, cand, opt)
-        iterations += fit.iterations
-        fits.append(fit)
+    fits = _levenberg_marquardt([prob] * len(chosen), np.asarray(chosen), opt)
+    iterations = sum(f.iterations for f in fits)
     fits.sort(key=lambda f: f.cost)
     best = fits[0]
     runner = next((f for f in fits[1:] if _distinct(f.pose, best.pose)), None)
@@ -445,36 +480,42 @@ def _inverse3(m: list[list[float]]) -> FloatArray:
     return np.array([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]) / det
 
 
-def solve_relative_pose(
-    nodes_i: ArrayLike,
-    nodes_j: ArrayLike,
-    idx_i: ArrayLike,
-    idx_j: ArrayLike,
-    ranges_m: ArrayLike,
-    sigma_m: float | ArrayLike = 0.1,
-    *,
-    initial_guess: ArrayLike | None = None,
-    options: RangingOptions = DEFAULT_OPTIONS,
-) -> RelativePoseResult:
-    """Solve Eq. 1 for T_i_j from the ranges of one epoch; never raises on bad ranges.
+@dataclass(frozen=True, slots=True)
+class RangingProblem:
+    """The input of one solve of Eq. 1 (see :func:`solve_relative_pose` for the fields)."""
 
-    ``nodes_i`` (K, 3), ``nodes_j`` (L, 3): node positions in each body frame, z from the
-    floor. Range m is between node ``idx_i[m]`` of robot i and ``idx_j[m]`` of robot j,
-    whichever of them measured it (see :func:`index_ranges`); ``sigma_m`` is a scalar or
-    per-range standard deviation. NaN, non-positive or beyond-``max_range_m`` ranges, bad
-    sigmas and out-of-range indices are dropped and counted. ``initial_guess`` (x, y, θ) warm
-    starts the solve; when the warm solve ends with an RMS standardized residual above
-    ``warm_restart_sigma`` the cold initialisation is tried and the lower cost kept.
-    Mismatched array lengths are a programming error and raise ``ValueError``.
-    """
-    opt = options
-    ni = np.asarray(nodes_i, dtype=float).reshape(-1, 3)
-    nj = np.asarray(nodes_j, dtype=float).reshape(-1, 3)
-    ii = np.asarray(idx_i).ravel()
-    jj = np.asarray(idx_j).ravel()
-    r = np.asarray(ranges_m, dtype=float).ravel()
+    nodes_i: ArrayLike
+    nodes_j: ArrayLike
+    idx_i: ArrayLike
+    idx_j: ArrayLike
+    ranges_m: ArrayLike
+    sigma_m: float | ArrayLike = 0.1
+    initial_guess: ArrayLike | None = None
+
+
+@dataclass(slots=True)
+class _Prepared:
+    """A validated problem: the valid ranges gathered, the drop count and flags so far."""
+
+    prob: _Problem
+    nodes_i: FloatArray
+    nodes_j: FloatArray
+    idx_i: IntArray
+    idx_j: IntArray
+    guess: FloatArray | None
+    n_dropped: int
+    flags: RangingQuality
+
+
+def _prepare(p: RangingProblem, opt: RangingOptions) -> _Prepared | RelativePoseResult:
+    """Validate one problem; a result (TOO_FEW_RANGES) when no solve is possible."""
+    ni = np.asarray(p.nodes_i, dtype=float).reshape(-1, 3)
+    nj = np.asarray(p.nodes_j, dtype=float).reshape(-1, 3)
+    ii = np.asarray(p.idx_i).ravel()
+    jj = np.asarray(p.idx_j).ravel()
+    r = np.asarray(p.ranges_m, dtype=float).ravel()
     m_all = r.size
-    sig = np.asarray(sigma_m, dtype=float).ravel()
+    sig = np.asarray(p.sigma_m, dtype=float).ravel()
     if not (ii.size == jj.size == m_all) or sig.size not in (1, m_all):
         raise ValueError(
             f"solve_relative_pose: idx_i ({ii.size}), idx_j ({jj.size}), ranges_m ({m_all}) "
@@ -500,35 +541,88 @@ def solve_relative_pose(
     n_dropped = int(m_all - valid.sum())
     if n_dropped:
         flags |= RangingQuality.INVALID_RANGES_DROPPED
-    ii, jj = ii[valid].astype(np.intp), jj[valid].astype(np.intp)
-    r, sig = r[valid], sig[valid]
-    n = int(r.size)
-    if n < 3:
+        ii, jj, r, sig = ii[valid], jj[valid], r[valid], sig[valid]
+    ii, jj = ii.astype(np.intp, copy=False), jj.astype(np.intp, copy=False)
+    if r.size < 3:
+        nan = math.nan
+        flags |= RangingQuality.TOO_FEW_RANGES
         return RelativePoseResult(
             None,
             np.full((3, 3), np.inf),
-            math.nan,
-            math.nan,
-            math.nan,
-            n,
+            nan,
+            nan,
+            nan,
+            int(r.size),
             n_dropped,
             0,
             0,
             math.inf,
-            flags | RangingQuality.TOO_FEW_RANGES,
+            flags,
         )
+    guess = None if p.initial_guess is None else np.asarray(p.initial_guess, float).ravel()
+    if guess is not None and not (guess.size == 3 and np.all(np.isfinite(guess))):
+        guess = None
     prob = _Problem(ni[ii], nj[jj], r, 1.0 / sig)
+    return _Prepared(prob, ni, nj, ii, jj, guess, n_dropped, flags)
 
-    fit: _Fit | None = None
+
+def solve_relative_pose(
+    nodes_i: ArrayLike,
+    nodes_j: ArrayLike,
+    idx_i: ArrayLike,
+    idx_j: ArrayLike,
+    ranges_m: ArrayLike,
+    sigma_m: float | ArrayLike = 0.1,
+    *,
+    initial_guess: ArrayLike | None = None,
+    options: RangingOptions = DEFAULT_OPTIONS,
+) -> RelativePoseResult:
+    """Solve Eq. 1 for T_i_j from the ranges of one epoch; never raises on bad ranges.
+
+    ``nodes_i`` (K, 3), ``nodes_j`` (L, 3): node positions in each body frame, z from the
+    floor. Range m is between node ``idx_i[m]`` of robot i and ``idx_j[m]`` of robot j,
+    whichever of them measured it (see :func:`index_ranges`); ``sigma_m`` is a scalar or
+    per-range standard deviation. NaN, non-positive or beyond-``max_range_m`` ranges, bad
+    sigmas and out-of-range indices are dropped and counted. ``initial_guess`` (x, y, θ) warm
+    starts the solve; when the warm solve ends with an RMS standardized residual above
+    ``warm_restart_sigma`` the cold initialisation is tried and the lower cost kept.
+    Mismatched array lengths are a programming error and raise ``ValueError``.
+    """
+    problem = RangingProblem(nodes_i, nodes_j, idx_i, idx_j, ranges_m, sigma_m, initial_guess)
+    return solve_relative_poses([problem], options)[0]
+
+
+def solve_relative_poses(
+    problems: Sequence[RangingProblem], options: RangingOptions = DEFAULT_OPTIONS
+) -> list[RelativePoseResult]:
+    """:func:`solve_relative_pose` for several problems (e.g. every robot pair of an epoch).
+
+    The warm-started solves run as one vectorized Levenberg-Marquardt over all problems;
+    a problem whose warm solve fits badly falls back to its own cold initialisation.
+    """
+    opt = options
+    prepared = [_prepare(p, opt) for p in problems]
+    warm = [k for k, p in enumerate(prepared) if isinstance(p, _Prepared) and p.guess is not None]
+    fits: dict[int, _Fit] = {}
+    if warm:
+        guesses = np.array([prepared[k].guess for k in warm])
+        solved = _levenberg_marquardt([prepared[k].prob for k in warm], guesses, opt)
+        fits = dict(zip(warm, solved, strict=True))
+    out: list[RelativePoseResult] = []
+    for k, p in enumerate(prepared):
+        out.append(p if isinstance(p, RelativePoseResult) else _finish(p, fits.get(k), opt))
+    return out
+
+
+def _finish(p: _Prepared, fit: _Fit | None, opt: RangingOptions) -> RelativePoseResult:
+    """Cold start where needed, then covariance from the Jacobian, flags and statistics."""
+    flags, prob = p.flags, p.prob
+    n = prob.n
     runner: _Fit | None = None
-    iterations = 0
-    guess = None if initial_guess is None else np.asarray(initial_guess, dtype=float).ravel()
-    if guess is not None and guess.size == 3 and np.all(np.isfinite(guess)):
-        fit = _levenberg_marquardt(prob, guess, opt)
+    if fit is not None:
         iterations = fit.iterations
-        u = fit.u
-        if math.sqrt(float(u @ u) / n) > opt.warm_restart_sigma or not fit.converged:
-            cold, runner, it_cold = _cold_start(prob, ni, nj, ii, jj, opt)
+        if math.sqrt(float(fit.u @ fit.u) / n) > opt.warm_restart_sigma or not fit.converged:
+            cold, runner, it_cold = _cold_start(prob, p.nodes_i, p.nodes_j, p.idx_i, p.idx_j, opt)
             iterations += it_cold
             if cold.cost < fit.cost - 1e-9 and _distinct(cold.pose, fit.pose):
                 flags |= RangingQuality.WARM_START_REJECTED | RangingQuality.NO_PRIOR_INIT
@@ -537,13 +631,13 @@ def solve_relative_pose(
                 runner = cold if _distinct(cold.pose, fit.pose) else runner
     else:
         flags |= RangingQuality.NO_PRIOR_INIT
-        fit, runner, iterations = _cold_start(prob, ni, nj, ii, jj, opt)
+        fit, runner, iterations = _cold_start(prob, p.nodes_i, p.nodes_j, p.idx_i, p.idx_j, opt)
     if not fit.converged:
         flags |= RangingQuality.NOT_CONVERGED
 
-    u, jac = fit.u, fit.jac
+    u = fit.u
     chi2 = float(u @ u)
-    info = ((jac * _weights(u, opt.loss, opt.loss_scale)) @ jac.T).tolist()
+    info = fit.info.tolist()
     cond = _scaled_condition(info)
     if cond > opt.ill_conditioned_threshold:
         flags |= RangingQuality.ILL_CONDITIONED
@@ -567,7 +661,7 @@ def solve_relative_pose(
         chi2,
         math.sqrt(float(resid_m @ resid_m) / n),
         n,
-        n_dropped,
+        p.n_dropped,
         n_out,
         iterations,
         cond,
