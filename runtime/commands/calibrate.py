@@ -14,13 +14,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from calibration.affine import (
-    DEFAULT_MIN_SPAN_M,
-    PairAffine,
-    affine_table,
-    fit_pair_affine,
-    pair_key,
-)
+from calibration.affine import DEFAULT_MIN_SPAN_M, PairAffine, affine_table, pair_key
 from calibration.check import (
     ResidualStats,
     calibrations_from_result,
@@ -38,13 +32,13 @@ from calibration.files import (
     save_calibration,
     stamp,
 )
+from calibration.joint import solve_with_pair_affine
 from calibration.methods import solve_intra_robot, solve_rotation
 from calibration.problem import config_problem
 from calibration.record import DEFAULT_PROMPT, record_session
 from calibration.sessions import median_per_group, rotation_rows, session_observations
 from calibration.solve import (
     DEFAULT_MAX_STD_M,
-    CalibrationResult,
     IdentifiabilityError,
     RangeObservations,
     concat_observations,
@@ -123,9 +117,27 @@ def _solve(args: argparse.Namespace) -> int:
             estimate_offsets=not args.fix_offsets,
             estimate_bias=not args.no_bias,
         )
-        result = solve_static_session(
-            obs, problem, loss=args.loss, f_scale_m=args.f_scale, max_std_m=args.max_std
-        )
+        affine: dict[tuple[str, str], PairAffine] = {}
+        if args.per_pair_affine or args.per_pair_offset:
+            affine_obs = (
+                _read(args.affine_from, args.config, False)[1] if args.affine_from else None
+            )
+            result, affine, fits = solve_with_pair_affine(
+                obs,
+                problem,
+                {n.id: rid for rid, r in config.robots.items() for n in r.nodes},
+                affine_obs=affine_obs,
+                estimate_scale=bool(args.per_pair_affine),
+                min_span_m=args.affine_min_span,
+                loss=args.loss,
+                f_scale_m=args.f_scale,
+                max_std_m=args.max_std,
+            )
+            lines.append(f"per-node solve and pair fit alternated: {fits} pair fits")
+        else:
+            result = solve_static_session(
+                obs, problem, loss=args.loss, f_scale_m=args.f_scale, max_std_m=args.max_std
+            )
     except IdentifiabilityError as exc:
         print(f"error: cannot calibrate: {exc}", file=sys.stderr)
         return 3
@@ -139,16 +151,7 @@ def _solve(args: argparse.Namespace) -> int:
     )
     if args.shared_layout:
         method += ", layout shared by all robots"
-    affine: dict[tuple[str, str], PairAffine] = {}
-    if args.per_pair_affine or args.per_pair_offset:
-        try:
-            affine = _fit_affine(args, config, obs, result, problem.z_offset_m)
-        except IdentifiabilityError as exc:
-            print(f"error: cannot calibrate the pair affine correction: {exc}", file=sys.stderr)
-            return 3
-        except (ConfigError, RecordingError, ValueError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+    if affine:
         method += ", per-robot-pair " + ("affine" if args.per_pair_affine else "offset")
         if args.affine_from:
             method += " from " + ", ".join(args.affine_from)
@@ -183,38 +186,6 @@ def _solve(args: argparse.Namespace) -> int:
         f" {result.n_samples} rows; per pair in {Path(args.out) / 'residuals.csv'}"
     )
     return 0
-
-
-def _fit_affine(
-    args: argparse.Namespace,
-    config: FleetConfig,
-    obs: RangeObservations,
-    result: CalibrationResult,
-    z_offset_m: Mapping[int, float],
-) -> dict[tuple[str, str], PairAffine]:
-    """Fit the per-robot-pair correction on the residuals of the per-node solve, over the
-    solve's rows or over the ``--affine-from`` recordings."""
-    if args.affine_from:
-        _, obs, lines = _read(args.affine_from, args.config, static=False)
-        for line in lines:
-            print(line)
-    pos = {n: (x, y, float(z_offset_m.get(n, 0.0))) for n, (x, y) in result.offsets_xy_m.items()}
-    obs = obs.select(np.isin(obs.local_node, list(pos)) & np.isin(obs.peer_node, list(pos)))
-    robot_of = {n.id: rid for rid, r in config.robots.items() for n in r.nodes}
-    local = [robot_of[int(n)] for n in obs.local_node]
-    peer = [robot_of[int(n)] for n in obs.peer_node]
-    cross = np.array([a != b for a, b in zip(local, peer, strict=True)], dtype=bool)
-    return fit_pair_affine(
-        range_residuals(obs, pos, result.bias_m)[cross],
-        obs.range_m[cross],
-        [r for r, c in zip(local, cross, strict=True) if c],
-        [r for r, c in zip(peer, cross, strict=True) if c],
-        np.hypot(obs.pose_local_peer[cross, 0], obs.pose_local_peer[cross, 1]),
-        estimate_scale=bool(args.per_pair_affine),
-        min_span_m=args.affine_min_span,
-        loss=args.loss,
-        f_scale_m=args.f_scale,
-    )
 
 
 def _write_calibrations(out: Path, cals: dict[str, Calibration]) -> None:
