@@ -561,8 +561,8 @@ class SlidingWindowEstimator:
         self._smoother.update(graph, values, stamps)
         for _ in range(self.extra_iterations):
             self._smoother.update()
-        est = self._smoother.calculateEstimate()
-        self._estimate.update({r: _vec(est.atPose2(k)) for r, k in self._key.items()})
+        latest = self._smoother.calculateEstimatePose2  # only the newest poses: no full copy
+        self._estimate.update({r: _vec(latest(k)) for r, k in self._key.items()})
 
     def _joint_tangent_cov(self, robots: Sequence[str]) -> FloatArray:
         """Joint marginal covariance (3n, 3n) of the robots' latest poses, in their order."""
