@@ -1,11 +1,14 @@
 """The static solve alternated with the per-robot-pair affine fit.
 
 Per-node offsets and biases (:func:`calibration.solve.solve_static_session`) are solved on
-ranges corrected by the current pair terms, r − (a·r + c); the pair terms
+ranges corrected by the current pair scale, r − a·r; the pair terms a, c
 (:func:`calibration.affine.fit_pair_affine`) are refitted on the raw residuals
 r − d(C_k, T·C_l) − b_k − b_l of the new solve; repeated until the pair terms settle. A range
 scale error otherwise leaks into the offsets and biases (a 2 % scale at 1-8 m is ±7 cm of
-range), which a single pass would leave there.
+range), which a single pass would leave there. The pair constant c is not fed back: with
+three robots the node biases can absorb any three pair constants (robot-level means), so
+feeding c back would let c and the biases trade off without end when the pair terms are
+fitted on other recordings than the node solve. c is what the node biases leave.
 """
 
 from __future__ import annotations
@@ -80,11 +83,12 @@ def solve_with_pair_affine(
     loss: str = DEFAULT_LOSS,
     f_scale_m: float = DEFAULT_F_SCALE_M,
     max_std_m: float | None = DEFAULT_MAX_STD_M,
-    max_iterations: int = 5,
+    max_iterations: int = 8,
 ) -> tuple[CalibrationResult, dict[tuple[str, str], PairAffine], int]:
     """Alternate the per-node solve on ``obs`` and the pair fit on ``affine_obs`` (default
     ``obs``) until the pair terms settle; returns the last solve, the last pair fit (made on
-    that solve's residuals) and the number of pair fits. Raises
+    that solve's residuals; ``rmse_before_m`` from the first solve, without pair terms) and the
+    number of pair fits. Raises
     :class:`calibration.solve.IdentifiabilityError` as the two steps do."""
     target = obs if affine_obs is None else affine_obs
     kw = {"loss": loss, "f_scale_m": f_scale_m}
@@ -106,12 +110,21 @@ def solve_with_pair_affine(
             and abs(new[k].range_offset_m - affine[k].range_offset_m) < TOLERANCE
             for k in new
         )
+        if not affine:
+            first = new  # the per-node model alone: the "before" of every pair
         affine = new
         if settled or fits == max_iterations:
             break
-        table = affine_table(list(affine.values()), robot_of_node)
-        corr = obs.range_m - table.correction(obs.local_node, obs.peer_node, obs.range_m)
+        if not estimate_scale:
+            break
+        scale, _ = affine_table(list(affine.values()), robot_of_node).lookup(
+            obs.local_node, obs.peer_node
+        )
+        corr = obs.range_m * (1.0 - scale)
         result = solve_static_session(
             dataclasses.replace(obs, range_m=corr), problem, max_std_m=max_std_m, **kw
         )
+    affine = {
+        k: dataclasses.replace(p, rmse_before_m=first[k].rmse_before_m) for k, p in affine.items()
+    }
     return result, affine, fits

@@ -9,9 +9,13 @@ reference is the README's: body origin at the hexagon centre, antennas 1 and 6 a
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
+from calibration.affine import pair_key
+from calibration.facing import FacingPrior, row_facing_cosines
 from calibration.solve import (
     Gauge,
     RangeObservations,
@@ -19,7 +23,10 @@ from calibration.solve import (
     concat_observations,
     make_observations,
 )
-from runtime.datasets.murp import AGENTS, ANTENNAS_PER_AGENT, MurpTrial, node_id
+from runtime.datasets.murp import AGENTS, ANTENNAS_PER_AGENT, MurpTrial, load_trial, node_id
+from runtime.estimator.bias import FacingFit, fit_facing_bias
+
+FloatArray = NDArray[np.float64]
 
 MURP_GAUGE = Gauge(slots=tuple(range(6)), origin_at_centroid=True, x_axis_slots=(0, 5))
 
@@ -78,3 +85,53 @@ def murp_problem(
         gauges=(MURP_GAUGE,),
         estimate_bias=estimate_bias,
     )
+
+
+def murp_facing_prior(
+    directory: str | Path, trials: Sequence[int], layout_xy_m: ArrayLike
+) -> tuple[FacingPrior, dict[tuple[str, str], FacingFit]]:
+    """Facing coefficients per robot pair from MURP trials' motion-capture truth.
+
+    The error of every window-mean range is the CSV's measured − true range (``i_j`` −
+    ``i_j_t``; true ranges from motion capture, independent of any layout we estimate); the
+    cosines are taken at the motion-capture poses with the antenna *directions* of
+    ``layout_xy_m`` (6 × 2, antenna 1..6). One linear fit per robot pair
+    (:func:`runtime.estimator.bias.fit_facing_bias`: intercept, mean-cos and product terms,
+    errors more than 0.5 m from the median left out). Returns the prior (robot ids "1".."3")
+    and the fits.
+    """
+    layout = np.asarray(layout_xy_m, dtype=float).reshape(ANTENNAS_PER_AGENT, 2)
+    pos = {
+        node_id(a, k + 1): (float(layout[k, 0]), float(layout[k, 1]), 0.0)
+        for a in AGENTS
+        for k in range(ANTENNAS_PER_AGENT)
+    }
+    errs: dict[tuple[str, str], list[tuple[FloatArray, FloatArray, FloatArray]]] = {}
+    for t in trials:
+        trial = load_trial(directory, t)
+        for a in AGENTS:
+            for b in AGENTS:
+                if a == b:
+                    continue
+                local, peer, meas = trial.directed_ranges(a, b)
+                _, _, true = trial.directed_ranges(a, b, true=True)
+                n = trial.n_windows
+                obs = make_observations(
+                    np.tile(local, n),
+                    np.tile(peer, n),
+                    (meas - true).ravel(),
+                    np.repeat(trial.truth(a, b), local.size, axis=0),
+                    np.repeat(trial.heights_m[b - 1] - trial.heights_m[a - 1], local.size),
+                )
+                ca, cb = row_facing_cosines(obs, pos)
+                errs.setdefault(pair_key(str(a), str(b)), []).append((ca, cb, obs.range_m))
+    fits: dict[tuple[str, str], FacingFit] = {}
+    for key, parts in sorted(errs.items()):
+        ca, cb, e = (np.concatenate([p[i] for p in parts]) for i in range(3))
+        fits[key] = fit_facing_bias(ca, cb, e)
+    source = (
+        f"MURP trials {', '.join(f'{t:02d}' for t in trials)} ({directory}): measured - "
+        "motion-capture true range per window, cosines at the motion-capture poses with the "
+        "antenna directions " + np.array2string(layout, precision=3, separator=",")
+    )
+    return FacingPrior({k: f.facing for k, f in fits.items()}, source.replace("\n", "")), fits

@@ -102,7 +102,7 @@ def test_joint_solve_recovers_known_affine_and_offsets() -> None:
     nodes = tuple(ROBOT_OF)
     problem = StaticProblem(nodes=nodes, initial_xy_m={n: (0.0, 0.0) for n in nodes})
     result, fits, n_fits = solve_with_pair_affine(obs, problem, ROBOT_OF)
-    assert 2 <= n_fits <= 5
+    assert 2 <= n_fits <= 8
     for key, (a, _) in AFFINE.items():
         assert fits[key].range_scale == pytest.approx(a, abs=1e-3), key
     worst = max(np.hypot(*np.subtract(result.offsets_xy_m[n], XY[n])) for n in nodes)

@@ -22,6 +22,12 @@ from calibration.check import (
     range_residuals,
     residual_report,
 )
+from calibration.facing import (
+    FacingPriorError,
+    facing_bias,
+    load_facing_prior,
+    solve_static_with_facing,
+)
 from calibration.files import (
     Calibration,
     CalibrationError,
@@ -34,6 +40,7 @@ from calibration.files import (
 )
 from calibration.joint import solve_with_pair_affine
 from calibration.methods import solve_intra_robot, solve_rotation
+from calibration.murp import murp_facing_prior
 from calibration.problem import config_problem
 from calibration.record import DEFAULT_PROMPT, record_session
 from calibration.sessions import median_per_group, rotation_rows, session_observations
@@ -46,6 +53,7 @@ from calibration.solve import (
 )
 from drivers.recording import RecordingError, RecordingReader
 from runtime.config import ConfigError, FleetConfig, load_fleet_config, parse_fleet_config
+from runtime.datasets.murp import MurpFormatError
 
 
 def _config(reader: RecordingReader, path: str | None) -> FleetConfig:
@@ -118,14 +126,29 @@ def _solve(args: argparse.Namespace) -> int:
             estimate_bias=not args.no_bias,
         )
         affine: dict[tuple[str, str], PairAffine] = {}
-        if args.per_pair_affine or args.per_pair_offset:
+        robot_of = {n.id: rid for rid, r in config.robots.items() for n in r.nodes}
+        prior = load_facing_prior(args.facing_prior) if args.facing_prior else None
+        if prior is not None and (args.per_pair_affine or args.per_pair_offset):
+            raise ValueError("--facing-prior is not combined with the pair corrections")
+        if prior is not None:
+            result, solves = solve_static_with_facing(
+                obs,
+                problem,
+                prior,
+                robot_of,
+                loss=args.loss,
+                f_scale_m=args.f_scale,
+                max_std_m=args.max_std,
+            )
+            lines.append(f"facing prior {args.facing_prior}: {solves} solves to a fixed point")
+        elif args.per_pair_affine or args.per_pair_offset:
             affine_obs = (
                 _read(args.affine_from, args.config, False)[1] if args.affine_from else None
             )
             result, affine, fits = solve_with_pair_affine(
                 obs,
                 problem,
-                {n.id: rid for rid, r in config.robots.items() for n in r.nodes},
+                robot_of,
                 affine_obs=affine_obs,
                 estimate_scale=bool(args.per_pair_affine),
                 min_span_m=args.affine_min_span,
@@ -151,6 +174,8 @@ def _solve(args: argparse.Namespace) -> int:
     )
     if args.shared_layout:
         method += ", layout shared by all robots"
+    if prior is not None:
+        method += f", facing term from the prior {args.facing_prior} ({prior.source})"
     if affine:
         method += ", per-robot-pair " + ("affine" if args.per_pair_affine else "offset")
         if args.affine_from:
@@ -369,6 +394,13 @@ def _check(args: argparse.Namespace) -> int:
         print(f"error: pair_affine_corrections: {exc}", file=sys.stderr)
         return 2
     node_only = range_residuals(obs, pos, bias)
+    if args.facing_prior:
+        try:
+            prior = load_facing_prior(args.facing_prior)
+        except FacingPriorError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        node_only = node_only - facing_bias(obs, pos, prior, robot_of)
     after = node_only - table.correction(obs.local_node, obs.peer_node, obs.range_m)
     report = residual_report(obs, after)
     out: dict[str, Any] = {"recording": args.recording, "after": _stats_dict(report.overall, after)}
@@ -445,6 +477,28 @@ def _robot_pairs(
         entry["after"] = _stats_dict(ResidualStats.of(after[m]), after[m])
         out[f"{pair[0]}-{pair[1]}"] = entry
     return out
+
+
+def _facing_prior(args: argparse.Namespace) -> int:
+    try:
+        trials = [int(t) for t in args.trials.split(",")]
+        cal = load_calibration(args.layout_from)
+        layout = [n.offset_in_body_frame_m[:2] for n in cal.nodes]
+        if len(layout) != 6:
+            raise ValueError(f"{args.layout_from}: MURP needs 6 nodes, the file has {len(layout)}")
+        prior, fits = murp_facing_prior(args.murp, trials, layout)
+    except (CalibrationError, MurpFormatError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    Path(args.out).write_text(prior.to_yaml())
+    for (a, b), f in fits.items():
+        print(
+            f"pair {a}-{b}: mean_cos {f.facing.mean_cos_m:+.4f} m, product_cos "
+            f"{f.facing.product_cos_m:+.4f} m, intercept {f.intercepts_m[None]:+.4f} m; rms "
+            f"{f.rms_before_m:.4f} -> {f.rms_after_m:.4f} m on {f.n_used} ranges"
+        )
+    print(f"facing prior: {args.out}")
+    return 0
 
 
 def _record(args: argparse.Namespace) -> int:
@@ -554,12 +608,30 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=DEFAULT_MIN_SPAN_M,
         help="refuse a range scale when the robot-centre distance spans less (m)",
     )
+    sol.add_argument(
+        "--facing-prior",
+        help="static: facing-dependent bias per robot pair from other data (YAML) in the model",
+    )
     sol.set_defaults(func=_solve)
+
+    fac = sub.add_parser(
+        "facing-prior", help="facing-bias coefficients per robot pair from MURP mocap truth"
+    )
+    fac.add_argument("--murp", required=True, help="MURP folder (holding NN/)")
+    fac.add_argument("--trials", required=True, help="comma-separated trial numbers")
+    fac.add_argument(
+        "--layout-from",
+        required=True,
+        help="calibration YAML whose node offsets (antenna 1..6) give the antenna directions",
+    )
+    fac.add_argument("--out", required=True, help="facing prior YAML to write")
+    fac.set_defaults(func=_facing_prior)
 
     chk = sub.add_parser("check", help="residuals of a calibration per node and per pair")
     chk.add_argument("recording", help="recording with ranges and known poses")
     chk.add_argument("--config", help="fleet YAML (default: the one in the recording)")
     chk.add_argument("--calibration", nargs="+", help="calibration YAML(s) (default: config's)")
     chk.add_argument("--per-pair", action="store_true", help="also list every directed pair")
+    chk.add_argument("--facing-prior", help="also subtract this facing prior's term (YAML)")
     chk.add_argument("--json", action="store_true", help="print JSON")
     chk.set_defaults(func=_check)
