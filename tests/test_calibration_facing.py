@@ -1,0 +1,141 @@
+"""Facing-dependent bias as a prior in the static solve; prior files; the MURP prior fit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from calibration.facing import (
+    FacingPrior,
+    FacingPriorError,
+    parse_facing_prior,
+    row_facing_cosines,
+    solve_static_with_facing,
+)
+from calibration.murp import murp_facing_prior
+from calibration.solve import (
+    Gauge,
+    StaticProblem,
+    concat_observations,
+    make_observations,
+    solve_static_session,
+)
+from runtime.estimator.bias import FacingTerm, facing_cosines
+from runtime.geometry import between, node_ranges
+from tests.test_murp import synthetic  # noqa: F401  (fixture)
+
+ANGLES = np.radians([30.0, 90.0, 150.0, 210.0, 270.0, 330.0])
+LAYOUT = 0.32 * np.stack([np.cos(ANGLES), np.sin(ANGLES)], axis=1)  # antenna 1..6
+HEIGHT = {"1": 1.2, "2": 0.4, "3": 0.4}
+ROBOTS = {r: tuple(range(6 * k, 6 * k + 6)) for k, r in enumerate(HEIGHT)}
+ROBOT_OF = {n: r for r, ids in ROBOTS.items() for n in ids}
+BIAS = dict(enumerate(np.random.default_rng(4).uniform(-0.1, 0.1, 18).tolist()))
+    n: float(b)
+    for n, b in zip(range(18), np.random.default_rng(4).uniform(-0.1, 0.1, 18), strict=True)
+}
+PRIOR = FacingPrior(
+    {
+        ("1", "2"): FacingTerm(0.06, 0.0),
+        ("1", "3"): FacingTerm(0.04, 0.01),
+        ("2", "3"): FacingTerm(-0.02, 0.005),
+    },
+    "test",
+)
+
+
+def _session(rng: np.random.Generator, n_poses: int = 30):
+    """Ranges with per-node biases and the facing term, cosines from the estimator's
+    ``facing_cosines``; the three robots stand still and turn in place (as MURP 01-07)."""
+    nodes = np.c_[LAYOUT, np.zeros(6)]
+    places = {"1": (0.0, 0.0), "2": (3.0, 0.5), "3": (-1.0, 3.0)}
+    parts = []
+    for g in range(n_poses):
+        world = {r: np.r_[places[r], rng.uniform(-np.pi, np.pi)] for r in ROBOTS}
+        for ra in ROBOTS:
+            for rb in ROBOTS:
+                if ra == rb:
+                    continue
+                ii, jj = np.repeat(np.arange(6), 6), np.tile(np.arange(6), 6)
+                pose = between(world[ra], world[rb])
+                na = nodes + np.array([0.0, 0.0, HEIGHT[ra]])
+                nb = nodes + np.array([0.0, 0.0, HEIGHT[rb]])
+                d = node_ranges(pose, na, nb, ii, jj)
+                ci, cj = facing_cosines(pose, na, nb, ii, jj)
+                local, peer = np.array(ROBOTS[ra])[ii], np.array(ROBOTS[rb])[jj]
+                term = PRIOR.terms[tuple(sorted((ra, rb)))]
+                r = d + term(ci, cj) + rng.normal(0, 0.003, 36)
+                r += [BIAS[k] + BIAS[m] for k, m in zip(local, peer, strict=True)]
+                dz = HEIGHT[rb] - HEIGHT[ra]
+                parts.append(make_observations(local, peer, r, pose, dz, g))
+    return concat_observations(parts)
+
+
+def _problem() -> StaticProblem:
+    return StaticProblem(
+        nodes=tuple(range(18)),
+        initial_xy_m=dict.fromkeys(range(6), (0.0, 0.0)),
+        slot_of_node={n: n % 6 for n in range(18)},
+        gauges=(Gauge(tuple(range(6)), True, (0, 5)),),
+    )
+
+
+def test_row_cosines_match_the_estimator() -> None:
+    obs = _session(np.random.default_rng(2), n_poses=2)
+    pos = {n: (*LAYOUT[n % 6], 0.0) for n in range(18)}
+    ca, cb = row_facing_cosines(obs, pos)
+    rows = obs.group == 1
+    sub = obs.select(rows)
+    first = sub.select(np.all(sub.pose_local_peer == sub.pose_local_peer[0], axis=1))
+    na = np.c_[LAYOUT, np.zeros(6)]
+    ref_i, ref_j = facing_cosines(
+        first.pose_local_peer[0],
+        na,
+        na + np.array([0.0, 0.0, first.dz_m[0]]),
+        first.local_node % 6,
+        first.peer_node % 6,
+    )
+    mask = rows.copy()
+    mask[rows] = np.all(sub.pose_local_peer == sub.pose_local_peer[0], axis=1)
+    np.testing.assert_allclose(ca[mask], ref_i, atol=1e-12)
+    np.testing.assert_allclose(cb[mask], ref_j, atol=1e-12)
+
+
+def test_facing_prior_removes_the_radial_error() -> None:
+    obs = _session(np.random.default_rng(9))
+    plain = solve_static_session(obs, _problem())
+    radial = [np.hypot(*plain.offsets_xy_m[k]) - 0.32 for k in range(6)]
+    # the a-terms (+0.06, +0.04, -0.02) look like a radius change: ranges alone are fooled
+    assert max(abs(v) for v in radial) > 0.01
+    result, solves = solve_static_with_facing(obs, _problem(), PRIOR, ROBOT_OF)
+    assert 2 <= solves <= 10
+    for k in range(6):
+        assert np.hypot(*np.subtract(result.offsets_xy_m[k], LAYOUT[k])) < 0.005, k
+    for n in range(18):
+        assert result.bias_m[n] == pytest.approx(BIAS[n], abs=0.01)
+    assert result.rmse_m < 0.006 < plain.rmse_m
+
+
+def test_prior_file_round_trip_and_located_errors() -> None:
+    text = PRIOR.to_yaml()
+    back = parse_facing_prior(text, "p.yaml")
+    assert back.terms[("1", "3")] == FacingTerm(0.04, 0.01) and back.source == "test"
+    bad = text.replace("mean_cos_m: 0.04", "mean_cos_m: lots")
+    line = next(k for k, s in enumerate(bad.splitlines(), 1) if "lots" in s)
+    with pytest.raises(FacingPriorError, match=rf"^p\.yaml:{line}: pairs\[1\]\.mean_cos_m: "):
+        parse_facing_prior(bad, "p.yaml")
+    dup = text.replace("robot_peer: '3'\n  mean_cos_m: 0.04", "robot_peer: '2'\n  mean_cos_m: 0.04")
+    with pytest.raises(FacingPriorError, match=r"pairs\[1\]\.robot_peer: duplicate robot pair"):
+        parse_facing_prior(dup, "p.yaml")
+    with pytest.raises(FacingPriorError, match="schema"):
+        parse_facing_prior(text.replace("facing-prior/v1", "facing-prior/v0"), "p.yaml")
+
+
+def test_murp_prior_from_truth(synthetic) -> None:  # noqa: F811
+    # the synthetic trial reads every range 0.1 m long whatever the facing
+    root, _ = synthetic
+    prior, fits = murp_facing_prior(root, [7], LAYOUT)
+    assert set(prior.terms) == {("1", "2"), ("1", "3"), ("2", "3")}
+    for key, f in fits.items():
+        assert f.intercepts_m[None] == pytest.approx(0.1, abs=1e-6), key
+        assert abs(f.facing.mean_cos_m) < 1e-6 and abs(f.facing.product_cos_m) < 1e-6
+    assert "MURP trials 07" in prior.source
