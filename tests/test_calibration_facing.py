@@ -30,9 +30,6 @@ HEIGHT = {"1": 1.2, "2": 0.4, "3": 0.4}
 ROBOTS = {r: tuple(range(6 * k, 6 * k + 6)) for k, r in enumerate(HEIGHT)}
 ROBOT_OF = {n: r for r, ids in ROBOTS.items() for n in ids}
 BIAS = dict(enumerate(np.random.default_rng(4).uniform(-0.1, 0.1, 18).tolist()))
-    n: float(b)
-    for n, b in zip(range(18), np.random.default_rng(4).uniform(-0.1, 0.1, 18), strict=True)
-}
 PRIOR = FacingPrior(
     {
         ("1", "2"): FacingTerm(0.06, 0.0),
