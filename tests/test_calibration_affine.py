@@ -237,3 +237,26 @@ def test_cli_pair_offset_written_and_checked(murp_recording: Path, tmp_path: Pat
     assert out["per_robot_pair"]["2-3"]["before"]["rmse_m"] == pytest.approx(0.1, abs=0.002)
     assert out["per_robot_pair"]["2-3"]["after"]["rmse_m"] < 0.003
     assert "after_node_bias_only" in out
+
+
+def test_runtime_session_applies_the_pair_terms(tmp_path: Path) -> None:
+    from runtime.session import Session
+
+    fleet = parse_fleet_config(
+        """
+robots:
+  - {id: r1, body_height_m: 0.3, calibration: r1.yaml, nodes: [{id: 1}, {id: 7}]}
+  - {id: r2, body_height_m: 0.3, calibration: r2.yaml, nodes: [{id: 3}]}
+devices:
+  - {name: uwb, driver: linktrack, url: /dev/null, robot: r1, node_id: 1}
+""",
+        str(tmp_path / "fleet.yaml"),
+    )
+    save_calibration(_with_affine(), tmp_path / "r1.yaml")
+    save_calibration(_with_affine(robot="r2", peer="r1"), tmp_path / "r2.yaml")
+    bias = Session(fleet).pipeline.bias
+    assert isinstance(bias, AffineBiasModel)
+    # what the pipeline calls: robot r1's node first, whichever node measured
+    assert bias.correct([1, 7], [3, 3], [4.0, 2.0]) == pytest.approx(
+        [4.0 - 0.04 - 0.03, 2.0 - 0.10 - (0.02 * 2.0 - 0.05)]
+    )
