@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -12,6 +14,7 @@ from calibration.facing import (
     row_facing_cosines,
     solve_static_with_facing,
 )
+from calibration.files import load_calibration
 from calibration.murp import murp_facing_prior
 from calibration.solve import (
     Gauge,
@@ -22,6 +25,7 @@ from calibration.solve import (
 )
 from runtime.estimator.bias import FacingTerm, facing_cosines
 from runtime.geometry import between, node_ranges
+from tests.test_calibration_cli import _relpose
 from tests.test_murp import synthetic  # noqa: F401  (fixture)
 
 ANGLES = np.radians([30.0, 90.0, 150.0, 210.0, 270.0, 330.0])
@@ -136,3 +140,46 @@ def test_murp_prior_from_truth(synthetic) -> None:  # noqa: F811
         assert f.intercepts_m[None] == pytest.approx(0.1, abs=1e-6), key
         assert abs(f.facing.mean_cos_m) < 1e-6 and abs(f.facing.product_cos_m) < 1e-6
     assert "MURP trials 07" in prior.source
+
+
+def test_cli_facing_prior_solve_and_check(synthetic, tmp_path) -> None:  # noqa: F811
+    root, _ = synthetic
+    rec = tmp_path / "rec"
+    assert _relpose("dataset", "murp", str(root), "--trial", "7", "--out", str(rec)).returncode == 0
+    cal = tmp_path / "cal"
+    base = ["calibrate", "solve", str(rec / "recording.mcap"), "--fix-offsets"]
+    assert _relpose(*base, "--out", str(cal)).returncode == 0
+    prior = tmp_path / "facing.yaml"
+    proc = _relpose(
+        "calibrate",
+        "facing-prior",
+        "--murp",
+        str(root),
+        "--trials",
+        "7",
+        "--layout-from",
+        str(cal / "1.yaml"),
+        "--out",
+        str(prior),
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "pair 2-3: mean_cos +0.0000 m" in proc.stdout
+    # a hand-written prior: the solve subtracts its term, check reports against it
+    prior.write_text(PRIOR.to_yaml())
+    proc = _relpose(*base, "--facing-prior", str(prior), "--out", str(tmp_path / "fac"))
+    assert proc.returncode == 0, proc.stderr
+    assert "solves to a fixed point" in proc.stdout
+    assert "facing term from the prior" in load_calibration(tmp_path / "fac" / "1.yaml").method
+    proc = _relpose(*base, "--facing-prior", str(prior), "--per-pair-offset", "--out", "x")
+    assert proc.returncode == 2 and "not combined" in proc.stderr
+    cals = [str(tmp_path / "fac" / f"{r}.yaml") for r in "123"]
+    chk = ["calibrate", "check", str(rec / "recording.mcap"), "--json", "--calibration", *cals]
+    plain = json.loads(_relpose(*chk).stdout)["after"]
+    with_prior = json.loads(_relpose(*chk, "--facing-prior", str(prior)).stdout)["after"]
+    # with the prior in the model, check reproduces the solve's own residuals
+    solved = load_calibration(tmp_path / "fac" / "1.yaml").residual_median_abs_m
+    assert with_prior["median_abs_m"] == pytest.approx(solved, abs=1e-5)
+    assert abs(plain["median_abs_m"] - solved) > 1e-3
+    prior.write_text(PRIOR.to_yaml().replace("mean_cos_m: 0.06", "mean_cos_m: x"))
+    proc = _relpose(*chk, "--facing-prior", str(prior))
+    assert proc.returncode == 2 and "pairs[0].mean_cos_m: expected a number" in proc.stderr

@@ -107,6 +107,13 @@ def _positions(text: str | None) -> list[int]:
 
 
 def _solve(args: argparse.Namespace) -> int:
+    static_only = args.per_pair_affine or args.per_pair_offset or args.facing_prior
+    if args.method != "static" and static_only:
+        print(
+            "error: --per-pair-affine, --per-pair-offset and --facing-prior need --method static",
+            file=sys.stderr,
+        )
+        return 2
     if args.method == "intra":
         return _solve_intra(args)
     if args.method == "rotation":
