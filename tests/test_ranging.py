@@ -169,7 +169,8 @@ def test_covariance_matches_crlb_at_the_solution():
     ii, jj = all_pairs(4, 4)
     truth = np.array([4.0, -1.0, 1.0])
     r = node_ranges(truth, ni, nj, ii, jj)
-    res = solve_relative_pose(ni, nj, ii, jj, r, 0.07)
+    independent = RangingOptions(correlated_fraction=0.0)
+    res = solve_relative_pose(ni, nj, ii, jj, r, 0.07, options=independent)
     np.testing.assert_allclose(res.covariance, crlb_covariance(truth, ni, nj, ii, jj, 0.07), 1e-6)
     # Residual scaling inflates by the reduced chi-square when it exceeds one.
     rng = np.random.default_rng(3)
@@ -437,3 +438,34 @@ def test_batched_solves_match_single_solves_and_isolate_bad_problems():
         if one.pose is not None:
             np.testing.assert_allclose(b.pose, one.pose, atol=1e-9)
             np.testing.assert_allclose(b.covariance, one.covariance, rtol=1e-9)
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.5, 0.8])
+def test_correlated_error_covariance_matches_monte_carlo(rho):
+    # Ranges whose errors share a fraction rho of their variance through the kernel over the
+    # node positions: the covariance reported at the truth is the spread of the solutions.
+    ni, nj = square_layout(0.5, 0.3), square_layout(0.5, 0.3)
+    ii, jj = all_pairs(4, 4)
+    truth = np.array([5.0, 2.0, 0.7])
+    sigma = 0.1
+    opt = RangingOptions(loss="linear", correlated_fraction=rho, correlation_length_m=0.7)
+    dist2 = ((ni[ii, None, :2] - ni[None, ii, :2]) ** 2).sum(-1) + (
+        (nj[jj, None, :2] - nj[None, jj, :2]) ** 2
+    ).sum(-1)
+    cov_r = sigma**2 * ((1 - rho) * np.eye(ii.size) + rho * np.exp(-dist2 / (2 * 0.7**2)))
+    chol = np.linalg.cholesky(cov_r)
+    rng = np.random.default_rng(11)
+    exact = node_ranges(truth, ni, nj, ii, jj)
+    errors = []
+    for _ in range(2000):
+        r = exact + chol @ rng.standard_normal(ii.size)
+        res = solve_relative_pose(ni, nj, ii, jj, r, sigma, initial_guess=truth, options=opt)
+        errors.append([*(res.pose[:2] - truth[:2]), wrap_angle(res.pose[2] - truth[2])])
+    empirical = np.cov(np.array(errors).T)
+    reported = solve_relative_pose(ni, nj, ii, jj, exact, sigma, options=opt).covariance
+    for k in range(3):
+        assert empirical[k, k] == pytest.approx(reported[k, k], rel=0.12)
+    plain = RangingOptions(loss="linear", correlated_fraction=0.0)
+    independent = solve_relative_pose(ni, nj, ii, jj, exact, sigma, options=plain).covariance
+    if rho == 0.8:  # the independent model misses it: x (along the line of sight) grows
+        assert reported[0, 0] > 1.2 * independent[0, 0]

@@ -56,6 +56,23 @@ class RangingOptions:
     warm_restart_sigma: float = 3.0  # RMS standardized residual that triggers the cold init
     ambiguity_chi2: float = 4.0  # Δχ² below which a distinct minimum counts as ambiguous
     covariance_scaling: Literal["sigma", "residual"] = "sigma"
+    # Range errors correlated across the node pairs of one epoch (multipath varies smoothly
+    # with the nodes' positions): a fraction ρ of each range's variance σ² is shared with the
+    # other ranges of the pair through K = exp(−(|ΔC_i|² + |ΔC_j|²)/(2L²)) over the
+    # horizontal body-frame distances of the two ranges' nodes. The fit is unchanged; its
+    # covariance becomes the sandwich of :func:`correlated_covariance`. ρ = 0: independent
+    # ranges (the paper's model). Defaults: the simulator's "paper" preset (docs/sim.md).
+    correlated_fraction: float = 0.8
+    correlation_length_m: float = 0.7
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.correlated_fraction < 1.0:
+            raise ValueError(
+                f"correlated_fraction must be in [0, 1), got {self.correlated_fraction}"
+            )
+        if not self.correlation_length_m > 0.0:
+            raise ValueError(f"correlation_length_m must be > 0, got {self.correlation_length_m}")
+
     grid_bearings: int = 32
     grid_headings: int = 32
     refine_candidates: int = 4
@@ -205,6 +222,7 @@ class _Fit:
     iterations: int
     converged: bool
     u: FloatArray  # standardized residuals at pose
+    jac: FloatArray  # (3, M) Jacobian of d/σ at pose
     info: FloatArray  # (3, 3) IRLS information JᵀWJ at pose
 
 
@@ -256,6 +274,7 @@ def _levenberg_marquardt(
             int(iterations[row]),
             bool(converged[row]),
             u[row, : p.n],
+            jac[row, :, : p.n],
             h[row],
         )
         for row, p in enumerate(problems)
@@ -614,6 +633,25 @@ def solve_relative_poses(
     return out
 
 
+def correlated_covariance(
+    prob: _Problem, fit: _Fit, info_inverse: FloatArray, opt: RangingOptions
+) -> FloatArray:
+    """Covariance of the Eq. 1 estimate under correlated range errors (sandwich form).
+
+    With standardized residuals the error covariance is R̃ = (1 − ρ)·I + ρ·K (K of
+    :class:`RangingOptions`) and the IRLS estimate has covariance H⁻¹ (J W R̃ W Jᵀ) H⁻¹, with
+    H = J W Jᵀ; for ρ = 0 and no down-weighted range this is H⁻¹.
+    """
+    rho, two_l2 = opt.correlated_fraction, 2.0 * opt.correlation_length_m**2
+    da, db = prob.a[:, None] - prob.a[None, :], prob.b[:, None] - prob.b[None, :]
+    dist2 = da.real**2 + da.imag**2 + db.real**2 + db.imag**2
+    r_std = rho * np.exp(-dist2 / two_l2)
+    r_std[np.diag_indices_from(r_std)] = 1.0
+    jw = fit.jac * _weights(fit.u, opt.loss, opt.loss_scale)
+    cov = info_inverse @ (jw @ r_std @ jw.T) @ info_inverse
+    return 0.5 * (cov + cov.T)
+
+
 def _finish(p: _Prepared, fit: _Fit | None, opt: RangingOptions) -> RelativePoseResult:
     """Cold start where needed, then covariance from the Jacobian, flags and statistics."""
     flags, prob = p.flags, p.prob
@@ -643,6 +681,8 @@ def _finish(p: _Prepared, fit: _Fit | None, opt: RangingOptions) -> RelativePose
         flags |= RangingQuality.ILL_CONDITIONED
     if cond < 1e14:
         cov = _inverse3(info)
+        if opt.correlated_fraction > 0.0:
+            cov = correlated_covariance(prob, fit, cov, opt)
         if opt.covariance_scaling == "residual" and n > 3:
             cov *= max(1.0, chi2 / (n - 3))
     else:
