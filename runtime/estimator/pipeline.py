@@ -70,12 +70,19 @@ class PipelineOptions:
     lambda_d: float = 1.0
     lambda_theta: float = 0.1
     lambda_is: str = "variance"
-    pf_use_covariance: bool = False
+    # Eq. 5-6 with the window's covariance (+ the peer's particle covariance) instead of the
+    # paper's fixed λ: consistent covariances (docs/results.md). False: the paper's PF.
+    pf_use_covariance: bool = True
     pf_covariance_scale: float = 1.0
-    # Eq. 1 errors are correlated over time (multipath changes only as the robots move), so
+    # Eq. 1 errors are correlated over time (multipath changes only as the nodes move), so
     # consecutive epochs are not independent: the window sees each Eq. 1 covariance inflated
-    # by the number of epochs in this correlation time (1 epoch: the paper's independence).
-    ranging_correlation_s: float = 4.0
+    # by the errors' correlation time in epochs. None: derived per pair and epoch from the
+    # ranging error model, T = √(2π)·L/v with L its correlation length and v the RMS speed
+    # of the two robots' nodes from their odometry, at most ranging_correlation_max_s;
+    # a number: that fixed time (1 epoch: the paper's independence). Beyond about 30 s gtsam
+    # finds the window indeterminate (a joining robot is then too weakly tied): cap 10 s.
+    ranging_correlation_s: float | None = None
+    ranging_correlation_max_s: float = 10.0
     epoch_period_s: float = 0.02
     ranging: RangingOptions = field(default_factory=RangingOptions)
 
@@ -163,7 +170,10 @@ class Pipeline:
             RangeParticleFilter(ids, self.rng, **pf_args) if "range_pf" in stages else None
         )
         self._index = {r: _node_index(nodes.ids) for r, nodes in self.robots.items()}
-        self._decorrelation = max(1.0, opts.ranging_correlation_s / opts.epoch_period_s)
+        self._node_radius2 = {
+            r: float(np.mean(np.sum(n.positions[:, :2] ** 2, axis=1))) if len(n.ids) else 0.0
+            for r, n in self.robots.items()
+        }
         self._last: dict[tuple[str, str], np.ndarray] = {}  # warm starts for Eq. 1
         self._dead_reckoning: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
 
@@ -307,10 +317,31 @@ class Pipeline:
                 x, y, theta = result.pose.tolist()
                 out.append(PairEstimate(epoch.t_ns, a, b, "ranging", x, y, theta, cov, flags))
             if result.ok and not result.flags & RangingQuality.MIRROR_AMBIGUOUS:
-                both = odometry.get(a) is not None and odometry.get(b) is not None
-                scale = self._decorrelation if both else 1.0
+                scale = self._decorrelation(odometry.get(a), odometry.get(b), a, b)
                 constraints.append(Constraint(a, b, result.pose, result.covariance * scale))
         return constraints, pair_ranges, ranged
+
+    def _decorrelation(
+        self, ua: OdometryIncrement | None, ub: OdometryIncrement | None, a: str, b: str
+    ) -> float:
+        """Epochs per correlation time of the Eq. 1 errors of pair (a, b); 1 without odometry
+        on both robots (then nothing carries the information between epochs)."""
+        opts = self.options
+        if ua is None or ub is None:
+            return 1.0
+        if opts.ranging_correlation_s is not None:
+            return max(1.0, opts.ranging_correlation_s / opts.epoch_period_s)
+        v2 = 0.0
+        for inc, robot in ((ua, a), (ub, b)):
+            dx, dy, dth = (float(v) for v in inc.delta)
+            dur = max(inc.duration_s, opts.epoch_period_s)
+            v2 += (dx * dx + dy * dy + dth * dth * self._node_radius2[robot]) / (dur * dur)
+        length = opts.ranging.correlation_length_m
+        t_s = min(
+            math.sqrt(2.0 * math.pi) * length / max(math.sqrt(v2), 1e-6),
+            opts.ranging_correlation_max_s,
+        )
+        return max(1.0, t_s / opts.epoch_period_s)
 
     def _odometry(
         self,

@@ -95,7 +95,7 @@ LABELS: dict[str, str] = {
     "range_pf": "PF with UWB rangings [10]",
     "pf": "PF with optimized pose (Eq. 3-6)",
     "window_cal": "Ours: window (w=30), calibrated range bias",
-    "pf_cal": "Ours: PF with optimized pose, calibrated range bias",
+    "pf_cal": "Ours: covariance-weighted PF (default final stage), calibrated range bias",
 }
 
 TABLE_I_METHODS = (
@@ -336,8 +336,11 @@ def _all_methods(
 ) -> tuple[dict[str, dict[tuple[str, str], Track]], StageRunner]:
     """Every method of the tables on one recorded run, and the clocked run of the main
     pipeline (all stages, window 30) with its per-stage times."""
-    main = pipeline_options(
-        stages=("ranging", "window", "tight", "range_pf", "pf"), window=PF_WINDOW, particles=500
+    main = pipeline_options(  # the paper's PF (fixed λ) for its row
+        stages=("ranging", "window", "tight", "range_pf", "pf"),
+        window=PF_WINDOW,
+        particles=500,
+        pf_use_covariance=False,
     )
     rename = {"ranging": "ranging", "window": f"window_{PF_WINDOW}"}
     rename |= {"tight": "tight", "range_pf": "range_pf", "pf": "pf"}
