@@ -203,6 +203,36 @@ def test_evaluate_recording_scores_every_stage_and_pair(tmp_path):
     assert ev.final_stage() == "window"
 
 
+def test_evaluate_recording_applies_a_calibration_folder(tmp_path):
+    # The paper preset reads every range 0.2 m long: per-node biases of 0.1 m in calibration
+    # files (one per robot, as `relpose calibrate solve` writes them) remove it.
+    from calibration.files import Calibration, NodeCalibration, save_calibration
+    from runtime.experiments.murp import evaluate_recording
+    from sim.scenario import load_scenario
+    from sim.session import simulate, write_session
+
+    sim = simulate(load_scenario("paper_tc2").with_duration(8.0), seed=2)
+    rec, _ = write_session(sim, tmp_path / "run")
+    config = sim.fleet_config("/dev/null")
+    for rid, robot in config.robots.items():
+        nodes = tuple(
+            NodeCalibration(n.id, n.offset_m, (0.0, 0.0, 0.0), 0.1, 0.01, 100) for n in robot.nodes
+        )
+        save_calibration(
+            Calibration(rid, nodes, "test", 0.05, 0.03, 100, "none", "0"), tmp_path / f"{rid}.yaml"
+        )
+    plain = evaluate_recording(rec, stages=("ranging",), window=30)
+    cal = evaluate_recording(rec, stages=("ranging",), window=30, calibration_dir=tmp_path)
+    err = {
+        name: next(r for r in ev.results if r.robot_i == "all").stats.trans_mean_m
+        for name, ev in (("plain", plain), ("cal", cal))
+    }
+    assert err["cal"] < 0.9 * err["plain"]
+    (tmp_path / "robot2.yaml").unlink()
+    with pytest.raises(ValueError, match=r"robot2\.yaml"):
+        evaluate_recording(rec, stages=("ranging",), calibration_dir=tmp_path)
+
+
 @pytest.mark.skipif(not (MURP / "13").is_dir(), reason="MURP data not present")
 def test_murp_trial13_cli_all_pairs():
     out = _relpose("experiment", "murp", str(MURP), "--trials", "13", "--json")

@@ -138,7 +138,11 @@ def _run_murp(args: argparse.Namespace) -> int:
 
     try:
         evaluations = evaluate_trials(
-            args.directory, tuple(args.trials), window=args.window, seed=args.seed
+            args.directory,
+            tuple(args.trials),
+            window=args.window,
+            seed=args.seed,
+            calibration_dir=args.calibration,
         )
     except (OSError, ValueError) as exc:
         print(f"relpose experiment murp: {exc}", file=sys.stderr)
@@ -210,6 +214,12 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--trials", type=int, nargs="+", default=[13, 14, 15])
     m.add_argument("--window", type=int, default=None, help="window epochs (default: config)")
     m.add_argument("--seed", type=int, default=0, help="filter seed")
+    m.add_argument(
+        "--calibration",
+        type=Path,
+        default=None,
+        help="folder of <robot>.yaml calibrations (relpose calibrate solve) to apply",
+    )
     m.add_argument("--json", action="store_true", help="print JSON")
     m.set_defaults(func=_run_murp)
     n = sub.add_parser("nees", help="covariance consistency (NEES) of each stage on a preset")

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from calibration.files import combined_bias_model, resolve_calibrations
 from drivers.recording import RecordingReader
 from runtime.batching import Epoch
 from runtime.config import parse_fleet_config
@@ -82,17 +83,31 @@ def evaluate_recording(
     window: int | None = None,
     seed: int = 0,
     name: str | None = None,
+    calibration_dir: str | Path | None = None,
 ) -> RecordingEvaluation:
-    """Run a recording (with its embedded fleet config) through the pipeline; score it."""
+    """Run a recording (with its embedded fleet config) through the pipeline; score it.
+
+    ``calibration_dir`` holds ``<robot>.yaml`` calibration files (``relpose calibrate
+    solve``): their node offsets and range-bias model are applied, as the fleet config's
+    ``calibration:`` references would apply them.
+    """
     reader = RecordingReader(path)
     if not reader.config_yaml:
         raise ValueError(f"{path}: the recording has no embedded fleet config")
     config = parse_fleet_config(reader.config_yaml, f"{path}:config")
+    bias = None
+    if calibration_dir is not None:
+        refs = {
+            r: replace(c, calibration=Path(calibration_dir) / f"{r}.yaml")
+            for r, c in config.robots.items()
+        }
+        config, cals = resolve_calibrations(replace(config, robots=refs))
+        bias = combined_bias_model(cals.values())
     opts = pipeline_options(config)
     known = tuple(s for s in stages if s in STAGES)
     opts = replace(opts, stages=known, window=window or opts.window)
     robots, epochs = decode_epochs(config, reader.chunks())
-    estimates = run_pipeline(robots, epochs, opts, seed)
+    estimates = run_pipeline(robots, epochs, opts, seed, bias)
     truth = truth_from_messages(reader.json_messages("/truth/"))
     results = score(estimates, truth, measurement_times(epochs), opts.window, known)
     return RecordingEvaluation(name or str(path), len(epochs), opts.window, known, results)
@@ -155,8 +170,10 @@ def evaluate_trials(
     window: int | None = None,
     seed: int = 0,
     stages: tuple[str, ...] = STAGES,
+    calibration_dir: str | Path | None = None,
 ) -> list[RecordingEvaluation]:
-    """Convert each MURP trial of ``directory`` and evaluate it."""
+    """Convert each MURP trial of ``directory`` and evaluate it (see
+    :func:`evaluate_recording` for ``calibration_dir``)."""
     from runtime.datasets.murp import load_trial, write_trial_recording
 
     out = []
@@ -165,7 +182,12 @@ def evaluate_trials(
             rec, _ = write_trial_recording(load_trial(directory, trial), Path(tmp) / f"{trial:02d}")
             out.append(
                 evaluate_recording(
-                    rec, stages=stages, window=window, seed=seed, name=f"trial {trial:02d}"
+                    rec,
+                    stages=stages,
+                    window=window,
+                    seed=seed,
+                    name=f"trial {trial:02d}",
+                    calibration_dir=calibration_dir,
                 )
             )
     return out

@@ -220,10 +220,14 @@ def pipeline_options(**values: Any) -> PipelineOptions:
 
 
 def run_pipeline(
-    robots: dict[str, RobotNodes], epochs: list[Epoch], options: PipelineOptions, seed: int
+    robots: dict[str, RobotNodes],
+    epochs: list[Epoch],
+    options: PipelineOptions,
+    seed: int,
+    bias: RangeBiasModel | None = None,
 ) -> list[PairEstimate]:
-    """All ``epochs`` through a fresh :class:`Pipeline`."""
-    pipe = Pipeline(robots, options, seed=seed)
+    """All ``epochs`` through a fresh :class:`Pipeline` (with a range-bias model if given)."""
+    pipe = Pipeline(robots, options, seed=seed, bias=bias)
     out: list[PairEstimate] = []
     for epoch in epochs:
         out += pipe.process(epoch)
