@@ -436,3 +436,25 @@ def test_tight_window_noise_free_recovers_truth_and_counts_bad_ranges():
     c = est.counters()
     assert c["ranges_invalid"] == 2 * 25
     assert c["ranges_unknown_robot"] == 25
+
+
+def test_tight_window_correlated_range_errors_weaken_the_common_mode():
+    # Four ranges per epoch whose errors share most of their variance: a common error does
+    # not average out (the distance, here x, is known less well) while differences between
+    # ranges become more precise (heading better); noise-free data, same estimate.
+    from runtime.estimator.tight_window import TightWindowEstimator
+
+    paths = trajectories(30)
+    data = make_data(paths, constraint_epochs={0})
+    ranges = _two_range_data(paths, 4)
+    covs, poses = {}, {}
+    for rho in (0.0, 0.8):
+        est = TightWindowEstimator(
+            ["1", "2"], window=10, range_robust=None, correlated_fraction=rho
+        )
+        for (t_s, odo, cons), rs in zip(data, ranges, strict=True):
+            out = est.update(t_s, odo, cons, rs)
+        covs[rho], poses[rho] = out[("1", "2")].covariance, out[("1", "2")].pose_i_j
+    np.testing.assert_allclose(poses[0.8], poses[0.0], atol=1e-4)
+    assert covs[0.8][0, 0] > 1.3 * covs[0.0][0, 0]
+    assert covs[0.8][2, 2] < covs[0.0][2, 2]

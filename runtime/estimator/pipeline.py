@@ -146,7 +146,17 @@ class Pipeline:
         win = {"robust": opts.window_robust}
         needs_window = "window" in stages or ("pf" in stages and opts.pf_input == "window")
         self._window = SlidingWindowEstimator(ids, opts.window, **win) if needs_window else None
-        self._tight = TightWindowEstimator(ids, opts.window, **win) if "tight" in stages else None
+        self._tight = (
+            TightWindowEstimator(
+                ids,
+                opts.window,
+                correlated_fraction=opts.ranging.correlated_fraction,
+                correlation_length_m=opts.ranging.correlation_length_m,
+                **win,
+            )
+            if "tight" in stages
+            else None
+        )
         pf_args = {
             "particles": opts.particles,
             "sigma_d_m": opts.sigma_d_m,
@@ -197,7 +207,8 @@ class Pipeline:
                 self._emit(out, epoch.t_ns, "window", window_out, ranged)
             tick("window")
         if self._tight is not None:
-            tight_out = self._tight.update(epoch.t_s, odometry, constraints, pair_ranges)
+            tight_ranges = self._decorrelated(pair_ranges, odometry)
+            tight_out = self._tight.update(epoch.t_s, odometry, constraints, tight_ranges)
             self._emit(out, epoch.t_ns, "tight", tight_out, ranged)
             tick("tight")
         if self._range_pf is not None:
@@ -320,6 +331,18 @@ class Pipeline:
                 scale = self._decorrelation(odometry.get(a), odometry.get(b), a, b)
                 constraints.append(Constraint(a, b, result.pose, result.covariance * scale))
         return constraints, pair_ranges, ranged
+
+    def _decorrelated(
+        self, pair_ranges: list[PairRanges], odometry: Mapping[str, OdometryIncrement | None]
+    ) -> list[PairRanges]:
+        """The ranges with σ inflated by √(epochs per correlation time), as the tight window's
+        factors: the same temporal decorrelation as Eq. 1's constraints get."""
+        out = []
+        for pr in pair_ranges:
+            a, b = pr.robot_i, pr.robot_j
+            scale = self._decorrelation(odometry.get(a), odometry.get(b), a, b)
+            out.append(pr._replace(sigma_m=np.asarray(pr.sigma_m) * math.sqrt(scale)))
+        return out
 
     def _decorrelation(
         self, ua: OdometryIncrement | None, ub: OdometryIncrement | None, a: str, b: str

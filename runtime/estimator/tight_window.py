@@ -139,7 +139,10 @@ class TightWindowEstimator(SlidingWindowEstimator):
     Same parameters as :class:`SlidingWindowEstimator`, plus ``constraint_factors``
     (whether Eq. 1 constraints passed to :meth:`update` also enter as factors; they always
     serve to initialize new chains) and ``range_robust`` (``"huber"`` or ``None``) with
-    ``range_huber_k`` in standard deviations.
+    ``range_huber_k`` in standard deviations. ``correlated_fraction`` ρ and
+    ``correlation_length_m`` L give the ranges of one pair and epoch the correlated error
+    model of Eq. 1 (:class:`runtime.estimator.ranging.RangingOptions`): covariance
+    σσᵀ ∘ ((1 − ρ)·I + ρ·K) instead of diag(σ²); ρ = 0 keeps them independent.
     """
 
     def __init__(
@@ -150,9 +153,13 @@ class TightWindowEstimator(SlidingWindowEstimator):
         constraint_factors: bool = False,
         range_robust: str | None = "huber",
         range_huber_k: float = 2.5,
+        correlated_fraction: float = 0.0,
+        correlation_length_m: float = 0.7,
         **kwargs: Any,
     ) -> None:
         super().__init__(tuple(robot_ids), window, **kwargs)
+        self.correlated_fraction = float(correlated_fraction)
+        self.correlation_length_m = float(correlation_length_m)
         if range_robust not in (None, "huber"):
             raise ValueError(f"range_robust must be None or 'huber', got {range_robust!r}")
         self.use_constraint_factors = bool(constraint_factors)
@@ -184,12 +191,24 @@ class TightWindowEstimator(SlidingWindowEstimator):
         finally:
             self._pending_ranges = []
 
+    def _range_noise(self, pr: PairRanges) -> gtsam.noiseModel.Base:
+        """Diagonal σ, or the correlated error covariance of the pair's ranges."""
+        sigma = np.asarray(pr.sigma_m, dtype=float)
+        if self.correlated_fraction <= 0.0 or sigma.size < 2:
+            return gtsam.noiseModel.Diagonal.Sigmas(sigma)
+        a, b = pr.nodes_i[pr.idx_i, :2], pr.nodes_j[pr.idx_j, :2]
+        dist2 = ((a[:, None] - a[None]) ** 2).sum(-1) + ((b[:, None] - b[None]) ** 2).sum(-1)
+        rho = self.correlated_fraction
+        corr = rho * np.exp(-dist2 / (2.0 * self.correlation_length_m**2))
+        corr[np.diag_indices_from(corr)] = 1.0
+        return gtsam.noiseModel.Gaussian.Covariance(corr * np.outer(sigma, sigma))
+
     def _add_extra_factors(self, graph: gtsam.NonlinearFactorGraph, t_s: float) -> None:
         for pr in self._pending_ranges:
             if pr.robot_i not in self._key or pr.robot_j not in self._key:
                 self._count("ranges_unanchored", int(pr.range_m.size))
                 continue
-            noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(pr.sigma_m, dtype=float))
+            noise = self._range_noise(pr)
             keys = [self._key[pr.robot_i], self._key[pr.robot_j]]
             graph.add(gtsam.CustomFactor(noise, keys, _range_error_factory(pr, self.range_huber_k)))
             self._count("range_factors")
