@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from calibration.affine import pair_key
+from calibration.error_model import ErrorCorrelationFit, fit_error_correlation
 from calibration.facing import FacingPrior, row_facing_cosines
 from calibration.solve import (
     Gauge,
@@ -23,7 +24,14 @@ from calibration.solve import (
     concat_observations,
     make_observations,
 )
-from runtime.datasets.murp import AGENTS, ANTENNAS_PER_AGENT, MurpTrial, load_trial, node_id
+from runtime.datasets.murp import (
+    AGENTS,
+    ANTENNAS_PER_AGENT,
+    README_LAYOUT_XY_M,
+    MurpTrial,
+    load_trial,
+    node_id,
+)
 from runtime.estimator.bias import FacingFit, fit_facing_bias
 
 FloatArray = NDArray[np.float64]
@@ -135,3 +143,19 @@ def murp_facing_prior(
         "antenna directions " + np.array2string(layout, precision=3, separator=",")
     )
     return FacingPrior({k: f.facing for k, f in fits.items()}, source.replace("\n", "")), fits
+
+
+def murp_error_correlation(directory: str | Path, trials: Sequence[int]) -> ErrorCorrelationFit:
+    """:func:`calibration.error_model.fit_error_correlation` on MURP trials: window-mean range
+    minus motion-capture true range, per robot pair (each pair once), README antenna layout."""
+    n = ANTENNAS_PER_AGENT
+    idx = np.array([(k, m) for k in range(n) for m in range(n)])
+    sessions = []
+    for number in trials:
+        trial = load_trial(directory, number)
+        for (a, b), ranges in trial.range_m.items():
+            if a > b:
+                continue
+            err = (ranges - trial.true_range_m[(a, b)]).reshape(ranges.shape[0], -1)
+            sessions.append((err, README_LAYOUT_XY_M, README_LAYOUT_XY_M, idx))
+    return fit_error_correlation(sessions)

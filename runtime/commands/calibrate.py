@@ -40,7 +40,7 @@ from calibration.files import (
 )
 from calibration.joint import solve_with_pair_affine
 from calibration.methods import solve_intra_robot, solve_rotation
-from calibration.murp import murp_facing_prior
+from calibration.murp import murp_error_correlation, murp_facing_prior
 from calibration.problem import config_problem
 from calibration.record import DEFAULT_PROMPT, record_session
 from calibration.sessions import median_per_group, rotation_rows, session_observations
@@ -508,6 +508,25 @@ def _facing_prior(args: argparse.Namespace) -> int:
     return 0
 
 
+def _error_model(args: argparse.Namespace) -> int:
+    try:
+        trials = [int(t) for t in args.trials.split(",")]
+        fit = murp_error_correlation(args.murp, trials)
+    except (MurpFormatError, OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(dataclasses.asdict(fit)))
+        return 0
+    print(
+        f"range error std {fit.range_std_m:.4f} m after the node-pair constants; "
+        f"{fit.n_correlations} node-pair correlations; fleet config:\n"
+        f"estimator:\n  ranging:\n    correlated_fraction: {fit.correlated_fraction:.2f}\n"
+        f"    correlation_length_m: {fit.correlation_length_m:.2f}"
+    )
+    return 0
+
+
 def _record(args: argparse.Namespace) -> int:
     try:
         config = load_fleet_config(args.config)
@@ -633,6 +652,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     fac.add_argument("--out", required=True, help="facing prior YAML to write")
     fac.set_defaults(func=_facing_prior)
+
+    err = sub.add_parser(
+        "error-model", help="range-error correlation (ρ, L) of Eq. 1 from MURP mocap truth"
+    )
+    err.add_argument("--murp", required=True, help="MURP folder (holding NN/)")
+    err.add_argument("--trials", required=True, help="comma-separated trial numbers")
+    err.add_argument("--json", action="store_true")
+    err.set_defaults(func=_error_model)
 
     chk = sub.add_parser("check", help="residuals of a calibration per node and per pair")
     chk.add_argument("recording", help="recording with ranges and known poses")

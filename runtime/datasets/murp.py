@@ -32,6 +32,10 @@ FloatArray = NDArray[np.float64]
 AGENTS: tuple[int, ...] = (1, 2, 3)
 ANTENNAS_PER_AGENT = 6
 
+# The correlated range-error model of Eq. 1 measured on MURP's own trials 08-12 (not 13-15):
+# `relpose calibrate error-model --murp ../shared/data/murp --trials 8,9,10,11,12`.
+MURP_RANGE_ERROR_MODEL = {"correlated_fraction": 0.37, "correlation_length_m": 0.64}
+
 # Body-frame antenna offsets (x, y) in metres of the MURP README ("Antenna layout"), identical
 # on every agent, z offset 0 relative to the body origin whose height is the agent's A_z.
 README_LAYOUT_XY_M: FloatArray = np.array(
@@ -297,7 +301,7 @@ def fleet_config(trial: MurpTrial, device_dir: str | Path) -> FleetConfig:
     return FleetConfig(
         robots=robots,
         devices=tuple(devices),
-        estimator={"epoch_period_s": 1.0},
+        estimator={"epoch_period_s": 1.0, "ranging": dict(MURP_RANGE_ERROR_MODEL)},
         outputs={},
         recording={},
     )
