@@ -57,9 +57,9 @@ def systematic_resample(weights: FloatArray, rng: np.random.Generator) -> NDArra
     return np.searchsorted(cumulative, positions, side="right").astype(np.intp)
 
 
-def effective_sample_size(weights: FloatArray) -> float:
-    """ESS = 1 / Σ w² of normalized weights."""
-    return float(1.0 / np.sum(weights * weights))
+def effective_sample_size(weights: FloatArray) -> FloatArray:
+    """ESS = 1 / Σ w² of normalized weights along the last axis (a float for one vector)."""
+    return 1.0 / np.sum(weights * weights, axis=-1)
 
 
 def weighted_pose_stats(samples: FloatArray, weights: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -324,7 +324,7 @@ class RelativeParticleFilter:
         good = self._valid(measurements)
         self.initialize_from(good)
         means, covs = self._all_stats()
-        rows, peers, poses, infos = [], [], [], []
+        rows, peers, poses, spreads = [], [], [], []
         for m in good:
             i, j = self._index[m.robot_i], self._index[m.robot_j]
             if not (self._init[i] and self._init[j]):
@@ -345,14 +345,22 @@ class RelativeParticleFilter:
                 rows.append(row)
                 peers.append(peer)
                 poses.append(pose)
-                infos.append(self._information(cov, means[row], covs[peer]))
+                spreads.append(self._innovation_covariance(cov, means[row], covs[peer]))
         if rows:
+            infos = None  # λ for every direction
+            if any(c is not None for c in spreads):
+                infos = np.linalg.inv(
+                    np.array([self.lambda_cov if c is None else c for c in spreads])
+                )
             self._weigh(np.asarray(rows), means[np.asarray(peers)], np.asarray(poses), infos)
-        for row in np.flatnonzero(self._filtered()):
-            self._maybe_resample(int(row))
+        self._resample_where_needed()
 
     def _weigh(
-        self, rows: NDArray[np.intp], peer_means: FloatArray, poses: FloatArray, infos: list
+        self,
+        rows: NDArray[np.intp],
+        peer_means: FloatArray,
+        poses: FloatArray,
+        infos: FloatArray | None,
     ) -> None:
         """log w_r^(s) −= ½ d²(T_r_p, x_r^(s)^-1 · x̂_p) of Eq. 5-6, all directions at once."""
         x, y, t = self._X
@@ -362,11 +370,11 @@ class RelativeParticleFilter:
         ex = poses[:, None, 0] - (cos * dx + sin * dy)
         ey = poses[:, None, 1] - (cos * dy - sin * dx)
         et = wrap_angle(poses[:, None, 2] - (peer_means[:, None, 2] - t[rows]))
-        if all(info is self._lambda_info for info in infos):
+        if infos is None:
             info = self._lambda_info
             d2 = (ex * ex + ey * ey) * info[0, 0] + et * et * info[2, 2]
         else:
-            i = np.asarray(infos)[:, :, :, None]  # (D, 3, 3, 1) against (D, S)
+            i = infos[:, :, :, None]  # (D, 3, 3, 1) against (D, S)
             d2 = (
                 i[:, 0, 0] * ex * ex
                 + i[:, 1, 1] * ey * ey
@@ -377,21 +385,30 @@ class RelativeParticleFilter:
         scatter[rows, np.arange(rows.size)] = -0.5  # sums each robot's directions (BLAS)
         self._logw += scatter @ d2
 
-    def _information(
+    def _innovation_covariance(
         self, cov: FloatArray | None, mean_r: FloatArray, peer_cov: FloatArray
-    ) -> FloatArray:
-        """Information matrix of the d² of Eq. 6: λ, or (Σ_meas + peer covariance)^-1."""
+    ) -> FloatArray | None:
+        """Covariance of the d² of Eq. 6 (Σ_meas + peer covariance), None for the fixed λ."""
         if not self.use_covariance or cov is None:
-            return self._lambda_info
+            return None
         c, s = math.cos(mean_r[2]), math.sin(mean_r[2])
         rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # d(x_r^-1 x_p)/d x_p
-        return np.linalg.inv(self.covariance_scale * cov + rot @ peer_cov @ rot.T)
+        return self.covariance_scale * cov + rot @ peer_cov @ rot.T
 
-    def _maybe_resample(self, row: int) -> None:
-        w = _normalize(self._logw[row])
-        if effective_sample_size(w) >= self.ess_threshold * self.n_particles:
-            self._logw[row] = np.log(np.maximum(w, 1e-300))
+    def _resample_where_needed(self) -> None:
+        """Resample every filtered robot whose ESS fell below the threshold (in row order);
+        the others keep their weights, renormalized."""
+        rows = np.flatnonzero(self._filtered())
+        if rows.size == 0:
             return
+        w = _normalize(self._logw[rows])
+        low = effective_sample_size(w) < self.ess_threshold * self.n_particles
+        self._logw[rows[~low]] = np.log(np.maximum(w[~low], 1e-300))
+        for row, weights in zip(rows[low], w[low], strict=True):
+            self._resample(int(row), weights)
+
+    def _resample(self, row: int, w: FloatArray) -> None:
+        """Systematic resampling of one robot's particles (then optional roughening)."""
         parts = self._X[:, row][:, systematic_resample(w, self.rng)]  # (3, S)
         if self.roughening > 0.0:
             spread = np.ptp(parts, axis=1)

@@ -105,8 +105,7 @@ class RangeParticleFilter(RelativeParticleFilter):
                 var = np.square(pr.sigma_m) + 0.5 * (covs[peer, 0, 0] + covs[peer, 1, 1])
                 z = (pr.range_m - predicted) / np.sqrt(var)
                 self._logw[row] -= _loss(z, self.huber_k).sum(axis=1)
-        for row in np.flatnonzero(self._filtered()):
-            self._maybe_resample(int(row))
+        self._resample_where_needed()
 
     def step(  # type: ignore[override]
         self,

@@ -10,6 +10,7 @@ no I/O, no clock, no randomness. See docs/method.md.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -633,6 +634,19 @@ def solve_relative_poses(
     return out
 
 
+@functools.lru_cache(maxsize=1024)
+def _error_correlation(a: bytes, b: bytes, rho: float, length_m: float) -> FloatArray:
+    """R̃ = (1 − ρ)·I + ρ·K for the gathered node positions (complex xy as bytes): the same
+    node pairs recur epoch after epoch, so the kernel is cached (read-only)."""
+    za, zb = np.frombuffer(a, dtype=complex), np.frombuffer(b, dtype=complex)
+    da, db = za[:, None] - za[None, :], zb[:, None] - zb[None, :]
+    dist2 = da.real**2 + da.imag**2 + db.real**2 + db.imag**2
+    r_std = rho * np.exp(-dist2 / (2.0 * length_m**2))
+    r_std[np.diag_indices_from(r_std)] = 1.0
+    r_std.flags.writeable = False
+    return r_std
+
+
 def correlated_covariance(
     prob: _Problem, fit: _Fit, info_inverse: FloatArray, opt: RangingOptions
 ) -> FloatArray:
@@ -642,11 +656,9 @@ def correlated_covariance(
     :class:`RangingOptions`) and the IRLS estimate has covariance H⁻¹ (J W R̃ W Jᵀ) H⁻¹, with
     H = J W Jᵀ; for ρ = 0 and no down-weighted range this is H⁻¹.
     """
-    rho, two_l2 = opt.correlated_fraction, 2.0 * opt.correlation_length_m**2
-    da, db = prob.a[:, None] - prob.a[None, :], prob.b[:, None] - prob.b[None, :]
-    dist2 = da.real**2 + da.imag**2 + db.real**2 + db.imag**2
-    r_std = rho * np.exp(-dist2 / two_l2)
-    r_std[np.diag_indices_from(r_std)] = 1.0
+    r_std = _error_correlation(
+        prob.a.tobytes(), prob.b.tobytes(), opt.correlated_fraction, opt.correlation_length_m
+    )
     jw = fit.jac * _weights(fit.u, opt.loss, opt.loss_scale)
     cov = info_inverse @ (jw @ r_std @ jw.T) @ info_inverse
     return 0.5 * (cov + cov.T)
