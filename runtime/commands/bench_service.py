@@ -49,6 +49,7 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--scenario", default="paper_tc2")
     q.add_argument("--seconds", type=float, default=20.0, help="how long to play")
     q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--service-log", help="keep the service's log in this file")
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=bench_latency)
 
@@ -130,10 +131,12 @@ def bench_latency(args: argparse.Namespace) -> int:
         outputs = {"udp": f"127.0.0.1:{rx.getsockname()[1]}", "stages": ["window"]}
         config = replace(sim.fleet_config(tmpdir / "dev"), outputs=outputs)
         (tmpdir / "fleet.yaml").write_text(config.to_yaml())
+        log_path = Path(args.service_log) if args.service_log else tmpdir / "service.log"
+        log = log_path.open("w")  # a file, not a pipe nobody reads: logging never blocks
         proc = subprocess.Popen(
             [sys.executable, "-m", "runtime.cli", "run", "--config", str(tmpdir / "fleet.yaml")],
             stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
+            stderr=log,
             text=True,
             env=dict(os.environ, PYTHONUNBUFFERED="1"),
         )
@@ -172,6 +175,7 @@ def bench_latency(args: argparse.Namespace) -> int:
         stop.set()
         proc.terminate()
         proc.wait(timeout=10)
+        log.close()
         listener.join(timeout=2)
         for dev in devices.values():
             dev.close()
