@@ -166,3 +166,7 @@ def test_unknown_option_names_the_key():
         PipelineOptions.from_mapping({"windw": 3})
     with pytest.raises(KeyError, match=r"unknown stage 'pff'"):
         PipelineOptions.from_mapping({"stages": ["pff"]})
+    with pytest.raises(ValueError, match=r"correlated_fraction must be in \[0, 1\)"):
+        PipelineOptions.from_mapping({"ranging": {"correlated_fraction": 1.5}})
+    opts = PipelineOptions.from_mapping({"ranging_correlation_s": None})
+    assert opts.ranging_correlation_s is None and opts.ranging.correlated_fraction == 0.8
