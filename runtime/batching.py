@@ -11,8 +11,10 @@ or after ``t_k`` exists yet the increment stops at the newest sample and the res
 into the next epoch, so increments always add up to the odometry's own motion. An epoch is
 emitted once data ``latency_ns`` past its end has been seen (or time advanced past it), or
 earlier, as soon as every active ranging node (one heard within the last ``active_epochs``
-periods) has reported in it: LinkTrack nodes send one frame per update, so a complete epoch
-need not wait for the latency bound. The first epoch always waits (the active set is not
+periods) has reported in it or already after its end (a node's frames arrive in time order,
+so a node whose frame for this epoch fell into the next one has nothing more to add):
+LinkTrack nodes send one frame per update, so a complete epoch need not wait for the latency
+bound. The first epoch always waits (the active set is not
 known yet). A record older than the last emitted
 epoch is counted as late and dropped.
 """
@@ -198,8 +200,13 @@ class EpochBatcher:
             return False
         assert self._newest_ns is not None
         oldest = self._newest_ns - self.active_epochs * self.period_ns
-        active = {n for n, t in self._node_last_ns.items() if t >= oldest}
-        return bool(active) and active <= self._open_nodes
+        end = self._next_end_ns
+        assert end is not None
+        # A node's frames arrive in time order: one already heard at or after the epoch's end
+        # (its frame for this epoch fell into the next one) has nothing more to add to it.
+        return any(t >= oldest for t in self._node_last_ns.values()) and all(
+            n in self._open_nodes or t >= end for n, t in self._node_last_ns.items() if t >= oldest
+        )
 
     def _emit(self, end_ns: int) -> Epoch:
         self._ranges.sort(key=lambda item: item[0])

@@ -152,3 +152,24 @@ def test_silent_node_drops_out_of_the_active_set():
         out += b.add_range(rng_sample(0, 10, 1.0, (k * 20 + 1) * MS))
     assert [e.t_ns // MS for e in out] == list(range(20, 260, 20))
     assert b.counters["late_ranges"] == 0
+
+
+def test_node_whose_frame_slips_past_the_boundary_does_not_hold_the_epoch():
+    # Node 10's frames sit near the epoch boundary; its frame for the epoch ending at 100 ms
+    # arrives at 101 ms. That epoch then closes at once (node 10 cannot send anything older
+    # any more) instead of waiting 30 ms for the latency bound; the frame goes to the next.
+    b = EpochBatcher({0: "a", 10: "b"}, period_ns=20 * MS, latency_ns=30 * MS)
+    out = []
+    for k in range(4):
+        out += b.add_range(rng_sample(0, 10, 1.0, (k * 20 + 5) * MS))
+        out += b.add_range(rng_sample(10, 0, 1.0, (k * 20 + 19) * MS))
+    assert [e.t_ns // MS for e in out] == [20, 40, 60, 80]
+    out += b.add_range(rng_sample(0, 10, 1.0, 85 * MS))
+    assert len(out) == 4  # node 10 may still report in this epoch
+    out += b.add_range(rng_sample(10, 0, 1.0, 101 * MS))
+    assert [e.t_ns // MS for e in out] == [20, 40, 60, 80, 100]
+    assert out[-1].ranges[("a", "b")].range_m.size == 1
+    out += b.add_range(rng_sample(0, 10, 1.0, 105 * MS))
+    out += b.flush()
+    assert out[-1].t_ns // MS == 120 and out[-1].ranges[("a", "b")].range_m.size == 2
+    assert b.counters["late_ranges"] == 0
