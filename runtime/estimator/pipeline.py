@@ -195,7 +195,7 @@ class Pipeline:
         odometry = {r: self._with_covariance(epoch.odometry.get(r)) for r in self.robots}
         tick = self._tick()
 
-        constraints, pair_ranges, ranged = self._ranging(epoch, odometry, out)
+        constraints, pair_ranges, scales, ranged = self._ranging(epoch, odometry, out)
         tick("ranging")
         window_out = None
         if self._window is not None:
@@ -207,7 +207,11 @@ class Pipeline:
                 self._emit(out, epoch.t_ns, "window", window_out, ranged)
             tick("window")
         if self._tight is not None:
-            tight_ranges = self._decorrelated(pair_ranges, odometry)
+            # range factors decorrelated over time as Eq. 1's constraints are
+            tight_ranges = [
+                pr._replace(sigma_m=np.asarray(pr.sigma_m) * math.sqrt(scale))
+                for pr, scale in zip(pair_ranges, scales, strict=True)
+            ]
             tight_out = self._tight.update(epoch.t_s, odometry, constraints, tight_ranges)
             self._emit(out, epoch.t_ns, "tight", tight_out, ranged)
             tick("tight")
@@ -274,18 +278,17 @@ class Pipeline:
         epoch: Epoch,
         odometry: Mapping[str, OdometryIncrement | None],
         out: list[PairEstimate],
-    ) -> tuple[list[Constraint], list[PairRanges], set[tuple[str, str]]]:
+    ) -> tuple[list[Constraint], list[PairRanges], list[float], set[tuple[str, str]]]:
         """Eq. 1 for every pair with ranges; usable results become window constraints.
 
-        A constraint's covariance is inflated for the temporal correlation of Eq. 1 errors
-        only while both robots have odometry to carry the information between epochs.
+        Returns the constraints, each pair's ranges, each pair's decorrelation scale (epochs
+        per correlation time, :meth:`_decorrelation`; a constraint's covariance is inflated
+        by it) and the pairs solved.
         """
         constraints: list[Constraint] = []
         pair_ranges: list[PairRanges] = []
         ranged: set[tuple[str, str]] = set()
         sigma = self.options.range_sigma_m
-        solved: list[tuple[str, str]] = []
-        problems: list[RangingProblem] = []
         for pair in self.pairs:
             batch = epoch.ranges.get(pair)
             if batch is None:
@@ -307,14 +310,27 @@ class Pipeline:
             pair_ranges.append(
                 PairRanges(a, b, ra.positions, rb.positions, idx_a, idx_b, ranges, sigma)
             )
-            solved.append(pair)
-            problems.append(
-                RangingProblem(
-                    ra.positions, rb.positions, idx_a, idx_b, ranges, sigma, self._last.get(pair)
-                )
+        problems = [
+            RangingProblem(
+                pr.nodes_i,
+                pr.nodes_j,
+                pr.idx_i,
+                pr.idx_j,
+                pr.range_m,
+                pr.sigma_m,
+                self._last.get((pr.robot_i, pr.robot_j)),
             )
+            for pr in pair_ranges
+        ]
+        scales = [
+            self._decorrelation(
+                odometry.get(pr.robot_i), odometry.get(pr.robot_j), pr.robot_i, pr.robot_j
+            )
+            for pr in pair_ranges
+        ]
         results = solve_relative_poses(problems, self.options.ranging) if problems else []
-        for (a, b), result in zip(solved, results, strict=True):
+        for pr, scale, result in zip(pair_ranges, scales, results, strict=True):
+            a, b = pr.robot_i, pr.robot_j
             flags = _flag_names(result.flags)
             for name in flags:
                 self.counters[f"ranging_{name}"] += 1
@@ -328,21 +344,8 @@ class Pipeline:
                 x, y, theta = result.pose.tolist()
                 out.append(PairEstimate(epoch.t_ns, a, b, "ranging", x, y, theta, cov, flags))
             if result.ok and not result.flags & RangingQuality.MIRROR_AMBIGUOUS:
-                scale = self._decorrelation(odometry.get(a), odometry.get(b), a, b)
                 constraints.append(Constraint(a, b, result.pose, result.covariance * scale))
-        return constraints, pair_ranges, ranged
-
-    def _decorrelated(
-        self, pair_ranges: list[PairRanges], odometry: Mapping[str, OdometryIncrement | None]
-    ) -> list[PairRanges]:
-        """The ranges with σ inflated by √(epochs per correlation time), as the tight window's
-        factors: the same temporal decorrelation as Eq. 1's constraints get."""
-        out = []
-        for pr in pair_ranges:
-            a, b = pr.robot_i, pr.robot_j
-            scale = self._decorrelation(odometry.get(a), odometry.get(b), a, b)
-            out.append(pr._replace(sigma_m=np.asarray(pr.sigma_m) * math.sqrt(scale)))
-        return out
+        return constraints, pair_ranges, scales, ranged
 
     def _decorrelation(
         self, ua: OdometryIncrement | None, ub: OdometryIncrement | None, a: str, b: str
