@@ -127,6 +127,7 @@ def test_initial_absence_logs_once_then_opens(
             wait_for(lambda: reader.stats()["connected"])
             dev.write(b"abc")
             wait_for(lambda: sink.size() == 3)
+            reader.stop()  # before the device closes: its closing would be a (logged) outage
     finally:
         reader.stop()
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
