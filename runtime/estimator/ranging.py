@@ -197,8 +197,9 @@ def _solve3(h: FloatArray, g: FloatArray, lam: FloatArray) -> tuple[FloatArray, 
 
     Returns the steps (P, 3) and which damped systems were solvable (others: a zero step).
     """
-    diag = np.einsum("pii->pi", h)
-    damped = h + (lam[:, None] * np.maximum(diag, 1e-12))[:, :, None] * _EYE3
+    damped = h.copy()
+    diag = damped[:, _DIAG3, _DIAG3]
+    damped[:, _DIAG3, _DIAG3] = diag + lam[:, None] * np.maximum(diag, 1e-12)
     try:
         step = np.linalg.solve(damped, g[:, :, None])[:, :, 0]
     except np.linalg.LinAlgError:  # a singular system somewhere in the batch: one by one
@@ -209,11 +210,12 @@ def _solve3(h: FloatArray, g: FloatArray, lam: FloatArray) -> tuple[FloatArray, 
             except np.linalg.LinAlgError:
                 step[row] = np.nan
     ok = np.isfinite(step).all(axis=1)
-    step[~ok] = 0.0
+    if not ok.all():
+        step[~ok] = 0.0
     return step, ok
 
 
-_EYE3 = np.eye(3)
+_DIAG3 = np.arange(3)
 
 
 @dataclass(frozen=True, slots=True)
@@ -231,7 +233,11 @@ def _levenberg_marquardt(
     problems: Sequence[_Problem], poses0: FloatArray, opt: RangingOptions
 ) -> list[_Fit]:
     """Minimize Σρ(u) of Eq. 1 for P problems at once, from poses0 (P, 3), by IRLS-weighted
-    Levenberg-Marquardt with a damping factor per problem."""
+    Levenberg-Marquardt with a damping factor per problem.
+
+    Residuals, Jacobians and steps are batched numpy; the per-problem accept/reject and
+    stopping logic runs on Python scalars (P is a handful: numpy calls would cost more).
+    """
     loss, k = opt.loss, opt.loss_scale
     batch = _Batch(problems)
     pose = np.array(poses0, dtype=float).reshape(-1, 3)
@@ -239,46 +245,45 @@ def _levenberg_marquardt(
     u, jac = batch.residuals(pose)
     cost = _rho(u, loss, k).sum(axis=1)
     h, g = _normal_equations(u, jac, loss, k)
-    lam = np.full(n, 1e-6)
-    iterations = np.zeros(n, dtype=int)
-    converged = np.zeros(n, dtype=bool)
-    active = np.ones(n, dtype=bool)
-    while active.any():
-        step, ok = _solve3(h, g, lam)
+    lam = [1e-6] * n
+    iterations = [0] * n
+    converged = [False] * n
+    active = [True] * n
+    while any(active):
+        step, ok = _solve3(h, g, np.array(lam))
         cand = pose + step
         u_new, jac_new = batch.residuals(cand)
         cost_new = _rho(u_new, loss, k).sum(axis=1)
-        acc = active & ok & (cost_new <= cost)
-        rej = active & ~acc
-        decrease = cost - cost_new
-        if acc.all():
+        small = (np.abs(step).max(axis=1) < opt.step_tolerance).tolist()
+        ok_rows, old, new = ok.tolist(), cost.tolist(), cost_new.tolist()
+        acc = [a and o and c1 <= c0 for a, o, c1, c0 in zip(active, ok_rows, new, old, strict=True)]
+        for row in range(n):
+            if acc[row]:
+                iterations[row] += 1
+                lam[row] = max(lam[row] * 0.1, 1e-9)
+                stop = small[row] or old[row] - new[row] <= 1e-8 * new[row]
+                converged[row] = converged[row] or stop
+            elif active[row]:
+                lam[row] *= 10.0
+                stop = lam[row] > 1e12
+                converged[row] = converged[row] or (stop and ok_rows[row])
+            else:
+                continue
+            active[row] = not (stop or iterations[row] >= opt.max_iterations)
+        if all(acc):
             pose, u, jac, cost = cand, u_new, jac_new, cost_new
-        else:
-            pose[acc], u[acc], jac[acc] = cand[acc], u_new[acc], jac_new[acc]
-            cost[acc] = cost_new[acc]
-        iterations += acc
-        lam = np.where(acc, np.maximum(lam * 0.1, 1e-9), np.where(rej, lam * 10.0, lam))
-        small = np.abs(step).max(axis=1) < opt.step_tolerance
-        done = acc & (small | (decrease <= 1e-8 * cost))
-        gave_up = rej & (lam > 1e12)
-        converged |= done | (gave_up & ok)
-        active &= ~(done | gave_up | (iterations >= opt.max_iterations))
-        if acc.all():
             h, g = _normal_equations(u, jac, loss, k)
-        elif acc.any():
-            h[acc], g[acc] = _normal_equations(u[acc], jac[acc], loss, k)
+        elif any(acc):
+            sel = np.array(acc)
+            pose[sel], u[sel], jac[sel] = cand[sel], u_new[sel], jac_new[sel]
+            cost[sel] = cost_new[sel]
+            h[sel], g[sel] = _normal_equations(u[sel], jac[sel], loss, k)
     pose[:, 2] = wrap_angle(pose[:, 2])
     return [
-        _Fit(
-            pose[row],
-            float(cost[row]),
-            int(iterations[row]),
-            bool(converged[row]),
-            u[row, : p.n],
-            jac[row, :, : p.n],
-            h[row],
+        _Fit(pose[row], c, it, conv, u[row, : p.n], jac[row, :, : p.n], h[row])
+        for row, (p, c, it, conv) in enumerate(
+            zip(problems, cost.tolist(), iterations, converged, strict=True)
         )
-        for row, p in enumerate(problems)
     ]
 
 
