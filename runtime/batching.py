@@ -5,11 +5,14 @@ the records, or an explicit :meth:`EpochBatcher.advance_to` from the service's c
 runs, replays and simulations batch identically.
 
 Epoch k ends at ``t_k = t_0 + k * period``; it holds every range whose ``host_time_ns`` lies in
-``[t_k - period, t_k)`` and, per robot, the odometry increment from ``t_(k-1)`` to ``t_k``.
+``(t_k - period, t_k]`` and, per robot, the odometry increment from ``t_(k-1)`` to ``t_k``: the
+epoch's state is at ``t_k``, so a range and an odometry sample stamped at the same instant
+meet in the same epoch (MURP's 1 Hz windows are all stamped on whole seconds; with ranges in
+``[t_k - period, t_k)`` their odometry would be a whole period ahead of them).
 Odometry poses are interpolated linearly (θ on the circle) between samples; where no sample at
 or after ``t_k`` exists yet the increment stops at the newest sample and the rest is carried
 into the next epoch, so increments always add up to the odometry's own motion. An epoch is
-emitted once data ``latency_ns`` past its end has been seen (or time advanced past it), or
+emitted once data more than ``latency_ns`` past its end has been seen (or time advanced past it), or
 earlier, as soon as every active ranging node (one heard within the last ``active_epochs``
 periods) has reported in it or already after its end (a node's frames arrive in time order,
 so a node whose frame for this epoch fell into the next one has nothing more to add):
@@ -127,12 +130,12 @@ class EpochBatcher:
         for sample in samples:
             t = sample.host_time_ns
             node = sample.local_node_id
-            if t < open_start:
+            if t <= open_start:
                 self.counters["late_ranges"] += 1
                 continue
             self._ranges.append((t, sample))
             accepted += 1
-            if t < self._next_end_ns:
+            if t <= self._next_end_ns:
                 self._open_nodes.add(node)
             if t > self._node_last_ns.get(node, -1):
                 self._node_last_ns[node] = t
@@ -177,10 +180,7 @@ class EpochBatcher:
     # -- internals -----------------------------------------------------------------------
     def _start_clock(self, t_ns: int) -> None:
         if self._next_end_ns is None:
-            self._next_end_ns = t_ns - t_ns % self.period_ns + self.period_ns
-
-    def _is_late(self, t_ns: int) -> bool:
-        return self._next_end_ns is not None and t_ns < self._next_end_ns - self.period_ns
+            self._next_end_ns = t_ns + (-t_ns) % self.period_ns  # the first end at or after t
 
     def _see(self, t_ns: int) -> list[Epoch]:
         if self._newest_ns is None or t_ns > self._newest_ns:
@@ -188,10 +188,10 @@ class EpochBatcher:
         self._start_clock(t_ns)
         assert self._next_end_ns is not None
         epochs: list[Epoch] = []
-        while self._newest_ns >= self._next_end_ns + self.latency_ns or self._complete():
+        while self._newest_ns > self._next_end_ns + self.latency_ns or self._complete():
             epochs.append(self._emit(self._next_end_ns))
             self._next_end_ns += self.period_ns
-            self._open_nodes = {s.local_node_id for t, s in self._ranges if t < self._next_end_ns}
+            self._open_nodes = {s.local_node_id for t, s in self._ranges if t <= self._next_end_ns}
         return epochs
 
     def _complete(self) -> bool:
@@ -202,15 +202,15 @@ class EpochBatcher:
         oldest = self._newest_ns - self.active_epochs * self.period_ns
         end = self._next_end_ns
         assert end is not None
-        # A node's frames arrive in time order: one already heard at or after the epoch's end
-        # (its frame for this epoch fell into the next one) has nothing more to add to it.
+        # A node's frames arrive in time order: one already heard after the epoch's end (its
+        # frame for this epoch fell into the next one) has nothing more to add to it.
         return any(t >= oldest for t in self._node_last_ns.values()) and all(
-            n in self._open_nodes or t >= end for n, t in self._node_last_ns.items() if t >= oldest
+            n in self._open_nodes or t > end for n, t in self._node_last_ns.items() if t >= oldest
         )
 
     def _emit(self, end_ns: int) -> Epoch:
         self._ranges.sort(key=lambda item: item[0])
-        split = bisect.bisect_left(self._ranges, end_ns, key=lambda item: item[0])
+        split = bisect.bisect_right(self._ranges, end_ns, key=lambda item: item[0])
         batch, self._ranges = self._ranges[:split], self._ranges[split:]
         epoch = Epoch(
             index=self._index,

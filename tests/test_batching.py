@@ -94,11 +94,13 @@ def test_no_increment_spans_a_discontinuity():
         ("o", "a", odo(250 * MS, (51.0, 7.0, 0.0))),
     ]
     epochs = run(b, events)
-    inc = epochs[0].odometry["a"]
+    # The first sample lies on the grid: the epoch ending at 0 holds it (a zero increment).
+    assert epochs[0].t_ns == 0 and epochs[0].odometry["a"].duration_s == 0.0
+    inc = epochs[1].odometry["a"]
     assert inc.discontinuity
     # Only the motion after the reset sample: 0.3 m, then 10 of the 160 ms towards 51.0.
     np.testing.assert_allclose(inc.delta, [0.3 + 0.7 * 10 / 160, 0, 0], atol=1e-9)
-    assert not epochs[1].odometry["a"].discontinuity
+    assert not epochs[2].odometry["a"].discontinuity
 
 
 def test_break_after_epoch_end_is_not_interpolated_towards():
@@ -109,7 +111,7 @@ def test_break_after_epoch_end_is_not_interpolated_towards():
         ("o", "a", odo(120 * MS, (90.0, 0, 0), disc=True)),
         ("o", "a", odo(300 * MS, (90.5, 0, 0))),
     ]
-    epochs = run(b, events)
+    epochs = run(b, events)[1:]  # [0]: the epoch ending at 0, at the first sample
     np.testing.assert_allclose(epochs[0].odometry["a"].delta, [0.8, 0, 0], atol=1e-12)
     assert epochs[1].odometry["a"].discontinuity
 
@@ -173,3 +175,19 @@ def test_node_whose_frame_slips_past_the_boundary_does_not_hold_the_epoch():
     out += b.flush()
     assert out[-1].t_ns // MS == 120 and out[-1].ranges[("a", "b")].range_m.size == 2
     assert b.counters["late_ranges"] == 0
+
+
+def test_range_and_odometry_at_the_same_instant_share_an_epoch():
+    # MURP-like 1 Hz data: every record of a window stamped on the whole second.
+    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=1000 * MS, latency_ns=0)
+    events = []
+    for k in range(4):
+        events.append(("o", "a", odo(k * 1000 * MS, (0.5 * k, 0.0, 0.0))))
+        events.append(("r", rng_sample(0, 10, 2.0 + k, k * 1000 * MS)))
+        events.append(("r", rng_sample(10, 0, 2.0 + k, k * 1000 * MS)))
+    epochs = run(b, events)
+    assert [e.t_ns for e in epochs[:4]] == [0, 1000 * MS, 2000 * MS, 3000 * MS]
+    for k, e in enumerate(epochs[:4]):
+        # the ranges of second k with the odometry up to second k, not one period ahead
+        np.testing.assert_array_equal(e.ranges[("a", "b")].range_m, [2.0 + k, 2.0 + k])
+        assert e.odometry["a"].duration_s == (0.0 if k == 0 else 1.0)

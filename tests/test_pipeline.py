@@ -170,3 +170,21 @@ def test_unknown_option_names_the_key():
         PipelineOptions.from_mapping({"ranging": {"correlated_fraction": 1.5}})
     opts = PipelineOptions.from_mapping({"ranging_correlation_s": None})
     assert opts.ranging_correlation_s is None and opts.ranging.correlated_fraction == 0.8
+
+
+def test_odometry_noise_grows_with_the_motion_where_the_source_gave_none():
+    robots = {"a": robot(0), "b": robot(10)}
+    opts = PipelineOptions(
+        odometry_sigma_per_sqrt_s=(0.02, 0.02, 0.005),
+        odometry_sigma_per_motion=(0.05, 0.1),
+        epoch_period_s=1.0,
+    )
+    pipe = Pipeline(robots, opts, seed=0)
+    inc = OdometryIncrement(np.array([0.3, 0.4, -0.5]), None, False, 1.0)
+    cov = pipe._with_covariance(inc).covariance
+    # σ = time part + motion part: 0.02 + 0.05·0.5 m, 0.005 + 0.1·0.5 rad
+    np.testing.assert_allclose(np.sqrt(np.diag(cov)), [0.045, 0.045, 0.055], rtol=1e-12)
+    still = pipe._with_covariance(OdometryIncrement(np.zeros(3), None, False, 4.0)).covariance
+    np.testing.assert_allclose(np.sqrt(np.diag(still)), [0.04, 0.04, 0.01], rtol=1e-12)
+    given = OdometryIncrement(np.array([1.0, 0, 0]), np.eye(3) * 1e-4, False, 1.0)
+    assert pipe._with_covariance(given) is given  # a source's own covariance is kept

@@ -55,6 +55,19 @@ ODOM_SIGMA_T_BASE_M = 0.02
 ODOM_SIGMA_T_REL = 0.05
 ODOM_SIGMA_THETA_BASE_RAD = 0.005
 ODOM_SIGMA_THETA_REL = 0.05
+# The same model as the pipeline's odometry noise (1 s windows: the base σ is per √s); the
+# constant scale error adds to the motion-proportional translation noise in quadrature.
+MURP_ODOMETRY_NOISE = {
+    "odometry_sigma_per_sqrt_s": [
+        ODOM_SIGMA_T_BASE_M,
+        ODOM_SIGMA_T_BASE_M,
+        ODOM_SIGMA_THETA_BASE_RAD,
+    ],
+    "odometry_sigma_per_motion": [
+        math.hypot(ODOM_SIGMA_T_REL, ODOM_SCALE_SIGMA),
+        ODOM_SIGMA_THETA_REL,
+    ],
+}
 
 
 class MurpFormatError(ValueError):
@@ -301,7 +314,11 @@ def fleet_config(trial: MurpTrial, device_dir: str | Path) -> FleetConfig:
     return FleetConfig(
         robots=robots,
         devices=tuple(devices),
-        estimator={"epoch_period_s": 1.0, "ranging": dict(MURP_RANGE_ERROR_MODEL)},
+        estimator={
+            "epoch_period_s": 1.0,
+            "ranging": dict(MURP_RANGE_ERROR_MODEL),
+            **MURP_ODOMETRY_NOISE,
+        },
         outputs={},
         recording={},
     )

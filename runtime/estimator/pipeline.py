@@ -63,6 +63,10 @@ class PipelineOptions:
     # Odometry noise where the source gives no covariance: a random walk of σ·√(duration)
     # in (dx m, dy m, dθ rad) per increment (about 2 mm and 1 mrad per 20 ms epoch).
     odometry_sigma_per_sqrt_s: tuple[float, float, float] = (0.014, 0.014, 0.007)
+    # Plus a part proportional to the motion (the wheel-odometry "alpha" model): σ_x, σ_y
+    # grow by the first factor times |(dx, dy)|, σ_θ by the second times |dθ|; added to the
+    # time part, as the MURP odometry model does (its README).
+    odometry_sigma_per_motion: tuple[float, float] = (0.0, 0.0)
     particles: int = 500
     pf_input: str = "window"  # "window" (T̂, the text) or "ranging" (T̄, Algorithm 1)
     sigma_d_m: float = 0.1
@@ -231,7 +235,8 @@ class Pipeline:
         return out
 
     def _with_covariance(self, inc: OdometryIncrement | None) -> OdometryIncrement | None:
-        """The increment with the configured noise where its source gave no covariance.
+        """The increment with the configured noise where its source gave no covariance:
+        σ = σ_time·√duration + σ_motion·|motion| per axis.
 
         The noise grows with the epoch period at least: an increment cut short because the
         odometry lags (down to zero length) leaves the rest of the motion to the next one.
@@ -240,6 +245,11 @@ class Pipeline:
             return inc
         duration = max(inc.duration_s, self.options.epoch_period_s)
         sigma = np.asarray(self.options.odometry_sigma_per_sqrt_s) * math.sqrt(duration)
+        rel_t, rel_theta = self.options.odometry_sigma_per_motion
+        if rel_t or rel_theta:
+            dx, dy, dtheta = inc.delta
+            step_m = math.hypot(dx, dy)
+            sigma = sigma + np.array([rel_t * step_m, rel_t * step_m, rel_theta * abs(dtheta)])
         return replace(inc, covariance=np.diag(np.maximum(sigma, 1e-6) ** 2))
 
     def _tick(self) -> Callable[[str], None]:
