@@ -80,12 +80,18 @@ def weighted_pose_stats(samples: FloatArray, weights: FloatArray) -> tuple[Float
 
 
 def _stats_cm(
-    x: FloatArray, y: FloatArray, t: FloatArray, w: FloatArray
+    x: FloatArray,
+    y: FloatArray,
+    t: FloatArray,
+    cos_t: FloatArray,
+    sin_t: FloatArray,
+    w: FloatArray,
 ) -> tuple[FloatArray, FloatArray]:
-    """:func:`weighted_pose_stats` for component-major samples x, y, θ of shape (P, S)."""
+    """:func:`weighted_pose_stats` for component-major samples x, y, θ of shape (P, S), with
+    cos θ and sin θ given (the filter keeps them: trigonometry dominates its cost)."""
     samples = np.stack([x, y, t], axis=1)  # (P, 3, S)
     mean = (samples @ w[..., None])[..., 0]
-    mean[:, 2] = np.arctan2((w * np.sin(t)).sum(axis=-1), (w * np.cos(t)).sum(axis=-1))
+    mean[:, 2] = np.arctan2((w * sin_t).sum(axis=-1), (w * cos_t).sum(axis=-1))
     dev = samples - mean[..., None]
     dev[:, 2] = wrap_angle(dev[:, 2])
     cov = (dev * w[:, None, :]) @ dev.transpose(0, 2, 1)
@@ -123,7 +129,9 @@ class RelativeParticleFilter:
     All robots' particles are one component-major (3, N, S) array (x, y, θ planes; the
     reference's row holds its single pose S times, with uniform weights) so that prediction,
     the update of every measurement and the pair estimates are each one vectorized numpy
-    expression on contiguous planes.
+    expression on contiguous planes. cos θ and sin θ of every particle are kept alongside
+    (2, N, S), computed once per change of θ (prediction, initialization, roughening) and
+    gathered with the particles on resampling.
     """
 
     def __init__(
@@ -174,6 +182,8 @@ class RelativeParticleFilter:
         self._ref = self._index[self.reference]
         n = len(self.robot_ids)
         self._X = np.zeros((3, n, self.n_particles))  # x, y, θ planes of every robot
+        self._trig = np.zeros((2, n, self.n_particles))  # cos θ, sin θ of self._X[2]
+        self._trig[0] = 1.0
         self._logw = np.zeros((n, self.n_particles))
         self._init = np.zeros(n, dtype=bool)
         self._init[self._ref] = True
@@ -196,6 +206,7 @@ class RelativeParticleFilter:
             return
         if robot == self.reference:
             self._X[:] = 0.0
+            self._trig[0], self._trig[1] = 1.0, 0.0
             self._logw[:] = 0.0
             self._init[:] = False
             self._init[self._ref] = True
@@ -214,6 +225,12 @@ class RelativeParticleFilter:
     def particles(self, robot: str) -> FloatArray:
         """Particle poses (S, 3) of a robot (the reference: its single pose, repeated)."""
         return self._X[:, self._index[robot], :].T.copy()
+
+    def _set_particles(self, row: int, parts: FloatArray) -> None:
+        """Replace one robot's particles (3, S) and their cos θ, sin θ."""
+        self._X[:, row] = parts
+        np.cos(parts[2], out=self._trig[0, row])
+        np.sin(parts[2], out=self._trig[1, row])
 
     def _filtered(self) -> NDArray[np.bool_]:
         """Rows that are filtered: initialized and not the reference."""
@@ -236,21 +253,21 @@ class RelativeParticleFilter:
             if d is not None:
                 delta[row], has[row] = d, True
         x, y, t = self._X  # rows without odometry have a zero delta: unchanged
-        c, s = np.cos(t), np.sin(t)
+        c, s = self._trig  # of θ before the motion
         x += c * delta[:, 0, None] - s * delta[:, 1, None]
         y += s * delta[:, 0, None] + c * delta[:, 1, None]
         t[:] = wrap_angle(t + delta[:, 2, None])
         rows = np.flatnonzero(self._filtered())
-        if rows.size == 0:
-            return
-        sig_xy = np.where(has[rows], self.sigma_d_m, max(self.sigma_d_m, self.max_speed[0] * dt_s))
-        sig_th = np.where(
-            has[rows], self.sigma_theta_rad, max(self.sigma_theta_rad, self.max_speed[1] * dt_s)
-        )
-        noise = self.rng.standard_normal((3, rows.size, self.n_particles))
-        x[rows] += sig_xy[:, None] * noise[0]
-        y[rows] += sig_xy[:, None] * noise[1]
-        t[rows] = wrap_angle(t[rows] + sig_th[:, None] * noise[2])
+        if rows.size:
+            speed_xy, speed_th = self.max_speed[0] * dt_s, self.max_speed[1] * dt_s
+            sig_xy = np.where(has[rows], self.sigma_d_m, max(self.sigma_d_m, speed_xy))
+            sig_th = np.where(has[rows], self.sigma_theta_rad, max(self.sigma_theta_rad, speed_th))
+            noise = self.rng.standard_normal((3, rows.size, self.n_particles))
+            x[rows] += sig_xy[:, None] * noise[0]
+            y[rows] += sig_xy[:, None] * noise[1]
+            t[rows] = wrap_angle(t[rows] + sig_th[:, None] * noise[2])
+        np.cos(t, out=c)
+        np.sin(t, out=s)
 
     def _delta(self, inc: Any) -> FloatArray | None:
         if inc is None:
@@ -267,7 +284,8 @@ class RelativeParticleFilter:
     def _mean(self, robot: str) -> tuple[FloatArray, FloatArray]:
         row = self._index[robot]
         x, y, t = self._X[:, row : row + 1]
-        mean, cov = _stats_cm(x, y, t, _normalize(self._logw[row : row + 1]))
+        c, s = self._trig[:, row : row + 1]
+        mean, cov = _stats_cm(x, y, t, c, s, _normalize(self._logw[row : row + 1]))
         return mean[0], cov[0]
 
     def _valid(self, measurements: Any) -> list[Constraint]:
@@ -294,7 +312,7 @@ class RelativeParticleFilter:
         chol = np.linalg.cholesky(base * self.init_spread**2 + 1e-12 * np.eye(3))
         local = pose_o_r + self.rng.standard_normal((self.n_particles, 3)) @ chol.T
         row = self._index[robot]
-        self._X[:, row] = compose(origin, local).T
+        self._set_particles(row, compose(origin, local).T)
         self._logw[row] = 0.0
         self._init[row] = True
         self._count("initializations")
@@ -311,7 +329,8 @@ class RelativeParticleFilter:
     def _all_stats(self) -> tuple[FloatArray, FloatArray]:
         """Mean and covariance of every robot's particles, (N, 3) and (N, 3, 3)."""
         x, y, t = self._X
-        return _stats_cm(x, y, t, _normalize(self._logw))
+        c, s = self._trig
+        return _stats_cm(x, y, t, c, s, _normalize(self._logw))
 
     def update(self, measurements: Any) -> None:
         """Weight update of Eq. 5-6 with relative poses, then resampling when ESS is low.
@@ -323,37 +342,33 @@ class RelativeParticleFilter:
         """
         good = self._valid(measurements)
         self.initialize_from(good)
-        means, covs = self._all_stats()
-        rows, peers, poses, spreads = [], [], [], []
+        usable = []
         for m in good:
-            i, j = self._index[m.robot_i], self._index[m.robot_j]
-            if not (self._init[i] and self._init[j]):
+            if self._init[self._index[m.robot_i]] and self._init[self._index[m.robot_j]]:
+                usable.append(m)
+            else:
                 self._count("measurements_uninitialized")
-                continue
-            t_ji = inverse(m.pose_i_j)
-            for row, peer, pose, cov in (
-                (i, j, m.pose_i_j, m.covariance),
-                (
-                    j,
-                    i,
-                    t_ji,
-                    None if m.covariance is None else _inverse_cov(m.pose_i_j, m.covariance),
-                ),
-            ):
-                if row == self._ref:
-                    continue
-                rows.append(row)
-                peers.append(peer)
-                poses.append(pose)
-                spreads.append(self._innovation_covariance(cov, means[row], covs[peer]))
-        if rows:
-            infos = None  # λ for every direction
-            if any(c is not None for c in spreads):
-                infos = np.linalg.inv(
-                    np.array([self.lambda_cov if c is None else c for c in spreads])
-                )
-            self._weigh(np.asarray(rows), means[np.asarray(peers)], np.asarray(poses), infos)
+        if usable:
+            self._weigh_measurements(usable)
         self._resample_where_needed()
+
+    def _weigh_measurements(self, measurements: Sequence[Constraint]) -> None:
+        """Both directions of every measurement (T_i_j for i, T_j_i for j; not the
+        reference), in that order, against the peers' means before any weight changes."""
+        means, covs = self._all_stats()
+        pose_i_j = np.array([m.pose_i_j for m in measurements])
+        rows = np.array([(self._index[m.robot_i], self._index[m.robot_j]) for m in measurements])
+        peers = rows[:, ::-1].ravel()
+        rows = rows.ravel()
+        poses = np.stack([pose_i_j, inverse(pose_i_j)], axis=1).reshape(-1, 3)
+        keep = rows != self._ref
+        rows, peers, poses = rows[keep], peers[keep], poses[keep]
+        infos = None  # λ for every direction
+        if self.use_covariance:
+            cov_i_j = np.array([m.covariance for m in measurements])
+            cov = np.stack([cov_i_j, _inverse_cov(pose_i_j, cov_i_j)], axis=1).reshape(-1, 3, 3)
+            infos = np.linalg.inv(self._innovation_covariances(cov[keep], means[rows], covs[peers]))
+        self._weigh(rows, means[peers], poses, infos)
 
     def _weigh(
         self,
@@ -364,7 +379,7 @@ class RelativeParticleFilter:
     ) -> None:
         """log w_r^(s) −= ½ d²(T_r_p, x_r^(s)^-1 · x̂_p) of Eq. 5-6, all directions at once."""
         x, y, t = self._X
-        cos, sin = np.cos(t)[rows], np.sin(t)[rows]  # (D, S)
+        cos, sin = self._trig[0][rows], self._trig[1][rows]  # (D, S)
         dx = peer_means[:, None, 0] - x[rows]
         dy = peer_means[:, None, 1] - y[rows]
         ex = poses[:, None, 0] - (cos * dx + sin * dy)
@@ -385,15 +400,16 @@ class RelativeParticleFilter:
         scatter[rows, np.arange(rows.size)] = -0.5  # sums each robot's directions (BLAS)
         self._logw += scatter @ d2
 
-    def _innovation_covariance(
-        self, cov: FloatArray | None, mean_r: FloatArray, peer_cov: FloatArray
-    ) -> FloatArray | None:
-        """Covariance of the d² of Eq. 6 (Σ_meas + peer covariance), None for the fixed λ."""
-        if not self.use_covariance or cov is None:
-            return None
-        c, s = math.cos(mean_r[2]), math.sin(mean_r[2])
-        rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # d(x_r^-1 x_p)/d x_p
-        return self.covariance_scale * cov + rot @ peer_cov @ rot.T
+    def _innovation_covariances(
+        self, cov: FloatArray, mean_r: FloatArray, peer_cov: FloatArray
+    ) -> FloatArray:
+        """Covariances (D, 3, 3) of the d² of Eq. 6: Σ_meas + the peer's particle covariance
+        rotated into the robot's frame (d(x_r^-1 x_p)/d x_p at the robot's mean)."""
+        c, s = np.cos(mean_r[:, 2]), np.sin(mean_r[:, 2])
+        rot = np.zeros((c.size, 3, 3))
+        rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = c, s, -s, c
+        rot[:, 2, 2] = 1.0
+        return self.covariance_scale * cov + rot @ peer_cov @ rot.transpose(0, 2, 1)
 
     def _resample_where_needed(self) -> None:
         """Resample every filtered robot whose ESS fell below the threshold (in row order);
@@ -409,14 +425,18 @@ class RelativeParticleFilter:
 
     def _resample(self, row: int, w: FloatArray) -> None:
         """Systematic resampling of one robot's particles (then optional roughening)."""
-        parts = self._X[:, row][:, systematic_resample(w, self.rng)]  # (3, S)
+        idx = systematic_resample(w, self.rng)
+        parts = self._X[:, row][:, idx]  # (3, S)
         if self.roughening > 0.0:
             spread = np.ptp(parts, axis=1)
             spread[2] = min(spread[2], math.pi)
             sigma = self.roughening * spread * self.n_particles ** (-1.0 / 3.0)
             parts = parts + self.rng.standard_normal(parts.shape) * sigma[:, None]
             parts[2] = wrap_angle(parts[2])
-        self._X[:, row] = parts
+            self._set_particles(row, parts)
+        else:
+            self._X[:, row] = parts
+            self._trig[:, row] = self._trig[:, row][:, idx]
         self._logw[row] = 0.0
         self._count("resamples")
 
@@ -433,7 +453,8 @@ class RelativeParticleFilter:
             return {}
         a, b = rows[a_idx], rows[b_idx]
         x, y, t = self._X
-        c, s = np.cos(t[a]), np.sin(t[a])
+        c, s = self._trig[0][a], self._trig[1][a]
+        cb, sb = self._trig[0][b], self._trig[1][b]
         dx, dy = x[b] - x[a], y[b] - y[a]
         w = _normalize(self._logw)
         wp = w[a] * w[b]
@@ -441,6 +462,8 @@ class RelativeParticleFilter:
             c * dx + s * dy,
             c * dy - s * dx,
             wrap_angle(t[b] - t[a]),
+            c * cb + s * sb,  # cos(θ_b − θ_a)
+            c * sb - s * cb,  # sin(θ_b − θ_a)
             wp / wp.sum(axis=1, keepdims=True),
         )
         return {
@@ -477,15 +500,13 @@ class RelativeParticleFilter:
 
 
 def _inverse_cov(pose_i_j: FloatArray, cov_i_j: FloatArray) -> FloatArray:
-    """Covariance in (x, y, θ) of T_j_i = T_i_j^-1 given that of T_i_j (first order)."""
-    x, y, theta = pose_i_j
-    c, s = math.cos(theta), math.sin(theta)
+    """Covariance in (x, y, θ) of T_j_i = T_i_j^-1 given that of T_i_j (first order); poses
+    (..., 3) and covariances (..., 3, 3) stack."""
+    x, y, theta = pose_i_j[..., 0], pose_i_j[..., 1], pose_i_j[..., 2]
+    c, s = np.cos(theta), np.sin(theta)
     # T_j_i = (−Rᵀ t, −θ): d/dt = −Rᵀ, d/dθ = (−dRᵀ/dθ t, −1)
-    jac = np.array(
-        [
-            [-c, -s, s * x - c * y],
-            [s, -c, c * x + s * y],
-            [0.0, 0.0, -1.0],
-        ]
-    )
-    return jac @ cov_i_j @ jac.T
+    jac = np.zeros((*np.shape(theta), 3, 3))
+    jac[..., 0, 0], jac[..., 0, 1], jac[..., 0, 2] = -c, -s, s * x - c * y
+    jac[..., 1, 0], jac[..., 1, 1], jac[..., 1, 2] = s, -c, c * x + s * y
+    jac[..., 2, 2] = -1.0
+    return jac @ cov_i_j @ np.swapaxes(jac, -1, -2)

@@ -70,7 +70,7 @@ class RangeParticleFilter(RelativeParticleFilter):
             ]
         )
         row = self._index[robot]
-        self._X[:, row] = compose(centre, local).T
+        self._set_particles(row, compose(centre, local).T)
         self._logw[row] = 0.0
         self._init[row] = True
         self._count("ring_initializations")
