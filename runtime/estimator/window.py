@@ -36,6 +36,7 @@ bad items are counted in :meth:`SlidingWindowEstimator.counters` and skipped.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections.abc import Iterable, Mapping, Sequence
@@ -134,29 +135,32 @@ def relative_poses_batch(
 
     ``pose_i``/``pose_j`` (P, 3); ``joint_tangent_cov`` (3N, 3N) over the N robots' tangent
     spaces; ``idx_i``/``idx_j`` (P,) the robots' block indices. Returns (P, 3) and (P, 3, 3).
+    The tangent map [−Ad(T_i_j^-1), I] and the map to (x, y, θ), blkdiag(R(θ_i_j), 1), are
+    multiplied out: M = [[−I + (t_y, −t_x, 0) e_θᵀ], [blkdiag(R(θ_i_j), 1)]] with t = T_i_j's
+    translation, so that the covariance is M Σ_ij Mᵀ (one product per pair).
     """
     t_ij = between(pose_i, pose_j)
-    t_ji = between(pose_j, pose_i)
-    c, s = np.cos(t_ji[:, 2]), np.sin(t_ji[:, 2])
-    p = t_ij.shape[0]
-    jac = np.zeros((p, 3, 6))
-    jac[:, 0, 0], jac[:, 0, 1], jac[:, 0, 2] = -c, s, -t_ji[:, 1]
-    jac[:, 1, 0], jac[:, 1, 1], jac[:, 1, 2] = -s, -c, t_ji[:, 0]
-    jac[:, 2, 2] = -1.0
-    jac[:, :, 3:] = np.eye(3)
-    blocks = joint_tangent_cov.reshape(-1, 3, joint_tangent_cov.shape[0] // 3, 3)
-    sel = np.empty((p, 6, 6))
-    sel[:, :3, :3] = blocks[idx_i, :, idx_i, :]
-    sel[:, :3, 3:] = blocks[idx_i, :, idx_j, :]
-    sel[:, 3:, :3] = blocks[idx_j, :, idx_i, :]
-    sel[:, 3:, 3:] = blocks[idx_j, :, idx_j, :]
-    cov_t = jac @ sel @ jac.transpose(0, 2, 1)
-    cc, ss = np.cos(t_ij[:, 2]), np.sin(t_ij[:, 2])
-    rot = np.zeros((p, 3, 3))
-    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = cc, -ss, ss, cc
-    rot[:, 2, 2] = 1.0
-    cov = rot @ cov_t @ rot.transpose(0, 2, 1)
+    c, s = np.cos(t_ij[:, 2]), np.sin(t_ij[:, 2])
+    m = np.zeros((t_ij.shape[0], 3, 6))
+    m[:, 0, 0] = m[:, 1, 1] = m[:, 2, 2] = -1.0
+    m[:, 0, 2], m[:, 1, 2] = t_ij[:, 1], -t_ij[:, 0]
+    m[:, 0, 3], m[:, 0, 4], m[:, 1, 3], m[:, 1, 4] = c, -s, s, c
+    m[:, 2, 5] = 1.0
+    rows = np.concatenate([3 * idx_i[:, None] + _XYT, 3 * idx_j[:, None] + _XYT], axis=1)
+    sel = joint_tangent_cov[rows[:, :, None], rows[:, None, :]]  # (P, 6, 6)
+    cov = m @ sel @ m.transpose(0, 2, 1)
     return t_ij, 0.5 * (cov + cov.transpose(0, 2, 1))
+
+
+_XYT = np.arange(3)
+
+
+@functools.lru_cache(maxsize=64)
+def pair_indices(n: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """``np.triu_indices(n, k=1)``: every pair a < b of n items, cached (read-only)."""
+    a, b = np.triu_indices(n, k=1)
+    a.flags.writeable = b.flags.writeable = False
+    return a, b
 
 
 def invert_relative(estimate: RelativeEstimate) -> RelativeEstimate:
@@ -166,6 +170,16 @@ def invert_relative(estimate: RelativeEstimate) -> RelativeEstimate:
     cov_t = tangent_covariance(pose, estimate.covariance)
     ad = adjoint(pose)  # Exp(ξ)^-1 · T^-1 = T^-1 · Exp(−Ad(T)·ξ)
     return RelativeEstimate(inv, coordinate_covariance(inv, ad @ cov_t @ ad.T))
+
+
+def _compose(a: FloatArray, b: FloatArray) -> FloatArray:
+    """a · b of two single poses (floats: :func:`runtime.geometry.compose` is for stacks)."""
+    ax, ay, at = a.tolist()
+    bx, by, bt = b.tolist()
+    c, s = math.cos(at), math.sin(at)
+    t = at + bt
+    t -= 2.0 * math.pi * math.floor((t + math.pi) / (2.0 * math.pi))
+    return np.array([ax + c * bx - s * by, ay + s * bx + c * by, t])
 
 
 def _pose2(pose: ArrayLike) -> gtsam.Pose2:
@@ -182,7 +196,7 @@ def _valid_pose(value: Any) -> FloatArray | None:
         arr = np.asarray(value, dtype=float).reshape(3)
     except (TypeError, ValueError):
         return None
-    return arr if np.all(np.isfinite(arr)) else None
+    return arr if np.isfinite(arr).all() else None
 
 
 def _valid_covariance(value: Any) -> FloatArray | None:
@@ -270,6 +284,10 @@ class SlidingWindowEstimator:
             raise ValueError(f"marginalize_every must be >= 1, got {marginalize_every}")
         self.marginalize_every = int(marginalize_every)
         self.use_constraint_factors = True  # the tightly-coupled variant may use them to init only
+        m_est = gtsam.noiseModel.mEstimator
+        m_estimators = {"huber": m_est.Huber, "cauchy": m_est.Cauchy}
+        # one loss object shared by every constraint factor (gtsam holds it by shared_ptr)
+        self._m_estimator = m_estimators[robust].Create(self.robust_k) if robust else None
         self._index = {r: n for n, r in enumerate(self.robot_ids)}
         self._counters: dict[str, int] = {}
         self._start()
@@ -322,15 +340,9 @@ class SlidingWindowEstimator:
         return gtsam.noiseModel.Gaussian.Covariance(cov_tangent)
 
     def _robust(self, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
-        if self.robust == "huber":
-            return gtsam.noiseModel.Robust.Create(
-                gtsam.noiseModel.mEstimator.Huber.Create(self.robust_k), base
-            )
-        if self.robust == "cauchy":
-            return gtsam.noiseModel.Robust.Create(
-                gtsam.noiseModel.mEstimator.Cauchy.Create(self.robust_k), base
-            )
-        return base
+        if self._m_estimator is None:
+            return base
+        return gtsam.noiseModel.Robust.Create(self._m_estimator, base)
 
     def _prior_noise(self, sigma: tuple[float, ...]) -> gtsam.noiseModel.Base:
         return gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma[0], sigma[0], sigma[1]]))
@@ -453,7 +465,7 @@ class SlidingWindowEstimator:
             prev = self._key.get(robot)
             guess = self._estimate.get(robot, np.zeros(3))
             if delta is not None:
-                guess = compose(guess, delta)
+                guess = _compose(guess, delta)
             self._estimate[robot] = guess  # dead reckoning while a robot is unanchored
             if prev is None or robot in self._pending_reset or kind == "chain":
                 continue  # not in the graph until a constraint anchors a new chain
@@ -572,7 +584,7 @@ class SlidingWindowEstimator:
     def _relative_poses(self) -> dict[tuple[str, str], RelativeEstimate]:
         """T̂_i_j of every pair i < j with the covariance of :func:`relative_from_joint`."""
         robots = [r for r in self.robot_ids if r in self._key]
-        a_idx, b_idx = np.triu_indices(len(robots), k=1)
+        a_idx, b_idx = pair_indices(len(robots))
         if a_idx.size == 0:
             return {}
         full = self._joint_tangent_cov(robots)
