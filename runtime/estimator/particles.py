@@ -38,6 +38,7 @@ from runtime.estimator.window import (
     RelativeEstimate,
     _valid_covariance,
     _valid_pose,
+    pair_indices,
 )
 from runtime.geometry import compose, inverse, wrap_angle
 
@@ -448,7 +449,7 @@ class RelativeParticleFilter:
         product of their weights; θ uses the circular mean.
         """
         rows = np.flatnonzero(self._init)
-        a_idx, b_idx = np.triu_indices(rows.size, k=1)
+        a_idx, b_idx = pair_indices(rows.size)
         if a_idx.size == 0:
             return {}
         a, b = rows[a_idx], rows[b_idx]
