@@ -5,8 +5,9 @@
   ``realtime_factor`` = session duration / wall time (simulation time excluded).
 - latency: the same kind of session played in real time into pty fake devices, read by a
   ``relpose run`` subprocess that sends its estimates over UDP; latency = arrival of an epoch's
-  estimate on the UDP socket − completion of the write of the epoch's last byte to its pty.
-  Both sides use CLOCK_MONOTONIC, which Linux shares between processes.
+  estimate on the UDP socket − completion of the write of the epoch's last byte to its pty
+  (:func:`epoch_latencies_ms` says which byte that is). Both sides use CLOCK_MONOTONIC, which
+  Linux shares between processes.
 """
 
 from __future__ import annotations
@@ -141,6 +142,7 @@ def bench_latency(args: argparse.Namespace) -> int:
             env=dict(os.environ, PYTHONUNBUFFERED="1"),
         )
         writes: list[int] = []  # monotonic ns when each chunk's write completed
+        written_by: list[str] = []  # the device of each write
         received: list[tuple[int, int]] = []  # (receive ns, estimate epoch t_ns)
 
         def listen() -> None:
@@ -169,6 +171,7 @@ def bench_latency(args: argparse.Namespace) -> int:
                 time.sleep(delay)
             devices[name].write(data)
             writes.append(time.monotonic_ns())
+            written_by.append(name)
             if (t - t_first) / 1e9 > args.seconds:
                 break
         time.sleep(0.5)
@@ -179,7 +182,8 @@ def bench_latency(args: argparse.Namespace) -> int:
         listener.join(timeout=2)
         for dev in devices.values():
             dev.close()
-    lat = _latencies(np.array(writes, dtype=np.int64), received, sim_period_ns(scenario))
+    ranging = {d.name for d in config.devices if d.driver == "linktrack"}
+    lat = epoch_latencies_ms(writes, written_by, ranging, received, sim_period_ns(scenario))
     result = {
         "scenario": scenario.name,
         "seconds": args.seconds,
@@ -197,17 +201,53 @@ def sim_period_ns(scenario) -> int:
     return round(1e9 / scenario.uwb.rate_hz)
 
 
-def _latencies(writes: np.ndarray, received: list[tuple[int, int]], period_ns: int) -> np.ndarray:
-    """Per epoch: first receive time − last write completed in the epoch before it arrived."""
+def epoch_latencies_ms(
+    writes_ns: list[int],
+    write_devices: list[str],
+    ranging_devices: set[str],
+    received: list[tuple[int, int]],
+    period_ns: int,
+) -> np.ndarray:
+    """Per epoch ``(t - period, t]``: first arrival of its estimate − the write that completed it.
+
+    The service closes an epoch once every ranging node has delivered a frame in it, or at its
+    end for a node whose frame slipped past it (runtime/batching.py). So the epoch's last byte
+    is the latest, over the ranging devices, of the write that completed the device's first
+    frame in the epoch (a frame: chunks of one device less than a quarter period apart); for a
+    device without a frame in the epoch, the last write of any device up to ``t``. Writes made
+    after that, such as the next epoch's frames written while the service computed, are not the
+    epoch's last byte. An estimate that arrived before that byte is measured from the last write
+    before its arrival.
+    """
+    writes = np.asarray(writes_ns, dtype=np.int64)
+    devices = np.asarray(write_devices)
+    frame_ends: dict[str, np.ndarray] = {}
+    for name in ranging_devices:
+        times = writes[devices == name]
+        last_chunk = np.append(np.diff(times) > period_ns // 4, True)
+        frame_ends[name] = times[last_chunk]
     first: dict[int, int] = {}
     for now, t_ns in received:
         first.setdefault(t_ns, now)
     out = []
     for t_ns, now in first.items():
-        lo = np.searchsorted(writes, t_ns - period_ns)
-        hi = np.searchsorted(writes, min(t_ns, now), side="right")
-        if hi > lo:
-            out.append((now - writes[hi - 1]) / 1e6)
+        start_ns = t_ns - period_ns
+        lo, hi = np.searchsorted(writes, [start_ns, t_ns], side="right")
+        if hi <= lo:
+            continue  # nothing written in the epoch
+        last_before_end = int(writes[hi - 1])  # counts for a device whose frame slipped
+        completed = 0
+        for ends in frame_ends.values():
+            k = np.searchsorted(ends, start_ns, side="right")
+            in_epoch = k < ends.size and ends[k] <= t_ns
+            completed = max(completed, int(ends[k]) if in_epoch else last_before_end)
+        if not frame_ends:
+            completed = last_before_end
+        if completed > now:  # the service did not wait for it
+            completed = int(writes[max(np.searchsorted(writes, now, side="right") - 1, lo)])
+            if completed > now:
+                continue  # closed by the clock before any of its data was written
+        out.append((now - completed) / 1e6)
     return np.array(out)
 
 
