@@ -548,25 +548,25 @@ def _prepare(p: RangingProblem, opt: RangingOptions) -> _Prepared | RelativePose
         )
     flags = RangingQuality.OK
     k_n, l_n = ni.shape[0], nj.shape[0]
-    with np.errstate(invalid="ignore"):
-        valid = np.isfinite(r) & (r > 0.0) & (r <= opt.max_range_m)
-        if sig.size == 1:
-            s0 = float(sig[0])
-            if not (math.isfinite(s0) and s0 > 0.0):
-                valid[:] = False
-        else:
-            valid &= np.isfinite(sig) & (sig > 0.0)
+    valid = np.isfinite(r) & (r > 0.0) & (r <= opt.max_range_m)  # NaN compares False, silently
+    if sig.size == 1:
+        s0 = float(sig[0])
+        if not (math.isfinite(s0) and s0 > 0.0):
+            valid[:] = False
+    else:
+        valid &= np.isfinite(sig) & (sig > 0.0)
     if m_all and (ii.min() < 0 or ii.max() >= k_n or jj.min() < 0 or jj.max() >= l_n):
         valid &= (ii >= 0) & (ii < k_n) & (jj >= 0) & (jj < l_n)
-    if valid.any() and not (np.isfinite(ni).all() and np.isfinite(nj).all()):
+    if not (np.isfinite(ni).all() and np.isfinite(nj).all()) and valid.any():
         valid[valid] &= np.isfinite(ni[ii[valid]]).all(axis=1) & np.isfinite(nj[jj[valid]]).all(
             axis=1
         )
-    sig = np.full(m_all, sig[0]) if sig.size == 1 else sig
-    n_dropped = int(m_all - valid.sum())
+    n_dropped = m_all - int(np.count_nonzero(valid))
     if n_dropped:
         flags |= RangingQuality.INVALID_RANGES_DROPPED
-        ii, jj, r, sig = ii[valid], jj[valid], r[valid], sig[valid]
+        ii, jj, r = ii[valid], jj[valid], r[valid]
+        if sig.size > 1:
+            sig = sig[valid]
     ii, jj = ii.astype(np.intp, copy=False), jj.astype(np.intp, copy=False)
     if r.size < 3:
         nan = math.nan
@@ -585,9 +585,10 @@ def _prepare(p: RangingProblem, opt: RangingOptions) -> _Prepared | RelativePose
             flags,
         )
     guess = None if p.initial_guess is None else np.asarray(p.initial_guess, float).ravel()
-    if guess is not None and not (guess.size == 3 and np.all(np.isfinite(guess))):
+    if guess is not None and not (guess.size == 3 and np.isfinite(guess).all()):
         guess = None
-    prob = _Problem(ni[ii], nj[jj], r, 1.0 / sig)
+    inv_sigma = np.full(r.size, 1.0 / sig[0]) if sig.size == 1 else 1.0 / sig
+    prob = _Problem(ni[ii], nj[jj], r, inv_sigma)
     return _Prepared(prob, ni, nj, ii, jj, guess, n_dropped, flags)
 
 
@@ -705,7 +706,7 @@ def _finish(p: _Prepared, fit: _Fit | None, opt: RangingOptions) -> RelativePose
     else:
         flags |= RangingQuality.SINGULAR
         cov = np.full((3, 3), np.inf)
-    n_out = int(np.sum(np.abs(u) > opt.outlier_sigma))
+    n_out = int(np.count_nonzero(np.abs(u) > opt.outlier_sigma))
     if n_out:
         flags |= RangingQuality.OUTLIERS_REJECTED
     if runner is not None and runner.cost - fit.cost < 0.5 * opt.ambiguity_chi2:
