@@ -383,20 +383,16 @@ class RelativeParticleFilter:
         cos, sin = self._trig[0][rows], self._trig[1][rows]  # (D, S)
         dx = peer_means[:, None, 0] - x[rows]
         dy = peer_means[:, None, 1] - y[rows]
-        ex = poses[:, None, 0] - (cos * dx + sin * dy)
-        ey = poses[:, None, 1] - (cos * dy - sin * dx)
-        et = wrap_angle(poses[:, None, 2] - (peer_means[:, None, 2] - t[rows]))
+        err = np.empty((rows.size, 3, self.n_particles))  # (D, 3, S): T_r_p − x_r^-1 · x̂_p
+        err[:, 0] = poses[:, None, 0] - (cos * dx + sin * dy)
+        err[:, 1] = poses[:, None, 1] - (cos * dy - sin * dx)
+        err[:, 2] = wrap_angle(poses[:, None, 2] - (peer_means[:, None, 2] - t[rows]))
         if infos is None:
+            ex, ey, et = err.transpose(1, 0, 2)
             info = self._lambda_info
             d2 = (ex * ex + ey * ey) * info[0, 0] + et * et * info[2, 2]
         else:
-            i = infos[:, :, :, None]  # (D, 3, 3, 1) against (D, S)
-            d2 = (
-                i[:, 0, 0] * ex * ex
-                + i[:, 1, 1] * ey * ey
-                + i[:, 2, 2] * et * et
-                + 2.0 * (i[:, 0, 1] * ex * ey + i[:, 0, 2] * ex * et + i[:, 1, 2] * ey * et)
-            )
+            d2 = np.einsum("dks,dks->ds", err, infos @ err)  # errᵀ I err per particle
         scatter = np.zeros((self._logw.shape[0], rows.size))
         scatter[rows, np.arange(rows.size)] = -0.5  # sums each robot's directions (BLAS)
         self._logw += scatter @ d2
