@@ -81,16 +81,11 @@ def weighted_pose_stats(samples: FloatArray, weights: FloatArray) -> tuple[Float
 
 
 def _stats_cm(
-    x: FloatArray,
-    y: FloatArray,
-    t: FloatArray,
-    cos_t: FloatArray,
-    sin_t: FloatArray,
-    w: FloatArray,
+    samples: FloatArray, cos_t: FloatArray, sin_t: FloatArray, w: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
-    """:func:`weighted_pose_stats` for component-major samples x, y, θ of shape (P, S), with
-    cos θ and sin θ given (the filter keeps them: trigonometry dominates its cost)."""
-    samples = np.stack([x, y, t], axis=1)  # (P, 3, S)
+    """:func:`weighted_pose_stats` for samples (P, 3, S) with rows x, y, θ (a view of the
+    component-major particles will do), cos θ and sin θ (P, S) given (the filter keeps them:
+    trigonometry dominates its cost) and weights (P, S)."""
     mean = (samples @ w[..., None])[..., 0]
     mean[:, 2] = np.arctan2((w * sin_t).sum(axis=-1), (w * cos_t).sum(axis=-1))
     dev = samples - mean[..., None]
@@ -101,8 +96,9 @@ def _stats_cm(
 
 def _normalize(log_w: FloatArray) -> FloatArray:
     """Normalized weights from log-weights along the last axis."""
-    w = np.exp(log_w - np.max(log_w, axis=-1, keepdims=True))
-    return w / w.sum(axis=-1, keepdims=True)
+    w = np.exp(log_w - log_w.max(axis=-1, keepdims=True))
+    w /= w.sum(axis=-1, keepdims=True)
+    return w
 
 
 def _as_measurements(measurements: Any) -> Iterable[Any]:
@@ -284,9 +280,9 @@ class RelativeParticleFilter:
     # ----------------------------------------------------------------- update
     def _mean(self, robot: str) -> tuple[FloatArray, FloatArray]:
         row = self._index[robot]
-        x, y, t = self._X[:, row : row + 1]
+        samples = self._X[:, row : row + 1].transpose(1, 0, 2)
         c, s = self._trig[:, row : row + 1]
-        mean, cov = _stats_cm(x, y, t, c, s, _normalize(self._logw[row : row + 1]))
+        mean, cov = _stats_cm(samples, c, s, _normalize(self._logw[row : row + 1]))
         return mean[0], cov[0]
 
     def _valid(self, measurements: Any) -> list[Constraint]:
@@ -329,9 +325,8 @@ class RelativeParticleFilter:
 
     def _all_stats(self) -> tuple[FloatArray, FloatArray]:
         """Mean and covariance of every robot's particles, (N, 3) and (N, 3, 3)."""
-        x, y, t = self._X
         c, s = self._trig
-        return _stats_cm(x, y, t, c, s, _normalize(self._logw))
+        return _stats_cm(self._X.transpose(1, 0, 2), c, s, _normalize(self._logw))
 
     def update(self, measurements: Any) -> None:
         """Weight update of Eq. 5-6 with relative poses, then resampling when ESS is low.
@@ -449,20 +444,18 @@ class RelativeParticleFilter:
         if a_idx.size == 0:
             return {}
         a, b = rows[a_idx], rows[b_idx]
-        x, y, t = self._X
-        c, s = self._trig[0][a], self._trig[1][a]
-        cb, sb = self._trig[0][b], self._trig[1][b]
-        dx, dy = x[b] - x[a], y[b] - y[a]
+        (xa, ya, ta), (xb, yb, tb) = self._X[:, a], self._X[:, b]
+        (ca, sa), (cb, sb) = self._trig[:, a], self._trig[:, b]
+        dx, dy = xb - xa, yb - ya
+        rel = np.empty((a.size, 3, self.n_particles))  # T_a_b of each particle pair
+        rel[:, 0] = ca * dx + sa * dy
+        rel[:, 1] = ca * dy - sa * dx
+        rel[:, 2] = wrap_angle(tb - ta)
         w = _normalize(self._logw)
         wp = w[a] * w[b]
-        means, covs = _stats_cm(
-            c * dx + s * dy,
-            c * dy - s * dx,
-            wrap_angle(t[b] - t[a]),
-            c * cb + s * sb,  # cos(θ_b − θ_a)
-            c * sb - s * cb,  # sin(θ_b − θ_a)
-            wp / wp.sum(axis=1, keepdims=True),
-        )
+        wp /= wp.sum(axis=1, keepdims=True)
+        # cos and sin of θ_b − θ_a from those of θ_a and θ_b
+        means, covs = _stats_cm(rel, ca * cb + sa * sb, ca * sb - sa * cb, wp)
         return {
             (self.robot_ids[i], self.robot_ids[j]): RelativeEstimate(means[m], covs[m])
             for m, (i, j) in enumerate(zip(a, b, strict=True))
