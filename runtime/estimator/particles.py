@@ -253,7 +253,7 @@ class RelativeParticleFilter:
         c, s = self._trig  # of θ before the motion
         x += c * delta[:, 0, None] - s * delta[:, 1, None]
         y += s * delta[:, 0, None] + c * delta[:, 1, None]
-        t[:] = wrap_angle(t + delta[:, 2, None])
+        t += delta[:, 2, None]  # wrapped once, below, with the noise
         rows = np.flatnonzero(self._filtered())
         if rows.size:
             speed_xy, speed_th = self.max_speed[0] * dt_s, self.max_speed[1] * dt_s
@@ -262,7 +262,8 @@ class RelativeParticleFilter:
             noise = self.rng.standard_normal((3, rows.size, self.n_particles))
             x[rows] += sig_xy[:, None] * noise[0]
             y[rows] += sig_xy[:, None] * noise[1]
-            t[rows] = wrap_angle(t[rows] + sig_th[:, None] * noise[2])
+            t[rows] += sig_th[:, None] * noise[2]
+        t[:] = wrap_angle(t)
         np.cos(t, out=c)
         np.sin(t, out=s)
 

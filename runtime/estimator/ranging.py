@@ -108,7 +108,7 @@ class RelativePoseResult:
     @property
     def ok(self) -> bool:
         """True when a pose with a finite covariance was found."""
-        return self.pose is not None and bool(np.all(np.isfinite(self.covariance)))
+        return self.pose is not None and bool(np.isfinite(self.covariance).all())
 
 
 class _Problem:

@@ -47,7 +47,7 @@ import gtsam
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from runtime.geometry import between, compose, inverse
+from runtime.geometry import between, compose, inverse, wrap_angle
 
 FloatArray = NDArray[np.float64]
 
@@ -139,14 +139,19 @@ def relative_poses_batch(
     multiplied out: M = [[−I + (t_y, −t_x, 0) e_θᵀ], [blkdiag(R(θ_i_j), 1)]] with t = T_i_j's
     translation, so that the covariance is M Σ_ij Mᵀ (one product per pair).
     """
-    t_ij = between(pose_i, pose_j)
+    c_i, s_i = np.cos(pose_i[:, 2]), np.sin(pose_i[:, 2])
+    d = pose_j - pose_i
+    t_ij = np.empty_like(d)  # between(pose_i, pose_j), without its broadcasting machinery
+    t_ij[:, 0] = c_i * d[:, 0] + s_i * d[:, 1]
+    t_ij[:, 1] = c_i * d[:, 1] - s_i * d[:, 0]
+    t_ij[:, 2] = wrap_angle(d[:, 2])
     c, s = np.cos(t_ij[:, 2]), np.sin(t_ij[:, 2])
     m = np.zeros((t_ij.shape[0], 3, 6))
     m[:, 0, 0] = m[:, 1, 1] = m[:, 2, 2] = -1.0
     m[:, 0, 2], m[:, 1, 2] = t_ij[:, 1], -t_ij[:, 0]
     m[:, 0, 3], m[:, 0, 4], m[:, 1, 3], m[:, 1, 4] = c, -s, s, c
     m[:, 2, 5] = 1.0
-    rows = np.concatenate([3 * idx_i[:, None] + _XYT, 3 * idx_j[:, None] + _XYT], axis=1)
+    rows = (3 * np.array([idx_i, idx_j]).T[:, :, None] + _XYT).reshape(-1, 6)
     sel = joint_tangent_cov[rows[:, :, None], rows[:, None, :]]  # (P, 6, 6)
     cov = m @ sel @ m.transpose(0, 2, 1)
     return t_ij, 0.5 * (cov + cov.transpose(0, 2, 1))
@@ -183,8 +188,7 @@ def _compose(a: FloatArray, b: FloatArray) -> FloatArray:
 
 
 def _pose2(pose: ArrayLike) -> gtsam.Pose2:
-    x, y, theta = (float(v) for v in np.asarray(pose, dtype=float))
-    return gtsam.Pose2(x, y, theta)
+    return gtsam.Pose2(*np.asarray(pose, dtype=float).tolist())
 
 
 def _vec(pose: gtsam.Pose2) -> FloatArray:
