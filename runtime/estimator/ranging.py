@@ -111,15 +111,32 @@ class RelativePoseResult:
         return self.pose is not None and bool(np.isfinite(self.covariance).all())
 
 
+GeometryKey = tuple[bytes, bytes, bytes, bytes]
+
+
+@functools.lru_cache(maxsize=1024)
+def _pair_geometry(key: GeometryKey) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Node xy of both ends of each range (complex) and their squared height difference, for
+    the node positions and index pairs in ``key`` (raw bytes of nodes_i, nodes_j, idx_i,
+    idx_j): the same node pairs recur epoch after epoch, so they are gathered once (read-only).
+    """
+    nodes_i, nodes_j = (np.frombuffer(k).reshape(-1, 3) for k in key[:2])
+    a = nodes_i[np.frombuffer(key[2], dtype=np.intp)]
+    b = nodes_j[np.frombuffer(key[3], dtype=np.intp)]
+    out = (a[:, 0] + 1j * a[:, 1], b[:, 0] + 1j * b[:, 1], (b[:, 2] - a[:, 2]) ** 2)
+    for arr in out:
+        arr.flags.writeable = False
+    return out
+
+
 class _Problem:
     """Pre-gathered node coordinates of the valid ranges of one solve (xy as complex)."""
 
-    __slots__ = ("a", "b", "dz2", "n", "r", "w_sigma")
+    __slots__ = ("a", "b", "dz2", "key", "n", "r", "w_sigma")
 
-    def __init__(self, a: FloatArray, b: FloatArray, r: FloatArray, inv_sigma: FloatArray):
-        self.a = a[:, 0] + 1j * a[:, 1]
-        self.b = b[:, 0] + 1j * b[:, 1]
-        self.dz2 = (b[:, 2] - a[:, 2]) ** 2
+    def __init__(self, key: GeometryKey, r: FloatArray, inv_sigma: FloatArray):
+        self.key = key
+        self.a, self.b, self.dz2 = _pair_geometry(key)
         self.r = r
         self.w_sigma = inv_sigma
         self.n = r.size
@@ -588,7 +605,7 @@ def _prepare(p: RangingProblem, opt: RangingOptions) -> _Prepared | RelativePose
     if guess is not None and not (guess.size == 3 and np.isfinite(guess).all()):
         guess = None
     inv_sigma = np.full(r.size, 1.0 / sig[0]) if sig.size == 1 else 1.0 / sig
-    prob = _Problem(ni[ii], nj[jj], r, inv_sigma)
+    prob = _Problem((ni.tobytes(), nj.tobytes(), ii.tobytes(), jj.tobytes()), r, inv_sigma)
     return _Prepared(prob, ni, nj, ii, jj, guess, n_dropped, flags)
 
 
@@ -641,10 +658,10 @@ def solve_relative_poses(
 
 
 @functools.lru_cache(maxsize=1024)
-def _error_correlation(a: bytes, b: bytes, rho: float, length_m: float) -> FloatArray:
-    """R̃ = (1 − ρ)·I + ρ·K for the gathered node positions (complex xy as bytes): the same
-    node pairs recur epoch after epoch, so the kernel is cached (read-only)."""
-    za, zb = np.frombuffer(a, dtype=complex), np.frombuffer(b, dtype=complex)
+def _error_correlation(key: GeometryKey, rho: float, length_m: float) -> FloatArray:
+    """R̃ = (1 − ρ)·I + ρ·K for the node pairs of ``key`` (see :func:`_pair_geometry`): the
+    same node pairs recur epoch after epoch, so the kernel is cached (read-only)."""
+    za, zb, _ = _pair_geometry(key)
     da, db = za[:, None] - za[None, :], zb[:, None] - zb[None, :]
     dist2 = da.real**2 + da.imag**2 + db.real**2 + db.imag**2
     r_std = rho * np.exp(-dist2 / (2.0 * length_m**2))
@@ -662,9 +679,7 @@ def correlated_covariance(
     :class:`RangingOptions`) and the IRLS estimate has covariance H⁻¹ (J W R̃ W Jᵀ) H⁻¹, with
     H = J W Jᵀ; for ρ = 0 and no down-weighted range this is H⁻¹.
     """
-    r_std = _error_correlation(
-        prob.a.tobytes(), prob.b.tobytes(), opt.correlated_fraction, opt.correlation_length_m
-    )
+    r_std = _error_correlation(prob.key, opt.correlated_fraction, opt.correlation_length_m)
     jw = fit.jac * _weights(fit.u, opt.loss, opt.loss_scale)
     cov = info_inverse @ (jw @ r_std @ jw.T) @ info_inverse
     return 0.5 * (cov + cov.T)
