@@ -1,0 +1,202 @@
+"""The estimator's hot-path shortcuts agree with the plain computations they replace.
+
+Cached cosines and sines of the particle headings, the batched pair statistics of the PF, the
+multiplied-out window output covariance, the per-problem bookkeeping of the batched Eq. 1
+solver and its cache of node-pair geometry (issue 5, speed).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from runtime.estimator.crlb import all_pairs, square_layout
+from runtime.estimator.particles import RelativeParticleFilter, weighted_pose_stats
+from runtime.estimator.range_pf import RangeParticleFilter
+from runtime.estimator.ranging import RangingProblem, solve_relative_pose, solve_relative_poses
+from runtime.estimator.tight_window import PairRanges
+from runtime.estimator.window import (
+    Increment,
+    pair_indices,
+    relative_from_joint,
+    relative_poses_batch,
+)
+from runtime.geometry import between, compose, node_ranges
+
+ROBOTS = ("a", "b", "c")
+NODES = square_layout(0.5, 0.3)
+II, JJ = all_pairs(4, 4)
+
+
+def _truth(k: int) -> dict[str, np.ndarray]:
+    return {
+        r: np.array([2.0 * n + 0.05 * k, 1.0 * n - 0.02 * k, 0.3 * n + 0.04 * k])
+        for n, r in enumerate(ROBOTS)
+    }
+
+
+def _measurements(k: int, rng: np.random.Generator) -> list:
+    poses = _truth(k)
+    out = []
+    for n, i in enumerate(ROBOTS):
+        for j in ROBOTS[n + 1 :]:
+            t = between(poses[i], poses[j]) + rng.normal(0.0, [0.05, 0.05, 0.02])
+            out.append((i, j, t, np.diag([0.05, 0.05, 0.02]) ** 2))
+    return out
+
+
+def _odometry(k: int, rng: np.random.Generator) -> dict[str, Increment]:
+    a, b = _truth(k - 1), _truth(k)
+    return {r: Increment(between(a[r], b[r]) + rng.normal(0.0, 1e-3, 3)) for r in ROBOTS}
+
+
+def _assert_trig_cached(pf: RelativeParticleFilter) -> None:
+    theta = pf._X[2]
+    np.testing.assert_allclose(pf._trig[0], np.cos(theta), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(pf._trig[1], np.sin(theta), rtol=0, atol=1e-15)
+
+
+def _naive_estimates(pf: RelativeParticleFilter) -> dict[tuple[str, str], tuple]:
+    """T_i_j statistics from the public particles and weights, without any cache."""
+    out = {}
+    for n, i in enumerate(ROBOTS):
+        for j in ROBOTS[n + 1 :]:
+            if not (pf.initialized(i) and pf.initialized(j)):
+                continue
+            rel = between(pf.particles(i), pf.particles(j))
+            w = pf.weights(i) * pf.weights(j)
+            out[(i, j)] = weighted_pose_stats(rel, w / w.sum())
+    return out
+
+
+@pytest.mark.parametrize("roughening", [0.0, 0.2])
+def test_pf_heading_cache_and_estimates_match_plain_computation(roughening):
+    rng = np.random.default_rng(3)
+    pf = RelativeParticleFilter(
+        ROBOTS, np.random.default_rng(4), particles=200, use_covariance=True, roughening=roughening
+    )
+    _assert_trig_cached(pf)
+    resamples_seen = 0
+    for k in range(1, 40):
+        if k == 15:
+            pf.reset_robot("b")  # re-initialized from the next measurement
+        if k == 25:
+            pf.reset_robot("a")  # the reference: everyone restarts
+        out = pf.step(0.1 * k, _odometry(k, rng), _measurements(k, rng))
+        _assert_trig_cached(pf)
+        resamples_seen = pf.counters().get("resamples", 0)
+        naive = _naive_estimates(pf)
+        assert set(out) == set(naive)
+        for pair, (mean, cov) in naive.items():
+            np.testing.assert_allclose(out[pair].pose_i_j, mean, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(out[pair].covariance, cov, rtol=0, atol=1e-12)
+    assert resamples_seen > 0  # the gather-on-resample path ran
+    assert pf.counters()["initializations"] >= 3
+
+
+def test_range_pf_ring_initialization_keeps_heading_cache():
+    rng = np.random.default_rng(7)
+    pf = RangeParticleFilter(ROBOTS, np.random.default_rng(8), particles=100)
+    for k in range(1, 6):
+        poses = _truth(k)
+        ranges = []
+        for n, i in enumerate(ROBOTS):
+            for j in ROBOTS[n + 1 :]:
+                r = node_ranges(between(poses[i], poses[j]), NODES, NODES, II, JJ)
+                r = r + rng.normal(0.0, 0.05, r.size)
+                ranges.append(PairRanges(i, j, NODES, NODES, II, JJ, r, 0.05))
+        pf.step(0.1 * k, _odometry(k, rng), ranges)
+        _assert_trig_cached(pf)
+    assert pf.counters()["ring_initializations"] == 2
+
+
+def test_window_output_covariance_matches_per_pair_formula():
+    rng = np.random.default_rng(11)
+    n = 4
+    poses = np.column_stack([rng.uniform(-5, 5, (n, 2)), rng.uniform(-np.pi, np.pi, n)])
+    a = rng.normal(size=(3 * n, 3 * n))
+    joint = a @ a.T + 0.1 * np.eye(3 * n)
+    ia, ib = pair_indices(n)
+    t_ij, covs = relative_poses_batch(poses[ia], poses[ib], joint, ia, ib)
+    for m, (i, j) in enumerate(zip(ia, ib, strict=True)):
+        block = np.r_[3 * i + np.arange(3), 3 * j + np.arange(3)]
+        ref = relative_from_joint(poses[i], poses[j], joint[np.ix_(block, block)])
+        np.testing.assert_array_equal(t_ij[m], between(poses[i], poses[j]))
+        np.testing.assert_allclose(covs[m], ref.covariance, rtol=1e-10, atol=1e-12)
+
+
+def test_pair_indices_cached_and_read_only():
+    a, b = pair_indices(5)
+    ra, rb = np.triu_indices(5, k=1)
+    np.testing.assert_array_equal(a, ra)
+    np.testing.assert_array_equal(b, rb)
+    assert pair_indices(5)[0] is a
+    with pytest.raises(ValueError):
+        a[0] = 3
+
+
+def test_batched_solves_match_single_solves_with_mixed_progress():
+    """Problems that converge at different iterations (one from a poor warm start, one with
+    an outlier, one with too few ranges) solved together give each one's single solve."""
+    rng = np.random.default_rng(21)
+    truths = [np.array([3.0, 1.0, 0.4]), np.array([-2.0, 4.0, -2.5]), np.array([6.0, -1.0, 3.0])]
+    guesses = [truths[0] + [0.01, -0.01, 0.005], truths[1] + [0.8, -0.6, 0.5], truths[2]]
+    problems = []
+    for n, (truth, guess) in enumerate(zip(truths, guesses, strict=True)):
+        r = node_ranges(truth, NODES, NODES, II, JJ) + rng.normal(0.0, 0.03, II.size)
+        if n == 2:
+            r[3] += 2.0  # an outlier: down-weighted by the Huber loss
+        problems.append(RangingProblem(NODES, NODES, II, JJ, r, 0.05, guess))
+    problems.append(RangingProblem(NODES, NODES, II[:2], JJ[:2], [1.0, 1.2], 0.05, truths[0]))
+    batched = solve_relative_poses(problems)
+    iterations = set()
+    for p, res in zip(problems, batched, strict=True):
+        single = solve_relative_pose(
+            p.nodes_i,
+            p.nodes_j,
+            p.idx_i,
+            p.idx_j,
+            p.ranges_m,
+            p.sigma_m,
+            initial_guess=p.initial_guess,
+        )
+        assert res.flags == single.flags
+        assert res.iterations == single.iterations
+        if single.pose is None:
+            assert res.pose is None
+            continue
+        iterations.add(res.iterations)
+        np.testing.assert_allclose(res.pose, single.pose, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(res.covariance, single.covariance, rtol=1e-7, atol=1e-14)
+    assert len(iterations) > 1  # the problems really stopped at different iterations
+
+
+def test_node_geometry_cache_follows_changed_node_positions():
+    truth = np.array([2.0, 0.5, 0.3])
+    moved = NODES.copy()
+    moved[1, :2] += [0.15, -0.1]
+    results = []
+    for nodes in (NODES, moved, NODES):
+        r = node_ranges(truth, nodes, nodes, II, JJ)  # exact ranges of these positions
+        results.append(solve_relative_pose(nodes, nodes, II, JJ, r, 0.05, initial_guess=truth))
+    for res in results:
+        assert res.rms_residual_m < 1e-6  # fitted against the positions it was given
+    np.testing.assert_array_equal(results[0].pose, results[2].pose)
+    # the same ranges against the other layout do not fit: the cache does not mix them up
+    r_moved = node_ranges(truth, moved, moved, II, JJ)
+    mixed = solve_relative_pose(NODES, NODES, II, JJ, r_moved, 0.05, initial_guess=truth)
+    assert mixed.rms_residual_m > 1e-3
+
+
+def test_pf_prediction_composes_odometry():
+    """With no noise the prediction is exactly x · (dx, dy, dθ) (cached cos/sin of θ)."""
+    pf = RelativeParticleFilter(
+        ROBOTS, np.random.default_rng(1), particles=50, sigma_d_m=0.0, sigma_theta_rad=0.0
+    )
+    rng = np.random.default_rng(2)
+    pf.step(0.0, {}, _measurements(0, rng))
+    before = pf.particles("b")
+    inc = Increment(np.array([0.3, -0.1, 0.7]))
+    pf.predict({r: inc for r in ROBOTS}, 0.1)
+    np.testing.assert_allclose(pf.particles("b"), compose(before, inc.delta), atol=1e-12)
+    _assert_trig_cached(pf)
