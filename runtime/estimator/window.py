@@ -200,26 +200,29 @@ def _valid_pose(value: Any) -> FloatArray | None:
         arr = np.asarray(value, dtype=float).reshape(3)
     except (TypeError, ValueError):
         return None
-    return arr if np.isfinite(arr).all() else None
+    x, y, theta = arr.tolist()
+    return arr if math.isfinite(x) and math.isfinite(y) and math.isfinite(theta) else None
 
 
 def _valid_covariance(value: Any) -> FloatArray | None:
     """A symmetric positive-definite 3x3 matrix (symmetrized), or None.
 
     Positive definiteness by Sylvester's criterion on the leading minors: exact for symmetric
-    matrices and much cheaper than a Cholesky call on the hot path.
+    matrices and much cheaper than a Cholesky call on the hot path (as is symmetrizing
+    (M + Mᵀ)/2 on floats, the same operations as on the array).
     """
     try:
-        cov = np.asarray(value, dtype=float).reshape(3, 3)
+        rows = np.asarray(value, dtype=float).reshape(3, 3).tolist()
     except (TypeError, ValueError):
         return None
-    cov = 0.5 * (cov + cov.T)
-    (a, b, c), (_, d, e), (_, _, f) = cov.tolist()
+    (a, b, c), (b2, d, e), (c2, e2, f) = rows
+    a, d, f = 0.5 * (a + a), 0.5 * (d + d), 0.5 * (f + f)
+    b, c, e = 0.5 * (b + b2), 0.5 * (c + c2), 0.5 * (e + e2)
     minor2 = a * d - b * b
     det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d)
     if not (a > 0.0 and minor2 > 0.0 and det > 0.0 and math.isfinite(det)):
         return None  # also rejects NaN (comparisons are False) and infinities
-    return cov
+    return np.array([[a, b, c], [b, d, e], [c, e, f]])
 
 
 class SlidingWindowEstimator:
