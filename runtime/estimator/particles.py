@@ -55,12 +55,12 @@ def systematic_resample(weights: FloatArray, rng: np.random.Generator) -> NDArra
     positions = (rng.random() + np.arange(n)) / n
     cumulative = np.cumsum(weights)
     cumulative[-1] = 1.0
-    return np.searchsorted(cumulative, positions, side="right").astype(np.intp)
+    return np.searchsorted(cumulative, positions, side="right").astype(np.intp, copy=False)
 
 
 def effective_sample_size(weights: FloatArray) -> FloatArray:
     """ESS = 1 / Σ w² of normalized weights along the last axis (a float for one vector)."""
-    return 1.0 / np.sum(weights * weights, axis=-1)
+    return 1.0 / (weights * weights).sum(axis=-1)
 
 
 def weighted_pose_stats(samples: FloatArray, weights: FloatArray) -> tuple[FloatArray, FloatArray]:
