@@ -203,10 +203,11 @@ def _weights(u: FloatArray, loss: str, k: float) -> FloatArray:
 
 def _normal_equations(
     u: FloatArray, jac: FloatArray, loss: str, k: float
-) -> tuple[FloatArray, FloatArray]:
-    """IRLS information JᵀWJ (P, 3, 3) and gradient JᵀWu (P, 3)."""
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """IRLS information JᵀWJ (P, 3, 3), gradient JᵀWu (P, 3) and the weighted Jacobian
+    JᵀW (P, 3, M)."""
     jw = jac * _weights(u, loss, k)[:, None, :]
-    return jw @ jac.transpose(0, 2, 1), (jw @ u[:, :, None])[:, :, 0]
+    return jw @ jac.transpose(0, 2, 1), (jw @ u[:, :, None])[:, :, 0], jw
 
 
 def _solve3(h: FloatArray, g: FloatArray, lam: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -242,7 +243,7 @@ class _Fit:
     iterations: int
     converged: bool
     u: FloatArray  # standardized residuals at pose
-    jac: FloatArray  # (3, M) Jacobian of d/σ at pose
+    jw: FloatArray  # (3, M) Jacobian of d/σ at pose times the IRLS weights
     info: FloatArray  # (3, 3) IRLS information JᵀWJ at pose
 
 
@@ -261,7 +262,7 @@ def _levenberg_marquardt(
     n = pose.shape[0]
     u, jac = batch.residuals(pose)
     cost = _rho(u, loss, k).sum(axis=1)
-    h, g = _normal_equations(u, jac, loss, k)
+    h, g, jw = _normal_equations(u, jac, loss, k)
     lam = [1e-6] * n
     iterations = [0] * n
     converged = [False] * n
@@ -289,15 +290,15 @@ def _levenberg_marquardt(
             active[row] = not (stop or iterations[row] >= opt.max_iterations)
         if all(acc):
             pose, u, jac, cost = cand, u_new, jac_new, cost_new
-            h, g = _normal_equations(u, jac, loss, k)
+            h, g, jw = _normal_equations(u, jac, loss, k)
         elif any(acc):
             sel = np.array(acc)
             pose[sel], u[sel], jac[sel] = cand[sel], u_new[sel], jac_new[sel]
             cost[sel] = cost_new[sel]
-            h[sel], g[sel] = _normal_equations(u[sel], jac[sel], loss, k)
+            h[sel], g[sel], jw[sel] = _normal_equations(u[sel], jac[sel], loss, k)
     pose[:, 2] = wrap_angle(pose[:, 2])
     return [
-        _Fit(pose[row], c, it, conv, u[row, : p.n], jac[row, :, : p.n], h[row])
+        _Fit(pose[row], c, it, conv, u[row, : p.n], jw[row, :, : p.n], h[row])
         for row, (p, c, it, conv) in enumerate(
             zip(problems, cost.tolist(), iterations, converged, strict=True)
         )
@@ -680,7 +681,7 @@ def correlated_covariance(
     H = J W Jᵀ; for ρ = 0 and no down-weighted range this is H⁻¹.
     """
     r_std = _error_correlation(prob.key, opt.correlated_fraction, opt.correlation_length_m)
-    jw = fit.jac * _weights(fit.u, opt.loss, opt.loss_scale)
+    jw = fit.jw
     cov = info_inverse @ (jw @ r_std @ jw.T) @ info_inverse
     return 0.5 * (cov + cov.T)
 
