@@ -40,7 +40,7 @@ from runtime.estimator.window import (
     _valid_pose,
     pair_indices,
 )
-from runtime.geometry import compose, inverse, wrap_angle
+from runtime.geometry import compose, wrap_angle
 
 FloatArray = NDArray[np.float64]
 
@@ -321,8 +321,8 @@ class RelativeParticleFilter:
             if self.initialized(m.robot_i) and not self.initialized(m.robot_j):
                 self._initialize(m.robot_j, self._mean(m.robot_i)[0], m.pose_i_j, m.covariance)
             elif self.initialized(m.robot_j) and not self.initialized(m.robot_i):
-                cov = None if m.covariance is None else _inverse_cov(m.pose_i_j, m.covariance)
-                self._initialize(m.robot_i, self._mean(m.robot_j)[0], inverse(m.pose_i_j), cov)
+                pose_j_i, cov = _inverse_with_cov(m.pose_i_j, m.covariance)
+                self._initialize(m.robot_i, self._mean(m.robot_j)[0], pose_j_i, cov)
 
     def _all_stats(self) -> tuple[FloatArray, FloatArray]:
         """Mean and covariance of every robot's particles, (N, 3) and (N, 3, 3)."""
@@ -353,18 +353,22 @@ class RelativeParticleFilter:
         """Both directions of every measurement (T_i_j for i, T_j_i for j; not the
         reference), in that order, against the peers' means before any weight changes."""
         means, covs = self._all_stats()
-        pose_i_j = np.array([m.pose_i_j for m in measurements])
+        n = len(measurements)
+        poses = np.empty((n, 2, 3))  # per measurement: T_i_j (for i), T_j_i (for j)
+        poses[:, 0] = [m.pose_i_j for m in measurements]
+        cov_i_j = np.array([m.covariance for m in measurements]) if self.use_covariance else None
+        poses[:, 1], cov_j_i = _inverse_with_cov(poses[:, 0], cov_i_j)
         rows = np.array([(self._index[m.robot_i], self._index[m.robot_j]) for m in measurements])
         peers = rows[:, ::-1].ravel()
         rows = rows.ravel()
-        poses = np.stack([pose_i_j, inverse(pose_i_j)], axis=1).reshape(-1, 3)
         keep = rows != self._ref
-        rows, peers, poses = rows[keep], peers[keep], poses[keep]
+        rows, peers, poses = rows[keep], peers[keep], poses.reshape(-1, 3)[keep]
         infos = None  # λ for every direction
-        if self.use_covariance:
-            cov_i_j = np.array([m.covariance for m in measurements])
-            cov = np.stack([cov_i_j, _inverse_cov(pose_i_j, cov_i_j)], axis=1).reshape(-1, 3, 3)
-            infos = np.linalg.inv(self._innovation_covariances(cov[keep], means[rows], covs[peers]))
+        if cov_i_j is not None and cov_j_i is not None:
+            cov = np.empty((n, 2, 3, 3))
+            cov[:, 0], cov[:, 1] = cov_i_j, cov_j_i
+            cov = cov.reshape(-1, 3, 3)[keep]
+            infos = np.linalg.inv(self._innovation_covariances(cov, means[rows], covs[peers]))
         self._weigh(rows, means[peers], poses, infos)
 
     def _weigh(
@@ -490,14 +494,23 @@ class RelativeParticleFilter:
         return True
 
 
-def _inverse_cov(pose_i_j: FloatArray, cov_i_j: FloatArray) -> FloatArray:
-    """Covariance in (x, y, θ) of T_j_i = T_i_j^-1 given that of T_i_j (first order); poses
-    (..., 3) and covariances (..., 3, 3) stack."""
+def _inverse_with_cov(
+    pose_i_j: FloatArray, cov_i_j: FloatArray | None
+) -> tuple[FloatArray, FloatArray | None]:
+    """T_j_i = T_i_j^-1 (as :func:`runtime.geometry.inverse`) and, given that of T_i_j, its
+    covariance in (x, y, θ) (first order; None without); poses (..., 3) and covariances
+    (..., 3, 3) stack."""
     x, y, theta = pose_i_j[..., 0], pose_i_j[..., 1], pose_i_j[..., 2]
     c, s = np.cos(theta), np.sin(theta)
+    pose_j_i = np.empty(np.shape(pose_i_j))
+    pose_j_i[..., 0] = -c * x - s * y
+    pose_j_i[..., 1] = s * x - c * y
+    pose_j_i[..., 2] = wrap_angle(-theta)
+    if cov_i_j is None:
+        return pose_j_i, None
     # T_j_i = (−Rᵀ t, −θ): d/dt = −Rᵀ, d/dθ = (−dRᵀ/dθ t, −1)
     jac = np.zeros((*np.shape(theta), 3, 3))
     jac[..., 0, 0], jac[..., 0, 1], jac[..., 0, 2] = -c, -s, s * x - c * y
     jac[..., 1, 0], jac[..., 1, 1], jac[..., 1, 2] = s, -c, c * x + s * y
     jac[..., 2, 2] = -1.0
-    return jac @ cov_i_j @ np.swapaxes(jac, -1, -2)
+    return pose_j_i, jac @ cov_i_j @ np.swapaxes(jac, -1, -2)
