@@ -13,7 +13,12 @@ import pytest
 from runtime.estimator.crlb import all_pairs, square_layout
 from runtime.estimator.particles import RelativeParticleFilter, weighted_pose_stats
 from runtime.estimator.range_pf import RangeParticleFilter
-from runtime.estimator.ranging import RangingProblem, solve_relative_pose, solve_relative_poses
+from runtime.estimator.ranging import (
+    RangingProblem,
+    _solve3,
+    solve_relative_pose,
+    solve_relative_poses,
+)
 from runtime.estimator.tight_window import PairRanges
 from runtime.estimator.window import (
     Increment,
@@ -200,3 +205,18 @@ def test_pf_prediction_composes_odometry():
     pf.predict({r: inc for r in ROBOTS}, 0.1)
     np.testing.assert_allclose(pf.particles("b"), compose(before, inc.delta), atol=1e-12)
     _assert_trig_cached(pf)
+
+
+def test_damped_solve_flags_unsolvable_rows_and_solves_the_others():
+    good = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 0.5], [0.0, 0.5, 2.0]])
+    g = np.array([1.0, -2.0, 0.5])
+    expected = np.linalg.solve(good + 0.1 * np.diag(np.diag(good)), g)
+    h = np.stack([good, np.full((3, 3), np.nan), good, np.zeros((3, 3))])
+    lam = np.array([0.1, 0.1, 0.1, 0.0])  # the last one is exactly singular: LAPACK refuses
+    step, ok = _solve3(h, np.tile(g, (4, 1)), lam)
+    assert ok == [True, False, True, False]
+    np.testing.assert_allclose(step[0], expected, rtol=1e-12)
+    np.testing.assert_array_equal(step[0], step[2])
+    np.testing.assert_array_equal(step[[1, 3]], 0.0)
+    step, ok = _solve3(h[[0, 2]], np.tile(g, (2, 1)), lam[[0, 2]])
+    assert ok == [True, True]

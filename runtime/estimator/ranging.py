@@ -210,7 +210,7 @@ def _normal_equations(
     return jw @ jac.transpose(0, 2, 1), (jw @ u[:, :, None])[:, :, 0], jw
 
 
-def _solve3(h: FloatArray, g: FloatArray, lam: FloatArray) -> tuple[FloatArray, FloatArray]:
+def _solve3(h: FloatArray, g: FloatArray, lam: FloatArray) -> tuple[FloatArray, list[bool]]:
     """Solve (h + lam·diag(h))·x = g for P symmetric 3×3 h (LAPACK, batched).
 
     Returns the steps (P, 3) and which damped systems were solvable (others: a zero step).
@@ -227,10 +227,11 @@ def _solve3(h: FloatArray, g: FloatArray, lam: FloatArray) -> tuple[FloatArray, 
                 step[row] = np.linalg.solve(damped[row], g[row])
             except np.linalg.LinAlgError:
                 step[row] = np.nan
+    if np.isfinite(step).all():
+        return step, [True] * g.shape[0]
     ok = np.isfinite(step).all(axis=1)
-    if not ok.all():
-        step[~ok] = 0.0
-    return step, ok
+    step[~ok] = 0.0
+    return step, ok.tolist()
 
 
 _DIAG3 = np.arange(3)
@@ -268,12 +269,12 @@ def _levenberg_marquardt(
     converged = [False] * n
     active = [True] * n
     while any(active):
-        step, ok = _solve3(h, g, np.array(lam))
+        step, ok_rows = _solve3(h, g, np.array(lam))
         cand = pose + step
         u_new, jac_new = batch.residuals(cand)
         cost_new = _rho(u_new, loss, k).sum(axis=1)
         small = (np.abs(step).max(axis=1) < opt.step_tolerance).tolist()
-        ok_rows, old, new = ok.tolist(), cost.tolist(), cost_new.tolist()
+        old, new = cost.tolist(), cost_new.tolist()
         acc = [a and o and c1 <= c0 for a, o, c1, c0 in zip(active, ok_rows, new, old, strict=True)]
         for row in range(n):
             if acc[row]:
