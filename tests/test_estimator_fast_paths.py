@@ -22,6 +22,7 @@ from runtime.estimator.ranging import (
 from runtime.estimator.tight_window import PairRanges
 from runtime.estimator.window import (
     Increment,
+    SlidingWindowEstimator,
     pair_indices,
     relative_from_joint,
     relative_poses_batch,
@@ -220,3 +221,21 @@ def test_damped_solve_flags_unsolvable_rows_and_solves_the_others():
     np.testing.assert_array_equal(step[[1, 3]], 0.0)
     step, ok = _solve3(h[[0, 2]], np.tile(g, (2, 1)), lam[[0, 2]])
     assert ok == [True, True]
+
+
+def test_window_shared_robust_loss_downweights_an_outlier_constraint():
+    """One loss object serves every constraint factor: Huber and Cauchy both resist a 3 m
+    outlier constraint that pulls the plain Gaussian window away."""
+    truth = np.array([2.0, 1.0, 0.5])
+    cov = np.diag([0.05, 0.05, 0.02]) ** 2
+    odo = {r: Increment(np.zeros(3), np.diag([1e-6, 1e-6, 1e-7])) for r in ROBOTS[:2]}
+    errors = {}
+    for robust in (None, "huber", "cauchy"):
+        est = SlidingWindowEstimator(ROBOTS[:2], window=10, robust=robust)
+        for k in range(12):
+            pose = truth + (np.array([3.0, 0.0, 0.0]) if k == 11 else 0.0)
+            out = est.update(0.1 * k, odo if k else {}, [("a", "b", pose, cov)])
+        errors[robust] = float(np.hypot(*(out[("a", "b")].pose_i_j[:2] - truth[:2])))
+    assert errors[None] > 0.1
+    assert errors["huber"] < 0.5 * errors[None]
+    assert errors["cauchy"] < errors["huber"]
