@@ -20,6 +20,7 @@ given. Pure and deterministic: it consumes :class:`runtime.batching.Epoch` objec
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
@@ -115,6 +116,7 @@ class PipelineOptions:
         return opts
 
 
+@functools.cache
 def _flag_names(flags: RangingQuality) -> tuple[str, ...]:
     return tuple(f.name.lower() for f in RangingQuality if f.value and f in flags and f.name)
 
@@ -423,7 +425,7 @@ def _node_index(ids: Sequence[int]) -> Callable[[np.ndarray], np.ndarray]:
     table[list(ids)] = np.arange(len(ids))
 
     def lookup(node_ids: np.ndarray) -> np.ndarray:
-        return table[np.clip(node_ids, -1, table.size - 1)]
+        return table[np.minimum(np.maximum(node_ids, -1), table.size - 1)]  # np.clip is slower
 
     return lookup
 
