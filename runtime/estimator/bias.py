@@ -232,6 +232,9 @@ def solve_with_bias(
     return dataclasses.replace(res, iterations=iterations, flags=res.flags | first_flags)
 
 
+Granularity = Literal["global", "pair", "directed-pair", "node"]
+
+
 def _inliers(errors: FloatArray, max_abs_error_m: float | None) -> NDArray[np.bool_]:
     ok = np.isfinite(errors)
     if max_abs_error_m is not None and ok.any():
@@ -244,7 +247,7 @@ def fit_constant_bias(
     peer_ids: ArrayLike,
     range_error_m: ArrayLike,
     *,
-    per: Literal["global", "pair", "directed-pair", "node"] = "pair",
+    per: Granularity = "pair",
     max_abs_error_m: float | None = 0.5,
 ) -> RangeBiasModel:
     """Fit a constant bias model to range errors (measured − true) by least squares.
@@ -281,6 +284,59 @@ def fit_constant_bias(
         x = np.linalg.lstsq(a, e, rcond=None)[0]
         return RangeBiasModel(node_m={int(n): float(v) for n, v in zip(nodes, x, strict=True)})
     raise ValueError(f"fit_constant_bias: per must be global, pair, directed-pair or node: {per!r}")
+
+
+BIAS_GRANULARITIES: tuple[Granularity, ...] = ("global", "node", "pair")
+
+
+@dataclass(frozen=True)
+class BiasSelection:
+    """Result of :func:`select_constant_bias`: the chosen granularity, the model refitted on
+    all the data, and each candidate's held-out RMS error (m)."""
+
+    per: Granularity
+    model: RangeBiasModel
+    held_out_rms_m: dict[Granularity, float]
+
+
+def select_constant_bias(
+    local_ids: ArrayLike,
+    peer_ids: ArrayLike,
+    range_error_m: ArrayLike,
+    held_out: ArrayLike,
+    *,
+    candidates: Sequence[Granularity] = BIAS_GRANULARITIES,
+    max_abs_error_m: float | None = 0.5,
+) -> BiasSelection:
+    """Choose the bias granularity that predicts held-out data best, then fit it on all.
+
+    Each candidate of :func:`fit_constant_bias` is fitted on the rows not ``held_out`` and
+    scored by the RMS of the held-out rows' inlier errors after its correction. Hold out a
+    separate session (another day, another path): range errors correlated along the path
+    (multipath) make a per-pair mean of one session a poor predictor of another, and only
+    what stays constant between sessions (a node's or the whole system's offset) carries
+    over, which a split inside one session would not show.
+    """
+    loc = np.asarray(local_ids).ravel()
+    peer = np.asarray(peer_ids).ravel()
+    e = np.asarray(range_error_m, dtype=float).ravel()
+    test = np.asarray(held_out, dtype=bool).ravel()
+    if not (loc.size == peer.size == e.size == test.size):
+        raise ValueError("select_constant_bias: input lengths differ")
+    if test.all() or not test.any():
+        raise ValueError("select_constant_bias: need rows both to fit and to hold out")
+    fit = ~test
+    test_ok = _inliers(e[test], max_abs_error_m)
+    scores: dict[Granularity, float] = {}
+    for per in candidates:
+        model = fit_constant_bias(
+            loc[fit], peer[fit], e[fit], per=per, max_abs_error_m=max_abs_error_m
+        )
+        resid = (e[test] - model.constant_bias(loc[test], peer[test]))[test_ok]
+        scores[per] = float(np.sqrt(np.mean(resid * resid))) if resid.size else math.inf
+    best = min(scores, key=scores.__getitem__)
+    model = fit_constant_bias(loc, peer, e, per=best, max_abs_error_m=max_abs_error_m)
+    return BiasSelection(best, model, scores)
 
 
 @dataclass(frozen=True, slots=True)

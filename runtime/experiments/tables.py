@@ -26,7 +26,7 @@ import numpy as np
 
 from runtime.batching import Epoch
 from runtime.config import FleetConfig
-from runtime.estimator.bias import RangeBiasModel, fit_constant_bias
+from runtime.estimator.bias import RangeBiasModel, select_constant_bias
 from runtime.estimator.estimates import PairEstimate
 from runtime.estimator.pipeline import Pipeline, PipelineOptions, RobotNodes
 from runtime.evaluation import ErrorStats, TruthTrack, relative_pose_errors
@@ -371,22 +371,29 @@ CALIBRATION_S = 60.0
 
 
 def calibration_bias(scenario: Scenario, seed: int) -> RangeBiasModel:
-    """Constant range bias per node pair, measured as a calibration would measure it.
+    """Constant range bias, measured as a calibration would measure it.
 
-    A separate ``CALIBRATION_S`` session of the same scenario with another seed (its own
-    multipath field and noise) is compared with its ground truth, as motion capture or
-    tape-measured poses allow (docs/calibration.md); nothing of the evaluated run is used.
+    Two separate ``CALIBRATION_S`` sessions of the same scenario with other seeds (each with
+    its own multipath field and noise) are compared with their ground truth, as motion
+    capture or tape-measured poses allow (docs/calibration.md); nothing of the evaluated run
+    is used. The granularity (one constant, per node, per node pair) is the one whose fit on
+    the first session predicts the second best
+    (:func:`runtime.estimator.bias.select_constant_bias`); it is then fitted on both.
     """
-    cal = simulate(scenario.with_duration(CALIBRATION_S), seed=seed + 1000)
-    ids = np.asarray(cal.uwb.layout.node_ids)
-    local, peer, err = [], [], []
-    for node in cal.uwb.nodes:
-        ok = node.valid & np.isfinite(node.measured_m)
-        rows, cols = np.nonzero(ok)
-        local.append(np.full(rows.size, node.node_id))
-        peer.append(ids[cols])
-        err.append(node.measured_m[ok] - node.true_m[ok])
-    return fit_constant_bias(np.concatenate(local), np.concatenate(peer), np.concatenate(err))
+    local, peer, err, held_out = [], [], [], []
+    for n, cal_seed in enumerate((seed + 1000, seed + 2000)):
+        cal = simulate(scenario.with_duration(CALIBRATION_S), seed=cal_seed)
+        ids = np.asarray(cal.uwb.layout.node_ids)
+        for node in cal.uwb.nodes:
+            ok = node.valid & np.isfinite(node.measured_m)
+            rows, cols = np.nonzero(ok)
+            local.append(np.full(rows.size, node.node_id))
+            peer.append(ids[cols])
+            err.append(node.measured_m[ok] - node.true_m[ok])
+            held_out.append(np.full(rows.size, n == 1))
+    return select_constant_bias(
+        np.concatenate(local), np.concatenate(peer), np.concatenate(err), np.concatenate(held_out)
+    ).model
 
 
 def table1(
