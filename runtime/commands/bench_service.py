@@ -161,6 +161,7 @@ def bench_latency(args: argparse.Namespace) -> int:
         listener = threading.Thread(target=listen, daemon=True)
         listener.start()
         time.sleep(2.0)  # let the service open its ports
+        load_start = round(os.getloadavg()[0], 2)
         chunks = _time_ordered(sim)
         t_first = chunks[0][1]
         start = time.monotonic_ns()
@@ -192,6 +193,8 @@ def bench_latency(args: argparse.Namespace) -> int:
         "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
         "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
         "latency_ms_max": float(lat.max()) if lat.size else None,
+        # other processes on the CPUs stretch the pipeline's wall time: keep the load beside
+        "loadavg_1min": [load_start, round(os.getloadavg()[0], 2)],
     }
     _print(result, args.json, "latency p50 {latency_ms_p50:.2f} ms, p99 {latency_ms_p99:.2f} ms")
     return 0 if lat.size else 1
