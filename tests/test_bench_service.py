@@ -52,3 +52,9 @@ def test_never_less_than_from_the_last_write_before_arrival_when_that_is_earlier
 def test_empty_epochs_give_no_figure() -> None:
     lat = epoch_latencies_ms([1 * MS], ["a"], {"a"}, [(50 * MS, 60 * MS)], PERIOD)
     assert isinstance(lat, np.ndarray) and lat.size == 0
+
+
+def test_a_ranging_device_that_never_wrote_holds_every_epoch_to_its_end() -> None:
+    writes = [2 * MS, 12 * MS]
+    lat = epoch_latencies_ms(writes, ["a", "a"], {"a", "silent"}, [(14 * MS, 20 * MS)], PERIOD)
+    assert lat.tolist() == pytest.approx([2.0])  # from the last write up to the end (12 ms)

@@ -227,7 +227,7 @@ def epoch_latencies_ms(
     frame_ends: dict[str, np.ndarray] = {}
     for name in ranging_devices:
         times = writes[devices == name]
-        last_chunk = np.append(np.diff(times) > period_ns // 4, True)
+        last_chunk = np.append(np.diff(times) > period_ns // 4, True)[: times.size]
         frame_ends[name] = times[last_chunk]
     first: dict[int, int] = {}
     for now, t_ns in received:
