@@ -116,9 +116,10 @@ def evaluate_recording(
 def measurement_times(epochs: list[Epoch]) -> dict[int, float]:
     """Epoch end time (ns) → mean host time (s) of the epoch's ranges (the end if none).
 
-    The pipeline stamps an epoch's estimates with the epoch's end, one period after the ranges
-    it holds were measured; with MURP's 1 s windows that lag is worth tens of degrees, so
-    estimates are scored against the truth at the time of their measurements.
+    The pipeline stamps an epoch's estimates with the epoch's end; its ranges lie in
+    (end − period, end]. MURP stamps every window on a whole second, so there the two are
+    equal; elsewhere estimates are scored against the truth at the time of their measurements,
+    which at 1 s epochs can be worth tens of degrees for a fast-turning robot.
     """
     out = {}
     for e in epochs:
