@@ -50,6 +50,9 @@ def pipeline_options(config: FleetConfig) -> PipelineOptions:
         key = str(exc.args[0]).split(":")[0]
         raise config.error(key, f"unknown or invalid ({exc.args[0]})") from None
     except (TypeError, ValueError) as exc:
+        key, sep, message = str(exc).partition(": ")
+        if sep and key.startswith("estimator."):
+            raise config.error(key, message) from None
         raise config.error("estimator", str(exc)) from None
 
 

@@ -171,3 +171,15 @@ def test_config_check_cli(tmp_path: Path) -> None:
     ko = subprocess.run([*run, str(bad)], capture_output=True, text=True, check=False)
     assert ko.returncode == 2
     assert f"{bad}:21: devices[1].driver:" in ko.stderr
+
+
+def test_bad_estimator_value_names_its_line(tmp_path: Path) -> None:
+    from runtime.session import pipeline_options
+
+    path = tmp_path / "fleet.yaml"
+    path.write_text(
+        _replace("  window: 30\n", "  window: 30\n  odometry_sigma_per_motion: [0.05]\n")
+    )
+    config = load_fleet_config(path)
+    with pytest.raises(ConfigError, match=rf"{path}:27: estimator\.odometry_sigma_per_motion: 2"):
+        pipeline_options(config)

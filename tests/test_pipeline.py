@@ -168,6 +168,10 @@ def test_unknown_option_names_the_key():
         PipelineOptions.from_mapping({"stages": ["pff"]})
     with pytest.raises(ValueError, match=r"correlated_fraction must be in \[0, 1\)"):
         PipelineOptions.from_mapping({"ranging": {"correlated_fraction": 1.5}})
+    with pytest.raises(ValueError, match=r"estimator\.odometry_sigma_per_motion: 2 finite"):
+        PipelineOptions.from_mapping({"odometry_sigma_per_motion": [0.05]})
+    with pytest.raises(ValueError, match=r"estimator\.odometry_sigma_per_sqrt_s: 3 finite"):
+        PipelineOptions.from_mapping({"odometry_sigma_per_sqrt_s": [0.01, -0.01, 0.0]})
     opts = PipelineOptions.from_mapping({"ranging_correlation_s": None})
     assert opts.ranging_correlation_s is None and opts.ranging.correlated_fraction == 0.8
 

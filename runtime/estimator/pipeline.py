@@ -108,6 +108,14 @@ class PipelineOptions:
             else:
                 raise KeyError(f"estimator.{key}")
         opts = cls(**kwargs)
+        for name, size in (("odometry_sigma_per_sqrt_s", 3), ("odometry_sigma_per_motion", 2)):
+            value = getattr(opts, name)
+            if not (
+                isinstance(value, tuple)
+                and len(value) == size
+                and all(isinstance(v, int | float) and math.isfinite(v) and v >= 0 for v in value)
+            ):
+                raise ValueError(f"estimator.{name}: {size} finite numbers >= 0, not {value!r}")
         unknown = [s for s in opts.stages if s not in STAGES]
         if unknown:
             raise KeyError(f"estimator.stages: unknown stage {unknown[0]!r}")
