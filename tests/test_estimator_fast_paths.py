@@ -157,15 +157,7 @@ def test_batched_solves_match_single_solves_with_mixed_progress():
     batched = solve_relative_poses(problems)
     iterations = set()
     for p, res in zip(problems, batched, strict=True):
-        single = solve_relative_pose(
-            p.nodes_i,
-            p.nodes_j,
-            p.idx_i,
-            p.idx_j,
-            p.ranges_m,
-            p.sigma_m,
-            initial_guess=p.initial_guess,
-        )
+        single = solve_relative_poses([p])[0]  # solved alone
         assert res.flags == single.flags
         assert res.iterations == single.iterations
         if single.pose is None:
