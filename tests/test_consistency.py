@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
 from runtime.estimator.estimates import PairEstimate
 from runtime.evaluation import TruthTrack
@@ -89,3 +90,98 @@ def test_final_stage_is_consistent_on_a_calibrated_simulation():
     pipe = Pipeline(run.robots, plain, seed=3, bias=bias)
     est = [e for epoch in run.epochs for e in pipe.process(epoch)]
     assert nees(est, run.truth, "ranging").mean > 3 * nees(est, run.truth, "ranging").upper_95
+
+
+def _ar1_runs(scale, *, runs, epochs, pairs, corr_epochs, rng):
+    """NEES series of M runs whose (x, y, θ) errors are AR(1) over epochs, each stationary
+    N(0, P), reported with covariance scale·P (the NEES is then Σ z²/scale, z ~ AR(1) N(0, 1))."""
+    from scipy.signal import lfilter
+
+    from runtime.experiments.consistency import NeesSeries
+
+    a = np.exp(-1.0 / corr_epochs)
+    out = []
+    for _ in range(runs):
+        drive = rng.standard_normal((epochs, pairs, 3))
+        drive[1:] *= np.sqrt(1 - a * a)  # z_k = a·z_(k-1) + √(1 − a²)·w_k, z_0 ~ N(0, 1)
+        z = lfilter([1.0], [1.0, -a], drive, axis=0)
+        values = np.sum(z * z, axis=2) / scale
+        pair_names = tuple((f"r{p}", f"s{p}") for p in range(pairs))
+        out.append(NeesSeries("pf", 0.02 * np.arange(epochs), pair_names, values))
+    return out, (1 + a * a) / (1 - a * a)
+
+
+def test_autocorrelation_time_and_pairs_of_ar1_errors():
+    # NEES of AR(1) errors with coefficient a has ACF a^(2t): τ = (1 + a²) / (1 − a²).
+    from runtime.experiments.consistency import correlation
+
+    rng = np.random.default_rng(1)
+    series, tau = _ar1_runs(1.0, runs=10, epochs=4000, pairs=3, corr_epochs=20, rng=rng)
+    corr = correlation([s.values for s in series])
+    assert corr.tau_epochs == pytest.approx(tau, rel=0.25)
+    assert corr.effective_pairs == pytest.approx(3.0, rel=0.15)  # independent pairs
+    # the same errors for all three pairs: one effective pair
+    same = [s.values[:, :1].repeat(3, axis=1) for s in series]
+    assert correlation(same).effective_pairs == pytest.approx(1.0, abs=1e-9)
+
+
+def test_monte_carlo_bounds_hold_their_level_where_a_fixed_decorrelation_does_not():
+    # 30 sets of 5 consistent runs with errors correlated over ~40 epochs: the effective-sample
+    # bounds accept about 95 % of them; bounds counting every epoch as independent accept few.
+    from runtime.experiments.consistency import monte_carlo_nees
+
+    rng = np.random.default_rng(2)
+    accepted = naive = 0
+    trials = 30
+    for _ in range(trials):
+        series, _ = _ar1_runs(1.0, runs=5, epochs=3000, pairs=3, corr_epochs=40, rng=rng)
+        mc = monte_carlo_nees(range(5), series, decorrelation_s=0.02)
+        accepted += mc.consistent
+        n_all = sum(r.fixed.n_independent for r in mc.runs)  # every epoch and pair
+        lo, hi = chi2.ppf([0.025, 0.975], 3 * n_all) / n_all
+        naive += lo <= mc.mean <= hi
+    assert accepted >= 0.8 * trials
+    assert naive <= 0.5 * trials
+
+
+def test_monte_carlo_flags_wrong_covariances_and_reports_the_per_epoch_test():
+    from runtime.experiments.consistency import chi2_mean_bounds, monte_carlo_nees
+
+    rng = np.random.default_rng(3)
+    good, _ = _ar1_runs(1.0, runs=5, epochs=3000, pairs=3, corr_epochs=40, rng=rng)
+    mc = monte_carlo_nees([7, 8, 9, 10, 11], good)
+    assert mc.consistent and mc.t_consistent
+    assert [r.seed for r in mc.runs] == [7, 8, 9, 10, 11]
+    assert mc.mean == pytest.approx(np.mean([r.mean for r in mc.runs]))
+    assert (mc.lower_95, mc.upper_95) == pytest.approx(chi2_mean_bounds(mc.n_effective))
+    assert mc.epoch_bounds == pytest.approx(chi2_mean_bounds(5))
+    assert 0.9 <= mc.epoch_coverage <= 0.99  # Bar-Shalom's per-epoch test: 95 % expected
+    for scale, side in ((0.7, "over"), (1.4, "under")):
+        bad, _ = _ar1_runs(scale, runs=5, epochs=3000, pairs=3, corr_epochs=40, rng=rng)
+        mc = monte_carlo_nees(range(5), bad)
+        assert not mc.consistent, side
+        assert (mc.mean > mc.upper_95) == (side == "over")
+        assert mc.epoch_coverage < 0.9
+
+
+def test_nees_cli_monte_carlo_over_seeds(tmp_path):
+    # Real subprocesses: two seeds in two worker processes, JSON per run and pooled.
+    import json
+    import subprocess
+    import sys
+
+    from runtime.experiments.consistency import chi2_mean_bounds
+
+    cmd = [sys.executable, "-m", "runtime.cli", "experiment", "nees", "--duration", "16"]
+    cmd += ["--stages", "pf", "--seed", "4", "--runs", "2", "--jobs", "2", "--json"]
+    done = subprocess.run(cmd, capture_output=True, text=True, check=True, timeout=300)
+    out = json.loads(done.stdout)
+    assert out["seeds"] == [4, 5]
+    (pf,) = out["stages"]
+    assert pf["stage"] == "pf" and [r["seed"] for r in pf["runs"]] == [4, 5]
+    assert pf["mean"] == pytest.approx(np.mean([r["mean"] for r in pf["runs"]]))
+    assert [pf["lower_95"], pf["upper_95"]] == pytest.approx(chi2_mean_bounds(pf["n_effective"]))
+    for r in pf["runs"]:
+        assert r["fixed_decorrelation"]["n"] == r["n"] > 0
+    bad = subprocess.run([*cmd[:-5], "--runs", "0"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "--runs" in bad.stderr

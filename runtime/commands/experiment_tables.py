@@ -225,39 +225,119 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     n = sub.add_parser("nees", help="covariance consistency (NEES) of each stage on a preset")
     n.add_argument("--scenario", default="paper_tc2")
     n.add_argument("--duration", type=float, default=120.0)
-    n.add_argument("--seed", type=int, default=0)
+    n.add_argument("--seed", type=int, default=0, help="first seed")
+    n.add_argument("--runs", type=int, default=1, help="Monte-Carlo runs: seeds SEED … SEED+RUNS−1")
+    n.add_argument("--jobs", type=int, default=1, help="runs simulated in parallel processes")
     n.add_argument("--stages", nargs="+", default=["ranging", "window", "pf"])
-    n.add_argument("--decorrelation", type=float, default=4.0, help="s between independent epochs")
+    n.add_argument(
+        "--decorrelation", type=float, default=4.0, help="s between independent epochs (fixed N)"
+    )
     n.add_argument("--calibrated", action="store_true", help="with the calibrated range bias")
     n.add_argument("--json", action="store_true")
     n.set_defaults(func=_run_nees)
 
 
-def _run_nees(args: argparse.Namespace) -> int:
-    from runtime.estimator.pipeline import Pipeline
-    from runtime.experiments.consistency import nees
-    from runtime.experiments.tables import calibration_bias, pipeline_options, record
-    from sim.scenario import load_scenario
+def _nees_job(job: tuple[str, float | None, int, bool, tuple[str, ...]]) -> dict:
+    from runtime.experiments.consistency import simulate_nees_series
 
-    scenario = load_scenario(args.scenario)
-    if args.duration is not None:
-        scenario = scenario.with_duration(args.duration)
-    run = record(scenario, args.seed)
+    scenario, duration_s, seed, calibrated, stages = job
+    return simulate_nees_series(
+        scenario, seed, duration_s=duration_s, calibrated=calibrated, stages=stages
+    )
+
+
+def _run_nees(args: argparse.Namespace) -> int:
+    from concurrent.futures import ProcessPoolExecutor
+
+    from runtime.experiments.consistency import DOF, monte_carlo_nees
+
+    if args.runs < 1 or args.jobs < 1:
+        print("relpose experiment nees: --runs and --jobs must be >= 1", file=sys.stderr)
+        return 2
     stages = tuple(args.stages)
-    bias = calibration_bias(scenario, args.seed) if args.calibrated else None
-    pipe = Pipeline(run.robots, pipeline_options(stages=stages), seed=args.seed, bias=bias)
-    estimates = [e for epoch in run.epochs for e in pipe.process(epoch)]
-    results = [nees(estimates, run.truth, s, decorrelation_s=args.decorrelation) for s in stages]
+    seeds = list(range(args.seed, args.seed + args.runs))
+    jobs = [(args.scenario, args.duration, s, args.calibrated, stages) for s in seeds]
+    try:
+        if args.jobs > 1 and len(jobs) > 1:
+            with ProcessPoolExecutor(min(args.jobs, len(jobs))) as pool:
+                series = list(pool.map(_nees_job, jobs))
+        else:
+            series = [_nees_job(j) for j in jobs]
+        results = [
+            monte_carlo_nees(seeds, [s[stage] for s in series], args.decorrelation)
+            for stage in stages
+        ]
+    except (KeyError, OSError, ValueError) as exc:
+        print(f"relpose experiment nees: {exc}", file=sys.stderr)
+        return 2
     if args.json:
-        print(json.dumps([r.__dict__ | {"consistent": r.consistent} for r in results]))
+        out = {
+            "scenario": args.scenario,
+            "duration_s": args.duration,
+            "seeds": seeds,
+            "calibrated": args.calibrated,
+            "decorrelation_s": args.decorrelation,
+            "stages": [r.to_json() for r in results],
+        }
+        print(json.dumps(out, indent=2))
         return 0
     cal = ", calibrated range bias" if args.calibrated else ""
-    print(f"NEES on {scenario.name}, seed {args.seed}{cal} (χ²(3): mean 3)")
-    print("| stage | estimates | independent | mean NEES | 95 % bounds | consistent |")
-    print("|---|---|---|---|---|---|")
-    for r in results:
+    seed_text = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {seeds[0]}…{seeds[-1]}"
+    print(f"NEES on {args.scenario}, {seed_text}{cal} (χ²({DOF}): mean {DOF})")
+    print()
+    d = f"{args.decorrelation:g} s"
+    print(f"Per run, fixed decorrelation {d} (N = span / {d} × pairs):")
+    print("| seed | stage | estimates | independent | mean NEES | 95 % bounds | consistent |")
+    print("|---|---|---|---|---|---|---|")
+    for res in results:
+        for r in res.runs:
+            f = r.fixed
+            print(
+                f"| {r.seed} | {r.stage} | {f.n} | {f.n_independent} | {f.mean:.2f} | "
+                f"{f.lower_95:.2f} … {f.upper_95:.2f} | {'yes' if f.consistent else 'no'} |"
+            )
+    print()
+    print("Per run, effective sample size from the run's own autocorrelation:")
+    print("| seed | stage | mean NEES | τ (s) | eff. pairs | N_eff | 95 % bounds | consistent |")
+    print("|---|---|---|---|---|---|---|---|")
+    for res in results:
+        for r in res.runs:
+            print(
+                f"| {r.seed} | {r.stage} | {r.mean:.2f} | {r.tau_s:.2f} | "
+                f"{r.effective_pairs:.2f} | {r.n_effective:.1f} | "
+                f"{r.lower_95:.2f} … {r.upper_95:.2f} | {'yes' if r.consistent else 'no'} |"
+            )
+    if len(seeds) > 1:
+        m = len(seeds)
+        print()
+        print(f"Monte Carlo over {m} runs (ANEES = mean of the run means):")
         print(
-            f"| {r.stage} | {r.n} | {r.n_independent} | {r.mean:.2f} | "
-            f"{r.lower_95:.2f} … {r.upper_95:.2f} | {'yes' if r.consistent else 'no'} |"
+            "| stage | ANEES | τ (s) | eff. pairs | N_eff | 95 % bounds | consistent | "
+            "t-interval of E[ε] | spread obs/pred | per-epoch coverage |"
+        )
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        for r in results:
+            print(
+                f"| {r.stage} | {r.mean:.2f} | {r.tau_s:.2f} | {r.effective_pairs:.2f} | "
+                f"{r.n_effective:.1f} | {r.lower_95:.2f} … {r.upper_95:.2f} | "
+                f"{'yes' if r.consistent else 'no'} | "
+                f"{r.t_interval[0]:.2f} … {r.t_interval[1]:.2f} "
+                f"({'contains' if r.t_consistent else 'excludes'} {DOF}) | "
+                f"{r.spread_ratio:.2f} | {100 * r.epoch_coverage:.1f} % |"
+            )
+    print()
+    print(
+        f"Bounds: χ²({DOF}·N)/N at 2.5 % and 97.5 % (Bar-Shalom et al. 2001, 5.4.2). "
+        "N_eff = epochs × eff. pairs / τ, τ = 1 + 2Σρ(t) of the per-epoch mean over pairs "
+        "(Sokal's automatic window, c = 5; ACF averaged over the runs), eff. pairs = "
+        "var(ε) / var(pair mean); the Monte-Carlo N_eff is the sum over runs."
+    )
+    if len(seeds) > 1:
+        print(
+            f"t-interval: mean ± t({m - 1}, 0.975)·s/√{m} of the run means (no correlation "
+            "model). Spread obs/pred: variance of the run means over 2n/N_eff (≈ 1 when τ "
+            "captures the correlation). Per-epoch coverage: share of (epoch, pair) whose "
+            f"{m}-run average lies in χ²({DOF}·{m})/{m} = "
+            f"{results[0].epoch_bounds[0]:.2f} … {results[0].epoch_bounds[1]:.2f} (95 % expected)."
         )
     return 0
