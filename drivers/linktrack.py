@@ -4,7 +4,9 @@ Layouts, scales and the resynchronisation algorithm follow ``shared/specs/linktr
 (sections 2 to 5 and 7.2). Every record keeps its reserved bytes so that
 ``encode_frame(decode_frame(b)) == b``. The ranging frames (NodeFrame2, NodeFrame3, NodeFrame5,
 AoA NodeFrame0) carry the node-to-node ranges d_ij^kl that Eq. 1 of Cao et al. consumes; the
-reader turns them into directed :class:`drivers.records.RangeSample` records.
+reader turns them into directed :class:`drivers.records.RangeSample` records, or, on the
+replay and service hot path (:meth:`NLinkReader.feed_ranges`), into one columnar
+:class:`RangeBlock` per frame without building a record per peer.
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ import struct
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, fields, is_dataclass
 from typing import Any, ClassVar, NamedTuple
+
+import numpy as np
 
 from drivers.records import RangeSample
 
@@ -42,6 +46,7 @@ __all__ = [
     "NodeFrame4Tag",
     "NodeFrame5",
     "NodeFrame6",
+    "RangeBlock",
     "RangePeer",
     "SettingFrame0",
     "TagFrame0",
@@ -152,6 +157,52 @@ class AnchorSlot(NamedTuple):
     role: int = 0
     pos_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     dis_m: tuple[float, ...] = (0.0,) * 8
+
+
+class RangeBlock(NamedTuple):
+    """The ranges d_ij^kl of one ranging frame in columns: node ``local_node_id`` to each peer.
+
+    Row m is the directed range that :meth:`NLinkReader.measurements` returns as its m-th
+    :class:`drivers.records.RangeSample` (same values, same order): ``peer_node_id`` holds the
+    peer ids as sent (unsigned integers), ``range_m`` float64 metres. The arrays are read-only
+    views of the frame's bytes; ``peers`` is the structured view they come from.
+    """
+
+    local_node_id: int
+    peer_node_id: np.ndarray
+    range_m: np.ndarray
+    local_time_ms: int
+    system_time_ms: int
+    host_time_ns: int
+    peers: np.ndarray
+
+    @property
+    def fp_rssi_db(self) -> np.ndarray:
+        """First-path RSSI per row, dB (float64)."""
+        return self.peers["fp"] / -2
+
+    @property
+    def rx_rssi_db(self) -> np.ndarray:
+        """Received RSSI per row, dB (float64)."""
+        return self.peers["rx"] / -2
+
+    def samples(self) -> list[RangeSample]:
+        """The rows as :class:`drivers.records.RangeSample` records."""
+        return [
+            RangeSample(
+                self.local_node_id,
+                int(peer),
+                float(r),
+                float(fp),
+                float(rx),
+                self.local_time_ms,
+                self.system_time_ms,
+                self.host_time_ns,
+            )
+            for peer, r, fp, rx in zip(
+                self.peer_node_id, self.range_m, self.fp_rssi_db, self.rx_rssi_db, strict=True
+            )
+        ]
 
 
 @dataclass(frozen=True, slots=True)
@@ -822,6 +873,69 @@ def encode_settings_read_request(filler: int = 0) -> bytes:
 
 
 # --------------------------------------------------------------------------------------------
+# Columnar range decode (the replay and service hot path)
+
+
+def _peer_dtype(size: int, id_format: str, range_word: int, fp: int) -> np.dtype:
+    """One peer block as a structured dtype; ``range_word`` is the little-endian int32 whose top
+    three bytes are the block's int24 range, so ``range_word >> 8`` is the signed int24 (the
+    fields may overlap the id byte(s))."""
+    return np.dtype(
+        {
+            "names": ["id", "range_word", "fp", "rx"],
+            "formats": [id_format, "<i4", "u1", "u1"],
+            "offsets": [1, range_word, fp, fp + 1],
+            "itemsize": size,
+        }
+    )
+
+
+_NF2_PEER = _peer_dtype(13, "u1", 1, 5)
+_NF3_PEER = _peer_dtype(7, "u1", 1, 5)
+_NF5_PEER = _peer_dtype(10, "<u4", 4, 8)
+_AOA_PEER = _peer_dtype(11, "u1", 1, 7)
+_NF2_ID_TIME = struct.Struct("<BI")  # @5: id, system_time_ms
+_U32 = struct.Struct("<I")
+
+
+def _range_block(
+    b: bytes, offset: int, n: int, dtype: np.dtype, node_id: int, lt: int, st: int, t_ns: int
+) -> RangeBlock | None:
+    """The n peer blocks at ``offset`` as a :class:`RangeBlock` (None without peers)."""
+    if not n:
+        return None
+    peers = np.frombuffer(b, dtype, n, offset)
+    # (lo + (hi << 16)) / 1000 of the per-peer decoders, on the int24 in one shift
+    return RangeBlock(node_id, peers["id"], (peers["range_word"] >> 8) / 1000, lt, st, t_ns, peers)
+
+
+def _ranges_nf2(b: bytes, host_time_ns: int) -> RangeBlock | None:
+    node_id, st = _NF2_ID_TIME.unpack_from(b, 5)
+    n = b[118]
+    _expect_stride(b, 119, 13, n, 118)
+    (lt,) = _U32.unpack_from(b, 102)
+    return _range_block(b, 119, n, _NF2_PEER, node_id, lt, st, host_time_ns)
+
+
+def _ranges_nf3(b: bytes, host_time_ns: int) -> RangeBlock | None:
+    _, node_id, lt, st, _, _, n = _NF3_HEAD.unpack_from(b, 4)
+    _expect_stride(b, 21, 7, n, 20)
+    return _range_block(b, 21, n, _NF3_PEER, node_id, lt, st, host_time_ns)
+
+
+def _ranges_nf5(b: bytes, host_time_ns: int) -> RangeBlock | None:
+    _, node_id, lt, st, _, _, n = _NF5_HEAD.unpack_from(b, 4)
+    _expect_stride(b, 24, 10, n, 23)
+    return _range_block(b, 24, n, _NF5_PEER, node_id, lt, st, host_time_ns)
+
+
+def _ranges_aoa(b: bytes, host_time_ns: int) -> RangeBlock | None:
+    _, node_id, lt, st, _, _, n = _NF3_HEAD.unpack_from(b, 4)
+    _expect_stride(b, 21, 11, n, 20)
+    return _range_block(b, 21, n, _AOA_PEER, node_id, lt, st, host_time_ns)
+
+
+# --------------------------------------------------------------------------------------------
 # Kind table
 
 
@@ -837,6 +951,7 @@ class _Kind:
     decode: Callable[[bytes], Any]
     encode: Callable[[Any], bytes]
     tail: int | None = None  # AnchorFrame0: fixed last byte instead of a checksum
+    ranges: Callable[[bytes, int], RangeBlock | None] | None = None  # ranging kinds
 
     @property
     def key(self) -> int:
@@ -851,9 +966,10 @@ def _variable(
     block: int | None,
     dec: Callable[[bytes], Any],
     enc: Callable[[Any], bytes],
+    ranges: Callable[[bytes, int], RangeBlock | None] | None = None,
 ) -> _Kind:
     max_length = NESTED_MAX_LENGTH if block is None else fixed + 1 + 255 * block
-    return _Kind(name, header, cls, None, fixed, block, max_length, dec, enc)
+    return _Kind(name, header, cls, None, fixed, block, max_length, dec, enc, ranges=ranges)
 
 
 _KINDS: tuple[_Kind, ...] = (
@@ -872,11 +988,24 @@ _KINDS: tuple[_Kind, ...] = (
     _Kind("tag_frame0", b"\x55\x01", TagFrame0, 128, 0, None, 128, _decode_tf0, _encode_tf0),
     _variable("node_frame0", b"\x55\x02", NodeFrame0, 11, None, _decode_nf0, _encode_nf0),
     _variable("node_frame1", b"\x55\x03", NodeFrame1, 27, 20, _decode_nf1, _encode_nf1),
-    _variable("node_frame2", b"\x55\x04", NodeFrame2, 119, 13, _decode_nf2, _encode_nf2),
-    _variable("node_frame3", b"\x55\x05", NodeFrame3, 21, 7, _decode_nf3, _encode_nf3),
+    _variable(
+        "node_frame2", b"\x55\x04", NodeFrame2, 119, 13, _decode_nf2, _encode_nf2, _ranges_nf2
+    ),
+    _variable("node_frame3", b"\x55\x05", NodeFrame3, 21, 7, _decode_nf3, _encode_nf3, _ranges_nf3),
     _variable("node_frame4", b"\x55\x06", NodeFrame4, 21, None, _decode_nf4, _encode_nf4),
-    _variable("aoa_node_frame0", b"\x55\x07", AoaNodeFrame0, 21, 11, _decode_aoa, _encode_aoa),
-    _variable("node_frame5", b"\x55\x08", NodeFrame5, 24, 10, _decode_nf5, _encode_nf5),
+    _variable(
+        "aoa_node_frame0",
+        b"\x55\x07",
+        AoaNodeFrame0,
+        21,
+        11,
+        _decode_aoa,
+        _encode_aoa,
+        _ranges_aoa,
+    ),
+    _variable(
+        "node_frame5", b"\x55\x08", NodeFrame5, 24, 10, _decode_nf5, _encode_nf5, _ranges_nf5
+    ),
     _variable("node_frame6", b"\x55\x09", NodeFrame6, 14, None, _decode_nf6, _encode_nf6),
     _Kind(
         "setting_frame0", b"\x54\x00", SettingFrame0, 128, 0, None, 128, _decode_sf0, _encode_sf0
@@ -1096,6 +1225,19 @@ class NLinkReader:
 
     def feed(self, chunk: bytes, host_time_ns: int) -> list[Frame]:
         """Consume a chunk of any size; return the frames it completed, in stream order."""
+        return self._feed(chunk, host_time_ns, False)
+
+    def feed_ranges(self, chunk: bytes, host_time_ns: int) -> list[RangeBlock]:
+        """Consume a chunk like :meth:`feed`; return the range blocks of the ranging frames it
+        completed, in stream order (the columnar form of :meth:`measurements`).
+
+        Every frame is scanned, verified and counted exactly as by :meth:`feed` (the counters
+        do not depend on which of the two is called); no frame record is built for ranging
+        frames, and frames without ranges (other kinds, no peers) give no block.
+        """
+        return self._feed(chunk, host_time_ns, True)
+
+    def _feed(self, chunk: bytes, host_time_ns: int, ranges: bool) -> list[Any]:
         buf = self._buf
         buf += chunk
         self.bytes_total += len(chunk)
@@ -1105,7 +1247,7 @@ class NLinkReader:
         done = 0  # offsets below this lie in an emitted frame
         for c in self._pending:
             if c >= done:
-                done = self._candidate(buf, c, size, out, pending, done)
+                done = self._candidate(buf, c, size, out, pending, done, host_time_ns, ranges)
         heads = self._heads
         pos = max(self._scan, done)
         if len(heads) == 1:
@@ -1115,7 +1257,7 @@ class NLinkReader:
                 c = find(head, pos)
                 if c < 0:
                     break
-                done = self._candidate(buf, c, size, out, pending, done)
+                done = self._candidate(buf, c, size, out, pending, done, host_time_ns, ranges)
                 pos = max(c + 1, done)
         else:
             nxt = {h: -2 for h in heads}
@@ -1129,7 +1271,7 @@ class NLinkReader:
                         c = f
                 if c < 0:
                     break
-                done = self._candidate(buf, c, size, out, pending, done)
+                done = self._candidate(buf, c, size, out, pending, done, host_time_ns, ranges)
                 pos = max(c + 1, done)
         keep = pending[0] if pending else size
         if keep:
@@ -1143,11 +1285,17 @@ class NLinkReader:
         buf: bytearray,
         c: int,
         size: int,
-        out: list[Frame],
+        out: list[Any],
         pending: list[int],
         done: int,
+        host_time_ns: int,
+        ranges: bool,
     ) -> int:
-        """Try the candidate at ``c``; return the new end of the last emitted frame."""
+        """Try the candidate at ``c``; return the new end of the last emitted frame.
+
+        A verified frame is appended to ``out`` as its record, or with ``ranges`` as its
+        :class:`RangeBlock` (ranging frames with peers only).
+        """
         if c + 1 >= size:
             pending.append(c)
             return done
@@ -1180,11 +1328,17 @@ class NLinkReader:
             self._checksum_failures += 1
             return done
         try:
-            frame = kind.decode(frame_bytes)
+            if not ranges:
+                out.append(kind.decode(frame_bytes))
+            elif kind.ranges is None:
+                kind.decode(frame_bytes)  # verified like any frame, nothing to keep
+            else:
+                block = kind.ranges(frame_bytes, host_time_ns)
+                if block is not None:
+                    out.append(block)
         except NLinkError:
             self._length_mismatches += 1
             return done
-        out.append(frame)
         pending.clear()  # a verified frame proves every earlier open candidate false
         self.frames_total += 1
         self._frame_bytes += length

@@ -20,14 +20,18 @@ LinkTrack nodes send one frame per update, so a complete epoch need not wait for
 bound. The first epoch always waits (the active set is not
 known yet). A record older than the last emitted
 epoch is counted as late and dropped.
+
+Ranges are held as blocks (one per frame: one measuring node, one time, arrays of peers and
+ranges) and grouped by robot pair with array operations once per epoch.
 """
 
 from __future__ import annotations
 
 import bisect
-from collections import Counter, defaultdict
+from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from operator import itemgetter
 
 import numpy as np
 
@@ -83,6 +87,9 @@ class _OdometryTrack:
     consumed_ns: int | None = None  # odometry time up to which increments were emitted
 
 
+_TIME = itemgetter(0)
+
+
 class EpochBatcher:
     """Group time-stamped records into fixed-period epochs (see module docstring)."""
 
@@ -100,11 +107,17 @@ class EpochBatcher:
         if period_ns <= 0:
             raise ValueError("period_ns must be positive")
         self.node_robot = dict(node_robot)
+        self._robot_names = sorted(set(self.node_robot.values()))
+        rank = {robot: k for k, robot in enumerate(self._robot_names)}
+        ids = sorted(self.node_robot)
+        self._node_ids = np.array(ids, dtype=np.int64)  # sorted, for np.searchsorted
+        self._node_rank = np.array([rank[self.node_robot[i]] for i in ids], dtype=np.int64)
         self.period_ns = int(period_ns)
         self.latency_ns = int(latency_ns)
         self._next_end_ns: int | None = None if start_ns is None else start_ns + self.period_ns
         self._index = 0
-        self._ranges: list[tuple[int, RangeSample]] = []  # (host_time_ns, sample)
+        # (host_time_ns, local node, peer node ids, range_m): the ranges of one frame
+        self._ranges: list[tuple[int, int, np.ndarray, np.ndarray]] = []
         self._odometry = {robot: _OdometryTrack() for robot in odometry_robots}
         self._newest_ns: int | None = None
         self.early_close = early_close
@@ -124,23 +137,39 @@ class EpochBatcher:
             return []
         newest = max(s.host_time_ns for s in samples)
         self._start_clock(min(s.host_time_ns for s in samples))
-        assert self._next_end_ns is not None
-        open_start = self._next_end_ns - self.period_ns
         accepted = 0
-        for sample in samples:
-            t = sample.host_time_ns
-            node = sample.local_node_id
-            if t <= open_start:
-                self.counters["late_ranges"] += 1
-                continue
-            self._ranges.append((t, sample))
-            accepted += 1
-            if t <= self._next_end_ns:
-                self._open_nodes.add(node)
-            if t > self._node_last_ns.get(node, -1):
-                self._node_last_ns[node] = t
+        start = 0
+        for k in range(1, len(samples) + 1):
+            first = samples[start]
+            if k < len(samples):
+                s = samples[k]
+                if s.host_time_ns == first.host_time_ns and s.local_node_id == first.local_node_id:
+                    continue  # same frame: one block
+            run = samples[start:k]
+            accepted += self._accept(
+                first.host_time_ns,
+                first.local_node_id,
+                np.array([s.peer_node_id for s in run], dtype=np.int64),
+                np.array([s.range_m for s in run], dtype=float),
+            )
+            start = k
         self.counters["ranges"] += accepted
         return self._see(newest)
+
+    def add_range_block(
+        self, local_node_id: int, peer_node_id: np.ndarray, range_m: np.ndarray, host_time_ns: int
+    ) -> list[Epoch]:
+        """Add the ranges one node measured at one time (one frame, e.g. a
+        :class:`drivers.linktrack.RangeBlock`); return the epochs they complete.
+
+        The same as :meth:`add_ranges` of the equivalent samples; the arrays (integer ids,
+        float ranges in metres) are kept, not copied, and must not change afterwards.
+        """
+        if not len(peer_node_id):
+            return []
+        self._start_clock(host_time_ns)
+        self.counters["ranges"] += self._accept(host_time_ns, local_node_id, peer_node_id, range_m)
+        return self._see(host_time_ns)
 
     def add_odometry(self, robot: str, sample: OdometrySample) -> list[Epoch]:
         """Add one odometry sample of ``robot``; return the epochs this completes."""
@@ -178,6 +207,20 @@ class EpochBatcher:
         return self._see(self._newest_ns + self.latency_ns + self.period_ns)
 
     # -- internals -----------------------------------------------------------------------
+    def _accept(self, t: int, node: int, peers: np.ndarray, ranges_m: np.ndarray) -> int:
+        """Hold one block unless it is late; return the number of ranges accepted."""
+        end = self._next_end_ns
+        assert end is not None
+        if t <= end - self.period_ns:
+            self.counters["late_ranges"] += len(peers)
+            return 0
+        self._ranges.append((t, node, peers, ranges_m))
+        if t <= end:
+            self._open_nodes.add(node)
+        if t > self._node_last_ns.get(node, -1):
+            self._node_last_ns[node] = t
+        return len(peers)
+
     def _start_clock(self, t_ns: int) -> None:
         if self._next_end_ns is None:
             self._next_end_ns = t_ns + (-t_ns) % self.period_ns  # the first end at or after t
@@ -191,7 +234,8 @@ class EpochBatcher:
         while self._newest_ns > self._next_end_ns + self.latency_ns or self._complete():
             epochs.append(self._emit(self._next_end_ns))
             self._next_end_ns += self.period_ns
-            self._open_nodes = {s.local_node_id for t, s in self._ranges if t <= self._next_end_ns}
+            end = self._next_end_ns
+            self._open_nodes = {block[1] for block in self._ranges if block[0] <= end}
         return epochs
 
     def _complete(self) -> bool:
@@ -204,13 +248,18 @@ class EpochBatcher:
         assert end is not None
         # A node's frames arrive in time order: one already heard after the epoch's end (its
         # frame for this epoch fell into the next one) has nothing more to add to it.
-        return any(t >= oldest for t in self._node_last_ns.values()) and all(
-            n in self._open_nodes or t > end for n, t in self._node_last_ns.items() if t >= oldest
-        )
+        open_nodes = self._open_nodes
+        active = False
+        for n, t in self._node_last_ns.items():
+            if t >= oldest:
+                if t <= end and n not in open_nodes:
+                    return False
+                active = True
+        return active
 
     def _emit(self, end_ns: int) -> Epoch:
-        self._ranges.sort(key=lambda item: item[0])
-        split = bisect.bisect_right(self._ranges, end_ns, key=lambda item: item[0])
+        self._ranges.sort(key=_TIME)  # stable: a block keeps its place among equal times
+        split = bisect.bisect_right(self._ranges, end_ns, key=_TIME)
         batch, self._ranges = self._ranges[:split], self._ranges[split:]
         epoch = Epoch(
             index=self._index,
@@ -224,34 +273,60 @@ class EpochBatcher:
         self.counters["epochs"] += 1
         return epoch
 
+    def _robot_ranks(self, node_ids: np.ndarray) -> np.ndarray:
+        """Index of each node's robot in the sorted robot names; -1 for an unknown node."""
+        known = self._node_ids
+        if not known.size:
+            return np.full(node_ids.shape, -1, dtype=np.int64)
+        i = np.searchsorted(known, node_ids)
+        np.minimum(i, known.size - 1, out=i)
+        return np.where(known[i] == node_ids, self._node_rank[i], -1)
+
     def _group_ranges(
-        self, batch: list[tuple[int, RangeSample]]
+        self, batch: list[tuple[int, int, np.ndarray, np.ndarray]]
     ) -> dict[tuple[str, str], RangeBatch]:
-        rows: dict[tuple[str, str], list[tuple[int, int, float, bool, int]]] = defaultdict(list)
-        for t, s in batch:
-            ra = self.node_robot.get(s.local_node_id)
-            rb = self.node_robot.get(s.peer_node_id)
-            if ra is None or rb is None:
-                self.counters["ranges_unknown_node"] += 1
-                continue
-            if ra == rb:
-                self.counters["ranges_intra_robot"] += 1
-                continue
-            if ra < rb:
-                rows[(ra, rb)].append((s.local_node_id, s.peer_node_id, s.range_m, True, t))
-            else:
-                rows[(rb, ra)].append((s.peer_node_id, s.local_node_id, s.range_m, False, t))
+        """The ranges of one epoch per robot pair ``a < b``, in time order, robot a's node
+        first (rows of one pair keep their order in ``batch``)."""
+        if not batch:
+            return {}
+        counts = [len(block[2]) for block in batch]
+        local = np.repeat(np.array([block[1] for block in batch], dtype=np.int64), counts)
+        t_ns = np.repeat(np.array([block[0] for block in batch], dtype=np.int64), counts)
+        peer = np.concatenate([block[2] for block in batch], dtype=np.int64)
+        range_m = np.concatenate([block[3] for block in batch], dtype=float)
+        rank_l = self._robot_ranks(local)
+        rank_p = self._robot_ranks(peer)
+        known = (rank_l >= 0) & (rank_p >= 0)
+        same = rank_l == rank_p
+        intra = known & same
+        self._count_dropped(~known, intra)
+        inter = known & ~same
+        n_robots = len(self._robot_names)
+        code = np.minimum(rank_l, rank_p) * n_robots + np.maximum(rank_l, rank_p)
         out = {}
-        for pair, r in sorted(rows.items()):
-            a, b, rng, by_a, t = zip(*r, strict=True)
-            out[pair] = RangeBatch(
-                node_a=np.array(a, dtype=np.int64),
-                node_b=np.array(b, dtype=np.int64),
-                range_m=np.array(rng, dtype=float),
-                measured_by_a=np.array(by_a, dtype=bool),
-                host_time_ns=np.array(t, dtype=np.int64),
+        for c in np.unique(code[inter]).tolist():
+            a, b = divmod(c, n_robots)
+            rows = inter & (code == c)
+            by_a = rank_l[rows] == a
+            la, pe = local[rows], peer[rows]
+            out[(self._robot_names[a], self._robot_names[b])] = RangeBatch(
+                node_a=np.where(by_a, la, pe),
+                node_b=np.where(by_a, pe, la),
+                range_m=range_m[rows],
+                measured_by_a=by_a,
+                host_time_ns=t_ns[rows],
             )
         return out
+
+    def _count_dropped(self, unknown: np.ndarray, intra: np.ndarray) -> None:
+        """Count ranges with an unknown node and intra-robot ones, in order of first sight."""
+        counts = [
+            (int(np.argmax(mask)), name, n)
+            for mask, name in ((unknown, "ranges_unknown_node"), (intra, "ranges_intra_robot"))
+            if (n := int(np.count_nonzero(mask)))
+        ]
+        for _, name, n in sorted(counts):
+            self.counters[name] += n
 
     def _increment(self, track: _OdometryTrack, end_ns: int) -> OdometryIncrement | None:
         """Odometry motion from the previous epoch to ``end_ns`` (None without data).
