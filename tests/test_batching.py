@@ -1,4 +1,6 @@
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drivers.records import OdometrySample, RangeSample
 from runtime.batching import EpochBatcher
@@ -191,3 +193,108 @@ def test_range_and_odometry_at_the_same_instant_share_an_epoch():
         # the ranges of second k with the odometry up to second k, not one period ahead
         np.testing.assert_array_equal(e.ranges[("a", "b")].range_m, [2.0 + k, 2.0 + k])
         assert e.odometry["a"].duration_s == (0.0 if k == 0 else 1.0)
+
+
+# -- block path against the record path and a per-sample reference --------------------------
+
+NODES = {0: "a", 1: "a", 10: "b", 11: "b", 20: "c"}  # 99 and 7 are unknown
+frame_st = st.tuples(
+    st.sampled_from([0, 1, 10, 11, 20, 99]),  # measuring node
+    st.integers(0, 400),  # arrival, ms
+    st.lists(
+        st.tuples(st.sampled_from([0, 1, 10, 11, 20, 7]), st.integers(-50_000, 50_000)),
+        max_size=6,
+    ),
+)
+
+
+def samples_of(frame) -> list[RangeSample]:
+    node, t_ms, peers = frame
+    return [rng_sample(node, peer, r_mm / 1000, t_ms * MS) for peer, r_mm in peers]
+
+
+def exact(epochs) -> list:
+    """Every array of every epoch with its dtype and bytes."""
+    out = []
+    for e in epochs:
+        pairs = []
+        for pair, rb in e.ranges.items():
+            arrays = (rb.node_a, rb.node_b, rb.range_m, rb.measured_by_a, rb.host_time_ns)
+            pairs.append((pair, [(a.dtype.str, a.tobytes()) for a in arrays]))
+        out.append((e.index, e.t_ns, pairs))
+    return out
+
+
+def reference_grouping(samples: list[RangeSample]) -> dict:
+    """The straightforward per-sample grouping (the batcher before range blocks)."""
+    rows: dict = {}
+    for s in sorted(samples, key=lambda s: s.host_time_ns):
+        ra, rb = NODES.get(s.local_node_id), NODES.get(s.peer_node_id)
+        if ra is None or rb is None or ra == rb:
+            continue
+        if ra < rb:
+            row = (s.local_node_id, s.peer_node_id, s.range_m, True, s.host_time_ns)
+            rows.setdefault((ra, rb), []).append(row)
+        else:
+            row = (s.peer_node_id, s.local_node_id, s.range_m, False, s.host_time_ns)
+            rows.setdefault((rb, ra), []).append(row)
+    return {pair: [list(c) for c in zip(*r, strict=True)] for pair, r in sorted(rows.items())}
+
+
+@settings(max_examples=150, deadline=None)
+@given(frames=st.lists(frame_st, max_size=40), latency_ms=st.sampled_from([0, 10, 30]))
+def test_blocks_and_records_give_identical_epochs_and_counters(frames, latency_ms) -> None:
+    kw = dict(period_ns=20 * MS, latency_ns=latency_ms * MS)
+    blocks, records = EpochBatcher(NODES, **kw), EpochBatcher(NODES, **kw)
+    out_blocks, out_records = [], []
+    for frame in frames:
+        samples = samples_of(frame)
+        peers = np.array([s.peer_node_id for s in samples], dtype=np.uint32)
+        ranges = np.array([s.range_m for s in samples])
+        out_blocks += blocks.add_range_block(frame[0], peers, ranges, frame[1] * MS)
+        out_records += records.add_ranges(samples)
+    out_blocks += blocks.flush()
+    out_records += records.flush()
+    assert exact(out_blocks) == exact(out_records)
+    assert list(blocks.counters.items()) == list(records.counters.items())  # order too
+
+
+@settings(max_examples=150, deadline=None)
+@given(frames=st.lists(frame_st, max_size=40), split=st.integers(1, 5))
+def test_epoch_ranges_equal_the_per_sample_reference(frames, split) -> None:
+    # Times in order and no early close: nothing is late and epoch k holds (t_k - P, t_k].
+    frames = sorted(frames, key=lambda f: f[1])
+    b = EpochBatcher(NODES, period_ns=20 * MS, latency_ns=0, early_close=False)
+    epochs = []
+    for k in range(0, len(frames), split):  # several frames in one add_ranges call too
+        epochs += b.add_ranges([s for f in frames[k : k + split] for s in samples_of(f)])
+    epochs += b.flush()
+    every = [s for f in frames for s in samples_of(f)]
+    for e in epochs:
+        inside = [s for s in every if e.t_ns - 20 * MS < s.host_time_ns <= e.t_ns]
+        got = {
+            pair: [
+                rb.node_a.tolist(),
+                rb.node_b.tolist(),
+                rb.range_m.tolist(),
+                rb.measured_by_a.tolist(),
+                rb.host_time_ns.tolist(),
+            ]
+            for pair, rb in e.ranges.items()
+        }
+        assert list(got.items()) == list(reference_grouping(inside).items())  # pair order too
+    kept = sum(e.ranges[p].range_m.size for e in epochs for p in e.ranges)
+    c = b.counters
+    assert kept + c["ranges_unknown_node"] + c["ranges_intra_robot"] == len(every)
+    assert c["late_ranges"] == 0
+    unknown = [s for s in every if s.local_node_id not in NODES or s.peer_node_id not in NODES]
+    assert c["ranges_unknown_node"] == len(unknown)
+
+
+def test_late_block_is_counted_per_range():
+    b = EpochBatcher({0: "a", 10: "b"}, period_ns=20 * MS, latency_ns=0, early_close=False)
+    b.add_range_block(0, np.array([10]), np.array([1.0]), 1 * MS)
+    assert len(b.add_range_block(0, np.array([10]), np.array([1.0]), 45 * MS)) == 2
+    assert b.add_range_block(10, np.array([0, 0, 0]), np.array([1.0, 2.0, 3.0]), 10 * MS) == []
+    assert b.counters["late_ranges"] == 3 and b.counters["ranges"] == 2
+    assert b.add_range_block(10, np.array([], dtype=np.int64), np.array([]), 50 * MS) == []

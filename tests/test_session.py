@@ -125,3 +125,37 @@ def test_calibration_file_corrects_node_biases(tmp_path):
     calibrated = Session(config)
     assert calibrated.calibrations and calibrated.pipeline.bias is not None
     assert mean_error(calibrated) < 0.3 * mean_error(Session(fleet_config()))
+
+
+def test_block_path_equals_the_record_path_on_a_simulated_fleet():
+    """LinkTrack bytes (one range block per frame) and the same frames' RangeSample records
+    (fed as decoded measurements) give identical estimates, whatever the chunking."""
+    from drivers.linktrack import NLinkReader
+    from runtime.commands.bench_service import _time_ordered
+    from sim.scenario import load_scenario
+    from sim.session import simulate
+
+    sim = simulate(load_scenario("paper_tc2").with_duration(3.0), seed=0)
+    chunks = _time_ordered(sim)
+    config = sim.fleet_config("/dev/null")
+    ranging = {d.name for d in config.devices if d.driver == "linktrack"}
+    assert ranging and len(ranging) < len(sim.devices)  # odometry ports too
+    by_bytes = Session(config, seed=3)
+    estimates = by_bytes.feed_all(chunks)
+    by_records = Session(config, seed=3)
+    readers = {name: NLinkReader() for name in ranging}
+    records = []
+    for device, t, data in chunks:
+        if device in ranging:
+            reader = readers[device]
+            for frame in reader.feed(data, t):
+                records += by_records.feed_measurements(device, reader.measurements(frame, t))
+        else:
+            records += by_records.feed(device, t, data)
+    records += by_records.flush()
+    assert estimates and estimates == records
+    assert dict(by_bytes.batcher.counters) == dict(by_records.batcher.counters)
+    halves = [(d, t, part) for d, t, data in chunks for part in (data[:7], data[7:]) if part]
+    assert Session(config, seed=3).feed_all(halves) == estimates
+    state = by_bytes.devices[sorted(ranging)[0]]
+    assert state.measurements > 0 and state.node_id_seen == state.config.node_id
