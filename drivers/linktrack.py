@@ -164,8 +164,8 @@ class RangeBlock(NamedTuple):
 
     Row m is the directed range that :meth:`NLinkReader.measurements` returns as its m-th
     :class:`drivers.records.RangeSample` (same values, same order): ``peer_node_id`` holds the
-    peer ids as sent (unsigned integers), ``range_m`` float64 metres. The arrays are read-only
-    views of the frame's bytes; ``peers`` is the structured view they come from.
+    peer ids as sent (unsigned integers), ``range_m`` float64 metres. ``peers`` is the
+    read-only structured view of the frame's peer blocks, ``peer_node_id`` a field of it.
     """
 
     local_node_id: int
@@ -1238,18 +1238,28 @@ class NLinkReader:
         return self._feed(chunk, host_time_ns, True)
 
     def _feed(self, chunk: bytes, host_time_ns: int, ranges: bool) -> list[Any]:
-        buf = self._buf
-        buf += chunk
         self.bytes_total += len(chunk)
-        size = len(buf)
-        out: list[Frame] = []
+        out: list[Any] = []
         pending: list[int] = []
         done = 0  # offsets below this lie in an emitted frame
+        start = 0  # the first offset the scan below examines
+        buf = self._buf
+        if not buf and len(chunk) >= 4:
+            # The usual chunk: exactly one frame, nothing buffered. Its candidate at offset 0
+            # is tried in place, as the scan below would try it first.
+            size = len(chunk)
+            kind = self._by_key.get(chunk[0] << 8 | chunk[1])
+            if kind is not None and size == (kind.fixed_length or chunk[2] | chunk[3] << 8):
+                if self._candidate(chunk, 0, size, out, pending, 0, host_time_ns, ranges):
+                    return out  # the whole chunk was the frame
+                start = 1  # rejected (and counted): resume at the next byte
+        buf += chunk
+        size = len(buf)
         for c in self._pending:
             if c >= done:
                 done = self._candidate(buf, c, size, out, pending, done, host_time_ns, ranges)
         heads = self._heads
-        pos = max(self._scan, done)
+        pos = max(self._scan, done, start)
         if len(heads) == 1:
             head = heads[0]
             find = buf.find
@@ -1282,7 +1292,7 @@ class NLinkReader:
 
     def _candidate(
         self,
-        buf: bytearray,
+        buf: bytes | bytearray,
         c: int,
         size: int,
         out: list[Any],

@@ -144,3 +144,34 @@ def test_corrupt_frames_are_counted_and_skipped_in_both_paths() -> None:
     assert counters["bytes_buffered"] == 20
     assert [(b.local_node_id, b.peer_node_id.tolist()) for b in blocks] == [(1, [2]), (4, [5])]
     assert exact_rows(blocks) == exact_samples(samples)
+
+
+@SETTINGS
+@given(
+    frames=st.lists(variable_frame.map(encode_frame), min_size=1, max_size=8),
+    flips=st.lists(st.tuples(st.integers(0, 4000), st.integers(1, 255)), max_size=4),
+)
+def test_one_frame_per_chunk_equals_the_general_scan(frames, flips) -> None:
+    # Whole-frame chunks take the reader's in-place path; a chunk split after its first byte
+    # goes through the buffered scan (same candidates in the same order), single bytes too
+    # (same items; their counters differ: candidates inside a frame that is still incomplete
+    # are examined, by design).
+    chunks = [bytearray(f) for f in frames]
+    for where, xor in flips:
+        chunk = chunks[where % len(chunks)]
+        chunk[where % len(chunk)] ^= xor  # corrupt: checksum, length or count
+    chunks = [bytes(c) for c in chunks]
+    split = [part for c in chunks for part in (c[:1], c[1:])]
+    single = [bytes((x,)) for c in chunks for x in c]
+    for ranges in (False, True):
+        readers = [NLinkReader() for _ in range(3)]
+        feed = "feed_ranges" if ranges else "feed"
+        got, want, by_byte = (
+            [item for c in cs for item in getattr(r, feed)(c, 0)]
+            for r, cs in zip(readers, (chunks, split, single), strict=True)
+        )
+        if ranges:
+            assert exact_rows(got) == exact_rows(want) == exact_rows(by_byte)
+        else:
+            assert got == want == by_byte
+        assert readers[0].counters() == readers[1].counters()
