@@ -152,8 +152,9 @@ def fixed_decorrelation(series: NeesSeries, decorrelation_s: float = 4.0) -> Nee
 @dataclass(frozen=True)
 class Correlation:
     """Correlation of NEES series: τ (epochs) of the per-epoch pair mean ȳ, and the effective
-    number of independent pairs s²_ε / s²_ȳ (deviations of ε about each pair's mean in its run,
-    of ȳ about the run's mean), so that K · s²_ε / (s²_ȳ · τ) = var(ε) / var(time mean)."""
+    number of independent pairs s²_ε / s²_ȳ (deviations of ε about each pair's mean over the
+    runs, of ȳ about its mean over the runs, as in :func:`tau_int`), so that
+    K · s²_ε / (s²_ȳ · τ) = var(ε) / var(time mean of a run)."""
 
     tau_epochs: float
     effective_pairs: float
@@ -189,8 +190,9 @@ def correlation(runs: Sequence[np.ndarray]) -> Correlation:
     """τ (:func:`tau_int` of the pair means) and effective pairs of the (K_i, P) complete
     NEES arrays of independent runs."""
     tau = tau_int([r.mean(axis=1) for r in runs])
-    dev_eps = np.concatenate([(r - r.mean(axis=0)).ravel() for r in runs])
-    dev_y = np.concatenate([r.mean(axis=1) - r.mean() for r in runs])
+    pair_means = np.concatenate(runs).mean(axis=0)
+    dev_eps = np.concatenate([(r - pair_means).ravel() for r in runs])
+    dev_y = np.concatenate([r.mean(axis=1) for r in runs]) - pair_means.mean()
     var_y = float(np.mean(dev_y**2))
     pairs = float(np.mean(dev_eps**2) / var_y) if var_y > 0 else float(runs[0].shape[1])
     return Correlation(tau, pairs)
