@@ -28,6 +28,7 @@ ranges) and grouped by robot pair with array operations once per epoch.
 from __future__ import annotations
 
 import bisect
+import itertools
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -88,6 +89,7 @@ class _OdometryTrack:
 
 
 _TIME = itemgetter(0)
+_Block = tuple[int, int, int, np.ndarray, np.ndarray]
 
 
 class EpochBatcher:
@@ -109,15 +111,17 @@ class EpochBatcher:
         self.node_robot = dict(node_robot)
         self._robot_names = sorted(set(self.node_robot.values()))
         rank = {robot: k for k, robot in enumerate(self._robot_names)}
+        # a node's robot as its index in the sorted names: a < b as names iff as ranks
+        self._rank_of = {node: rank[robot] for node, robot in self.node_robot.items()}
         ids = sorted(self.node_robot)
         self._node_ids = np.array(ids, dtype=np.int64)  # sorted, for np.searchsorted
-        self._node_rank = np.array([rank[self.node_robot[i]] for i in ids], dtype=np.int64)
+        self._node_rank = np.array([self._rank_of[i] for i in ids], dtype=np.int64)
         self.period_ns = int(period_ns)
         self.latency_ns = int(latency_ns)
         self._next_end_ns: int | None = None if start_ns is None else start_ns + self.period_ns
         self._index = 0
-        # (host_time_ns, local node, peer node ids, range_m): the ranges of one frame
-        self._ranges: list[tuple[int, int, np.ndarray, np.ndarray]] = []
+        # (host_time_ns, local node, its robot's rank, peer node ids, range_m): one frame
+        self._ranges: list[_Block] = []
         self._odometry = {robot: _OdometryTrack() for robot in odometry_robots}
         self._newest_ns: int | None = None
         self.early_close = early_close
@@ -214,7 +218,7 @@ class EpochBatcher:
         if t <= end - self.period_ns:
             self.counters["late_ranges"] += len(peers)
             return 0
-        self._ranges.append((t, node, peers, ranges_m))
+        self._ranges.append((t, node, self._rank_of.get(node, -1), peers, ranges_m))
         if t <= end:
             self._open_nodes.add(node)
         if t > self._node_last_ns.get(node, -1):
@@ -282,39 +286,42 @@ class EpochBatcher:
         np.minimum(i, known.size - 1, out=i)
         return np.where(known[i] == node_ids, self._node_rank[i], -1)
 
-    def _group_ranges(
-        self, batch: list[tuple[int, int, np.ndarray, np.ndarray]]
-    ) -> dict[tuple[str, str], RangeBatch]:
-        """The ranges of one epoch per robot pair ``a < b``, in time order, robot a's node
-        first (rows of one pair keep their order in ``batch``)."""
+    def _group_ranges(self, batch: list[_Block]) -> dict[tuple[str, str], RangeBatch]:
+        """The ranges of one epoch per robot pair ``a < b``, robot a's node first; the rows of
+        a pair keep their order in ``batch`` (time order)."""
         if not batch:
             return {}
-        counts = [len(block[2]) for block in batch]
+        counts = [len(block[3]) for block in batch]
         local = np.repeat(np.array([block[1] for block in batch], dtype=np.int64), counts)
+        rank_l = np.repeat(np.array([block[2] for block in batch], dtype=np.int64), counts)
         t_ns = np.repeat(np.array([block[0] for block in batch], dtype=np.int64), counts)
-        peer = np.concatenate([block[2] for block in batch], dtype=np.int64)
-        range_m = np.concatenate([block[3] for block in batch], dtype=float)
-        rank_l = self._robot_ranks(local)
+        peer = np.concatenate([block[3] for block in batch], dtype=np.int64)
         rank_p = self._robot_ranks(peer)
         known = (rank_l >= 0) & (rank_p >= 0)
         same = rank_l == rank_p
-        intra = known & same
-        self._count_dropped(~known, intra)
-        inter = known & ~same
-        n_robots = len(self._robot_names)
-        code = np.minimum(rank_l, rank_p) * n_robots + np.maximum(rank_l, rank_p)
+        self._count_dropped(~known, known & same)
+        rows = np.flatnonzero(known & ~same)
+        if not rows.size:
+            return {}
+        rl, rp = rank_l[rows], rank_p[rows]
+        by_a = rl < rp
+        code = np.minimum(rl, rp) * len(self._robot_names) + np.maximum(rl, rp)
+        order = np.argsort(code, kind="stable")  # by pair, each pair's rows in batch order
+        rows, code, by_a = rows[order], code[order], by_a[order]
+        la, pe = local[rows], peer[rows]
+        node_a, node_b = np.where(by_a, la, pe), np.where(by_a, pe, la)
+        range_m = np.concatenate([block[4] for block in batch], dtype=float)[rows]
+        t_ns = t_ns[rows]
+        bounds = [0, *(np.flatnonzero(code[1:] != code[:-1]) + 1).tolist(), rows.size]
         out = {}
-        for c in np.unique(code[inter]).tolist():
-            a, b = divmod(c, n_robots)
-            rows = inter & (code == c)
-            by_a = rank_l[rows] == a
-            la, pe = local[rows], peer[rows]
+        for lo, hi in itertools.pairwise(bounds):
+            a, b = divmod(int(code[lo]), len(self._robot_names))
             out[(self._robot_names[a], self._robot_names[b])] = RangeBatch(
-                node_a=np.where(by_a, la, pe),
-                node_b=np.where(by_a, pe, la),
-                range_m=range_m[rows],
-                measured_by_a=by_a,
-                host_time_ns=t_ns[rows],
+                node_a=node_a[lo:hi],
+                node_b=node_b[lo:hi],
+                range_m=range_m[lo:hi],
+                measured_by_a=by_a[lo:hi],
+                host_time_ns=t_ns[lo:hi],
             )
         return out
 
