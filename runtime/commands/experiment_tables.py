@@ -1,10 +1,11 @@
-"""``relpose experiment table1|table2|murp``: the paper's tables rerun, and MURP trials.
+"""``relpose experiment table1|table2|murp|nees``: the paper's tables rerun, MURP trials, NEES.
 
 Both simulate the paper presets (``paper_tc1_<spacing>``, ``paper_tc2``) with a fixed seed,
 decode the device bytes through :class:`runtime.session.Session`, run every method and print
 Markdown with our figures beside the paper's (``--json``: the same rows as JSON), and write PNG
 figures (trajectories, translation and rotation error over time) into ``--out``. ``murp``
 converts MURP trials and scores every stage and pair (:mod:`runtime.experiments.murp`).
+``nees`` checks the covariances over Monte-Carlo seeds (:mod:`runtime.experiments.consistency`).
 """
 
 from __future__ import annotations
@@ -249,6 +250,7 @@ def _nees_job(job: tuple[str, float | None, int, bool, tuple[str, ...]]) -> dict
 def _run_nees(args: argparse.Namespace) -> int:
     from concurrent.futures import ProcessPoolExecutor
 
+    from runtime.estimator.estimates import STAGES
     from runtime.experiments.consistency import DOF, monte_carlo_nees
 
     if args.runs < 1 or args.jobs < 1:
@@ -329,8 +331,9 @@ def _run_nees(args: argparse.Namespace) -> int:
     print(
         f"Bounds: χ²({DOF}·N)/N at 2.5 % and 97.5 % (Bar-Shalom et al. 2001, 5.4.2). "
         "N_eff = epochs × eff. pairs / τ, τ = 1 + 2Σρ(t) of the per-epoch mean over pairs "
-        "(Sokal's automatic window, c = 5; ACF averaged over the runs), eff. pairs = "
-        "var(ε) / var(pair mean); the Monte-Carlo N_eff is the sum over runs."
+        "(Sokal's automatic window, c = 5; autocovariance averaged over the runs about their "
+        "pooled mean), eff. pairs = var(ε) / var(pair mean); the Monte-Carlo N_eff is the sum "
+        "over runs; each run's own τ for the per-run bounds."
     )
     if len(seeds) > 1:
         print(
@@ -339,5 +342,11 @@ def _run_nees(args: argparse.Namespace) -> int:
             "captures the correlation). Per-epoch coverage: share of (epoch, pair) whose "
             f"{m}-run average lies in χ²({DOF}·{m})/{m} = "
             f"{results[0].epoch_bounds[0]:.2f} … {results[0].epoch_bounds[1]:.2f} (95 % expected)."
+        )
+        final = max(results, key=lambda r: STAGES.index(r.stage))  # last in pipeline order
+        verdict = "within" if final.consistent else "outside"
+        print(
+            f"Final stage {final.stage}: ANEES {final.mean:.2f} {verdict} its 95 % bounds "
+            f"{final.lower_95:.2f} … {final.upper_95:.2f} over {m} runs."
         )
     return 0
