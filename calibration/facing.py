@@ -9,10 +9,15 @@ The range between node k and node l also depends on how the two antennas face ea
 with α_k the angle between node k's outward direction (its horizontal offset from the body
 origin) and the line of sight to l. To first order a common radial offset δ of every antenna
 changes the range by −δ (cos α_k + cos α_l), exactly like the a-term with a = −2δ: ranges
-alone cannot separate the layout's radius from a, so a and β enter as a *prior* from other
-data (:class:`FacingPrior`, one term per robot pair), never estimated with the layout.
-:func:`solve_static_with_facing` evaluates the term at the current offsets and re-solves
-until the offsets settle (fixed point; α moves little with the offsets).
+alone cannot separate the layout's radius from a. Two ways out:
+
+- :func:`solve_static_with_facing`: a and β are a *prior* from other data
+  (:class:`FacingPrior`, one term per robot pair); the term is evaluated at the current
+  offsets and subtracted, and the solve repeated until the offsets settle (fixed point; α
+  moves little with the offsets).
+- :func:`solve_static_with_free_facing`: a is estimated with the layout for some robot pairs
+  while the others have no facing term and fix the radius (on MURP the coplanar ground pair
+  shows almost none, the pairs with the elevated agent a large one).
 """
 
 from __future__ import annotations
@@ -205,3 +210,70 @@ def solve_static_with_facing(
         if moved < OFFSET_TOLERANCE_M:
             break
     return result, solves
+
+
+def facing_term_name(pair: tuple[str, str]) -> str:
+    """Name of the estimated facing coefficient of a robot pair (``facing[1-2]``)."""
+    return f"facing[{pair[0]}-{pair[1]}]"
+
+
+def solve_static_with_free_facing(
+    obs: RangeObservations,
+    problem: StaticProblem,
+    pairs: Sequence[tuple[str, str]],
+    robot_of_node: Mapping[int, str],
+    *,
+    loss: str = DEFAULT_LOSS,
+    f_scale_m: float = DEFAULT_F_SCALE_M,
+    max_std_m: float | None = DEFAULT_MAX_STD_M,
+    max_iterations: int = 10,
+) -> tuple[CalibrationResult, FacingPrior, int]:
+    """:func:`calibration.solve.solve_static_session` with a facing coefficient a_ij per
+    listed robot pair, estimated with the layout: r_kl += a_ij·(cos α_k + cos α_l)/2.
+
+    A common radial offset of the antennas changes the ranges like the a-term (module
+    docstring), so the robot pairs *not* listed, whose ranges carry no facing term (MURP: the
+    coplanar ground pair), fix the radius; the listed pairs then give their coefficients.
+    With every pair listed the solve raises :class:`IdentifiabilityError`. The cosines are
+    evaluated at the offsets of the previous solve (the first solve has no facing term) and
+    the solve repeated warm-started until no offset moves by 0.1 mm. Returns the last solve,
+    the coefficients as a :class:`FacingPrior` (product term 0) and the number of solves.
+    """
+    kw = {"loss": loss, "f_scale_m": f_scale_m, "max_std_m": max_std_m}
+    nodes = list(problem.nodes)
+    obs = obs.select(np.isin(obs.local_node, nodes) & np.isin(obs.peer_node, nodes))
+    keys = [
+        pair_key(robot_of_node[int(k)], robot_of_node[int(m)])
+        for k, m in zip(obs.local_node, obs.peer_node, strict=True)
+    ]
+    wanted = [pair_key(*p) for p in pairs]
+    rows = {p: np.array([k == p for k in keys], dtype=bool) for p in wanted}
+    empty = [p for p, r in rows.items() if not r.any()]
+    if empty:
+        names = ", ".join(f"{a}-{b}" for a, b in empty)
+        raise ValueError(f"facing terms for robot pairs without ranges in the session: {names}")
+    result = solve_static_session(obs, problem, **kw)  # cosines need a layout first
+    solves = 1
+    while solves < max_iterations:
+        start = {problem.slot(n): xy for n, xy in result.offsets_xy_m.items()}
+        z = problem.z_offset_m
+        pos = {n: (*xy, float(z.get(n, 0.0))) for n, xy in result.offsets_xy_m.items()}
+        ca, cb = row_facing_cosines(obs, pos)
+        mean_cos = 0.5 * (ca + cb)
+        terms = {facing_term_name(p): np.where(r, mean_cos, 0.0) for p, r in rows.items()}
+        new = solve_static_session(
+            obs, dataclasses.replace(problem, initial_xy_m=start), terms=terms, **kw
+        )
+        solves += 1
+        moved = max(
+            float(np.hypot(*np.subtract(new.offsets_xy_m[n], result.offsets_xy_m[n])))
+            for n in new.offsets_xy_m
+        )
+        result = new
+        if moved < OFFSET_TOLERANCE_M:
+            break
+    prior = FacingPrior(
+        {p: FacingTerm(result.terms_m[facing_term_name(p)], 0.0) for p in wanted},
+        "estimated with the layout (free facing terms)",
+    )
+    return result, prior, solves

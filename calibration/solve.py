@@ -169,6 +169,8 @@ class CalibrationResult:
     n_samples: int
     n_samples_per_node: dict[int, int]
     singular_values: FloatArray
+    terms_m: dict[str, float] = field(default_factory=dict)
+    terms_std_m: dict[str, float] = field(default_factory=dict)
 
 
 def _graph_is_bipartite(nodes: Sequence[int], edges: set[tuple[int, int]]) -> list[list[int]]:
@@ -251,6 +253,14 @@ def _robust_scale(res: FloatArray) -> float:
 def _describe(lead: list[str], obs: RangeObservations) -> str:
     """A message naming what the undetermined parameters ``lead`` need."""
     n_groups = int(np.unique(obs.group).size)
+    if any(n.startswith("facing") for n in lead):
+        return (
+            f"the facing terms are confounded with the layout ({', '.join(lead)} not "
+            "determined): a common radial offset of the antennas changes every range like a "
+            "facing term, so at least one robot pair must have no facing term (e.g. a "
+            "coplanar pair) and its ranges must see the antennas at varied facings (a robot "
+            "rotating in place), or take the facing terms from a prior"
+        )
     if any(n.startswith("offset") for n in lead):
         return (
             f"session lacks pose diversity for the node offsets ({', '.join(lead)} not "
@@ -272,10 +282,14 @@ def solve_static_session(
     loss: str = DEFAULT_LOSS,
     f_scale_m: float = DEFAULT_F_SCALE_M,
     max_std_m: float | None = DEFAULT_MAX_STD_M,
+    terms: Mapping[str, ArrayLike] | None = None,
 ) -> CalibrationResult:
     """Robust least squares for planar node offsets C^k and per-node biases b_k (Eq. 1 range
     model plus b_k + b_l) from ranges at known relative poses.
 
+    ``terms``: extra range-model terms linear in an unknown coefficient, name → regressor per
+    row of ``obs`` (e.g. a facing term a_ij·(cos α_k + cos α_l)/2, zero outside pair ij); the
+    coefficients are estimated jointly (``terms_m``, in metres per unit regressor).
     Only rows whose both nodes are in ``problem.nodes`` are used. Raises
     :class:`IdentifiabilityError` when the pair graph cannot separate the biases, the
     Jacobian at the solution is rank deficient, or a parameter's standard deviation exceeds
@@ -284,6 +298,13 @@ def solve_static_session(
     nodes = list(problem.nodes)
     keep = np.isin(obs.local_node, nodes) & np.isin(obs.peer_node, nodes)
     obs = obs.select(keep)
+    term_names = list(terms or {})
+    term_cols = np.zeros((obs.size, len(term_names)))
+    for col, name in enumerate(term_names):
+        values = np.asarray(terms[name], dtype=float).ravel()  # type: ignore[index]
+        if values.shape != keep.shape:
+            raise ValueError(f"term {name!r}: {values.size} values for {keep.size} rows")
+        term_cols[:, col] = values[keep]
     if obs.size == 0:
         raise IdentifiabilityError("session lacks ranges between the calibrated nodes")
     if problem.estimate_bias:
@@ -312,11 +333,12 @@ def solve_static_session(
         shift = v0
     n_off = basis.shape[1]
     n_bias = len(nodes) if problem.estimate_bias else 0
+    n_lin = n_off + n_bias
     rows = np.arange(obs.size)
 
     def unpack(p: FloatArray) -> tuple[FloatArray, FloatArray]:
         xy = (basis @ p[:n_off] + shift).reshape(-1, 2)
-        bias = p[n_off:] if n_bias else np.zeros(len(nodes))
+        bias = p[n_off:n_lin] if n_bias else np.zeros(len(nodes))
         return xy, bias
 
     def geometry(xy: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -329,7 +351,7 @@ def solve_static_session(
     def residual(p: FloatArray) -> FloatArray:
         xy, bias = unpack(p)
         _, _, d = geometry(xy)
-        return d + bias[na] + bias[nb] - obs.range_m
+        return d + bias[na] + bias[nb] + term_cols @ p[n_lin:] - obs.range_m
 
     def jacobian(p: FloatArray) -> FloatArray:
         xy, _ = unpack(p)
@@ -340,14 +362,15 @@ def solve_static_session(
         np.add.at(jv, (rows, 2 * sa + 1), -uy)
         np.add.at(jv, (rows, 2 * sb), ux * c + uy * s)
         np.add.at(jv, (rows, 2 * sb + 1), -ux * s + uy * c)
-        jac = np.zeros((obs.size, n_off + n_bias))
+        jac = np.zeros((obs.size, n_lin + len(term_names)))
         jac[:, :n_off] = jv @ basis
         if n_bias:
             np.add.at(jac, (rows, n_off + na), 1.0)
             np.add.at(jac, (rows, n_off + nb), 1.0)
+        jac[:, n_lin:] = term_cols
         return jac
 
-    p0 = np.concatenate([basis.T @ v0, np.zeros(n_bias)])
+    p0 = np.concatenate([basis.T @ v0, np.zeros(n_bias + len(term_names))])
     if p0.size == 0:
         raise IdentifiabilityError("nothing to estimate: offsets and biases are both fixed")
     sol = least_squares(residual, p0, jac=jacobian, loss=loss, f_scale=f_scale_m, x_scale="jac")
@@ -355,9 +378,10 @@ def solve_static_session(
     _, sv, vt = np.linalg.svd(jac, full_matrices=False)
     if sv.size < p0.size or sv[-1] <= RANK_TOLERANCE * sv[0]:
         null = vt[-1]
-        full = np.concatenate([basis @ null[:n_off], null[n_off:]])
+        full = np.concatenate([basis @ null[:n_off], null[n_off:n_lin]])
         names = [f"offset[slot {slots[i // 2]}].{'xy'[i % 2]}" for i in range(2 * len(slots))]
-        names += [f"bias[node {n}]" for n in nodes[:n_bias]]
+        full = np.concatenate([full, null[n_lin:]])
+        names += [f"bias[node {n}]" for n in nodes[:n_bias]] + term_names
         lead = [names[i] for i in np.argsort(-np.abs(full))[:4]]
         raise IdentifiabilityError(_describe(lead, obs))
     res = residual(sol.x)
@@ -367,17 +391,19 @@ def solve_static_session(
     xy, bias = unpack(sol.x)
     cov_v = basis @ cov[:n_off, :n_off] @ basis.T if n_off else np.zeros((v0.size, v0.size))
     std_v = np.sqrt(np.maximum(np.diag(cov_v), 0.0)).reshape(-1, 2)
-    std_b = np.sqrt(np.maximum(np.diag(cov)[n_off:], 0.0)) if n_bias else np.zeros(len(nodes))
+    std_b = np.sqrt(np.maximum(np.diag(cov)[n_off:n_lin], 0.0)) if n_bias else np.zeros(len(nodes))
+    std_t = np.sqrt(np.maximum(np.diag(cov)[n_lin:], 0.0))
     counts = dict.fromkeys(nodes, 0)
     for a, b in zip(obs.local_node.tolist(), obs.peer_node.tolist(), strict=True):
         counts[a] += 1
         counts[b] += 1
     r_in = res[inl]
     if max_std_m is not None:
-        stds = np.concatenate([std_v.ravel() if n_off else np.zeros(0), std_b[:n_bias]])
+        stds = np.concatenate([std_v.ravel() if n_off else np.zeros(0), std_b[:n_bias], std_t])
         if stds.size and np.max(stds) > max_std_m:
             names = [f"offset[slot {slots[i // 2]}].{'xy'[i % 2]}" for i in range(2 * len(slots))]
             names = (names if n_off else []) + [f"bias[node {n}]" for n in nodes[:n_bias]]
+            names += term_names
             worst = int(np.argmax(stds))
             raise IdentifiabilityError(
                 f"{names[worst]} is determined only to ±{stds[worst]:.3g} m (limit "
@@ -397,4 +423,6 @@ def solve_static_session(
         n_samples=int(obs.size),
         n_samples_per_node=counts,
         singular_values=sv,
+        terms_m={name: float(v) for name, v in zip(term_names, sol.x[n_lin:], strict=True)},
+        terms_std_m={name: float(v) for name, v in zip(term_names, std_t, strict=True)},
     )

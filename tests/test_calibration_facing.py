@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -13,11 +14,13 @@ from calibration.facing import (
     parse_facing_prior,
     row_facing_cosines,
     solve_static_with_facing,
+    solve_static_with_free_facing,
 )
 from calibration.files import load_calibration
 from calibration.murp import murp_facing_prior
 from calibration.solve import (
     Gauge,
+    IdentifiabilityError,
     StaticProblem,
     concat_observations,
     make_observations,
@@ -44,7 +47,7 @@ PRIOR = FacingPrior(
 )
 
 
-def _session(rng: np.random.Generator, n_poses: int = 30):
+def _session(rng: np.random.Generator, n_poses: int = 30, prior: FacingPrior = PRIOR):
     """Ranges with per-node biases and the facing term, cosines from the estimator's
     ``facing_cosines``; the three robots stand still and turn in place (as MURP 01-07)."""
     nodes = np.c_[LAYOUT, np.zeros(6)]
@@ -63,7 +66,7 @@ def _session(rng: np.random.Generator, n_poses: int = 30):
                 d = node_ranges(pose, na, nb, ii, jj)
                 ci, cj = facing_cosines(pose, na, nb, ii, jj)
                 local, peer = np.array(ROBOTS[ra])[ii], np.array(ROBOTS[rb])[jj]
-                term = PRIOR.terms[tuple(sorted((ra, rb)))]
+                term = prior.terms.get(tuple(sorted((ra, rb))), FacingTerm(0.0, 0.0))
                 r = d + term(ci, cj) + rng.normal(0, 0.003, 36)
                 r += [BIAS[k] + BIAS[m] for k, m in zip(local, peer, strict=True)]
                 dz = HEIGHT[rb] - HEIGHT[ra]
@@ -114,6 +117,42 @@ def test_facing_prior_removes_the_radial_error() -> None:
     for n in range(18):
         assert result.bias_m[n] == pytest.approx(BIAS[n], abs=0.01)
     assert result.rmse_m < 0.006 < plain.rmse_m
+
+
+# as on MURP: a facing term only between the ground robots and the elevated robot 1
+ELEVATED = FacingPrior({("1", "2"): FacingTerm(0.07, 0.0), ("1", "3"): FacingTerm(0.05, 0.0)}, "t")
+
+
+def test_free_facing_terms_are_estimated_with_the_layout() -> None:
+    obs = _session(np.random.default_rng(5), prior=ELEVATED)
+    plain = solve_static_session(obs, _problem())
+    radial = [np.hypot(*plain.offsets_xy_m[k]) - 0.32 for k in range(6)]
+    assert np.mean(radial) < -0.01  # the two pairs' terms pull the fitted radius inwards
+    result, prior, solves = solve_static_with_free_facing(
+        obs, _problem(), [("2", "1"), ("1", "3")], ROBOT_OF
+    )
+    assert 3 <= solves <= 10
+    for k in range(6):
+        assert np.hypot(*np.subtract(result.offsets_xy_m[k], LAYOUT[k])) < 0.003, k
+    assert set(prior.terms) == {("1", "2"), ("1", "3")}
+    assert prior.terms[("1", "2")].mean_cos_m == pytest.approx(0.07, abs=0.003)
+    assert prior.terms[("1", "3")].mean_cos_m == pytest.approx(0.05, abs=0.003)
+    assert 0 < result.terms_std_m["facing[1-2]"] < 0.003
+    for n in range(18):
+        assert result.bias_m[n] == pytest.approx(BIAS[n], abs=0.005)
+    # the facing-prior solve with the estimated terms lands on the same layout
+    again, _ = solve_static_with_facing(obs, _problem(), prior, ROBOT_OF)
+    for k in range(6):
+        assert np.hypot(*np.subtract(again.offsets_xy_m[k], result.offsets_xy_m[k])) < 1e-3
+
+
+def test_free_facing_terms_on_every_pair_are_refused() -> None:
+    obs = _session(np.random.default_rng(6), n_poses=8, prior=ELEVATED)
+    every = [("1", "2"), ("1", "3"), ("2", "3")]
+    with pytest.raises(IdentifiabilityError, match="at least one robot pair must have no facing"):
+        solve_static_with_free_facing(obs, _problem(), every, ROBOT_OF)
+    with pytest.raises(ValueError, match="without ranges in the session: 1-4"):
+        solve_static_with_free_facing(obs, _problem(), [("1", "4")], {**ROBOT_OF, 99: "4"})
 
 
 def test_prior_file_round_trip_and_located_errors() -> None:
@@ -183,3 +222,26 @@ def test_cli_facing_prior_solve_and_check(synthetic, tmp_path) -> None:  # noqa:
     prior.write_text(PRIOR.to_yaml().replace("mean_cos_m: 0.06", "mean_cos_m: x"))
     proc = _relpose(*chk, "--facing-prior", str(prior))
     assert proc.returncode == 2 and "pairs[0].mean_cos_m: expected a number" in proc.stderr
+
+
+def test_cli_free_facing_terms(synthetic, tmp_path) -> None:  # noqa: F811
+    # the synthetic trial reads every range 0.1 m long whatever the facing: terms come out 0
+    root, _ = synthetic
+    rec = tmp_path / "rec"
+    assert _relpose("dataset", "murp", str(root), "--trial", "7", "--out", str(rec)).returncode == 0
+    base = ["calibrate", "solve", str(rec / "recording.mcap"), "--fix-offsets"]
+    proc = _relpose(*base, "--facing-free", "1-2,3-1", "--out", str(tmp_path / "cal"))
+    assert proc.returncode == 0, proc.stderr
+    for pair in ("1-2", "1-3"):
+        found = re.search(rf"facing term pair {pair}: mean_cos ([-+.0-9]+) ± ", proc.stdout)
+        assert found and abs(float(found.group(1))) < 1e-3, proc.stdout
+    prior = parse_facing_prior((tmp_path / "cal" / "facing.yaml").read_text(), "facing.yaml")
+    assert set(prior.terms) == {("1", "2"), ("1", "3")} and "recording.mcap" in prior.source
+    assert "facing term estimated for robot pairs 1-2, 3-1" in (
+        load_calibration(tmp_path / "cal" / "1.yaml").method
+    )
+    proc = _relpose(*base, "--facing-free", "1-4", "--out", str(tmp_path / "x"))
+    assert proc.returncode == 2
+    assert "'1-4' is not a pair A-B of two calibrated robots" in proc.stderr
+    bad = _relpose(*base, "--facing-free", "1-2", "--per-pair-offset", "--out", "x")
+    assert bad.returncode == 2 and "not combined" in bad.stderr

@@ -25,8 +25,10 @@ from calibration.check import (
 from calibration.facing import (
     FacingPriorError,
     facing_bias,
+    facing_term_name,
     load_facing_prior,
     solve_static_with_facing,
+    solve_static_with_free_facing,
 )
 from calibration.files import (
     Calibration,
@@ -102,15 +104,32 @@ def _read(
     return config, concat_observations(parts), lines
 
 
+def _facing_pairs(text: str, robots: list[str]) -> list[tuple[str, str]]:
+    """``1-2,1-3`` → [("1", "2"), ("1", "3")]; each robot must be calibrated."""
+    pairs = []
+    for item in text.split(","):
+        a, sep, b = item.strip().partition("-")
+        if not sep or a not in robots or b not in robots or a == b:
+            raise ValueError(
+                f"--facing-free: {item.strip()!r} is not a pair A-B of two calibrated robots "
+                f"({', '.join(robots)})"
+            )
+        pairs.append((a, b))
+    return pairs
+
+
 def _positions(text: str | None) -> list[int]:
     return [int(v) for v in text.split(",")] if text else []
 
 
 def _solve(args: argparse.Namespace) -> int:
-    static_only = args.per_pair_affine or args.per_pair_offset or args.facing_prior
+    static_only = (
+        args.per_pair_affine or args.per_pair_offset or args.facing_prior or args.facing_free
+    )
     if args.method != "static" and static_only:
         print(
-            "error: --per-pair-affine, --per-pair-offset and --facing-prior need --method static",
+            "error: --per-pair-affine, --per-pair-offset, --facing-prior and --facing-free need "
+            "--method static",
             file=sys.stderr,
         )
         return 2
@@ -135,9 +154,29 @@ def _solve(args: argparse.Namespace) -> int:
         affine: dict[tuple[str, str], PairAffine] = {}
         robot_of = {n.id: rid for rid, r in config.robots.items() for n in r.nodes}
         prior = load_facing_prior(args.facing_prior) if args.facing_prior else None
-        if prior is not None and (args.per_pair_affine or args.per_pair_offset):
-            raise ValueError("--facing-prior is not combined with the pair corrections")
-        if prior is not None:
+        pair_terms = args.per_pair_affine or args.per_pair_offset
+        if (prior is not None or args.facing_free) and pair_terms:
+            raise ValueError("the facing terms are not combined with the pair corrections")
+        if prior is not None and args.facing_free:
+            raise ValueError("--facing-prior and --facing-free exclude each other")
+        free_pairs = _facing_pairs(args.facing_free, robots) if args.facing_free else []
+        if free_pairs:
+            result, prior, solves = solve_static_with_free_facing(
+                obs,
+                problem,
+                free_pairs,
+                robot_of,
+                loss=args.loss,
+                f_scale_m=args.f_scale,
+                max_std_m=args.max_std,
+            )
+            for (a, b), term in sorted(prior.terms.items()):
+                std = result.terms_std_m[facing_term_name((a, b))]
+                lines.append(
+                    f"facing term pair {a}-{b}: mean_cos {term.mean_cos_m:+.4f} ± {std:.4f} m"
+                )
+            lines.append(f"free facing terms: {solves} solves to a fixed point")
+        elif prior is not None:
             result, solves = solve_static_with_facing(
                 obs,
                 problem,
@@ -181,7 +220,10 @@ def _solve(args: argparse.Namespace) -> int:
     )
     if args.shared_layout:
         method += ", layout shared by all robots"
-    if prior is not None:
+    if free_pairs:
+        names = ", ".join(f"{a}-{b}" for a, b in free_pairs)
+        method += f", facing term estimated for robot pairs {names} (written to facing.yaml)"
+    elif prior is not None:
         method += f", facing term from the prior {args.facing_prior} ({prior.source})"
     if affine:
         method += ", per-robot-pair " + ("affine" if args.per_pair_affine else "offset")
@@ -203,6 +245,12 @@ def _solve(args: argparse.Namespace) -> int:
         )
         cals[rid] = dataclasses.replace(cal, pair_affine=mine)
     _write_calibrations(Path(args.out), cals)
+    if free_pairs:
+        assert prior is not None
+        sources = ", ".join(args.recordings)
+        prior = dataclasses.replace(prior, source=f"{prior.source}, from {sources}")
+        (Path(args.out) / "facing.yaml").write_text(prior.to_yaml())
+        print(f"facing terms: {Path(args.out) / 'facing.yaml'} (use with check --facing-prior)")
     for p in affine.values():
         print(
             f"pair {p.robot_local}-{p.robot_peer}: range_scale {p.range_scale:+.5f} ± "
@@ -637,6 +685,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sol.add_argument(
         "--facing-prior",
         help="static: facing-dependent bias per robot pair from other data (YAML) in the model",
+    )
+    sol.add_argument(
+        "--facing-free",
+        metavar="PAIRS",
+        help="static: estimate a facing coefficient for these robot pairs (e.g. 1-2,1-3) with "
+        "the layout; the other pairs, without one, fix the radius",
     )
     sol.set_defaults(func=_solve)
 
