@@ -270,7 +270,8 @@ class MonteCarloNees:
     ``t_interval`` is the Student-t 95 % interval of E[ε] from the spread of the M run means;
     ``spread_ratio`` the observed variance of the run means over the 2n/N_i predicted.
     ``epoch_coverage`` is the fraction of (epoch, pair) whose M-run average lies within
-    ``epoch_bounds`` = χ²(nM)/M (0.95 expected when consistent).
+    ``epoch_bounds`` = χ²(nM)/M (0.95 expected when consistent; Bar-Shalom eq. 5.4.2-5, the
+    runs aligned by epoch index after the start-up skip, cut to the shortest).
     """
 
     stage: str
