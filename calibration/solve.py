@@ -245,6 +245,22 @@ def _gauge_matrix(problem: StaticProblem, slots: list[int]) -> FloatArray:
     return np.array(rows).reshape(len(rows), 2 * len(slots))
 
 
+def _geometry_multiplicity(obs: RangeObservations) -> FloatArray:
+    """How many rows share each row's geometry: the same directed node pair at the same
+    relative pose and height difference, binned to 1 cm and 10 mrad (motion-capture jitter of
+    a standing robot stays well inside a bin)."""
+    key = np.column_stack(
+        [
+            obs.local_node,
+            obs.peer_node,
+            np.round(obs.pose_local_peer * 1e2),
+            np.round(obs.dz_m * 1e2),
+        ]
+    )
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return counts[inverse.ravel()].astype(float)
+
+
 def _robust_scale(res: FloatArray) -> float:
     mad = float(np.median(np.abs(res - np.median(res)))) if res.size else 0.0
     return 1.4826 * mad
@@ -252,7 +268,8 @@ def _robust_scale(res: FloatArray) -> float:
 
 def _describe(lead: list[str], obs: RangeObservations) -> str:
     """A message naming what the undetermined parameters ``lead`` need."""
-    n_groups = int(np.unique(obs.group).size)
+    poses = np.column_stack([np.round(obs.pose_local_peer * 1e2), np.round(obs.dz_m * 1e2)])
+    n_poses = int(np.unique(poses, axis=0).shape[0]) if obs.size else 0
     if any(n.startswith("facing") for n in lead):
         return (
             f"the facing terms are confounded with the layout ({', '.join(lead)} not "
@@ -264,7 +281,8 @@ def _describe(lead: list[str], obs: RangeObservations) -> str:
     if any(n.startswith("offset") for n in lead):
         return (
             f"session lacks pose diversity for the node offsets ({', '.join(lead)} not "
-            f"determined; {n_groups} static pose(s)): need at least 2 poses with distinct "
+            f"determined; {n_poses} distinct relative pose(s) of robot pairs): need at least 2 "
+            "poses with distinct "
             "relative headings per robot pair and non-collinear bearings (e.g. a robot "
             "rotating in place), or fewer unknowns (an operator reference: origin at the "
             "layout centroid and the node on +x; or fixed offsets)"
@@ -387,7 +405,11 @@ def solve_static_session(
     res = residual(sol.x)
     sigma = max(_robust_scale(res), 1e-4)
     inl = np.abs(res) <= 3.0 * sigma
-    cov = sigma**2 * (vt.T / sv**2) @ vt
+    # Repeated rows of one geometry (a static pose recorded at 1 Hz) carry its systematic
+    # error again, not new information: they count once in the covariance.
+    weight = 1.0 / _geometry_multiplicity(obs)
+    _, sv_w, vt_w = np.linalg.svd(jac * np.sqrt(weight)[:, None], full_matrices=False)
+    cov = sigma**2 * (vt_w.T / sv_w**2) @ vt_w
     xy, bias = unpack(sol.x)
     cov_v = basis @ cov[:n_off, :n_off] @ basis.T if n_off else np.zeros((v0.size, v0.size))
     std_v = np.sqrt(np.maximum(np.diag(cov_v), 0.0)).reshape(-1, 2)

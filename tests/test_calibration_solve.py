@@ -150,6 +150,37 @@ def test_gauge_fixes_a_shared_layout_at_one_heading() -> None:
         assert np.hypot(*np.subtract(res.offsets_xy_m[n], layout[n])) < 0.01
 
 
+def test_repeated_rows_of_one_static_pose_count_once_in_the_covariance() -> None:
+    # a static pose logged at 1 Hz: 60 rows per node pair whose geometry is the same; their
+    # noise averages, their geometry adds nothing, so the std must stay that of one pose
+    one = _session(np.random.default_rng(8), n_poses=3, outliers=0.0)
+    rng = np.random.default_rng(9)
+    logged = concat_observations(
+        [
+            make_observations(
+                one.local_node,
+                one.peer_node,
+                one.range_m + rng.normal(0, 0.005, one.size),
+                one.pose_local_peer + rng.normal(0, 1e-4, one.pose_local_peer.shape),
+                one.dz_m,
+                one.group,
+            )
+            for _ in range(60)
+        ]
+    )
+    single = solve_static_session(one, _problem(), max_std_m=None)
+    many = solve_static_session(logged, _problem(), max_std_m=None)
+    for n in TRUE_XY:
+        ratio = np.divide(many.offsets_xy_std_m[n], single.offsets_xy_std_m[n])
+        assert np.all((ratio > 0.5) & (ratio < 2.0)), (n, ratio)  # not 1/sqrt(60) = 0.13
+    with pytest.raises(IdentifiabilityError, match="distinct relative pose"):
+        solve_static_session(
+            logged,
+            _problem(),
+            max_std_m=0.1 * max(max(v) for v in single.offsets_xy_std_m.values()),
+        )
+
+
 @needs_murp
 def test_murp_trial_01_biases_reduce_range_error_on_trial_08() -> None:
     import dataclasses
