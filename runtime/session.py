@@ -41,11 +41,6 @@ class DeviceState:
     last_measurement_ns: int | None = None
     node_id_seen: int | None = None
 
-    @property
-    def ranges_only(self) -> bool:
-        """A LinkTrack port: its frames reach the batcher as range blocks."""
-        return isinstance(self.decoder, NLinkReader)
-
 
 class NodeIdMismatch(RuntimeError):
     """A LinkTrack port reports a node id other than the configured one."""
@@ -118,12 +113,13 @@ class Session:
         state.bytes += len(data)
         state.last_rx_ns = host_time_ns
         out: list[PairEstimate] = []
-        if state.ranges_only:
-            for block in state.decoder.feed_ranges(data, host_time_ns):
+        decoder = state.decoder
+        if isinstance(decoder, NLinkReader):  # one range block per frame, no records
+            for block in decoder.feed_ranges(data, host_time_ns):
                 out += self._route_block(state, block)
             return out
-        for item in state.decoder.feed(data, host_time_ns):
-            measurements = state.decoder.measurements(item, host_time_ns)
+        for item in decoder.feed(data, host_time_ns):
+            measurements = decoder.measurements(item, host_time_ns)
             if measurements:
                 out += self._route(state, measurements)
         return out
