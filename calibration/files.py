@@ -28,10 +28,16 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from calibration.affine import MAX_ABS_SCALE, AffineBiasModel, PairAffine, affine_table
-from runtime.config import ConfigError, FleetConfig, NodeConfig, RobotConfig, YamlTree, dump_yaml
+from runtime.config import (
+    ConfigError,
+    FleetConfig,
+    NodeConfig,
+    RobotConfig,
+    YamlTree,
+    _join,
+    dump_yaml,
+)
 from runtime.estimator.bias import RangeBiasModel
 
 SCHEMA = "relpose.calibration/v1"
@@ -111,6 +117,8 @@ class Calibration:
     tool_version: str = ""
     notes: str = ""
     pair_affine: tuple[PairAffine, ...] = ()
+    # line of "robot_id" and "nodes" in the file read (for located id-mismatch errors)
+    key_lines: dict[str, int] = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
     @property
     def node_ids(self) -> tuple[int, ...]:
@@ -169,10 +177,6 @@ class Calibration:
         """The calibration as YAML text."""
         return dump_yaml(self.to_dict())
 
-    def bias_model(self) -> RangeBiasModel:
-        """The per-node biases (and pair affine terms) as the estimator's bias model."""
-        return combined_bias_model([self])
-
 
 def stamp(cal: Calibration) -> Calibration:
     """The calibration with the current UTC time and the tool version filled in."""
@@ -185,153 +189,202 @@ def save_calibration(cal: Calibration, path: str | Path) -> None:
     Path(path).write_text(cal.to_yaml())
 
 
-def _get(tree: Mapping[str, Any], key: str, where: str, kind: type | tuple[type, ...]) -> Any:
-    if key not in tree:
-        raise CalibrationError(f"{where}: missing key {key!r}")
-    value = tree[key]
-    if not isinstance(value, kind) or (isinstance(value, bool) and kind is not bool):
-        raise CalibrationError(f"{where}.{key}: expected {kind}, got {value!r}")
+_TOP_KEYS = (
+    "schema",
+    "robot_id",
+    "created_utc",
+    "tool",
+    "method",
+    "source",
+    "conventions",
+    "nodes",
+    AFFINE_KEY,
+    "residuals",
+    "notes",
+)
+_NODE_KEYS = (
+    "id",
+    "offset_in_body_frame_m",
+    "offset_std_m",
+    "range_bias_m",
+    "range_bias_std_m",
+    "n_samples",
+)
+_RESIDUAL_KEYS = ("range_rmse_m", "range_median_abs_m", "n_samples")
+
+
+def _optional_number(yt: YamlTree, m: Mapping[str, Any], name: str, where: str) -> float:
+    """A finite number >= 0 at ``where.name``, NaN when absent or null (not estimated)."""
+    if name not in m or yt.scalar(m[name][1], _join(where, name)) is None:
+        return math.nan
+    return yt.number(m[name][1], _join(where, name), minimum=0.0)
+
+
+def _text(yt: YamlTree, m: Mapping[str, Any], name: str, where: str = "") -> str:
+    """A string field (empty when absent or null); numbers are refused, not stringified."""
+    if name not in m:
+        return ""
+    value = yt.scalar(m[name][1], _join(where, name))
+    if value is None:
+        return ""
+    if isinstance(value, dt.date | dt.datetime):  # an unquoted ISO date in a hand-edited file
+        return value.isoformat().replace("+00:00", "Z")
+    if not isinstance(value, str):
+        raise yt.error(m[name][1], _join(where, name), f"expected a string, got {value!r}")
     return value
 
 
-def _float(value: Any, where: str) -> float:
-    if value is None:
-        return math.nan
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise CalibrationError(f"{where}: expected a number, got {value!r}")
-    return float(value)
+def _count(yt: YamlTree, m: Mapping[str, Any], name: str, where: str) -> int:
+    return 0 if name not in m else yt.integer(m[name][1], _join(where, name), minimum=0)
+
+
+def _sub_mapping(
+    yt: YamlTree, m: Mapping[str, Any], name: str, allowed: tuple[str, ...]
+) -> dict[str, Any]:
+    """An optional nested mapping (null or absent = empty) with only ``allowed`` keys."""
+    if name not in m or m[name][1].tag == "tag:yaml.org,2002:null":
+        return {}
+    return yt.mapping(m[name][1], name, allowed)
 
 
 def parse_calibration(text: str, source: str = "<string>") -> Calibration:
-    """Parse and validate calibration YAML; errors name the file and the key."""
+    """Parse and validate calibration YAML; errors read "FILE:LINE: KEY: message".
+
+    Unknown keys, wrong types and non-finite numbers are refused.
+    """
     try:
-        tree = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise CalibrationError(f"{source}: not valid YAML: {exc}") from None
-    if not isinstance(tree, dict):
-        raise CalibrationError(f"{source}: expected a mapping at the top level")
-    schema = tree.get("schema")
+        return _parse(text, source)
+    except ConfigError as exc:
+        raise CalibrationError(str(exc)) from None
+
+
+def _parse(text: str, source: str) -> Calibration:
+    yt = YamlTree(text, source)
+    if yt.root is None:
+        raise ConfigError(source, 1, "<file>", "empty calibration file")
+    top = yt.mapping(yt.root, "", _TOP_KEYS, required=("schema", "robot_id", "nodes"))
+    schema = yt.scalar(top["schema"][1], "schema")
     if schema != SCHEMA:
-        raise CalibrationError(f"{source}: schema: expected {SCHEMA!r}, got {schema!r}")
-    robot_id = _get(tree, "robot_id", source, (str, int))
-    nodes_raw = _get(tree, "nodes", source, list)
+        raise yt.error(top["schema"][1], "schema", f"expected {SCHEMA!r}, got {schema!r}")
+    rnode = top["robot_id"][1]
+    robot_id = yt.scalar(rnode, "robot_id")
+    if isinstance(robot_id, bool) or not isinstance(robot_id, str | int) or robot_id == "":
+        raise yt.error(rnode, "robot_id", f"expected a string or an integer, got {robot_id!r}")
+    lines = {"robot_id": rnode.start_mark.line + 1, "nodes": top["nodes"][0].start_mark.line + 1}
     nodes: list[NodeCalibration] = []
-    seen: set[int] = set()
-    for k, n in enumerate(nodes_raw):
-        where = f"{source}: nodes[{k}]"
-        if not isinstance(n, dict):
-            raise CalibrationError(f"{where}: expected a mapping")
-        nid = _get(n, "id", where, int)
-        if nid in seen:
-            raise CalibrationError(f"{where}.id: duplicate node id {nid}")
-        seen.add(nid)
-        off = _get(n, "offset_in_body_frame_m", where, list)
-        std = n.get("offset_std_m", [None, None, None])
-        if len(off) != 3 or not isinstance(std, list) or len(std) != 3:
-            raise CalibrationError(
-                f"{where}: offset_in_body_frame_m and offset_std_m need 3 values each"
+    for k, item in enumerate(yt.sequence(top["nodes"][1], "nodes")):
+        where = f"nodes[{k}]"
+        n = yt.mapping(item, where, _NODE_KEYS, required=("id", "offset_in_body_frame_m"))
+        nid = yt.integer(n["id"][1], f"{where}.id", minimum=0)
+        if any(c.id == nid for c in nodes):
+            raise yt.error(n["id"][1], f"{where}.id", f"duplicate node id {nid}")
+        offset = yt.vector(n["offset_in_body_frame_m"][1], f"{where}.offset_in_body_frame_m", 3)
+        std = (math.nan, math.nan, math.nan)
+        if "offset_std_m" in n:
+            skey = f"{where}.offset_std_m"
+            items = yt.sequence(n["offset_std_m"][1], skey)
+            if len(items) != 3:
+                raise yt.error(n["offset_std_m"][1], skey, f"expected 3 values, got {len(items)}")
+            std = tuple(
+                math.nan
+                if yt.scalar(v, f"{skey}[{i}]") is None
+                else yt.number(v, f"{skey}[{i}]", minimum=0.0)
+                for i, v in enumerate(items)
             )
-        offset = tuple(_float(v, f"{where}.offset_in_body_frame_m") for v in off)
-        if any(math.isnan(v) for v in offset):
-            raise CalibrationError(f"{where}.offset_in_body_frame_m: null component")
+        bias = 0.0
+        if "range_bias_m" in n:
+            bias = yt.number(n["range_bias_m"][1], f"{where}.range_bias_m")
         nodes.append(
             NodeCalibration(
                 id=nid,
                 offset_in_body_frame_m=offset,  # type: ignore[arg-type]
-                offset_std_m=tuple(_float(v, f"{where}.offset_std_m") for v in std),  # type: ignore[arg-type]
-                range_bias_m=_float(n.get("range_bias_m", 0.0), f"{where}.range_bias_m"),
-                range_bias_std_m=_float(n.get("range_bias_std_m"), f"{where}.range_bias_std_m"),
-                n_samples=int(n.get("n_samples", 0)),
+                offset_std_m=std,  # type: ignore[arg-type]
+                range_bias_m=bias,
+                range_bias_std_m=_optional_number(yt, n, "range_bias_std_m", where),
+                n_samples=_count(yt, n, "n_samples", where),
             )
         )
-    res = tree.get("residuals") or {}
-    tool = tree.get("tool") or {}
-    src = tree.get("source") or {}
-    affine = _parse_affine(text, source, str(robot_id)) if tree.get(AFFINE_KEY) else ()
+    res = _sub_mapping(yt, top, "residuals", _RESIDUAL_KEYS)
+    tool = _sub_mapping(yt, top, "tool", ("name", "version"))
+    src = _sub_mapping(yt, top, "source", ("recording", "sha256"))
+    conventions = _sub_mapping(yt, top, "conventions", tuple(CONVENTIONS))
+    for name in conventions:
+        _text(yt, conventions, name, "conventions")
+    _text(yt, tool, "name", "tool")
+    has_affine = AFFINE_KEY in top and top[AFFINE_KEY][1].tag != "tag:yaml.org,2002:null"
+    affine = _parse_affine(yt, top, str(robot_id)) if has_affine else ()
     return Calibration(
         robot_id=str(robot_id),
         nodes=tuple(nodes),
-        method=str(tree.get("method", "")),
-        residual_rmse_m=_float(res.get("range_rmse_m"), f"{source}: residuals.range_rmse_m"),
-        residual_median_abs_m=_float(
-            res.get("range_median_abs_m"), f"{source}: residuals.range_median_abs_m"
-        ),
-        n_samples=int(res.get("n_samples", 0)),
-        source_recording=str(src.get("recording", "")),
-        source_sha256=str(src.get("sha256", "")),
-        created_utc=str(tree.get("created_utc", "")),
-        tool_version=str(tool.get("version", "")),
-        notes=str(tree.get("notes", "")),
+        method=_text(yt, top, "method"),
+        residual_rmse_m=_optional_number(yt, res, "range_rmse_m", "residuals"),
+        residual_median_abs_m=_optional_number(yt, res, "range_median_abs_m", "residuals"),
+        n_samples=_count(yt, res, "n_samples", "residuals"),
+        source_recording=_text(yt, src, "recording", "source"),
+        source_sha256=_text(yt, src, "sha256", "source"),
+        created_utc=_text(yt, top, "created_utc"),
+        tool_version=_text(yt, tool, "version", "tool"),
+        notes=_text(yt, top, "notes"),
         pair_affine=affine,
+        key_lines=lines,
     )
 
 
-def _parse_affine(text: str, source: str, robot_id: str) -> tuple[PairAffine, ...]:
+def _parse_affine(yt: YamlTree, top: Mapping[str, Any], robot_id: str) -> tuple[PairAffine, ...]:
     """The ``pair_affine_corrections`` list; errors name the file, the line and the key."""
-    try:
-        yt = YamlTree(text, source)
-        top = yt.mapping(yt.root, "", None)
-        out: list[PairAffine] = []
-        peers: set[str] = set()
-        for k, item in enumerate(yt.sequence(top[AFFINE_KEY][1], AFFINE_KEY)):
-            where = f"{AFFINE_KEY}[{k}]"
-            m = yt.mapping(item, where, _AFFINE_FIELDS, _AFFINE_FIELDS[:4])
-
-            def opt(name: str, m: dict = m, where: str = where) -> float:
-                if name not in m or yt.scalar(m[name][1], f"{where}.{name}") is None:
-                    return math.nan
-                return yt.number(m[name][1], f"{where}.{name}", minimum=0.0)
-
-            local = str(yt.scalar(m["robot_local"][1], f"{where}.robot_local"))
-            peer = str(yt.scalar(m["robot_peer"][1], f"{where}.robot_peer"))
-            if local != robot_id:
-                raise yt.error(
-                    m["robot_local"][1],
-                    f"{where}.robot_local",
-                    f"must be this file's robot_id {robot_id!r}, got {local!r}",
-                )
-            if peer == local or peer in peers:
-                why = "equals robot_local" if peer == local else "duplicate pair"
-                raise yt.error(m["robot_peer"][1], f"{where}.robot_peer", f"{why}: {peer!r}")
-            peers.add(peer)
-            scale = yt.number(m["range_scale"][1], f"{where}.range_scale")
-            if abs(scale) >= MAX_ABS_SCALE:
-                raise yt.error(
-                    m["range_scale"][1],
-                    f"{where}.range_scale",
-                    f"|range_scale| must be below {MAX_ABS_SCALE}, got {scale}",
-                )
-            n_node = m.get("n_samples")
-            out.append(
-                PairAffine(
-                    robot_local=local,
-                    robot_peer=peer,
-                    range_scale=scale,
-                    range_offset_m=yt.number(m["range_offset_m"][1], f"{where}.range_offset_m"),
-                    range_scale_std=opt("range_scale_std"),
-                    range_offset_std_m=opt("range_offset_std_m"),
-                    n_samples=(
-                        0
-                        if n_node is None
-                        else yt.integer(n_node[1], f"{where}.n_samples", minimum=0)
-                    ),
-                    center_distance_span_m=opt("center_distance_span_m"),
-                    rmse_before_m=opt("rmse_before_m"),
-                    rmse_after_m=opt("rmse_after_m"),
-                )
+    out: list[PairAffine] = []
+    peers: set[str] = set()
+    for k, item in enumerate(yt.sequence(top[AFFINE_KEY][1], AFFINE_KEY)):
+        where = f"{AFFINE_KEY}[{k}]"
+        m = yt.mapping(item, where, _AFFINE_FIELDS, _AFFINE_FIELDS[:4])
+        local = str(yt.scalar(m["robot_local"][1], f"{where}.robot_local"))
+        peer = str(yt.scalar(m["robot_peer"][1], f"{where}.robot_peer"))
+        if local != robot_id:
+            raise yt.error(
+                m["robot_local"][1],
+                f"{where}.robot_local",
+                f"must be this file's robot_id {robot_id!r}, got {local!r}",
             )
-    except ConfigError as exc:
-        raise CalibrationError(str(exc)) from None
+        if peer == local or peer in peers:
+            why = "equals robot_local" if peer == local else "duplicate pair"
+            raise yt.error(m["robot_peer"][1], f"{where}.robot_peer", f"{why}: {peer!r}")
+        peers.add(peer)
+        scale = yt.number(m["range_scale"][1], f"{where}.range_scale")
+        if abs(scale) >= MAX_ABS_SCALE:
+            raise yt.error(
+                m["range_scale"][1],
+                f"{where}.range_scale",
+                f"|range_scale| must be below {MAX_ABS_SCALE}, got {scale}",
+            )
+        out.append(
+            PairAffine(
+                robot_local=local,
+                robot_peer=peer,
+                range_scale=scale,
+                range_offset_m=yt.number(m["range_offset_m"][1], f"{where}.range_offset_m"),
+                range_scale_std=_optional_number(yt, m, "range_scale_std", where),
+                range_offset_std_m=_optional_number(yt, m, "range_offset_std_m", where),
+                n_samples=_count(yt, m, "n_samples", where),
+                center_distance_span_m=_optional_number(yt, m, "center_distance_span_m", where),
+                rmse_before_m=_optional_number(yt, m, "rmse_before_m", where),
+                rmse_after_m=_optional_number(yt, m, "rmse_after_m", where),
+            )
+        )
     return tuple(out)
 
 
 def load_calibration(path: str | Path) -> Calibration:
-    """Read and validate one robot's calibration file."""
+    """Read and validate one robot's calibration file (UTF-8 YAML)."""
     p = Path(path)
     try:
-        text = p.read_text()
+        data = p.read_bytes()
     except OSError as exc:
         raise CalibrationError(f"{p}: cannot read calibration file: {exc.strerror}") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise CalibrationError(f"{p}:{line}: <file>: not UTF-8 text at byte {exc.start}") from None
     return parse_calibration(text, str(p))
 
 
@@ -383,23 +436,52 @@ def combined_bias_model(calibrations: Iterable[Calibration]) -> RangeBiasModel:
     return AffineBiasModel(node_m=node_m, affine=table)
 
 
+def _fleet_reference(config: FleetConfig, index: int, robot_id: str) -> str:
+    """Where the fleet config references robot ``index``'s calibration: "FLEET:LINE:
+    robots[i].calibration (robot 'r2')", without the line when the config did not come from a
+    readable YAML file (a recording's embedded config, a config built in code)."""
+    key = f"robots[{index}].calibration (robot {robot_id!r})"
+    try:
+        yt = YamlTree(Path(config.source).read_text(encoding="utf-8"), config.source)
+        top = yt.mapping(yt.root, "", None)
+        robot = yt.mapping(yt.sequence(top["robots"][1], "robots")[index], "robots", None)
+        if str(yt.scalar(robot["id"][1], "id")) == robot_id:
+            return f"{config.source}:{robot['calibration'][0].start_mark.line + 1}: {key}"
+    except (OSError, UnicodeDecodeError, ConfigError, KeyError, IndexError):
+        pass
+    return f"{config.source}: {key}"
+
+
+def _located(cal: Calibration, path: Path, key: str, message: str) -> CalibrationError:
+    line = cal.key_lines.get(key)
+    return CalibrationError(f"{path}:{line}: {key}: {message}" if line else f"{path}: {message}")
+
+
 def resolve_calibrations(config: FleetConfig) -> tuple[FleetConfig, dict[str, Calibration]]:
     """Load every robot's referenced calibration and apply it (the runtime's entry point).
 
     Returns the config with the calibrated node offsets and the calibrations by robot id
-    (their per-node biases: :func:`combined_bias_model`). Raises :class:`CalibrationError`
-    naming the file on a missing or malformed file or an id mismatch.
+    (their per-node biases: :func:`combined_bias_model`). Raises :class:`CalibrationError` on
+    a missing or malformed file or an id mismatch, naming the fleet config's reference
+    (``robots[i].calibration`` and the robot) and the calibration file, line and key.
     """
     robots = dict(config.robots)
     cals: dict[str, Calibration] = {}
-    for rid, robot in config.robots.items():
+    for index, (rid, robot) in enumerate(config.robots.items()):
         if robot.calibration is None:
             continue
-        cal = load_calibration(robot.calibration)
         try:
-            robots[rid] = apply_calibration(robot, cal)
+            cal = load_calibration(robot.calibration)
+            if cal.robot_id != robot.id:
+                raise _located(
+                    cal, robot.calibration, "robot_id", f"is {cal.robot_id!r}, expected {rid!r}"
+                )
+            try:
+                robots[rid] = apply_calibration(robot, cal)
+            except CalibrationError as exc:
+                raise _located(cal, robot.calibration, "nodes", str(exc)) from None
         except CalibrationError as exc:
-            raise CalibrationError(f"{robot.calibration}: {exc}") from None
+            raise CalibrationError(f"{_fleet_reference(config, index, rid)}: {exc}") from None
         cals[rid] = cal
     try:  # the pair corrections in two robots' files must agree
         combined_bias_model(cals.values())
