@@ -106,11 +106,6 @@ class UdpSource:
         self._heartbeat()
 
     @property
-    def local_port(self) -> int:
-        """The bound local port (useful with ``udpin:127.0.0.1:0``)."""
-        return int(self._sock.getsockname()[1])
-
-    @property
     def peer(self) -> tuple | None:
         """Where ``write`` sends: the udpout target, or the last udpin sender."""
         return self._peer

@@ -588,11 +588,6 @@ class RecordingReader:
         """How many chunks were skipped because they failed to decompress or their CRC."""
         return len(self._corrupt)
 
-    @property
-    def topics(self) -> list[str]:
-        """Every channel topic in the recording."""
-        return sorted(self._channels)
-
 
 def decode_recording(
     reader: RecordingReader, devices: Iterable[str] | None = None
