@@ -9,17 +9,75 @@ marker on :data:`calibration.sessions.SEGMENT_TOPIC`, with the tape-measured pos
 
 from __future__ import annotations
 
+import math
+import string
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+import yaml
 
 from calibration.sessions import SEGMENT_TOPIC
 from drivers.ports import PortReader
 from drivers.recording import RecordingWriter
-from runtime.config import FleetConfig
+from runtime.config import FleetConfig, YamlTree
 
 DEFAULT_PROMPT = "pose {index} of {count}: robots at the marked spots, press Enter"
+PROMPT_FIELDS = ("index", "count")
+
+
+def check_prompt(prompt: str) -> None:
+    """Raise ValueError unless ``prompt`` is a format string using only {index} and {count}."""
+    try:
+        fields = [f for _, f, _, _ in string.Formatter().parse(prompt) if f is not None]
+    except ValueError as exc:
+        raise ValueError(f"--prompt {prompt!r}: {exc}") from None
+    bad = [f for f in fields if f not in PROMPT_FIELDS]
+    if bad:
+        raise ValueError(
+            f"--prompt {prompt!r}: unknown field {{{bad[0]}}} (use {{index}} and {{count}})"
+        )
+
+
+def check_poses(
+    poses: Sequence[Mapping[str, Sequence[float]]], robots: Collection[str], where: str = "poses"
+) -> None:
+    """Raise ValueError unless every pose set maps known robot ids to finite [x, y, θ]."""
+    for k, pose_set in enumerate(poses):
+        if not isinstance(pose_set, Mapping):
+            raise ValueError(f"{where}[{k}]: expected a mapping robot -> [x, y, theta]")
+        for rid, pose in pose_set.items():
+            if str(rid) not in robots:
+                known = ", ".join(sorted(robots))
+                raise ValueError(f"{where}[{k}].{rid}: unknown robot {rid!r} (known: {known})")
+            ok = isinstance(pose, Sequence) and not isinstance(pose, str) and len(pose) == 3
+            if not ok or not all(
+                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                for v in pose
+            ):
+                raise ValueError(f"{where}[{k}].{rid}: expected [x, y, theta], got {pose!r}")
+
+
+def parse_poses(text: str, source: str, robots: Collection[str]) -> list[dict[str, tuple]]:
+    """The ``--poses`` YAML: a list with one mapping robot id -> world [x_m, y_m, theta_rad] per
+    segment. Errors (:class:`runtime.config.ConfigError`) read "FILE:LINE: poses[k].robot: …"."""
+    tree = YamlTree(text, source)
+    out: list[dict[str, tuple]] = []
+    for k, item in enumerate(tree.sequence(tree.root, "poses")):
+        entry: dict[str, tuple] = {}
+        if not isinstance(item, yaml.MappingNode):
+            raise tree.error(item, f"poses[{k}]", "expected a mapping robot -> [x, y, theta]")
+        for knode, vnode in item.value:
+            rid = str(tree.scalar(knode, f"poses[{k}]"))
+            if rid in entry:
+                raise tree.error(knode, f"poses[{k}].{rid}", "duplicate robot")
+            if rid not in robots:
+                known = ", ".join(sorted(robots))
+                raise tree.error(knode, f"poses[{k}].{rid}", f"unknown robot (known: {known})")
+            entry[rid] = tree.vector(vnode, f"poses[{k}].{rid}", 3)
+        out.append(entry)
+    return out
 
 
 def record_session(
@@ -42,6 +100,9 @@ def record_session(
         raise ValueError("segments must be at least 1")
     if poses is not None and len(poses) != segments:
         raise ValueError(f"{len(poses)} pose sets given for {segments} segments")
+    check_prompt(prompt)
+    if poses is not None:
+        check_poses(poses, config.robots)
     meta = {"generator": "relpose calibrate record", "segments": str(segments)}
     readers: list[PortReader] = []
     with RecordingWriter(out_path, metadata=meta, config_yaml=config_yaml) as writer:

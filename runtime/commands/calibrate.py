@@ -12,7 +12,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from calibration.affine import DEFAULT_MIN_SPAN_M, PairAffine, affine_table, pair_key
 from calibration.check import (
@@ -37,6 +36,7 @@ from calibration.files import (
     apply_calibration,
     file_sha256,
     load_calibration,
+    resolve_calibrations,
     save_calibration,
     stamp,
 )
@@ -44,7 +44,7 @@ from calibration.joint import solve_with_pair_affine
 from calibration.methods import solve_intra_robot, solve_rotation
 from calibration.murp import murp_error_correlation, murp_facing_prior
 from calibration.problem import config_problem
-from calibration.record import DEFAULT_PROMPT, record_session
+from calibration.record import DEFAULT_PROMPT, check_prompt, parse_poses, record_session
 from calibration.sessions import median_per_group, rotation_rows, session_observations
 from calibration.solve import (
     DEFAULT_MAX_STD_M,
@@ -54,6 +54,7 @@ from calibration.solve import (
     solve_static_session,
 )
 from drivers.recording import RecordingError, RecordingReader
+from runtime.commands.replay import out_dir_error, out_file_error
 from runtime.config import ConfigError, FleetConfig, load_fleet_config, parse_fleet_config
 from runtime.datasets.murp import MurpFormatError
 
@@ -104,6 +105,18 @@ def _read(
     return config, concat_observations(parts), lines
 
 
+def _robot_ids(text: str | None, config: FleetConfig) -> list[str]:
+    """``--robots 1,2`` → ["1", "2"] (default: every robot); unknown ids are refused."""
+    if not text:
+        return sorted(config.robots)
+    robots = [r.strip() for r in text.split(",")]
+    for rid in robots:
+        if rid not in config.robots:
+            known = ", ".join(sorted(config.robots))
+            raise ValueError(f"--robots: unknown robot {rid!r} (known: {known})")
+    return robots
+
+
 def _facing_pairs(text: str, robots: list[str]) -> list[tuple[str, str]]:
     """``1-2,1-3`` → [("1", "2"), ("1", "3")]; each robot must be calibrated."""
     pairs = []
@@ -133,13 +146,17 @@ def _solve(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    problem_out = out_dir_error(args.out)
+    if problem_out:
+        print(f"error: {problem_out}", file=sys.stderr)
+        return 2
     if args.method == "intra":
         return _solve_intra(args)
     if args.method == "rotation":
         return _solve_rotation(args)
     try:
         config, obs, lines = _read(args.recordings, args.config, args.static)
-        robots = args.robots.split(",") if args.robots else sorted(config.robots)
+        robots = _robot_ids(args.robots, config)
         x_axis = _positions(args.x_axis_nodes)
         problem = config_problem(
             config,
@@ -290,7 +307,7 @@ def _sources(paths: list[str]) -> tuple[str, str]:
 def _solve_intra(args: argparse.Namespace) -> int:
     try:
         config, obs, lines = _read(args.recordings, args.config, static=False)
-        robots = args.robots.split(",") if args.robots else sorted(config.robots)
+        robots = _robot_ids(args.robots, config)
         cals: dict[str, Calibration] = {}
         src, sha = _sources(args.recordings)
         for rid in robots:
@@ -342,6 +359,11 @@ def _solve_rotation(args: argparse.Namespace) -> int:
     try:
         reader = RecordingReader(args.recordings[0])
         config = _config(reader, args.config)
+        if args.rotating_robot not in config.robots:
+            known = ", ".join(sorted(config.robots))
+            raise ValueError(
+                f"--rotating-robot: unknown robot {args.rotating_robot!r} (known: {known})"
+            )
         rows, stats = rotation_rows(reader, config, args.rotating_robot, args.static_node)
         bias: dict[int, float] = {}
         for path in args.bias_from or []:
@@ -425,23 +447,25 @@ def _check(args: argparse.Namespace) -> int:
         config, obs, _ = _read([args.recording], args.config, static=False)
         cals: list[Calibration] = []
         if args.calibration:
-            cals = [load_calibration(p) for p in args.calibration]
+            cals = [_checked_calibration(path, config) for path in args.calibration]
         else:
-            cals = [
-                load_calibration(r.calibration) for r in config.robots.values() if r.calibration
-            ]
+            cals = list(resolve_calibrations(config)[1].values())
         if not cals:
             raise ValueError("no calibration: pass --calibration or reference one in the config")
-        for cal in cals:
-            if cal.robot_id not in config.robots:
-                raise CalibrationError(f"calibration for unknown robot {cal.robot_id!r}")
-            apply_calibration(config.robots[cal.robot_id], cal)
     except (ConfigError, RecordingError, CalibrationError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     pos, bias = positions_and_biases(cals)
     known = np.isin(obs.local_node, list(pos)) & np.isin(obs.peer_node, list(pos))
     obs = obs.select(known)
+    if obs.size == 0:
+        robots = ", ".join(sorted(c.robot_id for c in cals))
+        print(
+            f"error: {args.recording}: no ranges between nodes of the calibrated robots "
+            f"({robots}); pass the calibrations of at least two robots that ranged",
+            file=sys.stderr,
+        )
+        return 2
     robot_of = {n.id: rid for rid, r in config.robots.items() for n in r.nodes}
     try:
         table = affine_table([p for c in cals for p in c.pair_affine], robot_of)
@@ -484,9 +508,11 @@ def _check(args: argparse.Namespace) -> int:
     for key, label in labels.items():
         if key in out:
             s = out[key]
+            below = s["rmse_below_0.5m_m"]
+            below_text = "none" if below is None else f"{below:.4f} m"
             print(
                 f"  {key:6s} ({label}): rmse {s['rmse_m']:.4f} m, rmse(|r|<0.5 m) "
-                f"{s['rmse_below_0.5m_m']:.4f} m, median |r| {s['median_abs_m']:.4f} m, "
+                f"{below_text}, median |r| {s['median_abs_m']:.4f} m, "
                 f"mean {s['mean_m']:+.4f} m"
             )
     print("  robot pair        n  scale     offset_m  rmse before / node bias / after (m)")
@@ -506,6 +532,24 @@ def _check(args: argparse.Namespace) -> int:
                 f"  {a:3d}->{b:<3d} {s.n:6d} {s.mean_m:+8.4f} {s.rmse_m:8.4f} {s.median_abs_m:8.4f}"
             )
     return 0
+
+
+def _checked_calibration(path: str, config: FleetConfig) -> Calibration:
+    """``calibrate check --calibration PATH``: loaded and matched against the config's robot;
+    errors name the file, the line and the key."""
+    cal = load_calibration(path)
+    line = cal.key_lines.get("robot_id", 1)
+    if cal.robot_id not in config.robots:
+        known = ", ".join(sorted(config.robots))
+        raise CalibrationError(
+            f"{path}:{line}: robot_id: unknown robot {cal.robot_id!r} in {config.source} "
+            f"(known: {known})"
+        )
+    try:
+        apply_calibration(config.robots[cal.robot_id], cal)
+    except CalibrationError as exc:
+        raise CalibrationError(f"{path}:{cal.key_lines.get('nodes', 1)}: nodes: {exc}") from None
+    return cal
 
 
 def _robot_pairs(
@@ -535,6 +579,10 @@ def _robot_pairs(
 
 
 def _facing_prior(args: argparse.Namespace) -> int:
+    problem_out = out_file_error(args.out)
+    if problem_out:
+        print(f"error: {problem_out}", file=sys.stderr)
+        return 2
     try:
         trials = [int(t) for t in args.trials.split(",")]
         cal = load_calibration(args.layout_from)
@@ -577,13 +625,24 @@ def _error_model(args: argparse.Namespace) -> int:
 
 def _record(args: argparse.Namespace) -> int:
     try:
+        problem_out = out_file_error(args.out)
+        if problem_out:
+            raise ValueError(problem_out)
+        check_prompt(args.prompt)
         config = load_fleet_config(args.config)
+        config_yaml = Path(args.config).read_text(encoding="utf-8")
         poses = None
         if args.poses:
-            poses = yaml.safe_load(Path(args.poses).read_text())
-            if not isinstance(poses, list):
-                raise ValueError(f"{args.poses}: expected a list of {{robot: [x, y, theta]}}")
-    except (ConfigError, OSError, ValueError, yaml.YAMLError) as exc:
+            try:
+                text = Path(args.poses).read_text(encoding="utf-8")
+            except (OSError, UnicodeDecodeError) as exc:
+                raise ValueError(f"--poses {args.poses}: cannot read: {exc}") from None
+            poses = parse_poses(text, args.poses, config.robots)
+            if len(poses) != args.segments:
+                raise ValueError(
+                    f"--poses {args.poses}: {len(poses)} pose sets for --segments {args.segments}"
+                )
+    except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 
@@ -600,9 +659,9 @@ def _record(args: argparse.Namespace) -> int:
             operator=operator,
             prompt=args.prompt,
             poses=poses,
-            config_yaml=Path(args.config).read_text(),
+            config_yaml=config_yaml,
         )
-    except (RecordingError, ValueError) as exc:
+    except (RecordingError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     for name, s in stats.items():

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import time
+from collections import Counter
+from pathlib import Path
 
 from drivers.recording import RecordingError, RecordingReader
 from runtime.config import ConfigError, load_fleet_config, parse_fleet_config
@@ -22,6 +25,40 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=main)
+
+
+def out_dir_error(path: str | Path) -> str | None:
+    """Why ``path`` cannot be used as an output folder (created here if missing), or None."""
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        return f"--out {p}: exists and is not a folder"
+    except OSError as exc:
+        return f"--out {p}: cannot create the folder: {exc.strerror or exc}"
+    try:
+        tempfile.TemporaryFile(dir=p).close()
+    except OSError as exc:
+        return f"--out {p}: cannot write in the folder: {exc.strerror or exc}"
+    return None
+
+
+def out_file_error(path: str | Path) -> str | None:
+    """Why ``path`` cannot be written as an output file (its folder must exist), or None."""
+    p = Path(path)
+    if p.is_dir():
+        return f"--out {p}: is a folder, expected a file name"
+    if not p.parent.is_dir():
+        return f"--out {p}: folder {p.parent} does not exist"
+    existed = p.exists()
+    try:
+        with p.open("ab"):  # appends nothing: an existing file is left as it is
+            pass
+        if not existed:
+            p.unlink()
+    except OSError as exc:
+        return f"--out {p}: cannot write: {exc.strerror or exc}"
+    return None
 
 
 def open_session(recording: RecordingReader, config_path: str | None, seed: int) -> Session:
@@ -61,7 +98,36 @@ class Progress:
             print(f"\r[{'#' * 40}] 100.0 %", file=sys.stderr)
 
 
+def device_match_warnings(
+    recording_chunks: Counter[str], session: Session
+) -> tuple[list[str], bool]:
+    """Warnings about recording devices the config does not name and config devices that got
+    no data, and whether any recorded chunk reached a configured device."""
+    config_devices = sorted(session.devices)
+    unmatched = sorted(d for d in recording_chunks if d not in session.devices)
+    silent = [d for d in config_devices if session.devices[d].chunks == 0]
+    recorded = ", ".join(sorted(recording_chunks)) or "none"
+    lines = []
+    if unmatched:
+        counts = ", ".join(f"{d} ({recording_chunks[d]} chunks)" for d in unmatched)
+        lines.append(
+            f"recording devices match no device of the config, their data was ignored: "
+            f"{counts}; config devices: {', '.join(config_devices) or 'none'}"
+        )
+    if silent:
+        lines.append(
+            f"config devices without data in the recording: {', '.join(silent)}; "
+            f"recording devices: {recorded}"
+        )
+    return lines, len(silent) < len(config_devices)
+
+
 def main(args: argparse.Namespace) -> int:
+    """Replay a recording through the session; exit 1 when nothing was estimated."""
+    problem = out_file_error(args.out)
+    if problem:
+        print(f"relpose replay: {problem}", file=sys.stderr)
+        return 2
     try:
         recording = RecordingReader(args.recording)
         session = open_session(recording, args.config, args.seed)
@@ -70,11 +136,17 @@ def main(args: argparse.Namespace) -> int:
         return 2
     stages = session.pipeline.options.stages
     keep = set(stages) if args.all_stages else {final_stage(stages)}
-    out = CsvOutput(args.out)
+    try:
+        out = CsvOutput(args.out)
+    except OSError as exc:
+        print(f"relpose replay: --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     start, end = recording.time_range_ns()
     progress = Progress(start, end, not args.no_progress)
     n = 0
+    recorded: Counter[str] = Counter()
     for device, t, data in recording.chunks():
+        recorded[device] += 1
         estimates = [e for e in session.feed(device, t, data) if e.stage in keep]
         out.write(estimates)
         n += len(estimates)
@@ -84,5 +156,16 @@ def main(args: argparse.Namespace) -> int:
     out.close()
     progress.done()
     n += len(estimates)
+    warnings, matched = device_match_warnings(recorded, session)
+    for line in warnings:
+        print(f"relpose replay: warning: {line}", file=sys.stderr)
     print(f"relpose replay: {n} estimates -> {args.out}", file=sys.stderr)
+    if n == 0:
+        why = (
+            "no recorded device matches the config"
+            if not matched
+            else f"session counters: {dict(session.counters) or 'none'}"
+        )
+        print(f"relpose replay: error: nothing was estimated ({why})", file=sys.stderr)
+        return 1
     return 0
