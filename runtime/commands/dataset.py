@@ -5,16 +5,24 @@ from __future__ import annotations
 import argparse
 import sys
 
+from runtime.commands.replay import out_dir_error
 from runtime.datasets.murp import MurpFormatError, load_trial, write_trial_recording
 
 
 def _murp(args: argparse.Namespace) -> int:
+    problem = out_dir_error(args.out)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
     try:
         trial = load_trial(args.dir, args.trial)
+        rec, fleet = write_trial_recording(trial, args.out, args.device_dir)
     except MurpFormatError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    rec, fleet = write_trial_recording(trial, args.out, args.device_dir)
+    except OSError as exc:
+        print(f"error: writing under {args.out}: {exc}", file=sys.stderr)
+        return 2
     print(f"trial {trial.trial:02d}: {trial.n_windows} windows -> {rec}, {fleet}")
     return 0
 

@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+from runtime.commands.replay import out_dir_error
 from runtime.config import ConfigError
 from sim.live import LiveSimulation
 from sim.scenario import load_scenario, preset_names
@@ -14,6 +15,10 @@ from sim.session import simulate, write_session
 
 
 def _run(args: argparse.Namespace) -> int:
+    problem = out_dir_error(args.out)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
     try:
         scenario = load_scenario(args.scenario)
         if args.duration is not None:
@@ -23,6 +28,9 @@ def _run(args: argparse.Namespace) -> int:
         rec, fleet = write_session(session, args.out, device_dir=args.device_dir)
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"error: writing under {args.out}: {exc}", file=sys.stderr)
         return 2
     frames = sum(len(d.chunks) for d in session.devices.values())
     print(
