@@ -9,7 +9,9 @@ mean ± std (the paper's tables) and RMSE.
 from __future__ import annotations
 
 import csv
-from collections import defaultdict
+import io
+import math
+from collections import Counter, defaultdict
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -82,20 +84,37 @@ class EstimateRows:
 
 
 def load_estimates_csv(path: str | Path) -> EstimateRows:
-    """Read ``t,robot_i,robot_j,x,y,theta[,...,stage]`` (stage defaults to ``final``)."""
+    """Read ``t,robot_i,robot_j,x,y,theta[,...,stage]`` (stage defaults to ``final``).
+
+    Raises ValueError naming the file and line on a missing column, a value that is not a
+    number or a non-finite time or pose (NaN, inf), and the byte offset of non-UTF-8 bytes.
+    """
     path = Path(path)
-    with open(path, newline="", encoding="utf-8") as f:
+    data = path.read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise ValueError(f"{path}: line {line}: not UTF-8 text at byte {exc.start}") from None
+    with io.StringIO(text, newline="") as f:
         reader = csv.DictReader(f)
         missing = {"t", "robot_i", "robot_j", "x", "y", "theta"} - set(reader.fieldnames or [])
         if missing:
             raise ValueError(f"{path}: line 1: missing columns {sorted(missing)}")
         t, ri, rj, poses, stage = [], [], [], [], []
         for line, row in enumerate(reader, start=2):
+            empty = [k for k in ("t", "robot_i", "robot_j", "x", "y", "theta") if not row[k]]
+            if empty:
+                raise ValueError(f"{path}: line {line}: no value for {', '.join(empty)}")
             try:
-                t.append(float(row["t"]))
-                poses.append((float(row["x"]), float(row["y"]), float(row["theta"])))
+                values = {k: float(row[k]) for k in ("t", "x", "y", "theta")}
             except (TypeError, ValueError) as exc:
                 raise ValueError(f"{path}: line {line}: {exc}") from None
+            bad = [f"{k}={v}" for k, v in values.items() if not math.isfinite(v)]
+            if bad:
+                raise ValueError(f"{path}: line {line}: non-finite {', '.join(bad)}")
+            t.append(values["t"])
+            poses.append((values["x"], values["y"], values["theta"]))
             ri.append(row["robot_i"])
             rj.append(row["robot_j"])
             stage.append(row.get("stage") or "final")
@@ -140,12 +159,29 @@ def evaluate(
     return out
 
 
+def robots_without_truth(rows: EstimateRows, truth: Mapping[str, TruthTrack]) -> Counter[str]:
+    """Robot ids of the estimates that have no truth track, with their number of rows
+    (:func:`evaluate` cannot score those rows)."""
+    absent: Counter[str] = Counter()
+    for ri, rj in zip(rows.robot_i, rows.robot_j, strict=True):
+        for rid in {ri, rj}:
+            if rid not in truth:
+                absent[rid] += 1
+    return absent
+
+
 def truth_from_messages(messages: Iterable[tuple[str, int, dict]]) -> dict[str, TruthTrack]:
     """Build truth tracks from ``/truth/<robot>`` JSON messages (x, y, theta)."""
     acc: dict[str, list[tuple[float, float, float, float]]] = defaultdict(list)
     for topic, time_ns, obj in messages:
         robot = topic.rsplit("/", 1)[-1]
-        acc[robot].append((time_ns * 1e-9, obj["x"], obj["y"], obj["theta"]))
+        try:
+            pose = tuple(float(obj[k]) for k in ("x", "y", "theta"))
+        except (KeyError, TypeError, ValueError):
+            raise ValueError(
+                f"{topic} at log time {time_ns} ns: expected numbers x, y, theta, got {obj!r}"
+            ) from None
+        acc[robot].append((time_ns * 1e-9, *pose))
     tracks = {}
     for robot, samples in acc.items():
         a = np.array(sorted(samples), dtype=float)

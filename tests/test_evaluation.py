@@ -1,12 +1,19 @@
+import json
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
+from drivers.recording import RecordingWriter
 from runtime.estimator.estimates import PairEstimate
 from runtime.evaluation import (
     TruthTrack,
     evaluate,
     format_table,
     load_estimates_csv,
+    robots_without_truth,
     truth_from_messages,
 )
 from runtime.geometry import between
@@ -54,3 +61,77 @@ def test_bad_csv_names_line(tmp_path):
     f.write_text("t,robot_i,robot_j,x,y,theta\n1,a,b,0,0,0\n2,a,b,zero,0,0\n")
     with pytest.raises(ValueError, match=r"bad.csv: line 3"):
         load_estimates_csv(f)
+
+
+def _relpose(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "runtime.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[1],
+        check=False,
+    )
+
+
+@pytest.fixture()
+def truth_recording(tmp_path: Path) -> Path:
+    """Robots 1, 2 and 3 standing still from 0 to 1 s (2 m and 3 m in front of robot 1)."""
+    path = tmp_path / "truth.mcap"
+    with RecordingWriter(path) as w:
+        for k in range(11):
+            t_ns = k * 100_000_000
+            w.write_json("/truth/1", t_ns, {"x": 0.0, "y": 0.0, "theta": 0.0})
+            w.write_json("/truth/2", t_ns, {"x": 2.0, "y": 0.0, "theta": 0.0})
+            w.write_json("/truth/3", t_ns, {"x": 3.0, "y": 0.0, "theta": 0.0})
+    return path
+
+
+HEADER = "t,robot_i,robot_j,x,y,theta,stage\n"
+
+
+def test_non_finite_or_empty_values_are_refused_with_their_line(tmp_path: Path) -> None:
+    f = tmp_path / "est.csv"
+    f.write_text(HEADER + "0.5,1,2,2.0,0,0,pf\n0.6,1,2,nan,0,inf,pf\n")
+    with pytest.raises(ValueError, match=r"est\.csv: line 3: non-finite x=nan, theta=inf"):
+        load_estimates_csv(f)
+    f.write_text(HEADER + "0.5,1,2,2.0\n")
+    with pytest.raises(ValueError, match=r"est\.csv: line 2: no value for y, theta"):
+        load_estimates_csv(f)
+    f.write_bytes(HEADER.encode() + b"0.5,1,2,2.0,0,\xff,pf\n")
+    with pytest.raises(ValueError, match=r"est\.csv: line 2: not UTF-8 text at byte 48"):
+        load_estimates_csv(f)
+
+
+def test_robots_without_truth_are_counted(tmp_path: Path) -> None:
+    f = tmp_path / "est.csv"
+    f.write_text(HEADER + "0.5,1,2,2,0,0,pf\n0.5,r1,2,2,0,0,pf\n0.6,r1,r9,2,0,0,pf\n")
+    truth = {r: TruthTrack(np.array([0.0, 1.0]), np.zeros((2, 3))) for r in "123"}
+    assert robots_without_truth(load_estimates_csv(f), truth) == {"r1": 2, "r9": 1}
+
+
+def test_eval_cli_header_only_and_unknown_robots(truth_recording: Path, tmp_path: Path) -> None:
+    f = tmp_path / "est.csv"
+    f.write_text(HEADER)
+    proc = _relpose("eval", str(f), "--truth", str(truth_recording))
+    assert proc.returncode == 1 and "no estimates (header only)" in proc.stderr
+    f.write_text(HEADER + "0.5,r1,r2,2,0,0,pf\n")
+    proc = _relpose("eval", str(f), "--truth", str(truth_recording))
+    assert proc.returncode == 1
+    assert "'r1' (1 rows), 'r2' (1 rows); truth robots: 1, 2, 3" in proc.stderr
+    assert "no estimate could be scored" in proc.stderr
+    f.write_text(HEADER + "0.5,1,2,2.1,0,0,pf\n0.5,r1,2,2,0,0,pf\n")
+    proc = _relpose("eval", str(f), "--truth", str(truth_recording))
+    assert proc.returncode == 0, proc.stderr
+    assert "'r1' (1 rows)" in proc.stderr and "| pf | T_1_2 | 1 | 0.100" in proc.stdout
+
+
+def test_eval_cli_json_is_valid_with_unscored_pairs(truth_recording: Path, tmp_path: Path) -> None:
+    f = tmp_path / "est.csv"  # pair 1-3 lies after the truth's end: no error, NaN statistics
+    f.write_text(HEADER + "0.5,1,2,2.1,0,0,pf\n5.0,1,3,3,0,0,pf\n")
+    proc = _relpose("eval", str(f), "--truth", str(truth_recording), "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert "NaN" not in proc.stdout
+    rows = {(r["robot_i"], r["robot_j"]): r for r in json.loads(proc.stdout)}
+    assert rows[("1", "3")]["n"] == 0 and rows[("1", "3")]["trans_mean_m"] is None
+    assert rows[("1", "2")]["trans_mean_m"] == pytest.approx(0.1)
+    assert rows[("all", "all")]["n"] == 1

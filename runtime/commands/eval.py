@@ -4,11 +4,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from dataclasses import asdict
 
 from drivers.recording import RecordingError, RecordingReader
-from runtime.evaluation import evaluate, format_table, load_estimates_csv, truth_from_messages
+from runtime.evaluation import (
+    evaluate,
+    format_table,
+    load_estimates_csv,
+    robots_without_truth,
+    truth_from_messages,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -19,7 +26,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=main)
 
 
+def _finite_or_none(value: object) -> object:
+    return None if isinstance(value, float) and not math.isfinite(value) else value
+
+
 def main(args: argparse.Namespace) -> int:
+    """Score the estimates; exit 1 when nothing could be scored, 2 on unreadable input."""
     try:
         rows = load_estimates_csv(args.estimates)
         truth = truth_from_messages(RecordingReader(args.truth).json_messages("/truth/"))
@@ -29,16 +41,30 @@ def main(args: argparse.Namespace) -> int:
     if not truth:
         print(f"relpose eval: {args.truth}: no /truth/<robot> channels", file=sys.stderr)
         return 2
-    stats = evaluate(rows, truth)
-    if args.json:
+    if rows.t_s.size == 0:
+        print(f"relpose eval: {args.estimates}: no estimates (header only)", file=sys.stderr)
+        return 1
+    absent = robots_without_truth(rows, truth)
+    if absent:
+        counts = ", ".join(f"{r!r} ({n} rows)" for r, n in sorted(absent.items()))
         print(
-            json.dumps(
-                [
-                    {"stage": s, "robot_i": i, "robot_j": j, **asdict(v)}
-                    for (s, i, j), v in stats.items()
-                ]
-            )
+            f"relpose eval: warning: {args.estimates}: robot ids without truth in {args.truth}, "
+            f"their rows are not scored: {counts}; truth robots: {', '.join(sorted(truth))}",
+            file=sys.stderr,
         )
+    stats = evaluate(rows, truth)
+    if not any(s.n for s in stats.values()):
+        print(
+            f"relpose eval: {args.estimates}: no estimate could be scored against {args.truth}",
+            file=sys.stderr,
+        )
+        return 1
+    if args.json:
+        records = [
+            {"stage": s, "robot_i": i, "robot_j": j, **asdict(v)} for (s, i, j), v in stats.items()
+        ]
+        clean = [{k: _finite_or_none(v) for k, v in r.items()} for r in records]
+        print(json.dumps(clean, allow_nan=False))
     else:
         print(format_table(stats))
     return 0
