@@ -28,6 +28,7 @@ located through PyYAML's compose tree (node marks).
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,12 +38,16 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
+from drivers.base import OptionError, make_decoder
+
 DRIVER_NAMES: tuple[str, ...] = ("linktrack", "mavlink", "serial-odometry")
 ESTIMATOR_DEFAULTS: dict[str, Any] = {"epoch_period_s": 0.02}
 _TOP_KEYS = ("local_robot", "robots", "devices", "estimator", "outputs", "recording")
 _ROBOT_KEYS = ("id", "body_height_m", "calibration", "nodes")
 _NODE_KEYS = ("id", "offset_m")
 _DEVICE_KEYS = ("name", "driver", "url", "baudrate", "robot", "node_id", "options")
+# A device name names its recording channel (/raw/NAME) and its log lines.
+DEVICE_NAME_RE = re.compile(r"[A-Za-z0-9_.-]+")
 
 
 class ConfigError(ValueError):
@@ -112,7 +117,7 @@ class FleetConfig:
         """A :class:`ConfigError` at ``key`` (dotted path), or at its nearest located parent."""
         probe = key
         while probe and probe not in self.key_lines:
-            probe = probe.rpartition(".")[0]
+            probe = probe[: probe.rindex("[")] if probe.endswith("]") else probe.rpartition(".")[0]
         return ConfigError(self.source, self.key_lines.get(probe, 1), key, message)
 
     def node_positions(self, robot_id: str) -> tuple[tuple[int, ...], NDArray[np.float64]]:
@@ -377,15 +382,15 @@ def parse_robots(
         calibration: Path | None = None
         if "calibration" in m:
             cal = Path(tree.string(m["calibration"][1], f"{rkey}.calibration"))
+            # absolute, so that a copy of the config (a recording's) still finds the file
             calibration = cal if cal.is_absolute() or base_dir is None else base_dir / cal
+            calibration = calibration.absolute()
         if "nodes" not in m:
-            if calibration is None:
-                raise tree.error(rnode, f"{rkey}.nodes", "missing (give nodes or calibration)")
-            node_items: list[yaml.Node] = []
-        else:
-            node_items = tree.sequence(m["nodes"][1], f"{rkey}.nodes")
-            if not node_items and calibration is None:
-                raise tree.error(m["nodes"][1], f"{rkey}.nodes", "a robot needs at least one node")
+            hint = " (list the node ids; offsets may come from the calibration)" * bool(calibration)
+            raise tree.error(rnode, f"{rkey}.nodes", f"missing{hint}")
+        node_items = tree.sequence(m["nodes"][1], f"{rkey}.nodes")
+        if not node_items:
+            raise tree.error(m["nodes"][1], f"{rkey}.nodes", "a robot needs at least one node")
         nodes = []
         for k, nnode in enumerate(node_items):
             nkey = f"{rkey}.nodes[{k}]"
@@ -417,10 +422,16 @@ def _parse_devices(
     devices: list[DeviceConfig] = []
     names: set[str] = set()
     urls: dict[str, str] = {}
+    node_ports: dict[int, str] = {}  # node id -> the LinkTrack device behind which it sits
+    odometry: dict[str, str] = {}  # robot -> its odometry device (one pose stream per robot)
     for i, dnode in enumerate(tree.sequence(node, "devices")):
         key = f"devices[{i}]"
         m = tree.mapping(dnode, key, _DEVICE_KEYS, required=("name", "driver", "url"))
         name = tree.string(m["name"][1], f"{key}.name")
+        if not DEVICE_NAME_RE.fullmatch(name):
+            raise tree.error(
+                m["name"][1], f"{key}.name", f"{name!r}: only letters, digits and _ . - allowed"
+            )
         if name in names:
             raise tree.error(m["name"][1], f"{key}.name", f"duplicate device name {name!r}")
         names.add(name)
@@ -455,12 +466,44 @@ def _parse_devices(
                     f"{key}.node_id",
                     f"node {node_id} is not a node of robot {robot!r} (its nodes: {sorted(owned)})",
                 )
+            if node_id in node_ports:
+                raise tree.error(
+                    m["node_id"][1], f"{key}.node_id", f"node {node_id} is already behind "
+                    f"device {node_ports[node_id]!r}",
+                )  # fmt: skip
+            node_ports[node_id] = name
+        if driver != "linktrack":
+            if robot in odometry:
+                raise tree.error(
+                    m["robot"][1], f"{key}.robot", f"robot {robot!r} already has odometry device "
+                    f"{odometry[robot]!r} (one odometry source per robot)",
+                )  # fmt: skip
+            odometry[robot] = name
         options: dict[str, Any] = {}
         if "options" in m and m["options"][1].tag != "tag:yaml.org,2002:null":
             tree.mapping(m["options"][1], f"{key}.options", None)
             options = tree.plain(m["options"][1], f"{key}.options")
+        _check_decoder(tree, m, key, driver, options)
         devices.append(DeviceConfig(name, driver, url, baud, robot, options, node_id))
     return tuple(devices)
+
+
+def _check_decoder(
+    tree: YamlTree,
+    m: Mapping[str, tuple[yaml.Node, yaml.Node]],
+    key: str,
+    driver: str,
+    options: dict[str, Any],
+) -> None:
+    """Build the device's decoder as the session will: a bad option fails here, located."""
+    try:
+        make_decoder(driver, options)
+    except OptionError as exc:
+        onode = m["options"][1] if "options" in m else None
+        if exc.option is None or not isinstance(onode, yaml.MappingNode):
+            raise tree.error(onode, f"{key}.options", str(exc)) from None
+        knode = tree.mapping(onode, f"{key}.options", None)[exc.option][0]
+        raise tree.error(knode, f"{key}.options.{exc.option}", exc.message) from None
 
 
 def _free_mapping(
@@ -483,6 +526,11 @@ def _record_lines(node: yaml.Node, prefix: str, lines: dict[str, int]) -> None:
         for knode, vnode in node.value:
             path = f"{prefix}.{knode.value}"
             lines[path] = knode.start_mark.line + 1
+            _record_lines(vnode, path, lines)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, vnode in enumerate(node.value):
+            path = f"{prefix}[{i}]"
+            lines[path] = vnode.start_mark.line + 1
             _record_lines(vnode, path, lines)
 
 
@@ -511,6 +559,8 @@ def parse_fleet_config(text: str, source: str = "<string>") -> FleetConfig:
         em = tree.mapping(m["estimator"][1], "estimator", None)
         if "epoch_period_s" in em:
             tree.number(em["epoch_period_s"][1], "estimator.epoch_period_s", positive=True)
+        if "latency_s" in em:  # the batcher's hold-back (runtime/batching.py)
+            tree.number(em["latency_s"][1], "estimator.latency_s", minimum=0.0)
     return FleetConfig(
         robots=robots,
         devices=devices,

@@ -133,11 +133,13 @@ class TumOutput:
 class UdpOutput:
     """One JSON datagram per epoch: ``{"estimates": [...]}`` to host:port (localhost default).
 
-    A datagram that would exceed ``max_datagram`` bytes is split into several.
+    A datagram that would exceed ``max_datagram`` bytes is split into several. The destination
+    is checked and resolved once here (:func:`udp_destination`), so a send can only fail
+    with an ``OSError`` (nobody listening, buffer full), which is counted in ``dropped``.
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 27183, max_datagram: int = 60000):
-        self.address = (host, int(port))
+        self.address = udp_destination(host, port)
         self.max_datagram = max_datagram
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.dropped = 0
@@ -164,3 +166,18 @@ class UdpOutput:
 
     def close(self) -> None:
         self._sock.close()
+
+
+def udp_destination(host: str, port: int) -> tuple[str, int]:
+    """The IPv4 socket address of ``host:port``; ``ValueError`` for a port outside 1-65535 or
+    a host that does not resolve."""
+    if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
+        raise ValueError(f"UDP port must be an integer in 1-65535, got {port!r}")
+    if not isinstance(host, str) or not host:
+        raise ValueError(f"UDP host must be a non-empty string, got {host!r}")
+    try:
+        info = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except (OSError, UnicodeError) as exc:
+        raise ValueError(f"UDP host {host!r} does not resolve to an IPv4 address: {exc}") from None
+    address = info[0][4]
+    return str(address[0]), int(address[1])

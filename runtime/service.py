@@ -10,6 +10,7 @@ cleanly (outputs and the recording flushed), SIGHUP reopens the output files.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import queue
 import signal
@@ -25,10 +26,17 @@ import numpy as np
 from drivers.ports import PortReader
 from drivers.recording import RecordingWriter
 from runtime.config import FleetConfig
-from runtime.estimator.estimates import PairEstimate
+from runtime.estimator.estimates import STAGES, PairEstimate
 from runtime.notify import Notifier
-from runtime.outputs import CsvOutput, JsonLinesOutput, Output, TumOutput, UdpOutput
-from runtime.session import Session
+from runtime.outputs import (
+    CsvOutput,
+    JsonLinesOutput,
+    Output,
+    TumOutput,
+    UdpOutput,
+    udp_destination,
+)
+from runtime.session import Session, pipeline_options
 
 log = logging.getLogger("relpose.service")
 
@@ -43,25 +51,89 @@ def _state_path(value: str) -> Path:
     return path if path.is_absolute() or not state else Path(state.split(":")[0]) / path
 
 
+def _udp_destination(config: FleetConfig) -> tuple[str, int] | None:
+    """``outputs.udp`` ("HOST:PORT", ":PORT" or {host, port}) checked and resolved."""
+    udp = config.outputs.get("udp")
+    if udp is None:
+        return None
+    if isinstance(udp, dict):
+        for key in udp:
+            if key not in ("host", "port"):
+                raise config.error(f"outputs.udp.{key}", "unknown key (known: host, port)")
+        if "port" not in udp:
+            raise config.error("outputs.udp", "needs a port")
+        host, port, key = udp.get("host", "127.0.0.1"), udp["port"], "outputs.udp.port"
+    elif isinstance(udp, str) and udp.rpartition(":")[2].isdigit():
+        host, _, digits = udp.rpartition(":")
+        host, port, key = host or "127.0.0.1", int(digits), "outputs.udp"
+    else:
+        raise config.error("outputs.udp", f"expected HOST:PORT or {{host, port}}, got {udp!r}")
+    try:
+        return udp_destination(host, port)
+    except ValueError as exc:
+        raise config.error(key, str(exc)) from None
+
+
 def check_sections(config: FleetConfig) -> None:
-    """Validate the ``outputs`` and ``recording`` mappings (located ConfigError)."""
+    """Validate the ``outputs`` and ``recording`` mappings (located ConfigError).
+
+    Output stages must be stages the estimator computes (a typo would write nothing).
+    """
     for section, known in (("outputs", OUTPUT_KEYS), ("recording", RECORDING_KEYS)):
         for key in getattr(config, section):
             if key not in known:
                 raise config.error(f"{section}.{key}", f"unknown key (known: {', '.join(known)})")
-    udp = config.outputs.get("udp")
-    if isinstance(udp, dict):
-        if "port" not in udp:
-            raise config.error("outputs.udp", "needs a port")
-    elif udp is not None and not str(udp).rpartition(":")[2].isdigit():
-        raise config.error("outputs.udp", "expected HOST:PORT or {host, port}")
-    stages = config.outputs.get("stages")
-    if stages is not None and not isinstance(stages, list):
-        raise config.error("outputs.stages", "expected a list of stage names")
+    path_keys = [("outputs", k) for k in ("jsonl", "csv", "tum")] + [("recording", "path")]
+    for section, key in path_keys:
+        spec = getattr(config, section)
+        if key in spec and (not isinstance(spec[key], str) or not spec[key]):
+            raise config.error(f"{section}.{key}", f"expected a file path, got {spec[key]!r}")
+    _udp_destination(config)
+    if "stages" in config.outputs:
+        stages = config.outputs["stages"]
+        if not isinstance(stages, list) or not stages:
+            raise config.error("outputs.stages", f"expected a list of stage names, got {stages!r}")
+        computed = pipeline_options(config).stages
+        for i, stage in enumerate(stages):
+            if stage not in STAGES:
+                raise config.error(
+                    f"outputs.stages[{i}]",
+                    f"unknown stage {stage!r} (known: {', '.join(STAGES)})",
+                )
+            if stage not in computed:
+                raise config.error(
+                    f"outputs.stages[{i}]",
+                    f"stage {stage!r} is not computed (estimator.stages: {', '.join(computed)})",
+                )
     for key in ("rotate_bytes", "chunk_bytes"):
         value = config.recording.get(key)
-        if value is not None and (not isinstance(value, int) or value <= 0):
-            raise config.error(f"recording.{key}", "expected a positive integer")
+        if value is not None and (
+            isinstance(value, bool) or not isinstance(value, int) or value <= 0
+        ):
+            raise config.error(f"recording.{key}", f"expected a positive integer, got {value!r}")
+    if "flush_interval_s" in config.recording:
+        value = config.recording["flush_interval_s"]
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int | float)
+            or not math.isfinite(value)
+            or value <= 0
+        ):
+            raise config.error(
+                "recording.flush_interval_s", f"expected a number > 0 (seconds), got {value!r}"
+            )
+
+
+def validate_config(config: FleetConfig) -> Session:
+    """Every check :class:`Service` makes before it opens a device (``relpose config check``).
+
+    Builds the session exactly as the service does (calibrations, decoders, estimator
+    options, pipeline) and checks the outputs and recording sections; returns the session.
+    Raises a located :class:`~runtime.config.ConfigError` or a ``CalibrationError``.
+    """
+    session = Session(config, strict_node_ids=True)
+    check_sections(config)
+    return session
 
 
 def build_outputs(config: FleetConfig) -> tuple[list[Output], tuple[str, ...] | None]:
@@ -74,13 +146,9 @@ def build_outputs(config: FleetConfig) -> tuple[list[Output], tuple[str, ...] | 
     check_sections(config)
     spec = config.outputs
     outputs: list[Output] = []
-    if "udp" in spec:
-        udp = spec["udp"]
-        if isinstance(udp, dict):
-            outputs.append(UdpOutput(str(udp.get("host", "127.0.0.1")), int(udp["port"])))
-        else:
-            host, _, port = str(udp).rpartition(":")
-            outputs.append(UdpOutput(host or "127.0.0.1", int(port)))
+    udp = _udp_destination(config)
+    if udp is not None:
+        outputs.append(UdpOutput(*udp))
     if "jsonl" in spec:
         outputs.append(JsonLinesOutput(_state_path(str(spec["jsonl"]))))
     if "csv" in spec:

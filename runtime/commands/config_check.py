@@ -1,27 +1,31 @@
-"""``relpose config check FILE``: validate a fleet configuration and print its summary."""
+"""``relpose config check FILE``: validate a fleet configuration and print its summary.
+
+The check is :func:`runtime.service.validate_config`: the session built exactly as ``relpose
+run`` builds it (calibrations, decoders, estimator options, pipeline) and its outputs and
+recording sections, without opening a device or a file.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
-from calibration.files import CalibrationError, resolve_calibrations
+from calibration.files import CalibrationError
 from runtime.config import ConfigError, load_fleet_config, summary_lines
-from runtime.service import check_sections
-from runtime.session import pipeline_options
+from runtime.service import validate_config
 
 
 def _check(args: argparse.Namespace) -> int:
     try:
-        config, calibrations = resolve_calibrations(load_fleet_config(args.file))
-        pipeline_options(config)
-        check_sections(config)
+        session = validate_config(load_fleet_config(args.file))
     except (ConfigError, CalibrationError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    config = session.config
     print("\n".join(summary_lines(config)))
-    for robot, cal in sorted(calibrations.items()):
+    for robot, cal in sorted(session.calibrations.items()):
         print(f"calibration {robot}: {config.robots[robot].calibration} ({len(cal.nodes)} nodes)")
+    print(f"stages: {', '.join(session.pipeline.options.stages)}")
     return 0
 
 
@@ -29,6 +33,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``relpose config check``."""
     config = subparsers.add_parser("config", help="validate and summarize a fleet config")
     sub = config.add_subparsers(dest="config_command", metavar="ACTION", required=True)
-    check = sub.add_parser("check", help="validate FILE and print robots, nodes and devices")
+    check = sub.add_parser("check", help="validate FILE as relpose run does; print a summary")
     check.add_argument("file", help="fleet YAML file")
     check.set_defaults(func=_check)

@@ -22,13 +22,15 @@ from __future__ import annotations
 
 import functools
 import math
+import typing
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
+from drivers.base import type_error
 from runtime.batching import Epoch, OdometryIncrement
 from runtime.estimator.bias import RangeBiasModel
 from runtime.estimator.estimates import STAGES, PairEstimate
@@ -60,7 +62,7 @@ class PipelineOptions:
     stages: tuple[str, ...] = ("ranging", "window", "pf")
     range_sigma_m: float = 0.1
     window: int = 30
-    window_robust: str | None = "huber"
+    window_robust: Literal["huber", "cauchy"] | None = "huber"
     # Odometry noise where the source gives no covariance: a random walk of σ·√(duration)
     # in (dx m, dy m, dθ rad) per increment (about 2 mm and 1 mrad per 20 ms epoch).
     odometry_sigma_per_sqrt_s: tuple[float, float, float] = (0.014, 0.014, 0.007)
@@ -69,12 +71,13 @@ class PipelineOptions:
     # time part, as the MURP odometry model does (its README).
     odometry_sigma_per_motion: tuple[float, float] = (0.0, 0.0)
     particles: int = 500
-    pf_input: str = "window"  # "window" (T̂, the text) or "ranging" (T̄, Algorithm 1)
+    # "window" (T̂, the text) or "ranging" (T̄, Algorithm 1)
+    pf_input: Literal["window", "ranging"] = "window"
     sigma_d_m: float = 0.1
     sigma_theta_rad: float = 0.05
     lambda_d: float = 1.0
     lambda_theta: float = 0.1
-    lambda_is: str = "variance"
+    lambda_is: Literal["variance", "std"] = "variance"
     # Eq. 5-6 with the window's covariance (+ the peer's particle covariance) instead of the
     # paper's fixed λ: consistent covariances (docs/results.md). False: the paper's PF.
     pf_use_covariance: bool = True
@@ -93,35 +96,116 @@ class PipelineOptions:
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> PipelineOptions:
-        """Build from a config mapping; unknown keys raise ``KeyError`` naming the key."""
-        known = {f.name for f in fields(cls)}
-        ranging_known = {f.name for f in fields(RangingOptions)}
+        """Build from a config mapping, validating every value against the field types.
+
+        Unknown keys and stage names raise ``KeyError``, bad types and ranges ``ValueError``;
+        both messages start with the dotted key (``"estimator.ranging.loss: ..."``).
+        """
         kwargs: dict[str, Any] = {}
         for key, value in values.items():
             if key == "ranging":
-                bad = set(value) - ranging_known
-                if bad:
-                    raise KeyError(f"estimator.ranging.{sorted(bad)[0]}")
-                kwargs[key] = RangingOptions(**value)
-            elif key in known:
-                kwargs[key] = tuple(value) if isinstance(value, list) else value
+                if not isinstance(value, Mapping):
+                    raise ValueError(f"estimator.ranging: expected a mapping, got {value!r}")
+                kwargs[key] = _ranging_options(value)
             else:
-                raise KeyError(f"estimator.{key}")
-        opts = cls(**kwargs)
-        for name, size in (("odometry_sigma_per_sqrt_s", 3), ("odometry_sigma_per_motion", 2)):
-            value = getattr(opts, name)
-            if not (
-                isinstance(value, tuple)
-                and len(value) == size
-                and all(isinstance(v, int | float) and math.isfinite(v) and v >= 0 for v in value)
-            ):
-                raise ValueError(f"estimator.{name}: {size} finite numbers >= 0, not {value!r}")
+                kwargs[key] = _checked(cls, "estimator", key, value)
+        try:
+            opts = cls(**kwargs)
+        except ValueError as exc:
+            raise ValueError(f"estimator: {exc}") from None
         unknown = [s for s in opts.stages if s not in STAGES]
         if unknown:
-            raise KeyError(f"estimator.stages: unknown stage {unknown[0]!r}")
-        if opts.pf_input not in ("window", "ranging"):
-            raise KeyError(f"estimator.pf_input: {opts.pf_input!r} (window or ranging)")
+            raise KeyError(
+                f"estimator.stages: unknown stage {unknown[0]!r} (known: {', '.join(STAGES)})"
+            )
+        if not opts.stages:
+            raise ValueError("estimator.stages: at least one stage is required")
         return opts
+
+
+# Value ranges of the options (the types come from the dataclass annotations).
+_POSITIVE = frozenset(
+    {
+        "range_sigma_m",
+        "sigma_d_m",
+        "sigma_theta_rad",
+        "lambda_d",
+        "lambda_theta",
+        "pf_covariance_scale",
+        "ranging_correlation_s",
+        "ranging_correlation_max_s",
+        "epoch_period_s",
+        # RangingOptions
+        "loss_scale",
+        "max_range_m",
+        "step_tolerance",
+        "ill_conditioned_threshold",
+        "outlier_sigma",
+        "warm_restart_sigma",
+        "correlation_length_m",
+    }
+)
+_AT_LEAST_ONE = frozenset(
+    {"window", "particles", "max_iterations", "grid_bearings", "grid_headings", "refine_candidates"}
+)
+_NON_NEGATIVE = frozenset({"ambiguity_chi2", "correlated_fraction"})
+_VECTORS = {"odometry_sigma_per_sqrt_s": 3, "odometry_sigma_per_motion": 2}  # lengths
+
+
+@functools.cache
+def _field_types(cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in fields(cls)}
+
+
+def _checked(cls: type, prefix: str, key: str, value: Any) -> Any:
+    """``value`` for field ``key`` of dataclass ``cls``: type and range checked, lists as tuples.
+
+    Raises ``KeyError`` for an unknown key and ``ValueError`` for a bad value, both messages
+    starting with ``prefix.key``.
+    """
+    types_ = _field_types(cls)
+    where = f"{prefix}.{key}"
+    if key not in types_:
+        raise KeyError(f"{where}: unknown key (known: {', '.join(types_)})")
+    size = _VECTORS.get(key)
+    if size is not None:
+        if not (
+            isinstance(value, list | tuple)
+            and len(value) == size
+            and all(
+                isinstance(v, int | float)
+                and not isinstance(v, bool)
+                and math.isfinite(v)
+                and v >= 0
+                for v in value
+            )
+        ):
+            raise ValueError(f"{where}: {size} finite numbers >= 0, not {value!r}")
+        return tuple(value)
+    problem = type_error(value, types_[key])
+    if problem is not None:
+        raise ValueError(f"{where}: {problem}")
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return tuple(value) if isinstance(value, list) else value
+    if key in _POSITIVE and not value > 0:
+        raise ValueError(f"{where}: must be > 0, got {value!r}")
+    if key in _AT_LEAST_ONE and value < 1:
+        raise ValueError(f"{where}: must be >= 1, got {value!r}")
+    if key in _NON_NEGATIVE and value < 0:
+        raise ValueError(f"{where}: must be >= 0, got {value!r}")
+    return value
+
+
+def _ranging_options(values: Mapping[str, Any]) -> RangingOptions:
+    """:class:`RangingOptions` from the ``estimator.ranging`` mapping, every value checked."""
+    kwargs = {k: _checked(RangingOptions, "estimator.ranging", k, v) for k, v in values.items()}
+    try:
+        return RangingOptions(**kwargs)
+    except ValueError as exc:  # __post_init__: "<field> must be ..."
+        name = str(exc).split(" ", 1)[0]
+        where = f"estimator.ranging.{name}" if name in kwargs else "estimator.ranging"
+        raise ValueError(f"{where}: {exc}") from None
 
 
 @functools.cache
