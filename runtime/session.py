@@ -51,11 +51,8 @@ def pipeline_options(config: FleetConfig) -> PipelineOptions:
     est = {k: v for k, v in config.estimator.items() if k not in _BATCHER_KEYS}
     try:
         return PipelineOptions.from_mapping(est)
-    except KeyError as exc:
-        key = str(exc.args[0]).split(":")[0]
-        raise config.error(key, f"unknown or invalid ({exc.args[0]})") from None
-    except (TypeError, ValueError) as exc:
-        key, sep, message = str(exc).partition(": ")
+    except (KeyError, TypeError, ValueError) as exc:
+        key, sep, message = str(exc.args[0] if exc.args else exc).partition(": ")
         if sep and key.startswith("estimator."):
             raise config.error(key, message) from None
         raise config.error("estimator", str(exc)) from None
