@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -14,6 +15,7 @@ import pytest
 from drivers.fake import FakeSerialDevice
 from drivers.linktrack import encode_node_frame2, encode_node_frame3
 from drivers.recording import RecordingWriter
+from runtime.commands.decode import source_kind
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -145,9 +147,32 @@ def test_bad_sources_are_clear_errors(tmp_path: Path) -> None:
     bad = relpose("decode", str(raw), "--driver-options", "[1]")
     assert bad.returncode == 2 and "--driver-options" in bad.stderr
     unknown = relpose("decode", str(raw), "--driver-options", '{"speed": 2}')
-    assert unknown.returncode == 2 and "driver 'linktrack': bad options" in unknown.stderr
+    assert unknown.returncode == 2
+    assert "driver 'linktrack': --driver-options {'speed': 2}: speed: unknown" in unknown.stderr
     kinds = relpose("decode", str(raw), "--driver-options", '{"kinds": ["node_frame9"]}')
     assert kinds.returncode == 2 and "node_frame9" in kinds.stderr
+
+
+def test_folders_and_fifos_are_refused_at_once(tmp_path: Path) -> None:
+    # a folder is not a port: no endless reconnect loop (the review's `decode /nonexistent`)
+    run = relpose("decode", str(tmp_path), timeout_s=30)
+    assert run.returncode == 2
+    assert f"{tmp_path}: is a folder (expected a byte file" in run.stderr
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    run = relpose("decode", str(fifo), timeout_s=30)
+    assert run.returncode == 2 and "is neither a regular file nor a device" in run.stderr
+
+
+def test_serial_devices_are_ports_even_before_they_appear() -> None:
+    with FakeSerialDevice() as dev:
+        assert source_kind(dev.path) == "port"  # a pty is a character device
+    # an unplugged device under /dev is waited for, as the service does
+    missing = "/dev/relpose-test-unplugged-0"
+    assert source_kind(missing) == "port"
+    run = relpose("decode", missing, "--seconds", "0.5", timeout_s=30)
+    assert run.returncode == 0, run.stderr
+    assert "retrying" in run.stderr and "opens=0" in run.stderr
 
 
 def test_driver_choices_come_from_the_registry() -> None:

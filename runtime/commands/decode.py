@@ -14,13 +14,14 @@ import logging
 import os
 import queue
 import signal
+import stat
 import statistics
 import sys
 import time
 from collections.abc import Callable
 from typing import Any, TextIO
 
-from drivers.base import DRIVERS, StreamDecoder, make_decoder
+from drivers.base import DRIVERS, OptionError, StreamDecoder, make_decoder
 
 log = logging.getLogger("relpose.decode")
 
@@ -102,8 +103,8 @@ def _decoder(driver: str, options: dict[str, Any] | None) -> StreamDecoder:
     """``make_decoder`` with a wrong option name reported as a ValueError naming the driver."""
     try:
         return make_decoder(driver, options)
-    except TypeError as exc:
-        raise ValueError(f"driver {driver!r}: bad options {options}: {exc}") from None
+    except (TypeError, OptionError) as exc:
+        raise ValueError(f"driver {driver!r}: --driver-options {options}: {exc}") from None
 
 
 def _decode_raw(path: str, decoder: StreamDecoder, out: _Output) -> None:
@@ -199,22 +200,42 @@ def _decode_port(url: str, args: argparse.Namespace, decoder: StreamDecoder, out
     _summary(url, decoder, {k: stats[k] for k in ("opens", "outages") if k in stats})
 
 
+def source_kind(source: str) -> str:
+    """``"file"`` (raw bytes or a recording), or ``"port"`` for a character device, a path under
+    /dev (a serial device not plugged in yet: the port reader waits for it, as the service does)
+    or a URL; ValueError for anything else (a folder, a missing file, a FIFO, ...)."""
+    try:
+        mode = os.stat(source).st_mode
+    except FileNotFoundError:
+        if source.startswith("/dev/") or ":" in source:
+            return "port"
+        raise ValueError(f"{source}: no such file, device or port URL") from None
+    except OSError as exc:
+        raise ValueError(f"{source}: cannot access: {exc.strerror or exc}") from None
+    if stat.S_ISREG(mode):
+        return "file"
+    if stat.S_ISCHR(mode):
+        return "port"
+    what = "is a folder" if stat.S_ISDIR(mode) else "is neither a regular file nor a device"
+    raise ValueError(
+        f"{source}: {what} (expected a byte file, a recording, a serial device or a port URL)"
+    )
+
+
 def _run_decode(args: argparse.Namespace) -> int:
     source = args.source
     out = _Output(sys.stdout, args.jsonl)
     try:
-        if os.path.isfile(source):
+        if source_kind(source) == "file":
             with open(source, "rb") as fh:
                 magic = fh.read(len(MCAP_MAGIC))
             if magic == MCAP_MAGIC:
                 _decode_recording(source, args, out)
             else:
                 _decode_raw(source, _decoder(args.driver or "linktrack", _options(args)), out)
-        elif os.path.exists(source) or ":" in source:
+        else:
             decoder = _decoder(args.driver or "linktrack", _options(args))
             _decode_port(source, args, decoder, out)
-        else:
-            raise ValueError(f"{source}: no such file, device or port URL")
     except (ValueError, OSError) as exc:
         print(f"relpose decode: error: {exc}", file=sys.stderr)
         return 2
