@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -245,3 +246,26 @@ def test_cli_free_facing_terms(synthetic, tmp_path) -> None:  # noqa: F811
     assert "'1-4' is not a pair A-B of two calibrated robots" in proc.stderr
     bad = _relpose(*base, "--facing-free", "1-2", "--per-pair-offset", "--out", "x")
     assert bad.returncode == 2 and "not combined" in bad.stderr
+
+
+MURP_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "murp"
+
+
+@pytest.mark.skipif(not (MURP_DIR / "07").is_dir(), reason="no shared MURP data")
+def test_murp_layout_with_free_facing_terms_within_3cm_of_the_readme() -> None:
+    # calibration trials 01-07 (every third window, for speed); the README layout enters only
+    # the comparison. The coplanar ground pair 2-3 has no facing term and fixes the radius.
+    from calibration.murp import murp_problem, trial_observations
+    from runtime.datasets.murp import README_LAYOUT_XY_M, load_trial
+
+    obs = concat_observations([trial_observations(load_trial(MURP_DIR, k)) for k in range(1, 8)])
+    obs = obs.select(obs.group % 3 == 0)
+    robot_of = {n: str(n // 6 + 1) for n in range(18)}
+    free = [("1", "2"), ("1", "3")]
+    result, prior, _ = solve_static_with_free_facing(
+        obs, murp_problem([(0.0, 0.0)] * 6), free, robot_of, loss="cauchy"
+    )
+    readme = README_LAYOUT_XY_M
+    errors = [np.hypot(*np.subtract(result.offsets_xy_m[k], readme[k])) for k in range(6)]
+    assert max(errors) < 0.03, errors
+    assert all(0.03 < prior.terms[p].mean_cos_m < 0.12 for p in free)
