@@ -136,6 +136,14 @@ def validate_config(config: FleetConfig) -> Session:
     return session
 
 
+def _opened(config: FleetConfig, key: str, factory: Callable[[Path], Any], path: Path) -> Any:
+    """``factory(path)``, an ``OSError`` (missing folder, permissions) located at ``key``."""
+    try:
+        return factory(path)
+    except OSError as exc:
+        raise config.error(key, f"cannot open {path}: {exc.strerror or exc}") from None
+
+
 def build_outputs(config: FleetConfig) -> tuple[list[Output], tuple[str, ...] | None]:
     """Output writers from the config's ``outputs`` mapping, and the stages they receive.
 
@@ -149,12 +157,9 @@ def build_outputs(config: FleetConfig) -> tuple[list[Output], tuple[str, ...] | 
     udp = _udp_destination(config)
     if udp is not None:
         outputs.append(UdpOutput(*udp))
-    if "jsonl" in spec:
-        outputs.append(JsonLinesOutput(_state_path(str(spec["jsonl"]))))
-    if "csv" in spec:
-        outputs.append(CsvOutput(_state_path(str(spec["csv"]))))
-    if "tum" in spec:
-        outputs.append(TumOutput(_state_path(str(spec["tum"]))))
+    for key, factory in (("jsonl", JsonLinesOutput), ("csv", CsvOutput), ("tum", TumOutput)):
+        if key in spec:
+            outputs.append(_opened(config, f"outputs.{key}", factory, _state_path(spec[key])))
     stages = tuple(spec["stages"]) if "stages" in spec else None
     return outputs, stages
 
@@ -165,16 +170,19 @@ def build_recording(config: FleetConfig) -> RecordingWriter | None:
     spec = config.recording
     if "path" not in spec:
         return None
-    path = _state_path(str(spec["path"]))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    writer = RecordingWriter(
-        path,
-        config_yaml=config.to_yaml(),
-        metadata={"source": "relpose run", "config_file": config.source},
-        rotate_bytes=spec.get("rotate_bytes"),
-        chunk_bytes=int(spec.get("chunk_bytes", 256 * 1024)),
-        flush_interval_s=float(spec.get("flush_interval_s", 1.0)),
-    )
+
+    def open_writer(path: Path) -> RecordingWriter:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return RecordingWriter(
+            path,
+            config_yaml=config.to_yaml(),
+            metadata={"source": "relpose run", "config_file": config.source},
+            rotate_bytes=spec.get("rotate_bytes"),
+            chunk_bytes=int(spec.get("chunk_bytes", 256 * 1024)),
+            flush_interval_s=float(spec.get("flush_interval_s", 1.0)),
+        )
+
+    writer = _opened(config, "recording.path", open_writer, _state_path(spec["path"]))
     for d in config.devices:
         writer.add_device(
             d.name, driver=d.driver, robot=d.robot, port=d.url, baudrate=d.baudrate,

@@ -217,3 +217,18 @@ def test_udp_destination_checked_at_construction_and_send_errors_counted() -> No
         assert out.dropped == 1
     finally:
         out.close()
+
+
+@pytest.mark.parametrize(
+    ("new", "key"),
+    [
+        ("{jsonl: /dev/null/x/e.jsonl}", "outputs.jsonl"),
+        ("{stages: [window]}\nrecording: {path: /dev/null/x/run.mcap}", "recording.path"),
+    ],
+)
+def test_unopenable_output_file_is_located_at_start(tmp_path: Path, new: str, key: str) -> None:
+    text = BASE.replace("recording: {flush_interval_s: 0.5}\n", "")
+    path = tmp_path / "fleet.yaml"
+    path.write_text(text.replace("{stages: [window]}", new, 1))
+    err = _first_error(lambda: Service(load_fleet_config(path)))
+    assert err.key == key and "cannot open /dev/null/x/" in err.message
