@@ -1,22 +1,89 @@
 #!/usr/bin/env bash
-# Install relpose as a systemd service: a venv under /opt/relpose, the unit, an example
-# configuration and the udev rules; then enable (and optionally start) the service.
+# Install relpose as a systemd service: a venv under /opt/relpose, the unit, the fleet
+# configuration with the calibration files it references, and the udev rules; then enable
+# (and optionally start) the service.
 #   sudo systemd/install.sh [--config FILE] [--prefix /opt/relpose] [--no-start]
+#   systemd/install.sh --config-only --config FILE --etc DIR [--prefix P]
+# --config-only copies and checks the configuration (and its calibration files) into --etc
+# (default /etc/relpose) with an existing $prefix/venv, and installs nothing else.
 set -euo pipefail
 
 src=$(cd "$(dirname "$0")/.." && pwd)
 prefix=/opt/relpose
+etc=/etc/relpose
 config=""
 start=1
+config_only=0
 while [ $# -gt 0 ]; do
   case "$1" in
     --prefix) prefix=$2; shift 2 ;;
     --config) config=$2; shift 2 ;;
+    --etc) etc=$2; shift 2 ;;
     --no-start) start=0; shift ;;
+    --config-only) config_only=1; shift ;;
     *) echo "install.sh: unknown option $1" >&2; exit 2 ;;
   esac
 done
-[ "$(id -u)" -eq 0 ] || { echo "install.sh: run as root (sudo)" >&2; exit 1; }
+[ "$config_only" -eq 1 ] || [ "$(id -u)" -eq 0 ] \
+  || { echo "install.sh: run as root (sudo)" >&2; exit 1; }
+[ "$config_only" -eq 1 ] || [ "$etc" = /etc/relpose ] \
+  || { echo "install.sh: --etc needs --config-only (the unit reads /etc/relpose)" >&2; exit 2; }
+
+# Copy FILE and the calibration files it references into $etc (as relpose.yaml). A relative
+# reference (resolved against FILE's folder) is copied to the same relative place under $etc,
+# so the installed config reads it unchanged. An absolute reference outside $etc or one
+# leaving FILE's folder (..) is refused with what to copy where: the service (DynamicUser,
+# ProtectHome=yes) reads its configuration from $etc.
+install_config() {
+  local file=$1 dir refs id ref bad=0
+  "$prefix/venv/bin/relpose" config check "$file" >/dev/null \
+    || { echo "install.sh: $file: fix the configuration first" >&2; exit 1; }
+  dir=$(cd "$(dirname "$file")" && pwd)
+  refs=$("$prefix/venv/bin/python" - "$file" <<'PY'
+import sys
+
+import yaml
+
+with open(sys.argv[1], encoding="utf-8") as fh:
+    tree = yaml.safe_load(fh) or {}
+for robot in tree.get("robots") or []:
+    if isinstance(robot, dict) and robot.get("calibration") is not None:
+        print(f"{robot.get('id')}\t{robot['calibration']}")
+PY
+  )
+  while IFS=$'\t' read -r id ref; do
+    [ -n "$ref" ] || continue
+    case "$ref" in
+      "$etc"/*) ;;
+      /*)
+        echo "install.sh: robot '$id': calibration $ref is outside $etc; copy it to" \
+          "$etc/cal/$(basename "$ref") and reference it as cal/$(basename "$ref")" >&2
+        bad=1 ;;
+      ..|../*|*/../*|*/..)
+        echo "install.sh: robot '$id': calibration $ref leaves the folder of $file; copy it" \
+          "to $etc/cal/$(basename "$ref") and reference it as cal/$(basename "$ref")" >&2
+        bad=1 ;;
+    esac
+  done <<< "$refs"
+  [ "$bad" -eq 0 ] || exit 1
+  install -d -m 0755 "$etc"
+  install -m 0644 "$file" "$etc/relpose.yaml"
+  while IFS=$'\t' read -r id ref; do
+    case "$ref" in
+      ""|/*) ;;
+      *)
+        install -D -m 0644 "$dir/$ref" "$etc/$ref"
+        echo "robot $id: calibration $dir/$ref -> $etc/$ref" ;;
+    esac
+  done <<< "$refs"
+  "$prefix/venv/bin/relpose" config check "$etc/relpose.yaml"
+}
+
+if [ "$config_only" -eq 1 ]; then
+  [ -n "$config" ] || { echo "install.sh: --config-only needs --config FILE" >&2; exit 2; }
+  install_config "$config"
+  exit 0
+fi
 
 python=${PYTHON:-python3}
 "$python" -c 'import sys; sys.exit(sys.version_info < (3, 11))' \
@@ -29,16 +96,16 @@ mkdir -p "$prefix"
 "$prefix/venv/bin/pip" install --quiet "$src"
 mkdir -p "$prefix/docs" && cp "$src"/docs/*.md "$prefix/docs/"
 
-echo "== configuration in /etc/relpose"
-install -d -m 0755 /etc/relpose
+echo "== configuration in $etc"
 if [ -n "$config" ]; then
-  install -m 0644 "$config" /etc/relpose/relpose.yaml
-elif [ ! -e /etc/relpose/relpose.yaml ]; then
-  echo "install.sh: no --config given and /etc/relpose/relpose.yaml missing" >&2
+  install_config "$config"
+elif [ -e "$etc/relpose.yaml" ]; then
+  "$prefix/venv/bin/relpose" config check "$etc/relpose.yaml"
+else
+  echo "install.sh: no --config given and $etc/relpose.yaml missing" >&2
   echo "  write one (docs/config.md) and rerun, or pass --config FILE" >&2
   exit 1
 fi
-"$prefix/venv/bin/relpose" config check /etc/relpose/relpose.yaml
 
 echo "== unit and udev rules"
 unit=/etc/systemd/system/relpose.service

@@ -57,3 +57,66 @@ def test_security_exposure_at_most_3(tmp_path):
     match = re.search(r"Overall exposure level for \S+: (\d+\.\d+)", proc.stdout + proc.stderr)
     assert match, proc.stdout + proc.stderr
     assert float(match.group(1)) <= 3.0
+
+
+INSTALL = UNIT.with_name("install.sh")
+FLEET = """
+robots:
+  - id: r1
+    body_height_m: 0.3
+    nodes:
+      - {{id: 0, offset_m: [0.25, 0.25, 0.05]}}
+  - id: r2
+    body_height_m: 0.5
+    calibration: {ref}
+    nodes:
+      - {{id: 7}}
+"""
+CALIBRATION = """schema: relpose.calibration/v1
+robot_id: r2
+nodes:
+  - {id: 7, offset_in_body_frame_m: [0.2, 0.1, 0.05], range_bias_m: 0.03}
+"""
+
+
+def _install_config(tmp_path: Path, ref: str) -> tuple[subprocess.CompletedProcess[str], Path]:
+    """install.sh --config-only into a scratch --etc with this venv as the prefix's venv."""
+    bin_dir = tmp_path / "prefix" / "venv" / "bin"
+    bin_dir.mkdir(parents=True)
+    (bin_dir / "relpose").symlink_to(Path(sys.executable).with_name("relpose"))
+    (bin_dir / "python").symlink_to(sys.executable)
+    site = tmp_path / "site"
+    (site / "cal").mkdir(parents=True)
+    (site / "cal" / "r2.yaml").write_text(CALIBRATION)
+    (site / "fleet.yaml").write_text(FLEET.format(ref=ref))
+    etc = tmp_path / "etc"
+    args = ["--config-only", "--config", str(site / "fleet.yaml"), "--etc", str(etc)]
+    proc = subprocess.run(
+        ["bash", str(INSTALL), *args, "--prefix", str(tmp_path / "prefix")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    return proc, etc
+
+
+def test_install_copies_the_referenced_calibration(tmp_path: Path) -> None:
+    proc, etc = _install_config(tmp_path, "cal/r2.yaml")
+    assert proc.returncode == 0, proc.stderr
+    assert (etc / "cal" / "r2.yaml").read_text() == CALIBRATION
+    assert "calibration: cal/r2.yaml" in (etc / "relpose.yaml").read_text()
+    assert f"calibration r2: {etc / 'cal' / 'r2.yaml'} (1 nodes)" in proc.stdout
+
+
+@pytest.mark.parametrize("where", ["absolute", "parent"])
+def test_install_refuses_references_it_cannot_place(tmp_path: Path, where: str) -> None:
+    absolute = str(tmp_path / "site" / "cal" / "r2.yaml")
+    ref = absolute if where == "absolute" else "../site/cal/r2.yaml"
+    # both name the real file (config check passes), neither has a place under --etc
+    proc, etc = _install_config(tmp_path, ref)
+    assert proc.returncode == 1
+    assert f"robot 'r2': calibration {ref}" in proc.stderr, proc.stderr
+    assert f"copy it to {etc}/cal/r2.yaml and reference it as cal/r2.yaml" in " ".join(
+        proc.stderr.split()
+    )
+    assert not (etc / "relpose.yaml").exists()
