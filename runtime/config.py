@@ -386,8 +386,8 @@ def parse_robots(
             calibration = cal if cal.is_absolute() or base_dir is None else base_dir / cal
             calibration = calibration.absolute()
         if "nodes" not in m:
-            hint = " (list the node ids; offsets may come from the calibration)" * bool(calibration)
-            raise tree.error(rnode, f"{rkey}.nodes", f"missing{hint}")
+            hint = " (list the node ids; their offsets come from the calibration)"
+            raise tree.error(rnode, f"{rkey}.nodes", "missing" + (hint if calibration else ""))
         node_items = tree.sequence(m["nodes"][1], f"{rkey}.nodes")
         if not node_items:
             raise tree.error(m["nodes"][1], f"{rkey}.nodes", "a robot needs at least one node")
