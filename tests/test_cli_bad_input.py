@@ -1,0 +1,210 @@
+"""Ordinary bad arguments and mismatched inputs on the command line: a clear message naming the
+file, key or argument, a non-zero exit, no traceback (real subprocesses on a simulated
+recording)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def relpose(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "runtime.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+        check=False,
+    )
+
+
+def clean_error(proc: subprocess.CompletedProcess[str], code: int | None = 2) -> str:
+    """stderr of a run that failed with ``code`` (None: any non-zero code) without a traceback."""
+    assert proc.returncode != 0 if code is None else proc.returncode == code, proc.stderr
+    assert "Traceback" not in proc.stderr, proc.stderr
+    return proc.stderr
+
+
+@pytest.fixture(scope="module")
+def sim_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 2 s simulated three-robot session: recording.mcap + fleet.yaml."""
+    out = tmp_path_factory.mktemp("sim")
+    proc = relpose("sim", "paper_tc2", "--duration", "2", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+# --- replay: device names that do not match the recording ---------------------------------
+
+
+def test_replay_with_no_matching_device_warns_and_fails(sim_dir: Path, tmp_path: Path) -> None:
+    text = (sim_dir / "fleet.yaml").read_text().replace("name: robot", "name: other")
+    (tmp_path / "fleet.yaml").write_text(text)
+    out = tmp_path / "est.csv"
+    err = clean_error(
+        relpose(
+            "replay",
+            str(sim_dir / "recording.mcap"),
+            "--config",
+            str(tmp_path / "fleet.yaml"),
+            "--out",
+            str(out),
+        ),
+        code=1,
+    )
+    assert "recording devices match no device of the config" in err
+    assert "robot1-uwb0 (" in err and "config devices: other1-odom, other1-uwb0," in err
+    assert "config devices without data in the recording: other1-odom, other1-uwb0," in err
+    assert "nothing was estimated (no recorded device matches the config)" in err
+
+
+def test_replay_with_one_renamed_device_warns_and_estimates(sim_dir: Path, tmp_path: Path) -> None:
+    text = (sim_dir / "fleet.yaml").read_text().replace("name: robot2-uwb5", "name: r2-uwb5")
+    (tmp_path / "fleet.yaml").write_text(text)
+    proc = relpose(
+        "replay",
+        str(sim_dir / "recording.mcap"),
+        "--config",
+        str(tmp_path / "fleet.yaml"),
+        "--out",
+        str(tmp_path / "est.csv"),
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "match no device of the config, their data was ignored: robot2-uwb5 (" in proc.stderr
+    assert "config devices without data in the recording: r2-uwb5;" in proc.stderr
+    assert "robot1-uwb0" not in proc.stderr.split("ignored:")[1].split(";")[0]
+
+
+def test_replay_matching_config_gives_no_warning(sim_dir: Path, tmp_path: Path) -> None:
+    proc = relpose("replay", str(sim_dir / "recording.mcap"), "--out", str(tmp_path / "e.csv"))
+    assert proc.returncode == 0, proc.stderr
+    assert "warning" not in proc.stderr
+
+
+# --- unusable output paths, refused before the work ----------------------------------------
+
+
+def test_unusable_output_paths(sim_dir: Path, tmp_path: Path) -> None:
+    rec = str(sim_dir / "recording.mcap")
+    err = clean_error(relpose("replay", rec, "--out", str(tmp_path)))
+    assert f"--out {tmp_path}: is a folder, expected a file name" in err
+    err = clean_error(relpose("replay", rec, "--out", str(tmp_path / "no" / "e.csv")))
+    assert f"folder {tmp_path / 'no'} does not exist" in err
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    err = clean_error(relpose("sim", "paper_tc2", "--out", str(blocker)))
+    assert f"--out {blocker}: exists and is not a folder" in err
+    err = clean_error(relpose("sim", "paper_tc2", "--out", str(blocker / "sub")))
+    assert f"--out {blocker / 'sub'}: cannot create the folder" in err
+    err = clean_error(
+        relpose("dataset", "murp", str(tmp_path), "--trial", "1", "--out", str(blocker))
+    )
+    assert "exists and is not a folder" in err
+    err = clean_error(relpose("calibrate", "solve", rec, "--out", str(blocker)))
+    assert "exists and is not a folder" in err
+
+
+# --- calibrate ----------------------------------------------------------------------------
+
+
+def test_calibrate_solve_unknown_robot(sim_dir: Path, tmp_path: Path) -> None:
+    err = clean_error(
+        relpose(
+            "calibrate",
+            "solve",
+            str(sim_dir / "recording.mcap"),
+            "--robots",
+            "robot1,7",
+            "--out",
+            str(tmp_path / "cal"),
+        )
+    )
+    assert "--robots: unknown robot '7' (known: robot1, robot2, robot3)" in err
+
+
+def test_calibrate_check_names_the_calibration_file(sim_dir: Path, tmp_path: Path) -> None:
+    rec = str(sim_dir / "recording.mcap")
+    cal = tmp_path / "r9.yaml"
+    cal.write_text(
+        "schema: relpose.calibration/v1\nrobot_id: '9'\n"
+        "nodes:\n  - {id: 0, offset_in_body_frame_m: [0.1, 0, 0]}\n"
+    )
+    err = clean_error(relpose("calibrate", "check", rec, "--calibration", str(cal)))
+    assert f"{cal}:2: robot_id: unknown robot '9' in {rec}:config (known: robot1" in err
+    cal.write_text(cal.read_text().replace("'9'", "robot1"))
+    err = clean_error(relpose("calibrate", "check", rec, "--calibration", str(cal)))
+    assert f"{cal}:3: nodes: robot 'robot1': calibration node ids [0] do not match" in err
+    cal.write_bytes(b"schema: relpose.calibration/v1\nrobot_id: \xff\n")
+    err = clean_error(relpose("calibrate", "check", rec, "--calibration", str(cal)))
+    assert f"{cal}:2: <file>: not UTF-8 text at byte 41" in err
+
+
+def test_config_check_names_fleet_reference_and_calibration_key(tmp_path: Path) -> None:
+    (tmp_path / "cal").mkdir()
+    (tmp_path / "cal" / "r2.yaml").write_text(
+        "schema: relpose.calibration/v1\nrobot_id: r2\n"
+        "nodes:\n  - {id: 7, offset_in_body_frame_m: [0.1, 0, 0], range_bias_m: .nan}\n"
+    )
+    (tmp_path / "fleet.yaml").write_text(
+        "robots:\n"
+        "  - {id: r1, body_height_m: 0.3, nodes: [{id: 0, offset_m: [0, 0, 0]}]}\n"
+        "  - id: r2\n    body_height_m: 0.3\n    calibration: cal/r2.yaml\n"
+        "    nodes: [{id: 7}]\n"
+    )
+    err = clean_error(relpose("config", "check", str(tmp_path / "fleet.yaml")), code=None)
+    assert (
+        f"{tmp_path / 'fleet.yaml'}:5: robots[1].calibration (robot 'r2'): "
+        f"{tmp_path / 'cal' / 'r2.yaml'}:4: nodes[0].range_bias_m: must be finite, got nan"
+    ) in err
+
+
+RECORD_FLEET = """
+robots:
+  - {id: a, body_height_m: 0.3, nodes: [{id: 0, offset_m: [0, 0, 0]}]}
+  - {id: b, body_height_m: 0.3, nodes: [{id: 1, offset_m: [0, 0, 0]}]}
+devices:
+  - {name: uwb0, driver: linktrack, url: /dev/relpose-test-absent, robot: a, node_id: 0}
+"""
+
+
+@pytest.mark.parametrize(
+    ("poses", "message"),
+    [
+        ("- {a: 5}\n", "poses.yaml:1: poses[0].a: expected a list, got '5'"),
+        ("- 5\n", "poses.yaml:1: poses[0]: expected a mapping robot -> [x, y, theta]"),
+        ("- {a: [0, 0]}\n", "poses.yaml:1: poses[0].a: expected 3 numbers, got 2"),
+        ("- {a: [0, 0, 0]}\n- {c: [0, 0, 0]}\n", "poses.yaml:2: poses[1].c: unknown robot"),
+        ("- {a: [0, 0, .nan]}\n- {}\n", "poses.yaml:1: poses[0].a[2]: must be finite"),
+        ("- {a: [0, 0, 0]}\n", "1 pose sets for --segments 2"),
+    ],
+)
+def test_calibrate_record_refuses_bad_poses(tmp_path: Path, poses: str, message: str) -> None:
+    (tmp_path / "fleet.yaml").write_text(RECORD_FLEET)
+    (tmp_path / "poses.yaml").write_text(poses)
+    args = ["--config", str(tmp_path / "fleet.yaml"), "--segments", "2"]
+    out = tmp_path / "cal.mcap"
+    err = clean_error(
+        relpose(
+            "calibrate", "record", *args, "--out", str(out), "--poses", str(tmp_path / "poses.yaml")
+        )
+    )
+    assert message in err
+    assert not out.exists()
+
+
+def test_calibrate_record_refuses_bad_out_and_prompt(tmp_path: Path) -> None:
+    (tmp_path / "fleet.yaml").write_text(RECORD_FLEET)
+    args = ["calibrate", "record", "--config", str(tmp_path / "fleet.yaml")]
+    missing = tmp_path / "missing"
+    err = clean_error(relpose(*args, "--out", str(missing / "cal.mcap")))
+    assert f"--out {missing / 'cal.mcap'}: folder {missing} does not exist" in err
+    err = clean_error(relpose(*args, "--out", str(tmp_path / "c.mcap"), "--prompt", "pose {idx}"))
+    assert "--prompt 'pose {idx}': unknown field {idx} (use {index} and {count})" in err
+    err = clean_error(relpose(*args, "--out", str(tmp_path / "c.mcap"), "--prompt", "pose {"))
+    assert "--prompt 'pose {'" in err
