@@ -263,3 +263,32 @@ def test_solve_intra_robot_layout(rotation_recording: Path, tmp_path: Path) -> N
         str(tmp_path / "b"),
     )
     assert proc.returncode == 3 and "need at least 7 nodes" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"poses": [{"a": [0, 0]}]}, r"poses\[0\]\.a: expected \[x, y, theta\], got \[0, 0\]"),
+        ({"poses": [{"c": [0, 0, 0]}]}, r"poses\[0\]\.c: unknown robot 'c' \(known: a, b\)"),
+        ({"poses": [{"a": [0, 0, float("inf")]}]}, r"poses\[0\]\.a: expected \[x, y, theta\]"),
+        ({"poses": [5]}, r"poses\[0\]: expected a mapping"),
+        ({"prompt": "pose {idx}"}, r"unknown field \{idx\}"),
+    ],
+)
+def test_record_session_refuses_bad_poses_before_opening_anything(
+    tmp_path: Path, kwargs: dict, message: str
+) -> None:
+    fleet = parse_fleet_config(
+        """
+robots:
+  - {id: a, body_height_m: 0.3, nodes: [{id: 0, offset_m: [0, 0, 0]}]}
+  - {id: b, body_height_m: 0.3, nodes: [{id: 1, offset_m: [0, 0, 0]}]}
+devices:
+  - {name: uwb0, driver: linktrack, url: /dev/relpose-test-absent, robot: a, node_id: 0}
+""",
+        "fleet.yaml",
+    )
+    out = tmp_path / "cal.mcap"
+    with pytest.raises(ValueError, match=message):
+        record_session(fleet, out, segments=1, segment_s=0.1, operator=print, **kwargs)
+    assert not out.exists()
