@@ -62,15 +62,18 @@ def _udp_destination(config: FleetConfig) -> tuple[str, int] | None:
                 raise config.error(f"outputs.udp.{key}", "unknown key (known: host, port)")
         if "port" not in udp:
             raise config.error("outputs.udp", "needs a port")
-        host, port, key = udp.get("host", "127.0.0.1"), udp["port"], "outputs.udp.port"
+        host, port = udp.get("host", "127.0.0.1"), udp["port"]
+        host_key, port_key = "outputs.udp.host", "outputs.udp.port"
     elif isinstance(udp, str) and udp.rpartition(":")[2].isdigit():
         host, _, digits = udp.rpartition(":")
-        host, port, key = host or "127.0.0.1", int(digits), "outputs.udp"
+        host, port = host or "127.0.0.1", int(digits)
+        host_key = port_key = "outputs.udp"
     else:
         raise config.error("outputs.udp", f"expected HOST:PORT or {{host, port}}, got {udp!r}")
     try:
         return udp_destination(host, port)
-    except ValueError as exc:
+    except ValueError as exc:  # "UDP port ..." or "UDP host ..."
+        key = port_key if str(exc).startswith("UDP port") else host_key
         raise config.error(key, str(exc)) from None
 
 
@@ -105,11 +108,11 @@ def check_sections(config: FleetConfig) -> None:
                     f"outputs.stages[{i}]",
                     f"stage {stage!r} is not computed (estimator.stages: {', '.join(computed)})",
                 )
-    for key in ("rotate_bytes", "chunk_bytes"):
-        value = config.recording.get(key)
-        if value is not None and (
-            isinstance(value, bool) or not isinstance(value, int) or value <= 0
-        ):
+    for key in ("rotate_bytes", "chunk_bytes"):  # rotate_bytes: null means no rotation
+        if key not in config.recording or (key == "rotate_bytes" and config.recording[key] is None):
+            continue
+        value = config.recording[key]
+        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
             raise config.error(f"recording.{key}", f"expected a positive integer, got {value!r}")
     if "flush_interval_s" in config.recording:
         value = config.recording["flush_interval_s"]
