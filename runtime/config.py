@@ -558,7 +558,11 @@ def parse_fleet_config(text: str, source: str = "<string>") -> FleetConfig:
     if "estimator" in m and m["estimator"][1].tag != "tag:yaml.org,2002:null":
         em = tree.mapping(m["estimator"][1], "estimator", None)
         if "epoch_period_s" in em:
-            tree.number(em["epoch_period_s"][1], "estimator.epoch_period_s", positive=True)
+            # at most 1 kHz: a shorter period rounds to 0 ns in the batcher or only spins
+            # through empty epochs (LinkTrack nodes run at 50 Hz in the field, specs)
+            tree.number(
+                em["epoch_period_s"][1], "estimator.epoch_period_s", positive=True, minimum=0.001
+            )
         if "latency_s" in em:  # the batcher's hold-back (runtime/batching.py)
             tree.number(em["latency_s"][1], "estimator.latency_s", minimum=0.0)
     return FleetConfig(

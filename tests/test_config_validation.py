@@ -77,6 +77,8 @@ CASES = [
     ("odom2\n    robot: r2", "odom2\n    robot: r1  # 2nd", "devices[2].robot", "2nd",
      "one odometry source"),
     # estimator values: types, ranges, enums; nested keys at their own line
+    ("epoch_period_s: 0.02", "epoch_period_s: 1.0e-10", "estimator.epoch_period_s", "1.0e-10",
+     ">= 0.001"),
     (E, f"{E}\n  window: 0", "estimator.window", "window: 0", ">= 1"),
     (E, f"{E}\n  window: '30'", "estimator.window", "window: '30'", "integer"),
     (E, f"{E}\n  particles: 0", "estimator.particles", "particles", ">= 1"),

@@ -18,7 +18,7 @@ from runtime.service import validate_config
 def _check(args: argparse.Namespace) -> int:
     try:
         session = validate_config(load_fleet_config(args.file))
-    except (ConfigError, CalibrationError) as exc:
+    except (ConfigError, CalibrationError, ValueError, OSError) as exc:  # as relpose run
         print(f"error: {exc}", file=sys.stderr)
         return 2
     config = session.config
