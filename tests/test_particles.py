@@ -260,3 +260,44 @@ def test_pf_on_window_output_with_covariance_scale_stays_consistent():
         assert np.mean(trans) < 0.08
     assert nees[1.0] > 6.0  # overconfident: the same information counted every epoch
     assert 1.5 < nees[10.0] < 5.5
+
+
+def _jump_run(outlier_epochs: int):
+    """Two robots: 60 epochs of consistent T_1_2, then robot 2 jumps 5 m / 1 rad (a data gap
+    in which it moved) for ``outlier_epochs`` epochs, then back to the old pose."""
+    pf = RelativeParticleFilter(
+        ["1", "2"],
+        np.random.default_rng(8),
+        use_covariance=True,
+        sigma_d_m=0.02,
+        sigma_theta_rad=0.01,
+    )
+    rng = np.random.default_rng(9)
+    before, after = np.array([2.0, 0.5, 0.3]), np.array([-2.0, 3.5, 1.3])
+    cov = np.diag(MEAS_SIGMA**2)
+    still = {"1": Increment(np.zeros(3)), "2": Increment(np.zeros(3))}
+    outs = []
+    for k in range(60 + outlier_epochs + 5):
+        truth = after if 60 <= k < 60 + outlier_epochs else before
+        meas = [("1", "2", truth + rng.normal(0.0, MEAS_SIGMA), cov)]
+        out = pf.step(0.1 * k, still, meas)
+        outs.append((out[("1", "2")], set(pf.reinitialized)))
+    return pf, outs, after
+
+
+def test_lost_belief_is_reinitialized_from_the_measurement():
+    pf, outs, after = _jump_run(outlier_epochs=20)
+    # epochs 60, 61: no particle explains the measurement; at the third the robot is redrawn
+    assert [bool(r) for _e, r in outs[60:64]] == [False, False, True, False]
+    assert outs[62][1] == {"2"} and pf.counters()["reinitializations"] == 2  # and back
+    est, _ = outs[70]
+    assert np.hypot(*(est.pose_i_j[:2] - after[:2])) < 0.1
+    assert abs(wrap_angle(est.pose_i_j[2] - after[2])) < 0.05
+    assert np.all(np.linalg.eigvalsh(est.covariance) > 1e-6)  # not collapsed onto one particle
+
+
+def test_a_short_outlier_does_not_reinitialize():
+    pf, outs, _ = _jump_run(outlier_epochs=2)
+    assert "reinitializations" not in pf.counters()
+    est, _ = outs[-1]
+    assert np.hypot(*(est.pose_i_j[:2] - np.array([2.0, 0.5]))) < 0.1

@@ -44,6 +44,9 @@ from runtime.geometry import compose, wrap_angle
 
 FloatArray = NDArray[np.float64]
 
+# χ²(3) at 1 − 1e-4: a smallest d² above it means no particle explains the measurement.
+REINIT_GATE_CHI2 = 21.108
+
 
 def systematic_resample(weights: FloatArray, rng: np.random.Generator) -> NDArray[np.intp]:
     """Systematic resampling: indices drawn at (u + k)/S with one uniform u.
@@ -122,6 +125,12 @@ class RelativeParticleFilter:
     window is correlated over epochs and already contains the odometry, so feeding it every
     epoch as an independent measurement is overconfident; a scale near the window length w
     compensates (measured in docs/method-window-pf.md).
+    ``reinit_gate``/``reinit_after``: when for ``reinit_after`` epochs in a row not one of a
+    robot's particles explains a measurement (smallest d² of Eq. 6 above the χ² value
+    ``reinit_gate``), the belief is lost (e.g. after a data gap in which the robot moved) and
+    the robot's particles are drawn afresh around that measurement, as at start-up
+    (``reinitialized``; counted). Resampling alone cannot recover from it: every weight
+    underflows to the one nearest particle and the cloud collapses onto it.
 
     All robots' particles are one component-major (3, N, S) array (x, y, θ planes; the
     reference's row holds its single pose S times, with uniform weights) so that prediction,
@@ -148,6 +157,8 @@ class RelativeParticleFilter:
         max_speed: tuple[float, float] = (0.5, 1.0),
         init_spread: float = 1.0,
         covariance_scale: float = 1.0,
+        reinit_gate: float = REINIT_GATE_CHI2,
+        reinit_after: int = 3,
         reference: str | None = None,
     ) -> None:
         self.robot_ids = tuple(robot_ids)
@@ -174,6 +185,8 @@ class RelativeParticleFilter:
         self.max_speed = (float(max_speed[0]), float(max_speed[1]))
         self.init_spread = float(init_spread)
         self.covariance_scale = float(covariance_scale)
+        self.reinit_gate = float(reinit_gate)
+        self.reinit_after = int(reinit_after)
         self._counters: dict[str, int] = {}
         self._index = {r: n for n, r in enumerate(self.robot_ids)}
         self._ref = self._index[self.reference]
@@ -184,6 +197,8 @@ class RelativeParticleFilter:
         self._logw = np.zeros((n, self.n_particles))
         self._init = np.zeros(n, dtype=bool)
         self._init[self._ref] = True
+        self._misses = np.zeros(n, dtype=int)  # consecutive epochs no particle explained
+        self.reinitialized: set[str] = set()  # robots re-initialized in the last step
         self._last_t_s: float | None = None
 
     # --------------------------------------------------------------- plumbing
@@ -313,6 +328,7 @@ class RelativeParticleFilter:
         self._set_particles(row, compose(origin, local).T)
         self._logw[row] = 0.0
         self._init[row] = True
+        self._misses[row] = 0
         self._count("initializations")
 
     def initialize_from(self, constraints: Iterable[Constraint]) -> None:
@@ -369,7 +385,37 @@ class RelativeParticleFilter:
             cov[:, 0], cov[:, 1] = cov_i_j, cov_j_i
             cov = cov.reshape(-1, 3, 3)[keep]
             infos = np.linalg.inv(self._innovation_covariances(cov, means[rows], covs[peers]))
-        self._weigh(rows, means[peers], poses, infos)
+        worst = self._weigh(rows, means[peers], poses, infos) > self.reinit_gate
+        self._reinitialize_lost(measurements, rows, worst, means)
+
+    def _reinitialize_lost(
+        self,
+        measurements: Sequence[Constraint],
+        rows: NDArray[np.intp],
+        unexplained: NDArray[np.bool_],
+        means: FloatArray,
+    ) -> None:
+        """Count, per robot, the epochs in a row in which a measurement was explained by
+        none of its particles; re-initialize a robot after ``reinit_after`` of them from its
+        first measurement whose peer is not lost itself (the reference never is)."""
+        lost_now = set(rows[unexplained].tolist())
+        for row in set(rows.tolist()):
+            self._misses[row] = self._misses[row] + 1 if row in lost_now else 0
+        lost = {int(r) for r in np.flatnonzero(self._misses >= self.reinit_after)}
+        for m in measurements:
+            i, j = self._index[m.robot_i], self._index[m.robot_j]
+            if j in lost and i not in lost:
+                self._initialize(m.robot_j, means[i], m.pose_i_j, m.covariance)
+            elif i in lost and j not in lost:
+                pose_j_i, cov = _inverse_with_cov(m.pose_i_j, m.covariance)
+                self._initialize(m.robot_i, means[j], pose_j_i, cov)
+            else:
+                continue
+            row = j if j in lost else i
+            lost.discard(row)
+            self._misses[row] = 0
+            self.reinitialized.add(self.robot_ids[row])
+            self._count("reinitializations")
 
     def _weigh(
         self,
@@ -377,8 +423,9 @@ class RelativeParticleFilter:
         peer_means: FloatArray,
         poses: FloatArray,
         infos: FloatArray | None,
-    ) -> None:
-        """log w_r^(s) −= ½ d²(T_r_p, x_r^(s)^-1 · x̂_p) of Eq. 5-6, all directions at once."""
+    ) -> FloatArray:
+        """log w_r^(s) −= ½ d²(T_r_p, x_r^(s)^-1 · x̂_p) of Eq. 5-6, all directions at once;
+        returns each direction's smallest d² over the particles."""
         x, y, t = self._X
         cos, sin = self._trig[0][rows], self._trig[1][rows]  # (D, S)
         dx = peer_means[:, None, 0] - x[rows]
@@ -396,6 +443,7 @@ class RelativeParticleFilter:
         scatter = np.zeros((self._logw.shape[0], rows.size))
         scatter[rows, np.arange(rows.size)] = -0.5  # sums each robot's directions (BLAS)
         self._logw += scatter @ d2
+        return d2.min(axis=1)
 
     def _innovation_covariances(
         self, cov: FloatArray, mean_r: FloatArray, peer_cov: FloatArray
@@ -474,6 +522,7 @@ class RelativeParticleFilter:
         A time that does not advance is counted and skipped (the current estimates are
         returned). Never raises on bad input.
         """
+        self.reinitialized = set()
         if self._advance(t_s, odometry):
             self.update(measurements)
             self._count("epochs")
