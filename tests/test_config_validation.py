@@ -97,6 +97,8 @@ CASES = [
     (E, f"{E}\n  latency_s: soon", "estimator.latency_s", "latency_s", "number"),
     # outputs and recording
     ("{stages: [window]}", "{stages: [pff]}", "outputs.stages[0]", "pff", "known: odometry"),
+    ("{stages: [window]}", "\n  stages:\n    - window\n    - pff", "outputs.stages[1]", "- pff",
+     "unknown stage"),
     ("{stages: [window]}", "{stages: [tight]}", "outputs.stages[0]", "tight", "not computed"),
     ("{stages: [window]}", "{udp: 'localhost:99999'}", "outputs.udp", "99999", "1-65535"),
     ("{stages: [window]}", "\n  udp:\n    port: 0", "outputs.udp.port", "port", "1-65535"),
