@@ -16,13 +16,16 @@ Schema (see ``docs/config.md``)::
         baudrate: 921600
         robot: r1
         node_id: 0                   # linktrack only, optional: the node behind this port
-        options: {}                  # passed to the driver's decoder factory
+        options: {}                  # the driver's decoder options, built on load
     estimator: {epoch_period_s: 0.02, ...}
     outputs: {...}
     recording: {...}
 
 Every error is a :class:`ConfigError` naming the file, the line (1-based) and the key path,
-located through PyYAML's compose tree (node marks).
+located through PyYAML's compose tree (node marks). Each device's decoder is built on load
+(:func:`drivers.base.make_decoder`), so a bad option is reported at its own key; the free-form
+``estimator``, ``outputs`` and ``recording`` sections are checked by their users
+(:func:`runtime.service.validate_config` runs them all, as ``relpose config check``).
 """
 
 from __future__ import annotations
