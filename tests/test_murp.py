@@ -216,3 +216,36 @@ def test_dataset_murp_cli_writes_recording_and_fleet(synthetic, tmp_path: Path) 
     truth = list(reader.json_messages("/truth/3"))
     assert len(truth) == 5 and truth[4][1] == 4_000_000_000
     assert truth[4][2]["x"] == pytest.approx(poses[3][4, 0])
+
+
+@needs_murp
+def test_real_trial_13_data_gap_pf_redrawn_and_flagged(tmp_path: Path) -> None:
+    # 42 s of every device's bytes lost (as a corrupt recording chunk loses them): robots 2
+    # and 3 drive on meanwhile; after the gap the window follows the ranges again, and the PF,
+    # whose particles stayed behind, is redrawn around the window's estimate and flagged.
+    from drivers.recording import RecordingReader
+    from runtime.config import parse_fleet_config
+    from runtime.datasets.murp import write_trial_recording
+    from runtime.experiments.tables import decode_epochs, run_pipeline
+    from runtime.session import pipeline_options
+
+    write_trial_recording(load_trial(MURP_DIR, 13), tmp_path)
+    reader = RecordingReader(tmp_path / "recording.mcap")
+    config = parse_fleet_config(reader.config_yaml, "murp13")
+    chunks = list(reader.chunks())
+    start = min(t for _d, t, _b in chunks)
+    kept = [c for c in chunks if not 85e9 <= c[1] - start < 127e9]
+    robots, epochs = decode_epochs(config, kept)
+    est = run_pipeline(robots, epochs, pipeline_options(config), 0)
+    flagged = [e for e in est if "reinitialized" in e.quality]
+    assert flagged and {e.stage for e in flagged} == {"pf"}
+    after = [(e.t_ns - start) * 1e-9 for e in flagged]
+    assert 127 <= min(after) <= 132
+    window = {(e.t_ns, e.robot_i, e.robot_j): e for e in est if e.stage == "window"}
+    gaps = [
+        np.hypot(e.x_m - w.x_m, e.y_m - w.y_m)
+        for e in est
+        if e.stage == "pf" and e.t_ns - start > 135e9
+        for w in [window[(e.t_ns, e.robot_i, e.robot_j)]]
+    ]
+    assert np.median(gaps) < 0.1  # the PF follows the window again

@@ -24,7 +24,7 @@ import functools
 import math
 import typing
 from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 from typing import Any, Literal
 
@@ -320,7 +320,9 @@ class Pipeline:
         if self._pf is not None:
             source = window_out if self.options.pf_input == "window" else constraints
             pf_out = self._pf.step(epoch.t_s, odometry, source if source is not None else [])
-            self._emit(out, epoch.t_ns, "pf", pf_out, ranged)
+            lost = self._pf.reinitialized
+            self.counters["pf_reinitializations"] += len(lost)
+            self._emit(out, epoch.t_ns, "pf", pf_out, ranged, lost)
             tick("pf")
         if "odometry" in stages:
             self._odometry(epoch.t_ns, odometry, constraints, out)
@@ -368,13 +370,18 @@ class Pipeline:
         stage: str,
         estimates: Mapping[tuple[str, str], RelativeEstimate],
         ranged: set[tuple[str, str]],
+        reinitialized: Collection[str] = (),
     ) -> None:
+        """Append the stage's estimates; quality: ``no_ranging`` (the pair had no Eq. 1 fix
+        this epoch), ``reinitialized`` (a robot's PF belief was redrawn this epoch)."""
         for (a, b), rel in estimates.items():
             x, y, theta = np.asarray(rel.pose_i_j, dtype=float).tolist()
             if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(theta)):
                 continue
             cov = tuple(np.asarray(rel.covariance, dtype=float).ravel().tolist())
             quality = () if (a, b) in ranged else ("no_ranging",)
+            if a in reinitialized or b in reinitialized:
+                quality += ("reinitialized",)
             out.append(PairEstimate(t_ns, a, b, stage, x, y, theta, cov, quality))
 
     def _ranging(
