@@ -23,7 +23,7 @@ alone cannot separate the layout's radius from a. Two ways out:
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -187,20 +187,35 @@ def solve_static_with_facing(
     kw = {"loss": loss, "f_scale_m": f_scale_m, "max_std_m": max_std_m}
     nodes = list(problem.nodes)
     obs = obs.select(np.isin(obs.local_node, nodes) & np.isin(obs.peer_node, nodes))
-    result = solve_static_session(obs, problem, **kw)
-    solves = 1
-    while solves < max_iterations:
-        pos = {
-            n: (x, y, float(problem.z_offset_m.get(n, 0.0)))
-            for n, (x, y) in result.offsets_xy_m.items()
-        }
+
+    def resolve(
+        pos: Mapping[int, Sequence[float]], start: Mapping[int, Sequence[float]]
+    ) -> CalibrationResult:
         corrected = obs.range_m - facing_bias(obs, pos, prior, robot_of_node)
+        problem_k = dataclasses.replace(problem, initial_xy_m=start)
+        return solve_static_session(dataclasses.replace(obs, range_m=corrected), problem_k, **kw)
+
+    return _fixed_point(solve_static_session(obs, problem, **kw), problem, resolve, max_iterations)
+
+
+def _fixed_point(
+    result: CalibrationResult,
+    problem: StaticProblem,
+    resolve: Callable[
+        [Mapping[int, Sequence[float]], Mapping[int, Sequence[float]]], CalibrationResult
+    ],
+    max_iterations: int,
+) -> tuple[CalibrationResult, int]:
+    """Repeat ``resolve(node positions (x, y, z), start offsets per slot)`` from the previous
+    solve's offsets until no offset moves by :data:`OFFSET_TOLERANCE_M` (the facing cosines
+    move little with the offsets); returns the last solve and the number of solves, the
+    first included."""
+    solves = 1
+    z = problem.z_offset_m
+    while solves < max_iterations:
+        pos = {n: (x, y, float(z.get(n, 0.0))) for n, (x, y) in result.offsets_xy_m.items()}
         start = {problem.slot(n): xy for n, xy in result.offsets_xy_m.items()}
-        new = solve_static_session(
-            dataclasses.replace(obs, range_m=corrected),
-            dataclasses.replace(problem, initial_xy_m=start),
-            **kw,
-        )
+        new = resolve(pos, start)
         solves += 1
         moved = max(
             float(np.hypot(*np.subtract(new.offsets_xy_m[n], result.offsets_xy_m[n])))
@@ -252,26 +267,18 @@ def solve_static_with_free_facing(
     if empty:
         names = ", ".join(f"{a}-{b}" for a, b in empty)
         raise ValueError(f"facing terms for robot pairs without ranges in the session: {names}")
-    result = solve_static_session(obs, problem, **kw)  # cosines need a layout first
-    solves = 1
-    while solves < max_iterations:
-        start = {problem.slot(n): xy for n, xy in result.offsets_xy_m.items()}
-        z = problem.z_offset_m
-        pos = {n: (*xy, float(z.get(n, 0.0))) for n, xy in result.offsets_xy_m.items()}
+
+    def resolve(
+        pos: Mapping[int, Sequence[float]], start: Mapping[int, Sequence[float]]
+    ) -> CalibrationResult:
         ca, cb = row_facing_cosines(obs, pos)
         mean_cos = 0.5 * (ca + cb)
         terms = {facing_term_name(p): np.where(r, mean_cos, 0.0) for p, r in rows.items()}
-        new = solve_static_session(
-            obs, dataclasses.replace(problem, initial_xy_m=start), terms=terms, **kw
-        )
-        solves += 1
-        moved = max(
-            float(np.hypot(*np.subtract(new.offsets_xy_m[n], result.offsets_xy_m[n])))
-            for n in new.offsets_xy_m
-        )
-        result = new
-        if moved < OFFSET_TOLERANCE_M:
-            break
+        problem_k = dataclasses.replace(problem, initial_xy_m=start)
+        return solve_static_session(obs, problem_k, terms=terms, **kw)
+
+    first = solve_static_session(obs, problem, **kw)  # the cosines need a layout first
+    result, solves = _fixed_point(first, problem, resolve, max(max_iterations, 2))
     prior = FacingPrior(
         {p: FacingTerm(result.terms_m[facing_term_name(p)], 0.0) for p in wanted},
         "estimated with the layout (free facing terms)",
