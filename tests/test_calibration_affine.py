@@ -36,7 +36,8 @@ from calibration.solve import (
 )
 from runtime.config import parse_fleet_config
 from runtime.geometry import between
-from tests.test_calibration_cli import _relpose, murp_recording  # noqa: F401  (fixture)
+from tests.cli import relpose
+from tests.test_calibration_cli import murp_recording  # noqa: F401  (fixture)
 from tests.test_calibration_files import _cal
 from tests.test_murp import synthetic  # noqa: F401  (fixture)
 
@@ -214,16 +215,16 @@ def test_cli_pair_offset_written_and_checked(murp_recording: Path, tmp_path: Pat
     # the synthetic trial barely moves: a range scale is refused, a pair offset is fitted
     cal_dir = tmp_path / "cal"
     args = ["calibrate", "solve", str(murp_recording), "--fix-offsets", "--out", str(cal_dir)]
-    proc = _relpose(*args, "--per-pair-affine")
+    proc = relpose(*args, "--per-pair-affine")
     assert proc.returncode == 3
     assert "robot pair 1-2: the robot-centre distance spans only" in proc.stderr
-    proc = _relpose(*args, "--per-pair-offset")
+    proc = relpose(*args, "--per-pair-offset")
     assert proc.returncode == 0, proc.stderr
     cal = load_calibration(cal_dir / "2.yaml")
     assert [(p.robot_local, p.robot_peer) for p in cal.pair_affine] == [("2", "1"), ("2", "3")]
     assert all(p.range_scale == 0.0 and abs(p.range_offset_m) < 0.003 for p in cal.pair_affine)
     assert "per-robot-pair offset" in cal.method
-    proc = _relpose(
+    proc = relpose(
         "calibrate",
         "check",
         str(murp_recording),

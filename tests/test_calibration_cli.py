@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -19,26 +17,17 @@ from drivers.fake import FakeSerialDevice
 from drivers.linktrack import encode_node_frame2
 from drivers.recording import RecordingReader
 from runtime.config import parse_fleet_config
+from tests.cli import relpose
 from tests.test_murp import synthetic  # noqa: F401  (fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _relpose(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "runtime.cli", *args],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        check=False,
-    )
 
 
 @pytest.fixture()
 def murp_recording(synthetic, tmp_path: Path) -> Path:  # noqa: F811
     root, _ = synthetic
     out = tmp_path / "rec"
-    proc = _relpose("dataset", "murp", str(root), "--trial", "7", "--out", str(out))
+    proc = relpose("dataset", "murp", str(root), "--trial", "7", "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     return out / "recording.mcap"
 
@@ -46,7 +35,7 @@ def murp_recording(synthetic, tmp_path: Path) -> Path:  # noqa: F811
 def test_solve_biases_then_check(murp_recording: Path, tmp_path: Path) -> None:
     # the synthetic trial reads every range 0.1 m long: per-node biases of 0.05 m each
     cal_dir = tmp_path / "cal"
-    proc = _relpose(
+    proc = relpose(
         "calibrate", "solve", str(murp_recording), "--fix-offsets", "--out", str(cal_dir)
     )
     assert proc.returncode == 0, proc.stderr
@@ -57,7 +46,7 @@ def test_solve_biases_then_check(murp_recording: Path, tmp_path: Path) -> None:
             assert n.range_bias_m == pytest.approx(0.05, abs=0.002)
         assert len(cal.source_sha256) == 64
     assert (cal_dir / "residuals.csv").read_text().startswith("local_node,peer_node,n,")
-    proc = _relpose(
+    proc = relpose(
         "calibrate",
         "check",
         str(murp_recording),
@@ -75,7 +64,7 @@ def test_solve_biases_then_check(murp_recording: Path, tmp_path: Path) -> None:
 
 
 def test_two_robots_cannot_separate_biases(murp_recording: Path, tmp_path: Path) -> None:
-    proc = _relpose(
+    proc = relpose(
         "calibrate",
         "solve",
         str(murp_recording),
@@ -92,14 +81,14 @@ def test_two_robots_cannot_separate_biases(murp_recording: Path, tmp_path: Path)
 def test_check_refuses_mismatched_calibration(murp_recording: Path, tmp_path: Path) -> None:
     cal_dir = tmp_path / "cal"
     assert (
-        _relpose(
+        relpose(
             "calibrate", "solve", str(murp_recording), "--fix-offsets", "--out", str(cal_dir)
         ).returncode
         == 0
     )
     text = (cal_dir / "2.yaml").read_text().replace("- id: 11", "- id: 99")
     (cal_dir / "2.yaml").write_text(text)
-    proc = _relpose(
+    proc = relpose(
         "calibrate", "check", str(murp_recording), "--calibration", str(cal_dir / "2.yaml")
     )
     assert proc.returncode == 2
@@ -207,7 +196,7 @@ devices:
 
 
 def test_solve_rotation_in_place(rotation_recording: Path, tmp_path: Path) -> None:
-    proc = _relpose(
+    proc = relpose(
         "calibrate",
         "solve",
         str(rotation_recording),
@@ -230,7 +219,7 @@ def test_solve_rotation_in_place(rotation_recording: Path, tmp_path: Path) -> No
 
 
 def test_solve_intra_robot_layout(rotation_recording: Path, tmp_path: Path) -> None:
-    proc = _relpose(
+    proc = relpose(
         "calibrate",
         "solve",
         str(rotation_recording),
@@ -251,7 +240,7 @@ def test_solve_intra_robot_layout(rotation_recording: Path, tmp_path: Path) -> N
     xy = np.array([n.offset_in_body_frame_m[:2] for n in cal.nodes])
     np.testing.assert_allclose(xy, LAYOUT_A, atol=0.01)
     # four nodes cannot give per-node biases from their six pairs
-    proc = _relpose(
+    proc = relpose(
         "calibrate",
         "solve",
         str(rotation_recording),

@@ -29,7 +29,7 @@ from calibration.solve import (
 )
 from runtime.estimator.bias import FacingTerm, facing_cosines
 from runtime.geometry import between, node_ranges
-from tests.test_calibration_cli import _relpose
+from tests.cli import relpose
 from tests.test_murp import synthetic  # noqa: F401  (fixture)
 
 ANGLES = np.radians([30.0, 90.0, 150.0, 210.0, 270.0, 330.0])
@@ -185,12 +185,12 @@ def test_murp_prior_from_truth(synthetic) -> None:  # noqa: F811
 def test_cli_facing_prior_solve_and_check(synthetic, tmp_path) -> None:  # noqa: F811
     root, _ = synthetic
     rec = tmp_path / "rec"
-    assert _relpose("dataset", "murp", str(root), "--trial", "7", "--out", str(rec)).returncode == 0
+    assert relpose("dataset", "murp", str(root), "--trial", "7", "--out", str(rec)).returncode == 0
     cal = tmp_path / "cal"
     base = ["calibrate", "solve", str(rec / "recording.mcap"), "--fix-offsets"]
-    assert _relpose(*base, "--out", str(cal)).returncode == 0
+    assert relpose(*base, "--out", str(cal)).returncode == 0
     prior = tmp_path / "facing.yaml"
-    proc = _relpose(
+    proc = relpose(
         "calibrate",
         "facing-prior",
         "--murp",
@@ -206,22 +206,22 @@ def test_cli_facing_prior_solve_and_check(synthetic, tmp_path) -> None:  # noqa:
     assert "pair 2-3: mean_cos +0.0000 m" in proc.stdout
     # a hand-written prior: the solve subtracts its term, check reports against it
     prior.write_text(PRIOR.to_yaml())
-    proc = _relpose(*base, "--facing-prior", str(prior), "--out", str(tmp_path / "fac"))
+    proc = relpose(*base, "--facing-prior", str(prior), "--out", str(tmp_path / "fac"))
     assert proc.returncode == 0, proc.stderr
     assert "solves to a fixed point" in proc.stdout
     assert "facing term from the prior" in load_calibration(tmp_path / "fac" / "1.yaml").method
-    proc = _relpose(*base, "--facing-prior", str(prior), "--per-pair-offset", "--out", "x")
+    proc = relpose(*base, "--facing-prior", str(prior), "--per-pair-offset", "--out", "x")
     assert proc.returncode == 2 and "not combined" in proc.stderr
     cals = [str(tmp_path / "fac" / f"{r}.yaml") for r in "123"]
     chk = ["calibrate", "check", str(rec / "recording.mcap"), "--json", "--calibration", *cals]
-    plain = json.loads(_relpose(*chk).stdout)["after"]
-    with_prior = json.loads(_relpose(*chk, "--facing-prior", str(prior)).stdout)["after"]
+    plain = json.loads(relpose(*chk).stdout)["after"]
+    with_prior = json.loads(relpose(*chk, "--facing-prior", str(prior)).stdout)["after"]
     # with the prior in the model, check reproduces the solve's own residuals
     solved = load_calibration(tmp_path / "fac" / "1.yaml").residual_median_abs_m
     assert with_prior["median_abs_m"] == pytest.approx(solved, abs=1e-5)
     assert abs(plain["median_abs_m"] - solved) > 1e-3
     prior.write_text(PRIOR.to_yaml().replace("mean_cos_m: 0.06", "mean_cos_m: x"))
-    proc = _relpose(*chk, "--facing-prior", str(prior))
+    proc = relpose(*chk, "--facing-prior", str(prior))
     assert proc.returncode == 2 and "pairs[0].mean_cos_m: expected a number" in proc.stderr
 
 
@@ -229,9 +229,9 @@ def test_cli_free_facing_terms(synthetic, tmp_path) -> None:  # noqa: F811
     # the synthetic trial reads every range 0.1 m long whatever the facing: terms come out 0
     root, _ = synthetic
     rec = tmp_path / "rec"
-    assert _relpose("dataset", "murp", str(root), "--trial", "7", "--out", str(rec)).returncode == 0
+    assert relpose("dataset", "murp", str(root), "--trial", "7", "--out", str(rec)).returncode == 0
     base = ["calibrate", "solve", str(rec / "recording.mcap"), "--fix-offsets"]
-    proc = _relpose(*base, "--facing-free", "1-2,3-1", "--out", str(tmp_path / "cal"))
+    proc = relpose(*base, "--facing-free", "1-2,3-1", "--out", str(tmp_path / "cal"))
     assert proc.returncode == 0, proc.stderr
     for pair in ("1-2", "1-3"):
         found = re.search(rf"facing term pair {pair}: mean_cos ([-+.0-9]+) ± ", proc.stdout)
@@ -241,10 +241,10 @@ def test_cli_free_facing_terms(synthetic, tmp_path) -> None:  # noqa: F811
     assert "facing term estimated for robot pairs 1-2, 3-1" in (
         load_calibration(tmp_path / "cal" / "1.yaml").method
     )
-    proc = _relpose(*base, "--facing-free", "1-4", "--out", str(tmp_path / "x"))
+    proc = relpose(*base, "--facing-free", "1-4", "--out", str(tmp_path / "x"))
     assert proc.returncode == 2
     assert "'1-4' is not a pair A-B of two calibrated robots" in proc.stderr
-    bad = _relpose(*base, "--facing-free", "1-2", "--per-pair-offset", "--out", "x")
+    bad = relpose(*base, "--facing-free", "1-2", "--per-pair-offset", "--out", "x")
     assert bad.returncode == 2 and "not combined" in bad.stderr
 
 

@@ -5,23 +5,17 @@ recording)."""
 from __future__ import annotations
 
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+
+from tests import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def relpose(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "runtime.cli", *args],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=120,
-        check=False,
-    )
+    return cli.relpose(*args, timeout_s=120)
 
 
 def clean_error(proc: subprocess.CompletedProcess[str], code: int | None = 2) -> str:

@@ -16,18 +16,13 @@ from drivers.fake import FakeSerialDevice
 from drivers.linktrack import encode_node_frame2, encode_node_frame3
 from drivers.recording import RecordingWriter
 from runtime.commands.decode import source_kind
+from tests import cli
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def relpose(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "runtime.cli", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=timeout_s,
-    )
+    return cli.relpose(*args, timeout_s=timeout_s, cwd=REPO)
 
 
 def dr_frame(k: int, local_id: int = 2) -> bytes:

@@ -1,6 +1,4 @@
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +16,7 @@ from runtime.evaluation import (
 )
 from runtime.geometry import between
 from runtime.outputs import CsvOutput
+from tests.cli import relpose
 
 
 def test_evaluate_known_errors(tmp_path):
@@ -63,16 +62,6 @@ def test_bad_csv_names_line(tmp_path):
         load_estimates_csv(f)
 
 
-def _relpose(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "runtime.cli", *args],
-        capture_output=True,
-        text=True,
-        cwd=Path(__file__).resolve().parents[1],
-        check=False,
-    )
-
-
 @pytest.fixture()
 def truth_recording(tmp_path: Path) -> Path:
     """Robots 1, 2 and 3 standing still from 0 to 1 s (2 m and 3 m in front of robot 1)."""
@@ -112,15 +101,15 @@ def test_robots_without_truth_are_counted(tmp_path: Path) -> None:
 def test_eval_cli_header_only_and_unknown_robots(truth_recording: Path, tmp_path: Path) -> None:
     f = tmp_path / "est.csv"
     f.write_text(HEADER)
-    proc = _relpose("eval", str(f), "--truth", str(truth_recording))
+    proc = relpose("eval", str(f), "--truth", str(truth_recording))
     assert proc.returncode == 1 and "no estimates (header only)" in proc.stderr
     f.write_text(HEADER + "0.5,r1,r2,2,0,0,pf\n")
-    proc = _relpose("eval", str(f), "--truth", str(truth_recording))
+    proc = relpose("eval", str(f), "--truth", str(truth_recording))
     assert proc.returncode == 1
     assert "'r1' (1 rows), 'r2' (1 rows); truth robots: 1, 2, 3" in proc.stderr
     assert "no estimate could be scored" in proc.stderr
     f.write_text(HEADER + "0.5,1,2,2.1,0,0,pf\n0.5,r1,2,2,0,0,pf\n")
-    proc = _relpose("eval", str(f), "--truth", str(truth_recording))
+    proc = relpose("eval", str(f), "--truth", str(truth_recording))
     assert proc.returncode == 0, proc.stderr
     assert "'r1' (1 rows)" in proc.stderr and "| pf | T_1_2 | 1 | 0.100" in proc.stdout
 
@@ -128,7 +117,7 @@ def test_eval_cli_header_only_and_unknown_robots(truth_recording: Path, tmp_path
 def test_eval_cli_json_is_valid_with_unscored_pairs(truth_recording: Path, tmp_path: Path) -> None:
     f = tmp_path / "est.csv"  # pair 1-3 lies after the truth's end: no error, NaN statistics
     f.write_text(HEADER + "0.5,1,2,2.1,0,0,pf\n5.0,1,3,3,0,0,pf\n")
-    proc = _relpose("eval", str(f), "--truth", str(truth_recording), "--json")
+    proc = relpose("eval", str(f), "--truth", str(truth_recording), "--json")
     assert proc.returncode == 0, proc.stderr
     assert "NaN" not in proc.stdout
     rows = {(r["robot_i"], r["robot_j"]): r for r in json.loads(proc.stdout)}

@@ -19,18 +19,13 @@ from runtime.experiments.tables import (
     table1,
     table2,
 )
+from tests.cli import relpose
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _relpose(*args: str) -> subprocess.CompletedProcess:
-    proc = subprocess.run(
-        [sys.executable, "-m", "runtime.cli", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    proc = relpose(*args, timeout_s=300, cwd=REPO)
     assert proc.returncode == 0, proc.stderr
     return proc
 

@@ -40,26 +40,16 @@ def block_path(chunks: list[bytes]) -> tuple[list[RangeBlock], dict[str, int]]:
 
 def exact_rows(blocks: list[RangeBlock]) -> list[tuple]:
     """Every field of every row, floats by their bits."""
-    rows = []
+    samples = []
     for b in blocks:
         for m, s in enumerate(b.samples()):
             assert s.range_m == float(b.range_m[m])
-            rows.append(
-                (
-                    s.local_node_id,
-                    s.peer_node_id,
-                    np.float64(s.range_m).tobytes(),
-                    s.fp_rssi_db,
-                    s.rx_rssi_db,
-                    s.local_time_ms,
-                    s.system_time_ms,
-                    s.host_time_ns,
-                )
-            )
-    return rows
+            samples.append(s)
+    return exact_samples(samples)
 
 
 def exact_samples(samples: list[RangeSample]) -> list[tuple]:
+    """Every field of every sample, floats by their bits."""
     return [
         (
             s.local_node_id,
