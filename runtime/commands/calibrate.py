@@ -170,6 +170,7 @@ def _solve(args: argparse.Namespace) -> int:
         )
         affine: dict[tuple[str, str], PairAffine] = {}
         robot_of = {n.id: rid for rid, r in config.robots.items() for n in r.nodes}
+        kw = {"loss": args.loss, "f_scale_m": args.f_scale, "max_std_m": args.max_std}
         prior = load_facing_prior(args.facing_prior) if args.facing_prior else None
         pair_terms = args.per_pair_affine or args.per_pair_offset
         if (prior is not None or args.facing_free) and pair_terms:
@@ -183,9 +184,7 @@ def _solve(args: argparse.Namespace) -> int:
                 problem,
                 free_pairs,
                 robot_of,
-                loss=args.loss,
-                f_scale_m=args.f_scale,
-                max_std_m=args.max_std,
+                **kw,
             )
             for (a, b), term in sorted(prior.terms.items()):
                 std = result.terms_std_m[facing_term_name((a, b))]
@@ -199,9 +198,7 @@ def _solve(args: argparse.Namespace) -> int:
                 problem,
                 prior,
                 robot_of,
-                loss=args.loss,
-                f_scale_m=args.f_scale,
-                max_std_m=args.max_std,
+                **kw,
             )
             lines.append(f"facing prior {args.facing_prior}: {solves} solves to a fixed point")
         elif args.per_pair_affine or args.per_pair_offset:
@@ -215,15 +212,11 @@ def _solve(args: argparse.Namespace) -> int:
                 affine_obs=affine_obs,
                 estimate_scale=bool(args.per_pair_affine),
                 min_span_m=args.affine_min_span,
-                loss=args.loss,
-                f_scale_m=args.f_scale,
-                max_std_m=args.max_std,
+                **kw,
             )
             lines.append(f"per-node solve and pair fit alternated: {fits} pair fits")
         else:
-            result = solve_static_session(
-                obs, problem, loss=args.loss, f_scale_m=args.f_scale, max_std_m=args.max_std
-            )
+            result = solve_static_session(obs, problem, **kw)
     except IdentifiabilityError as exc:
         print(f"error: cannot calibrate: {exc}", file=sys.stderr)
         return 3
