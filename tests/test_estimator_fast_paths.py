@@ -2,7 +2,8 @@
 
 Cached cosines and sines of the particle headings, the batched pair statistics of the PF, the
 multiplied-out window output covariance, the per-problem bookkeeping of the batched Eq. 1
-solver and its cache of node-pair geometry (issue 5, speed).
+solver, its ladder of damping factors tried at once and its cache of node-pair geometry
+(issue 5, speed).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import runtime.estimator.ranging as ranging_module
 from runtime.estimator.crlb import all_pairs, square_layout
 from runtime.estimator.particles import RelativeParticleFilter, weighted_pose_stats
 from runtime.estimator.range_pf import RangeParticleFilter
@@ -167,6 +169,46 @@ def test_batched_solves_match_single_solves_with_mixed_progress():
         np.testing.assert_allclose(res.pose, single.pose, rtol=0, atol=1e-9)
         np.testing.assert_allclose(res.covariance, single.covariance, rtol=1e-7, atol=1e-14)
     assert len(iterations) > 1  # the problems really stopped at different iterations
+
+
+def test_damping_ladder_takes_the_sequential_levenberg_marquardt_steps(monkeypatch):
+    """Trying λ, 10λ, 100λ, 1000λ in one batch gives the poses, iteration counts and flags of
+    the one-λ-at-a-time method (a one-rung ladder) on problems whose poor warm starts make
+    the first steps overshoot, with fewer residual evaluations."""
+    rng = np.random.default_rng(5)
+    truths = [np.array(t) for t in ([7.5, 0.5, 0.2], [8, 0, 0], [8, 0, 0], [6, 2, 1])]
+    guesses = [[7.5, 1.5, 0.5], [8.0, 1.0, 0.3], [8.0, -1.0, -0.3], [6.5, 1.2, 1.4]]
+    problems = [
+        RangingProblem(
+            NODES,
+            NODES,
+            II,
+            JJ,
+            node_ranges(t, NODES, NODES, II, JJ) + rng.normal(0, 0.1, 16),
+            0.1,
+            g,
+        )
+        for t, g in zip(truths, guesses, strict=True)
+    ]
+    evaluations = []
+    residuals = ranging_module._Batch.residuals
+
+    def counted(self, poses):
+        evaluations[-1] += 1
+        return residuals(self, poses)
+
+    monkeypatch.setattr(ranging_module._Batch, "residuals", counted)
+    evaluations.append(0)
+    ladder = [solve_relative_poses([p])[0] for p in problems]
+    monkeypatch.setattr(ranging_module, "_LADDER", np.array([1.0]))
+    evaluations.append(0)
+    sequential = [solve_relative_poses([p])[0] for p in problems]
+    for a, b in zip(ladder, sequential, strict=True):
+        assert a.flags == b.flags
+        assert a.iterations == b.iterations
+        np.testing.assert_allclose(a.pose, b.pose, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-12, atol=0)
+    assert evaluations[0] < evaluations[1]  # the rejected steps cost no extra evaluations
 
 
 def test_node_geometry_cache_follows_changed_node_positions():

@@ -248,17 +248,31 @@ class _Fit:
     info: FloatArray  # (3, 3) IRLS information JᵀWJ at pose
 
 
+# Damping factors tried at once per iteration: the λ, 10λ, 100λ, 1000λ that Levenberg-
+# Marquardt would try one after the other after rejected steps. One batched evaluation of the
+# candidates costs about what one costs (numpy call overhead dominates at this size), and the
+# first accepted candidate is the step the sequential method would take.
+_LADDER = 10.0 ** np.arange(4)
+_MAX_LAMBDA = 1e12
+
+
 def _levenberg_marquardt(
     problems: Sequence[_Problem], poses0: FloatArray, opt: RangingOptions
 ) -> list[_Fit]:
     """Minimize Σρ(u) of Eq. 1 for P problems at once, from poses0 (P, 3), by IRLS-weighted
     Levenberg-Marquardt with a damping factor per problem.
 
-    Residuals, Jacobians and steps are batched numpy; the per-problem accept/reject and
-    stopping logic runs on Python scalars (P is a handful: numpy calls would cost more).
+    Each iteration solves the damped system for the :data:`_LADDER` of damping factors and
+    evaluates every candidate in one batch; a problem takes its first candidate that lowers
+    the cost (λ then drops tenfold), or raises λ past the whole ladder when none does, so it
+    follows the sequential method's steps with fewer numpy calls. Residuals, Jacobians and
+    steps are batched numpy; the per-problem accept/reject and stopping logic runs on Python
+    scalars (P is a handful: numpy calls would cost more).
     """
     loss, k = opt.loss, opt.loss_scale
     batch = _Batch(problems)
+    ladder_batch = _Batch([p for p in problems for _ in _LADDER])
+    rungs = _LADDER.size
     pose = np.array(poses0, dtype=float).reshape(-1, 3)
     n = pose.shape[0]
     u, jac = batch.residuals(pose)
@@ -269,33 +283,42 @@ def _levenberg_marquardt(
     converged = [False] * n
     active = [True] * n
     while any(active):
-        step, ok_rows = _solve3(h, g, np.array(lam))
-        cand = pose + step
-        u_new, jac_new = batch.residuals(cand)
+        lams = (np.array(lam)[:, None] * _LADDER).ravel()
+        step, ok_rows = _solve3(np.repeat(h, rungs, axis=0), np.repeat(g, rungs, axis=0), lams)
+        cand = np.repeat(pose, rungs, axis=0) + step
+        u_new, jac_new = ladder_batch.residuals(cand)
         cost_new = _rho(u_new, loss, k).sum(axis=1)
         small = (np.abs(step).max(axis=1) < opt.step_tolerance).tolist()
         old, new = cost.tolist(), cost_new.tolist()
-        acc = [a and o and c1 <= c0 for a, o, c1, c0 in zip(active, ok_rows, new, old, strict=True)]
+        chosen = [-1] * n
         for row in range(n):
-            if acc[row]:
-                iterations[row] += 1
-                lam[row] = max(lam[row] * 0.1, 1e-9)
-                stop = small[row] or old[row] - new[row] <= 1e-8 * new[row]
-                converged[row] = converged[row] or stop
-            elif active[row]:
-                lam[row] *= 10.0
-                stop = lam[row] > 1e12
-                converged[row] = converged[row] or (stop and ok_rows[row])
-            else:
+            if not active[row]:
                 continue
+            base, lam_row = row * rungs, lam[row]
+            for j in range(rungs):
+                c = base + j
+                if lam_row * _LADDER[j] > _MAX_LAMBDA:
+                    break
+                if ok_rows[c] and new[c] <= old[row]:
+                    chosen[row] = c
+                    break
+            c = chosen[row]
+            if c >= 0:
+                iterations[row] += 1
+                lam[row] = max(lams[c] * 0.1, 1e-9)
+                stop = small[c] or old[row] - new[c] <= 1e-8 * new[c]
+                converged[row] = converged[row] or stop
+            else:
+                tried = [j for j in range(rungs) if lam_row * _LADDER[j] <= _MAX_LAMBDA]
+                lam[row] = lam_row * 10.0 ** len(tried)
+                stop = lam[row] > _MAX_LAMBDA
+                converged[row] = converged[row] or (stop and ok_rows[base + tried[-1]])
             active[row] = not (stop or iterations[row] >= opt.max_iterations)
-        if all(acc):
-            pose, u, jac, cost = cand, u_new, jac_new, cost_new
-            h, g, jw = _normal_equations(u, jac, loss, k)
-        elif any(acc):
-            sel = np.array(acc)
-            pose[sel], u[sel], jac[sel] = cand[sel], u_new[sel], jac_new[sel]
-            cost[sel] = cost_new[sel]
+        sel = [row for row in range(n) if chosen[row] >= 0]
+        if sel:
+            src = [chosen[row] for row in sel]
+            pose[sel], u[sel], jac[sel] = cand[src], u_new[src], jac_new[src]
+            cost[sel] = cost_new[src]
             h[sel], g[sel], jw[sel] = _normal_equations(u[sel], jac[sel], loss, k)
     pose[:, 2] = wrap_angle(pose[:, 2])
     return [
