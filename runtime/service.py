@@ -200,6 +200,7 @@ class Health:
 
     started_ns: int
     epochs: int = 0
+    last_epoch_t_ns: int | None = None  # the epoch of the newest estimates written
     estimates: int = 0
     dropped_chunks: int = 0
     last_epoch_ns: int | None = None  # monotonic time the newest estimate was written
@@ -316,7 +317,8 @@ class Service:
                 if deadline is not None and now >= deadline:
                     break
                 self._drain(timeout_s=0.005)
-                self._emit(self.session.advance_to(time.monotonic_ns()))
+                for batch in self.session.advance_to_stages(time.monotonic_ns()):
+                    self._emit(batch)
                 if self._reopen.is_set():
                     self._reopen.clear()
                     for out in self.outputs:
@@ -360,7 +362,8 @@ class Service:
             if self.recording is not None:
                 self.recording.write_chunk(device, t, data)
             before = self.session.devices[device].measurements
-            self._emit(self.session.feed(device, t, data))
+            for batch in self.session.feed_stages(device, t, data):  # T̂ out before the PF
+                self._emit(batch)
             if self.session.devices[device].measurements != before:
                 self.health.last_data_ns = t
             item = self._next_item()
@@ -388,10 +391,12 @@ class Service:
             if self.output_stages is None
             else [e for e in estimates if e.stage in self.output_stages]
         )
-        for out in self.outputs:
-            out.write(chosen)
-        epochs = {e.t_ns for e in estimates}
-        self.health.epochs += len(epochs)
+        if chosen:
+            for out in self.outputs:
+                out.write(chosen)
+        if estimates[0].t_ns != self.health.last_epoch_t_ns:  # a batch is one stage of one epoch
+            self.health.epochs += 1
+            self.health.last_epoch_t_ns = estimates[0].t_ns
         self.health.estimates += len(chosen)
         self.health.last_epoch_ns = now
         newest = self.health.last_data_ns
@@ -470,7 +475,8 @@ class Service:
         for reader in self.readers.values():
             reader.stop(timeout_s=0.5)
         self._drain(timeout_s=0.0)
-        self._emit(self.session.flush())
+        for batch in self.session.flush_stages():
+            self._emit(batch)
         for out in self.outputs:
             out.close()
         if self.recording is not None:

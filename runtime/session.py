@@ -14,7 +14,7 @@ record per range, with the same epochs and estimates as the record path.
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -102,24 +102,30 @@ class Session:
 
     def feed(self, device: str, host_time_ns: int, data: bytes) -> list[PairEstimate]:
         """Push one chunk of raw bytes from ``device``; return the estimates it completes."""
+        return _flat(self.feed_stages(device, host_time_ns, data))
+
+    def feed_stages(
+        self, device: str, host_time_ns: int, data: bytes
+    ) -> Iterator[list[PairEstimate]]:
+        """:meth:`feed`, yielding each stage's estimates as soon as the pipeline has them
+        (:meth:`Pipeline.process_stages`), so that a live caller can write the window's
+        estimate before the particle filter runs. Consume it to the end."""
         state = self.devices.get(device)
         if state is None:
             self.counters["chunks_unknown_device"] += 1
-            return []
+            return
         state.chunks += 1
         state.bytes += len(data)
         state.last_rx_ns = host_time_ns
-        out: list[PairEstimate] = []
         decoder = state.decoder
         if isinstance(decoder, NLinkReader):  # one range block per frame, no records
             for block in decoder.feed_ranges(data, host_time_ns):
-                out += self._route_block(state, block)
-            return out
+                yield from self._route_block(state, block)
+            return
         for item in decoder.feed(data, host_time_ns):
             measurements = decoder.measurements(item, host_time_ns)
             if measurements:
-                out += self._route(state, measurements)
-        return out
+                yield from self._route(state, measurements)
 
     def disconnected(self, device: str) -> None:
         """A port was lost: odometry must not integrate across the gap (drivers that can)."""
@@ -135,7 +141,7 @@ class Session:
         if state is None:
             self.counters["measurements_unknown_device"] += 1
             return []
-        return self._route(state, list(measurements)) if measurements else []
+        return _flat(self._route(state, list(measurements))) if measurements else []
 
     def feed_all(self, chunks: Iterable[tuple[str, int, bytes]]) -> list[PairEstimate]:
         """Feed ``(device, host_time_ns, data)`` chunks in order, then flush."""
@@ -146,18 +152,25 @@ class Session:
 
     def advance_to(self, now_ns: int) -> list[PairEstimate]:
         """Let time pass without data (live service clock)."""
+        return _flat(self.advance_to_stages(now_ns))
+
+    def advance_to_stages(self, now_ns: int) -> Iterator[list[PairEstimate]]:
+        """:meth:`advance_to`, stage by stage (see :meth:`feed_stages`)."""
         return self._run(self.batcher.advance_to(now_ns))
 
     def flush(self) -> list[PairEstimate]:
         """Emit the epochs still held back (end of a replay)."""
+        return _flat(self.flush_stages())
+
+    def flush_stages(self) -> Iterator[list[PairEstimate]]:
+        """:meth:`flush`, stage by stage (see :meth:`feed_stages`)."""
         return self._run(self.batcher.flush())
 
-    def _route(self, state: DeviceState, measurements: list[Any]) -> list[PairEstimate]:
+    def _route(self, state: DeviceState, measurements: list[Any]) -> Iterator[list[PairEstimate]]:
         """Hand the measurements of one decoded item to the batcher."""
         state.measurements += len(measurements)
         state.last_measurement_ns = measurements[-1].host_time_ns
         ranges = [m for m in measurements if isinstance(m, RangeSample)]
-        out: list[PairEstimate] = []
         if ranges:
             expected = state.config.node_id
             local = ranges[0].local_node_id
@@ -165,15 +178,14 @@ class Session:
                 self._node_id_mismatch(state, local)
             else:
                 state.node_id_seen = local
-                out += self._run(self.batcher.add_ranges(ranges))
+                yield from self._run(self.batcher.add_ranges(ranges))
         for m in measurements:
             if isinstance(m, OdometrySample):
-                out += self._run(self.batcher.add_odometry(state.config.robot, m))
+                yield from self._run(self.batcher.add_odometry(state.config.robot, m))
             elif not isinstance(m, RangeSample):
                 self.counters["measurements_unknown_type"] += 1
-        return out
 
-    def _route_block(self, state: DeviceState, block: RangeBlock) -> list[PairEstimate]:
+    def _route_block(self, state: DeviceState, block: RangeBlock) -> Iterator[list[PairEstimate]]:
         """:meth:`_route` of the ranges of one LinkTrack frame, as one block."""
         state.measurements += len(block.peer_node_id)
         state.last_measurement_ns = block.host_time_ns
@@ -181,9 +193,9 @@ class Session:
         expected = state.config.node_id
         if expected is not None and local != expected:
             self._node_id_mismatch(state, local)
-            return []
+            return
         state.node_id_seen = local
-        return self._run(
+        yield from self._run(
             self.batcher.add_range_block(
                 local, block.peer_node_id, block.range_m, block.host_time_ns
             )
@@ -197,11 +209,13 @@ class Session:
                 f"id {local}, the configuration says {state.config.node_id}"
             )
 
-    def _run(self, epochs: list) -> list[PairEstimate]:
-        out: list[PairEstimate] = []
+    def _run(self, epochs: list) -> Iterator[list[PairEstimate]]:
         for epoch in epochs:
-            out += self.pipeline.process(epoch)
-        return out
+            yield from self.pipeline.process_stages(epoch)
 
     def decoder_counters(self) -> Mapping[str, dict[str, int]]:
         return {name: s.decoder.counters() for name, s in self.devices.items()}
+
+
+def _flat(batches: Iterable[list[PairEstimate]]) -> list[PairEstimate]:
+    return [e for batch in batches for e in batch]

@@ -96,6 +96,33 @@ def test_deterministic(two_robot_case):
     assert runs[0] == runs[1]
 
 
+def test_stages_are_yielded_before_the_next_stage_runs(two_robot_case):
+    """process_stages hands out each stage's estimates before the next stage computes (the
+    service writes T̂ before the PF runs); together they are exactly process()'s output."""
+    robots, _, epochs = two_robot_case
+    options = PipelineOptions(stages=("ranging", "window", "pf"))
+    events = []
+    pipe = Pipeline(robots, options, seed=3)
+    pf_step = pipe._pf.step
+
+    def step(*args, **kwargs):
+        events.append("pf runs")
+        return pf_step(*args, **kwargs)
+
+    pipe._pf.step = step
+    staged = []
+    for ep in epochs[:40]:
+        events.clear()
+        for batch in pipe.process_stages(ep):
+            assert len({e.stage for e in batch}) <= 1  # one stage per batch
+            events += [f"{batch[0].stage} out"] if batch else []
+            staged += batch
+        assert events == ["ranging out", "window out", "pf runs", "pf out"]
+    plain = Pipeline(robots, options, seed=3)
+    assert staged == [e for ep in epochs[:40] for e in plain.process(ep)]
+    assert pipe.counters["epochs"] == 40
+
+
 def test_three_robots_all_pairs_and_odometry_only_fallback():
     rng = np.random.default_rng(11)
     robots = {"1": robot(0), "2": robot(10, 0.5), "3": robot(20)}

@@ -7,7 +7,8 @@
   ``relpose run`` subprocess that sends its estimates over UDP; latency = arrival of an epoch's
   estimate on the UDP socket − completion of the write of the epoch's last byte to its pty
   (:func:`epoch_latencies_ms` says which byte that is). Both sides use CLOCK_MONOTONIC, which
-  Linux shares between processes.
+  Linux shares between processes. The service writes each stage as soon as it is computed:
+  ``latency_ms_*`` is the window's T̂, ``pf_latency_ms_*`` the final stage's, which follows it.
 """
 
 from __future__ import annotations
@@ -129,7 +130,7 @@ def bench_latency(args: argparse.Namespace) -> int:
         rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         rx.bind(("127.0.0.1", 0))
         rx.settimeout(0.2)
-        outputs = {"udp": f"127.0.0.1:{rx.getsockname()[1]}", "stages": ["window"]}
+        outputs = {"udp": f"127.0.0.1:{rx.getsockname()[1]}", "stages": ["window", "pf"]}
         config = replace(sim.fleet_config(tmpdir / "dev"), outputs=outputs)
         (tmpdir / "fleet.yaml").write_text(config.to_yaml())
         log_path = Path(args.service_log) if args.service_log else tmpdir / "service.log"
@@ -143,7 +144,7 @@ def bench_latency(args: argparse.Namespace) -> int:
         )
         writes: list[int] = []  # monotonic ns when each chunk's write completed
         written_by: list[str] = []  # the device of each write
-        received: list[tuple[int, int]] = []  # (receive ns, estimate epoch t_ns)
+        received: dict[str, list[tuple[int, int]]] = {"window": [], "pf": []}  # (rx ns, t_ns)
 
         def listen() -> None:
             while proc.poll() is None or not stop.is_set():
@@ -155,7 +156,7 @@ def bench_latency(args: argparse.Namespace) -> int:
                     continue
                 now = time.monotonic_ns()
                 for e in json.loads(data)["estimates"]:
-                    received.append((now, round(e["t_s"] * 1e9)))
+                    received[e["stage"]].append((now, round(e["t_s"] * 1e9)))
 
         stop = threading.Event()
         listener = threading.Thread(target=listen, daemon=True)
@@ -184,20 +185,36 @@ def bench_latency(args: argparse.Namespace) -> int:
         for dev in devices.values():
             dev.close()
     ranging = {d.name for d in config.devices if d.driver == "linktrack"}
-    lat = epoch_latencies_ms(writes, written_by, ranging, received, sim_period_ns(scenario))
+    period = sim_period_ns(scenario)
+    lat = epoch_latencies_ms(writes, written_by, ranging, received["window"], period)
+    lat_pf = epoch_latencies_ms(writes, written_by, ranging, received["pf"], period)
     result = {
         "scenario": scenario.name,
         "seconds": args.seconds,
-        "estimates_received": len(received),
+        "estimates_received": sum(len(r) for r in received.values()),
         "epochs_measured": int(lat.size),
-        "latency_ms_p50": float(np.percentile(lat, 50)) if lat.size else None,
-        "latency_ms_p99": float(np.percentile(lat, 99)) if lat.size else None,
-        "latency_ms_max": float(lat.max()) if lat.size else None,
+        **_percentiles("latency_ms", lat),
+        **_percentiles("pf_latency_ms", lat_pf),
         # other processes on the CPUs stretch the pipeline's wall time: keep the load beside
         "loadavg_1min": [load_start, round(os.getloadavg()[0], 2)],
     }
-    _print(result, args.json, "latency p50 {latency_ms_p50:.2f} ms, p99 {latency_ms_p99:.2f} ms")
+    _print(
+        result,
+        args.json,
+        "latency p50 {latency_ms_p50:.2f} ms, p99 {latency_ms_p99:.2f} ms (window); "
+        "pf p50 {pf_latency_ms_p50:.2f} ms, p99 {pf_latency_ms_p99:.2f} ms",
+    )
     return 0 if lat.size else 1
+
+
+def _percentiles(prefix: str, lat: np.ndarray) -> dict[str, float | None]:
+    if not lat.size:
+        return {f"{prefix}_{k}": None for k in ("p50", "p99", "max")}
+    return {
+        f"{prefix}_p50": float(np.percentile(lat, 50)),
+        f"{prefix}_p99": float(np.percentile(lat, 99)),
+        f"{prefix}_max": float(lat.max()),
+    }
 
 
 def sim_period_ns(scenario) -> int:

@@ -24,7 +24,7 @@ import functools
 import math
 import typing
 from collections import Counter
-from collections.abc import Callable, Collection, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 from typing import Any, Literal
 
@@ -288,6 +288,15 @@ class Pipeline:
     # -- one epoch ---------------------------------------------------------------------------
     def process(self, epoch: Epoch) -> list[PairEstimate]:
         """Run one epoch; return the estimates of every stage that produced one."""
+        return [e for batch in self.process_stages(epoch) for e in batch]
+
+    def process_stages(self, epoch: Epoch) -> Iterator[list[PairEstimate]]:
+        """Run one epoch stage by stage, yielding each stage's estimates as soon as they exist
+        (the live service writes the window's T̂ before the particle filter runs).
+
+        The epoch is complete once the generator is exhausted; the next epoch must not start
+        before that.
+        """
         stages = self.options.stages
         out: list[PairEstimate] = []
         odometry = {r: self._with_covariance(epoch.odometry.get(r)) for r in self.robots}
@@ -295,15 +304,18 @@ class Pipeline:
 
         constraints, pair_ranges, scales, ranged = self._ranging(epoch, odometry, out)
         tick("ranging")
+        yield out
         window_out = None
         if self._window is not None:
             window_out = self._window.update(epoch.t_s, odometry, constraints)
             for pair, rel in window_out.items():
                 if _finite(rel):
                     self._last[pair] = np.asarray(rel.pose_i_j, dtype=float)
+            out = []
             if "window" in stages:
                 self._emit(out, epoch.t_ns, "window", window_out, ranged)
             tick("window")
+            yield out
         if self._tight is not None:
             # range factors decorrelated over time as Eq. 1's constraints are
             tight_ranges = [
@@ -311,24 +323,31 @@ class Pipeline:
                 for pr, scale in zip(pair_ranges, scales, strict=True)
             ]
             tight_out = self._tight.update(epoch.t_s, odometry, constraints, tight_ranges)
+            out = []
             self._emit(out, epoch.t_ns, "tight", tight_out, ranged)
             tick("tight")
+            yield out
         if self._range_pf is not None:
             rpf_out = self._range_pf.step(epoch.t_s, odometry, pair_ranges, initial=constraints)
+            out = []
             self._emit(out, epoch.t_ns, "range_pf", rpf_out, ranged)
             tick("range_pf")
+            yield out
         if self._pf is not None:
             source = window_out if self.options.pf_input == "window" else constraints
             pf_out = self._pf.step(epoch.t_s, odometry, source if source is not None else [])
             lost = self._pf.reinitialized
             self.counters["pf_reinitializations"] += len(lost)
+            out = []
             self._emit(out, epoch.t_ns, "pf", pf_out, ranged, lost)
             tick("pf")
+            yield out
         if "odometry" in stages:
+            out = []
             self._odometry(epoch.t_ns, odometry, constraints, out)
             tick("odometry")
+            yield out
         self.counters["epochs"] += 1
-        return out
 
     def _with_covariance(self, inc: OdometryIncrement | None) -> OdometryIncrement | None:
         """The increment with the configured noise where its source gave no covariance:

@@ -18,7 +18,7 @@ about T_robot2_robot1 (robot1 in the static robot2's frame); Table II pools all 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -178,9 +178,9 @@ class _EpochRecorder:
     def __init__(self) -> None:
         self.epochs: list[Epoch] = []
 
-    def process(self, epoch: Epoch) -> list[PairEstimate]:
+    def process_stages(self, epoch: Epoch) -> Iterator[list[PairEstimate]]:
         self.epochs.append(epoch)
-        return []
+        return iter(())
 
 
 def _time_ordered(sim: SimSession) -> list[tuple[str, int, bytes]]:
