@@ -24,6 +24,7 @@ import time
 import numpy as np
 
 from runtime.batching import Epoch, OdometryIncrement, RangeBatch
+from runtime.commands.host_load import HostLoad
 from runtime.estimator.estimates import STAGES
 from runtime.estimator.pipeline import PipelineOptions, RobotNodes
 from runtime.experiments.stages import StageRunner, percentiles
@@ -114,6 +115,7 @@ def measure(
         robots, nodes, epochs + warmup, np.random.default_rng(seed), spacing_m=0.5
     )
     runner = StageRunner(fleet, options, seed=seed, clock=clock)
+    host = HostLoad()
     cpu0 = time.process_time()
     wall0 = time.perf_counter()
     for epoch in data:
@@ -133,7 +135,7 @@ def measure(
     out["cpu_over_wall"] = cpu / wall if wall > 0 else float("nan")
     out["max_rate_hz"] = 1e3 / p["mean"] if p["mean"] > 0 else float("inf")
     out["fits_50hz_one_core"] = bool(p["mean"] <= 1e3 / RATE_HZ)
-    return out
+    return out | host.report()
 
 
 def bench_pipeline(args: argparse.Namespace) -> int:

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.fake import FakeSerialDevice
+from runtime.commands.host_load import HostLoad
 from runtime.session import Session
 from sim.scenario import load_scenario
 from sim.session import simulate
@@ -67,6 +68,7 @@ def bench_replay(args: argparse.Namespace) -> int:
     sim = simulate(scenario, seed=args.seed)
     chunks = _time_ordered(sim)
     session = Session(sim.fleet_config("/dev/null"))
+    host = HostLoad()
     start = time.perf_counter()
     cpu0 = time.process_time()
     estimates = session.feed_all(chunks)
@@ -84,6 +86,7 @@ def bench_replay(args: argparse.Namespace) -> int:
         "cpu_s": cpu,
         "realtime_factor": scenario.duration_s / wall,
         "ms_per_epoch": 1e3 * wall / max(epochs, 1),
+        **host.report(),
     }
     _print(result, args.json, "realtime factor {realtime_factor:.1f} ({ms_per_epoch:.2f} ms/epoch)")
     return 0
@@ -162,7 +165,7 @@ def bench_latency(args: argparse.Namespace) -> int:
         listener = threading.Thread(target=listen, daemon=True)
         listener.start()
         time.sleep(2.0)  # let the service open its ports
-        load_start = round(os.getloadavg()[0], 2)
+        host = HostLoad()
         chunks = _time_ordered(sim)
         t_first = chunks[0][1]
         start = time.monotonic_ns()
@@ -195,8 +198,8 @@ def bench_latency(args: argparse.Namespace) -> int:
         "epochs_measured": int(lat.size),
         **_percentiles("latency_ms", lat),
         **_percentiles("pf_latency_ms", lat_pf),
-        # other processes on the CPUs stretch the pipeline's wall time: keep the load beside
-        "loadavg_1min": [load_start, round(os.getloadavg()[0], 2)],
+        # other processes and the hypervisor stretch the pipeline's wall time: keep them beside
+        **host.report(),
     }
     _print(
         result,

@@ -1,0 +1,51 @@
+"""What else the machine did while a benchmark ran: load average and the hypervisor's steal.
+
+On a virtual machine the host can hold a runnable vCPU back for other guests ("steal" in
+/proc/stat); benchmark figures taken at 30 % steal are not comparable with figures taken at
+1 %, so every ``relpose bench`` that times something reports both beside its result.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+STAT = Path("/proc/stat")
+
+
+def cpu_times(stat_text: str) -> tuple[int, ...]:
+    """The aggregate ``cpu`` line of /proc/stat: user, nice, system, idle, iowait, irq,
+    softirq, steal (jiffies; fields a kernel does not report are 0)."""
+    for line in stat_text.splitlines():
+        fields = line.split()
+        if fields and fields[0] == "cpu":
+            values = [int(v) for v in fields[1:9]]
+            return tuple(values + [0] * (8 - len(values)))
+    raise ValueError("/proc/stat: no aggregate 'cpu' line")
+
+
+def _read() -> tuple[int, ...] | None:
+    try:
+        return cpu_times(STAT.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+class HostLoad:
+    """Start at construction; :meth:`report` covers the time since."""
+
+    def __init__(self) -> None:
+        self._load0 = os.getloadavg()[0]
+        self._times0 = _read()
+
+    def report(self) -> dict[str, object]:
+        times = _read()
+        steal = None
+        if times is not None and self._times0 is not None:
+            delta = [b - a for a, b in zip(self._times0, times, strict=True)]
+            total = sum(delta)
+            steal = round(100.0 * delta[7] / total, 1) if total > 0 else None
+        return {
+            "loadavg_1min": [round(self._load0, 2), round(os.getloadavg()[0], 2)],
+            "cpu_steal_pct": steal,
+        }
