@@ -131,7 +131,8 @@ class TumOutput:
 
 
 class UdpOutput:
-    """One JSON datagram per epoch: ``{"estimates": [...]}`` to host:port (localhost default).
+    """One JSON datagram per write: ``{"estimates": [...]}`` to host:port (localhost default);
+    ``relpose run`` writes each stage of an epoch as soon as it is computed.
 
     A datagram that would exceed ``max_datagram`` bytes is split into several. The destination
     is checked and resolved once here (:func:`udp_destination`), so a send can only fail

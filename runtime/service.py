@@ -16,7 +16,7 @@ import queue
 import signal
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -317,8 +317,7 @@ class Service:
                 if deadline is not None and now >= deadline:
                     break
                 self._drain(timeout_s=0.005)
-                for batch in self.session.advance_to_stages(time.monotonic_ns()):
-                    self._emit(batch)
+                self._emit_stages(self.session.advance_to_stages(time.monotonic_ns()))
                 if self._reopen.is_set():
                     self._reopen.clear()
                     for out in self.outputs:
@@ -362,8 +361,7 @@ class Service:
             if self.recording is not None:
                 self.recording.write_chunk(device, t, data)
             before = self.session.devices[device].measurements
-            for batch in self.session.feed_stages(device, t, data):  # T̂ out before the PF
-                self._emit(batch)
+            self._emit_stages(self.session.feed_stages(device, t, data))
             if self.session.devices[device].measurements != before:
                 self.health.last_data_ns = t
             item = self._next_item()
@@ -375,6 +373,19 @@ class Service:
             return self._queue.get_nowait()
         except queue.Empty:
             return None
+
+    def _emit_stages(self, batches: Iterator[list[PairEstimate]]) -> None:
+        """Write each stage's estimates as the pipeline yields them (T̂ before the PF runs).
+
+        Should a write fail, the epochs are still run to their end before the error goes on,
+        so that the pipeline is never left between two stages.
+        """
+        try:
+            for batch in batches:
+                self._emit(batch)
+        finally:
+            for _ in batches:
+                pass
 
     def _emit(self, estimates: list[PairEstimate]) -> None:
         if not estimates:
@@ -394,15 +405,21 @@ class Service:
         if chosen:
             for out in self.outputs:
                 out.write(chosen)
-        if estimates[0].t_ns != self.health.last_epoch_t_ns:  # a batch is one stage of one epoch
-            self.health.epochs += 1
-            self.health.last_epoch_t_ns = estimates[0].t_ns
-        self.health.estimates += len(chosen)
-        self.health.last_epoch_ns = now
-        newest = self.health.last_data_ns
-        if newest is not None:
-            self.health.latencies_ms.append((now - newest) / 1e6)
-            del self.health.latencies_ms[:-1000]
+        health = self.health
+        new_epoch = estimates[0].t_ns != health.last_epoch_t_ns  # a batch: one stage, one epoch
+        if new_epoch:
+            health.epochs += 1
+            health.last_epoch_t_ns = estimates[0].t_ns
+        health.estimates += len(chosen)
+        health.last_epoch_ns = now
+        newest = health.last_data_ns
+        if newest is not None:  # per epoch: newest data to its last stage written
+            latency_ms = (now - newest) / 1e6
+            if new_epoch or not health.latencies_ms:
+                health.latencies_ms.append(latency_ms)
+                del health.latencies_ms[:-1000]
+            else:
+                health.latencies_ms[-1] = latency_ms
 
     def _degraded_robots(self, now_ns: int) -> set[str]:
         out = set()
@@ -475,8 +492,7 @@ class Service:
         for reader in self.readers.values():
             reader.stop(timeout_s=0.5)
         self._drain(timeout_s=0.0)
-        for batch in self.session.flush_stages():
-            self._emit(batch)
+        self._emit_stages(self.session.flush_stages())
         for out in self.outputs:
             out.close()
         if self.recording is not None:

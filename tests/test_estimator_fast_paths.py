@@ -16,6 +16,7 @@ from runtime.estimator.crlb import all_pairs, square_layout
 from runtime.estimator.particles import RelativeParticleFilter, weighted_pose_stats
 from runtime.estimator.range_pf import RangeParticleFilter
 from runtime.estimator.ranging import (
+    RangingOptions,
     RangingProblem,
     _solve3,
     solve_relative_pose,
@@ -171,44 +172,66 @@ def test_batched_solves_match_single_solves_with_mixed_progress():
     assert len(iterations) > 1  # the problems really stopped at different iterations
 
 
-def test_damping_ladder_takes_the_sequential_levenberg_marquardt_steps(monkeypatch):
-    """Trying λ, 10λ, 100λ, 1000λ in one batch gives the poses, iteration counts and flags of
-    the one-λ-at-a-time method (a one-rung ladder) on problems whose poor warm starts make
-    the first steps overshoot, with fewer residual evaluations."""
-    rng = np.random.default_rng(5)
-    truths = [np.array(t) for t in ([7.5, 0.5, 0.2], [8, 0, 0], [8, 0, 0], [6, 2, 1])]
-    guesses = [[7.5, 1.5, 0.5], [8.0, 1.0, 0.3], [8.0, -1.0, -0.3], [6.5, 1.2, 1.4]]
-    problems = [
-        RangingProblem(
-            NODES,
-            NODES,
-            II,
-            JJ,
-            node_ranges(t, NODES, NODES, II, JJ) + rng.normal(0, 0.1, 16),
-            0.1,
-            g,
+def _hard_problems(rng, count):
+    """Random Eq. 1 batches, many ill-conditioned: collinear or tiny layouts, gross errors,
+    far-off starts, 3-16 ranges, every loss and several tolerances and iteration limits."""
+    for _ in range(count):
+        kind = rng.integers(4)
+        nodes = NODES.copy()
+        if kind == 1:
+            nodes[:, 1] = 0.0  # collinear
+        elif kind == 2:
+            nodes *= 1e-4  # almost coincident
+        m = int(rng.integers(3, 17))
+        sel = rng.choice(16, m, replace=False)
+        ii, jj = II[sel], JJ[sel]
+        truth = np.array([rng.uniform(-20, 20), rng.uniform(-20, 20), rng.uniform(-3, 3)])
+        r = node_ranges(truth, nodes, nodes, ii, jj) + rng.normal(0, rng.choice([0.01, 2.0]), m)
+        if kind == 3:
+            r = np.abs(r * rng.uniform(0, 3, m))
+        key = (nodes.tobytes(), nodes.tobytes(), ii.astype(np.intp).tobytes(),
+               jj.astype(np.intp).tobytes())  # fmt: skip
+        batch = int(rng.integers(1, 5))
+        starts = truth + rng.normal(0, 1, (batch, 3)) * rng.choice([0.1, 3.0, 30.0], (batch, 1))
+        opt = RangingOptions(
+            loss=("huber", "cauchy", "linear")[rng.integers(3)],
+            max_iterations=int(rng.choice([1, 2, 5, 50])),
+            step_tolerance=float(rng.choice([1e-3, 1e-9, 0.0])),
         )
-        for t, g in zip(truths, guesses, strict=True)
-    ]
-    evaluations = []
+        yield [ranging_module._Problem(key, r, np.full(m, 10.0))] * batch, starts, opt
+
+
+def test_damping_ladder_takes_the_sequential_levenberg_marquardt_steps(monkeypatch):
+    """Trying λ, 10λ, 100λ, 1000λ in one batch gives bit for bit the poses, iteration counts
+    and convergence of the one-λ-at-a-time method (a ladder of one rung), also on
+    ill-conditioned problems where λ climbs to its 1e12 limit, with fewer residual
+    evaluations."""
+    evaluations = [0]
     residuals = ranging_module._Batch.residuals
 
     def counted(self, poses):
-        evaluations[-1] += 1
+        evaluations[0] += 1
         return residuals(self, poses)
 
     monkeypatch.setattr(ranging_module._Batch, "residuals", counted)
-    evaluations.append(0)
-    ladder = [solve_relative_poses([p])[0] for p in problems]
-    monkeypatch.setattr(ranging_module, "_LADDER", np.array([1.0]))
-    evaluations.append(0)
-    sequential = [solve_relative_poses([p])[0] for p in problems]
-    for a, b in zip(ladder, sequential, strict=True):
-        assert a.flags == b.flags
-        assert a.iterations == b.iterations
-        np.testing.assert_allclose(a.pose, b.pose, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-12, atol=0)
-    assert evaluations[0] < evaluations[1]  # the rejected steps cost no extra evaluations
+    lm = ranging_module._levenberg_marquardt
+    cases = list(_hard_problems(np.random.default_rng(5), 300))
+    with np.errstate(all="ignore"):
+        ladder = [lm(problems, starts, opt) for problems, starts, opt in cases]
+        with_ladder, evaluations[0] = evaluations[0], 0
+        monkeypatch.setattr(ranging_module, "_RUNGS", 1)
+        sequential = [lm(problems, starts, opt) for problems, starts, opt in cases]
+    for fits_a, fits_b in zip(ladder, sequential, strict=True):
+        for a, b in zip(fits_a, fits_b, strict=True):
+            assert np.array_equal(a.pose, b.pose, equal_nan=True)
+            assert (a.iterations, a.converged) == (b.iterations, b.converged)
+            assert np.array_equal(a.info, b.info, equal_nan=True)
+    assert with_ladder < 0.8 * evaluations[0]  # the rejected steps cost no extra evaluations
+
+
+def test_max_iterations_must_allow_a_step():
+    with pytest.raises(ValueError, match="max_iterations"):
+        RangingOptions(max_iterations=0)
 
 
 def test_node_geometry_cache_follows_changed_node_positions():

@@ -13,6 +13,7 @@ STAT = "cpu  100 0 50 800 10 0 5 35 0 0\ncpu0 50 0 25 400 5 0 2 18 0 0\nintr 1 2
 def test_cpu_times_read_the_aggregate_line():
     assert cpu_times(STAT) == (100, 0, 50, 800, 10, 0, 5, 35)
     assert cpu_times("cpu  1 2 3 4\n") == (1, 2, 3, 4, 0, 0, 0, 0)  # old kernels: no steal
+    assert cpu_times(STAT, cpu=0) == (50, 0, 25, 400, 5, 0, 2, 18)
     with pytest.raises(ValueError, match="cpu"):
         cpu_times("cpu0 1 2 3 4\n")
 

@@ -1,9 +1,13 @@
-"""The service's output writers from the config: the UDP datagram goes out before any file."""
+"""The service's output writers from the config: the UDP datagram goes out before any file;
+each stage is written as it comes, and a failing write never leaves an epoch half run."""
 
 from __future__ import annotations
 
+import pytest
+
+from runtime.estimator.estimates import PairEstimate
 from runtime.outputs import CsvOutput, JsonLinesOutput, TumOutput, UdpOutput
-from runtime.service import build_outputs
+from runtime.service import Service, build_outputs
 from tests.fleet_fixtures import fleet_config
 
 
@@ -22,3 +26,48 @@ def test_udp_is_written_before_the_files(tmp_path):
     finally:
         for out in outputs:
             out.close()
+
+
+class _Recorder:
+    def __init__(self, fail_at: int | None = None) -> None:
+        self.written: list[list[PairEstimate]] = []
+        self.fail_at = fail_at
+
+    def write(self, estimates):
+        if len(self.written) == self.fail_at:
+            raise OSError("disk full")
+        self.written.append(list(estimates))
+
+    def reopen(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def _estimate(t_ns: int, stage: str) -> PairEstimate:
+    return PairEstimate(t_ns, "a", "b", stage, 1.0, 0.0, 0.0, (0.0,) * 9)
+
+
+def _stages(log: list[str], t_ns: int):
+    for stage in ("ranging", "window", "pf"):
+        log.append(f"{stage} computed")
+        yield [_estimate(t_ns, stage)]
+    log.append("epoch done")
+
+
+def test_each_stage_is_written_before_the_next_runs_and_epochs_count_once():
+    out = _Recorder()
+    service = Service(fleet_config(), outputs=[out], output_stages=["window", "pf"])
+    log: list[str] = []
+    service._emit_stages(_stages(log, 20_000_000))
+    service._emit_stages(_stages(log, 40_000_000))
+    assert [[e.stage for e in batch] for batch in out.written] == [["window"], ["pf"]] * 2
+    assert log.count("epoch done") == 2
+    assert service.health.epochs == 2
+
+
+def test_a_failing_write_still_runs_the_epoch_to_its_end():
+    service = Service(fleet_config(), outputs=[_Recorder(fail_at=0)])
+    log: list[str] = []
+    with pytest.raises(OSError, match="disk full"):
+        service._emit_stages(_stages(log, 20_000_000))
+    assert log == ["ranging computed", "window computed", "pf computed", "epoch done"]

@@ -109,13 +109,15 @@ def measure(
     warmup: int,
     seed: int,
     clock: str = "cpu",
+    cpu: int | None = None,
 ) -> dict:
-    """Per-stage and total per-epoch ms (p50, p99, mean) over ``epochs`` after ``warmup``."""
+    """Per-stage and total per-epoch ms (p50, p99, mean) over ``epochs`` after ``warmup``;
+    the steal of CPU ``cpu`` (the pinned one) beside them."""
     fleet, data = synthetic_epochs(
         robots, nodes, epochs + warmup, np.random.default_rng(seed), spacing_m=0.5
     )
     runner = StageRunner(fleet, options, seed=seed, clock=clock)
-    host = HostLoad()
+    host = HostLoad(cpu)
     cpu0 = time.process_time()
     wall0 = time.perf_counter()
     for epoch in data:
@@ -155,11 +157,13 @@ def bench_pipeline(args: argparse.Namespace) -> int:
         "clock": args.clock,
     }
     result |= measure(
-        args.robots, args.nodes, options, args.epochs, args.warmup, args.seed, args.clock
+        args.robots, args.nodes, options, args.epochs, args.warmup, args.seed, args.clock, cpu
     )
     if args.scaling:
         result["scaling"] = [
-            measure(n, args.nodes, options, args.scaling_epochs, args.warmup, args.seed, args.clock)
+            measure(
+                n, args.nodes, options, args.scaling_epochs, args.warmup, args.seed, args.clock, cpu
+            )
             for n in range(2, 11)
         ]
         result["ten_robots_fit_50hz_one_core"] = result["scaling"][-1]["fits_50hz_one_core"]

@@ -29,6 +29,7 @@ import numpy as np
 
 from drivers.fake import FakeSerialDevice
 from runtime.commands.host_load import HostLoad
+from runtime.experiments.stages import percentiles
 from runtime.session import Session
 from sim.scenario import load_scenario
 from sim.session import simulate
@@ -201,23 +202,19 @@ def bench_latency(args: argparse.Namespace) -> int:
         # other processes and the hypervisor stretch the pipeline's wall time: keep them beside
         **host.report(),
     }
+    text = {k: "n/a" if v is None else f"{v:.2f}" for k, v in result.items() if "latency" in k}
     _print(
-        result,
+        result if args.json else result | text,
         args.json,
-        "latency p50 {latency_ms_p50:.2f} ms, p99 {latency_ms_p99:.2f} ms (window); "
-        "pf p50 {pf_latency_ms_p50:.2f} ms, p99 {pf_latency_ms_p99:.2f} ms",
+        "latency p50 {latency_ms_p50} ms, p99 {latency_ms_p99} ms (window); "
+        "pf p50 {pf_latency_ms_p50} ms, p99 {pf_latency_ms_p99} ms",
     )
     return 0 if lat.size else 1
 
 
 def _percentiles(prefix: str, lat: np.ndarray) -> dict[str, float | None]:
-    if not lat.size:
-        return {f"{prefix}_{k}": None for k in ("p50", "p99", "max")}
-    return {
-        f"{prefix}_p50": float(np.percentile(lat, 50)),
-        f"{prefix}_p99": float(np.percentile(lat, 99)),
-        f"{prefix}_max": float(lat.max()),
-    }
+    p = percentiles(lat) if lat.size else dict.fromkeys(("p50", "p99", "max"))
+    return {f"{prefix}_{k}": p[k] for k in ("p50", "p99", "max")}
 
 
 def sim_period_ns(scenario) -> int:

@@ -13,33 +13,35 @@ from pathlib import Path
 STAT = Path("/proc/stat")
 
 
-def cpu_times(stat_text: str) -> tuple[int, ...]:
-    """The aggregate ``cpu`` line of /proc/stat: user, nice, system, idle, iowait, irq,
-    softirq, steal (jiffies; fields a kernel does not report are 0)."""
+def cpu_times(stat_text: str, cpu: int | None = None) -> tuple[int, ...]:
+    """The ``cpu`` line of /proc/stat (all CPUs), or ``cpuN``: user, nice, system, idle,
+    iowait, irq, softirq, steal (jiffies; fields a kernel does not report are 0)."""
+    name = "cpu" if cpu is None else f"cpu{cpu}"
     for line in stat_text.splitlines():
         fields = line.split()
-        if fields and fields[0] == "cpu":
+        if fields and fields[0] == name:
             values = [int(v) for v in fields[1:9]]
             return tuple(values + [0] * (8 - len(values)))
-    raise ValueError("/proc/stat: no aggregate 'cpu' line")
-
-
-def _read() -> tuple[int, ...] | None:
-    try:
-        return cpu_times(STAT.read_text())
-    except (OSError, ValueError):
-        return None
+    raise ValueError(f"/proc/stat: no {name!r} line")
 
 
 class HostLoad:
-    """Start at construction; :meth:`report` covers the time since."""
+    """Start at construction; :meth:`report` covers the time since. ``cpu``: the steal of
+    that CPU only (a benchmark pinned to it), else of the whole machine."""
 
-    def __init__(self) -> None:
+    def __init__(self, cpu: int | None = None) -> None:
+        self._cpu = cpu
         self._load0 = os.getloadavg()[0]
-        self._times0 = _read()
+        self._times0 = self._read()
+
+    def _read(self) -> tuple[int, ...] | None:
+        try:
+            return cpu_times(STAT.read_text(), self._cpu)
+        except (OSError, ValueError):
+            return None
 
     def report(self) -> dict[str, object]:
-        times = _read()
+        times = self._read()
         steal = None
         if times is not None and self._times0 is not None:
             delta = [b - a for a, b in zip(self._times0, times, strict=True)]

@@ -305,6 +305,7 @@ class Pipeline:
         constraints, pair_ranges, scales, ranged = self._ranging(epoch, odometry, out)
         tick("ranging")
         yield out
+        tick(None)  # the consumer's time is no stage's
         window_out = None
         if self._window is not None:
             window_out = self._window.update(epoch.t_s, odometry, constraints)
@@ -316,6 +317,7 @@ class Pipeline:
                 self._emit(out, epoch.t_ns, "window", window_out, ranged)
             tick("window")
             yield out
+            tick(None)  # the consumer's time is no stage's
         if self._tight is not None:
             # range factors decorrelated over time as Eq. 1's constraints are
             tight_ranges = [
@@ -327,12 +329,14 @@ class Pipeline:
             self._emit(out, epoch.t_ns, "tight", tight_out, ranged)
             tick("tight")
             yield out
+            tick(None)  # the consumer's time is no stage's
         if self._range_pf is not None:
             rpf_out = self._range_pf.step(epoch.t_s, odometry, pair_ranges, initial=constraints)
             out = []
             self._emit(out, epoch.t_ns, "range_pf", rpf_out, ranged)
             tick("range_pf")
             yield out
+            tick(None)  # the consumer's time is no stage's
         if self._pf is not None:
             source = window_out if self.options.pf_input == "window" else constraints
             pf_out = self._pf.step(epoch.t_s, odometry, source if source is not None else [])
@@ -342,11 +346,13 @@ class Pipeline:
             self._emit(out, epoch.t_ns, "pf", pf_out, ranged, lost)
             tick("pf")
             yield out
+            tick(None)  # the consumer's time is no stage's
         if "odometry" in stages:
             out = []
             self._odometry(epoch.t_ns, odometry, constraints, out)
             tick("odometry")
             yield out
+            tick(None)  # the consumer's time is no stage's
         self.counters["epochs"] += 1
 
     def _with_covariance(self, inc: OdometryIncrement | None) -> OdometryIncrement | None:
@@ -367,17 +373,19 @@ class Pipeline:
             sigma = sigma + np.array([rel_t * step_m, rel_t * step_m, rel_theta * abs(dtheta)])
         return replace(inc, covariance=np.diag(np.maximum(sigma, 1e-6) ** 2))
 
-    def _tick(self) -> Callable[[str], None]:
-        """A stage timer (no-op without a clock)."""
+    def _tick(self) -> Callable[[str | None], None]:
+        """A stage timer (no-op without a clock): ``tick(stage)`` records the time since the
+        last tick, ``tick(None)`` restarts it without recording."""
         self.stage_ms = {}
         if self.clock is None:
             return lambda stage: None
         clock = self.clock
         last = [clock()]
 
-        def tick(stage: str) -> None:
+        def tick(stage: str | None) -> None:
             now = clock()
-            self.stage_ms[stage] = (now - last[0]) * 1e-6
+            if stage is not None:
+                self.stage_ms[stage] = (now - last[0]) * 1e-6
             last[0] = now
 
         return tick

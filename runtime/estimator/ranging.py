@@ -73,6 +73,8 @@ class RangingOptions:
             )
         if not self.correlation_length_m > 0.0:
             raise ValueError(f"correlation_length_m must be > 0, got {self.correlation_length_m}")
+        if self.max_iterations < 1:
+            raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
 
     grid_bearings: int = 32
     grid_headings: int = 32
@@ -252,8 +254,17 @@ class _Fit:
 # Marquardt would try one after the other after rejected steps. One batched evaluation of the
 # candidates costs about what one costs (numpy call overhead dominates at this size), and the
 # first accepted candidate is the step the sequential method would take.
-_LADDER = 10.0 ** np.arange(4)
+_RUNGS = 4
 _MAX_LAMBDA = 1e12
+
+
+def _ladder(lam: float) -> list[float]:
+    """λ and its successors by repeated ×10, the very floats sequential LM reaches (λ·100 is
+    not always λ·10·10), up to the ``_MAX_LAMBDA`` at which it stops."""
+    out = [lam]
+    while len(out) < _RUNGS and out[-1] * 10.0 <= _MAX_LAMBDA:
+        out.append(out[-1] * 10.0)
+    return out
 
 
 def _levenberg_marquardt(
@@ -262,8 +273,8 @@ def _levenberg_marquardt(
     """Minimize Σρ(u) of Eq. 1 for P problems at once, from poses0 (P, 3), by IRLS-weighted
     Levenberg-Marquardt with a damping factor per problem.
 
-    Each iteration solves the damped system for the :data:`_LADDER` of damping factors and
-    evaluates every candidate in one batch; a problem takes its first candidate that lowers
+    Each iteration solves the damped system for the ladder of damping factors (:func:`_ladder`)
+    and evaluates every candidate in one batch; a problem takes its first candidate that lowers
     the cost (λ then drops tenfold), or raises λ past the whole ladder when none does, so it
     follows the sequential method's steps with fewer numpy calls. Residuals, Jacobians and
     steps are batched numpy; the per-problem accept/reject and stopping logic runs on Python
@@ -271,8 +282,8 @@ def _levenberg_marquardt(
     """
     loss, k = opt.loss, opt.loss_scale
     batch = _Batch(problems)
-    ladder_batch = _Batch([p for p in problems for _ in _LADDER])
-    rungs = _LADDER.size
+    rungs = _RUNGS
+    ladder_batch = _Batch([p for p in problems for _ in range(rungs)])
     pose = np.array(poses0, dtype=float).reshape(-1, 3)
     n = pose.shape[0]
     u, jac = batch.residuals(pose)
@@ -283,8 +294,11 @@ def _levenberg_marquardt(
     converged = [False] * n
     active = [True] * n
     while any(active):
-        lams = (np.array(lam)[:, None] * _LADDER).ravel()
-        step, ok_rows = _solve3(np.repeat(h, rungs, axis=0), np.repeat(g, rungs, axis=0), lams)
+        ladders = [_ladder(v) for v in lam]
+        lams = [v for ladder in ladders for v in ladder + [ladder[-1]] * (rungs - len(ladder))]
+        step, ok_rows = _solve3(
+            np.repeat(h, rungs, axis=0), np.repeat(g, rungs, axis=0), np.array(lams)
+        )
         cand = np.repeat(pose, rungs, axis=0) + step
         u_new, jac_new = ladder_batch.residuals(cand)
         cost_new = _rho(u_new, loss, k).sum(axis=1)
@@ -294,11 +308,9 @@ def _levenberg_marquardt(
         for row in range(n):
             if not active[row]:
                 continue
-            base, lam_row = row * rungs, lam[row]
-            for j in range(rungs):
+            base, ladder = row * rungs, ladders[row]
+            for j in range(len(ladder)):
                 c = base + j
-                if lam_row * _LADDER[j] > _MAX_LAMBDA:
-                    break
                 if ok_rows[c] and new[c] <= old[row]:
                     chosen[row] = c
                     break
@@ -308,11 +320,10 @@ def _levenberg_marquardt(
                 lam[row] = max(lams[c] * 0.1, 1e-9)
                 stop = small[c] or old[row] - new[c] <= 1e-8 * new[c]
                 converged[row] = converged[row] or stop
-            else:
-                tried = [j for j in range(rungs) if lam_row * _LADDER[j] <= _MAX_LAMBDA]
-                lam[row] = lam_row * 10.0 ** len(tried)
+            else:  # every rung rejected: λ goes past the last one, as after as many rejections
+                lam[row] = ladder[-1] * 10.0
                 stop = lam[row] > _MAX_LAMBDA
-                converged[row] = converged[row] or (stop and ok_rows[base + tried[-1]])
+                converged[row] = converged[row] or (stop and ok_rows[base + len(ladder) - 1])
             active[row] = not (stop or iterations[row] >= opt.max_iterations)
         sel = [row for row in range(n) if chosen[row] >= 0]
         if sel:
