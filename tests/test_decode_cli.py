@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -199,14 +200,20 @@ def test_decode_from_a_port_stops_cleanly_on_sigterm() -> None:
             stderr=subprocess.PIPE,
             text=True,
         )
+        first = ""  # its first decoded line: the port is open and SIGTERM handled
         try:
-            for k in range(100):
+            deadline, k = time.monotonic() + 60.0, 0
+            while time.monotonic() < deadline and not (first and k >= 100):
                 dev.write(dr_frame(k))
+                k += 1
                 time.sleep(0.02)
+                if not first and select.select([proc.stdout], [], [], 0)[0]:
+                    first = proc.stdout.readline()
             proc.send_signal(signal.SIGTERM)
             out, err = proc.communicate(timeout=30)
         finally:
             proc.kill()
+    assert first, "no frame decoded within 60 s"
     assert proc.returncode == 0, err
-    assert len(out.splitlines()) >= 10
+    assert len([first, *out.splitlines()]) >= 10
     assert "relpose decode: " in err and "frames_total=" in err and "opens=1" in err
