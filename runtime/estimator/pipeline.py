@@ -297,15 +297,22 @@ class Pipeline:
         The epoch is complete once the generator is exhausted; the next epoch must not start
         before that.
         """
+        tick = self._tick()
+        for batch in self._stages(epoch, tick):
+            yield batch
+            tick(None)  # the consumer's time between stages is no stage's
+        self.counters["epochs"] += 1
+
+    def _stages(
+        self, epoch: Epoch, tick: Callable[[str | None], None]
+    ) -> Iterator[list[PairEstimate]]:
         stages = self.options.stages
         out: list[PairEstimate] = []
         odometry = {r: self._with_covariance(epoch.odometry.get(r)) for r in self.robots}
-        tick = self._tick()
 
         constraints, pair_ranges, scales, ranged = self._ranging(epoch, odometry, out)
         tick("ranging")
         yield out
-        tick(None)  # the consumer's time is no stage's
         window_out = None
         if self._window is not None:
             window_out = self._window.update(epoch.t_s, odometry, constraints)
@@ -317,7 +324,6 @@ class Pipeline:
                 self._emit(out, epoch.t_ns, "window", window_out, ranged)
             tick("window")
             yield out
-            tick(None)  # the consumer's time is no stage's
         if self._tight is not None:
             # range factors decorrelated over time as Eq. 1's constraints are
             tight_ranges = [
@@ -329,14 +335,12 @@ class Pipeline:
             self._emit(out, epoch.t_ns, "tight", tight_out, ranged)
             tick("tight")
             yield out
-            tick(None)  # the consumer's time is no stage's
         if self._range_pf is not None:
             rpf_out = self._range_pf.step(epoch.t_s, odometry, pair_ranges, initial=constraints)
             out = []
             self._emit(out, epoch.t_ns, "range_pf", rpf_out, ranged)
             tick("range_pf")
             yield out
-            tick(None)  # the consumer's time is no stage's
         if self._pf is not None:
             source = window_out if self.options.pf_input == "window" else constraints
             pf_out = self._pf.step(epoch.t_s, odometry, source if source is not None else [])
@@ -346,14 +350,11 @@ class Pipeline:
             self._emit(out, epoch.t_ns, "pf", pf_out, ranged, lost)
             tick("pf")
             yield out
-            tick(None)  # the consumer's time is no stage's
         if "odometry" in stages:
             out = []
             self._odometry(epoch.t_ns, odometry, constraints, out)
             tick("odometry")
             yield out
-            tick(None)  # the consumer's time is no stage's
-        self.counters["epochs"] += 1
 
     def _with_covariance(self, inc: OdometryIncrement | None) -> OdometryIncrement | None:
         """The increment with the configured noise where its source gave no covariance:
