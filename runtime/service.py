@@ -391,18 +391,18 @@ class Service:
         if not estimates:
             return
         now = time.monotonic_ns()
-        degraded = self._degraded_robots(now)
-        if degraded:
-            estimates = [
-                _degrade(e) if e.robot_i in degraded or e.robot_j in degraded else e
-                for e in estimates
-            ]
         chosen = (
             estimates
             if self.output_stages is None
             else [e for e in estimates if e.stage in self.output_stages]
         )
-        if chosen:
+        if chosen:  # a stage that is not published costs no health check
+            degraded = self._degraded_robots(now)
+            if degraded:
+                chosen = [
+                    _degrade(e) if e.robot_i in degraded or e.robot_j in degraded else e
+                    for e in chosen
+                ]
             for out in self.outputs:
                 out.write(chosen)
         health = self.health
