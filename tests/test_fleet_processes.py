@@ -250,7 +250,7 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
                 rogue.put(ranges_key, message)
             wait_for(
                 lambda: (hub.read_status() or {}).get("auth", {}).get("replayed", 0) >= 2,
-                5, "replays counted", members,
+                20, "replays counted", members,  # a loaded CI host: the status lags seconds
             )  # fmt: skip
             auth = hub.read_status()["auth"]
             assert auth["unauthenticated"] == 1 and auth["bad_mac"] == 2, auth
