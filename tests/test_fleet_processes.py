@@ -136,7 +136,10 @@ def wait_for(predicate, timeout_s: float, what: str, members: list[Member]) -> N
             if m.proc is not None and m.proc.poll() is not None:
                 raise AssertionError(f"{m.robot} exited early:\n{m.log.read_text()[-3000:]}")
         time.sleep(0.1)
-    logs = "\n".join(f"--- {m.robot}\n{m.log.read_text()[-1500:]}" for m in members)
+    logs = "\n".join(
+        f"--- {m.robot} status {str(m.read_status())[:800]}\n{m.log.read_text()[-1500:]}"
+        for m in members
+    )
     raise AssertionError(f"timed out waiting for {what}\n{logs}")
 
 
@@ -232,17 +235,23 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
     hub, r2, r3 = members
     ranges_key = measurement_key(FLEET, "robot2", "ranges")
     captured: list[bytes] = []
-    rogue = zenoh.open(zenoh_config([], [f"tcp/127.0.0.1:{m.port}" for m in members]))
-    sub = rogue.declare_subscriber(ranges_key, lambda s: captured.append(s.payload.to_bytes()))
+    rogue, sub = None, None
     try:
         with LiveSimulation(session, device_dir) as live:
             for m in members:
                 m.start(key)
             wait_for(lambda: connected(members, 2), 30, "three members connected", members)
+            # the rogue joins once the members listen, and must link to each of them directly
+            # (peers do not forward): a put that reached only robot2 would never be counted
+            rogue = zenoh.open(zenoh_config([], [f"tcp/127.0.0.1:{m.port}" for m in members]))
+            sub = rogue.declare_subscriber(
+                ranges_key, lambda s: captured.append(s.payload.to_bytes())
+            )
+            wait_for(lambda: len(list(rogue.info.peers_zid())) >= 3, 20, "rogue linked", members)
             live.start()
             wait_for(lambda: len(captured) > 10, 10, "robot2 traffic", members)
             # unauthenticated, wrong key, tampered, replayed: all on robot2's ranges key
-            genuine = captured[5]
+            genuine = captured[-1]  # the freshest, well inside the verifier's 5 s window
             tampered = bytearray(genuine)
             tampered[-40] ^= 0x01  # a payload byte
             forged = Signer(b"not the fleet key, 32 bytes long", "robot2").seal(ranges_key, genuine)
@@ -290,8 +299,10 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
             time.sleep(1.5)
             end_s = time.time()
     finally:
-        sub.undeclare()
-        rogue.close()
+        if sub is not None:
+            sub.undeclare()
+        if rogue is not None:
+            rogue.close()
         for m in members:
             m.stop()
     rows = hub.estimates()
