@@ -1,4 +1,4 @@
-"""``relpose calibrate record|solve|check``: node offsets C_i^k and per-node range biases."""
+"""``relpose calibrate record|solve|murp|check|...``: node offsets C_i^k and range biases."""
 
 from __future__ import annotations
 
@@ -56,7 +56,11 @@ from calibration.solve import (
 from drivers.recording import RecordingError, RecordingReader
 from runtime.commands.replay import out_dir_error, out_file_error
 from runtime.config import ConfigError, FleetConfig, load_fleet_config, parse_fleet_config
-from runtime.datasets.murp import MurpFormatError
+from runtime.datasets.murp import MurpFormatError, load_trial, write_trial_recording
+
+# MURP's calibration trials (README: static, rotating, varying distance, circles, patterns);
+# 13-15 are the test trials.
+MURP_CALIBRATION_TRIALS = tuple(range(1, 13))
 
 
 def _config(reader: RecordingReader, path: str | None) -> FleetConfig:
@@ -571,6 +575,40 @@ def _robot_pairs(
     return out
 
 
+def _murp(args: argparse.Namespace) -> int:
+    """Convert MURP trials into ``OUT/trials/NN/`` and run ``calibrate solve`` on them with the
+    recipe of docs/results.md (free per-agent layout, per-node biases, the pair correction)."""
+    problem_out = out_dir_error(args.out)
+    if problem_out:
+        print(f"error: {problem_out}", file=sys.stderr)
+        return 2
+    try:
+        trials = [int(t) for t in args.trials.split(",")]
+    except ValueError:
+        print(f"error: --trials {args.trials!r}: expected comma-separated numbers", file=sys.stderr)
+        return 2
+    recordings = []
+    for number in trials:
+        try:
+            trial = load_trial(args.dir, number)
+            rec, _ = write_trial_recording(trial, Path(args.out) / "trials" / f"{number:02d}")
+        except MurpFormatError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        except OSError as exc:
+            print(f"error: writing under {args.out}: {exc}", file=sys.stderr)
+            return 2
+        print(f"trial {number:02d}: {trial.n_windows} windows -> {rec}")
+        recordings.append(str(rec))
+    argv = [*recordings, "--out", args.out, "--loss", args.loss]
+    if args.pair != "none":
+        argv.append(f"--per-pair-{args.pair}")
+    solve = argparse.ArgumentParser(prog="relpose calibrate solve")
+    add_solve_arguments(solve)
+    print(f"solve {' '.join(argv[len(recordings) :])} on the {len(recordings)} recordings")
+    return _solve(solve.parse_args(argv))
+
+
 def _facing_prior(args: argparse.Namespace) -> int:
     problem_out = out_file_error(args.out)
     if problem_out:
@@ -663,21 +701,8 @@ def _record(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``relpose calibrate record|solve|check``."""
-    cal = subparsers.add_parser("calibrate", help="node offsets and range biases: record, solve")
-    sub = cal.add_subparsers(dest="calibrate_command", metavar="ACTION", required=True)
-
-    rec = sub.add_parser("record", help="capture a calibration session with operator prompts")
-    rec.add_argument("--config", required=True, help="fleet YAML (the ports to record)")
-    rec.add_argument("--out", required=True, help="recording to write (.mcap)")
-    rec.add_argument("--segments", type=int, default=6, help="number of static poses")
-    rec.add_argument("--segment-s", type=float, default=10.0, help="seconds per segment")
-    rec.add_argument("--prompt", default=DEFAULT_PROMPT, help="prompt ({index}, {count})")
-    rec.add_argument("--poses", help="YAML list, per segment {robot: [x, y, theta]} (world)")
-    rec.set_defaults(func=_record)
-
-    sol = sub.add_parser("solve", help="estimate offsets and biases, write one YAML per robot")
+def add_solve_arguments(sol: argparse.ArgumentParser) -> None:
+    """The arguments of ``relpose calibrate solve`` (also parsed by ``calibrate murp``)."""
     sol.add_argument("recordings", nargs="+", help="calibration recording(s) (.mcap)")
     sol.add_argument("--config", help="fleet YAML (default: the one in the first recording)")
     sol.add_argument("--out", required=True, help="folder for <robot>.yaml and residuals.csv")
@@ -745,6 +770,43 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "the layout; the other pairs, without one, fix the radius",
     )
     sol.set_defaults(func=_solve)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``relpose calibrate record|solve|check``."""
+    cal = subparsers.add_parser("calibrate", help="node offsets and range biases: record, solve")
+    sub = cal.add_subparsers(dest="calibrate_command", metavar="ACTION", required=True)
+
+    rec = sub.add_parser("record", help="capture a calibration session with operator prompts")
+    rec.add_argument("--config", required=True, help="fleet YAML (the ports to record)")
+    rec.add_argument("--out", required=True, help="recording to write (.mcap)")
+    rec.add_argument("--segments", type=int, default=6, help="number of static poses")
+    rec.add_argument("--segment-s", type=float, default=10.0, help="seconds per segment")
+    rec.add_argument("--prompt", default=DEFAULT_PROMPT, help="prompt ({index}, {count})")
+    rec.add_argument("--poses", help="YAML list, per segment {robot: [x, y, theta]} (world)")
+    rec.set_defaults(func=_record)
+
+    sol = sub.add_parser("solve", help="estimate offsets and biases, write one YAML per robot")
+    add_solve_arguments(sol)
+
+    mrp = sub.add_parser(
+        "murp", help="MURP: convert the calibration trials and solve them (the documented recipe)"
+    )
+    mrp.add_argument("dir", help="folder holding the MURP NN/ trial folders")
+    mrp.add_argument("--out", required=True, help="folder for <robot>.yaml, residuals.csv, trials/")
+    mrp.add_argument(
+        "--trials",
+        default=",".join(str(t) for t in MURP_CALIBRATION_TRIALS),
+        help="comma-separated trial numbers (default: the calibration trials 1-12)",
+    )
+    mrp.add_argument("--loss", default="cauchy", help="scipy least_squares loss")
+    mrp.add_argument(
+        "--pair",
+        choices=("affine", "offset", "none"),
+        default="affine",
+        help="per-robot-pair range correction (solve --per-pair-affine / --per-pair-offset)",
+    )
+    mrp.set_defaults(func=_murp)
 
     fac = sub.add_parser(
         "facing-prior", help="facing-bias coefficients per robot pair from MURP mocap truth"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from calibration.files import CalibrationError
 from runtime.commands.replay import out_dir_error
 from runtime.datasets.murp import MurpFormatError, load_trial, write_trial_recording
 
@@ -16,14 +17,16 @@ def _murp(args: argparse.Namespace) -> int:
         return 2
     try:
         trial = load_trial(args.dir, args.trial)
-        rec, fleet = write_trial_recording(trial, args.out, args.device_dir)
-    except MurpFormatError as exc:
+        rec, fleet = write_trial_recording(trial, args.out, args.device_dir, args.calibration)
+    except (MurpFormatError, CalibrationError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:
         print(f"error: writing under {args.out}: {exc}", file=sys.stderr)
         return 2
     print(f"trial {trial.trial:02d}: {trial.n_windows} windows -> {rec}, {fleet}")
+    if args.calibration:
+        print(f"calibration: {args.calibration}/<robot>.yaml copied to {args.out}/calibration/")
     return 0
 
 
@@ -37,5 +40,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     murp.add_argument("--out", required=True, help="output folder")
     murp.add_argument(
         "--device-dir", default=None, help="device URLs in fleet.yaml (default OUTDIR/dev)"
+    )
+    murp.add_argument(
+        "--calibration",
+        metavar="CALDIR",
+        help="reference CALDIR/<robot>.yaml (e.g. from `relpose calibrate murp`), copied to "
+        "OUTDIR/calibration/",
     )
     murp.set_defaults(func=_murp)

@@ -14,13 +14,16 @@ turns a trial into a relpose recording and fleet config through the drivers' enc
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from calibration.files import CalibrationError, apply_calibration, load_calibration
 from drivers.linktrack import encode_node_frame2
 from drivers.recording import RecordingWriter
 from drivers.serial_odometry import encode_pose_sentence
@@ -345,8 +348,37 @@ def node_frames(trial: MurpTrial, k: int) -> dict[int, bytes]:
     return out
 
 
+def with_calibration(
+    config: FleetConfig, calibration_dir: str | Path, out_dir: Path
+) -> FleetConfig:
+    """The config with every robot referencing ``calibration/<robot>.yaml`` under ``out_dir``,
+    copied there from ``calibration_dir`` (``relpose calibrate murp`` or ``calibrate solve``
+    output) after checking that each file is for that robot and its node ids.
+
+    Raises :class:`calibration.files.CalibrationError` naming the file that is missing, is
+    malformed or belongs to other hardware.
+    """
+    source = Path(calibration_dir)
+    target = out_dir / "calibration"
+    robots = {}
+    for rid, robot in config.robots.items():
+        path = source / f"{rid}.yaml"
+        cal = load_calibration(path)  # raises, naming the file
+        try:
+            apply_calibration(robot, cal)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{path}: {exc}") from None
+        target.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(path, target / path.name)
+        robots[rid] = dataclasses.replace(robot, calibration=Path("calibration") / path.name)
+    return dataclasses.replace(config, robots=robots)
+
+
 def write_trial_recording(
-    trial: MurpTrial, out_dir: str | Path, device_dir: str | Path | None = None
+    trial: MurpTrial,
+    out_dir: str | Path,
+    device_dir: str | Path | None = None,
+    calibration_dir: str | Path | None = None,
 ) -> tuple[Path, Path]:
     """Write ``out_dir/recording.mcap`` and ``out_dir/fleet.yaml`` for a MURP trial.
 
@@ -354,12 +386,20 @@ def write_trial_recording(
     one ``$ODPOS`` pose sentence per agent with the odometry synthesized by the README model
     (:func:`synthesize_odometry`, integrated from the origin), and ground truth on
     ``/truth/<agent>`` ({"x", "y", "theta", "z"}, world frame). Returns both paths.
+
+    With ``calibration_dir`` the fleet config (in ``fleet.yaml`` and embedded in the
+    recording) references copies of its ``<robot>.yaml`` files in ``out_dir/calibration/``,
+    relative to the folder, so replays apply the calibrated offsets and range biases.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     device_dir = Path(device_dir) if device_dir is not None else (out_dir / "dev").absolute()
     config = fleet_config(trial, device_dir)
+    if calibration_dir is not None:
+        config = with_calibration(config, calibration_dir, out_dir)
     header = f"# relpose fleet config written by `relpose dataset murp`, trial {trial.trial:02d}\n"
+    if calibration_dir is not None:
+        header += "# node offsets: the README layout, replaced by each robot's calibration file\n"
     text = header + config.to_yaml()
     fleet_path = out_dir / "fleet.yaml"
     fleet_path.write_text(text, encoding="utf-8")
