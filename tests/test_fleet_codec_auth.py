@@ -32,13 +32,13 @@ KEY = bytes(range(32))
 KE = "relpose/f/r1/ranges"
 
 
-def test_ranges_round_trip_float32():
+def test_ranges_round_trip_with_float64_ranges():
     samples = [
         RangeSample(3, 7, 4.123456789, -81.5, -79.25, 1234, None, 1_797_000_000_123_456_789),
         RangeSample(3, 8, 0.5, -90.0, -88.0, None, 4_000_000_000, 5),
     ]
     data = encode_ranges("robot1-uwb3", samples)
-    assert len(data) == 2 + 1 + len("robot1-uwb3") + 2 + 2 * 32
+    assert len(data) == 2 + 1 + len("robot1-uwb3") + 2 + 2 * 36
     device, out = decode_ranges(data)
     assert device == "robot1-uwb3"
     for a, b in zip(samples, out, strict=True):
@@ -46,7 +46,7 @@ def test_ranges_round_trip_float32():
             b.local_node_id, b.peer_node_id, b.host_time_ns,
         )  # fmt: skip
         assert (a.local_time_ms, a.system_time_ms) == (b.local_time_ms, b.system_time_ms)
-        assert b.range_m == pytest.approx(a.range_m, rel=1e-7)
+        assert b.range_m == a.range_m and b.fp_rssi_db == a.fp_rssi_db
 
 
 def test_odometry_and_estimates_round_trip_exactly():

@@ -57,9 +57,7 @@ def test_hub_matches_a_direct_session_on_the_same_records():
     got += hub.session.flush()
     assert len(got) == len(direct) > 200
     for e, d in zip(got, direct, strict=True):
-        assert (e.t_ns, e.robot_i, e.robot_j, e.stage) == (d.t_ns, d.robot_i, d.robot_j, d.stage)
-        assert abs(e.x_m - d.x_m) < 1e-4 and abs(e.y_m - d.y_m) < 1e-4  # float32 ranges
-        assert not e.degraded
+        assert e == d  # float64 ranges on the wire: the same records, the same estimates
 
 
 def test_hub_rejects_foreign_devices_and_bad_payloads_and_marks_silent_robots():

@@ -301,3 +301,48 @@ def test_a_short_outlier_does_not_reinitialize():
     assert "reinitializations" not in pf.counters()
     est, _ = outs[-1]
     assert np.hypot(*(est.pose_i_j[:2] - np.array([2.0, 0.5]))) < 0.1
+
+
+def _peer_particles_after(odometry_noise: bool, odometry: dict) -> np.ndarray:
+    """Robot 2's particles (S, 3) after one prediction: first placed exactly at (3, 0, 0)
+    in robot 1's frame, Eq. 4's fixed noise nearly off."""
+    pf = RelativeParticleFilter(
+        ["1", "2"], np.random.default_rng(3), particles=20000, sigma_d_m=1e-6,
+        sigma_theta_rad=1e-6, use_covariance=True, odometry_noise=odometry_noise,
+    )  # fmt: skip
+    pf.update([("1", "2", np.array([3.0, 0.0, 0.0]), np.diag([1e-12, 1e-12, 1e-12]))])
+    pf.predict(odometry, 1.0)
+    return pf.particles("2")
+
+
+def test_prediction_draws_each_particles_increment_from_the_odometry_covariance():
+    cov = np.diag([0.04, 0.01, 0.09])  # σ 0.2 m, 0.1 m, 0.3 rad, in robot 2's body frame
+    inc = Increment(np.array([0.5, 0.0, 0.0]), cov)
+    off = _peer_particles_after(False, {"2": inc})
+    assert np.std(off, axis=0).max() < 1e-5  # Eq. 4 alone: the reported increment
+    on = _peer_particles_after(True, {"2": inc})
+    np.testing.assert_allclose(np.mean(on[:, :2], axis=0), [3.5, 0.0], atol=0.01)
+    # the increment's x and y in the particle's body frame; θ by its own draw
+    body_x, body_y = on[:, 0] - 3.0, on[:, 1]
+    assert np.std(body_x) == pytest.approx(0.2, rel=0.03)
+    assert np.std(body_y) == pytest.approx(0.1, rel=0.03)
+    assert np.std(on[:, 2]) == pytest.approx(0.3, rel=0.03)
+
+
+def test_a_turning_reference_shakes_its_peers_by_its_odometry_noise():
+    # robot 1 turns 90° in place with σ_θ = 0.1 rad; robot 2 (static) sits 3 m ahead: in the
+    # reference's dead-reckoned frame it moves about 0.3 m sideways and 0.1 rad
+    cov = np.diag([1e-10, 1e-10, 0.01])
+    odometry = {
+        "1": Increment(np.array([0.0, 0.0, np.pi / 2]), cov),
+        "2": Increment(np.zeros(3), np.diag([1e-12, 1e-12, 1e-12])),
+    }
+    off = _peer_particles_after(False, odometry)
+    assert np.std(off, axis=0).max() < 1e-5
+    on = _peer_particles_after(True, odometry)
+    assert np.std(on[:, 0]) < 0.03  # radial: second order
+    assert np.std(on[:, 1]) == pytest.approx(0.3, rel=0.03)
+    assert np.std(on[:, 2]) == pytest.approx(0.1, rel=0.03)
+    # seen from the reference (the relative pose T_1_2), the cloud is the error of its turn
+    rel = between(np.array([0.0, 0.0, np.pi / 2]), on)
+    assert np.std(wrap_angle(rel[:, 2])) == pytest.approx(0.1, rel=0.03)

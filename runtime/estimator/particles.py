@@ -160,6 +160,7 @@ class RelativeParticleFilter:
         reinit_gate: float = REINIT_GATE_CHI2,
         reinit_after: int = 3,
         reference: str | None = None,
+        odometry_noise: bool = False,
     ) -> None:
         self.robot_ids = tuple(robot_ids)
         if not self.robot_ids or len(set(self.robot_ids)) != len(self.robot_ids):
@@ -187,6 +188,7 @@ class RelativeParticleFilter:
         self.covariance_scale = float(covariance_scale)
         self.reinit_gate = float(reinit_gate)
         self.reinit_after = int(reinit_after)
+        self.odometry_noise = bool(odometry_noise)
         self._counters: dict[str, int] = {}
         self._index = {r: n for n, r in enumerate(self.robot_ids)}
         self._ref = self._index[self.reference]
@@ -252,24 +254,46 @@ class RelativeParticleFilter:
 
     # ------------------------------------------------------------- prediction
     def predict(self, odometry: Mapping[str, Any], dt_s: float) -> None:
-        """Motion model of Eq. 4 for every robot over ``dt_s`` seconds."""
+        """Motion model of Eq. 4 for every robot over ``dt_s`` seconds.
+
+        With ``odometry_noise`` each particle first composes its own draw of its robot's
+        increment (the increment's covariance), and the reference's increment noise moves
+        every peer's particles as it moves the frame (:meth:`_reference_noise`); Eq. 4's
+        σ_d, σ_θ are added after that.
+        """
         odometry = odometry or {}
         n = len(self.robot_ids)
         delta = np.zeros((n, 3))
         has = np.zeros(n, dtype=bool)
+        cov = np.zeros((n, 3, 3)) if self.odometry_noise else None
         for robot in odometry:
             if robot not in self._index:
                 self._count("odometry_unknown_robot")
         for row, robot in enumerate(self.robot_ids):
-            d = self._delta(odometry.get(robot))
+            inc = odometry.get(robot)
+            d = self._delta(inc)
             if d is not None:
                 delta[row], has[row] = d, True
+                if cov is not None:
+                    cov[row] = _increment_covariance(inc)
         x, y, t = self._X  # rows without odometry have a zero delta: unchanged
         c, s = self._trig  # of θ before the motion
-        x += c * delta[:, 0, None] - s * delta[:, 1, None]
-        y += s * delta[:, 0, None] + c * delta[:, 1, None]
-        t += delta[:, 2, None]  # wrapped once, below, with the noise
         rows = np.flatnonzero(self._filtered())
+        if cov is not None and rows.size:
+            # (N, 3, S): every particle's own increment; the reference keeps the reported one
+            step = np.repeat(delta[:, :, None], self.n_particles, axis=2)
+            chol = np.linalg.cholesky(cov[rows] + 1e-18 * np.eye(3))
+            draws = self.rng.standard_normal((rows.size, 3, self.n_particles))
+            step[rows] += chol @ draws
+            x += c * step[:, 0] - s * step[:, 1]
+            y += s * step[:, 0] + c * step[:, 1]
+            t += step[:, 2]
+            if has[self._ref]:
+                self._reference_noise(rows, delta[self._ref], cov[self._ref])
+        else:
+            x += c * delta[:, 0, None] - s * delta[:, 1, None]
+            y += s * delta[:, 0, None] + c * delta[:, 1, None]
+            t += delta[:, 2, None]  # wrapped once, below, with the noise
         if rows.size:
             speed_xy, speed_th = self.max_speed[0] * dt_s, self.max_speed[1] * dt_s
             sig_xy = np.where(has[rows], self.sigma_d_m, max(self.sigma_d_m, speed_xy))
@@ -281,6 +305,29 @@ class RelativeParticleFilter:
         t[:] = wrap_angle(t)
         np.cos(t, out=c)
         np.sin(t, out=s)
+
+    def _reference_noise(self, rows: NDArray[np.intp], delta: FloatArray, cov: FloatArray) -> None:
+        """Move the peers' particles (``rows``) as the reference's increment error moves the
+        frame: the reference's true new pose is R₁·ε with R₁ its dead-reckoned pose and
+        ε ~ N(0, A·Σ·Aᵀ) (Σ the increment's covariance in the step's start frame, A the
+        rotation by −dθ into the end frame), so a peer's pose in the frame becomes
+        R₁·ε·R₁⁻¹·x (one draw of ε per particle; the draws of two peers are independent)."""
+        ca, sa = math.cos(delta[2]), math.sin(delta[2])
+        rot = np.array([[ca, sa, 0.0], [-sa, ca, 0.0], [0.0, 0.0, 1.0]])
+        chol = np.linalg.cholesky(rot @ cov @ rot.T + 1e-18 * np.eye(3))
+        eps = np.einsum(
+            "ij,kjs->kis", chol, self.rng.standard_normal((rows.size, 3, self.n_particles))
+        )
+        x, y, t = self._X
+        x0, y0, t0 = x[self._ref, 0], y[self._ref, 0], t[self._ref, 0]
+        c0, s0 = math.cos(t0), math.sin(t0)
+        dx, dy = x[rows] - x0, y[rows] - y0
+        bx, by = c0 * dx + s0 * dy, c0 * dy - s0 * dx  # R₁⁻¹·x
+        ce, se = np.cos(eps[:, 2]), np.sin(eps[:, 2])
+        ex, ey = eps[:, 0] + ce * bx - se * by, eps[:, 1] + se * bx + ce * by  # ε·(R₁⁻¹·x)
+        x[rows] = x0 + c0 * ex - s0 * ey
+        y[rows] = y0 + s0 * ex + c0 * ey
+        t[rows] += eps[:, 2]
 
     def _delta(self, inc: Any) -> FloatArray | None:
         if inc is None:
@@ -541,6 +588,13 @@ class RelativeParticleFilter:
         self._last_t_s = t_s
         self.predict(odometry, dt_s)
         return True
+
+
+def _increment_covariance(inc: Any) -> FloatArray:
+    """An odometry increment's valid covariance, zero when it has none."""
+    cov = getattr(inc, "covariance", None)
+    cov = _valid_covariance(cov) if cov is not None else None
+    return np.zeros((3, 3)) if cov is None else cov
 
 
 def _inverse_with_cov(

@@ -345,6 +345,7 @@ def _all_methods(
         window=PF_WINDOW,
         particles=500,
         pf_use_covariance=False,
+        pf_odometry_noise=False,
     )
     rename = {"ranging": "ranging", "window": f"window_{PF_WINDOW}"}
     rename |= {"tight": "tight", "range_pf": "range_pf", "pf": "pf"}

@@ -18,7 +18,7 @@ from enum import IntEnum
 from drivers.records import OdometrySample, RangeSample
 from runtime.estimator.estimates import STAGES, PairEstimate
 
-CODEC_VERSION = 1
+CODEC_VERSION = 2  # 2: ranges as float64 (1: float32)
 _U32_NONE = 0xFFFFFFFF  # "no device time" (LinkTrack times are u32 milliseconds)
 
 
@@ -63,7 +63,7 @@ class RobotHealth:
 _HEAD = struct.Struct("<BB")
 _COUNT = struct.Struct("<H")
 _U8 = struct.Struct("<B")
-_RANGE = struct.Struct("<HHfffIIq")  # ids, range, fp/rx rssi, local/system ms, host ns
+_RANGE = struct.Struct("<HHdffIIq")  # ids, range, fp/rx rssi, local/system ms, host ns
 _ODOM = struct.Struct("<d3d3dBq")  # t, pose, increment, flags, host ns
 _COV = struct.Struct("<9d")
 _HEALTH = struct.Struct("<dIIH")
@@ -136,7 +136,12 @@ def _u32(value: int | None, what: str) -> int:
 
 
 def encode_ranges(device: str, samples: Sequence[RangeSample]) -> bytes:
-    """The ranges of one decoded frame of ``device`` (32 bytes per range)."""
+    """The ranges of one decoded frame of ``device`` (36 bytes per range).
+
+    The range travels as float64: a hub then estimates from exactly the values the robot
+    decoded, and its particle filter, whose resampling can turn a 1e-7 m difference into
+    centimetres, gives the same estimates as a session on the robot's own records.
+    """
     w = _Writer(Kind.RANGES)
     w.string(device)
     w.pack(_COUNT, len(samples))
@@ -150,7 +155,7 @@ def encode_ranges(device: str, samples: Sequence[RangeSample]) -> bytes:
 
 
 def decode_ranges(data: bytes) -> tuple[str, list[RangeSample]]:
-    """Inverse of :func:`encode_ranges` (ranges and RSSI come back as float32 values)."""
+    """Inverse of :func:`encode_ranges` (RSSI comes back as float32 values)."""
     r = _Reader(data, Kind.RANGES)
     device = r.string()
     (n,) = r.unpack(_COUNT)
