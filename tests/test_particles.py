@@ -315,14 +315,14 @@ def _peer_particles_after(odometry_noise: bool, odometry: dict) -> np.ndarray:
     return pf.particles("2")
 
 
-def test_prediction_draws_each_particles_increment_from_the_odometry_covariance():
+def test_prediction_adds_the_odometry_covariance_to_eq_4():
     cov = np.diag([0.04, 0.01, 0.09])  # σ 0.2 m, 0.1 m, 0.3 rad, in robot 2's body frame
     inc = Increment(np.array([0.5, 0.0, 0.0]), cov)
     off = _peer_particles_after(False, {"2": inc})
     assert np.std(off, axis=0).max() < 1e-5  # Eq. 4 alone: the reported increment
     on = _peer_particles_after(True, {"2": inc})
     np.testing.assert_allclose(np.mean(on[:, :2], axis=0), [3.5, 0.0], atol=0.01)
-    # the increment's x and y in the particle's body frame; θ by its own draw
+    # the increment's noise in the robot's body frame (heading 0 here: the frame's axes)
     body_x, body_y = on[:, 0] - 3.0, on[:, 1]
     assert np.std(body_x) == pytest.approx(0.2, rel=0.03)
     assert np.std(body_y) == pytest.approx(0.1, rel=0.03)
@@ -343,6 +343,33 @@ def test_a_turning_reference_shakes_its_peers_by_its_odometry_noise():
     assert np.std(on[:, 0]) < 0.03  # radial: second order
     assert np.std(on[:, 1]) == pytest.approx(0.3, rel=0.03)
     assert np.std(on[:, 2]) == pytest.approx(0.1, rel=0.03)
-    # seen from the reference (the relative pose T_1_2), the cloud is the error of its turn
-    rel = between(np.array([0.0, 0.0, np.pi / 2]), on)
-    assert np.std(wrap_angle(rel[:, 2])) == pytest.approx(0.1, rel=0.03)
+    # the frame turns about the reference: a peer pushed to +y is turned by +θ
+    assert np.corrcoef(on[:, 1], on[:, 2])[0, 1] > 0.99
+
+
+def test_motion_noise_matches_the_exact_composition_of_both_robots_errors():
+    # the reference at heading 1.1 turns by 1.2 rad, the peer at heading -2 (2 m away) moves
+    # and turns, both with anisotropic correlated covariances: the peer's particle covariance
+    # (linearized model) against samples of R₁·(R₀·(δ_ref + η_ref))⁻¹·(x₀·(δ_p + η_p))
+    rng = np.random.default_rng(11)
+    cov_ref = np.array([[0.010, 0.004, 0.002], [0.004, 0.006, -0.001], [0.002, -0.001, 0.008]])
+    cov_p = np.array([[0.020, -0.005, 0.003], [-0.005, 0.008, 0.001], [0.003, 0.001, 0.012]])
+    d_ref, d_p = np.array([0.2, -0.1, 1.2]), np.array([0.3, 0.05, -0.4])
+    pf = RelativeParticleFilter(
+        ["1", "2"], np.random.default_rng(5), particles=40000, sigma_d_m=1e-6,
+        sigma_theta_rad=1e-6, use_covariance=True, odometry_noise=True,
+    )  # fmt: skip
+    tiny = np.diag([1e-12, 1e-12, 1e-12])
+    pf.update([("1", "2", np.array([1.2, 1.6, -0.9]), tiny)])  # heading -2 after the first turn
+    pf.predict({"1": Increment(np.array([0.0, 0.0, 1.1])), "2": Increment(np.zeros(3))}, 1.0)
+    r0, x0 = pf.particles("1")[0], pf.particles("2").mean(axis=0)
+    pf.predict({"1": Increment(d_ref, cov_ref), "2": Increment(d_p, cov_p)}, 1.0)
+    got = pf.particles("2")
+    n = 40000
+    true_ref = compose(r0, d_ref + rng.multivariate_normal(np.zeros(3), cov_ref, n))
+    peer = compose(x0, d_p + rng.multivariate_normal(np.zeros(3), cov_p, n))
+    exact = compose(compose(r0, d_ref), between(true_ref, peer))
+    np.testing.assert_allclose(got.mean(axis=0), exact.mean(axis=0), atol=0.01)
+    c_got, c_exact = np.cov(got.T), np.cov(exact.T)
+    scale = np.sqrt(np.outer(np.diag(c_exact), np.diag(c_exact)))
+    np.testing.assert_allclose(c_got / scale, c_exact / scale, atol=0.05)

@@ -11,7 +11,9 @@ motion noise.
   and y and N(0, σ_θ²) on θ. For dy = 0 and dx ≥ 0 this is exactly Eq. 4
   (Δd = √(dx² + dy²) along θ^(t-1)); composing the full increment also handles lateral motion
   and reversing, which Eq. 4 would move forwards. Without odometry for an interval the particles
-  diffuse with a speed bound (σ = max_speed · dt).
+  diffuse with a speed bound (σ = max_speed · dt). With ``odometry_noise`` the noise also holds
+  the increment's own covariance and the reference's increment error as it moves the frame
+  (:meth:`RelativeParticleFilter._motion_cholesky`).
 - Update (Eq. 5-6): for a measurement T_i_j (T̄ of Eq. 1 or T̂ of Eq. 2: the caller chooses what
   it passes), robot i's particles are weighted by the likelihood of T_i_j given
   ``x_i^(s)^-1 · x̂_j`` with x̂_j the peer's current mean, and robot j's by that of T_j_i. With
@@ -119,7 +121,9 @@ class RelativeParticleFilter:
     ``lambda_theta`` = 0.1 read as ``lambda_is`` ("variance": Eq. 6, or "std": Eq. 5).
     ``use_covariance`` replaces λ by the measurement covariance (+ the peer's particle
     covariance). ``ess_threshold`` is a fraction of S. ``roughening`` is Gordon's K (0 = off).
-    ``max_speed`` (m/s, rad/s) bounds the diffusion without odometry. ``init_spread`` scales the
+    ``max_speed`` (m/s, rad/s) bounds the diffusion without odometry. ``odometry_noise`` adds
+    the odometry's covariance to Eq. 4's noise (off here, on in the pipeline's default
+    ``pf_odometry_noise``). ``init_spread`` scales the
     measurement covariance (or λ) of the Gaussian a new robot's particles are drawn from.
     ``covariance_scale`` multiplies the measurement covariance in the likelihood: T̂ from the
     window is correlated over epochs and already contains the odometry, so feeding it every
@@ -256,16 +260,15 @@ class RelativeParticleFilter:
     def predict(self, odometry: Mapping[str, Any], dt_s: float) -> None:
         """Motion model of Eq. 4 for every robot over ``dt_s`` seconds.
 
-        With ``odometry_noise`` each particle first composes its own draw of its robot's
-        increment (the increment's covariance), and the reference's increment noise moves
-        every peer's particles as it moves the frame (:meth:`_reference_noise`); Eq. 4's
-        σ_d, σ_θ are added after that.
+        With ``odometry_noise`` the noise added to a robot's particles is Eq. 4's σ_d, σ_θ
+        plus its increment's own noise and the reference's (:meth:`_motion_cholesky`), one
+        Gaussian per robot drawn like Eq. 4's.
         """
         odometry = odometry or {}
         n = len(self.robot_ids)
         delta = np.zeros((n, 3))
         has = np.zeros(n, dtype=bool)
-        cov = np.zeros((n, 3, 3)) if self.odometry_noise else None
+        chol: list[FloatArray | None] = [None] * n  # of each increment's covariance
         for robot in odometry:
             if robot not in self._index:
                 self._count("odometry_unknown_robot")
@@ -274,60 +277,84 @@ class RelativeParticleFilter:
             d = self._delta(inc)
             if d is not None:
                 delta[row], has[row] = d, True
-                if cov is not None:
-                    cov[row] = _increment_covariance(inc)
+                if self.odometry_noise:
+                    chol[row] = _increment_cholesky(inc)
         x, y, t = self._X  # rows without odometry have a zero delta: unchanged
         c, s = self._trig  # of θ before the motion
+        x += c * delta[:, 0, None] - s * delta[:, 1, None]
+        y += s * delta[:, 0, None] + c * delta[:, 1, None]
+        t += delta[:, 2, None]  # wrapped once, below, with the noise
         rows = np.flatnonzero(self._filtered())
-        if cov is not None and rows.size:
-            # (N, 3, S): every particle's own increment; the reference keeps the reported one
-            step = np.repeat(delta[:, :, None], self.n_particles, axis=2)
-            chol = np.linalg.cholesky(cov[rows] + 1e-18 * np.eye(3))
-            draws = self.rng.standard_normal((rows.size, 3, self.n_particles))
-            step[rows] += chol @ draws
-            x += c * step[:, 0] - s * step[:, 1]
-            y += s * step[:, 0] + c * step[:, 1]
-            t += step[:, 2]
-            if has[self._ref]:
-                self._reference_noise(rows, delta[self._ref], cov[self._ref])
-        else:
-            x += c * delta[:, 0, None] - s * delta[:, 1, None]
-            y += s * delta[:, 0, None] + c * delta[:, 1, None]
-            t += delta[:, 2, None]  # wrapped once, below, with the noise
         if rows.size:
             speed_xy, speed_th = self.max_speed[0] * dt_s, self.max_speed[1] * dt_s
             sig_xy = np.where(has[rows], self.sigma_d_m, max(self.sigma_d_m, speed_xy))
             sig_th = np.where(has[rows], self.sigma_theta_rad, max(self.sigma_theta_rad, speed_th))
             noise = self.rng.standard_normal((3, rows.size, self.n_particles))
-            x[rows] += sig_xy[:, None] * noise[0]
-            y[rows] += sig_xy[:, None] * noise[1]
-            t[rows] += sig_th[:, None] * noise[2]
+            if chol[self._ref] is not None or any(chol[r] is not None for r in rows.tolist()):
+                lower = self._motion_cholesky(rows, sig_xy, sig_th, delta, chol)
+                step = lower @ noise.transpose(1, 0, 2)  # (rows, 3, S)
+                x[rows] += step[:, 0]
+                y[rows] += step[:, 1]
+                t[rows] += step[:, 2]
+            else:
+                x[rows] += sig_xy[:, None] * noise[0]
+                y[rows] += sig_xy[:, None] * noise[1]
+                t[rows] += sig_th[:, None] * noise[2]
         t[:] = wrap_angle(t)
         np.cos(t, out=c)
         np.sin(t, out=s)
 
-    def _reference_noise(self, rows: NDArray[np.intp], delta: FloatArray, cov: FloatArray) -> None:
-        """Move the peers' particles (``rows``) as the reference's increment error moves the
-        frame: the reference's true new pose is R₁·ε with R₁ its dead-reckoned pose and
-        ε ~ N(0, A·Σ·Aᵀ) (Σ the increment's covariance in the step's start frame, A the
-        rotation by −dθ into the end frame), so a peer's pose in the frame becomes
-        R₁·ε·R₁⁻¹·x (one draw of ε per particle; the draws of two peers are independent)."""
-        ca, sa = math.cos(delta[2]), math.sin(delta[2])
-        rot = np.array([[ca, sa, 0.0], [-sa, ca, 0.0], [0.0, 0.0, 1.0]])
-        chol = np.linalg.cholesky(rot @ cov @ rot.T + 1e-18 * np.eye(3))
-        eps = np.einsum(
-            "ij,kjs->kis", chol, self.rng.standard_normal((rows.size, 3, self.n_particles))
-        )
-        x, y, t = self._X
-        x0, y0, t0 = x[self._ref, 0], y[self._ref, 0], t[self._ref, 0]
-        c0, s0 = math.cos(t0), math.sin(t0)
-        dx, dy = x[rows] - x0, y[rows] - y0
-        bx, by = c0 * dx + s0 * dy, c0 * dy - s0 * dx  # R₁⁻¹·x
-        ce, se = np.cos(eps[:, 2]), np.sin(eps[:, 2])
-        ex, ey = eps[:, 0] + ce * bx - se * by, eps[:, 1] + se * bx + ce * by  # ε·(R₁⁻¹·x)
-        x[rows] = x0 + c0 * ex - s0 * ey
-        y[rows] = y0 + s0 * ex + c0 * ey
-        t[rows] += eps[:, 2]
+    def _motion_cholesky(
+        self,
+        rows: NDArray[np.intp],
+        sig_xy: FloatArray,
+        sig_th: FloatArray,
+        delta: FloatArray,
+        chol: list[FloatArray | None],
+    ) -> FloatArray:
+        """Cholesky factors (rows, 3, 3) of each filtered robot's motion noise in the frame:
+        Eq. 4's diag(σ_d², σ_d², σ_θ²), plus its increment's covariance Σ_r rotated from
+        the body frame at the step's start into the frame, plus the reference's increment
+        error ε ~ N(0, A·Σ_ref·Aᵀ) (A: into the reference's end frame) as it moves the peer:
+        the reference's true pose is R₁·ε, so the peer's pose in the frame becomes
+        R₁·ε·R₁⁻¹·x, to first order x + Rot(Θ₁)·G(b)·ε with b = R₁⁻¹·x and
+        G(b) = [[1, 0, −b_y], [0, 1, b_x], [0, 0, 1]]. Both terms are linearized at the
+        robot's unweighted particle mean (heading before the motion, and position relative to
+        the reference after it); the draws of
+        two robots are independent (a per-robot filter holds each marginal, not their
+        correlation)."""
+        c, s = self._trig  # headings at the step's start
+        ref = self._ref
+        lower_ref = chol[ref]
+        means = self._X[:2, rows].mean(axis=2).tolist()  # x̄, ȳ per robot
+        mean_c, mean_s = self._trig[:, rows].mean(axis=2).tolist()
+        if lower_ref is not None:
+            t0 = math.atan2(s[ref, 0], c[ref, 0]) + delta[ref, 2]
+            c0, s0 = math.cos(t0), math.sin(t0)
+            x0, y0 = float(self._X[0, ref, 0]), float(self._X[1, ref, 0])
+            ca, sa = math.cos(delta[ref, 2]), math.sin(delta[ref, 2])
+            a_l = _rotated(lower_ref.tolist(), ca, -sa)  # A·chol_ref
+            rot_a_l = _rotated(a_l, c0, s0)  # Rot(Θ₁)·A·chol_ref
+        out = np.empty((rows.size, 3, 3))
+        for k, row in enumerate(rows.tolist()):
+            v_xy, v_th = float(sig_xy[k]) ** 2, float(sig_th[k]) ** 2
+            cov = [[v_xy, 0.0, 0.0], [0.0, v_xy, 0.0], [0.0, 0.0, v_th]]
+            if chol[row] is not None:  # Rot(θ̄)·chol: the increment's noise in the frame
+                norm = math.hypot(mean_c[k], mean_s[k])
+                ct, st = (mean_c[k] / norm, mean_s[k] / norm) if norm > 0 else (1.0, 0.0)
+                _add_outer(cov, _rotated(chol[row].tolist(), ct, st))
+            if lower_ref is not None:  # Rot(Θ₁)·G(b)·A·chol_ref, b = R₁⁻¹·x̄
+                dx, dy = means[0][k] - x0, means[1][k] - y0
+                bx, by = c0 * dx + s0 * dy, c0 * dy - s0 * dx
+                p, q = -c0 * by - s0 * bx, c0 * bx - s0 * by  # Rot(Θ₁)·(−b_y, b_x)
+                (h0, h1, h2) = rot_a_l
+                _add_outer(
+                    cov,
+                    [[u + p * w for u, w in zip(h0, h2, strict=True)],
+                     [u + q * w for u, w in zip(h1, h2, strict=True)], h2],
+                )  # fmt: skip
+            out[k] = _cholesky3(cov)
+        return out
 
     def _delta(self, inc: Any) -> FloatArray | None:
         if inc is None:
@@ -590,11 +617,41 @@ class RelativeParticleFilter:
         return True
 
 
-def _increment_covariance(inc: Any) -> FloatArray:
-    """An odometry increment's valid covariance, zero when it has none."""
+def _increment_cholesky(inc: Any) -> FloatArray | None:
+    """Lower Cholesky factor of an odometry increment's covariance; None without a valid one."""
     cov = getattr(inc, "covariance", None)
     cov = _valid_covariance(cov) if cov is not None else None
-    return np.zeros((3, 3)) if cov is None else cov
+    return None if cov is None else _cholesky3(cov)
+
+
+def _rotated(m: list[list[float]], c: float, s: float) -> list[list[float]]:
+    """blockdiag(Rot, 1)·m for a 3x3 list, Rot the rotation with cosine c and sine s."""
+    (a, b, e), (f, g, h) = m[0], m[1]
+    return [
+        [c * a - s * f, c * b - s * g, c * e - s * h],
+        [s * a + c * f, s * b + c * g, s * e + c * h],
+        m[2],
+    ]
+
+
+def _add_outer(cov: list[list[float]], m: list[list[float]]) -> None:
+    """cov += m·mᵀ for 3x3 lists (Python floats: numpy's call overhead dominates at 3x3)."""
+    for i in range(3):
+        for j in range(3):
+            cov[i][j] += m[i][0] * m[j][0] + m[i][1] * m[j][1] + m[i][2] * m[j][2]
+
+
+def _cholesky3(m: FloatArray | list[list[float]]) -> FloatArray:
+    """Lower Cholesky factor of a symmetric positive semi-definite 3x3 matrix, in closed form
+    on Python floats (numpy's LAPACK call costs about ten times as much at this size); a zero
+    pivot (e.g. σ_d = 0 and no covariance) gives a zero column."""
+    (a, b, c), (_, d, e), (_, _, f) = m.tolist() if isinstance(m, np.ndarray) else m
+    l00 = math.sqrt(max(a, 0.0))
+    l10, l20 = (b / l00, c / l00) if l00 > 0 else (0.0, 0.0)
+    l11 = math.sqrt(max(d - l10 * l10, 0.0))
+    l21 = (e - l20 * l10) / l11 if l11 > 0 else 0.0
+    l22 = math.sqrt(max(f - l20 * l20 - l21 * l21, 0.0))
+    return np.array([[l00, 0.0, 0.0], [l10, l11, 0.0], [l20, l21, l22]])
 
 
 def _inverse_with_cov(

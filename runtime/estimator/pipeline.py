@@ -82,10 +82,10 @@ class PipelineOptions:
     # paper's fixed λ: consistent covariances (docs/results.md). False: the paper's PF.
     pf_use_covariance: bool = True
     pf_covariance_scale: float = 1.0
-    # Eq. 4 plus the odometry's own noise: each particle draws its increment from the
-    # increment's covariance, and the reference's increment noise moves its peers' particles
-    # (a turning reference shakes the frame). False: Eq. 4's fixed σ_d, σ_θ alone (the
-    # paper's PF; the range-weighted PF baseline always has only those).
+    # Eq. 4 plus the odometry's own noise: the increment's covariance, and the reference's
+    # increment noise as it moves its peers (a turning reference shakes the frame). False:
+    # Eq. 4's fixed σ_d, σ_θ alone (the paper's PF; the range-weighted PF baseline always has
+    # only those).
     pf_odometry_noise: bool = True
     # Eq. 1 errors are correlated over time (multipath changes only as the nodes move), so
     # consecutive epochs are not independent: the window sees each Eq. 1 covariance inflated
