@@ -54,9 +54,10 @@ from calibration.solve import (
     solve_static_session,
 )
 from drivers.recording import RecordingError, RecordingReader
+from runtime.commands.dataset import convert_murp_trial
 from runtime.commands.replay import out_dir_error, out_file_error
 from runtime.config import ConfigError, FleetConfig, load_fleet_config, parse_fleet_config
-from runtime.datasets.murp import MurpFormatError, load_trial, write_trial_recording
+from runtime.datasets.murp import MurpFormatError
 
 # MURP's calibration trials (README: static, rotating, varying distance, circles, patterns);
 # 13-15 are the test trials.
@@ -589,15 +590,11 @@ def _murp(args: argparse.Namespace) -> int:
         return 2
     recordings = []
     for number in trials:
-        try:
-            trial = load_trial(args.dir, number)
-            rec, _ = write_trial_recording(trial, Path(args.out) / "trials" / f"{number:02d}")
-        except MurpFormatError as exc:
-            print(f"error: {exc}", file=sys.stderr)
+        done = convert_murp_trial(args.dir, number, Path(args.out) / "trials" / f"{number:02d}")
+        if isinstance(done, str):
+            print(f"error: {done}", file=sys.stderr)
             return 2
-        except OSError as exc:
-            print(f"error: writing under {args.out}: {exc}", file=sys.stderr)
-            return 2
+        trial, rec, _ = done
         print(f"trial {number:02d}: {trial.n_windows} windows -> {rec}")
         recordings.append(str(rec))
     argv = [*recordings, "--out", args.out, "--loss", args.loss]

@@ -4,10 +4,30 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from calibration.files import CalibrationError
 from runtime.commands.replay import out_dir_error
-from runtime.datasets.murp import MurpFormatError, load_trial, write_trial_recording
+from runtime.datasets.murp import MurpFormatError, MurpTrial, load_trial, write_trial_recording
+
+
+def convert_murp_trial(
+    root: str | Path,
+    number: int,
+    out: str | Path,
+    device_dir: str | Path | None = None,
+    calibration: str | Path | None = None,
+) -> tuple[MurpTrial, Path, Path] | str:
+    """Trial ``number`` of ``root`` written to ``out`` (recording, fleet config); or the error
+    message (a malformed MURP file or calibration, or a failed write)."""
+    try:
+        trial = load_trial(root, number)
+        rec, fleet = write_trial_recording(trial, out, device_dir, calibration)
+    except (MurpFormatError, CalibrationError) as exc:
+        return str(exc)
+    except OSError as exc:
+        return f"writing under {out}: {exc}"
+    return trial, rec, fleet
 
 
 def _murp(args: argparse.Namespace) -> int:
@@ -15,15 +35,11 @@ def _murp(args: argparse.Namespace) -> int:
     if problem:
         print(f"error: {problem}", file=sys.stderr)
         return 2
-    try:
-        trial = load_trial(args.dir, args.trial)
-        rec, fleet = write_trial_recording(trial, args.out, args.device_dir, args.calibration)
-    except (MurpFormatError, CalibrationError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    done = convert_murp_trial(args.dir, args.trial, args.out, args.device_dir, args.calibration)
+    if isinstance(done, str):
+        print(f"error: {done}", file=sys.stderr)
         return 2
-    except OSError as exc:
-        print(f"error: writing under {args.out}: {exc}", file=sys.stderr)
-        return 2
+    trial, rec, fleet = done
     print(f"trial {trial.trial:02d}: {trial.n_windows} windows -> {rec}, {fleet}")
     if args.calibration:
         print(f"calibration: {args.calibration}/<robot>.yaml copied to {args.out}/calibration/")
