@@ -101,3 +101,18 @@ def test_calibrate_murp_bad_trials(synthetic, tmp_path: Path) -> None:  # noqa: 
     assert proc.returncode == 2 and "--trials '7,x'" in proc.stderr
     proc = relpose("calibrate", "murp", str(root), "--trials", "7,8", "--out", str(tmp_path / "c"))
     assert proc.returncode == 2 and "08" in proc.stderr, proc.stderr
+
+
+def test_replay_replaces_an_existing_output(synthetic, tmp_path: Path) -> None:  # noqa: F811
+    root, _ = synthetic
+    proc = relpose("dataset", "murp", str(root), "--trial", "7", "--out", str(tmp_path / "t"))
+    assert proc.returncode == 0, proc.stderr
+    est = tmp_path / "est.csv"
+    est.write_text("stale,rows\n1,2\n")
+    runs = []
+    for _ in range(2):
+        proc = relpose("replay", str(tmp_path / "t" / "recording.mcap"), "--out", str(est),
+                       "--no-progress")  # fmt: skip
+        assert proc.returncode == 0, proc.stderr
+        runs.append(est.read_text())
+    assert runs[0] == runs[1] and runs[0].startswith("t,robot_i,robot_j,x,y,theta")

@@ -45,6 +45,7 @@ from runtime.estimator.window import (
 from runtime.geometry import compose, wrap_angle
 
 FloatArray = NDArray[np.float64]
+Matrix3 = list[list[float]]  # a 3x3 matrix as Python floats (numpy's per-call cost dominates)
 
 # χ²(3) at 1 − 1e-4: a smallest d² above it means no particle explains the measurement.
 REINIT_GATE_CHI2 = 21.108
@@ -268,7 +269,7 @@ class RelativeParticleFilter:
         n = len(self.robot_ids)
         delta = np.zeros((n, 3))
         has = np.zeros(n, dtype=bool)
-        chol: list[FloatArray | None] = [None] * n  # of each increment's covariance
+        chol: list[Matrix3 | None] = [None] * n  # of each increment's covariance
         for robot in odometry:
             if robot not in self._index:
                 self._count("odometry_unknown_robot")
@@ -310,7 +311,7 @@ class RelativeParticleFilter:
         sig_xy: FloatArray,
         sig_th: FloatArray,
         delta: FloatArray,
-        chol: list[FloatArray | None],
+        chol: list[Matrix3 | None],
     ) -> FloatArray:
         """Cholesky factors (rows, 3, 3) of each filtered robot's motion noise in the frame:
         Eq. 4's diag(σ_d², σ_d², σ_θ²), plus its increment's covariance Σ_r rotated from
@@ -326,23 +327,23 @@ class RelativeParticleFilter:
         c, s = self._trig  # headings at the step's start
         ref = self._ref
         lower_ref = chol[ref]
-        means = self._X[:2, rows].mean(axis=2).tolist()  # x̄, ȳ per robot
         mean_c, mean_s = self._trig[:, rows].mean(axis=2).tolist()
         if lower_ref is not None:
+            means = self._X[:2, rows].mean(axis=2).tolist()  # x̄, ȳ per robot
             t0 = math.atan2(s[ref, 0], c[ref, 0]) + delta[ref, 2]
             c0, s0 = math.cos(t0), math.sin(t0)
             x0, y0 = float(self._X[0, ref, 0]), float(self._X[1, ref, 0])
             ca, sa = math.cos(delta[ref, 2]), math.sin(delta[ref, 2])
-            a_l = _rotated(lower_ref.tolist(), ca, -sa)  # A·chol_ref
+            a_l = _rotated(lower_ref, ca, -sa)  # A·chol_ref
             rot_a_l = _rotated(a_l, c0, s0)  # Rot(Θ₁)·A·chol_ref
-        out = np.empty((rows.size, 3, 3))
+        out = []
         for k, row in enumerate(rows.tolist()):
             v_xy, v_th = float(sig_xy[k]) ** 2, float(sig_th[k]) ** 2
             cov = [[v_xy, 0.0, 0.0], [0.0, v_xy, 0.0], [0.0, 0.0, v_th]]
             if chol[row] is not None:  # Rot(θ̄)·chol: the increment's noise in the frame
                 norm = math.hypot(mean_c[k], mean_s[k])
                 ct, st = (mean_c[k] / norm, mean_s[k] / norm) if norm > 0 else (1.0, 0.0)
-                _add_outer(cov, _rotated(chol[row].tolist(), ct, st))
+                _add_outer(cov, _rotated(chol[row], ct, st))
             if lower_ref is not None:  # Rot(Θ₁)·G(b)·A·chol_ref, b = R₁⁻¹·x̄
                 dx, dy = means[0][k] - x0, means[1][k] - y0
                 bx, by = c0 * dx + s0 * dy, c0 * dy - s0 * dx
@@ -353,8 +354,8 @@ class RelativeParticleFilter:
                     [[u + p * w for u, w in zip(h0, h2, strict=True)],
                      [u + q * w for u, w in zip(h1, h2, strict=True)], h2],
                 )  # fmt: skip
-            out[k] = _cholesky3(cov)
-        return out
+            out.append(_cholesky3(cov))
+        return np.array(out)
 
     def _delta(self, inc: Any) -> FloatArray | None:
         if inc is None:
@@ -617,14 +618,14 @@ class RelativeParticleFilter:
         return True
 
 
-def _increment_cholesky(inc: Any) -> FloatArray | None:
+def _increment_cholesky(inc: Any) -> Matrix3 | None:
     """Lower Cholesky factor of an odometry increment's covariance; None without a valid one."""
     cov = getattr(inc, "covariance", None)
     cov = _valid_covariance(cov) if cov is not None else None
-    return None if cov is None else _cholesky3(cov)
+    return None if cov is None else _cholesky3(cov.tolist())
 
 
-def _rotated(m: list[list[float]], c: float, s: float) -> list[list[float]]:
+def _rotated(m: Matrix3, c: float, s: float) -> Matrix3:
     """blockdiag(Rot, 1)·m for a 3x3 list, Rot the rotation with cosine c and sine s."""
     (a, b, e), (f, g, h) = m[0], m[1]
     return [
@@ -634,24 +635,30 @@ def _rotated(m: list[list[float]], c: float, s: float) -> list[list[float]]:
     ]
 
 
-def _add_outer(cov: list[list[float]], m: list[list[float]]) -> None:
-    """cov += m·mᵀ for 3x3 lists (Python floats: numpy's call overhead dominates at 3x3)."""
-    for i in range(3):
-        for j in range(3):
-            cov[i][j] += m[i][0] * m[j][0] + m[i][1] * m[j][1] + m[i][2] * m[j][2]
+def _add_outer(cov: Matrix3, m: Matrix3) -> None:
+    """cov += m·mᵀ for a symmetric 3x3 ``cov`` (unrolled on Python floats)."""
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = m
+    r0, r1, r2 = cov
+    r0[0] += a0 * a0 + a1 * a1 + a2 * a2
+    r1[1] += b0 * b0 + b1 * b1 + b2 * b2
+    r2[2] += c0 * c0 + c1 * c1 + c2 * c2
+    r0[1] += a0 * b0 + a1 * b1 + a2 * b2
+    r0[2] += a0 * c0 + a1 * c1 + a2 * c2
+    r1[2] += b0 * c0 + b1 * c1 + b2 * c2
+    r1[0], r2[0], r2[1] = r0[1], r0[2], r1[2]
 
 
-def _cholesky3(m: FloatArray | list[list[float]]) -> FloatArray:
+def _cholesky3(m: Matrix3) -> Matrix3:
     """Lower Cholesky factor of a symmetric positive semi-definite 3x3 matrix, in closed form
     on Python floats (numpy's LAPACK call costs about ten times as much at this size); a zero
     pivot (e.g. σ_d = 0 and no covariance) gives a zero column."""
-    (a, b, c), (_, d, e), (_, _, f) = m.tolist() if isinstance(m, np.ndarray) else m
+    (a, b, c), (_, d, e), (_, _, f) = m
     l00 = math.sqrt(max(a, 0.0))
     l10, l20 = (b / l00, c / l00) if l00 > 0 else (0.0, 0.0)
     l11 = math.sqrt(max(d - l10 * l10, 0.0))
     l21 = (e - l20 * l10) / l11 if l11 > 0 else 0.0
     l22 = math.sqrt(max(f - l20 * l20 - l21 * l21, 0.0))
-    return np.array([[l00, 0.0, 0.0], [l10, l11, 0.0], [l20, l21, l22]])
+    return [[l00, 0.0, 0.0], [l10, l11, 0.0], [l20, l21, l22]]
 
 
 def _inverse_with_cov(
