@@ -321,9 +321,8 @@ class RelativeParticleFilter:
         R₁·ε·R₁⁻¹·x, to first order x + Rot(Θ₁)·G(b)·ε with b = R₁⁻¹·x and
         G(b) = [[1, 0, −b_y], [0, 1, b_x], [0, 0, 1]]. Both terms are linearized at the
         robot's unweighted particle mean (heading before the motion, and position relative to
-        the reference after it); the draws of
-        two robots are independent (a per-robot filter holds each marginal, not their
-        correlation)."""
+        the reference after it); the draws of two robots are independent (a per-robot filter
+        holds each marginal, not their correlation)."""
         c, s = self._trig  # headings at the step's start
         ref = self._ref
         lower_ref = chol[ref]
