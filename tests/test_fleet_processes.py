@@ -285,6 +285,12 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
             r2.start(key)
             wait_for(lambda: (r2.read_status() or {}).get("received_estimates", 0) > 0, 20,
                      "restarted robot2 receives estimates", members)  # fmt: skip
+
+            def hub_hears_robot2() -> bool:  # the status lists the robots it does not hear
+                status = hub.read_status()
+                return status is not None and "robot2" not in status["hub"]["degraded"]
+
+            wait_for(hub_hears_robot2, 20, "the hub hears the restarted robot2", members)
             rejoined_s = time.time()
             time.sleep(2.0)
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import queue
 import signal
@@ -52,6 +53,9 @@ from runtime.outputs import Output
 log = logging.getLogger("relpose.fleet")
 
 ROLES = ("robot", "hub", "both")
+# Longest stretch the main loop spends on queued items before it reports, pings the watchdog
+# and advances the hub again.
+DRAIN_BUDGET_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -176,8 +180,8 @@ class FleetNode:
             while not self._stop.is_set():
                 if deadline is not None and time.monotonic() >= deadline:
                     break
-                self._drain(timeout_s=0.005)
-                if self.hub is not None:
+                caught_up = self._drain(timeout_s=0.005)
+                if self.hub is not None and caught_up:  # not past data still queued
                     self._emit(self.hub.advance(time.time_ns()))
                 if self._reopen.is_set():
                     self._reopen.clear()
@@ -200,11 +204,15 @@ class FleetNode:
             self._shutdown()
         return code
 
-    def _drain(self, timeout_s: float) -> None:
+    def _drain(self, timeout_s: float, budget_s: float = DRAIN_BUDGET_S) -> bool:
+        """Handle queued items until the queue is empty (True) or ``budget_s`` has passed
+        (False): a member that falls behind (an overloaded host) still returns to the loop, so
+        it keeps reporting its status and pinging the watchdog."""
         try:
             item = self._queue.get(timeout=timeout_s)
         except queue.Empty:
-            return
+            return True
+        end = time.monotonic() + budget_s
         while True:
             tag = item[0]
             if tag == "chunk":
@@ -213,10 +221,12 @@ class FleetNode:
                 self._remote_measurement(item[1], item[2], item[3])
             else:
                 self._remote_estimates(item[1], item[2])
+            if time.monotonic() >= end:
+                return False
             try:
                 item = self._queue.get_nowait()
             except queue.Empty:
-                return
+                return True
 
     def _local_chunk(self, device: str, mono_ns: int, data: bytes) -> None:
         decoder = self.decoders[device]
@@ -380,7 +390,7 @@ class FleetNode:
     def _shutdown(self) -> None:
         for reader in self.readers.values():
             reader.stop(timeout_s=0.5)
-        self._drain(timeout_s=0.0)
+        self._drain(timeout_s=0.0, budget_s=math.inf)  # everything still queued
         if self.hub is not None:
             self._emit(self.hub.session.flush())
         if self.options.status_path is not None:
