@@ -53,8 +53,8 @@ from runtime.outputs import Output
 log = logging.getLogger("relpose.fleet")
 
 ROLES = ("robot", "hub", "both")
-# Longest stretch the main loop spends on queued items before it reports, pings the watchdog
-# and advances the hub again.
+# Longest stretch the main loop spends on queued items before it reports and pings the
+# watchdog again (the hub's epochs advance on the clock only once the queue is empty).
 DRAIN_BUDGET_S = 0.05
 
 
