@@ -38,6 +38,11 @@ from runtime.outputs import (
 )
 from runtime.session import Session, pipeline_options
 
+# Longest stretch the main loop spends on queued input before it reports and pings the
+# watchdog again (the fleet members share it); the clock closes epochs only once the queue
+# is empty, never ahead of data still queued.
+DRAIN_BUDGET_S = 0.05
+
 log = logging.getLogger("relpose.service")
 
 OUTPUT_KEYS = ("jsonl", "csv", "tum", "udp", "stages")
@@ -316,8 +321,8 @@ class Service:
                 now = time.monotonic_ns()
                 if deadline is not None and now >= deadline:
                     break
-                self._drain(timeout_s=0.005)
-                self._emit_stages(self.session.advance_to_stages(time.monotonic_ns()))
+                if self._drain(timeout_s=0.005):  # never close an epoch ahead of queued data
+                    self._emit_stages(self.session.advance_to_stages(time.monotonic_ns()))
                 if self._reopen.is_set():
                     self._reopen.clear()
                     for out in self.outputs:
@@ -343,20 +348,26 @@ class Service:
             self._shutdown()
         return code
 
-    def _drain(self, timeout_s: float) -> None:
+    def _drain(self, timeout_s: float, budget_s: float = DRAIN_BUDGET_S) -> bool:
+        """Handle queued items until the queue is empty (True) or ``budget_s`` has passed
+        (False): a service that falls behind (an overloaded host) still returns to the loop,
+        so it keeps reporting its status, pinging the watchdog and handling SIGHUP."""
         try:
             item = self._queue.get(timeout=timeout_s)
         except queue.Empty:
-            return
+            return True
+        end = time.monotonic() + budget_s
         while True:
             device, t, data = item
             if data is None:
                 self.session.disconnected(device)
                 if self.recording is not None:
                     self.recording.write_json(f"/events/{device}", t, {"event": "disconnected"})
+                if time.monotonic() >= end:
+                    return False
                 item = self._next_item()
                 if item is None:
-                    return
+                    return True
                 continue
             if self.recording is not None:
                 self.recording.write_chunk(device, t, data)
@@ -364,9 +375,11 @@ class Service:
             self._emit_stages(self.session.feed_stages(device, t, data))
             if self.session.devices[device].measurements != before:
                 self.health.last_data_ns = t
+            if time.monotonic() >= end:
+                return False
             item = self._next_item()
             if item is None:
-                return
+                return True
 
     def _next_item(self) -> tuple[str, int, bytes | None] | None:
         try:
@@ -491,7 +504,7 @@ class Service:
     def _shutdown(self) -> None:
         for reader in self.readers.values():
             reader.stop(timeout_s=0.5)
-        self._drain(timeout_s=0.0)
+        self._drain(timeout_s=0.0, budget_s=math.inf)  # everything still queued
         self._emit_stages(self.session.flush_stages())
         for out in self.outputs:
             out.close()

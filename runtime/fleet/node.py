@@ -49,13 +49,11 @@ from runtime.fleet.hub import Hub
 from runtime.fleet.link import FleetLink, check_id, estimate_key, measurement_key
 from runtime.notify import Notifier
 from runtime.outputs import Output
+from runtime.service import DRAIN_BUDGET_S
 
 log = logging.getLogger("relpose.fleet")
 
 ROLES = ("robot", "hub", "both")
-# Longest stretch the main loop spends on queued items before it reports and pings the
-# watchdog again (the hub's epochs advance on the clock only once the queue is empty).
-DRAIN_BUDGET_S = 0.05
 
 
 @dataclass(frozen=True)

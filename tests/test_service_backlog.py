@@ -1,0 +1,73 @@
+"""A service that falls behind (an overloaded computer) keeps its main loop turning: it handles
+its queue in bounded slices, still writes its status, and loses or reorders no queued data."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from runtime.service import Service
+from runtime.session import Session
+from tests.fleet_fixtures import circle_path, fleet_config, linktrack_chunks
+
+
+class _Recorder:
+    def __init__(self) -> None:
+        self.estimates = []
+
+    def write(self, estimates) -> None:
+        self.estimates += [replace(e, degraded=False) for e in estimates]
+
+    def reopen(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def _backlogged(n_epochs: int, **kwargs):
+    """A service whose queue already holds the last ``n_epochs`` of LinkTrack input (received
+    on the host's monotonic clock, up to now), and the estimates a session fed the same chunks
+    directly gives."""
+    config = fleet_config()
+    a, b = circle_path(n_epochs)
+    start_ns = time.monotonic_ns() - n_epochs * 20_000_000
+    chunks = [
+        (device, start_ns + t, data)
+        for device, t, data in linktrack_chunks(config, a, b, np.random.default_rng(0))
+    ]
+    out = _Recorder()
+    service = Service(config, outputs=[out], queue_size=len(chunks) + 1, **kwargs)
+    for chunk in chunks:
+        service._queue.put_nowait(chunk)
+    reference = Session(config, seed=0, strict_node_ids=True)
+    expected = [e for chunk in chunks for e in reference.feed(*chunk)]
+    expected += reference.flush()
+    return service, out, expected
+
+
+def test_drain_returns_at_its_budget_and_the_slices_add_up_to_the_whole_queue():
+    service, out, expected = _backlogged(150)
+    slices = 1
+    while not service._drain(timeout_s=0.0, budget_s=0.005):
+        slices += 1
+    assert service._queue.empty()
+    assert slices >= 3  # 150 epochs take far longer than 5 ms
+    service._emit_stages(service.session.flush_stages())
+    assert out.estimates == expected
+
+
+def test_a_backlogged_service_keeps_reporting_and_closes_no_epoch_ahead_of_its_queue():
+    backlog_at_report: list[int] = []
+    service, out, expected = _backlogged(
+        500, report_period_s=0.05, on_report=lambda _: backlog_at_report.append(queue_size())
+    )
+    queue_size = service._queue.qsize
+    assert service.run(duration_s=0.6) == 0
+    # The loop came back to report while the queue was still full (an unbounded drain would
+    # not report before the whole backlog was done) ...
+    assert sum(1 for n in backlog_at_report if n > 0) >= 3
+    # ... and the clock never closed an epoch whose data was still queued: the output is the
+    # direct session's, epoch for epoch.
+    assert out.estimates == expected
+    assert service.session.batcher.counters["late_ranges"] == 0
