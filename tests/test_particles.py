@@ -329,6 +329,22 @@ def test_prediction_adds_the_odometry_covariance_to_eq_4():
     assert np.std(on[:, 2]) == pytest.approx(0.3, rel=0.03)
 
 
+def test_an_increment_with_a_broken_covariance_is_counted_and_not_applied():
+    # as in the window: a NaN or indefinite covariance makes the whole increment suspect
+    for broken in (np.full((3, 3), np.nan), np.diag([0.04, -0.01, 0.09])):
+        pf = RelativeParticleFilter(
+            ["1", "2"], np.random.default_rng(3), particles=2000, sigma_d_m=1e-6,
+            sigma_theta_rad=1e-6, use_covariance=True, odometry_noise=True, max_speed=(0, 0),
+        )  # fmt: skip
+        pf.update([("1", "2", np.array([3.0, 0.0, 0.0]), np.diag([1e-12, 1e-12, 1e-12]))])
+        pf.predict({"2": Increment(np.array([0.5, 0.0, 0.0]), broken)}, 1.0)
+        assert pf.counters()["odometry_invalid"] == 1
+        np.testing.assert_allclose(pf.particles("2").mean(axis=0), [3.0, 0.0, 0.0], atol=1e-4)
+    # without the odometry noise the covariance is not read: the increment applies
+    off = _peer_particles_after(False, {"2": Increment(np.array([0.5, 0.0, 0.0]), broken)})
+    np.testing.assert_allclose(off.mean(axis=0), [3.5, 0.0, 0.0], atol=1e-4)
+
+
 def test_a_turning_reference_shakes_its_peers_by_its_odometry_noise():
     # robot 1 turns 90° in place with σ_θ = 0.1 rad; robot 2 (static) sits 3 m ahead: in the
     # reference's dead-reckoned frame it moves about 0.3 m sideways and 0.1 rad

@@ -263,7 +263,8 @@ class RelativeParticleFilter:
 
         With ``odometry_noise`` the noise added to a robot's particles is Eq. 4's σ_d, σ_θ
         plus its increment's own noise and the reference's (:meth:`_motion_cholesky`), one
-        Gaussian per robot drawn like Eq. 4's.
+        Gaussian per robot drawn like Eq. 4's; an increment whose covariance is not positive
+        definite then counts as ``odometry_invalid`` and is not applied, as in the window.
         """
         odometry = odometry or {}
         n = len(self.robot_ids)
@@ -276,10 +277,15 @@ class RelativeParticleFilter:
         for row, robot in enumerate(self.robot_ids):
             inc = odometry.get(robot)
             d = self._delta(inc)
-            if d is not None:
-                delta[row], has[row] = d, True
-                if self.odometry_noise:
-                    chol[row] = _increment_cholesky(inc)
+            if d is None:
+                continue
+            if self.odometry_noise and getattr(inc, "covariance", None) is not None:
+                lower = _increment_cholesky(inc.covariance)
+                if lower is None:  # as the window: an increment with a broken covariance
+                    self._count("odometry_invalid")  # is no increment
+                    continue
+                chol[row] = lower
+            delta[row], has[row] = d, True
         x, y, t = self._X  # rows without odometry have a zero delta: unchanged
         c, s = self._trig  # of θ before the motion
         x += c * delta[:, 0, None] - s * delta[:, 1, None]
@@ -617,10 +623,10 @@ class RelativeParticleFilter:
         return True
 
 
-def _increment_cholesky(inc: Any) -> Matrix3 | None:
-    """Lower Cholesky factor of an odometry increment's covariance; None without a valid one."""
-    cov = getattr(inc, "covariance", None)
-    cov = _valid_covariance(cov) if cov is not None else None
+def _increment_cholesky(covariance: Any) -> Matrix3 | None:
+    """Lower Cholesky factor of an odometry increment's covariance; None if it is not a
+    symmetric positive-definite 3x3 matrix."""
+    cov = _valid_covariance(covariance)
     return None if cov is None else _cholesky3(cov.tolist())
 
 
