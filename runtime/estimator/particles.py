@@ -322,25 +322,22 @@ class RelativeParticleFilter:
         """Cholesky factors (rows, 3, 3) of each filtered robot's motion noise in the frame:
         Eq. 4's diag(σ_d², σ_d², σ_θ²), plus its increment's covariance Σ_r rotated from
         the body frame at the step's start into the frame, plus the reference's increment
-        error ε ~ N(0, A·Σ_ref·Aᵀ) (A: into the reference's end frame) as it moves the peer:
-        the reference's true pose is R₁·ε, so the peer's pose in the frame becomes
-        R₁·ε·R₁⁻¹·x, to first order x + Rot(Θ₁)·G(b)·ε with b = R₁⁻¹·x and
-        G(b) = [[1, 0, −b_y], [0, 1, b_x], [0, 0, 1]]. Both terms are linearized at the
-        robot's unweighted particle mean (heading before the motion, and position relative to
-        the reference after it); the draws of two robots are independent (a per-robot filter
-        holds each marginal, not their correlation)."""
+        error ε ~ N(0, Σ_ref) (in its body frame at the step's start) as it moves the peer:
+        the reference's true pose is R₁·ε' (ε' the same error seen from its end frame), so the
+        peer's pose in the frame becomes R₁·ε'·R₁⁻¹·x, to first order
+        x + [[I, J·(x − x₁)], [0, 1]]·Rot(θ₀)·ε with θ₀ the reference's heading at the step's
+        start, x₁ its position after it and J the 90° rotation. Both terms are linearized at
+        the robot's unweighted particle mean (heading before the motion, and position after
+        it); the draws of two robots are independent (a per-robot filter holds each marginal,
+        not their correlation)."""
         c, s = self._trig  # headings at the step's start
         ref = self._ref
         lower_ref = chol[ref]
         mean_c, mean_s = self._trig[:, rows].mean(axis=2).tolist()
         if lower_ref is not None:
             means = self._X[:2, rows].mean(axis=2).tolist()  # x̄, ȳ per robot
-            t0 = math.atan2(s[ref, 0], c[ref, 0]) + delta[ref, 2]
-            c0, s0 = math.cos(t0), math.sin(t0)
-            x0, y0 = float(self._X[0, ref, 0]), float(self._X[1, ref, 0])
-            ca, sa = math.cos(delta[ref, 2]), math.sin(delta[ref, 2])
-            a_l = _rotated(lower_ref, ca, -sa)  # A·chol_ref
-            rot_a_l = _rotated(a_l, c0, s0)  # Rot(Θ₁)·A·chol_ref
+            x1, y1 = float(self._X[0, ref, 0]), float(self._X[1, ref, 0])
+            h0, h1, h2 = _rotated(lower_ref, float(c[ref, 0]), float(s[ref, 0]))
         out = []
         for k, row in enumerate(rows.tolist()):
             v_xy, v_th = float(sig_xy[k]) ** 2, float(sig_th[k]) ** 2
@@ -349,15 +346,12 @@ class RelativeParticleFilter:
                 norm = math.hypot(mean_c[k], mean_s[k])
                 ct, st = (mean_c[k] / norm, mean_s[k] / norm) if norm > 0 else (1.0, 0.0)
                 _add_outer(cov, _rotated(chol[row], ct, st))
-            if lower_ref is not None:  # Rot(Θ₁)·G(b)·A·chol_ref, b = R₁⁻¹·x̄
-                dx, dy = means[0][k] - x0, means[1][k] - y0
-                bx, by = c0 * dx + s0 * dy, c0 * dy - s0 * dx
-                p, q = -c0 * by - s0 * bx, c0 * bx - s0 * by  # Rot(Θ₁)·(−b_y, b_x)
-                (h0, h1, h2) = rot_a_l
+            if lower_ref is not None:  # the reference's heading error turns x̄ − x₁ by J
+                dx, dy = means[0][k] - x1, means[1][k] - y1
                 _add_outer(
                     cov,
-                    [[u + p * w for u, w in zip(h0, h2, strict=True)],
-                     [u + q * w for u, w in zip(h1, h2, strict=True)], h2],
+                    [[u - dy * w for u, w in zip(h0, h2, strict=True)],
+                     [u + dx * w for u, w in zip(h1, h2, strict=True)], h2],
                 )  # fmt: skip
             out.append(_cholesky3(cov))
         return np.array(out)
