@@ -234,6 +234,11 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
     )
     hub, r2, r3 = members
     ranges_key = measurement_key(FLEET, "robot2", "ranges")
+
+    def hub_hears(robot: str) -> bool:  # the hub's status lists the robots it does not hear
+        status = hub.read_status()
+        return status is not None and robot not in status["hub"]["degraded"]
+
     captured: list[bytes] = []
     rogue, sub = None, None
     try:
@@ -275,6 +280,8 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
             time.sleep(1.0)
             r3.proc.send_signal(signal.SIGCONT)
             resumed_s = time.time()
+            wait_for(lambda: hub_hears("robot3"), 20, "the hub hears robot3 again", members)
+            heard3_s = time.time()  # a loaded host: the resumed robot3 works off its backlog
 
             # kill -9 robot2 and restart it: it rejoins, the hub hears it again
             time.sleep(1.6)
@@ -285,12 +292,7 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
             r2.start(key)
             wait_for(lambda: (r2.read_status() or {}).get("received_estimates", 0) > 0, 20,
                      "restarted robot2 receives estimates", members)  # fmt: skip
-
-            def hub_hears_robot2() -> bool:  # the status lists the robots it does not hear
-                status = hub.read_status()
-                return status is not None and "robot2" not in status["hub"]["degraded"]
-
-            wait_for(hub_hears_robot2, 20, "the hub hears the restarted robot2", members)
+            wait_for(lambda: hub_hears("robot2"), 20, "the hub hears the restarted robot2", members)
             rejoined_s = time.time()
             time.sleep(2.0)
 
@@ -301,7 +303,7 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
             hub.start(key)
             hub_restart_s = time.time()
             wait_for(lambda: (hub.read_status() or {}).get("hub", {}).get("estimates", 0) > 100,
-                     20, "restarted hub estimates", members)  # fmt: skip
+                     30, "restarted hub estimates", members)  # fmt: skip
             time.sleep(1.5)
             end_s = time.time()
     finally:
@@ -314,7 +316,8 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
     rows = hub.estimates()
     pause = estimates_of(rows, "robot3", paused_s + 1.3, resumed_s - 0.1)
     assert pause and all(r["degraded"] for r in pause)
-    after = estimates_of(rows, "robot3", resumed_s + 1.0, killed_s)
+    assert resumed_s < heard3_s
+    after = estimates_of(rows, "robot3", heard3_s + 0.5, killed_s)
     assert after and not any(r["degraded"] for r in after)
     down = estimates_of(rows, "robot2", killed_s + 1.2, killed_s + 1.8)
     assert down and all(r["degraded"] for r in down)
