@@ -410,7 +410,7 @@ class Service:
             else [e for e in estimates if e.stage in self.output_stages]
         )
         if chosen:  # a stage that is not published costs no health check
-            degraded = self._degraded_robots(now)
+            degraded = self._degraded_robots(estimates[0].t_ns)
             if degraded:
                 chosen = [
                     _degrade(e) if e.robot_i in degraded or e.robot_j in degraded else e
@@ -434,11 +434,14 @@ class Service:
             else:
                 health.latencies_ms[-1] = latency_ms
 
-    def _degraded_robots(self, now_ns: int) -> set[str]:
+    def _degraded_robots(self, epoch_t_ns: int) -> set[str]:
+        """Robots with a device silent for more than the timeout before the epoch: judged on
+        the data's receive times, so a service working off a backlog flags nothing that
+        arrived in time, and an unplugged device counts as soon as the epochs pass it."""
         out = set()
         for name, state in self.session.devices.items():
             last = state.last_measurement_ns
-            if last is None or now_ns - last > self.device_timeout_ns:
+            if last is None or epoch_t_ns - last > self.device_timeout_ns:
                 out.add(self.session.devices[name].config.robot)
         return out
 

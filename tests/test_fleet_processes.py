@@ -316,7 +316,6 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
     rows = hub.estimates()
     pause = estimates_of(rows, "robot3", paused_s + 1.3, resumed_s - 0.1)
     assert pause and all(r["degraded"] for r in pause)
-    assert resumed_s < heard3_s
     after = estimates_of(rows, "robot3", heard3_s + 0.5, killed_s)
     assert after and not any(r["degraded"] for r in after)
     down = estimates_of(rows, "robot2", killed_s + 1.2, killed_s + 1.8)

@@ -340,9 +340,9 @@ def test_an_increment_with_a_broken_covariance_is_counted_and_not_applied():
         pf.predict({"2": Increment(np.array([0.5, 0.0, 0.0]), broken)}, 1.0)
         assert pf.counters()["odometry_invalid"] == 1
         np.testing.assert_allclose(pf.particles("2").mean(axis=0), [3.0, 0.0, 0.0], atol=1e-4)
-    # without the odometry noise the covariance is not read: the increment applies
-    off = _peer_particles_after(False, {"2": Increment(np.array([0.5, 0.0, 0.0]), broken)})
-    np.testing.assert_allclose(off.mean(axis=0), [3.5, 0.0, 0.0], atol=1e-4)
+        # without the odometry noise the covariance is not read: the increment applies
+        off = _peer_particles_after(False, {"2": Increment(np.array([0.5, 0.0, 0.0]), broken)})
+        np.testing.assert_allclose(off.mean(axis=0), [3.5, 0.0, 0.0], atol=1e-4)
 
 
 def test_a_turning_reference_shakes_its_peers_by_its_odometry_noise():

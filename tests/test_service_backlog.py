@@ -4,7 +4,6 @@ its queue in bounded slices, still writes its status, and loses or reorders no q
 from __future__ import annotations
 
 import time
-from dataclasses import replace
 
 import numpy as np
 
@@ -18,7 +17,7 @@ class _Recorder:
         self.estimates = []
 
     def write(self, estimates) -> None:
-        self.estimates += [replace(e, degraded=False) for e in estimates]
+        self.estimates += estimates
 
     def reopen(self) -> None: ...
 
@@ -36,12 +35,19 @@ def _backlogged(n_epochs: int, **kwargs):
         (device, start_ns + t, data)
         for device, t, data in linktrack_chunks(config, a, b, np.random.default_rng(0))
     ]
+    half = len(chunks) // 2  # a reader's disconnect marker, queued in stream order
+    chunks.insert(half, ("uwb0", chunks[half][1], None))
     out = _Recorder()
     service = Service(config, outputs=[out], queue_size=len(chunks) + 1, **kwargs)
     for chunk in chunks:
         service._queue.put_nowait(chunk)
     reference = Session(config, seed=0, strict_node_ids=True)
-    expected = [e for chunk in chunks for e in reference.feed(*chunk)]
+    expected = []
+    for device, t, data in chunks:
+        if data is None:
+            reference.disconnected(device)
+        else:
+            expected += reference.feed(device, t, data)
     expected += reference.flush()
     return service, out, expected
 
@@ -55,6 +61,7 @@ def test_drain_returns_at_its_budget_and_the_slices_add_up_to_the_whole_queue():
     assert slices >= 3  # 150 epochs take far longer than 5 ms
     service._emit_stages(service.session.flush_stages())
     assert out.estimates == expected
+    assert service.session.counters["disconnects"] == 1
 
 
 def test_a_backlogged_service_keeps_reporting_and_closes_no_epoch_ahead_of_its_queue():

@@ -298,7 +298,7 @@ class RelativeParticleFilter:
             sig_th = np.where(has[rows], self.sigma_theta_rad, max(self.sigma_theta_rad, speed_th))
             noise = self.rng.standard_normal((3, rows.size, self.n_particles))
             if chol[self._ref] is not None or any(chol[r] is not None for r in rows.tolist()):
-                lower = self._motion_cholesky(rows, sig_xy, sig_th, delta, chol)
+                lower = self._motion_cholesky(rows, sig_xy, sig_th, chol)
                 step = lower @ noise.transpose(1, 0, 2)  # (rows, 3, S)
                 x[rows] += step[:, 0]
                 y[rows] += step[:, 1]
@@ -316,7 +316,6 @@ class RelativeParticleFilter:
         rows: NDArray[np.intp],
         sig_xy: FloatArray,
         sig_th: FloatArray,
-        delta: FloatArray,
         chol: list[Matrix3 | None],
     ) -> FloatArray:
         """Cholesky factors (rows, 3, 3) of each filtered robot's motion noise in the frame:
