@@ -770,8 +770,11 @@ def add_solve_arguments(sol: argparse.ArgumentParser) -> None:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``relpose calibrate record|solve|check``."""
-    cal = subparsers.add_parser("calibrate", help="node offsets and range biases: record, solve")
+    """Add ``relpose calibrate record|solve|murp|check|error-model|facing-prior``."""
+    cal = subparsers.add_parser(
+        "calibrate",
+        help="node offsets and range biases: record, solve, murp, check, error-model, facing-prior",
+    )
     sub = cal.add_subparsers(dest="calibrate_command", metavar="ACTION", required=True)
 
     rec = sub.add_parser("record", help="capture a calibration session with operator prompts")
