@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 import socket
 import threading
 import time
@@ -10,8 +11,11 @@ import time
 import numpy as np
 import pytest
 
+from drivers.base import make_decoder
 from drivers.fake import FakeSerialDevice
 from runtime.estimator.pipeline import PipelineOptions
+from runtime.fleet.auth import Opened
+from runtime.fleet.codec import encode_ranges
 from runtime.fleet.node import FleetNode, NodeOptions
 from runtime.notify import Notifier
 from tests.fleet_fixtures import circle_path, fleet_config, linktrack_chunks
@@ -146,3 +150,50 @@ def test_robot_and_hub_members_in_one_process(tmp_path):
     assert any(e.degraded for e in out_b.estimates)  # while a was quiet
     assert len(window) > 50
     assert node_b.status()["auth"]["accepted"] > 0
+
+
+def test_a_backlogged_hub_flags_nothing_that_arrived_in_time(tmp_path):
+    """A hub working off a queue of data received over the last 6 s: its own robot's serial
+    data and a peer's messages are judged by when they arrived, so no estimate is degraded,
+    and its status says how far behind it is instead of listing everyone as unheard."""
+    config = fleet_config()  # robots a (nodes 0-3) and b (10-13); this member is b, the hub
+    n_epochs = 300
+    a, b = circle_path(n_epochs)
+    (port,) = free_ports(1)
+    out = Collect()
+    node = FleetNode(
+        config,
+        NodeOptions(fleet="t", robot="b", role="both", key=KEY,
+                    listen=(f"tcp/127.0.0.1:{port}",)),
+        [out],
+    )  # fmt: skip
+    try:
+        now_mono = time.monotonic_ns()
+        start_mono = now_mono - n_epochs * 20_000_000
+        real_minus_mono = node._real_minus_mono_ns
+        decoder = make_decoder("linktrack", {})
+        session = 0
+        for device, t, data in linktrack_chunks(config, a, b, np.random.default_rng(1)):
+            mono = start_mono + t
+            if int(device[3:]) >= 10:  # robot b's own ports
+                node._put(("chunk", device, mono, data))
+                continue
+            real = mono + real_minus_mono  # robot a's ranges, as its messages reach the hub
+            for item in decoder.feed(data, real):
+                records = decoder.measurements(item, real)
+                session += 1
+                opened = Opened("a", 1, session, real, encode_ranges(device, records))
+                node._put(("meas", "relpose/t/a/ranges", opened, real))
+        assert node._drain(timeout_s=0.0, budget_s=0.01) is False  # 6 s of data take longer
+        node._caught_up = False
+        status = node.status()["hub"]
+        assert status["behind_s"] > 1.0
+        assert status["degraded"] == []  # in the data handled so far, both robots are heard
+        assert node._drain(timeout_s=0.0, budget_s=math.inf) is True
+        node._caught_up = True
+        assert node.status()["hub"]["behind_s"] == 0.0
+    finally:
+        node.link.close()
+    window = [e for e in out.estimates if e.stage == "window"]
+    assert len(window) > 0.9 * n_epochs
+    assert not any(e.degraded for e in out.estimates)

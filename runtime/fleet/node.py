@@ -105,6 +105,8 @@ class FleetNode:
         self._reopen = threading.Event()
         self.counters: Counter[str] = Counter()
         self._real_minus_mono_ns = time.time_ns() - time.monotonic_ns()
+        self._caught_up = True  # the queue was empty after the last drain
+        self._newest_rx_ns = 0  # receive time (real clock) of the newest item the hub handled
         self.hub = (
             Hub(config, seed=options.seed, latency_s=options.latency_s,
                 device_timeout_s=options.device_timeout_s)
@@ -178,7 +180,7 @@ class FleetNode:
             while not self._stop.is_set():
                 if deadline is not None and time.monotonic() >= deadline:
                     break
-                caught_up = self._drain(timeout_s=0.005)
+                self._caught_up = caught_up = self._drain(timeout_s=0.005)
                 if self.hub is not None and caught_up:  # not past data still queued
                     self._emit(self.hub.advance(time.time_ns()))
                 if self._reopen.is_set():
@@ -249,8 +251,9 @@ class FleetNode:
                     log.debug("%s: cannot encode %s: %s", device, kind, exc)
                     continue
                 self.link.put(measurement_key(fleet, robot, kind), payload)
-                if self.hub is not None:
-                    self._emit(self.hub.feed(robot, device, group, time.time_ns()))
+                if self.hub is not None:  # stamped when received, as a remote message is
+                    self._emit(self.hub.feed(robot, device, group, real_ns))
+                    self._newest_rx_ns = max(self._newest_rx_ns, real_ns)
 
     def _remote_measurement(self, key_expr: str, opened: Opened, received_ns: int) -> None:
         parts = key_expr.split("/")
@@ -259,6 +262,7 @@ class FleetNode:
             return
         assert self.hub is not None
         self._emit(self.hub.receive(opened.publisher, parts[3], opened.payload, received_ns))
+        self._newest_rx_ns = max(self._newest_rx_ns, received_ns)
 
     def current_hub(self, now_ns: int) -> str | None:
         """The hub whose estimates are written: the first by id among those heard lately."""
@@ -362,7 +366,13 @@ class FleetNode:
             "healthy": self.healthy(time.monotonic_ns()),
         }
         if self.hub is not None:
-            out["hub"] = self.hub.status(time.time_ns())
+            # Behind its queue, the hub reports what the data it has handled says (the same
+            # view as its estimates' degraded flags) and how far behind it is.
+            now_ns = time.time_ns()
+            behind = not self._caught_up and self._newest_rx_ns > 0
+            data_ns = min(self._newest_rx_ns, now_ns) if behind else now_ns
+            out["hub"] = self.hub.status(data_ns)
+            out["hub"]["behind_s"] = (now_ns - data_ns) / 1e9
         return out
 
     def _report(self) -> None:
