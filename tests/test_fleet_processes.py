@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import socket
@@ -95,6 +96,21 @@ class Member:
                 self.proc.kill()
                 self.proc.wait(5)
         return self.proc.returncode
+
+    def newest_t_s(self) -> float:
+        """Epoch time of the newest estimate written (the output file's last whole line)."""
+        try:
+            with self.jsonl.open("rb") as f:
+                f.seek(max(0, f.seek(0, os.SEEK_END) - 8192))
+                lines = f.read().splitlines()
+        except OSError:
+            return -math.inf
+        for line in reversed(lines):
+            try:
+                return float(json.loads(line)["t_s"])
+            except (ValueError, KeyError):  # a line cut in the middle
+                continue
+        return -math.inf
 
     def estimates(self) -> list[dict]:
         if not self.jsonl.exists():
@@ -302,6 +318,8 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
             wait_for(lambda: hub_hears("robot2"), 20, "the hub hears the restarted robot2", members)
             rejoined_s = time.time()
             time.sleep(2.0)
+            wait_for(lambda: hub.newest_t_s() >= rejoined_s + 2.0, 20,  # a hub behind its queue
+                     "the hub's estimates past the rejoin window", members)  # fmt: skip
 
             # kill -9 the hub and restart it: it recovers, robots receive estimates again
             hub.proc.kill()
