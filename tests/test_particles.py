@@ -340,6 +340,12 @@ def test_an_increment_with_a_broken_covariance_is_counted_and_not_applied():
         pf.predict({"2": Increment(np.array([0.5, 0.0, 0.0]), broken)}, 1.0)
         assert pf.counters()["odometry_invalid"] == 1
         np.testing.assert_allclose(pf.particles("2").mean(axis=0), [3.0, 0.0, 0.0], atol=1e-4)
+        # the reference's: it does not move, and its noise does not reach the peer
+        pf.predict({"1": Increment(np.array([0.5, 0.0, 0.0]), broken)}, 1.0)
+        assert pf.counters()["odometry_invalid"] == 2
+        assert np.isfinite(pf.particles("2")).all()
+        pose = pf.estimates()[("1", "2")].pose_i_j
+        np.testing.assert_allclose(pose, [3.0, 0.0, 0.0], atol=1e-4)
         # without the odometry noise the covariance is not read: the increment applies
         off = _peer_particles_after(False, {"2": Increment(np.array([0.5, 0.0, 0.0]), broken)})
         np.testing.assert_allclose(off.mean(axis=0), [3.5, 0.0, 0.0], atol=1e-4)
