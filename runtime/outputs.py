@@ -36,15 +36,16 @@ class Output(Protocol):
 
 
 class _FileOutput:
-    """A file opened for append, reopened by :meth:`reopen` (after log rotation)."""
+    """A file opened for append (``truncate``: emptied first), reopened by :meth:`reopen`
+    (after log rotation)."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, truncate: bool = False) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file: IO[str] = self._open()
+        self._file: IO[str] = self._open("w" if truncate else "a")
 
-    def _open(self) -> IO[str]:
-        return open(self.path, "a", encoding="utf-8", newline="")
+    def _open(self, mode: str = "a") -> IO[str]:
+        return open(self.path, mode, encoding="utf-8", newline="")
 
     def reopen(self) -> None:
         self._file.close()
@@ -67,8 +68,8 @@ class JsonLinesOutput(_FileOutput):
 class CsvOutput(_FileOutput):
     """``t,robot_i,robot_j,x,y,theta`` plus covariance, stage and quality columns."""
 
-    def __init__(self, path: str | Path) -> None:
-        super().__init__(path)
+    def __init__(self, path: str | Path, truncate: bool = False) -> None:
+        super().__init__(path, truncate)
         self._writer = csv.writer(self._file)
         if self._file.tell() == 0:
             self._writer.writerow(CSV_COLUMNS)

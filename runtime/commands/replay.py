@@ -137,8 +137,7 @@ def main(args: argparse.Namespace) -> int:
     stages = session.pipeline.options.stages
     keep = set(stages) if args.all_stages else {final_stage(stages)}
     try:
-        Path(args.out).write_bytes(b"")  # a new file each replay (the service's outputs append)
-        out = CsvOutput(args.out)
+        out = CsvOutput(args.out, truncate=True)  # a new file each replay
     except OSError as exc:
         print(f"relpose replay: --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
         return 2
