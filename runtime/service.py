@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -44,6 +44,33 @@ from runtime.session import Session, pipeline_options
 DRAIN_BUDGET_S = 0.05
 
 log = logging.getLogger("relpose.service")
+
+T = TypeVar("T")
+
+
+def drain_queue(
+    items: queue.Queue[T],
+    handle: Callable[[T], None],
+    timeout_s: float,
+    budget_s: float = DRAIN_BUDGET_S,
+) -> bool:
+    """Handle queued items until the queue is empty (True) or ``budget_s`` has passed (False),
+    waiting up to ``timeout_s`` for the first: a main loop that falls behind (an overloaded
+    host) still comes back to report its status, ping the watchdog and handle SIGHUP."""
+    try:
+        item = items.get(timeout=timeout_s)
+    except queue.Empty:
+        return True
+    end = time.monotonic() + budget_s
+    while True:
+        handle(item)
+        if time.monotonic() >= end:
+            return False
+        try:
+            item = items.get_nowait()
+        except queue.Empty:
+            return True
+
 
 OUTPUT_KEYS = ("jsonl", "csv", "tum", "udp", "stages")
 RECORDING_KEYS = ("path", "rotate_bytes", "chunk_bytes", "flush_interval_s")
@@ -349,43 +376,22 @@ class Service:
         return code
 
     def _drain(self, timeout_s: float, budget_s: float = DRAIN_BUDGET_S) -> bool:
-        """Handle queued items until the queue is empty (True) or ``budget_s`` has passed
-        (False): a service that falls behind (an overloaded host) still returns to the loop,
-        so it keeps reporting its status, pinging the watchdog and handling SIGHUP."""
-        try:
-            item = self._queue.get(timeout=timeout_s)
-        except queue.Empty:
-            return True
-        end = time.monotonic() + budget_s
-        while True:
-            device, t, data = item
-            if data is None:
-                self.session.disconnected(device)
-                if self.recording is not None:
-                    self.recording.write_json(f"/events/{device}", t, {"event": "disconnected"})
-                if time.monotonic() >= end:
-                    return False
-                item = self._next_item()
-                if item is None:
-                    return True
-                continue
-            if self.recording is not None:
-                self.recording.write_chunk(device, t, data)
-            before = self.session.devices[device].measurements
-            self._emit_stages(self.session.feed_stages(device, t, data))
-            if self.session.devices[device].measurements != before:
-                self.health.last_data_ns = t
-            if time.monotonic() >= end:
-                return False
-            item = self._next_item()
-            if item is None:
-                return True
+        """:func:`drain_queue` of the readers' chunks and disconnect markers."""
+        return drain_queue(self._queue, self._handle, timeout_s, budget_s)
 
-    def _next_item(self) -> tuple[str, int, bytes | None] | None:
-        try:
-            return self._queue.get_nowait()
-        except queue.Empty:
-            return None
+    def _handle(self, item: tuple[str, int, bytes | None]) -> None:
+        device, t, data = item
+        if data is None:
+            self.session.disconnected(device)
+            if self.recording is not None:
+                self.recording.write_json(f"/events/{device}", t, {"event": "disconnected"})
+            return
+        if self.recording is not None:
+            self.recording.write_chunk(device, t, data)
+        before = self.session.devices[device].measurements
+        self._emit_stages(self.session.feed_stages(device, t, data))
+        if self.session.devices[device].measurements != before:
+            self.health.last_data_ns = t
 
     def _emit_stages(self, batches: Iterator[list[PairEstimate]]) -> None:
         """Write each stage's estimates as the pipeline yields them (T̂ before the PF runs).

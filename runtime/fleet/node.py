@@ -49,7 +49,7 @@ from runtime.fleet.hub import Hub
 from runtime.fleet.link import FleetLink, check_id, estimate_key, measurement_key
 from runtime.notify import Notifier
 from runtime.outputs import Output
-from runtime.service import DRAIN_BUDGET_S
+from runtime.service import DRAIN_BUDGET_S, drain_queue
 
 log = logging.getLogger("relpose.fleet")
 
@@ -106,7 +106,6 @@ class FleetNode:
         self.counters: Counter[str] = Counter()
         self._real_minus_mono_ns = time.time_ns() - time.monotonic_ns()
         self._caught_up = True  # the queue was empty after the last drain
-        self._newest_rx_ns = 0  # receive time (real clock) of the newest item the hub handled
         self.hub = (
             Hub(config, seed=options.seed, latency_s=options.latency_s,
                 device_timeout_s=options.device_timeout_s)
@@ -205,28 +204,17 @@ class FleetNode:
         return code
 
     def _drain(self, timeout_s: float, budget_s: float = DRAIN_BUDGET_S) -> bool:
-        """Handle queued items until the queue is empty (True) or ``budget_s`` has passed
-        (False): a member that falls behind (an overloaded host) still returns to the loop, so
-        it keeps reporting its status and pinging the watchdog."""
-        try:
-            item = self._queue.get(timeout=timeout_s)
-        except queue.Empty:
-            return True
-        end = time.monotonic() + budget_s
-        while True:
-            tag = item[0]
-            if tag == "chunk":
-                self._local_chunk(item[1], item[2], item[3])
-            elif tag == "meas":
-                self._remote_measurement(item[1], item[2], item[3])
-            else:
-                self._remote_estimates(item[1], item[2])
-            if time.monotonic() >= end:
-                return False
-            try:
-                item = self._queue.get_nowait()
-            except queue.Empty:
-                return True
+        """:func:`runtime.service.drain_queue` of the local chunks and remote messages."""
+        return drain_queue(self._queue, self._handle, timeout_s, budget_s)
+
+    def _handle(self, item: tuple[Any, ...]) -> None:
+        tag = item[0]
+        if tag == "chunk":
+            self._local_chunk(item[1], item[2], item[3])
+        elif tag == "meas":
+            self._remote_measurement(item[1], item[2], item[3])
+        else:
+            self._remote_estimates(item[1], item[2])
 
     def _local_chunk(self, device: str, mono_ns: int, data: bytes) -> None:
         decoder = self.decoders[device]
@@ -253,7 +241,6 @@ class FleetNode:
                 self.link.put(measurement_key(fleet, robot, kind), payload)
                 if self.hub is not None:  # stamped when received, as a remote message is
                     self._emit(self.hub.feed(robot, device, group, real_ns))
-                    self._newest_rx_ns = max(self._newest_rx_ns, real_ns)
 
     def _remote_measurement(self, key_expr: str, opened: Opened, received_ns: int) -> None:
         parts = key_expr.split("/")
@@ -262,7 +249,6 @@ class FleetNode:
             return
         assert self.hub is not None
         self._emit(self.hub.receive(opened.publisher, parts[3], opened.payload, received_ns))
-        self._newest_rx_ns = max(self._newest_rx_ns, received_ns)
 
     def current_hub(self, now_ns: int) -> str | None:
         """The hub whose estimates are written: the first by id among those heard lately."""
@@ -369,8 +355,8 @@ class FleetNode:
             # Behind its queue, the hub reports what the data it has handled says (the same
             # view as its estimates' degraded flags) and how far behind it is.
             now_ns = time.time_ns()
-            behind = not self._caught_up and self._newest_rx_ns > 0
-            data_ns = min(self._newest_rx_ns, now_ns) if behind else now_ns
+            heard = self.hub.last_heard_ns.values()  # receive times of the data handled
+            data_ns = now_ns if self._caught_up or not heard else min(max(heard), now_ns)
             out["hub"] = self.hub.status(data_ns)
             out["hub"]["behind_s"] = (now_ns - data_ns) / 1e9
         return out
