@@ -36,7 +36,7 @@ from runtime.outputs import (
     UdpOutput,
     udp_destination,
 )
-from runtime.session import Session, pipeline_options
+from runtime.session import Session, format_diagnostics, pipeline_options
 
 # Longest stretch the main loop spends on queued input before it reports and pings the
 # watchdog again (the fleet members share it); the clock closes epochs only once the queue
@@ -520,6 +520,7 @@ class Service:
         if self.recording is not None:
             self.recording.close()
         log.info("stopped: %s", self.summary())
+        log.info("counters: %s", format_diagnostics(self.session.diagnostics()))
 
 
 def _degrade(e: PairEstimate) -> PairEstimate:

@@ -213,8 +213,27 @@ class Session:
         for epoch in epochs:
             yield from self.pipeline.process_stages(epoch)
 
+    def diagnostics(self) -> dict[str, dict[str, int]]:
+        """Every non-zero counter: the session's, each device decoder's, the batcher's and the
+        estimator's (:meth:`Pipeline.diagnostics`), by source."""
+        out = {"session": dict(self.counters)}
+        out.update({f"decoder {name}": c for name, c in self.decoder_counters().items()})
+        out["batcher"] = dict(self.batcher.counters)
+        out["estimator"] = self.pipeline.diagnostics()
+        return {src: {k: v for k, v in c.items() if v} for src, c in out.items()}
+
     def decoder_counters(self) -> Mapping[str, dict[str, int]]:
         return {name: s.decoder.counters() for name, s in self.devices.items()}
+
+
+def format_diagnostics(diagnostics: Mapping[str, Mapping[str, int]]) -> str:
+    """:meth:`Session.diagnostics` on one line: ``source: name n, ...; source: ...``."""
+    parts = [
+        f"{src}: " + ", ".join(f"{k} {v}" for k, v in sorted(c.items()))
+        for src, c in diagnostics.items()
+        if c
+    ]
+    return "; ".join(parts) or "none"
 
 
 def _flat(batches: Iterable[list[PairEstimate]]) -> list[PairEstimate]:

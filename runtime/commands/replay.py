@@ -13,7 +13,7 @@ from drivers.recording import RecordingError, RecordingReader
 from runtime.config import ConfigError, load_fleet_config, parse_fleet_config
 from runtime.estimator.estimates import STAGES
 from runtime.outputs import CsvOutput
-from runtime.session import Session
+from runtime.session import Session, format_diagnostics
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -160,6 +160,7 @@ def main(args: argparse.Namespace) -> int:
     for line in warnings:
         print(f"relpose replay: warning: {line}", file=sys.stderr)
     print(f"relpose replay: {n} estimates -> {args.out}", file=sys.stderr)
+    print(f"relpose replay: counters: {format_diagnostics(session.diagnostics())}", file=sys.stderr)
     if n == 0:
         why = (
             "no recorded device matches the config"

@@ -43,7 +43,13 @@ from runtime.estimator.ranging import (
     solve_relative_poses,
 )
 from runtime.estimator.tight_window import PairRanges, TightWindowEstimator
-from runtime.estimator.window import Constraint, RelativeEstimate, SlidingWindowEstimator
+from runtime.estimator.window import (
+    Constraint,
+    RelativeEstimate,
+    SlidingWindowEstimator,
+    _valid_covariance,
+    _valid_pose,
+)
 from runtime.geometry import compose, inverse, wrap_angle
 
 
@@ -70,6 +76,11 @@ class PipelineOptions:
     # grow by the first factor times |(dx, dy)|, σ_θ by the second times |dθ|; added to the
     # time part, as the MURP odometry model does (its README).
     odometry_sigma_per_motion: tuple[float, float] = (0.0, 0.0)
+    # An increment faster than this (m/s, rad/s over its duration, at least one epoch) is a
+    # glitch (an encoder or EKF jump), not motion: counted as ``odometry_implausible`` and
+    # treated as missing, as is one with a non-finite motion, duration or covariance
+    # (``odometry_invalid``); the fused estimates of that epoch carry ``odometry_rejected``.
+    odometry_max_speed: tuple[float, float] = (20.0, 20.0)
     particles: int = 500
     # "window" (T̂, the text) or "ranging" (T̄, Algorithm 1)
     pf_input: Literal["window", "ranging"] = "window"
@@ -98,6 +109,10 @@ class PipelineOptions:
     ranging_correlation_max_s: float = 10.0
     epoch_period_s: float = 0.02
     ranging: RangingOptions = field(default_factory=RangingOptions)
+
+    def __post_init__(self) -> None:
+        if not all(v > 0 for v in self.odometry_max_speed):
+            raise ValueError(f"odometry_max_speed: must be > 0, got {self.odometry_max_speed!r}")
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> PipelineOptions:
@@ -154,7 +169,11 @@ _AT_LEAST_ONE = frozenset(
     {"window", "particles", "max_iterations", "grid_bearings", "grid_headings", "refine_candidates"}
 )
 _NON_NEGATIVE = frozenset({"ambiguity_chi2", "correlated_fraction"})
-_VECTORS = {"odometry_sigma_per_sqrt_s": 3, "odometry_sigma_per_motion": 2}  # lengths
+_VECTORS = {  # lengths
+    "odometry_sigma_per_sqrt_s": 3,
+    "odometry_sigma_per_motion": 2,
+    "odometry_max_speed": 2,
+}
 
 
 @functools.cache
@@ -255,6 +274,7 @@ class Pipeline:
                 opts.window,
                 correlated_fraction=opts.ranging.correlated_fraction,
                 correlation_length_m=opts.ranging.correlation_length_m,
+                max_range_m=opts.ranging.max_range_m,
                 **win,
             )
             if "tight" in stages
@@ -281,7 +301,9 @@ class Pipeline:
             else None
         )
         self._range_pf = (
-            RangeParticleFilter(ids, self.rng, **pf_args) if "range_pf" in stages else None
+            RangeParticleFilter(ids, self.rng, max_range_m=opts.ranging.max_range_m, **pf_args)
+            if "range_pf" in stages
+            else None
         )
         self._index = {r: _node_index(nodes.ids) for r, nodes in self.robots.items()}
         self._node_radius2 = {
@@ -290,6 +312,18 @@ class Pipeline:
         }
         self._last: dict[tuple[str, str], np.ndarray] = {}  # warm starts for Eq. 1
         self._dead_reckoning: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+        self._last_t_ns: int | None = None
+
+    def diagnostics(self) -> dict[str, int]:
+        """The pipeline's counters and its stages', the latter prefixed with the stage name
+        (``window.odometry_invalid``, ``pf.resamples``): inputs skipped by reason, resets,
+        solver failures."""
+        out = dict(self.counters)
+        stages = ("window", self._window), ("tight", self._tight), ("pf", self._pf)
+        for name, stage in (*stages, ("range_pf", self._range_pf)):
+            if stage is not None:
+                out.update({f"{name}.{k}": v for k, v in stage.counters().items()})
+        return out
 
     # -- one epoch ---------------------------------------------------------------------------
     def process(self, epoch: Epoch) -> list[PairEstimate]:
@@ -301,8 +335,13 @@ class Pipeline:
         (the live service writes the window's T̂ before the particle filter runs).
 
         The epoch is complete once the generator is exhausted; the next epoch must not start
-        before that.
+        before that. An epoch whose time is not after the previous one's is counted
+        (``epochs_time_not_advancing``) and skipped.
         """
+        if self._last_t_ns is not None and epoch.t_ns <= self._last_t_ns:
+            self.counters["epochs_time_not_advancing"] += 1  # skipped: no stage sees it
+            return
+        self._last_t_ns = epoch.t_ns
         tick = self._tick()
         for batch in self._stages(epoch, tick):
             yield batch
@@ -314,7 +353,8 @@ class Pipeline:
     ) -> Iterator[list[PairEstimate]]:
         stages = self.options.stages
         out: list[PairEstimate] = []
-        odometry = {r: self._with_covariance(epoch.odometry.get(r)) for r in self.robots}
+        odometry, rejected = self._checked_odometry(epoch.odometry)
+        emit = functools.partial(self._emit, out_of=rejected)
 
         constraints, pair_ranges, scales, ranged = self._ranging(epoch, odometry, out)
         tick("ranging")
@@ -327,7 +367,7 @@ class Pipeline:
                     self._last[pair] = np.asarray(rel.pose_i_j, dtype=float)
             out = []
             if "window" in stages:
-                self._emit(out, epoch.t_ns, "window", window_out, ranged)
+                emit(out, epoch.t_ns, "window", window_out, ranged)
             tick("window")
             yield out
         if self._tight is not None:
@@ -338,13 +378,13 @@ class Pipeline:
             ]
             tight_out = self._tight.update(epoch.t_s, odometry, constraints, tight_ranges)
             out = []
-            self._emit(out, epoch.t_ns, "tight", tight_out, ranged)
+            emit(out, epoch.t_ns, "tight", tight_out, ranged)
             tick("tight")
             yield out
         if self._range_pf is not None:
             rpf_out = self._range_pf.step(epoch.t_s, odometry, pair_ranges, initial=constraints)
             out = []
-            self._emit(out, epoch.t_ns, "range_pf", rpf_out, ranged)
+            emit(out, epoch.t_ns, "range_pf", rpf_out, ranged)
             tick("range_pf")
             yield out
         if self._pf is not None:
@@ -353,14 +393,33 @@ class Pipeline:
             lost = self._pf.reinitialized
             self.counters["pf_reinitializations"] += len(lost)
             out = []
-            self._emit(out, epoch.t_ns, "pf", pf_out, ranged, lost)
+            emit(out, epoch.t_ns, "pf", pf_out, ranged, lost)
             tick("pf")
             yield out
         if "odometry" in stages:
             out = []
-            self._odometry(epoch.t_ns, odometry, constraints, out)
+            emit(out, epoch.t_ns, "odometry", self._odometry(odometry, constraints), ranged)
             tick("odometry")
             yield out
+
+    def _checked_odometry(
+        self, raw: Mapping[str, OdometryIncrement | None]
+    ) -> tuple[dict[str, OdometryIncrement | None], set[str]]:
+        """Each robot's increment with its noise (:meth:`_with_covariance`); one that is
+        malformed or implausible (:func:`_increment_problem`) is counted under that reason
+        and treated as missing. Returns the increments and the robots whose increment was
+        rejected."""
+        out: dict[str, OdometryIncrement | None] = {}
+        rejected: set[str] = set()
+        for robot in self.robots:
+            inc = raw.get(robot)
+            problem = _increment_problem(inc, self.options)
+            if problem is not None:
+                self.counters[problem] += 1
+                rejected.add(robot)
+                inc = None
+            out[robot] = self._with_covariance(inc)
+        return out, rejected
 
     def _with_covariance(self, inc: OdometryIncrement | None) -> OdometryIncrement | None:
         """The increment with the configured noise where its source gave no covariance:
@@ -405,9 +464,12 @@ class Pipeline:
         estimates: Mapping[tuple[str, str], RelativeEstimate],
         ranged: set[tuple[str, str]],
         reinitialized: Collection[str] = (),
+        *,
+        out_of: Collection[str] = (),
     ) -> None:
-        """Append the stage's estimates; quality: ``no_ranging`` (the pair had no Eq. 1 fix
-        this epoch), ``reinitialized`` (a robot's PF belief was redrawn this epoch)."""
+        """Append the stage's estimates with finite poses; quality: ``no_ranging`` (the pair
+        had no Eq. 1 fix this epoch), ``reinitialized`` (a robot's PF belief was redrawn this
+        epoch), ``odometry_rejected`` (a robot's increment, in ``out_of``, was rejected)."""
         for (a, b), rel in estimates.items():
             x, y, theta = np.asarray(rel.pose_i_j, dtype=float).tolist()
             if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(theta)):
@@ -416,6 +478,8 @@ class Pipeline:
             quality = () if (a, b) in ranged else ("no_ranging",)
             if a in reinitialized or b in reinitialized:
                 quality += ("reinitialized",)
+            if a in out_of or b in out_of:
+                quality += ("odometry_rejected",)
             out.append(PairEstimate(t_ns, a, b, stage, x, y, theta, cov, quality))
 
     def _ranging(
@@ -516,40 +580,39 @@ class Pipeline:
 
     def _odometry(
         self,
-        t_ns: int,
-        odometry: Mapping[str, Any],
+        odometry: Mapping[str, OdometryIncrement | None],
         constraints: Sequence[Constraint],
-        out: list[PairEstimate],
-    ) -> None:
-        """Dead reckoning T_i_j ← u_i^-1 · T_i_j · u_j from each pair's first Eq. 1 fix."""
+    ) -> dict[tuple[str, str], RelativeEstimate]:
+        """Dead reckoning T_i_j ← u_i^-1 · T_i_j · u_j from each pair's first Eq. 1 fix.
+
+        A pair whose robot has no increment this epoch (none, a discontinuity, or one
+        rejected) cannot be dead-reckoned across it: it restarts from its next fix
+        (``odometry_restarts``).
+        """
+        broken = {r for r, inc in odometry.items() if inc is None or inc.discontinuity}
+        for pair in [p for p in self._dead_reckoning if broken & set(p)]:
+            del self._dead_reckoning[pair]
+            self.counters["odometry_restarts"] += 1
         started = set()
         for c in constraints:
             if (c.robot_i, c.robot_j) not in self._dead_reckoning:
                 pose, cov = np.asarray(c.pose_i_j, float), np.asarray(c.covariance, float)
                 self._dead_reckoning[(c.robot_i, c.robot_j)] = (pose, cov)
                 started.add((c.robot_i, c.robot_j))
+        out = {}
         for (a, b), (pose, cov) in list(self._dead_reckoning.items()):
-            if (a, b) in started:
-                out.append(
-                    PairEstimate(
-                        t_ns, a, b, "odometry", *map(float, pose), tuple(map(float, cov.ravel()))
-                    )
-                )
-                continue
-            ua, ub = odometry.get(a), odometry.get(b)
-            da = np.zeros(3) if ua is None else np.asarray(ua.delta, float)
-            db = np.zeros(3) if ub is None else np.asarray(ub.delta, float)
-            new = compose(compose(inverse(da), pose), db)
-            qa = _increment_cov(ua)
-            qb = _increment_cov(ub)
-            ja, jt, jb = _relative_jacobians(da, pose, db)
-            cov = jt @ cov @ jt.T + ja @ qa @ ja.T + jb @ qb @ jb.T
-            self._dead_reckoning[(a, b)] = (new, cov)
-            out.append(
-                PairEstimate(
-                    t_ns, a, b, "odometry", *map(float, new), tuple(map(float, cov.ravel()))
-                )
-            )
+            if (a, b) not in started:
+                ua, ub = odometry[a], odometry[b]
+                assert ua is not None and ub is not None  # pairs with a broken robot are gone
+                da, db = np.asarray(ua.delta, float), np.asarray(ub.delta, float)
+                new = compose(compose(inverse(da), pose), db)
+                ja, jt, jb = _relative_jacobians(da, pose, db)
+                qa, qb = np.asarray(ua.covariance, float), np.asarray(ub.covariance, float)
+                cov = jt @ cov @ jt.T + ja @ qa @ ja.T + jb @ qb @ jb.T
+                pose = new
+                self._dead_reckoning[(a, b)] = (pose, cov)
+            out[(a, b)] = RelativeEstimate(pose, cov)
+        return out
 
 
 def _node_index(ids: Sequence[int]) -> Callable[[np.ndarray], np.ndarray]:
@@ -563,11 +626,25 @@ def _node_index(ids: Sequence[int]) -> Callable[[np.ndarray], np.ndarray]:
     return lookup
 
 
-def _increment_cov(inc: OdometryIncrement | None) -> np.ndarray:
-    """3x3 covariance of an increment (filled in by :meth:`Pipeline._with_covariance`)."""
-    if inc is None or inc.covariance is None:
-        return np.zeros((3, 3))
-    return np.asarray(inc.covariance, float).reshape(3, 3)
+def _increment_problem(inc: OdometryIncrement | None, opts: PipelineOptions) -> str | None:
+    """Why an increment cannot be used (``odometry_invalid``: a non-finite motion or
+    duration, or a covariance that is not symmetric positive definite;
+    ``odometry_implausible``: faster than ``odometry_max_speed``), or None. A missing or
+    discontinuous increment carries no motion to check."""
+    if inc is None or inc.discontinuity:
+        return None
+    delta = _valid_pose(inc.delta)
+    duration = float(inc.duration_s)
+    if delta is None or not (math.isfinite(duration) and duration >= 0.0):
+        return "odometry_invalid"
+    if inc.covariance is not None and _valid_covariance(inc.covariance) is None:
+        return "odometry_invalid"
+    dt = max(duration, opts.epoch_period_s)
+    dx, dy, dtheta = delta.tolist()
+    max_v, max_w = opts.odometry_max_speed
+    if math.hypot(dx, dy) > max_v * dt or abs(dtheta) > max_w * dt:
+        return "odometry_implausible"
+    return None
 
 
 def _relative_jacobians(

@@ -38,7 +38,8 @@ class RangeParticleFilter(RelativeParticleFilter):
     """PF of reference [10]: Eq. 4 motion, weights from the UWB ranges (robust Gaussian).
 
     Extra parameters: ``huber_k`` (standard deviations, ``None`` = Gaussian), ``ring_sigma_m``
-    (radial spread of the ring initialization). Everything else as the parent.
+    (radial spread of the ring initialization), ``max_range_m`` (longer ranges are dropped).
+    Everything else as the parent.
     """
 
     def __init__(
@@ -48,9 +49,11 @@ class RangeParticleFilter(RelativeParticleFilter):
         *,
         huber_k: float | None = 3.0,
         ring_sigma_m: float = 0.3,
+        max_range_m: float = math.inf,
         **kwargs: Any,
     ) -> None:
         super().__init__(tuple(robot_ids), rng, **kwargs)
+        self.max_range_m = float(max_range_m)
         self.huber_k = None if huber_k is None else float(huber_k)
         self.ring_sigma_m = float(ring_sigma_m)
 
@@ -79,7 +82,7 @@ class RangeParticleFilter(RelativeParticleFilter):
         """Weight update from pair ranges, then resampling when the ESS is low."""
         good: list[PairRanges] = []
         for item in ranges or ():
-            clean, dropped, reason = valid_pair_ranges(item, self.robot_ids)
+            clean, dropped, reason = valid_pair_ranges(item, self.robot_ids, self.max_range_m)
             if dropped:
                 self._count(reason, dropped)
             if clean is not None:

@@ -20,6 +20,7 @@ Ranges of a pair with a robot outside the window are counted (``ranges_unanchore
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping
 from typing import Any, NamedTuple
 
@@ -56,11 +57,14 @@ class PairRanges(NamedTuple):
     sigma_m: FloatArray | float
 
 
-def valid_pair_ranges(item: Any, robots: Iterable[str]) -> tuple[PairRanges | None, int, str]:
+def valid_pair_ranges(
+    item: Any, robots: Iterable[str], max_range_m: float = math.inf
+) -> tuple[PairRanges | None, int, str]:
     """Check one pair's ranges; keep the good ones.
 
     Returns ``(clean or None, number of ranges dropped, reason)``: non-finite, non-positive
-    ranges or sigmas and node indices out of range are dropped.
+    or beyond-``max_range_m`` ranges, bad sigmas and node indices out of range are dropped
+    (as Eq. 1 drops them).
     """
     try:
         robot_i, robot_j, nodes_i, nodes_j, idx_i, idx_j, range_m, sigma_m = item
@@ -80,6 +84,7 @@ def valid_pair_ranges(item: Any, robots: Iterable[str]) -> tuple[PairRanges | No
     ok = (
         np.isfinite(range_m)
         & (range_m > 0.0)
+        & (range_m <= max_range_m)
         & np.isfinite(sigma)
         & (sigma > 0.0)
         & (idx_i >= 0)
@@ -142,7 +147,8 @@ class TightWindowEstimator(SlidingWindowEstimator):
     ``range_huber_k`` in standard deviations. ``correlated_fraction`` ρ and
     ``correlation_length_m`` L give the ranges of one pair and epoch the correlated error
     model of Eq. 1 (:class:`runtime.estimator.ranging.RangingOptions`): covariance
-    σσᵀ ∘ ((1 − ρ)·I + ρ·K) instead of diag(σ²); ρ = 0 keeps them independent.
+    σσᵀ ∘ ((1 − ρ)·I + ρ·K) instead of diag(σ²); ρ = 0 keeps them independent. Ranges
+    beyond ``max_range_m`` are dropped (counted as ``ranges_invalid``), as Eq. 1 drops them.
     """
 
     def __init__(
@@ -155,9 +161,11 @@ class TightWindowEstimator(SlidingWindowEstimator):
         range_huber_k: float = 2.5,
         correlated_fraction: float = 0.0,
         correlation_length_m: float = 0.7,
+        max_range_m: float = math.inf,
         **kwargs: Any,
     ) -> None:
         super().__init__(tuple(robot_ids), window, **kwargs)
+        self.max_range_m = float(max_range_m)
         self.correlated_fraction = float(correlated_fraction)
         self.correlation_length_m = float(correlation_length_m)
         if range_robust not in (None, "huber"):
@@ -180,7 +188,7 @@ class TightWindowEstimator(SlidingWindowEstimator):
         """
         pending = []
         for item in ranges or ():
-            clean, dropped, reason = valid_pair_ranges(item, self.robot_ids)
+            clean, dropped, reason = valid_pair_ranges(item, self.robot_ids, self.max_range_m)
             if dropped:
                 self._count(reason, dropped)
             if clean is not None:

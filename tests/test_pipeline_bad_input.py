@@ -1,0 +1,144 @@
+"""Bad input at the pipeline's entry: odometry glitches, malformed increments, time that does
+not advance, ranges beyond the maximum. Each is counted, flagged where it touches an output,
+and leaves the later epochs as good as without it."""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from runtime.estimator.pipeline import Pipeline, PipelineOptions
+from runtime.geometry import between
+from tests.test_pipeline import circle, make_epochs, robot
+
+ALL = ("ranging", "window", "tight", "pf", "range_pf", "odometry")
+FUSED = ("window", "tight", "pf", "range_pf", "odometry")
+K = 30  # the epoch that carries the bad item
+# What every stage tracks to on this case (tests/test_pipeline.py), m
+LIMITS = {"odometry": 0.5, "ranging": 0.3, "window": 0.2, "tight": 0.3, "range_pf": 0.5, "pf": 0.4}
+
+
+@pytest.fixture(scope="module")
+def case():
+    rng = np.random.default_rng(7)
+    robots = {"a": robot(0), "b": robot(10)}
+    n = 100
+    paths = {"a": np.zeros((n, 3)), "b": circle(n, (4.0, 1.0), 2.0)}
+    return robots, paths, make_epochs(robots, paths, rng)
+
+
+def run(robots, epochs, **options):
+    pipe = Pipeline(robots, PipelineOptions(stages=ALL, particles=200, **options), seed=3)
+    return pipe, [pipe.process(ep) for ep in epochs]
+
+
+def final_errors(outs, paths):
+    """Position error of every stage at the last epoch."""
+    true = between(paths["a"][-1], paths["b"][-1])
+    return {e.stage: math.hypot(e.x_m - true[0], e.y_m - true[1]) for e in outs[-1]}
+
+
+def with_odometry(epochs, k, **changes):
+    """The epochs with robot b's increment at epoch k changed."""
+    out = list(epochs)
+    odometry = dict(out[k].odometry)
+    odometry["b"] = replace(odometry["b"], **changes)
+    out[k] = replace(out[k], odometry=odometry)
+    return out
+
+
+def all_finite(outs):
+    return all(
+        all(map(math.isfinite, (e.x_m, e.y_m, e.theta_rad, *e.covariance)))
+        for out in outs
+        for e in out
+    )
+
+
+def assert_tracking(outs, paths):
+    errors = final_errors(outs, paths)
+    assert set(errors) == set(ALL)
+    assert all(errors[s] < LIMITS[s] for s in ALL), errors
+
+
+@pytest.mark.parametrize("jump_m", [1e3, 1e6])
+def test_an_odometry_jump_is_rejected_flagged_and_forgotten(case, jump_m):
+    robots, paths, epochs = case
+    bad = with_odometry(epochs, K, delta=np.array([jump_m, 0.0, 0.0]))
+    pipe, outs = run(robots, bad)
+    assert pipe.counters["odometry_implausible"] == 1
+    flagged = {e.stage for e in outs[K] if "odometry_rejected" in e.quality}
+    assert flagged == set(FUSED)
+    assert not any("odometry_rejected" in e.quality for e in outs[K + 1])
+    assert pipe.counters["odometry_restarts"] == 1  # the dead reckoning restarts at its fix
+    assert pipe.diagnostics().get("window.solver_failures", 0) == 0
+    assert all_finite(outs)
+    assert_tracking(outs, paths)
+
+
+def test_a_fast_but_plausible_increment_is_kept(case):
+    robots, _, epochs = case
+    bad = with_odometry(epochs, K, delta=np.array([1.9, 0.0, 0.0]))  # 19 m/s over 0.1 s
+    pipe, outs = run(robots, bad)
+    assert pipe.counters["odometry_implausible"] == 0
+    assert not any("odometry_rejected" in e.quality for e in outs[K])
+    strict, _ = run(robots, bad, odometry_max_speed=(5.0, 20.0))
+    assert strict.counters["odometry_implausible"] == 1
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"delta": np.array([np.nan, 0.0, 0.0])},
+        {"covariance": np.full((3, 3), np.inf)},
+        {"covariance": -np.eye(3)},
+        {"duration_s": math.nan},
+    ],
+    ids=["nan-delta", "inf-covariance", "negative-covariance", "nan-duration"],
+)
+def test_a_malformed_increment_is_rejected_and_no_stage_goes_non_finite(case, changes):
+    robots, paths, epochs = case
+    pipe, outs = run(robots, with_odometry(epochs, K, **changes))
+    assert pipe.counters["odometry_invalid"] == 1
+    assert {e.stage for e in outs[K] if "odometry_rejected" in e.quality} == set(FUSED)
+    assert all_finite(outs)
+    assert_tracking(outs, paths)
+
+
+def test_an_epoch_that_does_not_advance_time_is_counted_and_skipped(case):
+    robots, paths, epochs = case
+    bad = list(epochs)
+    bad[K] = replace(bad[K], t_ns=bad[K - 1].t_ns)  # a repeat of the previous time
+    bad.insert(K + 1, replace(bad[K - 5], index=-1))  # and one from the past
+    pipe, outs = run(robots, bad)
+    assert outs[K] == [] and outs[K + 1] == []
+    assert pipe.counters["epochs_time_not_advancing"] == 2
+    assert pipe.counters["epochs"] == len(bad) - 2
+    assert all_finite(outs)
+    assert_tracking(outs, paths)
+
+
+def test_a_range_beyond_the_maximum_reaches_no_stage(case):
+    robots, _, epochs = case
+    bad = list(epochs)
+    batch = bad[K].ranges[("a", "b")]
+    huge = batch.range_m.copy()
+    huge[0] = 1e6
+    bad[K] = replace(bad[K], ranges={("a", "b"): replace(batch, range_m=huge)})
+    pipe, outs = run(robots, bad)
+    diag = pipe.diagnostics()
+    assert diag["ranging_invalid_ranges_dropped"] == 1
+    assert diag["tight.ranges_invalid"] == 1 and diag["range_pf.ranges_invalid"] == 1
+    _, clean_outs = run(robots, epochs)
+    tight = [e for e in outs[-1] if e.stage == "tight"]
+    tight_clean = [e for e in clean_outs[-1] if e.stage == "tight"]
+    assert tight[0].x_m == pytest.approx(tight_clean[0].x_m, abs=0.01)
+    assert tight[0].y_m == pytest.approx(tight_clean[0].y_m, abs=0.01)
+
+
+def test_odometry_max_speed_must_be_positive():
+    with pytest.raises(ValueError, match=r"estimator: odometry_max_speed: must be > 0"):
+        PipelineOptions.from_mapping({"odometry_max_speed": [0.0, 1.0]})
+    with pytest.raises(ValueError, match=r"estimator\.odometry_max_speed: 2 finite"):
+        PipelineOptions.from_mapping({"odometry_max_speed": [1.0]})
