@@ -49,6 +49,7 @@ class _FileOutput:
 
     def reopen(self) -> None:
         self._file.close()
+        self.path.parent.mkdir(parents=True, exist_ok=True)  # a rotation may move the folder
         self._file = self._open()
 
     def close(self) -> None:
@@ -116,6 +117,7 @@ class TumOutput:
             key = (e.robot_i, e.robot_j, e.stage)
             f = self._files.get(key)
             if f is None:
+                self.directory.mkdir(parents=True, exist_ok=True)  # moved away by a rotation
                 f = self._files[key] = open(self.path_for(*key), "a", encoding="utf-8")
             qz, qw = math.sin(e.theta_rad / 2), math.cos(e.theta_rad / 2)
             f.write(f"{e.t_s:.6f} {e.x_m:.6f} {e.y_m:.6f} 0 0 0 {qz:.9f} {qw:.9f}\n")

@@ -16,6 +16,7 @@ import queue
 import signal
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -36,12 +37,15 @@ from runtime.outputs import (
     UdpOutput,
     udp_destination,
 )
-from runtime.session import Session, format_diagnostics, pipeline_options
+from runtime.session import NodeIdMismatch, Session, format_diagnostics, pipeline_options
 
 # Longest stretch the main loop spends on queued input before it reports and pings the
 # watchdog again (the fleet members share it); the clock closes epochs only once the queue
 # is empty, never ahead of data still queued.
 DRAIN_BUDGET_S = 0.05
+# How long shutdown goes on estimating what is still queued (SIGTERM must end within 2 s);
+# what is left after it is recorded, not estimated.
+SHUTDOWN_BUDGET_S = 1.0
 
 log = logging.getLogger("relpose.service")
 
@@ -238,6 +242,8 @@ class Health:
     last_epoch_ns: int | None = None  # monotonic time the newest estimate was written
     last_data_ns: int | None = None  # monotonic time of the newest decoded measurement
     latencies_ms: list[float] = field(default_factory=list)
+    output_errors: Counter[str] = field(default_factory=Counter)  # failed writes per output
+    unestimated_chunks: int = 0  # queued at shutdown past its budget: recorded only
 
     def latency_percentiles(self) -> tuple[float, float]:
         if not self.latencies_ms:
@@ -342,7 +348,7 @@ class Service:
         deadline = None if duration_s is None else time.monotonic_ns() + int(duration_s * 1e9)
         next_report = time.monotonic_ns() + self.report_period_ns
         last_ping = 0
-        code = 0
+        code, failure = 0, False
         try:
             while not self._stop.is_set():
                 now = time.monotonic_ns()
@@ -367,12 +373,15 @@ class Service:
                 if now >= next_report:
                     next_report = now + self.report_period_ns
                     self._report()
+        except NodeIdMismatch:  # a configuration error found at run time: relpose run exits 2
+            failure = True
+            raise
         except Exception as exc:  # a bug must not leave the outputs unflushed
             log.exception("service failed: %s", exc)
             code = 1
         finally:
             self.notifier.stopping()
-            self._shutdown()
+            self._shutdown(estimate=code == 0 and not failure)
         return code
 
     def _drain(self, timeout_s: float, budget_s: float = DRAIN_BUDGET_S) -> bool:
@@ -383,11 +392,9 @@ class Service:
         device, t, data = item
         if data is None:
             self.session.disconnected(device)
-            if self.recording is not None:
-                self.recording.write_json(f"/events/{device}", t, {"event": "disconnected"})
+            self._record(device, t, None)
             return
-        if self.recording is not None:
-            self.recording.write_chunk(device, t, data)
+        self._record(device, t, data)
         before = self.session.devices[device].measurements
         self._emit_stages(self.session.feed_stages(device, t, data))
         if self.session.devices[device].measurements != before:
@@ -423,7 +430,10 @@ class Service:
                     for e in chosen
                 ]
             for out in self.outputs:
-                out.write(chosen)
+                try:
+                    out.write(chosen)
+                except OSError as exc:  # a full disk or a removed folder stops no other output
+                    self._output_failed(out, exc)
         health = self.health
         new_epoch = estimates[0].t_ns != health.last_epoch_t_ns  # a batch: one stage, one epoch
         if new_epoch:
@@ -439,6 +449,14 @@ class Service:
                 del health.latencies_ms[:-1000]
             else:
                 health.latencies_ms[-1] = latency_ms
+
+    def _output_failed(self, out: Output | RecordingWriter, exc: OSError) -> None:
+        """Count a failed write; log the first of each output and then every 1000th."""
+        name = type(out).__name__
+        errors = self.health.output_errors
+        errors[name] += 1
+        if errors[name] % 1000 == 1:
+            log.warning("output %s: write failed (%d so far): %s", name, errors[name], exc)
 
     def _degraded_robots(self, epoch_t_ns: int) -> set[str]:
         """Robots with a device silent for more than the timeout before the epoch: judged on
@@ -497,9 +515,11 @@ class Service:
         )
         p50, p99 = self.health.latency_percentiles()
         state = "ok" if self.healthy(now) else "degraded"
+        failed = sum(self.health.output_errors.values())
         return (
             f"{state}: devices {up}/{len(devs)} open, {fresh} fresh; epochs {self.health.epochs}; "
             f"latency p50 {p50:.1f} ms p99 {p99:.1f} ms; dropped {self.health.dropped_chunks}"
+            + (f"; output errors {failed}" if failed else "")
         )
 
     def _report(self) -> None:
@@ -510,17 +530,63 @@ class Service:
         else:
             log.info("%s", line)
 
-    def _shutdown(self) -> None:
+    def _shutdown(self, estimate: bool = True) -> None:
+        """Stop the readers, estimate what is queued for up to ``SHUTDOWN_BUDGET_S`` (not at
+        all after a failure), record what is left, flush and close. Whatever fails on the way,
+        every output and the recording are closed."""
         for reader in self.readers.values():
             reader.stop(timeout_s=0.5)
-        self._drain(timeout_s=0.0, budget_s=math.inf)  # everything still queued
-        self._emit_stages(self.session.flush_stages())
-        for out in self.outputs:
-            out.close()
-        if self.recording is not None:
-            self.recording.close()
+        try:
+            if estimate:
+                self._drain(timeout_s=0.0, budget_s=SHUTDOWN_BUDGET_S)
+                self._emit_stages(self.session.flush_stages())
+        except Exception as exc:
+            log.exception("shutdown: estimating the queued input failed: %s", exc)
+        finally:
+            _guarded("recording the queued input", self._record_unestimated)
+            for out in self.outputs:
+                _guarded(f"closing output {type(out).__name__}", out.close)
+            if self.recording is not None:
+                _guarded("closing the recording", self.recording.close)
+        if self.health.unestimated_chunks:
+            log.warning(
+                "shutdown: %d queued chunks recorded but not estimated",
+                self.health.unestimated_chunks,
+            )
         log.info("stopped: %s", self.summary())
         log.info("counters: %s", format_diagnostics(self.session.diagnostics()))
+
+    def _record(self, device: str, t: int, data: bytes | None) -> None:
+        """Record one chunk (``None``: a disconnect event); a failed write (a full disk) is
+        counted and logged like an output's, and stops neither estimation nor outputs."""
+        if self.recording is None:
+            return
+        try:
+            if data is None:
+                self.recording.write_json(f"/events/{device}", t, {"event": "disconnected"})
+            else:
+                self.recording.write_chunk(device, t, data)
+        except OSError as exc:
+            self._output_failed(self.recording, exc)
+
+    def _record_unestimated(self) -> None:
+        """Put what is still queued into the recording without estimating it."""
+        while True:
+            try:
+                device, t, data = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            if data is not None:
+                self.health.unestimated_chunks += 1
+            self._record(device, t, data)
+
+
+def _guarded(what: str, action: Callable[[], None]) -> None:
+    """Run one shutdown step; a failure is logged and the next step still runs."""
+    try:
+        action()
+    except Exception as exc:
+        log.error("shutdown: %s failed: %s", what, exc)
 
 
 def _degrade(e: PairEstimate) -> PairEstimate:

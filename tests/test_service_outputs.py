@@ -65,9 +65,28 @@ def test_each_stage_is_written_before_the_next_runs_and_epochs_count_once():
     assert service.health.epochs == 2
 
 
-def test_a_failing_write_still_runs_the_epoch_to_its_end():
-    service = Service(fleet_config(), outputs=[_Recorder(fail_at=0)])
+def test_a_failing_output_is_counted_and_stops_no_other_output():
+    failing, healthy = _Recorder(fail_at=0), _Recorder()
+    service = Service(fleet_config(), outputs=[failing, healthy])
     log: list[str] = []
-    with pytest.raises(OSError, match="disk full"):
+    service._emit_stages(_stages(log, 20_000_000))
+    assert log == ["ranging computed", "window computed", "pf computed", "epoch done"]
+    assert [[e.stage for e in batch] for batch in healthy.written] == [
+        ["ranging"],
+        ["window"],
+        ["pf"],
+    ]
+    assert service.health.output_errors == {"_Recorder": 3}
+    assert "output errors 3" in service.summary()
+
+
+def test_an_error_while_writing_still_runs_the_epoch_to_its_end():
+    class Broken(_Recorder):
+        def write(self, estimates):
+            raise RuntimeError("a bug")
+
+    service = Service(fleet_config(), outputs=[Broken()])
+    log: list[str] = []
+    with pytest.raises(RuntimeError, match="a bug"):
         service._emit_stages(_stages(log, 20_000_000))
     assert log == ["ranging computed", "window computed", "pf computed", "epoch done"]

@@ -1,0 +1,117 @@
+"""``relpose run`` as a subprocess when something fails: a full disk under one output, an
+output folder moved away before SIGHUP, a service behind its queue at SIGTERM, swapped
+cables. The service keeps its other outputs, and whatever happens it closes the outputs and
+the recording, which replays."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.fake import FakeSerialDevice
+from drivers.recording import RecordingReader
+from tests.fleet_fixtures import circle_path, fleet_config, fleet_yaml, linktrack_chunks
+from tests.test_service import NODES, Feeder, start_service
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def run_service(tmp_path: Path, extra: str, seconds: float, swap: bool = False, during=None):
+    """Feed the fake nodes for ``seconds`` (``during(process, elapsed_s)`` called meanwhile),
+    SIGTERM; return (exit code, seconds from SIGTERM to exit, stderr)."""
+    devices = {f"uwb{n}": FakeSerialDevice(tmp_path / f"uwb{n}") for n in NODES}
+    urls = {n: str(devices[f"uwb{n}"].path) for n in NODES}
+    if swap:  # the cables of nodes 0 and 1 swapped: each port reports the other's id
+        urls[0], urls[1] = urls[1], urls[0]
+    cfg = tmp_path / "fleet.yaml"
+    cfg.write_text(fleet_yaml(urls, extra))
+    a, b = circle_path(int(50 * (seconds + 10)))
+    feeder = Feeder(devices, linktrack_chunks(fleet_config(), a, b, np.random.default_rng(0)))
+    proc = start_service(cfg, str(tmp_path / "no-notify.sock"))
+    try:
+        feeder.start()
+        start = time.monotonic()
+        while time.monotonic() - start < seconds and proc.poll() is None:
+            if during is not None:
+                during(proc, time.monotonic() - start)
+            time.sleep(0.05)
+        t0 = time.monotonic()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        code = proc.wait(timeout=60)
+        stop_s = time.monotonic() - t0
+    finally:
+        feeder.stop.set()
+        if proc.poll() is None:
+            proc.kill()
+        for dev in devices.values():
+            dev.close()
+    return code, stop_s, proc.stderr.read()
+
+
+def recorded_chunks(path: Path) -> int:
+    return sum(1 for _ in RecordingReader(path).chunks())
+
+
+def test_a_full_disk_under_one_output_stops_no_other(tmp_path):
+    csv_path, rec = tmp_path / "est.csv", tmp_path / "rec" / "raw.mcap"
+    extra = (
+        f"outputs: {{jsonl: /dev/full, csv: '{csv_path}'}}\n"
+        f"recording: {{path: '{rec}', flush_interval_s: 0.2}}\n"
+    )
+    code, stop_s, stderr = run_service(tmp_path, extra, seconds=4.0)
+    assert code == 0, stderr
+    assert stop_s < 2.0
+    assert "output JsonLinesOutput: write failed" in stderr
+    assert len(csv_path.read_text().splitlines()) > 100  # the other file output went on
+    assert recorded_chunks(rec) > 100
+
+
+def test_sighup_after_the_tum_folder_was_moved_reopens_it(tmp_path):
+    tum = tmp_path / "tum"
+    moved = []
+
+    def rotate(proc: subprocess.Popen, elapsed_s: float) -> None:
+        if elapsed_s > 2.0 and not moved and tum.exists():
+            tum.rename(tmp_path / "tum.1")  # logrotate moves the folder away, then SIGHUP
+            proc.send_signal(signal.SIGHUP)
+            moved.append(elapsed_s)
+
+    code, _, stderr = run_service(tmp_path, f"outputs: {{tum: '{tum}'}}\n", 4.0, during=rotate)
+    assert moved
+    assert code == 0, stderr
+    assert "outputs reopened" in stderr
+    assert sorted(p.name for p in tum.iterdir())  # new files in a new folder
+    assert sorted(p.name for p in (tmp_path / "tum.1").iterdir())
+
+
+def test_sigterm_behind_the_queue_exits_in_time_and_records_everything(tmp_path):
+    rec = tmp_path / "rec" / "raw.mcap"
+    extra = (
+        "estimator: {particles: 200000}\n"  # about 90 ms an epoch: the queue grows
+        f"recording: {{path: '{rec}', flush_interval_s: 0.2}}\n"
+    )
+    code, stop_s, stderr = run_service(tmp_path, extra, seconds=5.0)
+    assert code == 0, stderr
+    assert stop_s < 2.0, stderr
+    assert "recorded but not estimated" in stderr
+    written = int(stderr.split("shutdown: ")[1].split(" queued chunks")[0])
+    assert written > 0
+    assert recorded_chunks(rec) > 8 * 50 * 4  # 8 nodes at 50 Hz for 5 s, all of it recorded
+
+
+def test_swapped_cables_exit_2_and_leave_a_replayable_recording(tmp_path):
+    rec = tmp_path / "rec" / "raw.mcap"
+    csv_path = tmp_path / "est.csv"
+    extra = f"outputs: {{csv: '{csv_path}'}}\nrecording: {{path: '{rec}', flush_interval_s: 0.2}}\n"
+    code, _, stderr = run_service(tmp_path, extra, seconds=3.0, swap=True)
+    assert code == 2, stderr
+    assert "frames report node id" in stderr
+    assert "Traceback" not in stderr
+    assert recorded_chunks(rec) > 0  # the evidence of the swap is kept
+    assert csv_path.read_text().startswith("t,robot_i")  # the output was closed properly
