@@ -12,12 +12,15 @@ Format ``relpose-recording`` version 1 (documented in ``docs/recording.md``):
   ``robot``, ``driver``, ``port``, ``baudrate``, ``options`` (JSON).
 - JSON channels (``/truth/<robot>``, ``/estimate/...``): message encoding ``json`` with a
   ``jsonschema`` schema, so Foxglove and the ``mcap`` CLI show and plot them.
+- Device events ``/events/<device>`` (JSON, e.g. ``{"event": "disconnected"}`` when the port
+  was lost), stamped on the raw channels' time base.
 - Chunked, zstd-compressed; a chunk is closed at ``chunk_bytes`` or every ``flush_interval_s``
   so that a killed writer loses at most that much. :class:`RecordingReader` reads files with
   or without a summary: a truncated file yields every complete chunk.
 
 Replays push the recorded chunks through the same decoders as a live run
-(:func:`decode_recording`).
+(:func:`decode_recording`); :meth:`RecordingReader.chunks_and_events` adds the device events in
+their place among the chunks, as the live service handled them.
 """
 
 from __future__ import annotations
@@ -53,6 +56,8 @@ METADATA_NAME = "relpose.recording"
 CONFIG_ATTACHMENT = "fleet.yaml"
 RAW_ENCODING = "application/octet-stream"
 RAW_PREFIX = "/raw/"
+EVENTS_PREFIX = "/events/"
+EVENT_DISCONNECTED = "disconnected"  # {"event": "disconnected"}: the port was lost
 
 # JSON channel schemas by topic prefix (longest match wins); later issues add their own.
 JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -547,7 +552,14 @@ class RecordingReader:
                 yield topic, log_time, data
 
     def chunks(self, devices: Iterable[str] | None = None) -> Iterator[tuple[str, int, bytes]]:
-        """``(device, host_time_ns, data)`` of the raw channels in log-time order."""
+        """``(device, host_time_ns, data)`` of the raw channels in log-time order (device
+        events left out: see :meth:`chunks_and_events`)."""
+        wanted = {RAW_PREFIX + name for name in self._device_names(devices)}
+        for topic, log_time, data in self._messages(wanted):
+            yield topic[len(RAW_PREFIX) :], log_time, bytes(data)
+
+    def _device_names(self, devices: Iterable[str] | None) -> set[str]:
+        """The recorded devices asked for (all without ``devices``); unknown names raise."""
         names = set(self.devices) if devices is None else set(devices)
         unknown = names - set(self.devices)
         if unknown:
@@ -555,26 +567,58 @@ class RecordingReader:
                 f"{self.files[0]}: unknown devices {sorted(unknown)} "
                 f"(recorded: {sorted(self.devices)})"
             )
+        return names
+
+    def chunks_and_events(
+        self, devices: Iterable[str] | None = None
+    ) -> Iterator[tuple[str, int, bytes | dict[str, Any]]]:
+        """``(device, host_time_ns, item)`` of the raw channels and the device events, merged
+        in log-time order (ties in file order, which is the order the live service handled
+        them): ``item`` is the ``bytes`` of one read of ``/raw/<device>`` or the JSON object of
+        one ``/events/<device>`` message (e.g. ``{"event": "disconnected"}``).
+
+        ``devices`` as for :meth:`chunks`; without it, the events of every device are included.
+        An event that is not a JSON object is logged and skipped.
+        """
+        names = self._device_names(devices)
         wanted = {RAW_PREFIX + name for name in names}
-        for topic, log_time, data in self._messages(wanted):
-            yield topic[len(RAW_PREFIX) :], log_time, bytes(data)
+        events = self._json_topics(EVENTS_PREFIX)
+        if devices is not None:
+            events &= {EVENTS_PREFIX + name for name in names}
+        for topic, log_time, data in self._messages(wanted | events):
+            if topic in events:
+                obj = self._json_object(topic, log_time, data)
+                if obj is not None:
+                    yield topic[len(EVENTS_PREFIX) :], log_time, obj
+            else:
+                yield topic[len(RAW_PREFIX) :], log_time, bytes(data)
 
     def json_messages(self, topic_prefix: str) -> Iterator[tuple[str, int, dict[str, Any]]]:
         """``(topic, time_ns, obj)`` of the JSON channels under ``topic_prefix``, in time
         order; a message that is not a JSON object is logged and skipped."""
-        wanted = {
+        for topic, log_time, data in self._messages(self._json_topics(topic_prefix)):
+            obj = self._json_object(topic, log_time, data)
+            if obj is not None:
+                yield topic, log_time, obj
+
+    def _json_topics(self, topic_prefix: str) -> set[str]:
+        return {
             t
             for t, c in self._channels.items()
             if t.startswith(topic_prefix) and c.message_encoding == "json"
         }
-        for topic, log_time, data in self._messages(wanted):
-            try:
-                obj = json.loads(data)
-            except ValueError as exc:
-                log.warning("%s: topic %s at %d: bad JSON: %s", self.files[0], topic, log_time, exc)
-                continue
-            if isinstance(obj, dict):
-                yield topic, log_time, obj
+
+    def _json_object(self, topic: str, log_time: int, data: bytes) -> dict[str, Any] | None:
+        """The JSON object of one message, or None (logged) when it is not one."""
+        try:
+            obj = json.loads(data)
+        except ValueError as exc:
+            log.warning("%s: topic %s at %d: bad JSON: %s", self.files[0], topic, log_time, exc)
+            return None
+        if not isinstance(obj, dict):
+            log.warning("%s: topic %s at %d: not a JSON object", self.files[0], topic, log_time)
+            return None
+        return obj
 
     def time_range_ns(self) -> tuple[int, int]:
         """First and last message log time over all channels (from the chunk headers, without

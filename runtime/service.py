@@ -25,7 +25,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from drivers.ports import PortReader
-from drivers.recording import RecordingWriter
+from drivers.recording import EVENT_DISCONNECTED, EVENTS_PREFIX, RecordingWriter
 from runtime.config import FleetConfig
 from runtime.estimator.estimates import STAGES, PairEstimate
 from runtime.notify import Notifier
@@ -563,7 +563,7 @@ class Service:
             return
         try:
             if data is None:
-                self.recording.write_json(f"/events/{device}", t, {"event": "disconnected"})
+                self.recording.write_json(EVENTS_PREFIX + device, t, {"event": EVENT_DISCONNECTED})
             else:
                 self.recording.write_chunk(device, t, data)
         except OSError as exc:

@@ -9,7 +9,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from drivers.recording import RecordingError, RecordingReader
+from drivers.recording import EVENT_DISCONNECTED, RecordingError, RecordingReader
 from runtime.config import ConfigError, load_fleet_config, parse_fleet_config
 from runtime.estimator.estimates import STAGES
 from runtime.outputs import CsvOutput
@@ -122,6 +122,26 @@ def device_match_warnings(
     return lines, len(silent) < len(config_devices)
 
 
+def apply_event(session: Session, device: str, event: dict[str, object]) -> bool:
+    """Apply one recorded ``/events/<device>`` event to the session as the live service did
+    (``{"event": "disconnected"}``: :meth:`Session.disconnected`); False for an unknown kind.
+    An event of a device the config does not name is known but changes nothing (its data is
+    ignored as well)."""
+    if event.get("event") != EVENT_DISCONNECTED:
+        return False
+    if device in session.devices:
+        session.disconnected(device)
+    return True
+
+
+def unknown_events_warning(unknown: Counter[str]) -> str | None:
+    """The one warning line about recorded events of kinds replay does not know, or None."""
+    if not unknown:
+        return None
+    kinds = ", ".join(f"{kind} ({n})" for kind, n in sorted(unknown.items()))
+    return f"ignored {sum(unknown.values())} recorded events of unknown kind: {kinds}"
+
+
 def main(args: argparse.Namespace) -> int:
     """Replay a recording through the session; exit 1 when nothing was estimated."""
     problem = out_file_error(args.out)
@@ -145,7 +165,14 @@ def main(args: argparse.Namespace) -> int:
     progress = Progress(start, end, not args.no_progress)
     n = 0
     recorded: Counter[str] = Counter()
-    for device, t, data in recording.chunks():
+    unknown_events: Counter[str] = Counter()
+    # Chunks and device events in log-time order: the sequence the live service handled.
+    for device, t, data in recording.chunks_and_events():
+        if isinstance(data, dict):
+            if not apply_event(session, device, data):
+                unknown_events[f"{device}:{data.get('event', '(none)')}"] += 1
+            progress.update(t)
+            continue
         recorded[device] += 1
         estimates = [e for e in session.feed(device, t, data) if e.stage in keep]
         out.write(estimates)
@@ -157,6 +184,9 @@ def main(args: argparse.Namespace) -> int:
     progress.done()
     n += len(estimates)
     warnings, matched = device_match_warnings(recorded, session)
+    unknown_line = unknown_events_warning(unknown_events)
+    if unknown_line:
+        warnings.append(unknown_line)
     for line in warnings:
         print(f"relpose replay: warning: {line}", file=sys.stderr)
     print(f"relpose replay: {n} estimates -> {args.out}", file=sys.stderr)

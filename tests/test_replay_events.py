@@ -1,0 +1,149 @@
+"""``relpose replay`` applies the recorded device events (``/events/<device>``) where the live
+service applied them: a port lost during ``relpose run`` is an odometry discontinuity in the
+replay too, so the replay gives the estimates of the live session (real subprocesses on a
+recording written with the real writer)."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.recording import RecordingReader, RecordingWriter
+from drivers.serial_odometry import encode_pose_sentence
+from runtime.commands.replay import final_stage
+from runtime.config import parse_fleet_config
+from runtime.outputs import CsvOutput
+from runtime.session import Session
+from tests import cli
+from tests.fleet_fixtures import circle_path, fleet_yaml, linktrack_chunks
+
+CONFIG_YAML = fleet_yaml(
+    extra="  - {name: odo, driver: serial-odometry, url: /dev/odo, robot: b}\n"
+    "estimator: {stages: [ranging, window]}\n"
+)
+EPOCHS = 100
+PERIOD_NS = 20_000_000
+UNPLUG_NS = 50 * PERIOD_NS + 2_000_000  # between the 50th and the 51st odometry sample
+
+Chunk = tuple[str, int, bytes]
+
+
+def fleet_chunks() -> list[Chunk]:
+    """2 s of UWB ranges of robots a (static) and b (driving a circle) and b's wheel odometry
+    (``$ODPOS`` sentences of its pose), 50 Hz, in arrival order."""
+    config = parse_fleet_config(CONFIG_YAML)
+    a, b = circle_path(EPOCHS)
+    chunks = linktrack_chunks(config, a, b, np.random.default_rng(1))
+    for k in range(EPOCHS):
+        sentence = encode_pose_sentence(k * 0.02, *b[k])
+        chunks.append(("odo", k * PERIOD_NS + 1_020_000, sentence))
+    return sorted(chunks, key=lambda c: c[1])
+
+
+def write_recording(path: Path, chunks: list[Chunk], events: list[tuple[str, int, dict]]) -> None:
+    """A recording as ``relpose run`` writes it: raw chunks and ``/events/<device>`` in the
+    order the service handled them."""
+    config = parse_fleet_config(CONFIG_YAML)
+    items = sorted(
+        [(t, 0, d, data) for d, t, data in chunks] + [(t, 1, d, e) for d, t, e in events],
+        key=lambda i: (i[0], i[1]),
+    )
+    with RecordingWriter(path, config_yaml=CONFIG_YAML) as writer:
+        for d in config.devices:
+            writer.add_device(
+                d.name, driver=d.driver, robot=d.robot, port=d.url, baudrate=d.baudrate,
+                options=d.options,
+            )  # fmt: skip
+        for t, kind, device, item in items:
+            if kind == 0:
+                writer.write_chunk(device, t, item)
+            else:
+                writer.write_json(f"/events/{device}", t, item)
+
+
+def session_csv(path: Path, chunks: list[Chunk], disconnect: tuple[str, int] | None) -> str:
+    """The estimates CSV of a Session fed ``chunks`` with ``disconnected()`` called at the
+    given (device, time) as the live service does (final stage, seed 0 as replay)."""
+    session = Session(parse_fleet_config(CONFIG_YAML), seed=0)
+    keep = final_stage(session.pipeline.options.stages)
+    out = CsvOutput(path, truncate=True)
+    pending = disconnect
+    for device, t, data in chunks:
+        if pending is not None and t > pending[1]:
+            session.disconnected(pending[0])
+            pending = None
+        out.write([e for e in session.feed(device, t, data) if e.stage == keep])
+    out.write([e for e in session.flush() if e.stage == keep])
+    out.close()
+    return path.read_text()
+
+
+def replay(recording: Path, out: Path) -> subprocess.CompletedProcess[str]:
+    proc = cli.relpose("replay", str(recording), "--out", str(out), "--no-progress", timeout_s=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr, proc.stderr
+    return proc
+
+
+@pytest.fixture(scope="module")
+def expected(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    tmp = tmp_path_factory.mktemp("expected")
+    chunks = fleet_chunks()
+    live = session_csv(tmp / "live.csv", chunks, ("odo", UNPLUG_NS))
+    no_event = session_csv(tmp / "plain.csv", chunks, None)
+    assert live != no_event, "the disconnect must change the estimates for this test to matter"
+    return {"live": live, "no_event": no_event}
+
+
+def test_reader_yields_events_among_chunks_in_log_time_order(tmp_path: Path) -> None:
+    chunks = fleet_chunks()
+    path = tmp_path / "run.mcap"
+    write_recording(path, chunks, [("odo", UNPLUG_NS, {"event": "disconnected"})])
+    reader = RecordingReader(path)
+    items = list(reader.chunks_and_events())
+    times = [t for _, t, _ in items]
+    assert times == sorted(times)
+    events = [(i, d, t, e) for i, (d, t, e) in enumerate(items) if isinstance(e, dict)]
+    assert [(d, t, e) for _, d, t, e in events] == [("odo", UNPLUG_NS, {"event": "disconnected"})]
+    raw = [c for c in items if not isinstance(c[2], dict)]
+    assert raw == chunks == list(reader.chunks())  # chunks() itself is unchanged
+    before = items[: events[0][0]]
+    assert before == [c for c in chunks if c[1] < UNPLUG_NS]
+    assert list(reader.chunks_and_events(["uwb0"])) == [c for c in chunks if c[0] == "uwb0"]
+
+
+def test_replay_applies_recorded_disconnect_like_the_live_session(
+    tmp_path: Path, expected: dict[str, str]
+) -> None:
+    rec = tmp_path / "run.mcap"
+    write_recording(rec, fleet_chunks(), [("odo", UNPLUG_NS, {"event": "disconnected"})])
+    out = tmp_path / "replay.csv"
+    proc = replay(rec, out)
+    got = out.read_text()
+    assert got == expected["live"]
+    assert got != expected["no_event"]
+    assert "session: disconnects 1;" in proc.stderr, proc.stderr
+    assert "window.odometry_discontinuities 1" in proc.stderr, proc.stderr
+    assert "unknown kind" not in proc.stderr
+
+
+def test_replay_counts_unknown_events_and_reports_them_once(
+    tmp_path: Path, expected: dict[str, str]
+) -> None:
+    rec = tmp_path / "run.mcap"
+    events = [
+        ("odo", 30 * PERIOD_NS, {"event": "battery_low"}),
+        ("odo", 60 * PERIOD_NS, {"event": "battery_low"}),
+        ("uwb10", 70 * PERIOD_NS, {"note": "no kind"}),
+    ]
+    write_recording(rec, fleet_chunks(), events)
+    out = tmp_path / "replay.csv"
+    proc = replay(rec, out)
+    assert out.read_text() == expected["no_event"]  # unknown events change nothing
+    lines = [line for line in proc.stderr.splitlines() if "unknown kind" in line]
+    assert len(lines) == 1, proc.stderr
+    assert "3 recorded events" in lines[0]
+    assert "odo:battery_low (2)" in lines[0] and "uwb10:(none) (1)" in lines[0]
