@@ -14,12 +14,14 @@ or after ``t_k`` exists yet the increment stops at the newest sample and the res
 into the next epoch, so increments always add up to the odometry's own motion. An epoch is
 emitted once data more than ``latency_ns`` past its end has been seen (or time advanced past it), or
 earlier, as soon as every active ranging node (one heard within the last ``active_epochs``
-periods) has reported in it or already after its end (a node's frames arrive in time order,
-so a node whose frame for this epoch fell into the next one has nothing more to add):
-LinkTrack nodes send one frame per update, so a complete epoch need not wait for the latency
-bound. The first epoch always waits (the active set is not
-known yet). A record older than the last emitted
-epoch is counted as late and dropped.
+periods) is done with it: it has reported after the epoch's end, or in the epoch with its next
+frame, one frame interval (its last) later, due after the end (a node's frames arrive in time
+order). LinkTrack nodes send one frame per update, so a complete epoch need not wait for the
+latency bound, and an epoch longer than a node's frame interval waits for all of that node's
+frames. The first epoch always waits (the active set is not known yet). A range stamped in an
+epoch that was closed early (a frame sooner than its interval said, or two frames read at
+once) was not late: it goes into the next epoch (``ranges_deferred``). Any other record
+older than the last emitted epoch is counted as late and dropped.
 
 Ranges are held as blocks (one per frame: one measuring node, one time, arrays of peers and
 ranges) and grouped by robot pair with array operations once per epoch.
@@ -127,6 +129,8 @@ class EpochBatcher:
         self.early_close = early_close
         self.active_epochs = int(active_epochs)
         self._node_last_ns: dict[int, int] = {}  # node -> newest range time received
+        self._node_interval_ns: dict[int, int] = {}  # node -> its last frame interval
+        self._early_end_ns: int | None = None  # end of the last epoch if it closed early
         self._open_nodes: set[int] = set()  # nodes with a range in the open epoch
         self.counters: Counter[str] = Counter()
 
@@ -215,13 +219,20 @@ class EpochBatcher:
         """Hold one block unless it is late; return the number of ranges accepted."""
         end = self._next_end_ns
         assert end is not None
+        deferred = False
         if t <= end - self.period_ns:
-            self.counters["late_ranges"] += len(peers)
-            return 0
+            if self._early_end_ns is None or t <= self._early_end_ns - self.period_ns:
+                self.counters["late_ranges"] += len(peers)
+                return 0
+            self.counters["ranges_deferred"] += len(peers)  # into the open epoch
+            deferred = True
         self._ranges.append((t, node, self._rank_of.get(node, -1), peers, ranges_m))
-        if t <= end:
+        if t <= end and not deferred:
             self._open_nodes.add(node)
-        if t > self._node_last_ns.get(node, -1):
+        last = self._node_last_ns.get(node, -1)
+        if t > last:
+            if last >= 0:
+                self._node_interval_ns[node] = t - last
             self._node_last_ns[node] = t
         return len(peers)
 
@@ -235,7 +246,11 @@ class EpochBatcher:
         self._start_clock(t_ns)
         assert self._next_end_ns is not None
         epochs: list[Epoch] = []
-        while self._newest_ns > self._next_end_ns + self.latency_ns or self._complete():
+        while True:
+            timed_out = self._newest_ns > self._next_end_ns + self.latency_ns
+            if not (timed_out or self._complete()):
+                break
+            self._early_end_ns = None if timed_out else self._next_end_ns
             epochs.append(self._emit(self._next_end_ns))
             self._next_end_ns += self.period_ns
             end = self._next_end_ns
@@ -251,12 +266,14 @@ class EpochBatcher:
         end = self._next_end_ns
         assert end is not None
         # A node's frames arrive in time order: one already heard after the epoch's end (its
-        # frame for this epoch fell into the next one) has nothing more to add to it.
+        # frame for this epoch fell into the next one) has nothing more to add to it; one
+        # heard in it is done unless its next frame is due before the end.
         open_nodes = self._open_nodes
+        interval = self._node_interval_ns
         active = False
         for n, t in self._node_last_ns.items():
             if t >= oldest:
-                if t <= end and n not in open_nodes:
+                if t <= end and (n not in open_nodes or t + interval.get(n, 0) <= end):
                     return False
                 active = True
         return active

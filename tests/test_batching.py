@@ -139,9 +139,47 @@ def test_epoch_closes_early_once_every_active_node_reported():
     out += b.add_range(rng_sample(0, 10, 1.0, 65 * MS))
     out += b.add_range(rng_sample(1, 10, 1.0, 66 * MS))
     assert len(out) == 3  # node 10 has not reported in this epoch yet
-    out += b.add_range(rng_sample(10, 1, 1.0, 67 * MS))
+    out += b.add_range(rng_sample(10, 1, 1.0, 75 * MS))
     assert len(out) == 4 and out[-1].t_ns == 80 * MS
     assert b.counters["late_ranges"] == 0
+
+
+def test_an_epoch_longer_than_the_frame_interval_waits_for_all_its_frames():
+    # 50 Hz frames, 10 Hz epochs: each node sends five frames per epoch; the epoch closes
+    # after the fifth (the next one is due after its end), and nothing is late.
+    b = EpochBatcher({0: "a", 1: "a", 10: "b"}, period_ns=100 * MS, latency_ns=200 * MS)
+    out = []
+    for k in range(50):
+        for node, peer, dt in ((0, 10, 3), (1, 10, 4), (10, 0, 13)):
+            out += b.add_range(rng_sample(node, peer, 1.0, (k * 20 + dt) * MS))
+    # the last epoch closed as soon as its last fifth frame came, not at the latency bound
+    assert [e.t_ns // MS for e in out] == list(range(100, 1100, 100))
+    assert all(e.ranges[("a", "b")].range_m.size == 15 for e in out)
+    assert b.counters["late_ranges"] == 0 and b.counters["ranges_deferred"] == 0
+
+
+def test_a_frame_in_an_epoch_closed_early_is_deferred_not_dropped():
+    b = EpochBatcher({0: "a", 10: "b"}, period_ns=20 * MS, latency_ns=30 * MS)
+    out = []
+    for k in range(4):
+        out += b.add_range(rng_sample(0, 10, 1.0, (k * 20 + 5) * MS))
+        out += b.add_range(rng_sample(10, 0, 1.0, (k * 20 + 6) * MS))
+    assert [e.t_ns // MS for e in out] == [20, 40, 60, 80]  # each closed early at its 2nd frame
+    # Two frames of node 10 read at once, stamped alike: the first closes the epoch early,
+    # the second is not late (the epoch's latency bound is far) and goes into the next one.
+    out += b.add_range(rng_sample(0, 10, 1.0, 85 * MS))
+    out += b.add_range(rng_sample(10, 0, 1.0, 96 * MS))
+    out += b.add_range(rng_sample(10, 0, 2.0, 96 * MS))
+    assert out[-1].t_ns // MS == 100 and list(out[-1].ranges[("a", "b")].range_m) == [1.0, 1.0]
+    assert b.counters["ranges_deferred"] == 1 and b.counters["late_ranges"] == 0
+    out += b.add_range(rng_sample(0, 10, 1.0, 105 * MS))
+    out += b.add_range(rng_sample(10, 0, 1.0, 116 * MS))
+    assert out[-1].t_ns // MS == 120 and sorted(out[-1].ranges[("a", "b")].range_m) == [1, 1, 2]
+    # An epoch closed by the latency bound takes nothing more: a frame for it is late.
+    out += b.add_range(rng_sample(0, 10, 1.0, 125 * MS))
+    out += b.add_range(rng_sample(0, 10, 1.0, 175 * MS))  # 140 closes on the bound
+    out += b.add_range(rng_sample(10, 0, 1.0, 136 * MS))
+    assert b.counters["late_ranges"] == 1 and b.counters["ranges_deferred"] == 1
 
 
 def test_silent_node_drops_out_of_the_active_set():
