@@ -22,10 +22,13 @@ Schema (see ``docs/config.md``)::
     recording: {...}
 
 Every error is a :class:`ConfigError` naming the file, the line (1-based) and the key path,
-located through PyYAML's compose tree (node marks). Each device's decoder is built on load
-(:func:`drivers.base.make_decoder`), so a bad option is reported at its own key; the free-form
-``estimator``, ``outputs`` and ``recording`` sections are checked by their users
-(:func:`runtime.service.validate_config` runs them all, as ``relpose config check``).
+located through PyYAML's compose tree (node marks). The tree is read with the safe YAML 1.1
+types only: merge keys (``<<: *anchor``) act like the merged keys written in place, any other
+tag, a scalar its tag cannot read (``!!float 0.3x``) and a recursive alias are located errors.
+Each device's decoder is built on load (:func:`drivers.base.make_decoder`), so a bad option is
+reported at its own key; the free-form ``estimator``, ``outputs`` and ``recording`` sections
+are checked by their users (:func:`runtime.service.validate_config` runs them all, as
+``relpose config check``).
 """
 
 from __future__ import annotations
@@ -49,8 +52,12 @@ _TOP_KEYS = ("local_robot", "robots", "devices", "estimator", "outputs", "record
 _ROBOT_KEYS = ("id", "body_height_m", "calibration", "nodes")
 _NODE_KEYS = ("id", "offset_m")
 _DEVICE_KEYS = ("name", "driver", "url", "baudrate", "robot", "node_id", "options")
-# A device name names its recording channel (/raw/NAME) and its log lines.
-DEVICE_NAME_RE = re.compile(r"[A-Za-z0-9_.-]+")
+# Robot ids and device names become file names (TUM outputs T_<i>_<j>.<stage>.tum, calibration
+# files <id>.yaml, the fake ports of a live replay) and recording channels (/raw/NAME): letters,
+# digits and _ . - only, not starting with '.' (no "..", no hidden files), at most 64 characters.
+SAFE_NAME_RE = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,63}")
+ROBOT_ID_RE = DEVICE_NAME_RE = SAFE_NAME_RE
+_SAFE_NAME_RULE = "only letters, digits and _ . - allowed, not starting with '.', at most 64"
 
 
 class ConfigError(ValueError):
@@ -214,16 +221,90 @@ def dump_yaml(data: Any) -> str:
 # --- located access to the compose tree -----------------------------------------------------
 
 
+_YAML_TAG = "tag:yaml.org,2002:"
+_MAP_TAG = _YAML_TAG + "map"
+_SEQ_TAG = _YAML_TAG + "seq"
+_NULL_TAG = _YAML_TAG + "null"
+_MERGE_TAG = _YAML_TAG + "merge"  # a plain `<<` key (a quoted '<<' is an ordinary string)
+
+
+class _RecursiveAliasError(Exception):
+    """An alias to a node that contains it (``&x [*x]``): found while composing."""
+
+    def __init__(self, anchor: str, mark: yaml.Mark, key: str) -> None:
+        super().__init__(anchor)
+        self.anchor = anchor
+        self.mark = mark
+        self.key = key
+
+
+class _Loader(yaml.SafeLoader):
+    """The safe loader, refusing recursive aliases at the alias, with the key path to it.
+
+    ``compose_node(parent, index)`` runs once per node with its parent collection (``index``:
+    the key node of a mapping value, None for a mapping key, the position in a sequence), so
+    the open calls are the path from the root; an alias to a node on that path is recursive.
+    """
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._open: list[tuple[yaml.Node | None, Any]] = []
+
+    def compose_node(self, parent: yaml.Node | None, index: Any) -> yaml.Node | None:
+        here = (parent, index)
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            target = self.anchors.get(event.anchor)
+            path = [*self._open, here]
+            if target is not None and any(target is p for p, _ in path):
+                raise _RecursiveAliasError(event.anchor, event.start_mark, _compose_path(path))
+            return super().compose_node(parent, index)
+        self._open.append(here)
+        try:
+            return super().compose_node(parent, index)
+        finally:
+            self._open.pop()
+
+
+def _compose_path(frames: list[tuple[yaml.Node | None, Any]]) -> str:
+    key = ""
+    for parent, index in frames:
+        if isinstance(parent, yaml.SequenceNode):
+            key += f"[{index}]"
+        elif isinstance(parent, yaml.MappingNode):
+            name = index.value if isinstance(index, yaml.ScalarNode) else "<key>"
+            key = _join(key, str(name))
+    return key or "<yaml>"
+
+
+def _short_tag(tag: str) -> str:
+    return "!!" + tag[len(_YAML_TAG) :] if tag.startswith(_YAML_TAG) else tag
+
+
+def _is_null(node: yaml.Node | None) -> bool:
+    return isinstance(node, yaml.ScalarNode) and node.tag == _NULL_TAG
+
+
 class YamlTree:
     """Typed, located access to a composed YAML document, raising :class:`ConfigError`.
 
     Reused by the simulator's scenario files so that both report errors the same way.
+    Mappings are read through merge keys (``<<``); only the safe YAML 1.1 tags are accepted.
     """
 
     def __init__(self, text: str, source: str) -> None:
         self.source = source
+        # dotted key -> line of the `<<` that merged it in (named in errors below that key)
+        self._merge_lines: dict[str, int] = {}
         try:
-            self.root: yaml.Node | None = yaml.compose(text, Loader=yaml.SafeLoader)
+            self.root: yaml.Node | None = yaml.compose(text, Loader=_Loader)
+        except _RecursiveAliasError as exc:
+            raise ConfigError(
+                source,
+                exc.mark.line + 1,
+                exc.key,
+                f"recursive alias *{exc.anchor} (it refers to a node that contains it)",
+            ) from None
         except yaml.MarkedYAMLError as exc:
             mark = exc.problem_mark or exc.context_mark
             line = mark.line + 1 if mark is not None else 1
@@ -233,8 +314,15 @@ class YamlTree:
         self._constructor = yaml.SafeLoader("")
 
     def error(self, node: yaml.Node | None, key: str, message: str) -> ConfigError:
-        """A ConfigError at ``node``'s line."""
+        """A ConfigError at ``node``'s line (naming the ``<<`` that merged ``key`` in, if any)."""
         line = node.start_mark.line + 1 if node is not None else 1
+        probe = key
+        while probe and self._merge_lines:
+            if probe in self._merge_lines:
+                where = "" if probe == key else f" into {probe}"
+                message += f" (merged{where} by '<<' on line {self._merge_lines[probe]})"
+                break
+            probe = probe[: probe.rindex("[")] if probe.endswith("]") else probe.rpartition(".")[0]
         return ConfigError(self.source, line, key, message)
 
     def mapping(
@@ -246,18 +334,17 @@ class YamlTree:
     ) -> dict[str, tuple[yaml.Node, yaml.Node]]:
         """Keys of a mapping node -> (key node, value node); unknown/duplicate/missing keys fail.
 
-        ``allowed=None`` accepts any string key.
+        ``allowed=None`` accepts any string key. Merge keys (``<<: *anchor`` or a list of
+        them) bring in the keys of the merged mappings as if written in place of the ``<<``;
+        keys written in the mapping override merged ones, earlier merged mappings later ones.
         """
-        if not isinstance(node, yaml.MappingNode):
-            raise self.error(node, key, f"expected a mapping, got {_kind(node)}")
         out: dict[str, tuple[yaml.Node, yaml.Node]] = {}
-        for knode, vnode in node.value:
-            name = self.scalar(knode, key)
-            if not isinstance(name, str):
-                raise self.error(knode, key, f"keys must be strings, got {name!r}")
+        for name, (knode, vnode, merge_line) in self._items(node, key).items():
             sub = _join(key, name)
-            if name in out:
-                raise self.error(knode, sub, "duplicate key")
+            if merge_line is None:
+                self._merge_lines.pop(sub, None)
+            else:
+                self._merge_lines[sub] = merge_line
             if allowed is not None and name not in allowed:
                 raise self.error(knode, sub, f"unknown key (allowed: {', '.join(allowed)})")
             out[name] = (knode, vnode)
@@ -266,17 +353,73 @@ class YamlTree:
                 raise self.error(node, _join(key, name), "missing required key")
         return out
 
+    def _items(
+        self, node: yaml.Node | None, key: str
+    ) -> dict[str, tuple[yaml.Node, yaml.Node, int | None]]:
+        """A mapping's keys -> (key node, value node, line of the ``<<`` that merged it)."""
+        self._check_tag(node, key, yaml.MappingNode, _MAP_TAG, "a mapping")
+        explicit: dict[str, tuple[yaml.Node, yaml.Node]] = {}
+        merge_knode: yaml.Node | None = None
+        for knode, vnode in node.value:  # type: ignore[union-attr]
+            if isinstance(knode, yaml.ScalarNode) and knode.tag == _MERGE_TAG:
+                if merge_knode is not None:
+                    raise self.error(knode, _join(key, "<<"), "duplicate key")
+                merge_knode = knode
+                continue
+            name = self.scalar(knode, key)
+            if not isinstance(name, str):
+                raise self.error(knode, key, f"keys must be strings, got {name!r}")
+            if name in explicit:
+                raise self.error(knode, _join(key, name), "duplicate key")
+            explicit[name] = (knode, vnode)
+        out: dict[str, tuple[yaml.Node, yaml.Node, int | None]] = {}
+        for knode, vnode in node.value:  # type: ignore[union-attr]
+            if knode is not merge_knode:
+                name = self.scalar(knode, key)
+                out[name] = (*explicit[name], None)
+                continue
+            line = knode.start_mark.line + 1
+            mkey = _join(key, "<<")
+            what = "a mapping or a list of mappings"
+            sources = [vnode]
+            if isinstance(vnode, yaml.SequenceNode):
+                self._check_tag(vnode, mkey, yaml.SequenceNode, _SEQ_TAG, what)
+                sources = list(vnode.value)
+            for src in sources:
+                if not isinstance(src, yaml.MappingNode):
+                    raise self.error(src, mkey, f"a merge key takes {what}, got {_kind(src)}")
+                for name, (k, v, _) in self._items(src, key).items():
+                    if name not in explicit and name not in out:  # earlier sources win
+                        out[name] = (k, v, line)
+        return out
+
+    def _check_tag(
+        self, node: yaml.Node | None, key: str, cls: type[yaml.Node], tag: str, what: str
+    ) -> None:
+        if not isinstance(node, cls):
+            raise self.error(node, key, f"expected {what}, got {_kind(node)}")
+        if node.tag != tag:
+            short = _short_tag(node.tag)
+            raise self.error(node, key, f"unsupported YAML tag {short!r} (expected {what})")
+
     def sequence(self, node: yaml.Node | None, key: str) -> list[yaml.Node]:
         """Items of a sequence node."""
-        if not isinstance(node, yaml.SequenceNode):
-            raise self.error(node, key, f"expected a list, got {_kind(node)}")
-        return list(node.value)
+        self._check_tag(node, key, yaml.SequenceNode, _SEQ_TAG, "a list")
+        return list(node.value)  # type: ignore[union-attr]
 
     def scalar(self, node: yaml.Node | None, key: str) -> Any:
         """The Python value of a scalar node (YAML 1.1 safe types)."""
         if not isinstance(node, yaml.ScalarNode):
             raise self.error(node, key, f"expected a scalar, got {_kind(node)}")
-        return self._constructor.construct_object(node, deep=True)
+        try:
+            return self._constructor.construct_object(node, deep=True)
+        except Exception as exc:  # any failure of a safe constructor is the value's fault
+            self._constructor = yaml.SafeLoader("")  # a failed construction leaves it dirty
+            short = _short_tag(node.tag)
+            if node.tag not in yaml.SafeLoader.yaml_constructors:
+                raise self.error(node, key, f"unsupported YAML tag {short!r}") from None
+            detail = f" ({exc.problem})" if isinstance(exc, yaml.MarkedYAMLError) else ""
+            raise self.error(node, key, f"{node.value!r} is not a valid {short}{detail}") from None
 
     def plain(self, node: yaml.Node | None, key: str) -> Any:
         """The Python value of any node (mappings, lists, scalars), for free-form sections."""
@@ -286,7 +429,7 @@ class YamlTree:
             items = self.mapping(node, key, None).items()
             return {k: self.plain(v, _join(key, k)) for k, (_, v) in items}
         if isinstance(node, yaml.SequenceNode):
-            return [self.plain(v, f"{key}[{i}]") for i, v in enumerate(node.value)]
+            return [self.plain(v, f"{key}[{i}]") for i, v in enumerate(self.sequence(node, key))]
         return self.scalar(node, key)
 
     def string(self, node: yaml.Node | None, key: str) -> str:
@@ -362,6 +505,14 @@ def _join(prefix: str, name: str) -> str:
     return f"{prefix}.{name}" if prefix else name
 
 
+def _safe_name(tree: YamlTree, node: yaml.Node, key: str) -> str:
+    """A robot id or device name: a non-empty string that is safe as a file name."""
+    name = tree.string(node, key)
+    if not SAFE_NAME_RE.fullmatch(name):
+        raise tree.error(node, key, f"{name!r}: {_SAFE_NAME_RULE} characters")
+    return name
+
+
 # --- schema ---------------------------------------------------------------------------------
 
 
@@ -378,7 +529,7 @@ def parse_robots(
     for i, rnode in enumerate(tree.sequence(node, key)):
         rkey = f"{key}[{i}]"
         m = tree.mapping(rnode, rkey, _ROBOT_KEYS, required=("id", "body_height_m"))
-        rid = tree.string(m["id"][1], f"{rkey}.id")
+        rid = _safe_name(tree, m["id"][1], f"{rkey}.id")
         if rid in robots:
             raise tree.error(m["id"][1], f"{rkey}.id", f"duplicate robot id {rid!r}")
         height = tree.number(m["body_height_m"][1], f"{rkey}.body_height_m", minimum=0.0)
@@ -430,11 +581,7 @@ def _parse_devices(
     for i, dnode in enumerate(tree.sequence(node, "devices")):
         key = f"devices[{i}]"
         m = tree.mapping(dnode, key, _DEVICE_KEYS, required=("name", "driver", "url"))
-        name = tree.string(m["name"][1], f"{key}.name")
-        if not DEVICE_NAME_RE.fullmatch(name):
-            raise tree.error(
-                m["name"][1], f"{key}.name", f"{name!r}: only letters, digits and _ . - allowed"
-            )
+        name = _safe_name(tree, m["name"][1], f"{key}.name")
         if name in names:
             raise tree.error(m["name"][1], f"{key}.name", f"duplicate device name {name!r}")
         names.add(name)
@@ -483,7 +630,7 @@ def _parse_devices(
                 )  # fmt: skip
             odometry[robot] = name
         options: dict[str, Any] = {}
-        if "options" in m and m["options"][1].tag != "tag:yaml.org,2002:null":
+        if "options" in m and not _is_null(m["options"][1]):
             tree.mapping(m["options"][1], f"{key}.options", None)
             options = tree.plain(m["options"][1], f"{key}.options")
         _check_decoder(tree, m, key, driver, options)
@@ -515,26 +662,29 @@ def _free_mapping(
     key: str,
     lines: dict[str, int],
 ) -> dict:
-    if key not in m or m[key][1].tag == "tag:yaml.org,2002:null":
+    if key not in m or _is_null(m[key][1]):
         return {}
     tree.mapping(m[key][1], key, None)
     lines[key] = m[key][0].start_mark.line + 1
-    _record_lines(m[key][1], key, lines)
+    _record_lines(tree, m[key][1], key, lines)
     return tree.plain(m[key][1], key)
 
 
-def _record_lines(node: yaml.Node, prefix: str, lines: dict[str, int]) -> None:
-    """Record the line of every mapping key below ``node`` under its dotted path."""
+def _record_lines(tree: YamlTree, node: yaml.Node, prefix: str, lines: dict[str, int]) -> None:
+    """Record the line of every mapping key below ``node`` under its dotted path.
+
+    Merged keys (``<<``) are recorded at the line they are written on, like the others.
+    """
     if isinstance(node, yaml.MappingNode):
-        for knode, vnode in node.value:
-            path = f"{prefix}.{knode.value}"
+        for name, (knode, vnode) in tree.mapping(node, prefix, None).items():
+            path = f"{prefix}.{name}"
             lines[path] = knode.start_mark.line + 1
-            _record_lines(vnode, path, lines)
+            _record_lines(tree, vnode, path, lines)
     elif isinstance(node, yaml.SequenceNode):
-        for i, vnode in enumerate(node.value):
+        for i, vnode in enumerate(tree.sequence(node, prefix)):
             path = f"{prefix}[{i}]"
             lines[path] = vnode.start_mark.line + 1
-            _record_lines(vnode, path, lines)
+            _record_lines(tree, vnode, path, lines)
 
 
 def parse_fleet_config(text: str, source: str = "<string>") -> FleetConfig:
@@ -558,7 +708,7 @@ def parse_fleet_config(text: str, source: str = "<string>") -> FleetConfig:
     lines: dict[str, int] = {}
     estimator = dict(ESTIMATOR_DEFAULTS)
     estimator.update(_free_mapping(tree, m, "estimator", lines))
-    if "estimator" in m and m["estimator"][1].tag != "tag:yaml.org,2002:null":
+    if "estimator" in m and not _is_null(m["estimator"][1]):
         em = tree.mapping(m["estimator"][1], "estimator", None)
         if "epoch_period_s" in em:
             # at most 1 kHz: a shorter period rounds to 0 ns in the batcher or only spins
