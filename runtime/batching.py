@@ -23,6 +23,12 @@ epoch that was closed early (a frame sooner than its interval said, or two frame
 once) was not late: it goes into the next epoch (``ranges_deferred``). Any other record
 older than the last emitted epoch is counted as late and dropped.
 
+Time jumps: a record more than ``max_jump_ns`` after the newest time seen is taken for a
+glitch of its clock and dropped (``records_far_ahead``) unless the record before it was that
+far ahead too (then the clock did jump: ``time_jumps``, and time goes on from there). A
+stretch longer than ``max_jump_ns`` without any record is skipped instead of being emitted as
+empty epochs one by one (``epochs_skipped``): a replay across a gap of hours stays cheap.
+
 Ranges are held as blocks (one per frame: one measuring node, one time, arrays of peers and
 ranges) and grouped by robot pair with array operations once per epoch.
 """
@@ -107,9 +113,12 @@ class EpochBatcher:
         start_ns: int | None = None,
         early_close: bool = True,
         active_epochs: int = 5,
+        max_jump_ns: int = 10_000_000_000,
     ) -> None:
         if period_ns <= 0:
             raise ValueError("period_ns must be positive")
+        self.max_jump_ns = int(max_jump_ns)
+        self._ahead_ns: int | None = None  # the last record dropped as far ahead
         self.node_robot = dict(node_robot)
         self._robot_names = sorted(set(self.node_robot.values()))
         rank = {robot: k for k, robot in enumerate(self._robot_names)}
@@ -144,6 +153,8 @@ class EpochBatcher:
         if not samples:
             return []
         newest = max(s.host_time_ns for s in samples)
+        if self._far_ahead(newest):
+            return []
         self._start_clock(min(s.host_time_ns for s in samples))
         accepted = 0
         start = 0
@@ -173,7 +184,7 @@ class EpochBatcher:
         The same as :meth:`add_ranges` of the equivalent samples; the arrays (integer ids,
         float ranges in metres) are kept, not copied, and must not change afterwards.
         """
-        if not len(peer_node_id):
+        if not len(peer_node_id) or self._far_ahead(host_time_ns):
             return []
         self._start_clock(host_time_ns)
         self.counters["ranges"] += self._accept(host_time_ns, local_node_id, peer_node_id, range_m)
@@ -183,6 +194,8 @@ class EpochBatcher:
         """Add one odometry sample of ``robot``; return the epochs this completes."""
         track = self._odometry.get(robot)
         t = sample.host_time_ns
+        if self._far_ahead(t):
+            return []
         if track is None:
             self.counters["odometry_unknown_robot"] += 1
             return self._see(t)
@@ -236,6 +249,31 @@ class EpochBatcher:
             self._node_last_ns[node] = t
         return len(peers)
 
+    def _far_ahead(self, t_ns: int) -> bool:
+        """Whether to drop a record stamped ``t_ns`` as a clock glitch (module docstring)."""
+        newest = self._newest_ns
+        if newest is None or t_ns - newest <= self.max_jump_ns:
+            self._ahead_ns = None
+            return False
+        previous, self._ahead_ns = self._ahead_ns, t_ns
+        if previous is not None and abs(t_ns - previous) <= self.max_jump_ns:
+            self.counters["time_jumps"] += 1
+            self._ahead_ns = None
+            return False
+        self.counters["records_far_ahead"] += 1
+        return True
+
+    def _first_data_ns(self) -> int:
+        """Time of the oldest record not yet in an epoch (the newest time when none is)."""
+        first = min((block[0] for block in self._ranges), default=self._newest_ns)
+        assert first is not None
+        for track in self._odometry.values():
+            times = track.times_ns
+            i = 0 if track.consumed_ns is None else bisect.bisect_right(times, track.consumed_ns)
+            if i < len(times):
+                first = min(first, times[i])
+        return first
+
     def _start_clock(self, t_ns: int) -> None:
         if self._next_end_ns is None:
             self._next_end_ns = t_ns + (-t_ns) % self.period_ns  # the first end at or after t
@@ -250,6 +288,11 @@ class EpochBatcher:
             timed_out = self._newest_ns > self._next_end_ns + self.latency_ns
             if not (timed_out or self._complete()):
                 break
+            if timed_out and self._first_data_ns() - self._next_end_ns > self.max_jump_ns:
+                skip = -((self._next_end_ns - self._first_data_ns()) // self.period_ns)
+                self._next_end_ns += skip * self.period_ns  # the next epoch holds that record
+                self.counters["epochs_skipped"] += skip
+                continue
             self._early_end_ns = None if timed_out else self._next_end_ns
             epochs.append(self._emit(self._next_end_ns))
             self._next_end_ns += self.period_ns

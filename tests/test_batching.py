@@ -336,3 +336,49 @@ def test_late_block_is_counted_per_range():
     assert b.add_range_block(10, np.array([0, 0, 0]), np.array([1.0, 2.0, 3.0]), 10 * MS) == []
     assert b.counters["late_ranges"] == 3 and b.counters["ranges"] == 2
     assert b.add_range_block(10, np.array([], dtype=np.int64), np.array([]), 50 * MS) == []
+
+
+def _frames(b, start_ms, count, out):
+    """50 Hz frames of nodes 0 and 10 from ``start_ms``."""
+    for k in range(count):
+        out += b.add_range(rng_sample(0, 10, 1.0, (start_ms + k * 20 + 5) * MS))
+        out += b.add_range(rng_sample(10, 0, 1.0, (start_ms + k * 20 + 6) * MS))
+
+
+def test_a_lone_record_far_ahead_is_a_clock_glitch():
+    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=30 * MS)
+    out = []
+    _frames(b, 0, 50, out)
+    out += b.add_range(rng_sample(0, 10, 1.0, 600_000 * MS))  # 10 min ahead: a glitch
+    out += b.add_odometry("a", odo(900_000 * MS, (0.0, 0.0, 0.0)))  # another, far from it
+    _frames(b, 1000, 50, out)
+    out += b.flush()
+    assert b.counters["records_far_ahead"] == 2
+    assert b.counters["late_ranges"] == 0 and b.counters["time_jumps"] == 0
+    assert [e.t_ns // MS for e in out] == list(range(20, 2020, 20))
+
+
+def test_a_real_clock_jump_is_followed_without_its_empty_epochs():
+    b = EpochBatcher({0: "a", 10: "b"}, period_ns=20 * MS, latency_ns=30 * MS)
+    out = []
+    _frames(b, 0, 50, out)
+    _frames(b, 3_600_000, 50, out)  # an hour later, and on from there
+    out += b.flush()
+    assert b.counters["records_far_ahead"] == 1  # the first record after the jump
+    assert b.counters["time_jumps"] == 1
+    assert b.counters["epochs_skipped"] == 179_950  # the hour of empty 20 ms epochs
+    assert len(out) == 100
+    assert all(("a", "b") in e.ranges for e in out[51:])
+    assert out[50].t_ns // MS == 3_600_020
+
+
+def test_odometry_through_a_silence_of_the_nodes_keeps_its_epochs():
+    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=30 * MS)
+    out = []
+    _frames(b, 0, 10, out)
+    for k in range(1, 301):  # 30 s of 10 Hz odometry, no ranges
+        out += b.add_odometry("a", odo(200 * MS + k * 100 * MS, (0.01 * k, 0.0, 0.0)))
+    _frames(b, 30_200, 10, out)
+    out += b.flush()
+    assert b.counters["epochs_skipped"] == 0
+    assert [e.t_ns for e in out] == [20 * MS * (k + 1) for k in range(len(out))]
