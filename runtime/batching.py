@@ -14,14 +14,15 @@ or after ``t_k`` exists yet the increment stops at the newest sample and the res
 into the next epoch, so increments always add up to the odometry's own motion. An epoch is
 emitted once data more than ``latency_ns`` past its end has been seen (or time advanced past it), or
 earlier, as soon as every active ranging node (one heard within the last ``active_epochs``
-periods) is done with it: it has reported after the epoch's end, or in the epoch with its next
-frame, one frame interval (its last) later, due after the end (a node's frames arrive in time
-order). LinkTrack nodes send one frame per update, so a complete epoch need not wait for the
-latency bound, and an epoch longer than a node's frame interval waits for all of that node's
-frames. The first epoch always waits (the active set is not known yet). A range stamped in an
-epoch that was closed early (a frame sooner than its interval said, or two frames read at
-once) was not late: it goes into the next epoch (``ranges_deferred``). Any other record
-older than the last emitted epoch is counted as late and dropped.
+periods) is done with it: it has reported after the epoch's end, or in the epoch with its
+next frame, one frame interval (the median of its last five) later, due after the end (a
+node's frames arrive in time order). LinkTrack nodes send one frame per update, so a complete
+epoch need not wait for the latency bound, and an epoch longer than a node's frame interval
+waits for all of that node's frames. The first epoch always waits (the active set is not
+known yet). A range stamped in an epoch that was closed early (a frame sooner than its
+interval said, or two frames read at once) was not late: it goes into the next epoch
+(``ranges_deferred``). Any other record older than the last emitted epoch is counted as late
+and dropped.
 
 Time jumps: a record more than ``max_jump_ns`` after the newest time seen is taken for a
 glitch of its clock and dropped (``records_far_ahead``) unless the record before it was that
@@ -100,6 +101,9 @@ _TIME = itemgetter(0)
 _Block = tuple[int, int, int, np.ndarray, np.ndarray]
 
 
+_INTERVALS = 5  # frame intervals of a node whose median says when its next frame is due
+
+
 class EpochBatcher:
     """Group time-stamped records into fixed-period epochs (see module docstring)."""
 
@@ -138,7 +142,8 @@ class EpochBatcher:
         self.early_close = early_close
         self.active_epochs = int(active_epochs)
         self._node_last_ns: dict[int, int] = {}  # node -> newest range time received
-        self._node_interval_ns: dict[int, int] = {}  # node -> its last frame interval
+        self._node_intervals_ns: dict[int, list[int]] = {}  # node -> its last frame intervals
+        self._node_interval_ns: dict[int, int] = {}  # node -> their median
         self._early_end_ns: int | None = None  # end of the last epoch if it closed early
         self._open_nodes: set[int] = set()  # nodes with a range in the open epoch
         self.counters: Counter[str] = Counter()
@@ -244,8 +249,11 @@ class EpochBatcher:
             self._open_nodes.add(node)
         last = self._node_last_ns.get(node, -1)
         if t > last:
-            if last >= 0:
-                self._node_interval_ns[node] = t - last
+            if last >= 0:  # the median of the last few: two frames read at once mislead none
+                recent = self._node_intervals_ns.setdefault(node, [])
+                recent.append(t - last)
+                del recent[:-_INTERVALS]
+                self._node_interval_ns[node] = sorted(recent)[len(recent) // 2]
             self._node_last_ns[node] = t
         return len(peers)
 
