@@ -33,10 +33,16 @@ def run(robots, epochs, **options):
     return pipe, [pipe.process(ep) for ep in epochs]
 
 
-def final_errors(outs, paths):
-    """Position error of every stage at the last epoch."""
-    true = between(paths["a"][-1], paths["b"][-1])
-    return {e.stage: math.hypot(e.x_m - true[0], e.y_m - true[1]) for e in outs[-1]}
+def final_errors(outs, paths, last=20):
+    """Mean position error of every stage over the last ``last`` epochs (epoch k at
+    (k + 1) · 0.1 s, as make_epochs stamps them)."""
+    errors: dict[str, list[float]] = {}
+    for out in outs[-last:]:
+        for e in out:
+            k = round(e.t_ns / 1e8) - 1
+            true = between(paths["a"][k], paths["b"][k])
+            errors.setdefault(e.stage, []).append(math.hypot(e.x_m - true[0], e.y_m - true[1]))
+    return {stage: float(np.mean(v)) for stage, v in errors.items()}
 
 
 def with_odometry(epochs, k, **changes):
@@ -56,10 +62,10 @@ def all_finite(outs):
     )
 
 
-def assert_tracking(outs, paths):
+def assert_tracking(outs, paths, stages=ALL):
     errors = final_errors(outs, paths)
     assert set(errors) == set(ALL)
-    assert all(errors[s] < LIMITS[s] for s in ALL), errors
+    assert all(errors[s] < LIMITS[s] for s in stages), errors
 
 
 @pytest.mark.parametrize("jump_m", [1e3, 1e6])
@@ -142,3 +148,38 @@ def test_odometry_max_speed_must_be_positive():
         PipelineOptions.from_mapping({"odometry_max_speed": [0.0, 1.0]})
     with pytest.raises(ValueError, match=r"estimator\.odometry_max_speed: 2 finite"):
         PipelineOptions.from_mapping({"odometry_max_speed": [1.0]})
+
+
+def carried_away(case, metres=3.0):
+    """Robot b carried ``metres`` along x at epoch K while its odometry says nothing."""
+    robots, paths, _ = case
+    moved = {"a": paths["a"], "b": paths["b"].copy()}
+    moved["b"][K:, 0] += metres
+    epochs = make_epochs(robots, moved, np.random.default_rng(8))
+    odometry = dict(epochs[K].odometry)
+    odometry["b"] = None
+    epochs[K] = replace(epochs[K], odometry=odometry)
+    return robots, moved, epochs
+
+
+def test_a_robot_carried_away_is_found_again(case):
+    # Every Eq. 1 fix then says b is 3 m from where the window holds it; the window's robust
+    # loss would take each for an outlier (3.5 m off 70 epochs later). After 3 epochs of
+    # disagreement the window restarts b's chain at its fix and the filters follow.
+    robots, moved, epochs = carried_away(case)
+    pipe, outs = run(robots, epochs)
+    assert pipe.counters["window_lost_resets"] == 1
+    flagged = [k for k, out in enumerate(outs) for e in out if "reinitialized" in e.quality]
+    assert flagged and K < min(flagged) <= K + 4
+    assert_tracking(outs, moved, FUSED)  # (Eq. 1 is not concerned)
+    true = between(moved["a"][K + 10], moved["b"][K + 10])
+    window = next(e for e in outs[K + 10] if e.stage == "window")
+    assert math.hypot(window.x_m - true[0], window.y_m - true[1]) < 0.5
+
+
+def test_a_small_displacement_is_left_to_the_window(case):
+    # 0.3 m: within what Eq. 1 and the window's covariance allow, no restart
+    robots, _, epochs = carried_away(case, metres=0.3)
+    pipe, outs = run(robots, epochs)
+    assert pipe.counters["window_lost_resets"] == 0
+    assert not any("reinitialized" in e.quality for out in outs for e in out if e.stage == "window")

@@ -313,6 +313,8 @@ class Pipeline:
         self._last: dict[tuple[str, str], np.ndarray] = {}  # warm starts for Eq. 1
         self._dead_reckoning: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
         self._last_t_ns: int | None = None
+        self._window_out: Mapping[tuple[str, str], RelativeEstimate] = {}  # last T̂
+        self._disagreements: dict[str, int] = {}  # epochs in a row no fix agreed with T̂
 
     def diagnostics(self) -> dict[str, int]:
         """The pipeline's counters and its stages', the latter prefixed with the stage name
@@ -361,13 +363,19 @@ class Pipeline:
         yield out
         window_out = None
         if self._window is not None:
+            lost = self._lost_robots(constraints, scales, pair_ranges, odometry)
+            for robot in lost:  # the filters fed by the window forget it too
+                for stage in (self._window, self._tight, self._pf):
+                    if stage is not None:
+                        stage.reset_robot(robot)
             window_out = self._window.update(epoch.t_s, odometry, constraints)
+            self._window_out = window_out
             for pair, rel in window_out.items():
                 if _finite(rel):
                     self._last[pair] = np.asarray(rel.pose_i_j, dtype=float)
             out = []
             if "window" in stages:
-                emit(out, epoch.t_ns, "window", window_out, ranged)
+                emit(out, epoch.t_ns, "window", window_out, ranged, lost)
             tick("window")
             yield out
         if self._tight is not None:
@@ -401,6 +409,55 @@ class Pipeline:
             emit(out, epoch.t_ns, "odometry", self._odometry(odometry, constraints), ranged)
             tick("odometry")
             yield out
+
+    def _lost_robots(
+        self,
+        constraints: Sequence[Constraint],
+        scales: Sequence[float],
+        pair_ranges: Sequence[PairRanges],
+        odometry: Mapping[str, OdometryIncrement | None],
+    ) -> set[str]:
+        """Robots the window has lost: for ``LOST_AFTER`` epochs in a row every Eq. 1 fix of
+        the robot disagreed with the window's last T̂ carried forward by the odometry
+        (innovation d² with Eq. 1's own covariance plus T̂'s above ``LOST_GATE_CHI2``), as
+        when a robot is carried away while its odometry is missing: the window's robust loss
+        would take each fix for an outlier and keep the robot where it was, for good. The
+        window then restarts the robot's chain at its fix and the particle filter its belief
+        (``window_lost_resets``; the window's estimates carry ``reinitialized``). When every
+        robot checked is lost (two robots: both), the window's reference robot keeps its
+        chain."""
+        scale_of = {
+            (pr.robot_i, pr.robot_j): sc for pr, sc in zip(pair_ranges, scales, strict=True)
+        }
+        agrees: dict[str, bool] = {}
+        for c in constraints:
+            prior = self._window_out.get((c.robot_i, c.robot_j))
+            ua, ub = odometry.get(c.robot_i), odometry.get(c.robot_j)
+            if prior is None or not _finite(prior) or _no_motion_known(ua, ub):
+                continue
+            assert ua is not None and ub is not None
+            predicted = compose(compose(inverse(ua.delta), prior.pose_i_j), ub.delta)
+            err = np.asarray(c.pose_i_j, dtype=float) - predicted
+            err[2] = wrap_angle(err[2])
+            cov = c.covariance / scale_of[(c.robot_i, c.robot_j)] + prior.covariance
+            try:
+                d2 = float(err @ np.linalg.solve(cov, err))
+            except np.linalg.LinAlgError:
+                continue
+            ok = d2 <= LOST_GATE_CHI2
+            for robot in (c.robot_i, c.robot_j):
+                agrees[robot] = agrees.get(robot, False) or ok
+        for robot, ok in agrees.items():
+            self._disagreements[robot] = 0 if ok else self._disagreements.get(robot, 0) + 1
+        lost = {r for r in agrees if self._disagreements.get(r, 0) >= LOST_AFTER}
+        if lost and lost == set(agrees):
+            assert self._window is not None
+            keeper = self._window.reference
+            lost.discard(keeper if keeper in lost else min(lost, key=list(self.robots).index))
+        for robot in lost:
+            self._disagreements[robot] = 0
+            self.counters["window_lost_resets"] += 1
+        return lost
 
     def _checked_odometry(
         self, raw: Mapping[str, OdometryIncrement | None]
@@ -624,6 +681,17 @@ def _node_index(ids: Sequence[int]) -> Callable[[np.ndarray], np.ndarray]:
         return table[np.minimum(np.maximum(node_ids, -1), table.size - 1)]  # np.clip is slower
 
     return lookup
+
+
+# The window has lost a robot when for LOST_AFTER epochs in a row none of its Eq. 1 fixes is
+# within χ²(3) at 1 − 1e-4 of T̂ (the particle filter's gate for a lost belief).
+LOST_GATE_CHI2 = 21.108
+LOST_AFTER = 3
+
+
+def _no_motion_known(*increments: OdometryIncrement | None) -> bool:
+    """Whether some increment is missing or breaks the chain (nothing carries T̂ forward)."""
+    return any(inc is None or inc.discontinuity for inc in increments)
 
 
 def _increment_problem(inc: OdometryIncrement | None, opts: PipelineOptions) -> str | None:
