@@ -516,9 +516,13 @@ class Service:
         p50, p99 = self.health.latency_percentiles()
         state = "ok" if self.healthy(now) else "degraded"
         failed = sum(self.health.output_errors.values())
+        queued = self._queue.qsize()
+        last = self.health.last_data_ns
+        behind_s = (now - last) / 1e9 if queued and last is not None else 0.0
         return (
             f"{state}: devices {up}/{len(devs)} open, {fresh} fresh; epochs {self.health.epochs}; "
             f"latency p50 {p50:.1f} ms p99 {p99:.1f} ms; dropped {self.health.dropped_chunks}"
+            + (f"; behind {behind_s:.1f} s ({queued} queued)" if behind_s > 0.1 else "")
             + (f"; output errors {failed}" if failed else "")
         )
 

@@ -100,6 +100,7 @@ def test_sigterm_behind_the_queue_exits_in_time_and_records_everything(tmp_path)
     assert code == 0, stderr
     assert stop_s < 2.0, stderr
     assert "recorded but not estimated" in stderr
+    assert "queued)" in stderr and "; behind " in stderr  # the status says how far behind
     written = int(stderr.split("shutdown: ")[1].split(" queued chunks")[0])
     assert written > 0
     assert recorded_chunks(rec) > 8 * 50 * 4  # 8 nodes at 50 Hz for 5 s, all of it recorded
