@@ -433,16 +433,16 @@ class Pipeline:
         for c in constraints:
             prior = self._window_out.get((c.robot_i, c.robot_j))
             ua, ub = odometry.get(c.robot_i), odometry.get(c.robot_j)
-            if prior is None or not _finite(prior) or _no_motion_known(ua, ub):
+            if prior is None or _no_motion_known(ua, ub):
                 continue
             assert ua is not None and ub is not None
-            predicted = compose(compose(inverse(ua.delta), prior.pose_i_j), ub.delta)
-            err = np.asarray(c.pose_i_j, dtype=float) - predicted
-            err[2] = wrap_angle(err[2])
             cov = c.covariance / scale_of[(c.robot_i, c.robot_j)] + prior.covariance
-            try:
-                d2 = float(err @ np.linalg.solve(cov, err))
-            except np.linalg.LinAlgError:
+            d2 = _innovation_d2(
+                c.pose_i_j.tolist(),
+                _carried(prior.pose_i_j.tolist(), ua.delta.tolist(), ub.delta.tolist()),
+                cov.tolist(),
+            )
+            if d2 is None:
                 continue
             ok = d2 <= LOST_GATE_CHI2
             for robot in (c.robot_i, c.robot_j):
@@ -687,6 +687,36 @@ def _node_index(ids: Sequence[int]) -> Callable[[np.ndarray], np.ndarray]:
 # within χ²(3) at 1 − 1e-4 of T̂ (the particle filter's gate for a lost belief).
 LOST_GATE_CHI2 = 21.108
 LOST_AFTER = 3
+
+
+def _carried(pose: list[float], ua: list[float], ub: list[float]) -> list[float]:
+    """u_a⁻¹ · T · u_b on Python floats (T_i_j carried over one epoch's odometry)."""
+    (tx, ty, tt), (ax, ay, at), (bx, by, bt) = pose, ua, ub
+    ct, st = math.cos(tt), math.sin(tt)
+    qx, qy = tx + ct * bx - st * by - ax, ty + st * bx + ct * by - ay
+    ca, sa = math.cos(at), math.sin(at)
+    return [ca * qx + sa * qy, ca * qy - sa * qx, tt + bt - at]
+
+
+def _innovation_d2(
+    measured: list[float], predicted: list[float], cov: list[list[float]]
+) -> float | None:
+    """eᵀ C⁻¹ e of e = measured − predicted (θ wrapped) for a symmetric 3×3 C on Python
+    floats (adjugate); None when C is not positive definite or anything is not finite."""
+    e0, e1 = measured[0] - predicted[0], measured[1] - predicted[1]
+    e2 = (measured[2] - predicted[2] + math.pi) % (2.0 * math.pi) - math.pi
+    (a, b, c), (_, d, e), (_, _, f) = cov
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    if not (a > 0.0 and c22 > 0.0 and det > 0.0):
+        return None
+    quad = (
+        c00 * e0 * e0 + c11 * e1 * e1 + c22 * e2 * e2
+        + 2.0 * (c01 * e0 * e1 + c02 * e0 * e2 + c12 * e1 * e2)
+    )  # fmt: skip
+    d2 = quad / det
+    return d2 if math.isfinite(d2) else None
 
 
 def _no_motion_known(*increments: OdometryIncrement | None) -> bool:
