@@ -99,6 +99,11 @@ class PortReader:
     called on every connect and disconnect. An exception raised by a callback is logged (once
     per kind) and counted in ``callback_errors``; it does not end the thread.
 
+    A port that opens and is lost again within ``stable_s`` without delivering a byte (a
+    flapping link, a server that accepts and closes) backs off like one that cannot be opened:
+    the delay keeps doubling up to the cap, and the loss is logged once until a connection
+    works again.
+
     When ``frames_probe`` is given (a callable returning the decoder's running count of valid
     frames), a port that delivers bytes for ``no_frame_timeout_s`` without the count advancing
     is reported once with a hint (wrong baud rate or output frame setting); ``stats()`` then
@@ -118,7 +123,9 @@ class PortReader:
         read_size: int = 65536,
         no_frame_timeout_s: float = 5.0,
         frames_probe: Callable[[], int] | None = None,
+        stable_s: float = 1.0,
     ) -> None:
+        self._stable_s = float(stable_s)
         if backoff_s[0] <= 0 or backoff_s[1] < backoff_s[0]:
             raise ValueError(f"backoff_s must be 0 < first <= cap, got {backoff_s}")
         self.url = url
@@ -211,6 +218,7 @@ class PortReader:
         down_since: float | None = None  # monotonic seconds when the current outage began
         attempts = 0
         first = True
+        flapping = False  # the port was lost within stable_s of opening
         while not self._stop.is_set():
             try:
                 port = open_port(self.url, self._baudrate, self._read_timeout_s)
@@ -224,7 +232,7 @@ class PortReader:
                 self._stop.wait(delay_s)
                 delay_s = min(delay_s * 2.0, self._backoff_s[1])
                 continue
-            if down_since is not None and not first:
+            if down_since is not None and not first and not flapping:
                 log.info(
                     "%s: reconnected to %s after %.1f s (%d attempts)",
                     self.name,
@@ -232,12 +240,13 @@ class PortReader:
                     time.monotonic() - down_since,
                     attempts + 1,
                 )
-            elif down_since is not None:
+            elif down_since is not None and first:
                 log.info("%s: opened %s after %d attempts", self.name, self.url, attempts + 1)
             first = False
             down_since = None
             attempts = 0
-            delay_s = self._backoff_s[0]
+            opened_at = time.monotonic()
+            bytes_at_open = self._stats["bytes"]
             with self._port_lock:
                 self._port = port
             self._set(opens=self._stats["opens"] + 1, connected=True)
@@ -255,8 +264,23 @@ class PortReader:
                 break
             self._set(outages=self._stats["outages"] + 1, last_error=error)
             down_since = time.monotonic()
-            log.warning("%s: lost %s (%s); reopening with backoff", self.name, self.url, error)
+            worked = self._stats["bytes"] > bytes_at_open
+            if worked or down_since - opened_at >= self._stable_s:  # start the backoff over
+                delay_s = self._backoff_s[0]
+                flapping = False
+                log.warning("%s: lost %s (%s); reopening with backoff", self.name, self.url, error)
+            elif not flapping:
+                flapping = True
+                log.warning(
+                    "%s: %s is lost again as soon as it opens (%s); backing off up to %.1f s",
+                    self.name,
+                    self.url,
+                    error,
+                    self._backoff_s[1],
+                )
             self._stop.wait(delay_s)
+            if flapping:
+                delay_s = min(delay_s * 2.0, self._backoff_s[1])
 
     def _read_loop(self, port: Any) -> str | None:
         """Read until stop (returns None) or loss of the port (returns the reason)."""

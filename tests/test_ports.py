@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import logging
 import queue
 import socket
@@ -301,6 +302,35 @@ def test_socket_url_reconnects_after_server_closes() -> None:
         thread.join(5.0)
     assert bytes(sink.data) == b"first-connectionsecond-connection"
     assert reader.stats()["outages"] >= 1 and reader.stats()["opens"] == 2
+
+
+def test_a_port_lost_as_soon_as_it_opens_backs_off(caplog: pytest.LogCaptureFixture) -> None:
+    """A server that accepts and closes at once: the reopen delay keeps doubling to its cap
+    (as for a port that cannot be opened) and the loss is logged once, not every cycle."""
+    caplog.set_level(logging.INFO, logger="drivers.ports")
+    server = socket.create_server(("127.0.0.1", 0))
+    accepts: list[float] = []
+
+    def serve() -> None:
+        while True:
+            try:
+                conn, _ = server.accept()
+            except OSError:
+                return
+            accepts.append(time.monotonic())
+            conn.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    url = f"socket://127.0.0.1:{server.getsockname()[1]}"
+    with PortReader(url, Collector(), backoff_s=(0.05, 0.4)):
+        wait_for(lambda: len(accepts) >= 6, timeout_s=10.0)
+    server.close()
+    gaps = [b - a for a, b in itertools.pairwise(accepts)]
+    # waits 0.05, 0.1, 0.2, then the 0.4 cap (plus the same open time of each attempt)
+    assert gaps[3] - gaps[0] > 0.25 and abs(gaps[4] - gaps[3]) < 0.1
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and "lost again as soon as it opens" in warnings[0]
+    assert not any("reconnected" in r.getMessage() for r in caplog.records)
 
 
 def test_no_frame_hint_with_real_linktrack_decoder(caplog: pytest.LogCaptureFixture) -> None:
