@@ -82,9 +82,14 @@ def frame_name(frame: int) -> str:
 
 
 def quaternion_yaw(q: Sequence[float]) -> float:
-    """ZYX yaw ψ of a quaternion in MAVLink order (w, x, y, z): atan2(2(wz+xy), 1-2(y²+z²))."""
+    """ZYX yaw ψ of a quaternion in MAVLink order (w, x, y, z): atan2(2(wz+xy), w²+x²-y²-z²),
+    which is 1-2(y²+z²) in the denominator for a unit quaternion and right for any length;
+    NaN (counted as non-finite by the decoder) for a zero or non-finite quaternion."""
     w, x, y, z = (float(v) for v in q)
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    norm2 = w * w + x * x + y * y + z * z
+    if not (math.isfinite(norm2) and norm2 > 1e-12):
+        return math.nan
+    return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
 
 
 def ned_to_planar(x_ned: float, y_ned: float, yaw_ned: float) -> Pose:
@@ -439,6 +444,8 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
         out: list[OdometryItem],
     ) -> None:
         """Apply the continuity rule; ``pose`` for absolute sources, ``inc`` for wheels."""
+        if extra_reason:  # a reset announced on a message dropped below still breaks the chain
+            self._continuity.mark(extra_reason)
         values = pose if pose is not None else inc
         if values is not None and not all(math.isfinite(v) for v in values):
             self._counts["non_finite"] += 1  # e.g. NaN position before the EKF has converged
@@ -450,8 +457,6 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
         ):
             self._counts["duplicate_time"] += 1
             return
-        if extra_reason:
-            self._continuity.mark(extra_reason)
         reason = self._continuity.check(t_s)
         if pose is not None:
             step = pose_between(self._last_pose, pose) if self._last_pose is not None else None
@@ -506,8 +511,11 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
             dt = t_s - last_t
             if child in _BODY_FRD:
                 cov = dt * dt * (_S @ vcov @ _S)
-            elif child in (mavlink2.MAV_FRAME_LOCAL_FLU,):
-                cov = dt * dt * vcov
+            elif child in (mavlink2.MAV_FRAME_LOCAL_FLU,) and math.isfinite(pose[2]):
+                # earth-fixed axes: into the body frame at the heading, R(-θ) Σ R(-θ)ᵀ
+                c, s_ = math.cos(pose[2]), math.sin(pose[2])
+                rot = np.array([[c, s_, 0.0], [-s_, c, 0.0], [0.0, 0.0, 1.0]])
+                cov = dt * dt * (rot @ vcov @ rot.T)
         self._emit("ODOMETRY", t_s, pose, None, cov, host_time_ns, extra, out)
 
     def _attitude_msg(self, msg: Any, out: list[OdometryItem]) -> None:
@@ -540,6 +548,9 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
             self._warn_once("wheels")
             return
         wheels = (float(msg.distance[left_i]), float(msg.distance[right_i]))
+        if not (math.isfinite(wheels[0]) and math.isfinite(wheels[1])):
+            self._counts["non_finite"] += 1  # keep the last good reading: no travel is lost
+            return
         last, self._last_wheels = self._last_wheels, wheels
         inc = None
         if last is not None:

@@ -690,3 +690,61 @@ def test_non_finite_positions_are_counted_and_skipped():
     samples = _decode_all(dec, bytes(data))
     assert len(samples) == 1 and samples[0].x_m == 1.0 and samples[0].discontinuity
     assert dec.counters()["non_finite"] == 1
+
+
+def test_yaw_of_a_quaternion_of_any_length_and_none_of_a_zero_one():
+    enc = _enc()
+    for scale in (1.0, 2.0, 0.5):
+        q = [scale * v for v in _yaw_q(math.pi / 2)]
+        assert quaternion_yaw(q) == pytest.approx(math.pi / 2, abs=1e-12)
+    dec = MavlinkOdometryDecoder("odometry")
+    zero = enc.odometry_encode(
+        1000, mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD, 0, 0, 0, [0, 0, 0, 0],
+        0, 0, 0, 0, 0, 0, UNKNOWN_COV, UNKNOWN_COV,
+    ).pack(enc)  # fmt: skip
+    assert _decode_all(dec, zero) == [] and dec.counters()["non_finite"] == 1
+
+
+def test_a_reset_announced_on_a_message_with_a_nan_pose_still_breaks_the_chain():
+    enc = _enc()
+    dec = MavlinkOdometryDecoder("odometry")
+    data = b"".join(
+        [
+            _odometry(enc, 1.00, 0.0, 0.0, 0.0, reset=0),
+            _odometry(enc, 1.02, 0.1, 0.0, 0.0, reset=0),
+            _odometry(enc, 1.04, math.nan, 0.0, 0.0, reset=1),  # the EKF resets, pose not yet
+            _odometry(enc, 1.06, 50.0, 0.0, 0.0, reset=1),  # the estimate has jumped
+        ]
+    )
+    items = dec.feed(data, 0)
+    assert [it.reason for it in items] == ["start", None, "reset_counter"]
+    assert items[2].sample.dx_m == 0.0 and items[2].sample.x_m == 50.0
+    assert dec.counters()["non_finite"] == 1
+
+
+def test_a_nan_wheel_reading_loses_no_travel():
+    enc = _enc()
+    dec = MavlinkOdometryDecoder("wheel_distance", wheel_base_m=0.5)
+    travel = 0.0
+    for k, d in enumerate([0.0, 0.1, math.nan, 0.3, 0.4]):
+        pkt = enc.wheel_distance_encode(1_000_000 + 20_000 * k, 2, [d, d] + [0.0] * 14)
+        travel += sum(s.dx_m for s in _decode_all(dec, pkt.pack(enc)))
+    assert travel == pytest.approx(0.4) and dec.counters()["non_finite"] == 1
+
+
+def test_local_flu_velocity_covariance_is_rotated_into_the_body_frame():
+    enc = _enc()
+    dec = MavlinkOdometryDecoder("odometry")
+    vcov = [0.0] * 21
+    vcov[0] = 1.0  # var(vx) along the local (earth-fixed) x only
+    q = _yaw_q(math.pi / 2)  # facing local +y: local x is the body's right (-y)
+    samples = []
+    for k in range(2):
+        pkt = enc.odometry_encode(
+            1_000_000 + 100_000 * k, mavlink2.MAV_FRAME_LOCAL_FLU, mavlink2.MAV_FRAME_LOCAL_FLU,
+            0.0, 0.1 * k, 0, q, 0, 1.0, 0, 0, 0, 0, UNKNOWN_COV, vcov,
+        ).pack(enc)  # fmt: skip
+        samples += _decode_all(dec, pkt)
+    cov = np.array(samples[1].covariance).reshape(3, 3)
+    np.testing.assert_allclose(np.diag(cov), [0.0, 0.01, 0.0], atol=1e-12)  # dt² · var
+    assert samples[1].dx_m == pytest.approx(0.1, abs=1e-6)  # float32 on the wire
