@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -240,6 +241,24 @@ class OdometryDecoderBase:
         return self._counts["bytes"]
 
 
+# The protocol's numbers (docs/odometry-serial.md): an optional sign, digits, an optional
+# fraction and exponent; Python's float() and int() would also take "1_000", " 5" or "inf".
+_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+_INTEGER = re.compile(r"[+-]?\d+")
+
+
+def _number(field: str) -> float:
+    if not _NUMBER.fullmatch(field):
+        raise ValueError(field)
+    return float(field)
+
+
+def _integer(field: str) -> int:
+    if not _INTEGER.fullmatch(field):
+        raise ValueError(field)
+    return int(field)
+
+
 class SerialOdometryDecoder(OdometryDecoderBase):
     """Streaming decoder of the ODPOS/ODTCK line protocol (driver ``"serial-odometry"``).
 
@@ -400,16 +419,16 @@ class SerialOdometryDecoder(OdometryDecoderBase):
             if kind == POSE_SENTENCE:
                 if len(fields) not in (5, 7):
                     raise ValueError
-                vals = [float(f) for f in fields[1:]]
+                vals = [_number(f) for f in fields[1:]]
                 if not all(math.isfinite(v) for v in vals):
                     raise ValueError
                 return self._pose_sample(vals[0], (vals[1], vals[2], wrap(vals[3])), host_time_ns)
             if len(fields) != 4:
                 raise ValueError
-            t_s = float(fields[1])
+            t_s = _number(fields[1])
             if not math.isfinite(t_s):
                 raise ValueError
-            return self._ticks_sample(t_s, int(fields[2]), int(fields[3]), host_time_ns)
+            return self._ticks_sample(t_s, _integer(fields[2]), _integer(fields[3]), host_time_ns)
         except ValueError:
             self._counts["lines"] -= 1
             self._counts["malformed"] += 1

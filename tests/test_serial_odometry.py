@@ -219,3 +219,23 @@ def test_frames_total_counts_valid_lines_only():
     dec.feed(b"\x00garbage\r\n$ODPOS,1*00\r\n" + encode_pose_sentence(0.0, 0, 0, 0), 0)
     assert dec.frames_total == 1 and dec.counters()["frames_total"] == 1
     assert dec.bytes_total > 0
+
+
+def _line(body: str) -> bytes:
+    return f"${body}*{nmea_checksum(body.encode()):02X}\r\n".encode()
+
+
+@pytest.mark.parametrize(
+    "body",
+    ["ODTCK,1.0,1_000,2_000", "ODTCK,1.0, 5,+7", "ODTCK,1.0,5,0x7", "ODPOS,1_0.5,1,2,0.1",
+     "ODPOS, 1.0 ,1,2,0.1", "ODPOS,1.0,1,2,inf", "ODPOS,1.0,1,2,nan", "ODPOS,1.,.5,2e1,-3E-1"],
+)  # fmt: skip
+def test_numbers_follow_the_protocol_not_python_syntax(body):
+    """Sign, digits, fraction, exponent; not Python's '1_000', ' 5', '0x7' or 'inf'."""
+    source = "ticks" if body.startswith("ODTCK") else "pose"
+    dec = SerialOdometryDecoder(source=source, ticks_per_m=1000, wheel_base_m=0.4)
+    first = _line("ODTCK,0.98,0,0") if source == "ticks" else _line("ODPOS,0.98,0,0,0")
+    dec.feed(first, 0)
+    accepted = bool(dec.feed(_line(body), 0))
+    assert accepted == (body == "ODPOS,1.,.5,2e1,-3E-1")
+    assert dec.counters()["malformed"] == (0 if accepted else 1)
