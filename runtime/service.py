@@ -268,6 +268,7 @@ class Service:
         max_data_age_s: float = 2.0,
         device_timeout_s: float = 1.0,
         on_report: Callable[[str], None] | None = None,
+        shutdown_budget_s: float = SHUTDOWN_BUDGET_S,
     ) -> None:
         self.config = config
         self.session = Session(config, seed=seed, strict_node_ids=True)
@@ -284,6 +285,7 @@ class Service:
         self.max_data_age_ns = int(max_data_age_s * 1e9)
         self.device_timeout_ns = int(device_timeout_s * 1e9)
         self.on_report = on_report
+        self.shutdown_budget_s = shutdown_budget_s
         # (device, host_time_ns, bytes); bytes None marks a disconnect of that device.
         self._queue: queue.Queue[tuple[str, int, bytes | None]] = queue.Queue(maxsize=queue_size)
         self._stop = threading.Event()
@@ -535,14 +537,14 @@ class Service:
             log.info("%s", line)
 
     def _shutdown(self, estimate: bool = True) -> None:
-        """Stop the readers, estimate what is queued for up to ``SHUTDOWN_BUDGET_S`` (not at
+        """Stop the readers, estimate what is queued for up to ``shutdown_budget_s`` (not at
         all after a failure), record what is left, flush and close. Whatever fails on the way,
         every output and the recording are closed."""
         for reader in self.readers.values():
             reader.stop(timeout_s=0.5)
         try:
             if estimate:
-                self._drain(timeout_s=0.0, budget_s=SHUTDOWN_BUDGET_S)
+                self._drain(timeout_s=0.0, budget_s=self.shutdown_budget_s)
                 self._emit_stages(self.session.flush_stages())
         except Exception as exc:
             log.exception("shutdown: estimating the queued input failed: %s", exc)

@@ -3,6 +3,7 @@ its queue in bounded slices, still writes its status, and loses or reorders no q
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -67,7 +68,10 @@ def test_drain_returns_at_its_budget_and_the_slices_add_up_to_the_whole_queue():
 def test_a_backlogged_service_keeps_reporting_and_closes_no_epoch_ahead_of_its_queue():
     backlog_at_report: list[int] = []
     service, out, expected = _backlogged(
-        500, report_period_s=0.05, on_report=lambda _: backlog_at_report.append(queue_size())
+        500,
+        report_period_s=0.05,
+        on_report=lambda _: backlog_at_report.append(queue_size()),
+        shutdown_budget_s=math.inf,  # the run loop is under test: shutdown handles all the rest
     )
     queue_size = service._queue.qsize
     assert service.run(duration_s=0.6) == 0
