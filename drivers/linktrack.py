@@ -502,6 +502,27 @@ def _walk_data_blocks(b: bytes, off: int, n: int, head: struct.Struct) -> tuple[
     return tuple(nodes)
 
 
+def _may_hold(buf: bytes | bytearray, p: int, c: int, end: int, size: int) -> bool:
+    """Whether the open candidate at ``p`` can be a NodeFrame0 or NodeFrame6 that carries the
+    bytes ``[c, end)`` inside one of its data blocks, as far as ``buf[:size]`` shows."""
+    layout = _DATA_BLOCKS.get(buf[p] << 8 | buf[p + 1])
+    if layout is None:
+        return False
+    first, head = layout
+    if c < p + first:  # in its fixed part (the count byte is the last one)
+        return False
+    off = p + first
+    for _ in range(buf[p + first - 1]):
+        start = off + head.size
+        if c < start:  # in a block header (or all of it has not come yet: c < size)
+            return False
+        data_end = start + head.unpack_from(buf, off)[2]
+        if c < data_end:
+            return end <= data_end
+        off = data_end
+    return False
+
+
 def _decode_nf0(b: bytes) -> NodeFrame0:
     role, node_id, res, n = _NF0_HEAD.unpack_from(b, 4)
     return NodeFrame0(role, node_id, _walk_data_blocks(b, 11, n, _NF0_BLOCK), res)
@@ -526,6 +547,8 @@ def _encode_nf0(f: NodeFrame0) -> bytes:
 
 _NF6_HEAD = struct.Struct("<BI4sB")
 _NF6_BLOCK = struct.Struct("<BIH")
+# Kinds whose data blocks carry arbitrary bytes: key -> (offset of the first block, its header)
+_DATA_BLOCKS = {0x5502: (11, _NF0_BLOCK), 0x5509: (14, _NF6_BLOCK)}
 
 
 def _decode_nf6(b: bytes) -> NodeFrame6:
@@ -1192,7 +1215,11 @@ class NLinkReader:
     resumes at the next byte. A candidate that has not fully arrived is kept while later
     candidates are still checked: a later complete, valid frame proves the earlier candidate
     false (frames do not overlap), so noise that looks like a long header never delays real
-    frames. The kept tail is always shorter than the longest accepted frame.
+    frames, with one exception: a frame that lies inside a user-data field of an open
+    NodeFrame0 or NodeFrame6 candidate (one robot's data may carry another NLink frame) is
+    held until that candidate is settled, so that however the reads split the stream the data
+    frame is neither lost nor its payload taken for a frame (:func:`_may_hold`). The kept tail
+    is always shorter than the longest accepted frame plus the frames held behind it.
 
     Port layers detect "bytes but no frames" by watching :attr:`bytes_total` and
     :attr:`frames_total` (both cheap attributes; see ``NO_FRAME_HINT``).
@@ -1212,6 +1239,7 @@ class NLinkReader:
         self._heads = sorted({_BY_NAME[n].header[0] for n in self.kinds})
         self._buf = bytearray()
         self._pending: list[int] = []  # buffer offsets of candidates that are not complete yet
+        self._deferred: int | None = None  # a valid frame behind an open candidate, this feed
         self._scan = 0  # every offset below this has been examined
         self.bytes_total = 0
         self.frames_total = 0
@@ -1237,7 +1265,19 @@ class NLinkReader:
         """
         return self._feed(chunk, host_time_ns, True)
 
-    def _feed(self, chunk: bytes, host_time_ns: int, ranges: bool) -> list[Any]:
+    def finish(self, host_time_ns: int) -> list[Frame]:
+        """The end of the stream (a replay's last chunk, a port closed for good): emit the
+        frames still held behind an open data-frame candidate, which can no longer complete.
+        The decoder stays usable."""
+        return self._feed(b"", host_time_ns, False, final=True)
+
+    def finish_ranges(self, host_time_ns: int) -> list[RangeBlock]:
+        """:meth:`finish` as :meth:`feed_ranges` returns frames."""
+        return self._feed(b"", host_time_ns, True, final=True)
+
+    def _feed(
+        self, chunk: bytes, host_time_ns: int, ranges: bool, final: bool = False
+    ) -> list[Any]:
         self.bytes_total += len(chunk)
         out: list[Any] = []
         pending: list[int] = []
@@ -1256,18 +1296,26 @@ class NLinkReader:
         buf += chunk
         size = len(buf)
         for c in self._pending:
-            if c >= done:
-                done = self._candidate(buf, c, size, out, pending, done, host_time_ns, ranges)
+            if c >= done and self._deferred is None:
+                done = self._candidate(
+                    buf, c, size, out, pending, done, host_time_ns, ranges, final
+                )
         heads = self._heads
         pos = max(self._scan, done, start)
-        if len(heads) == 1:
+        if self._deferred is not None:
+            pass  # an open candidate comes first: scan on once it is settled
+        elif len(heads) == 1:
             head = heads[0]
             find = buf.find
             while True:
                 c = find(head, pos)
                 if c < 0:
                     break
-                done = self._candidate(buf, c, size, out, pending, done, host_time_ns, ranges)
+                done = self._candidate(
+                    buf, c, size, out, pending, done, host_time_ns, ranges, final
+                )
+                if self._deferred is not None:
+                    break
                 pos = max(c + 1, done)
         else:
             nxt = {h: -2 for h in heads}
@@ -1281,13 +1329,21 @@ class NLinkReader:
                         c = f
                 if c < 0:
                     break
-                done = self._candidate(buf, c, size, out, pending, done, host_time_ns, ranges)
+                done = self._candidate(
+                    buf, c, size, out, pending, done, host_time_ns, ranges, final
+                )
+                if self._deferred is not None:
+                    break
                 pos = max(c + 1, done)
         keep = pending[0] if pending else size
         if keep:
             del buf[:keep]
         self._pending = [p - keep for p in pending]
-        self._scan = size - keep
+        if self._deferred is not None:  # examine the waiting frame again next time
+            self._scan = self._deferred - keep
+            self._deferred = None
+        else:
+            self._scan = size - keep
         return out
 
     def _candidate(
@@ -1300,6 +1356,7 @@ class NLinkReader:
         done: int,
         host_time_ns: int,
         ranges: bool,
+        final: bool = False,
     ) -> int:
         """Try the candidate at ``c``; return the new end of the last emitted frame.
 
@@ -1337,6 +1394,9 @@ class NLinkReader:
         elif (sum(frame_bytes) - last) & 0xFF != last:
             self._checksum_failures += 1
             return done
+        if pending and not final and any(_may_hold(buf, p, c, c + length, size) for p in pending):
+            self._deferred = c  # it may be data of an earlier open candidate: settle that first
+            return done
         try:
             if not ranges:
                 out.append(kind.decode(frame_bytes))
@@ -1349,7 +1409,7 @@ class NLinkReader:
         except NLinkError:
             self._length_mismatches += 1
             return done
-        pending.clear()  # a verified frame proves every earlier open candidate false
+        pending.clear()  # any other open candidate would overlap this frame: it was false
         self.frames_total += 1
         self._frame_bytes += length
         self._by_kind[kind.name] += 1

@@ -163,8 +163,14 @@ class Session:
         return _flat(self.flush_stages())
 
     def flush_stages(self) -> Iterator[list[PairEstimate]]:
-        """:meth:`flush`, stage by stage (see :meth:`feed_stages`)."""
-        return self._run(self.batcher.flush())
+        """:meth:`flush`, stage by stage (see :meth:`feed_stages`). LinkTrack frames a decoder
+        still holds (behind an open data-frame candidate) go in first."""
+        for state in self.devices.values():
+            decoder = state.decoder
+            if isinstance(decoder, NLinkReader) and state.last_rx_ns is not None:
+                for block in decoder.finish_ranges(state.last_rx_ns):
+                    yield from self._route_block(state, block)
+        yield from self._run(self.batcher.flush())
 
     def _route(self, state: DeviceState, measurements: list[Any]) -> Iterator[list[PairEstimate]]:
         """Hand the measurements of one decoded item to the batcher."""

@@ -33,6 +33,7 @@ from drivers.linktrack import (
     TagFrame0,
     decode_frame,
     encode_frame,
+    encode_node_frame3,
 )
 from tests.test_linktrack_vectors import AF0, NF3_DR, VECTORS
 
@@ -191,10 +192,11 @@ def chunked(data: bytes, cuts: list[int]) -> list[bytes]:
 
 
 def feed_all(reader: NLinkReader, chunks: list[bytes]) -> list:
+    """Every chunk, then the end of the stream."""
     out = []
     for k, chunk in enumerate(chunks):
         out += reader.feed(chunk, k)
-    return out
+    return out + reader.finish(len(chunks))
 
 
 def check_counters(reader: NLinkReader, total: int) -> None:
@@ -342,6 +344,34 @@ def test_incomplete_false_header_does_not_delay_later_frames() -> None:
     assert reader.feed(false_header + bytes(50), 0) == []
     assert reader.counters()["bytes_buffered"] == 54
     assert reader.feed(NF3_DR, 0) == [decode_frame(NF3_DR)]
+
+
+def test_a_frame_in_an_open_data_frame_waits_for_it_and_is_emitted_if_it_was_false() -> None:
+    # A false NodeFrame0 header whose first data block claims 60 bytes: the valid NodeFrame3
+    # inside that block's span is held until the false frame fails its checksum, then
+    # emitted; nothing is lost.
+    reader = NLinkReader()
+    head = b"\x55\x02" + (11 + 4 + 60 + 1).to_bytes(2, "little") + bytes(6) + b"\x01"
+    block = b"\x00\x01" + (60).to_bytes(2, "little")
+    assert reader.feed(head + block + NF3_DR, 0) == []
+    filler = bytes(76 - len(head + block + NF3_DR) - 1)
+    assert reader.feed(filler, 0) == []  # one byte short of the false frame
+    assert reader.feed(b"\x01", 0) == [decode_frame(NF3_DR)]
+    assert reader.counters()["checksum_failures"] == 1
+
+
+def test_a_frame_in_a_data_frames_payload_is_never_taken_for_a_frame() -> None:
+    # A NodeFrame0 whose user data carries a complete NodeFrame3: read whole or split at any
+    # byte, it is one NodeFrame0 and no range (the inner frame is data).
+    inner = encode_node_frame3(7, [(1, 2.5, -80.0, -78.0)], local_time_ms=1, system_time_ms=2)
+    outer = encode_frame(NodeFrame0(0, 3, (NodeData(0, 9, inner + bytes(range(40))),)))
+    for cut in range(len(outer) + 1):
+        reader = NLinkReader()
+        frames = reader.feed(outer[:cut], 0) + reader.feed(outer[cut:], 0)
+        assert [f.kind for f in frames] == ["node_frame0"], cut
+        ranging = NLinkReader()
+        blocks = ranging.feed_ranges(outer[:cut], 0) + ranging.feed_ranges(outer[cut:], 0)
+        assert blocks == [] and ranging.frames_total == 1, cut
 
 
 def test_no_frame_progress_is_visible_from_two_counters() -> None:
