@@ -2,7 +2,8 @@
 
 Layouts, scales and the resynchronisation algorithm follow ``shared/specs/linktrack-nlink.md``
 (sections 2 to 5 and 7.2). Every record keeps its reserved bytes so that
-``encode_frame(decode_frame(b)) == b``. The ranging frames (NodeFrame2, NodeFrame3, NodeFrame5,
+``encode_frame(decode_frame(b)) == b`` (except for a float field holding a signalling NaN,
+which CPython quiets on the way). The ranging frames (NodeFrame2, NodeFrame3, NodeFrame5,
 AoA NodeFrame0) carry the node-to-node ranges d_ij^kl that Eq. 1 of Cao et al. consumes; the
 reader turns them into directed :class:`drivers.records.RangeSample` records, or, on the
 replay and service hot path (:meth:`NLinkReader.feed_ranges`), into one columnar
