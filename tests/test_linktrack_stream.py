@@ -294,7 +294,8 @@ def test_any_single_flipped_byte_is_rejected(name, where, xor, before, follower)
         decode_frame(bytes(flipped))
     reader = NLinkReader()
     good = encode_frame(follower)
-    assert reader.feed(before + bytes(flipped) + good, 0) == [follower]
+    # (noise like "55 02" may open a NodeFrame0 candidate that holds the follower: finish())
+    assert reader.feed(before + bytes(flipped) + good, 0) + reader.finish(0) == [follower]
 
 
 def test_anchor_frame0_payload_flips_are_not_detectable() -> None:
