@@ -66,13 +66,17 @@ def errors(out, paths, stage, pair):
     return np.array(tr), np.array(rot)
 
 
-@pytest.fixture
-def two_robot_case():
+def static_and_circling(n: int):
+    """Robot a static at the origin, b on a 2 m circle around (4, 1): robots, paths, epochs."""
     rng = np.random.default_rng(7)
     robots = {"a": robot(0), "b": robot(10)}
-    n = 200
     paths = {"a": np.zeros((n, 3)), "b": circle(n, (4.0, 1.0), 2.0)}
     return robots, paths, make_epochs(robots, paths, rng)
+
+
+@pytest.fixture
+def two_robot_case():
+    return static_and_circling(200)
 
 
 def test_window_improves_on_ranging(two_robot_case):

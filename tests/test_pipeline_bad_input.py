@@ -10,7 +10,7 @@ import pytest
 
 from runtime.estimator.pipeline import Pipeline, PipelineOptions
 from runtime.geometry import between
-from tests.test_pipeline import circle, make_epochs, robot
+from tests.test_pipeline import make_epochs, static_and_circling
 
 ALL = ("ranging", "window", "tight", "pf", "range_pf", "odometry")
 FUSED = ("window", "tight", "pf", "range_pf", "odometry")
@@ -21,11 +21,7 @@ LIMITS = {"odometry": 0.5, "ranging": 0.3, "window": 0.2, "tight": 0.3, "range_p
 
 @pytest.fixture(scope="module")
 def case():
-    rng = np.random.default_rng(7)
-    robots = {"a": robot(0), "b": robot(10)}
-    n = 100
-    paths = {"a": np.zeros((n, 3)), "b": circle(n, (4.0, 1.0), 2.0)}
-    return robots, paths, make_epochs(robots, paths, rng)
+    return static_and_circling(100)
 
 
 def run(robots, epochs, **options):
