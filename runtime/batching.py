@@ -24,11 +24,13 @@ interval said, or two frames read at once) was not late: it goes into the next e
 (``ranges_deferred``). Any other record older than the last emitted epoch is counted as late
 and dropped.
 
-Time jumps: a record more than ``max_jump_ns`` after the newest time seen is taken for a
-glitch of its clock and dropped (``records_far_ahead``) unless the record before it was that
-far ahead too (then the clock did jump: ``time_jumps``, and time goes on from there). A
-stretch longer than ``max_jump_ns`` without any record is skipped instead of being emitted as
-empty epochs one by one (``epochs_skipped``): a replay across a gap of hours stays cheap.
+Time jumps: a range frame more than ``max_jump_ns`` after the newest time seen is taken for a
+glitch of its clock and dropped (``records_far_ahead``) unless the range frame before it, read
+later, was that far ahead too (then the clock did jump, or the nodes were silent that long:
+``time_jumps``, and time goes on from there; the first frame after such a silence is lost).
+Odometry is never dropped so: its first sample after an outage carries the break. A stretch
+longer than ``max_jump_ns`` without any record is skipped instead of being emitted as empty
+epochs one by one (``epochs_skipped``): a replay across a gap of hours stays cheap.
 
 Ranges are held as blocks (one per frame: one measuring node, one time, arrays of peers and
 ranges) and grouped by robot pair with array operations once per epoch.
@@ -199,8 +201,6 @@ class EpochBatcher:
         """Add one odometry sample of ``robot``; return the epochs this completes."""
         track = self._odometry.get(robot)
         t = sample.host_time_ns
-        if self._far_ahead(t):
-            return []
         if track is None:
             self.counters["odometry_unknown_robot"] += 1
             return self._see(t)
@@ -258,13 +258,14 @@ class EpochBatcher:
         return len(peers)
 
     def _far_ahead(self, t_ns: int) -> bool:
-        """Whether to drop a record stamped ``t_ns`` as a clock glitch (module docstring)."""
+        """Whether to drop a range frame stamped ``t_ns`` as a clock glitch (module docstring):
+        frames of one read share its stamp, so only a later read confirms a jump."""
         newest = self._newest_ns
         if newest is None or t_ns - newest <= self.max_jump_ns:
             self._ahead_ns = None
             return False
         previous, self._ahead_ns = self._ahead_ns, t_ns
-        if previous is not None and abs(t_ns - previous) <= self.max_jump_ns:
+        if previous is not None and previous < t_ns <= previous + self.max_jump_ns:  # a later read
             self.counters["time_jumps"] += 1
             self._ahead_ns = None
             return False
@@ -300,6 +301,7 @@ class EpochBatcher:
                 skip = -((self._next_end_ns - self._first_data_ns()) // self.period_ns)
                 self._next_end_ns += skip * self.period_ns  # the next epoch holds that record
                 self.counters["epochs_skipped"] += skip
+                self._early_end_ns = None  # nothing before the gap is on time any more
                 continue
             self._early_end_ns = None if timed_out else self._next_end_ns
             epochs.append(self._emit(self._next_end_ns))

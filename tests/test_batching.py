@@ -350,7 +350,7 @@ def test_a_lone_record_far_ahead_is_a_clock_glitch():
     out = []
     _frames(b, 0, 50, out)
     out += b.add_range(rng_sample(0, 10, 1.0, 600_000 * MS))  # 10 min ahead: a glitch
-    out += b.add_odometry("a", odo(900_000 * MS, (0.0, 0.0, 0.0)))  # another, far from it
+    out += b.add_range(rng_sample(10, 0, 1.0, 600_000 * MS))  # the same read: no confirmation
     _frames(b, 1000, 50, out)
     out += b.flush()
     assert b.counters["records_far_ahead"] == 2
@@ -370,6 +370,24 @@ def test_a_real_clock_jump_is_followed_without_its_empty_epochs():
     assert len(out) == 100
     assert all(("a", "b") in e.ranges for e in out[51:])
     assert out[50].t_ns // MS == 3_600_020
+
+
+def test_the_odometry_break_after_a_long_silence_is_kept():
+    # every device silent for 15 s (unplugged), then the odometry's first sample, flagged as a
+    # break by the driver: it is not taken for a clock glitch, and no increment spans the gap
+    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=30 * MS)
+    out = []
+    for k in range(10):
+        out += b.add_odometry("a", odo(k * 20 * MS, (0.01 * k, 0.0, 0.0)))
+    _frames(b, 0, 10, out)
+    out += b.add_odometry("a", odo(15_200 * MS, (5.0, 0.0, 0.0), disc=True))
+    out += b.add_odometry("a", odo(15_220 * MS, (5.01, 0.0, 0.0)))
+    _frames(b, 15_200, 10, out)
+    out += b.flush()
+    assert b.counters["records_far_ahead"] == 0  # the odometry moved time on: no frame lost
+    increments = [e.odometry["a"] for e in out if e.odometry.get("a") is not None]
+    assert any(inc.discontinuity for inc in increments)
+    assert all(abs(inc.delta[0]) < 0.1 for inc in increments)  # none spans the 5 m jump
 
 
 def test_odometry_through_a_silence_of_the_nodes_keeps_its_epochs():
