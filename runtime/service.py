@@ -361,7 +361,10 @@ class Service:
                 if self._reopen.is_set():
                     self._reopen.clear()
                     for out in self.outputs:
-                        out.reopen()
+                        try:
+                            out.reopen()
+                        except OSError as exc:  # a full disk: the next SIGHUP tries again
+                            self._output_failed(out, exc)
                     log.info("outputs reopened")
                 now = time.monotonic_ns()
                 if not self._ready and self._all_open() and self.health.epochs > 0:
@@ -434,8 +437,8 @@ class Service:
             for out in self.outputs:
                 try:
                     out.write(chosen)
-                except OSError as exc:  # a full disk or a removed folder stops no other output
-                    self._output_failed(out, exc)
+                except (OSError, ValueError) as exc:  # a full disk, a removed folder, a file
+                    self._output_failed(out, exc)  # a failed reopen left closed: no other output
         health = self.health
         new_epoch = estimates[0].t_ns != health.last_epoch_t_ns  # a batch: one stage, one epoch
         if new_epoch:
@@ -452,9 +455,10 @@ class Service:
             else:
                 health.latencies_ms[-1] = latency_ms
 
-    def _output_failed(self, out: Output | RecordingWriter, exc: OSError) -> None:
+    def _output_failed(self, out: Output | RecordingWriter, exc: Exception) -> None:
         """Count a failed write; log the first of each output and then every 1000th."""
-        name = type(out).__name__
+        where = getattr(out, "path", None) or getattr(out, "directory", None)
+        name = type(out).__name__ + (f" {where}" if where is not None else "")
         errors = self.health.output_errors
         errors[name] += 1
         if errors[name] % 1000 == 1:

@@ -165,8 +165,11 @@ def test_a_robot_carried_away_is_found_again(case):
     robots, moved, epochs = carried_away(case)
     pipe, outs = run(robots, epochs)
     assert pipe.counters["window_lost_resets"] == 1
-    flagged = [k for k, out in enumerate(outs) for e in out if "reinitialized" in e.quality]
-    assert flagged and K < min(flagged) <= K + 4
+    flagged = {
+        (k, e.stage) for k, out in enumerate(outs) for e in out if "reinitialized" in e.quality
+    }
+    k_reset = min(k for k, _ in flagged)
+    assert K < k_reset <= K + 4 and {(k_reset, "window"), (k_reset, "pf")} <= flagged
     assert_tracking(outs, moved, FUSED)  # (Eq. 1 is not concerned)
     true = between(moved["a"][K + 10], moved["b"][K + 10])
     window = next(e for e in outs[K + 10] if e.stage == "window")

@@ -67,7 +67,7 @@ def test_a_full_disk_under_one_output_stops_no_other(tmp_path):
     code, stop_s, stderr = run_service(tmp_path, extra, seconds=4.0)
     assert code == 0, stderr
     assert stop_s < 2.0
-    assert "output JsonLinesOutput: write failed" in stderr
+    assert "output JsonLinesOutput /dev/full: write failed" in stderr
     assert len(csv_path.read_text().splitlines()) > 100  # the other file output went on
     assert recorded_chunks(rec) > 100
 

@@ -362,9 +362,10 @@ class Pipeline:
         tick("ranging")
         yield out
         window_out = None
+        lost: set[str] = set()
         if self._window is not None:
             lost = self._lost_robots(constraints, scales, pair_ranges, odometry)
-            for robot in lost:  # the filters fed by the window forget it too
+            for robot in lost:  # the tight window (the same odometry chain) and the PF too
                 for stage in (self._window, self._tight, self._pf):
                     if stage is not None:
                         stage.reset_robot(robot)
@@ -398,10 +399,12 @@ class Pipeline:
         if self._pf is not None:
             source = window_out if self.options.pf_input == "window" else constraints
             pf_out = self._pf.step(epoch.t_s, odometry, source if source is not None else [])
-            lost = self._pf.reinitialized
-            self.counters["pf_reinitializations"] += len(lost)
+            redrawn = set(self._pf.reinitialized)
+            self.counters["pf_reinitializations"] += len(redrawn)
+            if lost:  # reset with the window (the reference: every robot restarts)
+                redrawn |= set(self.robots) if self._pf.reference in lost else lost
             out = []
-            emit(out, epoch.t_ns, "pf", pf_out, ranged, lost)
+            emit(out, epoch.t_ns, "pf", pf_out, ranged, redrawn)
             tick("pf")
             yield out
         if "odometry" in stages:
@@ -423,7 +426,9 @@ class Pipeline:
         when a robot is carried away while its odometry is missing: the window's robust loss
         would take each fix for an outlier and keep the robot where it was, for good. The
         window then restarts the robot's chain at its fix and the particle filter its belief
-        (``window_lost_resets``; the window's estimates carry ``reinitialized``). When every
+        (``window_lost_resets``; the window's and the PF's estimates carry ``reinitialized``,
+        every robot's when the PF's reference was reset). A run of disagreements is broken by
+        an epoch in which the robot is not checked. When every
         robot checked is lost (two robots: both), the window's reference robot keeps its
         chain."""
         scale_of = {
@@ -447,15 +452,16 @@ class Pipeline:
             ok = d2 <= LOST_GATE_CHI2
             for robot in (c.robot_i, c.robot_j):
                 agrees[robot] = agrees.get(robot, False) or ok
-        for robot, ok in agrees.items():
-            self._disagreements[robot] = 0 if ok else self._disagreements.get(robot, 0) + 1
+        self._disagreements = {  # in a row: an epoch without a check breaks the run
+            r: self._disagreements.get(r, 0) + 1 for r, ok in agrees.items() if not ok
+        }
         lost = {r for r in agrees if self._disagreements.get(r, 0) >= LOST_AFTER}
         if lost and lost == set(agrees):
             assert self._window is not None
             keeper = self._window.reference
             lost.discard(keeper if keeper in lost else min(lost, key=list(self.robots).index))
         for robot in lost:
-            self._disagreements[robot] = 0
+            del self._disagreements[robot]
             self.counters["window_lost_resets"] += 1
         return lost
 
