@@ -1241,6 +1241,9 @@ class NLinkReader:
         self._buf = bytearray()
         self._pending: list[int] = []  # buffer offsets of candidates that are not complete yet
         self._deferred: int | None = None  # a valid frame behind an open candidate, this feed
+        # (end offset in the buffer, host time) of each read whose bytes are still buffered:
+        # a frame is stamped with the read that completed it, even if it was held
+        self._arrivals: list[tuple[int, int]] = []
         self._scan = 0  # every offset below this has been examined
         self.bytes_total = 0
         self.frames_total = 0
@@ -1296,6 +1299,8 @@ class NLinkReader:
                 start = 1  # rejected (and counted): resume at the next byte
         buf += chunk
         size = len(buf)
+        if chunk:
+            self._arrivals.append((size, host_time_ns))
         for c in self._pending:
             if c >= done and self._deferred is None:
                 done = self._candidate(
@@ -1339,6 +1344,7 @@ class NLinkReader:
         keep = pending[0] if pending else size
         if keep:
             del buf[:keep]
+        self._arrivals = [(end - keep, t) for end, t in self._arrivals if end > keep]
         self._pending = [p - keep for p in pending]
         if self._deferred is not None:  # examine the waiting frame again next time
             self._scan = self._deferred - keep
@@ -1404,7 +1410,7 @@ class NLinkReader:
             elif kind.ranges is None:
                 kind.decode(frame_bytes)  # verified like any frame, nothing to keep
             else:
-                block = kind.ranges(frame_bytes, host_time_ns)
+                block = kind.ranges(frame_bytes, self._arrival_ns(c + length, host_time_ns))
                 if block is not None:
                     out.append(block)
         except NLinkError:
@@ -1415,6 +1421,14 @@ class NLinkReader:
         self._frame_bytes += length
         self._by_kind[kind.name] += 1
         return c + length
+
+    def _arrival_ns(self, end: int, default_ns: int) -> int:
+        """Host time of the read that brought buffer byte ``end - 1`` (``default_ns`` for a
+        frame read in place)."""
+        for stop, t in self._arrivals:
+            if stop >= end:
+                return t
+        return default_ns
 
     def measurements(self, item: Frame, host_time_ns: int) -> list[RangeSample]:
         """Directed range samples (local node -> peer) of a ranging frame; [] for others."""

@@ -359,6 +359,12 @@ def test_a_frame_in_an_open_data_frame_waits_for_it_and_is_emitted_if_it_was_fal
     assert reader.feed(filler, 0) == []  # one byte short of the false frame
     assert reader.feed(b"\x01", 0) == [decode_frame(NF3_DR)]
     assert reader.counters()["checksum_failures"] == 1
+    # fed for its ranges, the held frame keeps the time of the read that brought it
+    ranging = NLinkReader()
+    assert ranging.feed_ranges(head + block + NF3_DR, 1) == []
+    assert ranging.feed_ranges(filler, 2) == []
+    (held,) = ranging.feed_ranges(b"\x01", 3)
+    assert held.host_time_ns == 1 and held.local_node_id == decode_frame(NF3_DR).id
 
 
 def test_a_frame_in_a_data_frames_payload_is_never_taken_for_a_frame() -> None:
