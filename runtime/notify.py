@@ -36,9 +36,10 @@ class Notifier:
             return False
         if self._sock is None:
             self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+            self._sock.setblocking(False)  # a supervisor that does not read never stalls us
         try:
             self._sock.sendto("\n".join(states).encode(), self._address)
-        except OSError:
+        except OSError:  # no listener, or its queue is full (BlockingIOError): dropped
             return False
         return True
 

@@ -542,13 +542,14 @@ class Service:
 
     def _shutdown(self, estimate: bool = True) -> None:
         """Stop the readers, estimate what is queued for up to ``shutdown_budget_s`` (not at
-        all after a failure), record what is left, flush and close. Whatever fails on the way,
+        all after a failure) and then the open epochs if the queue was worked off in time,
+        record what is left, and close. Whatever fails on the way,
         every output and the recording are closed."""
         for reader in self.readers.values():
             reader.stop(timeout_s=0.5)
         try:
-            if estimate:
-                self._drain(timeout_s=0.0, budget_s=self.shutdown_budget_s)
+            # the epochs still open are estimated only if the queue was worked off in time
+            if estimate and self._drain(timeout_s=0.0, budget_s=self.shutdown_budget_s):
                 self._emit_stages(self.session.flush_stages())
         except Exception as exc:
             log.exception("shutdown: estimating the queued input failed: %s", exc)

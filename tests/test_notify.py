@@ -38,3 +38,16 @@ def test_abstract_socket_and_disabled():
         ).watchdog_interval_s
         is None
     )
+
+
+def test_a_supervisor_that_does_not_read_never_blocks_the_sender(tmp_path):
+    """A full datagram queue (nobody reading) drops the notification instead of blocking the
+    service's main loop in sendto (it hung the service's SIGTERM in a test)."""
+    path = str(tmp_path / "notify.sock")
+    rx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    rx.bind(path)
+    n = Notifier({"NOTIFY_SOCKET": path})
+    sent = [n.watchdog() for _ in range(1000)]  # far past the queue's length
+    assert sent[0] and not all(sent)
+    n.close()
+    rx.close()

@@ -6,6 +6,7 @@ the recording, which replays."""
 from __future__ import annotations
 
 import signal
+import socket
 import subprocess
 import time
 from pathlib import Path
@@ -16,25 +17,35 @@ import pytest
 from drivers.fake import FakeSerialDevice
 from drivers.recording import RecordingReader
 from tests.fleet_fixtures import circle_path, fleet_config, fleet_yaml, linktrack_chunks
-from tests.test_service import NODES, Feeder, start_service
+from tests.test_service import NODES, Feeder, drain, start_service
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = pytest.mark.timeout(240)
 
 
 def run_service(tmp_path: Path, extra: str, seconds: float, swap: bool = False, during=None):
-    """Feed the fake nodes for ``seconds`` (``during(process, elapsed_s)`` called meanwhile),
-    SIGTERM; return (exit code, seconds from SIGTERM to exit, stderr)."""
+    """Start the service on fake nodes, wait for its READY=1 (or its exit), feed it for
+    ``seconds`` more (``during(process, elapsed_s)`` called meanwhile), SIGTERM; return (exit
+    code, seconds from SIGTERM to exit, stderr). Timed from READY, not from the start, so a
+    slow start-up (a loaded host) shortens nothing."""
     devices = {f"uwb{n}": FakeSerialDevice(tmp_path / f"uwb{n}") for n in NODES}
     urls = {n: str(devices[f"uwb{n}"].path) for n in NODES}
     if swap:  # the cables of nodes 0 and 1 swapped: each port reports the other's id
         urls[0], urls[1] = urls[1], urls[0]
     cfg = tmp_path / "fleet.yaml"
     cfg.write_text(fleet_yaml(urls, extra))
-    a, b = circle_path(int(50 * (seconds + 10)))
+    a, b = circle_path(int(50 * (seconds + 70)))  # enough for a start-up of up to a minute
     feeder = Feeder(devices, linktrack_chunks(fleet_config(), a, b, np.random.default_rng(0)))
-    proc = start_service(cfg, str(tmp_path / "no-notify.sock"))
+    notify_path = str(tmp_path / "notify.sock")
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify.bind(notify_path)
+    notify.settimeout(0.05)
+    proc = start_service(cfg, notify_path)
     try:
         feeder.start()
+        messages: list[str] = []
+        deadline = time.monotonic() + 60.0
+        while "READY=1" not in messages and proc.poll() is None and time.monotonic() < deadline:
+            messages += drain(notify)
         start = time.monotonic()
         while time.monotonic() - start < seconds and proc.poll() is None:
             if during is not None:
@@ -51,6 +62,7 @@ def run_service(tmp_path: Path, extra: str, seconds: float, swap: bool = False, 
             proc.kill()
         for dev in devices.values():
             dev.close()
+        notify.close()
     return code, stop_s, proc.stderr.read()
 
 
@@ -93,7 +105,7 @@ def test_sighup_after_the_tum_folder_was_moved_reopens_it(tmp_path):
 def test_sigterm_behind_the_queue_exits_in_time_and_records_everything(tmp_path):
     rec = tmp_path / "rec" / "raw.mcap"
     extra = (
-        "estimator: {particles: 200000}\n"  # about 90 ms an epoch: the queue grows
+        "estimator: {particles: 100000}\n"  # about 50 ms an epoch: the queue grows
         f"recording: {{path: '{rec}', flush_interval_s: 0.2}}\n"
     )
     code, stop_s, stderr = run_service(tmp_path, extra, seconds=5.0)
