@@ -106,21 +106,29 @@ def test_decode_recording_uses_the_recorded_driver(tmp_path: Path) -> None:
 def test_decode_from_a_pty_loses_nothing_while_connected() -> None:
     with FakeSerialDevice() as dev:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "runtime.cli", "decode", dev.path, "--jsonl", "--seconds", "4"],
+            [sys.executable, "-m", "runtime.cli", "decode", dev.path, "--jsonl", "--seconds", "90"],
             cwd=REPO,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
         )
+        first = ""  # written until the decoder shows it is reading (a slow start-up)
         try:
-            for k in range(150):  # 3 s at 50 Hz, like a LinkTrack node
+            k, after, deadline = 0, 0, time.monotonic() + 60.0
+            while after < 150 and time.monotonic() < deadline:  # then 3 s at 50 Hz
                 dev.write(dr_frame(k))
+                k += 1
+                after += 1 if first else 0
                 time.sleep(0.02)
+                if not first and select.select([proc.stdout], [], [], 0)[0]:
+                    first = proc.stdout.readline()
+            time.sleep(0.5)
+            proc.send_signal(signal.SIGTERM)
             out, err = proc.communicate(timeout=30)
         finally:
             proc.kill()
     assert proc.returncode == 0, err
-    times = [json.loads(line)["local_time_ms"] for line in out.splitlines()]
+    times = [json.loads(line)["local_time_ms"] for line in [first, *out.splitlines()] if line]
     assert len(times) >= 50, err
     # Once the port is open, every frame arrives: a run of consecutive frames.
     assert times == list(range(times[0], times[0] + 20 * len(times), 20))
@@ -202,10 +210,11 @@ def test_decode_from_a_port_stops_cleanly_on_sigterm() -> None:
         )
         first = ""  # its first decoded line: the port is open and SIGTERM handled
         try:
-            deadline, k = time.monotonic() + 60.0, 0
-            while time.monotonic() < deadline and not (first and k >= 100):
+            deadline, k, after = time.monotonic() + 60.0, 0, 0
+            while time.monotonic() < deadline and not (first and after >= 100):
                 dev.write(dr_frame(k))
                 k += 1
+                after += 1 if first else 0  # counted once the decoder reads
                 time.sleep(0.02)
                 if not first and select.select([proc.stdout], [], [], 0)[0]:
                     first = proc.stdout.readline()
