@@ -297,8 +297,9 @@ class EpochBatcher:
             timed_out = self._newest_ns > self._next_end_ns + self.latency_ns
             if not (timed_out or self._complete()):
                 break
-            if timed_out and self._first_data_ns() - self._next_end_ns > self.max_jump_ns:
-                skip = -((self._next_end_ns - self._first_data_ns()) // self.period_ns)
+            first = self._first_data_ns() if timed_out else self._next_end_ns
+            if first - self._next_end_ns > self.max_jump_ns:
+                skip = -((self._next_end_ns - first) // self.period_ns)
                 self._next_end_ns += skip * self.period_ns  # the next epoch holds that record
                 self.counters["epochs_skipped"] += skip
                 self._early_end_ns = None  # nothing before the gap is on time any more
