@@ -103,15 +103,19 @@ class FakeSerialDevice:
         speed: float = 1.0,
         *,
         drop_while_unplugged: bool = False,
+        start_s: float | None = None,
     ) -> int:
         """Write ``(time_ns, data)`` chunks with their original spacing divided by ``speed``
         (``math.inf``: as fast as the host drains the pty); returns the bytes written.
 
+        The first chunk is due at ``start_s`` (``time.monotonic()`` seconds; default now):
+        devices given one start keep their relative timing however late their threads run.
         With ``drop_while_unplugged`` the chunks due while the device is unplugged are lost,
         as a real device's output is, and playback goes on after :meth:`replug`."""
         if not speed > 0:
             raise ValueError(f"speed must be > 0, got {speed}")
-        start_s = time.monotonic()
+        if start_s is None:
+            start_s = time.monotonic()
         first_ns: int | None = None
         total = 0
         for time_ns, data in chunks:

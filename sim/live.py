@@ -67,6 +67,7 @@ class LiveSimulation:
         self._stop = threading.Event()
         self.errors: dict[str, BaseException] = {}
         self.bytes_written: dict[str, int] = {}
+        self.start_real_ns: int | None = None  # when playback begins (set by start())
 
     @property
     def paths(self) -> dict[str, str]:
@@ -81,20 +82,29 @@ class LiveSimulation:
                 return
             yield item
 
-    def _play(self, name: str) -> None:
+    def _play(self, name: str, start_s: float) -> None:
         try:
             self.bytes_written[name] = self.devices[name].play(
-                self._timed(self._chunks[name]), speed=self.speed, drop_while_unplugged=True
+                self._timed(self._chunks[name]),
+                speed=self.speed,
+                drop_while_unplugged=True,
+                start_s=start_s,
             )
         except (OSError, TimeoutError) as exc:
             if not self._stop.is_set():
                 log.warning("fake device %s stopped: %s", name, exc)
                 self.errors[name] = exc
 
-    def start(self) -> None:
-        """Start playing every device."""
+    def start(self, lead_s: float = 0.1) -> None:
+        """Start playing every device: the first chunk is due ``lead_s`` from now, at
+        :attr:`start_real_ns` (CLOCK_REALTIME), the same instant for every device."""
+        start_mono_ns = time.monotonic_ns() + int(lead_s * 1e9)
+        self.start_real_ns = start_mono_ns + time.time_ns() - time.monotonic_ns()
         for name in self._chunks:
-            t = threading.Thread(target=self._play, args=(name,), name=f"fake-{name}", daemon=True)
+            t = threading.Thread(
+                target=self._play, args=(name, start_mono_ns / 1e9), name=f"fake-{name}",
+                daemon=True,
+            )  # fmt: skip
             t.start()
             self._threads.append(t)
 
@@ -104,6 +114,10 @@ class LiveSimulation:
         for t in self._threads:
             t.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
         return not any(t.is_alive() for t in self._threads)
+
+    def playing(self) -> bool:
+        """True while some device still has chunks to play."""
+        return any(t.is_alive() for t in self._threads)
 
     def duration_s(self) -> float:
         """Wall-clock length of the playback at the configured speed."""

@@ -55,6 +55,25 @@ def test_play_keeps_order_and_original_timing() -> None:
             dev.play(chunks, speed=0)
 
 
+def test_play_keeps_a_given_start_however_late_it_begins() -> None:
+    """Devices sharing a start instant keep their relative timing: a player thread that begins
+    late catches up with the chunks already due instead of shifting them all."""
+    chunks = [(i * 100_000_000, bytes([i])) for i in range(5)]  # 0.4 s of spacing
+    with FakeSerialDevice() as dev:
+        port = serial.Serial(dev.path, timeout=0.1)
+        try:
+            begun = time.monotonic()
+            assert dev.play(chunks, start_s=begun + 0.3) == 5  # not before its start
+            assert time.monotonic() - begun >= 0.7
+            assert read_exactly(port, 5) == bytes(range(5))
+            begun = time.monotonic()
+            assert dev.play(chunks, start_s=begun - 0.35) == 5  # begun 0.35 s late
+            assert time.monotonic() - begun < 0.3  # only the last chunk was still to wait for
+            assert read_exactly(port, 5) == bytes(range(5))
+        finally:
+            port.close()
+
+
 def test_unplug_gives_read_error_and_replug_repoints_symlink(tmp_path: Path) -> None:
     link = tmp_path / "usb-Nooploop-if00"
     dev = FakeSerialDevice(link)

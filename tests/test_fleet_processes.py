@@ -200,7 +200,6 @@ def test_three_processes_match_single_process_replay(tmp_path):
             for m in members:
                 m.start(key)
             wait_for(lambda: connected(members, 2), 30, "three members connected", members)
-            start_real_ns = time.time_ns()
             live.start()
             assert live.wait(live.duration_s() + 10)
             time.sleep(0.5)
@@ -212,7 +211,7 @@ def test_three_processes_match_single_process_replay(tmp_path):
     assert hub_status["auth"]["bad_mac"] == hub_status["auth"]["replayed"] == 0
     assert hub_status["clock_flagged"] == []
     t0_sim_ns = min(d.chunks[0][0] for d in session.devices.values() if d.chunks)
-    shift_ns = start_real_ns - t0_sim_ns
+    shift_ns = live.start_real_ns - t0_sim_ns  # the simulated start as played
     ref = replay_estimates(session, device_dir)
     # Tolerance (docs/fleet.md): live arrival times differ from the simulated ones by the pty
     # and scheduling jitter, so a few ranges fall into neighbouring epochs.
@@ -250,7 +249,9 @@ def estimates_of(rows: list[dict], robot: str, t0_s: float, t1_s: float) -> list
 
 def test_rogue_messages_pause_and_restarts(tmp_path):
     device_dir = tmp_path / "dev"
-    session = make_session(45.0, 5, device_dir)  # a loaded host stretches the steps below
+    # The steps below take about 25 s on a quiet host and over 60 s on a loaded one (CI ran
+    # out of a 45 s session); the playback stops when they are done.
+    session = make_session(150.0, 5, device_dir)
     key = write_key(tmp_path / "fleet.key")
     members = make_members(
         session, device_dir, tmp_path, {"robot1": "both", "robot2": "robot", "robot3": "robot"}
@@ -322,6 +323,7 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
                      "the hub's estimates past the rejoin window", members)  # fmt: skip
 
             # kill -9 the hub and restart it: it recovers, robots receive estimates again
+            assert live.playing(), "the session ended before the hub restart: lengthen it"
             hub.proc.kill()
             hub.proc.wait(5)
             time.sleep(1.0)

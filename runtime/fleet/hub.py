@@ -130,6 +130,7 @@ class Hub:
             "counters": dict(self.counters),
             "batcher": dict(self.session.batcher.counters),
             "session": dict(self.session.counters),
+            "estimator": {k: v for k, v in self.session.pipeline.diagnostics().items() if v},
             "heard_age_s": {r: (now_ns - t) / 1e9 for r, t in self.last_heard_ns.items()},
             "degraded": sorted(self.degraded_robots(now_ns)),
             "health": {
