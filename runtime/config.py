@@ -24,7 +24,8 @@ Schema (see ``docs/config.md``)::
 Every error is a :class:`ConfigError` naming the file, the line (1-based) and the key path,
 located through PyYAML's compose tree (node marks). The tree is read with the safe YAML 1.1
 types only: merge keys (``<<: *anchor``) act like the merged keys written in place, any other
-tag, a scalar its tag cannot read (``!!float 0.3x``) and a recursive alias are located errors.
+tag, a scalar its tag cannot read (``!!float 0.3x``), a recursive alias and aliases that
+expand past :data:`MAX_YAML_ITEMS` values are located errors.
 Each device's decoder is built on load (:func:`drivers.base.make_decoder`), so a bad option is
 reported at its own key; the free-form ``estimator``, ``outputs`` and ``recording`` sections
 are checked by their users (:func:`runtime.service.validate_config` runs them all, as
@@ -48,6 +49,10 @@ from drivers.base import OptionError, make_decoder
 
 DRIVER_NAMES: tuple[str, ...] = ("linktrack", "mavlink", "serial-odometry")
 ESTIMATOR_DEFAULTS: dict[str, Any] = {"epoch_period_s": 0.02}
+# Items (list entries, mapping keys) a document may make the loader read, counted each time
+# they are read: far above any fleet config or scenario, far below what "billion laughs"
+# aliases (``&a [x, x, ...]``, ``&b [*a, *a, ...]``, ...) expand to.
+MAX_YAML_ITEMS = 200_000
 _TOP_KEYS = ("local_robot", "robots", "devices", "estimator", "outputs", "recording")
 _ROBOT_KEYS = ("id", "body_height_m", "calibration", "nodes")
 _NODE_KEYS = ("id", "offset_m")
@@ -312,6 +317,15 @@ class YamlTree:
         except yaml.YAMLError as exc:
             raise ConfigError(source, 1, "<yaml>", f"syntax error: {exc}") from None
         self._constructor = yaml.SafeLoader("")
+        self._items_left = MAX_YAML_ITEMS  # read through aliases, a few lines can hold billions
+
+    def _spend(self, node: yaml.Node, key: str, n: int) -> None:
+        """Count ``n`` items read; past :data:`MAX_YAML_ITEMS` the document is refused."""
+        self._items_left -= n
+        if self._items_left < 0:
+            raise self.error(
+                node, key, f"more than {MAX_YAML_ITEMS} values read (aliases expanding?)"
+            )
 
     def error(self, node: yaml.Node | None, key: str, message: str) -> ConfigError:
         """A ConfigError at ``node``'s line (naming the ``<<`` that merged ``key`` in, if any)."""
@@ -358,9 +372,11 @@ class YamlTree:
     ) -> dict[str, tuple[yaml.Node, yaml.Node, int | None]]:
         """A mapping's keys -> (key node, value node, line of the ``<<`` that merged it)."""
         self._check_tag(node, key, yaml.MappingNode, _MAP_TAG, "a mapping")
+        assert isinstance(node, yaml.MappingNode)
+        self._spend(node, key, len(node.value))
         explicit: dict[str, tuple[yaml.Node, yaml.Node]] = {}
         merge_knode: yaml.Node | None = None
-        for knode, vnode in node.value:  # type: ignore[union-attr]
+        for knode, vnode in node.value:
             if isinstance(knode, yaml.ScalarNode) and knode.tag == _MERGE_TAG:
                 if merge_knode is not None:
                     raise self.error(knode, _join(key, "<<"), "duplicate key")
@@ -373,7 +389,7 @@ class YamlTree:
                 raise self.error(knode, _join(key, name), "duplicate key")
             explicit[name] = (knode, vnode)
         out: dict[str, tuple[yaml.Node, yaml.Node, int | None]] = {}
-        for knode, vnode in node.value:  # type: ignore[union-attr]
+        for knode, vnode in node.value:
             if knode is not merge_knode:
                 name = self.scalar(knode, key)
                 out[name] = (*explicit[name], None)
@@ -405,7 +421,9 @@ class YamlTree:
     def sequence(self, node: yaml.Node | None, key: str) -> list[yaml.Node]:
         """Items of a sequence node."""
         self._check_tag(node, key, yaml.SequenceNode, _SEQ_TAG, "a list")
-        return list(node.value)  # type: ignore[union-attr]
+        assert isinstance(node, yaml.SequenceNode)
+        self._spend(node, key, len(node.value))
+        return list(node.value)
 
     def scalar(self, node: yaml.Node | None, key: str) -> Any:
         """The Python value of a scalar node (YAML 1.1 safe types)."""

@@ -217,6 +217,24 @@ def test_shared_non_recursive_alias_is_fine() -> None:
     assert cfg.outputs["stages"] == ["ranging", "window"] == cfg.estimator["stages"]
 
 
+@pytest.mark.parametrize("section", ["estimator", "outputs", "devices"])
+def test_exponential_aliases_are_refused_not_expanded(tmp_path: Path, section: str) -> None:
+    """Billion laughs: nine lines whose aliases expand to 10^9 values stop the loader with a
+    located error instead of taking minutes and gigabytes."""
+    lines = ["a0: &a0 [x, x, x, x, x, x, x, x, x, x]"]
+    lines += [f"a{i}: &a{i} [" + ", ".join([f"*a{i - 1}"] * 10) + "]" for i in range(1, 9)]
+    body, deeper = "\n    ".join(lines), "\n        ".join(lines)
+    tail = {
+        "estimator": f"estimator:\n  junk:\n    {body}\n",
+        "outputs": f"outputs:\n  junk:\n    {body}\n",
+        "devices": "devices:\n  - name: d\n    driver: linktrack\n    url: /dev/x\n"
+        f"    robot: r1\n    options:\n      junk:\n        {deeper}\n",
+    }[section]
+    err = _error(tmp_path, ROBOTS + tail)
+    assert "aliases expanding" in str(err) and str(tmp_path / "fleet.yaml") in str(err)
+    assert err.key.startswith(section)
+
+
 # --- 5. ids that become file names ----------------------------------------------------------
 
 
