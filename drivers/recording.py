@@ -144,16 +144,35 @@ def part_path(path: str | os.PathLike[str], index: int) -> Path:
     return p.with_name(f"{p.stem}-{index:04d}{p.suffix or '.mcap'}")
 
 
+def _parts(p: Path) -> list[Path]:
+    """The rotated parts of ``p`` on disk, in order."""
+    if not p.parent.is_dir():
+        return []
+    pattern = re.compile(re.escape(p.stem) + r"-(\d{4,})" + re.escape(p.suffix or ".mcap") + "$")
+    parts = sorted((int(m.group(1)), q) for q in p.parent.iterdir() if (m := pattern.match(q.name)))
+    return [q for _, q in parts]
+
+
 def recording_files(path: str | os.PathLike[str]) -> list[Path]:
     """The files of a recording: ``path`` itself, or its rotated parts in order."""
     p = Path(path)
     if p.exists():
         return [p]
-    pattern = re.compile(re.escape(p.stem) + r"-(\d{4,})" + re.escape(p.suffix or ".mcap") + "$")
-    parts = sorted((int(m.group(1)), q) for q in p.parent.iterdir() if (m := pattern.match(q.name)))
+    parts = _parts(p)
     if not parts:
         raise RecordingError(f"{p}: no such recording (nor rotated parts {part_path(p, 0).name})")
-    return [q for _, q in parts]
+    return parts
+
+
+def unused_path(path: str | os.PathLike[str]) -> Path:
+    """``path`` if neither it nor a rotated part of it exists, else the first free
+    ``<stem>.1<suffix>``, ``<stem>.2<suffix>``, ...: a new run that keeps the earlier ones."""
+    p = Path(path)
+    candidate, n = p, 0
+    while candidate.exists() or _parts(candidate):
+        n += 1
+        candidate = p.with_name(f"{p.stem}.{n}{p.suffix}")
+    return candidate
 
 
 class RecordingWriter:
@@ -164,6 +183,9 @@ class RecordingWriter:
     writer loses at most that much data. With ``rotate_bytes`` the recording is split into
     self-contained parts ``<stem>-0000.mcap``, ``<stem>-0001.mcap``, ... each started once the
     previous one reached that size; :class:`RecordingReader` given ``<stem>.mcap`` reads them all.
+    A new recording replaces the one at ``path`` (file and parts) unless ``keep_existing``: then
+    it goes to :func:`unused_path` (``path`` itself, or ``<stem>.1.mcap``, ...), as a restarted
+    service must not destroy the recording of the run that failed.
     """
 
     def __init__(
@@ -177,6 +199,7 @@ class RecordingWriter:
         flush_interval_s: float = 1.0,
         rotate_bytes: int | None = None,
         attachment_time_ns: int | None = None,
+        keep_existing: bool = False,
     ) -> None:
         if compression not in _COMPRESSION:
             raise RecordingError(f"{path}: compression must be one of {sorted(_COMPRESSION)}")
@@ -188,7 +211,10 @@ class RecordingWriter:
                 raise RecordingError(f"{path}: metadata {key!r}: keys and values must be str")
         if rotate_bytes is not None and rotate_bytes <= 0:
             raise RecordingError(f"{path}: rotate_bytes must be positive")
-        self.path = Path(path)
+        self.path = unused_path(path) if keep_existing else Path(path)
+        if not keep_existing:  # replaced whole: no stale part may read as part of this one
+            for stale in ([self.path] if rotate_bytes else []) + _parts(self.path):
+                stale.unlink(missing_ok=True)
         self._metadata = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, **meta}
         self._config_yaml = config_yaml
         self._compression = _COMPRESSION[compression]

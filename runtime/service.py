@@ -219,6 +219,7 @@ def build_recording(config: FleetConfig) -> RecordingWriter | None:
             rotate_bytes=spec.get("rotate_bytes"),
             chunk_bytes=int(spec.get("chunk_bytes", 256 * 1024)),
             flush_interval_s=float(spec.get("flush_interval_s", 1.0)),
+            keep_existing=True,  # a restart must not overwrite the run that failed
         )
 
     writer = _opened(config, "recording.path", open_writer, _state_path(spec["path"]))
@@ -280,6 +281,8 @@ class Service:
             self.outputs = list(outputs)
             self.output_stages = None if output_stages is None else tuple(output_stages)
         self.recording = build_recording(config)
+        if self.recording is not None:
+            log.info("recording to %s", self.recording.path)
         self.notifier = notifier or Notifier()
         self.report_period_ns = int(report_period_s * 1e9)
         self.max_data_age_ns = int(max_data_age_s * 1e9)

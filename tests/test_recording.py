@@ -296,6 +296,46 @@ def test_rotation_parts_read_as_one_recording(tmp_path: Path) -> None:
     assert r.metadata["format"] == FORMAT_NAME
 
 
+def _write_run(path: Path, tag: int, n: int, **kwargs: Any) -> tuple[RecordingWriter, list]:
+    """One run of ``n`` incompressible chunks whose first byte is ``tag``."""
+    rng = random.Random(tag)
+    sent = []
+    with RecordingWriter(path, chunk_bytes=4_000, **kwargs) as w:
+        w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
+        for i in range(n):
+            data = bytes([tag]) + rng.randbytes(199)
+            sent.append(("uwb0", i, data))
+            w.write_chunk("uwb0", i, data)
+    return w, sent
+
+
+@pytest.mark.parametrize("rotate", [None, 20_000])
+def test_a_restarted_run_keeps_the_earlier_recording(tmp_path: Path, rotate: int | None) -> None:
+    """``keep_existing`` (the service's mode: systemd restarts it after a failure): the new
+    run goes next to the old one, which stays whole, and neither reads parts of the other."""
+    path = tmp_path / "run.mcap"
+    first, sent_a = _write_run(path, 1, 400, rotate_bytes=rotate, keep_existing=True)
+    second, sent_b = _write_run(path, 2, 100, rotate_bytes=rotate, keep_existing=True)
+    third, _ = _write_run(path, 3, 10, rotate_bytes=rotate, keep_existing=True)
+    assert first.path == path
+    assert second.path == tmp_path / "run.1.mcap" and third.path == tmp_path / "run.2.mcap"
+    assert list(RecordingReader(path).chunks()) == sent_a
+    assert list(RecordingReader(second.path).chunks()) == sent_b
+
+
+def test_a_replaced_rotated_recording_leaves_no_stale_part(tmp_path: Path) -> None:
+    """Without ``keep_existing`` a new recording replaces the old one whole: a shorter run's
+    parts are not followed by the longer earlier run's leftovers, nor hidden by an old
+    unrotated file of the same name."""
+    path = tmp_path / "run.mcap"
+    path.write_bytes(b"an old unrotated recording")
+    long_run, _ = _write_run(path, 1, 400, rotate_bytes=20_000)
+    short_run, sent = _write_run(path, 2, 60, rotate_bytes=20_000)
+    assert len(long_run.files) > len(short_run.files) + 1
+    assert sorted(tmp_path.iterdir()) == sorted(short_run.files)
+    assert list(RecordingReader(path).chunks()) == sent
+
+
 def test_decode_recording_uses_driver_options(tmp_path: Path, line_driver: str) -> None:
     path = tmp_path / "lines.mcap"
     with RecordingWriter(path) as w:

@@ -206,10 +206,19 @@ def test_kill_9_during_recording_leaves_a_replayable_file(tmp_path, notify_socke
         time.sleep(3.0)
         proc.kill()  # SIGKILL: no flush, no footer
         proc.wait(timeout=10)
+        drain(notify)
+        proc = start_service(cfg_path, notify_path)  # as systemd's Restart=on-failure does
+        assert wait_for(lambda: "READY=1" in drain(notify), 20)
+        proc.terminate()
+        assert proc.wait(timeout=10) == 0
     finally:
         feeder.stop.set()
         for dev in devices.values():
             dev.close()
+        if proc.poll() is None:
+            proc.kill()
+    # the restarted run records next to the killed one, which it must not overwrite
+    assert sorted(p.name for p in rec.parent.iterdir()) == ["raw.1.mcap", "raw.mcap"]
     out = tmp_path / "replay.csv"
     rc = subprocess.run(
         [sys.executable, "-m", "runtime.cli", "replay", str(rec), "--out", str(out),
