@@ -53,6 +53,7 @@ FORMAT_NAME = "relpose-recording"
 FORMAT_VERSION = "1"
 PROFILE = "relpose"
 METADATA_NAME = "relpose.recording"
+CHANNEL_METADATA_NAME = "relpose.channel"  # a channel declared outside the chunks
 CONFIG_ATTACHMENT = "fleet.yaml"
 RAW_ENCODING = "application/octet-stream"
 RAW_PREFIX = "/raw/"
@@ -85,6 +86,8 @@ _COMPRESSION = {
     "none": CompressionType.NONE,
 }
 _RESERVED_METADATA = ("format", "format_version", "part")
+_OPCODES = frozenset(int(op) for op in Opcode)  # the MCAP record kinds
+_CHUNK_OPCODE = bytes([Opcode.CHUNK])
 _MAX_CHUNK_BYTES = 1 << 30  # an uncompressed size above this is taken as a corrupt header
 _DEVICE_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
@@ -267,18 +270,28 @@ class RecordingWriter:
             self._register_json(topic)
         self._file.flush()
         self._last_flush_s = time.monotonic()
+        self._unflushed = False
 
     def _close_part(self) -> None:
         self._writer.finish()
         self._file.close()
 
     def _register_device(self, info: DeviceInfo) -> None:
-        self._channel_ids[RAW_PREFIX + info.name] = self._writer.register_channel(
-            topic=RAW_PREFIX + info.name,
-            message_encoding=RAW_ENCODING,
-            schema_id=0,
-            metadata=info.channel_metadata(),
+        self._register_channel(RAW_PREFIX + info.name, RAW_ENCODING, 0, info.channel_metadata())
+
+    def _register_channel(
+        self, topic: str, encoding: str, schema_id: int, metadata: dict[str, str]
+    ) -> None:
+        """Register a channel, and declare it in a top-level metadata record as well: the
+        Channel record goes into the open chunk, and a crashed file (no summary) whose chunk
+        is corrupt would otherwise lose the channel with every later message on it."""
+        channel_id = self._writer.register_channel(
+            topic=topic, message_encoding=encoding, schema_id=schema_id, metadata=metadata
         )
+        self._channel_ids[topic] = channel_id
+        declared = {"id": str(channel_id), "topic": topic, "message_encoding": encoding,
+                    "metadata": json.dumps(metadata, sort_keys=True)}  # fmt: skip
+        self._writer.add_metadata(CHANNEL_METADATA_NAME, declared)
 
     def _register_json(self, topic: str) -> None:
         prefix = max((p for p in JSON_SCHEMAS if topic.startswith(p)), key=len)
@@ -287,17 +300,17 @@ class RecordingWriter:
             self._schema_ids[name] = self._writer.register_schema(
                 name=name, encoding="jsonschema", data=json.dumps(schema).encode()
             )
-        self._channel_ids[topic] = self._writer.register_channel(
-            topic=topic, message_encoding="json", schema_id=self._schema_ids[name]
-        )
+        self._register_channel(topic, "json", self._schema_ids[name], {})
 
     def _after_message(self) -> None:
         now_s = time.monotonic()
         if now_s - self._last_flush_s >= self._flush_interval_s:
             self._writer.flush()  # closes the chunk in progress and flushes the file
             self._last_flush_s = now_s
+            self._unflushed = False
         else:
             self._file.flush()  # completed chunks reach the OS right away
+            self._unflushed = True
         if self._rotate_bytes is not None and self._file.tell() >= self._rotate_bytes:
             self._close_part()
             self._part += 1
@@ -357,12 +370,25 @@ class RecordingWriter:
             self._writer.add_message(self._channel_ids[topic], time_ns, data, time_ns)
             self._after_message()
 
+    def flush_if_due(self) -> None:
+        """:meth:`flush` if ``flush_interval_s`` has passed since the last one and something
+        was written since: a quiet writer's last messages (a device's ``disconnected`` event,
+        then silence) must reach the file too. The service calls this from its main loop."""
+        with self._lock:
+            if self._closed or not self._unflushed:
+                return
+            if time.monotonic() - self._last_flush_s >= self._flush_interval_s:
+                self._writer.flush()
+                self._last_flush_s = time.monotonic()
+                self._unflushed = False
+
     def flush(self) -> None:
         """Close the chunk in progress and flush everything to the OS."""
         with self._lock:
             self._check_open()
             self._writer.flush()
             self._last_flush_s = time.monotonic()
+            self._unflushed = False
 
     def close(self) -> None:
         """Finish the file (summary, indexes, footer); idempotent."""
@@ -394,6 +420,42 @@ class _ChunkRef:
     data_offset: int
 
 
+def _chunk_ref(index: int, offset: int, length: int, head: bytes) -> _ChunkRef | None:
+    """The chunk header fields, or None when they do not fit the record length."""
+    if len(head) < 32:
+        return None
+    start, end, usize, crc, clen = struct.unpack_from("<QQQII", head)
+    if len(head) < 32 + clen + 8:
+        return None
+    compression = head[32 : 32 + clen].decode("utf-8", "replace")
+    (dlen,) = struct.unpack_from("<Q", head, 32 + clen)
+    if 32 + clen + 8 + dlen != length or usize > _MAX_CHUNK_BYTES:
+        return None
+    header = (start, end, usize, crc, compression, dlen)
+    return _ChunkRef(index, offset, start, header, offset + 9 + 32 + clen + 8)
+
+
+def _next_chunk(fh: Any, start: int, size: int) -> int | None:
+    """Offset of the first chunk record at or after ``start`` whose header is consistent and
+    fits in the file (its CRC is checked when it is read), or None."""
+    window = 1 << 20
+    pos = start
+    while pos < size:
+        fh.seek(pos)
+        data = fh.read(window + 4096 + 9)  # a header starting near the end is read whole
+        k = data.find(_CHUNK_OPCODE)
+        while 0 <= k < min(window, len(data)):
+            if len(data) - k >= 9:
+                (length,) = struct.unpack_from("<Q", data, k + 1)
+                if pos + k + 9 + length <= size and _chunk_ref(
+                    0, pos + k, length, data[k + 9 : k + 9 + 4096]
+                ):
+                    return pos + k
+            k = data.find(_CHUNK_OPCODE, k + 1)
+        pos += window
+    return None
+
+
 class RecordingReader:
     """Read a recording (one file, or the rotated parts of ``path``), with or without summary.
 
@@ -417,14 +479,18 @@ class RecordingReader:
         self._loose: list[tuple[int, int, Message]] = []  # (file, offset, message) outside chunks
         self._topics: dict[tuple[int, int], str] = {}  # (file, channel id) -> topic
         self._channels: dict[str, Channel] = {}
+        self._declared: dict[tuple[int, int], Channel] = {}  # relpose.channel records
         for index, file in enumerate(self.files):
             self._scan(index, file)
-            if not any(i == index for i, _ in self._topics):
-                # No channel records outside the chunks (a crashed writer left no summary):
-                # the channels are inside the chunks.
+            if str(file) in self.truncated_at or not any(i == index for i, _ in self._topics):
+                # A crashed writer left no summary, or part of one: the channels are inside
+                # the chunks (and declared in metadata records, for a chunk that is corrupt).
                 for ref in self._chunks:
                     if ref.file_index == index:
                         self._chunk_records(ref)
+        for (index, _), channel in sorted(self._declared.items()):
+            if (index, channel.id) not in self._topics:
+                self._add_channel(index, channel)
         for topic, channel in self._channels.items():
             if topic.startswith(RAW_PREFIX) and channel.message_encoding == RAW_ENCODING:
                 try:
@@ -451,7 +517,12 @@ class RecordingReader:
     def _scan(self, index: int, file: Path) -> None:
         size = file.stat().st_size
         with open(file, "rb") as fh:
-            if fh.read(len(_MAGIC)) != _MAGIC:
+            magic = fh.read(len(_MAGIC))
+            if magic != _MAGIC:
+                if _MAGIC.startswith(magic):  # killed as it was created: an empty part
+                    self.truncated_at[str(file)] = 0
+                    log.warning("%s: empty (%d bytes), no data", file, size)
+                    return
                 raise RecordingError(f"{file}: not an MCAP file (bad magic at byte 0)")
             offset = len(_MAGIC)
             while True:
@@ -460,18 +531,30 @@ class RecordingReader:
                     self.truncated_at[str(file)] = offset
                     break
                 opcode, length = struct.unpack("<BQ", head)
-                if offset + 9 + length > size:
-                    self.truncated_at[str(file)] = offset
+                if opcode == Opcode.FOOTER and offset + 9 + length <= size:
                     break
-                if opcode == Opcode.FOOTER:
-                    break
-                if opcode == Opcode.CHUNK:
-                    ref = self._chunk_ref(index, offset, length, fh.read(min(length, 4096)))
-                    if ref is None:
-                        self._corrupt.add((index, offset))
-                        log.warning("%s: skipping malformed chunk header at byte %d", file, offset)
-                    else:
-                        self._chunks.append(ref)
+                ref = None
+                if offset + 9 + length <= size and opcode == Opcode.CHUNK:
+                    ref = _chunk_ref(index, offset, length, fh.read(min(length, 4096)))
+                if (
+                    offset + 9 + length > size
+                    or opcode not in _OPCODES
+                    or (opcode == Opcode.CHUNK and ref is None)
+                ):  # a length running past the end, or bytes that are no record: damage
+                    found = _next_chunk(fh, offset + 1, size)
+                    if found is None:  # nothing whole after it: the tail is cut
+                        self.truncated_at[str(file)] = offset
+                        break
+                    self._corrupt.add((index, offset))
+                    log.warning(
+                        "%s: bad record at byte %d; %d bytes skipped to the next chunk",
+                        file, offset, found - offset,
+                    )  # fmt: skip
+                    fh.seek(found)
+                    offset = found
+                    continue
+                if ref is not None:
+                    self._chunks.append(ref)
                 elif opcode in (Opcode.CHANNEL, Opcode.METADATA, Opcode.ATTACHMENT, Opcode.MESSAGE):
                     self._parse_top_level(index, file, offset, opcode, fh.read(length))
                 fh.seek(offset + 9 + length)
@@ -484,21 +567,6 @@ class RecordingReader:
                 sum(1 for c in self._chunks if c.file_index == index),
             )
 
-    @staticmethod
-    def _chunk_ref(index: int, offset: int, length: int, head: bytes) -> _ChunkRef | None:
-        """The chunk header fields, or None when they do not fit the record length."""
-        if len(head) < 32:
-            return None
-        start, end, usize, crc, clen = struct.unpack_from("<QQQII", head)
-        if len(head) < 32 + clen + 8:
-            return None
-        compression = head[32 : 32 + clen].decode("utf-8", "replace")
-        (dlen,) = struct.unpack_from("<Q", head, 32 + clen)
-        if 32 + clen + 8 + dlen != length or usize > _MAX_CHUNK_BYTES:
-            return None
-        header = (start, end, usize, crc, compression, dlen)
-        return _ChunkRef(index, offset, start, header, offset + 9 + 32 + clen + 8)
-
     def _parse_top_level(
         self, index: int, file: Path, offset: int, opcode: int, body: bytes
     ) -> None:
@@ -510,6 +578,13 @@ class RecordingReader:
                 meta = Metadata.read(stream)
                 if meta.name == METADATA_NAME:
                     self.metadata.update(meta.metadata)
+                elif meta.name == CHANNEL_METADATA_NAME:
+                    d = meta.metadata
+                    channel = Channel(
+                        id=int(d["id"]), topic=d["topic"], message_encoding=d["message_encoding"],
+                        schema_id=0, metadata=json.loads(d["metadata"]),
+                    )  # fmt: skip
+                    self._declared[(index, channel.id)] = channel
             elif opcode == Opcode.ATTACHMENT:
                 att = Attachment.read(stream)
                 if att.name == CONFIG_ATTACHMENT and self.config_yaml is None:

@@ -43,9 +43,9 @@ from runtime.session import NodeIdMismatch, Session, format_diagnostics, pipelin
 # watchdog again (the fleet members share it); the clock closes epochs only once the queue
 # is empty, never ahead of data still queued.
 DRAIN_BUDGET_S = 0.05
-# How long shutdown goes on estimating what is still queued (SIGTERM must end within 2 s);
+# How long after SIGTERM shutdown goes on estimating what is queued (it must end within 2 s);
 # what is left after it is recorded, not estimated.
-SHUTDOWN_BUDGET_S = 1.0
+SHUTDOWN_BUDGET_S = 0.75
 
 log = logging.getLogger("relpose.service")
 
@@ -292,6 +292,7 @@ class Service:
         # (device, host_time_ns, bytes); bytes None marks a disconnect of that device.
         self._queue: queue.Queue[tuple[str, int, bytes | None]] = queue.Queue(maxsize=queue_size)
         self._stop = threading.Event()
+        self._stop_ns: int | None = None  # when stop() was first asked for
         self._reopen = threading.Event()
         self.health = Health(time.monotonic_ns())
         self.readers: dict[str, PortReader] = {}
@@ -334,6 +335,8 @@ class Service:
 
     def stop(self) -> None:
         """Ask the main loop to finish (signal-safe)."""
+        if self._stop_ns is None:
+            self._stop_ns = time.monotonic_ns()
         self._stop.set()
 
     def reopen_outputs(self) -> None:
@@ -361,6 +364,11 @@ class Service:
                     break
                 if self._drain(timeout_s=0.005):  # never close an epoch ahead of queued data
                     self._emit_stages(self.session.advance_to_stages(time.monotonic_ns()))
+                if self.recording is not None:  # the last input before a silence, too
+                    try:
+                        self.recording.flush_if_due()
+                    except OSError as exc:
+                        self._output_failed(self.recording, exc)
                 if self._reopen.is_set():
                     self._reopen.clear()
                     for out in self.outputs:
@@ -544,15 +552,17 @@ class Service:
             log.info("%s", line)
 
     def _shutdown(self, estimate: bool = True) -> None:
-        """Stop the readers, estimate what is queued for up to ``shutdown_budget_s`` (not at
-        all after a failure) and then the open epochs if the queue was worked off in time,
-        record what is left, and close. Whatever fails on the way,
+        """Stop the readers, estimate what is queued until ``shutdown_budget_s`` after the
+        stop was asked for (not at all after a failure) and then the open epochs if the queue
+        was worked off in time, record what is left, and close. Whatever fails on the way,
         every output and the recording are closed."""
         for reader in self.readers.values():
             reader.stop(timeout_s=0.5)
+        asked_ns = self._stop_ns if self._stop_ns is not None else time.monotonic_ns()
+        budget_s = self.shutdown_budget_s - (time.monotonic_ns() - asked_ns) / 1e9
         try:
             # the epochs still open are estimated only if the queue was worked off in time
-            if estimate and self._drain(timeout_s=0.0, budget_s=self.shutdown_budget_s):
+            if estimate and self._drain(timeout_s=0.0, budget_s=max(0.0, budget_s)):
                 self._emit_stages(self.session.flush_stages())
         except Exception as exc:
             log.exception("shutdown: estimating the queued input failed: %s", exc)

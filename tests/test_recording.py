@@ -508,3 +508,108 @@ def test_concurrent_writers_keep_per_device_order(tmp_path: Path) -> None:
     assert [t for _, t, _ in got] == sorted(t for _, t, _ in got)
     for name in names:
         assert [d for n, _, d in got if n == name] == [f"{name}:{i};".encode() for i in range(500)]
+
+
+def _two_device_recording(path: Path, close: bool = True) -> tuple[bytes, list]:
+    """60 incompressible chunks on two devices, many small chunks; the file's bytes as a
+    crashed writer leaves them (``close=False``: flushed, no summary) or closed."""
+    rng = random.Random(7)
+    sent = []
+    w = RecordingWriter(path, config_yaml=CONFIG_YAML, chunk_bytes=600)
+    for name in ("uwb0", "uwb1"):
+        w.add_device(name, driver="linktrack", robot="r1", port=f"/dev/{name}")
+    for i in range(60):
+        name = ("uwb0", "uwb1")[i % 2]
+        data = rng.randbytes(150)
+        sent.append((name, 1000 + i, data))
+        w.write_chunk(name, 1000 + i, data)
+    w.flush()
+    crashed = path.read_bytes()
+    w.close()
+    return (path.read_bytes() if close else crashed), sent
+
+
+def _chunk_spans(image: bytes) -> list[tuple[int, int]]:
+    """(offset, length) of every chunk record, from the summary of a closed file."""
+    import io
+
+    summary = make_reader(io.BytesIO(image)).get_summary()
+    assert summary is not None
+    return [(c.chunk_start_offset, c.chunk_length) for c in summary.chunk_indexes]
+
+
+def test_a_crashed_file_whose_first_chunk_is_corrupt_keeps_its_devices(tmp_path: Path) -> None:
+    """The channels are declared outside the chunks too: a corrupt first chunk (which holds
+    the Channel records) loses its own messages only."""
+    closed, sent = _two_device_recording(tmp_path / "closed.mcap")
+    crashed, _ = _two_device_recording(tmp_path / "run.mcap", close=False)
+    (offset, length), *_ = _chunk_spans(closed)
+    damaged = bytearray(crashed)
+    damaged[offset + length - 20] ^= 0xFF  # in the first chunk's compressed data
+    path = tmp_path / "damaged.mcap"
+    path.write_bytes(bytes(damaged))
+    r = RecordingReader(path)
+    assert set(r.devices) == {"uwb0", "uwb1"} and r.corrupt_chunks == 1
+    got = list(r.chunks())
+    assert 0 < len(got) < len(sent) and set(got) <= set(sent)
+    assert got == sent[len(sent) - len(got) :]  # everything after the damaged chunk
+
+
+def test_a_file_cut_inside_its_summary_keeps_every_device_and_message(tmp_path: Path) -> None:
+    closed, sent = _two_device_recording(tmp_path / "closed.mcap")
+    last_offset, last_length = _chunk_spans(closed)[-1]
+    end_of_data = last_offset + last_length
+    path = tmp_path / "cut.mcap"
+    for cut in range(end_of_data, len(closed) - 8, 23):
+        path.write_bytes(closed[:cut])
+        r = RecordingReader(path)
+        assert set(r.devices) == {"uwb0", "uwb1"}, cut
+        assert list(r.chunks()) == sent, cut
+
+
+def test_a_bad_record_length_loses_that_chunk_only(tmp_path: Path) -> None:
+    """A corrupt length field (past the end, or a few bytes off) does not end the scan: the
+    reader resynchronizes at the next chunk and counts the damage."""
+    closed, sent = _two_device_recording(tmp_path / "closed.mcap")
+    spans = _chunk_spans(closed)
+    assert len(spans) >= 6
+    offset, _ = spans[2]
+    path = tmp_path / "bad.mcap"
+    for length in (1 << 40, spans[2][1] - 9 + 5):
+        damaged = bytearray(closed)
+        damaged[offset + 1 : offset + 9] = length.to_bytes(8, "little")
+        path.write_bytes(bytes(damaged))
+        r = RecordingReader(path)
+        got = list(r.chunks())
+        assert r.corrupt_chunks >= 1 and set(got) <= set(sent)
+        assert len(sent) - 8 <= len(got) < len(sent), length  # about one chunk's messages
+
+
+@pytest.mark.parametrize("left", [0, 5])
+def test_an_empty_last_part_does_not_hide_the_others(tmp_path: Path, left: int) -> None:
+    """A service killed right after it began a new part leaves it empty (or a few bytes)."""
+    path = tmp_path / "run.mcap"
+    w, sent = _write_run(path, 1, 400, rotate_bytes=20_000)
+    assert len(w.files) >= 3
+    w.files[-1].write_bytes(w.files[-1].read_bytes()[:left])
+    got = list(RecordingReader(path).chunks())
+    assert got == sent[: len(got)] and len(got) > len(sent) // 2
+
+
+def test_a_quiet_writer_flushes_when_due(tmp_path: Path) -> None:
+    """The last record before silence (a device's disconnect event) reaches the file once the
+    flush interval has passed, without waiting for another message."""
+    path = tmp_path / "quiet.mcap"
+    w = RecordingWriter(path, flush_interval_s=0.05)
+    w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/uwb0")
+    w.write_chunk("uwb0", 1, b"frame")
+    w.write_json("/events/uwb0", 2, {"event": "disconnected"})  # then the device is silent
+    assert list(RecordingReader([path]).json_messages("/events/")) == []  # in the open chunk
+    time.sleep(0.06)
+    w.flush_if_due()
+    crashed = tmp_path / "crashed.mcap"
+    crashed.write_bytes(path.read_bytes())  # the file as kill -9 would leave it
+    w.close()
+    assert [m[2] for m in RecordingReader(crashed).json_messages("/events/")] == [
+        {"event": "disconnected"}
+    ]

@@ -197,7 +197,7 @@ def test_kill_9_during_recording_leaves_a_replayable_file(tmp_path, notify_socke
     extra = f"recording: {{path: '{rec}', flush_interval_s: 0.2, chunk_bytes: 4096}}\n"
     cfg_path = tmp_path / "fleet.yaml"
     cfg_path.write_text(fleet_yaml({n: str(devices[f"uwb{n}"].path) for n in NODES}, extra))
-    a, b = circle_path(400)
+    a, b = circle_path(1500)  # 30 s: the restarted service must still get data on a slow host
     feeder = Feeder(devices, linktrack_chunks(fleet_config(), a, b, np.random.default_rng(9)))
     proc = start_service(cfg_path, notify_path)
     try:
@@ -208,7 +208,9 @@ def test_kill_9_during_recording_leaves_a_replayable_file(tmp_path, notify_socke
         proc.wait(timeout=10)
         drain(notify)
         proc = start_service(cfg_path, notify_path)  # as systemd's Restart=on-failure does
-        assert wait_for(lambda: "READY=1" in drain(notify), 20)
+        if not wait_for(lambda: "READY=1" in drain(notify), 20):
+            proc.kill()
+            raise AssertionError(f"the restarted service never got ready: {proc.communicate()}")
         proc.terminate()
         assert proc.wait(timeout=10) == 0
     finally:
