@@ -102,7 +102,15 @@ def load_estimates_csv(path: str | Path) -> EstimateRows:
         if missing:
             raise ValueError(f"{path}: line 1: missing columns {sorted(missing)}")
         t, ri, rj, poses, stage = [], [], [], [], []
-        for line, row in enumerate(reader, start=2):
+        rows = iter(reader)
+        while True:
+            try:
+                row = next(rows)
+            except StopIteration:
+                break
+            except csv.Error as exc:  # a stray quote: a field running to the size limit
+                raise ValueError(f"{path}: line {reader.line_num}: {exc}") from None
+            line = reader.line_num  # the physical line: blank lines and quoted newlines count
             empty = [k for k in ("t", "robot_i", "robot_j", "x", "y", "theta") if not row[k]]
             if empty:
                 raise ValueError(f"{path}: line {line}: no value for {', '.join(empty)}")
@@ -170,17 +178,28 @@ def robots_without_truth(rows: EstimateRows, truth: Mapping[str, TruthTrack]) ->
     return absent
 
 
-def truth_from_messages(messages: Iterable[tuple[str, int, dict]]) -> dict[str, TruthTrack]:
-    """Build truth tracks from ``/truth/<robot>`` JSON messages (x, y, theta)."""
+def truth_from_messages(
+    messages: Iterable[tuple[str, int, dict]], skipped: Counter[str] | None = None
+) -> dict[str, TruthTrack]:
+    """Build truth tracks from ``/truth/<robot>`` JSON messages (x, y, theta).
+
+    A sample with a non-finite value (a motion-capture dropout written as NaN) is left out
+    and counted per topic in ``skipped``; one that is not numbers x, y, theta raises
+    ValueError naming its topic and time."""
     acc: dict[str, list[tuple[float, float, float, float]]] = defaultdict(list)
     for topic, time_ns, obj in messages:
         robot = topic.rsplit("/", 1)[-1]
         try:
             pose = tuple(float(obj[k]) for k in ("x", "y", "theta"))
-        except (KeyError, TypeError, ValueError):
+        except (KeyError, TypeError, ValueError, OverflowError):
             raise ValueError(
-                f"{topic} at log time {time_ns} ns: expected numbers x, y, theta, got {obj!r}"
+                f"{topic} at log time {time_ns} ns: expected numbers x, y, theta, "
+                f"got {str(obj)[:200]}"
             ) from None
+        if not all(math.isfinite(v) for v in pose):
+            if skipped is not None:
+                skipped[topic] += 1
+            continue
         acc[robot].append((time_ns * 1e-9, *pose))
     tracks = {}
     for robot, samples in acc.items():

@@ -96,6 +96,7 @@ class CsvOutput(_FileOutput):
                     "|".join(e.quality),
                 ]
             )
+        self._file.flush()  # as the other file outputs: a killed service loses no row
 
 
 class TumOutput:

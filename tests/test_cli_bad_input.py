@@ -104,6 +104,20 @@ def test_unusable_output_paths(sim_dir: Path, tmp_path: Path) -> None:
     assert "exists and is not a folder" in err
 
 
+def test_replay_refuses_to_write_over_its_inputs(sim_dir: Path, tmp_path: Path) -> None:
+    """``--out`` naming the recording (or the config) would truncate it before it is read."""
+    rec, cfg = tmp_path / "rec.mcap", tmp_path / "fleet.yaml"
+    rec.write_bytes((sim_dir / "recording.mcap").read_bytes())
+    cfg.write_text((sim_dir / "fleet.yaml").read_text())
+    for out, clash in ((rec, rec), (cfg, cfg), (tmp_path / "link.csv", rec)):
+        if out.name == "link.csv":
+            out.symlink_to(rec)
+        size = clash.stat().st_size
+        err = clean_error(relpose("replay", str(rec), "--config", str(cfg), "--out", str(out)))
+        assert f"--out {out}: is an input ({clash})" in err
+        assert clash.stat().st_size == size
+
+
 # --- calibrate ----------------------------------------------------------------------------
 
 

@@ -124,3 +124,37 @@ def test_eval_cli_json_is_valid_with_unscored_pairs(truth_recording: Path, tmp_p
     assert rows[("1", "3")]["n"] == 0 and rows[("1", "3")]["trans_mean_m"] is None
     assert rows[("1", "2")]["trans_mean_m"] == pytest.approx(0.1)
     assert rows[("all", "all")]["n"] == 1
+
+
+def test_csv_damage_names_the_physical_line(tmp_path: Path) -> None:
+    """A stray quote (a field running to the csv module's size limit) is a located error, not
+    a traceback; line numbers count the blank lines the reader skips."""
+    f = tmp_path / "est.csv"
+    rows = "".join(f"0.{k},1,2,2.0,0,0,pf\n" for k in range(5))
+    f.write_text(HEADER + rows + '0.6,1,2,"2.0,0,0,pf\n' + "9,1,2,2,0,0,pf\n" * 20000)
+    with pytest.raises(ValueError, match=r"est\.csv: line \d+: field larger than field limit"):
+        load_estimates_csv(f)
+    f.write_text(HEADER + "0.5,1,2,2.0,0,0,pf\n\n\n0.6,1,2,zero,0,0,pf\n")
+    with pytest.raises(ValueError, match=r"est\.csv: line 5: could not convert"):
+        load_estimates_csv(f)
+
+
+def test_truth_samples_that_are_not_finite_are_left_out_and_counted() -> None:
+    """A motion-capture dropout written as NaN must not spread through the interpolation
+    (np.unwrap carried one NaN heading into every later sample); a value that is no number
+    at all (or too large for a float) is a located error."""
+    from collections import Counter
+
+    nan = float("nan")
+    messages = [
+        ("/truth/1", k * 100_000_000, {"x": 0.1 * k, "y": 0.0, "theta": nan if k == 3 else 0.1})
+        for k in range(10)
+    ]
+    skipped: Counter[str] = Counter()
+    track = truth_from_messages(messages, skipped)["1"]
+    assert skipped == {"/truth/1": 1}
+    pose = track.pose_at(np.array([0.25, 0.85]))
+    assert np.all(np.isfinite(pose)) and pose[1, 0] == pytest.approx(0.85)
+    for bad in ({"x": 10**400, "y": 0, "theta": 0}, {"x": "a", "y": 0, "theta": 0}, {"x": 1}):
+        with pytest.raises(ValueError, match=r"/truth/1 at log time 7 ns: expected numbers"):
+            truth_from_messages([("/truth/1", 7, bad)])

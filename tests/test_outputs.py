@@ -40,6 +40,18 @@ def test_csv_columns(tmp_path):
     assert rows[0]["stage"] == "pf"
 
 
+def test_file_outputs_reach_the_file_at_each_write(tmp_path):
+    """What a killed service (kill -9, a watchdog abort) or a reader following the file sees:
+    every row written so far, in every file output."""
+    outs = [CsvOutput(tmp_path / "e.csv"), JsonLinesOutput(tmp_path / "e.jsonl")]
+    for out in outs:
+        out.write([est(0.5), est(0.52)])
+    assert len((tmp_path / "e.csv").read_text().splitlines()) == 3  # header and two rows
+    assert len((tmp_path / "e.jsonl").read_text().splitlines()) == 2
+    for out in outs:
+        out.close()
+
+
 def test_tum_quaternion_encodes_heading(tmp_path):
     out = TumOutput(tmp_path)
     out.write([est(3.0, theta=-2.0)])

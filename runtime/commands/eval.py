@@ -6,6 +6,7 @@ import argparse
 import json
 import math
 import sys
+from collections import Counter
 from dataclasses import asdict
 
 from drivers.recording import RecordingError, RecordingReader
@@ -32,12 +33,21 @@ def _finite_or_none(value: object) -> object:
 
 def main(args: argparse.Namespace) -> int:
     """Score the estimates; exit 1 when nothing could be scored, 2 on unreadable input."""
+    skipped: Counter[str] = Counter()
     try:
         rows = load_estimates_csv(args.estimates)
-        truth = truth_from_messages(RecordingReader(args.truth).json_messages("/truth/"))
+        messages = RecordingReader(args.truth).json_messages("/truth/")
+        truth = truth_from_messages(messages, skipped)
     except (RecordingError, ValueError, OSError) as exc:
         print(f"relpose eval: {exc}", file=sys.stderr)
         return 2
+    if skipped:
+        counts = ", ".join(f"{topic} ({n})" for topic, n in sorted(skipped.items()))
+        print(
+            f"relpose eval: warning: {args.truth}: truth samples with a non-finite value left "
+            f"out: {counts}",
+            file=sys.stderr,
+        )
     if not truth:
         print(f"relpose eval: {args.truth}: no /truth/<robot> channels", file=sys.stderr)
         return 2

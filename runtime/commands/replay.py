@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -59,6 +60,13 @@ def out_file_error(path: str | Path) -> str | None:
     except OSError as exc:
         return f"--out {p}: cannot write: {exc.strerror or exc}"
     return None
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
 
 
 def open_session(recording: RecordingReader, config_path: str | None, seed: int) -> Session:
@@ -153,6 +161,11 @@ def main(args: argparse.Namespace) -> int:
         session = open_session(recording, args.config, args.seed)
     except (ConfigError, RecordingError, ValueError, OSError) as exc:
         print(f"relpose replay: {exc}", file=sys.stderr)
+        return 2
+    inputs = [*recording.files, *([Path(args.config)] if args.config else [])]
+    clash = next((p for p in inputs if _same_file(p, Path(args.out))), None)
+    if clash is not None:  # truncating it would destroy the input
+        print(f"relpose replay: --out {args.out}: is an input ({clash})", file=sys.stderr)
         return 2
     stages = session.pipeline.options.stages
     keep = set(stages) if args.all_stages else {final_stage(stages)}
