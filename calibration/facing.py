@@ -115,12 +115,17 @@ def parse_facing_prior(text: str, source: str = "<string>") -> FacingPrior:
 
 
 def load_facing_prior(path: str | Path) -> FacingPrior:
-    """Read and validate a facing-prior file."""
+    """Read and validate a facing-prior file (UTF-8 YAML)."""
     p = Path(path)
     try:
-        text = p.read_text()
+        data = p.read_bytes()
     except OSError as exc:
         raise FacingPriorError(f"{p}: cannot read facing prior: {exc.strerror}") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise FacingPriorError(f"{p}:{line}: <file>: not UTF-8 text at byte {exc.start}") from None
     return parse_facing_prior(text, str(p))
 
 

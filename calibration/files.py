@@ -22,6 +22,7 @@ import dataclasses
 import datetime as dt
 import hashlib
 import math
+import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from importlib import metadata
@@ -184,9 +185,18 @@ def stamp(cal: Calibration) -> Calibration:
     return dataclasses.replace(cal, created_utc=now, tool_version=tool_version())
 
 
+def write_text_atomic(path: str | Path, text: str) -> None:
+    """Write ``text`` to a temporary file beside ``path``, then rename it over ``path``: a
+    reader never sees a partial file."""
+    p = Path(path)
+    tmp = p.with_name(f".{p.name}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, p)
+
+
 def save_calibration(cal: Calibration, path: str | Path) -> None:
-    """Write one robot's calibration YAML."""
-    Path(path).write_text(cal.to_yaml())
+    """Write one robot's calibration YAML (atomically)."""
+    write_text_atomic(path, cal.to_yaml())
 
 
 _TOP_KEYS = (
@@ -312,7 +322,7 @@ def _parse(text: str, source: str) -> Calibration:
         _text(yt, conventions, name, "conventions")
     _text(yt, tool, "name", "tool")
     has_affine = AFFINE_KEY in top and top[AFFINE_KEY][1].tag != "tag:yaml.org,2002:null"
-    affine = _parse_affine(yt, top, str(robot_id)) if has_affine else ()
+    affine = _parse_affine(yt, top, str(robot_id), lines) if has_affine else ()
     return Calibration(
         robot_id=str(robot_id),
         nodes=tuple(nodes),
@@ -330,8 +340,12 @@ def _parse(text: str, source: str) -> Calibration:
     )
 
 
-def _parse_affine(yt: YamlTree, top: Mapping[str, Any], robot_id: str) -> tuple[PairAffine, ...]:
-    """The ``pair_affine_corrections`` list; errors name the file, the line and the key."""
+def _parse_affine(
+    yt: YamlTree, top: Mapping[str, Any], robot_id: str, lines: dict[str, int]
+) -> tuple[PairAffine, ...]:
+    """The ``pair_affine_corrections`` list; errors name the file, the line and the key.
+    The line of each entry's ``robot_peer`` goes into ``lines`` (checked against a config
+    later: :func:`check_pair_corrections`)."""
     out: list[PairAffine] = []
     peers: set[str] = set()
     for k, item in enumerate(yt.sequence(top[AFFINE_KEY][1], AFFINE_KEY)):
@@ -339,6 +353,7 @@ def _parse_affine(yt: YamlTree, top: Mapping[str, Any], robot_id: str) -> tuple[
         m = yt.mapping(item, where, _AFFINE_FIELDS, _AFFINE_FIELDS[:4])
         local = str(yt.scalar(m["robot_local"][1], f"{where}.robot_local"))
         peer = str(yt.scalar(m["robot_peer"][1], f"{where}.robot_peer"))
+        lines[f"{where}.robot_peer"] = m["robot_peer"][1].start_mark.line + 1
         if local != robot_id:
             raise yt.error(
                 m["robot_local"][1],
@@ -457,6 +472,30 @@ def _located(cal: Calibration, path: Path, key: str, message: str) -> Calibratio
     return CalibrationError(f"{path}:{line}: {key}: {message}" if line else f"{path}: {message}")
 
 
+def check_pair_corrections(
+    cals: Mapping[str, Calibration], paths: Mapping[str, str | Path], robots: Iterable[str]
+) -> None:
+    """Every pair correction of ``cals`` (robot id → calibration read from ``paths[id]``) must
+    name a configured robot as ``robot_peer``, and appear in the peer's file too when that
+    file is among ``cals``; raises :class:`CalibrationError` naming the file, line and key."""
+    known = sorted(robots)
+    for rid, cal in cals.items():
+        for k, p in enumerate(cal.pair_affine):
+            key = f"{AFFINE_KEY}[{k}].robot_peer"
+            if p.robot_peer not in known:
+                message = f"unknown robot {p.robot_peer!r} (known: {', '.join(known)})"
+                raise _located(cal, Path(paths[rid]), key, message)
+            peer = cals.get(p.robot_peer)
+            if peer is not None and not any(q.robot_peer == rid for q in peer.pair_affine):
+                raise _located(
+                    cal,
+                    Path(paths[rid]),
+                    key,
+                    f"robot pair {rid}-{p.robot_peer} is missing from {paths[p.robot_peer]} "
+                    "(each pair appears in both robots' files)",
+                )
+
+
 def resolve_calibrations(config: FleetConfig) -> tuple[FleetConfig, dict[str, Calibration]]:
     """Load every robot's referenced calibration and apply it (the runtime's entry point).
 
@@ -467,6 +506,7 @@ def resolve_calibrations(config: FleetConfig) -> tuple[FleetConfig, dict[str, Ca
     """
     robots = dict(config.robots)
     cals: dict[str, Calibration] = {}
+    paths: dict[str, Path] = {}
     for index, (rid, robot) in enumerate(config.robots.items()):
         if robot.calibration is None:
             continue
@@ -483,9 +523,11 @@ def resolve_calibrations(config: FleetConfig) -> tuple[FleetConfig, dict[str, Ca
         except CalibrationError as exc:
             raise CalibrationError(f"{_fleet_reference(config, index, rid)}: {exc}") from None
         cals[rid] = cal
+        paths[rid] = robot.calibration
+    check_pair_corrections(cals, paths, config.robots)
     try:  # the pair corrections in two robots' files must agree
         combined_bias_model(cals.values())
     except CalibrationError as exc:
-        files = ", ".join(str(config.robots[rid].calibration) for rid in cals)
+        files = ", ".join(str(p) for p in paths.values())
         raise CalibrationError(f"{files}: {exc}") from None
     return dataclasses.replace(config, robots=robots), cals

@@ -97,7 +97,9 @@ def record_session(
     ``poses[k]`` (robot id → world [x, y, θ]) are written into segment k's markers.
     """
     if segments < 1:
-        raise ValueError("segments must be at least 1")
+        raise ValueError(f"--segments {segments}: must be at least 1")
+    if not (math.isfinite(segment_s) and segment_s > 0):
+        raise ValueError(f"--segment-s {segment_s}: must be a finite number of seconds > 0")
     if poses is not None and len(poses) != segments:
         raise ValueError(f"{len(poses)} pose sets given for {segments} segments")
     check_prompt(prompt)

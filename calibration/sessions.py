@@ -16,18 +16,20 @@ else the nearest truth message within ``max_truth_gap_s``).
 from __future__ import annotations
 
 import bisect
+import math
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from calibration.solve import RangeObservations, make_observations
 from drivers.base import make_decoder
-from drivers.recording import RecordingReader, decode_recording
+from drivers.recording import RecordingError, RecordingReader, decode_recording
 from drivers.records import OdometrySample, RangeSample
 from runtime.config import FleetConfig
-from runtime.geometry import between
+from runtime.geometry import between, wrap_angle
 
 SEGMENT_TOPIC = "/calibration/segment"
 Pose = tuple[float, float, float]
@@ -51,18 +53,60 @@ class _Segment:
     poses: Mapping[str, tuple[float, float, float]]
 
 
+def _where(reader: RecordingReader, topic: str, t_ns: int) -> str:
+    return f"{reader.files[0]}: topic {topic} at log time {t_ns} ns"
+
+
+def _finite(v: Any, where: str) -> float:
+    """``v`` as a float; anything but a finite number is a :class:`RecordingError`."""
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise RecordingError(f"{where}: expected a finite number, got {v!r}")
+    return float(v)
+
+
+def _number(obj: Mapping[str, Any], key: str, where: str) -> float:
+    """``obj[key]`` as a finite float; errors name ``where`` and the key."""
+    if key not in obj:
+        raise RecordingError(f"{where}: {key}: missing")
+    return _finite(obj[key], f"{where}: {key}")
+
+
+def _marker_poses(obj: Mapping[str, Any], where: str) -> dict[str, Pose]:
+    """The optional ``poses`` of a segment marker: robot id → world [x, y, theta]."""
+    raw = obj.get("poses")
+    if raw is None:
+        return {}
+    if not isinstance(raw, Mapping):
+        raise RecordingError(f"{where}: poses: expected a mapping robot -> [x, y, theta]")
+    out: dict[str, Pose] = {}
+    for rid, p in raw.items():
+        key = f"poses.{rid}"
+        if not isinstance(p, list) or len(p) != 3:
+            raise RecordingError(f"{where}: {key}: expected [x, y, theta], got {p!r}")
+        x, y, th = (_finite(v, f"{where}: {key}[{i}]") for i, v in enumerate(p))
+        out[str(rid)] = (x, y, th)
+    return out
+
+
 def _segments(reader: RecordingReader) -> list[_Segment]:
-    open_: dict[int, tuple[int, dict]] = {}
+    """The segments between ``start`` and ``end`` markers; a malformed marker is a
+    :class:`RecordingError` naming the file, the topic and the log time."""
+    open_: dict[int, tuple[int, dict[str, Pose]]] = {}
     out: list[_Segment] = []
-    for _, t_ns, obj in reader.json_messages(SEGMENT_TOPIC):
-        idx = int(obj.get("index", len(out)))
-        if obj.get("event") == "start":
-            open_[idx] = (t_ns, obj)
-        elif obj.get("event") == "end" and idx in open_:
-            t0, start = open_.pop(idx)
-            raw = start.get("poses") or obj.get("poses") or {}
-            poses = {str(r): (float(p[0]), float(p[1]), float(p[2])) for r, p in raw.items()}
-            out.append(_Segment(idx, t0, t_ns, poses))
+    for topic, t_ns, obj in reader.json_messages(SEGMENT_TOPIC):
+        where = _where(reader, topic, t_ns)
+        idx = obj.get("index", len(out))
+        if isinstance(idx, bool) or not isinstance(idx, int) or idx < 0:
+            raise RecordingError(f"{where}: index: expected an integer >= 0, got {idx!r}")
+        event = obj.get("event")
+        if event not in ("start", "end"):
+            raise RecordingError(f"{where}: event: expected 'start' or 'end', got {event!r}")
+        poses = _marker_poses(obj, where)
+        if event == "start":
+            open_[idx] = (t_ns, poses)
+        elif idx in open_:
+            t0, start_poses = open_.pop(idx)
+            out.append(_Segment(idx, t0, t_ns, start_poses or poses))
     return out
 
 
@@ -73,11 +117,11 @@ class _Truth:
         self.z: dict[str, list[float | None]] = {}
         for topic, t_ns, obj in reader.json_messages("/truth/"):
             rid = topic[len("/truth/") :]
+            where = _where(reader, topic, t_ns)
+            pose = tuple(_number(obj, k, where) for k in ("x", "y", "theta"))
             self.t.setdefault(rid, []).append(t_ns)
-            self.pose.setdefault(rid, []).append(
-                (float(obj["x"]), float(obj["y"]), float(obj["theta"]))
-            )
-            self.z.setdefault(rid, []).append(float(obj["z"]) if "z" in obj else None)
+            self.pose.setdefault(rid, []).append(pose)  # type: ignore[arg-type]
+            self.z.setdefault(rid, []).append(_number(obj, "z", where) if "z" in obj else None)
 
     def at(
         self, rid: str, t_ns: int, gap_ns: int
@@ -176,6 +220,13 @@ def session_observations(
     return obs, stats
 
 
+def circular_median(theta: np.ndarray) -> float:
+    """Median of angles (rad) about their circular mean, wrapped to [-pi, pi]: samples
+    straddling ±pi give ±pi, not 0."""
+    ref = float(np.arctan2(np.mean(np.sin(theta)), np.mean(np.cos(theta))))
+    return float(wrap_angle(ref + np.median(wrap_angle(np.asarray(theta) - ref))))
+
+
 def median_per_group(obs: RangeObservations) -> RangeObservations:
     """One row per (group, directed pair): the median range and pose (field practice 4.3,
     step 2: the median per pair and static pose)."""
@@ -192,7 +243,8 @@ def median_per_group(obs: RangeObservations) -> RangeObservations:
     for k in range(uniq.shape[0]):
         idx = order[bounds[k] : bounds[k + 1]]
         r[k] = np.median(obs.range_m[idx])
-        pose[k] = np.median(obs.pose_local_peer[idx], axis=0)
+        pose[k, :2] = np.median(obs.pose_local_peer[idx, :2], axis=0)
+        pose[k, 2] = circular_median(obs.pose_local_peer[idx, 2])
         dz[k] = np.median(obs.dz_m[idx])
     return make_observations(uniq[:, 1], uniq[:, 2], r, pose, dz, uniq[:, 0])
 

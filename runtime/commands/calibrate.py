@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import io
 import json
 import sys
 from collections.abc import Mapping
@@ -34,11 +35,12 @@ from calibration.files import (
     CalibrationError,
     NodeCalibration,
     apply_calibration,
+    check_pair_corrections,
     file_sha256,
     load_calibration,
     resolve_calibrations,
-    save_calibration,
     stamp,
+    write_text_atomic,
 )
 from calibration.joint import solve_with_pair_affine
 from calibration.methods import solve_intra_robot, solve_rotation
@@ -136,20 +138,75 @@ def _facing_pairs(text: str, robots: list[str]) -> list[tuple[str, str]]:
     return pairs
 
 
-def _positions(text: str | None) -> list[int]:
-    return [int(v) for v in text.split(",")] if text else []
+def _positions(text: str | None, flag: str) -> list[int]:
+    """``--x-axis-nodes 1,6`` → [1, 6]: 1-based node positions (empty when not given)."""
+    if not text:
+        return []
+    try:
+        return [int(v) for v in text.split(",")]
+    except ValueError:
+        raise ValueError(
+            f"{flag} {text!r}: expected comma-separated node positions (1, 2, …)"
+        ) from None
+
+
+def _node_ids(positions: list[int], ids: list[int], flag: str, robot: str) -> list[int]:
+    """The node ids at 1-based ``positions`` of a robot's node list; refused outside 1..K."""
+    for p in positions:
+        if not 1 <= p <= len(ids):
+            raise ValueError(
+                f"{flag}: node position {p} outside 1..{len(ids)} (robot {robot!r} has "
+                f"{len(ids)} nodes)"
+            )
+    return [ids[p - 1] for p in positions]
+
+
+# solve flags (argparse dest, default None or False) and the methods that use them
+_METHOD_FLAGS = {
+    "--robots": ("robots", ("static", "intra")),
+    "--static": ("static", ("static",)),
+    "--shared-layout": ("shared_layout", ("static",)),
+    "--origin-centroid": ("origin_centroid", ("static",)),
+    "--x-axis-nodes": ("x_axis_nodes", ("static", "intra")),
+    "--left-node": ("left_node", ("intra",)),
+    "--rotating-robot": ("rotating_robot", ("rotation",)),
+    "--static-node": ("static_node", ("rotation",)),
+    "--bearing-deg": ("bearing_deg", ("rotation",)),
+    "--bias-from": ("bias_from", ("rotation",)),
+    "--fix-offsets": ("fix_offsets", ("static",)),
+    "--no-bias": ("no_bias", ("static", "intra")),
+    "--per-pair-affine": ("per_pair_affine", ("static",)),
+    "--per-pair-offset": ("per_pair_offset", ("static",)),
+    "--affine-from": ("affine_from", ("static",)),
+    "--affine-min-span": ("affine_min_span", ("static",)),
+    "--facing-prior": ("facing_prior", ("static",)),
+    "--facing-free": ("facing_free", ("static",)),
+}
+
+
+def _unused_flag(args: argparse.Namespace) -> str | None:
+    """Why a given ``solve`` flag would be ignored (None when every flag is used)."""
+    for flag, (dest, methods) in _METHOD_FLAGS.items():
+        if getattr(args, dest) not in (None, False) and args.method not in methods:
+            used = " or ".join(f"--method {m}" for m in methods)
+            return f"{flag} applies only to {used} (got --method {args.method})"
+    pair = args.per_pair_affine or args.per_pair_offset
+    if args.affine_from and not pair:
+        return "--affine-from needs --per-pair-affine or --per-pair-offset"
+    if args.affine_min_span is not None and not args.per_pair_affine:
+        return "--affine-min-span needs --per-pair-affine (a range scale is fitted only there)"
+    if args.method == "rotation" and len(args.recordings) > 1:
+        return (
+            f"--method rotation takes one recording, got {len(args.recordings)}: the static "
+            "node's distance and bearing are fitted for one rotation session"
+        )
+    return None
 
 
 def _solve(args: argparse.Namespace) -> int:
-    static_only = (
-        args.per_pair_affine or args.per_pair_offset or args.facing_prior or args.facing_free
-    )
-    if args.method != "static" and static_only:
-        print(
-            "error: --per-pair-affine, --per-pair-offset, --facing-prior and --facing-free need "
-            "--method static",
-            file=sys.stderr,
-        )
+    unused = _unused_flag(args)
+    if unused:
+        print(f"error: {unused}", file=sys.stderr)
         return 2
     problem_out = out_dir_error(args.out)
     if problem_out:
@@ -162,7 +219,7 @@ def _solve(args: argparse.Namespace) -> int:
     try:
         config, obs, lines = _read(args.recordings, args.config, args.static)
         robots = _robot_ids(args.robots, config)
-        x_axis = _positions(args.x_axis_nodes)
+        x_axis = _positions(args.x_axis_nodes, "--x-axis-nodes")
         problem = config_problem(
             config,
             robots,
@@ -216,7 +273,9 @@ def _solve(args: argparse.Namespace) -> int:
                 robot_of,
                 affine_obs=affine_obs,
                 estimate_scale=bool(args.per_pair_affine),
-                min_span_m=args.affine_min_span,
+                min_span_m=DEFAULT_MIN_SPAN_M
+                if args.affine_min_span is None
+                else args.affine_min_span,
                 **kw,
             )
             lines.append(f"per-node solve and pair fit alternated: {fits} pair fits")
@@ -259,12 +318,18 @@ def _solve(args: argparse.Namespace) -> int:
             p.seen_from(rid) for p in affine.values() if rid in (p.robot_local, p.robot_peer)
         )
         cals[rid] = dataclasses.replace(cal, pair_affine=mine)
-    _write_calibrations(Path(args.out), cals)
+    # the solve's residuals are over the rows between calibrated nodes only
+    nodes = list(problem.nodes)
+    used = obs.select(np.isin(obs.local_node, nodes) & np.isin(obs.peer_node, nodes))
+    report = residual_report(used, result.residuals_m)
+    extra = {"residuals.csv": _pairs_csv(report.per_pair)}
     if free_pairs:
         assert prior is not None
         sources = ", ".join(args.recordings)
         prior = dataclasses.replace(prior, source=f"{prior.source}, from {sources}")
-        (Path(args.out) / "facing.yaml").write_text(prior.to_yaml())
+        extra["facing.yaml"] = prior.to_yaml()
+    _write_outputs(Path(args.out), cals, extra)
+    if free_pairs:
         print(f"facing terms: {Path(args.out) / 'facing.yaml'} (use with check --facing-prior)")
     for p in affine.values():
         print(
@@ -274,8 +339,6 @@ def _solve(args: argparse.Namespace) -> int:
             f"{p.center_distance_span_m:.2f} m); rmse(|r|<0.5 m) {p.rmse_before_m:.4f} -> "
             f"{p.rmse_after_m:.4f} m"
         )
-    report = residual_report(obs, result.residuals_m)
-    _write_pairs(Path(args.out) / "residuals.csv", report.per_pair)
     print(
         f"residuals: rmse {result.rmse_m:.4f} m (inliers), median |r| {result.median_abs_m:.4f} m,"
         f" {result.n_samples} rows; per pair in {Path(args.out) / 'residuals.csv'}"
@@ -283,12 +346,18 @@ def _solve(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write_calibrations(out: Path, cals: dict[str, Calibration]) -> None:
+def _write_outputs(
+    out: Path, cals: Mapping[str, Calibration], extra: Mapping[str, str] | None = None
+) -> None:
+    """Write ``<robot>.yaml`` per calibration and the ``extra`` files (name → text) into
+    ``out``: every text is made before the first file is written, each file atomically."""
+    texts = {f"{rid}.yaml": stamp(cal).to_yaml() for rid, cal in cals.items()}
+    texts.update(extra or {})
     out.mkdir(parents=True, exist_ok=True)
+    for name, text in texts.items():
+        write_text_atomic(out / name, text)
     for rid, cal in cals.items():
-        path = out / f"{rid}.yaml"
-        save_calibration(stamp(cal), path)
-        print(f"robot {rid}: {path}")
+        print(f"robot {rid}: {out / f'{rid}.yaml'}")
         for n in cal.nodes:
             x, y, z = n.offset_in_body_frame_m
             sx, sy, _ = n.offset_std_m
@@ -308,12 +377,16 @@ def _solve_intra(args: argparse.Namespace) -> int:
         robots = _robot_ids(args.robots, config)
         cals: dict[str, Calibration] = {}
         src, sha = _sources(args.recordings)
+        x_positions = _positions(args.x_axis_nodes, "--x-axis-nodes") or [1]
+        left = _positions(args.left_node, "--left-node")
+        if len(left) > 1:
+            raise ValueError(f"--left-node {args.left_node!r}: expected one node position")
         for rid in robots:
             nodes = config.robots[rid].nodes
             ids = [n.id for n in nodes]
             mask = np.isin(obs.local_node, ids) & np.isin(obs.peer_node, ids)
-            x_axis = [ids[p - 1] for p in _positions(args.x_axis_nodes) or [1]]
-            left = _positions(args.left_node)
+            x_axis = _node_ids(x_positions, ids, "--x-axis-nodes", rid)
+            left_ids = _node_ids(left, ids, "--left-node", rid)
             z = {n.id: (n.offset_m[2] if n.offset_m else 0.0) for n in nodes}
             result = solve_intra_robot(
                 ids,
@@ -321,7 +394,7 @@ def _solve_intra(args: argparse.Namespace) -> int:
                 obs.peer_node[mask],
                 obs.range_m[mask],
                 x_axis_nodes=x_axis,
-                left_node=ids[left[0] - 1] if left else None,
+                left_node=left_ids[0] if left_ids else None,
                 z_offset_m=z,
                 estimate_bias=not args.no_bias,
                 loss=args.loss,
@@ -341,12 +414,12 @@ def _solve_intra(args: argparse.Namespace) -> int:
     except IdentifiabilityError as exc:
         print(f"error: cannot calibrate: {exc}", file=sys.stderr)
         return 3
-    except (ConfigError, RecordingError, ValueError, KeyError, IndexError) as exc:
+    except (ConfigError, RecordingError, ValueError, KeyError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     for line in lines:
         print(line)
-    _write_calibrations(Path(args.out), cals)
+    _write_outputs(Path(args.out), cals)
     return 0
 
 
@@ -399,7 +472,7 @@ def _solve_rotation(args: argparse.Namespace) -> int:
         b = bias.get(n.id, 0.0)
         nodes.append(NodeCalibration(n.id, (x, y, z), (nan, nan, nan), b, nan, counts))
     ref = "the given bearing" if bearing is not None else "the static node's bearing (relative)"
-    src, sha = _sources(args.recordings[:1])
+    src, sha = _sources(args.recordings)
     cal = Calibration(
         robot_id=robot.id,
         nodes=tuple(nodes),
@@ -413,17 +486,19 @@ def _solve_rotation(args: argparse.Namespace) -> int:
         source_recording=src,
         source_sha256=sha,
     )
-    _write_calibrations(Path(args.out), {robot.id: cal})
+    _write_outputs(Path(args.out), {robot.id: cal})
     print(f"static node at {res.distance_m:.3f} m, bearing {np.degrees(res.bearing_rad):.1f}°")
     return 0
 
 
-def _write_pairs(path: Path, per_pair: dict[tuple[int, int], ResidualStats]) -> None:
-    with path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["local_node", "peer_node", "n", "mean_m", "rmse_m", "median_abs_m"])
-        for (a, b), s in sorted(per_pair.items()):
-            w.writerow([a, b, s.n, f"{s.mean_m:.5f}", f"{s.rmse_m:.5f}", f"{s.median_abs_m:.5f}"])
+def _pairs_csv(per_pair: dict[tuple[int, int], ResidualStats]) -> str:
+    """``residuals.csv``: one row per directed node pair."""
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["local_node", "peer_node", "n", "mean_m", "rmse_m", "median_abs_m"])
+    for (a, b), s in sorted(per_pair.items()):
+        w.writerow([a, b, s.n, f"{s.mean_m:.5f}", f"{s.rmse_m:.5f}", f"{s.median_abs_m:.5f}"])
+    return buf.getvalue()
 
 
 def _stats_dict(s: ResidualStats, res: np.ndarray | None = None) -> dict[str, Any]:
@@ -445,7 +520,7 @@ def _check(args: argparse.Namespace) -> int:
         config, obs, _ = _read([args.recording], args.config, static=False)
         cals: list[Calibration] = []
         if args.calibration:
-            cals = [_checked_calibration(path, config) for path in args.calibration]
+            cals = _checked_calibrations(args.calibration, config)
         else:
             cals = list(resolve_calibrations(config)[1].values())
         if not cals:
@@ -548,6 +623,25 @@ def _checked_calibration(path: str, config: FleetConfig) -> Calibration:
     except CalibrationError as exc:
         raise CalibrationError(f"{path}:{cal.key_lines.get('nodes', 1)}: nodes: {exc}") from None
     return cal
+
+
+def _checked_calibrations(paths: list[str], config: FleetConfig) -> list[Calibration]:
+    """``calibrate check --calibration PATH ...``: each file checked, at most one per robot,
+    and their pair corrections naming configured robots and present in both files."""
+    by_robot: dict[str, Calibration] = {}
+    path_of: dict[str, str] = {}
+    for path in paths:
+        cal = _checked_calibration(path, config)
+        if cal.robot_id in by_robot:
+            line = cal.key_lines.get("robot_id", 1)
+            raise CalibrationError(
+                f"{path}:{line}: robot_id: robot {cal.robot_id!r} is also calibrated by "
+                f"{path_of[cal.robot_id]} (pass one file per robot)"
+            )
+        by_robot[cal.robot_id] = cal
+        path_of[cal.robot_id] = path
+    check_pair_corrections(by_robot, path_of, config.robots)
+    return list(by_robot.values())
 
 
 def _robot_pairs(
@@ -658,7 +752,8 @@ def _record(args: argparse.Namespace) -> int:
             raise ValueError(problem_out)
         check_prompt(args.prompt)
         config = load_fleet_config(args.config)
-        config_yaml = Path(args.config).read_text(encoding="utf-8")
+        # as the service does: calibration paths made absolute, valid from any folder
+        config_yaml = config.to_yaml()
         poses = None
         if args.poses:
             try:
@@ -753,8 +848,8 @@ def add_solve_arguments(sol: argparse.ArgumentParser) -> None:
     sol.add_argument(
         "--affine-min-span",
         type=float,
-        default=DEFAULT_MIN_SPAN_M,
-        help="refuse a range scale when the robot-centre distance spans less (m)",
+        help="--per-pair-affine: refuse a range scale when the robot-centre distance spans "
+        f"less (m; default {DEFAULT_MIN_SPAN_M})",
     )
     sol.add_argument(
         "--facing-prior",
