@@ -152,6 +152,23 @@ def test_forgotten_sessions_cannot_be_replayed():
     assert v.open(KE, m) is None and v.counters["stale"] == 1
 
 
+def test_a_restarted_receiver_does_not_accept_what_it_accepted_before():
+    """A receiver keeps no record across a restart: what was sealed before it started (less
+    a slack for clock offsets and transit) is stale, so a captured message cannot pass
+    again within its window."""
+    clock = FakeClock()
+    signer = Signer(KEY, "r1", clock_ns=clock)
+    captured = signer.seal(KE, b"a")
+    v = Verifier(KEY, clock_ns=clock)
+    assert v.open(KE, captured) is not None and v.open(KE, captured) is None  # a replay
+    clock.t_ns += 3_000_000_000  # the receiver restarts, 3 s later: inside the 5 s window
+    restarted = Verifier(KEY, clock_ns=clock)
+    assert restarted.open(KE, captured) is None and restarted.counters["stale"] == 1
+    in_transit = Signer(KEY, "r1", clock_ns=lambda: clock.t_ns - 200_000_000).seal(KE, b"b")
+    assert restarted.open(KE, in_transit) is not None  # sealed 0.2 s before: the slack
+    assert restarted.open(KE, signer.seal(KE, b"c")) is not None
+
+
 @settings(max_examples=200, deadline=None)
 @given(st.binary(max_size=200), st.integers(0, 199), st.integers(1, 255))
 def test_any_changed_byte_is_rejected(payload, pos, flip):

@@ -134,7 +134,9 @@ class Verifier:
 
     Counters: ``accepted``, ``unauthenticated`` (not an envelope: wrong magic, version or
     framing), ``bad_mac`` (tampered, or sealed with another key), ``replayed`` (sequence not
-    above the last accepted of its publisher session), ``stale`` (timestamp outside the window).
+    above the last accepted of its publisher session), ``stale`` (timestamp outside the window,
+    or sealed more than ``start_slack_ns`` before this verifier started: a restarted receiver
+    has no record of what it accepted before, so a message captured then would pass again).
     """
 
     def __init__(
@@ -142,11 +144,13 @@ class Verifier:
         key: bytes,
         *,
         window_ns: int = 5_000_000_000,
+        start_slack_ns: int = 500_000_000,
         clock_ns: Callable[[], int] = time.time_ns,
     ) -> None:
         self.key = key
         self.window_ns = int(window_ns)
         self.clock_ns = clock_ns
+        self._oldest_ns = clock_ns() - int(start_slack_ns)  # clock offsets and transit
         self.counters: Counter[str] = Counter({r: 0 for r in ("accepted", *REJECT_REASONS)})
         self._last: dict[tuple[str, int], tuple[int, int]] = {}  # -> (sequence, heard_ns)
         self._lock = threading.Lock()
@@ -161,7 +165,7 @@ class Verifier:
         if not hmac.compare_digest(tag, _mac(self.key, key_expr, header, payload)):
             return self._reject("bad_mac")
         now = self.clock_ns()
-        if abs(now - ts) > self.window_ns:
+        if abs(now - ts) > self.window_ns or ts < self._oldest_ns:
             return self._reject("stale")
         with self._lock:
             last = self._last.get((publisher, session))
