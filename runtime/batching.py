@@ -24,13 +24,15 @@ interval said, or two frames read at once) was not late: it goes into the next e
 (``ranges_deferred``). Any other record older than the last emitted epoch is counted as late
 and dropped.
 
-Time jumps: a range frame more than ``max_jump_ns`` after the newest time seen is taken for a
-glitch of its clock and dropped (``records_far_ahead``) unless the range frame before it, read
-later, was that far ahead too (then the clock did jump, or the nodes were silent that long:
-``time_jumps``, and time goes on from there; the first frame after such a silence is lost).
-Odometry is never dropped so: its first sample after an outage carries the break. A stretch
-longer than ``max_jump_ns`` without any record is skipped instead of being emitted as empty
-epochs one by one (``epochs_skipped``): a replay across a gap of hours stays cheap.
+Time jumps: a record (range frame or odometry sample) more than ``max_jump_ns`` after the
+newest time seen is held, not used: a lone one is a glitch of its clock and is dropped
+(``records_far_ahead``) when the next record comes at the old time. A record read later than
+it and within ``max_jump_ns`` of it confirms the jump (the clock did jump, or every device
+was silent that long: ``time_jumps``): the held records go in first, nothing is lost, and
+time goes on from there. Records of the same read share its stamp, so they do not confirm
+each other. A stretch longer than ``max_jump_ns`` without any record is skipped instead of
+being emitted as empty epochs one by one (``epochs_skipped``): a replay across a gap of
+hours stays cheap.
 
 Ranges are held as blocks (one per frame: one measuring node, one time, arrays of peers and
 ranges) and grouped by robot pair with array operations once per epoch.
@@ -41,7 +43,7 @@ from __future__ import annotations
 import bisect
 import itertools
 from collections import Counter
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from operator import itemgetter
 
@@ -124,7 +126,9 @@ class EpochBatcher:
         if period_ns <= 0:
             raise ValueError("period_ns must be positive")
         self.max_jump_ns = int(max_jump_ns)
-        self._ahead_ns: int | None = None  # the last record dropped as far ahead
+        # records far ahead of the newest time, held until a later one confirms the jump:
+        # (time, the call that adds the record)
+        self._held: list[tuple[int, Callable[[], list[Epoch]]]] = []
         self.node_robot = dict(node_robot)
         self._robot_names = sorted(set(self.node_robot.values()))
         rank = {robot: k for k, robot in enumerate(self._robot_names)}
@@ -159,9 +163,11 @@ class EpochBatcher:
         """Add the ranges of one frame (or any batch); return the epochs they complete."""
         if not samples:
             return []
+        samples = list(samples)
         newest = max(s.host_time_ns for s in samples)
-        if self._far_ahead(newest):
-            return []
+        return self._admit(newest, lambda: self._add_ranges(samples, newest))
+
+    def _add_ranges(self, samples: Sequence[RangeSample], newest: int) -> list[Epoch]:
         self._start_clock(min(s.host_time_ns for s in samples))
         accepted = 0
         start = 0
@@ -191,16 +197,24 @@ class EpochBatcher:
         The same as :meth:`add_ranges` of the equivalent samples; the arrays (integer ids,
         float ranges in metres) are kept, not copied, and must not change afterwards.
         """
-        if not len(peer_node_id) or self._far_ahead(host_time_ns):
+        if not len(peer_node_id):
             return []
-        self._start_clock(host_time_ns)
-        self.counters["ranges"] += self._accept(host_time_ns, local_node_id, peer_node_id, range_m)
-        return self._see(host_time_ns)
+
+        def add() -> list[Epoch]:
+            self._start_clock(host_time_ns)
+            accepted = self._accept(host_time_ns, local_node_id, peer_node_id, range_m)
+            self.counters["ranges"] += accepted
+            return self._see(host_time_ns)
+
+        return self._admit(host_time_ns, add)
 
     def add_odometry(self, robot: str, sample: OdometrySample) -> list[Epoch]:
         """Add one odometry sample of ``robot``; return the epochs this completes."""
-        track = self._odometry.get(robot)
         t = sample.host_time_ns
+        return self._admit(t, lambda: self._add_odometry(robot, sample, t))
+
+    def _add_odometry(self, robot: str, sample: OdometrySample, t: int) -> list[Epoch]:
+        track = self._odometry.get(robot)
         if track is None:
             self.counters["odometry_unknown_robot"] += 1
             return self._see(t)
@@ -227,7 +241,9 @@ class EpochBatcher:
         return self._see(now_ns)
 
     def flush(self) -> list[Epoch]:
-        """Emit every epoch that has data, e.g. at the end of a replay."""
+        """Emit every epoch that has data, e.g. at the end of a replay (records still held
+        as far ahead are dropped: nothing confirmed them)."""
+        self._drop_held()
         if self._newest_ns is None:
             return []
         return self._see(self._newest_ns + self.latency_ns + self.period_ns)
@@ -257,20 +273,29 @@ class EpochBatcher:
             self._node_last_ns[node] = t
         return len(peers)
 
-    def _far_ahead(self, t_ns: int) -> bool:
-        """Whether to drop a range frame stamped ``t_ns`` as a clock glitch (module docstring):
-        frames of one read share its stamp, so only a later read confirms a jump."""
+    def _admit(self, t_ns: int, add: Callable[[], list[Epoch]]) -> list[Epoch]:
+        """Add a record stamped ``t_ns`` (``add()``), or hold it while it is far ahead of the
+        newest time (module docstring: time jumps); return the epochs completed."""
         newest = self._newest_ns
         if newest is None or t_ns - newest <= self.max_jump_ns:
-            self._ahead_ns = None
-            return False
-        previous, self._ahead_ns = self._ahead_ns, t_ns
-        if previous is not None and previous < t_ns <= previous + self.max_jump_ns:  # a later read
-            self.counters["time_jumps"] += 1
-            self._ahead_ns = None
-            return False
-        self.counters["records_far_ahead"] += 1
-        return True
+            self._drop_held()  # a record at the old time: what was held was a glitch
+            return add()
+        held = self._held
+        if held and held[0][0] <= t_ns <= held[-1][0] + self.max_jump_ns:
+            if t_ns > held[-1][0]:  # a later read confirms the jump: the held go in first
+                self.counters["time_jumps"] += 1
+                release, self._held = held, []
+                epochs = [e for _, held_add in release for e in held_add()]
+                return epochs + add()
+        else:
+            self._drop_held()  # far from the held ones too: they were a glitch
+        self._held.append((t_ns, add))  # the same read as the held ones, or a first one
+        return []
+
+    def _drop_held(self) -> None:
+        if self._held:
+            self.counters["records_far_ahead"] += len(self._held)
+            self._held = []
 
     def _first_data_ns(self) -> int:
         """Time of the oldest record not yet in an epoch (the newest time when none is)."""

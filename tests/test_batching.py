@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -364,12 +365,31 @@ def test_a_real_clock_jump_is_followed_without_its_empty_epochs():
     _frames(b, 0, 50, out)
     _frames(b, 3_600_000, 50, out)  # an hour later, and on from there
     out += b.flush()
-    assert b.counters["records_far_ahead"] == 1  # the first record after the jump
+    assert b.counters["records_far_ahead"] == 0  # the first record after the jump is kept
     assert b.counters["time_jumps"] == 1
     assert b.counters["epochs_skipped"] == 179_950  # the hour of empty 20 ms epochs
     assert len(out) == 100
-    assert all(("a", "b") in e.ranges for e in out[51:])
+    assert all(("a", "b") in e.ranges for e in out)
     assert out[50].t_ns // MS == 3_600_020
+    assert sum(len(e.ranges[("a", "b")].range_m) for e in out) == 200  # every range
+
+
+def test_a_lone_odometry_sample_far_ahead_is_a_clock_glitch():
+    """One odometry stamp a day ahead (a clock step of the odometry's source) moves no time:
+    the ranges after it are not late, and the odometry goes on from its true samples."""
+    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=30 * MS)
+    out = []
+    for k in range(20):
+        if k == 10:
+            out += b.add_odometry("a", odo(86_400_000 * MS, (100.0, 0.0, 0.0)))  # a day ahead
+        out += b.add_odometry("a", odo(k * 20 * MS, (0.01 * k, 0.0, 0.0)))
+        _frames(b, k * 20, 1, out)
+    out += b.flush()
+    assert b.counters["records_far_ahead"] == 1 and b.counters["time_jumps"] == 0
+    assert b.counters["late_ranges"] == 0 and b.counters["epochs_skipped"] == 0
+    assert [e.t_ns // MS for e in out] == list(range(0, 420, 20))
+    moved = sum(e.odometry["a"].delta[0] for e in out if e.odometry["a"] is not None)
+    assert moved == pytest.approx(0.19)  # the glitch's 100 m never entered
 
 
 def test_the_odometry_break_after_a_long_silence_is_kept():
