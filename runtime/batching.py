@@ -9,7 +9,9 @@ Epoch k ends at ``t_k = t_0 + k * period``; it holds every range whose ``host_ti
 epoch's state is at ``t_k``, so a range and an odometry sample stamped at the same instant
 meet in the same epoch (MURP's 1 Hz windows are all stamped on whole seconds; with ranges in
 ``[t_k - period, t_k)`` their odometry would be a whole period ahead of them).
-Odometry poses are interpolated linearly (θ on the circle) between samples; where no sample at
+Odometry samples of one read share its stamp: each after the first is taken 1 ns after the one
+before, so none is lost (a reset it carries neither). Odometry poses are interpolated linearly
+(θ on the circle) between samples; where no sample at
 or after ``t_k`` exists yet the increment stops at the newest sample and the rest is carried
 into the next epoch, so increments always add up to the odometry's own motion. An epoch is
 emitted once data more than ``latency_ns`` past its end has been seen (or time advanced past it), or
@@ -99,6 +101,7 @@ class _OdometryTrack:
     covariances: list[np.ndarray | None] = field(default_factory=list)
     breaks: list[bool] = field(default_factory=list)  # break *before* sample i
     consumed_ns: int | None = None  # odometry time up to which increments were emitted
+    read_ns: int | None = None  # the stamp of the newest sample as given (before spacing)
 
 
 _TIME = itemgetter(0)
@@ -218,7 +221,10 @@ class EpochBatcher:
         if track is None:
             self.counters["odometry_unknown_robot"] += 1
             return self._see(t)
-        if track.times_ns and t <= track.times_ns[-1]:
+        stamp = t
+        if track.times_ns and t == track.read_ns:  # one read, several samples: kept in order
+            t = track.times_ns[-1] + 1
+        elif track.times_ns and t <= track.times_ns[-1]:
             self.counters["odometry_out_of_order"] += 1
             return self._see(t)
         if track.consumed_ns is not None and t <= track.consumed_ns:
@@ -233,6 +239,7 @@ class EpochBatcher:
         track.poses.append(pose)
         track.covariances.append(cov)
         track.breaks.append(bool(sample.discontinuity))
+        track.read_ns = stamp
         self.counters["odometry"] += 1
         return self._see(t)
 

@@ -420,3 +420,26 @@ def test_odometry_through_a_silence_of_the_nodes_keeps_its_epochs():
     out += b.flush()
     assert b.counters["epochs_skipped"] == 0
     assert [e.t_ns for e in out] == [20 * MS * (k + 1) for k in range(len(out))]
+
+
+def test_odometry_samples_of_one_read_are_all_kept_with_their_reset():
+    """A loaded host or a slow UART hands two 50 Hz odometry messages over in one read: both
+    carry the read's stamp. Each is kept, in order, and a reset in the second still breaks
+    the chain (it had been dropped as out of order, and one 20 ms increment spanned it)."""
+    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=30 * MS)
+    out = []
+    for k in range(0, 40, 2):
+        read_ns = (k + 1) * 20 * MS + 2 * MS
+        origin = 21 if k > 20 else 0  # the second sample of read k = 20 restarts at 0
+        first, second = (0.01 * (k - origin), 0.0, 0.0), (0.01 * (k + 1 - origin), 0.0, 0.0)
+        reset = k == 20
+        if reset:
+            second = (0.0, 0.0, 0.0)
+        out += b.add_odometry("a", odo(read_ns, first))
+        out += b.add_odometry("a", odo(read_ns, second, disc=reset))
+        _frames(b, k * 20, 2, out)
+    out += b.flush()
+    assert b.counters["odometry"] == 40 and b.counters["odometry_out_of_order"] == 0
+    increments = [e.odometry["a"] for e in out if e.odometry.get("a") is not None]
+    assert sum(inc.discontinuity for inc in increments) == 1
+    assert all(abs(inc.delta[0]) < 0.05 for inc in increments)  # none spans the reset
