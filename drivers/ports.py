@@ -96,7 +96,8 @@ class PortReader:
 
     ``on_chunk(data, host_time_ns)`` is called from the reader thread for every non-empty read
     with ``time.monotonic_ns()`` taken when the read returned. ``on_state(name, connected)`` is
-    called on every connect and disconnect. An exception raised by a callback is logged (once
+    called on every connect and every loss of the port (not when :meth:`stop` closes it).
+    An exception raised by a callback is logged (once
     per kind) and counted in ``callback_errors``; it does not end the thread.
 
     A port that opens and is lost again within ``stable_s`` without delivering a byte (a
@@ -168,6 +169,14 @@ class PortReader:
 
     def stop(self, timeout_s: float = 2.0) -> None:
         """Stop the thread and close the port; returns within about one read timeout."""
+        self.request_stop()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                log.warning("%s: reader thread did not stop within %.1f s", self.name, timeout_s)
+
+    def request_stop(self) -> None:
+        """Ask the thread to stop without waiting (several readers stop together)."""
         self._stop.set()
         with self._port_lock:
             port = self._port
@@ -177,10 +186,6 @@ class PortReader:
                 cancel()
             except Exception:  # the port may be half-closed after an unplug
                 log.debug("%s: cancel_read failed", self.name, exc_info=True)
-        if self._thread is not None:
-            self._thread.join(timeout_s)
-            if self._thread.is_alive():
-                log.warning("%s: reader thread did not stop within %.1f s", self.name, timeout_s)
 
     def write(self, data: bytes) -> None:
         """Send bytes to the device (thread-safe); :class:`PortError` when not connected."""
@@ -259,9 +264,9 @@ class PortReader:
             except Exception:
                 log.debug("%s: close failed", self.name, exc_info=True)
             self._set(connected=False)
-            self._notify_state(False)
-            if error is None:  # stop requested
+            if error is None:  # stop requested: closed, not lost (no disconnect to report)
                 break
+            self._notify_state(False)
             self._set(outages=self._stats["outages"] + 1, last_error=error)
             down_since = time.monotonic()
             worked = self._stats["bytes"] > bytes_at_open

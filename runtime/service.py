@@ -46,6 +46,10 @@ DRAIN_BUDGET_S = 0.05
 # How long after SIGTERM shutdown goes on estimating what is queued (it must end within 2 s);
 # what is left after it is recorded, not estimated.
 SHUTDOWN_BUDGET_S = 0.75
+# READY=1 waits for every port to open and the first epoch; past this, the first epoch alone
+# (a node unplugged at boot would otherwise have systemd kill and restart the service for good:
+# TimeoutStartSec=30 in the unit).
+READY_TIMEOUT_S = 10.0
 
 log = logging.getLogger("relpose.service")
 
@@ -270,8 +274,10 @@ class Service:
         device_timeout_s: float = 1.0,
         on_report: Callable[[str], None] | None = None,
         shutdown_budget_s: float = SHUTDOWN_BUDGET_S,
+        ready_timeout_s: float = READY_TIMEOUT_S,
     ) -> None:
         self.config = config
+        self.ready_timeout_s = ready_timeout_s
         self.session = Session(config, seed=seed, strict_node_ids=True)
         if outputs is None:
             built, stages = build_outputs(config)
@@ -378,10 +384,18 @@ class Service:
                             self._output_failed(out, exc)
                     log.info("outputs reopened")
                 now = time.monotonic_ns()
-                if not self._ready and self._all_open() and self.health.epochs > 0:
-                    self._ready = True
-                    self.notifier.ready(self.summary())
-                    log.info("ready: %s", self.summary())
+                if not self._ready and self.health.epochs > 0:
+                    waited_s = (now - self.health.started_ns) / 1e9
+                    missing = [name for name, r in self.readers.items() if not r.stats()["opens"]]
+                    if not missing or waited_s >= self.ready_timeout_s:
+                        self._ready = True  # a port absent at boot must not restart-loop us
+                        self.notifier.ready(self.summary())
+                        log.info("ready: %s", self.summary())
+                        if missing:
+                            log.warning(
+                                "ready after %.0f s without %s (not open yet; estimating "
+                                "with the rest)", waited_s, ", ".join(missing),
+                            )  # fmt: skip
                 interval = self.notifier.watchdog_interval_s
                 if interval and self.healthy(now) and now - last_ping >= interval * 1e9:
                     self.notifier.watchdog()
@@ -412,9 +426,10 @@ class Service:
             return
         self._record(device, t, data)
         before = self.session.devices[device].measurements
-        self._emit_stages(self.session.feed_stages(device, t, data))
-        if self.session.devices[device].measurements != before:
-            self.health.last_data_ns = t
+        previous, self.health.last_data_ns = self.health.last_data_ns, t  # the epochs this
+        self._emit_stages(self.session.feed_stages(device, t, data))  # completes count from t
+        if self.session.devices[device].measurements == before:  # no data in it after all
+            self.health.last_data_ns = previous
 
     def _emit_stages(self, batches: Iterator[list[PairEstimate]]) -> None:
         """Write each stage's estimates as the pipeline yields them (T̂ before the PF runs).
@@ -486,9 +501,6 @@ class Service:
                 out.add(self.session.devices[name].config.robot)
         return out
 
-    def _all_open(self) -> bool:
-        return all(r.stats()["opens"] > 0 for r in self.readers.values())
-
     def healthy(self, now_ns: int) -> bool:
         """All reader threads alive and an estimate from fresh data within the age limit."""
         if not all(r.alive for r in self.readers.values()):
@@ -556,6 +568,8 @@ class Service:
         stop was asked for (not at all after a failure) and then the open epochs if the queue
         was worked off in time, record what is left, and close. Whatever fails on the way,
         every output and the recording are closed."""
+        for reader in self.readers.values():  # all at once: each may take a read timeout
+            reader.request_stop()
         for reader in self.readers.values():
             reader.stop(timeout_s=0.5)
         asked_ns = self._stop_ns if self._stop_ns is not None else time.monotonic_ns()

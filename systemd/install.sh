@@ -29,6 +29,13 @@ done
 [ "$config_only" -eq 1 ] || [ "$etc" = /etc/relpose ] \
   || { echo "install.sh: --etc needs --config-only (the unit reads /etc/relpose)" >&2; exit 2; }
 
+# put SRC DST: install a config file (0644), creating folders; rerunning the install with the
+# installed file itself as --config is not an error (GNU install refuses "the same file")
+put() {
+  [ "$1" -ef "$2" ] && return 0
+  install -D -m 0644 "$1" "$2"
+}
+
 # Copy FILE and the calibration files it references into $etc (as relpose.yaml). A relative
 # reference (resolved against FILE's folder) is copied to the same relative place under $etc,
 # so the installed config reads it unchanged. An absolute reference outside $etc or one
@@ -67,12 +74,12 @@ PY
   done <<< "$refs"
   [ "$bad" -eq 0 ] || exit 1
   install -d -m 0755 "$etc"
-  install -m 0644 "$file" "$etc/relpose.yaml"
+  put "$file" "$etc/relpose.yaml"
   while IFS=$'\t' read -r id ref; do
     case "$ref" in
       ""|/*) ;;
       *)
-        install -D -m 0644 "$dir/$ref" "$etc/$ref"
+        put "$dir/$ref" "$etc/$ref"
         echo "robot $id: calibration $dir/$ref -> $etc/$ref" ;;
     esac
   done <<< "$refs"

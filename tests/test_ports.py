@@ -57,7 +57,7 @@ def test_loop_url_round_trip_through_reader() -> None:
         wait_for(lambda: sink.size() == 9)
     assert bytes(sink.data) == b"\xaa\x01payload"
     assert sink.times == sorted(sink.times)
-    assert states == [("loop", True), ("loop", False)]
+    assert states == [("loop", True)]  # stopped, not lost
     stats = reader.stats()
     assert stats["opens"] == 1 and stats["outages"] == 0 and stats["bytes"] == 9
     assert stats["last_rx_ns"] == sink.times[-1]
@@ -112,6 +112,27 @@ def test_unplug_replug_loses_no_byte_sent_while_connected(
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1 and "lost" in warnings[0].getMessage()
     assert sum("reconnected" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_state_callback_reports_losses_not_the_stop(tmp_path: Path) -> None:
+    """A clean stop closes the port without a disconnect: the service had counted and
+    recorded one ``disconnected`` event per device at every shutdown."""
+    states: list[bool] = []
+    with FakeSerialDevice(tmp_path / "uwb") as dev:
+        reader = PortReader(
+            dev.path, Collector(), name="uwb0", backoff_s=(0.02, 0.1),
+            on_state=lambda _, up: states.append(up),
+        )  # fmt: skip
+        reader.start()
+        try:
+            wait_for(lambda: states == [True])
+            dev.unplug()
+            wait_for(lambda: states == [True, False])
+            dev.replug()
+            wait_for(lambda: states == [True, False, True])
+        finally:
+            reader.stop()
+    assert states == [True, False, True]
 
 
 def test_initial_absence_logs_once_then_opens(

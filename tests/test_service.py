@@ -75,11 +75,11 @@ def drain(sock) -> list[str]:
             return out
 
 
-def start_service(config_path: Path, notify_path: str) -> subprocess.Popen:
+def start_service(config_path: Path, notify_path: str, *args: str) -> subprocess.Popen:
     env = dict(os.environ, NOTIFY_SOCKET=notify_path, WATCHDOG_USEC="600000")
     env.pop("STATE_DIRECTORY", None)
     return subprocess.Popen(
-        [sys.executable, "-m", "runtime.cli", "run", "--config", str(config_path)],
+        [sys.executable, "-m", "runtime.cli", "run", "--config", str(config_path), *args],
         cwd=REPO,
         env=env,
         stdout=subprocess.PIPE,
@@ -176,6 +176,39 @@ def test_service_end_to_end(tmp_path, notify_socket):
     )  # fmt: skip
     assert rc.returncode == 0, rc.stderr
     assert len(replay_out.read_text().splitlines()) > 300
+
+
+@pytest.mark.timeout(120)
+def test_a_node_absent_at_boot_delays_ready_only_until_the_timeout(tmp_path, notify_socket):
+    """One LinkTrack node unplugged when the robot boots: the service must report READY (and
+    keep pinging the watchdog) with the others, or systemd kills and restarts it for good."""
+    notify_path, notify = notify_socket
+    present = [n for n in NODES if n != 13]
+    devices = {f"uwb{n}": FakeSerialDevice(tmp_path / f"uwb{n}") for n in present}
+    urls = {n: str(tmp_path / f"uwb{n}") for n in NODES}  # uwb13's path never appears
+    cfg_path = tmp_path / "fleet.yaml"
+    cfg_path.write_text(fleet_yaml(urls))
+    a, b = circle_path(1000)
+    chunks = linktrack_chunks(fleet_config(), a, b, np.random.default_rng(4))
+    feeder = Feeder(devices, [c for c in chunks if c[0] != "uwb13"])
+    proc = start_service(cfg_path, notify_path, "--ready-timeout", "2")
+    messages: list[str] = []
+    try:
+        feeder.start()
+        assert wait_for(lambda: "READY=1" in (messages.extend(drain(notify)) or messages), 30)
+        assert wait_for(lambda: "WATCHDOG=1" in (messages.extend(drain(notify)) or messages), 10)
+        proc.terminate()
+        assert proc.wait(timeout=10) == 0
+    finally:
+        feeder.stop.set()
+        if proc.poll() is None:
+            proc.kill()
+        for dev in devices.values():
+            dev.close()
+    stderr = proc.stderr.read()
+    assert "without uwb13 (not open yet" in stderr, stderr
+    status = [m for m in messages if m.startswith("STATUS=")]
+    assert any("devices 7/8 open" in m for m in status), status
 
 
 def test_bad_config_names_file_line_and_key(tmp_path):

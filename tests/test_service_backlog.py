@@ -82,3 +82,23 @@ def test_a_backlogged_service_keeps_reporting_and_closes_no_epoch_ahead_of_its_q
     # direct session's, epoch for epoch.
     assert out.estimates == expected
     assert service.session.batcher.counters["late_ranges"] == 0
+
+
+def test_the_latency_of_an_epoch_counts_from_the_chunk_that_completed_it():
+    """STATUS's latency is measured from the receive stamp of the data that closed the epoch
+    (it had been measured from the chunk before, one frame interval more)."""
+    service, _, _ = _backlogged(60)
+    stamps: list[tuple[int | None, int]] = []  # (latency reference, stamp being handled)
+    handling: list[int] = []
+
+    class Probe(_Recorder):
+        def write(self, estimates) -> None:
+            stamps.append((service.health.last_data_ns, handling[-1]))
+
+    service.outputs.append(Probe())
+    while not service._queue.empty():
+        item = service._queue.get_nowait()
+        handling.append(item[1])
+        service._handle(item)
+    assert len(stamps) > 100
+    assert all(reference == stamp for reference, stamp in stamps)

@@ -27,6 +27,7 @@ def test_unit_has_required_settings():
     for line in (
         "Type=notify",
         "Restart=on-failure",
+        "RestartPreventExitStatus=2",
         "SupplementaryGroups=dialout",
         "StateDirectory=relpose",
         "ConfigurationDirectory=relpose",
@@ -120,3 +121,19 @@ def test_install_refuses_references_it_cannot_place(tmp_path: Path, where: str) 
         proc.stderr.split()
     )
     assert not (etc / "relpose.yaml").exists()
+
+
+def test_install_again_from_the_installed_config(tmp_path: Path) -> None:
+    """Rerunning the install with the installed file as --config (after editing it in place)
+    copies nothing onto itself: GNU install refuses "the same file", which had stopped the
+    script halfway."""
+    proc, etc = _install_config(tmp_path, "cal/r2.yaml")
+    assert proc.returncode == 0, proc.stderr
+    args = ["--config-only", "--config", str(etc / "relpose.yaml"), "--etc", str(etc)]
+    again = subprocess.run(
+        ["bash", str(INSTALL), *args, "--prefix", str(tmp_path / "prefix")],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert again.returncode == 0, again.stderr
+    assert (etc / "cal" / "r2.yaml").read_text() == CALIBRATION
+    assert f"calibration r2: {etc / 'cal' / 'r2.yaml'} (1 nodes)" in again.stdout

@@ -8,7 +8,7 @@ import sys
 
 from calibration.files import CalibrationError
 from runtime.config import ConfigError, load_fleet_config
-from runtime.service import Service
+from runtime.service import READY_TIMEOUT_S, Service
 from runtime.session import NodeIdMismatch
 
 log = logging.getLogger("relpose.run")
@@ -19,13 +19,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", required=True, help="fleet configuration YAML")
     p.add_argument("--seed", type=int, default=0, help="estimator random seed")
     p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
+    p.add_argument(
+        "--ready-timeout", type=float, default=READY_TIMEOUT_S, metavar="S",
+        help="report READY after S seconds even if some ports are not open yet, once an epoch "
+        f"ran (default {READY_TIMEOUT_S:g}; keep it below the unit's TimeoutStartSec)",
+    )  # fmt: skip
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
     try:
         config = load_fleet_config(args.config)
-        service = Service(config, seed=args.seed)
+        service = Service(config, seed=args.seed, ready_timeout_s=args.ready_timeout)
     except (ConfigError, CalibrationError, ValueError, OSError) as exc:
         print(f"relpose run: {exc}", file=sys.stderr)
         return 2

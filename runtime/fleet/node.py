@@ -382,6 +382,8 @@ class FleetNode:
             os.replace(tmp, self.options.status_path)
 
     def _shutdown(self) -> None:
+        for reader in self.readers.values():  # all at once: each may take a read timeout
+            reader.request_stop()
         for reader in self.readers.values():
             reader.stop(timeout_s=0.5)
         self._drain(timeout_s=0.0, budget_s=math.inf)  # everything still queued
