@@ -121,6 +121,7 @@ sed "s#/opt/relpose#$prefix#g" "$src/systemd/relpose.service" > "$unit"
   || install -m 0644 "$src/systemd/70-relpose.rules" /etc/udev/rules.d/70-relpose.rules
 systemd-analyze verify "$unit"
 udevadm control --reload-rules 2>/dev/null || true
+udevadm trigger --subsystem-match=tty 2>/dev/null || true  # the symlinks without a replug
 systemctl daemon-reload
 systemctl enable relpose.service
 if [ "$start" -eq 1 ]; then
