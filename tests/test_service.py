@@ -75,6 +75,15 @@ def drain(sock) -> list[str]:
             return out
 
 
+def stop_everything(feeder: Feeder, proc: subprocess.Popen, devices: dict) -> None:
+    """A test's clean-up: the feeder, a service still running, the fake devices."""
+    feeder.stop.set()
+    if proc.poll() is None:
+        proc.kill()
+    for dev in devices.values():
+        dev.close()
+
+
 def start_service(config_path: Path, notify_path: str, *args: str) -> subprocess.Popen:
     env = dict(os.environ, NOTIFY_SOCKET=notify_path, WATCHDOG_USEC="600000")
     env.pop("STATE_DIRECTORY", None)
@@ -144,11 +153,7 @@ def test_service_end_to_end(tmp_path, notify_socket):
         code = proc.wait(timeout=10)
         stop_s = time.monotonic() - t0
     finally:
-        feeder.stop.set()
-        if proc.poll() is None:
-            proc.kill()
-        for dev in devices.values():
-            dev.close()
+        stop_everything(feeder, proc, devices)
     stderr = proc.stderr.read()
     assert code == 0, stderr
     assert stop_s < 2.0
@@ -200,11 +205,7 @@ def test_a_node_absent_at_boot_delays_ready_only_until_the_timeout(tmp_path, not
         proc.terminate()
         assert proc.wait(timeout=10) == 0
     finally:
-        feeder.stop.set()
-        if proc.poll() is None:
-            proc.kill()
-        for dev in devices.values():
-            dev.close()
+        stop_everything(feeder, proc, devices)
     stderr = proc.stderr.read()
     assert "without uwb13 (not open yet" in stderr, stderr
     status = [m for m in messages if m.startswith("STATUS=")]
@@ -247,11 +248,7 @@ def test_kill_9_during_recording_leaves_a_replayable_file(tmp_path, notify_socke
         proc.terminate()
         assert proc.wait(timeout=10) == 0
     finally:
-        feeder.stop.set()
-        for dev in devices.values():
-            dev.close()
-        if proc.poll() is None:
-            proc.kill()
+        stop_everything(feeder, proc, devices)
     # the restarted run records next to the killed one, which it must not overwrite
     assert sorted(p.name for p in rec.parent.iterdir()) == ["raw.1.mcap", "raw.mcap"]
     out = tmp_path / "replay.csv"
