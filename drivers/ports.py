@@ -131,6 +131,9 @@ class PortReader:
             raise ValueError(f"backoff_s must be 0 < first <= cap, got {backoff_s}")
         self.url = url
         self.name = name or url
+        # A read stamped but not yet delivered: set before its stamp is taken, cleared once
+        # on_chunk returned, so a consumer closing epochs on its clock can stay behind it.
+        self.in_flight_ns: int | None = None
         self._on_chunk = on_chunk
         self._on_state = on_state
         self._baudrate = baudrate
@@ -304,6 +307,7 @@ class PortReader:
                 return f"{type(exc).__name__}: {exc}"
             if not data:
                 continue
+            self.in_flight_ns = time.monotonic_ns()  # no later than the stamp below
             now_ns = time.monotonic_ns()
             with self._stats_lock:
                 self._stats["bytes"] += len(data)
@@ -313,6 +317,8 @@ class PortReader:
                 self._on_chunk(data, now_ns)
             except Exception as exc:
                 self._callback_failed("on_chunk", exc)
+            finally:
+                self.in_flight_ns = None
             if probe is None:
                 continue
             frames = probe()

@@ -369,7 +369,7 @@ class Service:
                 if deadline is not None and now >= deadline:
                     break
                 if self._drain(timeout_s=0.005):  # never close an epoch ahead of queued data
-                    self._emit_stages(self.session.advance_to_stages(time.monotonic_ns()))
+                    self._advance_on_clock()
                 if self.recording is not None:  # the last input before a silence, too
                     try:
                         self.recording.flush_if_due()
@@ -413,6 +413,17 @@ class Service:
             self.notifier.stopping()
             self._shutdown(estimate=code == 0 and not failure)
         return code
+
+    def _advance_on_clock(self) -> None:
+        """Close the epochs whose latency bound has passed on the clock, but none ahead of a
+        read a reader has stamped and not yet queued (a reader held up between the two, on a
+        loaded host, would otherwise find its epoch closed: live data lost that a replay of
+        the same recording keeps). Called with the queue found empty."""
+        now = time.monotonic_ns()
+        pending = [t for r in self.readers.values() if (t := r.in_flight_ns) is not None]
+        if not self._queue.empty():  # queued meanwhile: handled first, by the next drain
+            return
+        self._emit_stages(self.session.advance_to_stages(min([now, *pending])))
 
     def _drain(self, timeout_s: float, budget_s: float = DRAIN_BUDGET_S) -> bool:
         """:func:`drain_queue` of the readers' chunks and disconnect markers."""

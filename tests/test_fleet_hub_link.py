@@ -95,8 +95,13 @@ def test_hub_rejects_foreign_devices_and_bad_payloads_and_marks_silent_robots():
 def test_link_delivers_signed_messages_and_flags_a_skewed_clock():
     p_hub, p_fast, p_ok = free_ports(3)
     hub = FleetLink("t", "hub", KEY, listen=[f"tcp/127.0.0.1:{p_hub}"], clock_limit_s=0.05)
-    got = []
-    hub.subscribe("relpose/t/*/ranges", lambda k, o, r: got.append((k, o.publisher, o.payload)))
+    got, in_flight = [], []
+
+    def handler(k, o, received_ns):
+        got.append((k, o.publisher, o.payload))
+        in_flight.append((hub.in_flight_ns(), received_ns))  # this message's, or older
+
+    hub.subscribe("relpose/t/*/ranges", handler)
     fast = FleetLink(
         "t", "fast", KEY, listen=[f"tcp/127.0.0.1:{p_fast}"],
         connect=[f"tcp/127.0.0.1:{p_hub}"], clock_ns=lambda: time.time_ns() + 200_000_000,
@@ -118,9 +123,13 @@ def test_link_delivers_signed_messages_and_flags_a_skewed_clock():
         while len(got) < 40 and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.2)
+        idle = hub.in_flight_ns()
     finally:
         for link in (fast, ok, hub):
             link.close()
+    # a message being handled is in flight, stamped no later than its receive time
+    assert in_flight and all(t is not None and t <= r for t, r in in_flight)
+    assert idle is None
     assert sorted({(k, p) for k, p, _ in got}) == [
         ("relpose/t/fast/ranges", "fast"), ("relpose/t/ok/ranges", "ok"),
     ]  # fmt: skip

@@ -102,3 +102,27 @@ def test_the_latency_of_an_epoch_counts_from_the_chunk_that_completed_it():
         service._handle(item)
     assert len(stamps) > 100
     assert all(reference == stamp for reference, stamp in stamps)
+
+
+def test_the_clock_closes_no_epoch_ahead_of_a_read_still_in_flight():
+    """A reader stamps a read, then is held up (a loaded host) before queueing it; the main
+    loop, finding the queue empty, must not close that read's epoch on its clock: the live
+    run would lose data that a replay of the same recording keeps."""
+    service, out, expected = _backlogged(100)
+    items = []
+    while not service._queue.empty():
+        items.append(service._queue.get_nowait())
+    held = items[-8:]  # the last epoch's frames: stamped, not yet queued
+    for item in items[:-8]:
+        service._handle(item)
+    device, stamp = held[0][0], held[0][1]
+    service.readers[device].in_flight_ns = stamp
+    time.sleep(0.1)  # the clock is now well past that epoch's latency bound
+    service._advance_on_clock()
+    assert max(e.t_ns for e in out.estimates) < stamp  # the held read's epoch is still open
+    service.readers[device].in_flight_ns = None
+    for item in held:
+        service._handle(item)
+    service._emit_stages(service.session.flush_stages())
+    assert service.session.batcher.counters["late_ranges"] == 0
+    assert out.estimates == expected

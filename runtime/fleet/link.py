@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import logging
 import re
+import threading
 import time
 from collections.abc import Callable, Sequence
 
@@ -97,6 +98,7 @@ class FleetLink:
         self.session = zenoh.open(zenoh_config(listen, connect))
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: list[zenoh.Subscriber] = []
+        self._in_flight: dict[int, int] = {}  # callback thread -> receive stamp (clock_ns)
         self.published = 0
         self.publish_errors = 0
 
@@ -116,21 +118,30 @@ class FleetLink:
         """Call ``handler`` for every accepted message on keys matching ``pattern``."""
 
         def on_sample(sample: zenoh.Sample) -> None:
-            received = self.clock_ns()
-            key_expr = str(sample.key_expr)
-            opened = self.verifier.open(key_expr, sample.payload.to_bytes())
-            if opened is None:
-                return
-            self.clock.observe(opened.publisher, opened.timestamp_ns, received)
+            thread = threading.get_ident()
+            self._in_flight[thread] = self.clock_ns()  # no later than the stamp below
             try:
+                received = self.clock_ns()
+                key_expr = str(sample.key_expr)
+                opened = self.verifier.open(key_expr, sample.payload.to_bytes())
+                if opened is None:
+                    return
+                self.clock.observe(opened.publisher, opened.timestamp_ns, received)
                 handler(key_expr, opened, received)
             except Exception:  # a bad message must not kill Zenoh's callback thread
-                log.exception("handler for %s failed", key_expr)
+                log.exception("handler for %s failed", sample.key_expr)
+            finally:
+                del self._in_flight[thread]
 
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
         self._subscribers.append(
             self.session.declare_subscriber(pattern, on_sample, allowed_origin=origin)
         )
+
+    def in_flight_ns(self) -> int | None:
+        """The oldest receive stamp (``clock_ns``) of a message still on its way to its
+        handler (Zenoh calls back from several threads), or None."""
+        return min(list(self._in_flight.values()), default=None)
 
     def peers(self) -> int:
         """Zenoh peers currently connected."""

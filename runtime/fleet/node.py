@@ -181,7 +181,7 @@ class FleetNode:
                     break
                 self._caught_up = caught_up = self._drain(timeout_s=0.005)
                 if self.hub is not None and caught_up:  # not past data still queued
-                    self._emit(self.hub.advance(time.time_ns()))
+                    self._advance_on_clock()
                 if self._reopen.is_set():
                     self._reopen.clear()
                     for out in self.outputs:
@@ -202,6 +202,21 @@ class FleetNode:
             self.notifier.stopping()
             self._shutdown()
         return code
+
+    def _advance_on_clock(self) -> None:
+        """Let the hub close the epochs whose latency bound has passed, but none ahead of a
+        local read or a message stamped and not yet queued (as the service does:
+        :meth:`runtime.service.Service._advance_on_clock`). Called with the queue empty."""
+        assert self.hub is not None
+        now = time.time_ns()
+        pending = [t + self._real_minus_mono_ns for r in self.readers.values()
+                   if (t := r.in_flight_ns) is not None]  # fmt: skip
+        remote = self.link.in_flight_ns()
+        if remote is not None:
+            pending.append(remote)
+        if not self._queue.empty():  # queued meanwhile: handled first, by the next drain
+            return
+        self._emit(self.hub.advance(min([now, *pending])))
 
     def _drain(self, timeout_s: float, budget_s: float = DRAIN_BUDGET_S) -> bool:
         """:func:`runtime.service.drain_queue` of the local chunks and remote messages."""
