@@ -24,6 +24,11 @@ while [ $# -gt 0 ]; do
     *) echo "install.sh: unknown option $1" >&2; exit 2 ;;
   esac
 done
+case "$prefix" in  # it goes into the unit's ExecStart= (and a sed expression) as it is
+  /*[[:space:]\#\&\\]*|/*\"*|/*\'*) ;&
+  [!/]*) echo "install.sh: --prefix $prefix: an absolute path without spaces, quotes or #&\\" >&2
+         exit 2 ;;
+esac
 [ "$config_only" -eq 1 ] || [ "$(id -u)" -eq 0 ] \
   || { echo "install.sh: run as root (sudo)" >&2; exit 1; }
 [ "$config_only" -eq 1 ] || [ "$etc" = /etc/relpose ] \

@@ -137,3 +137,15 @@ def test_install_again_from_the_installed_config(tmp_path: Path) -> None:
     assert again.returncode == 0, again.stderr
     assert (etc / "cal" / "r2.yaml").read_text() == CALIBRATION
     assert f"calibration r2: {etc / 'cal' / 'r2.yaml'} (1 nodes)" in again.stdout
+
+
+@pytest.mark.parametrize("prefix", ["relative/dir", "/opt/with space", "/opt/a#b", "/opt/a&b"])
+def test_install_refuses_a_prefix_the_unit_cannot_hold(tmp_path: Path, prefix: str) -> None:
+    """The prefix goes into ExecStart= and a sed expression as it is."""
+    proc = subprocess.run(
+        ["bash", str(INSTALL), "--config-only", "--config", str(tmp_path / "f.yaml"),
+         "--etc", str(tmp_path / "etc"), "--prefix", prefix],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 2
+    assert f"--prefix {prefix}: an absolute path without spaces" in proc.stderr
