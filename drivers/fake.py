@@ -37,6 +37,7 @@ class FakeSerialDevice:
         self._slave: int | None = None
         self.slave_path = ""
         self.plugged = False
+        self.dropped_chunks = 0  # chunks play() lost to a host that stopped reading
         self._plug()
 
     @property
@@ -104,14 +105,17 @@ class FakeSerialDevice:
         *,
         drop_while_unplugged: bool = False,
         start_s: float | None = None,
+        stall_s: float = 0.5,
     ) -> int:
         """Write ``(time_ns, data)`` chunks with their original spacing divided by ``speed``
         (``math.inf``: as fast as the host drains the pty); returns the bytes written.
 
         The first chunk is due at ``start_s`` (``time.monotonic()`` seconds; default now):
         devices given one start keep their relative timing however late their threads run.
-        With ``drop_while_unplugged`` the chunks due while the device is unplugged are lost,
-        as a real device's output is, and playback goes on after :meth:`replug`."""
+        With ``drop_while_unplugged`` the device behaves as real hardware, which does not wait
+        for the host: the chunks due while it is unplugged are lost and playback goes on after
+        :meth:`replug`, and a chunk the host leaves undrained for ``stall_s`` (a full pty
+        buffer: nobody reading, e.g. a killed service) is lost too (``dropped_chunks``)."""
         if not speed > 0:
             raise ValueError(f"speed must be > 0, got {speed}")
         if start_s is None:
@@ -129,7 +133,12 @@ class FakeSerialDevice:
             if drop_while_unplugged and not self.plugged:
                 continue
             try:
-                self.write(data)
+                self.write(data, timeout_s=stall_s if drop_while_unplugged else 5.0)
+            except TimeoutError:
+                if not drop_while_unplugged:
+                    raise
+                self.dropped_chunks += 1
+                continue
             except OSError:
                 if drop_while_unplugged and not self.plugged:
                     continue

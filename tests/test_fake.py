@@ -119,3 +119,20 @@ def test_write_times_out_when_host_does_not_read() -> None:
                 dev.write(b"\x00" * 4_000_000, timeout_s=0.2)
         finally:
             port.close()
+
+
+def test_live_playback_goes_on_when_the_host_stops_reading() -> None:
+    """Real hardware does not wait for the host: with nobody reading (a killed service), a
+    full pty buffer loses chunks instead of stopping the device, and a host that opens the
+    port again gets the chunks played from then on."""
+    chunks = [(i * 1_000_000, bytes([i % 256]) * 4096) for i in range(40)]  # 160 KiB in 40 ms
+    with FakeSerialDevice() as dev:
+        sent = dev.play(chunks, drop_while_unplugged=True, stall_s=0.05)
+        assert dev.dropped_chunks > 0 and sent == (40 - dev.dropped_chunks) * 4096
+        port = serial.Serial(dev.path, timeout=0.1)
+        try:
+            port.reset_input_buffer()
+            assert dev.play([(0, b"after")], drop_while_unplugged=True) == 5
+            assert read_exactly(port, 5) == b"after"
+        finally:
+            port.close()
