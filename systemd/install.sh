@@ -24,11 +24,11 @@ while [ $# -gt 0 ]; do
     *) echo "install.sh: unknown option $1" >&2; exit 2 ;;
   esac
 done
-case "$prefix" in  # it goes into the unit's ExecStart= (and a sed expression) as it is
-  /*[[:space:]\#\&\\]*|/*\"*|/*\'*) ;&
-  [!/]*) echo "install.sh: --prefix $prefix: an absolute path without spaces, quotes or #&\\" >&2
-         exit 2 ;;
-esac
+# the prefix goes into the unit's ExecStart= (systemd expands % and $) and a sed expression
+[[ $prefix =~ ^/[A-Za-z0-9._/+-]+$ ]] || {
+  echo "install.sh: --prefix '$prefix': an absolute path of letters, digits and ._/+- only" >&2
+  exit 2
+}
 [ "$config_only" -eq 1 ] || [ "$(id -u)" -eq 0 ] \
   || { echo "install.sh: run as root (sudo)" >&2; exit 1; }
 [ "$config_only" -eq 1 ] || [ "$etc" = /etc/relpose ] \
@@ -122,8 +122,12 @@ fi
 echo "== unit and udev rules"
 unit=/etc/systemd/system/relpose.service
 sed "s#/opt/relpose#$prefix#g" "$src/systemd/relpose.service" > "$unit"
-[ -e /etc/udev/rules.d/70-relpose.rules ] \
-  || install -m 0644 "$src/systemd/70-relpose.rules" /etc/udev/rules.d/70-relpose.rules
+rules=/etc/udev/rules.d/70-relpose.rules
+[ -e "$rules" ] || install -m 0644 "$src/systemd/70-relpose.rules" "$rules"
+if grep -q '^SUBSYSTEM=="tty", KERNELS=="1-1.3"' "$rules"; then
+  echo "install.sh: warning: $rules still has the example rule for USB port 1-1.3 live" \
+    "(an earlier template): edit or comment it out" >&2
+fi
 systemd-analyze verify "$unit"
 udevadm control --reload-rules 2>/dev/null || true
 udevadm trigger --subsystem-match=tty 2>/dev/null || true  # the symlinks without a replug

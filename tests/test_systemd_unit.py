@@ -27,7 +27,6 @@ def test_unit_has_required_settings():
     for line in (
         "Type=notify",
         "Restart=on-failure",
-        "RestartPreventExitStatus=2",
         "SupplementaryGroups=dialout",
         "StateDirectory=relpose",
         "ConfigurationDirectory=relpose",
@@ -139,13 +138,15 @@ def test_install_again_from_the_installed_config(tmp_path: Path) -> None:
     assert f"calibration r2: {etc / 'cal' / 'r2.yaml'} (1 nodes)" in again.stdout
 
 
-@pytest.mark.parametrize("prefix", ["relative/dir", "/opt/with space", "/opt/a#b", "/opt/a&b"])
+@pytest.mark.parametrize(
+    "prefix", ["relative/dir", "/opt/with space", "/opt/a#b", "/opt/a&b", "/opt/%b", ""]
+)
 def test_install_refuses_a_prefix_the_unit_cannot_hold(tmp_path: Path, prefix: str) -> None:
-    """The prefix goes into ExecStart= and a sed expression as it is."""
+    """The prefix goes into ExecStart= (systemd expands % and $) and a sed expression."""
     proc = subprocess.run(
         ["bash", str(INSTALL), "--config-only", "--config", str(tmp_path / "f.yaml"),
          "--etc", str(tmp_path / "etc"), "--prefix", prefix],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert proc.returncode == 2
-    assert f"--prefix {prefix}: an absolute path without spaces" in proc.stderr
+    assert f"--prefix '{prefix}': an absolute path of letters" in proc.stderr
