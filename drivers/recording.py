@@ -86,7 +86,8 @@ _COMPRESSION = {
     "none": CompressionType.NONE,
 }
 _RESERVED_METADATA = ("format", "format_version", "part")
-_OPCODES = frozenset(int(op) for op in Opcode)  # the MCAP record kinds
+# the MCAP record kinds; 0x80-0xFF are private records, which readers skip by their length
+_OPCODES = frozenset(int(op) for op in Opcode) | frozenset(range(0x80, 0x100))
 _CHUNK_OPCODE = bytes([Opcode.CHUNK])
 _MAX_CHUNK_BYTES = 1 << 30  # an uncompressed size above this is taken as a corrupt header
 _DEVICE_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
@@ -168,14 +169,16 @@ def recording_files(path: str | os.PathLike[str]) -> list[Path]:
 
 
 def unused_path(path: str | os.PathLike[str]) -> Path:
-    """``path`` if neither it nor a rotated part of it exists, else the first free
-    ``<stem>.1<suffix>``, ``<stem>.2<suffix>``, ...: a new run that keeps the earlier ones."""
+    """``path`` if neither it nor a rotated part of it exists, else ``<stem>.<n><suffix>``
+    with n one above the highest taken (file or parts): a new run that keeps the earlier
+    ones, found with one listing of the folder however many there are."""
     p = Path(path)
-    candidate, n = p, 0
-    while candidate.exists() or _parts(candidate):
-        n += 1
-        candidate = p.with_name(f"{p.stem}.{n}{p.suffix}")
-    return candidate
+    if not p.exists() and not _parts(p):
+        return p
+    suffix = re.escape(p.suffix or ".mcap")
+    pattern = re.compile(re.escape(p.stem) + r"\.(\d+)(?:-\d{4,})?" + suffix + "$")
+    taken = [int(m.group(1)) for q in p.parent.iterdir() if (m := pattern.match(q.name))]
+    return p.with_name(f"{p.stem}.{max(taken, default=0) + 1}{p.suffix}")
 
 
 class RecordingWriter:

@@ -129,9 +129,10 @@ class EpochBatcher:
         if period_ns <= 0:
             raise ValueError("period_ns must be positive")
         self.max_jump_ns = int(max_jump_ns)
-        # records far ahead of the newest time, held until a later one confirms the jump:
-        # (time, the call that adds the record)
-        self._held: list[tuple[int, Callable[[], list[Epoch]]]] = []
+        # records far ahead of the newest time (all of one read, stamped _held_ns), held until
+        # a later one confirms the jump: the calls that add them
+        self._held: list[Callable[[], list[Epoch]]] = []
+        self._held_ns = 0
         self.node_robot = dict(node_robot)
         self._robot_names = sorted(set(self.node_robot.values()))
         rank = {robot: k for k, robot in enumerate(self._robot_names)}
@@ -287,16 +288,14 @@ class EpochBatcher:
         if newest is None or t_ns - newest <= self.max_jump_ns:
             self._drop_held()  # a record at the old time: what was held was a glitch
             return add()
-        held = self._held
-        if held and held[0][0] <= t_ns <= held[-1][0] + self.max_jump_ns:
-            if t_ns > held[-1][0]:  # a later read confirms the jump: the held go in first
-                self.counters["time_jumps"] += 1
-                release, self._held = held, []
-                epochs = [e for _, held_add in release for e in held_add()]
-                return epochs + add()
-        else:
-            self._drop_held()  # far from the held ones too: they were a glitch
-        self._held.append((t_ns, add))  # the same read as the held ones, or a first one
+        if self._held and self._held_ns < t_ns <= self._held_ns + self.max_jump_ns:
+            self.counters["time_jumps"] += 1  # a later read confirms: the held go in first
+            release, self._held = self._held, []
+            return [e for held_add in release for e in held_add()] + add()
+        if not (self._held and t_ns == self._held_ns):  # not the held ones' read: a glitch
+            self._drop_held()
+            self._held_ns = t_ns
+        self._held.append(add)
         return []
 
     def _drop_held(self) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import time
 
 import numpy as np
 import pytest
@@ -167,6 +168,18 @@ def test_a_restarted_receiver_does_not_accept_what_it_accepted_before():
     in_transit = Signer(KEY, "r1", clock_ns=lambda: clock.t_ns - 200_000_000).seal(KE, b"b")
     assert restarted.open(KE, in_transit) is not None  # sealed 0.2 s before: the slack
     assert restarted.open(KE, signer.seal(KE, b"c")) is not None
+
+
+def test_a_wall_clock_step_back_after_start_stalls_nothing_for_long():
+    """The start check lasts one window (on the monotonic clock): after an NTP step back, the
+    fleet's messages, sealed on the stepped clock, are accepted again once it is over."""
+    clock = FakeClock()
+    v = Verifier(KEY, window_ns=1_000_000_000, start_slack_ns=100_000_000, clock_ns=clock)
+    signer = Signer(KEY, "r1", clock_ns=clock)
+    clock.t_ns -= 60_000_000_000  # every clock steps back a minute
+    assert v.open(KE, signer.seal(KE, b"a")) is None  # within the start check: before start
+    time.sleep(1.2)  # the start check (window + slack) is over
+    assert v.open(KE, signer.seal(KE, b"b")) is not None
 
 
 @settings(max_examples=200, deadline=None)

@@ -319,6 +319,10 @@ def test_a_restarted_run_keeps_the_earlier_recording(tmp_path: Path, rotate: int
     third, _ = _write_run(path, 3, 10, rotate_bytes=rotate, keep_existing=True)
     assert first.path == path
     assert second.path == tmp_path / "run.1.mcap" and third.path == tmp_path / "run.2.mcap"
+    for f in third.files:  # n follows the highest taken (file or parts), not a gap
+        f.rename(f.with_name(f.name.replace("run.2", "run.7")))
+    fourth, _ = _write_run(path, 4, 10, rotate_bytes=rotate, keep_existing=True)
+    assert fourth.path == tmp_path / "run.8.mcap"
     assert list(RecordingReader(path).chunks()) == sent_a
     assert list(RecordingReader(second.path).chunks()) == sent_b
 
@@ -600,12 +604,12 @@ def test_a_quiet_writer_flushes_when_due(tmp_path: Path) -> None:
     """The last record before silence (a device's disconnect event) reaches the file once the
     flush interval has passed, without waiting for another message."""
     path = tmp_path / "quiet.mcap"
-    w = RecordingWriter(path, flush_interval_s=0.05)
+    w = RecordingWriter(path, flush_interval_s=0.5)
     w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/uwb0")
     w.write_chunk("uwb0", 1, b"frame")
     w.write_json("/events/uwb0", 2, {"event": "disconnected"})  # then the device is silent
     assert list(RecordingReader([path]).json_messages("/events/")) == []  # in the open chunk
-    time.sleep(0.06)
+    time.sleep(0.6)
     w.flush_if_due()
     crashed = tmp_path / "crashed.mcap"
     crashed.write_bytes(path.read_bytes())  # the file as kill -9 would leave it

@@ -187,7 +187,8 @@ _METHOD_FLAGS = {
 def _unused_flag(args: argparse.Namespace) -> str | None:
     """Why a given ``solve`` flag would be ignored (None when every flag is used)."""
     for flag, (dest, methods) in _METHOD_FLAGS.items():
-        if getattr(args, dest) not in (None, False) and args.method not in methods:
+        value = getattr(args, dest)
+        if value is not None and value is not False and args.method not in methods:
             used = " or ".join(f"--method {m}" for m in methods)
             return f"{flag} applies only to {used} (got --method {args.method})"
     pair = args.per_pair_affine or args.per_pair_offset

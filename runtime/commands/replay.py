@@ -64,8 +64,8 @@ def out_file_error(path: str | Path) -> str | None:
 
 def _same_file(a: Path, b: Path) -> bool:
     try:
-        return a.exists() and b.exists() and os.path.samefile(a, b)
-    except OSError:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist
         return False
 
 

@@ -151,6 +151,9 @@ class Verifier:
         self.window_ns = int(window_ns)
         self.clock_ns = clock_ns
         self._oldest_ns = clock_ns() - int(start_slack_ns)  # clock offsets and transit
+        # past one window after start the window check alone refuses what was sealed before
+        # it; until then (on the monotonic clock: a wall-clock step must not prolong it)
+        self._start_check_until = time.monotonic_ns() + self.window_ns + int(start_slack_ns)
         self.counters: Counter[str] = Counter({r: 0 for r in ("accepted", *REJECT_REASONS)})
         self._last: dict[tuple[str, int], tuple[int, int]] = {}  # -> (sequence, heard_ns)
         self._lock = threading.Lock()
@@ -165,7 +168,9 @@ class Verifier:
         if not hmac.compare_digest(tag, _mac(self.key, key_expr, header, payload)):
             return self._reject("bad_mac")
         now = self.clock_ns()
-        if abs(now - ts) > self.window_ns or ts < self._oldest_ns:
+        if abs(now - ts) > self.window_ns or (
+            ts < self._oldest_ns and time.monotonic_ns() < self._start_check_until
+        ):
             return self._reject("stale")
         with self._lock:
             last = self._last.get((publisher, session))
