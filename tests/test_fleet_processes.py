@@ -133,13 +133,19 @@ class Member:
 
 
 def make_members(
-    session: Session, device_dir: Path, tmp: Path, roles: dict[str, str]
+    session: Session,
+    device_dir: Path,
+    tmp: Path,
+    roles: dict[str, str],
+    estimator: dict | None = None,
 ) -> list[Member]:
-    """One member per robot, each with its own config (outputs) and a port on 127.0.0.1."""
+    """One member per robot, each with its own config (outputs, ``estimator`` options on top
+    of the session's) and a port on 127.0.0.1."""
     ports = free_ports(len(roles))
     members = []
     for (robot, role), port in zip(roles.items(), ports, strict=True):
         data = member_config(session, device_dir)
+        data["estimator"].update(estimator or {})
         jsonl = tmp / f"{robot}.jsonl"
         data["outputs"] = {"jsonl": str(jsonl)}
         cfg = tmp / f"{robot}.yaml"
@@ -263,8 +269,12 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
     # out of a 45 s session); the playback stops when they are done.
     session = make_session(150.0, 5, device_dir)
     key = write_key(tmp_path / "fleet.key")
+    roles = {"robot1": "both", "robot2": "robot", "robot3": "robot"}
+    # 25 Hz epochs and a short window: a third of the hub's work, so that a starved host (one
+    # core under a CPU hog: the hub had fallen 22 s behind) keeps up; this test checks the
+    # link's and the hub's behaviour, not the estimates
     members = make_members(
-        session, device_dir, tmp_path, {"robot1": "both", "robot2": "robot", "robot3": "robot"}
+        session, device_dir, tmp_path, roles, {"epoch_period_s": 0.04, "window": 10}
     )
     hub, r2, r3 = members
     ranges_key = measurement_key(FLEET, "robot2", "ranges")
