@@ -67,7 +67,9 @@ class LiveSimulation:
         self._stop = threading.Event()
         self.errors: dict[str, BaseException] = {}
         self.bytes_written: dict[str, int] = {}
-        self.start_real_ns: int | None = None  # when playback begins (set by start())
+        # when playback begins, CLOCK_MONOTONIC and CLOCK_REALTIME (set by start())
+        self.start_mono_ns: int | None = None
+        self.start_real_ns: int | None = None
 
     @property
     def paths(self) -> dict[str, str]:
@@ -97,8 +99,10 @@ class LiveSimulation:
 
     def start(self, lead_s: float = 0.1) -> None:
         """Start playing every device: the first chunk is due ``lead_s`` from now, at
-        :attr:`start_real_ns` (CLOCK_REALTIME), the same instant for every device."""
+        :attr:`start_mono_ns` (:attr:`start_real_ns` on CLOCK_REALTIME), the same instant for
+        every device: map live times back to the recording's with it."""
         start_mono_ns = time.monotonic_ns() + int(lead_s * 1e9)
+        self.start_mono_ns = start_mono_ns
         self.start_real_ns = start_mono_ns + time.time_ns() - time.monotonic_ns()
         for name in self._chunks:
             t = threading.Thread(

@@ -14,7 +14,6 @@ import json
 import sys
 import tempfile
 import threading
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -101,13 +100,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"{len(live.devices)} fake devices on ptys in {dev_dir}; starting the service")
         service = Service(config, seed=args.seed, on_report=lambda line: print(line, flush=True))
         t_first = min(d.chunks[0][0] for d in sim.devices.values() if d.chunks)
-        started: list[int] = []
-
-        def begin() -> None:  # once the service has had a second to open its ports
-            started.append(time.monotonic_ns())
-            live.start()
-
-        timer = threading.Timer(1.0, begin)
+        timer = threading.Timer(1.0, live.start)  # the service has a second to open its ports
         timer.start()
         try:
             code = service.run(duration_s=args.seconds + 1.5)
@@ -117,7 +110,8 @@ def main(args: argparse.Namespace) -> int:
     if code != 0:
         return code
     # Live estimates carry host monotonic times; map them back to the simulator's time base.
-    rows = _load_jsonl(jsonl, t_first - started[0])
+    assert live.start_mono_ns is not None
+    rows = _load_jsonl(jsonl, t_first - live.start_mono_ns)
     truth = _truth(sim)
     stats = evaluate(rows, truth)
     table = format_table(stats)
