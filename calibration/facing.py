@@ -191,7 +191,7 @@ def solve_static_with_facing(
     0.1 mm. Returns the last solve and the number of solves."""
     kw = {"loss": loss, "f_scale_m": f_scale_m, "max_std_m": max_std_m}
     nodes = list(problem.nodes)
-    obs = obs.select(np.isin(obs.local_node, nodes) & np.isin(obs.peer_node, nodes))
+    obs = obs.between(nodes)
 
     def resolve(
         pos: Mapping[int, Sequence[float]], start: Mapping[int, Sequence[float]]
@@ -261,7 +261,7 @@ def solve_static_with_free_facing(
     """
     kw = {"loss": loss, "f_scale_m": f_scale_m, "max_std_m": max_std_m}
     nodes = list(problem.nodes)
-    obs = obs.select(np.isin(obs.local_node, nodes) & np.isin(obs.peer_node, nodes))
+    obs = obs.between(nodes)
     keys = [
         pair_key(robot_of_node[int(k)], robot_of_node[int(m)])
         for k, m in zip(obs.local_node, obs.peer_node, strict=True)

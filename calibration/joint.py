@@ -55,7 +55,7 @@ def affine_residual_fit(
         n: (x, y, float(problem.z_offset_m.get(n, 0.0)))
         for n, (x, y) in result.offsets_xy_m.items()
     }
-    obs = obs.select(np.isin(obs.local_node, list(pos)) & np.isin(obs.peer_node, list(pos)))
+    obs = obs.between(pos)
     local = [robot_of_node[int(n)] for n in obs.local_node]
     peer = [robot_of_node[int(n)] for n in obs.peer_node]
     cross = np.array([a != b for a, b in zip(local, peer, strict=True)], dtype=bool)

@@ -70,6 +70,11 @@ class RangeObservations:
         """Number of ranges."""
         return int(np.asarray(self.range_m).shape[0])
 
+    def between(self, nodes: ArrayLike) -> RangeObservations:
+        """The rows whose both nodes are among ``nodes``."""
+        ids = list(nodes)
+        return self.select(np.isin(self.local_node, ids) & np.isin(self.peer_node, ids))
+
     def select(self, mask: ArrayLike) -> RangeObservations:
         """The rows where ``mask`` is true."""
         k = np.asarray(mask, dtype=bool)
@@ -314,7 +319,7 @@ def solve_static_session(
     ``max_std_m`` (ill-conditioned geometry; ``None`` disables that check).
     """
     nodes = list(problem.nodes)
-    keep = np.isin(obs.local_node, nodes) & np.isin(obs.peer_node, nodes)
+    keep = np.isin(obs.local_node, nodes) & np.isin(obs.peer_node, nodes)  # masks terms too
     obs = obs.select(keep)
     term_names = list(terms or {})
     term_cols = np.zeros((obs.size, len(term_names)))

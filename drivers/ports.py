@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any, Protocol
 
 import serial
@@ -89,6 +89,11 @@ def open_port(url: str, baudrate: int = 921600, timeout_s: float = 0.05) -> Byte
         raise PortError(f"{url}: cannot open port: {exc}") from exc
     except (OSError, ValueError) as exc:
         raise PortError(f"{url}: cannot open port: {exc}") from exc
+
+
+def oldest_in_flight_ns(readers: Iterable[PortReader]) -> int | None:
+    """The oldest :attr:`PortReader.in_flight_ns` of ``readers`` (monotonic), or None."""
+    return min((t for r in readers if (t := r.in_flight_ns) is not None), default=None)
 
 
 class PortReader:

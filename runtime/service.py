@@ -24,7 +24,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from drivers.ports import PortReader
+from drivers.ports import PortReader, oldest_in_flight_ns
 from drivers.recording import EVENT_DISCONNECTED, EVENTS_PREFIX, RecordingWriter
 from runtime.config import FleetConfig
 from runtime.estimator.estimates import STAGES, PairEstimate
@@ -420,10 +420,12 @@ class Service:
         loaded host, would otherwise find its epoch closed: live data lost that a replay of
         the same recording keeps). Called with the queue found empty."""
         now = time.monotonic_ns()
-        pending = [t for r in self.readers.values() if (t := r.in_flight_ns) is not None]
+        pending = oldest_in_flight_ns(self.readers.values())
         if not self._queue.empty():  # queued meanwhile: handled first, by the next drain
             return
-        self._emit_stages(self.session.advance_to_stages(min([now, *pending])))
+        self._emit_stages(
+            self.session.advance_to_stages(now if pending is None else min(now, pending))
+        )
 
     def _drain(self, timeout_s: float, budget_s: float = DRAIN_BUDGET_S) -> bool:
         """:func:`drain_queue` of the readers' chunks and disconnect markers."""

@@ -320,9 +320,7 @@ def _solve(args: argparse.Namespace) -> int:
         )
         cals[rid] = dataclasses.replace(cal, pair_affine=mine)
     # the solve's residuals are over the rows between calibrated nodes only
-    nodes = list(problem.nodes)
-    used = obs.select(np.isin(obs.local_node, nodes) & np.isin(obs.peer_node, nodes))
-    report = residual_report(used, result.residuals_m)
+    report = residual_report(obs.between(problem.nodes), result.residuals_m)
     extra = {"residuals.csv": _pairs_csv(report.per_pair)}
     if free_pairs:
         assert prior is not None

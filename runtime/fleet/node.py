@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from drivers.base import StreamDecoder, make_decoder
-from drivers.ports import PortReader
+from drivers.ports import PortReader, oldest_in_flight_ns
 from drivers.records import OdometrySample, RangeSample
 from runtime.config import FleetConfig
 from runtime.estimator.estimates import PairEstimate
@@ -209,14 +209,13 @@ class FleetNode:
         :meth:`runtime.service.Service._advance_on_clock`). Called with the queue empty."""
         assert self.hub is not None
         now = time.time_ns()
-        pending = [t + self._real_minus_mono_ns for r in self.readers.values()
-                   if (t := r.in_flight_ns) is not None]  # fmt: skip
-        remote = self.link.in_flight_ns()
-        if remote is not None:
-            pending.append(remote)
+        local = oldest_in_flight_ns(self.readers.values())  # monotonic: to the common base
+        pending = [now, self.link.in_flight_ns()]
+        if local is not None:
+            pending.append(local + self._real_minus_mono_ns)
         if not self._queue.empty():  # queued meanwhile: handled first, by the next drain
             return
-        self._emit(self.hub.advance(min([now, *pending])))
+        self._emit(self.hub.advance(min(t for t in pending if t is not None)))
 
     def _drain(self, timeout_s: float, budget_s: float = DRAIN_BUDGET_S) -> bool:
         """:func:`runtime.service.drain_queue` of the local chunks and remote messages."""
