@@ -16,7 +16,7 @@ import queue
 import signal
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -61,18 +61,28 @@ def drain_queue(
     handle: Callable[[T], None],
     timeout_s: float,
     budget_s: float = DRAIN_BUDGET_S,
+    slowest_s: float = 0.0,
 ) -> bool:
-    """Handle queued items until the queue is empty (True) or ``budget_s`` has passed (False),
+    """Handle queued items until the queue is empty (True) or the budget is spent (False),
     waiting up to ``timeout_s`` for the first: a main loop that falls behind (an overloaded
-    host) still comes back to report its status, ping the watchdog and handle SIGHUP."""
+    host) still comes back to report its status, ping the watchdog and handle SIGHUP. The
+    budget counts as spent once the slowest item (so far, or ``slowest_s`` seen before) would
+    no longer fit in what is left, so that one more slow item (an epoch's estimation) does not
+    overrun it."""
+    if slowest_s >= budget_s:  # not even one more item fits
+        return items.empty()
     try:
         item = items.get(timeout=timeout_s)
     except queue.Empty:
         return True
     end = time.monotonic() + budget_s
+    slowest = slowest_s
     while True:
+        began = time.monotonic()
         handle(item)
-        if time.monotonic() >= end:
+        done = time.monotonic()
+        slowest = max(slowest, done - began)
+        if done + slowest >= end:
             return False
         try:
             item = items.get_nowait()
@@ -297,6 +307,7 @@ class Service:
         self.shutdown_budget_s = shutdown_budget_s
         # (device, host_time_ns, bytes); bytes None marks a disconnect of that device.
         self._queue: queue.Queue[tuple[str, int, bytes | None]] = queue.Queue(maxsize=queue_size)
+        self._handle_s: deque[float] = deque(maxlen=250)  # the last chunks' handling times
         self._stop = threading.Event()
         self._stop_ns: int | None = None  # when stop() was first asked for
         self._reopen = threading.Event()
@@ -427,9 +438,16 @@ class Service:
             self.session.advance_to_stages(now if pending is None else min(now, pending))
         )
 
-    def _drain(self, timeout_s: float, budget_s: float = DRAIN_BUDGET_S) -> bool:
+    def _drain(
+        self, timeout_s: float, budget_s: float = DRAIN_BUDGET_S, slowest_s: float = 0.0
+    ) -> bool:
         """:func:`drain_queue` of the readers' chunks and disconnect markers."""
-        return drain_queue(self._queue, self._handle, timeout_s, budget_s)
+        return drain_queue(self._queue, self._timed_handle, timeout_s, budget_s, slowest_s)
+
+    def _timed_handle(self, item: tuple[str, int, bytes | None]) -> None:
+        began = time.monotonic()
+        self._handle(item)
+        self._handle_s.append(time.monotonic() - began)
 
     def _handle(self, item: tuple[str, int, bytes | None]) -> None:
         device, t, data = item
@@ -578,7 +596,8 @@ class Service:
 
     def _shutdown(self, estimate: bool = True) -> None:
         """Stop the readers, estimate what is queued until ``shutdown_budget_s`` after the
-        stop was asked for (not at all after a failure) and then the open epochs if the queue
+        stop was asked for (no chunk begun that the slowest recent one says would not finish
+        in time; nothing at all after a failure) and then the open epochs if the queue
         was worked off in time, record what is left, and close. Whatever fails on the way,
         every output and the recording are closed."""
         for reader in self.readers.values():  # all at once: each may take a read timeout
@@ -589,7 +608,10 @@ class Service:
         budget_s = self.shutdown_budget_s - (time.monotonic_ns() - asked_ns) / 1e9
         try:
             # the epochs still open are estimated only if the queue was worked off in time
-            if estimate and self._drain(timeout_s=0.0, budget_s=max(0.0, budget_s)):
+            # an epoch that would not finish within the budget is not begun: the slowest of
+            # the last chunks says how long one may take
+            slowest_s = max(self._handle_s, default=0.0)
+            if estimate and self._drain(0.0, max(0.0, budget_s), slowest_s):
                 self._emit_stages(self.session.flush_stages())
         except Exception as exc:
             log.exception("shutdown: estimating the queued input failed: %s", exc)
@@ -604,7 +626,11 @@ class Service:
                 "shutdown: %d queued chunks recorded but not estimated",
                 self.health.unestimated_chunks,
             )
-        log.info("stopped: %s", self.summary())
+        log.info(
+            "stopped %.2f s after the stop request: %s",
+            (time.monotonic_ns() - asked_ns) / 1e9,
+            self.summary(),
+        )
         log.info("counters: %s", format_diagnostics(self.session.diagnostics()))
 
     def _record(self, device: str, t: int, data: bytes | None) -> None:

@@ -58,17 +58,18 @@ def test_play_keeps_order_and_original_timing() -> None:
 def test_play_keeps_a_given_start_however_late_it_begins() -> None:
     """Devices sharing a start instant keep their relative timing: a player thread that begins
     late catches up with the chunks already due instead of shifting them all."""
-    chunks = [(i * 100_000_000, bytes([i])) for i in range(5)]  # 0.4 s of spacing
+    chunks = [(i * 1_000_000_000, bytes([i])) for i in range(5)]  # 4 s of spacing
     with FakeSerialDevice() as dev:
         port = serial.Serial(dev.path, timeout=0.1)
         try:
             begun = time.monotonic()
-            assert dev.play(chunks, start_s=begun + 0.3) == 5  # not before its start
-            assert time.monotonic() - begun >= 0.7
-            assert read_exactly(port, 5) == bytes(range(5))
+            assert dev.play(chunks[:2], start_s=begun + 0.3) == 2  # not before its start
+            assert time.monotonic() - begun >= 1.3
+            assert read_exactly(port, 2) == bytes(range(2))
             begun = time.monotonic()
-            assert dev.play(chunks, start_s=begun - 0.35) == 5  # begun 0.35 s late
-            assert time.monotonic() - begun < 0.3  # only the last chunk was still to wait for
+            assert dev.play(chunks, start_s=begun - 3.5) == 5  # begun 3.5 s late
+            # only the last chunk was still to wait for (0.5 s); shifted, all would take 4 s
+            assert time.monotonic() - begun < 2.5
             assert read_exactly(port, 5) == bytes(range(5))
         finally:
             port.close()

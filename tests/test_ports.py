@@ -347,8 +347,11 @@ def test_a_port_lost_as_soon_as_it_opens_backs_off(caplog: pytest.LogCaptureFixt
         wait_for(lambda: len(accepts) >= 6, timeout_s=10.0)
     server.close()
     gaps = [b - a for a, b in itertools.pairwise(accepts)]
-    # waits 0.05, 0.1, 0.2, then the 0.4 cap (plus the same open time of each attempt)
-    assert gaps[3] - gaps[0] > 0.25 and abs(gaps[4] - gaps[3]) < 0.1
+    # waits 0.05, 0.1, 0.2, then the 0.4 cap (plus each attempt's open time and the host's
+    # scheduling delay, which only lengthen a gap): the first is short, the fourth and fifth
+    # reach the cap and stay there (no further doubling to 0.8 s)
+    assert gaps[0] < 0.38 and min(gaps[3], gaps[4]) >= 0.38
+    assert max(gaps[3], gaps[4]) < 0.8
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1 and "lost again as soon as it opens" in warnings[0]
     assert not any("reconnected" in r.getMessage() for r in caplog.records)

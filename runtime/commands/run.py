@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
+from typing import NoReturn
 
 from calibration.files import CalibrationError
 from runtime.config import ConfigError, load_fleet_config
@@ -36,7 +38,19 @@ def main(args: argparse.Namespace) -> int:
         return 2
     service.install_signal_handlers()
     try:
-        return service.run(duration_s=args.duration)
+        code = service.run(duration_s=args.duration)
     except NodeIdMismatch as exc:
         print(f"relpose run: {exc}", file=sys.stderr)
-        return 2
+        code = 2
+    _exit_at_once(code)
+
+
+def _exit_at_once(code: int) -> NoReturn:
+    """Exit once the service has closed its outputs and recording, without the interpreter's
+    teardown: freeing every object of the pipeline and its modules adds 0.1-0.2 s here and
+    0.5 s on a host with 0.4 of a core (measured), all of it counted against the 2 s in which
+    a SIGTERM must end the process (systemd's stop timeout)."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
