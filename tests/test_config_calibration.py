@@ -90,7 +90,7 @@ def test_relative_calibration_path_survives_a_copy_of_the_config(tmp_path, monke
     assert set(Session(copy).calibrations) == {"b"}
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_recording_of_a_run_with_a_relative_calibration_replays_from_its_embedded_config(
     tmp_path,
 ):
@@ -102,7 +102,7 @@ def test_recording_of_a_run_with_a_relative_calibration_replays_from_its_embedde
     text = fleet_yaml({n: str(devices[f"uwb{n}"].path) for n in NODES}, extra)
     text = text.replace("  - id: b\n", "  - id: b\n    calibration: cal/b.yaml\n")
     (tmp_path / "lv" / "fleet.yaml").write_text(text)
-    a, b = circle_path(400)
+    a, b = circle_path(50 * (4 + 70))  # fed from the start: 4 s of run after a slow start-up
     feeder = Feeder(devices, linktrack_chunks(fleet_config(), a, b, np.random.default_rng(3)))
     env = dict(os.environ, PYTHONPATH=str(REPO))
     env.pop("STATE_DIRECTORY", None)
@@ -112,7 +112,7 @@ def test_recording_of_a_run_with_a_relative_calibration_replays_from_its_embedde
         run = subprocess.run(
             [sys.executable, "-m", "runtime.cli", "run", "--config", "lv/fleet.yaml",
              "--duration", "4"],
-            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60,
+            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=180,
         )  # fmt: skip
     finally:
         feeder.stop.set()

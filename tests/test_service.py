@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import signal
 import socket
@@ -37,9 +38,10 @@ class Feeder(threading.Thread):
         self.muted: set[str] = set()
         self.stop = threading.Event()
         self.epochs_sent = 0
+        self.start_s = math.nan  # monotonic time at which epoch 0 is due
 
     def run(self):
-        start = time.monotonic()
+        start = self.start_s = time.monotonic()
         for k in sorted(self.by_epoch):
             if self.stop.is_set():
                 return
@@ -97,6 +99,16 @@ def start_service(config_path: Path, notify_path: str, *args: str) -> subprocess
     )
 
 
+def status_epochs(messages: list[str]) -> int:
+    """The epoch count of the last STATUS= in ``messages`` (0 before the first)."""
+    counts = [
+        int(m.split("; epochs ")[1].split(";")[0])
+        for m in messages
+        if m.startswith("STATUS=") and "; epochs " in m
+    ]
+    return counts[-1] if counts else 0
+
+
 def wait_for(predicate, timeout_s: float) -> bool:
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
@@ -106,7 +118,7 @@ def wait_for(predicate, timeout_s: float) -> bool:
     return False
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_service_end_to_end(tmp_path, notify_socket):
     notify_path, notify = notify_socket
     devices = {f"uwb{n}": FakeSerialDevice(tmp_path / f"uwb{n}") for n in NODES}
@@ -119,16 +131,17 @@ def test_service_end_to_end(tmp_path, notify_socket):
     cfg_path = tmp_path / "fleet.yaml"
     cfg_path.write_text(cfg_text)
     config = fleet_config()
-    n_epochs = 600  # 12 s at 50 Hz
+    n_epochs = 50 * (12 + 70)  # fed from the start: 12 s of test after up to 70 s of start-up
     a, b = circle_path(n_epochs)
     feeder = Feeder(devices, linktrack_chunks(config, a, b, np.random.default_rng(0)))
     proc = start_service(cfg_path, notify_path)
     messages: list[str] = []
     try:
         feeder.start()
-        assert wait_for(lambda: "READY=1" in (messages.extend(drain(notify)) or messages), 20), (
+        assert wait_for(lambda: "READY=1" in (messages.extend(drain(notify)) or messages), 60), (
             proc.stderr.read() if proc.poll() is not None else messages
         )
+        sent_at_ready = feeder.epochs_sent
         assert wait_for(lambda: "WATCHDOG=1" in (messages.extend(drain(notify)) or messages), 5)
         assert any(m.startswith("STATUS=") for m in messages)
 
@@ -148,6 +161,7 @@ def test_service_end_to_end(tmp_path, notify_socket):
         devices["uwb2"].replug()
         time.sleep(1.5)
 
+        sent = feeder.epochs_sent - sent_at_ready  # the pause sent none
         proc.send_signal(signal.SIGTERM)
         t0 = time.monotonic()
         code = proc.wait(timeout=10)
@@ -161,15 +175,20 @@ def test_service_end_to_end(tmp_path, notify_socket):
     assert stderr.count("uwb2") >= 1  # the outage was logged
 
     estimates = [json.loads(line) for line in out_jsonl.read_text().splitlines()]
-    assert len(estimates) > 300
+    # while the input stalled, the window went on with no_ranging estimates on the clock
+    ranged = [e for e in estimates if "no_ranging" not in e["quality"]]
+    assert sent > 100 and len(ranged) >= 0.8 * sent  # one window estimate per epoch fed
     assert {e["stage"] for e in estimates} == {"window"}
-    # Accuracy against truth: the feeder's epoch k started at wall time k * 20 ms; match each
-    # estimate to the truth of the epoch nearest in estimate order (times are host clock).
+    # Accuracy against truth: the feeder wrote epoch k at monotonic time start_s + k * 20 ms
+    # and an estimate's t_s is on the same clock; the truth is taken within ±3 epochs (60 ms,
+    # 2 cm of motion) of that epoch, which covers the reader's and the batcher's delay. (The
+    # stall's no_ranging estimates hold the last pose while the truth moves on.)
+    true_xy = np.array([between(a[k], b[k])[:2] for k in range(n_epochs)])
     errs = []
-    rel = [between(a[k], b[k]) for k in range(n_epochs)]
-    true_xy = np.array([r[:2] for r in rel])
-    for e in estimates[50:]:
-        errs.append(np.min(np.hypot(true_xy[:, 0] - e["x_m"], true_xy[:, 1] - e["y_m"])))
+    for e in ranged[50:]:
+        k = round((e["t_s"] - feeder.start_s) / feeder.period_s)
+        near = true_xy[max(k - 3, 0) : k + 4]
+        errs.append(np.min(np.hypot(near[:, 0] - e["x_m"], near[:, 1] - e["y_m"])))
     assert np.median(errs) < 0.1
 
     # The recording replays through the same pipeline.
@@ -183,7 +202,7 @@ def test_service_end_to_end(tmp_path, notify_socket):
     assert len(replay_out.read_text().splitlines()) > 300
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_a_node_absent_at_boot_delays_ready_only_until_the_timeout(tmp_path, notify_socket):
     """One LinkTrack node unplugged when the robot boots: the service must report READY (and
     keep pinging the watchdog) with the others, or systemd kills and restarts it for good."""
@@ -193,14 +212,14 @@ def test_a_node_absent_at_boot_delays_ready_only_until_the_timeout(tmp_path, not
     urls = {n: str(tmp_path / f"uwb{n}") for n in NODES}  # uwb13's path never appears
     cfg_path = tmp_path / "fleet.yaml"
     cfg_path.write_text(fleet_yaml(urls))
-    a, b = circle_path(1000)
+    a, b = circle_path(50 * 90)  # fed from the start: enough for a start-up of a minute
     chunks = linktrack_chunks(fleet_config(), a, b, np.random.default_rng(4))
     feeder = Feeder(devices, [c for c in chunks if c[0] != "uwb13"])
     proc = start_service(cfg_path, notify_path, "--ready-timeout", "2")
     messages: list[str] = []
     try:
         feeder.start()
-        assert wait_for(lambda: "READY=1" in (messages.extend(drain(notify)) or messages), 30)
+        assert wait_for(lambda: "READY=1" in (messages.extend(drain(notify)) or messages), 60)
         assert wait_for(lambda: "WATCHDOG=1" in (messages.extend(drain(notify)) or messages), 10)
         proc.terminate()
         assert proc.wait(timeout=10) == 0
@@ -223,7 +242,7 @@ def test_bad_config_names_file_line_and_key(tmp_path):
     assert f"{cfg}:3:" in proc.stderr and "body_hieght_m" in proc.stderr
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_kill_9_during_recording_leaves_a_replayable_file(tmp_path, notify_socket):
     notify_path, notify = notify_socket
     devices = {f"uwb{n}": FakeSerialDevice(tmp_path / f"uwb{n}") for n in NODES}
@@ -231,18 +250,22 @@ def test_kill_9_during_recording_leaves_a_replayable_file(tmp_path, notify_socke
     extra = f"recording: {{path: '{rec}', flush_interval_s: 0.2, chunk_bytes: 4096}}\n"
     cfg_path = tmp_path / "fleet.yaml"
     cfg_path.write_text(fleet_yaml({n: str(devices[f"uwb{n}"].path) for n in NODES}, extra))
-    a, b = circle_path(1500)  # 30 s: the restarted service must still get data on a slow host
+    a, b = circle_path(50 * 150)  # the restarted service must still get data on a slow host
     feeder = Feeder(devices, linktrack_chunks(fleet_config(), a, b, np.random.default_rng(9)))
     proc = start_service(cfg_path, notify_path)
     try:
         feeder.start()
-        assert wait_for(lambda: "READY=1" in drain(notify), 20)
-        time.sleep(3.0)
+        assert wait_for(lambda: "READY=1" in drain(notify), 60)
+        # 200 epochs estimated (each recorded before it is estimated), then 0.5 s for the
+        # 0.2 s flush: killed however slowly the host runs, the file holds those epochs
+        seen: list[str] = []
+        assert wait_for(lambda: status_epochs(seen.extend(drain(notify)) or seen) >= 200, 60)
+        time.sleep(0.5)
         proc.kill()  # SIGKILL: no flush, no footer
         proc.wait(timeout=10)
         drain(notify)
         proc = start_service(cfg_path, notify_path)  # as systemd's Restart=on-failure does
-        if not wait_for(lambda: "READY=1" in drain(notify), 20):
+        if not wait_for(lambda: "READY=1" in drain(notify), 60):
             proc.kill()
             raise AssertionError(f"the restarted service never got ready: {proc.communicate()}")
         proc.terminate()
@@ -259,5 +282,5 @@ def test_kill_9_during_recording_leaves_a_replayable_file(tmp_path, notify_socke
     )  # fmt: skip
     assert rc.returncode == 0, rc.stderr
     rows = out.read_text().splitlines()
-    # About 3 s of data at 50 Hz for one pair, minus at most the unflushed last 0.2 s.
-    assert len(rows) > 100, rc.stderr
+    # At least 200 epochs were recorded and flushed before the kill: one final-stage row each.
+    assert len(rows) > 200, rc.stderr

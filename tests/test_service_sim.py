@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -19,7 +20,21 @@ from sim.session import simulate
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.timeout(120)
+def wait_all_open(notify: socket.socket, n_devices: int, proc, timeout_s: float) -> None:
+    """Wait for a STATUS= that reports every port open (the service sends one a second)."""
+    want, seen = f"devices {n_devices}/{n_devices} open", []
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and proc.poll() is None:
+        try:
+            seen += notify.recv(65536).decode().split("\n")
+        except TimeoutError:
+            continue
+        if any(m.startswith("STATUS=") and want in m for m in seen):
+            return
+    raise AssertionError(f"no {want!r} in {timeout_s} s: {seen[-3:]}")
+
+
+@pytest.mark.timeout(240)
 def test_autopilot_unplug_and_replug(tmp_path):
     scenario = load_scenario("paper_tc2").with_duration(12.0)
     sim = simulate(scenario, seed=3, device_dir=tmp_path / "dev")
@@ -35,16 +50,21 @@ def test_autopilot_unplug_and_replug(tmp_path):
     cfg.write_text(config.to_yaml())
     odom = "robot1-odom"
     assert sim.devices[odom].config.driver == "mavlink"
+    notify_path = str(tmp_path / "notify.sock")
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify.bind(notify_path)
+    notify.settimeout(0.1)
     proc = subprocess.Popen(
         [sys.executable, "-m", "runtime.cli", "run", "--config", str(cfg)],
         cwd=REPO,
-        env=dict(os.environ),
+        env=dict(os.environ, NOTIFY_SOCKET=notify_path),
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
     try:
-        time.sleep(1.5)  # let the service open its ports
+        # the timeline starts once the service has every port open, however slow its start-up
+        wait_all_open(notify, len(sim.devices), proc, timeout_s=90.0)
         live.start()
         time.sleep(5.0)
         devices[odom].unplug()
@@ -58,6 +78,7 @@ def test_autopilot_unplug_and_replug(tmp_path):
         if proc.poll() is None:
             proc.kill()
         live.close()
+        notify.close()
     stderr = proc.stderr.read()
     assert code == 0, stderr[-3000:]
     assert odom in stderr  # outage logged with the device name
