@@ -104,8 +104,9 @@ python=${PYTHON:-python3}
 echo "== venv in $prefix/venv"
 mkdir -p "$prefix"
 "$python" -m venv "$prefix/venv"
-"$prefix/venv/bin/pip" install --quiet --upgrade pip
-"$prefix/venv/bin/pip" install --quiet "$src"
+# the releases the test suite passed with (constraints.txt), not whatever is newest today
+"$prefix/venv/bin/pip" install --quiet -c "$src/constraints.txt" --upgrade pip
+"$prefix/venv/bin/pip" install --quiet -c "$src/constraints.txt" "$src"
 mkdir -p "$prefix/docs" && cp "$src"/docs/*.md "$prefix/docs/"
 
 echo "== configuration in $etc"
