@@ -95,11 +95,14 @@ def test_hub_rejects_foreign_devices_and_bad_payloads_and_marks_silent_robots():
 def test_link_delivers_signed_messages_and_flags_a_skewed_clock():
     p_hub, p_fast, p_ok = free_ports(3)
     hub = FleetLink("t", "hub", KEY, listen=[f"tcp/127.0.0.1:{p_hub}"], clock_limit_s=0.05)
-    got, in_flight = [], []
+    got, in_flight, probed = [], [], set()
 
     def handler(k, o, received_ns):
-        got.append((k, o.publisher, o.payload))
         in_flight.append((hub.in_flight_ns(), received_ns))  # this message's, or older
+        if o.payload == b"probe":
+            probed.add(o.publisher)
+        else:
+            got.append((k, o.publisher, o.payload))
 
     hub.subscribe("relpose/t/*/ranges", handler)
     fast = FleetLink(
@@ -110,19 +113,33 @@ def test_link_delivers_signed_messages_and_flags_a_skewed_clock():
         "t", "ok", KEY, listen=[f"tcp/127.0.0.1:{p_ok}"], connect=[f"tcp/127.0.0.1:{p_hub}"]
     )
     try:
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 30
         while hub.peers() < 2 and time.monotonic() < deadline:
             time.sleep(0.05)
-        time.sleep(0.3)
+        # Connected is not subscribed: the hub's subscription reaches the publishers a while
+        # later (no fixed sleep is enough on a slow host), and every counted message below
+        # must arrive. Probe on the same key until each publisher has been heard.
+        deadline = time.monotonic() + 10
+        while probed != {"fast", "ok"} and time.monotonic() < deadline:
+            for link in (fast, ok):
+                link.put(measurement_key("t", link.member, "ranges"), b"probe")
+            time.sleep(0.05)
+        assert probed == {"fast", "ok"}, "the hub's subscription never reached the publishers"
         for k in range(20):
             fast.put(measurement_key("t", "fast", "ranges"), b"f%d" % k)
             ok.put(measurement_key("t", "ok", "ranges"), b"o%d" % k)
             time.sleep(0.01)
         ok.session.put(measurement_key("t", "ok", "ranges"), b"unsigned")
-        deadline = time.monotonic() + 5
-        while len(got) < 40 and time.monotonic() < deadline:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not (
+            len(got) >= 40 and hub.verifier.counters["unauthenticated"] >= 1
+        ):
             time.sleep(0.05)
-        time.sleep(0.2)
+        # the last callback may still be finishing: wait for it (a stamp never cleared keeps
+        # this from None and fails below) instead of a fixed sleep
+        deadline = time.monotonic() + 10
+        while hub.in_flight_ns() is not None and time.monotonic() < deadline:
+            time.sleep(0.05)
         idle = hub.in_flight_ns()
     finally:
         for link in (fast, ok, hub):
@@ -136,7 +153,11 @@ def test_link_delivers_signed_messages_and_flags_a_skewed_clock():
     assert [p for _, pub, p in got if pub == "ok"] == [b"o%d" % k for k in range(20)]
     assert hub.verifier.counters["unauthenticated"] == 1
     assert hub.clock.flagged() == {"fast"}
-    assert hub.clock.offset_s("fast") == pytest.approx(0.2, abs=0.02)
+    # sent - received = offset - latency: one clock, so the apparent offset is at most the
+    # 200 ms skew exactly (0 for "ok"); below it by the smallest latency seen, which a slow
+    # host makes tens of ms (the minimum over 20+ messages), hence only a loose lower bound
+    assert 0.15 <= hub.clock.offset_s("fast") <= 0.2 + 1e-9
+    assert -0.05 <= hub.clock.offset_s("ok") <= 1e-9
 
 
 def test_key_expressions_and_config_validation():

@@ -61,6 +61,12 @@ def wait_for(predicate, timeout_s: float) -> bool:
     return False
 
 
+def pinged_within(sock, seconds: float) -> bool:
+    """Whether a WATCHDOG=1 arrives within ``seconds`` (what came before is dropped first)."""
+    drain(sock)
+    return wait_for(lambda: "WATCHDOG=1" in drain(sock), seconds)
+
+
 def drain(sock) -> list[str]:
     out = []
     while True:
@@ -70,11 +76,15 @@ def drain(sock) -> list[str]:
             return out
 
 
-@pytest.mark.timeout(120)
+# The waits below are generous (a slow, shared CI host); they cost time only on failure.
+@pytest.mark.timeout(300)
 def test_robot_and_hub_members_in_one_process(tmp_path):
     devices = {n: FakeSerialDevice(tmp_path / f"uwb{n}") for n in NODES}
     config = fleet_config({n: str(d.path) for n, d in devices.items()})
-    a, b = circle_path(2000)
+    # 200 s of data: the feed must outlast every wait below on a slow host (it stops with
+    # the test)
+    ticks = 10000
+    a, b = circle_path(ticks)
     chunks = linktrack_chunks(config, a, b, np.random.default_rng(2))
     notify_path = str(tmp_path / "notify.sock")
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -99,18 +109,22 @@ def test_robot_and_hub_members_in_one_process(tmp_path):
     )  # fmt: skip
     threads = [threading.Thread(target=n.run, daemon=True) for n in (node_a, node_b)]
     muted = threading.Event()
+    quiet = threading.Event()  # set by the feeder once it writes nothing more to a's devices
     stop = threading.Event()
 
     def feed() -> None:
         start = time.monotonic()
-        for k in range(2000):
+        for k in range(ticks):
             if stop.is_set():
                 return
             delay = start + k * 0.02 - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+            mute = muted.is_set()
+            if mute:
+                quiet.set()
             for dev, _t, data in chunks[16 * k : 16 * (k + 1)]:
-                if muted.is_set() and int(dev[3:]) < 10:
+                if mute and int(dev[3:]) < 10:
                     continue
                 with contextlib.suppress(OSError, TimeoutError):
                     devices[int(dev[3:])].write(data, timeout_s=0.5)
@@ -119,18 +133,29 @@ def test_robot_and_hub_members_in_one_process(tmp_path):
     try:
         for t in threads:
             t.start()
-        assert wait_for(lambda: node_b.link.peers() == 1, 10)
+        assert wait_for(lambda: node_b.link.peers() == 1, 30)
         feeder.start()
-        assert wait_for(lambda: len(out_a.estimates) > 50, 20), node_b.status()
+        assert wait_for(lambda: len(out_a.estimates) > 50, 60), node_b.status()
         messages = drain(notify)
         assert "READY=1" in messages
-        assert wait_for(lambda: "WATCHDOG=1" in drain(notify), 3)
+        assert wait_for(lambda: "WATCHDOG=1" in drain(notify), 10)
         muted.set()  # robot a's devices go quiet: its watchdog stops
-        time.sleep(2.5)
-        drain(notify)
-        assert wait_for(lambda: "WATCHDOG=1" in drain(notify), 1) is False
+        assert wait_for(quiet.is_set, 10)
+        # Robot a's data is judged by when it was read, so the pings stop two device timeouts
+        # after its newest read. A fixed sleep from the mute does not say when that is on a
+        # slow host (readers and the main loop lag the mute): wait for a whole second without
+        # a ping, with a deadline; with data still fresh in healthy() (a broken check) the
+        # pings go on every 0.2 s and the wait fails. Silence must come with stale data, the
+        # readers alive: the watchdog stopped for the muted devices, not for a stalled loop.
+        timeout_ns = node_a._timeout_ns
+
+        def stale() -> bool:
+            age_ns = time.monotonic_ns() - max(node_a.device_last_ns.values())
+            return age_ns > 2 * timeout_ns and all(r.alive for r in node_a.readers.values())
+
+        assert wait_for(lambda: not pinged_within(notify, 1.0) and stale(), 30)
         muted.clear()
-        assert wait_for(lambda: "WATCHDOG=1" in drain(notify), 5)
+        assert wait_for(lambda: "WATCHDOG=1" in drain(notify), 30)
     finally:
         stop.set()
         for n in (node_a, node_b):
@@ -173,10 +198,12 @@ def test_a_backlogged_hub_flags_nothing_that_arrived_in_time(tmp_path):
         real_minus_mono = node._real_minus_mono_ns
         decoder = make_decoder("linktrack", {})
         session = 0
+        read_ns: dict[str, int] = {}  # robot b's devices: when their newest chunk was read
         for device, t, data in linktrack_chunks(config, a, b, np.random.default_rng(1)):
             mono = start_mono + t
             if int(device[3:]) >= 10:  # robot b's own ports
                 node._put(("chunk", device, mono, data))
+                read_ns[device] = mono
                 continue
             real = mono + real_minus_mono  # robot a's ranges, as its messages reach the hub
             for item in decoder.feed(data, real):
@@ -192,6 +219,10 @@ def test_a_backlogged_hub_flags_nothing_that_arrived_in_time(tmp_path):
         assert node._drain(timeout_s=0.0, budget_s=math.inf) is True
         node._caught_up = True
         assert node.status()["hub"]["behind_s"] == 0.0
+        # the local devices' freshness (watchdog, health reports) goes by when their data was
+        # read, not by when the backlog got to it: a member behind its queue must not count
+        # old data as fresh
+        assert node.device_last_ns == read_ns
     finally:
         node.link.close()
     window = [e for e in out.estimates if e.stage == "window"]

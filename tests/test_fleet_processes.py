@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 
 from runtime.config import dump_yaml
@@ -70,6 +71,7 @@ class Member:
     jsonl: Path
     log: Path
     peers: list[int] = field(default_factory=list)
+    extra_args: list[str] = field(default_factory=list)  # more ``fleet run`` options
     proc: subprocess.Popen | None = None
 
     def start(self, key: Path) -> None:
@@ -80,6 +82,7 @@ class Member:
         ]  # fmt: skip
         for p in self.peers:
             cmd += ["--connect", f"tcp/127.0.0.1:{p}"]
+        cmd += self.extra_args
         self.status.unlink(missing_ok=True)
         env = dict(os.environ, PYTHONPATH=str(REPO))
         env.pop("NOTIFY_SOCKET", None)
@@ -98,8 +101,8 @@ class Member:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGCONT)
             self.proc.terminate()
-            try:
-                self.proc.wait(10)
+            try:  # a slow host: the member first works off its queue and flushes the hub
+                self.proc.wait(60)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(5)
@@ -188,6 +191,15 @@ def connected(members: list[Member], n_peers: int) -> bool:
     return True
 
 
+def devices_open(members: list[Member]) -> bool:
+    """Every member's status lists its devices, all connected (their ptys opened)."""
+    for m in members:
+        devices = (m.read_status() or {}).get("devices")
+        if not devices or not all(d["connected"] for d in devices.values()):
+            return False
+    return True
+
+
 # --- tests ------------------------------------------------------------------------------------
 
 
@@ -204,6 +216,7 @@ def replay_estimates(session: Session, device_dir: Path) -> list:
     return Runtime(config).feed_all(chunks)
 
 
+@pytest.mark.timeout(600)  # generous waits for a slow host; they cost time only on failure
 def test_three_processes_match_single_process_replay(tmp_path):
     device_dir = tmp_path / "dev"
     session = make_session(10.0, 3, device_dir)
@@ -211,14 +224,32 @@ def test_three_processes_match_single_process_replay(tmp_path):
     members = make_members(
         session, device_dir, tmp_path, {"robot1": "both", "robot2": "robot", "robot3": "robot"}
     )
+    # A hub latency bound of 1 s instead of 0.1 s: a hub process descheduled for a few
+    # hundred ms on a slow host would otherwise time out the epochs whose remote data is
+    # still in its sockets and drop that data as late. The bound only decides when epochs
+    # close, which this test does not check. (A robot steadily more than five epochs behind
+    # is still left out of early closes and loses ranges: late_ranges in the messages below.)
+    for m in members:
+        m.extra_args = ["--latency", "1.0"]
+    ref = replay_estimates(session, device_dir)
+    t0_sim_ns = min(d.chunks[0][0] for d in session.devices.values() if d.chunks)
     try:
         with LiveSimulation(session, device_dir) as live:
             for m in members:
                 m.start(key)
-            wait_for(lambda: connected(members, 2), 30, "three members connected", members)
+            wait_for(lambda: connected(members, 2), 60, "three members connected", members)
+            # a port opened after playback began is read in one burst, stamped late: wait for
+            # every reader before the first chunk is due
+            wait_for(lambda: devices_open(members), 60, "every member's devices open", members)
             live.start()
-            assert live.wait(live.duration_s() + 10)
-            time.sleep(0.5)
+            assert live.wait(live.duration_s() + 60)
+            shift_ns = live.start_real_ns - t0_sim_ns  # the simulated start as played
+            # Instead of a fixed sleep: wait until the hub's output and what each robot
+            # received reach the replay's last epoch (on a slow host the robots publish
+            # their last data, and the hub closes and sends the last epochs, seconds later)
+            end_s = (max(e.t_ns for e in ref) + shift_ns) / 1e9 - 0.1
+            wait_for(lambda: all(m.newest_t_s() >= end_s for m in members), 60,
+                     "the members' estimates up to the end of the playback", members)  # fmt: skip
         hub_status = members[0].read_status()
     finally:
         codes = [m.stop() for m in members]
@@ -226,17 +257,17 @@ def test_three_processes_match_single_process_replay(tmp_path):
     assert hub_status["auth"]["accepted"] > 0
     assert hub_status["auth"]["bad_mac"] == hub_status["auth"]["replayed"] == 0
     assert hub_status["clock_flagged"] == []
-    t0_sim_ns = min(d.chunks[0][0] for d in session.devices.values() if d.chunks)
-    shift_ns = live.start_real_ns - t0_sim_ns  # the simulated start as played
-    ref = replay_estimates(session, device_dir)
+    batcher = hub_status["hub"]["batcher"]  # late_ranges: data the hub got too late for
     # Tolerance (docs/fleet.md): live arrival times differ from the simulated ones by the pty
     # and scheduling jitter, so a few ranges fall into neighbouring epochs.
     for stage, median_m, p95_m in (("window", 0.05, 0.15), ("ranging", 0.25, 0.8)):
         for source in members:  # the hub's own output and what each robot received
             diffs, matched, total = compare(source.estimates(), ref, stage, shift_ns)
-            assert total > 1200 and matched >= 0.95 * total, (source.robot, stage, matched)
+            assert total > 1200 and matched >= 0.95 * total, (
+                source.robot, stage, matched, total, batcher
+            )  # fmt: skip
             p50, p95 = np.percentile(diffs, [50, 95])
-            assert p50 <= median_m and p95 <= p95_m, (source.robot, stage, p50, p95)
+            assert p50 <= median_m and p95 <= p95_m, (source.robot, stage, p50, p95, batcher)
 
 
 def compare(live: list[dict], ref: list, stage: str, shift_ns: int) -> tuple[np.ndarray, int, int]:
@@ -263,11 +294,22 @@ def estimates_of(rows: list[dict], robot: str, t0_s: float, t1_s: float) -> list
     return [r for r in rows if robot in (r["robot_i"], r["robot_j"]) and t0_s <= r["t_s"] < t1_s]
 
 
+def first_degraded(rows: list[dict], robot: str, t0_s: float) -> float:
+    """Epoch time of the first degraded estimate of ``robot``'s pairs at or after ``t0_s``."""
+    times = [r["t_s"] for r in estimates_of(rows, robot, t0_s, math.inf) if r["degraded"]]
+    assert times, f"no degraded estimate of {robot}'s pairs after {t0_s}"
+    return min(times)
+
+
+# The waits are generous for a slow, shared host (they cost time only on failure); they add
+# up to more than the suite's 300 s timeout.
+@pytest.mark.timeout(900)
 def test_rogue_messages_pause_and_restarts(tmp_path):
     device_dir = tmp_path / "dev"
     # The steps below take about 25 s on a quiet host and over 60 s on a loaded one (CI ran
-    # out of a 45 s session); the playback stops when they are done.
-    session = make_session(150.0, 5, device_dir)
+    # out of a 45 s session, and 150 s is a tight budget on a host 3-5x slower); the playback
+    # stops when they are done, and the session's length costs only its simulation (~6 s).
+    session = make_session(300.0, 5, device_dir)
     key = write_key(tmp_path / "fleet.key")
     roles = {"robot1": "both", "robot2": "robot", "robot3": "robot"}
     # 25 Hz epochs and a short window: a third of the hub's work, so that a starved host (one
@@ -289,16 +331,16 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
         with LiveSimulation(session, device_dir) as live:
             for m in members:
                 m.start(key)
-            wait_for(lambda: connected(members, 2), 30, "three members connected", members)
+            wait_for(lambda: connected(members, 2), 60, "three members connected", members)
             # the rogue joins once the members listen, and must link to each of them directly
             # (peers do not forward): a put that reached only robot2 would never be counted
             rogue = zenoh.open(zenoh_config([], [f"tcp/127.0.0.1:{m.port}" for m in members]))
             sub = rogue.declare_subscriber(
                 ranges_key, lambda s: captured.append(s.payload.to_bytes())
             )
-            wait_for(lambda: len(list(rogue.info.peers_zid())) >= 3, 20, "rogue linked", members)
+            wait_for(lambda: len(list(rogue.info.peers_zid())) >= 3, 30, "rogue linked", members)
             live.start()
-            wait_for(lambda: len(captured) > 10, 10, "robot2 traffic", members)
+            wait_for(lambda: len(captured) > 10, 30, "robot2 traffic", members)
             # unauthenticated, wrong key, tampered, replayed: all on robot2's ranges key
             genuine = captured[-1]  # the freshest, well inside the verifier's 5 s window
             tampered = bytearray(genuine)
@@ -308,7 +350,7 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
                 rogue.put(ranges_key, message)
             wait_for(
                 lambda: (hub.read_status() or {}).get("auth", {}).get("replayed", 0) >= 2,
-                20, "replays counted", members,  # a loaded CI host: the status lags seconds
+                30, "replays counted", members,  # a loaded CI host: the status lags seconds
             )  # fmt: skip
             auth = hub.read_status()["auth"]
             assert auth["unauthenticated"] == 1 and auth["bad_mac"] == 2, auth
@@ -317,14 +359,16 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
             time.sleep(0.3)
             r3.proc.send_signal(signal.SIGSTOP)
             paused_s = time.time()
+            # 1 s device timeout, a status written every second, a hub behind its queue on a
+            # slow host: seconds, so a generous deadline
             wait_for(
                 lambda: "robot3" in (hub.read_status() or {}).get("hub", {}).get("degraded", []),
-                5, "robot3 degraded", members,
+                30, "robot3 degraded", members,
             )  # fmt: skip
-            time.sleep(1.0)
+            time.sleep(2.0)  # a long stretch of degraded epochs to check
             r3.proc.send_signal(signal.SIGCONT)
             resumed_s = time.time()
-            wait_for(lambda: hub_hears("robot3"), 20, "the hub hears robot3 again", members)
+            wait_for(lambda: hub_hears("robot3"), 30, "the hub hears robot3 again", members)
             heard3_s = time.time()  # a loaded host: the resumed robot3 works off its backlog
 
             # kill -9 robot2 and restart it: it rejoins, the hub hears it again
@@ -332,15 +376,16 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
             r2.proc.kill()
             r2.proc.wait(5)
             killed_s = time.time()
-            time.sleep(1.5)
+            time.sleep(2.5)  # a long stretch of degraded epochs to check
+            restart2_s = time.time()  # nothing of robot2's can reach the hub before this
             r2.start(key)
             # a starved host: a restarted member takes seconds to import and catch up
-            wait_for(lambda: (r2.read_status() or {}).get("received_estimates", 0) > 0, 40,
+            wait_for(lambda: (r2.read_status() or {}).get("received_estimates", 0) > 0, 60,
                      "restarted robot2 receives estimates", members)  # fmt: skip
-            wait_for(lambda: hub_hears("robot2"), 40, "the hub hears the restarted robot2", members)
+            wait_for(lambda: hub_hears("robot2"), 60, "the hub hears the restarted robot2", members)
             rejoined_s = time.time()
             time.sleep(2.0)
-            wait_for(lambda: hub.newest_t_s() >= rejoined_s + 2.0, 20,  # a hub behind its queue
+            wait_for(lambda: hub.newest_t_s() >= rejoined_s + 2.0, 30,  # a hub behind its queue
                      "the hub's estimates past the rejoin window", members)  # fmt: skip
 
             # kill -9 the hub and restart it: it recovers, robots receive estimates again
@@ -351,7 +396,7 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
             hub.start(key)
             hub_restart_s = time.time()
             wait_for(lambda: (hub.read_status() or {}).get("hub", {}).get("estimates", 0) > 100,
-                     30, "restarted hub estimates", members)  # fmt: skip
+                     60, "restarted hub estimates", members)  # fmt: skip
             time.sleep(1.5)
             end_s = time.time()
     finally:
@@ -362,12 +407,27 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
         for m in members:
             m.stop()
     rows = hub.estimates()
-    pause = estimates_of(rows, "robot3", paused_s + 1.3, resumed_s - 0.1)
-    assert pause and all(r["degraded"] for r in pause)
+    # The windows are anchored on the hub's data, not on the test's clock alone: the hub
+    # degrades a robot 1 s (the device timeout) after its last message reached the hub, which
+    # on a slow host comes a few hundred ms after the signal (messages in flight), so a fixed
+    # pause + 1.3 s left too little slack. The first degraded epoch must still come within
+    # 1.5 s of the pause (epoch time), and every epoch from it until the robot is back
+    # (0.2 s of slack for the epochs closing as it returns) must be degraded.
+    degraded3_s = first_degraded(rows, "robot3", paused_s)
+    assert degraded3_s <= paused_s + 1.5, (degraded3_s - paused_s, "robot3 degraded late")
+    pause = estimates_of(rows, "robot3", degraded3_s, resumed_s - 0.2)
+    assert len(pause) > 10 and all(r["degraded"] for r in pause), [
+        r["t_s"] for r in pause if not r["degraded"]
+    ]
     after = estimates_of(rows, "robot3", heard3_s + 0.5, killed_s)
     assert after and not any(r["degraded"] for r in after)
-    down = estimates_of(rows, "robot2", killed_s + 1.2, killed_s + 1.8)
-    assert down and all(r["degraded"] for r in down)
+    # killed_s: after the kill was reaped, so no message of robot2 is sent after it
+    degraded2_s = first_degraded(rows, "robot2", killed_s)
+    assert degraded2_s <= killed_s + 1.5, (degraded2_s - killed_s, "robot2 degraded late")
+    down = estimates_of(rows, "robot2", degraded2_s, restart2_s)
+    assert len(down) > 10 and all(r["degraded"] for r in down), [
+        r["t_s"] for r in down if not r["degraded"]
+    ]
     # A freshly restarted process on a starved host may still go quiet for over a second
     # (the hub rightly flags those epochs): the pairs must recover, mostly at once.
     back = estimates_of(rows, "robot2", rejoined_s + 0.5, rejoined_s + 2.0)

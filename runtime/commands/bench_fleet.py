@@ -5,9 +5,10 @@ on 127.0.0.1, connected to the hub's) and sends, every epoch, one signed ranges 
 UWB node (the ranges of that node to every node of the other robots, as a LinkTrack frame
 carries) and one odometry message. The hub verifies (HMAC, replay check) and decodes each
 message. Reported: messages sent and received, sustained rates, loss, and the added latency
-from sealing on the robot to decoded on the hub (p50, p99, max). Everything runs in one
-Python process, so publishers and hub share one interpreter: the figures are an upper bound
-on the link's own cost.
+from sealing on the robot to decoded on the hub (p50, p99, max). Before the stream each robot
+probes (uncounted) until the hub hears it; after it, what has not arrived within ``wait_s``
+is lost. Everything runs in one Python process, so publishers and hub share one interpreter:
+the figures are an upper bound on the link's own cost.
 """
 
 from __future__ import annotations
@@ -42,9 +43,16 @@ def _free_ports(n: int) -> list[int]:
 
 
 def bench_fleet(
-    robots: int = 10, rate_hz: float = 50.0, seconds: float = 5.0, nodes: int = 4
+    robots: int = 10,
+    rate_hz: float = 50.0,
+    seconds: float = 5.0,
+    nodes: int = 4,
+    *,
+    wait_s: float = 30.0,
 ) -> dict[str, Any]:
-    """Run the benchmark; return the figures (see the module docstring)."""
+    """Run the benchmark; return the figures (see the module docstring). ``wait_s`` bounds
+    each wait outside the timed stream: for the peers, for the hub's subscription to reach
+    every robot, and for the last messages to arrive (only a failing run waits that long)."""
     if robots < 1 or rate_hz <= 0 or seconds <= 0 or nodes < 1:
         raise ValueError("robots, rate, seconds and nodes must be positive")
     ports = _free_ports(robots + 1)
@@ -52,10 +60,15 @@ def bench_fleet(
     hub = FleetLink(FLEET, "hub", _KEY, listen=[hub_ep])
     latencies_ns: list[int] = []
     received = {"ranges": 0, "odometry": 0, "records": 0, "bytes": 0}
+    probed: set[str] = set()  # robots whose probe reached the hub
     lock = threading.Lock()
 
     def on_message(key_expr: str, opened: Opened, _received_ns: int) -> None:
         kind = key_expr.rsplit("/", 1)[1]
+        if kind == "health":  # a probe (below), not counted
+            with lock:
+                probed.add(opened.publisher)
+            return
         decode = decode_ranges if kind == "ranges" else decode_odometry
         _, records = decode(opened.payload)
         done_ns = time.time_ns()
@@ -71,11 +84,22 @@ def bench_fleet(
         for k in range(robots)
     ]
     try:
-        deadline = time.monotonic() + 10.0
+        deadline = time.monotonic() + wait_s
         while hub.peers() < robots and time.monotonic() < deadline:
             time.sleep(0.05)
         peers = hub.peers()
-        time.sleep(0.5)  # let the subscriptions propagate
+        # Connected is not subscribed: the hub's subscription reaches each robot a while later
+        # (a fixed sleep is too short on a slow host, and a message put before is lost).
+        # Every robot probes (on its health key, the same subscription) until it is heard.
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            with lock:
+                waiting = [link for link in members if link.member not in probed]
+            if not waiting:
+                break
+            for link in waiting:
+                link.put(measurement_key(FLEET, link.member, "health"), b"probe")
+            time.sleep(0.05)
         period_s = 1.0 / rate_hz
         epochs = round(seconds * rate_hz)
         sent, late_ticks = 0, 0
@@ -105,7 +129,14 @@ def bench_fleet(
                          encode_odometry(f"odom{r}", [odo]))  # fmt: skip
                 sent += nodes + 1
         wall_s = time.monotonic() - t_start
-        time.sleep(0.5)  # drain
+        # drain: until everything sent has arrived (a deadline, not a fixed sleep: a slow
+        # host may take longer, and what is still missing after it is lost)
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            with lock:
+                if received["ranges"] + received["odometry"] >= sent:
+                    break
+            time.sleep(0.02)
     finally:
         for link in members:
             link.close()

@@ -116,7 +116,7 @@ class FleetNode:
             d.name: make_decoder(d.driver, d.options) for d in local
         }
         self.device_measurements: Counter[str] = Counter()
-        self.device_last_ns: dict[str, int] = {}
+        self.device_last_ns: dict[str, int] = {}  # monotonic read time of the newest data
         self.readers = {
             d.name: PortReader(d.url, self._on_chunk(d.name), baudrate=d.baudrate or 921600,
                                name=d.name)
@@ -245,7 +245,10 @@ class FleetNode:
                 if not group:
                     continue
                 self.device_measurements[device] += len(group)
-                self.device_last_ns[device] = time.monotonic_ns()
+                # when the data was read (the reader's stamp), not when it was decoded: a
+                # member behind its queue must not count old data as fresh (as the service's
+                # health.last_data_ns = t)
+                self.device_last_ns[device] = mono_ns
                 try:
                     payload = encode(device, group)
                 except (ValueError, OverflowError) as exc:
