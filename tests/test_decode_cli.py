@@ -112,23 +112,27 @@ def test_decode_from_a_pty_loses_nothing_while_connected() -> None:
             stderr=subprocess.PIPE,
             text=True,
         )
-        first = ""  # written until the decoder shows it is reading (a slow start-up)
+        # Frames are written until the decoder shows it is reading (a slow start-up). Its
+        # first output is read from the pipe's descriptor, as communicate() reads the rest: a
+        # buffered readline() could take more than one line, which communicate() never sees.
+        head = b""
         try:
             k, after, deadline = 0, 0, time.monotonic() + 60.0
             while after < 150 and time.monotonic() < deadline:  # then 3 s at 50 Hz
                 dev.write(dr_frame(k))
                 k += 1
-                after += 1 if first else 0
+                after += 1 if head else 0
                 time.sleep(0.02)
-                if not first and select.select([proc.stdout], [], [], 0)[0]:
-                    first = proc.stdout.readline()
+                if not head and select.select([proc.stdout], [], [], 0)[0]:
+                    head = os.read(proc.stdout.fileno(), 65536)
             time.sleep(0.5)
             proc.send_signal(signal.SIGTERM)
             out, err = proc.communicate(timeout=30)
         finally:
             proc.kill()
     assert proc.returncode == 0, err
-    times = [json.loads(line)["local_time_ms"] for line in [first, *out.splitlines()] if line]
+    lines = (head.decode() + out).splitlines()
+    times = [json.loads(line)["local_time_ms"] for line in lines if line]
     assert len(times) >= 50, err
     # Once the port is open, every frame arrives: a run of consecutive frames.
     assert times == list(range(times[0], times[0] + 20 * len(times), 20))
