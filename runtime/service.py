@@ -82,12 +82,11 @@ def drain_queue(
         handle(item)
         done = time.monotonic()
         slowest = max(slowest, done - began)
+        if items.empty():  # worked off: True even if the budget is spent too
+            return True
         if done + slowest >= end:
             return False
-        try:
-            item = items.get_nowait()
-        except queue.Empty:
-            return True
+        item = items.get_nowait()  # one consumer: what is not empty stays so
 
 
 OUTPUT_KEYS = ("jsonl", "csv", "tum", "udp", "stages")
@@ -607,12 +606,16 @@ class Service:
         asked_ns = self._stop_ns if self._stop_ns is not None else time.monotonic_ns()
         budget_s = self.shutdown_budget_s - (time.monotonic_ns() - asked_ns) / 1e9
         try:
-            # the epochs still open are estimated only if the queue was worked off in time
             # an epoch that would not finish within the budget is not begun: the slowest of
-            # the last chunks says how long one may take
+            # the last chunks says how long one may take; the epochs still open are
+            # estimated only if the queue was worked off with that much time left
             slowest_s = max(self._handle_s, default=0.0)
             if estimate and self._drain(0.0, max(0.0, budget_s), slowest_s):
-                self._emit_stages(self.session.flush_stages())
+                left_s = self.shutdown_budget_s - (time.monotonic_ns() - asked_ns) / 1e9
+                if left_s > slowest_s:
+                    self._emit_stages(self.session.flush_stages())
+                else:
+                    log.warning("shutdown: the open epochs were not estimated (no time left)")
         except Exception as exc:
             log.exception("shutdown: estimating the queued input failed: %s", exc)
         finally:

@@ -33,3 +33,9 @@ def test_an_item_that_would_not_fit_in_the_budget_is_not_begun() -> None:
 
 def test_an_empty_queue_is_worked_off() -> None:
     assert drain_queue(_queue_of(0), print, timeout_s=0.0, budget_s=0.0, slowest_s=1.0) is True
+
+
+def test_the_last_item_worked_off_is_true_even_when_the_budget_is_spent() -> None:
+    """True means worked off: a shutdown flushes the open epochs only then."""
+    q = _queue_of(1)
+    assert drain_queue(q, lambda _: time.sleep(0.2), timeout_s=0.0, budget_s=0.1) is True

@@ -154,6 +154,7 @@ def test_robot_and_hub_members_in_one_process(tmp_path):
             return age_ns > 2 * timeout_ns and all(r.alive for r in node_a.readers.values())
 
         assert wait_for(lambda: not pinged_within(notify, 1.0) and stale(), 30)
+        assert not node_a.healthy(time.monotonic_ns())  # the silence is the freshness check's
         muted.clear()
         assert wait_for(lambda: "WATCHDOG=1" in drain(notify), 30)
     finally:

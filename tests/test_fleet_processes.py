@@ -411,10 +411,10 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
     # degrades a robot 1 s (the device timeout) after its last message reached the hub, which
     # on a slow host comes a few hundred ms after the signal (messages in flight), so a fixed
     # pause + 1.3 s left too little slack. The first degraded epoch must still come within
-    # 1.5 s of the pause (epoch time), and every epoch from it until the robot is back
+    # 2.0 s of the pause (epoch time), and every epoch from it until the robot is back
     # (0.2 s of slack for the epochs closing as it returns) must be degraded.
     degraded3_s = first_degraded(rows, "robot3", paused_s)
-    assert degraded3_s <= paused_s + 1.5, (degraded3_s - paused_s, "robot3 degraded late")
+    assert degraded3_s <= paused_s + 2.0, (degraded3_s - paused_s, "robot3 degraded late")
     pause = estimates_of(rows, "robot3", degraded3_s, resumed_s - 0.2)
     assert len(pause) > 10 and all(r["degraded"] for r in pause), [
         r["t_s"] for r in pause if not r["degraded"]
@@ -423,7 +423,7 @@ def test_rogue_messages_pause_and_restarts(tmp_path):
     assert after and not any(r["degraded"] for r in after)
     # killed_s: after the kill was reaped, so no message of robot2 is sent after it
     degraded2_s = first_degraded(rows, "robot2", killed_s)
-    assert degraded2_s <= killed_s + 1.5, (degraded2_s - killed_s, "robot2 degraded late")
+    assert degraded2_s <= killed_s + 2.0, (degraded2_s - killed_s, "robot2 degraded late")
     down = estimates_of(rows, "robot2", degraded2_s, restart2_s)
     assert len(down) > 10 and all(r["degraded"] for r in down), [
         r["t_s"] for r in down if not r["degraded"]

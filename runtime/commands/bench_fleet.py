@@ -153,6 +153,7 @@ def bench_fleet(
         "messages_per_robot_epoch": nodes + 1,
         "seconds": round(wall_s, 3),
         "peers_connected": peers,
+        "robots_heard_before_stream": len(probed),  # fewer: the hub's subscription was late
         "sent": sent,
         "received": got,
         "lost": sent - got,

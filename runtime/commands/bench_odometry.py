@@ -78,11 +78,11 @@ def _run(args: argparse.Namespace) -> int:
         s.start()
     for s in senders:
         s.join()
+    wall_s = time.monotonic() - wall0
     sent = sum(s.epochs_sent for s in senders)
     drain_end = time.monotonic() + 5.0  # the readers work off what the socket buffers hold
     while sum(len(r.samples) for r in robots) < sent and time.monotonic() < drain_end:
         time.sleep(0.01)
-    wall_s = time.monotonic() - wall0
     for r in readers:
         r.stop()
     datagrams = sum(s.datagrams_sent for s in senders)

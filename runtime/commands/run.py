@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import sys
@@ -30,6 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    """Run the service; once it has started, the process ends here (:func:`_exit_at_once`),
+    so this is for the command line only, never to be called in-process."""
     try:
         config = load_fleet_config(args.config)
         service = Service(config, seed=args.seed, ready_timeout_s=args.ready_timeout)
@@ -51,6 +54,7 @@ def _exit_at_once(code: int) -> NoReturn:
     0.5 s on a host with 0.4 of a core (measured), all of it counted against the 2 s in which
     a SIGTERM must end the process (systemd's stop timeout)."""
     logging.shutdown()
-    sys.stdout.flush()
-    sys.stderr.flush()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # a closed pipe must not keep us alive
+            stream.flush()
     os._exit(code)
