@@ -221,6 +221,13 @@ def test_three_processes_match_single_process_replay(tmp_path):
     device_dir = tmp_path / "dev"
     session = make_session(10.0, 3, device_dir)
     key = write_key(tmp_path / "fleet.key")
+    # Live ranges are stamped when read; a reader starved of the CPU reads several frames at
+    # once under one stamp (the likely cause of what follows, not proven), so the epochs
+    # before it lose ranges that a replay of the simulated session keeps: whole epochs
+    # without ranging, for all pairs at once. On a quiet host every epoch matches; at 0.3 of a core
+    # the test passes; at 0.25 of a core 16 % of robot1's ranging epochs had no live match
+    # (25 Hz epochs and a 10-epoch window did worse there, 60-68 %). Comparing with a replay
+    # of what the members read would not depend on the host: the members do not record yet.
     members = make_members(
         session, device_dir, tmp_path, {"robot1": "both", "robot2": "robot", "robot3": "robot"}
     )

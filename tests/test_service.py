@@ -38,6 +38,7 @@ class Feeder(threading.Thread):
         self.muted: set[str] = set()
         self.stop = threading.Event()
         self.epochs_sent = 0
+        self.bytes_sent = 0
         self.start_s = math.nan  # monotonic time at which epoch 0 is due
 
     def run(self):
@@ -55,6 +56,7 @@ class Feeder(threading.Thread):
                 if d not in self.muted and dev.plugged:
                     with contextlib.suppress(OSError):  # unplugged meanwhile
                         dev.write(data, timeout_s=0.5)
+                        self.bytes_sent += len(data)
             self.epochs_sent += 1
 
 

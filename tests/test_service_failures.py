@@ -25,8 +25,8 @@ pytestmark = pytest.mark.timeout(240)
 def run_service(tmp_path: Path, extra: str, seconds: float, swap: bool = False, during=None):
     """Start the service on fake nodes, wait for its READY=1 (or its exit), feed it for
     ``seconds`` more (``during(process, elapsed_s)`` called meanwhile), SIGTERM; return (exit
-    code, seconds from SIGTERM to exit, stderr). Timed from READY, not from the start, so a
-    slow start-up (a loaded host) shortens nothing."""
+    code, seconds from SIGTERM to exit, stderr, bytes fed from READY to SIGTERM). Timed from
+    READY, not from the start, so a slow start-up (a loaded host) shortens nothing."""
     devices = {f"uwb{n}": FakeSerialDevice(tmp_path / f"uwb{n}") for n in NODES}
     urls = {n: str(devices[f"uwb{n}"].path) for n in NODES}
     if swap:  # the cables of nodes 0 and 1 swapped: each port reports the other's id
@@ -46,12 +46,14 @@ def run_service(tmp_path: Path, extra: str, seconds: float, swap: bool = False, 
         deadline = time.monotonic() + 60.0
         while "READY=1" not in messages and proc.poll() is None and time.monotonic() < deadline:
             messages += drain(notify)
+        fed_at_ready = feeder.bytes_sent
         start = time.monotonic()
         while time.monotonic() - start < seconds and proc.poll() is None:
             if during is not None:
                 during(proc, time.monotonic() - start)
             time.sleep(0.05)
         t0 = time.monotonic()
+        fed = feeder.bytes_sent - fed_at_ready
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
         code = proc.wait(timeout=60)
@@ -63,11 +65,15 @@ def run_service(tmp_path: Path, extra: str, seconds: float, swap: bool = False, 
         for dev in devices.values():
             dev.close()
         notify.close()
-    return code, stop_s, proc.stderr.read()
+    return code, stop_s, proc.stderr.read(), fed
 
 
 def recorded_chunks(path: Path) -> int:
     return sum(1 for _ in RecordingReader(path).chunks())
+
+
+def recorded_bytes(path: Path) -> int:
+    return sum(len(data) for _, _, data in RecordingReader(path).chunks())
 
 
 def test_a_full_disk_under_one_output_stops_no_other(tmp_path):
@@ -76,7 +82,7 @@ def test_a_full_disk_under_one_output_stops_no_other(tmp_path):
         f"outputs: {{jsonl: /dev/full, csv: '{csv_path}'}}\n"
         f"recording: {{path: '{rec}', flush_interval_s: 0.2}}\n"
     )
-    code, stop_s, stderr = run_service(tmp_path, extra, seconds=4.0)
+    code, stop_s, stderr, _ = run_service(tmp_path, extra, seconds=4.0)
     assert code == 0, stderr
     assert stop_s < 2.0
     assert "output JsonLinesOutput /dev/full: write failed" in stderr
@@ -94,7 +100,7 @@ def test_sighup_after_the_tum_folder_was_moved_reopens_it(tmp_path):
             proc.send_signal(signal.SIGHUP)
             moved.append(elapsed_s)
 
-    code, _, stderr = run_service(tmp_path, f"outputs: {{tum: '{tum}'}}\n", 4.0, during=rotate)
+    code, _, stderr, _ = run_service(tmp_path, f"outputs: {{tum: '{tum}'}}\n", 4.0, during=rotate)
     assert moved
     assert code == 0, stderr
     assert "outputs reopened" in stderr
@@ -108,21 +114,24 @@ def test_sigterm_behind_the_queue_exits_in_time_and_records_everything(tmp_path)
         "estimator: {particles: 100000}\n"  # about 50 ms an epoch: the queue grows
         f"recording: {{path: '{rec}', flush_interval_s: 0.2}}\n"
     )
-    code, stop_s, stderr = run_service(tmp_path, extra, seconds=5.0)
+    code, stop_s, stderr, fed = run_service(tmp_path, extra, seconds=5.0)
     assert code == 0, stderr
     assert stop_s < 2.0, stderr
     assert "recorded but not estimated" in stderr
     assert "queued)" in stderr and "; behind " in stderr  # the status says how far behind
     written = int(stderr.split("shutdown: ")[1].split(" queued chunks")[0])
     assert written > 0
-    assert recorded_chunks(rec) > 8 * 50 * 4  # 8 nodes at 50 Hz for 5 s, all of it recorded
+    # all of what was fed in those 5 s is recorded (and what came before READY); the reads,
+    # not the frames, make the chunks, and a slow host reads several frames at once, so the
+    # bytes are counted. 10 % for what was still in the ptys when the readers stopped.
+    assert fed > 8 * 50 * 100 and recorded_bytes(rec) >= 0.9 * fed
 
 
 def test_swapped_cables_exit_2_and_leave_a_replayable_recording(tmp_path):
     rec = tmp_path / "rec" / "raw.mcap"
     csv_path = tmp_path / "est.csv"
     extra = f"outputs: {{csv: '{csv_path}'}}\nrecording: {{path: '{rec}', flush_interval_s: 0.2}}\n"
-    code, _, stderr = run_service(tmp_path, extra, seconds=3.0, swap=True)
+    code, _, stderr, _ = run_service(tmp_path, extra, seconds=3.0, swap=True)
     assert code == 2, stderr
     assert "frames report node id" in stderr
     assert "Traceback" not in stderr
