@@ -124,7 +124,8 @@ def test_sigterm_behind_the_queue_exits_in_time_and_records_everything(tmp_path)
     # all of what was fed in those 5 s is recorded (and what came before READY); the reads,
     # not the frames, make the chunks, and a slow host reads several frames at once, so the
     # bytes are counted. 10 % for what was still in the ptys when the readers stopped.
-    assert fed > 8 * 50 * 100 and recorded_bytes(rec) >= 0.9 * fed
+    assert fed > 2 * 8 * 50 * 50  # over 2 s of the 8 nodes' 50-byte frames at 50 Hz
+    assert recorded_bytes(rec) >= 0.9 * fed
 
 
 def test_swapped_cables_exit_2_and_leave_a_replayable_recording(tmp_path):
