@@ -266,11 +266,17 @@ def test_three_processes_match_single_process_replay(tmp_path):
     assert hub_status["clock_flagged"] == []
     batcher = hub_status["hub"]["batcher"]  # late_ranges: data the hub got too late for
     # Tolerance (docs/fleet.md): live arrival times differ from the simulated ones by the pty
-    # and scheduling jitter, so a few ranges fall into neighbouring epochs.
-    for stage, median_m, p95_m in (("window", 0.05, 0.15), ("ranging", 0.25, 0.8)):
+    # and scheduling jitter, so a few ranges fall into neighbouring epochs. The window emits
+    # every epoch: 95 % matched. Ranging needs the epoch's ranges, and on a starved host whole
+    # epochs lose them (the comment at the top of this test): 100 % matched on a quiet host,
+    # 82-92 % at 0.3 of a core and 84 % at 0.25, so 75 % here.
+    for stage, share, median_m, p95_m in (
+        ("window", 0.95, 0.05, 0.15),
+        ("ranging", 0.75, 0.25, 0.8),
+    ):
         for source in members:  # the hub's own output and what each robot received
             diffs, matched, total = compare(source.estimates(), ref, stage, shift_ns)
-            assert total > 1200 and matched >= 0.95 * total, (
+            assert total > 1200 and matched >= share * total, (
                 source.robot, stage, matched, total, batcher
             )  # fmt: skip
             p50, p95 = np.percentile(diffs, [50, 95])
