@@ -26,6 +26,7 @@ from runtime.batching import EpochBatcher
 from runtime.config import DeviceConfig, FleetConfig
 from runtime.estimator.estimates import PairEstimate
 from runtime.estimator.pipeline import Pipeline, PipelineOptions, RobotNodes
+from runtime.fusion_worker import FusionWorker, merged_counters
 
 
 @dataclass
@@ -71,6 +72,7 @@ class Session:
         seed: int = 0,
         options: PipelineOptions | None = None,
         strict_node_ids: bool = False,
+        fusion_process: bool = False,
     ) -> None:
         config, calibrations = resolve_calibrations(config)
         self.config = config
@@ -99,6 +101,13 @@ class Session:
         bias = combined_bias_model(calibrations.values()) if calibrations else None
         self.pipeline = Pipeline(robots, options or pipeline_options(config), seed=seed, bias=bias)
         self.counters: Counter[str] = Counter()
+        # fusion stages in a forked child (replay on two cores): same estimates, later
+        self._fusion = FusionWorker(self.pipeline) if fusion_process else None
+
+    def close(self) -> None:
+        """Stop the fusion process, if any (a session without one needs no closing)."""
+        if self._fusion is not None:
+            self._fusion.close()
 
     def feed(self, device: str, host_time_ns: int, data: bytes) -> list[PairEstimate]:
         """Push one chunk of raw bytes from ``device``; return the estimates it completes."""
@@ -171,6 +180,8 @@ class Session:
                 for block in decoder.finish_ranges(state.last_rx_ns):
                     yield from self._route_block(state, block)
         yield from self._run(self.batcher.flush())
+        if self._fusion is not None:
+            yield from self._fusion.drain()
 
     def _route(self, state: DeviceState, measurements: list[Any]) -> Iterator[list[PairEstimate]]:
         """Hand the measurements of one decoded item to the batcher."""
@@ -216,8 +227,25 @@ class Session:
             )
 
     def _run(self, epochs: list) -> Iterator[list[PairEstimate]]:
+        if self._fusion is None:
+            for epoch in epochs:
+                yield from self.pipeline.process_stages(epoch)
+            return
         for epoch in epochs:
-            yield from self.pipeline.process_stages(epoch)
+            first = self.pipeline.range_epoch(epoch)
+            if first is not None:
+                self._fusion.submit(*first)
+        yield from self._fusion.completed()
+
+    def epochs(self) -> int:
+        """Epochs estimated so far (with a fusion process: as of the last flush)."""
+        return self.estimator_diagnostics().get("epochs", 0)
+
+    def estimator_diagnostics(self) -> dict[str, int]:
+        """:meth:`Pipeline.diagnostics`, with the fusion process's half added in."""
+        if self._fusion is None:
+            return self.pipeline.diagnostics()
+        return merged_counters(self.pipeline.diagnostics(), self._fusion.diagnostics())
 
     def diagnostics(self) -> dict[str, dict[str, int]]:
         """Every non-zero counter: the session's, each device decoder's, the batcher's and the
@@ -225,7 +253,7 @@ class Session:
         out = {"session": dict(self.counters)}
         out.update({f"decoder {name}": c for name, c in self.decoder_counters().items()})
         out["batcher"] = dict(self.batcher.counters)
-        out["estimator"] = self.pipeline.diagnostics()
+        out["estimator"] = self.estimator_diagnostics()
         return {src: {k: v for k, v in c.items() if v} for src, c in out.items()}
 
     def decoder_counters(self) -> Mapping[str, dict[str, int]]:

@@ -29,6 +29,7 @@ import numpy as np
 
 from drivers.fake import FakeSerialDevice
 from runtime.commands.host_load import HostLoad
+from runtime.commands.jobs import add_jobs_argument, resolve_jobs
 from runtime.experiments.stages import percentiles
 from runtime.session import Session
 from sim.scenario import load_scenario
@@ -40,6 +41,7 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", default="paper_tc2")
     p.add_argument("--duration", type=float, default=600.0, help="session length, s")
     p.add_argument("--seed", type=int, default=0)
+    add_jobs_argument(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=bench_replay)
     m = sub.add_parser("memory", help="resident memory over an accelerated long replay")
@@ -68,14 +70,18 @@ def bench_replay(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario).with_duration(args.duration)
     sim = simulate(scenario, seed=args.seed)
     chunks = _time_ordered(sim)
-    session = Session(sim.fleet_config("/dev/null"))
+    jobs = resolve_jobs(args.jobs)
+    session = Session(sim.fleet_config("/dev/null"), fusion_process=jobs == 2)
     host = HostLoad()
     start = time.perf_counter()
     cpu0 = time.process_time()
-    estimates = session.feed_all(chunks)
+    try:
+        estimates = session.feed_all(chunks)
+    finally:
+        session.close()
     wall = time.perf_counter() - start
-    cpu = time.process_time() - cpu0
-    epochs = session.pipeline.counters["epochs"]
+    cpu = time.process_time() - cpu0  # this process's: the fusion process's is not in it
+    epochs = session.epochs()
     result = {
         "scenario": scenario.name,
         "duration_s": scenario.duration_s,
@@ -83,6 +89,7 @@ def bench_replay(args: argparse.Namespace) -> int:
         "chunks": len(chunks),
         "epochs": epochs,
         "estimates": len(estimates),
+        "jobs": jobs,
         "wall_s": wall,
         "cpu_s": cpu,
         "realtime_factor": scenario.duration_s / wall,

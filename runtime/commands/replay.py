@@ -11,6 +11,7 @@ from collections import Counter
 from pathlib import Path
 
 from drivers.recording import EVENT_DISCONNECTED, RecordingError, RecordingReader
+from runtime.commands.jobs import add_jobs_argument, resolve_jobs
 from runtime.config import ConfigError, load_fleet_config, parse_fleet_config
 from runtime.estimator.estimates import STAGES
 from runtime.outputs import CsvOutput
@@ -25,6 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--all-stages", action="store_true", help="write every stage, not the last")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
+    add_jobs_argument(p)
     p.set_defaults(func=main)
 
 
@@ -69,15 +71,22 @@ def _same_file(a: Path, b: Path) -> bool:
         return False
 
 
-def open_session(recording: RecordingReader, config_path: str | None, seed: int) -> Session:
-    """A session for a recording, configured by ``config_path`` or the embedded config."""
+def open_session(
+    recording: RecordingReader,
+    config_path: str | None,
+    seed: int,
+    *,
+    fusion_process: bool = False,
+) -> Session:
+    """A session for a recording, configured by ``config_path`` or the embedded config
+    (``fusion_process``: see :class:`Session`)."""
     if config_path is not None:
         config = load_fleet_config(config_path)
     elif recording.config_yaml:
         config = parse_fleet_config(recording.config_yaml, f"{recording.files[0]}:config")
     else:
         raise ValueError(f"{recording.files[0]}: no embedded fleet config; pass --config")
-    return Session(config, seed=seed)
+    return Session(config, seed=seed, fusion_process=fusion_process)
 
 
 def final_stage(stages: tuple[str, ...]) -> str:
@@ -156,12 +165,20 @@ def main(args: argparse.Namespace) -> int:
     if problem:
         print(f"relpose replay: {problem}", file=sys.stderr)
         return 2
+    jobs = resolve_jobs(args.jobs)
     try:
         recording = RecordingReader(args.recording)
-        session = open_session(recording, args.config, args.seed)
+        session = open_session(recording, args.config, args.seed, fusion_process=jobs == 2)
     except (ConfigError, RecordingError, ValueError, OSError) as exc:
         print(f"relpose replay: {exc}", file=sys.stderr)
         return 2
+    try:
+        return _replay(args, recording, session)
+    finally:
+        session.close()
+
+
+def _replay(args: argparse.Namespace, recording: RecordingReader, session: Session) -> int:
     inputs = [*recording.files, *([Path(args.config)] if args.config else [])]
     clash = next((p for p in inputs if _same_file(p, Path(args.out))), None)
     if clash is not None:  # truncating it would destroy the input

@@ -3,7 +3,7 @@
 Stages (``PipelineOptions.stages``, any subset, each emitting its own estimates):
 
 - ``ranging``: Eq. 1 per robot pair with ranges (:mod:`runtime.estimator.ranging`), warm
-  started from the pair's last fused estimate;
+  started from the pair's previous Eq. 1 fix;
 - ``window``: Eq. 2, the fixed-lag pose graph fed by the usable Eq. 1 results
   (:mod:`runtime.estimator.window`);
 - ``tight``: Eq. 2 with the ranges themselves in the window (:mod:`.tight_window`);
@@ -16,6 +16,11 @@ Ranges are corrected by a calibrated :class:`RangeBiasModel` before every stage 
 given. Pure and deterministic: it consumes :class:`runtime.batching.Epoch` objects and returns
 :class:`PairEstimate` lists; the same epochs and seed give identical output. An optional
 ``clock`` (a callable returning nanoseconds, injected by benchmarks) times each stage.
+
+An epoch runs in two halves that share no state: :meth:`Pipeline.range_epoch` (the entry
+checks and Eq. 1) and :meth:`Pipeline.fuse_stages` (every later stage), joined by a
+:class:`RangedEpoch`. :meth:`Pipeline.process_stages` runs both; a replay may run the second
+half in another process (:mod:`runtime.fusion_worker`) with the same result.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ import math
 import typing
 from collections import Counter
 from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from typing import Any, Literal
 
 import numpy as np
@@ -237,8 +242,19 @@ def _flag_names(flags: RangingQuality) -> tuple[str, ...]:
     return tuple(f.name.lower() for f in RangingQuality if f.value and f in flags and f.name)
 
 
-def _finite(rel: RelativeEstimate) -> bool:
-    return bool(np.all(np.isfinite(rel.pose_i_j)))
+@dataclass(frozen=True, slots=True)
+class RangedEpoch:
+    """One epoch after its entry checks and Eq. 1 (:meth:`Pipeline.range_epoch`): all that the
+    later stages (:meth:`Pipeline.fuse_stages`) take, picklable."""
+
+    t_ns: int
+    t_s: float
+    odometry: dict[str, OdometryIncrement | None]  # checked, with covariances
+    rejected: frozenset[str]  # robots whose increment was rejected
+    constraints: tuple[Constraint, ...]  # the usable Eq. 1 results, decorrelated
+    scales: dict[tuple[str, str], float]  # each ranged pair's decorrelation scale
+    pair_ranges: tuple[PairRanges, ...]  # empty unless a stage takes the ranges themselves
+    ranged: frozenset[tuple[str, str]]  # the pairs Eq. 1 solved
 
 
 class Pipeline:
@@ -310,7 +326,7 @@ class Pipeline:
             r: float(np.mean(np.sum(n.positions[:, :2] ** 2, axis=1))) if len(n.ids) else 0.0
             for r, n in self.robots.items()
         }
-        self._last: dict[tuple[str, str], np.ndarray] = {}  # warm starts for Eq. 1
+        self._last: dict[tuple[str, str], np.ndarray] = {}  # Eq. 1's last fixes: warm starts
         self._dead_reckoning: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
         self._last_t_ns: int | None = None
         self._window_out: Mapping[tuple[str, str], RelativeEstimate] = {}  # last T̂
@@ -340,84 +356,117 @@ class Pipeline:
         before that. An epoch whose time is not after the previous one's is counted
         (``epochs_time_not_advancing``) and skipped.
         """
+        tick = self._tick()
+        first = self.range_epoch(epoch)
+        if first is None:
+            return
+        tick("ranging")
+        estimates, ranged = first
+        yield estimates
+        tick(None)  # the consumer's time between stages is no stage's
+        yield from self._fuse(ranged, tick)
+
+    def range_epoch(self, epoch: Epoch) -> tuple[list[PairEstimate], RangedEpoch] | None:
+        """The first half of an epoch: odometry entry checks and Eq. 1 for every pair. Returns
+        the ranging stage's estimates and the input of :meth:`fuse_stages`; None (counted) for
+        an epoch whose time is not after the previous one's."""
         if self._last_t_ns is not None and epoch.t_ns <= self._last_t_ns:
             self.counters["epochs_time_not_advancing"] += 1  # skipped: no stage sees it
-            return
+            return None
         self._last_t_ns = epoch.t_ns
-        tick = self._tick()
-        for batch in self._stages(epoch, tick):
+        odometry, rejected = self._checked_odometry(epoch.odometry)
+        out: list[PairEstimate] = []
+        constraints, pair_ranges, scales, ranged = self._ranging(epoch, odometry, out)
+        takes_ranges = self._tight is not None or self._range_pf is not None
+        return out, RangedEpoch(
+            epoch.t_ns,
+            epoch.t_s,
+            odometry,
+            frozenset(rejected),
+            tuple(constraints),
+            {(pr.robot_i, pr.robot_j): sc for pr, sc in zip(pair_ranges, scales, strict=True)},
+            tuple(pair_ranges) if takes_ranges else (),
+            frozenset(ranged),
+        )
+
+    def fuse_stages(self, ranged: RangedEpoch) -> Iterator[list[PairEstimate]]:
+        """The second half of an epoch from :meth:`range_epoch`'s result: every stage after
+        Eq. 1, yielding each stage's estimates. Consume it to the end before the next."""
+        return self._fuse(ranged, lambda stage: None)
+
+    def _fuse(
+        self, ranged: RangedEpoch, tick: Callable[[str | None], None]
+    ) -> Iterator[list[PairEstimate]]:
+        for batch in self._fusion_stages(ranged, tick):
             yield batch
-            tick(None)  # the consumer's time between stages is no stage's
+            tick(None)
         self.counters["epochs"] += 1
 
-    def _stages(
-        self, epoch: Epoch, tick: Callable[[str | None], None]
+    def _fusion_stages(
+        self, ranged: RangedEpoch, tick: Callable[[str | None], None]
     ) -> Iterator[list[PairEstimate]]:
         stages = self.options.stages
-        out: list[PairEstimate] = []
-        odometry, rejected = self._checked_odometry(epoch.odometry)
-        emit = functools.partial(self._emit, out_of=rejected)
-
-        constraints, pair_ranges, scales, ranged = self._ranging(epoch, odometry, out)
-        tick("ranging")
-        yield out
+        odometry, constraints, t_s = ranged.odometry, ranged.constraints, ranged.t_s
+        emit = functools.partial(self._emit, out_of=ranged.rejected)
         window_out = None
         lost: set[str] = set()
         if self._window is not None:
-            lost = self._lost_robots(constraints, scales, pair_ranges, odometry)
+            lost = self._lost_robots(constraints, ranged.scales, odometry)
             for robot in lost:  # the tight window (the same odometry chain) and the PF too
                 for stage in (self._window, self._tight, self._pf):
                     if stage is not None:
                         stage.reset_robot(robot)
-            window_out = self._window.update(epoch.t_s, odometry, constraints)
+            window_out = self._window.update(t_s, odometry, constraints)
             self._window_out = window_out
-            for pair, rel in window_out.items():
-                if _finite(rel):
-                    self._last[pair] = np.asarray(rel.pose_i_j, dtype=float)
-            out = []
+            out: list[PairEstimate] = []
             if "window" in stages:
-                emit(out, epoch.t_ns, "window", window_out, ranged, lost)
+                emit(out, ranged.t_ns, "window", window_out, ranged.ranged, lost)
             tick("window")
             yield out
         if self._tight is not None:
             # range factors decorrelated over time as Eq. 1's constraints are
             tight_ranges = [
-                pr._replace(sigma_m=np.asarray(pr.sigma_m) * math.sqrt(scale))
-                for pr, scale in zip(pair_ranges, scales, strict=True)
+                pr._replace(
+                    sigma_m=np.asarray(pr.sigma_m)
+                    * math.sqrt(ranged.scales[(pr.robot_i, pr.robot_j)])
+                )
+                for pr in ranged.pair_ranges
             ]
-            tight_out = self._tight.update(epoch.t_s, odometry, constraints, tight_ranges)
+            tight_out = self._tight.update(t_s, odometry, constraints, tight_ranges)
             out = []
-            emit(out, epoch.t_ns, "tight", tight_out, ranged)
+            emit(out, ranged.t_ns, "tight", tight_out, ranged.ranged)
             tick("tight")
             yield out
         if self._range_pf is not None:
-            rpf_out = self._range_pf.step(epoch.t_s, odometry, pair_ranges, initial=constraints)
+            rpf_out = self._range_pf.step(
+                t_s, odometry, list(ranged.pair_ranges), initial=constraints
+            )
             out = []
-            emit(out, epoch.t_ns, "range_pf", rpf_out, ranged)
+            emit(out, ranged.t_ns, "range_pf", rpf_out, ranged.ranged)
             tick("range_pf")
             yield out
         if self._pf is not None:
-            source = window_out if self.options.pf_input == "window" else constraints
-            pf_out = self._pf.step(epoch.t_s, odometry, source if source is not None else [])
+            source = window_out if self.options.pf_input == "window" else list(constraints)
+            pf_out = self._pf.step(t_s, odometry, source if source is not None else [])
             redrawn = set(self._pf.reinitialized)
             self.counters["pf_reinitializations"] += len(redrawn)
             if lost:  # reset with the window (the reference: every robot restarts)
                 redrawn |= set(self.robots) if self._pf.reference in lost else lost
             out = []
-            emit(out, epoch.t_ns, "pf", pf_out, ranged, redrawn)
+            emit(out, ranged.t_ns, "pf", pf_out, ranged.ranged, redrawn)
             tick("pf")
             yield out
         if "odometry" in stages:
             out = []
-            emit(out, epoch.t_ns, "odometry", self._odometry(odometry, constraints), ranged)
+            dead_reckoned = self._odometry(odometry, constraints)
+            emit(out, ranged.t_ns, "odometry", dead_reckoned, ranged.ranged)
             tick("odometry")
             yield out
 
     def _lost_robots(
         self,
         constraints: Sequence[Constraint],
-        scales: Sequence[float],
-        pair_ranges: Sequence[PairRanges],
+        scale_of: Mapping[tuple[str, str], float],
         odometry: Mapping[str, OdometryIncrement | None],
     ) -> set[str]:
         """Robots the window has lost: for ``LOST_AFTER`` epochs in a row every Eq. 1 fix of
@@ -431,9 +480,6 @@ class Pipeline:
         an epoch in which the robot is not checked. When every
         robot checked is lost (two robots: both), the window's reference robot keeps its
         chain."""
-        scale_of = {
-            (pr.robot_i, pr.robot_j): sc for pr, sc in zip(pair_ranges, scales, strict=True)
-        }
         agrees: dict[str, bool] = {}
         for c in constraints:
             prior = self._window_out.get((c.robot_i, c.robot_j))
@@ -500,7 +546,8 @@ class Pipeline:
             dx, dy, dtheta = inc.delta
             step_m = math.hypot(dx, dy)
             sigma = sigma + np.array([rel_t * step_m, rel_t * step_m, rel_theta * abs(dtheta)])
-        return replace(inc, covariance=np.diag(np.maximum(sigma, 1e-6) ** 2))
+        covariance = np.diag(np.maximum(sigma, 1e-6) ** 2)
+        return OdometryIncrement(inc.delta, covariance, inc.discontinuity, inc.duration_s)
 
     def _tick(self) -> Callable[[str | None], None]:
         """A stage timer (no-op without a clock): ``tick(stage)`` records the time since the
@@ -609,8 +656,7 @@ class Pipeline:
             if result.pose is None:
                 continue
             ranged.add((a, b))
-            if self._window is None:
-                self._last[(a, b)] = result.pose
+            self._last[(a, b)] = result.pose
             if "ranging" in self.options.stages:
                 cov = tuple(result.covariance.ravel().tolist())
                 x, y, theta = result.pose.tolist()

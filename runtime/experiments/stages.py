@@ -49,6 +49,8 @@ class StageRunner:
     def process(self, epoch: Epoch) -> list[PairEstimate]:
         """Run one epoch through the pipeline and record each stage's time."""
         out = self.pipeline.process(epoch)
+        if not self.pipeline.stage_ms:  # skipped (time not advancing): no stage ran
+            return out
         for stage, ms in self.pipeline.stage_ms.items():
             self.times_ms.setdefault(stage, []).append(ms)
         self.total_ms.append(sum(self.pipeline.stage_ms.values()))

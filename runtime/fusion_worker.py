@@ -1,0 +1,179 @@
+"""The fusion stages of an epoch in a second process, for replays on a machine with two cores.
+
+:meth:`Pipeline.range_epoch` (the entry checks and Eq. 1) and :meth:`Pipeline.fuse_stages`
+(the window, the particle filters, dead reckoning) share no state, so the caller's process can
+decode, batch and solve Eq. 1 for epoch k + 1 while a forked child fuses epoch k. The child is a
+copy of the caller's pipeline made before its first epoch; it fuses the
+:class:`~runtime.estimator.pipeline.RangedEpoch` records in the order they were sent, which is
+the order :meth:`Pipeline.process_stages` would have run them in: the estimates and counters are
+those of the one-process pipeline, only later (an epoch's estimates come back after a batch of
+epochs is fused), which suits a replay and not the live service.
+
+Records go over a ``multiprocessing`` queue in batches (a feeder thread pickles them); at most
+``max_batches_in_flight`` batches are outstanding, so memory stays bounded when the child is the
+slower side. A child that raises sends its traceback and stops; one that dies is noticed within
+``poll_s``: both raise :class:`FusionWorkerError` in the caller.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import queue
+import traceback
+from collections import Counter, deque
+from collections.abc import Iterator, Mapping
+from typing import Any
+
+from runtime.estimator.estimates import PairEstimate
+from runtime.estimator.pipeline import Pipeline, RangedEpoch
+
+
+class FusionWorkerError(RuntimeError):
+    """The fusion process failed or died."""
+
+
+def fork_available() -> bool:
+    """Whether this platform can fork (the worker needs a copy of the caller's pipeline)."""
+    return "fork" in multiprocessing.get_all_start_methods()
+
+
+def _serve(pipeline: Pipeline, inbox: Any, outbox: Any) -> None:
+    """The child: fuse each batch of records in order, answer a sync with the diagnostics."""
+    try:
+        while True:
+            message = inbox.get()
+            if message is None:
+                return
+            kind, payload = message
+            if kind == "epochs":
+                fused = [[b for b in pipeline.fuse_stages(r) if b] for r in payload]
+                outbox.put(("estimates", fused))
+            else:  # "sync": everything before it is fused
+                outbox.put(("diagnostics", pipeline.diagnostics()))
+    except BaseException:  # whatever it is, the caller must hear of it
+        outbox.put(("error", traceback.format_exc()))
+
+
+class FusionWorker:
+    """Runs :meth:`Pipeline.fuse_stages` of ``pipeline`` (fresh: no epoch run yet) in a
+    forked child; the caller keeps running :meth:`Pipeline.range_epoch` on its own copy."""
+
+    def __init__(
+        self,
+        pipeline: Pipeline,
+        *,
+        batch_epochs: int = 32,
+        max_batches_in_flight: int = 8,
+        poll_s: float = 0.5,
+    ) -> None:
+        if pipeline.counters["epochs"] or pipeline.counters["epochs_time_not_advancing"]:
+            raise ValueError("FusionWorker needs a pipeline that has not run an epoch yet")
+        if batch_epochs < 1 or max_batches_in_flight < 1:
+            raise ValueError("batch_epochs and max_batches_in_flight must be >= 1")
+        ctx = multiprocessing.get_context("fork")
+        self._inbox = ctx.Queue()
+        self._outbox = ctx.Queue()
+        self._batch_epochs = batch_epochs
+        self._max_in_flight = max_batches_in_flight
+        self._poll_s = poll_s
+        self._pending: list[RangedEpoch] = []
+        self._pending_ranging: list[list[PairEstimate]] = []
+        # per batch sent: each epoch's ranging estimates, joined with the child's stages
+        self._sent: deque[list[list[PairEstimate]]] = deque()
+        self._ready: deque[list[PairEstimate]] = deque()
+        self._diagnostics: dict[str, int] | None = None
+        self._closed = False
+        self._process = ctx.Process(
+            target=_serve, args=(pipeline, self._inbox, self._outbox), daemon=True
+        )
+        self._process.start()
+
+    def submit(self, ranging: list[PairEstimate], ranged: RangedEpoch) -> None:
+        """Queue one epoch for fusion (sent with the next full batch); ``ranging``, its
+        estimates of Eq. 1, come back first among the epoch's."""
+        self._pending.append(ranged)
+        self._pending_ranging.append(ranging)
+        if len(self._pending) >= self._batch_epochs:
+            self._send_pending()
+
+    def completed(self) -> Iterator[list[PairEstimate]]:
+        """The stage batches of the epochs known to be fused, in epoch order (does not wait;
+        the child is asked when a batch is sent)."""
+        while self._ready:
+            yield self._ready.popleft()
+
+    def drain(self) -> Iterator[list[PairEstimate]]:
+        """Send what is queued, wait until every epoch is fused, yield the rest; afterwards
+        :meth:`diagnostics` holds the child's counters up to here."""
+        self._send_pending()
+        self._inbox.put(("sync", None))
+        self._diagnostics = None
+        while self._diagnostics is None:
+            self._receive(block=True)
+        while self._ready:
+            yield self._ready.popleft()
+
+    def diagnostics(self) -> dict[str, int]:
+        """The fusion half's counters as of the last :meth:`drain` (empty before one)."""
+        return dict(self._diagnostics or {})
+
+    def close(self) -> None:
+        """Stop the child (epochs not drained are dropped)."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._process.is_alive():
+            self._inbox.put(None)
+            self._process.join(timeout=5.0)
+        if self._process.is_alive():
+            self._process.kill()
+            self._process.join()
+        for q in (self._inbox, self._outbox):
+            q.close()
+            q.cancel_join_thread()
+
+    def _send_pending(self) -> None:
+        if not self._pending:
+            return
+        if self._closed:
+            raise FusionWorkerError("the fusion worker is closed")
+        self._inbox.put(("epochs", self._pending))
+        self._sent.append(self._pending_ranging)
+        self._pending, self._pending_ranging = [], []
+        while len(self._sent) > self._max_in_flight:
+            self._receive(block=True)
+        while self._sent and self._receive(block=False):
+            pass
+
+    def _receive(self, *, block: bool) -> bool:
+        """Take one message from the child; False when none was there (``block=False``)."""
+        while True:
+            try:
+                timeout = self._poll_s if block else None
+                kind, payload = self._outbox.get(block=block, timeout=timeout)
+                break
+            except queue.Empty:
+                if not block:
+                    return False
+                if not self._process.is_alive():
+                    raise FusionWorkerError(
+                        f"the fusion process died (exit code {self._process.exitcode})"
+                    ) from None
+        if kind == "error":
+            self.close()
+            raise FusionWorkerError(f"the fusion process failed:\n{payload}")
+        if kind == "diagnostics":
+            self._diagnostics = payload
+            return True
+        for ranging, stages in zip(self._sent.popleft(), payload, strict=True):
+            self._ready.append(ranging)
+            self._ready.extend(stages)
+        return True
+
+
+def merged_counters(*parts: Mapping[str, int]) -> dict[str, int]:
+    """Counters of the two halves of one pipeline added up."""
+    total: Counter[str] = Counter()
+    for part in parts:
+        total.update(part)
+    return dict(total)

@@ -1,0 +1,130 @@
+"""The two halves of an epoch (Eq. 1 | the fusion stages) and the fusion process of replays:
+the same estimates and counters as one process, failures surfaced."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pickle
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.commands.bench_pipeline import synthetic_epochs
+from runtime.commands.bench_service import _time_ordered
+from runtime.estimator.pipeline import Pipeline, PipelineOptions
+from runtime.fusion_worker import FusionWorker, FusionWorkerError, fork_available
+from runtime.session import Session
+from sim.scenario import load_scenario
+from sim.session import simulate
+from tests.cli import relpose
+
+needs_fork = pytest.mark.skipif(not fork_available(), reason="the fusion process needs fork")
+
+EVERY_STAGE = ("ranging", "window", "tight", "range_pf", "pf", "odometry")
+
+
+def test_the_two_halves_through_pickle_equal_one_pipeline() -> None:
+    """range_epoch → pickle → fuse_stages on a second pipeline gives every stage's estimates
+    and, added up, the counters of process(); an epoch out of time order is skipped by both."""
+    fleet, epochs = synthetic_epochs(3, 4, 120, np.random.default_rng(3))
+    epochs.insert(60, dataclasses.replace(epochs[59], index=999))  # same time: skipped
+    options = PipelineOptions(stages=EVERY_STAGE, window=10, particles=100)
+    whole, front, back = (Pipeline(fleet, options, seed=7) for _ in range(3))
+    expected = [whole.process(e) for e in epochs]
+    got = []
+    for e in epochs:
+        first = front.range_epoch(e)
+        if first is None:
+            got.append([])
+            continue
+        ranging, ranged = first
+        ranged = pickle.loads(pickle.dumps(ranged))
+        got.append(ranging + [x for batch in back.fuse_stages(ranged) for x in batch])
+    assert got == expected
+    assert {e.stage for batch in got for e in batch} == set(EVERY_STAGE)
+    merged = dict(front.diagnostics())
+    for key, value in back.diagnostics().items():
+        merged[key] = merged.get(key, 0) + value
+    assert {k: v for k, v in merged.items() if v} == {
+        k: v for k, v in whole.diagnostics().items() if v
+    }
+    assert whole.counters["epochs_time_not_advancing"] == 1
+
+
+@pytest.fixture(scope="module")
+def simulated():
+    sim = simulate(load_scenario("paper_tc2").with_duration(12.0), seed=1)
+    return sim.fleet_config("/dev/null"), _time_ordered(sim)
+
+
+@needs_fork
+def test_a_session_with_a_fusion_process_equals_one_without(simulated) -> None:
+    config, chunks = simulated
+    alone = Session(config, seed=4)
+    expected = alone.feed_all(chunks)
+    split = Session(config, seed=4, fusion_process=True)
+    try:
+        got = split.feed_all(chunks)
+    finally:
+        split.close()
+    assert len(expected) > 1000 and got == expected
+    assert split.diagnostics() == alone.diagnostics()
+    assert split.epochs() == alone.epochs() > 500
+
+
+@needs_fork
+def test_a_failure_in_the_fusion_process_is_raised_with_its_traceback(simulated) -> None:
+    config, chunks = simulated
+    session = Session(config)
+
+    def broken(*args, **kwargs):
+        raise ZeroDivisionError("the particle filter broke")
+
+    session.pipeline._pf.step = broken  # the child is forked with it
+    session._fusion = FusionWorker(session.pipeline, batch_epochs=4)
+    try:
+        with pytest.raises(FusionWorkerError, match="the particle filter broke"):
+            session.feed_all(chunks)
+    finally:
+        session.close()
+
+
+@needs_fork
+def test_a_fusion_process_that_dies_is_noticed(simulated) -> None:
+    config, chunks = simulated
+    session = Session(config, fusion_process=True)
+    try:
+        session.feed_all(chunks[:2000])
+        os.kill(session._fusion._process.pid, signal.SIGKILL)
+        with pytest.raises(FusionWorkerError, match="died"):
+            session.feed_all(chunks[2000:])
+    finally:
+        session.close()
+
+
+def test_a_worker_needs_a_fresh_pipeline() -> None:
+    fleet, epochs = synthetic_epochs(2, 4, 3, np.random.default_rng(0))
+    pipeline = Pipeline(fleet, PipelineOptions(particles=50), seed=0)
+    pipeline.process(epochs[0])
+    with pytest.raises(ValueError, match="has not run an epoch"):
+        FusionWorker(pipeline)
+
+
+@needs_fork
+def test_replay_writes_the_same_csv_with_one_or_two_jobs(tmp_path: Path) -> None:
+    proc = relpose("sim", "paper_tc2", "--duration", "6", "--out", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    outputs = {}
+    for jobs in ("1", "2"):
+        out = tmp_path / f"est{jobs}.csv"
+        proc = relpose(
+            "replay", str(tmp_path / "recording.mcap"), "--out", str(out), "--all-stages",
+            "--no-progress", "--jobs", jobs,
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stderr
+        outputs[jobs] = (out.read_bytes(), proc.stderr.split("counters: ")[1])
+    assert outputs["1"] == outputs["2"]
+    assert outputs["1"][0].count(b"\n") > 600
