@@ -87,7 +87,9 @@ def test_cold_init_finds_global_optimum_murp_hexagon_with_height_difference():
 @pytest.mark.parametrize("loss", ["huber", "cauchy"])
 def test_cold_init_reaches_the_basin_of_the_truth_with_noise(loss):
     # With noise the optimum is unknown, but the cold start must do at least as well as LM
-    # started from the true pose (to the solver's tolerance: a 1 mm / 1 mrad last step).
+    # started from the true pose, to the solver's tolerance: each stops within its decrement
+    # tolerance in χ² (half that in cost) of the same minimum. A wrong basin costs more by
+    # orders of magnitude.
     rng = np.random.default_rng(9)
     opt = RangingOptions(loss=loss)
     for n in range(60):
@@ -101,7 +103,7 @@ def test_cold_init_reaches_the_basin_of_the_truth_with_noise(loss):
         r = node_ranges(truth, ni, nj, ii, jj) + rng.normal(0.0, 0.1, ii.size)
         cold = solve_relative_pose(ni, nj, ii, jj, r, 0.1, options=opt)
         from_truth = solve_relative_pose(ni, nj, ii, jj, r, 0.1, initial_guess=truth, options=opt)
-        assert cold.cost <= from_truth.cost * (1.0 + 1e-5)
+        assert cold.cost <= from_truth.cost + opt.decrement_tolerance
 
 
 def test_cold_init_from_a_few_ranges_only():
@@ -125,7 +127,8 @@ def test_warm_start_is_used_and_converges_fast():
     )
     assert not res.flags & RangingQuality.NO_PRIOR_INIT
     assert res.iterations <= 8
-    assert pose_error(res.pose, truth)[0] < 1e-6
+    # noise-free: far inside the 0.03σ at which the solver stops (σ_r = 0.05 m)
+    assert pose_error(res.pose, truth)[0] < 1e-4
 
 
 def test_bad_warm_start_falls_back_to_cold_init():

@@ -164,6 +164,7 @@ _POSITIVE = frozenset(
         "loss_scale",
         "max_range_m",
         "step_tolerance",
+        "decrement_tolerance",
         "ill_conditioned_threshold",
         "outlier_sigma",
         "warm_restart_sigma",

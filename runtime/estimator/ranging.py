@@ -52,6 +52,9 @@ class RangingOptions:
     # On max |δ| (m, rad). IRLS converges linearly (each step about a tenth of the last), so
     # stopping at a 1 mm / 1 mrad step leaves about 0.1 mm: far below the ranging noise.
     step_tolerance: float = 1e-3
+    # Also converged, before evaluating it, when the next (smallest-λ) step δ would lower χ² by
+    # less than this (δᵀg: it moves the estimate by about √(δᵀg) standard deviations, 0.03σ).
+    decrement_tolerance: float = 1e-3
     ill_conditioned_threshold: float = 1e6
     outlier_sigma: float = 4.0
     warm_restart_sigma: float = 3.0  # RMS standardized residual that triggers the cold init
@@ -256,6 +259,9 @@ class _Fit:
 # first accepted candidate is the step the sequential method would take.
 _RUNGS = 4
 _MAX_LAMBDA = 1e12
+# The decrement test of :func:`_levenberg_marquardt` needs a near Gauss-Newton step (the
+# damped step is within 0.1 % of it for λ up to this).
+_DECREMENT_MAX_LAMBDA = 1e-3
 
 
 def _ladder(lam: float) -> list[float]:
@@ -293,12 +299,25 @@ def _levenberg_marquardt(
     iterations = [0] * n
     converged = [False] * n
     active = [True] * n
+    fresh = [True] * n  # at the start or after an accepted step: the decrement test applies
     while any(active):
         ladders = [_ladder(v) for v in lam]
         lams = [v for ladder in ladders for v in ladder + [ladder[-1]] * (rungs - len(ladder))]
         step, ok_rows = _solve3(
             np.repeat(h, rungs, axis=0), np.repeat(g, rungs, axis=0), np.array(lams)
         )
+        decrement = (step[::rungs] * g).sum(axis=1).tolist()  # δᵀg of each row's first rung
+        for row in range(n):  # a step small by damping alone says nothing: λ must be small
+            if (
+                active[row]
+                and fresh[row]
+                and lam[row] <= _DECREMENT_MAX_LAMBDA
+                and ok_rows[row * rungs]
+                and decrement[row] < opt.decrement_tolerance
+            ):
+                active[row], converged[row] = False, True
+        if not any(active):
+            break
         cand = np.repeat(pose, rungs, axis=0) + step
         u_new, jac_new = ladder_batch.residuals(cand)
         cost_new = _rho(u_new, loss, k).sum(axis=1)
@@ -325,6 +344,7 @@ def _levenberg_marquardt(
                 stop = lam[row] > _MAX_LAMBDA
                 converged[row] = converged[row] or (stop and ok_rows[base + len(ladder) - 1])
             active[row] = not (stop or iterations[row] >= opt.max_iterations)
+            fresh[row] = c >= 0
         sel = [row for row in range(n) if chosen[row] >= 0]
         if sel:
             src = [chosen[row] for row in sel]
