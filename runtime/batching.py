@@ -79,6 +79,12 @@ class OdometryIncrement:
     discontinuity: bool
     duration_s: float
 
+    def __reduce__(self) -> tuple:  # by constructor arguments: see PairEstimate.__reduce__
+        return (
+            OdometryIncrement,
+            (self.delta, self.covariance, self.discontinuity, self.duration_s),
+        )
+
 
 @dataclass(frozen=True, slots=True)
 class Epoch:

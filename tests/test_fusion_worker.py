@@ -12,8 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from runtime.batching import OdometryIncrement
 from runtime.commands.bench_pipeline import synthetic_epochs
 from runtime.commands.bench_service import _time_ordered
+from runtime.estimator.estimates import PairEstimate
 from runtime.estimator.pipeline import Pipeline, PipelineOptions
 from runtime.fusion_worker import FusionWorker, FusionWorkerError, fork_available
 from runtime.session import Session
@@ -103,6 +105,18 @@ def test_a_fusion_process_that_dies_is_noticed(simulated) -> None:
             session.feed_all(chunks[2000:])
     finally:
         session.close()
+
+
+def test_what_crosses_between_the_processes_pickles_whole() -> None:
+    """The records sent between the halves pickle by constructor arguments: every field,
+    non-default values included, survives the round trip."""
+    estimate = PairEstimate(7, "a", "b", "pf", 1.0, 2.0, 0.5, tuple(range(9)), ("x",), True)
+    increment = OdometryIncrement(np.array([0.1, 0.0, 0.01]), np.eye(3), True, 0.02)
+    for record in (estimate, increment):
+        back = pickle.loads(pickle.dumps(record))
+        assert type(back) is type(record)
+        for field in dataclasses.fields(record):
+            assert np.array_equal(getattr(back, field.name), getattr(record, field.name))
 
 
 def test_a_worker_needs_a_fresh_pipeline() -> None:

@@ -31,6 +31,15 @@ class PairEstimate:
     quality: tuple[str, ...] = ()
     degraded: bool = False
 
+    def __reduce__(self) -> tuple:
+        # by constructor arguments: a frozen slots dataclass otherwise pickles through
+        # Python-level state functions, 8x slower (replays send estimates between processes)
+        return (
+            PairEstimate,
+            (self.t_ns, self.robot_i, self.robot_j, self.stage, self.x_m, self.y_m,
+             self.theta_rad, self.covariance, self.quality, self.degraded),
+        )  # fmt: skip
+
     @property
     def t_s(self) -> float:
         return self.t_ns * 1e-9

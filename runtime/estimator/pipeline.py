@@ -257,6 +257,13 @@ class RangedEpoch:
     pair_ranges: tuple[PairRanges, ...]  # empty unless a stage takes the ranges themselves
     ranged: frozenset[tuple[str, str]]  # the pairs Eq. 1 solved
 
+    def __reduce__(self) -> tuple:  # by constructor arguments: see PairEstimate.__reduce__
+        return (
+            RangedEpoch,
+            (self.t_ns, self.t_s, self.odometry, self.rejected, self.constraints, self.scales,
+             self.pair_ranges, self.ranged),
+        )  # fmt: skip
+
 
 class Pipeline:
     """Relative poses of every robot pair, per epoch, through the configured stages."""
