@@ -395,3 +395,33 @@ def test_motion_noise_matches_the_exact_composition_of_both_robots_errors():
     c_got, c_exact = np.cov(got.T), np.cov(exact.T)
     scale = np.sqrt(np.outer(np.diag(c_exact), np.diag(c_exact)))
     np.testing.assert_allclose(c_got / scale, c_exact / scale, atol=0.05)
+
+
+@pytest.mark.parametrize("odometry_noise", [False, True])
+def test_rows_around_the_reference_move_as_adjacent_rows_do(odometry_noise):
+    """With the reference between two peers (rows 0 and 2 filtered: the indexed-copy path of
+    the prediction) the filter draws and moves the particles of every robot exactly as with
+    the reference first (rows 1 and 2: the view path); a peer reset meanwhile leaves its row
+    out of both."""
+    paths = trajectories(40)
+    orders = (("1", "2", "3"), ("2", "1", "3"))
+    options = {"particles": 64, "reference": "2", "use_covariance": True}
+    pfs = [
+        RelativeParticleFilter(
+            order, np.random.default_rng(5), odometry_noise=odometry_noise, **options
+        )
+        for order in orders
+    ]
+    for k, (t, odo, meas, _) in enumerate(epochs(paths, np.random.default_rng(6))):
+        odo = {
+            r: None if inc is None else Increment(inc.delta, np.diag(ODO_SIGMA**2))
+            for r, inc in odo.items()
+        }
+        for pf in pfs:
+            if k == 20:
+                pf.reset_robot("3")
+            pf.step(t, odo, meas)
+        for robot in orders[0]:
+            np.testing.assert_array_equal(pfs[0].particles(robot), pfs[1].particles(robot))
+            np.testing.assert_array_equal(pfs[0].weights(robot), pfs[1].weights(robot))
+    assert pfs[0].counters()["resamples"] > 10

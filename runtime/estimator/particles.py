@@ -286,30 +286,51 @@ class RelativeParticleFilter:
                     continue
                 chol[row] = lower
             delta[row], has[row] = d, True
-        x, y, t = self._X  # rows without odometry have a zero delta: unchanged
-        c, s = self._trig  # of θ before the motion
-        x += c * delta[:, 0, None] - s * delta[:, 1, None]
-        y += s * delta[:, 0, None] + c * delta[:, 1, None]
-        t += delta[:, 2, None]  # wrapped once, below, with the noise
+        # The reference's S copies of one pose move as one particle, the filtered robots'
+        # particles as views of adjacent rows where they can be; rows without odometry have a
+        # zero delta (unchanged) and the uninitialized are redrawn before they are used.
+        X, trig, ref = self._X, self._trig, self._ref
+        pose_ref = X[:, ref, :1].copy()
+        c_ref, s_ref = trig[:, ref, :1]  # of θ before the motion, as c and s below
+        d = delta[ref]
+        pose_ref[0] += c_ref * d[0] - s_ref * d[1]
+        pose_ref[1] += s_ref * d[0] + c_ref * d[1]
+        pose_ref[2] += d[2]  # wrapped once, below
+        X[:2, ref] = pose_ref[:2]
         rows = np.flatnonzero(self._filtered())
         if rows.size:
+            sel = _adjacent(rows)
+            c, s = trig[:, sel]
+            x, y, t = X[:, sel]  # views for adjacent rows, else copies written back
+            d = delta[rows]
+            x += c * d[:, 0, None] - s * d[:, 1, None]
+            y += s * d[:, 0, None] + c * d[:, 1, None]
+            t += d[:, 2, None]
+            if not isinstance(sel, slice):
+                X[0, sel], X[1, sel] = x, y  # where _motion_cholesky reads them
             speed_xy, speed_th = self.max_speed[0] * dt_s, self.max_speed[1] * dt_s
             sig_xy = np.where(has[rows], self.sigma_d_m, max(self.sigma_d_m, speed_xy))
             sig_th = np.where(has[rows], self.sigma_theta_rad, max(self.sigma_theta_rad, speed_th))
             noise = self.rng.standard_normal((3, rows.size, self.n_particles))
-            if chol[self._ref] is not None or any(chol[r] is not None for r in rows.tolist()):
+            if chol[ref] is not None or any(chol[r] is not None for r in rows.tolist()):
                 lower = self._motion_cholesky(rows, sig_xy, sig_th, chol)
                 step = lower @ noise.transpose(1, 0, 2)  # (rows, 3, S)
-                x[rows] += step[:, 0]
-                y[rows] += step[:, 1]
-                t[rows] += step[:, 2]
+                x += step[:, 0]
+                y += step[:, 1]
+                t += step[:, 2]
             else:
-                x[rows] += sig_xy[:, None] * noise[0]
-                y[rows] += sig_xy[:, None] * noise[1]
-                t[rows] += sig_th[:, None] * noise[2]
-        t[:] = wrap_angle(t)
-        np.cos(t, out=c)
-        np.sin(t, out=s)
+                x += sig_xy[:, None] * noise[0]
+                y += sig_xy[:, None] * noise[1]
+                t += sig_th[:, None] * noise[2]
+            t[:] = wrap_angle(t)
+            np.cos(t, out=c)
+            np.sin(t, out=s)
+            if not isinstance(sel, slice):
+                X[:, sel] = x, y, t
+                trig[:, sel] = c, s
+        theta_ref = wrap_angle(pose_ref[2])
+        X[2, ref] = theta_ref
+        trig[0, ref], trig[1, ref] = np.cos(theta_ref), np.sin(theta_ref)
 
     def _motion_cholesky(
         self,
@@ -614,6 +635,12 @@ class RelativeParticleFilter:
         self._last_t_s = t_s
         self.predict(odometry, dt_s)
         return True
+
+
+def _adjacent(rows: NDArray[np.intp]) -> slice | NDArray[np.intp]:
+    """Sorted row indices as a slice when they are adjacent (numpy then returns views)."""
+    first, last = int(rows[0]), int(rows[-1])
+    return slice(first, last + 1) if last - first + 1 == rows.size else rows
 
 
 def _increment_cholesky(covariance: Any) -> Matrix3 | None:
