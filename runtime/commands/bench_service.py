@@ -1,8 +1,10 @@
 """``relpose bench replay`` and ``relpose bench latency``: the service's speed.
 
 - replay: a simulated session (default: the paper's test case 2, 3 robots x 4 nodes, 50 Hz,
-  10 minutes) pushed through :class:`runtime.session.Session` in-process as fast as possible;
-  ``realtime_factor`` = session duration / wall time (simulation time excluded).
+  10 minutes) pushed through :class:`runtime.session.Session` as fast as possible, with the
+  fusion stages in a second process as ``relpose replay`` does (``--jobs``; its start is in the
+  session's construction, not timed); ``realtime_factor`` = session duration / wall time
+  (simulation time excluded).
 - latency: the same kind of session played in real time into pty fake devices, read by a
   ``relpose run`` subprocess that sends its estimates over UDP; latency = arrival of an epoch's
   estimate on the UDP socket − completion of the write of the epoch's last byte to its pty
