@@ -296,3 +296,27 @@ def test_window_shared_robust_loss_downweights_an_outlier_constraint():
     assert errors[None] > 0.1
     assert errors["huber"] < 0.5 * errors[None]
     assert errors["cauchy"] < errors["huber"]
+
+
+def test_resampling_robots_together_equals_one_by_one():
+    """The batched systematic resampling draws the same uniforms and picks the same particles
+    as resampling each robot in turn, and leaves the generator in the same state."""
+    pfs = [RelativeParticleFilter(ROBOTS, np.random.default_rng(11), particles=300) for _ in "ab"]
+    state = np.random.default_rng(12)
+    X = state.normal(size=(3, 3, 300))
+    logw = state.normal(scale=3.0, size=(3, 300))
+    for pf in pfs:
+        pf._X[:] = X
+        pf._trig[0], pf._trig[1] = np.cos(X[2]), np.sin(X[2])
+        pf._logw[:] = logw
+    rows = np.array([1, 2])
+    w = np.exp(logw[rows] - logw[rows].max(axis=1, keepdims=True))
+    w /= w.sum(axis=1, keepdims=True)
+    pfs[0]._resample_rows(rows, w)
+    for row, weights in zip(rows, w, strict=True):
+        pfs[1]._resample(int(row), weights)
+    for name in ("_X", "_trig", "_logw"):
+        np.testing.assert_array_equal(getattr(pfs[0], name), getattr(pfs[1], name))
+    assert not np.array_equal(pfs[0]._X, X)  # something was resampled
+    assert pfs[0].rng.random() == pfs[1].rng.random()
+    assert pfs[0].counters()["resamples"] == pfs[1].counters()["resamples"] == 2

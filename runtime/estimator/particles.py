@@ -435,9 +435,18 @@ class RelativeParticleFilter:
                 self._initialize(m.robot_i, self._mean(m.robot_j)[0], pose_j_i, cov)
 
     def _all_stats(self) -> tuple[FloatArray, FloatArray]:
-        """Mean and covariance of every robot's particles, (N, 3) and (N, 3, 3)."""
-        c, s = self._trig
-        return _stats_cm(self._X.transpose(1, 0, 2), c, s, _normalize(self._logw))
+        """Mean and covariance of every robot's particles, (N, 3) and (N, 3, 3): the
+        reference's are its one pose and zero."""
+        ref = self._ref
+        others = np.r_[:ref, ref + 1 : len(self.robot_ids)]
+        c, s = self._trig[:, others]
+        samples = self._X[:, others].transpose(1, 0, 2)
+        mean_o, cov_o = _stats_cm(samples, c, s, _normalize(self._logw[others]))
+        means = np.empty((len(self.robot_ids), 3))
+        covs = np.zeros((len(self.robot_ids), 3, 3))
+        means[others], covs[others] = mean_o, cov_o
+        means[ref] = self._X[:, ref, 0]
+        return means, covs
 
     def update(self, measurements: Any) -> None:
         """Weight update of Eq. 5-6 with relative poses, then resampling when ESS is low.
@@ -559,8 +568,29 @@ class RelativeParticleFilter:
         w = _normalize(self._logw[rows])
         low = effective_sample_size(w) < self.ess_threshold * self.n_particles
         self._logw[rows[~low]] = np.log(np.maximum(w[~low], 1e-300))
-        for row, weights in zip(rows[low], w[low], strict=True):
-            self._resample(int(row), weights)
+        if self.roughening > 0.0:  # its draws interleave with the resampling's: one by one
+            for row, weights in zip(rows[low], w[low], strict=True):
+                self._resample(int(row), weights)
+        elif low.any():
+            self._resample_rows(rows[low], w[low])
+
+    def _resample_rows(self, rows: NDArray[np.intp], w: FloatArray) -> None:
+        """:meth:`_resample` (no roughening) of several robots at once: the same draws (one
+        uniform per robot, in row order) and the same indices, gathered in one step."""
+        n = self.n_particles
+        positions = (self.rng.random(rows.size)[:, None] + np.arange(n)) / n
+        cumulative = np.cumsum(w, axis=1)
+        cumulative[:, -1] = 1.0
+        idx = np.array(
+            [
+                np.searchsorted(c, p, side="right")
+                for c, p in zip(cumulative, positions, strict=True)
+            ]
+        )[None]
+        self._X[:, rows] = np.take_along_axis(self._X[:, rows], idx, axis=2)
+        self._trig[:, rows] = np.take_along_axis(self._trig[:, rows], idx, axis=2)
+        self._logw[rows] = 0.0
+        self._count("resamples", rows.size)
 
     def _resample(self, row: int, w: FloatArray) -> None:
         """Systematic resampling of one robot's particles (then optional roughening)."""
