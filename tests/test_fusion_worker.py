@@ -33,6 +33,8 @@ def test_the_two_halves_through_pickle_equal_one_pipeline() -> None:
     and, added up, the counters of process(); an epoch out of time order is skipped by both."""
     fleet, epochs = synthetic_epochs(3, 4, 120, np.random.default_rng(3))
     epochs.insert(60, dataclasses.replace(epochs[59], index=999))  # same time: skipped
+    jump = dataclasses.replace(epochs[80].odometry["robot2"], discontinuity=True)
+    epochs[80] = dataclasses.replace(epochs[80], odometry={**epochs[80].odometry, "robot2": jump})
     options = PipelineOptions(stages=EVERY_STAGE, window=10, particles=100)
     whole, front, back = (Pipeline(fleet, options, seed=7) for _ in range(3))
     expected = [whole.process(e) for e in epochs]
@@ -54,6 +56,7 @@ def test_the_two_halves_through_pickle_equal_one_pipeline() -> None:
         k: v for k, v in whole.diagnostics().items() if v
     }
     assert whole.counters["epochs_time_not_advancing"] == 1
+    assert back.diagnostics()["window.odometry_discontinuities"] == 1
 
 
 @pytest.fixture(scope="module")
