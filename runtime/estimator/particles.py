@@ -586,9 +586,10 @@ class RelativeParticleFilter:
                 np.searchsorted(c, p, side="right")
                 for c, p in zip(cumulative, positions, strict=True)
             ]
-        )[None]
-        self._X[:, rows] = np.take_along_axis(self._X[:, rows], idx, axis=2)
-        self._trig[:, rows] = np.take_along_axis(self._trig[:, rows], idx, axis=2)
+        )
+        gather = (rows[:, None], idx)  # particle idx[k, s] of robot rows[k]
+        self._X[:, rows] = self._X[(slice(None), *gather)]
+        self._trig[:, rows] = self._trig[(slice(None), *gather)]
         self._logw[rows] = 0.0
         self._count("resamples", rows.size)
 
