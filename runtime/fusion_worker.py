@@ -42,7 +42,8 @@ def _serve(pipeline: Pipeline, inbox: Any, outbox: Any) -> None:
     try:
         while True:
             message = inbox.get()
-            if message is None:
+            if message is None:  # stop: whatever the caller has not taken it does not want
+                outbox.cancel_join_thread()  # (else exit waits for a reader to empty the pipe)
                 return
             kind, payload = message
             if kind == "epochs":

@@ -110,6 +110,21 @@ def test_a_fusion_process_that_dies_is_noticed(simulated) -> None:
         session.close()
 
 
+@needs_fork
+def test_closing_with_epochs_in_flight_lets_the_child_exit_by_itself(simulated) -> None:
+    """Closed before a flush (the replay failed, or was interrupted), the child stops without
+    waiting for anyone to read the results it still holds: exit code 0, not the kill that
+    ends a child stuck writing to a full pipe."""
+    config, chunks = simulated
+    session = Session(config, fusion_process=True)
+    for chunk in chunks:
+        session.feed(*chunk)
+    worker = session._fusion
+    assert len(worker._sent) >= 4  # batches of results not taken
+    session.close()
+    assert worker._process.exitcode == 0
+
+
 def test_what_crosses_between_the_processes_pickles_whole() -> None:
     """The records sent between the halves pickle by constructor arguments: every field,
     non-default values included, survives the round trip."""
