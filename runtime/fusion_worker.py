@@ -9,16 +9,22 @@ the order :meth:`Pipeline.process_stages` would have run them in: the estimates 
 those of the one-process pipeline, only later (an epoch's estimates come back after a batch of
 epochs is fused), which suits a replay and not the live service.
 
-Records go over a ``multiprocessing`` queue in batches (a feeder thread pickles them); at most
-``max_batches_in_flight`` batches are outstanding, so memory stays bounded when the child is the
-slower side. A child that raises sends its traceback and stops; one that dies is noticed within
-``poll_s``: both raise :class:`FusionWorkerError` in the caller.
+Records go over a ``multiprocessing`` queue in batches, pickled by the sender itself (a queue's
+feeder thread would print a pickling error and drop the message, and the other side would wait
+for it forever); at most ``max_batches_in_flight`` batches are outstanding, so memory stays
+bounded when the child is the slower side. A child that raises sends its traceback and stops;
+one that dies is noticed when the caller next sends a batch or waits: both raise
+:class:`FusionWorkerError` in the caller. The child ignores SIGINT: Ctrl-C interrupts the
+caller, which then stops the child. Fork before starting threads (the session forks when it is
+made).
 """
 
 from __future__ import annotations
 
 import multiprocessing
+import pickle
 import queue
+import signal
 import traceback
 from collections import Counter, deque
 from collections.abc import Iterator, Mapping
@@ -37,22 +43,27 @@ def fork_available() -> bool:
     return "fork" in multiprocessing.get_all_start_methods()
 
 
+def _dumps(message: object) -> bytes:
+    return pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+
+
 def _serve(pipeline: Pipeline, inbox: Any, outbox: Any) -> None:
     """The child: fuse each batch of records in order, answer a sync with the diagnostics."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         while True:
             message = inbox.get()
             if message is None:  # stop: whatever the caller has not taken it does not want
                 outbox.cancel_join_thread()  # (else exit waits for a reader to empty the pipe)
                 return
-            kind, payload = message
+            kind, payload = pickle.loads(message)
             if kind == "epochs":
                 fused = [[b for b in pipeline.fuse_stages(r) if b] for r in payload]
-                outbox.put(("estimates", fused))
+                outbox.put(_dumps(("estimates", fused)))
             else:  # "sync": everything before it is fused
-                outbox.put(("diagnostics", pipeline.diagnostics()))
+                outbox.put(_dumps(("diagnostics", pipeline.diagnostics())))
     except BaseException:  # whatever it is, the caller must hear of it
-        outbox.put(("error", traceback.format_exc()))
+        outbox.put(_dumps(("error", traceback.format_exc())))
 
 
 class FusionWorker:
@@ -107,7 +118,7 @@ class FusionWorker:
         """Send what is queued, wait until every epoch is fused, yield the rest; afterwards
         :meth:`diagnostics` holds the child's counters up to here."""
         self._send_pending()
-        self._inbox.put(("sync", None))
+        self._put(("sync", None))
         self._diagnostics = None
         while self._diagnostics is None:
             self._receive(block=True)
@@ -117,6 +128,11 @@ class FusionWorker:
     def diagnostics(self) -> dict[str, int]:
         """The fusion half's counters as of the last :meth:`drain` (empty before one)."""
         return dict(self._diagnostics or {})
+
+    def _died(self) -> None:
+        code = self._process.exitcode
+        self.close()
+        raise FusionWorkerError(f"the fusion process died (exit code {code})") from None
 
     def close(self) -> None:
         """Stop the child (epochs not drained are dropped)."""
@@ -133,33 +149,36 @@ class FusionWorker:
             q.close()
             q.cancel_join_thread()
 
+    def _put(self, message: tuple) -> None:
+        if self._closed:
+            raise FusionWorkerError("the fusion worker is closed")
+        self._inbox.put(_dumps(message))
+
     def _send_pending(self) -> None:
         if not self._pending:
             return
-        if self._closed:
-            raise FusionWorkerError("the fusion worker is closed")
-        self._inbox.put(("epochs", self._pending))
+        self._put(("epochs", self._pending))
         self._sent.append(self._pending_ranging)
         self._pending, self._pending_ranging = [], []
         while len(self._sent) > self._max_in_flight:
             self._receive(block=True)
         while self._sent and self._receive(block=False):
             pass
+        if not self._process.is_alive():  # after what it sent: its traceback, if any, first
+            self._died()
 
     def _receive(self, *, block: bool) -> bool:
         """Take one message from the child; False when none was there (``block=False``)."""
         while True:
             try:
                 timeout = self._poll_s if block else None
-                kind, payload = self._outbox.get(block=block, timeout=timeout)
+                kind, payload = pickle.loads(self._outbox.get(block=block, timeout=timeout))
                 break
             except queue.Empty:
                 if not block:
                     return False
                 if not self._process.is_alive():
-                    raise FusionWorkerError(
-                        f"the fusion process died (exit code {self._process.exitcode})"
-                    ) from None
+                    self._died()
         if kind == "error":
             self.close()
             raise FusionWorkerError(f"the fusion process failed:\n{payload}")

@@ -15,6 +15,7 @@ import pytest
 from runtime.batching import OdometryIncrement
 from runtime.commands.bench_pipeline import synthetic_epochs
 from runtime.commands.bench_service import _time_ordered
+from runtime.commands.jobs import quota_cpus
 from runtime.estimator.estimates import PairEstimate
 from runtime.estimator.pipeline import Pipeline, PipelineOptions
 from runtime.fusion_worker import FusionWorker, FusionWorkerError, fork_available
@@ -116,11 +117,13 @@ def test_closing_with_epochs_in_flight_lets_the_child_exit_by_itself(simulated) 
     waiting for anyone to read the results it still holds: exit code 0, not the kill that
     ends a child stuck writing to a full pipe."""
     config, chunks = simulated
-    session = Session(config, fusion_process=True)
+    session = Session(config)
+    # one batch of 500 of the 600 epochs: its results (about 0.4 MB) are more than a pipe
+    # holds, and nothing reads them after the batch is sent
+    worker = session._fusion = FusionWorker(session.pipeline, batch_epochs=500)
     for chunk in chunks:
         session.feed(*chunk)
-    worker = session._fusion
-    assert len(worker._sent) >= 4  # batches of results not taken
+    assert len(worker._sent) == 1
     session.close()
     assert worker._process.exitcode == 0
 
@@ -160,3 +163,37 @@ def test_replay_writes_the_same_csv_with_one_or_two_jobs(tmp_path: Path) -> None
         outputs[jobs] = (out.read_bytes(), proc.stderr.split("counters: ")[1])
     assert outputs["1"] == outputs["2"]
     assert outputs["1"][0].count(b"\n") > 600
+
+
+@pytest.mark.parametrize(
+    ("cgroup", "files", "cpus"),
+    [
+        ("0::/relpose.service\n", {"sys/fs/cgroup/relpose.service/cpu.max": "150000 100000"}, 1.5),
+        ("0::/a\n", {"sys/fs/cgroup/a/cpu.max": "max 100000"}, None),
+        (
+            "4:cpu,cpuacct:/slow\n0::/\n",
+            {
+                "sys/fs/cgroup/cpu,cpuacct/slow/cpu.cfs_quota_us": "50000",
+                "sys/fs/cgroup/cpu,cpuacct/slow/cpu.cfs_period_us": "100000",
+            },
+            0.5,
+        ),
+        (
+            "1:cpu:/\n",
+            {
+                "sys/fs/cgroup/cpu/cpu.cfs_quota_us": "-1",
+                "sys/fs/cgroup/cpu/cpu.cfs_period_us": "1",
+            },
+            None,
+        ),
+        ("1:cpu:/gone\n", {}, None),
+    ],
+)
+def test_the_default_jobs_see_the_cgroup_cpu_quota(tmp_path: Path, cgroup, files, cpus) -> None:
+    """A container or unit limited to 1.5 CPUs replays in one process by default."""
+    (tmp_path / "proc/self").mkdir(parents=True)
+    (tmp_path / "proc/self/cgroup").write_text(cgroup)
+    for name, text in files.items():
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text(text)
+    assert quota_cpus(tmp_path) == cpus

@@ -223,3 +223,22 @@ def test_odometry_noise_grows_with_the_motion_where_the_source_gave_none():
     np.testing.assert_allclose(np.sqrt(np.diag(still)), [0.04, 0.04, 0.01], rtol=1e-12)
     given = OdometryIncrement(np.array([1.0, 0, 0]), np.eye(3) * 1e-4, False, 1.0)
     assert pipe._with_covariance(given) is given  # a source's own covariance is kept
+
+
+def test_a_fix_that_may_be_the_mirror_image_does_not_seed_the_next_epoch():
+    """Two nodes per robot, on one line: every Eq. 1 fix has a mirror image that fits as well
+    (MIRROR_AMBIGUOUS). Such a fix is no warm start for the next epoch, which would hold Eq. 1
+    in whichever basin it happened to pick: each epoch starts cold."""
+    line = np.array([[0.3, 0.0, 0.3], [-0.3, 0.0, 0.3]])
+    robots = {"a": RobotNodes((0, 1), line), "b": RobotNodes((10, 11), line)}
+    rng = np.random.default_rng(3)
+    pipeline = Pipeline(robots, PipelineOptions(stages=("ranging",)), seed=0)
+    ia, ib = (g.ravel() for g in np.meshgrid(np.arange(2), np.arange(2), indexing="ij"))
+    for k in range(12):
+        rel = np.array([3.0 + 0.01 * k, 1.0, 0.4])
+        r = node_ranges(rel, line, line, ia, ib) + rng.normal(0.0, 0.01, ia.size)
+        batch = RangeBatch(ia, ib + 10, r, np.ones(ia.size, bool), np.zeros(ia.size, np.int64))
+        pipeline.process(Epoch(k, (k + 1) * 20_000_000, {("a", "b"): batch}, {}))
+    counters = pipeline.counters
+    assert counters["ranging_mirror_ambiguous"] == 12
+    assert counters["ranging_no_prior_init"] == 12

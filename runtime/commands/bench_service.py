@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import socket
 import subprocess
 import sys
@@ -73,17 +74,19 @@ def bench_replay(args: argparse.Namespace) -> int:
     sim = simulate(scenario, seed=args.seed)
     chunks = _time_ordered(sim)
     jobs = resolve_jobs(args.jobs)
+    children0 = _children_cpu_s()
     session = Session(sim.fleet_config("/dev/null"), fusion_process=jobs == 2)
     host = HostLoad()
     start = time.perf_counter()
     cpu0 = time.process_time()
     try:
         estimates = session.feed_all(chunks)
+        wall = time.perf_counter() - start
+        cpu = time.process_time() - cpu0  # this process's
+        epochs = session.epochs()
     finally:
         session.close()
-    wall = time.perf_counter() - start
-    cpu = time.process_time() - cpu0  # this process's: the fusion process's is not in it
-    epochs = session.epochs()
+    fusion_cpu = _children_cpu_s() - children0  # the fusion process's (reaped by the close)
     result = {
         "scenario": scenario.name,
         "duration_s": scenario.duration_s,
@@ -94,12 +97,19 @@ def bench_replay(args: argparse.Namespace) -> int:
         "jobs": jobs,
         "wall_s": wall,
         "cpu_s": cpu,
+        "fusion_process_cpu_s": fusion_cpu if jobs == 2 else None,
         "realtime_factor": scenario.duration_s / wall,
         "ms_per_epoch": 1e3 * wall / max(epochs, 1),
         **host.report(),
     }
     _print(result, args.json, "realtime factor {realtime_factor:.1f} ({ms_per_epoch:.2f} ms/epoch)")
     return 0
+
+
+def _children_cpu_s() -> float:
+    """User + system CPU seconds of this process's reaped children."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
 
 
 def _rss_mib() -> float:

@@ -664,12 +664,14 @@ class Pipeline:
             if result.pose is None:
                 continue
             ranged.add((a, b))
-            self._last[(a, b)] = result.pose
             if "ranging" in self.options.stages:
                 cov = tuple(result.covariance.ravel().tolist())
                 x, y, theta = result.pose.tolist()
                 out.append(PairEstimate(epoch.t_ns, a, b, "ranging", x, y, theta, cov, flags))
             if result.ok and not result.flags & RangingQuality.MIRROR_AMBIGUOUS:
+                # the next warm start (and facing for the bias): not a fix that may be the
+                # mirror image, which would hold Eq. 1 in the mirror's basin
+                self._last[(a, b)] = result.pose
                 constraints.append(Constraint(a, b, result.pose, result.covariance * scale))
         return constraints, pair_ranges, scales, ranged
 
