@@ -3,7 +3,7 @@
 Stages (``PipelineOptions.stages``, any subset, each emitting its own estimates):
 
 - ``ranging``: Eq. 1 per robot pair with ranges (:mod:`runtime.estimator.ranging`), warm
-  started from the pair's previous Eq. 1 fix;
+  started from the pair's previous usable Eq. 1 fix;
 - ``window``: Eq. 2, the fixed-lag pose graph fed by the usable Eq. 1 results
   (:mod:`runtime.estimator.window`);
 - ``tight``: Eq. 2 with the ranges themselves in the window (:mod:`.tight_window`);
