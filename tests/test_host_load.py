@@ -33,3 +33,8 @@ def test_steal_is_the_share_of_the_time_between_start_and_report(tmp_path, monke
 def test_no_proc_stat_gives_no_steal(tmp_path, monkeypatch):
     monkeypatch.setattr(host_load, "STAT", tmp_path / "missing")
     assert HostLoad().report()["cpu_steal_pct"] is None
+
+
+def test_the_report_times_the_fixed_workload_before_and_after():
+    before, after = HostLoad().report()["host_reference_ms"]
+    assert 0.0 < before < 10_000.0 and 0.0 < after < 10_000.0
