@@ -130,6 +130,10 @@ class FusionWorker:
         return dict(self._diagnostics or {})
 
     def _died(self) -> None:
+        """The child is gone: what it sent before it went comes first (its traceback raises),
+        then its death."""
+        while self._receive(block=False):
+            pass
         code = self._process.exitcode
         self.close()
         raise FusionWorkerError(f"the fusion process died (exit code {code})") from None
@@ -164,7 +168,7 @@ class FusionWorker:
             self._receive(block=True)
         while self._sent and self._receive(block=False):
             pass
-        if not self._process.is_alive():  # after what it sent: its traceback, if any, first
+        if not self._process.is_alive():
             self._died()
 
     def _receive(self, *, block: bool) -> bool:
