@@ -577,16 +577,7 @@ class RelativeParticleFilter:
     def _resample_rows(self, rows: NDArray[np.intp], w: FloatArray) -> None:
         """:meth:`_resample` (no roughening) of several robots at once: the same draws (one
         uniform per robot, in row order) and the same indices, gathered in one step."""
-        n = self.n_particles
-        positions = (self.rng.random(rows.size)[:, None] + np.arange(n)) / n
-        cumulative = np.cumsum(w, axis=1)
-        cumulative[:, -1] = 1.0
-        idx = np.array(
-            [
-                np.searchsorted(c, p, side="right")
-                for c, p in zip(cumulative, positions, strict=True)
-            ]
-        )
+        idx = np.array([systematic_resample(weights, self.rng) for weights in w])
         gather = (rows[:, None], idx)  # particle idx[k, s] of robot rows[k]
         self._X[:, rows] = self._X[(slice(None), *gather)]
         self._trig[:, rows] = self._trig[(slice(None), *gather)]
