@@ -460,7 +460,9 @@ def _next_chunk(fh: Any, start: int, size: int) -> int | None:
 
 
 class RecordingReader:
-    """Read a recording (one file, or the rotated parts of ``path``), with or without summary.
+    """Read a recording (one file, or the rotated parts of ``path``), with or without summary;
+    a sequence of files is read as one recording, merged in log time (the rotated parts of a
+    run, or the recordings of several fleet members in their common time base).
 
     The file is scanned record by record; a truncated tail (no footer) stops the scan at the
     last complete record and is reported in :attr:`truncated_at`. A chunk that fails to
@@ -474,7 +476,8 @@ class RecordingReader:
         else:
             self.files = [Path(p) for p in path]
         self.metadata: dict[str, str] = {}
-        self.config_yaml: str | None = None
+        self.config_yaml: str | None = None  # the first file's
+        self.configs: dict[str, str] = {}  # file -> its embedded config (recordings merged)
         self.devices: dict[str, DeviceInfo] = {}
         self.truncated_at: dict[str, int] = {}  # file -> byte offset of the incomplete record
         self._corrupt: set[tuple[int, int]] = set()  # (file, offset) of skipped chunks
@@ -590,8 +593,11 @@ class RecordingReader:
                     self._declared[(index, channel.id)] = channel
             elif opcode == Opcode.ATTACHMENT:
                 att = Attachment.read(stream)
-                if att.name == CONFIG_ATTACHMENT and self.config_yaml is None:
-                    self.config_yaml = att.data.decode("utf-8", "replace")
+                if att.name == CONFIG_ATTACHMENT and str(self.files[index]) not in self.configs:
+                    text = att.data.decode("utf-8", "replace")
+                    self.configs[str(self.files[index])] = text
+                    if self.config_yaml is None:
+                        self.config_yaml = text
             else:
                 self._loose.append((index, offset, Message.read(stream, len(body))))
         except Exception as exc:  # malformed record body: count and skip

@@ -26,7 +26,7 @@ import numpy as np
 
 from drivers.ports import PortReader, oldest_in_flight_ns
 from drivers.recording import EVENT_DISCONNECTED, EVENTS_PREFIX, RecordingWriter
-from runtime.config import FleetConfig
+from runtime.config import DeviceConfig, FleetConfig
 from runtime.estimator.estimates import STAGES, PairEstimate
 from runtime.notify import Notifier
 from runtime.outputs import (
@@ -216,8 +216,13 @@ def build_outputs(config: FleetConfig) -> tuple[list[Output], tuple[str, ...] | 
     return outputs, stages
 
 
-def build_recording(config: FleetConfig) -> RecordingWriter | None:
-    """The raw-input recording from the config's ``recording`` mapping (None if absent)."""
+def build_recording(
+    config: FleetConfig,
+    devices: Sequence[DeviceConfig] | None = None,
+    source: str = "relpose run",
+) -> RecordingWriter | None:
+    """The raw-input recording from the config's ``recording`` mapping (None if absent), with
+    a channel for each of ``devices`` (default: every device of the config)."""
     check_sections(config)
     spec = config.recording
     if "path" not in spec:
@@ -228,7 +233,7 @@ def build_recording(config: FleetConfig) -> RecordingWriter | None:
         return RecordingWriter(
             path,
             config_yaml=config.to_yaml(),
-            metadata={"source": "relpose run", "config_file": config.source},
+            metadata={"source": source, "config_file": config.source},
             rotate_bytes=spec.get("rotate_bytes"),
             chunk_bytes=int(spec.get("chunk_bytes", 256 * 1024)),
             flush_interval_s=float(spec.get("flush_interval_s", 1.0)),
@@ -236,7 +241,7 @@ def build_recording(config: FleetConfig) -> RecordingWriter | None:
         )
 
     writer = _opened(config, "recording.path", open_writer, _state_path(spec["path"]))
-    for d in config.devices:
+    for d in config.devices if devices is None else devices:
         writer.add_device(
             d.name, driver=d.driver, robot=d.robot, port=d.url, baudrate=d.baudrate,
             options=d.options,

@@ -229,3 +229,55 @@ def test_a_backlogged_hub_flags_nothing_that_arrived_in_time(tmp_path):
     window = [e for e in out.estimates if e.stage == "window"]
     assert len(window) > 0.9 * n_epochs
     assert not any(e.degraded for e in out.estimates)
+
+
+@pytest.mark.timeout(120)
+def test_a_member_records_its_devices_and_marks_a_reconnect(tmp_path):
+    """With a ``recording`` section a member records the raw bytes of its own devices (not
+    the other robots'), stamped in the common time base, and a device's disconnect; after the
+    reconnect the odometry decoder's next sample is a discontinuity (board time runs on
+    across the unplug, so nothing else would make it one)."""
+    from drivers.fake_odometry import FakeWheelBoard
+    from drivers.recording import EVENT_DISCONNECTED, RecordingReader
+
+    board = FakeWheelBoard(lambda t: (0.1 * t, 0.0, 0.0), 2.0, rate_hz=20.0)
+    rec = tmp_path / "a.mcap"
+    extra = (
+        f"  - {{name: odo, driver: serial-odometry, url: '{board.path}', robot: a}}\n"
+        f"recording:\n  path: '{rec}'\n"
+    )
+    config = fleet_config(extra=extra)
+    (port,) = free_ports(1)
+    node = FleetNode(
+        config,
+        NodeOptions(fleet="t", robot="a", role="robot", key=KEY, listen=(f"tcp/127.0.0.1:{port}",)),
+    )
+    thread = threading.Thread(target=node.run, daemon=True)
+    started_ns = time.time_ns()
+    decoder = node.decoders["odo"]
+    try:
+        thread.start()
+        assert wait_for(lambda: node.readers["odo"].stats()["connected"], 10)
+        sent = board.play(0.0, 0.975, speed=4.0)
+        assert wait_for(lambda: decoder.counters()["bytes"] == sent, 10), decoder.counters()
+        board.unplug()
+        assert wait_for(lambda: node.counters["disconnects"] == 1, 10)
+        board.replug()
+        assert wait_for(lambda: node.readers["odo"].stats()["connected"], 10)
+        sent += board.play(1.0, 2.0, speed=4.0)
+        assert wait_for(lambda: decoder.counters()["bytes"] == sent, 10), decoder.counters()
+    finally:
+        node.stop()
+        thread.join(10)
+        board.close()
+    assert decoder.counters()["discontinuities"] == 2  # the first sample, and the reconnect
+    reader = RecordingReader(rec)
+    assert reader.metadata["source"] == "relpose fleet run"
+    assert sorted(reader.devices) == ["odo", "uwb0", "uwb1", "uwb2", "uwb3"]  # robot a's only
+    items = list(reader.chunks_and_events())
+    assert all(started_ns <= t <= time.time_ns() for _, t, _ in items)  # CLOCK_REALTIME
+    kinds = [("event", data["event"]) if isinstance(data, dict) else ("bytes", device)
+             for device, _, data in items]  # fmt: skip
+    gone = kinds.index(("event", EVENT_DISCONNECTED))
+    assert ("bytes", "odo") in kinds[:gone] and ("bytes", "odo") in kinds[gone + 1 :]
+    assert sum(len(data) for _, _, data in reader.chunks(["odo"])) == sent

@@ -141,9 +141,10 @@ def make_members(
     tmp: Path,
     roles: dict[str, str],
     estimator: dict | None = None,
+    record: bool = False,
 ) -> list[Member]:
     """One member per robot, each with its own config (outputs, ``estimator`` options on top
-    of the session's) and a port on 127.0.0.1."""
+    of the session's, with ``record`` a recording ``<robot>.mcap``) and a port on 127.0.0.1."""
     ports = free_ports(len(roles))
     members = []
     for (robot, role), port in zip(roles.items(), ports, strict=True):
@@ -151,6 +152,8 @@ def make_members(
         data["estimator"].update(estimator or {})
         jsonl = tmp / f"{robot}.jsonl"
         data["outputs"] = {"jsonl": str(jsonl)}
+        if record:
+            data["recording"] = {"path": str(tmp / f"{robot}.mcap")}
         cfg = tmp / f"{robot}.yaml"
         cfg.write_text(dump_yaml(data))
         status, log = tmp / f"{robot}.status.json", tmp / f"{robot}.log"
@@ -226,11 +229,13 @@ def test_three_processes_match_single_process_replay(tmp_path):
     # before it lose ranges that a replay of the simulated session keeps: whole epochs
     # without ranging, for all pairs at once. On a quiet host every epoch matches; at 0.3 of a core
     # the test passes; at 0.25 of a core 16 % of robot1's ranging epochs had no live match
-    # (25 Hz epochs and a 10-epoch window did worse there, 60-68 %). Comparing with a replay
-    # of what the members read would not depend on the host: the members do not record yet.
+    # (25 Hz epochs and a 10-epoch window did worse there, 60-68 %). The members record what
+    # they read, and the replay of those recordings, which does not depend on the host, must
+    # give the hub's estimates (checked at the end).
     members = make_members(
-        session, device_dir, tmp_path, {"robot1": "both", "robot2": "robot", "robot3": "robot"}
-    )
+        session, device_dir, tmp_path, {"robot1": "both", "robot2": "robot", "robot3": "robot"},
+        record=True,
+    )  # fmt: skip
     # A hub latency bound of 1 s instead of 0.1 s: a hub process descheduled for a few
     # hundred ms on a slow host would otherwise time out the epochs whose remote data is
     # still in its sockets and drop that data as late. The bound only decides when epochs
@@ -281,6 +286,59 @@ def test_three_processes_match_single_process_replay(tmp_path):
             )  # fmt: skip
             p50, p95 = np.percentile(diffs, [50, 95])
             assert p50 <= median_m and p95 <= p95_m, (source.robot, stage, p50, p95, batcher)
+    recordings = [tmp_path / f"{m.robot}.mcap" for m in members]
+    recorded_bytes(recordings, session)
+    replayed = replay_recordings(recordings, tmp_path / "recorded.csv")
+    for stage, share in (("window", 0.95), ("ranging", 0.75)):  # tolerances as above
+        diffs, matched, total = compare(members[0].estimates(), replayed, stage, 0)
+        assert total > 1200 and matched >= share * total, ("recorded", stage, matched, total)
+        p50, p95 = np.percentile(diffs, [50, 95])
+        assert p50 <= 0.05 and p95 <= 0.15 if stage == "window" else p50 <= 0.25, (
+            "recorded", stage, p50, p95, batcher
+        )  # fmt: skip
+
+
+def recorded_bytes(recordings: list[Path], session: Session) -> None:
+    """Each member recorded the bytes its devices sent, in order, and only those: all of
+    them but what was still unread when the devices were unplugged (the test waits for the
+    estimates up to 0.1 s before the end, so at most the chunks of the last 0.2 s)."""
+    from drivers.recording import RecordingReader
+
+    reader = RecordingReader(recordings)
+    got: dict[str, bytearray] = {}
+    for device, _, data in reader.chunks():
+        got.setdefault(device, bytearray()).extend(data)
+    assert sorted(got) == sorted(session.devices)
+    for name, d in session.devices.items():
+        end_ns = d.chunks[-1][0] - 200_000_000
+        sent = b"".join(c for _, c in d.chunks)
+        must = sum(len(c) for t, c in d.chunks if t <= end_ns)
+        n = len(got[name])
+        assert must <= n <= len(sent) and bytes(got[name]) == sent[:n], (name, must, n, len(sent))
+
+
+def replay_recordings(recordings: list[Path], out: Path) -> list:
+    """``relpose replay`` of the members' recordings together (merged in their common time
+    base), as PairEstimate-like rows. It gives the hub's estimates up to what the hub's
+    early epoch closes moved (``ranges_deferred``: a remote frame that arrives after the
+    hub closed its epoch goes into the next; docs/fleet.md), not bit for bit."""
+    from types import SimpleNamespace
+
+    done = subprocess.run(
+        [sys.executable, "-m", "runtime.cli", "replay", *map(str, recordings), "--out", str(out),
+         "--all-stages", "--no-progress"],
+        cwd=REPO, env=dict(os.environ, PYTHONPATH=str(REPO)), capture_output=True, text=True,
+        timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    rows = []
+    for line in out.read_text().splitlines()[1:]:
+        t, ri, rj, x, y, _theta, *rest = line.split(",")
+        rows.append(SimpleNamespace(
+            t_ns=round(float(t) * 1e9), robot_i=ri, robot_j=rj, x_m=float(x), y_m=float(y),
+            stage=rest[-2],
+        ))  # fmt: skip
+    return rows
 
 
 def compare(live: list[dict], ref: list, stage: str, shift_ns: int) -> tuple[np.ndarray, int, int]:

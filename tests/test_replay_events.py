@@ -43,16 +43,25 @@ def fleet_chunks() -> list[Chunk]:
     return sorted(chunks, key=lambda c: c[1])
 
 
-def write_recording(path: Path, chunks: list[Chunk], events: list[tuple[str, int, dict]]) -> None:
+def write_recording(
+    path: Path,
+    chunks: list[Chunk],
+    events: list[tuple[str, int, dict]],
+    config_yaml: str = CONFIG_YAML,
+    robot: str | None = None,
+) -> None:
     """A recording as ``relpose run`` writes it: raw chunks and ``/events/<device>`` in the
-    order the service handled them."""
-    config = parse_fleet_config(CONFIG_YAML)
+    order the service handled them; with ``robot``, as that robot's fleet member writes it
+    (its devices only)."""
+    config = parse_fleet_config(config_yaml)
+    mine = {d.name for d in config.devices if robot is None or d.robot == robot}
     items = sorted(
-        [(t, 0, d, data) for d, t, data in chunks] + [(t, 1, d, e) for d, t, e in events],
+        [(t, 0, d, data) for d, t, data in chunks if d in mine]
+        + [(t, 1, d, e) for d, t, e in events if d in mine],
         key=lambda i: (i[0], i[1]),
     )
-    with RecordingWriter(path, config_yaml=CONFIG_YAML) as writer:
-        for d in config.devices:
+    with RecordingWriter(path, config_yaml=config_yaml) as writer:
+        for d in (d for d in config.devices if d.name in mine):
             writer.add_device(
                 d.name, driver=d.driver, robot=d.robot, port=d.url, baudrate=d.baudrate,
                 options=d.options,
@@ -147,3 +156,36 @@ def test_replay_counts_unknown_events_and_reports_them_once(
     assert len(lines) == 1, proc.stderr
     assert "3 recorded events" in lines[0]
     assert "odo:battery_low (2)" in lines[0] and "uwb10:(none) (1)" in lines[0]
+
+
+def test_replay_merges_the_recordings_of_fleet_members(
+    tmp_path: Path, expected: dict[str, str]
+) -> None:
+    """Robot a's and robot b's recordings (as their fleet members write them, each with its own
+    outputs in the embedded config) replay together as the one recording of both."""
+    event = [("odo", UNPLUG_NS, {"event": "disconnected"})]
+    rec_a, rec_b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    write_recording(rec_a, fleet_chunks(), event, CONFIG_YAML + "outputs: {jsonl: a.jsonl}\n", "a")
+    write_recording(rec_b, fleet_chunks(), event, CONFIG_YAML + "outputs: {jsonl: b.jsonl}\n", "b")
+    out = tmp_path / "replay.csv"
+    proc = cli.relpose(
+        "replay", str(rec_a), str(rec_b), "--out", str(out), "--no-progress", timeout_s=120
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert out.read_text() == expected["live"]
+    assert "session: disconnects 1;" in proc.stderr, proc.stderr
+    alone = cli.relpose("replay", str(rec_b), "--out", str(out), "--no-progress", timeout_s=120)
+    assert alone.returncode == 0 and out.read_text() != expected["live"]  # a's ranges count
+
+
+def test_replay_refuses_recordings_of_different_fleets(tmp_path: Path) -> None:
+    rec_a, rec_b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    write_recording(rec_a, fleet_chunks(), [], robot="a")
+    other = CONFIG_YAML.replace("stages: [ranging, window]", "stages: [ranging]")
+    write_recording(rec_b, fleet_chunks(), [], other, "b")
+    proc = cli.relpose(
+        "replay", str(rec_a), str(rec_b), "--out", str(tmp_path / "x.csv"), "--no-progress"
+    )
+    assert proc.returncode == 2
+    assert f"{rec_b}:config and {rec_a}:config" in proc.stderr and "'estimator'" in proc.stderr
+    assert "pass --config" in proc.stderr

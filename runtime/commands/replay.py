@@ -10,9 +10,9 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from drivers.recording import EVENT_DISCONNECTED, RecordingError, RecordingReader
+from drivers.recording import EVENT_DISCONNECTED, RecordingError, RecordingReader, recording_files
 from runtime.commands.jobs import add_jobs_argument, resolve_jobs
-from runtime.config import ConfigError, load_fleet_config, parse_fleet_config
+from runtime.config import ConfigError, FleetConfig, load_fleet_config, parse_fleet_config
 from runtime.estimator.estimates import STAGES
 from runtime.outputs import CsvOutput
 from runtime.session import Session, format_diagnostics
@@ -20,7 +20,11 @@ from runtime.session import Session, format_diagnostics
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("replay", help="run the pipeline on a recording and write estimates CSV")
-    p.add_argument("recording", help="recording (.mcap)")
+    p.add_argument(
+        "recording", nargs="+",
+        help="recording (.mcap, or the base name of its rotated parts); several are merged in "
+        "time (e.g. the recordings of the members of a fleet)",
+    )  # fmt: skip
     p.add_argument("--config", help="fleet YAML (default: the one stored in the recording)")
     p.add_argument("--out", required=True, help="estimates CSV")
     p.add_argument("--all-stages", action="store_true", help="write every stage, not the last")
@@ -83,10 +87,25 @@ def open_session(
     if config_path is not None:
         config = load_fleet_config(config_path)
     elif recording.config_yaml:
-        config = parse_fleet_config(recording.config_yaml, f"{recording.files[0]}:config")
+        config = _embedded_config(recording)
     else:
         raise ValueError(f"{recording.files[0]}: no embedded fleet config; pass --config")
     return Session(config, seed=seed, fusion_process=fusion_process)
+
+
+def _embedded_config(recording: RecordingReader) -> FleetConfig:
+    """The first file's embedded config; recordings merged from several runs (fleet members)
+    must agree on the robots, devices and estimator (outputs and recording paths may differ)."""
+    configs = [parse_fleet_config(text, f"{f}:config") for f, text in recording.configs.items()]
+    first = configs[0]
+    for other in configs[1:]:
+        for part in ("robots", "devices", "estimator"):
+            if getattr(other, part) != getattr(first, part):
+                raise ValueError(
+                    f"{other.source} and {first.source}: the embedded configs differ in "
+                    f"{part!r}; pass --config"
+                )
+    return first
 
 
 def final_stage(stages: tuple[str, ...]) -> str:
@@ -167,7 +186,7 @@ def main(args: argparse.Namespace) -> int:
         return 2
     jobs = resolve_jobs(args.jobs)
     try:
-        recording = RecordingReader(args.recording)
+        recording = RecordingReader([f for path in args.recording for f in recording_files(path)])
         session = open_session(recording, args.config, args.seed, fusion_process=jobs == 2)
     except (ConfigError, RecordingError, ValueError, OSError) as exc:
         print(f"relpose replay: {exc}", file=sys.stderr)

@@ -6,6 +6,11 @@ arrival stamps to the common time base (``t_real = t_mono + (realtime - monotoni
 offset sampled at start and refreshed every second), and publishes the records and a health
 report. Received estimates go to the config's outputs, from one hub at a time: the first by
 id among the hubs heard within the device timeout (the others are counted, not written).
+With a ``recording`` section in the config, the raw bytes of the local devices and their
+disconnects are recorded as :class:`runtime.service.Service` records them, stamped in the
+common time base, so that the recordings of all members replay together
+(``relpose replay A.mcap B.mcap ...``). After a reconnect the device's odometry decoder
+marks its next sample a discontinuity (the hub then does not integrate across the gap).
 
 Hub role: accepted measurement messages are queued by the link's callbacks and fed by the
 main thread to a :class:`runtime.fleet.hub.Hub` in arrival order; its estimates go to the
@@ -31,6 +36,7 @@ from typing import Any
 
 from drivers.base import StreamDecoder, make_decoder
 from drivers.ports import PortReader, oldest_in_flight_ns
+from drivers.recording import EVENT_DISCONNECTED, EVENTS_PREFIX, RecordingWriter
 from drivers.records import OdometrySample, RangeSample
 from runtime.config import FleetConfig
 from runtime.estimator.estimates import PairEstimate
@@ -49,7 +55,7 @@ from runtime.fleet.hub import Hub
 from runtime.fleet.link import FleetLink, check_id, estimate_key, measurement_key
 from runtime.notify import Notifier
 from runtime.outputs import Output
-from runtime.service import DRAIN_BUDGET_S, drain_queue
+from runtime.service import DRAIN_BUDGET_S, build_recording, drain_queue
 
 log = logging.getLogger("relpose.fleet")
 
@@ -119,9 +125,14 @@ class FleetNode:
         self.device_last_ns: dict[str, int] = {}  # monotonic read time of the newest data
         self.readers = {
             d.name: PortReader(d.url, self._on_chunk(d.name), baudrate=d.baudrate or 921600,
-                               name=d.name)
+                               name=d.name, on_state=self._on_state)
             for d in local
         }  # fmt: skip
+        self.recording: RecordingWriter | None = (
+            build_recording(config, local, source="relpose fleet run") if local else None
+        )
+        if self.recording is not None:
+            log.info("recording to %s", self.recording.path)
         self.received_estimates: dict[tuple[str, str, str], PairEstimate] = {}
         self.link = FleetLink(
             options.fleet, options.robot, options.key, listen=options.listen,
@@ -143,6 +154,11 @@ class FleetNode:
             self._put(("chunk", device, host_time_ns, data))
 
         return on_chunk
+
+    def _on_state(self, device: str, connected: bool) -> None:
+        """Reader thread: a disconnect goes through the queue so it stays in stream order."""
+        if not connected:
+            self._put(("gone", device, time.monotonic_ns()))
 
     def _enqueue(self, tag: str) -> Callable[[str, Opened, int], None]:
         def handler(key_expr: str, opened: Opened, received_ns: int) -> None:
@@ -182,6 +198,8 @@ class FleetNode:
                 self._caught_up = caught_up = self._drain(timeout_s=0.005)
                 if self.hub is not None and caught_up:  # not past data still queued
                     self._advance_on_clock()
+                if self.recording is not None:  # the last input before a silence, too
+                    self._recorded(self.recording.flush_if_due)
                 if self._reopen.is_set():
                     self._reopen.clear()
                     for out in self.outputs:
@@ -225,15 +243,44 @@ class FleetNode:
         tag = item[0]
         if tag == "chunk":
             self._local_chunk(item[1], item[2], item[3])
+        elif tag == "gone":
+            self._disconnected(item[1], item[2])
         elif tag == "meas":
             self._remote_measurement(item[1], item[2], item[3])
         else:
             self._remote_estimates(item[1], item[2])
 
+    def _recorded(self, write: Callable[[], None]) -> None:
+        """One write to the recording; a failure (a full disk) is counted and logged, and
+        stops neither the member nor its outputs (as the service's)."""
+        try:
+            write()
+        except OSError as exc:
+            self.counters["recording_errors"] += 1
+            if self.counters["recording_errors"] % 1000 == 1:
+                log.warning(
+                    "recording %s: write failed (%d so far): %s",
+                    getattr(self.recording, "path", None), self.counters["recording_errors"], exc,
+                )  # fmt: skip
+
+    def _disconnected(self, device: str, mono_ns: int) -> None:
+        mark = getattr(self.decoders[device], "mark_discontinuity", None)
+        if mark is not None:
+            mark("reconnect")
+        self.counters["disconnects"] += 1
+        recording = self.recording
+        if recording is not None:
+            real_ns = mono_ns + self._real_minus_mono_ns
+            event = {"event": EVENT_DISCONNECTED}
+            self._recorded(lambda: recording.write_json(EVENTS_PREFIX + device, real_ns, event))
+
     def _local_chunk(self, device: str, mono_ns: int, data: bytes) -> None:
         decoder = self.decoders[device]
         real_ns = mono_ns + self._real_minus_mono_ns
         fleet, robot = self.options.fleet, self.options.robot
+        recording = self.recording
+        if recording is not None:  # the bytes as read, before anything can go wrong with them
+            self._recorded(lambda: recording.write_chunk(device, real_ns, data))
         for item in decoder.feed(data, real_ns):
             records = decoder.measurements(item, real_ns)
             ranges = [m for m in records if isinstance(m, RangeSample)]
@@ -410,4 +457,6 @@ class FleetNode:
             self._report()
         for out in self.outputs:
             out.close()
+        if self.recording is not None:
+            self._recorded(self.recording.close)
         self.link.close()
