@@ -289,13 +289,14 @@ def test_three_processes_match_single_process_replay(tmp_path):
     recordings = [tmp_path / f"{m.robot}.mcap" for m in members]
     recorded_bytes(recordings, session)
     replayed = replay_recordings(recordings, tmp_path / "recorded.csv")
-    for stage, share in (("window", 0.95), ("ranging", 0.75)):  # tolerances as above
+    for stage, share, median_m, p95_m in (  # the tolerances above
+        ("window", 0.95, 0.05, 0.15),
+        ("ranging", 0.75, 0.25, 0.8),
+    ):
         diffs, matched, total = compare(members[0].estimates(), replayed, stage, 0)
         assert total > 1200 and matched >= share * total, ("recorded", stage, matched, total)
         p50, p95 = np.percentile(diffs, [50, 95])
-        assert p50 <= 0.05 and p95 <= 0.15 if stage == "window" else p50 <= 0.25, (
-            "recorded", stage, p50, p95, batcher
-        )  # fmt: skip
+        assert p50 <= median_m and p95 <= p95_m, ("recorded", stage, p50, p95, batcher)
 
 
 def recorded_bytes(recordings: list[Path], session: Session) -> None:
