@@ -237,6 +237,7 @@ class RecordingWriter:
         self._schema_ids: dict[str, int] = {}
         self._part = 0
         self._closed = False
+        self._between_parts = False  # the next part failed to open: retried at the next write
         self.files: list[Path] = []
         self._open_part()
 
@@ -317,7 +318,9 @@ class RecordingWriter:
         if self._rotate_bytes is not None and self._file.tell() >= self._rotate_bytes:
             self._close_part()
             self._part += 1
-            self._open_part()
+            self._between_parts = True
+            self._open_part()  # an OSError (folder gone, disk full) leaves it to the next write
+            self._between_parts = False
 
     # -- public API ---------------------------------------------------------------------------
 
@@ -378,7 +381,7 @@ class RecordingWriter:
         was written since: a quiet writer's last messages (a device's ``disconnected`` event,
         then silence) must reach the file too. The service calls this from its main loop."""
         with self._lock:
-            if self._closed or not self._unflushed:
+            if self._closed or self._between_parts or not self._unflushed:
                 return
             if time.monotonic() - self._last_flush_s >= self._flush_interval_s:
                 self._writer.flush()
@@ -399,11 +402,17 @@ class RecordingWriter:
             if self._closed:
                 return
             self._closed = True
-            self._close_part()
+            if not self._between_parts:
+                self._close_part()
 
     def _check_open(self) -> None:
+        """Raise if closed; open the next part if opening it failed before (OSError again if
+        it still cannot be opened: the caller counts the lost message and goes on)."""
         if self._closed:
             raise RecordingError(f"{self.path}: recording is closed")
+        if self._between_parts:
+            self._open_part()
+            self._between_parts = False
 
     def __enter__(self) -> RecordingWriter:
         return self
@@ -475,7 +484,8 @@ class RecordingReader:
             self.files = recording_files(path)
         else:
             self.files = [Path(p) for p in path]
-        self.metadata: dict[str, str] = {}
+        self.metadata: dict[str, str] = {}  # every file's, merged
+        self.file_metadata: dict[str, dict[str, str]] = {}  # file -> its own
         self.config_yaml: str | None = None  # the first file's
         self.configs: dict[str, str] = {}  # file -> its embedded config (recordings merged)
         self.devices: dict[str, DeviceInfo] = {}
@@ -584,6 +594,7 @@ class RecordingReader:
                 meta = Metadata.read(stream)
                 if meta.name == METADATA_NAME:
                     self.metadata.update(meta.metadata)
+                    self.file_metadata.setdefault(str(self.files[index]), {}).update(meta.metadata)
                 elif meta.name == CHANNEL_METADATA_NAME:
                     d = meta.metadata
                     channel = Channel(

@@ -220,9 +220,12 @@ def build_recording(
     config: FleetConfig,
     devices: Sequence[DeviceConfig] | None = None,
     source: str = "relpose run",
+    time_base: str = "monotonic",
 ) -> RecordingWriter | None:
     """The raw-input recording from the config's ``recording`` mapping (None if absent), with
-    a channel for each of ``devices`` (default: every device of the config)."""
+    a channel for each of ``devices`` (default: every device of the config); ``time_base``
+    names the clock of its stamps (``monotonic``: this host's; ``realtime``: a fleet's
+    common CLOCK_REALTIME), so that recordings on different clocks are never merged."""
     check_sections(config)
     spec = config.recording
     if "path" not in spec:
@@ -233,7 +236,7 @@ def build_recording(
         return RecordingWriter(
             path,
             config_yaml=config.to_yaml(),
-            metadata={"source": source, "config_file": config.source},
+            metadata={"source": source, "config_file": config.source, "time_base": time_base},
             rotate_bytes=spec.get("rotate_bytes"),
             chunk_bytes=int(spec.get("chunk_bytes", 256 * 1024)),
             flush_interval_s=float(spec.get("flush_interval_s", 1.0)),
@@ -624,11 +627,11 @@ class Service:
         except Exception as exc:
             log.exception("shutdown: estimating the queued input failed: %s", exc)
         finally:
-            _guarded("recording the queued input", self._record_unestimated)
+            guarded("recording the queued input", self._record_unestimated)
             for out in self.outputs:
-                _guarded(f"closing output {type(out).__name__}", out.close)
+                guarded(f"closing output {type(out).__name__}", out.close)
             if self.recording is not None:
-                _guarded("closing the recording", self.recording.close)
+                guarded("closing the recording", self.recording.close)
         if self.health.unestimated_chunks:
             log.warning(
                 "shutdown: %d queued chunks recorded but not estimated",
@@ -651,7 +654,7 @@ class Service:
                 self.recording.write_json(EVENTS_PREFIX + device, t, {"event": EVENT_DISCONNECTED})
             else:
                 self.recording.write_chunk(device, t, data)
-        except OSError as exc:
+        except (OSError, ValueError) as exc:  # ValueError: RecordingError
             self._output_failed(self.recording, exc)
 
     def _record_unestimated(self) -> None:
@@ -666,7 +669,7 @@ class Service:
             self._record(device, t, data)
 
 
-def _guarded(what: str, action: Callable[[], None]) -> None:
+def guarded(what: str, action: Callable[[], None]) -> None:
     """Run one shutdown step; a failure is logged and the next step still runs."""
     try:
         action()

@@ -273,6 +273,7 @@ def test_a_member_records_its_devices_and_marks_a_reconnect(tmp_path):
     assert decoder.counters()["discontinuities"] == 2  # the first sample, and the reconnect
     reader = RecordingReader(rec)
     assert reader.metadata["source"] == "relpose fleet run"
+    assert reader.metadata["time_base"] == "realtime"
     assert sorted(reader.devices) == ["odo", "uwb0", "uwb1", "uwb2", "uwb3"]  # robot a's only
     items = list(reader.chunks_and_events())
     assert all(started_ns <= t <= time.time_ns() for _, t, _ in items)  # CLOCK_REALTIME
@@ -281,3 +282,64 @@ def test_a_member_records_its_devices_and_marks_a_reconnect(tmp_path):
     gone = kinds.index(("event", EVENT_DISCONNECTED))
     assert ("bytes", "odo") in kinds[:gone] and ("bytes", "odo") in kinds[gone + 1 :]
     assert sum(len(data) for _, _, data in reader.chunks(["odo"])) == sent
+
+
+def _recording_member(tmp_path, board_path: str):
+    from runtime.fleet.node import FleetNode as Node
+
+    rec = tmp_path / "a.mcap"
+    extra = (
+        f"  - {{name: odo, driver: serial-odometry, url: '{board_path}', robot: a}}\n"
+        f"recording:\n  path: '{rec}'\n"
+    )
+    (port,) = free_ports(1)
+    options = NodeOptions(fleet="t", robot="a", role="robot", key=KEY,
+                          listen=(f"tcp/127.0.0.1:{port}",))  # fmt: skip
+    return Node(fleet_config(extra=extra), options), rec
+
+
+def test_a_members_recorded_stamps_never_go_back_for_a_device(tmp_path):
+    """The monotonic-to-realtime offset moves (refreshed every second; a clock step): a
+    device's stamps are held at its previous one, so a replay keeps its bytes in order."""
+    from drivers.recording import RecordingReader
+    from drivers.serial_odometry import encode_pose_sentence
+
+    node, rec = _recording_member(tmp_path, "/dev/null")
+    try:
+        sentences = [encode_pose_sentence(0.05 * k, 0.01 * k, 0.0, 0.0) for k in range(4)]
+        node._handle(("chunk", "odo", 1_000_000_000, sentences[0]))
+        node._real_minus_mono_ns -= 5_000_000_000  # the clock stepped back 5 s
+        node._handle(("chunk", "odo", 1_050_000_000, sentences[1]))
+        node._handle(("chunk", "odo", 7_000_000_000, sentences[2]))  # past the step
+        node._handle(("gone", "odo", 7_000_000_001))
+    finally:
+        node.recording.close()
+        node.link.close()
+    items = list(RecordingReader(rec).chunks_and_events())
+    stamps = [t for _, t, _ in items]
+    assert stamps == sorted(stamps) and stamps[0] == stamps[1] < stamps[2] <= stamps[3]
+    assert [d for _, _, d in items[:3]] == sentences[:3]  # in the order read
+
+
+def test_a_member_that_fails_still_finishes_its_recording(tmp_path):
+    """A bug raised on a queued chunk stops the loop (exit 1); the shutdown does not handle
+    the queue again, records what is queued, and finishes the file (footer, summary)."""
+    from drivers.recording import RecordingReader
+    from drivers.serial_odometry import encode_pose_sentence
+
+    node, rec = _recording_member(tmp_path, "/dev/null")
+    calls = []
+
+    def broken(device, mono_ns, data):
+        calls.append(device)
+        raise RuntimeError("a bug")
+
+    node._local_chunk = broken
+    for k in range(3):
+        node._put(("chunk", "odo", 1_000_000_000 + k, encode_pose_sentence(0.05 * k, 0, 0, 0)))
+    assert node.run(duration_s=5.0) == 1
+    assert calls == ["odo"]  # the failing item is not handled a second time
+    assert node.counters["chunks_recorded_not_handled"] == 2
+    reader = RecordingReader(rec)
+    assert reader.truncated_at == {}  # finished, not cut
+    assert len(list(reader.chunks(["odo"]))) == 2

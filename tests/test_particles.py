@@ -425,3 +425,19 @@ def test_rows_around_the_reference_move_as_adjacent_rows_do(odometry_noise):
             np.testing.assert_array_equal(pfs[0].particles(robot), pfs[1].particles(robot))
             np.testing.assert_array_equal(pfs[0].weights(robot), pfs[1].weights(robot))
     assert pfs[0].counters()["resamples"] > 10
+
+
+def test_an_absurd_measurement_does_not_poison_the_other_robots():
+    """One T_1_2 of 1e160 m overflows d² to inf; summed into the weights (0·inf = NaN) it made
+    every robot's weights NaN for good, the reference's and robot 3's included (found in
+    review). Capped, it only reinitializes robot 2, and every estimate stays finite."""
+    paths = trajectories(80)
+    pf = RelativeParticleFilter(list(paths), np.random.default_rng(1), use_covariance=True)
+    for k, (t_s, odo, meas, _r) in enumerate(epochs(paths, np.random.default_rng(2))):
+        if k == 40:
+            meas = [("1", "2", np.array([1e160, 0.0, 0.0]), 1e-4 * np.eye(3)), *meas[1:]]
+        out = pf.step(t_s, odo, meas)
+        assert all(np.isfinite(pose).all() and np.isfinite(cov).all() for pose, cov in out.values())
+        assert all(np.isfinite(pf.weights(r)).all() for r in paths)
+    for e, _c in errors(paths, k, out):
+        assert np.hypot(e[0], e[1]) < 0.3

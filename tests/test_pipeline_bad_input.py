@@ -108,6 +108,19 @@ def test_a_malformed_increment_is_rejected_and_no_stage_goes_non_finite(case, ch
     assert_tracking(outs, paths)
 
 
+def test_an_increment_with_an_absurd_covariance_is_rejected_as_implausible(case):
+    """A positive definite but absurd covariance (σ of 1e153 m) says less than the speed bound:
+    rejected and flagged, instead of throwing the window's solver and the particles (drawn
+    from it) off by 1e151 m (found in review)."""
+    robots, paths, epochs = case
+    pipe, outs = run(robots, with_odometry(epochs, K, covariance=np.diag([1e306, 0.1, 0.1])))
+    assert pipe.counters["odometry_implausible"] == 1
+    assert {e.stage for e in outs[K] if "odometry_rejected" in e.quality} == set(FUSED)
+    assert pipe.diagnostics().get("window.solver_failures", 0) == 0
+    assert all_finite(outs)
+    assert_tracking(outs, paths)
+
+
 def test_an_epoch_that_does_not_advance_time_is_counted_and_skipped(case):
     robots, paths, epochs = case
     bad = list(epochs)

@@ -296,6 +296,42 @@ def test_rotation_parts_read_as_one_recording(tmp_path: Path) -> None:
     assert r.metadata["format"] == FORMAT_NAME
 
 
+def test_a_part_that_cannot_be_opened_is_retried_at_the_next_write(tmp_path: Path) -> None:
+    """The folder removed under a rotating writer (an operator freeing space): the write that
+    rotates, and each one after it while the folder is gone, raises OSError (the service
+    counts it); once the folder is back the next write opens the part and the recording goes
+    on (it used to keep the closed part and raise ValueError forever, which no caller caught)."""
+    folder = tmp_path / "rec"
+    folder.mkdir()
+    rng = random.Random(5)
+    w = RecordingWriter(folder / "r.mcap", config_yaml=CONFIG_YAML, rotate_bytes=20_000,
+                        chunk_bytes=4_000)  # fmt: skip
+    w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
+    i = 0
+    while len(w.files) == 1:  # up to the first rotation, kept aside
+        w.write_chunk("uwb0", i, rng.randbytes(200))
+        i += 1
+    for part in w.files[:-1]:
+        part.rename(tmp_path / part.name)
+    w.files[-1].unlink()
+    folder.rmdir()
+    failed = 0
+    while failed < 5:
+        try:
+            w.write_chunk("uwb0", i, rng.randbytes(200))
+        except OSError:
+            failed += 1
+        i += 1
+    folder.mkdir()
+    kept = []
+    for k in range(10):
+        data = rng.randbytes(200)
+        w.write_chunk("uwb0", i + k, data)
+        kept.append(("uwb0", i + k, data))
+    w.close()
+    assert list(RecordingReader(w.files[-1]).chunks())[-10:] == kept
+
+
 def _write_run(path: Path, tag: int, n: int, **kwargs: Any) -> tuple[RecordingWriter, list]:
     """One run of ``n`` incompressible chunks whose first byte is ``tag``."""
     rng = random.Random(tag)

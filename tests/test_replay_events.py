@@ -49,6 +49,7 @@ def write_recording(
     events: list[tuple[str, int, dict]],
     config_yaml: str = CONFIG_YAML,
     robot: str | None = None,
+    time_base: str = "monotonic",
 ) -> None:
     """A recording as ``relpose run`` writes it: raw chunks and ``/events/<device>`` in the
     order the service handled them; with ``robot``, as that robot's fleet member writes it
@@ -60,7 +61,9 @@ def write_recording(
         + [(t, 1, d, e) for d, t, e in events if d in mine],
         key=lambda i: (i[0], i[1]),
     )
-    with RecordingWriter(path, config_yaml=config_yaml) as writer:
+    with RecordingWriter(
+        path, config_yaml=config_yaml, metadata={"time_base": time_base}
+    ) as writer:
         for d in (d for d in config.devices if d.name in mine):
             writer.add_device(
                 d.name, driver=d.driver, robot=d.robot, port=d.url, baudrate=d.baudrate,
@@ -189,3 +192,28 @@ def test_replay_refuses_recordings_of_different_fleets(tmp_path: Path) -> None:
     assert proc.returncode == 2
     assert f"{rec_b}:config and {rec_a}:config" in proc.stderr and "'estimator'" in proc.stderr
     assert "pass --config" in proc.stderr
+
+
+def test_replay_reads_a_recording_named_twice_once(
+    tmp_path: Path, expected: dict[str, str]
+) -> None:
+    rec = tmp_path / "run.mcap"
+    write_recording(rec, fleet_chunks(), [("odo", UNPLUG_NS, {"event": "disconnected"})])
+    out = tmp_path / "replay.csv"
+    proc = cli.relpose("replay", str(rec), str(rec), "--out", str(out), "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    assert out.read_text() == expected["live"]
+    assert "given twice; read once" in proc.stderr
+
+
+def test_replay_refuses_recordings_on_different_clocks(tmp_path: Path) -> None:
+    """A ``relpose run`` recording (its host's monotonic clock) and a fleet member's (the
+    fleet's CLOCK_REALTIME) cannot be merged."""
+    rec_a, rec_b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    write_recording(rec_a, fleet_chunks(), [], robot="a", time_base="realtime")
+    write_recording(rec_b, fleet_chunks(), [], robot="b")
+    proc = cli.relpose(
+        "replay", str(rec_a), str(rec_b), "--out", str(tmp_path / "x.csv"), "--no-progress"
+    )
+    assert proc.returncode == 2
+    assert "different clocks" in proc.stderr and f"{rec_b} (monotonic)" in proc.stderr

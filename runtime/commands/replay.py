@@ -8,7 +8,9 @@ import sys
 import tempfile
 import time
 from collections import Counter
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from drivers.recording import EVENT_DISCONNECTED, RecordingError, RecordingReader, recording_files
 from runtime.commands.jobs import add_jobs_argument, resolve_jobs
@@ -95,17 +97,50 @@ def open_session(
 
 def _embedded_config(recording: RecordingReader) -> FleetConfig:
     """The first file's embedded config; recordings merged from several runs (fleet members)
-    must agree on the robots, devices and estimator (outputs and recording paths may differ)."""
+    must agree on the robots, devices and estimator (outputs and recording paths may differ,
+    as may where each host finds a port or a calibration file)."""
     configs = [parse_fleet_config(text, f"{f}:config") for f, text in recording.configs.items()]
     first = configs[0]
     for other in configs[1:]:
-        for part in ("robots", "devices", "estimator"):
-            if getattr(other, part) != getattr(first, part):
+        for part, key in (("robots", _robots_key), ("devices", _devices_key),
+                          ("estimator", lambda c: c.estimator)):  # fmt: skip
+            if key(other) != key(first):
                 raise ValueError(
                     f"{other.source} and {first.source}: the embedded configs differ in "
                     f"{part!r}; pass --config"
                 )
     return first
+
+
+def _robots_key(config: FleetConfig) -> list[tuple[Any, ...]]:
+    return [(r.id, r.body_height_m, r.nodes) for r in config.robots.values()]
+
+
+def _devices_key(config: FleetConfig) -> list[tuple[Any, ...]]:
+    return [(d.name, d.driver, d.robot, d.node_id, d.options) for d in config.devices]
+
+
+def recording_inputs(paths: Sequence[str]) -> list[Path]:
+    """The files of the recordings named on the command line (each a file or the base name of
+    rotated parts), each once: a file named twice (or a part beside its base name) would be
+    replayed twice over."""
+    files: list[Path] = []
+    for path in paths:
+        for f in recording_files(path):
+            if any(_same_file(f, seen) for seen in files):
+                print(f"relpose replay: warning: {f} given twice; read once", file=sys.stderr)
+                continue
+            files.append(f)
+    return files
+
+
+def check_time_bases(recording: RecordingReader) -> None:
+    """Refuse files stamped on different clocks (``relpose run``: its host's monotonic clock;
+    a fleet member: the fleet's CLOCK_REALTIME): merged, their times would mean nothing."""
+    bases = {f: m.get("time_base", "monotonic") for f, m in recording.file_metadata.items()}
+    if len(set(bases.values())) > 1:
+        listed = ", ".join(f"{f} ({b})" for f, b in bases.items())
+        raise ValueError(f"recordings on different clocks cannot be merged: {listed}")
 
 
 def final_stage(stages: tuple[str, ...]) -> str:
@@ -186,7 +221,8 @@ def main(args: argparse.Namespace) -> int:
         return 2
     jobs = resolve_jobs(args.jobs)
     try:
-        recording = RecordingReader([f for path in args.recording for f in recording_files(path)])
+        recording = RecordingReader(recording_inputs(args.recording))
+        check_time_bases(recording)
         session = open_session(recording, args.config, args.seed, fusion_process=jobs == 2)
     except (ConfigError, RecordingError, ValueError, OSError) as exc:
         print(f"relpose replay: {exc}", file=sys.stderr)

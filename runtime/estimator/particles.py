@@ -49,6 +49,7 @@ Matrix3 = list[list[float]]  # a 3x3 matrix as Python floats (numpy's per-call c
 
 # χ²(3) at 1 − 1e-4: a smallest d² above it means no particle explains the measurement.
 REINIT_GATE_CHI2 = 21.108
+_D2_MAX = 1e300  # cap of a particle's d² (finite: see RelativeParticleFilter._weigh)
 
 
 def systematic_resample(weights: FloatArray, rng: np.random.Generator) -> NDArray[np.intp]:
@@ -543,6 +544,9 @@ class RelativeParticleFilter:
             d2 = (ex * ex + ey * ey) * info[0, 0] + et * et * info[2, 2]
         else:
             d2 = np.einsum("dks,dks->ds", err, infos @ err)  # errᵀ I err per particle
+        # an absurd measurement overflows d² to inf (or NaN): capped, so that the sums below
+        # (0·inf is NaN) cannot poison the other robots' weights; the gate then reinitializes
+        d2 = np.fmin(d2, _D2_MAX)
         scatter = np.zeros((self._logw.shape[0], rows.size))
         scatter[rows, np.arange(rows.size)] = -0.5  # sums each robot's directions (BLAS)
         self._logw += scatter @ d2

@@ -789,21 +789,28 @@ def _no_motion_known(*increments: OdometryIncrement | None) -> bool:
 def _increment_problem(inc: OdometryIncrement | None, opts: PipelineOptions) -> str | None:
     """Why an increment cannot be used (``odometry_invalid``: a non-finite motion or
     duration, or a covariance that is not symmetric positive definite;
-    ``odometry_implausible``: faster than ``odometry_max_speed``), or None. A missing or
-    discontinuous increment carries no motion to check."""
+    ``odometry_implausible``: faster than ``odometry_max_speed``, or with a standard deviation
+    above that bound, i.e. no information the speed bound does not give), or None. A missing
+    or discontinuous increment carries no motion to check."""
     if inc is None or inc.discontinuity:
         return None
     delta = _valid_pose(inc.delta)
     duration = float(inc.duration_s)
     if delta is None or not (math.isfinite(duration) and duration >= 0.0):
         return "odometry_invalid"
-    if inc.covariance is not None and _valid_covariance(inc.covariance) is None:
+    cov = None if inc.covariance is None else _valid_covariance(inc.covariance)
+    if inc.covariance is not None and cov is None:
         return "odometry_invalid"
     dt = max(duration, opts.epoch_period_s)
     dx, dy, dtheta = delta.tolist()
     max_v, max_w = opts.odometry_max_speed
     if math.hypot(dx, dy) > max_v * dt or abs(dtheta) > max_w * dt:
         return "odometry_implausible"
+    if cov is not None:
+        (vx, _, _), (_, vy, _), (_, _, vt) = cov.tolist()
+        bound_xy, bound_t = (max_v * dt) ** 2, (max_w * dt) ** 2
+        if vx > bound_xy or vy > bound_xy or vt > bound_t:
+            return "odometry_implausible"
     return None
 
 

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import queue
 import signal
@@ -55,7 +54,13 @@ from runtime.fleet.hub import Hub
 from runtime.fleet.link import FleetLink, check_id, estimate_key, measurement_key
 from runtime.notify import Notifier
 from runtime.outputs import Output
-from runtime.service import DRAIN_BUDGET_S, build_recording, drain_queue
+from runtime.service import (
+    DRAIN_BUDGET_S,
+    SHUTDOWN_BUDGET_S,
+    build_recording,
+    drain_queue,
+    guarded,
+)
 
 log = logging.getLogger("relpose.fleet")
 
@@ -128,11 +133,7 @@ class FleetNode:
                                name=d.name, on_state=self._on_state)
             for d in local
         }  # fmt: skip
-        self.recording: RecordingWriter | None = (
-            build_recording(config, local, source="relpose fleet run") if local else None
-        )
-        if self.recording is not None:
-            log.info("recording to %s", self.recording.path)
+        self._last_stamp_ns: dict[str, int] = {}  # device -> its newest stamp (kept monotone)
         self.received_estimates: dict[tuple[str, str, str], PairEstimate] = {}
         self.link = FleetLink(
             options.fleet, options.robot, options.key, listen=options.listen,
@@ -147,6 +148,19 @@ class FleetNode:
             self.link.subscribe(f"relpose/{fleet}/estimates/*/*", self._enqueue("est"))
         self.hubs_heard_ns: dict[str, int] = {}  # hub -> monotonic time of its last estimates
         self.last_estimate_ns: int | None = None  # monotonic time estimates were last written
+        # opened last: a failure above leaves no empty recording behind
+        self.recording: RecordingWriter | None = (
+            build_recording(config, local, source="relpose fleet run", time_base="realtime")
+            if local
+            else None
+        )
+        if self.recording is not None:
+            log.info("recording to %s", self.recording.path)
+        elif config.recording.get("path"):
+            log.warning(
+                "%s: recording.path ignored: member %s (role %s) reads no devices of its own",
+                config.source, options.robot, options.role,
+            )  # fmt: skip
 
     # -- threads (ports, zenoh) --------------------------------------------------------------
     def _on_chunk(self, device: str) -> Callable[[bytes, int], None]:
@@ -203,7 +217,7 @@ class FleetNode:
                 if self._reopen.is_set():
                     self._reopen.clear()
                     for out in self.outputs:
-                        out.reopen()
+                        self._to_output(out, out.reopen)
                 interval = self.notifier.watchdog_interval_s
                 now_ns = time.monotonic_ns()
                 if interval and self.healthy(now_ns) and now_ns - last_ping >= interval * 1e9:
@@ -218,7 +232,7 @@ class FleetNode:
             code = 1
         finally:
             self.notifier.stopping()
-            self._shutdown()
+            self._shutdown(estimate=code == 0)
         return code
 
     def _advance_on_clock(self) -> None:
@@ -250,18 +264,39 @@ class FleetNode:
         else:
             self._remote_estimates(item[1], item[2])
 
-    def _recorded(self, write: Callable[[], None]) -> None:
+    def _to_output(self, out: Output, call: Callable[..., None], *args: Any) -> None:
+        """One write to (or reopen of) an output; a failure (a full disk) is counted and
+        logged, and stops neither the member nor the other outputs."""
+        try:
+            call(*args)
+        except OSError as exc:
+            self.counters["output_errors"] += 1
+            if self.counters["output_errors"] % 1000 == 1:
+                log.warning(
+                    "output %s: failed (%d so far): %s",
+                    type(out).__name__, self.counters["output_errors"], exc,
+                )  # fmt: skip
+
+    def _recorded(self, write: Callable[..., None], *args: Any) -> None:
         """One write to the recording; a failure (a full disk) is counted and logged, and
         stops neither the member nor its outputs (as the service's)."""
         try:
-            write()
-        except OSError as exc:
+            write(*args)
+        except (OSError, ValueError) as exc:  # ValueError: RecordingError
             self.counters["recording_errors"] += 1
             if self.counters["recording_errors"] % 1000 == 1:
                 log.warning(
                     "recording %s: write failed (%d so far): %s",
                     getattr(self.recording, "path", None), self.counters["recording_errors"], exc,
                 )  # fmt: skip
+
+    def _stamp(self, device: str, mono_ns: int) -> int:
+        """``mono_ns`` in the common time base, never before the device's previous stamp (the
+        offset is refreshed every second, and a clock step moves it): a device's recorded
+        bytes must keep their order."""
+        real_ns = max(mono_ns + self._real_minus_mono_ns, self._last_stamp_ns.get(device, 0))
+        self._last_stamp_ns[device] = real_ns
+        return real_ns
 
     def _disconnected(self, device: str, mono_ns: int) -> None:
         mark = getattr(self.decoders[device], "mark_discontinuity", None)
@@ -270,17 +305,17 @@ class FleetNode:
         self.counters["disconnects"] += 1
         recording = self.recording
         if recording is not None:
-            real_ns = mono_ns + self._real_minus_mono_ns
+            real_ns = self._stamp(device, mono_ns)
             event = {"event": EVENT_DISCONNECTED}
-            self._recorded(lambda: recording.write_json(EVENTS_PREFIX + device, real_ns, event))
+            self._recorded(recording.write_json, EVENTS_PREFIX + device, real_ns, event)
 
     def _local_chunk(self, device: str, mono_ns: int, data: bytes) -> None:
         decoder = self.decoders[device]
-        real_ns = mono_ns + self._real_minus_mono_ns
+        real_ns = self._stamp(device, mono_ns)
         fleet, robot = self.options.fleet, self.options.robot
         recording = self.recording
         if recording is not None:  # the bytes as read, before anything can go wrong with them
-            self._recorded(lambda: recording.write_chunk(device, real_ns, data))
+            self._recorded(recording.write_chunk, device, real_ns, data)
         for item in decoder.feed(data, real_ns):
             records = decoder.measurements(item, real_ns)
             ranges = [m for m in records if isinstance(m, RangeSample)]
@@ -334,14 +369,14 @@ class FleetNode:
         for e in estimates:
             self.received_estimates[(e.robot_i, e.robot_j, e.stage)] = e
         for out in self.outputs:
-            out.write(estimates)
+            self._to_output(out, out.write, estimates)
         self.last_estimate_ns = now
 
     def _emit(self, estimates: list[PairEstimate]) -> None:
         if not estimates:
             return
         for out in self.outputs:
-            out.write(estimates)
+            self._to_output(out, out.write, estimates)
         self.last_estimate_ns = time.monotonic_ns()
         by_pair: dict[tuple[str, str], list[PairEstimate]] = defaultdict(list)
         for e in estimates:
@@ -442,21 +477,58 @@ class FleetNode:
         self.notifier.status(line)
         if self.options.status_path is not None:
             tmp = self.options.status_path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(status, indent=1))
-            os.replace(tmp, self.options.status_path)
+            try:
+                tmp.write_text(json.dumps(status, indent=1))
+                os.replace(tmp, self.options.status_path)
+            except OSError as exc:  # a full disk: the next report tries again
+                self.counters["status_errors"] += 1
+                log.warning("status file %s: %s", self.options.status_path, exc)
 
-    def _shutdown(self) -> None:
+    def _shutdown(self, estimate: bool = True) -> None:
+        """Stop the readers, work off the queue for at most ``SHUTDOWN_BUDGET_S`` (not at all
+        after a failure), record the local chunks still queued, flush the hub's open epochs
+        if the queue was worked off, and close everything. Each step is guarded (as the
+        service's): one that fails, e.g. on the item that stopped the loop, leaves the others
+        to run, and the recording is always finished."""
         for reader in self.readers.values():  # all at once: each may take a read timeout
             reader.request_stop()
         for reader in self.readers.values():
             reader.stop(timeout_s=0.5)
-        self._drain(timeout_s=0.0, budget_s=math.inf)  # everything still queued
-        if self.hub is not None:
-            self._emit(self.hub.session.flush())
+        worked_off = [False]
+
+        def work_off() -> None:
+            worked_off[0] = self._drain(timeout_s=0.0, budget_s=SHUTDOWN_BUDGET_S)
+
+        if estimate:
+            guarded("handling the queued input", work_off)
+        guarded("recording the queued input", self._record_queued)
+        hub = self.hub
+        if hub is not None and worked_off[0]:
+            guarded("flushing the hub", lambda: self._emit(hub.session.flush()))
         if self.options.status_path is not None:
-            self._report()
+            guarded("writing the status file", self._report)
         for out in self.outputs:
-            out.close()
+            guarded(f"closing output {type(out).__name__}", out.close)
         if self.recording is not None:
-            self._recorded(self.recording.close)
-        self.link.close()
+            guarded("closing the recording", self.recording.close)
+        guarded("closing the fleet link", self.link.close)
+
+    def _record_queued(self) -> None:
+        """Put the local chunks and disconnects still queued into the recording without
+        handling them; remote messages still queued are dropped. Both are counted."""
+        while True:
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            tag = item[0]
+            if tag == "chunk":
+                self.counters["chunks_recorded_not_handled"] += 1
+                recording, device, data = self.recording, item[1], item[3]
+                if recording is not None:
+                    stamp = self._stamp(device, item[2])
+                    self._recorded(recording.write_chunk, device, stamp, data)
+            elif tag == "gone":
+                self._disconnected(item[1], item[2])
+            else:
+                self.counters["messages_dropped_at_shutdown"] += 1
