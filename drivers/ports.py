@@ -299,7 +299,11 @@ class PortReader:
         """Read until stop (returns None) or loss of the port (returns the reason)."""
         has_in_waiting = hasattr(port, "in_waiting")
         probe = self._frames_probe
-        frames_seen = probe() if probe is not None else 0
+        try:
+            frames_seen = probe() if probe is not None else 0
+        except Exception as exc:
+            self._callback_failed("frames_probe", exc)
+            probe, frames_seen = None, 0
         unframed_since_ns: int | None = None  # first byte after the last frame progress
         unframed_bytes = 0
         while not self._stop.is_set():
@@ -326,7 +330,12 @@ class PortReader:
                 self.in_flight_ns = None
             if probe is None:
                 continue
-            frames = probe()
+            try:
+                frames = probe()
+            except Exception as exc:  # a probe must not end the reader: no diagnosis instead
+                self._callback_failed("frames_probe", exc)
+                probe = None
+                continue
             if frames != frames_seen:
                 frames_seen = frames
                 unframed_since_ns = None

@@ -13,7 +13,9 @@ Odometry samples of one read share its stamp: each after the first is taken 1 ns
 before, so none is lost (a reset it carries neither). Odometry poses are interpolated linearly
 (θ on the circle) between samples; where no sample at
 or after ``t_k`` exists yet the increment stops at the newest sample and the rest is carried
-into the next epoch, so increments always add up to the odometry's own motion. An epoch is
+into the next epoch, so increments always add up to the odometry's own motion; a source
+silent for longer than its timeout gives no increment at all (``odometry_stale``, below
+:meth:`EpochBatcher._increment`) and restarts the chain when it resumes. An epoch is
 emitted once data more than ``latency_ns`` past its end has been seen (or time advanced past it), or
 earlier, as soon as every active ranging node (one heard within the last ``active_epochs``
 periods) is done with it: it has reported after the epoch's end, or in the epoch with its
@@ -108,6 +110,8 @@ class _OdometryTrack:
     breaks: list[bool] = field(default_factory=list)  # break *before* sample i
     consumed_ns: int | None = None  # odometry time up to which increments were emitted
     read_ns: int | None = None  # the stamp of the newest sample as given (before spacing)
+    interval_ns: int = 0  # between its two newest samples
+    stale: bool = False  # silent past the timeout: no increments until it resumes
 
 
 _TIME = itemgetter(0)
@@ -131,9 +135,11 @@ class EpochBatcher:
         early_close: bool = True,
         active_epochs: int = 5,
         max_jump_ns: int = 10_000_000_000,
+        odometry_timeout_ns: int = 500_000_000,
     ) -> None:
         if period_ns <= 0:
             raise ValueError("period_ns must be positive")
+        self.odometry_timeout_ns = int(odometry_timeout_ns)
         self.max_jump_ns = int(max_jump_ns)
         # records far ahead of the newest time (all of one read, stamped _held_ns), held until
         # a later one confirms the jump: the calls that add them
@@ -242,10 +248,14 @@ class EpochBatcher:
             self.counters["odometry_invalid"] += 1
             return self._see(t)
         cov = None if sample.covariance is None else np.asarray(sample.covariance).reshape(3, 3)
+        if track.times_ns:
+            track.interval_ns = t - track.times_ns[-1]
         track.times_ns.append(t)
         track.poses.append(pose)
         track.covariances.append(cov)
-        track.breaks.append(bool(sample.discontinuity))
+        # back from silence: where the motion of the gap fell among the epochs is unknown
+        track.breaks.append(bool(sample.discontinuity) or track.stale)
+        track.stale = False
         track.read_ns = stamp
         self.counters["odometry"] += 1
         return self._see(t)
@@ -447,11 +457,21 @@ class EpochBatcher:
         """Odometry motion from the previous epoch to ``end_ns`` (None without data).
 
         No increment spans a discontinuity: the chain restarts at the newest break sample in
-        the interval and the increment is flagged.
+        the interval and the increment is flagged. A track whose newest sample is more than
+        ``odometry_timeout_ns`` (at least 3 periods and 5 of its own sample intervals) before
+        ``end_ns`` is silent: None (counted once per silence, ``odometry_stale``), not a
+        zero-length increment that would say the robot stands still, and its next sample
+        starts a new chain.
         """
         if not track.times_ns:
             return None
         times = track.times_ns
+        silent_after = max(self.odometry_timeout_ns, 3 * self.period_ns, 5 * track.interval_ns)
+        if end_ns - times[-1] > silent_after:  # a dead source is no proof of standing still
+            if not track.stale:
+                track.stale = True
+                self.counters["odometry_stale"] += 1
+            return None
         if track.consumed_ns is None:
             track.consumed_ns = times[0]  # the first increment starts at the first sample
         start = track.consumed_ns

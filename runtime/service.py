@@ -91,6 +91,10 @@ def drain_queue(
 
 OUTPUT_KEYS = ("jsonl", "csv", "tum", "udp", "stages")
 RECORDING_KEYS = ("path", "rotate_bytes", "chunk_bytes", "flush_interval_s")
+# Parts of 64 MiB unless ``recording.rotate_bytes`` says otherwise: the MCAP writer keeps an
+# index entry (about 1 kB) per chunk until its file is finished, and a chunk closes every
+# flush interval (1 s), so one file for weeks would grow the service by about 80 MB a day.
+DEFAULT_ROTATE_BYTES = 64 * 2**20
 
 
 def _state_path(value: str) -> Path:
@@ -237,7 +241,7 @@ def build_recording(
             path,
             config_yaml=config.to_yaml(),
             metadata={"source": source, "config_file": config.source, "time_base": time_base},
-            rotate_bytes=spec.get("rotate_bytes"),
+            rotate_bytes=spec.get("rotate_bytes", DEFAULT_ROTATE_BYTES),
             chunk_bytes=int(spec.get("chunk_bytes", 256 * 1024)),
             flush_interval_s=float(spec.get("flush_interval_s", 1.0)),
             keep_existing=True,  # a restart must not overwrite the run that failed
@@ -317,7 +321,9 @@ class Service:
         self._handle_s: deque[float] = deque(maxlen=250)  # the last chunks' handling times
         self._stop = threading.Event()
         self._stop_ns: int | None = None  # when stop() was first asked for
-        self._reopen = threading.Event()
+        # a plain flag, not an Event: the SIGHUP handler runs in the main thread, and an
+        # Event's set() there would deadlock on its lock if the signal came inside clear()
+        self._reopen = False
         self.health = Health(time.monotonic_ns())
         self.readers: dict[str, PortReader] = {}
         for d in config.devices:
@@ -352,8 +358,10 @@ class Service:
     def _frames_probe(self, device: str) -> Callable[[], int]:
         state = self.session.devices[device]
 
-        def probe() -> int:
-            return state.decoder.counters().get("frames_total", state.measurements)
+        def probe() -> int:  # runs in the reader thread: reads one attribute, copies nothing
+            # (counters() iterates dicts the main thread grows: "changed size during iteration")
+            total = getattr(state.decoder, "frames_total", None)
+            return state.measurements if total is None else int(total)
 
         return probe
 
@@ -365,7 +373,7 @@ class Service:
 
     def reopen_outputs(self) -> None:
         """Ask the main loop to reopen output files (SIGHUP)."""
-        self._reopen.set()
+        self._reopen = True
 
     def install_signal_handlers(self) -> None:
         signal.signal(signal.SIGTERM, lambda *_: self.stop())
@@ -393,8 +401,8 @@ class Service:
                         self.recording.flush_if_due()
                     except OSError as exc:
                         self._output_failed(self.recording, exc)
-                if self._reopen.is_set():
-                    self._reopen.clear()
+                if self._reopen:
+                    self._reopen = False
                     for out in self.outputs:
                         try:
                             out.reopen()

@@ -443,3 +443,26 @@ def test_odometry_samples_of_one_read_are_all_kept_with_their_reset():
     increments = [e.odometry["a"] for e in out if e.odometry.get("a") is not None]
     assert sum(inc.discontinuity for inc in increments) == 1
     assert all(abs(inc.delta[0]) < 0.05 for inc in increments)  # none spans the reset
+
+
+def test_a_silent_odometry_source_gives_no_increments_then_a_new_chain():
+    """Robot a's 20 Hz odometry stops for 2 s while the nodes go on: past the timeout (0.5 s)
+    the epochs carry no increment for a (None, counted once), not zero-length ones that would
+    say it stands still; its next sample starts a new chain, so no increment spans the gap.
+    Before the timeout an epoch between samples still gets the short increment."""
+    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=30 * MS)
+    out = []
+    for t in range(0, 4000, 20):
+        k = t // 50
+        if t % 50 < 20 and not 1000 <= t < 3000:  # one sample per 50 ms outside the silence
+            out += b.add_odometry("a", odo(50 * MS * k, (0.05 * k, 0.0, 0.0)))
+        _frames(b, t, 1, out)
+    out += b.flush()
+    incs = {e.t_ns // MS: e.odometry["a"] for e in out}
+    assert b.counters["odometry_stale"] == 1
+    silent = [t for t, inc in incs.items() if inc is None]
+    assert silent and min(silent) > 950 + 500 and max(silent) <= 3000
+    assert all(incs[t] is not None for t in range(20, 1440, 20))  # within the timeout
+    after = [incs[t] for t in sorted(incs) if t > 3000]
+    assert after[0].discontinuity or after[1].discontinuity
+    assert all(abs(inc.delta[0]) < 0.1 for inc in after)  # none spans the 2 s of motion

@@ -195,3 +195,79 @@ def test_a_small_displacement_is_left_to_the_window(case):
     pipe, outs = run(robots, epochs)
     assert pipe.counters["window_lost_resets"] == 0
     assert not any("reinitialized" in e.quality for out in outs for e in out if e.stage == "window")
+
+
+def test_an_epoch_without_a_robots_increment_is_flagged_odometry_missing(case):
+    """The batcher gives None for a robot with odometry whose source fell silent: the fused
+    estimates of its pairs say so; Eq. 1's do not (it takes no odometry)."""
+    robots, paths, epochs = case
+    bad = list(epochs)
+    for k in range(K, K + 3):
+        bad[k] = replace(bad[k], odometry={**bad[k].odometry, "b": None})
+    _, outs = run(robots, bad)
+    for k in range(K, K + 3):
+        assert {e.stage for e in outs[k] if "odometry_missing" in e.quality} == set(FUSED)
+        assert not any("odometry_missing" in e.quality for e in outs[k] if e.stage == "ranging")
+    assert not any("odometry_missing" in e.quality for out in outs[K + 3 :] for e in out)
+    assert all_finite(outs)
+    assert_tracking(outs, paths)
+
+
+def test_a_robot_back_after_minutes_is_reinitialized_without_a_prior(case):
+    """Nothing from robot b for 90 s (epochs K.. shifted by 90 s, b's first increment after
+    the gap missing): it comes back somewhere else on its circle. Every stage starts it again
+    without a prior: Eq. 1 cold (``no_prior_init``), the window and the PF re-initialize it
+    (``reinitialized``; the PF used to keep its old belief), and all stages track it again."""
+    robots, paths, epochs = case
+    gap_ns = 90_000_000_000
+    bad = list(epochs[:K])
+    for k in range(K, len(epochs)):
+        ep = replace(epochs[k], t_ns=epochs[k].t_ns + gap_ns)
+        if k == K:
+            ep = replace(ep, odometry={**ep.odometry, "b": None})
+        bad.append(ep)
+    pipe, outs = run(robots, bad)
+    assert pipe.diagnostics()["window.stale_resets"] == 2  # a lost its only peer as long
+    back = {e.stage: e.quality for e in outs[K]}
+    assert "no_prior_init" in back["ranging"]
+    assert "reinitialized" in back["window"] and "reinitialized" in back["pf"]
+    assert not any("reinitialized" in e.quality for e in outs[K + 1])
+    assert all_finite(outs)
+    errors: dict[str, list[float]] = {}
+    for k in range(len(outs) - 20, len(outs)):  # epoch k is at paths[k] (shifted in time)
+        true = between(paths["a"][k], paths["b"][k])
+        for e in outs[k]:
+            errors.setdefault(e.stage, []).append(math.hypot(e.x_m - true[0], e.y_m - true[1]))
+    mean = {stage: float(np.mean(v)) for stage, v in errors.items()}
+    # restarted from one fix whose error its decorrelated constraints then average out over
+    # many epochs (0.37 m at the restart, 0.19 m 70 epochs later here), the window and the
+    # PF are held to Eq. 1's limit, not to their own in a run without the gap
+    assert all(mean[s] < LIMITS["ranging"] for s in ("ranging", "window", "pf")), mean
+
+
+@pytest.mark.parametrize("where", ["_solve", "_joint_tangent_cov"])
+def test_a_gtsam_failure_in_the_window_restarts_it_and_the_pf_goes_on(case, where, monkeypatch):
+    """gtsam raising at epoch K, in the update or in the marginals (which used to escape the
+    pipeline): counted, the window restarts and has no estimate that epoch, the particle
+    filter goes on (its last T̂ is not refreshed), and the later epochs track again."""
+    from runtime.estimator.window import SlidingWindowEstimator
+
+    robots, paths, epochs = case
+    original = getattr(SlidingWindowEstimator, where)
+    calls = {"n": 0}
+
+    def failing_once(self, *args):
+        if type(self) is not SlidingWindowEstimator:  # the tight window derives from it
+            return original(self, *args)
+        calls["n"] += 1
+        if calls["n"] == K + 1:
+            raise RuntimeError("Indeterminant linear system detected")
+        return original(self, *args)
+
+    monkeypatch.setattr(SlidingWindowEstimator, where, failing_once)
+    pipe, outs = run(robots, epochs)
+    assert pipe.diagnostics()["window.solver_failures"] == 1
+    stages_at_k = {e.stage for e in outs[K]}
+    assert "window" not in stages_at_k and "pf" in stages_at_k
+    assert all_finite(outs)
+    assert_tracking(outs, paths, stages=("ranging", "window", "pf"))

@@ -234,6 +234,27 @@ def test_callback_error_does_not_end_thread(caplog: pytest.LogCaptureFixture) ->
         assert reader.alive
 
 
+def test_a_failing_frames_probe_does_not_end_the_thread(caplog: pytest.LogCaptureFixture) -> None:
+    """The probe runs in the reader thread; one that raises (a decoder's counters() iterating
+    a dict the main thread grows) used to end the thread for good, the port left open."""
+    got = Collector()
+    calls = itertools.count()
+
+    def probe() -> int:
+        if next(calls) >= 1:  # the first call (before the loop) passes, the next raises
+            raise RuntimeError("dictionary changed size during iteration")
+        return 0
+
+    with PortReader("loop://", got, frames_probe=probe) as reader:
+        wait_for(lambda: reader.stats()["connected"])
+        reader.write(b"one")
+        wait_for(lambda: reader.stats()["callback_errors"] == 1)
+        reader.write(b"two")
+        wait_for(lambda: got.size() == 6)
+        assert reader.alive and bytes(got.data) == b"onetwo"
+    assert "frames_probe callback raised" in caplog.text
+
+
 class _QueueSource:
     """A registered non-serial source: bytes from a queue; an exception models loss."""
 

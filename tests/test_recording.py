@@ -655,3 +655,23 @@ def test_a_quiet_writer_flushes_when_due(tmp_path: Path) -> None:
     assert [m[2] for m in RecordingReader(crashed).json_messages("/events/")] == [
         {"event": "disconnected"}
     ]
+
+
+@pytest.mark.parametrize(
+    ("spec", "rotated"), [("", True), ("  rotate_bytes: null\n", False)], ids=["default", "null"]
+)
+def test_the_services_recording_rotates_unless_told_not_to(tmp_path: Path, spec, rotated) -> None:
+    """A writer holds about 1 kB of index per chunk (one a second) until its file is
+    finished: without rotation a weeks-long run grows by some 80 MB a day, so the service's
+    recording rotates at DEFAULT_ROTATE_BYTES unless the config says ``null``."""
+    from runtime.config import parse_fleet_config
+    from runtime.service import build_recording
+    from tests.fleet_fixtures import fleet_yaml
+
+    path = tmp_path / "run.mcap"
+    config = parse_fleet_config(fleet_yaml(extra=f"recording:\n  path: '{path}'\n{spec}"))
+    writer = build_recording(config)
+    assert writer is not None
+    writer.close()
+    assert writer.files == [part_path(path, 0) if rotated else path]
+    assert RecordingReader(path).devices  # read by its base name either way

@@ -256,12 +256,13 @@ class RangedEpoch:
     scales: dict[tuple[str, str], float]  # each ranged pair's decorrelation scale
     pair_ranges: tuple[PairRanges, ...]  # empty unless a stage takes the ranges themselves
     ranged: frozenset[tuple[str, str]]  # the pairs Eq. 1 solved
+    missing: frozenset[str] = frozenset()  # robots with odometry but no increment this epoch
 
     def __reduce__(self) -> tuple:  # by constructor arguments: see PairEstimate.__reduce__
         return (
             RangedEpoch,
             (self.t_ns, self.t_s, self.odometry, self.rejected, self.constraints, self.scales,
-             self.pair_ranges, self.ranged),
+             self.pair_ranges, self.ranged, self.missing),
         )  # fmt: skip
 
 
@@ -291,7 +292,11 @@ class Pipeline:
         stages = set(opts.stages)
         win = {"robust": opts.window_robust}
         needs_window = "window" in stages or ("pf" in stages and opts.pf_input == "window")
-        self._window = SlidingWindowEstimator(ids, opts.window, **win) if needs_window else None
+        self._window = (
+            SlidingWindowEstimator(ids, opts.window, stale_reset_s=STALE_RESET_S, **win)
+            if needs_window
+            else None
+        )
         self._tight = (
             TightWindowEstimator(
                 ids,
@@ -335,6 +340,7 @@ class Pipeline:
             for r, n in self.robots.items()
         }
         self._last: dict[tuple[str, str], np.ndarray] = {}  # Eq. 1's last fixes: warm starts
+        self._last_t_s: dict[tuple[str, str], float] = {}  # and their times
         self._dead_reckoning: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
         self._last_t_ns: int | None = None
         self._window_out: Mapping[tuple[str, str], RelativeEstimate] = {}  # last T̂
@@ -395,6 +401,7 @@ class Pipeline:
             {(pr.robot_i, pr.robot_j): sc for pr, sc in zip(pair_ranges, scales, strict=True)},
             tuple(pair_ranges) if takes_ranges else (),
             frozenset(ranged),
+            frozenset(r for r, inc in epoch.odometry.items() if inc is None),
         )
 
     def fuse_stages(self, ranged: RangedEpoch) -> Iterator[list[PairEstimate]]:
@@ -415,7 +422,7 @@ class Pipeline:
     ) -> Iterator[list[PairEstimate]]:
         stages = self.options.stages
         odometry, constraints, t_s = ranged.odometry, ranged.constraints, ranged.t_s
-        emit = functools.partial(self._emit, out_of=ranged.rejected)
+        emit = functools.partial(self._emit, out_of=ranged.rejected, missing=ranged.missing)
         window_out = None
         lost: set[str] = set()
         if self._window is not None:
@@ -426,6 +433,12 @@ class Pipeline:
                         stage.reset_robot(robot)
             window_out = self._window.update(t_s, odometry, constraints)
             self._window_out = window_out
+            stale = self._window.stale_reset_robots  # back after a long absence
+            for robot in stale:  # re-initialized without a prior everywhere, as the lost
+                for fused in (self._tight, self._pf):
+                    if fused is not None:
+                        fused.reset_robot(robot)
+            lost |= stale
             out: list[PairEstimate] = []
             if "window" in stages:
                 emit(out, ranged.t_ns, "window", window_out, ranged.ranged, lost)
@@ -584,10 +597,13 @@ class Pipeline:
         reinitialized: Collection[str] = (),
         *,
         out_of: Collection[str] = (),
+        missing: Collection[str] = (),
     ) -> None:
         """Append the stage's estimates with finite poses; quality: ``no_ranging`` (the pair
         had no Eq. 1 fix this epoch), ``reinitialized`` (a robot's PF belief was redrawn this
-        epoch), ``odometry_rejected`` (a robot's increment, in ``out_of``, was rejected)."""
+        epoch), ``odometry_rejected`` (a robot's increment, in ``out_of``, was rejected),
+        ``odometry_missing`` (a robot with odometry, in ``missing``, had no increment: not
+        started yet, or silent past the batcher's timeout)."""
         for (a, b), rel in estimates.items():
             x, y, theta = np.asarray(rel.pose_i_j, dtype=float).tolist()
             if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(theta)):
@@ -598,6 +614,8 @@ class Pipeline:
                 quality += ("reinitialized",)
             if a in out_of or b in out_of:
                 quality += ("odometry_rejected",)
+            if a in missing or b in missing:
+                quality += ("odometry_missing",)
             out.append(PairEstimate(t_ns, a, b, stage, x, y, theta, cov, quality))
 
     def _ranging(
@@ -616,6 +634,8 @@ class Pipeline:
         pair_ranges: list[PairRanges] = []
         ranged: set[tuple[str, str]] = set()
         sigma = self.options.range_sigma_m
+        for pair in [p for p, t in self._last_t_s.items() if epoch.t_s - t > STALE_RESET_S]:
+            del self._last[pair], self._last_t_s[pair]  # back after long: no prior (cold start)
         for pair in self.pairs:
             batch = epoch.ranges.get(pair)
             if batch is None:
@@ -672,6 +692,7 @@ class Pipeline:
                 # the next warm start (and facing for the bias): not a fix that may be the
                 # mirror image, which would hold Eq. 1 in the mirror's basin
                 self._last[(a, b)] = result.pose
+                self._last_t_s[(a, b)] = epoch.t_s
                 constraints.append(Constraint(a, b, result.pose, result.covariance * scale))
         return constraints, pair_ranges, scales, ranged
 
@@ -749,6 +770,10 @@ def _node_index(ids: Sequence[int]) -> Callable[[np.ndarray], np.ndarray]:
 # within χ²(3) at 1 − 1e-4 of T̂ (the particle filter's gate for a lost belief).
 LOST_GATE_CHI2 = 21.108
 LOST_AFTER = 3
+# A robot back after this long without an Eq. 1 fix (gone for minutes) is re-initialized
+# without a prior: Eq. 1 cold-starts, the window restarts its chain (``stale_resets``), and
+# the tight window and the particle filter forget it (estimates: ``reinitialized``).
+STALE_RESET_S = 60.0
 
 
 def _carried(pose: list[float], ua: list[float], ub: list[float]) -> list[float]:

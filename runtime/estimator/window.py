@@ -282,6 +282,7 @@ class SlidingWindowEstimator:
         self.random_walk_speed = tuple(float(v) for v in random_walk_speed)
         self.gauge_sigma = tuple(float(v) for v in gauge_sigma)
         self.stale_reset_s = stale_reset_s
+        self.stale_reset_robots: frozenset[str] = frozenset()  # by the last update
         self.relinearize_threshold = float(relinearize_threshold)
         self.extra_iterations = int(extra_iterations)
         if factorization not in ("QR", "CHOLESKY"):
@@ -431,6 +432,7 @@ class SlidingWindowEstimator:
             self._add_epoch(graph, values, stamps, t_s, odometry, good)
             self._add_extra_factors(graph, t_s)
             self._solve(graph, values, stamps)
+            output = self._relative_poses()  # marginals: gtsam may find them indeterminant too
         except RuntimeError as exc:  # gtsam: indeterminant system, ...: restart cleanly
             log.warning("window solver failed (%s); restarting the window", exc)
             self._count("solver_failures")
@@ -443,17 +445,24 @@ class SlidingWindowEstimator:
         for c in good:
             self._last_constraint_t[c.robot_i] = t_s
             self._last_constraint_t[c.robot_j] = t_s
-        self._output = self._relative_poses()
+        self._output = output
         return dict(self._output)
 
     def _stale_resets(self, t_s: float, good: list[Constraint]) -> None:
+        """Re-initialize (without a prior) each robot constrained again after more than
+        ``stale_reset_s`` without a constraint; they are in :attr:`stale_reset_robots` until
+        the next update, for the caller to reset what else holds their past."""
+        self.stale_reset_robots = frozenset()
         if self.stale_reset_s is None:
             return
+        stale = set()
         for robot in {r for c in good for r in (c.robot_i, c.robot_j)}:
             last = self._last_constraint_t.get(robot)
             if last is not None and t_s - last > self.stale_reset_s and robot in self._key:
                 self.reset_robot(robot)
                 self._count("stale_resets")
+                stale.add(robot)
+        self.stale_reset_robots = frozenset(stale)
 
     def _add_epoch(
         self,

@@ -113,7 +113,9 @@ class FleetNode:
         self.started_ns = time.monotonic_ns()
         self._queue: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=100000)
         self._stop = threading.Event()
-        self._reopen = threading.Event()
+        # a plain flag, not an Event: the SIGHUP handler runs in the main thread, and an
+        # Event's set() there would deadlock on its lock if the signal came inside clear()
+        self._reopen = False
         self.counters: Counter[str] = Counter()
         self._real_minus_mono_ns = time.time_ns() - time.monotonic_ns()
         self._caught_up = True  # the queue was empty after the last drain
@@ -193,7 +195,7 @@ class FleetNode:
     def install_signal_handlers(self) -> None:
         signal.signal(signal.SIGTERM, lambda *_: self.stop())
         signal.signal(signal.SIGINT, lambda *_: self.stop())
-        signal.signal(signal.SIGHUP, lambda *_: self._reopen.set())
+        signal.signal(signal.SIGHUP, lambda *_: setattr(self, "_reopen", True))
 
     # -- main loop ---------------------------------------------------------------------------
     def run(self, duration_s: float | None = None) -> int:
@@ -214,8 +216,8 @@ class FleetNode:
                     self._advance_on_clock()
                 if self.recording is not None:  # the last input before a silence, too
                     self._recorded(self.recording.flush_if_due)
-                if self._reopen.is_set():
-                    self._reopen.clear()
+                if self._reopen:
+                    self._reopen = False
                     for out in self.outputs:
                         self._to_output(out, out.reopen)
                 interval = self.notifier.watchdog_interval_s
@@ -512,6 +514,8 @@ class FleetNode:
         if self.recording is not None:
             guarded("closing the recording", self.recording.close)
         guarded("closing the fleet link", self.link.close)
+        if self.counters:  # lost chunks (queue_full), failed writes, ...: said once at the end
+            log.info("stopped; counters: %s", dict(sorted(self.counters.items())))
 
     def _record_queued(self) -> None:
         """Put the local chunks and disconnects still queued into the recording without
