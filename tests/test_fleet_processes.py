@@ -303,9 +303,9 @@ def recorded_bytes(recordings: list[Path], session: Session) -> None:
     """Each member recorded the bytes its devices sent, in order, and only those: all of
     them but what was still unread when the devices were unplugged (the test waits for the
     estimates up to 0.1 s before the end, so at most the chunks of the last 0.2 s)."""
-    from drivers.recording import RecordingReader
+    from drivers.recording import RecordingReader, recording_files
 
-    reader = RecordingReader(recordings)
+    reader = RecordingReader([f for r in recordings for f in recording_files(r)])
     got: dict[str, bytearray] = {}
     for device, _, data in reader.chunks():
         got.setdefault(device, bytearray()).extend(data)

@@ -274,8 +274,9 @@ def test_kill_9_during_recording_leaves_a_replayable_file(tmp_path, notify_socke
         assert proc.wait(timeout=10) == 0
     finally:
         stop_everything(feeder, proc, devices)
-    # the restarted run records next to the killed one, which it must not overwrite
-    assert sorted(p.name for p in rec.parent.iterdir()) == ["raw.1.mcap", "raw.mcap"]
+    # the restarted run records next to the killed one, which it must not overwrite (each
+    # in parts: the service rotates by default)
+    assert sorted(p.name for p in rec.parent.iterdir()) == ["raw-0000.mcap", "raw.1-0000.mcap"]
     out = tmp_path / "replay.csv"
     rc = subprocess.run(
         [sys.executable, "-m", "runtime.cli", "replay", str(rec), "--out", str(out),
