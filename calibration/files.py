@@ -428,15 +428,22 @@ def apply_calibration(robot_config: RobotConfig, calibration: Calibration) -> Ro
     return dataclasses.replace(robot_config, nodes=nodes)
 
 
-def combined_bias_model(calibrations: Iterable[Calibration]) -> RangeBiasModel:
+def combined_bias_model(
+    calibrations: Iterable[Calibration], node_robot: Mapping[int, str] | None = None
+) -> RangeBiasModel:
     """One bias model with the node biases of several robots; with pair affine corrections
     an :class:`calibration.affine.AffineBiasModel` (its ``correct`` applies them).
+
+    ``node_robot``: the robot of every node of the fleet (:func:`fleet_node_robots`), so that
+    a pair correction to a peer without a calibration file of its own still finds the peer's
+    nodes (without it, only the calibrated robots' nodes are known, and a range to any other
+    robot's node is left uncorrected).
 
     Raises :class:`CalibrationError` when two robots' files give different corrections for
     the same robot pair.
     """
     node_m: dict[int, float] = {}
-    robot_of: dict[int, str] = {}
+    robot_of: dict[int, str] = dict(node_robot or {})
     affine: list[PairAffine] = []
     for cal in calibrations:
         node_m.update({n.id: n.range_bias_m for n in cal.nodes})
@@ -449,6 +456,11 @@ def combined_bias_model(calibrations: Iterable[Calibration]) -> RangeBiasModel:
     except ValueError as exc:
         raise CalibrationError(f"{AFFINE_KEY}: {exc}") from None
     return AffineBiasModel(node_m=node_m, affine=table)
+
+
+def fleet_node_robots(config: FleetConfig) -> dict[int, str]:
+    """Node id -> robot id over the whole fleet config."""
+    return {n.id: rid for rid, robot in config.robots.items() for n in robot.nodes}
 
 
 def _fleet_reference(config: FleetConfig, index: int, robot_id: str) -> str:
@@ -526,7 +538,7 @@ def resolve_calibrations(config: FleetConfig) -> tuple[FleetConfig, dict[str, Ca
         paths[rid] = robot.calibration
     check_pair_corrections(cals, paths, config.robots)
     try:  # the pair corrections in two robots' files must agree
-        combined_bias_model(cals.values())
+        combined_bias_model(cals.values(), fleet_node_robots(config))
     except CalibrationError as exc:
         files = ", ".join(str(p) for p in paths.values())
         raise CalibrationError(f"{files}: {exc}") from None

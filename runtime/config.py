@@ -243,6 +243,14 @@ class _RecursiveAliasError(Exception):
         self.key = key
 
 
+_INT_TAG, _FLOAT_TAG = _YAML_TAG + "int", _YAML_TAG + "float"
+_PLAIN_INT = re.compile(r"[-+]?(0|[1-9][0-9]*|0x[0-9a-fA-F]+)")
+_PLAIN_FLOAT = re.compile(
+    r"[-+]?([0-9]+(\.[0-9]*)?|\.[0-9]+)([eE][-+]?[0-9]+)?|[-+]?\.(inf|Inf|INF)|\.(nan|NaN|NAN)"
+)
+_FLOAT_MAX = 1.7976931348623157e308
+
+
 class _Loader(yaml.SafeLoader):
     """The safe loader, refusing recursive aliases at the alias, with the key path to it.
 
@@ -430,7 +438,7 @@ class YamlTree:
         if not isinstance(node, yaml.ScalarNode):
             raise self.error(node, key, f"expected a scalar, got {_kind(node)}")
         try:
-            return self._constructor.construct_object(node, deep=True)
+            value = self._constructor.construct_object(node, deep=True)
         except Exception as exc:  # any failure of a safe constructor is the value's fault
             self._constructor = yaml.SafeLoader("")  # a failed construction leaves it dirty
             short = _short_tag(node.tag)
@@ -438,6 +446,19 @@ class YamlTree:
                 raise self.error(node, key, f"unsupported YAML tag {short!r}") from None
             detail = f" ({exc.problem})" if isinstance(exc, yaml.MarkedYAMLError) else ""
             raise self.error(node, key, f"{node.value!r} is not a valid {short}{detail}") from None
+        if node.style is None and node.tag in (_INT_TAG, _FLOAT_TAG):  # a plain number
+            pattern = _PLAIN_INT if node.tag == _INT_TAG else _PLAIN_FLOAT
+            if not pattern.fullmatch(node.value):  # YAML 1.1: 010 is 8, 1:30 is 90, 0b11 is 3
+                raise self.error(
+                    node, key,
+                    f"{node.value!r} reads as {value!r} in YAML 1.1 (octal, base 60, binary or "
+                    "digit groups); write the number in decimal, or quote a string",
+                )  # fmt: skip
+            if isinstance(value, int) and not -_FLOAT_MAX <= value <= _FLOAT_MAX:
+                raise self.error(
+                    node, key, f"must be finite, got an integer of {len(node.value)} digits"
+                )
+        return value
 
     def plain(self, node: yaml.Node | None, key: str) -> Any:
         """The Python value of any node (mappings, lists, scalars), for free-form sections."""

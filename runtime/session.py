@@ -100,7 +100,7 @@ class Session:
             period_ns=round(period_s * 1e9),
             latency_ns=round(latency_s * 1e9),
         )
-        bias = combined_bias_model(calibrations.values()) if calibrations else None
+        bias = combined_bias_model(calibrations.values(), node_robot) if calibrations else None
         self.pipeline = Pipeline(robots, options or pipeline_options(config), seed=seed, bias=bias)
         self.counters: Counter[str] = Counter()
         # fusion stages in a forked child (replay on two cores): same estimates, later

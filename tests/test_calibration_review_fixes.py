@@ -403,3 +403,25 @@ def test_non_utf8_facing_prior_is_a_located_error(tmp_path: Path) -> None:
     with pytest.raises(FacingPriorError) as info:
         load_facing_prior(path)
     assert str(info.value) == f"{path}:2: <file>: not UTF-8 text at byte {data.index(0xE9)}"
+
+
+def test_a_pair_correction_reaches_a_peer_without_a_calibration_file(tmp_path: Path) -> None:
+    """r1's file corrects the r1-r2 pair; r2 has no calibration file (offsets in the config).
+    The runtime's bias model knew only the calibrated robots' nodes, so ranges to r2's node
+    were silently left uncorrected (found in review)."""
+    from runtime.session import Session
+
+    fleet_yaml = """
+robots:
+  - {id: r1, body_height_m: 0.3, calibration: r1.yaml, nodes: [{id: 1}, {id: 7}]}
+  - {id: r2, body_height_m: 0.3, nodes: [{id: 3, offset_m: [0.1, 0.0, 0.0]}]}
+"""
+    (tmp_path / "fleet.yaml").write_text(fleet_yaml)
+    pair = PairAffine("r1", "r2", 0.0, 0.5, 0.001, 0.002, 300, 2.0, 0.1, 0.08)
+    save_calibration(
+        dataclasses.replace(_cal(ids=(1, 7)), pair_affine=(pair,)), tmp_path / "r1.yaml"
+    )
+    session = Session(parse_fleet_config(fleet_yaml, str(tmp_path / "fleet.yaml")))
+    bias = session.pipeline.bias
+    assert bias.affine.correction([1], [3], [3.0]) == pytest.approx([0.5])  # was 0: skipped
+    assert bias.correct([1], [3], [3.0]) == pytest.approx([3.0 - 0.01 - 0.5])  # node 1's bias too

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from calibration.files import combined_bias_model, resolve_calibrations
+from calibration.files import combined_bias_model, fleet_node_robots, resolve_calibrations
 from drivers.recording import RecordingReader
 from runtime.batching import Epoch
 from runtime.config import parse_fleet_config
@@ -102,7 +102,7 @@ def evaluate_recording(
             for r, c in config.robots.items()
         }
         config, cals = resolve_calibrations(replace(config, robots=refs))
-        bias = combined_bias_model(cals.values())
+        bias = combined_bias_model(cals.values(), fleet_node_robots(config))
     opts = pipeline_options(config)
     known = tuple(s for s in stages if s in STAGES)
     opts = replace(opts, stages=known, window=window or opts.window)
