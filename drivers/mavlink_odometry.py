@@ -224,7 +224,10 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
     """Streaming MAVLink 2 odometry decoder (driver ``"mavlink"``).
 
     Options: ``message_set`` (one of :data:`MESSAGE_SETS`); ``system_id``/``component_id``
-    (``None``: accept any; set them when the link carries several systems); ``wheel_base_m`` and
+    (``None``: any; the wanted messages are then taken from the first (system, component) that
+    sends one and those of any other sender are counted in ``filtered_source`` and warned
+    about once: an autopilot and a VIO unit behind one MAVLink router both send ODOMETRY, and
+    interleaved they are two paths, not one); ``wheel_base_m`` and
     ``wheel_indices`` (left, right) for ``wheel_distance``; ``max_gap_s``; ``default_covariance``
     (increment covariance, 3 variances or 9 row-major floats) used when the message has none;
     ``attitude_max_age_s``: largest time difference for pairing ATTITUDE with
@@ -257,6 +260,7 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
         self.message_set = message_set
         self.system_id = system_id
         self.component_id = component_id
+        self.source: tuple[int, int] | None = None  # (system, component) followed
         self.wheel_base_m = None if wheel_base_m is None else float(wheel_base_m)
         self.wheel_indices = idx
         self.attitude_max_age_s = float(attitude_max_age_s)
@@ -413,10 +417,22 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
         self._seen[kind] = self._seen.get(kind, 0) + 1
         if kind not in self._wanted:
             return
-        if (self.system_id is not None and msg.get_srcSystem() != self.system_id) or (
-            self.component_id is not None and msg.get_srcComponent() != self.component_id
+        source = (msg.get_srcSystem(), msg.get_srcComponent())
+        if (self.system_id is not None and source[0] != self.system_id) or (
+            self.component_id is not None and source[1] != self.component_id
         ):
             self._counts["filtered_source"] += 1
+            return
+        if self.source is None:  # the first sender of a wanted message is the one followed
+            self.source = source
+        elif source != self.source:
+            self._counts["filtered_source"] += 1
+            self._warn_once(
+                "mixed",
+                f"{kind} from system {source[0]} component {source[1]} ignored: following "
+                f"system {self.source[0]} component {self.source[1]}, the first sender; set "
+                "the system_id and component_id options to choose",
+            )
             return
         if kind == "ODOMETRY":
             self._odometry(msg, host_time_ns, out)

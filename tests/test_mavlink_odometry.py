@@ -748,3 +748,23 @@ def test_local_flu_velocity_covariance_is_rotated_into_the_body_frame():
     cov = np.array(samples[1].covariance).reshape(3, 3)
     np.testing.assert_allclose(np.diag(cov), [0.0, 0.01, 0.0], atol=1e-12)  # dt² · var
     assert samples[1].dx_m == pytest.approx(0.1, abs=1e-6)  # float32 on the wire
+
+
+def test_without_ids_the_first_sender_is_followed_and_others_counted(caplog):
+    """An autopilot (1/1) and a VIO unit (1/197) behind one router, both sending ODOMETRY:
+    interleaved, they made increments of +3 m and -3 m in turn (found in review); the decoder
+    follows the first sender, counts the other and warns once."""
+    ap, vio = _enc(1, 1), _enc(1, 197)
+    data = b"".join(
+        _odometry(e, 0.1 * k, x0 + 0.1 * k, 0, 0)
+        for k in range(5)
+        for e, x0 in ((ap, 0.0), (vio, 3.0))
+    )
+    dec = MavlinkOdometryDecoder("odometry", system_id=1)  # the system alone: still two senders
+    with caplog.at_level("WARNING"):
+        samples = _decode_all(dec, data)
+    assert dec.source == (1, 1)
+    assert [round(s.x_m, 6) for s in samples] == [0.0, 0.1, 0.2, 0.3, 0.4]
+    assert all(abs(s.dx_m) < 0.2 for s in samples)
+    assert dec.counters()["filtered_source"] == 5
+    assert sum("component 197 ignored" in r.message for r in caplog.records) == 1
