@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import datetime as dt
 import hashlib
+import logging
 import math
 import os
 from collections.abc import Iterable, Mapping
@@ -40,6 +41,8 @@ from runtime.config import (
     dump_yaml,
 )
 from runtime.estimator.bias import RangeBiasModel
+
+log = logging.getLogger(__name__)
 
 SCHEMA = "relpose.calibration/v1"
 CONVENTIONS = {
@@ -424,6 +427,18 @@ def apply_calibration(robot_config: RobotConfig, calibration: Calibration) -> Ro
             f"configured ids {want} (missing {missing}, unexpected {extra})"
         )
     by_id = {n.id: n for n in calibration.nodes}
+    replaced = [
+        n.id
+        for n in robot_config.nodes
+        if n.offset_m is not None
+        and max(abs(a - b) for a, b in zip(n.offset_m, by_id[n.id].offset_in_body_frame_m,
+                                           strict=True)) > 1e-9
+    ]  # fmt: skip
+    if replaced:  # not silently: the config says one thing and the calibration another
+        log.warning(
+            "robot %r: the calibration's node offsets replace the config's offset_m of nodes %s",
+            robot_config.id, replaced,
+        )  # fmt: skip
     nodes = tuple(NodeConfig(n.id, by_id[n.id].offset_in_body_frame_m) for n in robot_config.nodes)
     return dataclasses.replace(robot_config, nodes=nodes)
 

@@ -425,3 +425,21 @@ robots:
     bias = session.pipeline.bias
     assert bias.affine.correction([1], [3], [3.0]) == pytest.approx([0.5])  # was 0: skipped
     assert bias.correct([1], [3], [3.0]) == pytest.approx([3.0 - 0.01 - 0.5])  # node 1's bias too
+
+
+def test_config_offsets_replaced_by_a_calibration_are_warned_about(caplog) -> None:
+    """A node's offset_m in the config that its calibration replaces is not dropped silently."""
+    from calibration.files import apply_calibration
+    from runtime.config import NodeConfig, RobotConfig
+
+    cal = _cal(ids=(1, 7))  # offsets (0.1, -0.2, 0.05) and (0.7, -0.2, 0.05)
+    same = RobotConfig("r1", 0.3, (NodeConfig(1, (0.1, -0.2, 0.05)), NodeConfig(7, None)))
+    other = RobotConfig("r1", 0.3, (NodeConfig(1, (0.1, -0.2, 0.05)), NodeConfig(7, (0, 0, 0))))
+    with caplog.at_level("WARNING"):
+        apply_calibration(same, cal)
+        assert not caplog.records
+        applied = apply_calibration(other, cal)
+    assert [r.getMessage() for r in caplog.records] == [
+        "robot 'r1': the calibration's node offsets replace the config's offset_m of nodes [7]"
+    ]
+    assert applied.nodes[1].offset_m == pytest.approx((0.7, -0.2, 0.05))
