@@ -1244,6 +1244,8 @@ class NLinkReader:
         # (end offset in the buffer, host time) of each read whose bytes are still buffered:
         # a frame is stamped with the read that completed it, even if it was held
         self._arrivals: list[tuple[int, int]] = []
+        # id of a frame the last feed() returned -> the read time it came with, if earlier
+        self._held_ns: dict[int, int] = {}
         self._scan = 0  # every offset below this has been examined
         self.bytes_total = 0
         self.frames_total = 0
@@ -1256,7 +1258,12 @@ class NLinkReader:
     # -- StreamDecoder ------------------------------------------------------------------------
 
     def feed(self, chunk: bytes, host_time_ns: int) -> list[Frame]:
-        """Consume a chunk of any size; return the frames it completed, in stream order."""
+        """Consume a chunk of any size; return the frames it completed, in stream order.
+
+        A frame held behind an open data-frame candidate keeps the time of the read that
+        brought its last byte: :meth:`measurements` stamps its ranges with it, whatever time
+        it is given (as :meth:`feed_ranges` does)."""
+        self._held_ns = {}
         return self._feed(chunk, host_time_ns, False)
 
     def feed_ranges(self, chunk: bytes, host_time_ns: int) -> list[RangeBlock]:
@@ -1273,6 +1280,7 @@ class NLinkReader:
         """The end of the stream (a replay's last chunk, a port closed for good): emit the
         frames still held behind an open data-frame candidate, which can no longer complete.
         The decoder stays usable."""
+        self._held_ns = {}
         return self._feed(b"", host_time_ns, False, final=True)
 
     def finish_ranges(self, host_time_ns: int) -> list[RangeBlock]:
@@ -1406,7 +1414,11 @@ class NLinkReader:
             return done
         try:
             if not ranges:
-                out.append(kind.decode(frame_bytes))
+                frame = kind.decode(frame_bytes)
+                out.append(frame)
+                arrival = self._arrival_ns(c + length, host_time_ns)
+                if arrival != host_time_ns:  # held: it came with an earlier read
+                    self._held_ns[id(frame)] = arrival
             elif kind.ranges is None:
                 kind.decode(frame_bytes)  # verified like any frame, nothing to keep
             else:
@@ -1430,10 +1442,18 @@ class NLinkReader:
                 return t
         return default_ns
 
+    def item_time_ns(self, item: Frame, host_time_ns: int) -> int:
+        """The read time of a frame the last :meth:`feed` returned: ``host_time_ns`` (that
+        feed's), or for a frame it held, the earlier read's."""
+        return self._held_ns.get(id(item), host_time_ns)
+
     def measurements(self, item: Frame, host_time_ns: int) -> list[RangeSample]:
-        """Directed range samples (local node -> peer) of a ranging frame; [] for others."""
+        """Directed range samples (local node -> peer) of a ranging frame; [] for others,
+        stamped ``host_time_ns``, or for a frame the last :meth:`feed` held, the time of the
+        read that brought it."""
         if type(item) not in _RANGING_CLASSES:
             return []
+        host_time_ns = self.item_time_ns(item, host_time_ns)
         local, lt, st = item.id, item.local_time_ms, item.system_time_ms
         return [
             RangeSample(local, p.id, p.range_m, p.fp_rssi_db, p.rx_rssi_db, lt, st, host_time_ns)

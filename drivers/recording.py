@@ -760,7 +760,9 @@ def decode_recording(
     """``(device, host_time_ns, item)`` for every item decoded from the recorded bytes.
 
     One decoder per device from ``drivers.base.make_decoder(info.driver, info.options)``, fed
-    the chunks in log-time order exactly as the live run fed them.
+    the chunks in log-time order exactly as the live run fed them; the time is the item's own
+    (a LinkTrack frame held behind a false start keeps its read's, ``item_time_ns``), and at
+    the end the decoders that hold frames give them up (``finish``).
     """
     names = list(reader.devices) if devices is None else list(devices)
     decoders = {
@@ -768,6 +770,15 @@ def decode_recording(
         for name in names
         if name in reader.devices
     }
+    last_ns: dict[str, int] = {}
     for device, host_time_ns, data in reader.chunks(names):
-        for item in decoders[device].feed(data, host_time_ns):
-            yield device, host_time_ns, item
+        decoder = decoders[device]
+        stamp = getattr(decoder, "item_time_ns", None)
+        last_ns[device] = host_time_ns
+        for item in decoder.feed(data, host_time_ns):
+            yield device, host_time_ns if stamp is None else stamp(item, host_time_ns), item
+    for device, t in last_ns.items():  # frames still held when the recording ends
+        decoder = decoders[device]
+        finish, stamp = getattr(decoder, "finish", None), getattr(decoder, "item_time_ns", None)
+        for item in finish(t) if finish is not None else ():
+            yield device, t if stamp is None else stamp(item, t), item

@@ -365,6 +365,15 @@ def test_a_frame_in_an_open_data_frame_waits_for_it_and_is_emitted_if_it_was_fal
     assert ranging.feed_ranges(filler, 2) == []
     (held,) = ranging.feed_ranges(b"\x01", 3)
     assert held.host_time_ns == 1 and held.local_node_id == decode_frame(NF3_DR).id
+    # and fed as frames, its measurements too (the fleet member and the calibration sessions
+    # take this path; they used to stamp the ranges with the later read's time)
+    frames = NLinkReader()
+    assert frames.feed(head + block + NF3_DR, 1) == [] and frames.feed(filler, 2) == []
+    (frame,) = frames.feed(b"\x01", 3)
+    samples = frames.measurements(frame, 3)
+    assert samples and {r.host_time_ns for r in samples} == {1}
+    (again,) = frames.feed(NF3_DR, 4)  # read in place: the time it is given
+    assert {r.host_time_ns for r in frames.measurements(again, 4)} == {4}
 
 
 def test_a_frame_in_a_data_frames_payload_is_never_taken_for_a_frame() -> None:

@@ -675,3 +675,29 @@ def test_the_services_recording_rotates_unless_told_not_to(tmp_path: Path, spec,
     writer.close()
     assert writer.files == [part_path(path, 0) if rotated else path]
     assert RecordingReader(path).devices  # read by its base name either way
+
+
+def test_decode_recording_keeps_a_held_frames_time_and_releases_it_at_the_end(
+    tmp_path: Path,
+) -> None:
+    """A NodeFrame3 inside a false NodeFrame0 header's span is held until that candidate
+    fails: decoded from a recording it keeps the time of the read that brought it, and one
+    still held when the recording ends is given up (``finish``) instead of lost."""
+    from drivers.linktrack import decode_frame
+    from drivers.recording import decode_recording
+    from tests.test_linktrack_vectors import NF3_DR
+
+    head = b"\x55\x02" + (11 + 4 + 60 + 1).to_bytes(2, "little") + bytes(6) + b"\x01"
+    block = b"\x00\x01" + (60).to_bytes(2, "little")
+    filler = bytes(76 - len(head + block + NF3_DR) - 1)
+    for name, chunks in (
+        ("settled", [head + block + NF3_DR, filler, b"\x01"]),
+        ("cut", [head + block + NF3_DR]),
+    ):
+        path = tmp_path / f"{name}.mcap"
+        with RecordingWriter(path, config_yaml=CONFIG_YAML) as w:
+            w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
+            for k, data in enumerate(chunks, start=1):
+                w.write_chunk("uwb0", k, data)
+        decoded = list(decode_recording(RecordingReader(path)))
+        assert decoded == [("uwb0", 1, decode_frame(NF3_DR))], name
