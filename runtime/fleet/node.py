@@ -484,7 +484,8 @@ class FleetNode:
                 os.replace(tmp, self.options.status_path)
             except OSError as exc:  # a full disk: the next report tries again
                 self.counters["status_errors"] += 1
-                log.warning("status file %s: %s", self.options.status_path, exc)
+                if self.counters["status_errors"] % 60 == 1:  # once a minute, not every report
+                    log.warning("status file %s: %s", self.options.status_path, exc)
 
     def _shutdown(self, estimate: bool = True) -> None:
         """Stop the readers, work off the queue for at most ``SHUTDOWN_BUDGET_S`` (not at all
