@@ -218,6 +218,20 @@ def test_solve_rotation_in_place(rotation_recording: Path, tmp_path: Path) -> No
     assert "rotation in place next to node 10" in cal.method
 
 
+def test_solve_rotation_refuses_to_write_offsets_without_the_bearing(
+    rotation_recording: Path, tmp_path: Path
+) -> None:
+    """Without --bearing-deg the layout is only known up to a rotation: it used to be written
+    as body-frame offsets all the same (found in review)."""
+    proc = relpose(
+        "calibrate", "solve", str(rotation_recording), "--method", "rotation",
+        "--rotating-robot", "a", "--static-node", "10", "--out", str(tmp_path),
+    )  # fmt: skip
+    assert proc.returncode == 2
+    assert "--method rotation needs --bearing-deg" in proc.stderr
+    assert not (tmp_path / "a.yaml").exists()
+
+
 def test_solve_intra_robot_layout(rotation_recording: Path, tmp_path: Path) -> None:
     proc = relpose(
         "calibrate",

@@ -426,6 +426,15 @@ def _solve_rotation(args: argparse.Namespace) -> int:
     if args.rotating_robot is None or args.static_node is None:
         print("error: --method rotation needs --rotating-robot and --static-node", file=sys.stderr)
         return 2
+    if args.bearing_deg is None:  # without it the solved layout is turned by an unknown angle
+        print(
+            "error: --method rotation needs --bearing-deg (the static node's bearing in the "
+            "rotating robot's body frame at odometry heading 0): without it only the angles "
+            "between the nodes are determined, and the offsets written as body-frame offsets "
+            "would be turned by the unknown bearing",
+            file=sys.stderr,
+        )
+        return 2
     try:
         reader = RecordingReader(args.recordings[0])
         config = _config(reader, args.config)
@@ -436,11 +445,11 @@ def _solve_rotation(args: argparse.Namespace) -> int:
             )
         rows, stats = rotation_rows(reader, config, args.rotating_robot, args.static_node)
         bias: dict[int, float] = {}
-        for path in args.bias_from or []:
-            bias.update({n.id: n.range_bias_m for n in load_calibration(path).nodes})
+        for path in args.bias_from or []:  # checked against the config, as `calibrate check`
+            bias.update({n.id: n.range_bias_m for n in _checked_calibration(path, config).nodes})
         corr = np.array([bias.get(int(n), 0.0) for n in rows.node_id])
         corr += bias.get(args.static_node, 0.0)
-        bearing = None if args.bearing_deg is None else float(np.radians(args.bearing_deg))
+        bearing = float(np.radians(args.bearing_deg))
         res = solve_rotation(
             rows.heading_rad,
             rows.node_id,
@@ -470,7 +479,7 @@ def _solve_rotation(args: argparse.Namespace) -> int:
         counts = int(np.sum(rows.node_id == n.id))
         b = bias.get(n.id, 0.0)
         nodes.append(NodeCalibration(n.id, (x, y, z), (nan, nan, nan), b, nan, counts))
-    ref = "the given bearing" if bearing is not None else "the static node's bearing (relative)"
+    ref = f"the given bearing ({args.bearing_deg:g}°)"
     src, sha = _sources(args.recordings)
     cal = Calibration(
         robot_id=robot.id,
