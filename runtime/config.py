@@ -35,6 +35,7 @@ are checked by their users (:func:`runtime.service.validate_config` runs them al
 from __future__ import annotations
 
 import math
+import os
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -277,6 +278,13 @@ class _Loader(yaml.SafeLoader):
             return super().compose_node(parent, index)
         finally:
             self._open.pop()
+
+
+def _port_key(url: str) -> str:
+    """A device URL as one port: a path normalized (``/dev//x``, ``/dev/./x``), others as
+    written (symlinks such as udev's by-id names are not resolved: they need not exist when
+    the config is checked)."""
+    return os.path.normpath(url) if url.startswith("/") else url
 
 
 def _compose_path(frames: list[tuple[yaml.Node | None, Any]]) -> str:
@@ -626,9 +634,10 @@ def _parse_devices(
         names.add(name)
         driver = tree.choice(m["driver"][1], f"{key}.driver", DRIVER_NAMES)
         url = tree.string(m["url"][1], f"{key}.url")
-        if url in urls:
-            raise tree.error(m["url"][1], f"{key}.url", f"URL already used by {urls[url]!r}")
-        urls[url] = name
+        same = _port_key(url)  # /dev/uwb0 and /dev//uwb0 are one port
+        if same in urls:
+            raise tree.error(m["url"][1], f"{key}.url", f"URL already used by {urls[same]!r}")
+        urls[same] = name
         baud = (
             tree.integer(m["baudrate"][1], f"{key}.baudrate", minimum=1)
             if "baudrate" in m

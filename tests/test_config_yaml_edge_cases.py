@@ -304,3 +304,23 @@ def test_config_check_cli_accepts_merged_devices(tmp_path: Path) -> None:
     proc = _cli("config", "check", str(path))
     assert proc.returncode == 0, proc.stderr
     assert "device uwb1: linktrack /dev/uwb1 @921600 on r2" in proc.stdout
+
+
+@pytest.mark.parametrize("other", ["/dev//uwb0", "/dev/./uwb0", "/dev/x/../uwb0"])
+def test_two_spellings_of_one_port_are_one_url(tmp_path: Path, other: str) -> None:
+    text = MERGED_DEVICES.replace("    url: /dev/uwb1\n", f"    url: {other}\n")
+    err = _error(tmp_path, text)
+    _assert_located(err, tmp_path, _line_of(text, other), "devices[1].url", "already used")
+
+
+@pytest.mark.parametrize(
+    ("value", "reads_as"), [("010", "8"), ("0b11", "3"), ("1:30", "90"), ("1_0", "10")]
+)
+def test_yaml_11_number_forms_are_refused_at_their_key(
+    tmp_path: Path, value: str, reads_as: str
+) -> None:
+    text = ROBOTS.replace("body_height_m: 0.3", f"body_height_m: {value}", 1)
+    assert text != ROBOTS
+    err = _error(tmp_path, text)
+    _assert_located(err, tmp_path, _line_of(text, value), "robots[0].body_height_m", "YAML 1.1")
+    assert f"reads as {reads_as}" in err.message
