@@ -143,9 +143,14 @@ def relative_pose_errors(est: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray
 
 
 def evaluate(
-    rows: EstimateRows, truth: Mapping[str, TruthTrack]
+    rows: EstimateRows,
+    truth: Mapping[str, TruthTrack],
+    unscored: Counter[str] | None = None,
 ) -> dict[tuple[str, str, str], ErrorStats]:
-    """Error statistics per (stage, robot_i, robot_j), plus (stage, "all", "all")."""
+    """Error statistics per (stage, robot_i, robot_j), plus (stage, "all", "all").
+
+    ``unscored`` counts, per stage, the rows of robots with truth that fall outside either
+    robot's truth span (they are left out of the statistics)."""
     groups: dict[tuple[str, str, str], list[int]] = defaultdict(list)
     for k in range(rows.t_s.size):
         groups[(rows.stage[k], rows.robot_i[k], rows.robot_j[k])].append(k)
@@ -157,6 +162,8 @@ def evaluate(
         t = rows.t_s[idx]
         true_rel = between(truth[ri].pose_at(t), truth[rj].pose_at(t))
         ok = np.all(np.isfinite(true_rel), axis=1)
+        if unscored is not None and not ok.all():
+            unscored[stage] += int((~ok).sum())
         trans, rot = relative_pose_errors(rows.poses[idx][ok], true_rel[ok])
         out[(stage, ri, rj)] = ErrorStats.from_errors(trans, rot)
         per_stage[stage].append((trans, rot))

@@ -124,6 +124,8 @@ def test_eval_cli_json_is_valid_with_unscored_pairs(truth_recording: Path, tmp_p
     assert rows[("1", "3")]["n"] == 0 and rows[("1", "3")]["trans_mean_m"] is None
     assert rows[("1", "2")]["trans_mean_m"] == pytest.approx(0.1)
     assert rows[("all", "all")]["n"] == 1
+    # not silently: the row outside the truth's span is counted in a warning
+    assert "outside the truth's time span" in proc.stderr and "pf (1)" in proc.stderr
 
 
 def test_csv_damage_names_the_physical_line(tmp_path: Path) -> None:

@@ -62,7 +62,15 @@ def main(args: argparse.Namespace) -> int:
             f"their rows are not scored: {counts}; truth robots: {', '.join(sorted(truth))}",
             file=sys.stderr,
         )
-    stats = evaluate(rows, truth)
+    unscored: Counter[str] = Counter()
+    stats = evaluate(rows, truth, unscored)
+    if unscored:
+        counts = ", ".join(f"{stage} ({n})" for stage, n in sorted(unscored.items()))
+        print(
+            f"relpose eval: warning: {args.estimates}: estimates outside the truth's time span "
+            f"in {args.truth} are not scored: {counts}",
+            file=sys.stderr,
+        )
     if not any(s.n for s in stats.values()):
         print(
             f"relpose eval: {args.estimates}: no estimate could be scored against {args.truth}",
