@@ -96,8 +96,9 @@ def test_a_fast_but_plausible_increment_is_kept(case):
         {"covariance": np.full((3, 3), np.inf)},
         {"covariance": -np.eye(3)},
         {"duration_s": math.nan},
+        {"covariance": np.array([[1e-4, 5e-5, 0], [0, 1e-4, 0], [0, 0, 1e-4]])},
     ],
-    ids=["nan-delta", "inf-covariance", "negative-covariance", "nan-duration"],
+    ids=["nan-delta", "inf-covariance", "negative-covariance", "nan-duration", "asymmetric"],
 )
 def test_a_malformed_increment_is_rejected_and_no_stage_goes_non_finite(case, changes):
     robots, paths, epochs = case
