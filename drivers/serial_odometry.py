@@ -268,6 +268,9 @@ class SerialOdometryDecoder(OdometryDecoderBase):
       sentence kind is counted as ignored.
     - ``ticks_per_m`` and ``wheel_base_m``: required for ``"ticks"``.
     - ``ticks_bits``: counter width of the board (e.g. 32) for wrap-around; ``None``: no wrap.
+    - ``max_wheel_speed_mps``: a wheel that moved faster than this since the last sample is a
+      counter glitch (a wrap without ``ticks_bits``, a board reset): a discontinuity
+      (``tick_jumps``), not motion.
     - ``max_gap_s``: a larger gap between board times is a discontinuity.
     - ``default_covariance``: increment covariance, 3 variances or 9 row-major floats.
     """
@@ -281,6 +284,7 @@ class SerialOdometryDecoder(OdometryDecoderBase):
         wheel_base_m: float | None = None,
         ticks_bits: int | None = None,
         max_gap_s: float = 0.5,
+        max_wheel_speed_mps: float = 20.0,
         default_covariance: Sequence[float] | None = None,
         max_line_bytes: int = MAX_LINE_BYTES,
     ) -> None:
@@ -295,6 +299,9 @@ class SerialOdometryDecoder(OdometryDecoderBase):
         self.ticks_per_m = None if ticks_per_m is None else float(ticks_per_m)
         self.wheel_base_m = None if wheel_base_m is None else float(wheel_base_m)
         self._tick_mod = None if ticks_bits is None else 1 << int(ticks_bits)
+        if not max_wheel_speed_mps > 0:
+            raise ValueError(f"max_wheel_speed_mps: must be > 0, got {max_wheel_speed_mps!r}")
+        self.max_wheel_speed_mps = float(max_wheel_speed_mps)
         self._cov = parse_covariance(default_covariance) or None
         self._max_line = int(max_line_bytes)
         self._continuity = Continuity(max_gap_s)
@@ -315,6 +322,7 @@ class SerialOdometryDecoder(OdometryDecoderBase):
             "unknown_sentence": 0,
             "ignored_sentence": 0,
             "duplicate_time": 0,
+            "tick_jumps": 0,
         }
 
     # -- StreamDecoder ---------------------------------------------------------------------
@@ -475,6 +483,7 @@ class SerialOdometryDecoder(OdometryDecoderBase):
     ) -> OdometryItem | None:
         if self._duplicate(t_s):
             return None
+        last_t = self._continuity.last_t_s
         reason = self._continuity.check(t_s)
         last, self._last_ticks = self._last_ticks, (left, right)
         if reason is not None or last is None:
@@ -485,6 +494,17 @@ class SerialOdometryDecoder(OdometryDecoderBase):
             d_left = (d_left + half) % self._tick_mod - half
             d_right = (d_right + half) % self._tick_mod - half
         assert self.ticks_per_m is not None and self.wheel_base_m is not None
+        dt = t_s - last_t if last_t is not None else 0.0
+        reach = self.max_wheel_speed_mps * max(dt, 1e-3) * self.ticks_per_m
+        if abs(d_left) > reach or abs(d_right) > reach:  # no wheel moves that fast
+            self._counts["tick_jumps"] += 1
+            if self._counts["tick_jumps"] == 1:
+                log.warning(
+                    "serial-odometry: wheel ticks jumped by %d / %d in %.3f s, faster than "
+                    "max_wheel_speed_mps %.1f: taken as a discontinuity (a counter wrap? set "
+                    "ticks_bits)", d_left, d_right, dt, self.max_wheel_speed_mps,
+                )  # fmt: skip
+            return self._emit(t_s, ZERO, "tick_jump", host_time_ns)
         inc = diff_drive_increment(
             d_left / self.ticks_per_m, d_right / self.ticks_per_m, self.wheel_base_m
         )

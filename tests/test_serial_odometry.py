@@ -138,6 +138,24 @@ def test_ticks_wrap_around_with_counter_width():
     assert s.dx_m == pytest.approx(0.1) and s.dtheta_rad == pytest.approx(0.0)
 
 
+def test_a_tick_jump_no_wheel_could_make_is_a_discontinuity(caplog):
+    """A 16-bit counter wrapping on a board configured without ticks_bits: 65530 -> 4 in
+    0.1 s read as -65.5 m of motion (found in review); now a discontinuity, counted and
+    warned about once. Motion within the speed bound is unchanged."""
+    dec = SerialOdometryDecoder(source="ticks", ticks_per_m=1000, wheel_base_m=0.3)
+    data = b"".join(
+        encode_ticks_sentence(0.1 * k, left, left)
+        for k, left in enumerate((65400, 65530, 4, 104, 70104))  # the last: a reset, 700 m/s
+    )
+    with caplog.at_level("WARNING"):
+        samples = _samples(dec, data)
+    assert [s.discontinuity for s in samples] == [True, False, True, False, True]
+    assert samples[1].dx_m == pytest.approx(0.13) and samples[3].dx_m == pytest.approx(0.1)
+    assert all(abs(s.dx_m) < 1.0 for s in samples)
+    assert dec.counters()["tick_jumps"] == 2
+    assert sum("counter wrap? set ticks_bits" in r.getMessage() for r in caplog.records) == 1
+
+
 def test_arc_model_inverse_and_exact_circle():
     for dx, dth in ((0.1, 0.0), (0.1, 0.3), (-0.05, -0.2), (0.0, 0.5)):
         inc = arc_increment(dx, dth)
