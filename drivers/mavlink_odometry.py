@@ -152,6 +152,10 @@ class MavlinkFrameParser:
                 self._mav.signing.allow_unsigned_callback = lambda mav, msg_id: True
         self.crc_ids: set[int] = set()
         self._held: Any = None  # unknown-id frame waiting for the byte after it
+        self._held_end = 0  # its end in the stream
+        self._fed = 0  # bytes fed so far
+        self._reads: list[tuple[int, int]] = []  # (stream offset after a read, its time)
+        self.arrivals_ns: list[int] = []  # of the messages the last feed returned
         self.counts: dict[str, int] = {
             "bytes_discarded": 0,
             "crc_errors": 0,
@@ -159,20 +163,27 @@ class MavlinkFrameParser:
             "signature_rejected": 0,
         }
 
-    def feed(self, chunk: bytes) -> list[Any]:
-        """The well-formed messages completed by ``chunk``, in stream order."""
+    def feed(self, chunk: bytes, host_time_ns: int = 0) -> list[Any]:
+        """The well-formed messages completed by ``chunk``, in stream order; their read times
+        in :attr:`arrivals_ns` (a frame that waited behind a false start byte keeps the time
+        of the read that brought its last byte, not this one's)."""
         out = []
+        arrivals = self.arrivals_ns = []
         mav = self._mav
+        self._fed += len(chunk)
+        self._reads.append((self._fed, host_time_ns))
         if self._held is not None and chunk:
             held, self._held = self._held, None
             if chunk[0] in (_V1_MARKER, _V2_MARKER):
                 out.append(held)
+                arrivals.append(self._read_time(self._held_end))
             else:  # the parser buffer was empty when the frame was held
                 self.counts["bytes_discarded"] += 1
                 chunk = bytes(held.get_msgbuf())[1:] + chunk
         msg = mav.parse_char(chunk)
         while msg is not None:
             kind = msg.get_type()
+            end = self._fed - mav.buf_len()  # the stream offset after the message
             if kind == "BAD_DATA":
                 self._bad_data(msg)
             elif kind.startswith("UNKNOWN_") or msg.get_msgbuf()[0] == _V1_MARKER:
@@ -180,15 +191,28 @@ class MavlinkFrameParser:
                 # 16-bit MAVLink 1 CRC passes by chance in noise. Accept them only when a
                 # start byte follows (back-to-back frames), else rescan from the next byte.
                 if not mav.buf_len():
-                    self._held = msg
+                    self._held, self._held_end = msg, end
                 elif mav.buf[mav.buf_index] in (_V1_MARKER, _V2_MARKER):
                     out.append(msg)
+                    arrivals.append(self._read_time(end))
                 else:
                     self._resync(bytes(msg.get_msgbuf()))
             else:
                 out.append(msg)
+                arrivals.append(self._read_time(end))
             msg = mav.parse_char(b"")
+        # the reads that may still hold bytes of a frame to come (a frame is < 300 bytes)
+        keep = self._fed - mav.buf_len() - 300
+        while len(self._reads) > 1 and self._reads[0][0] < keep:
+            self._reads.pop(0)
         return out
+
+    def _read_time(self, end: int) -> int:
+        """Time of the read that brought stream byte ``end - 1``."""
+        for stop, t in self._reads:
+            if stop >= end:
+                return t
+        return self._reads[-1][1]
 
     def flush(self) -> list[Any]:
         """At the end of the input: release a held unknown-id frame."""
@@ -303,9 +327,10 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
         out: list[OdometryItem] = []
         parser = self._parser.counts
         crc, signing = parser["crc_errors"], parser["signature_rejected"]
-        for msg in self._parser.feed(chunk):
+        messages = self._parser.feed(chunk, host_time_ns)
+        for msg, read_ns in zip(messages, self._parser.arrivals_ns, strict=True):
             try:
-                self._handle(msg, host_time_ns, out)
+                self._handle(msg, read_ns, out)
             except Exception as exc:  # a decoder never raises out of feed
                 self._counts["handler_errors"] += 1
                 self._warn_once("handler", f"skipped a {msg.get_type()} message: {exc!r}")

@@ -768,3 +768,17 @@ def test_without_ids_the_first_sender_is_followed_and_others_counted(caplog):
     assert all(abs(s.dx_m) < 0.2 for s in samples)
     assert dec.counters()["filtered_source"] == 5
     assert sum("component 197 ignored" in r.message for r in caplog.records) == 1
+
+
+def test_a_frame_behind_a_false_start_keeps_the_time_of_its_read():
+    """A false MAVLink 2 header claiming 255 bytes hides the real frame after it until later
+    bytes show the header false: that frame used to get the later read's time (found in
+    review); it keeps its own."""
+    enc = _enc(1, 1)
+    f1, f2, f3 = (_odometry(enc, 0.1 * k, 0.1 * k, 0, 0) for k in range(3))
+    fake = bytes([0xFD, 0xFF, 0, 0, 0, 1, 1, 0x4B, 0x01, 0x00])
+    dec = MavlinkOdometryDecoder("odometry")
+    got = []
+    for data, t in ((f1, 100), (fake + f2, 200), (f3 + bytes(300), 300)):
+        got += [(item.sample.host_time_ns, round(item.sample.x_m, 3)) for item in dec.feed(data, t)]
+    assert got == [(100, 0.0), (200, 0.1), (300, 0.2)]
