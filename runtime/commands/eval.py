@@ -31,6 +31,12 @@ def _finite_or_none(value: object) -> object:
     return None if isinstance(value, float) and not math.isfinite(value) else value
 
 
+def _warn(what: str, counts: Counter[str], unit: str = "", tail: str = "") -> None:
+    """One warning line on stderr: ``what: key (n<unit>), ...<tail>``."""
+    listed = ", ".join(f"{k} ({n}{unit})" for k, n in sorted(counts.items()))
+    print(f"relpose eval: warning: {what}: {listed}{tail}", file=sys.stderr)
+
+
 def main(args: argparse.Namespace) -> int:
     """Score the estimates; exit 1 when nothing could be scored, 2 on unreadable input."""
     skipped: Counter[str] = Counter()
@@ -42,12 +48,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"relpose eval: {exc}", file=sys.stderr)
         return 2
     if skipped:
-        counts = ", ".join(f"{topic} ({n})" for topic, n in sorted(skipped.items()))
-        print(
-            f"relpose eval: warning: {args.truth}: truth samples with a non-finite value left "
-            f"out: {counts}",
-            file=sys.stderr,
-        )
+        _warn(f"{args.truth}: truth samples with a non-finite value left out", skipped)
     if not truth:
         print(f"relpose eval: {args.truth}: no /truth/<robot> channels", file=sys.stderr)
         return 2
@@ -56,20 +57,19 @@ def main(args: argparse.Namespace) -> int:
         return 1
     absent = robots_without_truth(rows, truth)
     if absent:
-        counts = ", ".join(f"{r!r} ({n} rows)" for r, n in sorted(absent.items()))
-        print(
-            f"relpose eval: warning: {args.estimates}: robot ids without truth in {args.truth}, "
-            f"their rows are not scored: {counts}; truth robots: {', '.join(sorted(truth))}",
-            file=sys.stderr,
+        _warn(
+            f"{args.estimates}: robot ids without truth in {args.truth}, their rows are not scored",
+            Counter({repr(r): n for r, n in absent.items()}),
+            unit=" rows",
+            tail=f"; truth robots: {', '.join(sorted(truth))}",
         )
     unscored: Counter[str] = Counter()
     stats = evaluate(rows, truth, unscored)
     if unscored:
-        counts = ", ".join(f"{stage} ({n})" for stage, n in sorted(unscored.items()))
-        print(
-            f"relpose eval: warning: {args.estimates}: estimates outside the truth's time span "
-            f"in {args.truth} are not scored: {counts}",
-            file=sys.stderr,
+        _warn(
+            f"{args.estimates}: estimates outside the truth's time span in {args.truth} are "
+            "not scored",
+            unscored,
         )
     if not any(s.n for s in stats.values()):
         print(
