@@ -93,6 +93,11 @@ def test_convert_with_a_bad_calibration_folder(synthetic, tmp_path: Path) -> Non
     )  # fmt: skip
     assert proc.returncode == 2
     assert str(cal / "2.yaml") in proc.stderr, proc.stderr
+    line = next(
+        k for k, text in enumerate((cal / "2.yaml").read_text().splitlines(), 1)
+        if text.startswith("robot_id:")
+    )  # fmt: skip
+    assert f"{cal / '2.yaml'}:{line}: robot_id: calibration is for robot '1'" in proc.stderr
 
 
 def test_calibrate_murp_bad_trials(synthetic, tmp_path: Path) -> None:  # noqa: F811

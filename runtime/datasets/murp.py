@@ -366,8 +366,12 @@ def with_calibration(
         cal = load_calibration(path)  # raises, naming the file
         try:
             apply_calibration(robot, cal)
-        except CalibrationError as exc:
-            raise CalibrationError(f"{path}: {exc}") from None
+        except CalibrationError as exc:  # located at the key at fault, as in a fleet config
+            key = "robot_id" if cal.robot_id != rid else "nodes"
+            line = cal.key_lines.get(key)
+            raise CalibrationError(
+                f"{path}:{line}: {key}: {exc}" if line else f"{path}: {exc}"
+            ) from None
         target.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(path, target / path.name)
         robots[rid] = dataclasses.replace(robot, calibration=Path("calibration") / path.name)
