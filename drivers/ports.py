@@ -299,10 +299,8 @@ class PortReader:
         """Read until stop (returns None) or loss of the port (returns the reason)."""
         has_in_waiting = hasattr(port, "in_waiting")
         probe = self._frames_probe
-        try:
-            frames_seen = probe() if probe is not None else 0
-        except Exception as exc:
-            self._callback_failed("frames_probe", exc)
+        frames_seen = self._probe_frames(probe)
+        if frames_seen is None:
             probe, frames_seen = None, 0
         unframed_since_ns: int | None = None  # first byte after the last frame progress
         unframed_bytes = 0
@@ -330,10 +328,8 @@ class PortReader:
                 self.in_flight_ns = None
             if probe is None:
                 continue
-            try:
-                frames = probe()
-            except Exception as exc:  # a probe must not end the reader: no diagnosis instead
-                self._callback_failed("frames_probe", exc)
+            frames = self._probe_frames(probe)
+            if frames is None:  # the probe failed: no diagnosis from here on
                 probe = None
                 continue
             if frames != frames_seen:
@@ -368,6 +364,17 @@ class PortReader:
             self._on_state(self.name, connected)
         except Exception as exc:
             self._callback_failed("on_state", exc)
+
+    def _probe_frames(self, probe: Callable[[], int] | None) -> int | None:
+        """The probe's frame count (0 without a probe); None if it raised (logged once, as
+        a callback's): a probe must not end the reader thread."""
+        if probe is None:
+            return 0
+        try:
+            return probe()
+        except Exception as exc:
+            self._callback_failed("frames_probe", exc)
+            return None
 
     def _callback_failed(self, which: str, exc: Exception) -> None:
         with self._stats_lock:

@@ -823,8 +823,8 @@ def _increment_problem(inc: OdometryIncrement | None, opts: PipelineOptions) -> 
     duration = float(inc.duration_s)
     if delta is None or not (math.isfinite(duration) and duration >= 0.0):
         return "odometry_invalid"
-    cov = None if inc.covariance is None else _valid_covariance(inc.covariance)
-    if inc.covariance is not None and (cov is None or not _symmetric(inc.covariance)):
+    cov = None if inc.covariance is None else _valid_covariance(inc.covariance, True)
+    if inc.covariance is not None and cov is None:
         return "odometry_invalid"
     dt = max(duration, opts.epoch_period_s)
     dx, dy, dtheta = delta.tolist()
@@ -837,14 +837,6 @@ def _increment_problem(inc: OdometryIncrement | None, opts: PipelineOptions) -> 
         if vx > bound_xy or vy > bound_xy or vt > bound_t:
             return "odometry_implausible"
     return None
-
-
-def _symmetric(matrix: Any) -> bool:
-    """Symmetric to rounding (1e-9 of its largest entry): a covariance with a real asymmetry
-    is a broken source, not one to symmetrize silently."""
-    (a, b, c), (d, e, f), (g, h, i) = np.asarray(matrix, dtype=float).reshape(3, 3).tolist()
-    tol = 1e-9 * max(abs(a), abs(e), abs(i), abs(b), abs(c), abs(f))
-    return abs(b - d) <= tol and abs(c - g) <= tol and abs(f - h) <= tol
 
 
 def _relative_jacobians(

@@ -204,8 +204,10 @@ def _valid_pose(value: Any) -> FloatArray | None:
     return arr if math.isfinite(x) and math.isfinite(y) and math.isfinite(theta) else None
 
 
-def _valid_covariance(value: Any) -> FloatArray | None:
-    """A symmetric positive-definite 3x3 matrix (symmetrized), or None.
+def _valid_covariance(value: Any, require_symmetric: bool = False) -> FloatArray | None:
+    """A symmetric positive-definite 3x3 matrix (symmetrized), or None; with
+    ``require_symmetric`` also None for one not symmetric to 1e-9 of its largest entry (a
+    broken source, not one to symmetrize silently).
 
     Positive definiteness by Sylvester's criterion on the leading minors: exact for symmetric
     matrices and much cheaper than a Cholesky call on the hot path (as is symmetrizing
@@ -216,6 +218,10 @@ def _valid_covariance(value: Any) -> FloatArray | None:
     except (TypeError, ValueError):
         return None
     (a, b, c), (b2, d, e), (c2, e2, f) = rows
+    if require_symmetric:
+        tol = 1e-9 * max(abs(a), abs(d), abs(f), abs(b), abs(c), abs(e))
+        if not (abs(b - b2) <= tol and abs(c - c2) <= tol and abs(e - e2) <= tol):
+            return None
     a, d, f = 0.5 * (a + a), 0.5 * (d + d), 0.5 * (f + f)
     b, c, e = 0.5 * (b + b2), 0.5 * (c + c2), 0.5 * (e + e2)
     minor2 = a * d - b * b

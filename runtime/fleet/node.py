@@ -65,6 +65,11 @@ from runtime.service import (
 log = logging.getLogger("relpose.fleet")
 
 ROLES = ("robot", "hub", "both")
+# what a failed write raises: a recording, a RecordingError (a ValueError) as well
+_WRITE_ERRORS: dict[str, tuple[type[Exception], ...]] = {
+    "output": (OSError,),
+    "recording": (OSError, ValueError),
+}
 
 
 @dataclass(frozen=True)
@@ -215,11 +220,11 @@ class FleetNode:
                 if self.hub is not None and caught_up:  # not past data still queued
                     self._advance_on_clock()
                 if self.recording is not None:  # the last input before a silence, too
-                    self._recorded(self.recording.flush_if_due)
+                    self._guarded_write("recording", self.recording.flush_if_due)
                 if self._reopen:
                     self._reopen = False
                     for out in self.outputs:
-                        self._to_output(out, out.reopen)
+                        self._guarded_write("output", out.reopen)
                 interval = self.notifier.watchdog_interval_s
                 now_ns = time.monotonic_ns()
                 if interval and self.healthy(now_ns) and now_ns - last_ping >= interval * 1e9:
@@ -266,31 +271,17 @@ class FleetNode:
         else:
             self._remote_estimates(item[1], item[2])
 
-    def _to_output(self, out: Output, call: Callable[..., None], *args: Any) -> None:
-        """One write to (or reopen of) an output; a failure (a full disk) is counted and
-        logged, and stops neither the member nor the other outputs."""
+    def _guarded_write(self, what: str, call: Callable[..., None], *args: Any) -> None:
+        """One write to (or reopen of) an output or the recording; a failure (a full disk) is
+        counted under ``<what>_errors`` and logged (the first, then every 1000th), and stops
+        neither the member nor the other outputs (as the service's)."""
         try:
             call(*args)
-        except OSError as exc:
-            self.counters["output_errors"] += 1
-            if self.counters["output_errors"] % 1000 == 1:
-                log.warning(
-                    "output %s: failed (%d so far): %s",
-                    type(out).__name__, self.counters["output_errors"], exc,
-                )  # fmt: skip
-
-    def _recorded(self, write: Callable[..., None], *args: Any) -> None:
-        """One write to the recording; a failure (a full disk) is counted and logged, and
-        stops neither the member nor its outputs (as the service's)."""
-        try:
-            write(*args)
-        except (OSError, ValueError) as exc:  # ValueError: RecordingError
-            self.counters["recording_errors"] += 1
-            if self.counters["recording_errors"] % 1000 == 1:
-                log.warning(
-                    "recording %s: write failed (%d so far): %s",
-                    getattr(self.recording, "path", None), self.counters["recording_errors"], exc,
-                )  # fmt: skip
+        except _WRITE_ERRORS[what] as exc:
+            key = f"{what}_errors"
+            self.counters[key] += 1
+            if self.counters[key] % 1000 == 1:
+                log.warning("%s: write failed (%d so far): %s", what, self.counters[key], exc)
 
     def _stamp(self, device: str, mono_ns: int) -> int:
         """``mono_ns`` in the common time base, never before the device's previous stamp (the
@@ -309,7 +300,9 @@ class FleetNode:
         if recording is not None:
             real_ns = self._stamp(device, mono_ns)
             event = {"event": EVENT_DISCONNECTED}
-            self._recorded(recording.write_json, EVENTS_PREFIX + device, real_ns, event)
+            self._guarded_write(
+                "recording", recording.write_json, EVENTS_PREFIX + device, real_ns, event
+            )
 
     def _local_chunk(self, device: str, mono_ns: int, data: bytes) -> None:
         decoder = self.decoders[device]
@@ -317,7 +310,7 @@ class FleetNode:
         fleet, robot = self.options.fleet, self.options.robot
         recording = self.recording
         if recording is not None:  # the bytes as read, before anything can go wrong with them
-            self._recorded(recording.write_chunk, device, real_ns, data)
+            self._guarded_write("recording", recording.write_chunk, device, real_ns, data)
         for item in decoder.feed(data, real_ns):
             records = decoder.measurements(item, real_ns)
             ranges = [m for m in records if isinstance(m, RangeSample)]
@@ -371,14 +364,14 @@ class FleetNode:
         for e in estimates:
             self.received_estimates[(e.robot_i, e.robot_j, e.stage)] = e
         for out in self.outputs:
-            self._to_output(out, out.write, estimates)
+            self._guarded_write("output", out.write, estimates)
         self.last_estimate_ns = now
 
     def _emit(self, estimates: list[PairEstimate]) -> None:
         if not estimates:
             return
         for out in self.outputs:
-            self._to_output(out, out.write, estimates)
+            self._guarded_write("output", out.write, estimates)
         self.last_estimate_ns = time.monotonic_ns()
         by_pair: dict[tuple[str, str], list[PairEstimate]] = defaultdict(list)
         for e in estimates:
@@ -532,7 +525,7 @@ class FleetNode:
                 recording, device, data = self.recording, item[1], item[3]
                 if recording is not None:
                     stamp = self._stamp(device, item[2])
-                    self._recorded(recording.write_chunk, device, stamp, data)
+                    self._guarded_write("recording", recording.write_chunk, device, stamp, data)
             elif tag == "gone":
                 self._disconnected(item[1], item[2])
             else:
