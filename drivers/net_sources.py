@@ -35,6 +35,8 @@ from drivers import ports
 ONBOARD_SYSTEM_ID = 255
 ONBOARD_COMPONENT_ID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
 _MAX_DATAGRAM = 65535
+#: The URL prefixes of this module's sources (no baud rate applies to them).
+NETWORK_PREFIXES = ("udpin:", "udpout:", "tcp:", "tlog:")
 
 
 def parse_host_port(url: str) -> tuple[str, str, int]:
@@ -85,6 +87,7 @@ class UdpSource:
         self._sock = socket.socket(family, socket.SOCK_DGRAM)
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self._peer: tuple | None = None
+        self._rest = b""  # the part of the last datagram not read yet
         self._listen = scheme == "udpin"
         try:
             if self._listen:
@@ -123,8 +126,12 @@ class UdpSource:
         self._hb_seq += 1
 
     def read(self, size: int = _MAX_DATAGRAM) -> bytes:
-        """One datagram (at most ``size`` bytes kept), or ``b""`` after ``timeout_s``."""
+        """One datagram, or ``b""`` after ``timeout_s``. A datagram longer than ``size`` comes
+        in ``size``-byte pieces, one per call: no byte is lost."""
         self._heartbeat()
+        if self._rest:
+            data, self._rest = self._rest[:size], self._rest[size:]
+            return data
         ready, _, _ = select.select([self._sock], [], [], self.timeout_s)
         if not ready:
             return b""
@@ -136,7 +143,8 @@ class UdpSource:
         if self._listen:
             self._peer = addr
         self.datagrams += 1
-        return data[:size]
+        data, self._rest = data[:size], data[size:]
+        return data
 
     def write(self, data: bytes) -> int:
         """Send one datagram to the peer; without a known peer (udpin before the first
@@ -205,10 +213,9 @@ def open_tlog(url: str, baudrate: int = 0) -> object:
 
 def register() -> None:
     """Register ``udpin:``, ``udpout:``, ``tcp:`` and ``tlog:`` with :mod:`drivers.ports`."""
-    ports.register_source("udpin:", open_udp)
-    ports.register_source("udpout:", open_udp)
-    ports.register_source("tcp:", open_tcp)
-    ports.register_source("tlog:", open_tlog)
+    openers = (open_udp, open_udp, open_tcp, open_tlog)
+    for prefix, opener in zip(NETWORK_PREFIXES, openers, strict=True):
+        ports.register_source(prefix, opener)
 
 
 register()

@@ -47,6 +47,7 @@ import yaml
 from numpy.typing import NDArray
 
 from drivers.base import OptionError, make_decoder
+from drivers.net_sources import NETWORK_PREFIXES
 
 DRIVER_NAMES: tuple[str, ...] = ("linktrack", "mavlink", "serial-odometry")
 ESTIMATOR_DEFAULTS: dict[str, Any] = {"epoch_period_s": 0.02}
@@ -638,11 +639,14 @@ def _parse_devices(
         if same in urls:
             raise tree.error(m["url"][1], f"{key}.url", f"URL already used by {urls[same]!r}")
         urls[same] = name
-        baud = (
-            tree.integer(m["baudrate"][1], f"{key}.baudrate", minimum=1)
-            if "baudrate" in m
-            else None
-        )
+        baud = None
+        if "baudrate" in m:
+            baud = tree.integer(m["baudrate"][1], f"{key}.baudrate", minimum=1)
+            if url.startswith(NETWORK_PREFIXES):
+                raise tree.error(
+                    m["baudrate"][0], f"{key}.baudrate", f"{url.split(':')[0]}: URLs have no "
+                    "baud rate (it applies to serial ports only)",
+                )  # fmt: skip
         if "robot" not in m:
             raise tree.error(dnode, f"{key}.robot", "device without a robot")
         robot = tree.string(m["robot"][1], f"{key}.robot")

@@ -74,6 +74,8 @@ CASES = [
      "odometri", "odometri"),
     # device entries
     ("name: r1-uwb0", "name: r1 uwb/0", "devices[0].name", "r1 uwb/0", "letters, digits"),
+    ('14599"\n    robot: r1', '14599"\n    baudrate: 57600\n    robot: r1',
+     "devices[1].baudrate", "57600", "no baud rate"),
     ("odom2\n    robot: r2", "odom2\n    robot: r1  # 2nd", "devices[2].robot", "2nd",
      "one odometry source"),
     # estimator values: types, ranges, enums; nested keys at their own line

@@ -507,6 +507,31 @@ def test_tcp_source_reads_and_raises_on_close():
     srv.close()
 
 
+def test_udp_datagram_longer_than_a_read_loses_no_byte():
+    # 40 ODOMETRY messages in one datagram (9.6 kB) read 4096 bytes at a time, as the port
+    # reader does: before, each read kept its first 4096 bytes and dropped the rest
+    src = UdpSource("udpin:127.0.0.1:0")
+    port = src._sock.getsockname()[1]
+    enc = MavlinkOdometryEncoder("odometry")
+    blob = b"".join(enc.encode(0.01 * k, 0.0, 0, 0) for k in range(40))
+    assert len(blob) > 2 * 4096
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        tx.sendto(blob, ("127.0.0.1", port))
+        tx.sendto(b"next", ("127.0.0.1", port))
+    pieces = []
+    deadline = time.monotonic() + 5.0
+    while sum(map(len, pieces)) < len(blob) + 4 and time.monotonic() < deadline:
+        piece = src.read(4096)
+        if piece:
+            pieces.append(piece)
+    src.close()
+    got = b"".join(pieces)
+    assert [len(p) for p in pieces[:3]] == [4096, 4096, len(blob) - 8192]
+    assert got == blob + b"next" and src.datagrams == 2
+    dec = MavlinkOdometryDecoder("odometry")
+    assert len(dec.feed(got[: len(blob)], 0)) == 40
+
+
 def test_udp_source_url_errors_name_the_url():
     with pytest.raises(ValueError, match="udpin:nohost"):
         UdpSource("udpin:nohost")
