@@ -271,6 +271,14 @@ def parse_calibration(text: str, source: str = "<string>") -> Calibration:
         raise CalibrationError(str(exc)) from None
 
 
+def _robot(yt: YamlTree, node: Any, key: str) -> str:
+    """A robot id field: a non-empty string or an integer (as the config's robot ids)."""
+    value = yt.scalar(node, key)
+    if isinstance(value, bool) or not isinstance(value, str | int) or value == "":
+        raise yt.error(node, key, f"expected a string or an integer, got {value!r}")
+    return str(value)
+
+
 def _parse(text: str, source: str) -> Calibration:
     yt = YamlTree(text, source)
     if yt.root is None:
@@ -280,9 +288,7 @@ def _parse(text: str, source: str) -> Calibration:
     if schema != SCHEMA:
         raise yt.error(top["schema"][1], "schema", f"expected {SCHEMA!r}, got {schema!r}")
     rnode = top["robot_id"][1]
-    robot_id = yt.scalar(rnode, "robot_id")
-    if isinstance(robot_id, bool) or not isinstance(robot_id, str | int) or robot_id == "":
-        raise yt.error(rnode, "robot_id", f"expected a string or an integer, got {robot_id!r}")
+    robot_id = _robot(yt, rnode, "robot_id")
     lines = {"robot_id": rnode.start_mark.line + 1, "nodes": top["nodes"][0].start_mark.line + 1}
     nodes: list[NodeCalibration] = []
     for k, item in enumerate(yt.sequence(top["nodes"][1], "nodes")):
@@ -325,9 +331,9 @@ def _parse(text: str, source: str) -> Calibration:
         _text(yt, conventions, name, "conventions")
     _text(yt, tool, "name", "tool")
     has_affine = AFFINE_KEY in top and top[AFFINE_KEY][1].tag != "tag:yaml.org,2002:null"
-    affine = _parse_affine(yt, top, str(robot_id), lines) if has_affine else ()
+    affine = _parse_affine(yt, top, robot_id, lines) if has_affine else ()
     return Calibration(
-        robot_id=str(robot_id),
+        robot_id=robot_id,
         nodes=tuple(nodes),
         method=_text(yt, top, "method"),
         residual_rmse_m=_optional_number(yt, res, "range_rmse_m", "residuals"),
@@ -354,8 +360,8 @@ def _parse_affine(
     for k, item in enumerate(yt.sequence(top[AFFINE_KEY][1], AFFINE_KEY)):
         where = f"{AFFINE_KEY}[{k}]"
         m = yt.mapping(item, where, _AFFINE_FIELDS, _AFFINE_FIELDS[:4])
-        local = str(yt.scalar(m["robot_local"][1], f"{where}.robot_local"))
-        peer = str(yt.scalar(m["robot_peer"][1], f"{where}.robot_peer"))
+        local = _robot(yt, m["robot_local"][1], f"{where}.robot_local")
+        peer = _robot(yt, m["robot_peer"][1], f"{where}.robot_peer")
         lines[f"{where}.robot_peer"] = m["robot_peer"][1].start_mark.line + 1
         if local != robot_id:
             raise yt.error(
