@@ -98,8 +98,8 @@ def parse_facing_prior(text: str, source: str = "<string>") -> FacingPrior:
         for k, item in enumerate(yt.sequence(top["pairs"][1], "pairs")):
             where = f"pairs[{k}]"
             m = yt.mapping(item, where, fields, fields)
-            a = str(yt.scalar(m["robot_local"][1], f"{where}.robot_local"))
-            b = str(yt.scalar(m["robot_peer"][1], f"{where}.robot_peer"))
+            a = yt.identifier(m["robot_local"][1], f"{where}.robot_local")
+            b = yt.identifier(m["robot_peer"][1], f"{where}.robot_peer")
             key = pair_key(a, b)
             if a == b or key in terms:
                 why = "equals robot_local" if a == b else "duplicate robot pair"

@@ -271,14 +271,6 @@ def parse_calibration(text: str, source: str = "<string>") -> Calibration:
         raise CalibrationError(str(exc)) from None
 
 
-def _robot(yt: YamlTree, node: Any, key: str) -> str:
-    """A robot id field: a non-empty string or an integer (as the config's robot ids)."""
-    value = yt.scalar(node, key)
-    if isinstance(value, bool) or not isinstance(value, str | int) or value == "":
-        raise yt.error(node, key, f"expected a string or an integer, got {value!r}")
-    return str(value)
-
-
 def _parse(text: str, source: str) -> Calibration:
     yt = YamlTree(text, source)
     if yt.root is None:
@@ -288,7 +280,7 @@ def _parse(text: str, source: str) -> Calibration:
     if schema != SCHEMA:
         raise yt.error(top["schema"][1], "schema", f"expected {SCHEMA!r}, got {schema!r}")
     rnode = top["robot_id"][1]
-    robot_id = _robot(yt, rnode, "robot_id")
+    robot_id = yt.identifier(rnode, "robot_id")
     lines = {"robot_id": rnode.start_mark.line + 1, "nodes": top["nodes"][0].start_mark.line + 1}
     nodes: list[NodeCalibration] = []
     for k, item in enumerate(yt.sequence(top["nodes"][1], "nodes")):
@@ -360,8 +352,8 @@ def _parse_affine(
     for k, item in enumerate(yt.sequence(top[AFFINE_KEY][1], AFFINE_KEY)):
         where = f"{AFFINE_KEY}[{k}]"
         m = yt.mapping(item, where, _AFFINE_FIELDS, _AFFINE_FIELDS[:4])
-        local = _robot(yt, m["robot_local"][1], f"{where}.robot_local")
-        peer = _robot(yt, m["robot_peer"][1], f"{where}.robot_peer")
+        local = yt.identifier(m["robot_local"][1], f"{where}.robot_local")
+        peer = yt.identifier(m["robot_peer"][1], f"{where}.robot_peer")
         lines[f"{where}.robot_peer"] = m["robot_peer"][1].start_mark.line + 1
         if local != robot_id:
             raise yt.error(

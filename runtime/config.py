@@ -487,6 +487,14 @@ class YamlTree:
             raise self.error(node, key, f"expected a non-empty string, got {value!r}")
         return value
 
+    def identifier(self, node: yaml.Node | None, key: str) -> str:
+        """A non-empty string or an integer (booleans rejected), as a string: e.g. a robot id
+        in a calibration file, where ``robot_id: 1`` and ``robot_id: '1'`` are one robot."""
+        value = self.scalar(node, key)
+        if isinstance(value, bool) or not isinstance(value, str | int) or value == "":
+            raise self.error(node, key, f"expected a string or an integer, got {value!r}")
+        return str(value)
+
     def integer(self, node: yaml.Node | None, key: str, *, minimum: int | None = None) -> int:
         """An integer (booleans rejected), optionally bounded below."""
         value = self.scalar(node, key)

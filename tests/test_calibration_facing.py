@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 
@@ -17,7 +18,13 @@ from calibration.facing import (
     solve_static_with_facing,
     solve_static_with_free_facing,
 )
-from calibration.files import load_calibration
+from calibration.files import (
+    Calibration,
+    NodeCalibration,
+    load_calibration,
+    save_calibration,
+    stamp,
+)
 from calibration.murp import murp_facing_prior
 from calibration.solve import (
     Gauge,
@@ -27,6 +34,7 @@ from calibration.solve import (
     make_observations,
     solve_static_session,
 )
+from runtime.commands.calibrate import _murp_layout
 from runtime.estimator.bias import FacingTerm, facing_cosines
 from runtime.geometry import between, node_ranges
 from tests.cli import relpose
@@ -169,6 +177,9 @@ def test_prior_file_round_trip_and_located_errors() -> None:
         parse_facing_prior(dup, "p.yaml")
     with pytest.raises(FacingPriorError, match="schema"):
         parse_facing_prior(text.replace("facing-prior/v1", "facing-prior/v0"), "p.yaml")
+    null = text.replace("robot_peer: '3'\n  mean_cos_m: 0.04", "robot_peer: ~\n  mean_cos_m: 0.04")
+    with pytest.raises(FacingPriorError, match=r"robot_peer: expected a string or an integer"):
+        parse_facing_prior(null, "p.yaml")  # before: robot 'None'
 
 
 def test_murp_prior_from_truth(synthetic) -> None:  # noqa: F811
@@ -269,3 +280,20 @@ def test_murp_layout_with_free_facing_terms_within_3cm_of_the_readme() -> None:
     errors = [np.hypot(*np.subtract(result.offsets_xy_m[k], readme[k])) for k in range(6)]
     assert max(errors) < 0.03, errors
     assert all(0.03 < prior.terms[p].mean_cos_m < 0.12 for p in free)
+
+
+def test_murp_layout_follows_node_ids_not_file_order(tmp_path) -> None:
+    def cal(ids):
+        nodes = tuple(
+            NodeCalibration(n, (0.01 * n, -0.02 * n, 0.0), (0.0, 0.0, math.nan), 0.0, 0.0, 1)
+            for n in ids
+        )
+        return stamp(Calibration("2", nodes, "test", 0.0, 0.0, 1, "x.mcap", "ab" * 32))
+
+    path = tmp_path / "2.yaml"
+    save_calibration(cal([11, 6, 9, 7, 10, 8]), path)  # agent 2, listed out of order
+    layout = _murp_layout(str(path))
+    assert layout == [pytest.approx((0.01 * n, -0.02 * n)) for n in range(6, 12)]
+    save_calibration(cal([6, 7, 8, 9, 10, 16]), path)  # slot 4 twice, slot 5 missing
+    with pytest.raises(ValueError, match=r"2\.yaml: MURP needs the 6 antennas.*16"):
+        _murp_layout(str(path))

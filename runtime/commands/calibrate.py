@@ -44,7 +44,7 @@ from calibration.files import (
 )
 from calibration.joint import solve_with_pair_affine
 from calibration.methods import solve_intra_robot, solve_rotation
-from calibration.murp import murp_error_correlation, murp_facing_prior
+from calibration.murp import ANTENNAS_PER_AGENT, murp_error_correlation, murp_facing_prior
 from calibration.problem import config_problem
 from calibration.record import DEFAULT_PROMPT, check_prompt, parse_poses, record_session
 from calibration.sessions import median_per_group, rotation_rows, session_observations
@@ -708,6 +708,20 @@ def _murp(args: argparse.Namespace) -> int:
     return _solve(solve.parse_args(argv))
 
 
+def _murp_layout(path: str) -> list[tuple[float, float]]:
+    """The antenna xy of a MURP calibration file in antenna order 1..6: node id k sits in
+    slot k mod 6 (ids 6·(agent − 1) + antenna − 1), whatever order the file lists them in."""
+    cal = load_calibration(path)
+    slots = sorted(n.id % ANTENNAS_PER_AGENT for n in cal.nodes)
+    if slots != list(range(ANTENNAS_PER_AGENT)):
+        raise ValueError(
+            f"{path}: MURP needs the 6 antennas of one agent (node ids 6·(agent − 1) + 0..5), "
+            f"the file has node ids {sorted(n.id for n in cal.nodes)}"
+        )
+    by_slot = {n.id % ANTENNAS_PER_AGENT: n.offset_in_body_frame_m[:2] for n in cal.nodes}
+    return [tuple(by_slot[k]) for k in range(ANTENNAS_PER_AGENT)]
+
+
 def _facing_prior(args: argparse.Namespace) -> int:
     problem_out = out_file_error(args.out)
     if problem_out:
@@ -715,11 +729,7 @@ def _facing_prior(args: argparse.Namespace) -> int:
         return 2
     try:
         trials = [int(t) for t in args.trials.split(",")]
-        cal = load_calibration(args.layout_from)
-        layout = [n.offset_in_body_frame_m[:2] for n in cal.nodes]
-        if len(layout) != 6:
-            raise ValueError(f"{args.layout_from}: MURP needs 6 nodes, the file has {len(layout)}")
-        prior, fits = murp_facing_prior(args.murp, trials, layout)
+        prior, fits = murp_facing_prior(args.murp, trials, _murp_layout(args.layout_from))
     except (CalibrationError, MurpFormatError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
