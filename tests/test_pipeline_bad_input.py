@@ -153,6 +153,25 @@ def test_a_range_beyond_the_maximum_reaches_no_stage(case):
     assert tight[0].y_m == pytest.approx(tight_clean[0].y_m, abs=0.01)
 
 
+def test_a_range_from_an_unknown_node_is_counted_and_left_out_of_every_stage(case):
+    # A node id no robot has (a foreign tag in range): counted, and every stage's every
+    # estimate is the one of the same epochs without that range.
+    robots, _, epochs = case
+    batch = epochs[K].ranges[("a", "b")]
+    node_b = batch.node_b.copy()
+    node_b[0] = 999
+    bad, without = list(epochs), list(epochs)
+    bad[K] = replace(bad[K], ranges={("a", "b"): replace(batch, node_b=node_b)})
+    keep = np.arange(batch.range_m.size) != 0
+    fields = ("node_a", "node_b", "range_m", "measured_by_a", "host_time_ns")
+    dropped = replace(batch, **{f: getattr(batch, f)[keep] for f in fields})
+    without[K] = replace(without[K], ranges={("a", "b"): dropped})
+    pipe, outs = run(robots, bad)
+    assert pipe.diagnostics()["ranges_unmatched"] == 1
+    _, ref = run(robots, without)
+    assert outs == ref
+
+
 def test_odometry_max_speed_must_be_positive():
     with pytest.raises(ValueError, match=r"estimator: odometry_max_speed: must be > 0"):
         PipelineOptions.from_mapping({"odometry_max_speed": [0.0, 1.0]})
