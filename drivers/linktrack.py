@@ -1234,7 +1234,7 @@ class NLinkReader:
     def feed(self, chunk: bytes, host_time_ns: int) -> list[Frame]:
         """Consume a chunk of any size; return the frames it completed, in stream order.
 
-        A frame held behind an open data-frame candidate keeps the time of the read that
+        A frame held behind an open candidate keeps the time of the read that
         brought its last byte: :meth:`measurements` stamps its ranges with it, whatever time
         it is given (as :meth:`feed_ranges` does)."""
         self._held_ns = {}
@@ -1252,7 +1252,7 @@ class NLinkReader:
 
     def finish(self, host_time_ns: int) -> list[Frame]:
         """The end of the stream (a replay's last chunk, a port closed for good): emit the
-        frames still held behind an open data-frame candidate, which can no longer complete.
+        frames still held behind an open candidate, which can no longer complete.
         The decoder stays usable."""
         self._held_ns = {}
         return self._feed(b"", host_time_ns, False, final=True)
