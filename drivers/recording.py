@@ -178,7 +178,8 @@ def unused_path(path: str | os.PathLike[str]) -> Path:
     suffix = re.escape(p.suffix or ".mcap")
     pattern = re.compile(re.escape(p.stem) + r"\.(\d+)(?:-\d{4,})?" + suffix + "$")
     taken = [int(m.group(1)) for q in p.parent.iterdir() if (m := pattern.match(q.name))]
-    return p.with_name(f"{p.stem}.{max(taken, default=0) + 1}{p.suffix}")
+    # without a suffix, ".mcap": "rec.1" would be stem "rec", suffix ".1" to part_path
+    return p.with_name(f"{p.stem}.{max(taken, default=0) + 1}{p.suffix or '.mcap'}")
 
 
 class RecordingWriter:

@@ -363,6 +363,21 @@ def test_a_restarted_run_keeps_the_earlier_recording(tmp_path: Path, rotate: int
     assert list(RecordingReader(second.path).chunks()) == sent_b
 
 
+@pytest.mark.parametrize("rotate", [None, 20_000])
+def test_restarted_runs_of_a_path_without_suffix_keep_every_run(
+    tmp_path: Path, rotate: int | None
+) -> None:
+    # recording.path "rec": before, the second run went to "rec.1", whose parts part_path
+    # named "rec-0000.1", which unused_path did not see: the third run overwrote the second
+    path = tmp_path / "rec"
+    runs = [
+        _write_run(path, tag, 150, rotate_bytes=rotate, keep_existing=True) for tag in (1, 2, 3)
+    ]
+    assert [w.path.name for w, _ in runs] == ["rec", "rec.1.mcap", "rec.2.mcap"]
+    for w, sent in runs:
+        assert list(RecordingReader(w.path).chunks()) == sent
+
+
 def test_a_replaced_rotated_recording_leaves_no_stale_part(tmp_path: Path) -> None:
     """Without ``keep_existing`` a new recording replaces the old one whole: a shorter run's
     parts are not followed by the longer earlier run's leftovers, nor hidden by an old
