@@ -98,6 +98,7 @@ def test_robot_and_hub_members_in_one_process(tmp_path):
         NodeOptions(robot="a", role="robot", listen=(f"tcp/127.0.0.1:{p_a}",),
                     connect=(f"tcp/127.0.0.1:{p_b}",), **common),
         [out_a],
+        output_stages=("window", "pf"),  # its config's outputs.stages
         notifier=Notifier({"NOTIFY_SOCKET": notify_path, "WATCHDOG_USEC": "400000"}),
     )  # fmt: skip
     node_b = FleetNode(
@@ -171,7 +172,9 @@ def test_robot_and_hub_members_in_one_process(tmp_path):
     sent = {(e.t_ns, e.stage) for e in out_b.estimates}
     got = {(e.t_ns, e.stage) for e in out_a.estimates}
     assert got and got <= sent
-    assert {e.stage for e in out_a.estimates} == set(PipelineOptions().stages)
+    # b publishes every stage; a writes the stages of its outputs.stages, b all
+    assert {e.stage for e in out_b.estimates} == set(PipelineOptions().stages)
+    assert {e.stage for e in out_a.estimates} == {"window", "pf"}
     window = [e for e in out_b.estimates if e.stage == "window" and not e.degraded]
     assert any(e.degraded for e in out_b.estimates)  # while a was quiet
     assert len(window) > 50

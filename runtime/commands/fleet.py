@@ -56,8 +56,8 @@ def main_run(args: argparse.Namespace) -> int:
             device_timeout_s=args.device_timeout, window_s=args.window,
             clock_limit_s=args.clock_limit, status_path=args.status, seed=args.seed,
         )  # fmt: skip
-        outputs, _ = build_outputs(config)
-        node = FleetNode(config, options, outputs)
+        outputs, stages = build_outputs(config)
+        node = FleetNode(config, options, outputs, output_stages=stages)
     except (ConfigError, ValueError, OSError, zenoh.ZError) as exc:
         print(f"relpose fleet run: {exc}", file=sys.stderr)
         return 2

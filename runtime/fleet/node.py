@@ -100,6 +100,7 @@ class FleetNode:
         options: NodeOptions,
         outputs: Sequence[Output] = (),
         *,
+        output_stages: Sequence[str] | None = None,
         notifier: Notifier | None = None,
     ) -> None:
         if options.role not in ROLES:
@@ -114,6 +115,9 @@ class FleetNode:
         self.config = config
         self.options = options
         self.outputs = list(outputs)
+        # the stages written to the outputs (the config's outputs.stages; None: all); the hub
+        # publishes every stage, each member writes its own choice
+        self.output_stages = None if output_stages is None else frozenset(output_stages)
         self.notifier = notifier or Notifier()
         self.started_ns = time.monotonic_ns()
         self._queue: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=100000)
@@ -363,15 +367,23 @@ class FleetNode:
         self.counters["estimates_received"] += len(estimates)
         for e in estimates:
             self.received_estimates[(e.robot_i, e.robot_j, e.stage)] = e
-        for out in self.outputs:
-            self._guarded_write("output", out.write, estimates)
+        self._write_outputs(estimates)
         self.last_estimate_ns = now
 
-    def _emit(self, estimates: list[PairEstimate]) -> None:
+    def _write_outputs(self, estimates: list[PairEstimate]) -> None:
+        """The estimates of the output stages to every output (guarded)."""
+        stages = self.output_stages
+        if stages is not None:
+            estimates = [e for e in estimates if e.stage in stages]
         if not estimates:
             return
         for out in self.outputs:
             self._guarded_write("output", out.write, estimates)
+
+    def _emit(self, estimates: list[PairEstimate]) -> None:
+        if not estimates:
+            return
+        self._write_outputs(estimates)
         self.last_estimate_ns = time.monotonic_ns()
         by_pair: dict[tuple[str, str], list[PairEstimate]] = defaultdict(list)
         for e in estimates:
