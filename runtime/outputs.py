@@ -99,29 +99,61 @@ class CsvOutput(_FileOutput):
         self._file.flush()  # as the other file outputs: a killed service loses no row
 
 
+def tum_stem(robot_i: str, robot_j: str) -> str:
+    """The name of T_i_j's TUM files before ``.<stage>.tum``."""
+    return f"T_{robot_i}_{robot_j}"
+
+
 class TumOutput:
-    """One TUM file per (robot_i, robot_j, stage): ``t x y z qx qy qz qw`` (evo's format)."""
+    """One TUM file per (robot_i, robot_j, stage): ``t x y z qx qy qz qw`` (evo's format).
+
+    evo needs strictly increasing, finite timestamps in a file. A row not later than the
+    file's last one (a fleet member that changed hubs) and a non-finite row are left out and
+    counted (``skipped``). An existing file whose last time is not before the first new row
+    is an earlier run's (the host's monotonic clock starts again at each boot): the run
+    writes ``T_i_j.<stage>.1.tum`` (``.2``, ...) next to it instead of mixing the two.
+    """
 
     def __init__(self, directory: str | Path, stages: Iterable[str] | None = None) -> None:
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.stages = None if stages is None else set(stages)
         self._files: dict[tuple[str, str, str], IO[str]] = {}
+        self._paths: dict[tuple[str, str, str], Path] = {}  # this run's file of each key
+        self._last_t: dict[tuple[str, str, str], float] = {}
+        self.skipped = 0
 
     def path_for(self, robot_i: str, robot_j: str, stage: str) -> Path:
-        return self.directory / f"T_{robot_i}_{robot_j}.{stage}.tum"
+        return self.directory / f"{tum_stem(robot_i, robot_j)}.{stage}.tum"
+
+    def _open(self, key: tuple[str, str, str], t_s: float) -> IO[str]:
+        self.directory.mkdir(parents=True, exist_ok=True)  # moved away by a rotation
+        path = self._paths.get(key)
+        if path is None:  # this run's first row of the key: a file no earlier run ends later
+            base = path = self.path_for(*key)
+            n = 0
+            while (last := _last_time(path)) is not None and last >= t_s:
+                n += 1
+                path = base.with_name(f"{base.name[: -len('.tum')]}.{n}.tum")
+            self._paths[key] = path
+        return open(path, "a", encoding="utf-8")
 
     def write(self, estimates: Sequence[PairEstimate]) -> None:
         for e in estimates:
             if self.stages is not None and e.stage not in self.stages:
                 continue
             key = (e.robot_i, e.robot_j, e.stage)
+            t = float(f"{e.t_s:.6f}")  # as written: two rows 0.4 µs apart would read equal
+            finite = all(map(math.isfinite, (t, e.x_m, e.y_m, e.theta_rad)))
+            if not finite or t <= self._last_t.get(key, -math.inf):
+                self.skipped += 1
+                continue
             f = self._files.get(key)
             if f is None:
-                self.directory.mkdir(parents=True, exist_ok=True)  # moved away by a rotation
-                f = self._files[key] = open(self.path_for(*key), "a", encoding="utf-8")
+                f = self._files[key] = self._open(key, t)
             qz, qw = math.sin(e.theta_rad / 2), math.cos(e.theta_rad / 2)
-            f.write(f"{e.t_s:.6f} {e.x_m:.6f} {e.y_m:.6f} 0 0 0 {qz:.9f} {qw:.9f}\n")
+            f.write(f"{t:.6f} {e.x_m:.6f} {e.y_m:.6f} 0 0 0 {qz:.9f} {qw:.9f}\n")
+            self._last_t[key] = t
         for f in self._files.values():
             f.flush()
 
@@ -132,6 +164,22 @@ class TumOutput:
         for f in self._files.values():
             f.close()
         self._files.clear()
+
+
+def _last_time(path: Path) -> float | None:
+    """The timestamp of the last row of a TUM file, or None (no file, no row)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(max(0, f.seek(0, 2) - 4096))
+            lines = f.read().splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        try:
+            return float(line.split(maxsplit=1)[0])
+        except (IndexError, ValueError):  # empty, or a line cut by a kill
+            continue
+    return None
 
 
 class UdpOutput:

@@ -35,6 +35,7 @@ from runtime.outputs import (
     Output,
     TumOutput,
     UdpOutput,
+    tum_stem,
     udp_destination,
 )
 from runtime.session import NodeIdMismatch, Session, format_diagnostics, pipeline_options
@@ -161,6 +162,8 @@ def check_sections(config: FleetConfig) -> None:
                     f"outputs.stages[{i}]",
                     f"stage {stage!r} is not computed (estimator.stages: {', '.join(computed)})",
                 )
+    if "tum" in config.outputs:
+        _check_tum_files(config)
     for key in ("rotate_bytes", "chunk_bytes"):  # rotate_bytes: null means no rotation
         if key not in config.recording or (key == "rotate_bytes" and config.recording[key] is None):
             continue
@@ -178,6 +181,36 @@ def check_sections(config: FleetConfig) -> None:
             raise config.error(
                 "recording.flush_interval_s", f"expected a number > 0 (seconds), got {value!r}"
             )
+
+
+# TUM files open at once (one per pair and stage) at most: a process may open 1024 files
+MAX_TUM_FILES = 512
+
+
+def _check_tum_files(config: FleetConfig) -> None:
+    """``outputs.tum``: one file name per robot pair (robot ids may hold ``_``: pairs (a, b_c)
+    and (a_b, c) would write one file ``T_a_b_c``), and not too many files open at once."""
+    robots = list(config.robots)
+    owner: dict[str, frozenset[str]] = {}
+    for i in robots:
+        for j in robots:
+            pair = frozenset((i, j))
+            name = tum_stem(i, j)
+            if i != j and owner.setdefault(name, pair) != pair:
+                other = " and ".join(sorted(owner[name]))
+                raise config.error(
+                    "outputs.tum",
+                    f"robots {i} and {j} would share the TUM files {name}.* with robots "
+                    f"{other}: rename a robot",
+                )
+    stages = config.outputs.get("stages") or pipeline_options(config).stages
+    files = len(robots) * (len(robots) - 1) // 2 * len(stages)
+    if files > MAX_TUM_FILES:
+        raise config.error(
+            "outputs.tum",
+            f"{files} TUM files (one per robot pair and stage) would be open at once, more than "
+            f"{MAX_TUM_FILES}: choose fewer outputs.stages",
+        )
 
 
 def validate_config(config: FleetConfig) -> Session:

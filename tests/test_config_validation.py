@@ -240,3 +240,24 @@ def test_unopenable_output_file_is_located_at_start(tmp_path: Path, new: str, ke
     path.write_text(text.replace("{stages: [window]}", new, 1))
     err = _first_error(lambda: Service(load_fleet_config(path)))
     assert err.key == key and "cannot open /dev/null/x/" in err.message
+
+
+def test_tum_outputs_need_one_file_name_per_pair_and_a_bounded_file_count(tmp_path) -> None:
+    def config(ids, stages=None):
+        robots = "".join(
+            f"  - id: {r}\n    body_height_m: 0.3\n    nodes: [{{id: {k}, offset_m: [0, 0, 0]}}]\n"
+            for k, r in enumerate(ids)
+        )
+        outputs = f"outputs:\n  tum: {tmp_path / 'tum'}\n"
+        if stages:
+            outputs += f"  stages: [{', '.join(stages)}]\n"
+        path = tmp_path / "fleet.yaml"
+        path.write_text(f"robots:\n{robots}devices: []\n{outputs}")
+        return load_fleet_config(path)
+
+    err = _first_error(lambda: validate_config(config(["a", "b_c", "a_b", "c"])))
+    assert err.key == "outputs.tum" and "T_a_b_c" in err.message, str(err)
+    many = [f"r{k}" for k in range(20)]  # 190 pairs x the 3 default stages
+    err = _first_error(lambda: validate_config(config(many)))
+    assert err.key == "outputs.tum" and "570 TUM files" in err.message, str(err)
+    validate_config(config(many, ["window", "pf"]))  # 380 files: fine

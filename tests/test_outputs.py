@@ -2,6 +2,7 @@ import csv
 import json
 import math
 import socket
+from dataclasses import replace
 
 import numpy as np
 
@@ -60,6 +61,37 @@ def test_tum_quaternion_encodes_heading(tmp_path):
     assert len(fields) == 8
     qz, qw = float(fields[6]), float(fields[7])
     assert math.isclose(2 * math.atan2(qz, qw), -2.0, abs_tol=1e-8)
+
+
+def tum_times(path):
+    """The timestamps of a TUM file, checked as evo reads it: 8 finite numbers a row,
+    timestamps strictly increasing."""
+    rows = [list(map(float, line.split())) for line in path.read_text().splitlines()]
+    assert all(len(r) == 8 and all(map(math.isfinite, r)) for r in rows)
+    times = [r[0] for r in rows]
+    assert all(b > a for a, b in zip(times, times[1:], strict=False)), times
+    return times
+
+
+def test_tum_rows_stay_strictly_increasing_and_finite(tmp_path):
+    out = TumOutput(tmp_path)
+    rows = [est(1.0), est(2.0), est(1.5), est(2.0), est(2.0000004), est(3.0)]
+    rows.append(replace(est(4.0), x_m=math.nan))
+    out.write(rows)
+    out.close()
+    assert tum_times(tmp_path / "T_1_2.pf.tum") == [1.0, 2.0, 3.0]
+    assert out.skipped == len(rows) - 3
+
+
+def test_tum_a_new_run_on_a_restarted_clock_gets_its_own_file(tmp_path):
+    # relpose run stamps with the host's monotonic clock, which starts again at each boot
+    for times in ([100.0, 101.0], [5.0, 6.0], [7.0], [1.0]):
+        out = TumOutput(tmp_path)
+        out.write([est(t) for t in times])
+        out.close()
+    assert tum_times(tmp_path / "T_1_2.pf.tum") == [100.0, 101.0]
+    assert tum_times(tmp_path / "T_1_2.pf.1.tum") == [5.0, 6.0, 7.0]  # 7 s continues it
+    assert tum_times(tmp_path / "T_1_2.pf.2.tum") == [1.0]
 
 
 def test_udp_datagram_received_and_split():
