@@ -63,6 +63,11 @@ def test_odometry_and_estimates_round_trip_exactly():
         PairEstimate(6, "robot2", "robot3", "pf", 0.1, 0.2, -3.0, (0.0,) * 9),
     ]  # fmt: skip
     assert decode_estimates(encode_estimates(est)) == est
+    # a NaN pose (a buggy or hostile hub) is refused whole: the JSON outputs cannot write it
+    nan = [est[0], PairEstimate(7, "robot1", "robot3", "pf", math.nan, 0.0, 0.0, (0.0,) * 9)]
+    data = encode_estimates(nan)
+    with pytest.raises(CodecError, match="non-finite pose"):
+        decode_estimates(data)
 
 
 def test_health_round_trip():

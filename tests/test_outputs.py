@@ -1,4 +1,5 @@
 import csv
+import itertools
 import json
 import math
 import socket
@@ -69,7 +70,7 @@ def tum_times(path):
     rows = [list(map(float, line.split())) for line in path.read_text().splitlines()]
     assert all(len(r) == 8 and all(map(math.isfinite, r)) for r in rows)
     times = [r[0] for r in rows]
-    assert all(b > a for a, b in zip(times, times[1:], strict=False)), times
+    assert all(b > a for a, b in itertools.pairwise(times)), times
     return times
 
 

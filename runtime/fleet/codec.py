@@ -256,7 +256,8 @@ def encode_estimates(estimates: Sequence[PairEstimate]) -> bytes:
 
 
 def decode_estimates(data: bytes) -> list[PairEstimate]:
-    """Inverse of :func:`encode_estimates` (exact)."""
+    """Inverse of :func:`encode_estimates` (exact); a non-finite pose is an error (the
+    pipeline never emits one, and the JSON outputs cannot write it)."""
     r = _Reader(data, Kind.ESTIMATES)
     (n,) = r.unpack(_COUNT)
     out = []
@@ -266,6 +267,8 @@ def decode_estimates(data: bytes) -> list[PairEstimate]:
         t, stage, x, y, th, *rest = r.unpack(_ESTIMATE)
         if stage >= len(STAGES):
             raise CodecError(at + 8, f"unknown stage index {stage}")
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(th)):
+            raise CodecError(at + 9, f"non-finite pose ({x}, {y}, {th})")  # no output takes it
         cov, degraded = tuple(rest[:9]), bool(rest[9])
         (nq,) = r.unpack(_U8)
         quality = tuple(r.string() for _ in range(nq))
