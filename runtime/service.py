@@ -300,6 +300,8 @@ class Health:
     dropped_chunks: int = 0
     last_epoch_ns: int | None = None  # monotonic time the newest estimate was written
     last_data_ns: int | None = None  # monotonic time of the newest decoded measurement
+    epochs_run: int = 0  # epochs the pipeline processed, with estimates or without
+    last_run_ns: int | None = None  # monotonic time the pipeline last processed an epoch
     latencies_ms: list[float] = field(default_factory=list)
     output_errors: Counter[str] = field(default_factory=Counter)  # failed writes per output
     unestimated_chunks: int = 0  # queued at shutdown past its budget: recorded only
@@ -443,7 +445,8 @@ class Service:
                             self._output_failed(out, exc)
                     log.info("outputs reopened")
                 now = time.monotonic_ns()
-                if not self._ready and self.health.epochs > 0:
+                self._note_epochs_run(now)
+                if not self._ready and self.health.epochs_run > 0:
                     waited_s = (now - self.health.started_ns) / 1e9
                     missing = [name for name, r in self.readers.items() if not r.stats()["opens"]]
                     if not missing or waited_s >= self.ready_timeout_s:
@@ -580,16 +583,25 @@ class Service:
                 out.add(self.session.devices[name].config.robot)
         return out
 
+    def _note_epochs_run(self, now_ns: int) -> None:
+        """When the pipeline last processed an epoch (checked once a loop: a counter read)."""
+        n = self.session.epochs()
+        if n != self.health.epochs_run:
+            self.health.epochs_run, self.health.last_run_ns = n, now_ns
+
     def healthy(self, now_ns: int) -> bool:
-        """All reader threads alive and an estimate from fresh data within the age limit."""
+        """All reader threads alive, data fresh and the pipeline processing epochs, within the
+        age limit. An epoch without estimates counts: a robot that boots before its peers
+        (its nodes range only each other) is healthy, it has nobody to estimate yet; a
+        restart would not bring the peers."""
         if not all(r.alive for r in self.readers.values()):
             return False
-        last_data, last_epoch = self.health.last_data_ns, self.health.last_epoch_ns
+        last_data, last_run = self.health.last_data_ns, self.health.last_run_ns
         return (
             last_data is not None
-            and last_epoch is not None
+            and last_run is not None
             and now_ns - last_data <= self.max_data_age_ns
-            and now_ns - last_epoch <= self.max_data_age_ns
+            and now_ns - last_run <= self.max_data_age_ns
         )
 
     def device_health(self) -> dict[str, dict[str, Any]]:

@@ -241,7 +241,10 @@ class Session:
         yield from self._fusion.completed()
 
     def epochs(self) -> int:
-        """Epochs estimated so far (with a fusion process: as of the last flush)."""
+        """Epochs the pipeline processed so far (with a fusion process: as of the last
+        flush)."""
+        if self._fusion is None:  # a counter read: the service asks every loop
+            return self.pipeline.counters["epochs"]
         return self.estimator_diagnostics().get("epochs", 0)
 
     def estimator_diagnostics(self) -> dict[str, int]:

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from drivers.fake import FakeSerialDevice
+from drivers.linktrack import encode_node_frame3
 from runtime.geometry import between
 from tests.fleet_fixtures import circle_path, fleet_config, fleet_yaml, linktrack_chunks
 
@@ -231,6 +232,63 @@ def test_a_node_absent_at_boot_delays_ready_only_until_the_timeout(tmp_path, not
     assert "without uwb13 (not open yet" in stderr, stderr
     status = [m for m in messages if m.startswith("STATUS=")]
     assert any("devices 7/8 open" in m for m in status), status
+
+
+@pytest.mark.timeout(300)
+def test_a_robot_booted_before_its_peers_is_ready_and_pinging(tmp_path, notify_socket):
+    """The nodes range only each other (the other robot is off): no pair can be estimated, yet
+    the pipeline runs on fresh data, so READY comes and the watchdog is pinged (before, the
+    service waited for a first estimate and systemd restarted it every start timeout); once
+    the other robot's ranges arrive it estimates."""
+    notify_path, notify = notify_socket
+    devices = {f"uwb{n}": FakeSerialDevice(tmp_path / f"uwb{n}") for n in NODES}
+    out = tmp_path / "est.jsonl"
+    cfg_path = tmp_path / "fleet.yaml"
+    urls = {n: str(devices[f"uwb{n}"].path) for n in NODES}
+    cfg_path.write_text(fleet_yaml(urls, f"outputs: {{jsonl: '{out}', stages: [window]}}\n"))
+    a, b = circle_path(50 * 120)
+    ranged = linktrack_chunks(fleet_config(), a, b, np.random.default_rng(5))
+    peers_on, stop = threading.Event(), threading.Event()
+
+    def feed() -> None:  # every 20 ms: intra-robot frames, then (peers_on) the real ones
+        start = time.monotonic()
+        for k in range(len(a)):
+            if stop.is_set():
+                return
+            time.sleep(max(0.0, start + 0.02 * k - time.monotonic()))
+            if peers_on.is_set():
+                frames = [(d, data) for d, t, data in ranged[16 * k : 16 * (k + 1)]]
+            else:
+                frames = [
+                    (f"uwb{n}", encode_node_frame3(n, [(m, 0.5, -80.0, -78.0) for m in group
+                     if m != n], local_time_ms=20 * k, system_time_ms=20 * k))
+                    for group in (NODES[:4], NODES[4:]) for n in group
+                ]  # fmt: skip
+            for d, data in frames:
+                with contextlib.suppress(OSError):
+                    devices[d].write(data, timeout_s=0.5)
+
+    feeder = threading.Thread(target=feed, daemon=True)
+    proc = start_service(cfg_path, notify_path)
+    messages: list[str] = []
+    try:
+        feeder.start()
+        assert wait_for(lambda: "READY=1" in (messages.extend(drain(notify)) or messages), 60), (
+            proc.stderr.read() if proc.poll() is not None else messages
+        )
+        assert wait_for(lambda: "WATCHDOG=1" in (messages.extend(drain(notify)) or messages), 10)
+        assert not out.exists() or out.read_text() == ""  # nothing to estimate yet
+        peers_on.set()
+        assert wait_for(lambda: out.exists() and len(out.read_text().splitlines()) > 20, 30)
+        proc.terminate()
+        assert proc.wait(timeout=10) == 0
+    finally:
+        stop.set()
+        feeder.join(5)
+        if proc.poll() is None:
+            proc.kill()
+        for dev in devices.values():
+            dev.close()
 
 
 def test_bad_config_names_file_line_and_key(tmp_path):
