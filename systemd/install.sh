@@ -7,6 +7,7 @@
 # --config-only copies and checks the configuration (and its calibration files) into --etc
 # (default /etc/relpose) with an existing $prefix/venv, and installs nothing else.
 set -euo pipefail
+umask 022  # a root umask of 027 or 077 would hide the venv and the config from the service
 
 src=$(cd "$(dirname "$0")/.." && pwd)
 prefix=/opt/relpose
@@ -100,13 +101,26 @@ fi
 python=${PYTHON:-python3}
 "$python" -c 'import sys; sys.exit(sys.version_info < (3, 11))' \
   || { echo "install.sh: needs Python >= 3.11 ($python)" >&2; exit 1; }
+# Debian and Ubuntu ship venv's pip bootstrap (ensurepip) in a package of its own
+"$python" -c 'import ensurepip, venv' 2>/dev/null || {
+  version=$("$python" -c 'import sys; print(f"{sys.version_info[0]}.{sys.version_info[1]}")')
+  echo "install.sh: $python cannot create a venv with pip; on Debian or Ubuntu:" \
+    "apt-get install python$version-venv" >&2
+  exit 1
+}
 
 echo "== venv in $prefix/venv"
 mkdir -p "$prefix"
 "$python" -m venv "$prefix/venv"
+# Built from a copy: pip run as root in the checkout would leave root-owned build/ and
+# *.egg-info there, and a stale build/lib would ship modules deleted since
+build=$(mktemp -d)
+trap 'rm -rf "$build"' EXIT
+tar -C "$src" --exclude=.git --exclude=.venv --exclude=build --exclude='*.egg-info' \
+  --exclude=__pycache__ -cf - . | tar -C "$build" -xf -
 # the releases the test suite passed with (constraints.txt), not whatever is newest today
 "$prefix/venv/bin/pip" install --quiet -c "$src/constraints.txt" --upgrade pip
-"$prefix/venv/bin/pip" install --quiet -c "$src/constraints.txt" "$src"
+"$prefix/venv/bin/pip" install --quiet -c "$src/constraints.txt" "$build"
 mkdir -p "$prefix/docs" && cp "$src"/docs/*.md "$prefix/docs/"
 
 echo "== configuration in $etc"

@@ -221,8 +221,10 @@ def test_cli_facing_prior_solve_and_check(synthetic, tmp_path) -> None:  # noqa:
     assert proc.returncode == 0, proc.stderr
     assert "solves to a fixed point" in proc.stdout
     assert "facing term from the prior" in load_calibration(tmp_path / "fac" / "1.yaml").method
-    proc = relpose(*base, "--facing-prior", str(prior), "--per-pair-offset", "--out", "x")
+    refused = tmp_path / "refused"
+    proc = relpose(*base, "--facing-prior", str(prior), "--per-pair-offset", "--out", str(refused))
     assert proc.returncode == 2 and "not combined" in proc.stderr
+    assert not refused.exists()  # a refused command leaves no empty folder behind
     cals = [str(tmp_path / "fac" / f"{r}.yaml") for r in "123"]
     chk = ["calibrate", "check", str(rec / "recording.mcap"), "--json", "--calibration", *cals]
     plain = json.loads(relpose(*chk).stdout)["after"]

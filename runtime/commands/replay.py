@@ -37,18 +37,21 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def out_dir_error(path: str | Path) -> str | None:
-    """Why ``path`` cannot be used as an output folder (created here if missing), or None."""
+    """Why ``path`` cannot be used as an output folder, or None. Nothing is created: a
+    command refused later (a bad option) leaves no empty folder behind; the writer makes it."""
     p = Path(path)
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-    except FileExistsError:
+    if p.exists() and not p.is_dir():
         return f"--out {p}: exists and is not a folder"
-    except OSError as exc:
-        return f"--out {p}: cannot create the folder: {exc.strerror or exc}"
+    probe = p
+    while not probe.exists():  # the nearest existing folder: where the new one would go
+        probe = probe.parent
+    if not probe.is_dir():
+        return f"--out {p}: cannot create the folder: {probe} is not a folder"
     try:
-        tempfile.TemporaryFile(dir=p).close()
+        tempfile.TemporaryFile(dir=probe).close()
     except OSError as exc:
-        return f"--out {p}: cannot write in the folder: {exc.strerror or exc}"
+        what = "write in" if probe == p else "create"
+        return f"--out {p}: cannot {what} the folder: {exc.strerror or exc}"
     return None
 
 
