@@ -10,8 +10,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import TextIO
 
 # Modules that add top-level subcommands, in the order ``relpose --help`` lists them.
 COMMAND_MODULES: tuple[str, ...] = (
@@ -58,14 +60,40 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+_SYSLOG_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3}
+
+
+class JournalFormatter(logging.Formatter):
+    """Lines for journald: the priority as a ``<N>`` prefix (syslog levels, so that
+    ``journalctl -p warning`` finds the warnings) and no time stamp (the journal has its own)."""
+
+    def __init__(self) -> None:
+        super().__init__("%(name)s: %(message)s")
+
+    def format(self, record: logging.LogRecord) -> str:
+        priority = _SYSLOG_PRIORITY.get(record.levelno, 2 if record.levelno > 40 else 6)
+        return f"<{priority}>{super().format(record)}"
+
+
+def log_formatter(stream: TextIO, environ: Mapping[str, str]) -> logging.Formatter:
+    """The journal's format when ``stream`` is the journal stream systemd gave the service
+    (``$JOURNAL_STREAM`` is its ``device:inode``), else time, level, logger and message."""
+    try:
+        st = os.fstat(stream.fileno())
+        journal = environ.get("JOURNAL_STREAM") == f"{st.st_dev}:{st.st_ino}"
+    except (OSError, ValueError, AttributeError):  # no real file behind the stream
+        journal = False
+    if journal:
+        return JournalFormatter()
+    return logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``relpose`` console script."""
     args = build_parser().parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-    )
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(log_formatter(sys.stderr, os.environ))
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, handlers=[handler])
     return int(args.func(args) or 0)
 
 

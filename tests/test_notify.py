@@ -51,3 +51,25 @@ def test_a_supervisor_that_does_not_read_never_blocks_the_sender(tmp_path):
     assert sent[0] and not all(sent)
     n.close()
     rx.close()
+
+
+def test_logs_to_the_journal_carry_the_priority_and_no_time(tmp_path):
+    import logging
+    import os
+
+    from runtime.cli import JournalFormatter, log_formatter
+
+    with open(tmp_path / "stderr", "w") as stream:
+        st = os.fstat(stream.fileno())
+        journal = log_formatter(stream, {"JOURNAL_STREAM": f"{st.st_dev}:{st.st_ino}"})
+        other = log_formatter(stream, {"JOURNAL_STREAM": f"{st.st_dev}:{st.st_ino + 1}"})
+    assert isinstance(journal, JournalFormatter) and not isinstance(other, JournalFormatter)
+
+    def line(formatter, level):
+        record = logging.LogRecord("relpose.service", level, __file__, 1, "uwb2 lost", None, None)
+        return formatter.format(record)
+
+    assert line(journal, logging.WARNING) == "<4>relpose.service: uwb2 lost"
+    assert line(journal, logging.INFO) == "<6>relpose.service: uwb2 lost"
+    assert line(journal, logging.ERROR).startswith("<3>")
+    assert line(other, logging.WARNING).endswith(" WARNING relpose.service: uwb2 lost")
