@@ -7,6 +7,7 @@ epoch. File writers can be reopened (SIGHUP, log rotation) and flush on close.
 from __future__ import annotations
 
 import csv
+import ipaddress
 import json
 import math
 import socket
@@ -186,15 +187,22 @@ class UdpOutput:
     """One JSON datagram per write: ``{"estimates": [...]}`` to host:port (localhost default);
     ``relpose run`` writes each stage of an epoch as soon as it is computed.
 
-    A datagram that would exceed ``max_datagram`` bytes is split into several. The destination
-    is checked and resolved once here (:func:`udp_destination`), so a send can only fail
-    with an ``OSError`` (nobody listening, buffer full), which is counted in ``dropped``.
+    A datagram that would exceed ``max_datagram`` bytes is split into several: by default
+    60 000 to a loopback address, and 1472 (an Ethernet MTU less the IP and UDP headers) to
+    any other, where a datagram in IP fragments is lost whole with any one of them (Wi-Fi).
+    The destination is checked and resolved once here (:func:`udp_destination`), so a send
+    can only fail with an ``OSError`` (nobody listening, buffer full: the socket never
+    blocks), which is counted in ``dropped``.
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 27183, max_datagram: int = 60000):
+    def __init__(self, host: str = "127.0.0.1", port: int = 27183, max_datagram: int | None = None):
         self.address = udp_destination(host, port)
+        if max_datagram is None:
+            loopback = ipaddress.ip_address(self.address[0]).is_loopback
+            max_datagram = 60000 if loopback else 1472
         self.max_datagram = max_datagram
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.setblocking(False)
         self.dropped = 0
 
     def write(self, estimates: Sequence[PairEstimate]) -> None:

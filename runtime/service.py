@@ -636,6 +636,7 @@ class Service:
         p50, p99 = self.health.latency_percentiles()
         state = "ok" if self.healthy(now) else "degraded"
         failed = sum(self.health.output_errors.values())
+        udp_dropped = sum(getattr(out, "dropped", 0) for out in self.outputs)
         queued = self._queue.qsize()
         last = self.health.last_data_ns
         behind_s = (now - last) / 1e9 if queued and last is not None else 0.0
@@ -644,6 +645,7 @@ class Service:
             f"latency p50 {p50:.1f} ms p99 {p99:.1f} ms; dropped {self.health.dropped_chunks}"
             + (f"; behind {behind_s:.1f} s ({queued} queued)" if behind_s > 0.1 else "")
             + (f"; output errors {failed}" if failed else "")
+            + (f"; udp datagrams dropped {udp_dropped}" if udp_dropped else "")
         )
 
     def _report(self) -> None:

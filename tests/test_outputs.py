@@ -107,3 +107,13 @@ def test_udp_datagram_received_and_split():
     assert [g["t_s"] for g in got] == [float(k) for k in range(6)]
     out.close()
     rx.close()
+
+
+def test_udp_datagrams_fit_an_ethernet_frame_off_the_host():
+    # loopback has a 64 KiB MTU; elsewhere a datagram in IP fragments is lost with any one
+    assert UdpOutput("127.0.0.1", 9).max_datagram == 60000
+    off_host = UdpOutput("192.0.2.1", 9)  # TEST-NET-1: never routed
+    assert off_host.max_datagram == 1472
+    off_host.write([est(float(k)) for k in range(40)])  # sent or counted, never raised
+    assert off_host.dropped >= 0
+    off_host.close()
