@@ -114,6 +114,17 @@ def test_udp_datagrams_fit_an_ethernet_frame_off_the_host():
     assert UdpOutput("127.0.0.1", 9).max_datagram == 60000
     off_host = UdpOutput("192.0.2.1", 9)  # TEST-NET-1: never routed
     assert off_host.max_datagram == 1472
-    off_host.write([est(float(k)) for k in range(40)])  # sent or counted, never raised
-    assert off_host.dropped >= 0
     off_host.close()
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the split at that size
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(2)
+    out = UdpOutput("127.0.0.1", rx.getsockname()[1], max_datagram=1472)
+    out.write([est(float(k)) for k in range(40)])
+    sizes, got = [], []
+    while len(got) < 40:
+        data = rx.recv(65536)
+        sizes.append(len(data))
+        got += json.loads(data)["estimates"]
+    assert max(sizes) <= 1472 and len(sizes) > 1 and len(got) == 40
+    out.close()
+    rx.close()
