@@ -4,8 +4,9 @@ Format ``relpose-recording`` version 1 (documented in ``docs/recording.md``):
 
 - MCAP header profile ``relpose``; a metadata record ``relpose.recording`` with ``format``,
   ``format_version`` and the user's metadata; the fleet configuration YAML as the attachment
-  ``fleet.yaml`` (media type ``application/yaml``). Both are written when the file is opened,
-  before any chunk, so a crashed recording still carries them.
+  ``fleet.yaml`` (media type ``application/yaml``), and each calibration file it references as
+  ``calibration/<robot>.yaml``. All are written when the file is opened, before any chunk, so
+  a crashed recording still carries them.
 - One channel ``/raw/<device>`` per port, message encoding ``application/octet-stream`` and no
   schema; every message is one read of the port exactly as it arrived, ``log_time`` (and
   ``publish_time``) = host receive time (``time.monotonic_ns()``). Channel metadata: ``device``,
@@ -55,6 +56,7 @@ PROFILE = "relpose"
 METADATA_NAME = "relpose.recording"
 CHANNEL_METADATA_NAME = "relpose.channel"  # a channel declared outside the chunks
 CONFIG_ATTACHMENT = "fleet.yaml"
+CALIBRATION_PREFIX = "calibration/"  # + <robot>.yaml: the calibration file the run used
 RAW_ENCODING = "application/octet-stream"
 RAW_PREFIX = "/raw/"
 EVENTS_PREFIX = "/events/"
@@ -201,6 +203,7 @@ class RecordingWriter:
         *,
         metadata: dict[str, str] | None = None,
         config_yaml: str | None = None,
+        calibrations: dict[str, str] | None = None,
         compression: str = "zstd",
         chunk_bytes: int = 256 * 1024,
         flush_interval_s: float = 1.0,
@@ -224,6 +227,8 @@ class RecordingWriter:
                 stale.unlink(missing_ok=True)
         self._metadata = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, **meta}
         self._config_yaml = config_yaml
+        # robot id -> the text of its calibration file, attached as calibration/<robot>.yaml
+        self._calibrations = dict(calibrations or {})
         self._compression = _COMPRESSION[compression]
         self._chunk_bytes = chunk_bytes
         self._flush_interval_s = flush_interval_s
@@ -256,16 +261,17 @@ class RecordingWriter:
         if self._rotate_bytes is not None:
             part_meta["part"] = str(self._part)
         self._writer.add_metadata(METADATA_NAME, part_meta)
+        now_ns = time.time_ns() if self._attachment_time_ns is None else self._attachment_time_ns
+        texts = {CALIBRATION_PREFIX + f"{r}.yaml": t for r, t in self._calibrations.items()}
         if self._config_yaml is not None:
-            now_ns = (
-                time.time_ns() if self._attachment_time_ns is None else self._attachment_time_ns
-            )
+            texts = {CONFIG_ATTACHMENT: self._config_yaml, **texts}
+        for name, text in texts.items():
             self._writer.add_attachment(
                 create_time=now_ns,
                 log_time=now_ns,
-                name=CONFIG_ATTACHMENT,
+                name=name,
                 media_type="application/yaml",
-                data=self._config_yaml.encode("utf-8"),
+                data=text.encode("utf-8"),
             )
         self._channel_ids = {}
         self._schema_ids = {}
@@ -489,6 +495,7 @@ class RecordingReader:
         self.file_metadata: dict[str, dict[str, str]] = {}  # file -> its own
         self.config_yaml: str | None = None  # the first file's
         self.configs: dict[str, str] = {}  # file -> its embedded config (recordings merged)
+        self.calibrations: dict[str, dict[str, str]] = {}  # file -> robot -> calibration text
         self.devices: dict[str, DeviceInfo] = {}
         self.truncated_at: dict[str, int] = {}  # file -> byte offset of the incomplete record
         self._corrupt: set[tuple[int, int]] = set()  # (file, offset) of skipped chunks
@@ -605,11 +612,14 @@ class RecordingReader:
                     self._declared[(index, channel.id)] = channel
             elif opcode == Opcode.ATTACHMENT:
                 att = Attachment.read(stream)
-                if att.name == CONFIG_ATTACHMENT and str(self.files[index]) not in self.configs:
-                    text = att.data.decode("utf-8", "replace")
+                name, text = att.name, att.data.decode("utf-8", "replace")
+                if name == CONFIG_ATTACHMENT and str(self.files[index]) not in self.configs:
                     self.configs[str(self.files[index])] = text
                     if self.config_yaml is None:
                         self.config_yaml = text
+                elif name.startswith(CALIBRATION_PREFIX) and name.endswith(".yaml"):
+                    robot = name[len(CALIBRATION_PREFIX) : -len(".yaml")]
+                    self.calibrations.setdefault(str(self.files[index]), {}).setdefault(robot, text)
             else:
                 self._loose.append((index, offset, Message.read(stream, len(body))))
         except Exception as exc:  # malformed record body: count and skip

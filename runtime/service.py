@@ -253,6 +253,21 @@ def build_outputs(config: FleetConfig) -> tuple[list[Output], tuple[str, ...] | 
     return outputs, stages
 
 
+def recorded_calibrations(config: FleetConfig) -> dict[str, str]:
+    """The text of every robot's calibration file, by robot id, for the recording: a replay
+    then uses what this run used, whatever the files say later (a new calibration)."""
+    out = {}
+    for rid, robot in config.robots.items():
+        if robot.calibration is None:
+            continue
+        try:
+            out[rid] = Path(robot.calibration).read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:  # loaded a moment ago: gone meanwhile
+            log.warning("recording without robot %s's calibration %s: %s", rid,
+                        robot.calibration, exc)  # fmt: skip
+    return out
+
+
 def build_recording(
     config: FleetConfig,
     devices: Sequence[DeviceConfig] | None = None,
@@ -273,6 +288,7 @@ def build_recording(
         return RecordingWriter(
             path,
             config_yaml=config.to_yaml(),
+            calibrations=recorded_calibrations(config),
             metadata={"source": source, "config_file": config.source, "time_base": time_base},
             rotate_bytes=spec.get("rotate_bytes", DEFAULT_ROTATE_BYTES),
             chunk_bytes=int(spec.get("chunk_bytes", 256 * 1024)),

@@ -217,3 +217,50 @@ def test_replay_refuses_recordings_on_different_clocks(tmp_path: Path) -> None:
     )
     assert proc.returncode == 2
     assert "different clocks" in proc.stderr and f"{rec_b} (monotonic)" in proc.stderr
+
+
+def test_replay_uses_the_calibration_recorded_with_the_run(tmp_path: Path) -> None:
+    # a calibration changed after the run: the recording carries the one the run used
+    from calibration.files import Calibration, NodeCalibration, save_calibration, stamp
+    from runtime.config import load_fleet_config
+    from runtime.service import build_recording
+    from tests.fleet_fixtures import SQUARE
+
+    def calibration(shift_m: float) -> Calibration:
+        nodes = tuple(
+            NodeCalibration(k, (x + (shift_m if k == 0 else 0.0), y, 0.0), (0, 0, 0), 0.0, 0, 1)
+            for k, (x, y) in enumerate(SQUARE)
+        )
+        return stamp(Calibration("a", nodes, "test", 0.0, 0.0, 1, "x.mcap", "ab" * 32))
+
+    (tmp_path / "cal").mkdir()
+    save_calibration(calibration(0.0), tmp_path / "cal" / "a.yaml")
+    text = CONFIG_YAML.replace(
+        "  - id: a\n    body_height_m: 0.3\n    nodes:\n",
+        "  - id: a\n    body_height_m: 0.3\n    calibration: cal/a.yaml\n    nodes:\n",
+    )
+    text = "".join(
+        line.split(", offset_m")[0] + "}\n" if line.startswith("      - {id: ") and
+        int(line.split("id: ")[1].split(",")[0]) < 10 else line + "\n"
+        for line in text.splitlines()
+    )  # fmt: skip
+    text += f"recording: {{path: '{tmp_path / 'run.mcap'}'}}\n"
+    (tmp_path / "fleet.yaml").write_text(text)
+    config = load_fleet_config(tmp_path / "fleet.yaml")
+    chunks = fleet_chunks()
+    writer = build_recording(config)
+    for device, t, data in chunks:
+        writer.write_chunk(device, t, data)
+    writer.close()
+    assert "a" in next(iter(RecordingReader(writer.path).calibrations.values()))
+    before = tmp_path / "before.csv"
+    replay(writer.path, before)
+    save_calibration(calibration(0.2), tmp_path / "cal" / "a.yaml")  # recalibrated since
+    after = tmp_path / "after.csv"
+    proc = replay(writer.path, after)
+    assert after.read_text() == before.read_text()
+    assert "robot a:" in proc.stderr and "the recorded one is used" in proc.stderr
+    on_disk = tmp_path / "disk.csv"
+    proc = cli.relpose("replay", str(writer.path), "--config", str(tmp_path / "fleet.yaml"),
+                       "--out", str(on_disk), "--no-progress", timeout_s=120)  # fmt: skip
+    assert proc.returncode == 0 and on_disk.read_text() != before.read_text()

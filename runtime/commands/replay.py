@@ -9,6 +9,7 @@ import tempfile
 import time
 from collections import Counter
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -95,7 +96,39 @@ def open_session(
         config = _embedded_config(recording)
     else:
         raise ValueError(f"{recording.files[0]}: no embedded fleet config; pass --config")
-    return Session(config, seed=seed, fusion_process=fusion_process)
+    if config_path is not None:
+        return Session(config, seed=seed, fusion_process=fusion_process)
+    with tempfile.TemporaryDirectory(prefix="relpose-replay-") as tmp:  # read by Session()
+        config = _with_recorded_calibrations(config, recording, Path(tmp))
+        return Session(config, seed=seed, fusion_process=fusion_process)
+
+
+def _with_recorded_calibrations(
+    config: FleetConfig, recording: RecordingReader, folder: Path
+) -> FleetConfig:
+    """The embedded config with each robot's calibration the one recorded with it (the run's),
+    written to ``folder``; a warning where the file it names says otherwise now."""
+    recorded = next(iter(recording.calibrations.values()), {})
+    robots = dict(config.robots)
+    for rid, text in recorded.items():
+        robot = robots.get(rid)
+        if robot is None or robot.calibration is None:
+            continue
+        try:
+            current = Path(robot.calibration).read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError):
+            current = None
+        if current is not None and current != text:
+            print(
+                f"relpose replay: warning: robot {rid}: {robot.calibration} differs from the "
+                "calibration recorded with the run; the recorded one is used (pass --config "
+                "to use the file)",
+                file=sys.stderr,
+            )
+        path = folder / f"{rid}.yaml"
+        path.write_text(text, encoding="utf-8")
+        robots[rid] = replace(robot, calibration=path)
+    return replace(config, robots=robots)
 
 
 def _embedded_config(recording: RecordingReader) -> FleetConfig:
