@@ -250,9 +250,18 @@ class RecordingWriter:
     # -- file handling ------------------------------------------------------------------------
 
     def _open_part(self) -> None:
+        """Open the next part and write its head; a failure (disk full) closes what it opened,
+        and the retry at the next write starts the part again."""
         target = self.path if self._rotate_bytes is None else part_path(self.path, self._part)
         self._file = open(target, "wb")
+        try:
+            self._start_part()
+        except BaseException:
+            self._file.close()
+            raise
         self.files.append(target)
+
+    def _start_part(self) -> None:
         self._writer = Writer(
             self._file, chunk_size=self._chunk_bytes, compression=self._compression
         )

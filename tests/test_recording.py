@@ -332,6 +332,32 @@ def test_a_part_that_cannot_be_opened_is_retried_at_the_next_write(tmp_path: Pat
     assert list(RecordingReader(w.files[-1]).chunks())[-10:] == kept
 
 
+def test_a_part_whose_head_cannot_be_written_is_closed_and_listed_once(tmp_path: Path) -> None:
+    """The next part opens but its head hits a full disk (the part is /dev/full): the handle
+    is closed, the part is not listed, and once there is space it is started again and
+    listed once (before, each retry leaked a handle and listed the part again)."""
+    path = tmp_path / "r.mcap"
+    rng = random.Random(6)
+    w = RecordingWriter(path, config_yaml=CONFIG_YAML, rotate_bytes=20_000, chunk_bytes=4_000)
+    w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
+    part_path(path, 1).symlink_to("/dev/full")
+    failed, i = 0, 0
+    while failed < 3:
+        try:
+            w.write_chunk("uwb0", i, rng.randbytes(200))
+        except OSError:
+            failed += 1
+        i += 1
+    assert w.files == [part_path(path, 0)]
+    part_path(path, 1).unlink()
+    kept = [("uwb0", i + k, rng.randbytes(200)) for k in range(10)]
+    for device, t, data in kept:
+        w.write_chunk(device, t, data)
+    w.close()
+    assert w.files == [part_path(path, k) for k in range(len(w.files))]
+    assert list(RecordingReader(w.files[1]).chunks())[:10] == kept
+
+
 def _write_run(path: Path, tag: int, n: int, **kwargs: Any) -> tuple[RecordingWriter, list]:
     """One run of ``n`` incompressible chunks whose first byte is ``tag``."""
     rng = random.Random(tag)

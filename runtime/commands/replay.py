@@ -287,23 +287,25 @@ def _replay(args: argparse.Namespace, recording: RecordingReader, session: Sessi
     n = 0
     recorded: Counter[str] = Counter()
     unknown_events: Counter[str] = Counter()
-    # Chunks and device events in log-time order: the sequence the live service handled.
-    for device, t, data in recording.chunks_and_events():
-        if isinstance(data, dict):
-            if not apply_event(session, device, data):
-                unknown_events[f"{device}:{data.get('event', '(none)')}"] += 1
+    try:
+        # Chunks and device events in log-time order: the sequence the live service handled.
+        for device, t, data in recording.chunks_and_events():
+            if isinstance(data, dict):
+                if not apply_event(session, device, data):
+                    unknown_events[f"{device}:{data.get('event', '(none)')}"] += 1
+                progress.update(t)
+                continue
+            recorded[device] += 1
+            estimates = [e for e in session.feed(device, t, data) if e.stage in keep]
+            out.write(estimates)
+            n += len(estimates)
             progress.update(t)
-            continue
-        recorded[device] += 1
-        estimates = [e for e in session.feed(device, t, data) if e.stage in keep]
+        estimates = [e for e in session.flush() if e.stage in keep]
         out.write(estimates)
         n += len(estimates)
-        progress.update(t)
-    estimates = [e for e in session.flush() if e.stage in keep]
-    out.write(estimates)
-    out.close()
+    finally:  # what was estimated before an error is in the file
+        out.close()
     progress.done()
-    n += len(estimates)
     warnings, matched = device_match_warnings(recorded, session)
     unknown_line = unknown_events_warning(unknown_events)
     if unknown_line:
