@@ -80,8 +80,9 @@ def simulate_odometry(
     true_inc = between(truth[:-1], truth[1:])
     scale = 1.0 + model.scale_sigma * rng.standard_normal()
     drift = model.heading_drift_rad_per_m * rng.standard_normal()
-    e = rng.standard_normal((true_inc.shape[0], 2))
-    f = rng.standard_normal(true_inc.shape[0])
+    # one (N, 3) draw, not (N, 2) then (N,): a longer simulation keeps the shorter's noise
+    g = rng.standard_normal((true_inc.shape[0], 3))
+    e, f = g[:, :2], g[:, 2]
     dist = np.hypot(true_inc[:, 0], true_inc[:, 1])
     sigma_t = model.noise_frac * dist
     sigma_th = model.noise_rad_per_rad * np.abs(true_inc[:, 2]) + model.noise_rad_per_m * dist

@@ -127,8 +127,9 @@ def _chunked(
 ) -> list[tuple[int, bytes]]:
     """Frames as serial reads deliver them: usually whole, sometimes split in two reads."""
     n = len(frames)
-    split = rng.random(n) < split_rate if split_rate > 0 else np.zeros(n, dtype=bool)
-    cut_u = rng.random(n)
+    u = rng.random((n, 2))  # one draw per frame: prefixes of the stream stay the same
+    split = u[:, 0] < split_rate
+    cut_u = u[:, 1]
     out: list[tuple[int, bytes]] = []
     prev = -1
     byte_ns = _BITS_PER_BYTE * 1e9 / baud
@@ -225,46 +226,57 @@ def _odometry_device(robot: str, scenario: Scenario, url: str) -> DeviceConfig:
     )
 
 
+def _delivery_streams(seed: int, device: int) -> tuple[np.random.Generator, np.random.Generator]:
+    """A device's own streams for its arrival jitter and its read splits."""
+    return tuple(np.random.default_rng([seed, _STREAM_CLOCKS, device, k]) for k in (0, 1))  # type: ignore[return-value]
+
+
 def simulate(
     scenario: Scenario, seed: int = 0, device_dir: str | Path = "/dev/relpose-sim"
 ) -> Session:
     """Run a scenario: truth, UWB ranging, odometry and every device's byte chunks."""
     trajectories = make_trajectories(scenario, np.random.default_rng([seed, _STREAM_PATHS]))
     uwb = simulate_ranges(scenario, trajectories, np.random.default_rng([seed, _STREAM_UWB]))
-    odom_rng = np.random.default_rng([seed, _STREAM_ODOM])
+    # One stream per robot (odometry) and per device (delivery): a robot's odometry
+    # constants and a device's timing do not depend on how long the others ran, so a longer
+    # simulation with the same seed has the same bytes over the shorter's span.
     odometry = {
         rid: simulate_odometry(
-            rid, trajectories[rid], scenario.odometry, scenario.duration_s, odom_rng
+            rid, trajectories[rid], scenario.odometry, scenario.duration_s,
+            np.random.default_rng([seed, _STREAM_ODOM, k]),
         )
-        for rid in scenario.robots
-    }
-    clk = np.random.default_rng([seed, _STREAM_CLOCKS])
+        for k, rid in enumerate(scenario.robots)
+    }  # fmt: skip
+    clk = np.random.default_rng([seed, _STREAM_CLOCKS])  # the clock offsets, all first
     device_dir = Path(device_dir)
-    um = scenario.uwb
+    um, om = scenario.uwb, scenario.odometry
     sys_off = float(clk.uniform(0.0, um.clock_offset_max_s))
+    node_offs = clk.uniform(0.0, um.clock_offset_max_s, len(uwb.nodes)).tolist()
+    odom_offs = clk.uniform(0.0, om.clock_offset_max_s, len(odometry)).tolist()
     devices: dict[str, DeviceStream] = {}
     offsets: dict[str, float] = {"uwb_system_time": sys_off}
-    for node in uwb.nodes:
+    for i, (node, off) in enumerate(zip(uwb.nodes, node_offs, strict=True)):
         name = uwb_device_name(node.robot, node.node_id)
-        off = float(clk.uniform(0.0, um.clock_offset_max_s))
         offsets[name] = off
         frames = _uwb_frames(node, uwb.layout.node_ids, um.frame, off, sys_off)
         sizes = np.array([len(f) for f in frames], dtype=float)
-        host = _host_times(node.t_s, sizes, UWB_BAUD, um.latency_s, um.jitter_s, clk)
+        jitter, split = _delivery_streams(seed, 1 + i)
+        host = _host_times(node.t_s, sizes, UWB_BAUD, um.latency_s, um.jitter_s, jitter)
         cfg = DeviceConfig(
             name, "linktrack", str(device_dir / name), UWB_BAUD, node.robot, {}, node.node_id
         )
-        devices[name] = DeviceStream(cfg, _chunked(frames, host, UWB_BAUD, um.split_rate, clk))
-    om = scenario.odometry
-    for rid, track in odometry.items():
+        devices[name] = DeviceStream(cfg, _chunked(frames, host, UWB_BAUD, um.split_rate, split))
+    for i, ((rid, track), off) in enumerate(zip(odometry.items(), odom_offs, strict=True)):
         name = odometry_device_name(rid)
-        off = float(clk.uniform(0.0, om.clock_offset_max_s))
         offsets[name] = off
         frames = _odometry_frames(track, scenario, off)
         sizes = np.array([len(f) for f in frames], dtype=float)
-        host = _host_times(track.t_s, sizes, ODOMETRY_BAUD, om.latency_s, om.jitter_s, clk)
+        jitter, split = _delivery_streams(seed, 1 + len(uwb.nodes) + i)
+        host = _host_times(track.t_s, sizes, ODOMETRY_BAUD, om.latency_s, om.jitter_s, jitter)
         cfg = _odometry_device(rid, scenario, str(device_dir / name))
-        devices[name] = DeviceStream(cfg, _chunked(frames, host, ODOMETRY_BAUD, um.split_rate, clk))
+        devices[name] = DeviceStream(
+            cfg, _chunked(frames, host, ODOMETRY_BAUD, um.split_rate, split)
+        )
     return Session(scenario, seed, trajectories, uwb, odometry, devices, offsets)
 
 

@@ -224,6 +224,9 @@ def simulate_ranges(
         else None
     )
     n_frames = int(np.floor(scenario.duration_s / period + 1e-9))
+    # The noise of each block of epochs comes from its own stream, drawn in whole-block arrays:
+    # a longer simulation with the same seed has the same ranges over the shorter's span.
+    block_seed = int(rng.integers(2**63))
     bodies = [(r, scenario.bodies[r]) for r in layout.robots if r in scenario.bodies]
     body_index = {r: i for i, r in enumerate(layout.robots)}
     same_robot = layout.robot_index[:, None] == layout.robot_index[None, :]
@@ -231,8 +234,11 @@ def simulate_ranges(
     out: list[dict[str, list[FloatArray]]] = [
         {k: [] for k in ("true", "meas", "valid", "nlos")} for _ in range(k_nodes)
     ]
+    full = (_TIME_BLOCK, k_nodes)
     for start in range(0, n_frames, _TIME_BLOCK):
         n = np.arange(start, min(start + _TIME_BLOCK, n_frames))
+        m = n.size
+        brng = np.random.default_rng([block_seed, start // _TIME_BLOCK])
         t_epoch = n * period
         robot_poses = np.stack([trajectories[r].at(t_epoch) for r in layout.robots])
         mp = field.pairwise(node_world_positions(layout, robot_poses)) if field else None
@@ -246,18 +252,20 @@ def simulate_ranges(
             for rid, body in bodies:
                 bp = poses_k[body_index[rid]][:, None, :]
                 blocked |= segment_blocked(a, pos, np.broadcast_to(bp, pos.shape), body)
-            err = rng.normal(0.0, model.noise_m, size=true.shape) if model.noise_m > 0 else 0.0
+            err = brng.normal(0.0, model.noise_m, full)[:m] if model.noise_m > 0 else 0.0
             err = err + bias[k] + bias[None, :] + model.common_offset_m
             if mp is not None:
                 err = err + mp[:, k, :]
             if model.nlos_mean_m > 0:
-                err = err + np.where(blocked, rng.exponential(model.nlos_mean_m, true.shape), 0.0)
+                excess = brng.exponential(model.nlos_mean_m, full)[:m]
+                err = err + np.where(blocked, excess, 0.0)
             if model.outlier_rate > 0:
-                hit = rng.random(true.shape) < model.outlier_rate
-                err = err + np.where(hit, rng.uniform(-0.3, model.outlier_max_m, true.shape), 0.0)
+                hit = brng.random(full)[:m] < model.outlier_rate
+                jump = brng.uniform(-0.3, model.outlier_max_m, full)[:m]
+                err = err + np.where(hit, jump, 0.0)
             valid = hears[k][None, :] & (true <= model.max_range_m)
             if model.dropout_rate > 0:
-                valid &= rng.random(true.shape) >= model.dropout_rate
+                valid &= brng.random(full)[:m] >= model.dropout_rate
             meas = np.round(np.maximum(true + err, 0.0) * 1000.0) / 1000.0
             out[k]["true"].append(true)
             out[k]["meas"].append(np.where(valid, meas, np.nan))

@@ -150,6 +150,25 @@ def test_same_seed_same_bytes(tmp_path: Path) -> None:
     assert all(sa.devices[n].chunks == sb.devices[n].chunks for n in sa.devices)
 
 
+def test_a_longer_run_with_the_same_seed_has_the_same_bytes_over_the_shorter_span() -> None:
+    # Every robot's odometry and every device's delivery has its own stream, and the UWB noise
+    # its own per block of epochs: 30 s and 60 s of the paper's test case 2 are the same
+    # robots, the same hardware and the same noise over the first 30 s (before, a robot's
+    # odometry scale depended on how many samples the robots before it had drawn).
+    sc = load_scenario("paper_tc2")
+    short, long = (simulate(sc.with_duration(d), seed=3) for d in (30.0, 60.0))
+    assert set(short.devices) == set(long.devices)
+    for name, dev in short.devices.items():
+        end_ns = dev.chunks[-1][0] - 200_000_000  # the last reads may differ (a split frame)
+        head = [c for c in dev.chunks if c[0] < end_ns]
+        assert long.devices[name].chunks[: len(head)] == head, name
+    for rid in sc.robots:
+        a, b = short.odometry[rid], long.odometry[rid]
+        n = a.t_s.size
+        assert (a.scale, a.heading_drift_rad_per_m) == (b.scale, b.heading_drift_rad_per_m)
+        assert np.array_equal(a.t_s, b.t_s[:n]) and np.array_equal(a.pose, b.pose[:n]), rid
+
+
 def test_odometry_integrates_to_truth_within_configured_error() -> None:
     sc = _scenario(
         **{

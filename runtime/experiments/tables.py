@@ -122,9 +122,26 @@ TABLE_II_METHODS = (
     "pf_cal",
 )
 
-# Which timed stage gives a Table II method's consumed time.
-_TIMED_STAGE = {"ranging": "ranging", "window_30": "window", "tight": "tight"}
-_TIMED_STAGE |= {"range_pf": "range_pf", "pf": "pf"}
+# Which timed stages add up to a Table II method's consumed time. The paper's 86 ms for its
+# PF row is its window's 41 ms plus its particle filter's 45 ms (the text below Table II), so
+# ours adds the same two stages; its other rows are one stage each.
+_TIMED_STAGES: dict[str, tuple[str, ...]] = {
+    "ranging": ("ranging",),
+    "window_30": ("window",),
+    "tight": ("tight",),
+    "range_pf": ("range_pf",),
+    "pf": ("window", "pf"),
+}
+
+
+def _method_timing(
+    times_ms: dict[str, list[float]], stages: tuple[str, ...], skip: int
+) -> dict[str, float] | None:
+    """Percentiles of the per-epoch sum of ``stages``' times, None when one was not timed."""
+    if not stages or any(s not in times_ms for s in stages):
+        return None
+    per_epoch = np.sum([np.asarray(times_ms[s], dtype=float) for s in stages], axis=0)
+    return percentiles(per_epoch.tolist(), skip)
 
 
 @dataclass(frozen=True)
@@ -377,16 +394,20 @@ def calibration_bias(scenario: Scenario, seed: int) -> RangeBiasModel:
     Two separate ``CALIBRATION_S`` sessions of the same scenario with other seeds (each with
     its own multipath field and noise) are compared with their ground truth, as motion
     capture or tape-measured poses allow (docs/calibration.md); nothing of the evaluated run
-    is used. The granularity (one constant, per node, per node pair) is the one whose fit on
-    the first session predicts the second best
-    (:func:`runtime.estimator.bias.select_constant_bias`); it is then fitted on both.
+    is used, and only ranges between robots count (the estimator uses no other). The
+    granularity (one constant, per node, per node pair) is the one whose fit on the first
+    session predicts the second best (:func:`runtime.estimator.bias.select_constant_bias`);
+    it is then fitted on both.
     """
     local, peer, err, held_out = [], [], [], []
     for n, cal_seed in enumerate((seed + 1000, seed + 2000)):
         cal = simulate(scenario.with_duration(CALIBRATION_S), seed=cal_seed)
         ids = np.asarray(cal.uwb.layout.node_ids)
+        owner = np.asarray(cal.uwb.layout.robot_ids)
         for node in cal.uwb.nodes:
-            ok = node.valid & np.isfinite(node.measured_m)
+            # ranges between robots only: the batcher drops a robot's ranges to its own
+            # nodes (ranges_intra_robot), and their errors differ (own-body NLOS)
+            ok = node.valid & np.isfinite(node.measured_m) & (owner != node.robot)[None, :]
             rows, cols = np.nonzero(ok)
             local.append(np.full(rows.size, node.node_id))
             peer.append(ids[cols])
@@ -454,8 +475,7 @@ def table2(*, duration_s: float | None = None, seed: int = 0) -> TableResult:
         if m not in tracks:
             continue
         paper = PAPER_TABLE_II.get(m)
-        stage = _TIMED_STAGE.get(m)
-        timing = percentiles(runner.times_ms[stage], skip) if stage in runner.times_ms else None
+        timing = _method_timing(runner.times_ms, _TIMED_STAGES.get(m, ()), skip)
         rows.append(
             _row(
                 m,
