@@ -21,6 +21,11 @@ import numpy as np
 from runtime.geometry import between, wrap_angle
 
 
+# A gap in a truth track longer than this many times its median spacing (a motion-capture
+# dropout, whose NaN samples are left out) is not interpolated across: no truth there.
+MAX_GAP_SPACINGS = 3.0
+
+
 @dataclass(frozen=True)
 class TruthTrack:
     """World poses of one robot: ``times_s`` (N,) increasing, ``poses`` (N, 3)."""
@@ -29,10 +34,17 @@ class TruthTrack:
     poses: np.ndarray
 
     def pose_at(self, t_s: np.ndarray) -> np.ndarray:
-        """Interpolated poses at ``t_s``; NaN outside the track's time span."""
+        """Interpolated poses at ``t_s``; NaN outside the track's time span and inside a gap
+        of more than ``MAX_GAP_SPACINGS`` median sample spacings (made-up truth otherwise)."""
         t = np.asarray(t_s, dtype=float)
         out = np.full((t.size, 3), np.nan)
         inside = (t >= self.times_s[0]) & (t <= self.times_s[-1])
+        if self.times_s.size > 2:
+            step = np.diff(self.times_s)
+            hi = np.clip(np.searchsorted(self.times_s, t, side="left"), 1, self.times_s.size - 1)
+            gap = self.times_s[hi] - self.times_s[hi - 1]
+            exact = (self.times_s[hi] == t) | (self.times_s[hi - 1] == t)  # on a sample
+            inside &= exact | (gap <= MAX_GAP_SPACINGS * float(np.median(step)))
         if not inside.any():
             return out
         ti = t[inside]

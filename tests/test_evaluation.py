@@ -55,6 +55,16 @@ def test_truth_interpolation_wraps_heading():
     assert np.isnan(p[1]).all()
 
 
+def test_truth_is_not_made_up_across_a_dropout():
+    # samples every 0.1 s with 2 s missing (a motion-capture dropout left out as NaN): no
+    # truth inside the gap, truth at its edges and elsewhere
+    t = np.r_[np.arange(0.0, 1.01, 0.1), np.arange(3.0, 4.01, 0.1)]
+    track = TruthTrack(t, np.c_[t, np.zeros_like(t), np.zeros_like(t)])
+    got = track.pose_at(np.array([0.0, 0.55, 1.0, 1.5, 2.9, 3.0, 3.05, 4.0]))
+    assert np.isnan(got[[3, 4], 0]).all()
+    assert np.allclose(got[[0, 1, 2, 5, 6, 7], 0], [0.0, 0.55, 1.0, 3.0, 3.05, 4.0])
+
+
 def test_bad_csv_names_line(tmp_path):
     f = tmp_path / "bad.csv"
     f.write_text("t,robot_i,robot_j,x,y,theta\n1,a,b,0,0,0\n2,a,b,zero,0,0\n")
