@@ -20,7 +20,6 @@ import numpy as np
 
 from runtime.geometry import between, wrap_angle
 
-
 # A gap in a truth track longer than this many times its median spacing (a motion-capture
 # dropout, whose NaN samples are left out) is not interpolated across: no truth there.
 MAX_GAP_SPACINGS = 3.0

@@ -363,7 +363,13 @@ class Service:
             log.info("recording to %s", self.recording.path)
         self.notifier = notifier or Notifier()
         self.report_period_ns = int(report_period_s * 1e9)
-        self.max_data_age_ns = int(max_data_age_s * 1e9)
+        # an epoch closes at most a period plus the latency bound after its data: with long
+        # epochs (epoch_period_s of seconds) the health age grows with them, or a healthy
+        # service would stop pinging between two epochs
+        batcher = self.session.batcher
+        self.max_data_age_ns = max(
+            int(max_data_age_s * 1e9), 2 * (batcher.period_ns + batcher.latency_ns)
+        )
         self.device_timeout_ns = int(device_timeout_s * 1e9)
         self.on_report = on_report
         self.shutdown_budget_s = shutdown_budget_s

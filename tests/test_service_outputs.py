@@ -90,3 +90,11 @@ def test_an_error_while_writing_still_runs_the_epoch_to_its_end():
     with pytest.raises(RuntimeError, match="a bug"):
         service._emit_stages(_stages(log, 20_000_000))
     assert log == ["ranging computed", "window computed", "pf computed", "epoch done"]
+
+
+def test_the_health_age_grows_with_long_epochs():
+    # 3 s epochs close up to a period plus the latency bound after their data: a fixed 2 s
+    # age would find every such service unhealthy between two epochs (and stop the pings)
+    assert Service(fleet_config(), outputs=[]).max_data_age_ns == 2_000_000_000
+    slow = Service(fleet_config(extra="estimator: {epoch_period_s: 3.0}\n"), outputs=[])
+    assert slow.max_data_age_ns == 2 * (3 + 6) * 10**9  # latency bound 2 periods by default
