@@ -98,7 +98,7 @@ RECORDING_KEYS = ("path", "rotate_bytes", "chunk_bytes", "flush_interval_s")
 DEFAULT_ROTATE_BYTES = 64 * 2**20
 
 
-def _state_path(value: str) -> Path:
+def state_path(value: str) -> Path:
     """Relative output paths live in systemd's StateDirectory when there is one."""
     path = Path(value)
     state = os.environ.get("STATE_DIRECTORY")
@@ -248,7 +248,7 @@ def build_outputs(config: FleetConfig) -> tuple[list[Output], tuple[str, ...] | 
         outputs.append(UdpOutput(*udp))
     for key, factory in (("jsonl", JsonLinesOutput), ("csv", CsvOutput), ("tum", TumOutput)):
         if key in spec:
-            outputs.append(_opened(config, f"outputs.{key}", factory, _state_path(spec[key])))
+            outputs.append(_opened(config, f"outputs.{key}", factory, state_path(spec[key])))
     stages = tuple(spec["stages"]) if "stages" in spec else None
     return outputs, stages
 
@@ -296,7 +296,7 @@ def build_recording(
             keep_existing=True,  # a restart must not overwrite the run that failed
         )
 
-    writer = _opened(config, "recording.path", open_writer, _state_path(spec["path"]))
+    writer = _opened(config, "recording.path", open_writer, state_path(spec["path"]))
     for d in config.devices if devices is None else devices:
         writer.add_device(
             d.name, driver=d.driver, robot=d.robot, port=d.url, baudrate=d.baudrate,

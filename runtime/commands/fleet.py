@@ -11,7 +11,7 @@ import zenoh
 from runtime.config import ConfigError, load_fleet_config
 from runtime.fleet.auth import KeyFileError, credential_path, load_key, write_key
 from runtime.fleet.node import ROLES, FleetNode, NodeOptions
-from runtime.service import build_outputs
+from runtime.service import build_outputs, state_path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -35,6 +35,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--status", type=Path, default=None, help="write JSON status here each s")
     run.add_argument("--seed", type=int, default=0, help="estimator random seed")
     run.add_argument("--duration", type=float, default=None, help="stop after S seconds")
+    run.add_argument(
+        "--journal", default=None,
+        help="hub roles: record every input of the hub here (MCAP; `relpose replay` gives "
+        "its estimates bit for bit; a relative path goes to $STATE_DIRECTORY)",
+    )  # fmt: skip
     run.set_defaults(func=main_run)
     keygen = fsub.add_parser("keygen", help="write a new random fleet key file (mode 0600)")
     keygen.add_argument("--out", required=True, type=Path, help="key file to create")
@@ -55,6 +60,7 @@ def main_run(args: argparse.Namespace) -> int:
             listen=tuple(args.listen), connect=tuple(args.connect), latency_s=args.latency,
             device_timeout_s=args.device_timeout, window_s=args.window,
             clock_limit_s=args.clock_limit, status_path=args.status, seed=args.seed,
+            journal_path=None if args.journal is None else state_path(args.journal),
         )  # fmt: skip
         outputs, stages = build_outputs(config)
         node = FleetNode(config, options, outputs, output_stages=stages)

@@ -17,6 +17,8 @@ from drivers.recording import EVENT_DISCONNECTED, RecordingError, RecordingReade
 from runtime.commands.jobs import add_jobs_argument, resolve_jobs
 from runtime.config import ConfigError, FleetConfig, load_fleet_config, parse_fleet_config
 from runtime.estimator.estimates import STAGES
+from runtime.fleet.hub import Hub
+from runtime.fleet.journal import is_journal, journal_hub, replay_journal
 from runtime.outputs import CsvOutput
 from runtime.session import Session, format_diagnostics
 
@@ -31,7 +33,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", help="fleet YAML (default: the one stored in the recording)")
     p.add_argument("--out", required=True, help="estimates CSV")
     p.add_argument("--all-stages", action="store_true", help="write every stage, not the last")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="estimator seed (default 0; a hub journal: the hub's)",
+    )
     p.add_argument("--no-progress", action="store_true")
     add_jobs_argument(p)
     p.set_defaults(func=main)
@@ -101,6 +108,50 @@ def open_session(
     with tempfile.TemporaryDirectory(prefix="relpose-replay-") as tmp:  # read by Session()
         config = _with_recorded_calibrations(config, recording, Path(tmp))
         return Session(config, seed=seed, fusion_process=fusion_process)
+
+
+def _open_journal_hub(recording: RecordingReader, config_path: str | None, seed: int | None) -> Hub:
+    """The hub of a journal: its embedded config (with the recorded calibrations) or
+    ``config_path``'s, its recorded seed unless ``seed`` is given."""
+    if config_path is not None:
+        return journal_hub(recording, load_fleet_config(config_path), seed)
+    if not recording.config_yaml:
+        raise ValueError(f"{recording.files[0]}: no embedded fleet config; pass --config")
+    with tempfile.TemporaryDirectory(prefix="relpose-replay-") as tmp:  # read by Hub()
+        config = _with_recorded_calibrations(_embedded_config(recording), recording, Path(tmp))
+        return journal_hub(recording, config, seed)
+
+
+def _replay_journal(args: argparse.Namespace, recording: RecordingReader, hub: Hub) -> int:
+    """Replay a hub journal: the hub's calls again, its estimates to the CSV."""
+    clash = next((p for p in recording.files if _same_file(p, Path(args.out))), None)
+    if clash is not None:
+        print(f"relpose replay: --out {args.out}: is an input ({clash})", file=sys.stderr)
+        return 2
+    stages = hub.session.pipeline.options.stages
+    keep = set(stages) if args.all_stages else {final_stage(stages)}
+    try:
+        out = CsvOutput(args.out, truncate=True)
+    except OSError as exc:
+        print(f"relpose replay: --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    n = 0
+    try:
+        for estimates in replay_journal(recording, hub):
+            chosen = [e for e in estimates if e.stage in keep]
+            out.write(chosen)
+            n += len(chosen)
+    except ValueError as exc:  # a gap or a damaged entry: what came before is written
+        print(f"relpose replay: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        out.close()
+    print(f"relpose replay: hub journal, {n} estimates -> {args.out}", file=sys.stderr)
+    print(f"relpose replay: hub counters: {dict(hub.counters)}", file=sys.stderr)
+    if n == 0:
+        print("relpose replay: error: nothing was estimated", file=sys.stderr)
+        return 1
+    return 0
 
 
 def _with_recorded_calibrations(
@@ -259,10 +310,18 @@ def main(args: argparse.Namespace) -> int:
     try:
         recording = RecordingReader(recording_inputs(args.recording))
         check_time_bases(recording)
-        session = open_session(recording, args.config, args.seed, fusion_process=jobs == 2)
+        if is_journal(recording):
+            if len(args.recording) > 1:
+                raise ValueError("one hub journal at a time (its parts: by the base name)")
+            hub = _open_journal_hub(recording, args.config, args.seed)
+        else:
+            seed = 0 if args.seed is None else args.seed
+            session = open_session(recording, args.config, seed, fusion_process=jobs == 2)
     except (ConfigError, RecordingError, ValueError, OSError) as exc:
         print(f"relpose replay: {exc}", file=sys.stderr)
         return 2
+    if is_journal(recording):
+        return _replay_journal(args, recording, hub)
     try:
         return _replay(args, recording, session)
     finally:

@@ -28,6 +28,7 @@ from runtime.fleet.codec import (
     decode_odometry,
     decode_ranges,
 )
+from runtime.fleet.journal import HubJournal
 from runtime.session import Session
 
 
@@ -41,6 +42,7 @@ class Hub:
         seed: int = 0,
         latency_s: float = 0.1,
         device_timeout_s: float = 1.0,
+        journal: HubJournal | None = None,
     ) -> None:
         if not latency_s > 0:
             raise ValueError(f"hub latency must be > 0 s, got {latency_s}")
@@ -54,11 +56,14 @@ class Hub:
         self.health: dict[str, RobotHealth] = {}
         self.counters: Counter[str] = Counter()
         self.estimates = 0
+        self.journal = journal  # every call written first (runtime/fleet/journal.py)
 
     def receive(
         self, publisher: str, kind: str, payload: bytes, received_ns: int
     ) -> list[PairEstimate]:
         """One accepted payload of ``publisher`` (kind ranges, odometry or health)."""
+        if self.journal is not None:
+            self.journal.received(publisher, kind, payload, received_ns)
         try:
             if kind == "health":
                 health = decode_health(payload)
@@ -101,7 +106,15 @@ class Hub:
 
     def advance(self, now_ns: int) -> list[PairEstimate]:
         """Let the hub's clock pass: emits the epochs whose latency bound has expired."""
+        if self.journal is not None:
+            self.journal.advanced(now_ns)
         return self._mark(self.session.advance_to(now_ns), now_ns)
+
+    def flush(self, now_ns: int) -> list[PairEstimate]:
+        """The end of the run: emits the epochs still open."""
+        if self.journal is not None:
+            self.journal.flushed(now_ns)
+        return self._mark(self.session.flush(), now_ns)
 
     def degraded_robots(self, now_ns: int) -> set[str]:
         """Robots not heard within the device timeout (never heard counts as degraded)."""

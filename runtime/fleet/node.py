@@ -51,15 +51,18 @@ from runtime.fleet.codec import (
     encode_ranges,
 )
 from runtime.fleet.hub import Hub
+from runtime.fleet.journal import HubJournal
 from runtime.fleet.link import FleetLink, check_id, estimate_key, measurement_key
 from runtime.notify import Notifier
 from runtime.outputs import Output
 from runtime.service import (
+    DEFAULT_ROTATE_BYTES,
     DRAIN_BUDGET_S,
     SHUTDOWN_BUDGET_S,
     build_recording,
     drain_queue,
     guarded,
+    recorded_calibrations,
 )
 
 log = logging.getLogger("relpose.fleet")
@@ -89,6 +92,7 @@ class NodeOptions:
     report_period_s: float = 1.0
     status_path: Path | None = None
     seed: int = 0
+    journal_path: Path | None = None  # the hub's inputs (runtime/fleet/journal.py)
 
 
 class FleetNode:
@@ -128,10 +132,14 @@ class FleetNode:
         self.counters: Counter[str] = Counter()
         self._real_minus_mono_ns = time.time_ns() - time.monotonic_ns()
         self._caught_up = True  # the queue was empty after the last drain
+        is_hub = options.role in ("hub", "both")
+        if options.journal_path is not None and not is_hub:
+            raise ValueError(f"--journal: member {options.robot} has role robot, not a hub")
+        self.journal: HubJournal | None = None  # opened last, below
         self.hub = (
             Hub(config, seed=options.seed, latency_s=options.latency_s,
                 device_timeout_s=options.device_timeout_s)
-            if options.role in ("hub", "both") else None
+            if is_hub else None
         )  # fmt: skip
         local = config.devices_of(options.robot) if options.role != "hub" else ()
         self.decoders: dict[str, StreamDecoder] = {
@@ -167,6 +175,13 @@ class FleetNode:
         )
         if self.recording is not None:
             log.info("recording to %s", self.recording.path)
+        if options.journal_path is not None and self.hub is not None:
+            self.journal = self.hub.journal = HubJournal(
+                options.journal_path, config, seed=options.seed, latency_s=options.latency_s,
+                device_timeout_s=options.device_timeout_s,
+                calibrations=recorded_calibrations(config), rotate_bytes=DEFAULT_ROTATE_BYTES,
+            )  # fmt: skip
+            log.info("hub journal to %s", self.journal.path)
         elif config.recording.get("path"):
             log.warning(
                 "%s: recording.path ignored: member %s (role %s) reads no devices of its own",
@@ -225,6 +240,8 @@ class FleetNode:
                     self._advance_on_clock()
                 if self.recording is not None:  # the last input before a silence, too
                     self._guarded_write("recording", self.recording.flush_if_due)
+                if self.journal is not None:
+                    self.journal.flush_if_due()
                 if self._reopen:
                     self._reopen = False
                     for out in self.outputs:
@@ -337,8 +354,9 @@ class FleetNode:
                     log.debug("%s: cannot encode %s: %s", device, kind, exc)
                     continue
                 self.link.put(measurement_key(fleet, robot, kind), payload)
-                if self.hub is not None:  # stamped when received, as a remote message is
-                    self._emit(self.hub.feed(robot, device, group, real_ns))
+                if self.hub is not None:  # the payload published, stamped when read, as a
+                    # remote message is when received (and journaled the same way)
+                    self._emit(self.hub.receive(robot, kind, payload, real_ns))
 
     def _remote_measurement(self, key_expr: str, opened: Opened, received_ns: int) -> None:
         parts = key_expr.split("/")
@@ -512,13 +530,15 @@ class FleetNode:
         guarded("recording the queued input", self._record_queued)
         hub = self.hub
         if hub is not None and worked_off[0]:
-            guarded("flushing the hub", lambda: self._emit(hub.session.flush()))
+            guarded("flushing the hub", lambda: self._emit(hub.flush(time.time_ns())))
         if self.options.status_path is not None:
             guarded("writing the status file", self._report)
         for out in self.outputs:
             guarded(f"closing output {type(out).__name__}", out.close)
         if self.recording is not None:
             guarded("closing the recording", self.recording.close)
+        if self.journal is not None:
+            guarded("closing the hub journal", self.journal.close)
         guarded("closing the fleet link", self.link.close)
         if self.counters:  # lost chunks (queue_full), failed writes, ...: said once at the end
             log.info("stopped; counters: %s", dict(sorted(self.counters.items())))
