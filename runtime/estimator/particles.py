@@ -731,4 +731,5 @@ def _inverse_with_cov(
     jac[..., 0, 0], jac[..., 0, 1], jac[..., 0, 2] = -c, -s, s * x - c * y
     jac[..., 1, 0], jac[..., 1, 1], jac[..., 1, 2] = s, -c, c * x + s * y
     jac[..., 2, 2] = -1.0
-    return pose_j_i, jac @ cov_i_j @ np.swapaxes(jac, -1, -2)
+    with np.errstate(over="ignore", invalid="ignore"):  # an absurd covariance: inf, refused
+        return pose_j_i, jac @ cov_i_j @ np.swapaxes(jac, -1, -2)  # by the callers' checks
