@@ -503,6 +503,27 @@ def _walk_data_blocks(b: bytes, off: int, n: int, head: struct.Struct) -> tuple[
     return tuple(nodes)
 
 
+def _may_hold(buf: bytes | bytearray, p: int, c: int, end: int, size: int) -> bool:
+    """Whether the open candidate at ``p`` can be a NodeFrame0 or NodeFrame6 that carries the
+    bytes ``[c, end)`` inside one of its data blocks, as far as ``buf[:size]`` shows."""
+    layout = _DATA_BLOCKS.get(buf[p] << 8 | buf[p + 1])
+    if layout is None:
+        return False
+    first, head = layout
+    if c < p + first:  # in its fixed part (the count byte is the last one)
+        return False
+    off = p + first
+    for _ in range(buf[p + first - 1]):
+        start = off + head.size
+        if c < start:  # in a block header (or all of it has not come yet: c < size)
+            return False
+        data_end = start + head.unpack_from(buf, off)[2]
+        if c < data_end:
+            return end <= data_end
+        off = data_end
+    return False
+
+
 def _decode_nf0(b: bytes) -> NodeFrame0:
     role, node_id, res, n = _NF0_HEAD.unpack_from(b, 4)
     return NodeFrame0(role, node_id, _walk_data_blocks(b, 11, n, _NF0_BLOCK), res)
@@ -527,6 +548,8 @@ def _encode_nf0(f: NodeFrame0) -> bytes:
 
 _NF6_HEAD = struct.Struct("<BI4sB")
 _NF6_BLOCK = struct.Struct("<BIH")
+# Kinds whose data blocks carry arbitrary bytes: key -> (offset of the first block, its header)
+_DATA_BLOCKS = {0x5502: (11, _NF0_BLOCK), 0x5509: (14, _NF6_BLOCK)}
 
 
 def _decode_nf6(b: bytes) -> NodeFrame6:
@@ -1190,13 +1213,14 @@ class NLinkReader:
     field (at least fixed part + 1, at most fixed part + 1 + 255 x block, a whole number of
     blocks; nested kinds capped at 4096); checksum (or AnchorFrame0 tail); count-byte or
     nested-walk consistency. A rejected candidate discards only its first byte, so scanning
-    resumes at the next byte. The scan is strictly sequential: a candidate that has not fully
-    arrived is settled before anything behind it is examined, so the frames, their order and
-    the counters are those of one pass over the whole stream, however the reads split it (a
-    frame inside another frame's bytes, e.g. in a NodeFrame0's user data, is data). The price:
-    a plausible false header in noise holds the frames behind it until its claimed length has
-    arrived (at most 4096 bytes, 44 ms at 921 600 baud). The kept tail is shorter than the
-    longest accepted frame.
+    resumes at the next byte. A candidate that has not fully arrived is kept while later
+    candidates are still checked: a later complete, valid frame proves the earlier candidate
+    false (frames do not overlap), so noise that looks like a long header never delays real
+    frames, with one exception: a frame that lies inside a user-data field of an open
+    NodeFrame0 or NodeFrame6 candidate (one robot's data may carry another NLink frame) is
+    held until that candidate is settled, so that however the reads split the stream the data
+    frame is neither lost nor its payload taken for a frame (:func:`_may_hold`). The kept tail
+    is always shorter than the longest accepted frame plus the frames held behind it.
 
     Port layers detect "bytes but no frames" by watching :attr:`bytes_total` and
     :attr:`frames_total` (both cheap attributes; see ``NO_FRAME_HINT``).
@@ -1215,6 +1239,8 @@ class NLinkReader:
         self._by_key = {_BY_NAME[n].key: _BY_NAME[n] for n in self.kinds}
         self._heads = sorted({_BY_NAME[n].header[0] for n in self.kinds})
         self._buf = bytearray()
+        self._pending: list[int] = []  # buffer offsets of candidates that are not complete yet
+        self._deferred: int | None = None  # a valid frame behind an open candidate, this feed
         # (end offset in the buffer, host time) of each read whose bytes are still buffered:
         # a frame is stamped with the read that completed it, even if it was held
         self._arrivals: list[tuple[int, int]] = []
@@ -1234,7 +1260,7 @@ class NLinkReader:
     def feed(self, chunk: bytes, host_time_ns: int) -> list[Frame]:
         """Consume a chunk of any size; return the frames it completed, in stream order.
 
-        A frame held behind an open candidate keeps the time of the read that
+        A frame held behind an open data-frame candidate keeps the time of the read that
         brought its last byte: :meth:`measurements` stamps its ranges with it, whatever time
         it is given (as :meth:`feed_ranges` does)."""
         self._held_ns = {}
@@ -1252,7 +1278,7 @@ class NLinkReader:
 
     def finish(self, host_time_ns: int) -> list[Frame]:
         """The end of the stream (a replay's last chunk, a port closed for good): emit the
-        frames still held behind an open candidate, which can no longer complete.
+        frames still held behind an open data-frame candidate, which can no longer complete.
         The decoder stays usable."""
         self._held_ns = {}
         return self._feed(b"", host_time_ns, False, final=True)
@@ -1266,47 +1292,73 @@ class NLinkReader:
     ) -> list[Any]:
         self.bytes_total += len(chunk)
         out: list[Any] = []
+        pending: list[int] = []
+        done = 0  # offsets below this lie in an emitted frame
+        start = 0  # the first offset the scan below examines
         buf = self._buf
-        pos = self._scan
         if not buf and len(chunk) >= 4:
             # The usual chunk: exactly one frame, nothing buffered. Its candidate at offset 0
             # is tried in place, as the scan below would try it first.
             size = len(chunk)
             kind = self._by_key.get(chunk[0] << 8 | chunk[1])
             if kind is not None and size == (kind.fixed_length or chunk[2] | chunk[3] << 8):
-                end = self._candidate(chunk, 0, size, out, host_time_ns, ranges)
-                if end == size:
+                if self._candidate(chunk, 0, size, out, pending, 0, host_time_ns, ranges):
                     return out  # the whole chunk was the frame
-                pos = 1  # rejected (and counted): resume at the next byte
+                start = 1  # rejected (and counted): resume at the next byte
         buf += chunk
         size = len(buf)
         if chunk:
             self._arrivals.append((size, host_time_ns))
+        for c in self._pending:
+            if c >= done and self._deferred is None:
+                done = self._candidate(
+                    buf, c, size, out, pending, done, host_time_ns, ranges, final
+                )
         heads = self._heads
-        keep = size
-        nxt = {h: -2 for h in heads}  # the next offset of each header byte, -1: none
-        while True:
-            c = -1
-            for h in heads:
-                f = nxt[h]
-                if f != -1 and f < pos:
-                    f = nxt[h] = buf.find(h, pos)
-                if f >= 0 and (c < 0 or f < c):
-                    c = f
-            if c < 0:
-                break
-            end = self._candidate(buf, c, size, out, host_time_ns, ranges)
-            if end > 0:
-                pos = end
-            elif end == 0 or final:
-                pos = c + 1
-            else:  # open: nothing behind it is examined before it is settled
-                keep = c
-                break
+        pos = max(self._scan, done, start)
+        if self._deferred is not None:
+            pass  # an open candidate comes first: scan on once it is settled
+        elif len(heads) == 1:
+            head = heads[0]
+            find = buf.find
+            while True:
+                c = find(head, pos)
+                if c < 0:
+                    break
+                done = self._candidate(
+                    buf, c, size, out, pending, done, host_time_ns, ranges, final
+                )
+                if self._deferred is not None:
+                    break
+                pos = max(c + 1, done)
+        else:
+            nxt = {h: -2 for h in heads}
+            while True:
+                c = -1
+                for h in heads:
+                    f = nxt[h]
+                    if f != -1 and f < pos:
+                        f = nxt[h] = buf.find(h, pos)
+                    if f >= 0 and (c < 0 or f < c):
+                        c = f
+                if c < 0:
+                    break
+                done = self._candidate(
+                    buf, c, size, out, pending, done, host_time_ns, ranges, final
+                )
+                if self._deferred is not None:
+                    break
+                pos = max(c + 1, done)
+        keep = pending[0] if pending else size
         if keep:
             del buf[:keep]
         self._arrivals = [(end - keep, t) for end, t in self._arrivals if end > keep]
-        self._scan = max(pos - keep, 0)
+        self._pending = [p - keep for p in pending]
+        if self._deferred is not None:  # examine the waiting frame again next time
+            self._scan = self._deferred - keep
+            self._deferred = None
+        else:
+            self._scan = size - keep
         return out
 
     def _candidate(
@@ -1315,24 +1367,28 @@ class NLinkReader:
         c: int,
         size: int,
         out: list[Any],
+        pending: list[int],
+        done: int,
         host_time_ns: int,
         ranges: bool,
+        final: bool = False,
     ) -> int:
-        """Try the candidate at ``c``: the end of its frame if it is one, 0 if it is not, -1
-        while its bytes have not all arrived (``buf[:size]``).
+        """Try the candidate at ``c``; return the new end of the last emitted frame.
 
         A verified frame is appended to ``out`` as its record, or with ``ranges`` as its
         :class:`RangeBlock` (ranging frames with peers only).
         """
         if c + 1 >= size:
-            return -1
+            pending.append(c)
+            return done
         kind = self._by_key.get(buf[c] << 8 | buf[c + 1])
         if kind is None:
-            return 0
+            return done
         length = kind.fixed_length
         if length is None:
             if c + 4 > size:
-                return -1
+                pending.append(c)
+                return done
             length = buf[c + 2] | buf[c + 3] << 8
             if (
                 length <= kind.fixed_part
@@ -1340,18 +1396,22 @@ class NLinkReader:
                 or (kind.block_size and (length - kind.fixed_part - 1) % kind.block_size)
             ):
                 self._implausible_lengths += 1
-                return 0
+                return done
         if c + length > size:
-            return -1
+            pending.append(c)
+            return done
         frame_bytes = bytes(buf[c : c + length])
         last = frame_bytes[-1]
         if kind.tail is not None:
             if last != kind.tail:
                 self._checksum_failures += 1
-                return 0
+                return done
         elif (sum(frame_bytes) - last) & 0xFF != last:
             self._checksum_failures += 1
-            return 0
+            return done
+        if pending and not final and any(_may_hold(buf, p, c, c + length, size) for p in pending):
+            self._deferred = c  # it may be data of an earlier open candidate: settle that first
+            return done
         try:
             if not ranges:
                 frame = kind.decode(frame_bytes)
@@ -1367,7 +1427,8 @@ class NLinkReader:
                     out.append(block)
         except NLinkError:
             self._length_mismatches += 1
-            return 0
+            return done
+        pending.clear()  # any other open candidate would overlap this frame: it was false
         self.frames_total += 1
         self._frame_bytes += length
         self._by_kind[kind.name] += 1

@@ -176,7 +176,7 @@ class Session:
 
     def flush_stages(self) -> Iterator[list[PairEstimate]]:
         """:meth:`flush`, stage by stage (see :meth:`feed_stages`). LinkTrack frames a decoder
-        still holds (behind an open candidate) go in first."""
+        still holds (behind an open data-frame candidate) go in first."""
         for state in self.devices.values():
             decoder = state.decoder
             if isinstance(decoder, NLinkReader) and state.last_rx_ns is not None:
