@@ -468,7 +468,8 @@ class Service:
                     log.info("outputs reopened")
                 now = time.monotonic_ns()
                 self._note_epochs_run(now)
-                if not self._ready and self.health.epochs_run > 0:
+                # an epoch ran (the clock closes them, with data or not) on decoded data
+                if not self._ready and self.health.epochs_run and self.health.last_data_ns:
                     waited_s = (now - self.health.started_ns) / 1e9
                     missing = [name for name, r in self.readers.items() if not r.stats()["opens"]]
                     if not missing or waited_s >= self.ready_timeout_s:

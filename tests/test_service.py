@@ -291,6 +291,37 @@ def test_a_robot_booted_before_its_peers_is_ready_and_pinging(tmp_path, notify_s
             dev.close()
 
 
+@pytest.mark.timeout(120)
+def test_no_ready_while_nothing_decodes(tmp_path, notify_socket):
+    """Ports open but no byte decodes (a wrong baud rate): epochs close on the clock, empty,
+    and READY is withheld (the start fails where an operator sees it) until data decodes."""
+    notify_path, notify = notify_socket
+    devices = {f"uwb{n}": FakeSerialDevice(tmp_path / f"uwb{n}") for n in NODES}
+    cfg_path = tmp_path / "fleet.yaml"
+    cfg_path.write_text(fleet_yaml({n: str(devices[f"uwb{n}"].path) for n in NODES}))
+    a, b = circle_path(50 * 60)
+    chunks = linktrack_chunks(fleet_config(), a, b, np.random.default_rng(6))
+    noise = bytes(range(7, 256, 3)) * 2  # no frame in it
+    feeder = Feeder(devices, [(d, t, noise) for d, t, _ in chunks])
+    proc = start_service(cfg_path, notify_path, "--ready-timeout", "1")
+    messages: list[str] = []
+    try:
+        feeder.start()
+        time.sleep(5.0)
+        messages.extend(drain(notify))
+        assert "READY=1" not in messages and any(m.startswith("STATUS=") for m in messages)
+        feeder.stop.set()  # the noise stops ...
+        feeder.join(5)
+        good = Feeder(devices, chunks)  # ... and frames come
+        good.start()
+        assert wait_for(lambda: "READY=1" in (messages.extend(drain(notify)) or messages), 30)
+        good.stop.set()
+        proc.terminate()
+        assert proc.wait(timeout=10) == 0
+    finally:
+        stop_everything(feeder, proc, devices)
+
+
 def test_bad_config_names_file_line_and_key(tmp_path):
     cfg = tmp_path / "fleet.yaml"
     cfg.write_text(fleet_yaml().replace("body_height_m: 0.3", "body_hieght_m: 0.3", 1))
