@@ -40,6 +40,7 @@ class TruthTrack:
         inside = (t >= self.times_s[0]) & (t <= self.times_s[-1])
         if self.times_s.size > 2:
             step = np.diff(self.times_s)
+            step = step[step > 0] if (step > 0).any() else step  # duplicates: no spacing
             hi = np.clip(np.searchsorted(self.times_s, t, side="left"), 1, self.times_s.size - 1)
             gap = self.times_s[hi] - self.times_s[hi - 1]
             exact = (self.times_s[hi] == t) | (self.times_s[hi - 1] == t)  # on a sample

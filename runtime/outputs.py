@@ -130,13 +130,19 @@ class TumOutput:
     def _open(self, key: tuple[str, str, str], t_s: float) -> IO[str]:
         self.directory.mkdir(parents=True, exist_ok=True)  # moved away by a rotation
         path = self._paths.get(key)
-        if path is None:  # this run's first row of the key: a file no earlier run ends later
-            base = path = self.path_for(*key)
+        if path is None:  # this run's first row of the key: after the newest file, if later
+            base = self.path_for(*key)
+
+            def numbered(n: int) -> Path:
+                return base if n == 0 else base.with_name(f"{base.name[: -len('.tum')]}.{n}.tum")
+
             n = 0
-            while (last := _last_time(path)) is not None and last >= t_s:
+            while numbered(n + 1).exists():
                 n += 1
-                path = base.with_name(f"{base.name[: -len('.tum')]}.{n}.tum")
+            last = _last_time(numbered(n))
+            path = numbered(n + 1 if last is not None and last >= t_s else n)
             self._paths[key] = path
+        _drop_cut_row(path)
         return open(path, "a", encoding="utf-8")
 
     def write(self, estimates: Sequence[PairEstimate]) -> None:
@@ -165,6 +171,24 @@ class TumOutput:
         for f in self._files.values():
             f.close()
         self._files.clear()
+
+
+def _drop_cut_row(path: Path) -> None:
+    """Truncate a row a crash cut short (no newline at the end), which evo cannot read."""
+    try:
+        with open(path, "r+b") as f:
+            end = f.seek(0, 2)
+            if not end:
+                return
+            start = max(0, end - 4096)
+            f.seek(start)
+            tail = f.read()
+            if tail.endswith(b"\n"):
+                return
+            cut = tail.rfind(b"\n")
+            f.truncate(start + cut + 1 if cut >= 0 else (0 if start == 0 else end))
+    except FileNotFoundError:
+        return
 
 
 def _last_time(path: Path) -> float | None:

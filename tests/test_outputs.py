@@ -95,6 +95,22 @@ def test_tum_a_new_run_on_a_restarted_clock_gets_its_own_file(tmp_path):
     assert tum_times(tmp_path / "T_1_2.pf.2.tum") == [1.0]
 
 
+def test_tum_a_restart_goes_after_the_newest_file_and_drops_a_cut_row(tmp_path):
+    # boot 1 wrote up to 1000 s, boot 2 up to 250 s (.1.tum); a restart later in boot 2 must
+    # go on after .1.tum, not append 1500 s to boot 1's file; a row cut by a crash goes
+    for times in ([900.0, 1000.0], [50.0, 250.0]):
+        out = TumOutput(tmp_path)
+        out.write([est(t) for t in times])
+        out.close()
+    with open(tmp_path / "T_1_2.pf.1.tum", "a") as f:
+        f.write("260.000000 1.5")  # killed mid-row
+    out = TumOutput(tmp_path)
+    out.write([est(1500.0)])
+    out.close()
+    assert tum_times(tmp_path / "T_1_2.pf.tum") == [900.0, 1000.0]
+    assert tum_times(tmp_path / "T_1_2.pf.1.tum") == [50.0, 250.0, 1500.0]
+
+
 def test_udp_datagram_received_and_split():
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))

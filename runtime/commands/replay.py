@@ -48,11 +48,14 @@ def out_dir_error(path: str | Path) -> str | None:
     """Why ``path`` cannot be used as an output folder, or None. Nothing is created: a
     command refused later (a bad option) leaves no empty folder behind; the writer makes it."""
     p = Path(path)
-    if p.exists() and not p.is_dir():
-        return f"--out {p}: exists and is not a folder"
-    probe = p
-    while not probe.exists():  # the nearest existing folder: where the new one would go
-        probe = probe.parent
+    try:
+        if p.exists() and not p.is_dir():
+            return f"--out {p}: exists and is not a folder"
+        probe = p
+        while not probe.exists():  # the nearest existing folder: where the new one would go
+            probe = probe.parent
+    except OSError as exc:  # a path that cannot even be looked at (permissions)
+        return f"--out {p}: {exc.strerror or exc}"
     if not probe.is_dir():
         return f"--out {p}: cannot create the folder: {probe} is not a folder"
     try:
