@@ -296,6 +296,19 @@ def test_rotation_parts_read_as_one_recording(tmp_path: Path) -> None:
     assert r.metadata["format"] == FORMAT_NAME
 
 
+def write_until_failures(w: RecordingWriter, rng: random.Random, i: int, failures: int) -> int:
+    """Write 200-byte chunks to ``uwb0`` from stamp ``i`` until ``failures`` of them raised
+    OSError; the next stamp."""
+    failed = 0
+    while failed < failures:
+        try:
+            w.write_chunk("uwb0", i, rng.randbytes(200))
+        except OSError:
+            failed += 1
+        i += 1
+    return i
+
+
 def test_a_part_that_cannot_be_opened_is_retried_at_the_next_write(tmp_path: Path) -> None:
     """The folder removed under a rotating writer (an operator freeing space): the write that
     rotates, and each one after it while the folder is gone, raises OSError (the service
@@ -315,13 +328,7 @@ def test_a_part_that_cannot_be_opened_is_retried_at_the_next_write(tmp_path: Pat
         part.rename(tmp_path / part.name)
     w.files[-1].unlink()
     folder.rmdir()
-    failed = 0
-    while failed < 5:
-        try:
-            w.write_chunk("uwb0", i, rng.randbytes(200))
-        except OSError:
-            failed += 1
-        i += 1
+    i = write_until_failures(w, rng, i, 5)
     folder.mkdir()
     kept = []
     for k in range(10):
@@ -341,13 +348,7 @@ def test_a_part_whose_head_cannot_be_written_is_closed_and_listed_once(tmp_path:
     w = RecordingWriter(path, config_yaml=CONFIG_YAML, rotate_bytes=20_000, chunk_bytes=4_000)
     w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
     part_path(path, 1).symlink_to("/dev/full")
-    failed, i = 0, 0
-    while failed < 3:
-        try:
-            w.write_chunk("uwb0", i, rng.randbytes(200))
-        except OSError:
-            failed += 1
-        i += 1
+    i = write_until_failures(w, rng, 0, 3)
     assert w.files == [part_path(path, 0)]
     part_path(path, 1).unlink()
     kept = [("uwb0", i + k, rng.randbytes(200)) for k in range(10)]

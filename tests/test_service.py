@@ -80,6 +80,19 @@ def drain(sock) -> list[str]:
             return out
 
 
+def notified(notify, messages: list[str], text: str, timeout_s: float) -> bool:
+    """Whether ``text`` arrives on the notify socket within ``timeout_s`` (kept in
+    ``messages``, with everything else received)."""
+    return wait_for(lambda: text in (messages.extend(drain(notify)) or messages), timeout_s)
+
+
+def assert_notified(notify, messages: list[str], text: str, timeout_s: float, proc) -> None:
+    """:func:`notified`, failing with the service's stderr if it exited meanwhile."""
+    assert notified(notify, messages, text, timeout_s), (
+        proc.stderr.read() if proc.poll() is not None else messages
+    )
+
+
 def stop_everything(feeder: Feeder, proc: subprocess.Popen, devices: dict) -> None:
     """A test's clean-up: the feeder, a service still running, the fake devices."""
     feeder.stop.set()
@@ -141,11 +154,9 @@ def test_service_end_to_end(tmp_path, notify_socket):
     messages: list[str] = []
     try:
         feeder.start()
-        assert wait_for(lambda: "READY=1" in (messages.extend(drain(notify)) or messages), 60), (
-            proc.stderr.read() if proc.poll() is not None else messages
-        )
+        assert_notified(notify, messages, "READY=1", 60, proc)
         sent_at_ready = feeder.epochs_sent
-        assert wait_for(lambda: "WATCHDOG=1" in (messages.extend(drain(notify)) or messages), 5)
+        assert notified(notify, messages, "WATCHDOG=1", 5)
         assert any(m.startswith("STATUS=") for m in messages)
 
         # Stalled input: the pipeline gets no fresh data, so the watchdog pings stop ...
@@ -222,8 +233,8 @@ def test_a_node_absent_at_boot_delays_ready_only_until_the_timeout(tmp_path, not
     messages: list[str] = []
     try:
         feeder.start()
-        assert wait_for(lambda: "READY=1" in (messages.extend(drain(notify)) or messages), 60)
-        assert wait_for(lambda: "WATCHDOG=1" in (messages.extend(drain(notify)) or messages), 10)
+        assert notified(notify, messages, "READY=1", 60)
+        assert notified(notify, messages, "WATCHDOG=1", 10)
         proc.terminate()
         assert proc.wait(timeout=10) == 0
     finally:
@@ -273,10 +284,8 @@ def test_a_robot_booted_before_its_peers_is_ready_and_pinging(tmp_path, notify_s
     messages: list[str] = []
     try:
         feeder.start()
-        assert wait_for(lambda: "READY=1" in (messages.extend(drain(notify)) or messages), 60), (
-            proc.stderr.read() if proc.poll() is not None else messages
-        )
-        assert wait_for(lambda: "WATCHDOG=1" in (messages.extend(drain(notify)) or messages), 10)
+        assert_notified(notify, messages, "READY=1", 60, proc)
+        assert notified(notify, messages, "WATCHDOG=1", 10)
         assert not out.exists() or out.read_text() == ""  # nothing to estimate yet
         peers_on.set()
         assert wait_for(lambda: out.exists() and len(out.read_text().splitlines()) > 20, 30)
@@ -314,7 +323,7 @@ def test_no_ready_while_nothing_decodes(tmp_path, notify_socket):
         feeder.join(5)
         good = Feeder(devices, chunks)  # ... and frames come
         good.start()
-        assert wait_for(lambda: "READY=1" in (messages.extend(drain(notify)) or messages), 30)
+        assert notified(notify, messages, "READY=1", 30)
         good.stop.set()
         proc.terminate()
         assert proc.wait(timeout=10) == 0
