@@ -64,3 +64,16 @@ def test_pair_offsets_that_persist_are_selected():
 def test_needs_rows_to_fit_and_to_hold_out():
     with pytest.raises(ValueError, match="both to fit and to hold out"):
         select_constant_bias([0], [10], [0.1], [True])
+
+
+def test_a_finer_granularity_needs_a_clear_gain():
+    # tiny node biases (3 mm): the per-node model predicts the other session a little better,
+    # by less than MIN_GRANULARITY_GAIN, so the constant is kept; asked for any gain, node wins
+    rng = np.random.default_rng(3)
+    node = {n: rng.normal(0.0, 0.003) for n in [*NODES_A, *NODES_B]}
+    data = two_sessions(rng, node, lambda: pairs(rng, 0.0))
+    sel = select_constant_bias(*data)
+    scores = sel.held_out_rms_m
+    assert scores["node"] < scores["global"] < scores["node"] / (1 - 0.02)
+    assert sel.per == "global"
+    assert select_constant_bias(*data, min_gain=0.0).per == "node"

@@ -299,6 +299,13 @@ class BiasSelection:
     held_out_rms_m: dict[Granularity, float]
 
 
+# A finer bias granularity must predict a separate session at least this much better (held-out
+# RMS) to be chosen: two sessions' multipath differ by about that much, and a per-node model
+# fitted on that difference turns the estimates (paper_tc1_0.3, which has no per-node bias:
+# per node 0.4 % better held out, 0.8° worse in rotation in Table I; stop 22).
+MIN_GRANULARITY_GAIN = 0.02
+
+
 def select_constant_bias(
     local_ids: ArrayLike,
     peer_ids: ArrayLike,
@@ -307,11 +314,14 @@ def select_constant_bias(
     *,
     candidates: Sequence[Granularity] = BIAS_GRANULARITIES,
     max_abs_error_m: float | None = 0.5,
+    min_gain: float | None = None,
 ) -> BiasSelection:
     """Choose the bias granularity that predicts held-out data best, then fit it on all.
 
     Each candidate of :func:`fit_constant_bias` is fitted on the rows not ``held_out`` and
-    scored by the RMS of the held-out rows' inlier errors after its correction. Hold out a
+    scored by the RMS of the held-out rows' inlier errors after its correction; ``candidates``
+    run from coarse to fine, and a finer one replaces the choice only when it lowers that RMS
+    by at least ``min_gain`` (a fraction; default :data:`MIN_GRANULARITY_GAIN`). Hold out a
     separate session (another day, another path): range errors correlated along the path
     (multipath) make a per-pair mean of one session a poor predictor of another, and only
     what stays constant between sessions (a node's or the whole system's offset) carries
@@ -334,7 +344,11 @@ def select_constant_bias(
         )
         resid = (e[test] - model.constant_bias(loc[test], peer[test]))[test_ok]
         scores[per] = float(np.sqrt(np.mean(resid * resid))) if resid.size else math.inf
-    best = min(scores, key=scores.__getitem__)
+    gain = MIN_GRANULARITY_GAIN if min_gain is None else min_gain
+    best = candidates[0]
+    for per in candidates[1:]:
+        if scores[per] < scores[best] * (1.0 - gain):
+            best = per
     model = fit_constant_bias(loc, peer, e, per=best, max_abs_error_m=max_abs_error_m)
     return BiasSelection(best, model, scores)
 
