@@ -125,19 +125,32 @@ def _open_journal_hub(recording: RecordingReader, config_path: str | None, seed:
         return journal_hub(recording, config, seed)
 
 
-def _replay_journal(args: argparse.Namespace, recording: RecordingReader, hub: Hub) -> int:
-    """Replay a hub journal: the hub's calls again, its estimates to the CSV."""
-    clash = next((p for p in recording.files if _same_file(p, Path(args.out))), None)
+def _open_out(args: argparse.Namespace, recording: RecordingReader) -> CsvOutput | None:
+    """A new estimates CSV at ``--out``, or None (said on stderr) when it is one of the
+    inputs (truncating it would destroy it) or cannot be opened."""
+    inputs = [*recording.files, *([Path(args.config)] if args.config else [])]
+    clash = next((p for p in inputs if _same_file(p, Path(args.out))), None)
     if clash is not None:
         print(f"relpose replay: --out {args.out}: is an input ({clash})", file=sys.stderr)
-        return 2
-    stages = hub.session.pipeline.options.stages
-    keep = set(stages) if args.all_stages else {final_stage(stages)}
+        return None
     try:
-        out = CsvOutput(args.out, truncate=True)
+        return CsvOutput(args.out, truncate=True)  # a new file each replay
     except OSError as exc:
         print(f"relpose replay: --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return None
+
+
+def _kept_stages(args: argparse.Namespace, stages: tuple[str, ...]) -> set[str]:
+    """The stages written: all with ``--all-stages``, else the last configured."""
+    return set(stages) if args.all_stages else {final_stage(stages)}
+
+
+def _replay_journal(args: argparse.Namespace, recording: RecordingReader, hub: Hub) -> int:
+    """Replay a hub journal: the hub's calls again, its estimates to the CSV."""
+    out = _open_out(args, recording)
+    if out is None:
         return 2
+    keep = _kept_stages(args, hub.session.pipeline.options.stages)
     n = 0
     try:
         for estimates in replay_journal(recording, hub):
@@ -332,18 +345,10 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _replay(args: argparse.Namespace, recording: RecordingReader, session: Session) -> int:
-    inputs = [*recording.files, *([Path(args.config)] if args.config else [])]
-    clash = next((p for p in inputs if _same_file(p, Path(args.out))), None)
-    if clash is not None:  # truncating it would destroy the input
-        print(f"relpose replay: --out {args.out}: is an input ({clash})", file=sys.stderr)
+    out = _open_out(args, recording)
+    if out is None:
         return 2
-    stages = session.pipeline.options.stages
-    keep = set(stages) if args.all_stages else {final_stage(stages)}
-    try:
-        out = CsvOutput(args.out, truncate=True)  # a new file each replay
-    except OSError as exc:
-        print(f"relpose replay: --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
-        return 2
+    keep = _kept_stages(args, session.pipeline.options.stages)
     start, end = recording.time_range_ns()
     progress = Progress(start, end, not args.no_progress)
     n = 0
