@@ -9,6 +9,7 @@ mean ± std (the paper's tables) and RMSE.
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import math
 from collections import Counter, defaultdict
@@ -32,6 +33,14 @@ class TruthTrack:
     times_s: np.ndarray
     poses: np.ndarray
 
+    @functools.cached_property
+    def max_gap_s(self) -> float:
+        """The longest gap interpolated across: ``MAX_GAP_SPACINGS`` median spacings
+        (duplicate samples left out of the median)."""
+        step = np.diff(self.times_s)
+        step = step[step > 0] if (step > 0).any() else step
+        return MAX_GAP_SPACINGS * float(np.median(step)) if step.size else math.inf
+
     def pose_at(self, t_s: np.ndarray) -> np.ndarray:
         """Interpolated poses at ``t_s``; NaN outside the track's time span and inside a gap
         of more than ``MAX_GAP_SPACINGS`` median sample spacings (made-up truth otherwise)."""
@@ -39,12 +48,10 @@ class TruthTrack:
         out = np.full((t.size, 3), np.nan)
         inside = (t >= self.times_s[0]) & (t <= self.times_s[-1])
         if self.times_s.size > 2:
-            step = np.diff(self.times_s)
-            step = step[step > 0] if (step > 0).any() else step  # duplicates: no spacing
             hi = np.clip(np.searchsorted(self.times_s, t, side="left"), 1, self.times_s.size - 1)
             gap = self.times_s[hi] - self.times_s[hi - 1]
             exact = (self.times_s[hi] == t) | (self.times_s[hi - 1] == t)  # on a sample
-            inside &= exact | (gap <= MAX_GAP_SPACINGS * float(np.median(step)))
+            inside &= exact | (gap <= self.max_gap_s)
         if not inside.any():
             return out
         ti = t[inside]

@@ -139,6 +139,7 @@ class TumOutput:
             n = 0
             while numbered(n + 1).exists():
                 n += 1
+            _drop_cut_row(numbered(n))  # its last whole row, not a cut one, decides
             last = _last_time(numbered(n))
             path = numbered(n + 1 if last is not None and last >= t_s else n)
             self._paths[key] = path

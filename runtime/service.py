@@ -659,7 +659,8 @@ class Service:
         p50, p99 = self.health.latency_percentiles()
         state = "ok" if self.healthy(now) else "degraded"
         failed = sum(self.health.output_errors.values())
-        udp_dropped = sum(getattr(out, "dropped", 0) for out in self.outputs)
+        udp_dropped = sum(out.dropped for out in self.outputs if isinstance(out, UdpOutput))
+        tum_skipped = sum(out.skipped for out in self.outputs if isinstance(out, TumOutput))
         queued = self._queue.qsize()
         last = self.health.last_data_ns
         behind_s = (now - last) / 1e9 if queued and last is not None else 0.0
@@ -669,6 +670,7 @@ class Service:
             + (f"; behind {behind_s:.1f} s ({queued} queued)" if behind_s > 0.1 else "")
             + (f"; output errors {failed}" if failed else "")
             + (f"; udp datagrams dropped {udp_dropped}" if udp_dropped else "")
+            + (f"; tum rows skipped {tum_skipped}" if tum_skipped else "")
         )
 
     def _report(self) -> None:

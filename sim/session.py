@@ -228,7 +228,8 @@ def _odometry_device(robot: str, scenario: Scenario, url: str) -> DeviceConfig:
 
 def _delivery_streams(seed: int, device: int) -> tuple[np.random.Generator, np.random.Generator]:
     """A device's own streams for its arrival jitter and its read splits."""
-    return tuple(np.random.default_rng([seed, _STREAM_CLOCKS, device, k]) for k in (0, 1))  # type: ignore[return-value]
+    jitter, split = (np.random.default_rng([seed, _STREAM_CLOCKS, device, k]) for k in (0, 1))
+    return jitter, split
 
 
 def simulate(

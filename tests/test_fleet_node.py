@@ -346,3 +346,28 @@ def test_a_member_that_fails_still_finishes_its_recording(tmp_path):
     reader = RecordingReader(rec)
     assert reader.truncated_at == {}  # finished, not cut
     assert len(list(reader.chunks(["odo"]))) == 2
+
+
+def test_recording_path_is_said_ignored_only_by_a_member_without_devices(tmp_path, caplog):
+    # a hub (no devices of its own) says the recording section does nothing for it, and with
+    # --journal still says so; a robot member records and says nothing of the kind
+    import logging
+
+    config = fleet_config(extra=f"recording:\n  path: '{tmp_path / 'rec.mcap'}'\n")
+    ports = free_ports(3)
+    cases = [("hub", None), ("hub", tmp_path / "journal.mcap"), ("robot", None)]
+    said = []
+    for (role, journal), port in zip(cases, ports, strict=True):
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="relpose.fleet"):
+            node = FleetNode(
+                config,
+                NodeOptions(fleet="t", robot="a", role=role, key=KEY, journal_path=journal,
+                            listen=(f"tcp/127.0.0.1:{port}",)),
+            )  # fmt: skip
+        said.append(("recording.path ignored" in caplog.text, "hub journal to" in caplog.text))
+        node.link.close()
+        for closable in (node.recording, node.journal):
+            if closable is not None:
+                closable.close()
+    assert said == [(True, False), (True, True), (False, False)]

@@ -98,3 +98,12 @@ def test_the_health_age_grows_with_long_epochs():
     assert Service(fleet_config(), outputs=[]).max_data_age_ns == 2_000_000_000
     slow = Service(fleet_config(extra="estimator: {epoch_period_s: 3.0}\n"), outputs=[])
     assert slow.max_data_age_ns == 2 * (3 + 6) * 10**9  # latency bound 2 periods by default
+
+
+def test_status_says_what_the_outputs_left_out(tmp_path):
+    tum = TumOutput(tmp_path / "tum")
+    tum.write([PairEstimate(int(t * 1e9), "a", "b", "window", 1.0, 0.0, 0.0, (0.0,) * 9)
+               for t in (2.0, 1.0)])  # fmt: skip
+    service = Service(fleet_config(), outputs=[tum])
+    assert "tum rows skipped 1" in service.summary()
+    tum.close()

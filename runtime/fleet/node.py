@@ -175,6 +175,11 @@ class FleetNode:
         )
         if self.recording is not None:
             log.info("recording to %s", self.recording.path)
+        elif config.recording.get("path"):
+            log.warning(
+                "%s: recording.path ignored: member %s (role %s) reads no devices of its own",
+                config.source, options.robot, options.role,
+            )  # fmt: skip
         if options.journal_path is not None and self.hub is not None:
             self.journal = self.hub.journal = HubJournal(
                 options.journal_path, config, seed=options.seed, latency_s=options.latency_s,
@@ -182,11 +187,6 @@ class FleetNode:
                 calibrations=recorded_calibrations(config), rotate_bytes=DEFAULT_ROTATE_BYTES,
             )  # fmt: skip
             log.info("hub journal to %s", self.journal.path)
-        elif config.recording.get("path"):
-            log.warning(
-                "%s: recording.path ignored: member %s (role %s) reads no devices of its own",
-                config.source, options.robot, options.role,
-            )  # fmt: skip
 
     # -- threads (ports, zenoh) --------------------------------------------------------------
     def _on_chunk(self, device: str) -> Callable[[bytes, int], None]:
