@@ -55,6 +55,8 @@ ESTIMATOR_DEFAULTS: dict[str, Any] = {"epoch_period_s": 0.02}
 # they are read: far above any fleet config or scenario, far below what "billion laughs"
 # aliases (``&a [x, x, ...]``, ``&b [*a, *a, ...]``, ...) expand to.
 MAX_YAML_ITEMS = 200_000
+MAX_NODE_ID = 255  # LinkTrack ranging frames carry node ids in one byte
+_NODE_ID_WHY = " (LinkTrack node ids are one byte)"
 _TOP_KEYS = ("local_robot", "robots", "devices", "estimator", "outputs", "recording")
 _ROBOT_KEYS = ("id", "body_height_m", "calibration", "nodes")
 _NODE_KEYS = ("id", "offset_m")
@@ -495,13 +497,23 @@ class YamlTree:
             raise self.error(node, key, f"expected a string or an integer, got {value!r}")
         return str(value)
 
-    def integer(self, node: yaml.Node | None, key: str, *, minimum: int | None = None) -> int:
-        """An integer (booleans rejected), optionally bounded below."""
+    def integer(
+        self,
+        node: yaml.Node | None,
+        key: str,
+        *,
+        minimum: int | None = None,
+        maximum: int | None = None,
+        why: str = "",
+    ) -> int:
+        """An integer (booleans rejected), optionally bounded (``why`` says why the maximum)."""
         value = self.scalar(node, key)
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.error(node, key, f"expected an integer, got {value!r}")
         if minimum is not None and value < minimum:
             raise self.error(node, key, f"must be >= {minimum}, got {value}")
+        if maximum is not None and value > maximum:
+            raise self.error(node, key, f"must be <= {maximum}{why}, got {value}")
         return value
 
     def number(
@@ -605,7 +617,9 @@ def parse_robots(
         for k, nnode in enumerate(node_items):
             nkey = f"{rkey}.nodes[{k}]"
             nm = tree.mapping(nnode, nkey, _NODE_KEYS, required=("id",))
-            nid = tree.integer(nm["id"][1], f"{nkey}.id", minimum=0)
+            nid = tree.integer(
+                nm["id"][1], f"{nkey}.id", minimum=0, maximum=MAX_NODE_ID, why=_NODE_ID_WHY
+            )
             if nid in node_owner:
                 raise tree.error(
                     nm["id"][1],
@@ -668,7 +682,9 @@ def _parse_devices(
         if "node_id" in m:
             if driver != "linktrack":
                 raise tree.error(m["node_id"][0], f"{key}.node_id", "only linktrack devices")
-            node_id = tree.integer(m["node_id"][1], f"{key}.node_id", minimum=0)
+            node_id = tree.integer(
+                m["node_id"][1], f"{key}.node_id", minimum=0, maximum=MAX_NODE_ID, why=_NODE_ID_WHY
+            )
             owned = {n.id for n in robots[robot].nodes}
             if owned and node_id not in owned:
                 raise tree.error(

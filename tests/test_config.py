@@ -97,6 +97,18 @@ def _replace(old: str, new: str) -> str:
             "duplicate node id 0",
         ),
         (
+            _replace("      - {id: 7}", "      - {id: 9223372036854775808}"),
+            12,
+            "robots[1].nodes[0].id",
+            "must be <= 255 (LinkTrack node ids are one byte)",
+        ),
+        (
+            _replace("node_id: 0", "node_id: 256"),
+            19,
+            "devices[0].node_id",
+            "must be <= 255",
+        ),
+        (
             _replace("      - {id: 7}", "      - {id: 1}"),
             12,
             "robots[1].nodes[0].id",

@@ -76,6 +76,13 @@ def test_health_round_trip():
     assert decode_health(encode_health(h)) == h
 
 
+def test_health_counters_past_u32_round_trip():
+    # 2**32 ranges is about 90 days of a robot at 550 ranges a second (a u32 stopped the member)
+    big = 2**32 + 5
+    h = RobotHealth("robot2", 8e6, (DeviceHealth("uwb4", True, big, 0.25),), big, 3)
+    assert decode_health(encode_health(h)) == h
+
+
 def test_codec_errors_name_the_byte():
     data = encode_ranges("d", [RangeSample(1, 2, 3.0, 0, 0, 1, 1, 1)])
     with pytest.raises(CodecError, match="byte 0: codec version 9"):

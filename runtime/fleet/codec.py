@@ -18,7 +18,7 @@ from enum import IntEnum
 from drivers.records import OdometrySample, RangeSample
 from runtime.estimator.estimates import STAGES, PairEstimate
 
-CODEC_VERSION = 2  # 2: ranges as float64 (1: float32)
+CODEC_VERSION = 3  # 3: u64 health counters (2: u32); 2: ranges as float64 (1: float32)
 _U32_NONE = 0xFFFFFFFF  # "no device time" (LinkTrack times are u32 milliseconds)
 
 
@@ -66,8 +66,8 @@ _U8 = struct.Struct("<B")
 _RANGE = struct.Struct("<HHdffIIq")  # ids, range, fp/rx rssi, local/system ms, host ns
 _ODOM = struct.Struct("<d3d3dBq")  # t, pose, increment, flags, host ns
 _COV = struct.Struct("<9d")
-_HEALTH = struct.Struct("<dIIH")
-_DEVICE = struct.Struct("<BIf")
+_HEALTH = struct.Struct("<dQQH")  # counters u64: a u32 wraps after 90 days of ranges
+_DEVICE = struct.Struct("<BQf")
 _ESTIMATE = struct.Struct("<qB3d9dB")  # t, stage, pose, covariance, degraded
 _ODOM_DISCONTINUITY, _ODOM_COVARIANCE = 1, 2
 

@@ -25,6 +25,7 @@ import logging
 import os
 import queue
 import signal
+import struct
 import threading
 import time
 from collections import Counter, defaultdict
@@ -69,6 +70,8 @@ log = logging.getLogger("relpose.fleet")
 
 ROLES = ("robot", "hub", "both")
 # what a failed write raises: a recording, a RecordingError (a ValueError) as well
+# what the codec's packing raises for a value its wire field cannot hold
+_UNENCODABLE = (ValueError, OverflowError, struct.error)
 _WRITE_ERRORS: dict[str, tuple[type[Exception], ...]] = {
     "output": (OSError,),
     "recording": (OSError, ValueError),
@@ -349,7 +352,7 @@ class FleetNode:
                 self.device_last_ns[device] = mono_ns
                 try:
                     payload = encode(device, group)
-                except (ValueError, OverflowError) as exc:
+                except _UNENCODABLE as exc:
                     self.counters["unencodable"] += 1
                     log.debug("%s: cannot encode %s: %s", device, kind, exc)
                     continue
@@ -487,10 +490,15 @@ class FleetNode:
 
     def _report(self) -> None:
         if self.options.role != "hub":
-            self.link.put(
-                measurement_key(self.options.fleet, self.options.robot, "health"),
-                encode_health(self.robot_health()),
-            )
+            try:
+                payload = encode_health(self.robot_health())
+            except _UNENCODABLE as exc:  # counted; the status below still goes out
+                self.counters["unencodable"] += 1
+                log.debug("cannot encode the health report: %s", exc)
+            else:
+                self.link.put(
+                    measurement_key(self.options.fleet, self.options.robot, "health"), payload
+                )
         status = self.status()
         flagged = status["clock_flagged"]
         if flagged:
