@@ -229,6 +229,27 @@ def test_intra_refuses_node_positions_outside_the_robot(
     assert not (tmp_path / "cal" / "a.yaml").exists()
 
 
+def test_intra_needs_the_left_node_to_tell_the_layout_from_its_mirror(
+    recordings: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rc, _, err = _run(
+        capsys,
+        "calibrate",
+        "solve",
+        str(recordings["abc"]),
+        "--method",
+        "intra",
+        "--robots",
+        "a",
+        "--no-bias",
+        "--out",
+        str(tmp_path / "cal"),
+    )
+    assert rc == 2
+    assert "robot 'a': --method intra needs --left-node" in err
+    assert not (tmp_path / "cal").exists()
+
+
 # 4: malformed segment markers and truth messages are located errors
 
 

@@ -386,6 +386,11 @@ def _solve_intra(args: argparse.Namespace) -> int:
             mask = np.isin(obs.local_node, ids) & np.isin(obs.peer_node, ids)
             x_axis = _node_ids(x_positions, ids, "--x-axis-nodes", rid)
             left_ids = _node_ids(left, ids, "--left-node", rid)
+            if not left_ids and len(ids) >= 3:
+                raise ValueError(
+                    f"robot {rid!r}: --method intra needs --left-node (a node with y > 0): "
+                    "ranges among one robot's nodes cannot tell its layout from the mirror image"
+                )
             z = {n.id: (n.offset_m[2] if n.offset_m else 0.0) for n in nodes}
             result = solve_intra_robot(
                 ids,
@@ -831,7 +836,9 @@ def add_solve_arguments(sol: argparse.ArgumentParser) -> None:
     )
     sol.add_argument("--origin-centroid", action="store_true", help="origin = node centroid")
     sol.add_argument("--x-axis-nodes", help="1-based node positions whose mean lies on +x")
-    sol.add_argument("--left-node", help="intra: 1-based position of a node with y > 0")
+    sol.add_argument(
+        "--left-node", help="intra: 1-based position of a node with y > 0 (3+ nodes: required)"
+    )
     sol.add_argument("--rotating-robot", help="rotation: the robot turning in place")
     sol.add_argument("--static-node", type=int, help="rotation: id of the static peer node")
     sol.add_argument("--bearing-deg", type=float, help="rotation: static node bearing at θ=0")
