@@ -262,6 +262,8 @@ def test_solve_intra_robot_layout(rotation_recording: Path, tmp_path: Path) -> N
         "intra",
         "--robots",
         "a",
+        "--left-node",
+        "2",
         "--out",
         str(tmp_path / "b"),
     )
