@@ -464,3 +464,38 @@ def test_config_offsets_replaced_by_a_calibration_are_warned_about(caplog) -> No
         "robot 'r1': the calibration's node offsets replace the config's offset_m of nodes [7]"
     ]
     assert applied.nodes[1].offset_m == pytest.approx((0.7, -0.2, 0.05))
+
+
+# review (stop 23): a robot whose offsets come from its calibration keeps its node heights
+
+
+def test_calibrate_takes_node_offsets_from_the_recorded_or_named_calibration(
+    tmp_path: Path,
+) -> None:
+    from runtime.commands.calibrate import _config
+
+    cal = _cal(ids=(0, 1, 2), robot="a")  # offsets (0.1·n, −0.2, 0.05)
+    fleet = _fleet_yaml(("a", "b")).replace(
+        "{id: 'a', body_height_m: 0.3, nodes: [",
+        "{id: 'a', body_height_m: 0.3, calibration: /nonexistent/a.yaml, nodes: [",
+    )
+    fleet = fleet.replace(
+        f"{{id: 0, offset_m: [{LAYOUT[0, 0]}, {LAYOUT[0, 1]}, 0]}}", "{id: 0}"
+    ).replace(f"{{id: 1, offset_m: [{LAYOUT[1, 0]}, {LAYOUT[1, 1]}, 0]}}", "{id: 1}")
+    save_calibration(cal, tmp_path / "a.yaml")
+    rec = tmp_path / "r.mcap"
+    with RecordingWriter(
+        rec, config_yaml=fleet, calibrations={"a": (tmp_path / "a.yaml").read_text()}
+    ) as w:
+        w.add_device("uwb-a", driver="linktrack", robot="a", port="/dev/null")
+    # the embedded config: the calibration the recording carries (the named file is gone)
+    nodes = _config(RecordingReader(rec), None).robots["a"].nodes
+    assert [n.offset_m for n in nodes] == [pytest.approx((0.1 * k, -0.2, 0.05)) for k in range(3)]
+    # --config: the file it names
+    (tmp_path / "fleet.yaml").write_text(fleet.replace("/nonexistent/a.yaml", "a.yaml"))
+    nodes = _config(RecordingReader(rec), str(tmp_path / "fleet.yaml")).robots["a"].nodes
+    assert nodes[2].offset_m == pytest.approx((0.2, -0.2, 0.05))
+    # a named file that cannot be read is a located error, not z = 0
+    (tmp_path / "fleet.yaml").write_text(fleet)
+    with pytest.raises(CalibrationError, match=r"/nonexistent/a\.yaml"):
+        _config(RecordingReader(rec), str(tmp_path / "fleet.yaml"))

@@ -38,6 +38,7 @@ from calibration.files import (
     check_pair_corrections,
     file_sha256,
     load_calibration,
+    parse_calibration,
     resolve_calibrations,
     stamp,
     write_text_atomic,
@@ -67,11 +68,34 @@ MURP_CALIBRATION_TRIALS = tuple(range(1, 13))
 
 
 def _config(reader: RecordingReader, path: str | None) -> FleetConfig:
+    """The fleet config (``--config`` or the recording's) with every node's offset known:
+    a robot whose offsets come from its calibration gets them from the file the recording
+    carries (embedded config) or the one the config names, so that node heights enter the
+    range geometry and a recalibration starts from the current calibration."""
     if path is not None:
-        return load_fleet_config(path)
-    if reader.config_yaml:
-        return parse_fleet_config(reader.config_yaml, f"{reader.files[0]}:config")
-    raise ValueError(f"{reader.files[0]}: no embedded fleet config; pass --config")
+        config, recorded = load_fleet_config(path), {}
+    elif reader.config_yaml:
+        config = parse_fleet_config(reader.config_yaml, f"{reader.files[0]}:config")
+        recorded = next(iter(reader.calibrations.values()), {})
+    else:
+        raise ValueError(f"{reader.files[0]}: no embedded fleet config; pass --config")
+    robots = dict(config.robots)
+    for rid, robot in config.robots.items():
+        if robot.calibration is None or all(n.offset_m is not None for n in robot.nodes):
+            continue
+        if rid in recorded:
+            source = f"{reader.files[0]}:calibration/{rid}.yaml"
+            cal = parse_calibration(recorded[rid], source)
+        else:
+            source = str(robot.calibration)
+            cal = load_calibration(robot.calibration)
+        if cal.robot_id != rid:
+            raise CalibrationError(f"{source}: robot_id is {cal.robot_id!r}, expected {rid!r}")
+        try:
+            robots[rid] = apply_calibration(robot, cal)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{source}: {exc}") from None
+    return dataclasses.replace(config, robots=robots)
 
 
 def _read(
