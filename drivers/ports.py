@@ -264,7 +264,11 @@ class PortReader:
                 self._port = port
             self._set(opens=self._stats["opens"] + 1, connected=True)
             self._notify_state(True)
-            error = self._read_loop(port)
+            try:
+                error = self._read_loop(port)
+            except Exception as exc:  # a bug here must lose the port, not the thread
+                log.exception("%s: reading %s failed", self.name, self.url)
+                error = f"{type(exc).__name__}: {exc}"
             with self._port_lock:
                 self._port = None
             try:
@@ -297,7 +301,9 @@ class PortReader:
 
     def _read_loop(self, port: Any) -> str | None:
         """Read until stop (returns None) or loss of the port (returns the reason)."""
-        has_in_waiting = hasattr(port, "in_waiting")
+        # on the type: on a pyserial port, hasattr reads the property, whose ioctl raises
+        # OSError when the device has just gone (that would end the thread, not the port)
+        has_in_waiting = hasattr(type(port), "in_waiting")
         probe = self._frames_probe
         frames_seen = self._probe_frames(probe)
         if frames_seen is None:

@@ -306,6 +306,34 @@ def test_registered_source_and_reconnect(monkeypatch: pytest.MonkeyPatch) -> Non
     assert reader.stats()["outages"] == 1
 
 
+class _GoneOnFirstOpen(_QueueSource):
+    """A serial-like port whose ``in_waiting`` ioctl fails with EIO on the first opening (the
+    device went away right after open), as pyserial's does."""
+
+    fail = [True]
+
+    @property
+    def in_waiting(self) -> int:
+        if self.fail[0]:
+            self.fail[0] = False
+            raise OSError(5, "Input/output error")
+        return self.q.qsize() and 1
+
+
+def test_a_port_gone_at_its_first_in_waiting_is_an_outage_not_a_dead_thread(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(ports, "_SOURCES", dict(ports._SOURCES))
+    q: queue.Queue[bytes | Exception] = queue.Queue()
+    register_source("testgone:", lambda url, baudrate: _GoneOnFirstOpen(q))
+    sink = Collector()
+    with PortReader("testgone:a", sink, backoff_s=(0.01, 0.02)) as reader:
+        wait_for(lambda: reader.stats()["opens"] == 2)
+        q.put(b"data")
+        wait_for(lambda: sink.size() == 4)
+        assert reader.stats()["outages"] == 1 and reader.stats()["connected"]
+
+
 def test_spy_url_wraps_a_pty(tmp_path: Path) -> None:
     dump = tmp_path / "spy.txt"
     with FakeSerialDevice() as dev:
