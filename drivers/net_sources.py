@@ -22,6 +22,7 @@ with :func:`drivers.ports.register_source`, so :func:`drivers.ports.open_port` a
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import select
 import socket
@@ -90,13 +91,17 @@ class UdpSource:
         self._rest = b""  # the part of the last datagram not read yet
         self._listen = scheme == "udpin"
         try:
-            if self._listen:
-                self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-                self._sock.bind((host, port))
+            if self._listen:  # no SO_REUSEADDR: with it a second listener would silently
+                self._sock.bind((host, port))  # take every datagram from the first
             else:
                 self._peer = (host, port)
-        except OSError:
+        except OSError as exc:
             self._sock.close()
+            if exc.errno == errno.EADDRINUSE:
+                raise ports.PortBusyError(
+                    f"{url}: UDP port {port} is already bound by another listener; "
+                    "is a second copy of relpose running?"
+                ) from exc
             raise
         self._sock.setblocking(False)
         if heartbeat_period_s is None:

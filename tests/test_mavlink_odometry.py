@@ -29,7 +29,7 @@ from drivers.mavlink_odometry import (
     quaternion_yaw,
 )
 from drivers.net_sources import UdpSource
-from drivers.ports import PortReader, open_port
+from drivers.ports import PortBusyError, PortReader, open_port
 from drivers.recording import RecordingReader, decode_recording
 from drivers.serial_odometry import arc_increment
 from drivers.tlog import export_tlog, import_tlog, iter_tlog
@@ -434,6 +434,19 @@ def _wait(pred, timeout_s: float = 5.0) -> bool:
             return True
         time.sleep(0.01)
     return pred()
+
+
+def test_a_second_udpin_listener_on_one_port_is_refused_not_silently_preferred():
+    port = _free_udp_port()
+    first = open_port(f"udpin:127.0.0.1:{port}")
+    try:
+        with pytest.raises(PortBusyError, match=f"UDP port {port} is already bound"):
+            open_port(f"udpin:127.0.0.1:{port}")
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            tx.sendto(b"hello", ("127.0.0.1", port))
+        assert _wait(lambda: first.read() == b"hello")  # the first listener keeps its data
+    finally:
+        first.close()
 
 
 def test_udpin_end_to_end_with_pymavlink_sender():
