@@ -36,7 +36,7 @@ was silent that long: ``time_jumps``): the held records go in first, nothing is 
 time goes on from there. Records of the same read share its stamp, so they do not confirm
 each other. A stretch longer than ``max_jump_ns`` without any record is skipped instead of
 being emitted as empty epochs one by one (``epochs_skipped``): a replay across a gap of
-hours stays cheap.
+hours stays cheap. It is a silence of every odometry source as well: no increment spans it.
 
 Ranges are held as blocks (one per frame: one measuring node, one time, arrays of peers and
 ranges) and grouped by robot pair with array operations once per epoch.
@@ -350,6 +350,7 @@ class EpochBatcher:
                 self._next_end_ns += skip * self.period_ns  # the next epoch holds that record
                 self.counters["epochs_skipped"] += skip
                 self._early_end_ns = None  # nothing before the gap is on time any more
+                self._break_tracks_at(first)
                 continue
             self._early_end_ns = None if timed_out else self._next_end_ns
             epochs.append(self._emit(self._next_end_ns))
@@ -357,6 +358,23 @@ class EpochBatcher:
             end = self._next_end_ns
             self._open_nodes = {block[1] for block in self._ranges if block[0] <= end}
         return epochs
+
+    def _break_tracks_at(self, first_ns: int) -> None:
+        """A skipped stretch (no record for over ``max_jump_ns``) is a silence of every
+        odometry source: as after a silence seen epoch by epoch (:meth:`_increment`), the
+        chain restarts at the first sample after it (a break), or at the next sample to come,
+        instead of one increment bridging the gap."""
+        for track in self._odometry.values():
+            times = track.times_ns
+            i = bisect.bisect_left(times, first_ns)
+            if not times or (i < len(times) and (i == 0 or track.breaks[i])):
+                continue  # nothing before the gap, or already a break
+            if not track.stale:
+                self.counters["odometry_stale"] += 1
+            if i < len(times):
+                track.breaks[i] = True
+            else:
+                track.stale = True
 
     def _complete(self) -> bool:
         """Every active node has reported in the open epoch (see the module docstring)."""

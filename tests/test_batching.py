@@ -410,6 +410,28 @@ def test_the_odometry_break_after_a_long_silence_is_kept():
     assert all(abs(inc.delta[0]) < 0.1 for inc in increments)  # none spans the 5 m jump
 
 
+def test_no_increment_bridges_a_silence_of_every_device_that_is_skipped():
+    # every device silent for 20 s (a USB hub reset) and the odometry's next sample not
+    # flagged: the skipped stretch is a silence like any other, so the chain restarts at the
+    # first sample after it instead of one increment carrying the gap's 4.5 m
+    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=30 * MS)
+    out = []
+    for k in range(50):
+        out += b.add_odometry("a", odo(k * 20 * MS, (0.01 * k, 0.0, 0.0)))
+        _frames(b, k * 20, 1, out)
+    t2 = 49 * 20 + 20_000
+    for k in range(10):
+        out += b.add_odometry("a", odo((t2 + 20 * k) * MS, (5.0 + 0.01 * k, 0.0, 0.0)))
+        _frames(b, t2 + 20 * k, 1, out)
+    out += b.flush()
+    assert b.counters["epochs_skipped"] > 900 and b.counters["odometry_stale"] == 1
+    after = [e.odometry["a"] for e in out if e.t_ns > t2 * MS - 20 * MS]
+    after = [inc for inc in after if inc is not None]
+    assert any(inc.discontinuity for inc in after)
+    assert all(abs(inc.delta[0]) < 0.1 for inc in after)  # none spans the 4.5 m of the gap
+    assert sum(inc.delta[0] for inc in after) == pytest.approx(0.09)
+
+
 def test_odometry_through_a_silence_of_the_nodes_keeps_its_epochs():
     b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=30 * MS)
     out = []
