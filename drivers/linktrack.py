@@ -1247,6 +1247,7 @@ class NLinkReader:
         # id of a frame the last feed() returned -> the read time it came with, if earlier
         self._held_ns: dict[int, int] = {}
         self._scan = 0  # every offset below this has been examined
+        self._new_stream = False  # a reconnect: settle and drop the old stream's bytes first
         self.bytes_total = 0
         self.frames_total = 0
         self._frame_bytes = 0
@@ -1287,9 +1288,22 @@ class NLinkReader:
         """:meth:`finish` as :meth:`feed_ranges` returns frames."""
         return self._feed(b"", host_time_ns, True, final=True)
 
+    def mark_discontinuity(self, reason: str = "marked") -> None:
+        """A new stream follows (call after a reconnect): the next feed first releases the
+        frames held behind an open candidate, as :meth:`finish` does, and drops the bytes the
+        old stream left unfinished (``bytes_discarded``), so that they cannot join the new
+        stream's first bytes into a frame."""
+        self._new_stream = True
+
     def _feed(
         self, chunk: bytes, host_time_ns: int, ranges: bool, final: bool = False
     ) -> list[Any]:
+        if self._new_stream:
+            self._new_stream = False
+            held = self._feed(b"", host_time_ns, ranges, final=True)
+            self._buf.clear()
+            self._pending, self._arrivals, self._scan, self._deferred = [], [], 0, None
+            return held + self._feed(chunk, host_time_ns, ranges, final)
         self.bytes_total += len(chunk)
         out: list[Any] = []
         pending: list[int] = []

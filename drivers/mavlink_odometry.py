@@ -214,6 +214,19 @@ class MavlinkFrameParser:
                 return t
         return self._reads[-1][1]
 
+    def reset(self) -> None:
+        """A new stream (after a reconnect): drop the bytes of the frame the old stream left
+        unfinished, and a held unknown-id frame (counted in ``bytes_discarded``), so that they
+        cannot join the new stream's first bytes into a frame."""
+        mav = self._mav
+        dropped = mav.buf_len()
+        if self._held is not None:
+            dropped += len(self._held.get_msgbuf())
+            self._held = None
+        mav.buf, mav.buf_index = bytearray(), 0
+        mav.expected_length, mav.have_prefix_error = mavlink2.HEADER_LEN_V1 + 2, False
+        self.counts["bytes_discarded"] += dropped
+
     def flush(self) -> list[Any]:
         """At the end of the input: release a held unknown-id frame."""
         held, self._held = self._held, None
@@ -415,9 +428,11 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
         return None
 
     def mark_discontinuity(self, reason: str = "marked") -> None:
-        """Make the next sample a discontinuity (call after a reconnect)."""
+        """Make the next sample a discontinuity and drop the old stream's unfinished frame
+        (call after a reconnect)."""
         self._continuity.mark(reason)
         self._pending_lpn = None
+        self._parser.reset()
 
     # -- internals -------------------------------------------------------------------------
 

@@ -390,8 +390,13 @@ class SerialOdometryDecoder(OdometryDecoderBase):
         return msgs
 
     def mark_discontinuity(self, reason: str = "marked") -> None:
-        """Make the next sample a discontinuity (call after a reconnect)."""
+        """Make the next sample a discontinuity and drop the old stream's unfinished line
+        (call after a reconnect): joined to the new stream's first bytes, it could pass the
+        checksum and become the new chain's first pose."""
         self._continuity.mark(reason)
+        if self._buf:
+            self._counts["partial_lines"] += 1
+            self._buf.clear()
 
     # -- internals -------------------------------------------------------------------------
 

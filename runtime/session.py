@@ -140,7 +140,8 @@ class Session:
                 yield from self._route(state, measurements)
 
     def disconnected(self, device: str) -> None:
-        """A port was lost: odometry must not integrate across the gap (drivers that can)."""
+        """A port was lost: the decoder drops the old stream's unfinished frame or line, and
+        odometry does not integrate across the gap."""
         state = self.devices.get(device)
         mark = getattr(state.decoder, "mark_discontinuity", None) if state else None
         if mark is not None:

@@ -463,3 +463,23 @@ def test_output_does_not_depend_on_chunking(parts, cuts) -> None:
     whole = NLinkReader().feed(stream, 0)
     assert feed_all(NLinkReader(), chunked(stream, cuts)) == whole
     assert feed_all(NLinkReader(), [stream[i : i + 1] for i in range(len(stream))]) == whole
+
+
+def test_a_reconnect_drops_the_old_streams_unfinished_frame():
+    """Unplugged mid-frame: after mark_discontinuity the new stream decodes as it would on
+    a fresh reader, and the old stream's bytes are dropped (counted), not kept waiting for
+    the length their header claimed (which the new bytes could complete into a frame)."""
+    frames = [
+        encode_node_frame3(
+            1, [(2, 1.5 + 0.01 * k, -80.0, -78.0)], local_time_ms=k, system_time_ms=k
+        )
+        for k in range(3)
+    ]
+    reader = NLinkReader()
+    assert len(reader.feed(frames[0], 1)) == 1
+    reader.feed(frames[1][:9], 2)
+    reader.mark_discontinuity("reconnect")
+    got = reader.feed(frames[2], 3)
+    assert got == NLinkReader().feed(frames[2], 3)
+    counters = reader.counters()
+    assert counters["bytes_buffered"] == 0 and counters["bytes_discarded"] == 9

@@ -295,6 +295,19 @@ def test_mark_discontinuity_after_reconnect():
     assert it.reason == "reconnect" and it.sample.dx_m == 0.0
 
 
+def test_a_reconnect_drops_the_old_streams_unfinished_frame():
+    enc = MavlinkOdometryEncoder("odometry")
+    dec = MavlinkOdometryDecoder("odometry")
+    dec.feed(enc.encode(0.0, 0, 0, 0), 0)
+    cut = enc.encode(0.1, 0.1, 0, 0)[:20]  # unplugged mid-frame
+    assert dec.feed(cut, 1) == []
+    dec.mark_discontinuity("reconnect")
+    assert dec.counters()["bytes_discarded"] == 20  # dropped now, not joined to what comes
+    (it,) = dec.feed(enc.encode(0.2, 0.3, 0, 0), 2)
+    assert it.reason == "reconnect" and it.sample.x_m == pytest.approx(0.3)
+    assert dec.counters()["crc_errors"] == 0
+
+
 # ------------------------------------------------------------------------------ diagnosis
 
 

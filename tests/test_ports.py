@@ -10,6 +10,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import ClassVar
 
 import pytest
 import serial
@@ -310,7 +311,7 @@ class _GoneOnFirstOpen(_QueueSource):
     """A serial-like port whose ``in_waiting`` ioctl fails with EIO on the first opening (the
     device went away right after open), as pyserial's does."""
 
-    fail = [True]
+    fail: ClassVar[list[bool]] = [True]
 
     @property
     def in_waiting(self) -> int:

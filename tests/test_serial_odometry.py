@@ -257,3 +257,21 @@ def test_numbers_follow_the_protocol_not_python_syntax(body):
     accepted = bool(dec.feed(_line(body), 0))
     assert accepted == (body == "ODPOS,1.,.5,2e1,-3E-1")
     assert dec.counters()["malformed"] == (0 if accepted else 1)
+
+
+def test_a_reconnect_drops_the_old_streams_unfinished_line():
+    # unplugged mid-line; the new stream starts mid-line too, and (as 1 in 128 splices do)
+    # the joined text passes the checksum: it must not become the new chain's first pose
+    dec = SerialOdometryDecoder()
+    assert len(_samples(dec, encode_pose_sentence(1.0, 0.5, 0.0, 0.0))) == 1
+    old_head = b"$ODPOS,1.020000,0.5"
+    new_tail = b"1,7.0,2.0"  # what the new stream's first, cut line ends with
+    spliced = (old_head + new_tail)[1:]
+    new = (
+        new_tail + b"*%02X\r\n" % nmea_checksum(spliced) + encode_pose_sentence(9.0, 3.0, 1.0, 0.0)
+    )
+    _samples(dec, old_head)
+    dec.mark_discontinuity("reconnect")
+    (first,) = _samples(dec, new)
+    assert (first.t_s, first.x_m, first.discontinuity) == (9.0, 3.0, True)
+    assert dec.counters()["partial_lines"] >= 1
