@@ -184,7 +184,7 @@ def solve_rotation(
     ids = tuple(int(n) for n in np.unique(nid))
     col = np.searchsorted(np.array(ids), nid)
     for k, n in enumerate(ids):
-        h = np.unwrap(np.sort(np.mod(th[col == k], 2 * np.pi)))
+        h = np.sort(np.mod(th[col == k], 2 * np.pi))  # the largest gap, wrap-around included
         gaps = np.diff(np.r_[h, h[0] + 2 * np.pi]) if h.size else np.array([2 * np.pi])
         span = 2 * np.pi - float(np.max(gaps))
         if h.size < 5 or span < MIN_ROTATION_SPAN_RAD:

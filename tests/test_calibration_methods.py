@@ -125,3 +125,15 @@ def test_rotation_too_small_is_reported() -> None:
     th, nid, r = _rotation_session(np.random.default_rng(6), span_rad=np.radians(40))
     with pytest.raises(IdentifiabilityError, match=r"headings span 40°.*need at least 90°"):
         solve_rotation(th, nid, r)
+
+
+def test_a_turn_across_heading_zero_counts_its_whole_span() -> None:
+    # 120° from −60° to +60° (a clockwise turn from the odometry's heading 0 looks like this):
+    # the span was read as −2° and the session refused
+    th, nid, r = _rotation_session(np.random.default_rng(7), span_rad=np.radians(120))
+    th = wrap_angle(th - np.radians(60))
+    res = solve_rotation(th, nid, r, dz_m=1.2, bearing_rad=0.4 - np.radians(60))
+    np.testing.assert_allclose(res.offsets_xy_m, LAYOUT, atol=0.02)
+    with pytest.raises(IdentifiabilityError, match=r"headings span 40°"):
+        th, nid, r = _rotation_session(np.random.default_rng(6), span_rad=np.radians(40))
+        solve_rotation(wrap_angle(th - np.radians(20)), nid, r)
