@@ -188,6 +188,23 @@ def test_record_refuses_bad_segment_length_before_opening_anything(
     assert not out.exists()
 
 
+def test_record_stops_when_stdin_closes_before_the_operator_confirms(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # one Enter for three segments (nohup, </dev/null): the segments nobody confirmed are not
+    # recorded back to back as if the robots had been moved
+    (tmp_path / "fleet.yaml").write_text(_fleet_yaml(("a", "b")))
+    out = tmp_path / "cal.mcap"
+    monkeypatch.setattr("sys.stdin", io.StringIO("\n"))
+    argv = ["--config", str(tmp_path / "fleet.yaml"), "--out", str(out), "--segments", "3"]
+    rc, _, err = _run(capsys, "calibrate", "record", *argv, "--segment-s", "0.05")
+    assert rc == 2
+    assert "standard input closed before the operator confirmed" in err
+    reader = RecordingReader(out)
+    starts = [m for _, _, m in reader.json_messages(SEGMENT_TOPIC) if m.get("event") == "start"]
+    assert len(starts) == 1
+
+
 # 9: --method intra node positions within 1..K
 
 

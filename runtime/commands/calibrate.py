@@ -818,7 +818,11 @@ def _record(args: argparse.Namespace) -> int:
 
     def operator(message: str) -> None:
         print(message, file=sys.stderr, flush=True)
-        sys.stdin.readline()
+        if not sys.stdin.readline():  # EOF (nohup, </dev/null): nobody moved the robots
+            raise ValueError(
+                "standard input closed before the operator confirmed; stopped (the recording "
+                "holds the segments before this one). Run it from a terminal"
+            )
 
     try:
         stats = record_session(
