@@ -48,6 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def main_run(args: argparse.Namespace) -> int:
     try:
+        if args.duration is not None and not args.duration > 0:  # NaN too
+            raise ValueError(f"--duration {args.duration}: must be > 0")
         config = load_fleet_config(args.config)
         robot = args.robot or config.local_robot
         if robot is None:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import queue
 import signal
@@ -96,6 +97,20 @@ class NodeOptions:
     status_path: Path | None = None
     seed: int = 0
     journal_path: Path | None = None  # the hub's inputs (runtime/fleet/journal.py)
+
+    def __post_init__(self) -> None:
+        """Times must be finite and positive (the latency bound may be 0): a window of 0
+        would call every message stale, a negative device timeout every robot degraded."""
+        for flag, value, low in (
+            ("--latency", self.latency_s, 0.0),
+            ("--device-timeout", self.device_timeout_s, None),
+            ("--window", self.window_s, None),
+            ("--clock-limit", self.clock_limit_s, None),
+            ("report period", self.report_period_s, None),
+        ):
+            if not math.isfinite(value) or (value < low if low is not None else value <= 0):
+                bound = f">= {low}" if low is not None else "> 0"
+                raise ValueError(f"{flag} {value}: must be a finite number of seconds {bound}")
 
 
 class FleetNode:
