@@ -18,6 +18,7 @@ from calibration.files import (
     resolve_calibrations,
     save_calibration,
     stamp,
+    write_text_atomic,
 )
 from runtime.config import parse_fleet_config
 
@@ -175,3 +176,14 @@ def test_reference_without_a_fleet_file_names_robot_and_key(tmp_path: Path) -> N
     assert str(info.value).startswith(
         f"{tmp_path / 'gone' / 'fleet.yaml'}: robots[0].calibration (robot 'r1'): "
     )
+
+
+def test_atomic_write_keeps_the_old_file_and_no_temporary_when_it_fails(tmp_path: Path) -> None:
+    path = tmp_path / "r1.yaml"
+    write_text_atomic(path, "old\n")
+    with pytest.raises(UnicodeEncodeError):
+        write_text_atomic(path, "new \udcff")  # cannot be written as UTF-8
+    assert path.read_text() == "old\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r1.yaml"]
+    write_text_atomic(path, "new\n")
+    assert path.read_text() == "new\n" and path.stat().st_mode & 0o777 == 0o644

@@ -762,7 +762,7 @@ def _facing_prior(args: argparse.Namespace) -> int:
     except (CalibrationError, MurpFormatError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    Path(args.out).write_text(prior.to_yaml())
+    write_text_atomic(args.out, prior.to_yaml())
     for (a, b), f in fits.items():
         print(
             f"pair {a}-{b}: mean_cos {f.facing.mean_cos_m:+.4f} m, product_cos "
