@@ -17,6 +17,7 @@ message says what the session lacks. Pure: arrays in, arrays out.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -266,6 +267,26 @@ def _geometry_multiplicity(obs: RangeObservations) -> FloatArray:
     return counts[inverse.ravel()].astype(float)
 
 
+def _undirected_geometries(obs: RangeObservations) -> int:
+    """How many distinct geometries the rows hold, a pair's two directions counted once
+    (node b ranging node a at the inverse pose is the same distance: one constraint)."""
+    flip = obs.local_node > obs.peer_node
+    pose = obs.pose_local_peer.copy()
+    x, y, th = pose[flip, 0], pose[flip, 1], pose[flip, 2]
+    c, s = np.cos(th), np.sin(th)
+    pose[flip] = np.column_stack([-(c * x + s * y), s * x - c * y, -th])
+    pose[:, 2] = np.arctan2(np.sin(pose[:, 2]), np.cos(pose[:, 2]))
+    key = np.column_stack(
+        [
+            np.where(flip, obs.peer_node, obs.local_node),
+            np.where(flip, obs.local_node, obs.peer_node),
+            np.round(pose * 1e2),
+            np.round(np.where(flip, -obs.dz_m, obs.dz_m) * 1e2),
+        ]
+    )
+    return int(np.unique(key, axis=0).shape[0]) if obs.size else 0
+
+
 def _robust_scale(res: FloatArray) -> float:
     mad = float(np.median(np.abs(res - np.median(res)))) if res.size else 0.0
     return 1.4826 * mad
@@ -408,11 +429,21 @@ def solve_static_session(
         lead = [names[i] for i in np.argsort(-np.abs(full))[:4]]
         raise IdentifiabilityError(_describe(lead, obs))
     res = residual(sol.x)
+    # Repeated rows of one geometry (a static pose recorded at 1 Hz) carry its systematic
+    # error again, not new information: they count once in the covariance, and in the
+    # redundancy that the residual scale is estimated from.
+    weight = 1.0 / _geometry_multiplicity(obs)
+    n_geometries = _undirected_geometries(obs)
+    if n_geometries <= p0.size:
+        raise IdentifiabilityError(
+            f"the session has {n_geometries} distinct geometries (node pair and relative pose) "
+            f"for {p0.size} unknowns: the fit is exact, so nothing is left to tell its "
+            "uncertainty or an outlier from; record more poses"
+        )
+    dof = math.sqrt(n_geometries / (n_geometries - p0.size))
     sigma = max(_robust_scale(res), 1e-4)
     inl = np.abs(res) <= 3.0 * sigma
-    # Repeated rows of one geometry (a static pose recorded at 1 Hz) carry its systematic
-    # error again, not new information: they count once in the covariance.
-    weight = 1.0 / _geometry_multiplicity(obs)
+    sigma *= dof
     _, sv_w, vt_w = np.linalg.svd(jac * np.sqrt(weight)[:, None], full_matrices=False)
     cov = sigma**2 * (vt_w.T / sv_w**2) @ vt_w
     xy, bias = unpack(sol.x)

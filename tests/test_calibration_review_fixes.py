@@ -516,3 +516,42 @@ def test_calibrate_takes_node_offsets_from_the_recorded_or_named_calibration(
     (tmp_path / "fleet.yaml").write_text(fleet)
     with pytest.raises(CalibrationError, match=r"/nonexistent/a\.yaml"):
         _config(RecordingReader(rec), str(tmp_path / "fleet.yaml"))
+
+
+# review (stop 23): an exact fit is refused, not reported with ±0.001 m
+
+
+def test_a_static_session_with_no_redundancy_is_refused() -> None:
+    from calibration.solve import (
+        IdentifiabilityError,
+        StaticProblem,
+        concat_observations,
+        solve_static_session,
+    )
+    from runtime.geometry import between
+
+    # three single-node robots at one static pose: 3 distances (each ranged both ways) for 3
+    # biases. The fit is exact whatever the errors (0.10 m NLOS on one pair here), and its
+    # residual scale said ±0.0008 m.
+    poses = {0: (0.0, 0.0, 0.0), 1: (3.0, 0.0, 0.0), 2: (0.0, 4.0, 0.0)}
+    parts = []
+    for a in poses:
+        for b in poses:
+            if a != b:
+                t = between(poses[a], poses[b])
+                nlos = 0.10 if {a, b} == {0, 1} else 0.0
+                parts.append(make_observations(a, b, [np.hypot(t[0], t[1]) + 0.2 + nlos], t))
+    problem = StaticProblem(
+        nodes=(0, 1, 2), initial_xy_m={k: (0.0, 0.0) for k in range(3)}, estimate_offsets=False
+    )
+    with pytest.raises(IdentifiabilityError, match="3 distinct geometries .* for 3 unknowns"):
+        solve_static_session(concat_observations(parts), problem)
+    # a second pose of robot 2 gives redundancy: solved
+    poses2 = {0: (0.0, 0.0, 0.0), 1: (3.0, 0.0, 0.0), 2: (2.0, -3.0, 1.0)}
+    for a in poses2:
+        for b in poses2:
+            if a != b and 2 in (a, b):
+                t = between(poses2[a], poses2[b])
+                parts.append(make_observations(a, b, [np.hypot(t[0], t[1]) + 0.2], t))
+    result = solve_static_session(concat_observations(parts), problem)
+    assert result.bias_m[2] == pytest.approx(0.1, abs=0.06)
