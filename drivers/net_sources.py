@@ -177,14 +177,22 @@ class TcpSource:
         self.timeout_s = timeout_s
         self._sock = socket.create_connection((host, port), timeout=connect_timeout_s)
         self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        # a peer gone without closing (Wi-Fi drop, host crash) would leave recv timing out
+        # for ever: keepalive probes after 2 s of silence, 3 lost ones (5 s) end the link
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
+        for option, value in (("TCP_KEEPIDLE", 2), ("TCP_KEEPINTVL", 1), ("TCP_KEEPCNT", 3)):
+            if hasattr(socket, option):  # Linux; elsewhere the system's keepalive times
+                self._sock.setsockopt(socket.IPPROTO_TCP, getattr(socket, option), value)
         self._sock.settimeout(timeout_s)
 
     def read(self, size: int = _MAX_DATAGRAM) -> bytes:
         """Up to ``size`` bytes, ``b""`` on timeout; ``ConnectionError`` when the peer closed."""
         try:
             data = self._sock.recv(size)
-        except TimeoutError:
-            return b""
+        except TimeoutError as exc:
+            if exc.errno == errno.ETIMEDOUT:  # keepalive gave up: the peer is gone
+                raise ConnectionError(f"{self.url}: peer stopped answering keepalive") from exc
+            return b""  # the read timeout (errno None)
         if not data:
             raise ConnectionError(f"{self.url}: connection closed by peer")
         return data

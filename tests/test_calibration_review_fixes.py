@@ -544,7 +544,7 @@ def test_a_static_session_with_no_redundancy_is_refused() -> None:
     problem = StaticProblem(
         nodes=(0, 1, 2), initial_xy_m={k: (0.0, 0.0) for k in range(3)}, estimate_offsets=False
     )
-    with pytest.raises(IdentifiabilityError, match="3 distinct geometries .* for 3 unknowns"):
+    with pytest.raises(IdentifiabilityError, match=r"3 distinct geometries .* for 3 unknowns"):
         solve_static_session(concat_observations(parts), problem)
     # a second pose of robot 2 gives redundancy: solved
     poses2 = {0: (0.0, 0.0, 0.0), 1: (3.0, 0.0, 0.0), 2: (2.0, -3.0, 1.0)}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import math
 import os
 import socket
@@ -531,6 +532,30 @@ def test_tcp_source_reads_and_raises_on_close():
             src.read(4096)
     src.close()
     srv.close()
+
+
+def test_tcp_source_notices_a_peer_that_vanished_without_closing():
+    srv = socket.create_server(("127.0.0.1", 0))
+    src = open_port(f"tcp:127.0.0.1:{srv.getsockname()[1]}")
+    conn, _ = srv.accept()
+    try:
+        sock = src._sock
+        assert sock.getsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE) == 1
+        assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_KEEPIDLE) == 2
+        assert src.read(4096) == b""  # the read timeout: nothing yet, still connected
+
+        class _KeepaliveGaveUp:  # no packet can be dropped here: recv's error when it does
+            def recv(self, size: int) -> bytes:
+                raise TimeoutError(errno.ETIMEDOUT, "Connection timed out")
+
+        src._sock = _KeepaliveGaveUp()
+        with pytest.raises(ConnectionError, match="stopped answering keepalive"):
+            src.read(4096)
+        src._sock = sock
+    finally:
+        src.close()
+        conn.close()
+        srv.close()
 
 
 def test_udp_datagram_longer_than_a_read_loses_no_byte():
