@@ -576,26 +576,36 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
 
     def _attitude_msg(self, msg: Any, out: list[OdometryItem]) -> None:
         t_s = msg.time_boot_ms / 1e3
-        self._attitude = (t_s, float(msg.yaw))
-        pend = self._pending_lpn
-        if pend is not None:
-            self._pending_lpn = None
-            if abs(pend[0] - t_s) <= self.attitude_max_age_s:
-                pose = ned_to_planar(pend[1], pend[2], float(msg.yaw))
-                self._emit("LOCAL_POSITION_NED", pend[0], pose, None, None, pend[3], None, out)
-            else:
-                self._counts["unpaired"] += 1
+        previous, self._attitude = self._attitude, (t_s, float(msg.yaw))
+        if self._pending_lpn is not None:  # the closer of the ATTITUDEs around it
+            lpn_t = self._pending_lpn[0]
+            known = [a for a in (previous, self._attitude) if a is not None]
+            self._settle_lpn(min(known, key=lambda a: abs(a[0] - lpn_t)), out)
 
     def _local_position(self, msg: Any, host_time_ns: int, out: list[OdometryItem]) -> None:
+        """Pair with the ATTITUDE closest in time: one at or after the LPN at once (no later
+        one is closer); with only older ones the LPN waits for the next ATTITUDE, or for the
+        next LPN, which settles it with the newest ATTITUDE known."""
         t_s = msg.time_boot_ms / 1e3
         att = self._attitude
-        if att is not None and abs(att[0] - t_s) <= self.attitude_max_age_s:
+        if self._pending_lpn is not None:
+            self._settle_lpn(att, out)
+        if att is not None and att[0] >= t_s and att[0] - t_s <= self.attitude_max_age_s:
             pose = ned_to_planar(msg.x, msg.y, att[1])
             self._emit("LOCAL_POSITION_NED", t_s, pose, None, None, host_time_ns, None, out)
             return
-        if self._pending_lpn is not None:
-            self._counts["unpaired"] += 1
         self._pending_lpn = (t_s, float(msg.x), float(msg.y), host_time_ns)
+
+    def _settle_lpn(self, att: tuple[float, float] | None, out: list[OdometryItem]) -> None:
+        """Emit the waiting LPN with ``att``'s yaw, or count it unpaired (none within
+        ``attitude_max_age_s``)."""
+        pend, self._pending_lpn = self._pending_lpn, None
+        assert pend is not None
+        if att is not None and abs(pend[0] - att[0]) <= self.attitude_max_age_s:
+            pose = ned_to_planar(pend[1], pend[2], att[1])
+            self._emit("LOCAL_POSITION_NED", pend[0], pose, None, None, pend[3], None, out)
+        else:
+            self._counts["unpaired"] += 1
 
     def _wheel_distance(self, msg: Any, host_time_ns: int, out: list[OdometryItem]) -> None:
         left_i, right_i = self.wheel_indices

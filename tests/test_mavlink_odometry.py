@@ -207,6 +207,28 @@ def test_lpn_before_attitude_is_paired_when_attitude_arrives():
     assert s.host_time_ns == 5
 
 
+def test_lpn_takes_the_closest_attitude_not_the_last_one_before_it():
+    # ATTITUDE at 100 ms, LPN at 120 ms, ATTITUDE at 120 ms: the yaw is the second's (it took
+    # the first's, a whole stream period old)
+    enc = _enc()
+    dec = MavlinkOdometryDecoder("local_position_ned")
+    assert dec.feed(enc.attitude_encode(100, 0, 0, 0.0, 0, 0, 0).pack(enc), 1) == []
+    assert dec.feed(enc.local_position_ned_encode(120, 1.0, 0.0, 0, 0, 0, 0).pack(enc), 2) == []
+    (item,) = dec.feed(enc.attitude_encode(120, 0, 0, 0.5, 0, 0, 0).pack(enc), 3)
+    assert (item.sample.t_s, item.sample.theta_rad, item.sample.host_time_ns) == pytest.approx(
+        (0.12, -0.5, 2)
+    )
+    # ATTITUDE at 200, then two LPNs (no ATTITUDE between): the second settles the first with
+    # the ATTITUDE at 200, the closest known, and an ATTITUDE after it pairs at once
+    assert dec.feed(enc.attitude_encode(200, 0, 0, 0.2, 0, 0, 0).pack(enc), 4) == []
+    assert dec.feed(enc.local_position_ned_encode(210, 2.0, 0.0, 0, 0, 0, 0).pack(enc), 5) == []
+    (first,) = dec.feed(enc.local_position_ned_encode(230, 3.0, 0.0, 0, 0, 0, 0).pack(enc), 6)
+    assert (first.sample.t_s, first.sample.theta_rad) == pytest.approx((0.21, -0.2))
+    (second,) = dec.feed(enc.attitude_encode(240, 0, 0, 0.4, 0, 0, 0).pack(enc), 7)
+    assert (second.sample.t_s, second.sample.theta_rad) == pytest.approx((0.23, -0.4))
+    assert dec.counters()["unpaired"] == 0
+
+
 def test_odometry_enu_and_flu_frames_are_used_unflipped_and_others_diagnosed():
     enc = _enc()
     dec = MavlinkOdometryDecoder("odometry")
