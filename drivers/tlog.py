@@ -123,8 +123,9 @@ def export_tlog(
 
     ``device`` defaults to the recording's only ``mavlink`` device. Each packet gets the host
     time of the chunk that completed it plus ``unix_offset_ns`` (0 for recordings made by
-    :func:`import_tlog`; for live recordings, whose time base is the host's monotonic clock,
-    pass the wall-clock offset if it matters). Bytes that are not a valid packet are skipped
+    :func:`import_tlog` and fleet recordings, on UNIX time; live recordings of ``relpose run``,
+    whose time base is the host's monotonic clock, need the wall-clock offset and raise
+    :class:`TlogError` without one). Bytes that are not a valid packet are skipped
     with the decoder's resync. Returns ``{"packets", "bytes_discarded", "crc_errors", ...}``.
     """
     reader = RecordingReader(recording_path)
@@ -138,6 +139,13 @@ def export_tlog(
         device = names[0]
     if device not in reader.devices:
         raise TlogError(f"{recording_path}: no device {device!r} (has {sorted(reader.devices)})")
+    bases = {m.get("time_base", "monotonic") for m in reader.file_metadata.values()}
+    if "monotonic" in bases and unix_offset_ns == 0:
+        raise TlogError(
+            f"{recording_path}: stamped on the recording host's monotonic clock "
+            "(time_base=monotonic); a tlog needs UNIX times: pass unix_offset_ns (that host's "
+            "wall-clock time minus its monotonic time)"
+        )
     parser = MavlinkFrameParser()
     packets = stamp_us = 0
     with open(tlog_path, "wb") as out:

@@ -33,7 +33,7 @@ from drivers.net_sources import UdpSource
 from drivers.ports import PortBusyError, PortReader, open_port
 from drivers.recording import RecordingReader, decode_recording
 from drivers.serial_odometry import arc_increment
-from drivers.tlog import export_tlog, import_tlog, iter_tlog
+from drivers.tlog import TlogError, export_tlog, import_tlog, iter_tlog
 from runtime.geometry import between, compose
 
 UNKNOWN_COV = [math.nan] + [0.0] * 20
@@ -771,6 +771,10 @@ def test_tlog_export_of_a_serial_recording_with_split_packets(tmp_path):
         for i, off in enumerate(range(0, len(noisy), 37)):  # reads that split packets
             w.write_chunk("ap", 1_000_000 * i, noisy[off : off + 37])
     out = tmp_path / "live.tlog"
+    # a live recording is on the monotonic clock: a tlog of its raw stamps would read as 1970
+    # (iter_tlog skipped every record of one), so the offset is required
+    with pytest.raises(TlogError, match=r"monotonic clock .* pass unix_offset_ns"):
+        export_tlog(rec, out)
     stats = export_tlog(rec, out, unix_offset_ns=1_700_000_000 * 10**9)
     assert stats["packets"] == 40 and stats["bytes_discarded"] == 3
     records = list(iter_tlog(out))
