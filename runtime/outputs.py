@@ -27,6 +27,7 @@ CSV_COLUMNS = (
     *(f"cov_{a}{b}" for a in ("x", "y", "t") for b in ("x", "y", "t")),
     "stage",
     "quality",
+    "degraded",
 )
 
 
@@ -68,7 +69,8 @@ class JsonLinesOutput(_FileOutput):
 
 
 class CsvOutput(_FileOutput):
-    """``t,robot_i,robot_j,x,y,theta`` plus covariance, stage and quality columns."""
+    """``t,robot_i,robot_j,x,y,theta`` plus covariance, stage, quality and degraded (0/1)
+    columns."""
 
     def __init__(self, path: str | Path, truncate: bool = False) -> None:
         super().__init__(path, truncate)
@@ -95,6 +97,7 @@ class CsvOutput(_FileOutput):
                     *(f"{c:.9g}" for c in e.covariance),
                     e.stage,
                     "|".join(e.quality),
+                    int(e.degraded),
                 ]
             )
         self._file.flush()  # as the other file outputs: a killed service loses no row

@@ -18,7 +18,7 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -350,7 +350,9 @@ class Service:
     ) -> None:
         self.config = config
         self.ready_timeout_s = ready_timeout_s
-        self.session = Session(config, seed=seed, strict_node_ids=True)
+        self.session = Session(
+            config, seed=seed, strict_node_ids=True, device_timeout_ns=int(device_timeout_s * 1e9)
+        )
         if outputs is None:
             built, stages = build_outputs(config)
             self.outputs = built
@@ -558,13 +560,7 @@ class Service:
             if self.output_stages is None
             else [e for e in estimates if e.stage in self.output_stages]
         )
-        if chosen:  # a stage that is not published costs no health check
-            degraded = self._degraded_robots(estimates[0].t_ns)
-            if degraded:
-                chosen = [
-                    _degrade(e) if e.robot_i in degraded or e.robot_j in degraded else e
-                    for e in chosen
-                ]
+        if chosen:
             for out in self.outputs:
                 try:
                     out.write(chosen)
@@ -594,17 +590,6 @@ class Service:
         errors[name] += 1
         if errors[name] % 1000 == 1:
             log.warning("output %s: write failed (%d so far): %s", name, errors[name], exc)
-
-    def _degraded_robots(self, epoch_t_ns: int) -> set[str]:
-        """Robots with a device silent for more than the timeout before the epoch: judged on
-        the data's receive times, so a service working off a backlog flags nothing that
-        arrived in time, and an unplugged device counts as soon as the epochs pass it."""
-        out = set()
-        for name, state in self.session.devices.items():
-            last = state.last_measurement_ns
-            if last is None or epoch_t_ns - last > self.device_timeout_ns:
-                out.add(self.session.devices[name].config.robot)
-        return out
 
     def _note_epochs_run(self, now_ns: int) -> None:
         """When the pipeline last processed an epoch (checked once a loop: a counter read)."""
@@ -755,7 +740,3 @@ def guarded(what: str, action: Callable[[], None]) -> None:
         action()
     except Exception as exc:
         log.error("shutdown: %s failed: %s", what, exc)
-
-
-def _degrade(e: PairEstimate) -> PairEstimate:
-    return replace(e, degraded=True)

@@ -11,13 +11,17 @@ With ``fusion_process`` (replays) the stages after Eq. 1 run in a forked child
 LinkTrack ports take the columnar path (:meth:`drivers.linktrack.NLinkReader.feed_ranges` to
 :meth:`runtime.batching.EpochBatcher.add_range_block`): one block per frame instead of a
 record per range, with the same epochs and estimates as the record path.
+
+An epoch's estimates are marked ``degraded`` for the robots with a device silent past
+``device_timeout_ns`` when the epoch closed (:meth:`Session.degraded_robots`), in the live
+service and in a replay alike.
 """
 
 from __future__ import annotations
 
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from calibration.files import combined_bias_model, resolve_calibrations
@@ -61,6 +65,7 @@ def pipeline_options(config: FleetConfig) -> PipelineOptions:
         raise config.error("estimator", str(exc)) from None
 
 
+DEVICE_TIMEOUT_NS = 1_000_000_000  # a robot's estimates are degraded after 1 s of silence
 _BATCHER_KEYS = ("latency_s",)  # epoch_period_s is read by both
 
 
@@ -75,8 +80,10 @@ class Session:
         options: PipelineOptions | None = None,
         strict_node_ids: bool = False,
         fusion_process: bool = False,
+        device_timeout_ns: int = DEVICE_TIMEOUT_NS,
     ) -> None:
         config, calibrations = resolve_calibrations(config)
+        self.device_timeout_ns = device_timeout_ns
         self.config = config
         self.calibrations = calibrations
         self.strict_node_ids = strict_node_ids
@@ -105,6 +112,8 @@ class Session:
         self.counters: Counter[str] = Counter()
         # fusion stages in a forked child (replay on two cores): same estimates, later
         self._fusion = FusionWorker(self.pipeline) if fusion_process else None
+        # (epoch t_ns, its degraded robots) of the epochs in the fusion process
+        self._degraded_sent: deque[tuple[int, frozenset[str]]] = deque()
 
     def close(self) -> None:
         """Stop the fusion process, if any (a session without one needs no closing)."""
@@ -185,7 +194,7 @@ class Session:
                     yield from self._route_block(state, block)
         yield from self._run(self.batcher.flush())
         if self._fusion is not None:
-            yield from self._fusion.drain()
+            yield from self._marked(self._fusion.drain())
 
     def _route(self, state: DeviceState, measurements: list[Any]) -> Iterator[list[PairEstimate]]:
         """Hand the measurements of one decoded item to the batcher."""
@@ -230,16 +239,43 @@ class Session:
                 f"id {local}, the configuration says {state.config.node_id}"
             )
 
+    def degraded_robots(self, epoch_t_ns: int) -> frozenset[str]:
+        """Robots with a device silent for more than ``device_timeout_ns`` before the epoch,
+        judged on the data's receive times when the epoch closes: a service working off a
+        backlog flags nothing that arrived in time, an unplugged device counts as soon as
+        the epochs pass it, and a replay flags the epochs the live run flagged."""
+        timeout = self.device_timeout_ns
+        return frozenset(
+            s.config.robot
+            for s in self.devices.values()
+            if s.last_measurement_ns is None or epoch_t_ns - s.last_measurement_ns > timeout
+        )
+
     def _run(self, epochs: list) -> Iterator[list[PairEstimate]]:
         if self._fusion is None:
             for epoch in epochs:
-                yield from self.pipeline.process_stages(epoch)
+                degraded = self.degraded_robots(epoch.t_ns)
+                for batch in self.pipeline.process_stages(epoch):
+                    yield _mark_degraded(batch, degraded)
             return
         for epoch in epochs:
             first = self.pipeline.range_epoch(epoch)
             if first is not None:
+                self._degraded_sent.append((epoch.t_ns, self.degraded_robots(epoch.t_ns)))
                 self._fusion.submit(*first)
-        yield from self._fusion.completed()
+        yield from self._marked(self._fusion.completed())
+
+    def _marked(self, batches: Iterable[list[PairEstimate]]) -> Iterator[list[PairEstimate]]:
+        """The fusion process's batches, marked with their epoch's degraded robots (taken
+        when the epoch was sent, as without the process)."""
+        sent = self._degraded_sent
+        for batch in batches:
+            if batch:
+                t_ns = batch[0].t_ns
+                while sent and sent[0][0] < t_ns:
+                    sent.popleft()
+                batch = _mark_degraded(batch, sent[0][1] if sent else frozenset())
+            yield batch
 
     def epochs(self) -> int:
         """Epochs the pipeline processed so far (with a fusion process: as of the last
@@ -275,6 +311,15 @@ def format_diagnostics(diagnostics: Mapping[str, Mapping[str, int]]) -> str:
         if c
     ]
     return "; ".join(parts) or "none"
+
+
+def _mark_degraded(batch: list[PairEstimate], degraded: frozenset[str]) -> list[PairEstimate]:
+    if not degraded:
+        return batch
+    return [
+        replace(e, degraded=True) if e.robot_i in degraded or e.robot_j in degraded else e
+        for e in batch
+    ]
 
 
 def _flat(batches: Iterable[list[PairEstimate]]) -> list[PairEstimate]:

@@ -33,13 +33,14 @@ def test_jsonl_and_reopen_after_rotation(tmp_path):
 
 def test_csv_columns(tmp_path):
     out = CsvOutput(tmp_path / "e.csv")
-    out.write([est(0.5)])
+    out.write([est(0.5), replace(est(0.52), degraded=True)])
     out.close()
     with open(tmp_path / "e.csv") as f:
         rows = list(csv.DictReader(f))
     assert tuple(rows[0]) == CSV_COLUMNS
     assert float(rows[0]["x"]) == 1.5 and float(rows[0]["cov_yy"]) == 0.02
     assert rows[0]["stage"] == "pf"
+    assert [r["degraded"] for r in rows] == ["0", "1"]
 
 
 def test_file_outputs_reach_the_file_at_each_write(tmp_path):

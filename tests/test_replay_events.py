@@ -5,6 +5,7 @@ recording written with the real writer)."""
 
 from __future__ import annotations
 
+import csv
 import subprocess
 from pathlib import Path
 
@@ -264,3 +265,31 @@ def test_replay_uses_the_calibration_recorded_with_the_run(tmp_path: Path) -> No
     proc = cli.relpose("replay", str(writer.path), "--config", str(tmp_path / "fleet.yaml"),
                        "--out", str(on_disk), "--no-progress", timeout_s=120)  # fmt: skip
     assert proc.returncode == 0 and on_disk.read_text() != before.read_text()
+
+
+def test_replay_flags_degraded_epochs_as_the_live_session_with_or_without_a_fusion_process(
+    tmp_path: Path,
+) -> None:
+    # b's odometry silent from 0.6 s to 1.9 s: b's estimates are degraded once it has been
+    # silent for 1 s (device timeout), in the session as the live service runs it, in the
+    # session with its fusion stages in a second process, and in the replay's CSV
+    chunks = [c for c in fleet_chunks() if not (c[0] == "odo" and 600e6 < c[1] < 1900e6)]
+    rows = {}
+    for fusion in (False, True):
+        session = Session(parse_fleet_config(CONFIG_YAML), seed=0, fusion_process=fusion)
+        try:
+            estimates = session.feed_all(chunks)
+        finally:
+            session.close()
+        rows[fusion] = [(e.t_ns, e.stage, e.degraded) for e in estimates]
+    assert rows[True] == rows[False]
+    flagged = sorted({t for t, _, degraded in rows[False] if degraded})
+    assert flagged and 1.58e9 < flagged[0] <= 1.62e9 and flagged[-1] <= 1.94e9
+    rec = tmp_path / "run.mcap"
+    write_recording(rec, chunks, [])
+    out = tmp_path / "replay.csv"
+    proc = cli.relpose("replay", str(rec), "--out", str(out), "--no-progress", "--jobs", "2")
+    assert proc.returncode == 0, proc.stderr
+    with open(out) as f:
+        csv_rows = list(csv.DictReader(f))
+    assert sorted({round(float(r["t"]) * 1e9) for r in csv_rows if r["degraded"] == "1"}) == flagged

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import json
 import os
 import socket
 import subprocess
@@ -67,8 +69,9 @@ def test_autopilot_unplug_and_replug(tmp_path):
         wait_all_open(notify, len(sim.devices), proc, timeout_s=90.0)
         live.start()
         time.sleep(5.0)
+        unplugged_ns = time.monotonic_ns()
         devices[odom].unplug()
-        time.sleep(1.0)
+        time.sleep(2.0)  # past the 1 s device timeout: robot1's estimates are degraded
         devices[odom].replug()
         replugged_ns = time.monotonic_ns()
         time.sleep(4.0)
@@ -89,3 +92,23 @@ def test_autopilot_unplug_and_replug(tmp_path):
     assert events and events[0][2]["event"] == "disconnected"
     lines = (tmp_path / "est.jsonl").read_text().splitlines()
     assert len(lines) > 500
+    # flagged degraded while the autopilot was away (robot1's pairs only), and no longer
+    # once its data flows again; the replay of the recording flags the same epochs
+    estimates = [json.loads(line) for line in lines]
+    flagged = {e["t_s"] for e in estimates if e["degraded"]}
+    later = [e for e in estimates if e["degraded"] and e["t_s"] > unplugged_ns / 1e9]
+    assert later, "no degraded estimate during a 2 s outage"
+    assert all("robot1" in (e["robot_i"], e["robot_j"]) for e in later)
+    assert min(e["t_s"] for e in later) > unplugged_ns / 1e9 + 0.9
+    recovered = [e for e in estimates if e["t_s"] > replugged_ns / 1e9 + 2.5]  # reopen backoff
+    assert recovered and not any(e["degraded"] for e in recovered)
+    out = tmp_path / "replay.csv"
+    rc = subprocess.run(
+        [sys.executable, "-m", "runtime.cli", "replay", str(rec), "--out", str(out),
+         "--no-progress", "--all-stages"],
+        cwd=REPO, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert rc.returncode == 0, rc.stderr
+    with open(out) as f:
+        replayed = {float(r["t"]) for r in csv.DictReader(f) if r["degraded"] == "1"}
+    assert replayed == {round(t, 6) for t in flagged}
