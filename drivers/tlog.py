@@ -12,6 +12,7 @@ pymavlink parser and writes every valid packet with its chunk time.
 from __future__ import annotations
 
 import math
+import mmap
 import os
 import struct
 import time
@@ -56,7 +57,19 @@ def iter_tlog(
     stats = counters if counters is not None else {}
     for key in ("records", "bad_records", "bytes_skipped"):
         stats.setdefault(key, 0)
-    data = Path(path).read_bytes()
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        # mapped, not read: an hours-long log is not held in memory (a tlog: source keeps
+        # this generator for the whole replay); an empty file cannot be mapped
+        data = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
+    try:
+        yield from _records(data, stats)
+    finally:
+        if isinstance(data, mmap.mmap):
+            data.close()
+
+
+def _records(data: bytes | mmap.mmap, stats: dict[str, int]) -> Iterator[tuple[int, bytes]]:
     parser = MavlinkFrameParser()
     off, end = 0, len(data)
     resyncing = False
