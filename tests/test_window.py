@@ -204,6 +204,19 @@ def test_window_holds_between_w_and_w_plus_m_epochs(window, every):
         assert set(sizes) == {window}
 
 
+def test_the_smoothers_factor_slots_stay_bounded_over_a_long_run():
+    # marginalized factors leave their slots empty; without reuse gtsam's factor list held
+    # every factor ever added (110 000 slots for 158 live ones after 20 000 epochs: memory
+    # that grew for as long as the service ran)
+    paths = trajectories(3000)
+    est = SlidingWindowEstimator(["1", "2"], window=30)
+    for k, item in enumerate(make_data(paths)):
+        est.update(*item)
+        if k == 500:
+            early = est._smoother.getFactors().size()
+    assert est._smoother.getFactors().size() <= early + 10
+
+
 def test_odometry_only_epochs_grow_covariance():
     paths = trajectories(40)
     data = make_data(paths, rng=np.random.default_rng(5), constraint_epochs=set(range(10)))

@@ -312,6 +312,9 @@ class SlidingWindowEstimator:
         params.setRelinearizeThreshold(self.relinearize_threshold)
         params.relinearizeSkip = 1
         params.setFactorization(self.factorization)
+        # reuse the slots of marginalized factors: otherwise gtsam's factor list grows by
+        # every factor ever added (110 000 slots for 158 live factors after 20 000 epochs)
+        params.findUnusedFactorSlots = True
         # Timestamps are epoch blocks of M = marginalize_every (M·⌊k/M⌋), so M epochs leave
         # together; with this lag the window always holds at least w epochs (at most w + M).
         # M = 1 keeps exactly w.
