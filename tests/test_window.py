@@ -237,6 +237,9 @@ def test_missing_odometry_is_a_random_walk_that_stays_connected():
     sig = [np.sqrt(o[("1", "2")].covariance[0, 0]) for o in outs[10:]]
     assert all(b > a for a, b in itertools.pairwise(sig))
     assert sig[-1] < 50.0  # connected: far below the 100 m weak prior
+    # the speed bound: after 2 s without odometry robot 2 may be 0.5 m/s × 2 s away (σ linear
+    # in the time; the per-epoch factors had added up to 0.5·√(0.1·2) = 0.22 m)
+    assert sig[-1] == pytest.approx(0.5 * 2.0, rel=0.1)
     assert est.counters()["odometry_missing"] == 20
 
 

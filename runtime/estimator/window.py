@@ -241,8 +241,8 @@ class SlidingWindowEstimator:
         robust: ``None``, ``"huber"`` or ``"cauchy"`` loss on the relative-pose constraints,
             with threshold ``robust_k`` in standard deviations.
         odometry_sigma: (σ_xy m, σ_xy m, σ_θ rad) per increment when it has no covariance.
-        random_walk_speed: (m/s, rad/s): the σ per second of elapsed time of the between
-            factor that links a robot's poses when it has no odometry for an interval.
+        random_walk_speed: (m/s, rad/s): a speed bound for a robot without odometry: the
+            between factors that link its poses then let it move v·T in T seconds (σ).
         gauge_sigma: (m, rad) of the tight prior on the reference robot's first pose.
         stale_reset_s: a robot whose last constraint is older than this is re-initialized
             (``reset_robot``) when a constraint arrives again; ``None`` disables it.
@@ -330,6 +330,7 @@ class SlidingWindowEstimator:
         self._pending_reset: set[str] = set()
         self._last_constraint_t: dict[str, float] = {}
         self._output: dict[tuple[str, str], RelativeEstimate] = {}
+        self._gap_s: dict[str, float] = {}  # time since each robot's last odometry factor
 
     def _count(self, name: str, n: int = 1) -> None:
         self._counters[name] = self._counters.get(name, 0) + n
@@ -493,15 +494,22 @@ class SlidingWindowEstimator:
                 guess = _compose(guess, delta)
             self._estimate[robot] = guess  # dead reckoning while a robot is unanchored
             if prev is None or robot in self._pending_reset or kind == "chain":
+                self._gap_s.pop(robot, None)
                 continue  # not in the graph until a constraint anchors a new chain
             key = self._key_of(robot)
             new_key[robot] = key
             initial[robot] = guess
             if kind == "odometry":
                 graph.add(gtsam.BetweenFactorPose2(prev, key, _pose2(delta), self._noise(cov_t)))
+                self._gap_s.pop(robot, None)
             else:
-                sig_xy = max(self.random_walk_speed[0] * dt_s, 1e-4)
-                sig_th = max(self.random_walk_speed[1] * dt_s, 1e-4)
+                # a speed bound: after T s without odometry the pose is within v·T of where
+                # it was, so the factors' variances add up to (v·T)² (σ linear in T, not √T)
+                gap = self._gap_s.get(robot, 0.0)
+                self._gap_s[robot] = gap + dt_s
+                grow = math.sqrt(max((gap + dt_s) ** 2 - gap**2, 0.0))
+                sig_xy = max(self.random_walk_speed[0] * grow, 1e-4)
+                sig_th = max(self.random_walk_speed[1] * grow, 1e-4)
                 noise = self._prior_noise((sig_xy, sig_th))
                 graph.add(gtsam.BetweenFactorPose2(prev, key, gtsam.Pose2(), noise))
                 self._count("odometry_missing")
