@@ -122,6 +122,27 @@ def test_an_increment_with_an_absurd_covariance_is_rejected_as_implausible(case)
     assert_tracking(outs, paths)
 
 
+@pytest.mark.parametrize("source", ["driver", "config"])
+def test_near_exact_odometry_does_not_make_the_window_indeterminate(case, source):
+    """Odometry claiming far more certainty than the window's constraints (a driver's 1e-12
+    variance, a configured σ of 0) made iSAM2's Cholesky fail and the window restart every
+    other epoch; each increment's variance is floored instead (found in review)."""
+    robots, paths, epochs = case
+    if source == "driver":
+        epochs = [
+            replace(ep, odometry={r: None if inc is None else replace(inc, covariance=np.eye(3) * 1e-12)
+                                  for r, inc in ep.odometry.items()})
+            for ep in epochs
+        ]  # fmt: skip
+        pipe, outs = run(robots, epochs)
+        assert pipe.counters["odometry_variance_floored"] > 0
+    else:
+        pipe, outs = run(robots, epochs, odometry_sigma_per_sqrt_s=(0.0, 0.0, 0.0))
+    assert pipe.diagnostics().get("window.solver_failures", 0) == 0
+    assert all(any(e.stage == "window" for e in out) for out in outs[1:])
+    assert_tracking(outs, paths, stages=("ranging", "window", "pf"))
+
+
 def test_an_epoch_that_does_not_advance_time_is_counted_and_skipped(case):
     robots, paths, epochs = case
     bad = list(epochs)

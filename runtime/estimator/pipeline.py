@@ -558,8 +558,16 @@ class Pipeline:
         The noise grows with the epoch period at least: an increment cut short because the
         odometry lags (down to zero length) leaves the rest of the motion to the next one.
         """
-        if inc is None or inc.covariance is not None:
+        if inc is None:
             return inc
+        if inc.covariance is not None:
+            cov = np.asarray(inc.covariance, dtype=float).reshape(3, 3)
+            low = np.diag(cov) < ODOMETRY_VARIANCE_FLOOR
+            if not low.any():
+                return inc
+            self.counters["odometry_variance_floored"] += 1
+            cov = cov + np.diag(np.where(low, ODOMETRY_VARIANCE_FLOOR - np.diag(cov), 0.0))
+            return OdometryIncrement(inc.delta, cov, inc.discontinuity, inc.duration_s)
         duration = max(inc.duration_s, self.options.epoch_period_s)
         sigma = np.asarray(self.options.odometry_sigma_per_sqrt_s) * math.sqrt(duration)
         rel_t, rel_theta = self.options.odometry_sigma_per_motion
@@ -567,7 +575,7 @@ class Pipeline:
             dx, dy, dtheta = inc.delta
             step_m = math.hypot(dx, dy)
             sigma = sigma + np.array([rel_t * step_m, rel_t * step_m, rel_theta * abs(dtheta)])
-        covariance = np.diag(np.maximum(sigma, 1e-6) ** 2)
+        covariance = np.diag(np.maximum(sigma**2, ODOMETRY_VARIANCE_FLOOR))
         return OdometryIncrement(inc.delta, covariance, inc.discontinuity, inc.duration_s)
 
     def _tick(self) -> Callable[[str | None], None]:
@@ -774,6 +782,11 @@ LOST_AFTER = 3
 # without a prior: Eq. 1 cold-starts, the window restarts its chain (``stale_resets``), and
 # the tight window and the particle filter forget it (estimates: ``reinitialized``).
 STALE_RESET_S = 60.0
+# The smallest variance an odometry increment may claim on each axis (σ 0.7 mm, 0.7 mrad per
+# increment): odometry far more certain than the window's (decorrelated) Eq. 1 constraints
+# makes iSAM2's Cholesky find the window indeterminate, and it restarted every other epoch
+# (σ 0.003 per √s at 50 Hz did; a driver's 1e-12, a config σ of 0 always did).
+ODOMETRY_VARIANCE_FLOOR = 5e-7
 
 
 def _carried(pose: list[float], ua: list[float], ub: list[float]) -> list[float]:
