@@ -129,11 +129,14 @@ def test_near_exact_odometry_does_not_make_the_window_indeterminate(case, source
     other epoch; each increment's variance is floored instead (found in review)."""
     robots, paths, epochs = case
     if source == "driver":
+        tiny = np.eye(3) * 1e-12
+
+        def exact(inc):
+            return None if inc is None else replace(inc, covariance=tiny)
+
         epochs = [
-            replace(ep, odometry={r: None if inc is None else replace(inc, covariance=np.eye(3) * 1e-12)
-                                  for r, inc in ep.odometry.items()})
-            for ep in epochs
-        ]  # fmt: skip
+            replace(ep, odometry={r: exact(inc) for r, inc in ep.odometry.items()}) for ep in epochs
+        ]
         pipe, outs = run(robots, epochs)
         assert pipe.counters["odometry_variance_floored"] > 0
     else:
