@@ -79,7 +79,8 @@ def test_recovers_offsets_and_biases_within_1cm() -> None:
 def test_plain_least_squares_is_hurt_by_outliers() -> None:
     obs = _session(np.random.default_rng(1), outliers=0.1)
     robust = solve_static_session(obs, _problem())
-    plain = solve_static_session(obs, _problem(), loss="linear")
+    # (its residual scale, inflated by the outliers, fails the ±2 cm check: judged on its error)
+    plain = solve_static_session(obs, _problem(), loss="linear", max_std_m=None)
     err = lambda r: max(abs(r.bias_m[n] - TRUE_BIAS[n]) for n in TRUE_BIAS)  # noqa: E731
     assert err(robust) < 0.01 < err(plain)
 

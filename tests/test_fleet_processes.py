@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import os
@@ -349,14 +350,14 @@ def replay_recordings(recordings: list[Path], out: Path) -> list:
         timeout=300,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
-    rows = []
-    for line in out.read_text().splitlines()[1:]:
-        t, ri, rj, x, y, _theta, *rest = line.split(",")
-        rows.append(SimpleNamespace(
-            t_ns=round(float(t) * 1e9), robot_i=ri, robot_j=rj, x_m=float(x), y_m=float(y),
-            stage=rest[-2],
-        ))  # fmt: skip
-    return rows
+    with open(out, newline="") as f:
+        return [
+            SimpleNamespace(
+                t_ns=round(float(r["t"]) * 1e9), robot_i=r["robot_i"], robot_j=r["robot_j"],
+                x_m=float(r["x"]), y_m=float(r["y"]), stage=r["stage"],
+            )
+            for r in csv.DictReader(f)
+        ]  # fmt: skip
 
 
 def compare(live: list[dict], ref: list, stage: str, shift_ns: int) -> tuple[np.ndarray, int, int]:

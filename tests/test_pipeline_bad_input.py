@@ -146,6 +146,27 @@ def test_near_exact_odometry_does_not_make_the_window_indeterminate(case, source
     assert_tracking(outs, paths, stages=("ranging", "window", "pf"))
 
 
+def test_an_epoch_stamped_far_in_the_future_does_not_stop_every_later_one(case):
+    """An epoch a day ahead, then the run's own times again: those are back by more than a
+    minute, a new timeline, so every stage restarts without a prior (``time_resets``) instead
+    of skipping every later epoch as not advancing (found in review)."""
+    robots, paths, epochs = case
+    bad = list(epochs)
+    bad.insert(K, replace(bad[K], t_ns=bad[K].t_ns + 86_400 * 10**9))
+    pipe, outs = run(robots, bad)
+    assert pipe.counters["time_resets"] == 1
+    assert pipe.counters.get("epochs_time_not_advancing", 0) == 0
+    back = {e.stage: e.quality for e in outs[K + 1]}
+    assert "no_prior_init" in back["ranging"]
+    # each fused stage restarts: its first estimate of the new timeline says so
+    for stage in ("window", "tight", "pf", "range_pf"):
+        first = next(e for out in outs[K + 1 :] for e in out if e.stage == stage)
+        assert "reinitialized" in first.quality, (stage, first)
+    del outs[K]
+    assert all_finite(outs)
+    assert_tracking(outs, paths, stages=("ranging", "window", "pf"))
+
+
 def test_an_epoch_that_does_not_advance_time_is_counted_and_skipped(case):
     robots, paths, epochs = case
     bad = list(epochs)
@@ -274,7 +295,7 @@ def test_a_robot_back_after_minutes_is_reinitialized_without_a_prior(case):
     assert pipe.diagnostics()["window.stale_resets"] == 2  # a lost its only peer as long
     back = {e.stage: e.quality for e in outs[K]}
     assert "no_prior_init" in back["ranging"]
-    assert "reinitialized" in back["window"] and "reinitialized" in back["pf"]
+    assert all("reinitialized" in back[s] for s in ("window", "tight", "pf", "range_pf")), back
     assert not any("reinitialized" in e.quality for e in outs[K + 1])
     assert all_finite(outs)
     errors: dict[str, list[float]] = {}

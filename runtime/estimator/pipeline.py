@@ -257,12 +257,13 @@ class RangedEpoch:
     pair_ranges: tuple[PairRanges, ...]  # empty unless a stage takes the ranges themselves
     ranged: frozenset[tuple[str, str]]  # the pairs Eq. 1 solved
     missing: frozenset[str] = frozenset()  # robots with odometry but no increment this epoch
+    time_reset: bool = False  # the first epoch of a new timeline: every stage restarts
 
     def __reduce__(self) -> tuple:  # by constructor arguments: see PairEstimate.__reduce__
         return (
             RangedEpoch,
             (self.t_ns, self.t_s, self.odometry, self.rejected, self.constraints, self.scales,
-             self.pair_ranges, self.ranged, self.missing),
+             self.pair_ranges, self.ranged, self.missing, self.time_reset),
         )  # fmt: skip
 
 
@@ -278,7 +279,7 @@ class Pipeline:
         clock: Callable[[], int] | None = None,
         bias: RangeBiasModel | None = None,
     ) -> None:
-        self.options = opts = options or PipelineOptions()
+        self.options = options or PipelineOptions()
         self.bias = bias
         self.robots = dict(sorted(robots.items()))
         ids = list(self.robots)
@@ -289,6 +290,23 @@ class Pipeline:
         self.counters: Counter[str] = Counter()
         self.clock = clock
         self.stage_ms: dict[str, float] = {}  # per-stage time of the last epoch (with clock)
+        self._retired: Counter[str] = Counter()  # counters of stages a time reset replaced
+        self._make_stages()
+        self._index = {r: _node_index(nodes.ids) for r, nodes in self.robots.items()}
+        self._node_radius2 = {
+            r: float(np.mean(np.sum(n.positions[:, :2] ** 2, axis=1))) if len(n.ids) else 0.0
+            for r, n in self.robots.items()
+        }
+        self._last: dict[tuple[str, str], np.ndarray] = {}  # Eq. 1's last fixes: warm starts
+        self._last_t_s: dict[tuple[str, str], float] = {}  # and their times
+        self._dead_reckoning: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+        self._last_t_ns: int | None = None
+        self._window_out: Mapping[tuple[str, str], RelativeEstimate] = {}  # last T̂
+        self._disagreements: dict[str, int] = {}  # epochs in a row no fix agreed with T̂
+
+    def _make_stages(self) -> None:
+        """The fusion stages, fresh (at the start, and for a new timeline)."""
+        opts, ids = self.options, list(self.robots)
         stages = set(opts.stages)
         win = {"robust": opts.window_robust}
         needs_window = "window" in stages or ("pf" in stages and opts.pf_input == "window")
@@ -334,28 +352,17 @@ class Pipeline:
             if "range_pf" in stages
             else None
         )
-        self._index = {r: _node_index(nodes.ids) for r, nodes in self.robots.items()}
-        self._node_radius2 = {
-            r: float(np.mean(np.sum(n.positions[:, :2] ** 2, axis=1))) if len(n.ids) else 0.0
-            for r, n in self.robots.items()
-        }
-        self._last: dict[tuple[str, str], np.ndarray] = {}  # Eq. 1's last fixes: warm starts
-        self._last_t_s: dict[tuple[str, str], float] = {}  # and their times
-        self._dead_reckoning: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
-        self._last_t_ns: int | None = None
-        self._window_out: Mapping[tuple[str, str], RelativeEstimate] = {}  # last T̂
-        self._disagreements: dict[str, int] = {}  # epochs in a row no fix agreed with T̂
 
     def diagnostics(self) -> dict[str, int]:
         """The pipeline's counters and its stages', the latter prefixed with the stage name
         (``window.odometry_invalid``, ``pf.resamples``): inputs skipped by reason, resets,
         solver failures."""
-        out = dict(self.counters)
+        out = Counter(self.counters) + self._retired
         stages = ("window", self._window), ("tight", self._tight), ("pf", self._pf)
         for name, stage in (*stages, ("range_pf", self._range_pf)):
             if stage is not None:
                 out.update({f"{name}.{k}": v for k, v in stage.counters().items()})
-        return out
+        return dict(out)
 
     # -- one epoch ---------------------------------------------------------------------------
     def process(self, epoch: Epoch) -> list[PairEstimate]:
@@ -384,9 +391,17 @@ class Pipeline:
         """The first half of an epoch: odometry entry checks and Eq. 1 for every pair. Returns
         the ranging stage's estimates and the input of :meth:`fuse_stages`; None (counted) for
         an epoch whose time is not after the previous one's."""
+        time_reset = False
         if self._last_t_ns is not None and epoch.t_ns <= self._last_t_ns:
-            self.counters["epochs_time_not_advancing"] += 1  # skipped: no stage sees it
-            return None
+            if self._last_t_ns - epoch.t_ns <= TIME_RESET_NS:
+                self.counters["epochs_time_not_advancing"] += 1  # skipped: no stage sees it
+                return None
+            # back by more than a minute: a new timeline (after an epoch stamped far in the
+            # future, every later one would be skipped for good); all restarts without a prior
+            self.counters["time_resets"] += 1
+            self._last.clear()
+            self._last_t_s.clear()
+            time_reset = True
         self._last_t_ns = epoch.t_ns
         odometry, rejected = self._checked_odometry(epoch.odometry)
         out: list[PairEstimate] = []
@@ -402,6 +417,7 @@ class Pipeline:
             tuple(pair_ranges) if takes_ranges else (),
             frozenset(ranged),
             frozenset(r for r, inc in epoch.odometry.items() if inc is None),
+            time_reset,
         )
 
     def fuse_stages(self, ranged: RangedEpoch) -> Iterator[list[PairEstimate]]:
@@ -425,19 +441,30 @@ class Pipeline:
         emit = functools.partial(self._emit, out_of=ranged.rejected, missing=ranged.missing)
         window_out = None
         lost: set[str] = set()
+        if ranged.time_reset:  # a new timeline: fresh stages, as if just started
+            stages_now = ("window", self._window), ("tight", self._tight), ("pf", self._pf)
+            for name, stage in (*stages_now, ("range_pf", self._range_pf)):
+                if stage is not None:
+                    self._retired.update({f"{name}.{k}": v for k, v in stage.counters().items()})
+            self._make_stages()
+            lost = set(self.robots)
+            self._dead_reckoning.clear()
+            self._disagreements.clear()
+            self._window_out = {}
+        fused = [s for s in (self._window, self._tight, self._pf, self._range_pf) if s is not None]
         if self._window is not None:
-            lost = self._lost_robots(constraints, ranged.scales, odometry)
-            for robot in lost:  # the tight window (the same odometry chain) and the PF too
-                for stage in (self._window, self._tight, self._pf):
-                    if stage is not None:
-                        stage.reset_robot(robot)
+            newly_lost = self._lost_robots(constraints, ranged.scales, odometry)
+            for robot in newly_lost:  # every stage on the same odometry chain too
+                for stage in fused:
+                    stage.reset_robot(robot)
+            lost |= newly_lost
             window_out = self._window.update(t_s, odometry, constraints)
             self._window_out = window_out
             stale = self._window.stale_reset_robots  # back after a long absence
             for robot in stale:  # re-initialized without a prior everywhere, as the lost
-                for fused in (self._tight, self._pf):
-                    if fused is not None:
-                        fused.reset_robot(robot)
+                for stage in fused:
+                    if stage is not self._window:
+                        stage.reset_robot(robot)
             lost |= stale
             out: list[PairEstimate] = []
             if "window" in stages:
@@ -455,7 +482,7 @@ class Pipeline:
             ]
             tight_out = self._tight.update(t_s, odometry, constraints, tight_ranges)
             out = []
-            emit(out, ranged.t_ns, "tight", tight_out, ranged.ranged)
+            emit(out, ranged.t_ns, "tight", tight_out, ranged.ranged, lost)
             tick("tight")
             yield out
         if self._range_pf is not None:
@@ -463,7 +490,7 @@ class Pipeline:
                 t_s, odometry, list(ranged.pair_ranges), initial=constraints
             )
             out = []
-            emit(out, ranged.t_ns, "range_pf", rpf_out, ranged.ranged)
+            emit(out, ranged.t_ns, "range_pf", rpf_out, ranged.ranged, lost)
             tick("range_pf")
             yield out
         if self._pf is not None:
@@ -782,6 +809,8 @@ LOST_AFTER = 3
 # without a prior: Eq. 1 cold-starts, the window restarts its chain (``stale_resets``), and
 # the tight window and the particle filter forget it (estimates: ``reinitialized``).
 STALE_RESET_S = 60.0
+# An epoch this much before the previous one starts a new timeline (Pipeline.range_epoch).
+TIME_RESET_NS = int(STALE_RESET_S * 1e9)
 # The smallest variance an odometry increment may claim on each axis (σ 0.7 mm, 0.7 mrad per
 # increment): odometry far more certain than the window's (decorrelated) Eq. 1 constraints
 # makes iSAM2's Cholesky find the window indeterminate, and it restarted every other epoch
