@@ -441,3 +441,18 @@ def test_an_absurd_measurement_does_not_poison_the_other_robots():
         assert all(np.isfinite(pf.weights(r)).all() for r in paths)
     for e, _c in errors(paths, k, out):
         assert np.hypot(e[0], e[1]) < 0.3
+
+
+def test_an_ill_conditioned_measurement_inverted_for_the_init_does_not_raise():
+    # PD (eigenvalues about 3e-12, 1e-11 and 35) and valid, but T_j_i's covariance from the
+    # inversion at (-95 m, -75 m) came out not positive definite: cholesky raised out of step
+    pose = np.array([-94.85763860461043, -74.87195945672973, -2.83877931863236])
+    cov = np.array([
+        [5.501490933612024, -9.744639009466528, -8.20325005457569],
+        [-9.744639009466528, 17.260410054444737, 14.530190352192731],
+        [-8.20325005457569, 14.530190352192731, 12.231831747067492],
+    ])  # fmt: skip
+    pf = RelativeParticleFilter(["a", "b"], np.random.default_rng(0), use_covariance=True)
+    out = pf.step(0.0, {}, [("b", "a", pose, cov)])
+    assert pf.initialized("b") and pf.counters()["init_covariance_clipped"] == 1
+    assert np.isfinite(out[("a", "b")].pose_i_j).all()

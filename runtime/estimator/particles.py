@@ -417,7 +417,13 @@ class RelativeParticleFilter:
     def _initialize(self, robot: str, origin: FloatArray, pose_o_r: FloatArray, cov: Any) -> None:
         """Draw a new robot's particles around origin · T_origin_robot."""
         base = self.lambda_cov if cov is None or not self.use_covariance else cov
-        chol = np.linalg.cholesky(base * self.init_spread**2 + 1e-12 * np.eye(3))
+        spread = base * self.init_spread**2 + 1e-12 * np.eye(3)
+        try:
+            chol = np.linalg.cholesky(spread)
+        except np.linalg.LinAlgError:  # ill-conditioned, e.g. after the inversion: clipped
+            w, v = np.linalg.eigh(0.5 * (spread + spread.T))
+            chol = v * np.sqrt(np.maximum(w, 1e-12))
+            self._count("init_covariance_clipped")
         local = pose_o_r + self.rng.standard_normal((self.n_particles, 3)) @ chol.T
         row = self._index[robot]
         self._set_particles(row, compose(origin, local).T)
