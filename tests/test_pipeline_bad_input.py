@@ -214,7 +214,16 @@ def test_a_range_from_an_unknown_node_is_counted_and_left_out_of_every_stage(cas
     pipe, outs = run(robots, bad)
     assert pipe.diagnostics()["ranges_unmatched"] == 1
     _, ref = run(robots, without)
+    # the same estimates, and the pair's Eq. 1 estimate says a range was dropped
+    (flagged,) = [e for e in outs[K] if e.stage == "ranging"]
+    assert "invalid_ranges_dropped" in flagged.quality
+    outs[K] = [replace(e, quality=()) if e is flagged else e for e in outs[K]]
     assert outs == ref
+    # ranges under a pair of robots the pipeline does not know are counted
+    last = bad[-1]
+    stray = replace(last, t_ns=last.t_ns + 10**8, ranges={**last.ranges, ("a", "zz"): batch})
+    pipe.process(stray)
+    assert pipe.counters["ranges_unknown_pair"] == batch.range_m.size
 
 
 def test_odometry_max_speed_must_be_positive():

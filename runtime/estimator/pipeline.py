@@ -286,6 +286,7 @@ class Pipeline:
         self.pairs: tuple[tuple[str, str], ...] = tuple(
             (a, b) for n, a in enumerate(ids) for b in ids[n + 1 :]
         )
+        self._known_pairs = frozenset(self.pairs)
         self.rng = np.random.default_rng(seed)
         self.counters: Counter[str] = Counter()
         self.clock = clock
@@ -671,6 +672,11 @@ class Pipeline:
         sigma = self.options.range_sigma_m
         for pair in [p for p, t in self._last_t_s.items() if epoch.t_s - t > STALE_RESET_S]:
             del self._last[pair], self._last_t_s[pair]  # back after long: no prior (cold start)
+        unmatched: set[tuple[str, str]] = set()
+        if len(epoch.ranges) > len(self.pairs) or not self._known_pairs.issuperset(epoch.ranges):
+            for pair, batch in epoch.ranges.items():  # robots the pipeline does not know
+                if pair not in self._known_pairs:
+                    self.counters["ranges_unknown_pair"] += len(batch.range_m)
         for pair in self.pairs:
             batch = epoch.ranges.get(pair)
             if batch is None:
@@ -684,6 +690,7 @@ class Pipeline:
             if not known.all():
                 self.counters["ranges_unmatched"] += int((~known).sum())
                 idx_a, idx_b, ranges = idx_a[known], idx_b[known], ranges[known]
+                unmatched.add(pair)
             if self.bias is not None:
                 ids_a, ids_b = np.asarray(ra.ids), np.asarray(rb.ids)
                 ranges = self.bias.correct(
@@ -713,7 +720,10 @@ class Pipeline:
         results = solve_relative_poses(problems, self.options.ranging) if problems else []
         for pr, scale, result in zip(pair_ranges, scales, results, strict=True):
             a, b = pr.robot_i, pr.robot_j
-            flags = _flag_names(result.flags)
+            bits = result.flags  # ranges of unknown nodes were dropped before Eq. 1 too
+            flags = _flag_names(
+                bits | RangingQuality.INVALID_RANGES_DROPPED if (a, b) in unmatched else bits
+            )
             for name in flags:
                 self.counters[f"ranging_{name}"] += 1
             if result.pose is None:
