@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from runtime.commands.bench_service import epoch_latencies_ms
+from tests import cli
 
 MS = 1_000_000
 PERIOD = 20 * MS
@@ -58,3 +61,15 @@ def test_a_ranging_device_that_never_wrote_holds_every_epoch_to_its_end() -> Non
     writes = [2 * MS, 12 * MS]
     lat = epoch_latencies_ms(writes, ["a", "a"], {"a", "silent"}, [(14 * MS, 20 * MS)], PERIOD)
     assert lat.tolist() == pytest.approx([2.0])  # from the last write up to the end (12 ms)
+
+
+def test_bench_memory_samples_every_simulated_minute() -> None:
+    proc = cli.relpose(
+        "bench", "memory", "--minutes", "2", "--segment", "120", "--json", timeout_s=300
+    )
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert len(result["rss_mib_per_minute"]) >= 2 and result["epochs"] > 5000
+    assert result["rss_growth_mib_over_second_half"] == pytest.approx(
+        result["rss_mib_per_minute"][-1] - result["rss_mib_per_minute"][1]
+    )

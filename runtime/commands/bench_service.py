@@ -118,28 +118,44 @@ def _rss_mib() -> float:
 
 
 def bench_memory(args: argparse.Namespace) -> int:
-    """One simulated segment replayed back to back (times shifted) for ``--minutes``."""
+    """One simulated segment replayed back to back (times shifted) for ``--minutes``; the
+    resident memory is sampled every simulated minute. A segment as long as the run
+    (``--segment 3600 --minutes 60``) is one continuous session: the segment joins move
+    the robots, so the window restarts there, and a restart frees what it held."""
     scenario = load_scenario(args.scenario).with_duration(args.segment)
     sim = simulate(scenario, seed=args.seed)
     chunks = _time_ordered(sim)
     span_ns = chunks[-1][1] - chunks[0][1] + 1_000_000_000
     session = Session(sim.fleet_config("/dev/null"))
     repeats = max(1, round(args.minutes * 60 / args.segment))
-    rss = []
+    rss: list[float] = []
+    t0 = chunks[0][1]
+    next_minute = t0 + 60_000_000_000
     start = time.perf_counter()
     for k in range(repeats):
         shift = k * span_ns
         for name, t, data in chunks:
             session.feed(name, t + shift, data)
-        rss.append(_rss_mib())
+            if t + shift >= next_minute:
+                rss.append(_rss_mib())
+                next_minute += 60_000_000_000
+    rss.append(_rss_mib())
     wall = time.perf_counter() - start
+    half = rss[len(rss) // 2 :]
     result = {
         "simulated_minutes": repeats * args.segment / 60,
         "wall_s": wall,
-        "rss_mib": rss,
-        "rss_growth_mib_after_first_segment": rss[-1] - rss[0],
+        "rss_mib_per_minute": rss,
+        "rss_growth_mib_after_first_minute": rss[-1] - rss[0],
+        "rss_growth_mib_over_second_half": half[-1] - half[0],
+        "epochs": session.epochs(),
     }
-    _print(result, args.json, "RSS {rss_mib} MiB over {simulated_minutes:.0f} simulated minutes")
+    _print(
+        result,
+        args.json,
+        "RSS {rss_growth_mib_over_second_half:+.1f} MiB over the second half of "
+        "{simulated_minutes:.0f} simulated minutes",
+    )
     return 0
 
 
