@@ -275,12 +275,15 @@ def _undirected_geometries(obs: RangeObservations) -> int:
     x, y, th = pose[flip, 0], pose[flip, 1], pose[flip, 2]
     c, s = np.cos(th), np.sin(th)
     pose[flip] = np.column_stack([-(c * x + s * y), s * x - c * y, -th])
-    pose[:, 2] = np.arctan2(np.sin(pose[:, 2]), np.cos(pose[:, 2]))
     key = np.column_stack(
         [
             np.where(flip, obs.peer_node, obs.local_node),
             np.where(flip, obs.local_node, obs.peer_node),
-            np.round(pose * 1e2),
+            np.round(pose[:, :2] * 1e2),
+            # the heading by its cosine and sine: π and −π (robots facing each other, and
+            # the inverse of that pose) are one heading
+            np.round(np.cos(pose[:, 2]) * 1e2),
+            np.round(np.sin(pose[:, 2]) * 1e2),
             np.round(np.where(flip, -obs.dz_m, obs.dz_m) * 1e2),
         ]
     )

@@ -30,7 +30,7 @@ from collections import Counter, deque
 from collections.abc import Iterator, Mapping
 from typing import Any
 
-from runtime.estimator.estimates import PairEstimate
+from runtime.estimator.estimates import PairEstimate, mark_degraded
 from runtime.estimator.pipeline import Pipeline, RangedEpoch
 
 
@@ -89,9 +89,10 @@ class FusionWorker:
         self._max_in_flight = max_batches_in_flight
         self._poll_s = poll_s
         self._pending: list[RangedEpoch] = []
-        self._pending_ranging: list[list[PairEstimate]] = []
-        # per batch sent: each epoch's ranging estimates, joined with the child's stages
-        self._sent: deque[list[list[PairEstimate]]] = deque()
+        self._pending_ranging: list[tuple[list[PairEstimate], frozenset[str]]] = []
+        # per batch sent: each epoch's ranging estimates and degraded robots, joined with the
+        # child's stages
+        self._sent: deque[list[tuple[list[PairEstimate], frozenset[str]]]] = deque()
         self._ready: deque[list[PairEstimate]] = deque()
         self._diagnostics: dict[str, int] | None = None
         self._closed = False
@@ -100,11 +101,18 @@ class FusionWorker:
         )
         self._process.start()
 
-    def submit(self, ranging: list[PairEstimate], ranged: RangedEpoch) -> None:
+    def submit(
+        self,
+        ranging: list[PairEstimate],
+        ranged: RangedEpoch,
+        *,
+        degraded: frozenset[str] = frozenset(),
+    ) -> None:
         """Queue one epoch for fusion (sent with the next full batch); ``ranging``, its
-        estimates of Eq. 1, come back first among the epoch's."""
+        estimates of Eq. 1, come back first among the epoch's, and every estimate of the
+        epoch is marked degraded for the robots in ``degraded``."""
         self._pending.append(ranged)
-        self._pending_ranging.append(ranging)
+        self._pending_ranging.append((mark_degraded(ranging, degraded), degraded))
         if len(self._pending) >= self._batch_epochs:
             self._send_pending()
 
@@ -189,9 +197,9 @@ class FusionWorker:
         if kind == "diagnostics":
             self._diagnostics = payload
             return True
-        for ranging, stages in zip(self._sent.popleft(), payload, strict=True):
+        for (ranging, degraded), stages in zip(self._sent.popleft(), payload, strict=True):
             self._ready.append(ranging)
-            self._ready.extend(stages)
+            self._ready.extend(mark_degraded(batch, degraded) for batch in stages)
         return True
 
 

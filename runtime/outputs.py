@@ -9,13 +9,17 @@ from __future__ import annotations
 import csv
 import ipaddress
 import json
+import logging
 import math
+import os
 import socket
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import IO, Protocol
 
 from runtime.estimator.estimates import PairEstimate
+
+log = logging.getLogger(__name__)
 
 CSV_COLUMNS = (
     "t",
@@ -74,15 +78,31 @@ class CsvOutput(_FileOutput):
 
     def __init__(self, path: str | Path, truncate: bool = False) -> None:
         super().__init__(path, truncate)
-        self._writer = csv.writer(self._file)
-        if self._file.tell() == 0:
-            self._writer.writerow(CSV_COLUMNS)
+        self._start()
 
     def reopen(self) -> None:
         super().reopen()
+        self._start()
+
+    def _start(self) -> None:
+        """The header in a new file; a file with other columns (an older version's) is moved
+        aside to ``<name>.N`` rather than given rows its header does not describe."""
+        if self._file.tell() != 0:
+            with open(self.path, encoding="utf-8", newline="") as f:
+                header = next(csv.reader([f.readline()]), [])
+            if tuple(header) == CSV_COLUMNS:
+                self._writer = csv.writer(self._file)
+                return
+            self._file.close()
+            n = 1
+            while self.path.with_name(f"{self.path.name}.{n}").exists():
+                n += 1
+            aside = self.path.with_name(f"{self.path.name}.{n}")
+            os.replace(self.path, aside)
+            log.warning("%s has other columns: moved to %s, a new file begun", self.path, aside)
+            self._file = self._open()
         self._writer = csv.writer(self._file)
-        if self._file.tell() == 0:
-            self._writer.writerow(CSV_COLUMNS)
+        self._writer.writerow(CSV_COLUMNS)
 
     def write(self, estimates: Sequence[PairEstimate]) -> None:
         for e in estimates:

@@ -19,9 +19,9 @@ service and in a replay alike.
 
 from __future__ import annotations
 
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 from calibration.files import combined_bias_model, resolve_calibrations
@@ -30,7 +30,7 @@ from drivers.linktrack import NLinkReader, RangeBlock
 from drivers.records import OdometrySample, RangeSample
 from runtime.batching import EpochBatcher
 from runtime.config import DeviceConfig, FleetConfig
-from runtime.estimator.estimates import PairEstimate
+from runtime.estimator.estimates import PairEstimate, mark_degraded
 from runtime.estimator.pipeline import Pipeline, PipelineOptions, RobotNodes
 from runtime.fusion_worker import FusionWorker, merged_counters
 
@@ -80,7 +80,7 @@ class Session:
         options: PipelineOptions | None = None,
         strict_node_ids: bool = False,
         fusion_process: bool = False,
-        device_timeout_ns: int = DEVICE_TIMEOUT_NS,
+        device_timeout_ns: int | None = DEVICE_TIMEOUT_NS,
     ) -> None:
         config, calibrations = resolve_calibrations(config)
         self.device_timeout_ns = device_timeout_ns
@@ -112,8 +112,6 @@ class Session:
         self.counters: Counter[str] = Counter()
         # fusion stages in a forked child (replay on two cores): same estimates, later
         self._fusion = FusionWorker(self.pipeline) if fusion_process else None
-        # (epoch t_ns, its degraded robots) of the epochs in the fusion process
-        self._degraded_sent: deque[tuple[int, frozenset[str]]] = deque()
 
     def close(self) -> None:
         """Stop the fusion process, if any (a session without one needs no closing)."""
@@ -194,7 +192,7 @@ class Session:
                     yield from self._route_block(state, block)
         yield from self._run(self.batcher.flush())
         if self._fusion is not None:
-            yield from self._marked(self._fusion.drain())
+            yield from self._fusion.drain()
 
     def _route(self, state: DeviceState, measurements: list[Any]) -> Iterator[list[PairEstimate]]:
         """Hand the measurements of one decoded item to the batcher."""
@@ -243,8 +241,11 @@ class Session:
         """Robots with a device silent for more than ``device_timeout_ns`` before the epoch,
         judged on the data's receive times when the epoch closes: a service working off a
         backlog flags nothing that arrived in time, an unplugged device counts as soon as
-        the epochs pass it, and a replay flags the epochs the live run flagged."""
+        the epochs pass it, and a replay flags the epochs the live run flagged. None without
+        a timeout (the fleet hub judges robots by what it heard of them)."""
         timeout = self.device_timeout_ns
+        if timeout is None:
+            return frozenset()
         return frozenset(
             s.config.robot
             for s in self.devices.values()
@@ -256,26 +257,13 @@ class Session:
             for epoch in epochs:
                 degraded = self.degraded_robots(epoch.t_ns)
                 for batch in self.pipeline.process_stages(epoch):
-                    yield _mark_degraded(batch, degraded)
+                    yield mark_degraded(batch, degraded)
             return
         for epoch in epochs:
             first = self.pipeline.range_epoch(epoch)
-            if first is not None:
-                self._degraded_sent.append((epoch.t_ns, self.degraded_robots(epoch.t_ns)))
-                self._fusion.submit(*first)
-        yield from self._marked(self._fusion.completed())
-
-    def _marked(self, batches: Iterable[list[PairEstimate]]) -> Iterator[list[PairEstimate]]:
-        """The fusion process's batches, marked with their epoch's degraded robots (taken
-        when the epoch was sent, as without the process)."""
-        sent = self._degraded_sent
-        for batch in batches:
-            if batch:
-                t_ns = batch[0].t_ns
-                while sent and sent[0][0] < t_ns:
-                    sent.popleft()
-                batch = _mark_degraded(batch, sent[0][1] if sent else frozenset())
-            yield batch
+            if first is not None:  # marked when fused, with the robots degraded now
+                self._fusion.submit(*first, degraded=self.degraded_robots(epoch.t_ns))
+        yield from self._fusion.completed()
 
     def epochs(self) -> int:
         """Epochs the pipeline processed so far (with a fusion process: as of the last
@@ -311,15 +299,6 @@ def format_diagnostics(diagnostics: Mapping[str, Mapping[str, int]]) -> str:
         if c
     ]
     return "; ".join(parts) or "none"
-
-
-def _mark_degraded(batch: list[PairEstimate], degraded: frozenset[str]) -> list[PairEstimate]:
-    if not degraded:
-        return batch
-    return [
-        replace(e, degraded=True) if e.robot_i in degraded or e.robot_j in degraded else e
-        for e in batch
-    ]
 
 
 def _flat(batches: Iterable[list[PairEstimate]]) -> list[PairEstimate]:

@@ -555,3 +555,16 @@ def test_a_static_session_with_no_redundancy_is_refused() -> None:
                 parts.append(make_observations(a, b, [np.hypot(t[0], t[1]) + 0.2], t))
     result = solve_static_session(concat_observations(parts), problem)
     assert result.bias_m[2] == pytest.approx(0.1, abs=0.06)
+
+
+def test_a_pair_facing_each_other_counts_as_one_geometry_both_ways() -> None:
+    from calibration.solve import _undirected_geometries
+    from runtime.geometry import between
+
+    a = np.array([0.0, 0.0, 0.0])
+    for heading in (np.pi, -np.pi, np.pi / 2, 0.3):
+        b = np.array([3.0, 0.5, heading])
+        obs = make_observations(
+            [0, 10], [10, 0], [3.0, 3.0], np.array([between(a, b), between(b, a)]), 0.0, 0
+        )
+        assert _undirected_geometries(obs) == 1, heading

@@ -92,6 +92,22 @@ def test_hub_rejects_foreign_devices_and_bad_payloads_and_marks_silent_robots():
     assert hub.status(3_900_000_000)["degraded"] == []
 
 
+def test_a_robot_with_one_node_dead_is_not_degraded_while_the_hub_hears_it():
+    # the hub's rule: degraded when none of the robot's devices was heard within its device
+    # timeout; the session's own per-device marking (1 s) must not add to it
+    config = fleet_config(extra="estimator: {latency_s: 0.1}\n")
+    a, b = circle_path(150)
+    chunks = [
+        c for c in linktrack_chunks(config, a, b, np.random.default_rng(4)) if c[0] != "uwb13"
+    ]
+    hub = Hub(config, latency_s=0.1, device_timeout_s=5.0)
+    got = []
+    for publisher, kind, payload, t in encoded_messages(config, chunks):
+        got += hub.receive(publisher, kind, payload, t)
+    got += hub.flush(chunks[-1][1])
+    assert got and not any(e.degraded for e in got)
+
+
 def test_link_delivers_signed_messages_and_flags_a_skewed_clock():
     p_hub, p_fast, p_ok = free_ports(3)
     hub = FleetLink("t", "hub", KEY, listen=[f"tcp/127.0.0.1:{p_hub}"], clock_limit_s=0.05)

@@ -43,6 +43,22 @@ def test_csv_columns(tmp_path):
     assert [r["degraded"] for r in rows] == ["0", "1"]
 
 
+def test_csv_appended_to_a_file_with_other_columns_starts_a_new_one(tmp_path):
+    old_header = ",".join(CSV_COLUMNS[:-1])  # before the degraded column
+    (tmp_path / "e.csv").write_text(old_header + "\n0.5,a,b,1,2,3\n")
+    out = CsvOutput(tmp_path / "e.csv")
+    out.write([est(1.0)])
+    out.close()
+    with open(tmp_path / "e.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert tuple(rows[0]) == CSV_COLUMNS and rows[0]["degraded"] == "0" and len(rows) == 1
+    assert (tmp_path / "e.csv.1").read_text().startswith(old_header + "\n0.5")
+    out = CsvOutput(tmp_path / "e.csv")  # its own header: appended to
+    out.write([est(2.0)])
+    out.close()
+    assert len((tmp_path / "e.csv").read_text().splitlines()) == 3
+
+
 def test_file_outputs_reach_the_file_at_each_write(tmp_path):
     """What a killed service (kill -9, a watchdog abort) or a reader following the file sees:
     every row written so far, in every file output."""

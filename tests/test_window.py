@@ -243,6 +243,19 @@ def test_missing_odometry_is_a_random_walk_that_stays_connected():
     assert est.counters()["odometry_missing"] == 20
 
 
+def test_a_robot_without_any_odometry_but_fixes_every_epoch_keeps_a_steady_covariance():
+    # the speed bound grows from the robot's last fix: with a fix every epoch the window's
+    # smoothing holds for good (the bound had grown with the uptime: σ v·√(2·T·Δt))
+    paths = trajectories(400)
+    data = make_data(paths, rng=np.random.default_rng(3))
+    for k in range(len(data)):
+        data[k][1]["2"] = None
+    est = SlidingWindowEstimator(["1", "2"], window=30, random_walk_speed=(0.5, 1.0))
+    sig = np.array([np.sqrt(o[("1", "2")].covariance[0, 0]) for o in run(est, data)])
+    # smoothed below one fix's σ (0.08 m) throughout (it had risen to one fix's: 0.080-0.090)
+    assert np.median(sig[100:390]) < 0.75 * CON_SIGMA[0]
+
+
 def test_nees_is_consistent_on_simulation():
     ids = ["1", "2", "3"]
     paths = trajectories(150, robots=3)

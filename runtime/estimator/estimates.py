@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -58,3 +59,13 @@ class PairEstimate:
             "quality": list(self.quality),
             "degraded": self.degraded,
         }
+
+
+def mark_degraded(batch: list[PairEstimate], robots: frozenset[str]) -> list[PairEstimate]:
+    """The batch with ``degraded`` set on the estimates of pairs with one of ``robots``."""
+    if not robots:
+        return batch
+    return [
+        dataclasses.replace(e, degraded=True) if e.robot_i in robots or e.robot_j in robots else e
+        for e in batch
+    ]

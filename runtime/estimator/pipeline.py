@@ -358,7 +358,8 @@ class Pipeline:
         """The pipeline's counters and its stages', the latter prefixed with the stage name
         (``window.odometry_invalid``, ``pf.resamples``): inputs skipped by reason, resets,
         solver failures."""
-        out = Counter(self.counters) + self._retired
+        out = Counter(self.counters)
+        out.update(self._retired)  # (Counter + Counter would drop the zero counts)
         stages = ("window", self._window), ("tight", self._tight), ("pf", self._pf)
         for name, stage in (*stages, ("range_pf", self._range_pf)):
             if stage is not None:
@@ -491,7 +492,8 @@ class Pipeline:
                 t_s, odometry, list(ranged.pair_ranges), initial=constraints
             )
             out = []
-            emit(out, ranged.t_ns, "range_pf", rpf_out, ranged.ranged, lost)
+            reset = set(self.robots) if self._range_pf.reference in lost else lost
+            emit(out, ranged.t_ns, "range_pf", rpf_out, ranged.ranged, reset)
             tick("range_pf")
             yield out
         if self._pf is not None:

@@ -330,7 +330,7 @@ class SlidingWindowEstimator:
         self._pending_reset: set[str] = set()
         self._last_constraint_t: dict[str, float] = {}
         self._output: dict[tuple[str, str], RelativeEstimate] = {}
-        self._gap_s: dict[str, float] = {}  # time since each robot's last odometry factor
+        self._gap_s: dict[str, float] = {}  # time without odometry since the last fix
 
     def _count(self, name: str, n: int = 1) -> None:
         self._counters[name] = self._counters.get(name, 0) + n
@@ -514,6 +514,9 @@ class SlidingWindowEstimator:
                 graph.add(gtsam.BetweenFactorPose2(prev, key, gtsam.Pose2(), noise))
                 self._count("odometry_missing")
         self._pending_reset.clear()
+        for c in good:  # a fix pins the robot: its speed bound grows from here again (a
+            self._gap_s.pop(c.robot_i, None)  # robot with no odometry at all would
+            self._gap_s.pop(c.robot_j, None)  # otherwise grow it for its whole uptime)
         linking: list[Constraint] = []
         for robot in self._anchor(new_key, initial, good, linking):
             new_key[robot] = self._key_of(robot)

@@ -49,7 +49,8 @@ class Hub:
         estimator = dict(config.estimator)
         estimator["latency_s"] = float(latency_s)
         self.config = replace(config, estimator=estimator)
-        self.session = Session(self.config, seed=seed)
+        # no session-level marking: the hub judges a robot by when it last heard of it
+        self.session = Session(self.config, seed=seed, device_timeout_ns=None)
         self.device_robot = {d.name: d.robot for d in config.devices}
         self.device_timeout_ns = int(device_timeout_s * 1e9)
         self.last_heard_ns: dict[str, int] = {}  # robot -> hub clock when last heard
