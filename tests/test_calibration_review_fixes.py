@@ -209,21 +209,25 @@ def test_record_stops_when_stdin_closes_before_the_operator_confirms(
 
 
 @pytest.mark.parametrize(
-    ("flag", "value", "message"),
+    ("flags", "message"),
     [
-        ("--left-node", "0", "--left-node: node position 0 outside 1..3"),
-        ("--x-axis-nodes", "0", "--x-axis-nodes: node position 0 outside 1..3"),
-        ("--x-axis-nodes", "9", "--x-axis-nodes: node position 9 outside 1..3"),
-        ("--x-axis-nodes", "1,x", "--x-axis-nodes '1,x': expected comma-separated node positions"),
-        ("--left-node", "2,3", "--left-node '2,3': expected one node position"),
+        (["--left-node", "0"], "--left-node: node position 0 outside 1..3"),
+        (["--x-axis-nodes", "0"], "--x-axis-nodes: node position 0 outside 1..3"),
+        (["--x-axis-nodes", "9"], "--x-axis-nodes: node position 9 outside 1..3"),
+        (
+            ["--x-axis-nodes", "1,x"],
+            "--x-axis-nodes '1,x': expected comma-separated node positions",
+        ),
+        (["--left-node", "2,3"], "--left-node '2,3': expected one node position"),
+        # ranges among one robot's nodes cannot tell its layout from the mirror image
+        ([], "robot 'a': --method intra needs --left-node"),
     ],
 )
 def test_intra_refuses_node_positions_outside_the_robot(
     recordings: dict[str, Path],
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
-    flag: str,
-    value: str,
+    flags: list[str],
     message: str,
 ) -> None:
     rc, _, err = _run(
@@ -236,34 +240,12 @@ def test_intra_refuses_node_positions_outside_the_robot(
         "--robots",
         "a",
         "--no-bias",
-        flag,
-        value,
+        *flags,
         "--out",
         str(tmp_path / "cal"),
     )
     assert rc == 2
     assert message in err
-    assert not (tmp_path / "cal" / "a.yaml").exists()
-
-
-def test_intra_needs_the_left_node_to_tell_the_layout_from_its_mirror(
-    recordings: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    rc, _, err = _run(
-        capsys,
-        "calibrate",
-        "solve",
-        str(recordings["abc"]),
-        "--method",
-        "intra",
-        "--robots",
-        "a",
-        "--no-bias",
-        "--out",
-        str(tmp_path / "cal"),
-    )
-    assert rc == 2
-    assert "robot 'a': --method intra needs --left-node" in err
     assert not (tmp_path / "cal").exists()
 
 
