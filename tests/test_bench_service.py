@@ -63,13 +63,12 @@ def test_a_ranging_device_that_never_wrote_holds_every_epoch_to_its_end() -> Non
     assert lat.tolist() == pytest.approx([2.0])  # from the last write up to the end (12 ms)
 
 
-def test_bench_memory_samples_every_simulated_minute() -> None:
+def test_bench_memory_samples_the_replay_process() -> None:
     proc = cli.relpose(
-        "bench", "memory", "--minutes", "2", "--segment", "120", "--json", timeout_s=300
+        "bench", "memory", "--minutes", "1", "--sample-s", "0.5", "--json", timeout_s=300
     )
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
-    assert len(result["rss_mib_per_minute"]) >= 2 and result["epochs"] > 5000
-    assert result["rss_growth_mib_over_second_half"] == pytest.approx(
-        result["rss_mib_per_minute"][-1] - result["rss_mib_per_minute"][1]
-    )
+    rss = result["rss_mib"]
+    assert len(rss) >= 4 and 20 < result["rss_mib_max"] == max(rss)
+    assert result["rss_growth_mib_over_second_half"] == pytest.approx(rss[-1] - rss[len(rss) // 2])

@@ -36,7 +36,7 @@ from runtime.commands.jobs import add_jobs_argument, resolve_jobs
 from runtime.experiments.stages import percentiles
 from runtime.session import Session
 from sim.scenario import load_scenario
-from sim.session import simulate
+from sim.session import simulate, write_session
 
 
 def register_bench(sub: argparse._SubParsersAction) -> None:
@@ -47,10 +47,10 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
     add_jobs_argument(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=bench_replay)
-    m = sub.add_parser("memory", help="resident memory over an accelerated long replay")
+    m = sub.add_parser("memory", help="resident memory of relpose replay over a long session")
     m.add_argument("--scenario", default="paper_tc2")
-    m.add_argument("--minutes", type=float, default=60.0, help="simulated run length")
-    m.add_argument("--segment", type=float, default=300.0, help="simulated segment, s")
+    m.add_argument("--minutes", type=float, default=60.0, help="simulated session length")
+    m.add_argument("--sample-s", type=float, default=2.0, help="wall time between samples")
     m.add_argument("--seed", type=int, default=0)
     m.add_argument("--json", action="store_true")
     m.set_defaults(func=bench_memory)
@@ -112,49 +112,60 @@ def _children_cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def _rss_mib() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+def _rss_mib(pid: int | str = "self") -> float | None:
+    """Resident memory of a process (MiB), None once it is gone."""
+    try:
+        with open(f"/proc/{pid}/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def bench_memory(args: argparse.Namespace) -> int:
-    """One simulated segment replayed back to back (times shifted) for ``--minutes``; the
-    resident memory is sampled every simulated minute. A segment as long as the run
-    (``--segment 3600 --minutes 60``) is one continuous session: the segment joins move
-    the robots, so the window restarts there, and a restart frees what it held."""
-    scenario = load_scenario(args.scenario).with_duration(args.segment)
-    sim = simulate(scenario, seed=args.seed)
-    chunks = _time_ordered(sim)
-    span_ns = chunks[-1][1] - chunks[0][1] + 1_000_000_000
-    session = Session(sim.fleet_config("/dev/null"))
-    repeats = max(1, round(args.minutes * 60 / args.segment))
-    rss: list[float] = []
-    t0 = chunks[0][1]
-    next_minute = t0 + 60_000_000_000
-    start = time.perf_counter()
-    for k in range(repeats):
-        shift = k * span_ns
-        for name, t, data in chunks:
-            session.feed(name, t + shift, data)
-            if t + shift >= next_minute:
-                rss.append(_rss_mib())
-                next_minute += 60_000_000_000
-    rss.append(_rss_mib())
-    wall = time.perf_counter() - start
+    """Resident memory of ``relpose replay`` over one continuous simulated session of
+    ``--minutes`` (written to a recording first, then replayed as fast as possible in a
+    child process, one core, sampled every ``--sample-s`` of wall time). The child reads the
+    recording as a stream, so its memory is the service pipeline's: the decoders, the
+    batcher, the window, the particle filters. (Before stop 23 the bench replayed one short
+    segment back to back in its own process: the joins moved the robots, so the window
+    restarted there and freed what it held, and the simulation's own memory hid the rest.)"""
+    scenario = load_scenario(args.scenario).with_duration(args.minutes * 60.0)
+    with tempfile.TemporaryDirectory(prefix="relpose-bench-memory-") as tmp:
+        sim = simulate(scenario, seed=args.seed)
+        recording, fleet = write_session(sim, Path(tmp) / "session")
+        del sim
+        cmd = [sys.executable, "-m", "runtime.cli", "replay", str(recording), "--config",
+               str(fleet), "--out", str(Path(tmp) / "est.csv"), "--no-progress", "--jobs", "1",
+               "--seed", str(args.seed)]  # fmt: skip
+        start = time.perf_counter()
+        child = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        samples: list[tuple[float, float]] = []  # (wall s, RSS MiB)
+        while child.poll() is None:
+            rss = _rss_mib(child.pid)
+            if rss is not None:
+                samples.append((time.perf_counter() - start, rss))
+            time.sleep(args.sample_s)
+        wall = time.perf_counter() - start
+        stderr = child.stderr.read() if child.stderr else ""
+    if child.returncode != 0 or not samples:
+        print(f"relpose bench memory: the replay failed:\n{stderr[-2000:]}", file=sys.stderr)
+        return 1
+    rss = [round(m, 2) for _, m in samples]
     half = rss[len(rss) // 2 :]
     result = {
-        "simulated_minutes": repeats * args.segment / 60,
-        "wall_s": wall,
-        "rss_mib_per_minute": rss,
-        "rss_growth_mib_after_first_minute": rss[-1] - rss[0],
+        "simulated_minutes": args.minutes,
+        "replay_wall_s": wall,
+        "sample_s": args.sample_s,
+        "rss_mib": rss,
+        "rss_mib_first": rss[0],
+        "rss_mib_max": max(rss),
         "rss_growth_mib_over_second_half": half[-1] - half[0],
-        "epochs": session.epochs(),
     }
     _print(
         result,
         args.json,
-        "RSS {rss_growth_mib_over_second_half:+.1f} MiB over the second half of "
-        "{simulated_minutes:.0f} simulated minutes",
+        "replay RSS max {rss_mib_max:.1f} MiB; {rss_growth_mib_over_second_half:+.1f} MiB over "
+        "the second half of {simulated_minutes:g} simulated minutes",
     )
     return 0
 
