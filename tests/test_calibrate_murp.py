@@ -80,6 +80,7 @@ def test_convert_with_a_bad_calibration_folder(synthetic, tmp_path: Path) -> Non
     )  # fmt: skip
     assert proc.returncode == 2
     assert str(missing / "1.yaml") in proc.stderr and "cannot read" in proc.stderr
+    assert not (tmp_path / "a").exists()  # refused before the folder is made
     # robot 1's file copied over robot 2's: robot id and node ids do not match
     cal = tmp_path / "cal"
     proc = relpose(
@@ -93,6 +94,7 @@ def test_convert_with_a_bad_calibration_folder(synthetic, tmp_path: Path) -> Non
     )  # fmt: skip
     assert proc.returncode == 2
     assert str(cal / "2.yaml") in proc.stderr, proc.stderr
+    assert not (tmp_path / "b").exists()  # robot 1's good file was not copied first
     line = next(
         k for k, text in enumerate((cal / "2.yaml").read_text().splitlines(), 1)
         if text.startswith("robot_id:")

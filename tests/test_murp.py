@@ -96,6 +96,58 @@ def test_bad_value_names_file_line_column(synthetic) -> None:
         load_trial(root, 7)
 
 
+@pytest.mark.parametrize(
+    ("column", "value", "message"),
+    [
+        (1, "inf", r"07_base-2_targ-1.*:4: column 'A_x': inf is not finite"),
+        (1, "", r"07_base-2_targ-1.*:4: column 'A_x': nan is not finite"),
+        (0, "nan", r"07_base-2_targ-1.*:4: column 't': nan is not finite"),
+    ],
+)
+def test_a_pose_or_time_that_is_not_finite_is_a_located_error(synthetic, column, value, message):
+    # (a NaN time had been blamed on another file; an inf pose ended in a traceback after a
+    # short recording was written)
+    root, _ = synthetic
+    path = trial_file(root, 7, 2, 1)
+    lines = path.read_text().splitlines()
+    fields = lines[3].split(",")
+    fields[column] = value
+    lines[3] = ",".join(fields)
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(MurpFormatError, match=message):
+        load_trial(root, 7)
+
+
+def test_a_failed_conversion_leaves_the_previous_outputs_as_they_were(
+    synthetic, tmp_path, monkeypatch
+):
+    from runtime.commands.dataset import convert_murp_trial
+    from runtime.datasets import murp
+
+    root, _ = synthetic
+    out = tmp_path / "out"
+    _, rec, fleet = convert_murp_trial(root, 7, out)
+    before = rec.read_bytes(), fleet.read_bytes()
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(murp, "node_frames", full_disk)  # fails once the recording is begun
+    assert "No space left on device" in convert_murp_trial(root, 7, out)
+    assert (rec.read_bytes(), fleet.read_bytes()) == before
+
+
+def test_a_byte_that_is_not_utf8_is_a_located_error(synthetic) -> None:
+    root, _ = synthetic
+    path = trial_file(root, 7, 2, 1)
+    raw = bytearray(path.read_bytes())
+    raw[500] = 0xFF
+    path.write_bytes(bytes(raw))
+    line = raw.count(b"\n", 0, 500) + 1
+    with pytest.raises(MurpFormatError, match=rf"07_base-2_targ-1.*:{line}: byte 500: not UTF-8"):
+        load_trial(root, 7)
+
+
 def test_missing_file_and_column(synthetic) -> None:
     root, _ = synthetic
     with pytest.raises(MurpFormatError, match="missing MURP file"):

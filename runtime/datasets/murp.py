@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import math
+import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -127,35 +129,56 @@ class MurpTrial:
         return local, peer, table.reshape(table.shape[0], -1)
 
 
-def _read_csv(path: Path) -> tuple[list[str], FloatArray]:
+def _read_csv(path: Path) -> tuple[list[str], FloatArray, list[int]]:
+    """Header, values (empty fields NaN) and each row's line number."""
     if not path.is_file():
         raise MurpFormatError(f"{path}: missing MURP file")
-    with path.open(newline="") as fh:
-        reader = csv.reader(fh)
-        try:
-            header = next(reader)
-        except StopIteration:
-            raise MurpFormatError(f"{path}:1: empty file, expected a CSV header") from None
-        rows: list[list[float]] = []
-        for line_no, row in enumerate(reader, start=2):
-            if not row:
-                continue
-            if len(row) != len(header):
+    raw = path.read_bytes()
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        raise MurpFormatError(f"{path}:{line}: byte {exc.start}: not UTF-8") from None
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        header = next(reader)
+    except StopIteration:
+        raise MurpFormatError(f"{path}:1: empty file, expected a CSV header") from None
+    rows: list[list[float]] = []
+    lines: list[int] = []
+    for row in reader:
+        line_no = reader.line_num  # where the record ends (a quoted field may span lines)
+        if not row:
+            continue
+        if len(row) != len(header):
+            raise MurpFormatError(
+                f"{path}:{line_no}: {len(row)} fields, the header has {len(header)}"
+            )
+        values = []
+        for name, field in zip(header, row, strict=True):
+            try:
+                values.append(float(field) if field.strip() else math.nan)
+            except ValueError:
                 raise MurpFormatError(
-                    f"{path}:{line_no}: {len(row)} fields, the header has {len(header)}"
-                )
-            values = []
-            for name, text in zip(header, row, strict=True):
-                try:
-                    values.append(float(text) if text.strip() else math.nan)
-                except ValueError:
-                    raise MurpFormatError(
-                        f"{path}:{line_no}: column {name!r}: not a number: {text!r}"
-                    ) from None
-            rows.append(values)
+                    f"{path}:{line_no}: column {name!r}: not a number: {field!r}"
+                ) from None
+        rows.append(values)
+        lines.append(line_no)
     if not rows:
         raise MurpFormatError(f"{path}: no data rows")
-    return header, np.asarray(rows, dtype=float)
+    return header, np.asarray(rows, dtype=float), lines
+
+
+def _finite_column(
+    path: Path, header: list[str], data: FloatArray, lines: list[int], name: str
+) -> FloatArray:
+    """A column that must hold a number on every row (times and poses)."""
+    col = _column(path, header, data, name)
+    bad = np.flatnonzero(~np.isfinite(col))
+    if bad.size:
+        k = int(bad[0])
+        raise MurpFormatError(f"{path}:{lines[k]}: column {name!r}: {col[k]} is not finite")
+    return col
 
 
 def _column(path: Path, header: list[str], data: FloatArray, name: str) -> FloatArray:
@@ -192,23 +215,27 @@ def load_trial(directory: str | Path, trial: int) -> MurpTrial:
             if base == target:
                 continue
             path = trial_file(directory, trial, base, target)
-            header, data = _read_csv(path)
-            t = _column(path, header, data, "t")
+            header, data, lines = _read_csv(path)
+            t = _finite_column(path, header, data, lines, "t")
             if t_s is None:
                 t_s, t_source = t, path
             elif t.shape != t_s.shape or not np.allclose(t, t_s):
+                n = min(t.size, t_s.size)
+                differ = np.flatnonzero(~np.isclose(t[:n], t_s[:n]))
+                where = f"{path}:{lines[int(differ[0])]}" if differ.size else str(path)
                 raise MurpFormatError(
-                    f"{path}: window times differ from {t_source} "
+                    f"{where}: window times differ from {t_source} "
                     f"({t.size} rows against {t_s.size})"
                 )
             if np.any(np.diff(t) <= 0):
-                raise MurpFormatError(f"{path}: column 't' is not strictly increasing")
+                k = int(np.flatnonzero(np.diff(t) <= 0)[0]) + 1
+                raise MurpFormatError(f"{path}:{lines[k]}: column 't' is not strictly increasing")
             if base not in poses:
-                x = _column(path, header, data, "A_x")
-                y = _column(path, header, data, "A_y")
-                yaw = np.radians(_column(path, header, data, "A_yaw"))
+                x = _finite_column(path, header, data, lines, "A_x")
+                y = _finite_column(path, header, data, lines, "A_y")
+                yaw = np.radians(_finite_column(path, header, data, lines, "A_yaw"))
                 poses[base] = np.stack([x, y, wrap_angle(yaw)], axis=-1)
-                heights[base] = _column(path, header, data, "A_z")
+                heights[base] = _finite_column(path, header, data, lines, "A_z")
             rng_m[(base, target)] = _range_table(path, header, data, "")
             std_m[(base, target)] = _range_table(path, header, data, "_std")
             true_m[(base, target)] = _range_table(path, header, data, "_t")
@@ -360,8 +387,8 @@ def with_calibration(
     """
     source = Path(calibration_dir)
     target = out_dir / "calibration"
-    robots = {}
-    for rid, robot in config.robots.items():
+    checked = []
+    for rid, robot in config.robots.items():  # every file checked before anything is written
         path = source / f"{rid}.yaml"
         cal = load_calibration(path)  # raises, naming the file
         try:
@@ -372,6 +399,9 @@ def with_calibration(
             raise CalibrationError(
                 f"{path}:{line}: {key}: {exc}" if line else f"{path}: {exc}"
             ) from None
+        checked.append((rid, robot, path))
+    robots = {}
+    for rid, robot, path in checked:
         target.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(path, target / path.name)
         robots[rid] = dataclasses.replace(robot, calibration=Path("calibration") / path.name)
@@ -396,17 +426,16 @@ def write_trial_recording(
     relative to the folder, so replays apply the calibrated offsets and range biases.
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     device_dir = Path(device_dir) if device_dir is not None else (out_dir / "dev").absolute()
     config = fleet_config(trial, device_dir)
-    if calibration_dir is not None:
+    if calibration_dir is not None:  # checked before the folder is made
         config = with_calibration(config, calibration_dir, out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
     header = f"# relpose fleet config written by `relpose dataset murp`, trial {trial.trial:02d}\n"
     if calibration_dir is not None:
         header += "# node offsets: the README layout, replaced by each robot's calibration file\n"
     text = header + config.to_yaml()
     fleet_path = out_dir / "fleet.yaml"
-    fleet_path.write_text(text, encoding="utf-8")
     odometry = {
         a: integrate_increments(
             np.zeros(3), synthesize_odometry(trial.poses_w[a - 1], trial.trial, a)
@@ -414,13 +443,16 @@ def write_trial_recording(
         for a in AGENTS
     }
     rec_path = out_dir / "recording.mcap"
+    # written under a temporary name and renamed when complete: a failed conversion leaves
+    # the previous recording (and fleet.yaml) as they were, not a short one that scores
+    part = out_dir / ".recording.part.mcap"
     metadata = {
         "generator": "relpose dataset murp",
         "dataset": "MURP",
         "trial": f"{trial.trial:02d}",
     }
     with RecordingWriter(
-        rec_path,
+        part,
         metadata=metadata,
         config_yaml=text,
         flush_interval_s=math.inf,
@@ -447,4 +479,8 @@ def write_trial_recording(
                 writer.write_chunk(odometry_device_name(a), t_ns, sentence)
             for nid, frame in node_frames(trial, k).items():
                 writer.write_chunk(uwb_device_name(nid // ANTENNAS_PER_AGENT + 1, nid), t_ns, frame)
+    os.replace(part, rec_path)
+    fleet_tmp = out_dir / ".fleet.yaml.part"
+    fleet_tmp.write_text(text, encoding="utf-8")
+    os.replace(fleet_tmp, fleet_path)
     return rec_path, fleet_path
