@@ -111,7 +111,7 @@ def load_estimates_csv(path: str | Path) -> EstimateRows:
     path = Path(path)
     data = path.read_bytes()
     try:
-        text = data.decode("utf-8")
+        text = data.decode("utf-8-sig")  # a byte-order mark (spreadsheet exports) is no column
     except UnicodeDecodeError as exc:
         line = data.count(b"\n", 0, exc.start) + 1
         raise ValueError(f"{path}: line {line}: not UTF-8 text at byte {exc.start}") from None
@@ -130,13 +130,21 @@ def load_estimates_csv(path: str | Path) -> EstimateRows:
             except csv.Error as exc:  # a stray quote: a field running to the size limit
                 raise ValueError(f"{path}: line {reader.line_num}: {exc}") from None
             line = reader.line_num  # the physical line: blank lines and quoted newlines count
+            if None in row:  # more fields than the header names: the columns have shifted
+                width = len(reader.fieldnames or [])
+                n = width + len(row[None])
+                raise ValueError(f"{path}: line {line}: {n} fields, the header has {width}")
             empty = [k for k in ("t", "robot_i", "robot_j", "x", "y", "theta") if not row[k]]
             if empty:
                 raise ValueError(f"{path}: line {line}: no value for {', '.join(empty)}")
-            try:
-                values = {k: float(row[k]) for k in ("t", "x", "y", "theta")}
-            except (TypeError, ValueError) as exc:
-                raise ValueError(f"{path}: line {line}: {exc}") from None
+            values = {}
+            for k in ("t", "x", "y", "theta"):
+                try:
+                    values[k] = float(row[k])
+                except (TypeError, ValueError):
+                    raise ValueError(
+                        f"{path}: line {line}: column {k!r}: not a number: {row[k]!r}"
+                    ) from None
             bad = [f"{k}={v}" for k, v in values.items() if not math.isfinite(v)]
             if bad:
                 raise ValueError(f"{path}: line {line}: non-finite {', '.join(bad)}")

@@ -216,3 +216,20 @@ def test_calibrate_record_refuses_bad_out_and_prompt(tmp_path: Path) -> None:
     assert "--prompt 'pose {idx}': unknown field {idx} (use {index} and {count})" in err
     err = clean_error(relpose(*args, "--out", str(tmp_path / "c.mcap"), "--prompt", "pose {"))
     assert "--prompt 'pose {'" in err
+
+
+# --- numeric options checked by argparse (they had raised deep inside, or printed NaN) ------
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (("--sigma", "0"), "argument --sigma: must be > 0, got '0'"),
+        (("--sigma", "nan"), "argument --sigma: must be finite, got 'nan'"),
+        (("--side", "0"), "argument --side: must be > 0, got '0'"),
+        (("--trials", "0"), "argument --trials: must be >= 1, got '0'"),
+        (("--heading-deg", "inf"), "argument --heading-deg: must be finite, got 'inf'"),
+    ],
+)
+def test_experiment_crlb_refuses_values_it_cannot_compute_with(args, message) -> None:
+    assert message in clean_error(relpose("experiment", "crlb", *args, "--json"))

@@ -147,8 +147,15 @@ def test_csv_damage_names_the_physical_line(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"est\.csv: line \d+: field larger than field limit"):
         load_estimates_csv(f)
     f.write_text(HEADER + "0.5,1,2,2.0,0,0,pf\n\n\n0.6,1,2,zero,0,0,pf\n")
-    with pytest.raises(ValueError, match=r"est\.csv: line 5: could not convert"):
+    with pytest.raises(ValueError, match=r"est\.csv: line 5: column 'x': not a number: 'zero'"):
         load_estimates_csv(f)
+    # an extra field: the columns have shifted (it had been scored)
+    f.write_text(HEADER + "0.5,1,2,2.0,0,0,pf,9\n")
+    with pytest.raises(ValueError, match=r"est\.csv: line 2: 8 fields, the header has 7"):
+        load_estimates_csv(f)
+    # a byte-order mark is not part of the first column's name
+    f.write_bytes(b"\xef\xbb\xbf" + (HEADER + "0.5,1,2,2.0,0,0,pf\n").encode())
+    assert load_estimates_csv(f).t_s.tolist() == [0.5]
 
 
 def test_truth_samples_that_are_not_finite_are_left_out_and_counted() -> None:

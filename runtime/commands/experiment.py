@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 
+from runtime.commands.argtypes import finite_float, positive_float, positive_int
 from runtime.estimator.crlb import (
     all_pairs,
     monte_carlo_efficiency,
@@ -124,13 +125,13 @@ def _bench_ranging(args: argparse.Namespace) -> int:
 
 def _register_crlb(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("crlb", help="per-epoch RMS errors against the Cramér-Rao bound")
-    p.add_argument("--side", type=float, default=0.5, help="square side of 4 nodes (m)")
-    p.add_argument("--sigma", type=float, default=0.05, help="range noise σ (m)")
-    p.add_argument("--distance", type=float, default=3.0, help="centre distance (m)")
-    p.add_argument("--bearing-deg", type=float, default=0.0, help="bearing of j in i (deg)")
-    p.add_argument("--heading-deg", type=float, default=30.0, help="heading of j in i (deg)")
-    p.add_argument("--height-diff", type=float, default=0.0, help="height of j above i (m)")
-    p.add_argument("--trials", type=int, default=500, help="Monte-Carlo trials")
+    p.add_argument("--side", type=positive_float, default=0.5, help="square side of 4 nodes (m)")
+    p.add_argument("--sigma", type=positive_float, default=0.05, help="range noise σ (m)")
+    p.add_argument("--distance", type=positive_float, default=3.0, help="centre distance (m)")
+    p.add_argument("--bearing-deg", type=finite_float, default=0.0, help="bearing of j in i (deg)")
+    p.add_argument("--heading-deg", type=finite_float, default=30.0, help="heading of j in i (deg)")
+    p.add_argument("--height-diff", type=finite_float, default=0.0, help="height of j above i (m)")
+    p.add_argument("--trials", type=positive_int, default=500, help="Monte-Carlo trials")
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--loss", choices=("huber", "cauchy", "linear"), default="huber")
     p.add_argument(
@@ -152,10 +153,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
     """Add ``relpose bench ranging``: latency of one per-epoch solve (4+4 nodes)."""
     p = bench_subparsers.add_parser("ranging", help="latency of one Eq. 1 solve, warm and cold")
-    p.add_argument("--repeats", type=int, default=2000, help="solves per mode")
-    p.add_argument("--side", type=float, default=0.5, help="square side (m)")
-    p.add_argument("--sigma", type=float, default=0.05, help="range noise σ (m)")
-    p.add_argument("--distance", type=float, default=4.0, help="centre distance (m)")
+    p.add_argument("--repeats", type=positive_int, default=2000, help="solves per mode")
+    p.add_argument("--side", type=positive_float, default=0.5, help="square side (m)")
+    p.add_argument("--sigma", type=positive_float, default=0.05, help="range noise σ (m)")
+    p.add_argument("--distance", type=positive_float, default=4.0, help="centre distance (m)")
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_bench_ranging)
