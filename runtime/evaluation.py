@@ -212,6 +212,10 @@ def robots_without_truth(rows: EstimateRows, truth: Mapping[str, TruthTrack]) ->
     return absent
 
 
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
 def truth_from_messages(
     messages: Iterable[tuple[str, int, dict]], skipped: Counter[str] | None = None
 ) -> dict[str, TruthTrack]:
@@ -224,6 +228,8 @@ def truth_from_messages(
     for topic, time_ns, obj in messages:
         robot = topic.rsplit("/", 1)[-1]
         try:
+            if not all(_is_number(obj[k]) for k in ("x", "y", "theta")):  # "1.0", True: no
+                raise TypeError
             pose = tuple(float(obj[k]) for k in ("x", "y", "theta"))
         except (KeyError, TypeError, ValueError, OverflowError):
             raise ValueError(

@@ -174,6 +174,12 @@ def test_truth_samples_that_are_not_finite_are_left_out_and_counted() -> None:
     assert skipped == {"/truth/1": 1}
     pose = track.pose_at(np.array([0.25, 0.85]))
     assert np.all(np.isfinite(pose)) and pose[1, 0] == pytest.approx(0.85)
-    for bad in ({"x": 10**400, "y": 0, "theta": 0}, {"x": "a", "y": 0, "theta": 0}, {"x": 1}):
+    for bad in (
+        {"x": 10**400, "y": 0, "theta": 0},
+        {"x": "a", "y": 0, "theta": 0},
+        {"x": 1},
+        {"x": "1.0", "y": 0, "theta": 0},  # a number in a string had been taken
+        {"x": 1.0, "y": True, "theta": 0},  # and a boolean
+    ):
         with pytest.raises(ValueError, match=r"/truth/1 at log time 7 ns: expected numbers"):
             truth_from_messages([("/truth/1", 7, bad)])

@@ -50,7 +50,12 @@ def main(args: argparse.Namespace) -> int:
     if skipped:
         _warn(f"{args.truth}: truth samples with a non-finite value left out", skipped)
     if not truth:
-        print(f"relpose eval: {args.truth}: no /truth/<robot> channels", file=sys.stderr)
+        why = (
+            "every /truth/<robot> sample has a non-finite value"
+            if skipped
+            else "no /truth/<robot> messages"
+        )
+        print(f"relpose eval: {args.truth}: {why}", file=sys.stderr)
         return 2
     if rows.t_s.size == 0:
         print(f"relpose eval: {args.estimates}: no estimates (header only)", file=sys.stderr)
