@@ -510,7 +510,18 @@ def _fleet_reference(config: FleetConfig, index: int, robot_id: str) -> str:
     return f"{config.source}: {key}"
 
 
-def _located(cal: Calibration, path: Path, key: str, message: str) -> CalibrationError:
+def calibrated_robot(robot: RobotConfig, cal: Calibration, source: str | Path) -> RobotConfig:
+    """``robot`` with ``cal``'s node offsets, once ``cal`` is checked to be that robot's;
+    errors name ``source`` (the file, or where a recording carries it) and the key's line."""
+    if cal.robot_id != robot.id:
+        raise _located(cal, source, "robot_id", f"is {cal.robot_id!r}, expected {robot.id!r}")
+    try:
+        return apply_calibration(robot, cal)
+    except CalibrationError as exc:
+        raise _located(cal, source, "nodes", str(exc)) from None
+
+
+def _located(cal: Calibration, path: str | Path, key: str, message: str) -> CalibrationError:
     line = cal.key_lines.get(key)
     return CalibrationError(f"{path}:{line}: {key}: {message}" if line else f"{path}: {message}")
 
@@ -555,14 +566,7 @@ def resolve_calibrations(config: FleetConfig) -> tuple[FleetConfig, dict[str, Ca
             continue
         try:
             cal = load_calibration(robot.calibration)
-            if cal.robot_id != robot.id:
-                raise _located(
-                    cal, robot.calibration, "robot_id", f"is {cal.robot_id!r}, expected {rid!r}"
-                )
-            try:
-                robots[rid] = apply_calibration(robot, cal)
-            except CalibrationError as exc:
-                raise _located(cal, robot.calibration, "nodes", str(exc)) from None
+            robots[rid] = calibrated_robot(robot, cal, robot.calibration)
         except CalibrationError as exc:
             raise CalibrationError(f"{_fleet_reference(config, index, rid)}: {exc}") from None
         cals[rid] = cal

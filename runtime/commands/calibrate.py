@@ -35,6 +35,7 @@ from calibration.files import (
     CalibrationError,
     NodeCalibration,
     apply_calibration,
+    calibrated_robot,
     check_pair_corrections,
     file_sha256,
     load_calibration,
@@ -89,12 +90,7 @@ def _config(reader: RecordingReader, path: str | None) -> FleetConfig:
         else:
             source = str(robot.calibration)
             cal = load_calibration(robot.calibration)
-        if cal.robot_id != rid:
-            raise CalibrationError(f"{source}: robot_id is {cal.robot_id!r}, expected {rid!r}")
-        try:
-            robots[rid] = apply_calibration(robot, cal)
-        except CalibrationError as exc:
-            raise CalibrationError(f"{source}: {exc}") from None
+        robots[rid] = calibrated_robot(robot, cal, source)
     return dataclasses.replace(config, robots=robots)
 
 
