@@ -371,3 +371,32 @@ def test_recording_path_is_said_ignored_only_by_a_member_without_devices(tmp_pat
             if closable is not None:
                 closable.close()
     assert said == [(True, False), (True, True), (False, False)]
+
+
+def test_a_member_publishes_the_frames_its_decoder_still_holds_at_shutdown(tmp_path):
+    """A complete LinkTrack frame inside a data block of an open NodeFrame0 candidate is held
+    by the decoder until that candidate settles; the shutdown publishes it, as the service's
+    flush does, instead of losing the member's last ranges."""
+    from drivers.linktrack import encode_node_frame3
+
+    held = encode_node_frame3(0, [(10, 2.5, -80.0, -78.0)], local_time_ms=2, system_time_ms=2)
+    # a false NodeFrame0 header whose first data block claims 60 bytes (not all arrive)
+    head = b"\x55\x02" + (11 + 4 + 60 + 1).to_bytes(2, "little") + bytes(6) + b"\x01"
+    block = b"\x00\x01" + (60).to_bytes(2, "little")
+    (port,) = free_ports(1)
+    options = NodeOptions(fleet="t", robot="a", role="robot", key=KEY,
+                          listen=(f"tcp/127.0.0.1:{port}",))  # fmt: skip
+    node = FleetNode(fleet_config(), options)
+    published = []
+    real_put = node.link.put
+
+    def put(key, payload):
+        published.append(key)
+        real_put(key, payload)
+
+    node.link.put = put
+    node._handle(("chunk", "uwb0", 1_000_000_000, head + block + held))
+    assert published == []  # held behind the unsettled candidate
+    node._shutdown()
+    assert published == ["relpose/t/a/ranges"]
+    assert node.device_measurements["uwb0"] == 1

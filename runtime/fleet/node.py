@@ -346,11 +346,26 @@ class FleetNode:
     def _local_chunk(self, device: str, mono_ns: int, data: bytes) -> None:
         decoder = self.decoders[device]
         real_ns = self._stamp(device, mono_ns)
-        fleet, robot = self.options.fleet, self.options.robot
         recording = self.recording
         if recording is not None:  # the bytes as read, before anything can go wrong with them
             self._guarded_write("recording", recording.write_chunk, device, real_ns, data)
-        for item in decoder.feed(data, real_ns):
+        self._publish(device, mono_ns, real_ns, decoder.feed(data, real_ns))
+
+    def _finish_decoders(self) -> None:
+        """Publish what the local decoders still hold at the end (LinkTrack frames behind
+        an open candidate, which can no longer complete), as the service's flush does."""
+        for device, decoder in self.decoders.items():
+            finish = getattr(decoder, "finish", None)
+            last = self._last_stamp_ns.get(device)
+            if finish is not None and last is not None:
+                read_ns = self.device_last_ns.get(device, time.monotonic_ns())
+                self._publish(device, read_ns, last, finish(last))
+
+    def _publish(self, device: str, mono_ns: int, real_ns: int, items: list[Any]) -> None:
+        """Publish the measurements of a device's decoded items (and hand them to the hub)."""
+        decoder = self.decoders[device]
+        fleet, robot = self.options.fleet, self.options.robot
+        for item in items:
             records = decoder.measurements(item, real_ns)
             ranges = [m for m in records if isinstance(m, RangeSample)]
             odometry = [m for m in records if isinstance(m, OdometrySample)]
@@ -551,6 +566,8 @@ class FleetNode:
         if estimate:
             guarded("handling the queued input", work_off)
         guarded("recording the queued input", self._record_queued)
+        if worked_off[0]:
+            guarded("finishing the decoders", self._finish_decoders)
         hub = self.hub
         if hub is not None and worked_off[0]:
             guarded("flushing the hub", lambda: self._emit(hub.flush(time.time_ns())))
