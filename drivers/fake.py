@@ -47,14 +47,19 @@ class FakeSerialDevice:
 
     def _plug(self) -> None:
         master, slave = pty.openpty()
-        tty.setraw(slave)  # raw: no echo, no CR/LF translation
-        os.set_blocking(master, False)
-        self.slave_path = os.ttyname(slave)
-        if self._link is not None:
-            tmp = self._link.with_name(self._link.name + ".tmp")
-            tmp.unlink(missing_ok=True)
-            tmp.symlink_to(self.slave_path)
-            os.replace(tmp, self._link)  # atomic re-point
+        try:
+            tty.setraw(slave)  # raw: no echo, no CR/LF translation
+            os.set_blocking(master, False)
+            self.slave_path = os.ttyname(slave)
+            if self._link is not None:
+                tmp = self._link.with_name(self._link.name + ".tmp")
+                tmp.unlink(missing_ok=True)
+                tmp.symlink_to(self.slave_path)
+                os.replace(tmp, self._link)  # atomic re-point
+        except BaseException:  # e.g. the link's folder is gone: no pty left open
+            os.close(master)
+            os.close(slave)
+            raise
         # The fake keeps the slave open itself so the master never sees a hang-up while the
         # driver closes and reopens; it never reads from it.
         self._master, self._slave = master, slave
@@ -106,6 +111,7 @@ class FakeSerialDevice:
         drop_while_unplugged: bool = False,
         start_s: float | None = None,
         stall_s: float = 0.5,
+        stop: threading.Event | None = None,
     ) -> int:
         """Write ``(time_ns, data)`` chunks with their original spacing divided by ``speed``
         (``math.inf``: as fast as the host drains the pty); returns the bytes written.
@@ -115,7 +121,10 @@ class FakeSerialDevice:
         With ``drop_while_unplugged`` the device behaves as real hardware, which does not wait
         for the host: the chunks due while it is unplugged are lost and playback goes on after
         :meth:`replug`, and a chunk the host leaves undrained for ``stall_s`` (a full pty
-        buffer: nobody reading, e.g. a killed service) is lost too (``dropped_chunks``)."""
+        buffer: nobody reading, e.g. a killed service) is lost too (``dropped_chunks``), as is
+        every chunk already ``stall_s`` overdue when its turn comes (after a slow read: the
+        hardware sent it then, and the host's buffer overran), so that a slow host's backlog
+        stays bounded. ``stop`` set ends the playback, also during the wait for a chunk."""
         if not speed > 0:
             raise ValueError(f"speed must be > 0, got {speed}")
         if start_s is None:
@@ -129,7 +138,15 @@ class FakeSerialDevice:
                 due_s = start_s + (time_ns - first_ns) / 1e9 / speed
                 delay_s = due_s - time.monotonic()
                 if delay_s > 0:
-                    time.sleep(delay_s)
+                    if stop is None:
+                        time.sleep(delay_s)
+                    elif stop.wait(delay_s):
+                        break
+                elif drop_while_unplugged and -delay_s > stall_s and data:
+                    self.dropped_chunks += 1
+                    continue
+            if stop is not None and stop.is_set():
+                break
             if drop_while_unplugged and not self.plugged:
                 continue
             try:

@@ -60,9 +60,14 @@ class LiveSimulation:
         self._chunks = dict(chunks)
         firsts = [c[0][0] for c in self._chunks.values() if c]
         self._t0_ns = min(firsts) if firsts else 0
-        self.devices: dict[str, FakeSerialDevice] = {
-            name: FakeSerialDevice(self.device_dir / name) for name in self._chunks
-        }
+        self.devices: dict[str, FakeSerialDevice] = {}
+        try:
+            for name in self._chunks:
+                self.devices[name] = FakeSerialDevice(self.device_dir / name)
+        except BaseException:  # e.g. out of ptys: the ones opened are closed again
+            for dev in self.devices.values():
+                dev.close()
+            raise
         self._threads: list[threading.Thread] = []
         self._stop = threading.Event()
         self.errors: dict[str, BaseException] = {}
@@ -91,6 +96,7 @@ class LiveSimulation:
                 speed=self.speed,
                 drop_while_unplugged=True,
                 start_s=start_s,
+                stop=self._stop,
             )
         except (OSError, TimeoutError) as exc:
             if not self._stop.is_set():

@@ -25,3 +25,35 @@ def test_demo_short_run(tmp_path):
     assert "| window | all |" in table
     # The per-second summary lines were printed while it ran.
     assert proc.stdout.count("devices 15/15 open") >= 2
+
+
+@pytest.mark.timeout(180)
+def test_demo_interrupted_stops_the_service_scores_and_cleans_up(tmp_path):
+    """Ctrl-C (SIGINT) stops the service as `relpose run` stops (flush), scores what was
+    driven, exits 130, and leaves no fake-device folder behind."""
+    import os
+    import signal
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "runtime.cli", "demo", "--seconds", "60", "--out",
+         str(tmp_path / "out")],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "TMPDIR": str(tmp)},
+    )  # fmt: skip
+    try:
+        seen = []
+        for line in proc.stdout:
+            seen.append(line)
+            if sum("devices 15/15 open" in s for s in seen) >= 2:
+                break
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    out = "".join(seen) + out
+    assert proc.returncode == 130, err[-3000:]
+    assert "stopped by SIGINT" in out and "| window | all |" in out
+    assert "Traceback" not in err
+    assert list(tmp.iterdir()) == []

@@ -137,3 +137,50 @@ def test_live_playback_goes_on_when_the_host_stops_reading() -> None:
             assert read_exactly(port, 5) == b"after"
         finally:
             port.close()
+
+
+def test_a_slow_host_does_not_build_an_ever_longer_backlog() -> None:
+    """A host that stops reading for 2 s and then reads again gets the chunks due from then
+    on, not the backlog of the whole outage: hardware sent those while nobody read, and the
+    host's buffer overran (chunks already ``stall_s`` overdue are lost, counted)."""
+    import threading
+
+    period_ns, size = 10_000_000, 32 * 1024
+    chunks = [(k * period_ns, k.to_bytes(2, "big") * (size // 2)) for k in range(300)]
+    with FakeSerialDevice() as dev:
+        port = serial.Serial(dev.path, timeout=0.05)
+        start = time.monotonic() + 0.05
+        arrivals: dict[int, float] = {}
+
+        def read() -> None:
+            time.sleep(2.0)  # the outage: the port stays open, unread
+            port.reset_input_buffer()
+            buf = bytearray()
+            while time.monotonic() < start + 3.5:
+                buf.extend(port.read(65536))
+                while len(buf) >= size:
+                    arrivals.setdefault(int.from_bytes(buf[:2], "big"), time.monotonic())
+                    del buf[:size]
+
+        reader = threading.Thread(target=read)
+        reader.start()
+        try:
+            dev.play(chunks, drop_while_unplugged=True, start_s=start, stall_s=0.2)
+        finally:
+            reader.join()
+            port.close()
+    late = [t - (start + k * period_ns / 1e9) for k, t in arrivals.items()]
+    assert arrivals and max(late) < 1.0, max(late)  # without the bound: 1.8 s behind at the end
+    assert dev.dropped_chunks > 100
+
+
+def test_a_stop_event_ends_the_wait_for_the_next_chunk() -> None:
+    import threading
+
+    stop = threading.Event()
+    with FakeSerialDevice() as dev:
+        timer = threading.Timer(0.2, stop.set)
+        timer.start()
+        t0 = time.monotonic()
+        assert dev.play([(0, b"a"), (30_000_000_000, b"b")], stop=stop) == 1
+        assert time.monotonic() - t0 < 5.0  # not the 30 s until the second chunk

@@ -58,3 +58,16 @@ def test_live_devices_deliver_the_session_bytes(tmp_path: Path) -> None:
     name = f"{node.robot}-uwb{node.node_id}"
     dec = make_decoder("linktrack")
     assert len(dec.feed(bytes(received[name]), 0)) == node.t_s.size
+
+
+def test_close_ends_players_waiting_for_a_late_chunk(tmp_path: Path) -> None:
+    """A sparse stream's player sleeps until its next chunk: close() wakes it, instead of
+    leaving the thread behind after a 2 s join per device."""
+    chunks = {"a": [(0, b"x"), (60_000_000_000, b"y")], "b": [(0, b"z")]}
+    live = LiveSimulation(chunks, tmp_path / "dev")
+    live.start(lead_s=0.0)
+    assert _wait_for(lambda: live.bytes_written.get("b") == 1 or not live.playing(), 5.0)
+    t0 = time.monotonic()
+    live.close()
+    assert not live.playing()
+    assert time.monotonic() - t0 < 1.5

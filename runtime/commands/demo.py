@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 import tempfile
 import threading
@@ -19,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.commands.argtypes import positive_float
 from runtime.estimator.estimates import STAGES
 from runtime.evaluation import EstimateRows, TruthTrack, evaluate, format_table
 from runtime.geometry import between
@@ -30,7 +32,7 @@ from sim.session import simulate, truth_messages
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="simulated 3-robot fleet on ptys through the real service")
-    p.add_argument("--seconds", type=float, default=30.0, help="how long the fleet drives")
+    p.add_argument("--seconds", type=positive_float, default=30.0, help="how long the fleet drives")
     p.add_argument("--scenario", default="paper_tc2", help="simulator preset or file")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--out", default="out/demo", help="directory for estimates, table and plot")
@@ -90,6 +92,7 @@ def main(args: argparse.Namespace) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     scenario = load_scenario(args.scenario).with_duration(args.seconds + 1.0)
     print(f"simulating {scenario.name}: {len(scenario.robots)} robots, {args.seconds:.0f} s ...")
+    stopped_by: list[int] = []  # the signal that ended the run early
     with tempfile.TemporaryDirectory(prefix="relpose-demo-") as tmp:
         dev_dir = Path(tmp)
         sim = simulate(scenario, seed=args.seed, device_dir=dev_dir)
@@ -97,20 +100,36 @@ def main(args: argparse.Namespace) -> int:
         jsonl.unlink(missing_ok=True)
         config = replace(sim.fleet_config(dev_dir), outputs={"jsonl": str(jsonl)})
         live = LiveSimulation(sim, dev_dir)
-        print(f"{len(live.devices)} fake devices on ptys in {dev_dir}; starting the service")
-        service = Service(config, seed=args.seed, on_report=lambda line: print(line, flush=True))
-        t_first = min(d.chunks[0][0] for d in sim.devices.values() if d.chunks)
         timer = threading.Timer(1.0, live.start)  # the service has a second to open its ports
-        timer.start()
+        previous = {}
         try:
+            print(f"{len(live.devices)} fake devices on ptys in {dev_dir}; starting the service")
+            service = Service(
+                config, seed=args.seed, on_report=lambda line: print(line, flush=True)
+            )
+
+            def stop(signum: int, _frame: object) -> None:  # as `relpose run`: stop, flush
+                stopped_by.append(signum)
+                service.stop()
+
+            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+                previous[sig] = signal.signal(sig, stop)
+            t_first = min(d.chunks[0][0] for d in sim.devices.values() if d.chunks)
+            timer.start()
             code = service.run(duration_s=args.seconds + 1.5)
         finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
             timer.cancel()
             live.close()
+    stopped = f"stopped by {signal.Signals(stopped_by[0]).name}" if stopped_by else None
+    failed = _player_failures(live)
     if code != 0:
         return code
+    if live.start_mono_ns is None or not jsonl.exists() or not jsonl.read_text().strip():
+        print(f"relpose demo: {stopped or 'the service stopped'} before any estimate; no table")
+        return 128 + stopped_by[0] if stopped_by else 1
     # Live estimates carry host monotonic times; map them back to the simulator's time base.
-    assert live.start_mono_ns is not None
     rows = _load_jsonl(jsonl, t_first - live.start_mono_ns)
     truth = _truth(sim)
     stats = evaluate(rows, truth)
@@ -118,7 +137,24 @@ def main(args: argparse.Namespace) -> int:
     (out_dir / "accuracy.md").write_text(table + "\n")
     final = max(set(rows.stage), key=STAGES.index)
     plot(rows, truth, out_dir / "trajectories.png", final)
-    print("\naccuracy against the simulator's truth:\n" + table)
+    print("\naccuracy against the simulator's truth (live: the figures depend on the host's")
+    print("timing as well as the seed; `relpose sim` + `relpose replay` are reproducible):")
+    print(table)
     print(f"\nwrote {jsonl}, {out_dir / 'accuracy.md'}, {out_dir / 'trajectories.png'}")
+    if stopped:
+        print(f"relpose demo: {stopped}; the table covers the time driven until then")
     sys.stdout.flush()
-    return 0
+    if stopped_by:
+        return 128 + stopped_by[0]
+    return 1 if failed else 0
+
+
+def _player_failures(live: LiveSimulation) -> bool:
+    """Say which fake devices failed or lost chunks to a host that did not read them; True
+    when one failed (its stream stopped: the table would not be the whole fleet's)."""
+    for name, exc in sorted(live.errors.items()):
+        print(f"relpose demo: fake device {name} stopped: {exc}", file=sys.stderr)
+    lost = {n: d.dropped_chunks for n, d in live.devices.items() if d.dropped_chunks}
+    if lost:
+        print(f"relpose demo: chunks the service did not read in time (lost): {lost}")
+    return bool(live.errors)
