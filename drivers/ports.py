@@ -181,7 +181,19 @@ class PortReader:
         if self._thread is not None:
             self._thread.join(timeout_s)
             if self._thread.is_alive():
-                log.warning("%s: reader thread did not stop within %.1f s", self.name, timeout_s)
+                log.warning("%s: reader thread did not stop within %.2f s", self.name, timeout_s)
+
+    @staticmethod
+    def stop_all(readers: Iterable[PortReader], timeout_s: float) -> None:
+        """Stop several readers within ``timeout_s`` in all: every stop is asked for first,
+        then the threads are joined against one deadline (a reader stuck in a connect
+        timeout must not cost each of the others its own wait)."""
+        readers = list(readers)
+        for reader in readers:
+            reader.request_stop()
+        deadline = time.monotonic() + timeout_s
+        for reader in readers:
+            reader.stop(timeout_s=max(deadline - time.monotonic(), 0.0))
 
     def request_stop(self) -> None:
         """Ask the thread to stop without waiting (several readers stop together)."""

@@ -21,7 +21,9 @@ made).
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing
+import os
 import pickle
 import queue
 import signal
@@ -47,8 +49,25 @@ def _dumps(message: object) -> bytes:
     return pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
 
 
-def _serve(pipeline: Pipeline, inbox: Any, outbox: Any) -> None:
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _die_with(parent_pid: int) -> None:
+    """Have the kernel kill this child when its parent dies (SIGKILL, ``timeout``, the OOM
+    killer): the child holds both ends of its inbox, so it would never see an EOF and would
+    live on under PID 1. Linux only; elsewhere a no-op."""
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return
+    prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent_pid:  # the parent died before the request was in place
+        os._exit(1)
+
+
+def _serve(pipeline: Pipeline, inbox: Any, outbox: Any, parent_pid: int) -> None:
     """The child: fuse each batch of records in order, answer a sync with the diagnostics."""
+    _die_with(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         while True:
@@ -97,7 +116,7 @@ class FusionWorker:
         self._diagnostics: dict[str, int] | None = None
         self._closed = False
         self._process = ctx.Process(
-            target=_serve, args=(pipeline, self._inbox, self._outbox), daemon=True
+            target=_serve, args=(pipeline, self._inbox, self._outbox, os.getpid()), daemon=True
         )
         self._process.start()
 

@@ -474,9 +474,12 @@ class Service:
                 if not self._ready and self.health.epochs_run and self.health.last_data_ns:
                     waited_s = (now - self.health.started_ns) / 1e9
                     missing = [name for name, r in self.readers.items() if not r.stats()["opens"]]
-                    if not missing or waited_s >= self.ready_timeout_s:
-                        self._ready = True  # a port absent at boot must not restart-loop us
-                        self.notifier.ready(self.summary())
+                    # a port absent at boot must not restart-loop us; a READY that could not
+                    # be sent (systemd's queue full at boot) is sent again on the next turn
+                    if (not missing or waited_s >= self.ready_timeout_s) and (
+                        self.notifier.ready(self.summary()) or not self.notifier.enabled
+                    ):
+                        self._ready = True
                         log.info("ready: %s", self.summary())
                         if missing:
                             log.warning(
@@ -484,9 +487,9 @@ class Service:
                                 "with the rest)", waited_s, ", ".join(missing),
                             )  # fmt: skip
                 interval = self.notifier.watchdog_interval_s
-                if interval and self.healthy(now) and now - last_ping >= interval * 1e9:
-                    self.notifier.watchdog()
-                    last_ping = now
+                due = interval and now - last_ping >= interval * 1e9
+                if due and self.healthy(now) and self.notifier.watchdog():
+                    last_ping = now  # a ping not sent is tried again on the next turn
                 if now >= next_report:
                     next_report = now + self.report_period_ns
                     self._report()
@@ -672,10 +675,7 @@ class Service:
         in time; nothing at all after a failure) and then the open epochs if the queue
         was worked off in time, record what is left, and close. Whatever fails on the way,
         every output and the recording are closed."""
-        for reader in self.readers.values():  # all at once: each may take a read timeout
-            reader.request_stop()
-        for reader in self.readers.values():
-            reader.stop(timeout_s=0.5)
+        PortReader.stop_all(self.readers.values(), timeout_s=0.5)  # 0.5 s for all of them
         asked_ns = self._stop_ns if self._stop_ns is not None else time.monotonic_ns()
         budget_s = self.shutdown_budget_s - (time.monotonic_ns() - asked_ns) / 1e9
         try:

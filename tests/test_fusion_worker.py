@@ -197,3 +197,45 @@ def test_the_default_jobs_see_the_cgroup_cpu_quota(tmp_path: Path, cgroup, files
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / name).write_text(text)
     assert quota_cpus(tmp_path) == cpus
+
+
+@needs_fork
+def test_the_child_dies_with_its_parent(tmp_path) -> None:
+    """A replay killed outright (SIGKILL: ``timeout -s KILL``, the OOM killer) takes its
+    fusion process with it; the child holds both ends of its inbox and would otherwise wait
+    for a message forever, under PID 1."""
+    import subprocess
+    import sys
+    import time
+
+    script = (
+        "import os, signal, sys\n"
+        "import numpy as np\n"
+        "from runtime.commands.bench_pipeline import synthetic_epochs\n"
+        "from runtime.estimator.pipeline import Pipeline, PipelineOptions\n"
+        "from runtime.fusion_worker import FusionWorker\n"
+        "fleet, _ = synthetic_epochs(2, 4, 3, np.random.default_rng(0))\n"
+        "worker = FusionWorker(Pipeline(fleet, PipelineOptions(particles=50), seed=0))\n"
+        "print(worker._process.pid, flush=True)\n"
+        "os.kill(os.getpid(), signal.SIGKILL)\n"
+    )
+    repo = Path(__file__).resolve().parents[1]
+    out = tmp_path / "child.pid"
+    with out.open("w") as f:  # a file, not a pipe: an orphan would hold a pipe open
+        proc = subprocess.run([sys.executable, "-c", script], cwd=repo, stdout=f, timeout=120)
+    assert proc.returncode == -signal.SIGKILL
+    child = Path(f"/proc/{int(out.read_text())}")
+
+    def running() -> bool:  # a zombie (dead, not yet reaped by init) does not count
+        try:
+            return "State:\tZ" not in (child / "status").read_text()
+        except FileNotFoundError:
+            return False
+
+    deadline = time.monotonic() + 10
+    while running() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    alive = running()
+    if alive:
+        os.kill(int(child.name), signal.SIGKILL)
+    assert not alive

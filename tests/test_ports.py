@@ -433,3 +433,31 @@ def test_no_frame_hint_with_real_linktrack_decoder(caplog: pytest.LogCaptureFixt
             wait_for(lambda: not reader.stats()["no_frame_warning"])
     assert decoder.frames_total == 1
     assert sum("wrong baud rate" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_stop_all_waits_once_for_all_readers() -> None:
+    """Readers stuck (here in their callback; live: in a connect timeout) cost the shutdown
+    one wait in all, not one each: SIGTERM must end within 2 s however many ports hang."""
+    release = threading.Event()
+    entered = threading.Semaphore(0)
+
+    def stuck(_data: bytes, _t: int) -> None:
+        entered.release()
+        release.wait(10)
+
+    readers = [PortReader("loop://", stuck, name=f"loop{k}") for k in range(6)]
+    try:
+        for reader in readers:
+            reader.start()
+            wait_for(lambda r=reader: r.stats()["connected"])
+            reader.write(b"x")
+        for _ in readers:
+            assert entered.acquire(timeout=10)
+        t0 = time.monotonic()
+        PortReader.stop_all(readers, timeout_s=0.3)
+        assert time.monotonic() - t0 < 1.0  # one after another: 6 × 0.3 s
+        assert all(r.alive for r in readers)  # still stuck: stop_all did not wait them out
+    finally:
+        release.set()
+        for reader in readers:
+            reader.stop(timeout_s=5)

@@ -3,6 +3,7 @@ its queue in bounded slices, still writes its status, and loses or reorders no q
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 
@@ -126,3 +127,46 @@ def test_the_clock_closes_no_epoch_ahead_of_a_read_still_in_flight():
     service._emit_stages(service.session.flush_stages())
     assert service.session.batcher.counters["late_ranges"] == 0
     assert out.estimates == expected
+
+
+def test_a_ready_that_could_not_be_sent_is_sent_again(tmp_path):
+    """systemd's notify queue full at boot: the first READY=1 is refused (EAGAIN); the service
+    tries again on the next turns instead of counting it sent (systemd would kill it at
+    TimeoutStartSec), and READY arrives once the queue has room."""
+    import socket
+    import threading
+
+    from runtime.notify import Notifier
+
+    path = str(tmp_path / "notify.sock")
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    listener.bind(path)
+    filler = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    filler.setblocking(False)
+    try:
+        while True:  # until the listener's queue is full
+            filler.sendto(b"X=1", path)
+    except BlockingIOError:
+        pass
+    notifier = Notifier({"NOTIFY_SOCKET": path})
+    service, _out, _expected = _backlogged(100, notifier=notifier, report_period_s=0.05)
+    thread = threading.Thread(target=service.run, kwargs={"duration_s": 3.0})
+    thread.start()
+    try:
+        deadline = time.monotonic() + 10
+        while not (service.health.epochs_run and notifier.notify("PROBE=1") is False):
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        time.sleep(0.3)  # READY tried (and refused) meanwhile
+        assert not service._ready
+        listener.settimeout(0.5)
+        got: list[str] = []
+        while time.monotonic() < deadline and "READY=1" not in got:
+            with contextlib.suppress(TimeoutError):
+                got += listener.recv(65536).decode().split("\n")
+        assert "READY=1" in got and service._ready
+    finally:
+        service.stop()
+        thread.join(10)
+        listener.close()
+        filler.close()

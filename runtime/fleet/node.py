@@ -554,10 +554,7 @@ class FleetNode:
         if the queue was worked off, and close everything. Each step is guarded (as the
         service's): one that fails, e.g. on the item that stopped the loop, leaves the others
         to run, and the recording is always finished."""
-        for reader in self.readers.values():  # all at once: each may take a read timeout
-            reader.request_stop()
-        for reader in self.readers.values():
-            reader.stop(timeout_s=0.5)
+        PortReader.stop_all(self.readers.values(), timeout_s=0.5)  # 0.5 s for all of them
         worked_off = [False]
 
         def work_off() -> None:
