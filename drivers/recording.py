@@ -30,6 +30,7 @@ import heapq
 import io
 import json
 import logging
+import operator
 import os
 import re
 import struct
@@ -369,7 +370,8 @@ class RecordingWriter:
                 channel_id = self._channel_ids[RAW_PREFIX + device]
             except KeyError:
                 raise RecordingError(f"{self.path}: unknown device {device!r}") from None
-            self._writer.add_message(channel_id, host_time_ns, bytes(data), host_time_ns)
+            t = self._valid_time(host_time_ns)
+            self._writer.add_message(channel_id, t, bytes(data), t)
             self._after_message()
 
     def write_json(self, topic: str, time_ns: int, obj: dict[str, Any]) -> None:
@@ -389,7 +391,8 @@ class RecordingWriter:
             if topic not in self._channel_ids:
                 self._json_topics.append(topic)
                 self._register_json(topic)
-            self._writer.add_message(self._channel_ids[topic], time_ns, data, time_ns)
+            t = self._valid_time(time_ns)
+            self._writer.add_message(self._channel_ids[topic], t, data, t)
             self._after_message()
 
     def flush_if_due(self) -> None:
@@ -420,6 +423,18 @@ class RecordingWriter:
             self._closed = True
             if not self._between_parts:
                 self._close_part()
+
+    def _valid_time(self, time_ns: Any) -> int:
+        """An MCAP time (u64 ns), checked before the writer sees it: a negative or float
+        time left a half-written message in the open chunk, and every later write and the
+        close failed with it (the file got no footer)."""
+        try:
+            t = operator.index(time_ns)
+        except TypeError:
+            raise RecordingError(f"{self.path}: time {time_ns!r} is not an integer (ns)") from None
+        if not 0 <= t < 1 << 64:
+            raise RecordingError(f"{self.path}: time {t} ns is outside MCAP's 0 .. 2^64 - 1")
+        return t
 
     def _check_open(self) -> None:
         """Raise if closed; open the next part if opening it failed before (OSError again if
@@ -780,7 +795,9 @@ def decode_recording(
     """``(device, host_time_ns, item)`` for every item decoded from the recorded bytes.
 
     One decoder per device from ``drivers.base.make_decoder(info.driver, info.options)``, fed
-    the chunks in log-time order exactly as the live run fed them; the time is the item's own
+    the chunks in log-time order exactly as the live run fed them: a recorded disconnect
+    marks the decoder's stream discontinuous, as the live service did (an unfinished frame
+    of the old stream must not join the new one's bytes). The time is the item's own
     (a LinkTrack frame held behind a false start keeps its read's, ``item_time_ns``), and at
     the end the decoders that hold frames give them up (``finish``).
     """
@@ -791,8 +808,13 @@ def decode_recording(
         if name in reader.devices
     }
     last_ns: dict[str, int] = {}
-    for device, host_time_ns, data in reader.chunks(names):
+    for device, host_time_ns, data in reader.chunks_and_events(names):
         decoder = decoders[device]
+        if isinstance(data, dict):
+            mark = getattr(decoder, "mark_discontinuity", None)
+            if data.get("event") == EVENT_DISCONNECTED and mark is not None:
+                mark("reconnect")
+            continue
         stamp = getattr(decoder, "item_time_ns", None)
         last_ns[device] = host_time_ns
         for item in decoder.feed(data, host_time_ns):

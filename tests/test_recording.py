@@ -743,3 +743,49 @@ def test_decode_recording_keeps_a_held_frames_time_and_releases_it_at_the_end(
                 w.write_chunk("uwb0", k, data)
         decoded = list(decode_recording(RecordingReader(path)))
         assert decoded == [("uwb0", 1, decode_frame(NF3_DR))], name
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5e9, 1 << 64, "7"])
+def test_a_bad_time_is_refused_and_loses_nothing_else(tmp_path: Path, bad: Any) -> None:
+    """A time MCAP cannot hold is a RecordingError naming it, before the writer sees it: it
+    used to leave a half-written message in the open chunk, so every later message was lost
+    and the close failed (no footer)."""
+    path = tmp_path / "run.mcap"
+    with RecordingWriter(path) as w:
+        w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/null")
+        w.write_chunk("uwb0", 1_000, b"before")
+        with pytest.raises(RecordingError, match="time"):
+            w.write_chunk("uwb0", bad, b"bad")
+        with pytest.raises(RecordingError, match="time"):
+            w.write_json("/truth/r1", bad, {"x": 0})
+        for k in range(100):
+            w.write_chunk("uwb0", 2_000 + k, b"after")
+    reader = RecordingReader(path)
+    assert reader.truncated_at == {}
+    assert [d for _, _, d in reader.chunks()] == [b"before"] + [b"after"] * 100
+
+
+def test_decode_recording_drops_a_frame_cut_by_a_recorded_disconnect(tmp_path: Path) -> None:
+    """A node unplugged mid-frame: the replay of its recording marks the decoder at the
+    recorded ``disconnected`` event, as the live service did. Without that, the old frame's
+    30 bytes joined the new stream's first 13 into a frame (its one-byte checksum passes by
+    chance here, 1 in 256 in general), with a peer at 2819 m, and lost the real frame."""
+    from drivers.recording import EVENT_DISCONNECTED, EVENTS_PREFIX
+
+    peers = [(2, 1.0, -80.0, -80.0), (3, 2.0, -80.0, -80.0), (4, 3.0, -80.0, -80.0)]
+    cut = encode_node_frame3(1, peers, local_time_ms=100, system_time_ms=100)[:30]
+    for stamp in range(100_000, 200_000):  # a new first frame whose first bytes complete it
+        new = encode_node_frame3(
+            1, [(p, r + 0.5, a, b) for p, r, a, b in peers], local_time_ms=200, system_time_ms=stamp
+        )
+        if sum(cut + new[:12]) & 0xFF == new[12]:
+            break
+    after = encode_node_frame3(1, [(2, 1.6, -80.0, -80.0)], local_time_ms=220, system_time_ms=1)
+    path = tmp_path / "unplug.mcap"
+    with RecordingWriter(path) as w:
+        w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
+        w.write_chunk("uwb0", 1000, cut)
+        w.write_json(EVENTS_PREFIX + "uwb0", 1500, {"event": EVENT_DISCONNECTED})
+        w.write_chunk("uwb0", 2000, new + after)
+    decoded = [item for _, _, item in decode_recording(RecordingReader(path))]
+    assert decoded == [decode_frame(new), decode_frame(after)]
