@@ -790,7 +790,9 @@ class RecordingReader:
 
 
 def decode_recording(
-    reader: RecordingReader, devices: Iterable[str] | None = None
+    reader: RecordingReader,
+    devices: Iterable[str] | None = None,
+    decoders: dict[str, Any] | None = None,
 ) -> Iterator[tuple[str, int, Any]]:
     """``(device, host_time_ns, item)`` for every item decoded from the recorded bytes.
 
@@ -799,14 +801,16 @@ def decode_recording(
     marks the decoder's stream discontinuous, as the live service did (an unfinished frame
     of the old stream must not join the new one's bytes). The time is the item's own
     (a LinkTrack frame held behind a false start keeps its read's, ``item_time_ns``), and at
-    the end the decoders that hold frames give them up (``finish``).
+    the end the decoders that hold frames give them up (``finish``). ``decoders`` (device ->
+    decoder) replaces the recorded drivers' (e.g. other options).
     """
     names = list(reader.devices) if devices is None else list(devices)
-    decoders = {
-        name: make_decoder(reader.devices[name].driver, reader.devices[name].options)
-        for name in names
-        if name in reader.devices
-    }
+    if decoders is None:
+        decoders = {
+            name: make_decoder(reader.devices[name].driver, reader.devices[name].options)
+            for name in names
+            if name in reader.devices
+        }
     last_ns: dict[str, int] = {}
     for device, host_time_ns, data in reader.chunks_and_events(names):
         decoder = decoders[device]

@@ -230,3 +230,29 @@ def test_decode_from_a_port_stops_cleanly_on_sigterm() -> None:
     assert proc.returncode == 0, err
     assert len([first, *out.splitlines()]) >= 10
     assert "relpose decode: " in err and "frames_total=" in err and "opens=1" in err
+
+
+def test_a_held_frame_is_decoded_with_its_reads_time_from_files_and_recordings(
+    tmp_path: Path,
+) -> None:
+    """A NodeFrame3 inside the span of a false NodeFrame0 header is held until that candidate
+    settles. At the end of a file or recording it is given up (``finish``), not lost behind
+    a "no valid frame" hint; from a recording it keeps the time of the read that brought it."""
+    from tests.test_linktrack_vectors import NF3_DR
+
+    head = b"\x55\x02" + (11 + 4 + 60 + 1).to_bytes(2, "little") + bytes(6) + b"\x01"
+    block = b"\x00\x01" + (60).to_bytes(2, "little")
+    raw = tmp_path / "held.bin"
+    raw.write_bytes(head + block + NF3_DR)
+    run = relpose("decode", str(raw), "--jsonl")
+    assert run.returncode == 0, run.stderr
+    assert [json.loads(line)["kind"] for line in run.stdout.splitlines()] == ["node_frame3"]
+    path = tmp_path / "held.mcap"
+    with RecordingWriter(path) as rec:
+        rec.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
+        rec.write_chunk("uwb0", 5, head + block + NF3_DR)
+        rec.write_chunk("uwb0", 9, bytes(3))  # still inside the false frame's span
+    run = relpose("decode", str(path), "--jsonl")
+    assert run.returncode == 0, run.stderr
+    (line,) = [json.loads(line) for line in run.stdout.splitlines()]
+    assert line["kind"] == "node_frame3" and line["host_time_ns"] == 5

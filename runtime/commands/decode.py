@@ -115,12 +115,24 @@ def _decode_raw(path: str, decoder: StreamDecoder, out: _Output) -> None:
                 break
             host_time_ns = time.monotonic_ns()
             for item in decoder.feed(data, host_time_ns):
-                out.emit(decoder, item, host_time_ns, "")
+                out.emit(decoder, item, _item_time(decoder, item, host_time_ns), "")
+    finish = getattr(decoder, "finish", None)  # frames still held at the end of the file
+    if finish is not None and not out.closed:
+        host_time_ns = time.monotonic_ns()
+        for item in finish(host_time_ns):
+            out.emit(decoder, item, _item_time(decoder, item, host_time_ns), "")
     _summary(path, decoder)
 
 
+def _item_time(decoder: StreamDecoder, item: Any, host_time_ns: int) -> int:
+    """The time of the read that brought ``item`` (a LinkTrack frame held behind an open
+    candidate came with an earlier read than the one that released it)."""
+    stamp = getattr(decoder, "item_time_ns", None)
+    return host_time_ns if stamp is None else stamp(item, host_time_ns)
+
+
 def _decode_recording(path: str, args: argparse.Namespace, out: _Output) -> None:
-    from drivers.recording import RecordingReader
+    from drivers.recording import RecordingReader, decode_recording
 
     reader = RecordingReader(path)
     names = list(reader.devices) if not args.device else args.device
@@ -137,10 +149,10 @@ def _decode_recording(path: str, args: argparse.Namespace, out: _Output) -> None
         )
         for name in names
     }
-    for device, host_time_ns, data in reader.chunks(names):
-        decoder = decoders[device]
-        for item in decoder.feed(data, host_time_ns):
-            out.emit(decoder, item, host_time_ns, device)
+    # as a replay decodes it: disconnect events marked, held frames stamped with their read
+    # and given up at the end
+    for device, host_time_ns, item in decode_recording(reader, names, decoders):
+        out.emit(decoders[device], item, host_time_ns, device)
         if out.closed:
             break
     for name, decoder in decoders.items():
