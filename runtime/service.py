@@ -313,7 +313,8 @@ class Health:
     epochs: int = 0
     last_epoch_t_ns: int | None = None  # the epoch of the newest estimates written
     estimates: int = 0
-    dropped_chunks: int = 0
+    dropped_chunks: int = 0  # lost to a full queue (each breaks its device's stream)
+    dropped_by_device: Counter[str] = field(default_factory=Counter)
     last_epoch_ns: int | None = None  # monotonic time the newest estimate was written
     last_data_ns: int | None = None  # monotonic time of the newest decoded measurement
     epochs_run: int = 0  # epochs the pipeline processed, with estimates or without
@@ -395,24 +396,35 @@ class Service:
                 frames_probe=self._frames_probe(d.name),
             )
         self._ready = False
+        self._gaps: set[str] = set()  # devices whose next chunk follows a lost one
 
     # -- threads -----------------------------------------------------------------------------
     def _make_callback(self, device: str) -> Callable[[bytes, int], None]:
         def on_chunk(data: bytes, host_time_ns: int) -> None:
-            try:
-                self._queue.put_nowait((device, host_time_ns, data))
-            except queue.Full:
-                self.health.dropped_chunks += 1
+            self._put(device, host_time_ns, data)
 
         return on_chunk
 
     def _on_state(self, device: str, connected: bool) -> None:
         """Reader thread: a disconnect goes through the queue so it stays in stream order."""
         if not connected:
-            try:
-                self._queue.put_nowait((device, time.monotonic_ns(), None))
-            except queue.Full:
-                self.health.dropped_chunks += 1
+            self._put(device, time.monotonic_ns(), None)
+
+    def _put(self, device: str, t_ns: int, data: bytes | None) -> None:
+        """Reader thread: queue a chunk (or a disconnect, ``None``). One lost to a full queue
+        breaks the device's stream as a disconnect does: a disconnect goes in before the
+        device's next chunk (a decoder must not join the bytes on both sides of the gap, nor
+        odometry integrate across it), and the recording shows it."""
+        try:
+            if data is None or device in self._gaps:  # one disconnect covers both
+                self._queue.put_nowait((device, t_ns, None))
+                self._gaps.discard(device)
+            if data is not None:
+                self._queue.put_nowait((device, t_ns, data))
+        except queue.Full:
+            self.health.dropped_chunks += 1
+            self.health.dropped_by_device[device] += 1
+            self._gaps.add(device)
 
     def _frames_probe(self, device: str) -> Callable[[], int]:
         state = self.session.devices[device]
@@ -626,6 +638,7 @@ class Service:
             out[name] = {
                 "connected": stats["connected"],
                 "outages": stats["outages"],
+                "dropped_chunks": self.health.dropped_by_device[name],
                 "measurements_per_s": state.measurements / elapsed,
                 "last_seen_age_s": None if last is None else (now - last) / 1e9,
                 "decoder": state.decoder.counters(),

@@ -170,3 +170,29 @@ def test_a_ready_that_could_not_be_sent_is_sent_again(tmp_path):
         thread.join(10)
         listener.close()
         filler.close()
+
+
+def test_a_chunk_lost_to_a_full_queue_breaks_its_devices_stream():
+    """A full queue loses a chunk (or a disconnect marker): the device's next chunk is
+    preceded by a disconnect, so its decoder drops the unfinished frame before the gap and
+    the recording shows it; the loss is counted for that device."""
+    config = fleet_config()
+    service = Service(config, outputs=[_Recorder()], queue_size=4)
+    on_chunk = service._make_callback("uwb0")
+    for k in range(4):
+        on_chunk(b"x", k)  # fills the queue
+    on_chunk(b"lost", 4)
+    service._on_state("uwb1", False)  # a disconnect marker lost too
+    assert service.health.dropped_chunks == 2
+    assert service.health.dropped_by_device == {"uwb0": 1, "uwb1": 1}
+    assert service.device_health()["uwb0"]["dropped_chunks"] == 1
+    while not service._queue.empty():
+        service._handle(service._queue.get_nowait())
+    on_chunk(b"next", 5)
+    service._make_callback("uwb1")(b"next", 6)
+    queued = [service._queue.get_nowait() for _ in range(4)]
+    assert queued == [("uwb0", 5, None), ("uwb0", 5, b"next"), ("uwb1", 6, None),
+                      ("uwb1", 6, b"next")]  # fmt: skip
+    for item in queued:
+        service._handle(item)
+    assert service.session.counters["disconnects"] == 2
