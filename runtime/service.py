@@ -9,6 +9,7 @@ cleanly (outputs and the recording flushed), SIGHUP reopens the output files.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -51,6 +52,12 @@ SHUTDOWN_BUDGET_S = 0.75
 # (a node unplugged at boot would otherwise have systemd kill and restart the service for good:
 # TimeoutStartSec=30 in the unit).
 READY_TIMEOUT_S = 10.0
+# decoder counters that count corrupt input (checksums, lengths, malformed lines)
+DECODE_ERROR_COUNTERS = (
+    "checksum_failures", "length_mismatches", "implausible_lengths",  # LinkTrack
+    "crc_errors", "length_errors",  # MAVLink
+    "bad_checksum", "malformed", "overlong_lines",  # serial odometry
+)  # fmt: skip
 
 log = logging.getLogger("relpose.service")
 
@@ -343,6 +350,7 @@ class Service:
         notifier: Notifier | None = None,
         queue_size: int = 10000,
         report_period_s: float = 1.0,
+        status_path: str | Path | None = None,
         max_data_age_s: float = 2.0,
         device_timeout_s: float = 1.0,
         on_report: Callable[[str], None] | None = None,
@@ -366,6 +374,10 @@ class Service:
             log.info("recording to %s", self.recording.path)
         self.notifier = notifier or Notifier()
         self.report_period_ns = int(report_period_s * 1e9)
+        self.status_path = None if status_path is None else Path(status_path)
+        self._status_errors = 0
+        # measurements per device at the previous report: rates are over the last period
+        self._rate_base: tuple[int, dict[str, int]] | None = None
         # an epoch closes at most a period plus the latency bound after its data: with long
         # epochs (epoch_period_s of seconds) the health age grows with them, or a healthy
         # service would stop pinging between two epochs
@@ -628,20 +640,25 @@ class Service:
         )
 
     def device_health(self) -> dict[str, dict[str, Any]]:
-        """Per device: connected, rate, last-seen age, decoder counters."""
+        """Per device: connected, rate (measurements per second over the last report period;
+        since the start before the first report), last-seen age, decode errors, decoder
+        counters."""
         now = time.monotonic_ns()
         out = {}
-        elapsed = max((now - self.health.started_ns) / 1e9, 1e-9)
+        base_ns, base = self._rate_base or (self.health.started_ns, {})
+        elapsed = max((now - base_ns) / 1e9, 1e-9)
         for name, state in self.session.devices.items():
             stats = self.readers[name].stats()
             last = state.last_measurement_ns
+            counters = state.decoder.counters()
             out[name] = {
                 "connected": stats["connected"],
                 "outages": stats["outages"],
                 "dropped_chunks": self.health.dropped_by_device[name],
-                "measurements_per_s": state.measurements / elapsed,
+                "measurements_per_s": (state.measurements - base.get(name, 0)) / elapsed,
                 "last_seen_age_s": None if last is None else (now - last) / 1e9,
-                "decoder": state.decoder.counters(),
+                "decode_errors": sum(counters.get(k, 0) for k in DECODE_ERROR_COUNTERS),
+                "decoder": counters,
                 "no_frame_warning": stats["no_frame_warning"],
             }
         return out
@@ -662,6 +679,7 @@ class Service:
         failed = sum(self.health.output_errors.values())
         udp_dropped = sum(out.dropped for out in self.outputs if isinstance(out, UdpOutput))
         tum_skipped = sum(out.skipped for out in self.outputs if isinstance(out, TumOutput))
+        decode_errors = sum(d["decode_errors"] for d in devs.values())
         queued = self._queue.qsize()
         last = self.health.last_data_ns
         behind_s = (now - last) / 1e9 if queued and last is not None else 0.0
@@ -669,6 +687,7 @@ class Service:
             f"{state}: devices {up}/{len(devs)} open, {fresh} fresh; epochs {self.health.epochs}; "
             f"latency p50 {p50:.1f} ms p99 {p99:.1f} ms; dropped {self.health.dropped_chunks}"
             + (f"; behind {behind_s:.1f} s ({queued} queued)" if behind_s > 0.1 else "")
+            + (f"; decode errors {decode_errors}" if decode_errors else "")
             + (f"; output errors {failed}" if failed else "")
             + (f"; udp datagrams dropped {udp_dropped}" if udp_dropped else "")
             + (f"; tum rows skipped {tum_skipped}" if tum_skipped else "")
@@ -681,6 +700,40 @@ class Service:
             self.on_report(line)
         else:
             log.info("%s", line)
+        if self.status_path is not None:
+            self._write_status(line)
+        self._rate_base = (
+            time.monotonic_ns(),
+            {name: state.measurements for name, state in self.session.devices.items()},
+        )
+
+    def status(self, line: str | None = None) -> dict[str, Any]:
+        """The health as JSON-ready data: the STATUS line, healthy, epochs, latency, and per
+        device connected, rate, last-seen age, dropped reads, decode errors and counters."""
+        p50, p99 = self.health.latency_percentiles()
+        return {
+            "summary": self.summary() if line is None else line,
+            "healthy": self.healthy(time.monotonic_ns()),
+            "epochs": self.health.epochs,
+            "estimates": self.health.estimates,
+            "latency_ms_p50": None if math.isnan(p50) else p50,
+            "latency_ms_p99": None if math.isnan(p99) else p99,
+            "dropped_chunks": self.health.dropped_chunks,
+            "output_errors": dict(self.health.output_errors),
+            "devices": self.device_health(),
+        }
+
+    def _write_status(self, line: str) -> None:
+        """``--status-file``: the health, replaced atomically every report period."""
+        assert self.status_path is not None
+        tmp = self.status_path.with_name(self.status_path.name + ".tmp")
+        try:
+            tmp.write_text(json.dumps(self.status(line), indent=1) + "\n")
+            os.replace(tmp, self.status_path)  # a reader sees the old file or the new one
+        except OSError as exc:  # a full disk: the next report tries again
+            self._status_errors += 1
+            if self._status_errors % 60 == 1:  # once a minute, not every report
+                log.warning("status file %s: %s", self.status_path, exc)
 
     def _shutdown(self, estimate: bool = True) -> None:
         """Stop the readers, estimate what is queued until ``shutdown_budget_s`` after the

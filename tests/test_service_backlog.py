@@ -196,3 +196,36 @@ def test_a_chunk_lost_to_a_full_queue_breaks_its_devices_stream():
     for item in queued:
         service._handle(item)
     assert service.session.counters["disconnects"] == 2
+
+
+def test_the_status_file_reports_each_devices_recent_rate_and_age(tmp_path):
+    """``--status-file``: the health as JSON every report period. The rate is over the last
+    period: a device silent for the rest of the run shows 0, not its average since start."""
+    import json
+
+    path = tmp_path / "status.json"
+    service, _out, _expected = _backlogged(
+        100, report_period_s=0.05, status_path=path, shutdown_budget_s=math.inf
+    )
+    assert service.run(duration_s=1.0) == 0
+    status = json.loads(path.read_text())
+    assert set(status["devices"]) == {f"uwb{n}" for n in (0, 1, 2, 3, 10, 11, 12, 13)}
+    assert status["summary"].startswith(("ok", "degraded"))
+    assert status["epochs"] > 0 and status["latency_ms_p99"] > 0
+    for name, dev in status["devices"].items():
+        assert dev["measurements_per_s"] == 0, name  # the backlog was worked off at once
+        assert dev["last_seen_age_s"] > 0.3 and dev["decode_errors"] == 0, name
+        assert dev["decoder"]["frames_total"] > 0, name
+    assert not path.with_name("status.json.tmp").exists()
+
+
+def test_corrupt_frames_show_in_the_status_line_and_per_device():
+    from drivers.linktrack import encode_node_frame3
+
+    service = Service(fleet_config(), outputs=[_Recorder()])
+    frame = bytearray(encode_node_frame3(0, [(10, 2.0, -80.0, -78.0)], local_time_ms=1,
+                                         system_time_ms=1))  # fmt: skip
+    frame[-1] ^= 0xFF  # its checksum
+    service._handle(("uwb0", time.monotonic_ns(), bytes(frame)))
+    assert service.device_health()["uwb0"]["decode_errors"] == 1
+    assert "decode errors 1" in service.summary()

@@ -27,6 +27,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="report READY after S seconds even if some ports are not open yet, once an epoch "
         f"ran (default {READY_TIMEOUT_S:g}; keep it below the unit's TimeoutStartSec)",
     )  # fmt: skip
+    p.add_argument(
+        "--status-file", metavar="PATH",
+        help="write the health (per device: rate, last-seen age, dropped reads, decode errors; "
+        "latency) as JSON to PATH every second, replaced atomically",
+    )  # fmt: skip
     p.set_defaults(func=main)
 
 
@@ -35,7 +40,12 @@ def main(args: argparse.Namespace) -> int:
     so this is for the command line only, never to be called in-process."""
     try:
         config = load_fleet_config(args.config)
-        service = Service(config, seed=args.seed, ready_timeout_s=args.ready_timeout)
+        service = Service(
+            config,
+            seed=args.seed,
+            ready_timeout_s=args.ready_timeout,
+            status_path=args.status_file,
+        )
     except (ConfigError, CalibrationError, ValueError, OSError) as exc:
         print(f"relpose run: {exc}", file=sys.stderr)
         return 2
