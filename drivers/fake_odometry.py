@@ -273,7 +273,10 @@ class FakeWheelBoard(_PtyFake):
         self._wheels_m = [0.0, 0.0]
 
     def sentence(self, t_s: float) -> bytes:
-        """The sentence of the epoch at ``t_s`` (stateful: call in time order)."""
+        """The sentence of the epoch at ``t_s`` (stateful: call in time order; a time not
+        after the previous one starts over, as a rebooted board does: counts from zero)."""
+        if self._last is not None and t_s <= self._last[0]:
+            self._last, self._wheels_m = None, [0.0, 0.0]
         pose = self.trajectory(t_s)
         inc = (0.0, 0.0, 0.0)
         dt = 0.0

@@ -201,3 +201,17 @@ def test_bench_mavlink_udp_command_runs_and_reports_no_loss():
     assert result["epochs_sent"] == 2 * 26
     assert result["samples_received"] == result["epochs_sent"] and result["lost"] == 0
     assert proc.returncode == 0
+
+
+@pytest.mark.parametrize("mode", ["pose", "ticks"])
+def test_a_wheel_board_played_again_from_the_start_starts_over(mode):
+    """Played a second time from the start (a rebooted board), the fake counts from zero and
+    sends no motion for its first sentence: it used to carry the first run's last state,
+    a spurious backwards jump of the counts."""
+    board = FakeWheelBoard(PATH, PATH.duration_s, mode=mode, rate_hz=20)
+    try:
+        first = list(board.chunks(0.0, 5.0))
+        again = list(board.chunks(0.0, 2.0))
+        assert again == first[: len(again)]
+    finally:
+        board.close()
