@@ -19,6 +19,7 @@ Importing this module sets ``MAVLINK20=1`` and the ``common`` dialect once for t
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import logging
 import math
 import os
@@ -131,6 +132,32 @@ def read_signing_key(path: str | os.PathLike[str]) -> bytes:
     raise ValueError(f"signing_key_file: {path}: expected 32 raw bytes or 64 hex digits")
 
 
+class _SignatureFirstMAVLink(mavlink2.MAVLink):
+    """pymavlink's MAVLink with the signature checked before the replay timestamp is taken.
+
+    pymavlink (2.4) stores a signed packet's timestamp for its (link, system, component)
+    stream before it compares the signature: one forged packet with a timestamp near 2^48
+    made every genuine one after it "old", silencing the autopilot until a restart.
+    """
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        signing = self.signing
+        digest = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()
+        if digest[:6] != bytes(msgbuf[-6:]):
+            return False
+        tlow, thigh = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+        timestamp = tlow + (thigh << 32)
+        stream = (msgbuf[-13], srcSystem, srcComponent)
+        last = signing.stream_timestamps.get(stream)
+        if last is not None and timestamp <= last:
+            return False  # a replayed (old) packet
+        if last is None and timestamp + 6000 * 1000 < signing.timestamp:
+            return False  # a new stream more than a minute behind
+        signing.stream_timestamps[stream] = timestamp
+        signing.timestamp = max(signing.timestamp, timestamp)
+        return True
+
+
 class MavlinkFrameParser:
     """pymavlink's MAVLink 2 ``common`` parser with byte-granular resynchronisation.
 
@@ -144,7 +171,7 @@ class MavlinkFrameParser:
     """
 
     def __init__(self, signing_key: bytes | None = None, allow_unsigned: bool = False) -> None:
-        self._mav = mavlink2.MAVLink(None)
+        self._mav = _SignatureFirstMAVLink(None)
         self._mav.robust_parsing = True
         if signing_key is not None:
             self._mav.signing.secret_key = signing_key
@@ -330,6 +357,7 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
             "duplicate_time": 0,
             "handler_errors": 0,
             "non_finite": 0,
+            "quality_failed": 0,
         }
 
     # -- StreamDecoder ---------------------------------------------------------------------
@@ -463,9 +491,7 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
         ):
             self._counts["filtered_source"] += 1
             return
-        if self.source is None:  # the first sender of a wanted message is the one followed
-            self.source = source
-        elif source != self.source:
+        if self.source is not None and source != self.source:
             self._counts["filtered_source"] += 1
             self._warn_once(
                 "mixed",
@@ -474,6 +500,7 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
                 "the system_id and component_id options to choose",
             )
             return
+        before = len(out)
         if kind == "ODOMETRY":
             self._odometry(msg, host_time_ns, out)
         elif kind == "ATTITUDE":
@@ -482,6 +509,10 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
             self._local_position(msg, host_time_ns, out)
         else:
             self._wheel_distance(msg, host_time_ns, out)
+        if self.source is None and len(out) > before:
+            # the first sender whose message gave a sample is the one followed (not merely the
+            # first to send: e.g. a VIO unit's ODOMETRY in a frame not supported)
+            self.source = source
 
     def _covariance(self, cov: np.ndarray | None) -> tuple[float, ...] | None:
         if cov is None:
@@ -542,6 +573,10 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
         out.append(OdometryItem(sample, source, reason))
 
     def _odometry(self, msg: Any, host_time_ns: int, out: list[OdometryItem]) -> None:
+        if int(getattr(msg, "quality", 0)) < 0:  # -1: "odometry failed" (VIO lost tracking)
+            self._counts["quality_failed"] += 1
+            self._continuity.mark("quality_failed")  # the next good sample starts a chain
+            return
         frame, child = int(msg.frame_id), int(msg.child_frame_id)
         psi = quaternion_yaw(msg.q)
         if frame in _NED_LIKE:
@@ -617,12 +652,16 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
         if not (math.isfinite(wheels[0]) and math.isfinite(wheels[1])):
             self._counts["non_finite"] += 1  # keep the last good reading: no travel is lost
             return
+        t_s = msg.time_usec / 1e6
+        if self._continuity.last_t_s == t_s and self._continuity.marked is None:
+            self._counts["duplicate_time"] += 1  # before the reading is taken: the next
+            return  # message's increment then holds this one's travel too
         last, self._last_wheels = self._last_wheels, wheels
         inc = None
         if last is not None:
             assert self.wheel_base_m is not None
             inc = diff_drive_increment(wheels[0] - last[0], wheels[1] - last[1], self.wheel_base_m)
-        self._emit("WHEEL_DISTANCE", msg.time_usec / 1e6, None, inc, None, host_time_ns, None, out)
+        self._emit("WHEEL_DISTANCE", t_s, None, inc, None, host_time_ns, None, out)
 
 
 class MavlinkOdometryEncoder:

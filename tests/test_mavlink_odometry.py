@@ -58,7 +58,7 @@ def _yaw_q(psi: float) -> list[float]:
     return [math.cos(psi / 2), 0.0, 0.0, math.sin(psi / 2)]
 
 
-def _odometry(enc, t_s, x, y, psi, reset=0, vcov=None, frame=None) -> bytes:
+def _odometry(enc, t_s, x, y, psi, reset=0, vcov=None, frame=None, quality=0) -> bytes:
     return enc.odometry_encode(
         round(t_s * 1e6),
         frame if frame is not None else mavlink2.MAV_FRAME_LOCAL_NED,
@@ -76,6 +76,7 @@ def _odometry(enc, t_s, x, y, psi, reset=0, vcov=None, frame=None) -> bytes:
         UNKNOWN_COV,
         vcov if vcov is not None else UNKNOWN_COV,
         reset_counter=reset,
+        quality=quality,
     ).pack(enc)
 
 
@@ -884,3 +885,67 @@ def test_a_frame_behind_a_false_start_keeps_the_time_of_its_read():
     for data, t in ((f1, 100), (fake + f2, 200), (f3 + bytes(300), 300)):
         got += [(item.sample.host_time_ns, round(item.sample.x_m, 3)) for item in dec.feed(data, t)]
     assert got == [(100, 0.0), (200, 0.1), (300, 0.2)]
+
+
+def test_a_forged_signed_packet_does_not_silence_the_genuine_stream(tmp_path):
+    """A packet signed with a wrong key but the autopilot's stream (link, system, component)
+    and a timestamp near 2^48 is rejected without moving that stream's replay timestamp:
+    pymavlink stores the timestamp before it checks the signature, so every genuine packet
+    after it was rejected as old until a restart."""
+    key = bytes(range(32))
+    key_file = tmp_path / "mavlink.key"
+    key_file.write_bytes(key)
+    genuine = MavlinkOdometryEncoder("odometry", signing_key=key, signing_link_id=3)
+    forged = MavlinkOdometryEncoder(
+        "odometry", signing_key=bytes(32), signing_link_id=3, signing_timestamp=2**48 - 10
+    )
+    dec = MavlinkOdometryDecoder("odometry", signing_key_file=str(key_file))
+    assert len(dec.feed(genuine.encode(0.0, 0, 0, 0), 0)) == 1
+    assert dec.feed(forged.encode(0.1, 5.0, 0, 0), 0) == []
+    after = b"".join(genuine.encode(0.1 * k, 0.1 * k, 0, 0) for k in range(1, 6))
+    assert len(dec.feed(after, 0)) == 5
+    assert dec.counters()["signature_rejected"] == 1
+    replayed = genuine.encode(0.6, 0.6, 0, 0)
+    assert len(dec.feed(replayed, 0)) == 1 and dec.feed(replayed, 0) == []  # old: refused
+
+
+def test_odometry_with_quality_failed_is_dropped_and_breaks_the_chain():
+    """ODOMETRY quality -1 ("odometry failed", a VIO unit that lost tracking) is not motion:
+    dropped (counted), and the next good sample starts a new chain."""
+    enc = _enc()
+    dec = MavlinkOdometryDecoder("odometry")
+    good = _odometry(enc, 0.0, 0, 0, 0) + _odometry(enc, 0.1, 0.1, 0, 0)
+    lost = _odometry(enc, 0.2, 7.0, 0, 0, quality=-1)
+    back = _odometry(enc, 0.3, 7.1, 0, 0, quality=50)
+    samples = _decode_all(dec, good + lost + back)
+    assert [s.t_s for s in samples] == pytest.approx([0.0, 0.1, 0.3])
+    assert samples[2].discontinuity and samples[2].dx_m == 0.0
+    assert dec.counters()["quality_failed"] == 1
+
+
+def test_a_repeated_wheel_distance_time_loses_no_travel():
+    """A WHEEL_DISTANCE dropped for its repeated time must not take its reading with it:
+    the next increment is from the last reading used."""
+    enc = _enc()
+    dec = MavlinkOdometryDecoder("wheel_distance", wheel_base_m=0.3)
+    data = b"".join(
+        enc.wheel_distance_encode(round(t * 1e6), 2, [d, d] + [0.0] * 14).pack(enc)
+        for t, d in ((1.0, 0.0), (1.02, 0.1), (1.02, 0.15), (1.04, 0.2))
+    )
+    samples = _decode_all(dec, data)
+    assert dec.counters()["duplicate_time"] == 1
+    assert samples[-1].x_m == pytest.approx(0.2)
+    assert sum(s.dx_m for s in samples) == pytest.approx(0.2)
+
+
+def test_the_followed_sender_is_the_first_whose_message_gives_a_sample():
+    """A VIO unit sending ODOMETRY in a frame not supported first does not become the
+    followed source: the autopilot's valid ODOMETRY is used, the VIO's ignored."""
+    vio, autopilot = _enc(1, 197), _enc(1, 1)
+    dec = MavlinkOdometryDecoder("odometry", system_id=1)
+    data = _odometry(vio, 0.0, 0, 0, 0, frame=16)  # MAV_FRAME_VISION_NED (deprecated)
+    data += b"".join(_odometry(autopilot, 0.1 * k, 0.1 * k, 0, 0) for k in range(5))
+    data += _odometry(vio, 0.6, 9.0, 0, 0)  # now a second sender: ignored
+    samples = _decode_all(dec, data)
+    assert len(samples) == 5 and dec.source == (1, 1)
+    assert dec.counters()["filtered_source"] == 1
