@@ -25,8 +25,10 @@ from drivers.recording import RecordingReader, RecordingWriter
 
 _TS = struct.Struct(">Q")
 _V1, _V2 = 0xFE, 0xFD
-# plausible UNIX times: 1990 .. 2200, used to resynchronise after a damaged record
+# plausible UNIX times: 1990 .. 2200, or within a day of the last good record, used to
+# resynchronise after a damaged record (a host without a clock logs 1970 times)
 _MIN_US, _MAX_US = 631_152_000 * 10**6, 7_258_118_400 * 10**6
+_NEAR_US = 86_400 * 10**6
 
 
 class TlogError(ValueError):
@@ -50,9 +52,11 @@ def iter_tlog(
 ) -> Iterator[tuple[int, bytes]]:
     """Yield ``(unix_time_ns, packet)`` for every valid record of a ``.tlog``.
 
-    Never raises on bad bytes: a damaged record (bad start byte, CRC, implausible time) is
-    counted in ``counters["bad_records"]`` and skipped by rescanning from the next byte;
-    bytes skipped are counted in ``counters["bytes_skipped"]``.
+    Never raises on bad bytes: a damaged record (bad start byte, CRC; while resynchronising
+    after one, also a time neither a plausible UNIX time nor within a day of the last good
+    record) is counted in ``counters["bad_records"]`` and skipped by rescanning from the next
+    byte; bytes skipped are counted in ``counters["bytes_skipped"]``. Outside a resync any
+    time is taken (a host whose clock was not set logs 1970).
     """
     stats = counters if counters is not None else {}
     for key in ("records", "bad_records", "bytes_skipped"):
@@ -73,10 +77,16 @@ def _records(data: bytes | mmap.mmap, stats: dict[str, int]) -> Iterator[tuple[i
     parser = MavlinkFrameParser()
     off, end = 0, len(data)
     resyncing = False
+    last: int | None = None  # the last good record's time
     while off + 8 < end:
         (stamp,) = _TS.unpack_from(data, off)
         n = _packet_length(data, off + 8)
-        ok = _MIN_US <= stamp <= _MAX_US and n and off + 8 + n <= end
+        plausible = (
+            not resyncing
+            or _MIN_US <= stamp <= _MAX_US
+            or (last is not None and abs(stamp - last) <= _NEAR_US)
+        )
+        ok = plausible and n and off + 8 + n <= end
         if ok:
             packet = data[off + 8 : off + 8 + n]
             msgs = parser.feed(packet) + parser.flush()
@@ -90,7 +100,7 @@ def _records(data: bytes | mmap.mmap, stats: dict[str, int]) -> Iterator[tuple[i
             stats["bytes_skipped"] += 1
             off += 1
             continue
-        resyncing = False
+        resyncing, last = False, stamp
         stats["records"] += 1
         yield (stamp & ~3) * 1000, packet
         off += 8 + n

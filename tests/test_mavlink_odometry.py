@@ -773,7 +773,7 @@ def test_tlog_export_of_a_serial_recording_with_split_packets(tmp_path):
             w.write_chunk("ap", 1_000_000 * i, noisy[off : off + 37])
     out = tmp_path / "live.tlog"
     # a live recording is on the monotonic clock: a tlog of its raw stamps would read as 1970
-    # (iter_tlog skipped every record of one), so the offset is required
+    # (days after boot, wrong for every tool that reads it), so the offset is required
     with pytest.raises(TlogError, match=r"monotonic clock .* pass unix_offset_ns"):
         export_tlog(rec, out)
     stats = export_tlog(rec, out, unix_offset_ns=1_700_000_000 * 10**9)
@@ -949,3 +949,21 @@ def test_the_followed_sender_is_the_first_whose_message_gives_a_sample():
     samples = _decode_all(dec, data)
     assert len(samples) == 5 and dec.source == (1, 1)
     assert dec.counters()["filtered_source"] == 1
+
+
+def test_a_tlog_logged_with_an_unset_clock_imports_and_resyncs(tmp_path):
+    """A Raspberry Pi without a real-time clock logs 1970 times: its records are taken (they
+    used to be refused as implausible, every one), and after a damaged record the scan
+    resynchronises on a time near the last good one."""
+    from drivers.tlog import iter_tlog
+
+    enc = MavlinkOdometryEncoder("odometry", system_id=4)
+    packets = [(30_000_000 + k * 20_000, enc.encode(0.02 * k, 0, 0, 0)) for k in range(10)]
+    blob = bytearray(_write_tlog(tmp_path / "x.tlog", packets))
+    record = len(blob) // 10
+    blob[4 * record + 9] ^= 0xFF  # the 5th record's packet: its CRC fails
+    (tmp_path / "x.tlog").write_bytes(bytes(blob))
+    counters: dict[str, int] = {}
+    got = list(iter_tlog(tmp_path / "x.tlog", counters))
+    assert [t // 1000 for t, _ in got] == [t for k, (t, _) in enumerate(packets) if k != 4]
+    assert counters["records"] == 9 and counters["bad_records"] == 1
