@@ -188,8 +188,13 @@ class TlogSource:
 
     Each ``read`` returns the next packet once it is due (logged time spacing divided by
     ``speed``; ``speed=inf`` as fast as read), ``b""`` while waiting and after the end of the
-    file, so a :class:`drivers.ports.PortReader` replays it once like an autopilot link.
+    file, so a :class:`drivers.ports.PortReader` replays it once like an autopilot link. A
+    logged time that steps back or more than ``MAX_STEP_S`` forward (the logging host's clock
+    was set meanwhile, e.g. by NTP) is not waited for: the packet after it is due at once and
+    the pacing goes on from it (``counters["clock_steps"]``).
     """
+
+    MAX_STEP_S = 10.0
 
     def __init__(self, url: str, *, timeout_s: float = 0.05) -> None:
         if not url.startswith("tlog:"):
@@ -216,6 +221,7 @@ class TlogSource:
         self._next: tuple[int, bytes] | None = next(self._records, None)
         self._t0_ns = self._next[0] if self._next else 0
         self._start_s = time.monotonic()
+        self.counters["clock_steps"] = 0
         self.finished = self._next is None
 
     def read(self, size: int = 65536) -> bytes:
@@ -233,6 +239,11 @@ class TlogSource:
             if wait_s > 0:
                 time.sleep(wait_s)
         self._next = next(self._records, None)
+        if self._next is not None:
+            step_ns = self._next[0] - time_ns
+            if step_ns < 0 or step_ns > self.MAX_STEP_S * 1e9:  # re-based: due at once
+                self._t0_ns, self._start_s = self._next[0], time.monotonic()
+                self.counters["clock_steps"] += 1
         return packet
 
     def write(self, data: bytes) -> int:

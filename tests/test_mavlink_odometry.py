@@ -967,3 +967,26 @@ def test_a_tlog_logged_with_an_unset_clock_imports_and_resyncs(tmp_path):
     got = list(iter_tlog(tmp_path / "x.tlog", counters))
     assert [t // 1000 for t, _ in got] == [t for k, (t, _) in enumerate(packets) if k != 4]
     assert counters["records"] == 9 and counters["bad_records"] == 1
+
+
+def test_a_tlog_replay_does_not_wait_out_a_clock_step(tmp_path):
+    """The logging host's clock stepped a day forward mid-log (NTP): the replay goes on at
+    once after the step instead of waiting a day, and keeps the spacing on either side."""
+    from drivers.tlog import TlogSource
+
+    enc = MavlinkOdometryEncoder("odometry")
+    t0_us, day_us = 1_750_000_000_000_000, 86_400 * 10**6
+    stamps = [t0_us + k * 20_000 for k in range(5)] + [
+        t0_us + day_us + k * 20_000 for k in range(5)
+    ]
+    tlog = tmp_path / "step.tlog"
+    _write_tlog(tlog, [(t, enc.encode(0.02 * k, 0, 0, 0)) for k, t in enumerate(stamps)])
+    source = TlogSource(f"tlog:{tlog}", timeout_s=0.01)
+    got, t0 = [], time.monotonic()
+    while len(got) < 10 and time.monotonic() - t0 < 5.0:
+        if source.read():
+            got.append(time.monotonic() - t0)
+    assert len(got) == 10
+    assert got[-1] < 1.0  # 8 intervals of 20 ms, not a day
+    assert got[-1] - got[5] >= 0.07  # the logged spacing after the step
+    assert source.counters["clock_steps"] == 1
