@@ -13,6 +13,7 @@ replay and service hot path (:meth:`NLinkReader.feed_ranges`), into one columnar
 from __future__ import annotations
 
 import math
+import operator
 import struct
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, fields, is_dataclass
@@ -423,7 +424,10 @@ def _i24x3(raw: tuple[int, ...], scale: float) -> tuple[float, float, float]:
 
 
 def _to_int(value: float, scale: float, lo: int, hi: int, name: str) -> int:
-    raw = round(value * scale)
+    scaled = value * scale
+    if not math.isfinite(scaled):
+        raise ValueError(f"{name}={value!r} is not a finite number")
+    raw = round(scaled)
     if not lo <= raw <= hi:
         raise ValueError(f"{name}={value!r} is out of range for the NLink encoding")
     return raw
@@ -434,6 +438,10 @@ def _int24(value: float, scale: float, name: str) -> bytes:
 
 
 def _u(value: int, size: int, name: str) -> bytes:
+    try:
+        value = operator.index(value)  # an int (numpy's too); 1.9 is not silently 1
+    except TypeError:
+        raise ValueError(f"{name}={value!r} is not an integer") from None
     if not 0 <= value < 1 << (8 * size):
         raise ValueError(f"{name}={value!r} does not fit in {size} unsigned byte(s)")
     return int(value).to_bytes(size, "little")
@@ -1092,7 +1100,15 @@ def encode_frame(frame: Frame) -> bytes:
     kind = _BY_CLASS.get(type(frame))
     if kind is None:
         raise TypeError(f"not a LinkTrack frame record: {type(frame).__name__}")
-    return kind.encode(frame)
+    try:
+        data = kind.encode(frame)
+    except (OverflowError, struct.error, TypeError) as exc:  # e.g. a float32 out of range
+        raise ValueError(f"{kind.name}: cannot encode {frame!r}: {exc}") from None
+    try:  # e.g. a position tuple of two values made a frame of the wrong length
+        decode_frame(data)
+    except NLinkError as exc:
+        raise ValueError(f"{kind.name}: the bytes encoded do not decode: {exc}") from None
+    return data
 
 
 def _peers(

@@ -493,3 +493,25 @@ def test_encoder_rejects_values_that_do_not_fit() -> None:
 def test_unknown_kind_option_is_a_clear_error() -> None:
     with pytest.raises(ValueError, match="node_frame9"):
         NLinkReader(kinds=["node_frame9"])
+
+
+@pytest.mark.parametrize(
+    ("make", "field"),
+    [
+        (lambda: encode_node_frame3(1, [(2, float("inf"), -80, -80)], local_time_ms=0,
+                                    system_time_ms=0), "range_m=inf"),
+        (lambda: encode_node_frame3(1, [(2, float("nan"), -80, -80)], local_time_ms=0,
+                                    system_time_ms=0), "range_m=nan"),
+        (lambda: encode_node_frame3(1.9, [], local_time_ms=0, system_time_ms=0), "id=1.9"),
+        (lambda: encode_node_frame3(1, [], local_time_ms=5.7, system_time_ms=0),
+         "local_time_ms=5.7"),
+        (lambda: encode_frame(NodeFrame2(imu_gyro=(1e39, 0.0, 0.0))), "node_frame2"),
+        (lambda: encode_frame(NodeFrame2(pos_m=(1.0, 2.0))), "node_frame2"),
+    ],
+)  # fmt: skip
+def test_a_value_the_encoding_cannot_hold_is_a_value_error_naming_it(make, field) -> None:
+    """Infinite, NaN or fractional values, a float32 overflow and a tuple of the wrong length
+    raise ValueError naming the field or frame; they had given OverflowError, struct.error,
+    a silently truncated id or a frame of the wrong length."""
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        make()
