@@ -23,6 +23,7 @@ from scipy.optimize import least_squares
 from calibration.solve import (
     DEFAULT_F_SCALE_M,
     DEFAULT_LOSS,
+    DEFAULT_MAX_STD_M,
     CalibrationResult,
     Gauge,
     IdentifiabilityError,
@@ -74,6 +75,7 @@ def solve_intra_robot(
     estimate_bias: bool = True,
     loss: str = DEFAULT_LOSS,
     f_scale_m: float = DEFAULT_F_SCALE_M,
+    max_std_m: float | None = DEFAULT_MAX_STD_M,
 ) -> CalibrationResult:
     """Layout and per-node biases of one robot from the ranges among its own nodes.
 
@@ -132,7 +134,7 @@ def solve_intra_robot(
         gauges=(Gauge(tuple(ids), origin_at_centroid=True, x_axis_slots=tuple(x_axis_nodes)),),
         estimate_bias=estimate_bias,
     )
-    return solve_static_session(obs, problem, loss=loss, f_scale_m=f_scale_m)
+    return solve_static_session(obs, problem, loss=loss, f_scale_m=f_scale_m, max_std_m=max_std_m)
 
 
 @dataclass(frozen=True)

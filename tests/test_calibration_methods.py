@@ -137,3 +137,14 @@ def test_a_turn_across_heading_zero_counts_its_whole_span() -> None:
     with pytest.raises(IdentifiabilityError, match=r"headings span 40°"):
         th, nid, r = _rotation_session(np.random.default_rng(6), span_rad=np.radians(40))
         solve_rotation(wrap_angle(th - np.radians(20)), nid, r)
+
+
+def test_intra_robot_applies_the_std_limit_it_is_given() -> None:
+    """``max_std_m`` reaches the intra solve (``calibrate solve --method intra --max-std``
+    had been ignored: the 0.02 m default applied whatever was asked)."""
+    xy, ids, bias, z = _octagon()
+    loc, peer, r = _intra_session(np.random.default_rng(3), xy, ids, bias, z)
+    kw = {"x_axis_nodes": (20, 27), "left_node": 21, "z_offset_m": z}
+    with pytest.raises(IdentifiabilityError, match="limit 1e-06 m"):
+        solve_intra_robot(ids, loc, peer, r, max_std_m=1e-6, **kw)
+    assert solve_intra_robot(ids, loc, peer, r, max_std_m=None, **kw).n_samples == loc.size

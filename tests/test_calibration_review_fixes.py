@@ -306,6 +306,9 @@ def test_cli_solve_reports_a_malformed_marker(
 # 5: flags the chosen method or options would ignore are refused
 
 
+MAX_STD = ["--max-std", "0.1"]
+
+
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
@@ -314,6 +317,11 @@ def test_cli_solve_reports_a_malformed_marker(
         (["--affine-from", "x.mcap"], "--affine-from needs --per-pair-affine or --per-pair-offset"),
         (["--per-pair-offset", "--affine-min-span", "0.5"], "--affine-min-span needs"),
         (["--method", "intra", "--per-pair-affine"], "--per-pair-affine applies only to"),
+        (["--method", "intra", "--initial", "zero"], "--initial applies only to --method static"),
+        (
+            ["--method", "rotation", "--rotating-robot", "a", "--static-node", "3", *MAX_STD],
+            "--max-std applies only to --method static or --method intra",
+        ),
         (
             ["--method", "rotation", "--rotating-robot", "a", "--static-node", "3", "SECOND"],
             "--method rotation takes one recording, got 2",

@@ -201,7 +201,13 @@ _METHOD_FLAGS = {
     "--affine-min-span": ("affine_min_span", ("static",)),
     "--facing-prior": ("facing_prior", ("static",)),
     "--facing-free": ("facing_free", ("static",)),
+    "--initial": ("initial", ("static",)),
+    "--max-std": ("max_std", ("static", "intra")),
 }
+
+
+def _max_std(args: argparse.Namespace) -> float:
+    return DEFAULT_MAX_STD_M if args.max_std is None else args.max_std
 
 
 def _unused_flag(args: argparse.Namespace) -> str | None:
@@ -247,13 +253,13 @@ def _solve(args: argparse.Namespace) -> int:
             shared_layout=args.shared_layout,
             origin_at_centroid=args.origin_centroid,
             x_axis_positions=x_axis,
-            initial=args.initial,
+            initial=args.initial or "config",
             estimate_offsets=not args.fix_offsets,
             estimate_bias=not args.no_bias,
         )
         affine: dict[tuple[str, str], PairAffine] = {}
         robot_of = {n.id: rid for rid, r in config.robots.items() for n in r.nodes}
-        kw = {"loss": args.loss, "f_scale_m": args.f_scale, "max_std_m": args.max_std}
+        kw = {"loss": args.loss, "f_scale_m": args.f_scale, "max_std_m": _max_std(args)}
         prior = load_facing_prior(args.facing_prior) if args.facing_prior else None
         pair_terms = args.per_pair_affine or args.per_pair_offset
         if (prior is not None or args.facing_free) and pair_terms:
@@ -423,6 +429,7 @@ def _solve_intra(args: argparse.Namespace) -> int:
                 estimate_bias=not args.no_bias,
                 loss=args.loss,
                 f_scale_m=args.f_scale,
+                max_std_m=_max_std(args),
             )
             cals.update(
                 calibrations_from_result(
@@ -867,7 +874,9 @@ def add_solve_arguments(sol: argparse.ArgumentParser) -> None:
     sol.add_argument("--static-node", type=int, help="rotation: id of the static peer node")
     sol.add_argument("--bearing-deg", type=float, help="rotation: static node bearing at θ=0")
     sol.add_argument("--bias-from", nargs="+", help="rotation: correct ranges by these biases")
-    sol.add_argument("--initial", choices=("config", "zero"), default="config")
+    sol.add_argument(
+        "--initial", choices=("config", "zero"), help="static: initial offsets (default config)"
+    )
     sol.add_argument("--fix-offsets", action="store_true", help="biases only")
     sol.add_argument("--no-bias", action="store_true", help="offsets only")
     sol.add_argument("--loss", default="soft_l1", help="scipy least_squares loss")
@@ -875,8 +884,8 @@ def add_solve_arguments(sol: argparse.ArgumentParser) -> None:
     sol.add_argument(
         "--max-std",
         type=float,
-        default=DEFAULT_MAX_STD_M,
-        help="refuse a solve whose offset or bias std exceeds this (m)",
+        help="static, intra: refuse a solve whose offset or bias std exceeds this (m; "
+        f"default {DEFAULT_MAX_STD_M})",
     )
     pair = sol.add_mutually_exclusive_group()
     pair.add_argument(
