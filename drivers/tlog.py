@@ -25,10 +25,11 @@ from drivers.recording import RecordingReader, RecordingWriter
 
 _TS = struct.Struct(">Q")
 _V1, _V2 = 0xFE, 0xFD
-# plausible UNIX times: 1990 .. 2200, or within a day of the last good record, used to
-# resynchronise after a damaged record (a host without a clock logs 1970 times)
+# a record's time is plausible in 1990 .. 2200 (UNIX µs), or within a day of the last good
+# record's (the first record: of the next one's), as a host without a clock logs 1970 times
 _MIN_US, _MAX_US = 631_152_000 * 10**6, 7_258_118_400 * 10**6
 _NEAR_US = 86_400 * 10**6
+_TOP_US = (1 << 64) // 1000  # beyond it the time in ns overflows a u64
 
 
 class TlogError(ValueError):
@@ -52,11 +53,11 @@ def iter_tlog(
 ) -> Iterator[tuple[int, bytes]]:
     """Yield ``(unix_time_ns, packet)`` for every valid record of a ``.tlog``.
 
-    Never raises on bad bytes: a damaged record (bad start byte, CRC; while resynchronising
-    after one, also a time neither a plausible UNIX time nor within a day of the last good
-    record) is counted in ``counters["bad_records"]`` and skipped by rescanning from the next
-    byte; bytes skipped are counted in ``counters["bytes_skipped"]``. Outside a resync any
-    time is taken (a host whose clock was not set logs 1970).
+    Never raises on bad bytes: a damaged record (bad start byte, CRC, a time neither in
+    1990-2200 nor within a day of the last good record's, or for the first record, of the
+    next one's: a host whose clock was not set logs 1970) is counted in
+    ``counters["bad_records"]`` and skipped by rescanning from the next byte; bytes skipped
+    are counted in ``counters["bytes_skipped"]``.
     """
     stats = counters if counters is not None else {}
     for key in ("records", "bad_records", "bytes_skipped"):
@@ -73,6 +74,21 @@ def iter_tlog(
             data.close()
 
 
+def _plausible(data: bytes | mmap.mmap, stamp: int, last: int | None, following: int) -> bool:
+    """Whether a record's time (µs) is one: see :func:`iter_tlog`; ``following`` is the
+    offset of the next record, whose time vouches for the first record's."""
+    if stamp >= _TOP_US:
+        return False
+    if _MIN_US <= stamp <= _MAX_US:
+        return True
+    if last is not None:
+        return abs(stamp - last) <= _NEAR_US
+    if following + 8 > len(data):
+        return False
+    (after,) = _TS.unpack_from(data, following)
+    return abs(after - stamp) <= _NEAR_US
+
+
 def _records(data: bytes | mmap.mmap, stats: dict[str, int]) -> Iterator[tuple[int, bytes]]:
     parser = MavlinkFrameParser()
     off, end = 0, len(data)
@@ -81,12 +97,7 @@ def _records(data: bytes | mmap.mmap, stats: dict[str, int]) -> Iterator[tuple[i
     while off + 8 < end:
         (stamp,) = _TS.unpack_from(data, off)
         n = _packet_length(data, off + 8)
-        plausible = (
-            not resyncing
-            or _MIN_US <= stamp <= _MAX_US
-            or (last is not None and abs(stamp - last) <= _NEAR_US)
-        )
-        ok = plausible and n and off + 8 + n <= end
+        ok = n and off + 8 + n <= end and _plausible(data, stamp, last, off + 8 + n)
         if ok:
             packet = data[off + 8 : off + 8 + n]
             msgs = parser.feed(packet) + parser.flush()

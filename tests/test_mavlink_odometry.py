@@ -990,3 +990,33 @@ def test_a_tlog_replay_does_not_wait_out_a_clock_step(tmp_path):
     assert got[-1] < 1.0  # 8 intervals of 20 ms, not a day
     assert got[-1] - got[5] >= 0.07  # the logged spacing after the step
     assert source.counters["clock_steps"] == 1
+
+
+def test_a_tlog_record_with_a_corrupted_time_is_skipped_not_fatal(tmp_path):
+    """A record whose packet passes its CRC but whose time is damaged (its top bit flipped:
+    about 9e21 ns, past what MCAP holds) is a bad record; the import goes on with the rest."""
+    from drivers.tlog import iter_tlog
+
+    enc = MavlinkOdometryEncoder("odometry", system_id=4)
+    t0 = 1_750_000_000_000_000
+    packets = [(t0 + k * 20_000, enc.encode(0.02 * k, 0, 0, 0)) for k in range(10)]
+    blob = bytearray(_write_tlog(tmp_path / "x.tlog", packets))
+    blob[4 * (len(blob) // 10)] ^= 0x80  # the 5th record's time
+    (tmp_path / "x.tlog").write_bytes(bytes(blob))
+    counters: dict[str, int] = {}
+    assert len(list(iter_tlog(tmp_path / "x.tlog", counters))) == 9
+    assert counters["bad_records"] == 1
+    assert import_tlog(tmp_path / "x.tlog", tmp_path / "x.mcap")["records"] == 9
+
+
+def test_a_1970_tlog_whose_first_record_is_damaged_still_resyncs(tmp_path):
+    from drivers.tlog import iter_tlog
+
+    enc = MavlinkOdometryEncoder("odometry", system_id=4)
+    packets = [(30_000_000 + k * 20_000, enc.encode(0.02 * k, 0, 0, 0)) for k in range(10)]
+    blob = bytearray(_write_tlog(tmp_path / "x.tlog", packets))
+    blob[9] ^= 0xFF  # the first record's packet
+    (tmp_path / "x.tlog").write_bytes(bytes(blob))
+    counters: dict[str, int] = {}
+    got = list(iter_tlog(tmp_path / "x.tlog", counters))
+    assert [t // 1000 for t, _ in got] == [t for t, _ in packets[1:]]
