@@ -509,9 +509,14 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
             self._local_position(msg, host_time_ns, out)
         else:
             self._wheel_distance(msg, host_time_ns, out)
-        if self.source is None and len(out) > before:
-            # the first sender whose message gave a sample is the one followed (not merely the
-            # first to send: e.g. a VIO unit's ODOMETRY in a frame not supported)
+        if (
+            self.source is None
+            and kind != "ATTITUDE"
+            and (len(out) > before or kind == "LOCAL_POSITION_NED")
+        ):
+            # the first sender whose position message is usable is the one followed (not
+            # merely the first to send: e.g. a VIO unit's ODOMETRY in a frame not supported);
+            # an ATTITUDE that settles a waiting LOCAL_POSITION_NED is not that message
             self.source = source
 
     def _covariance(self, cov: np.ndarray | None) -> tuple[float, ...] | None:

@@ -1020,3 +1020,23 @@ def test_a_1970_tlog_whose_first_record_is_damaged_still_resyncs(tmp_path):
     counters: dict[str, int] = {}
     got = list(iter_tlog(tmp_path / "x.tlog", counters))
     assert [t // 1000 for t, _ in got] == [t for t, _ in packets[1:]]
+
+
+def test_an_attitude_from_another_sender_does_not_take_the_lock():
+    """LOCAL_POSITION_NED waits for its ATTITUDE: a companion computer's ATTITUDE that would
+    settle it is not the followed sender's message; the autopilot's positions are used."""
+    ap, other = _enc(1, 1), _enc(1, 154)
+
+    def lpn(enc, t, x):
+        return enc.local_position_ned_encode(round(t * 1000), x, 0, 0, 0, 0, 0).pack(enc)
+
+    def att(enc, t, yaw):
+        return enc.attitude_encode(round(t * 1000), 0, 0, yaw, 0, 0, 0).pack(enc)
+
+    data = lpn(ap, 0.0, 0.0) + att(other, 0.01, 1.0)
+    for k in range(1, 20):
+        data += lpn(ap, 0.1 * k, 0.1 * k) + att(ap, 0.1 * k, 0.0) + att(other, 0.1 * k + 0.01, 1.0)
+    dec = MavlinkOdometryDecoder("local_position_ned")
+    samples = _decode_all(dec, data)
+    assert dec.source == (1, 1) and len(samples) == 19
+    assert all(s.theta_rad == 0.0 for s in samples)  # no yaw of the other sender's
