@@ -121,16 +121,18 @@ class FakeSerialDevice:
         With ``drop_while_unplugged`` the device behaves as real hardware, which does not wait
         for the host: the chunks due while it is unplugged are lost and playback goes on after
         :meth:`replug`, and a chunk the host leaves undrained for ``stall_s`` (a full pty
-        buffer: nobody reading, e.g. a killed service) is lost too (``dropped_chunks``), as is
-        every chunk already ``stall_s`` overdue when its turn comes (after a slow read: the
-        hardware sent it then, and the host's buffer overran), so that a slow host's backlog
-        stays bounded. ``stop`` set ends the playback, also during the wait for a chunk."""
+        buffer: nobody reading, e.g. a killed service) is lost too (``dropped_chunks``), and
+        after such a stall so is every chunk already ``stall_s`` overdue when its turn comes
+        (the hardware sent it meanwhile, and the host's buffer overran), so that a slow host's
+        backlog stays bounded; a player thread merely late (a busy host) loses nothing.
+        ``stop`` set ends the playback, also during the wait for a chunk."""
         if not speed > 0:
             raise ValueError(f"speed must be > 0, got {speed}")
         if start_s is None:
             start_s = time.monotonic()
         first_ns: int | None = None
         total = 0
+        stalled = False  # a write timed out: the pty was full, nobody drained it
         for time_ns, data in chunks:
             if first_ns is None:
                 first_ns = time_ns
@@ -142,9 +144,12 @@ class FakeSerialDevice:
                         time.sleep(delay_s)
                     elif stop.wait(delay_s):
                         break
-                elif drop_while_unplugged and -delay_s > stall_s and data:
+                    stalled = False
+                elif stalled and -delay_s > stall_s and data:
                     self.dropped_chunks += 1
                     continue
+                else:
+                    stalled = False  # back on time
             if stop is not None and stop.is_set():
                 break
             if drop_while_unplugged and not self.plugged:
@@ -155,6 +160,7 @@ class FakeSerialDevice:
                 if not drop_while_unplugged:
                     raise
                 self.dropped_chunks += 1
+                stalled = True
                 continue
             except OSError:
                 if drop_while_unplugged and not self.plugged:

@@ -184,3 +184,31 @@ def test_a_stop_event_ends_the_wait_for_the_next_chunk() -> None:
         t0 = time.monotonic()
         assert dev.play([(0, b"a"), (30_000_000_000, b"b")], stop=stop) == 1
         assert time.monotonic() - t0 < 5.0  # not the 30 s until the second chunk
+
+
+def test_a_late_player_with_a_reading_host_loses_nothing() -> None:
+    """The player thread itself late (a busy host: here it starts 0.8 s behind its start)
+    while the host reads: every chunk is delivered, none counted lost."""
+    import threading
+
+    chunks = [(k * 10_000_000, bytes([k]) * 100) for k in range(100)]
+    with FakeSerialDevice() as dev:
+        port = serial.Serial(dev.path, timeout=0.05)
+        got = bytearray()
+        done = threading.Event()
+
+        def read() -> None:
+            while not done.is_set() or port.in_waiting:
+                got.extend(port.read(65536))
+
+        reader = threading.Thread(target=read)
+        reader.start()
+        try:
+            sent = dev.play(chunks, drop_while_unplugged=True, start_s=time.monotonic() - 0.8)
+            time.sleep(0.2)
+        finally:
+            done.set()
+            reader.join()
+            port.close()
+    assert dev.dropped_chunks == 0 and sent == 10_000
+    assert bytes(got) == b"".join(c for _, c in chunks)
