@@ -52,6 +52,8 @@ SHUTDOWN_BUDGET_S = 0.75
 # (a node unplugged at boot would otherwise have systemd kill and restart the service for good:
 # TimeoutStartSec=30 in the unit).
 READY_TIMEOUT_S = 10.0
+# a READY=1 or WATCHDOG=1 the notify socket refused (its queue full) is sent again this later
+NOTIFY_RETRY_S = 0.1
 # decoder counters that count corrupt input (checksums, lengths, malformed lines)
 DECODE_ERROR_COUNTERS = (
     "checksum_failures", "length_mismatches", "implausible_lengths",  # LinkTrack
@@ -471,6 +473,7 @@ class Service:
         deadline = None if duration_s is None else time.monotonic_ns() + int(duration_s * 1e9)
         next_report = time.monotonic_ns() + self.report_period_ns
         last_ping = 0
+        next_ready_try = 0
         code, failure = 0, False
         try:
             while not self._stop.is_set():
@@ -495,25 +498,34 @@ class Service:
                 now = time.monotonic_ns()
                 self._note_epochs_run(now)
                 # an epoch ran (the clock closes them, with data or not) on decoded data
-                if not self._ready and self.health.epochs_run and self.health.last_data_ns:
+                if (
+                    not self._ready
+                    and self.health.epochs_run
+                    and self.health.last_data_ns
+                    and now >= next_ready_try
+                ):
                     waited_s = (now - self.health.started_ns) / 1e9
                     missing = [name for name, r in self.readers.items() if not r.stats()["opens"]]
                     # a port absent at boot must not restart-loop us; a READY that could not
-                    # be sent (systemd's queue full at boot) is sent again on the next turn
-                    if (not missing or waited_s >= self.ready_timeout_s) and (
-                        self.notifier.ready(self.summary()) or not self.notifier.enabled
-                    ):
-                        self._ready = True
-                        log.info("ready: %s", self.summary())
-                        if missing:
-                            log.warning(
-                                "ready after %.0f s without %s (not open yet; estimating "
-                                "with the rest)", waited_s, ", ".join(missing),
-                            )  # fmt: skip
+                    # be sent (systemd's queue full at boot) is sent again NOTIFY_RETRY_S later
+                    if not missing or waited_s >= self.ready_timeout_s:
+                        if self.notifier.ready(self.summary()) or not self.notifier.enabled:
+                            self._ready = True
+                            log.info("ready: %s", self.summary())
+                            if missing:
+                                log.warning(
+                                    "ready after %.0f s without %s (not open yet; estimating "
+                                    "with the rest)", waited_s, ", ".join(missing),
+                                )  # fmt: skip
+                        else:
+                            next_ready_try = now + int(NOTIFY_RETRY_S * 1e9)
                 interval = self.notifier.watchdog_interval_s
                 due = interval and now - last_ping >= interval * 1e9
-                if due and self.healthy(now) and self.notifier.watchdog():
-                    last_ping = now  # a ping not sent is tried again on the next turn
+                if due and self.healthy(now):
+                    if self.notifier.watchdog():
+                        last_ping = now
+                    else:  # tried again NOTIFY_RETRY_S later, not on every turn
+                        last_ping = now - int(interval * 1e9) + int(NOTIFY_RETRY_S * 1e9)
                 if now >= next_report:
                     next_report = now + self.report_period_ns
                     self._report()
@@ -707,13 +719,18 @@ class Service:
             {name: state.measurements for name, state in self.session.devices.items()},
         )
 
-    def status(self, line: str | None = None) -> dict[str, Any]:
-        """The health as JSON-ready data: the STATUS line, healthy, epochs, latency, and per
-        device connected, rate, last-seen age, dropped reads, decode errors and counters."""
+    def status(self, line: str | None = None, *, stopped: bool = False) -> dict[str, Any]:
+        """The health as JSON-ready data: when (UNIX time, uptime), the STATUS line, healthy,
+        stopped, epochs, latency, and per device connected, rate, last-seen age, dropped
+        reads, decode errors and counters."""
         p50, p99 = self.health.latency_percentiles()
+        now = time.monotonic_ns()
         return {
+            "time_unix_s": time.time(),
+            "uptime_s": (now - self.health.started_ns) / 1e9,
             "summary": self.summary() if line is None else line,
-            "healthy": self.healthy(time.monotonic_ns()),
+            "healthy": not stopped and self.healthy(now),
+            "stopped": stopped,
             "epochs": self.health.epochs,
             "estimates": self.health.estimates,
             "latency_ms_p50": None if math.isnan(p50) else p50,
@@ -723,12 +740,14 @@ class Service:
             "devices": self.device_health(),
         }
 
-    def _write_status(self, line: str) -> None:
-        """``--status-file``: the health, replaced atomically every report period."""
+    def _write_status(self, line: str | None = None, *, stopped: bool = False) -> None:
+        """``--status-file``: the health, replaced atomically every report period, and a last
+        time at the stop (``"stopped": true``: a monitor must not read the last report of a
+        service that is gone as healthy)."""
         assert self.status_path is not None
         tmp = self.status_path.with_name(self.status_path.name + ".tmp")
         try:
-            tmp.write_text(json.dumps(self.status(line), indent=1) + "\n")
+            tmp.write_text(json.dumps(self.status(line, stopped=stopped), indent=1) + "\n")
             os.replace(tmp, self.status_path)  # a reader sees the old file or the new one
         except OSError as exc:  # a full disk: the next report tries again
             self._status_errors += 1
@@ -763,6 +782,8 @@ class Service:
                 guarded(f"closing output {type(out).__name__}", out.close)
             if self.recording is not None:
                 guarded("closing the recording", self.recording.close)
+            if self.status_path is not None:
+                guarded("writing the status file", lambda: self._write_status(stopped=True))
         if self.health.unestimated_chunks:
             log.warning(
                 "shutdown: %d queued chunks recorded but not estimated",

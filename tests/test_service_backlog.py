@@ -208,12 +208,18 @@ def test_the_status_file_reports_each_devices_recent_rate_and_age(tmp_path):
         100, report_period_s=0.05, status_path=path, shutdown_budget_s=math.inf
     )
     assert service.run(duration_s=1.0) == 0
+    stopped = json.loads(path.read_text())  # written last at the stop
+    assert stopped["stopped"] is True and stopped["healthy"] is False
+    assert stopped["uptime_s"] >= 1.0 and stopped["time_unix_s"] > 1.7e9
+    service._report()  # after the stop: all input handled
+    service._report()  # a period without new data
     status = json.loads(path.read_text())
+    assert status["stopped"] is False
     assert set(status["devices"]) == {f"uwb{n}" for n in (0, 1, 2, 3, 10, 11, 12, 13)}
     assert status["summary"].startswith(("ok", "degraded"))
     assert status["epochs"] > 0 and status["latency_ms_p99"] > 0
     for name, dev in status["devices"].items():
-        assert dev["measurements_per_s"] == 0, name  # the backlog was worked off at once
+        assert dev["measurements_per_s"] == 0, name  # none in the last period
         assert dev["last_seen_age_s"] > 0.3 and dev["decode_errors"] == 0, name
         assert dev["decoder"]["frames_total"] > 0, name
     assert not path.with_name("status.json.tmp").exists()
