@@ -55,12 +55,14 @@ _PR_SET_PDEATHSIG = 1  # linux/prctl.h
 def _die_with(parent_pid: int) -> None:
     """Have the kernel kill this child when its parent dies (SIGKILL, ``timeout``, the OOM
     killer): the child holds both ends of its inbox, so it would never see an EOF and would
-    live on under PID 1. Linux only; elsewhere a no-op."""
+    live on under PID 1. Linux only; elsewhere a no-op. The kernel sends it when the
+    *thread* that forked ends: create the worker from the main thread (replay and the
+    benchmarks do), not from a short-lived one."""
     try:
         prctl = ctypes.CDLL(None, use_errno=True).prctl
     except (OSError, AttributeError):
         return
-    prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    prctl(_PR_SET_PDEATHSIG, ctypes.c_ulong(signal.SIGKILL))
     if os.getppid() != parent_pid:  # the parent died before the request was in place
         os._exit(1)
 

@@ -400,3 +400,30 @@ def test_a_member_publishes_the_frames_its_decoder_still_holds_at_shutdown(tmp_p
     node._shutdown()
     assert published == ["relpose/t/a/ranges"]
     assert node.device_measurements["uwb0"] == 1
+
+
+def test_a_members_read_lost_to_a_full_queue_breaks_that_devices_stream(tmp_path):
+    """As in the service: the device's next chunk is preceded by a disconnect, so its decoder
+    drops the unfinished frame before the gap."""
+    import queue as queue_module
+
+    (port,) = free_ports(1)
+    options = NodeOptions(fleet="t", robot="a", role="robot", key=KEY,
+                          listen=(f"tcp/127.0.0.1:{port}",))  # fmt: skip
+    node = FleetNode(fleet_config(), options)
+    try:
+        node._queue = queue_module.Queue(maxsize=2)
+        on_chunk = node._on_chunk("uwb0")
+        on_chunk(b"a", 1)
+        on_chunk(b"b", 2)
+        on_chunk(b"lost", 3)
+        assert node.counters["queue_full"] == 1
+        node._queue.get_nowait()
+        node._queue.get_nowait()
+        on_chunk(b"next", 4)
+        assert [node._queue.get_nowait() for _ in range(2)] == [
+            ("gone", "uwb0", 4),
+            ("chunk", "uwb0", 4, b"next"),
+        ]
+    finally:
+        node.link.close()

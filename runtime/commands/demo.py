@@ -88,11 +88,32 @@ def plot(rows: EstimateRows, truth: dict[str, TruthTrack], path: Path, stage: st
 
 
 def main(args: argparse.Namespace) -> int:
+    """Simulate, play the fleet into ptys, run the service, score it. SIGINT, SIGTERM and
+    SIGHUP stop it as `relpose run` stops (flush) wherever they come, and the time driven
+    until then is scored; the exit code is then 128 + the signal."""
+    stopped_by: list[int] = []  # the signal that ended the run early
+    service: list[Service] = []  # once built
+
+    def stop(signum: int, _frame: object) -> None:
+        stopped_by.append(signum)
+        for s in service:
+            s.stop()
+
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM,
+                                                          signal.SIGHUP)}  # fmt: skip
+    try:
+        return _demo(args, stopped_by, service)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _demo(args: argparse.Namespace, stopped_by: list[int], service: list[Service]) -> int:
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     scenario = load_scenario(args.scenario).with_duration(args.seconds + 1.0)
     print(f"simulating {scenario.name}: {len(scenario.robots)} robots, {args.seconds:.0f} s ...")
-    stopped_by: list[int] = []  # the signal that ended the run early
+    code = 0
     with tempfile.TemporaryDirectory(prefix="relpose-demo-") as tmp:
         dev_dir = Path(tmp)
         sim = simulate(scenario, seed=args.seed, device_dir=dev_dir)
@@ -101,25 +122,16 @@ def main(args: argparse.Namespace) -> int:
         config = replace(sim.fleet_config(dev_dir), outputs={"jsonl": str(jsonl)})
         live = LiveSimulation(sim, dev_dir)
         timer = threading.Timer(1.0, live.start)  # the service has a second to open its ports
-        previous = {}
         try:
             print(f"{len(live.devices)} fake devices on ptys in {dev_dir}; starting the service")
-            service = Service(
-                config, seed=args.seed, on_report=lambda line: print(line, flush=True)
+            service.append(
+                Service(config, seed=args.seed, on_report=lambda line: print(line, flush=True))
             )
-
-            def stop(signum: int, _frame: object) -> None:  # as `relpose run`: stop, flush
-                stopped_by.append(signum)
-                service.stop()
-
-            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-                previous[sig] = signal.signal(sig, stop)
             t_first = min(d.chunks[0][0] for d in sim.devices.values() if d.chunks)
-            timer.start()
-            code = service.run(duration_s=args.seconds + 1.5)
+            if not stopped_by:  # a signal during the set-up: nothing to run
+                timer.start()
+                code = service[0].run(duration_s=args.seconds + 1.5)
         finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
             timer.cancel()
             live.close()
     stopped = f"stopped by {signal.Signals(stopped_by[0]).name}" if stopped_by else None

@@ -143,6 +143,7 @@ class FleetNode:
         self.notifier = notifier or Notifier()
         self.started_ns = time.monotonic_ns()
         self._queue: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=100000)
+        self._gaps: set[str] = set()  # devices whose next chunk follows a lost one
         self._stop = threading.Event()
         # a plain flag, not an Event: the SIGHUP handler runs in the main thread, and an
         # Event's set() there would deadlock on its lock if the signal came inside clear()
@@ -209,14 +210,28 @@ class FleetNode:
     # -- threads (ports, zenoh) --------------------------------------------------------------
     def _on_chunk(self, device: str) -> Callable[[bytes, int], None]:
         def on_chunk(data: bytes, host_time_ns: int) -> None:
-            self._put(("chunk", device, host_time_ns, data))
+            self._put_device(device, host_time_ns, data)
 
         return on_chunk
 
     def _on_state(self, device: str, connected: bool) -> None:
         """Reader thread: a disconnect goes through the queue so it stays in stream order."""
         if not connected:
-            self._put(("gone", device, time.monotonic_ns()))
+            self._put_device(device, time.monotonic_ns(), None)
+
+    def _put_device(self, device: str, t_ns: int, data: bytes | None) -> None:
+        """Reader thread: queue a local chunk (``None``: a disconnect). A chunk or disconnect
+        lost to a full queue breaks the device's stream as a disconnect does (as the
+        service's): a disconnect goes in before its next chunk."""
+        try:
+            if data is None or device in self._gaps:
+                self._queue.put_nowait(("gone", device, t_ns))
+                self._gaps.discard(device)
+            if data is not None:
+                self._queue.put_nowait(("chunk", device, t_ns, data))
+        except queue.Full:
+            self.counters["queue_full"] += 1
+            self._gaps.add(device)
 
     def _enqueue(self, tag: str) -> Callable[[str, Opened, int], None]:
         def handler(key_expr: str, opened: Opened, received_ns: int) -> None:
