@@ -112,6 +112,7 @@ class _OdometryTrack:
     read_ns: int | None = None  # the stamp of the newest sample as given (before spacing)
     interval_ns: int = 0  # between its two newest samples
     stale: bool = False  # silent past the timeout: no increments until it resumes
+    silence_of: int | None = None  # the sample the last counted silence followed
 
 
 _TIME = itemgetter(0)
@@ -248,13 +249,23 @@ class EpochBatcher:
             self.counters["odometry_invalid"] += 1
             return self._see(t)
         cov = None if sample.covariance is None else np.asarray(sample.covariance).reshape(3, 3)
+        after_silence = False
         if track.times_ns:
-            track.interval_ns = t - track.times_ns[-1]
+            gap = t - track.times_ns[-1]
+            # a gap longer than the silence limit is a silence, whether the epochs inside it
+            # were closed before this sample came (live) or after (a replay); it is not the
+            # source's sample interval (which would lift the limit to 5 gaps)
+            after_silence = gap > self._silent_after(track)
+            if not after_silence:
+                track.interval_ns = gap
+            elif track.silence_of != track.times_ns[-1]:  # not counted yet (epoch by epoch)
+                track.silence_of = track.times_ns[-1]
+                self.counters["odometry_stale"] += 1
         track.times_ns.append(t)
         track.poses.append(pose)
         track.covariances.append(cov)
         # back from silence: where the motion of the gap fell among the epochs is unknown
-        track.breaks.append(bool(sample.discontinuity) or track.stale)
+        track.breaks.append(bool(sample.discontinuity) or track.stale or after_silence)
         track.stale = False
         track.read_ns = stamp
         self.counters["odometry"] += 1
@@ -369,7 +380,8 @@ class EpochBatcher:
             i = bisect.bisect_left(times, first_ns)
             if not times or (i < len(times) and (i == 0 or track.breaks[i])):
                 continue  # nothing before the gap, or already a break
-            if not track.stale:
+            if not track.stale and track.silence_of != times[i - 1]:  # once per silence
+                track.silence_of = times[i - 1]
                 self.counters["odometry_stale"] += 1
             if i < len(times):
                 track.breaks[i] = True
@@ -484,11 +496,16 @@ class EpochBatcher:
         if not track.times_ns:
             return None
         times = track.times_ns
-        silent_after = max(self.odometry_timeout_ns, 3 * self.period_ns, 5 * track.interval_ns)
-        if end_ns - times[-1] > silent_after:  # a dead source is no proof of standing still
-            if not track.stale:
-                track.stale = True
+        # the newest sample up to end_ns (in a replay a sample after a silence may be in
+        # already while the epochs inside the silence are closed)
+        newest = times[max(bisect.bisect_right(times, end_ns) - 1, 0)]
+        if end_ns - newest > self._silent_after(track):  # a dead source is no proof of
+            # standing still
+            if track.silence_of != newest:  # once per silence
+                track.silence_of = newest
                 self.counters["odometry_stale"] += 1
+            if newest == times[-1]:  # the next sample starts a new chain (one that came
+                track.stale = True  # already is a break: _add_odometry saw the gap)
             return None
         if track.consumed_ns is None:
             track.consumed_ns = times[0]  # the first increment starts at the first sample
@@ -508,6 +525,11 @@ class EpochBatcher:
         track.consumed_ns = stop
         self._trim(track)
         return OdometryIncrement(delta, cov, bool(breaks), (stop - start) * 1e-9)
+
+    def _silent_after(self, track: _OdometryTrack) -> int:
+        """How long without a sample a track is silent: ``odometry_timeout_ns``, at least 3
+        epoch periods and 5 of its sample intervals."""
+        return max(self.odometry_timeout_ns, 3 * self.period_ns, 5 * track.interval_ns)
 
     @staticmethod
     def _pose_at(track: _OdometryTrack, t_ns: int) -> np.ndarray:

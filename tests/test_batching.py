@@ -488,3 +488,55 @@ def test_a_silent_odometry_source_gives_no_increments_then_a_new_chain():
     after = [incs[t] for t in sorted(incs) if t > 3000]
     assert after[0].discontinuity or after[1].discontinuity
     assert all(abs(inc.delta[0]) < 0.1 for inc in after)  # none spans the 2 s of motion
+
+
+def test_a_source_back_for_one_sample_after_a_long_silence_is_silent_again_soon():
+    """The gap before a sample after a silence is not the source's sample interval: it had
+    lifted the silence limit to 5 gaps, so a source that died again (8 s silence, one sample)
+    gave 40 s of zero increments, "standing still", instead of none."""
+    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=40 * MS)
+    t = 0
+    for _ in range(50):  # 20 Hz
+        b.add_odometry("a", odo(t, (1e-9 * t, 0.0, 0.0)))
+        t += 50 * MS
+    t += 8000 * MS
+    b.add_odometry("a", odo(t, (1e-9 * t, 0.0, 0.0)))  # one sample, then dead again
+    out = []
+    for k in range(1, 500):  # the service's clock, 10 s without data
+        out += b.advance_to(t + k * 20 * MS)
+    given = [e.t_ns - t for e in out if e.odometry["a"] is not None]
+    assert given and max(given) <= 600 * MS  # silent well before 5 × 8 s
+    assert b.counters["odometry_stale"] == 2
+
+
+def test_a_silence_of_every_device_is_batched_alike_live_and_in_a_replay():
+    """A 3 s silence of every device (the robot moved 3 m meanwhile): live, the clock closes
+    the epochs inside it before the next sample comes; in a replay that sample is in first.
+    Both give no increment inside the silence and one break after it (a replay had spread
+    the 3 m over the silence's epochs, unflagged)."""
+
+    def run(live: bool):
+        b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=40 * MS)
+        out, t = [], 0
+        for _ in range(40):
+            out += b.add_odometry("a", odo(t, (0.0, 0.0, 0.0)))
+            t += 50 * MS
+        last = t - 50 * MS
+        if live:
+            for k in range(1, 150):
+                out += b.advance_to(last + k * 20 * MS)
+        t = last + 3000 * MS
+        for k in range(20):
+            out += b.add_odometry("a", odo(t + k * 50 * MS, (3.0, 0.0, 0.0)))
+        out += b.flush()
+        gap = [e.odometry["a"] for e in out if last + 1000 * MS < e.t_ns <= t]
+        incs = [e.odometry["a"] for e in out if e.odometry["a"] is not None]
+        breaks = sum(1 for inc in incs if inc.discontinuity)
+        moved = sum(inc.delta[0] for inc in incs)
+        return [inc is None for inc in gap], breaks, moved, dict(b.counters)
+
+    replay, live = run(False), run(True)
+    assert replay == live
+    gap_none, breaks, moved, counters = replay
+    assert all(gap_none) and breaks == 1 and moved == pytest.approx(0.0)
+    assert counters["odometry_stale"] == 1
