@@ -222,3 +222,25 @@ def test_bench_fleet_delivers_everything_at_small_scale():
     assert result["received"] == result["sent"] and result["lost"] == 0
     assert result["rejected"] == 0
     assert result["records_per_s"] > 0
+
+
+def test_a_publisher_stamping_ahead_loses_its_own_records_not_the_fleets():
+    """Robot b's clock 0.2 s ahead (inside the 5 s message window): its records, stamped
+    further ahead of their arrival than the latency bound, are refused and counted; they
+    had closed the hub's epochs early, and every range of robot a arrived late."""
+    config = fleet_config()
+    a, b = circle_path(300)
+    chunks = linktrack_chunks(config, a, b, np.random.default_rng(4))
+    robot_of = {d.name: d.robot for d in config.devices}
+    decoders = {d.name: make_decoder(d.driver, d.options) for d in config.devices}
+    hub = Hub(config, latency_s=0.1)
+    for device, t, data in chunks:  # arrival in true time order
+        stamp = t + (200_000_000 if robot_of[device] == "b" else 0)
+        for item in decoders[device].feed(data, stamp):
+            records = decoders[device].measurements(item, stamp)
+            if records:
+                hub.receive(robot_of[device], "ranges", encode_ranges(device, records), t)
+    hub.flush(chunks[-1][1])
+    batcher = hub.session.batcher.counters
+    assert batcher["late_ranges"] == 0 and batcher["ranges"] == 4800  # all of robot a's
+    assert hub.counters["records_ahead"] == 4800  # all of robot b's

@@ -427,3 +427,27 @@ def test_a_members_read_lost_to_a_full_queue_breaks_that_devices_stream(tmp_path
         ]
     finally:
         node.link.close()
+
+
+def test_a_hub_is_healthy_while_nothing_reaches_it_and_judged_by_its_epochs_after():
+    """A hub started before its robots (or with the fleet gone quiet) keeps pinging the
+    watchdog: a restart would not bring the robots. While measurements reach it, its
+    pipeline must process epochs."""
+    (port,) = free_ports(1)
+    options = NodeOptions(fleet="t", robot="a", role="hub", key=KEY,
+                          listen=(f"tcp/127.0.0.1:{port}",))  # fmt: skip
+    node = FleetNode(fleet_config(), options)
+    try:
+        now = time.monotonic_ns()
+        assert node.healthy(now)  # nothing heard yet
+        age = 2 * node._timeout_ns
+        node._fed_hub()  # measurements reach it, and no epoch runs
+        fed = node._hub_fed_ns
+        assert node.healthy(fed)  # the first epoch is not due yet
+        node._hub_fed_ns = fed + age  # still fed
+        assert not node.healthy(fed + age + 1)
+        node.hub.session.pipeline.counters["epochs"] += 1  # an epoch processed
+        assert node.healthy(fed + age + 2)
+        assert node.healthy(fed + 10 * age)  # quiet again: nothing to estimate
+    finally:
+        node.link.close()

@@ -53,6 +53,10 @@ class Hub:
         self.session = Session(self.config, seed=seed, device_timeout_ns=None)
         self.device_robot = {d.name: d.robot for d in config.devices}
         self.device_timeout_ns = int(device_timeout_s * 1e9)
+        # a record stamped further ahead of its arrival than the latency bound (a publisher's
+        # clock ahead, a glitched stamp) would close the batcher's epochs early and make
+        # every other robot's data late: refused (``records_ahead``)
+        self.max_ahead_ns = int(latency_s * 1e9)
         self.last_heard_ns: dict[str, int] = {}  # robot -> hub clock when last heard
         self.health: dict[str, RobotHealth] = {}
         self.counters: Counter[str] = Counter()
@@ -103,7 +107,13 @@ class Hub:
         self.counters["messages"] += 1
         self.counters["records"] += len(records)
         self.last_heard_ns[robot] = received_ns
-        return self._mark(self.session.feed_measurements(device, list(records)), received_ns)
+        limit = received_ns + self.max_ahead_ns
+        kept = [r for r in records if r.host_time_ns <= limit]
+        if len(kept) < len(records):
+            self.counters["records_ahead"] += len(records) - len(kept)
+        if not kept:
+            return []
+        return self._mark(self.session.feed_measurements(device, kept), received_ns)
 
     def advance(self, now_ns: int) -> list[PairEstimate]:
         """Let the hub's clock pass: emits the epochs whose latency bound has expired."""

@@ -144,6 +144,10 @@ class FleetNode:
         self.started_ns = time.monotonic_ns()
         self._queue: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=100000)
         self._gaps: set[str] = set()  # devices whose next chunk follows a lost one
+        # hub health: when a measurement last reached the hub, and its epoch count's last rise
+        self._hub_fed_ns: int | None = None
+        self._hub_epochs = 0
+        self._hub_epoch_ns: int | None = None
         self._stop = threading.Event()
         # a plain flag, not an Event: the SIGHUP handler runs in the main thread, and an
         # Event's set() there would deadlock on its lock if the signal came inside clear()
@@ -404,6 +408,7 @@ class FleetNode:
                 self.link.put(measurement_key(fleet, robot, kind), payload)
                 if self.hub is not None:  # the payload published, stamped when read, as a
                     # remote message is when received (and journaled the same way)
+                    self._fed_hub()
                     self._emit(self.hub.receive(robot, kind, payload, real_ns))
 
     def _remote_measurement(self, key_expr: str, opened: Opened, received_ns: int) -> None:
@@ -412,6 +417,7 @@ class FleetNode:
             self.counters["publisher_key_mismatch"] += 1
             return
         assert self.hub is not None
+        self._fed_hub()
         self._emit(self.hub.receive(opened.publisher, parts[3], opened.payload, received_ns))
 
     def current_hub(self, now_ns: int) -> str | None:
@@ -462,10 +468,23 @@ class FleetNode:
     def _timeout_ns(self) -> int:
         return int(self.options.device_timeout_s * 1e9)
 
+    def _fed_hub(self) -> None:
+        """A measurement reaches the hub; after a quiet spell its epochs get a fresh start
+        (the first epoch is due a latency bound later, not at once)."""
+        now = time.monotonic_ns()
+        fed = self._hub_fed_ns
+        if fed is None or now - fed > 2 * self._timeout_ns:
+            self._hub_epoch_ns = now
+        self._hub_fed_ns = now
+
     def healthy(self, now_ns: int) -> bool:
-        """Readers alive and local data fresh (robot roles); the hub's estimates fresh (hubs).
+        """Readers alive and local data fresh (robot roles); hubs: while measurements reach
+        the hub, its pipeline processes epochs (with estimates or without).
 
         A robot stays healthy without estimates: a silent hub must not get robots restarted.
+        A hub stays healthy while no measurement reaches it (started before the robots, or a
+        fleet gone quiet): a restart would not bring the robots, and under systemd's watchdog
+        it would restart for as long as they are away.
         """
         age_ns = 2 * self._timeout_ns
         if not all(r.alive for r in self.readers.values()):
@@ -474,7 +493,13 @@ class FleetNode:
             return False
         if self.hub is None:
             return True
-        return self.last_estimate_ns is not None and now_ns - self.last_estimate_ns <= age_ns
+        epochs = self.hub.session.epochs()
+        if epochs != self._hub_epochs:
+            self._hub_epochs, self._hub_epoch_ns = epochs, now_ns
+        fed = self._hub_fed_ns
+        if fed is None or now_ns - fed > age_ns:
+            return True
+        return self._hub_epoch_ns is not None and now_ns - self._hub_epoch_ns <= age_ns
 
     def robot_health(self) -> RobotHealth:
         """This member's health report (published on ``relpose/<fleet>/<robot>/health``)."""
