@@ -16,6 +16,7 @@ from runtime.estimator.estimates import PairEstimate
 from runtime.fleet.auth import KeyFileError, Signer, Verifier, load_key, write_key
 from runtime.fleet.clock import ClockMonitor
 from runtime.fleet.codec import (
+    CODEC_VERSION,
     CodecError,
     DeviceHealth,
     RobotHealth,
@@ -100,7 +101,7 @@ def test_codec_errors_name_the_byte():
 @settings(max_examples=300, deadline=None)
 @given(st.integers(1, 4), st.binary(max_size=300))
 def test_decoders_raise_only_codec_errors(kind, body):
-    data = bytes((1, kind)) + body  # valid header, arbitrary body
+    data = bytes((CODEC_VERSION, kind)) + body  # valid header, arbitrary body
     for decode in (decode_ranges, decode_odometry, decode_health, decode_estimates):
         with contextlib.suppress(CodecError):
             decode(data)
