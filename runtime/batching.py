@@ -113,6 +113,7 @@ class _OdometryTrack:
     interval_ns: int = 0  # between its two newest samples
     stale: bool = False  # silent past the timeout: no increments until it resumes
     silence_of: int | None = None  # the sample the last counted silence followed
+    pending_break: bool = False  # a dropped sample carried a discontinuity: the next kept one
 
 
 _TIME = itemgetter(0)
@@ -236,17 +237,20 @@ class EpochBatcher:
             self.counters["odometry_unknown_robot"] += 1
             return self._see(t)
         stamp = t
+        dropped = None
         if track.times_ns and t == track.read_ns:  # one read, several samples: kept in order
             t = track.times_ns[-1] + 1
         elif track.times_ns and t <= track.times_ns[-1]:
-            self.counters["odometry_out_of_order"] += 1
-            return self._see(t)
-        if track.consumed_ns is not None and t <= track.consumed_ns:
-            self.counters["late_odometry"] += 1
-            return self._see(t)
+            dropped = "odometry_out_of_order"
+        if dropped is None and track.consumed_ns is not None and t <= track.consumed_ns:
+            dropped = "late_odometry"
         pose = np.array([sample.x_m, sample.y_m, sample.theta_rad], dtype=float)
-        if not np.all(np.isfinite(pose)):
-            self.counters["odometry_invalid"] += 1
+        if dropped is None and not np.all(np.isfinite(pose)):
+            dropped = "odometry_invalid"
+        if dropped is not None:
+            self.counters[dropped] += 1
+            # a reset it announced still breaks the chain, at the next sample kept
+            track.pending_break = track.pending_break or bool(sample.discontinuity)
             return self._see(t)
         cov = None if sample.covariance is None else np.asarray(sample.covariance).reshape(3, 3)
         after_silence = False
@@ -265,8 +269,10 @@ class EpochBatcher:
         track.poses.append(pose)
         track.covariances.append(cov)
         # back from silence: where the motion of the gap fell among the epochs is unknown
-        track.breaks.append(bool(sample.discontinuity) or track.stale or after_silence)
-        track.stale = False
+        track.breaks.append(
+            bool(sample.discontinuity) or track.stale or after_silence or track.pending_break
+        )
+        track.stale = track.pending_break = False
         track.read_ns = stamp
         self.counters["odometry"] += 1
         return self._see(t)

@@ -540,3 +540,27 @@ def test_a_silence_of_every_device_is_batched_alike_live_and_in_a_replay():
     gap_none, breaks, moved, counters = replay
     assert all(gap_none) and breaks == 1 and moved == pytest.approx(0.0)
     assert counters["odometry_stale"] == 1
+
+
+@pytest.mark.parametrize("dropped", ["non-finite", "out of order"])
+def test_a_dropped_sample_keeps_the_reset_it_announced(dropped):
+    """An EKF reset (5 m back to 0) whose flagged sample is dropped (a NaN heading, or
+    stamped out of order): the chain still restarts at the next sample kept, instead of an
+    unflagged 5 m increment bridging the reset."""
+    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=40 * MS)
+    out, t = [], 0
+    for _ in range(20):
+        out += b.add_odometry("a", odo(t, (5.0, 0.0, 0.0)))
+        t += 20 * MS
+    if dropped == "non-finite":
+        out += b.add_odometry("a", odo(t, (0.0, 0.0, float("nan")), disc=True))
+    else:
+        out += b.add_odometry("a", odo(t - 30 * MS, (0.0, 0.0, 0.0), disc=True))
+    t += 20 * MS
+    for _ in range(20):
+        out += b.add_odometry("a", odo(t, (0.0, 0.0, 0.0)))
+        t += 20 * MS
+    out += b.flush()
+    incs = [e.odometry["a"] for e in out if e.odometry["a"] is not None]
+    assert all(abs(inc.delta[0]) < 1e-9 for inc in incs)
+    assert sum(inc.discontinuity for inc in incs) == 1
