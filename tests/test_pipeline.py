@@ -242,3 +242,18 @@ def test_a_fix_that_may_be_the_mirror_image_does_not_seed_the_next_epoch():
     counters = pipeline.counters
     assert counters["ranging_mirror_ambiguous"] == 12
     assert counters["ranging_no_prior_init"] == 12
+
+
+def test_range_validity_is_judged_on_the_measured_range_before_the_bias():
+    """A placeholder range of 0 (or one beyond the maximum) stays invalid whatever the bias
+    correction makes of it: counted as dropped, not turned into a range of 0.3 m."""
+    from runtime.estimator.bias import RangeBiasModel
+
+    robots, _paths, epochs = static_and_circling(3)
+    bad = epochs[2].ranges[("a", "b")]
+    bad.range_m[:2] = 0.0
+    bias = RangeBiasModel(constant_m=-0.3)  # reads short: corrected = measured + 0.3
+    pipe = Pipeline(robots, PipelineOptions(stages=("ranging",)), seed=0, bias=bias)
+    out = [e for epoch in epochs for e in pipe.process(epoch)]
+    last = [e for e in out if e.t_ns == epochs[2].t_ns and e.stage == "ranging"]
+    assert last and "invalid_ranges_dropped" in last[0].quality

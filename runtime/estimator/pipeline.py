@@ -672,6 +672,7 @@ class Pipeline:
         pair_ranges: list[PairRanges] = []
         ranged: set[tuple[str, str]] = set()
         sigma = self.options.range_sigma_m
+        max_range = self.options.ranging.max_range_m
         for pair in [p for p, t in self._last_t_s.items() if epoch.t_s - t > STALE_RESET_S]:
             del self._last[pair], self._last_t_s[pair]  # back after long: no prior (cold start)
         unmatched: set[tuple[str, str]] = set()
@@ -695,9 +696,15 @@ class Pipeline:
                 unmatched.add(pair)
             if self.bias is not None:
                 ids_a, ids_b = np.asarray(ra.ids), np.asarray(rb.ids)
+                # validity is a property of the measured range: a placeholder 0 must not
+                # become a range by a negative bias, nor one beyond the maximum pass by a
+                # positive one (NaN: dropped and counted by every stage)
+                bad = ~(np.isfinite(ranges) & (ranges > 0.0) & (ranges <= max_range))
                 ranges = self.bias.correct(
                     ids_a[idx_a], ids_b[idx_b], ranges, pose_guess=self._last.get(pair)
                 )
+                if bad.any():
+                    ranges = np.where(bad, np.nan, ranges)
             pair_ranges.append(
                 PairRanges(a, b, ra.positions, rb.positions, idx_a, idx_b, ranges, sigma)
             )
