@@ -202,7 +202,10 @@ class Session:
         if ranges:
             expected = state.config.node_id
             local = ranges[0].local_node_id
-            if expected is not None and local != expected:
+            other = next((r.local_node_id for r in ranges if r.local_node_id != local), None)
+            if other is not None:  # one device, ranges of two nodes (a forged fleet payload)
+                self._node_id_mismatch(state, other if local == expected else local)
+            elif expected is not None and local != expected:
                 self._node_id_mismatch(state, local)
             else:
                 state.node_id_seen = local

@@ -244,3 +244,16 @@ def test_a_publisher_stamping_ahead_loses_its_own_records_not_the_fleets():
     batcher = hub.session.batcher.counters
     assert batcher["late_ranges"] == 0 and batcher["ranges"] == 4800  # all of robot a's
     assert hub.counters["records_ahead"] == 4800  # all of robot b's
+
+
+def test_a_payload_mixing_nodes_is_refused_not_batched_under_the_other_node():
+    """A device's payload whose ranges name two local nodes (only a forged or broken
+    publisher sends one) is a node id mismatch; its second node's ranges were batched as
+    that node's, whichever robot carries it."""
+    config = fleet_config()
+    hub = Hub(config, latency_s=0.1)
+    ranges = [RangeSample(0, 10, 2.0, 0.0, 0.0, 1, 1, 1_000_000_000),
+              RangeSample(11, 0, 2.0, 0.0, 0.0, 1, 1, 1_000_000_000)]  # fmt: skip
+    hub.receive("a", "ranges", encode_ranges("uwb0", ranges), 1_000_000_000)
+    assert hub.session.counters["node_id_mismatch"] == 1
+    assert hub.session.batcher.counters["ranges"] == 0
