@@ -257,3 +257,25 @@ def test_range_validity_is_judged_on_the_measured_range_before_the_bias():
     out = [e for epoch in epochs for e in pipe.process(epoch)]
     last = [e for e in out if e.t_ns == epochs[2].t_ns and e.stage == "ranging"]
     assert last and "invalid_ranges_dropped" in last[0].quality
+
+
+@pytest.mark.parametrize(
+    ("stages", "extra"),
+    [(("ranging", "pf"), {"pf_input": "ranging"}), (("ranging", "tight"), {}),
+     (("ranging", "range_pf"), {})],
+)  # fmt: skip
+def test_a_robot_back_after_minutes_is_reinitialized_without_a_window_stage(stages, extra):
+    """Back after 90 s without a fix: every stage re-initializes the robot without a prior
+    and says so, with or without the window stage (the window's rule had been the only
+    one: the other stages carried the old belief across, unflagged)."""
+    from dataclasses import replace
+
+    robots, _paths, epochs = static_and_circling(60)
+    k_back, gap_ns = 30, 90_000_000_000
+    late = [replace(e, t_ns=e.t_ns + gap_ns) for e in epochs[k_back:]]
+    late[0] = replace(late[0], odometry={**late[0].odometry, "b": None})
+    pipe = Pipeline(robots, PipelineOptions(stages=stages, particles=200, **extra), seed=3)
+    outs = [pipe.process(e) for e in [*epochs[:k_back], *late]]
+    fused = [e for e in outs[k_back] if e.stage != "ranging"]
+    assert fused and all("reinitialized" in e.quality for e in fused)
+    assert pipe.diagnostics()["stale_resets"] == 2

@@ -304,6 +304,7 @@ class Pipeline:
         self._last_t_ns: int | None = None
         self._window_out: Mapping[tuple[str, str], RelativeEstimate] = {}  # last T̂
         self._disagreements: dict[str, int] = {}  # epochs in a row no fix agreed with T̂
+        self._fix_t_s: dict[str, float] = {}  # each robot's last Eq. 1 fix (no window stage)
 
     def _make_stages(self) -> None:
         """The fusion stages, fresh (at the start, and for a new timeline)."""
@@ -452,9 +453,16 @@ class Pipeline:
             lost = set(self.robots)
             self._dead_reckoning.clear()
             self._disagreements.clear()
+            self._fix_t_s.clear()
             self._window_out = {}
         fused = [s for s in (self._window, self._tight, self._pf, self._range_pf) if s is not None]
-        if self._window is not None:
+        if self._window is None:  # back after a long absence: as the window's stale resets
+            stale = self._stale_robots(t_s, constraints)
+            for robot in stale:
+                for stage in fused:
+                    stage.reset_robot(robot)
+            lost |= stale
+        else:
             newly_lost = self._lost_robots(constraints, ranged.scales, odometry)
             for robot in newly_lost:  # every stage on the same odometry chain too
                 for stage in fused:
@@ -513,6 +521,19 @@ class Pipeline:
             emit(out, ranged.t_ns, "odometry", dead_reckoned, ranged.ranged)
             tick("odometry")
             yield out
+
+    def _stale_robots(self, t_s: float, constraints: Sequence[Constraint]) -> set[str]:
+        """Robots fixed by Eq. 1 again after more than ``STALE_RESET_S`` without a fix (the
+        window's ``stale_reset_s`` rule, for pipelines without a window stage): every stage
+        re-initializes them without a prior, and their estimates say ``reinitialized``."""
+        stale = set()
+        for robot in {r for c in constraints for r in (c.robot_i, c.robot_j)}:
+            last = self._fix_t_s.get(robot)
+            if last is not None and t_s - last > STALE_RESET_S:
+                stale.add(robot)
+                self.counters["stale_resets"] += 1
+            self._fix_t_s[robot] = t_s
+        return stale
 
     def _lost_robots(
         self,
