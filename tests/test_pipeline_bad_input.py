@@ -159,7 +159,7 @@ def test_an_epoch_stamped_far_in_the_future_does_not_stop_every_later_one(case):
     back = {e.stage: e.quality for e in outs[K + 1]}
     assert "no_prior_init" in back["ranging"]
     # each fused stage restarts: its first estimate of the new timeline says so
-    for stage in ("window", "tight", "pf", "range_pf"):
+    for stage in ("window", "tight", "pf", "range_pf", "odometry"):
         first = next(e for out in outs[K + 1 :] for e in out if e.stage == stage)
         assert "reinitialized" in first.quality, (stage, first)
     del outs[K]
@@ -255,8 +255,10 @@ def test_a_robot_carried_away_is_found_again(case):
     flagged = {
         (k, e.stage) for k, out in enumerate(outs) for e in out if "reinitialized" in e.quality
     }
-    k_reset = min(k for k, _ in flagged)
+    k_reset = min(k for k, stage in flagged if stage != "odometry")
     assert K < k_reset <= K + 4 and {(k_reset, "window"), (k_reset, "pf")} <= flagged
+    # dead reckoning restarts at the first fix after the missing increment, and says so
+    assert min(k for k, stage in flagged if stage == "odometry") == K
     assert_tracking(outs, moved, FUSED)  # (Eq. 1 is not concerned)
     true = between(moved["a"][K + 10], moved["b"][K + 10])
     window = next(e for e in outs[K + 10] if e.stage == "window")

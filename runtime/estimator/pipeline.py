@@ -305,6 +305,7 @@ class Pipeline:
         self._window_out: Mapping[tuple[str, str], RelativeEstimate] = {}  # last T̂
         self._disagreements: dict[str, int] = {}  # epochs in a row no fix agreed with T̂
         self._fix_t_s: dict[str, float] = {}  # each robot's last Eq. 1 fix (no window stage)
+        self._dead_reckoned: set[tuple[str, str]] = set()  # pairs dead-reckoned so far
 
     def _make_stages(self) -> None:
         """The fusion stages, fresh (at the start, and for a new timeline)."""
@@ -517,8 +518,8 @@ class Pipeline:
             yield out
         if "odometry" in stages:
             out = []
-            dead_reckoned = self._odometry(odometry, constraints)
-            emit(out, ranged.t_ns, "odometry", dead_reckoned, ranged.ranged)
+            dead_reckoned, restarted = self._odometry(odometry, constraints)
+            emit(out, ranged.t_ns, "odometry", dead_reckoned, ranged.ranged, lost | restarted)
             tick("odometry")
             yield out
 
@@ -797,8 +798,9 @@ class Pipeline:
         self,
         odometry: Mapping[str, OdometryIncrement | None],
         constraints: Sequence[Constraint],
-    ) -> dict[tuple[str, str], RelativeEstimate]:
-        """Dead reckoning T_i_j ← u_i^-1 · T_i_j · u_j from each pair's first Eq. 1 fix.
+    ) -> tuple[dict[tuple[str, str], RelativeEstimate], set[str]]:
+        """Dead reckoning T_i_j ← u_i^-1 · T_i_j · u_j from each pair's first Eq. 1 fix; and
+        the robots of the pairs restarted this epoch (their estimates say ``reinitialized``).
 
         A pair whose robot has no increment this epoch (none, a discontinuity, or one
         rejected) cannot be dead-reckoned across it: it restarts from its next fix
@@ -809,11 +811,16 @@ class Pipeline:
             del self._dead_reckoning[pair]
             self.counters["odometry_restarts"] += 1
         started = set()
+        restarted: set[str] = set()
         for c in constraints:
-            if (c.robot_i, c.robot_j) not in self._dead_reckoning:
+            pair = (c.robot_i, c.robot_j)
+            if pair not in self._dead_reckoning:
                 pose, cov = np.asarray(c.pose_i_j, float), np.asarray(c.covariance, float)
-                self._dead_reckoning[(c.robot_i, c.robot_j)] = (pose, cov)
-                started.add((c.robot_i, c.robot_j))
+                self._dead_reckoning[pair] = (pose, cov)
+                started.add(pair)
+                if pair in self._dead_reckoned:  # a chain before: a restart
+                    restarted.update(pair)
+                self._dead_reckoned.add(pair)
         out = {}
         for (a, b), (pose, cov) in list(self._dead_reckoning.items()):
             if (a, b) not in started:
@@ -827,7 +834,7 @@ class Pipeline:
                 pose = new
                 self._dead_reckoning[(a, b)] = (pose, cov)
             out[(a, b)] = RelativeEstimate(pose, cov)
-        return out
+        return out, restarted
 
 
 def _node_index(ids: Sequence[int]) -> Callable[[np.ndarray], np.ndarray]:
