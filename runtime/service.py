@@ -54,11 +54,12 @@ SHUTDOWN_BUDGET_S = 0.75
 READY_TIMEOUT_S = 10.0
 # a READY=1 or WATCHDOG=1 the notify socket refused (its queue full) is sent again this later
 NOTIFY_RETRY_S = 0.1
-# decoder counters that count corrupt input (checksums, lengths, malformed lines)
+# decoder counters of input that decoded to nothing: bytes outside every valid frame
+# (LinkTrack, MAVLink; not their candidate-level counters, which a clean stream also moves
+# when a false header inside a frame not complete yet is tried) and rejected lines
 DECODE_ERROR_COUNTERS = (
-    "checksum_failures", "length_mismatches", "implausible_lengths",  # LinkTrack
-    "crc_errors", "length_errors",  # MAVLink
-    "bad_checksum", "malformed", "overlong_lines",  # serial odometry
+    "bytes_discarded",  # LinkTrack, MAVLink
+    "garbage_bytes", "bad_checksum", "malformed", "overlong_lines",  # serial odometry
 )  # fmt: skip
 
 log = logging.getLogger("relpose.service")

@@ -233,5 +233,8 @@ def test_corrupt_frames_show_in_the_status_line_and_per_device():
                                          system_time_ms=1))  # fmt: skip
     frame[-1] ^= 0xFF  # its checksum
     service._handle(("uwb0", time.monotonic_ns(), bytes(frame)))
-    assert service.device_health()["uwb0"]["decode_errors"] == 1
-    assert "decode errors 1" in service.summary()
+    service._handle(("uwb0", time.monotonic_ns(), bytes(64)))  # then 64 bytes of no frame
+    discarded = len(frame) + 64
+    assert service.device_health()["uwb0"]["decode_errors"] == discarded
+    assert f"decode errors {discarded}" in service.summary()
+    assert service.device_health()["uwb1"]["decode_errors"] == 0
