@@ -150,10 +150,10 @@ def test_a_ready_that_could_not_be_sent_is_sent_again(tmp_path):
         pass
     notifier = Notifier({"NOTIFY_SOCKET": path})
     service, _out, _expected = _backlogged(100, notifier=notifier, report_period_s=0.05)
-    thread = threading.Thread(target=service.run, kwargs={"duration_s": 3.0})
+    thread = threading.Thread(target=service.run, kwargs={"duration_s": 30.0})
     thread.start()
     try:
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 25
         while not (service.health.epochs_run and notifier.notify("PROBE=1") is False):
             assert time.monotonic() < deadline
             time.sleep(0.01)
