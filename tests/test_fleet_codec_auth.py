@@ -247,3 +247,17 @@ def test_verifier_never_raises_on_arbitrary_bytes(data, with_magic):
     v = Verifier(KEY, clock_ns=FakeClock())
     assert v.open(KE, message) is None
     assert v.counters["unauthenticated"] + v.counters["bad_mac"] == 1
+
+
+def test_a_publisher_not_heard_for_a_minute_is_forgotten_by_the_clock_monitor():
+    """A robot removed or renamed (here "old", 1 s ahead) is not flagged, nor kept, for ever:
+    once the newest arrival is a minute past its last, it is gone."""
+    mon = ClockMonitor(limit_s=0.05)
+    t = 10**12
+    mon.observe("old", t + 1_000_000_000, t)
+    mon.observe("a", t, t)
+    assert mon.flagged() == {"old"}
+    mon.observe("a", t + 59 * 10**9, t + 59 * 10**9)
+    assert mon.flagged() == {"old"}
+    mon.observe("a", t + 61 * 10**9, t + 61 * 10**9)
+    assert mon.flagged() == set() and set(mon.offsets_s()) == {"a"}

@@ -15,14 +15,18 @@ from collections import deque
 
 
 class ClockMonitor:
-    """Per-publisher apparent clock offset (seconds, publisher minus receiver)."""
+    """Per-publisher apparent clock offset (seconds, publisher minus receiver). A publisher
+    not heard for ``forget_s`` (of the receiver's clock, as of the newest arrival) is
+    forgotten: a robot removed or renamed is not flagged, and kept, for ever."""
 
-    def __init__(self, limit_s: float = 0.05, window: int = 500) -> None:
+    def __init__(self, limit_s: float = 0.05, window: int = 500, forget_s: float = 60.0) -> None:
         if not limit_s > 0:
             raise ValueError(f"clock offset limit must be > 0, got {limit_s}")
         self.limit_s = float(limit_s)
         self.window = int(window)
+        self.forget_ns = int(forget_s * 1e9)
         self._diffs: dict[str, deque[int]] = {}
+        self._heard_ns: dict[str, int] = {}  # each publisher's newest arrival
         self._lock = threading.Lock()
 
     def observe(self, publisher: str, sent_ns: int, received_ns: int) -> None:
@@ -32,6 +36,10 @@ class ClockMonitor:
             if d is None:
                 d = self._diffs[publisher] = deque(maxlen=self.window)
             d.append(sent_ns - received_ns)
+            self._heard_ns[publisher] = max(received_ns, self._heard_ns.get(publisher, 0))
+            newest = max(self._heard_ns.values())
+            for p in [p for p, t in self._heard_ns.items() if newest - t > self.forget_ns]:
+                del self._heard_ns[p], self._diffs[p]
 
     def offset_s(self, publisher: str) -> float | None:
         """Apparent offset of ``publisher``'s clock over the window (None if never heard)."""
