@@ -27,6 +27,7 @@ class ClockMonitor:
         self.forget_ns = int(forget_s * 1e9)
         self._diffs: dict[str, deque[int]] = {}
         self._heard_ns: dict[str, int] = {}  # each publisher's newest arrival
+        self._next_prune_ns = 0
         self._lock = threading.Lock()
 
     def observe(self, publisher: str, sent_ns: int, received_ns: int) -> None:
@@ -37,9 +38,10 @@ class ClockMonitor:
                 d = self._diffs[publisher] = deque(maxlen=self.window)
             d.append(sent_ns - received_ns)
             self._heard_ns[publisher] = max(received_ns, self._heard_ns.get(publisher, 0))
-            newest = max(self._heard_ns.values())
-            for p in [p for p, t in self._heard_ns.items() if newest - t > self.forget_ns]:
-                del self._heard_ns[p], self._diffs[p]
+            if received_ns >= self._next_prune_ns:  # once a second, not on every message
+                self._next_prune_ns = received_ns + 1_000_000_000
+                for p in [p for p, t in self._heard_ns.items() if received_ns - t > self.forget_ns]:
+                    del self._heard_ns[p], self._diffs[p]
 
     def offset_s(self, publisher: str) -> float | None:
         """Apparent offset of ``publisher``'s clock over the window (None if never heard)."""
