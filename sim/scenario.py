@@ -92,6 +92,7 @@ class OdometryModel:
     clock_offset_max_s: float = 100.0
     latency_s: float = 0.003
     jitter_s: float = 0.0005
+    split_rate: float = 0.1
 
 
 UWB_PRESETS: dict[str, dict[str, Any]] = {

@@ -276,7 +276,7 @@ def simulate(
         host = _host_times(track.t_s, sizes, ODOMETRY_BAUD, om.latency_s, om.jitter_s, jitter)
         cfg = _odometry_device(rid, scenario, str(device_dir / name))
         devices[name] = DeviceStream(
-            cfg, _chunked(frames, host, ODOMETRY_BAUD, um.split_rate, split)
+            cfg, _chunked(frames, host, ODOMETRY_BAUD, om.split_rate, split)
         )
     return Session(scenario, seed, trajectories, uwb, odometry, devices, offsets)
 

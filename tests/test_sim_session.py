@@ -169,6 +169,28 @@ def test_a_longer_run_with_the_same_seed_has_the_same_bytes_over_the_shorter_spa
         assert np.array_equal(a.t_s, b.t_s[:n]) and np.array_equal(a.pose, b.pose[:n]), rid
 
 
+def test_read_splits_follow_each_port_kind_own_split_rate() -> None:
+    # The odometry ports had taken the UWB model's split_rate: uwb.split_rate 0 left every
+    # odometry frame whole only by accident, and 1.0 split every one of them.
+    def reads(sc) -> tuple[int, int]:
+        session = simulate(sc, seed=2)
+        odo = sum(len(d.chunks) for d in session.devices.values() if d.config.driver != "linktrack")
+        uwb = sum(len(d.chunks) for d in session.devices.values() if d.config.driver == "linktrack")
+        return odo, uwb
+
+    odo_whole, uwb_split = reads(
+        _scenario(**{"  max_range_m: 3.5": "  max_range_m: 3.5\n  split_rate: 1.0",
+                     "odometry:\n": "odometry:\n  split_rate: 0.0\n"})
+    )
+    odo_split, uwb_whole = reads(
+        _scenario(**{"  max_range_m: 3.5": "  max_range_m: 3.5\n  split_rate: 0.0",
+                     "odometry:\n": "odometry:\n  split_rate: 1.0\n"})
+    )
+    assert uwb_split > uwb_whole and odo_split > odo_whole
+    frames = simulate(_scenario(), seed=2).odometry["a"].t_s.size
+    assert odo_whole >= frames  # every odometry frame a read of its own (or more, heartbeats)
+
+
 def test_odometry_integrates_to_truth_within_configured_error() -> None:
     sc = _scenario(
         **{
