@@ -134,8 +134,11 @@ class RangeBiasModel:
         peer_ids: ArrayLike,
         ranges_m: ArrayLike,
         pose_guess: ArrayLike | None = None,
+        max_range_m: float = math.inf,
     ) -> FloatArray:
-        """Corrected ranges = measured − bias.
+        """Corrected ranges = measured − bias; NaN where the measured range is not a range
+        (not finite, ≤ 0 or beyond ``max_range_m``): validity is a property of the reading,
+        and a placeholder 0 must not become a range by a negative bias.
 
         ``local_ids`` are nodes of robot i, ``peer_ids`` of robot j and ``pose_guess`` is
         T_i_j; the facing term is used only with a pose guess and known node positions for
@@ -146,6 +149,11 @@ class RangeBiasModel:
         peer = np.asarray(peer_ids).ravel()
         if not (loc.size == peer.size == r.size):
             raise ValueError("RangeBiasModel.correct: local_ids, peer_ids, ranges_m lengths differ")
+        return _invalid_to_nan(r, self._corrected(loc, peer, r, pose_guess), max_range_m)
+
+    def _corrected(
+        self, loc: NDArray, peer: NDArray, r: FloatArray, pose_guess: ArrayLike | None
+    ) -> FloatArray:
         if self.facing is None or pose_guess is None or loc.size == 0:
             return r - self.constant_bias(loc, peer)
         pos = self.node_positions_m
@@ -159,6 +167,11 @@ class RangeBiasModel:
             idx = np.arange(a.shape[0])
             cos_k[known], cos_l[known] = facing_cosines(pose_guess, a, b, idx, idx)
         return r - self.bias(loc, peer, cos_k, cos_l)
+
+
+def _invalid_to_nan(measured: FloatArray, corrected: FloatArray, max_range_m: float) -> FloatArray:
+    bad = ~(np.isfinite(measured) & (measured > 0.0) & (measured <= max_range_m))
+    return np.where(bad, np.nan, corrected) if bad.any() else corrected
 
 
 def solve_with_bias(
@@ -184,8 +197,8 @@ def solve_with_bias(
     constant part only. The iteration stops early when the estimate is within
     ``fixed_point_tolerance`` (m, rad) of the pose the bias was evaluated at: with a good
     warm start one solve suffices (with MURP-sized coefficients, |a| ≈ 0.06 m, the facing
-    bias moves by < 1 cm per 0.1 rad). Flags of the first solve (e.g. NO_PRIOR_INIT) are
-    kept; iterations are summed. Arguments as
+    bias moves by < 1 cm per 0.1 rad). Flags of the first solve (NO_PRIOR_INIT,
+    WARM_START_REJECTED, MIRROR_AMBIGUOUS) are kept; iterations are summed. Arguments as
     :func:`runtime.estimator.ranging.solve_relative_pose`, plus the node ids ``ids_i`` (K,),
     ``ids_j`` (L,) that the model is keyed by.
     """
@@ -200,12 +213,12 @@ def solve_with_bias(
     loc[good] = np.asarray(ids_i)[ii[good]]
     peer[good] = np.asarray(ids_j)[jj[good]]
 
-    def corrected(pose: ArrayLike | None) -> FloatArray:
+    def corrected(pose: ArrayLike | None) -> FloatArray:  # validity judged before the bias
         if pose is None or model.facing is None:
-            return r - model.bias(loc, peer)
+            return _invalid_to_nan(r, r - model.bias(loc, peer), options.max_range_m)
         ci, cj = np.zeros(r.size), np.zeros(r.size)
         ci[good], cj[good] = facing_cosines(pose, ni, nj, ii[good], jj[good])
-        return r - model.bias(loc, peer, ci, cj)
+        return _invalid_to_nan(r, r - model.bias(loc, peer, ci, cj), options.max_range_m)
 
     guess = None if initial_guess is None else np.asarray(initial_guess, dtype=float)
     res = solve_relative_pose(
@@ -213,7 +226,11 @@ def solve_with_bias(
     )
     if model.facing is None:
         return res
-    first_flags = res.flags & (RangingQuality.NO_PRIOR_INIT | RangingQuality.WARM_START_REJECTED)
+    first_flags = res.flags & (
+        RangingQuality.NO_PRIOR_INIT
+        | RangingQuality.WARM_START_REJECTED
+        | RangingQuality.MIRROR_AMBIGUOUS  # found by the cold search only, kept by the re-solve
+    )
     iterations = res.iterations
     bias_pose = guess
     tol_m, tol_rad = fixed_point_tolerance
@@ -256,13 +273,28 @@ def fit_constant_bias(
     peer) pair, ``"node"`` one value per node with bias = node[k] + node[l] (minimum-norm
     least squares: between two robots a shift of +c on one robot's nodes and −c on the
     other's is unobservable), ``"global"`` one constant. Errors farther than
-    ``max_abs_error_m`` from the median (NLOS outliers) are left out.
+    ``max_abs_error_m`` from the median (NLOS outliers) are left out, then the model is fitted
+    again without the errors that far from its own prediction: a node or pair whose real
+    offset is near that bound had lost the upper tail of its errors to the global median's
+    cut (an offset of 0.65 m read 0.53 m).
     """
     loc = np.asarray(local_ids).ravel()
     peer = np.asarray(peer_ids).ravel()
     e = np.asarray(range_error_m, dtype=float).ravel()
     ok = _inliers(e, max_abs_error_m)
-    loc, peer, e = loc[ok], peer[ok], e[ok]
+    model = _fit_constant_bias(loc[ok], peer[ok], e[ok], per)
+    if max_abs_error_m is None or not ok.any():
+        return model
+    resid = e - model.constant_bias(loc, peer)
+    again = np.isfinite(resid) & (np.abs(resid) <= max_abs_error_m)
+    if np.array_equal(again, ok):
+        return model
+    return _fit_constant_bias(loc[again], peer[again], e[again], per)
+
+
+def _fit_constant_bias(
+    loc: NDArray, peer: NDArray, e: FloatArray, per: Granularity
+) -> RangeBiasModel:
     if e.size == 0:
         return RangeBiasModel()
     if per == "global":

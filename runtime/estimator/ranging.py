@@ -605,6 +605,16 @@ class _Prepared:
     flags: RangingQuality
 
 
+def _finite_nodes(nodes: FloatArray) -> FloatArray:
+    """Nodes with a non-finite coordinate moved to the centroid of the finite ones."""
+    finite = np.isfinite(nodes).all(axis=1)
+    if finite.all() or not finite.any():
+        return nodes
+    out = nodes.copy()
+    out[~finite] = nodes[finite].mean(axis=0)
+    return out
+
+
 def _prepare(p: RangingProblem, opt: RangingOptions) -> _Prepared | RelativePoseResult:
     """Validate one problem; a result (TOO_FEW_RANGES) when no solve is possible."""
     ni = np.asarray(p.nodes_i, dtype=float).reshape(-1, 3)
@@ -634,6 +644,9 @@ def _prepare(p: RangingProblem, opt: RangingOptions) -> _Prepared | RelativePose
         valid[valid] &= np.isfinite(ni[ii[valid]]).all(axis=1) & np.isfinite(nj[jj[valid]]).all(
             axis=1
         )
+        # a node without a position has no range left; at the centroid of the others it
+        # drops out of the cold start's centres too (a NaN there made every candidate NaN)
+        ni, nj = _finite_nodes(ni), _finite_nodes(nj)
     n_dropped = m_all - int(np.count_nonzero(valid))
     if n_dropped:
         flags |= RangingQuality.INVALID_RANGES_DROPPED
