@@ -290,9 +290,13 @@ def test_real_trial_13_data_gap_pf_redrawn_and_flagged(tmp_path: Path) -> None:
     robots, epochs = decode_epochs(config, kept)
     est = run_pipeline(robots, epochs, pipeline_options(config), 0)
     flagged = [e for e in est if "reinitialized" in e.quality]
-    assert flagged and {e.stage for e in flagged} == {"pf"}
-    after = [(e.t_ns - start) * 1e-9 for e in flagged]
+    # the PF redrawn; the window's chains restarted too (the batcher breaks every odometry
+    # chain across the skipped stretch), each flagged once, at its first epoch after the gap
+    assert {e.stage for e in flagged} == {"pf", "window"}
+    after = [(e.t_ns - start) * 1e-9 for e in flagged if e.stage == "pf"]
     assert 127 <= min(after) <= 132
+    rejoined = [(e.t_ns - start) * 1e-9 for e in flagged if e.stage == "window"]
+    assert 127 <= min(rejoined) and max(rejoined) <= 132
     window = {(e.t_ns, e.robot_i, e.robot_j): e for e in est if e.stage == "window"}
     gaps = [
         np.hypot(e.x_m - w.x_m, e.y_m - w.y_m)

@@ -41,6 +41,7 @@ from runtime.estimator.window import (
     _valid_covariance,
     _valid_pose,
     pair_indices,
+    parse_constraint,
 )
 from runtime.geometry import compose, wrap_angle
 
@@ -399,11 +400,11 @@ class RelativeParticleFilter:
     def _valid(self, measurements: Any) -> list[Constraint]:
         good: list[Constraint] = []
         for item in _as_measurements(measurements):
-            try:
-                robot_i, robot_j, pose, cov = item
-            except (TypeError, ValueError):
+            parsed = parse_constraint(item)
+            if parsed is None:
                 self._count("measurements_invalid")
                 continue
+            robot_i, robot_j, pose, cov, scale = parsed
             pose = _valid_pose(pose)
             cov = _valid_covariance(cov) if cov is not None else None
             if robot_i not in self._index or robot_j not in self._index:
@@ -411,7 +412,7 @@ class RelativeParticleFilter:
             elif robot_i == robot_j or pose is None or (cov is None and self.use_covariance):
                 self._count("measurements_invalid")
             else:
-                good.append(Constraint(robot_i, robot_j, pose, cov))
+                good.append(Constraint(robot_i, robot_j, pose, cov, scale))
         return good
 
     def _initialize(self, robot: str, origin: FloatArray, pose_o_r: FloatArray, cov: Any) -> None:
@@ -434,11 +435,12 @@ class RelativeParticleFilter:
 
     def initialize_from(self, constraints: Iterable[Constraint]) -> None:
         """Initialize robots reachable through a constraint from an initialized peer."""
-        for m in constraints:
+        for m in constraints:  # a first measurement: its covariance without the inflation
+            first = None if m.covariance is None else m.covariance / m.decorrelation
             if self.initialized(m.robot_i) and not self.initialized(m.robot_j):
-                self._initialize(m.robot_j, self._mean(m.robot_i)[0], m.pose_i_j, m.covariance)
+                self._initialize(m.robot_j, self._mean(m.robot_i)[0], m.pose_i_j, first)
             elif self.initialized(m.robot_j) and not self.initialized(m.robot_i):
-                pose_j_i, cov = _inverse_with_cov(m.pose_i_j, m.covariance)
+                pose_j_i, cov = _inverse_with_cov(m.pose_i_j, first)
                 self._initialize(m.robot_i, self._mean(m.robot_j)[0], pose_j_i, cov)
 
     def _all_stats(self) -> tuple[FloatArray, FloatArray]:
@@ -496,19 +498,25 @@ class RelativeParticleFilter:
             cov = cov.reshape(-1, 3, 3)[keep]
             infos = np.linalg.inv(self._innovation_covariances(cov, means[rows], covs[peers]))
         worst = self._weigh(rows, means[peers], poses, infos) > self.reinit_gate
-        self._reinitialize_lost(measurements, rows, worst, means)
+        self._reinitialize_lost(measurements, rows, peers, worst, means)
 
     def _reinitialize_lost(
         self,
         measurements: Sequence[Constraint],
         rows: NDArray[np.intp],
+        peers: NDArray[np.intp],
         unexplained: NDArray[np.bool_],
         means: FloatArray,
     ) -> None:
         """Count, per robot, the epochs in a row in which a measurement was explained by
         none of its particles; re-initialize a robot after ``reinit_after`` of them from its
-        first measurement whose peer is not lost itself (the reference never is)."""
-        lost_now = set(rows[unexplained].tolist())
+        first measurement whose peer is not lost itself (the reference never is).
+
+        A direction whose peer has an unexplained direction of its own does not count: the
+        peer's mean may be what is wrong (one lost robot had made every robot that
+        measures it look lost, and all were redrawn)."""
+        suspects = rows[unexplained]
+        lost_now = set(rows[unexplained & ~np.isin(peers, suspects)].tolist())
         for row in set(rows.tolist()):
             self._misses[row] = self._misses[row] + 1 if row in lost_now else 0
         lost = {int(r) for r in np.flatnonzero(self._misses >= self.reinit_after)}
@@ -600,7 +608,9 @@ class RelativeParticleFilter:
         parts = self._X[:, row][:, idx]  # (3, S)
         if self.roughening > 0.0:
             spread = np.ptp(parts, axis=1)
-            spread[2] = min(spread[2], math.pi)
+            theta = parts[2]  # the heading's spread about its circular mean (across ±π too)
+            mean = math.atan2(float(np.sin(theta).mean()), float(np.cos(theta).mean()))
+            spread[2] = min(float(np.ptp(wrap_angle(theta - mean))), math.pi)
             sigma = self.roughening * spread * self.n_particles ** (-1.0 / 3.0)
             parts = parts + self.rng.standard_normal(parts.shape) * sigma[:, None]
             parts[2] = wrap_angle(parts[2])

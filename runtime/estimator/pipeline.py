@@ -255,7 +255,7 @@ class RangedEpoch:
     constraints: tuple[Constraint, ...]  # the usable Eq. 1 results, decorrelated
     scales: dict[tuple[str, str], float]  # each ranged pair's decorrelation scale
     pair_ranges: tuple[PairRanges, ...]  # empty unless a stage takes the ranges themselves
-    ranged: frozenset[tuple[str, str]]  # the pairs Eq. 1 solved
+    ranged: frozenset[tuple[str, str]]  # the pairs whose Eq. 1 fix became a constraint
     missing: frozenset[str] = frozenset()  # robots with odometry but no increment this epoch
     time_reset: bool = False  # the first epoch of a new timeline: every stage restarts
 
@@ -464,7 +464,7 @@ class Pipeline:
                     stage.reset_robot(robot)
             lost |= stale
         else:
-            newly_lost = self._lost_robots(constraints, ranged.scales, odometry)
+            newly_lost = self._lost_robots(constraints, odometry)
             for robot in newly_lost:  # every stage on the same odometry chain too
                 for stage in fused:
                     stage.reset_robot(robot)
@@ -479,7 +479,8 @@ class Pipeline:
             lost |= stale
             out: list[PairEstimate] = []
             if "window" in stages:
-                emit(out, ranged.t_ns, "window", window_out, ranged.ranged, lost)
+                rejoined = lost | self._window.rejoined  # a chain restarted from its fix
+                emit(out, ranged.t_ns, "window", window_out, ranged.ranged, rejoined)
             tick("window")
             yield out
         if self._tight is not None:
@@ -493,7 +494,7 @@ class Pipeline:
             ]
             tight_out = self._tight.update(t_s, odometry, constraints, tight_ranges)
             out = []
-            emit(out, ranged.t_ns, "tight", tight_out, ranged.ranged, lost)
+            emit(out, ranged.t_ns, "tight", tight_out, _with_ranges(ranged), lost)
             tick("tight")
             yield out
         if self._range_pf is not None:
@@ -502,7 +503,7 @@ class Pipeline:
             )
             out = []
             reset = set(self.robots) if self._range_pf.reference in lost else lost
-            emit(out, ranged.t_ns, "range_pf", rpf_out, ranged.ranged, reset)
+            emit(out, ranged.t_ns, "range_pf", rpf_out, _with_ranges(ranged), reset)
             tick("range_pf")
             yield out
         if self._pf is not None:
@@ -539,12 +540,12 @@ class Pipeline:
     def _lost_robots(
         self,
         constraints: Sequence[Constraint],
-        scale_of: Mapping[tuple[str, str], float],
         odometry: Mapping[str, OdometryIncrement | None],
     ) -> set[str]:
         """Robots the window has lost: for ``LOST_AFTER`` epochs in a row every Eq. 1 fix of
         the robot disagreed with the window's last T̂ carried forward by the odometry
-        (innovation d² with Eq. 1's own covariance plus T̂'s above ``LOST_GATE_CHI2``), as
+        (innovation d² with Eq. 1's own covariance plus T̂'s carried with the increments' noise,
+        above ``LOST_GATE_CHI2``), as
         when a robot is carried away while its odometry is missing: the window's robust loss
         would take each fix for an outlier and keep the robot where it was, for good. The
         window then restarts the robot's chain at its fix and the particle filter its belief
@@ -560,11 +561,18 @@ class Pipeline:
             if prior is None or _no_motion_known(ua, ub):
                 continue
             assert ua is not None and ub is not None
-            cov = c.covariance / scale_of[(c.robot_i, c.robot_j)] + prior.covariance
+            # T̂ and its covariance carried into this epoch's frames (with the increments'
+            # noise: a 1 s epoch may turn a robot by 85°), against Eq. 1's own covariance
+            da, db = np.asarray(ua.delta, float), np.asarray(ub.delta, float)
+            ja, jt, jb = _relative_jacobians(da, prior.pose_i_j, db)
+            carried = jt @ prior.covariance @ jt.T
+            for jac, inc in ((ja, ua), (jb, ub)):
+                if inc.covariance is not None:
+                    carried += jac @ np.asarray(inc.covariance, float) @ jac.T
             d2 = _innovation_d2(
                 c.pose_i_j.tolist(),
                 _carried(prior.pose_i_j.tolist(), ua.delta.tolist(), ub.delta.tolist()),
-                cov.tolist(),
+                (c.covariance / c.decorrelation + carried).tolist(),
             )
             if d2 is None:
                 continue
@@ -660,8 +668,9 @@ class Pipeline:
         missing: Collection[str] = (),
     ) -> None:
         """Append the stage's estimates with finite poses; quality: ``no_ranging`` (the pair
-        had no Eq. 1 fix this epoch), ``reinitialized`` (a robot's PF belief was redrawn this
-        epoch), ``odometry_rejected`` (a robot's increment, in ``out_of``, was rejected),
+        is not in ``ranged``: no Eq. 1 fix this epoch, or for the stages that take the ranges
+        no usable range), ``reinitialized`` (a robot in ``reinitialized``: its PF
+        belief was redrawn, or its window chain restarted, this epoch), ``odometry_rejected`` (a robot's increment, in ``out_of``, was rejected),
         ``odometry_missing`` (a robot with odometry, in ``missing``, had no increment: not
         started yet, or silent past the batcher's timeout)."""
         for (a, b), rel in estimates.items():
@@ -716,17 +725,11 @@ class Pipeline:
                 self.counters["ranges_unmatched"] += int((~known).sum())
                 idx_a, idx_b, ranges = idx_a[known], idx_b[known], ranges[known]
                 unmatched.add(pair)
-            if self.bias is not None:
-                ids_a, ids_b = np.asarray(ra.ids), np.asarray(rb.ids)
-                # validity is a property of the measured range: a placeholder 0 must not
-                # become a range by a negative bias, nor one beyond the maximum pass by a
-                # positive one (NaN: dropped and counted by every stage)
-                bad = ~(np.isfinite(ranges) & (ranges > 0.0) & (ranges <= max_range))
+            if self.bias is not None:  # NaN where the measured range was invalid (dropped
+                ids_a, ids_b = np.asarray(ra.ids), np.asarray(rb.ids)  # and counted)
                 ranges = self.bias.correct(
-                    ids_a[idx_a], ids_b[idx_b], ranges, pose_guess=self._last.get(pair)
+                    ids_a[idx_a], ids_b[idx_b], ranges, self._last.get(pair), max_range
                 )
-                if bad.any():
-                    ranges = np.where(bad, np.nan, ranges)
             pair_ranges.append(
                 PairRanges(a, b, ra.positions, rb.positions, idx_a, idx_b, ranges, sigma)
             )
@@ -759,7 +762,6 @@ class Pipeline:
                 self.counters[f"ranging_{name}"] += 1
             if result.pose is None:
                 continue
-            ranged.add((a, b))
             if "ranging" in self.options.stages:
                 cov = tuple(result.covariance.ravel().tolist())
                 x, y, theta = result.pose.tolist()
@@ -769,7 +771,10 @@ class Pipeline:
                 # mirror image, which would hold Eq. 1 in the mirror's basin
                 self._last[(a, b)] = result.pose
                 self._last_t_s[(a, b)] = epoch.t_s
-                constraints.append(Constraint(a, b, result.pose, result.covariance * scale))
+                ranged.add((a, b))
+                constraints.append(
+                    Constraint(a, b, result.pose, result.covariance * scale, scale)
+                )
         return constraints, pair_ranges, scales, ranged
 
     def _decorrelation(
@@ -814,8 +819,9 @@ class Pipeline:
         restarted: set[str] = set()
         for c in constraints:
             pair = (c.robot_i, c.robot_j)
-            if pair not in self._dead_reckoning:
-                pose, cov = np.asarray(c.pose_i_j, float), np.asarray(c.covariance, float)
+            if pair not in self._dead_reckoning:  # a first fix: Eq. 1's own covariance
+                pose = np.asarray(c.pose_i_j, float)
+                cov = np.asarray(c.covariance, float) / c.decorrelation
                 self._dead_reckoning[pair] = (pose, cov)
                 started.add(pair)
                 if pair in self._dead_reckoned:  # a chain before: a restart
@@ -895,6 +901,13 @@ def _innovation_d2(
     return d2 if math.isfinite(d2) else None
 
 
+def _with_ranges(ranged: RangedEpoch) -> set[tuple[str, str]]:
+    """The pairs with a usable range this epoch (the stages that take the ranges)."""
+    return {
+        (pr.robot_i, pr.robot_j) for pr in ranged.pair_ranges if np.isfinite(pr.range_m).any()
+    }
+
+
 def _no_motion_known(*increments: OdometryIncrement | None) -> bool:
     """Whether some increment is missing or breaks the chain (nothing carries T̂ forward)."""
     return any(inc is None or inc.discontinuity for inc in increments)
@@ -929,24 +942,19 @@ def _increment_problem(inc: OdometryIncrement | None, opts: PipelineOptions) -> 
 
 
 def _relative_jacobians(
-    da: np.ndarray, pose: np.ndarray, db: np.ndarray, eps: float = 1e-6
+    da: np.ndarray, pose: np.ndarray, db: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Numeric Jacobians of u_a^-1 · T · u_b with respect to u_a, T and u_b (3x3 each)."""
+    """Jacobians of u_a⁻¹ · T · u_b in (x, y, θ) with respect to u_a, T and u_b (3×3 each).
 
-    def f(x: np.ndarray, t: np.ndarray, y: np.ndarray) -> np.ndarray:
-        return compose(compose(inverse(x), t), y)
-
-    base = f(da, pose, db)
-    jacs = []
-    for which in range(3):
-        j = np.empty((3, 3))
-        for k in range(3):
-            d = np.zeros(3)
-            d[k] = eps
-            args = [da, pose, db]
-            args[which] = args[which] + d
-            diff = f(*args) - base
-            diff[2] = wrap_angle(diff[2])
-            j[:, k] = diff / eps
-        jacs.append(j)
-    return jacs[0], jacs[1], jacs[2]
+    With q = T · u_b and r = u_a⁻¹ · q: r_xy = R(−θ_a)·(q_xy − a_xy), r_θ = θ_T + θ_b − θ_a.
+    """
+    (ax, ay, at), (tx, ty, tt), (bx, by, _) = da.tolist(), pose.tolist(), db.tolist()
+    ct, st, ca, sa = math.cos(tt), math.sin(tt), math.cos(at), math.sin(at)
+    qx, qy = tx + ct * bx - st * by - ax, ty + st * bx + ct * by - ay
+    rx, ry = ca * qx + sa * qy, ca * qy - sa * qx
+    gx, gy = -st * bx - ct * by, ct * bx - st * by  # ∂q_xy/∂θ_T
+    c, s = math.cos(tt - at), math.sin(tt - at)
+    j_a = np.array([[-ca, -sa, ry], [sa, -ca, -rx], [0.0, 0.0, -1.0]])
+    j_t = np.array([[ca, sa, ca * gx + sa * gy], [-sa, ca, ca * gy - sa * gx], [0.0, 0.0, 1.0]])
+    j_b = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return j_a, j_t, j_b

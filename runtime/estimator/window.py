@@ -68,12 +68,19 @@ class Increment:
 
 
 class Constraint(NamedTuple):
-    """A relative-pose measurement T_i_j (pose of j in i's frame) with its 3x3 covariance."""
+    """A relative-pose measurement T_i_j (pose of j in i's frame) with its 3x3 covariance.
+
+    ``decorrelation``: the factor the covariance was inflated by for errors correlated over
+    that many epochs (the pipeline's decorrelation scale). A fix that starts something (a
+    dead-reckoning chain, a particle cloud) or is gated alone is one measurement and is taken
+    with ``covariance / decorrelation``.
+    """
 
     robot_i: str
     robot_j: str
     pose_i_j: FloatArray
     covariance: FloatArray
+    decorrelation: float = 1.0
 
 
 class RelativeEstimate(NamedTuple):
@@ -231,6 +238,19 @@ def _valid_covariance(value: Any, require_symmetric: bool = False) -> FloatArray
     return np.array([[a, b, c], [b, d, e], [c, e, f]])
 
 
+def parse_constraint(item: Any) -> tuple[Any, Any, Any, Any, float] | None:
+    """``(robot_i, robot_j, T_i_j, covariance[, decorrelation])`` of a constraint-like item;
+    None when it has another shape or a decorrelation that is not a finite number ≥ 1."""
+    try:
+        robot_i, robot_j, pose, cov, *rest = item
+        scale = float(rest[0]) if rest else 1.0
+    except (TypeError, ValueError):
+        return None
+    if len(rest) > 1 or not (math.isfinite(scale) and scale >= 1.0):
+        return None
+    return robot_i, robot_j, pose, cov, scale
+
+
 class SlidingWindowEstimator:
     """Fixed-lag pose graph of Eq. 2 over the last ``window`` epochs of all robots.
 
@@ -248,7 +268,8 @@ class SlidingWindowEstimator:
             (``reset_robot``) when a constraint arrives again; ``None`` disables it.
         relinearize_threshold: iSAM2 relinearization threshold (tangent units).
         extra_iterations: additional iSAM2 iterations per epoch (each relinearizes).
-        factorization: iSAM2's "CHOLESKY" (default) or "QR".
+        factorization: iSAM2's "CHOLESKY" (default) or "QR"; after a solver failure with
+            Cholesky the window restarts with QR, which copes with the ill-conditioning.
         marginalize_every: M, marginalize M epochs at a time (window between w and w + M
             epochs). M = 2 (default) lowers the median cost: iSAM2's joint-marginal query is
             cheap between marginalizations (measured in docs/method-window-pf.md).
@@ -304,6 +325,8 @@ class SlidingWindowEstimator:
         self._m_estimator = m_estimators[robust].Create(self.robust_k) if robust else None
         self._index = {r: n for n, r in enumerate(self.robot_ids)}
         self._counters: dict[str, int] = {}
+        self._ever_anchored: set[str] = set()  # across restarts after a solver failure
+        self.rejoined: frozenset[str] = frozenset()  # by the last update: chains restarted
         self._start()
 
     # ------------------------------------------------------------------ state
@@ -326,7 +349,6 @@ class SlidingWindowEstimator:
         self._estimate: dict[str, FloatArray] = {}
         self._gauge: tuple[str, FloatArray] | None = None  # pending gauge prior
         self._gauge_used = False
-        self._ever_anchored: set[str] = set()
         self._pending_reset: set[str] = set()
         self._last_constraint_t: dict[str, float] = {}
         self._output: dict[tuple[str, str], RelativeEstimate] = {}
@@ -389,11 +411,11 @@ class SlidingWindowEstimator:
     def _constraints(self, constraints: Iterable[Any]) -> list[Constraint]:
         good: list[Constraint] = []
         for item in constraints or ():
-            try:
-                robot_i, robot_j, pose, cov = item
-            except (TypeError, ValueError):
+            parsed = parse_constraint(item)
+            if parsed is None:
                 self._count("constraints_invalid")
                 continue
+            robot_i, robot_j, pose, cov, scale = parsed
             pose = _valid_pose(pose)
             cov = _valid_covariance(cov)
             if robot_i not in self._index or robot_j not in self._index or robot_i == robot_j:
@@ -401,7 +423,7 @@ class SlidingWindowEstimator:
             elif pose is None or cov is None:
                 self._count("constraints_invalid")
             else:
-                good.append(Constraint(robot_i, robot_j, pose, cov))
+                good.append(Constraint(robot_i, robot_j, pose, cov, scale))
         return good
 
     # ----------------------------------------------------------------- update
@@ -434,6 +456,7 @@ class SlidingWindowEstimator:
         if unknown:
             self._count("odometry_unknown_robot", len(unknown))
         good = self._constraints(constraints)
+        self.rejoined = frozenset()
         self._stale_resets(t_s, good)
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
@@ -446,6 +469,12 @@ class SlidingWindowEstimator:
         except RuntimeError as exc:  # gtsam: indeterminant system, ...: restart cleanly
             log.warning("window solver failed (%s); restarting the window", exc)
             self._count("solver_failures")
+            if self.factorization == "CHOLESKY":
+                # a robot joining through a constraint inflated by the decorrelation (σ of
+                # metres, 15 m away) beside millimetres of odometry: Cholesky found the next
+                # epoch indeterminate after every restart, so half the epochs had no window
+                self.factorization = "QR"
+                self._count("factorization_qr_fallbacks")
             counters = self._counters
             self._start()
             self._counters = counters
@@ -465,14 +494,21 @@ class SlidingWindowEstimator:
         self.stale_reset_robots = frozenset()
         if self.stale_reset_s is None:
             return
-        stale = set()
-        for robot in {r for c in good for r in (c.robot_i, c.robot_j)}:
+        def stale(robot: str) -> bool:
             last = self._last_constraint_t.get(robot)
-            if last is not None and t_s - last > self.stale_reset_s and robot in self._key:
-                self.reset_robot(robot)
-                self._count("stale_resets")
-                stale.add(robot)
-        self.stale_reset_robots = frozenset(stale)
+            return last is not None and t_s - last > self.stale_reset_s
+
+        constrained = {r for c in good for r in (c.robot_i, c.robot_j)}
+        resets = {r for r in constrained if r in self._key and stale(r)}
+        if constrained and self._key and all(stale(r) for r in self._key):
+            # nothing in the graph has been fixed for that long: robots that come back
+            # ranging only each other would never link to it (a graph holds one gauge), so
+            # the graph's robots restart too and the new constraints start it afresh
+            resets |= set(self._key)
+        for robot in sorted(resets, key=self._index.__getitem__):
+            self.reset_robot(robot)
+            self._count("stale_resets")
+        self.stale_reset_robots = frozenset(resets)
 
     def _add_epoch(
         self,
@@ -591,10 +627,11 @@ class SlidingWindowEstimator:
                 inside.add(new)
                 joined.append(new)
                 progress = True
-        for robot in joined:
-            if robot in self._ever_anchored:
-                self._count("chains_restarted")
-            self._ever_anchored.add(robot)
+        rejoined = {robot for robot in joined if robot in self._ever_anchored}
+        if rejoined:
+            self._count("chains_restarted", len(rejoined))
+            self.rejoined = frozenset(rejoined)
+        self._ever_anchored.update(joined)
         return joined
 
     def _add_extra_factors(self, graph: gtsam.NonlinearFactorGraph, t_s: float) -> None:
