@@ -145,10 +145,12 @@ class AffineBiasModel(RangeBiasModel):
         peer_ids: ArrayLike,
         ranges_m: ArrayLike,
         pose_guess: ArrayLike | None = None,
+        max_range_m: float = math.inf,
     ) -> FloatArray:
-        """Corrected ranges: :meth:`RangeBiasModel.correct` minus a · measured + c."""
+        """Corrected ranges: :meth:`RangeBiasModel.correct` (NaN where the measured range is
+        invalid) minus a · measured + c."""
         r = np.asarray(ranges_m, dtype=float).ravel()
-        base = super().correct(local_ids, peer_ids, r, pose_guess)
+        base = super().correct(local_ids, peer_ids, r, pose_guess, max_range_m)
         return base - self.affine.correction(local_ids, peer_ids, r)
 
 
