@@ -167,6 +167,34 @@ def test_an_epoch_stamped_far_in_the_future_does_not_stop_every_later_one(case):
     assert_tracking(outs, paths, stages=("ranging", "window", "pf"))
 
 
+def test_an_epoch_stamped_seconds_ahead_does_not_blank_the_output_until_time_catches_up(case):
+    """One epoch 50 s ahead, then the run's own times: those were less than a minute behind
+    it, so every later epoch was skipped as not advancing until the clock caught up (50 s of
+    no output; a glitch past a minute cost only a reset). Back before the jump, the jumped
+    epoch is the glitch: a new timeline, as for a day (found in review)."""
+    robots, paths, epochs = case
+    bad = list(epochs)
+    bad.insert(K, replace(bad[K], t_ns=bad[K].t_ns + 50 * 10**9))
+    pipe, outs = run(robots, bad)
+    assert pipe.counters["time_resets"] == 1
+    assert pipe.counters.get("epochs_time_not_advancing", 0) == 0
+    assert all(out for out in outs[K + 1 :])
+    del outs[K]
+    assert all_finite(outs)
+    assert_tracking(outs, paths, stages=("ranging", "window", "pf"))
+
+
+def test_a_long_silence_then_time_going_back_a_little_is_still_skipped(case):
+    # A jump ahead followed by later epochs is a silence, not a glitch: an epoch that then
+    # repeats an earlier time of the new timeline is skipped, as before.
+    robots, paths, epochs = case
+    later = [replace(e, t_ns=e.t_ns + 30 * 10**9) for e in epochs[K:]]
+    bad = [*epochs[:K], *later[:5], replace(later[3], index=-1), *later[5:]]
+    pipe, outs = run(robots, bad)
+    assert pipe.counters.get("time_resets", 0) == 0
+    assert pipe.counters["epochs_time_not_advancing"] == 1
+
+
 def test_an_epoch_that_does_not_advance_time_is_counted_and_skipped(case):
     robots, paths, epochs = case
     bad = list(epochs)

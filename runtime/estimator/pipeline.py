@@ -302,6 +302,7 @@ class Pipeline:
         self._last_t_s: dict[tuple[str, str], float] = {}  # and their times
         self._dead_reckoning: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
         self._last_t_ns: int | None = None
+        self._jumped_from_ns: int | None = None  # the epoch before a jump ahead past TIME_JUMP_NS
         self._window_out: Mapping[tuple[str, str], RelativeEstimate] = {}  # last T̂
         self._disagreements: dict[str, int] = {}  # epochs in a row no fix agreed with T̂
         self._fix_t_s: dict[str, float] = {}  # each robot's last Eq. 1 fix (no window stage)
@@ -396,16 +397,23 @@ class Pipeline:
         the ranging stage's estimates and the input of :meth:`fuse_stages`; None (counted) for
         an epoch whose time is not after the previous one's."""
         time_reset = False
-        if self._last_t_ns is not None and epoch.t_ns <= self._last_t_ns:
-            if self._last_t_ns - epoch.t_ns <= TIME_RESET_NS:
+        last, jumped_from = self._last_t_ns, self._jumped_from_ns
+        if last is not None and epoch.t_ns <= last:
+            # back to the timeline before a lone jump ahead: that epoch was the glitch (as
+            # skipped epochs, one stamped 50 s ahead had blanked 50 s of output)
+            glitch = jumped_from is not None and epoch.t_ns > jumped_from
+            if last - epoch.t_ns <= TIME_RESET_NS and not glitch:
                 self.counters["epochs_time_not_advancing"] += 1  # skipped: no stage sees it
                 return None
-            # back by more than a minute: a new timeline (after an epoch stamped far in the
-            # future, every later one would be skipped for good); all restarts without a prior
+            # back by more than a minute, or from a glitch: a new timeline (after an epoch
+            # stamped far in the future, every later one would be skipped for good); all
+            # restarts without a prior
             self.counters["time_resets"] += 1
             self._last.clear()
             self._last_t_s.clear()
             time_reset = True
+        jump = last is not None and epoch.t_ns - last > TIME_JUMP_NS and not time_reset
+        self._jumped_from_ns = last if jump else None
         self._last_t_ns = epoch.t_ns
         odometry, rejected = self._checked_odometry(epoch.odometry)
         out: list[PairEstimate] = []
@@ -862,8 +870,10 @@ LOST_AFTER = 3
 # without a prior: Eq. 1 cold-starts, the window restarts its chain (``stale_resets``), and
 # the tight window and the particle filter forget it (estimates: ``reinitialized``).
 STALE_RESET_S = 60.0
-# An epoch this much before the previous one starts a new timeline (Pipeline.range_epoch).
+# An epoch this much before the previous one starts a new timeline (Pipeline.range_epoch),
+# as does one back before a jump ahead of more than TIME_JUMP_NS (the batcher's max_jump).
 TIME_RESET_NS = int(STALE_RESET_S * 1e9)
+TIME_JUMP_NS = 10_000_000_000
 # The smallest variance an odometry increment may claim on each axis (σ 0.7 mm, 0.7 mrad per
 # increment): odometry far more certain than the window's (decorrelated) Eq. 1 constraints
 # makes iSAM2's Cholesky find the window indeterminate, and it restarted every other epoch
