@@ -24,8 +24,9 @@ Schema (see ``docs/config.md``)::
 Every error is a :class:`ConfigError` naming the file, the line (1-based) and the key path,
 located through PyYAML's compose tree (node marks). The tree is read with the safe YAML 1.1
 types only: merge keys (``<<: *anchor``) act like the merged keys written in place, any other
-tag, a scalar its tag cannot read (``!!float 0.3x``), a recursive alias and aliases that
-expand past :data:`MAX_YAML_ITEMS` values are located errors.
+tag, a scalar its tag cannot read (``!!float 0.3x``), a recursive alias, aliases that
+expand past :data:`MAX_YAML_ITEMS` values and nesting deeper than :data:`MAX_YAML_DEPTH` are
+located errors.
 Each device's decoder is built on load (:func:`drivers.base.make_decoder`), so a bad option is
 reported at its own key; the free-form ``estimator``, ``outputs`` and ``recording`` sections
 are checked by their users (:func:`runtime.service.validate_config` runs them all, as
@@ -39,6 +40,7 @@ import os
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from itertools import chain
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +57,9 @@ ESTIMATOR_DEFAULTS: dict[str, Any] = {"epoch_period_s": 0.02}
 # they are read: far above any fleet config or scenario, far below what "billion laughs"
 # aliases (``&a [x, x, ...]``, ``&b [*a, *a, ...]``, ...) expand to.
 MAX_YAML_ITEMS = 200_000
+# Levels of nested collections (through aliases) a document may have: far deeper than any
+# fleet config or scenario, far shallower than Python's recursion limit (a RecursionError).
+MAX_YAML_DEPTH = 64
 MAX_NODE_ID = 255  # LinkTrack ranging frames carry node ids in one byte
 _NODE_ID_WHY = " (LinkTrack node ids are one byte)"
 _TOP_KEYS = ("local_robot", "robots", "devices", "estimator", "outputs", "recording")
@@ -237,12 +242,13 @@ _NULL_TAG = _YAML_TAG + "null"
 _MERGE_TAG = _YAML_TAG + "merge"  # a plain `<<` key (a quoted '<<' is an ordinary string)
 
 
-class _RecursiveAliasError(Exception):
-    """An alias to a node that contains it (``&x [*x]``): found while composing."""
+class _ComposeError(Exception):
+    """A document refused while composing (a recursive alias, too deep a nesting), at
+    ``mark`` with the key path ``key``."""
 
-    def __init__(self, anchor: str, mark: yaml.Mark, key: str) -> None:
-        super().__init__(anchor)
-        self.anchor = anchor
+    def __init__(self, message: str, mark: yaml.Mark, key: str) -> None:
+        super().__init__(message)
+        self.message = message
         self.mark = mark
         self.key = key
 
@@ -256,31 +262,48 @@ _FLOAT_MAX = 1.7976931348623157e308
 
 
 class _Loader(yaml.SafeLoader):
-    """The safe loader, refusing recursive aliases at the alias, with the key path to it.
+    """The safe loader, refusing recursive aliases and nestings deeper than
+    :data:`MAX_YAML_DEPTH` where they are, with the key path to them.
 
     ``compose_node(parent, index)`` runs once per node with its parent collection (``index``:
     the key node of a mapping value, None for a mapping key, the position in a sequence), so
     the open calls are the path from the root; an alias to a node on that path is recursive.
+    An alias nests its target's depth (``_depth``: levels from a node down) where it is used.
     """
 
     def __init__(self, stream: str) -> None:
         super().__init__(stream)
         self._open: list[tuple[yaml.Node | None, Any]] = []
+        self._depth: dict[int, int] = {}  # id of a composed collection -> its levels
 
     def compose_node(self, parent: yaml.Node | None, index: Any) -> yaml.Node | None:
         here = (parent, index)
-        if self.check_event(yaml.AliasEvent):
-            event = self.peek_event()
+        event = self.peek_event()
+        if isinstance(event, yaml.AliasEvent):
             target = self.anchors.get(event.anchor)
             path = [*self._open, here]
             if target is not None and any(target is p for p, _ in path):
-                raise _RecursiveAliasError(event.anchor, event.start_mark, _compose_path(path))
+                message = f"recursive alias *{event.anchor} (it refers to a node that contains it)"
+                raise _ComposeError(message, event.start_mark, _compose_path(path))
+            if target is not None and len(self._open) + self._levels(target) > MAX_YAML_DEPTH:
+                message = f"alias *{event.anchor} nests more than {MAX_YAML_DEPTH} levels deep"
+                raise _ComposeError(message, event.start_mark, _compose_path(path))
             return super().compose_node(parent, index)
+        if len(self._open) >= MAX_YAML_DEPTH:
+            message = f"nested more than {MAX_YAML_DEPTH} levels deep"
+            raise _ComposeError(message, event.start_mark, _compose_path([*self._open, here]))
         self._open.append(here)
         try:
-            return super().compose_node(parent, index)
+            node = super().compose_node(parent, index)
         finally:
             self._open.pop()
+        if isinstance(node, yaml.CollectionNode):  # a mapping's value: (key, value) pairs
+            items = node.value if isinstance(node, yaml.SequenceNode) else chain(*node.value)
+            self._depth[id(node)] = 1 + max(map(self._levels, items), default=0)
+        return node
+
+    def _levels(self, node: yaml.Node) -> int:
+        return self._depth.get(id(node), 1)  # a scalar is one level
 
 
 def _port_key(url: str) -> str:
@@ -322,13 +345,8 @@ class YamlTree:
         self._merge_lines: dict[str, int] = {}
         try:
             self.root: yaml.Node | None = yaml.compose(text, Loader=_Loader)
-        except _RecursiveAliasError as exc:
-            raise ConfigError(
-                source,
-                exc.mark.line + 1,
-                exc.key,
-                f"recursive alias *{exc.anchor} (it refers to a node that contains it)",
-            ) from None
+        except _ComposeError as exc:
+            raise ConfigError(source, exc.mark.line + 1, exc.key, exc.message) from None
         except yaml.MarkedYAMLError as exc:
             mark = exc.problem_mark or exc.context_mark
             line = mark.line + 1 if mark is not None else 1

@@ -235,6 +235,44 @@ def test_exponential_aliases_are_refused_not_expanded(tmp_path: Path, section: s
     assert err.key.startswith(section)
 
 
+@pytest.mark.parametrize(
+    ("tail", "needle", "key"),
+    [
+        ("estimator:\n  x: " + "[" * 400 + "]" * 400 + "\n", "x: [", "estimator.x" + "[0]" * 62),
+        ("outputs: " + "{a: " * 400 + "1" + "}" * 400 + "\n", "outputs", "outputs" + ".a" * 62
+         + ".<key>"),
+    ],
+)  # fmt: skip
+def test_deep_nesting_is_refused_located_not_a_recursion_error(
+    tmp_path: Path, tail: str, needle: str, key: str
+) -> None:
+    """400 nested lists or mappings: a located error, not Python's RecursionError."""
+    text = ROBOTS + tail
+    err = _error(tmp_path, text)
+    _assert_located(err, tmp_path, _line_of(text, needle), key, "more than 64 levels deep")
+
+
+def test_deep_nesting_through_aliases_is_refused_at_the_alias(tmp_path: Path) -> None:
+    """Each anchor 30 levels deep around an alias to the one before: 40 lines nest 1200 levels
+    (a RecursionError when read), refused at the first alias that nests past 64."""
+    lines = ["a0: &a0 " + "[" * 30 + "1" + "]" * 30]
+    lines += [f"a{i}: &a{i} " + "[" * 30 + f"*a{i - 1}" + "]" * 30 for i in range(1, 40)]
+    text = ROBOTS + "estimator:\n  " + "\n  ".join(lines) + "\n"
+    err = _error(tmp_path, text)
+    # a1's alias sits at level 32 (root, estimator, 30 lists) and a0 has 31 levels: 63
+    key = "estimator.a2" + "[0]" * 30
+    _assert_located(err, tmp_path, _line_of(text, "*a1]"), key, "alias *a1 nests more than 64")
+
+
+def test_nesting_up_to_the_limit_is_read() -> None:
+    # 64 levels: the root, estimator, 61 lists and the number
+    text = ROBOTS + "estimator:\n  x: " + "[" * 61 + "1" + "]" * 61 + "\n"
+    value = parse_fleet_config(text, "fleet.yaml").estimator["x"]
+    for _ in range(61):
+        (value,) = value
+    assert value == 1
+
+
 # --- 5. ids that become file names ----------------------------------------------------------
 
 
