@@ -540,9 +540,10 @@ class YamlTree:
         key: str,
         *,
         minimum: float | None = None,
+        maximum: float | None = None,
         positive: bool = False,
     ) -> float:
-        """A finite float (integers accepted), optionally >= minimum or > 0."""
+        """A finite float (integers accepted), optionally >= minimum, <= maximum or > 0."""
         value = self.scalar(node, key)
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise self.error(node, key, f"expected a number, got {value!r}")
@@ -553,6 +554,8 @@ class YamlTree:
             raise self.error(node, key, f"must be > 0, got {value}")
         if minimum is not None and value < minimum:
             raise self.error(node, key, f"must be >= {minimum}, got {value}")
+        if maximum is not None and value > maximum:
+            raise self.error(node, key, f"must be <= {maximum}, got {value}")
         return value
 
     def vector(self, node: yaml.Node | None, key: str, length: int) -> tuple[float, ...]:
@@ -804,14 +807,16 @@ def parse_fleet_config(text: str, source: str = "<string>") -> FleetConfig:
     estimator.update(_free_mapping(tree, m, "estimator", lines))
     if "estimator" in m and not _is_null(m["estimator"][1]):
         em = tree.mapping(m["estimator"][1], "estimator", None)
+        # at most an hour: the batcher counts in nanoseconds (1e300 s overflowed it)
         if "epoch_period_s" in em:
             # at most 1 kHz: a shorter period rounds to 0 ns in the batcher or only spins
             # through empty epochs (LinkTrack nodes run at 50 Hz in the field, specs)
             tree.number(
-                em["epoch_period_s"][1], "estimator.epoch_period_s", positive=True, minimum=0.001
-            )
+                em["epoch_period_s"][1], "estimator.epoch_period_s",
+                positive=True, minimum=0.001, maximum=3600.0,
+            )  # fmt: skip
         if "latency_s" in em:  # the batcher's hold-back (runtime/batching.py)
-            tree.number(em["latency_s"][1], "estimator.latency_s", minimum=0.0)
+            tree.number(em["latency_s"][1], "estimator.latency_s", minimum=0.0, maximum=3600.0)
     return FleetConfig(
         robots=robots,
         devices=devices,

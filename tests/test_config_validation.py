@@ -97,6 +97,17 @@ CASES = [
     (E, f"{E}\n  stages: pf", "estimator.stages", "stages: pf", "list"),
     (E, f"{E}\n  latency_s: -5", "estimator.latency_s", "latency_s", ">= 0"),
     (E, f"{E}\n  latency_s: soon", "estimator.latency_s", "latency_s", "number"),
+    # upper bounds, instead of an OverflowError, a MemoryError or numpy's "Maximum allowed
+    # dimension exceeded" without file, line or key
+    ("epoch_period_s: 0.02", "epoch_period_s: 1.0e+300", "estimator.epoch_period_s",
+     "1.0e+300", "<= 3600"),
+    (E, f"{E}\n  latency_s: 1.0e+300", "estimator.latency_s", "latency_s", "<= 3600"),
+    (E, f"{E}\n  particles: 1000000000000", "estimator.particles", "particles", "<= 1000000"),
+    (E, f"{E}\n  particles: 99999999999999999999", "estimator.particles", "particles",
+     "<= 1000000"),
+    (E, f"{E}\n  window: 100000", "estimator.window", "window: 1", "<= 3000"),
+    (E, f"{E}\n  ranging:\n    grid_bearings: 100000000000", "estimator.ranging.grid_bearings",
+     "grid_bearings", "<= 1024"),
     # outputs and recording
     ("{stages: [window]}", "{stages: [pff]}", "outputs.stages[0]", "pff", "known: odometry"),
     ("{stages: [window]}", "\n  stages:\n    - window\n    - pff", "outputs.stages[1]", "- pff",

@@ -222,9 +222,15 @@ def _checked(cls: type, prefix: str, key: str, value: Any) -> Any:
         raise ValueError(f"{where}: must be > 0, got {value!r}")
     if key in _AT_LEAST_ONE and value < 1:
         raise ValueError(f"{where}: must be >= 1, got {value!r}")
+    if value > _AT_MOST.get(key, math.inf):
+        raise ValueError(f"{where}: must be <= {_AT_MOST[key]}, got {value!r}")
     if key in _NON_NEGATIVE and value < 0:
         raise ValueError(f"{where}: must be >= 0, got {value!r}")
     return value
+
+
+# Sizes beyond any use, which would exhaust the memory (10^12 particles: 44 TiB) or the time
+_AT_MOST = {"window": 3000, "particles": 1_000_000, "grid_bearings": 1024, "grid_headings": 1024}
 
 
 def _ranging_options(values: Mapping[str, Any]) -> RangingOptions:
