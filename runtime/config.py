@@ -23,8 +23,9 @@ Schema (see ``docs/config.md``)::
 
 Every error is a :class:`ConfigError` naming the file, the line (1-based) and the key path,
 located through PyYAML's compose tree (node marks). The tree is read with the safe YAML 1.1
-types only: merge keys (``<<: *anchor``) act like the merged keys written in place, any other
-tag, a scalar its tag cannot read (``!!float 0.3x``), a recursive alias, aliases that
+types only, plus YAML 1.2's plain floats that 1.1 reads as strings (``-.25``, ``3e-1``): merge
+keys (``<<: *anchor``) act like the merged keys written in place, any other tag, a scalar its
+tag cannot read (``!!float 0.3x``), a recursive alias, aliases that
 expand past :data:`MAX_YAML_ITEMS` values and nesting deeper than :data:`MAX_YAML_DEPTH` are
 located errors.
 Each device's decoder is built on load (:func:`drivers.base.make_decoder`), so a bad option is
@@ -304,6 +305,15 @@ class _Loader(yaml.SafeLoader):
 
     def _levels(self, node: yaml.Node) -> int:
         return self._depth.get(id(node), 1)  # a scalar is one level
+
+
+# Plain numbers that YAML 1.1 reads as strings and YAML 1.2 as floats (-.25, 3e-1, 1.0e1) are
+# floats; the resolvers of YAML 1.1 come first, and a quoted or tagged scalar keeps its type.
+_Loader.add_implicit_resolver(
+    _FLOAT_TAG,
+    re.compile(r"[-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)([eE][-+]?[0-9]+)?$"),
+    list("-+.0123456789"),
+)
 
 
 def _port_key(url: str) -> str:

@@ -362,3 +362,20 @@ def test_yaml_11_number_forms_are_refused_at_their_key(
     err = _error(tmp_path, text)
     _assert_located(err, tmp_path, _line_of(text, value), "robots[0].body_height_m", "YAML 1.1")
     assert f"reads as {reads_as}" in err.message
+
+
+@pytest.mark.parametrize(("value", "number"), [("-.25", -0.25), ("3e-1", 0.3), ("1.0e1", 10.0)])
+def test_yaml_12_float_forms_are_numbers(value: str, number: float) -> None:
+    """Plain scalars that YAML 1.1 reads as strings ("expected a number, got '-.25'") and
+    YAML 1.2 as floats."""
+    text = ROBOTS.replace("offset_m: [0.1, 0, 0]", f"offset_m: [0.1, {value}, 0]", 1)
+    cfg = parse_fleet_config(text + f"estimator: {{range_sigma_m: {value}}}\n", "fleet.yaml")
+    assert cfg.robots["r1"].nodes[0].offset_m == (0.1, number, 0.0)
+    assert cfg.estimator["range_sigma_m"] == number
+
+
+@pytest.mark.parametrize("value", ["'3e-1'", '"-.25"', "!!str 1.0e1"])
+def test_quoted_or_tagged_float_forms_stay_strings(tmp_path: Path, value: str) -> None:
+    text = ROBOTS.replace("body_height_m: 0.3", f"body_height_m: {value}", 1)
+    err = _error(tmp_path, text)
+    _assert_located(err, tmp_path, _line_of(text, value), "robots[0].body_height_m", "a number")
