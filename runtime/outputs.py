@@ -43,7 +43,8 @@ class Output(Protocol):
 
 class _FileOutput:
     """A file opened for append (``truncate``: emptied first), reopened by :meth:`reopen`
-    (after log rotation)."""
+    (after log rotation). A last line that a crash cut short is dropped when the file is
+    opened for append, so the first new row does not join it."""
 
     def __init__(self, path: str | Path, truncate: bool = False) -> None:
         self.path = Path(path)
@@ -51,6 +52,8 @@ class _FileOutput:
         self._file: IO[str] = self._open("w" if truncate else "a")
 
     def _open(self, mode: str = "a") -> IO[str]:
+        if mode == "a":
+            _drop_cut_row(self.path)
         return open(self.path, mode, encoding="utf-8", newline="")
 
     def reopen(self) -> None:

@@ -6,6 +6,7 @@ import socket
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from runtime.estimator.estimates import PairEstimate
 from runtime.outputs import CSV_COLUMNS, CsvOutput, JsonLinesOutput, TumOutput, UdpOutput
@@ -161,3 +162,33 @@ def test_udp_datagrams_fit_an_ethernet_frame_off_the_host():
     assert max(sizes) <= 1472 and len(sizes) > 1 and len(got) == 40
     out.close()
     rx.close()
+
+
+@pytest.mark.parametrize("how", ["restart", "sighup"])
+def test_file_outputs_drop_a_row_cut_by_a_crash(tmp_path, how):
+    """A service killed mid-row leaves a last line without its newline: appending after it
+    joined the first new row to it (one unreadable line), on a restart or a reopen."""
+    jsonl, csv_path = tmp_path / "e.jsonl", tmp_path / "e.csv"
+    outs = [JsonLinesOutput(jsonl), CsvOutput(csv_path)]
+    for out in outs:
+        out.write([est(1.0)])
+    with open(jsonl, "a") as f:
+        f.write('{"t_s": 1.5, "robot_')  # cut mid-row
+    with open(csv_path, "a") as f:
+        f.write("1.500000,1,")
+    if how == "sighup":  # the file was not rotated: the same file again
+        for out in outs:
+            out.reopen()
+    else:
+        for out in outs:
+            out.close()
+        outs = [JsonLinesOutput(jsonl), CsvOutput(csv_path)]
+    for out in outs:
+        out.write([est(2.0)])
+        out.close()
+    assert [json.loads(x)["t_s"] for x in jsonl.read_text().splitlines()] == [1.0, 2.0]
+    with open(csv_path) as f:
+        assert [(r["t"], r["degraded"]) for r in csv.DictReader(f)] == [
+            ("1.000000", "0"),
+            ("2.000000", "0"),
+        ]
