@@ -241,6 +241,7 @@ class UdpOutput:
     A datagram that would exceed ``max_datagram`` bytes is split into several: by default
     60 000 to a loopback address, and 1472 (an Ethernet MTU less the IP and UDP headers) to
     any other, where a datagram in IP fragments is lost whole with any one of them (Wi-Fi).
+    A broadcast address is a destination like any other (the socket has ``SO_BROADCAST``).
     The destination is checked and resolved once here (:func:`udp_destination`), so a send
     can only fail with an ``OSError`` (nobody listening, buffer full: the socket never
     blocks), which is counted in ``dropped``.
@@ -253,6 +254,8 @@ class UdpOutput:
             max_datagram = 60000 if loopback else 1472
         self.max_datagram = max_datagram
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        # a broadcast destination (255.255.255.255, a subnet's) is refused without it (EACCES)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
         self._sock.setblocking(False)
         self.dropped = 0
 

@@ -229,10 +229,10 @@ def test_make_decoder_raises_option_errors_not_type_errors() -> None:
 def test_udp_destination_checked_at_construction_and_send_errors_counted() -> None:
     with pytest.raises(ValueError, match="1-65535"):
         UdpOutput("127.0.0.1", 99999)
-    out = UdpOutput("255.255.255.255", 9)  # broadcast without SO_BROADCAST: EACCES on send
+    out = UdpOutput("127.0.0.1", 9, max_datagram=10**6)  # not split: EMSGSIZE past 64 KiB
     try:
         cov = (0.01, 0, 0, 0, 0.01, 0, 0, 0, 0.001)
-        out.write([PairEstimate(1, "r1", "r2", "window", 1.0, 0.0, 0.0, cov, ())])
+        out.write([PairEstimate(1, "r1", "r2", "window", 1.0, 0.0, 0.0, cov, ())] * 400)
         assert out.dropped == 1
     finally:
         out.close()

@@ -192,3 +192,18 @@ def test_file_outputs_drop_a_row_cut_by_a_crash(tmp_path, how):
             ("1.000000", "0"),
             ("2.000000", "0"),
         ]
+
+
+def test_udp_to_a_broadcast_address_is_sent():
+    """A broadcast destination passes the config check; without SO_BROADCAST every send
+    failed (EACCES) and was counted as dropped. The loopback's broadcast address is received
+    on this host."""
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("0.0.0.0", 0))
+    rx.settimeout(2)
+    out = UdpOutput("127.255.255.255", rx.getsockname()[1])
+    out.write([est(1.0)])
+    assert out.dropped == 0
+    assert [g["t_s"] for g in json.loads(rx.recv(65536))["estimates"]] == [1.0]
+    out.close()
+    rx.close()
