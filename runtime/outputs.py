@@ -136,15 +136,24 @@ class TumOutput:
 
     evo needs strictly increasing, finite timestamps in a file. A row not later than the
     file's last one (a fleet member that changed hubs) and a non-finite row are left out and
-    counted (``skipped``). An existing file whose last time is not before the first new row
-    is an earlier run's (the host's monotonic clock starts again at each boot): the run
-    writes ``T_i_j.<stage>.1.tum`` (``.2``, ...) next to it instead of mixing the two.
+    counted (``skipped``). ``relpose run`` stamps with the host's monotonic clock, seconds
+    since its boot, so a file holds one boot: it begins with ``# boot_id <id>`` (a comment to
+    evo; ``boot_id`` defaults to :func:`host_boot_id`). A run appends to the newest file of
+    its key only if that file is empty, or this boot's with its last time before the first
+    new row; otherwise (another boot's, an older file without the line, or times that would
+    not increase) it writes ``T_i_j.<stage>.1.tum`` (``.2``, ...) next to it.
     """
 
-    def __init__(self, directory: str | Path, stages: Iterable[str] | None = None) -> None:
+    def __init__(
+        self,
+        directory: str | Path,
+        stages: Iterable[str] | None = None,
+        boot_id: str | None = None,
+    ) -> None:
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.stages = None if stages is None else set(stages)
+        self._boot_line = f"# boot_id {boot_id or host_boot_id()}\n"
         self._files: dict[tuple[str, str, str], IO[str]] = {}
         self._paths: dict[tuple[str, str, str], Path] = {}  # this run's file of each key
         self._last_t: dict[tuple[str, str, str], float] = {}
@@ -167,10 +176,14 @@ class TumOutput:
                 n += 1
             _drop_cut_row(numbered(n))  # its last whole row, not a cut one, decides
             last = _last_time(numbered(n))
-            path = numbered(n + 1 if last is not None and last >= t_s else n)
+            ours = _first_line(numbered(n)) in ("", self._boot_line)  # empty, or this boot's
+            path = numbered(n if ours and (last is None or last < t_s) else n + 1)
             self._paths[key] = path
         _drop_cut_row(path)
-        return open(path, "a", encoding="utf-8")
+        f = open(path, "a", encoding="utf-8")
+        if not f.tell():  # a new file (or one a rotation moved away): the boot of its times
+            f.write(self._boot_line)
+        return f
 
     def write(self, estimates: Sequence[PairEstimate]) -> None:
         for e in estimates:
@@ -218,6 +231,23 @@ def _drop_cut_row(path: Path) -> None:
         return
 
 
+def host_boot_id() -> str:
+    """The id of this boot of the host (Linux), ``unknown`` where there is none."""
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        return "unknown"
+
+
+def _first_line(path: Path) -> str:
+    """The first line of a file with its newline; "" for an empty file or none."""
+    try:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            return f.readline()
+    except FileNotFoundError:
+        return ""
+
+
 def _last_time(path: Path) -> float | None:
     """The timestamp of the last row of a TUM file, or None (no file, no row)."""
     try:
@@ -229,7 +259,7 @@ def _last_time(path: Path) -> float | None:
     for line in reversed(lines):
         try:
             return float(line.split(maxsplit=1)[0])
-        except (IndexError, ValueError):  # empty, or a line cut by a kill
+        except (IndexError, ValueError):  # empty, the boot_id comment, or a line cut by a kill
             continue
     return None
 

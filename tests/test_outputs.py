@@ -76,16 +76,19 @@ def test_tum_quaternion_encodes_heading(tmp_path):
     out = TumOutput(tmp_path)
     out.write([est(3.0, theta=-2.0)])
     out.close()
-    fields = (tmp_path / "T_1_2.pf.tum").read_text().split()
+    header, row = (tmp_path / "T_1_2.pf.tum").read_text().splitlines()
+    assert header.startswith("# boot_id ")
+    fields = row.split()
     assert len(fields) == 8
     qz, qw = float(fields[6]), float(fields[7])
     assert math.isclose(2 * math.atan2(qz, qw), -2.0, abs_tol=1e-8)
 
 
 def tum_times(path):
-    """The timestamps of a TUM file, checked as evo reads it: 8 finite numbers a row,
-    timestamps strictly increasing."""
-    rows = [list(map(float, line.split())) for line in path.read_text().splitlines()]
+    """The timestamps of a TUM file, checked as evo reads it: '#' lines skipped, 8 finite
+    numbers a row, timestamps strictly increasing."""
+    lines = path.read_text().splitlines()
+    rows = [list(map(float, line.split())) for line in lines if not line.startswith("#")]
     assert all(len(r) == 8 and all(map(math.isfinite, r)) for r in rows)
     times = [r[0] for r in rows]
     assert all(b > a for a, b in itertools.pairwise(times)), times
@@ -127,6 +130,41 @@ def test_tum_a_restart_goes_after_the_newest_file_and_drops_a_cut_row(tmp_path):
     out.close()
     assert tum_times(tmp_path / "T_1_2.pf.tum") == [900.0, 1000.0]
     assert tum_times(tmp_path / "T_1_2.pf.1.tum") == [50.0, 250.0, 1500.0]
+
+
+def test_tum_a_later_boot_gets_its_own_file_whatever_its_times(tmp_path):
+    """Times are seconds since the host's boot: a later boot whose first estimate comes at a
+    larger uptime than the last boot's last row appended to its file (evo then read one
+    trajectory of two boots). Each file names its boot; another boot starts a new file."""
+    for boot, times in (("A", [100.0, 101.0]), ("A", [200.0]), ("B", [500.0]), ("C", [900.0])):
+        out = TumOutput(tmp_path, boot_id=boot)
+        out.write([est(t) for t in times])
+        out.close()
+    files = ["T_1_2.pf.tum", "T_1_2.pf.1.tum", "T_1_2.pf.2.tum"]
+    assert [tum_times(tmp_path / f) for f in files] == [[100.0, 101.0, 200.0], [500.0], [900.0]]
+    heads = [(tmp_path / f).read_text().splitlines()[0] for f in files]
+    assert heads == ["# boot_id A", "# boot_id B", "# boot_id C"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(files)
+
+
+def test_tum_a_file_without_a_boot_id_is_an_earlier_boots(tmp_path):
+    # written before files named their boot: its times may be another boot's
+    (tmp_path / "T_1_2.pf.tum").write_text("10.000000 1 2 0 0 0 0 1\n")
+    out = TumOutput(tmp_path, boot_id="A")
+    out.write([est(20.0)])
+    out.close()
+    assert tum_times(tmp_path / "T_1_2.pf.tum") == [10.0]
+    assert tum_times(tmp_path / "T_1_2.pf.1.tum") == [20.0]
+
+
+def test_tum_reopen_after_rotation_names_the_boot_again(tmp_path):
+    out = TumOutput(tmp_path / "tum", boot_id="A")
+    out.write([est(1.0)])
+    (tmp_path / "tum").rename(tmp_path / "tum.1")
+    out.reopen()
+    out.write([est(2.0)])
+    out.close()
+    assert (tmp_path / "tum" / "T_1_2.pf.tum").read_text().startswith("# boot_id A\n2.0")
 
 
 def test_udp_datagram_received_and_split():
