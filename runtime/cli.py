@@ -11,6 +11,7 @@ import argparse
 import importlib
 import logging
 import os
+import signal
 import sys
 from collections.abc import Mapping, Sequence
 from typing import TextIO
@@ -90,6 +91,11 @@ def log_formatter(stream: TextIO, environ: Mapping[str, str]) -> logging.Formatt
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``relpose`` console script."""
+    argv = sys.argv[1:] if argv is None else argv
+    if next((a for a in argv if not a.startswith("-")), None) == "run":
+        # A SIGHUP (a log rotation's reopen) would kill the service while it starts (imports,
+        # devices: seconds), before its handler is in: held until then (runtime/commands/run.py)
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGHUP})
     args = build_parser().parse_args(argv)
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(log_formatter(sys.stderr, os.environ))

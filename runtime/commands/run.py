@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import logging
 import os
+import signal
 import sys
 from typing import NoReturn
 
@@ -50,6 +51,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"relpose run: {exc}", file=sys.stderr)
         return 2
     service.install_signal_handlers()
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGHUP})  # held by cli.main: now handled
     try:
         code = service.run(duration_s=args.duration)
     except NodeIdMismatch as exc:

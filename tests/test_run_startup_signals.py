@@ -1,0 +1,62 @@
+"""``relpose run`` as a subprocess while it starts: a SIGHUP (log rotation) that comes before
+the service has installed its handler (imports and devices take seconds) neither kills it nor
+is lost: it reopens the outputs once the service runs."""
+
+from __future__ import annotations
+
+import signal
+import socket
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.fleet_fixtures import fleet_yaml
+from tests.test_service import drain, start_service
+
+pytestmark = [
+    pytest.mark.timeout(120),
+    pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads /proc/PID/status"),
+]
+
+
+def sighup_state(pid: int) -> tuple[bool, bool]:
+    """Whether the process blocks SIGHUP, and whether it has a handler for it."""
+    fields = dict(
+        line.split(":\t", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines()
+    )
+    bit = 1 << (signal.SIGHUP - 1)
+    return bool(int(fields["SigBlk"], 16) & bit), bool(int(fields["SigCgt"], 16) & bit)
+
+
+def test_sighup_during_start_up_neither_kills_nor_is_lost(tmp_path: Path) -> None:
+    cfg = tmp_path / "fleet.yaml"
+    cfg.write_text(fleet_yaml(extra=f"outputs: {{jsonl: '{tmp_path / 'e.jsonl'}'}}\n"))
+    notify_path = str(tmp_path / "notify.sock")
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify.bind(notify_path)
+    notify.settimeout(0.05)
+    proc = start_service(cfg, notify_path)
+    try:
+        # once cli.main holds SIGHUP back (or 1 s in, while the service still imports)
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline and not sighup_state(proc.pid)[0]:
+            time.sleep(0.002)
+        assert not sighup_state(proc.pid)[1], "the service's handler is in already"
+        proc.send_signal(signal.SIGHUP)
+        messages: list[str] = []
+        deadline = time.monotonic() + 60.0  # the first STATUS: the main loop has turned
+        while proc.poll() is None and time.monotonic() < deadline:
+            messages += drain(notify)
+            if any(m.startswith("STATUS=") for m in messages):
+                break
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        code = proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        notify.close()
+    stderr = proc.stderr.read()
+    assert code == 0, f"exit {code}: {stderr}"
+    assert "outputs reopened" in stderr
