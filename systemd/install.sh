@@ -149,7 +149,10 @@ udevadm trigger --subsystem-match=tty 2>/dev/null || true  # the symlinks withou
 systemctl daemon-reload
 systemctl enable relpose.service
 if [ "$start" -eq 1 ]; then
-  systemctl restart relpose.service
+  # Type=notify: the restart waits for READY=1, which needs data from the devices; without
+  # them it fails after TimeoutStartSec (systemd retries), no reason to stop the install
+  systemctl restart relpose.service || echo "install.sh: warning: service not ready yet:" \
+    "are the devices connected? see journalctl -u relpose" >&2
   systemctl --no-pager status relpose.service || true
 fi
 echo "installed; logs: journalctl -u relpose -f"

@@ -150,3 +150,37 @@ def test_install_refuses_a_prefix_the_unit_cannot_hold(tmp_path: Path, prefix: s
     )  # fmt: skip
     assert proc.returncode == 2
     assert f"--prefix '{prefix}': an absolute path of letters" in proc.stderr
+
+
+SYSTEMCTL_TIMING_OUT = """#!/bin/sh
+echo "$*" >> "$0.log"
+if [ "$1" = restart ]; then
+  echo "Job for relpose.service failed because a timeout was exceeded." >&2
+  exit 1
+fi
+exit 3
+"""
+
+
+def test_install_warns_and_finishes_when_the_service_is_not_ready(tmp_path: Path) -> None:
+    """``systemctl restart`` fails when the service sends no READY=1 within TimeoutStartSec
+    (no devices plugged in yet): under ``set -e`` that stopped the script before its last
+    messages. The script's start step, run with a systemctl that times out so."""
+    text = INSTALL.read_text()
+    step = text[text.index('if [ "$start" -eq 1 ]; then') :]
+    stub = tmp_path / "systemctl"
+    stub.write_text(SYSTEMCTL_TIMING_OUT)
+    stub.chmod(0o755)
+    proc = subprocess.run(
+        ["bash", "-c", "set -euo pipefail\nstart=1\n" + step],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={"PATH": f"{tmp_path}:/usr/bin:/bin"},
+    )
+    assert proc.returncode == 0, proc.stderr
+    warning = "service not ready yet: are the devices connected? see journalctl -u relpose"
+    assert f"install.sh: warning: {warning}" in proc.stderr
+    assert "installed; logs: journalctl -u relpose -f" in proc.stdout
+    calls = (tmp_path / "systemctl.log").read_text().splitlines()
+    assert calls == ["restart relpose.service", "--no-pager status relpose.service"]
