@@ -97,6 +97,17 @@ CASES = [
     (E, f"{E}\n  stages: pf", "estimator.stages", "stages: pf", "list"),
     (E, f"{E}\n  latency_s: -5", "estimator.latency_s", "latency_s", ">= 0"),
     (E, f"{E}\n  latency_s: soon", "estimator.latency_s", "latency_s", "number"),
+    # upper bounds, instead of an OverflowError, a MemoryError or numpy's "Maximum allowed
+    # dimension exceeded" without file, line or key
+    ("epoch_period_s: 0.02", "epoch_period_s: 1.0e+300", "estimator.epoch_period_s",
+     "1.0e+300", "<= 3600"),
+    (E, f"{E}\n  latency_s: 1.0e+300", "estimator.latency_s", "latency_s", "<= 3600"),
+    (E, f"{E}\n  particles: 1000000000000", "estimator.particles", "particles", "<= 1000000"),
+    (E, f"{E}\n  particles: 99999999999999999999", "estimator.particles", "particles",
+     "<= 1000000"),
+    (E, f"{E}\n  window: 100000", "estimator.window", "window: 1", "<= 3000"),
+    (E, f"{E}\n  ranging:\n    grid_bearings: 100000000000", "estimator.ranging.grid_bearings",
+     "grid_bearings", "<= 1024"),
     # outputs and recording
     ("{stages: [window]}", "{stages: [pff]}", "outputs.stages[0]", "pff", "known: odometry"),
     ("{stages: [window]}", "\n  stages:\n    - window\n    - pff", "outputs.stages[1]", "- pff",
@@ -218,10 +229,10 @@ def test_make_decoder_raises_option_errors_not_type_errors() -> None:
 def test_udp_destination_checked_at_construction_and_send_errors_counted() -> None:
     with pytest.raises(ValueError, match="1-65535"):
         UdpOutput("127.0.0.1", 99999)
-    out = UdpOutput("255.255.255.255", 9)  # broadcast without SO_BROADCAST: EACCES on send
+    out = UdpOutput("127.0.0.1", 9, max_datagram=10**6)  # not split: EMSGSIZE past 64 KiB
     try:
         cov = (0.01, 0, 0, 0, 0.01, 0, 0, 0, 0.001)
-        out.write([PairEstimate(1, "r1", "r2", "window", 1.0, 0.0, 0.0, cov, ())])
+        out.write([PairEstimate(1, "r1", "r2", "window", 1.0, 0.0, 0.0, cov, ())] * 400)
         assert out.dropped == 1
     finally:
         out.close()

@@ -235,6 +235,44 @@ def test_exponential_aliases_are_refused_not_expanded(tmp_path: Path, section: s
     assert err.key.startswith(section)
 
 
+@pytest.mark.parametrize(
+    ("tail", "needle", "key"),
+    [
+        ("estimator:\n  x: " + "[" * 400 + "]" * 400 + "\n", "x: [", "estimator.x" + "[0]" * 62),
+        ("outputs: " + "{a: " * 400 + "1" + "}" * 400 + "\n", "outputs", "outputs" + ".a" * 62
+         + ".<key>"),
+    ],
+)  # fmt: skip
+def test_deep_nesting_is_refused_located_not_a_recursion_error(
+    tmp_path: Path, tail: str, needle: str, key: str
+) -> None:
+    """400 nested lists or mappings: a located error, not Python's RecursionError."""
+    text = ROBOTS + tail
+    err = _error(tmp_path, text)
+    _assert_located(err, tmp_path, _line_of(text, needle), key, "more than 64 levels deep")
+
+
+def test_deep_nesting_through_aliases_is_refused_at_the_alias(tmp_path: Path) -> None:
+    """Each anchor 30 levels deep around an alias to the one before: 40 lines nest 1200 levels
+    (a RecursionError when read), refused at the first alias that nests past 64."""
+    lines = ["a0: &a0 " + "[" * 30 + "1" + "]" * 30]
+    lines += [f"a{i}: &a{i} " + "[" * 30 + f"*a{i - 1}" + "]" * 30 for i in range(1, 40)]
+    text = ROBOTS + "estimator:\n  " + "\n  ".join(lines) + "\n"
+    err = _error(tmp_path, text)
+    # a1's alias sits at level 32 (root, estimator, 30 lists) and a0 has 31 levels: 63
+    key = "estimator.a2" + "[0]" * 30
+    _assert_located(err, tmp_path, _line_of(text, "*a1]"), key, "alias *a1 nests more than 64")
+
+
+def test_nesting_up_to_the_limit_is_read() -> None:
+    # 64 levels: the root, estimator, 61 lists and the number
+    text = ROBOTS + "estimator:\n  x: " + "[" * 61 + "1" + "]" * 61 + "\n"
+    value = parse_fleet_config(text, "fleet.yaml").estimator["x"]
+    for _ in range(61):
+        (value,) = value
+    assert value == 1
+
+
 # --- 5. ids that become file names ----------------------------------------------------------
 
 
@@ -324,3 +362,20 @@ def test_yaml_11_number_forms_are_refused_at_their_key(
     err = _error(tmp_path, text)
     _assert_located(err, tmp_path, _line_of(text, value), "robots[0].body_height_m", "YAML 1.1")
     assert f"reads as {reads_as}" in err.message
+
+
+@pytest.mark.parametrize(("value", "number"), [("-.25", -0.25), ("3e-1", 0.3), ("1.0e1", 10.0)])
+def test_yaml_12_float_forms_are_numbers(value: str, number: float) -> None:
+    """Plain scalars that YAML 1.1 reads as strings ("expected a number, got '-.25'") and
+    YAML 1.2 as floats."""
+    text = ROBOTS.replace("offset_m: [0.1, 0, 0]", f"offset_m: [0.1, {value}, 0]", 1)
+    cfg = parse_fleet_config(text + f"estimator: {{range_sigma_m: {value}}}\n", "fleet.yaml")
+    assert cfg.robots["r1"].nodes[0].offset_m == (0.1, number, 0.0)
+    assert cfg.estimator["range_sigma_m"] == number
+
+
+@pytest.mark.parametrize("value", ["'3e-1'", '"-.25"', "!!str 1.0e1"])
+def test_quoted_or_tagged_float_forms_stay_strings(tmp_path: Path, value: str) -> None:
+    text = ROBOTS.replace("body_height_m: 0.3", f"body_height_m: {value}", 1)
+    err = _error(tmp_path, text)
+    _assert_located(err, tmp_path, _line_of(text, value), "robots[0].body_height_m", "a number")
