@@ -92,9 +92,11 @@ def log_formatter(stream: TextIO, environ: Mapping[str, str]) -> logging.Formatt
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``relpose`` console script."""
     argv = sys.argv[1:] if argv is None else argv
-    if next((a for a in argv if not a.startswith("-")), None) == "run":
+    words = [a for a in argv if not a.startswith("-")]  # -v is the only top-level option
+    if words[:1] == ["run"] or words[:2] == ["fleet", "run"]:
         # A SIGHUP (a log rotation's reopen) would kill the service while it starts (imports,
-        # devices: seconds), before its handler is in: held until then (runtime/commands/run.py)
+        # devices: seconds), before its handler is in: held until then (runtime/commands/run.py,
+        # runtime/commands/fleet.py)
         signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGHUP})
     args = build_parser().parse_args(argv)
     handler = logging.StreamHandler(sys.stderr)

@@ -4,8 +4,11 @@ is lost: it reopens the outputs once the service runs."""
 
 from __future__ import annotations
 
+import os
 import signal
 import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -60,3 +63,40 @@ def test_sighup_during_start_up_neither_kills_nor_is_lost(tmp_path: Path) -> Non
     stderr = proc.stderr.read()
     assert code == 0, f"exit {code}: {stderr}"
     assert "outputs reopened" in stderr
+
+
+def test_fleet_run_holds_a_sighup_during_start_up_too(tmp_path: Path) -> None:
+    # `relpose fleet run` installs its handler once the member is built (zenoh, devices): a
+    # SIGHUP before that had killed it as it did `relpose run`.
+    from tests.test_fleet_processes import FLEET, REPO, free_ports, write_key
+
+    cfg = tmp_path / "fleet.yaml"
+    cfg.write_text(fleet_yaml(extra=f"outputs: {{jsonl: '{tmp_path / 'e.jsonl'}'}}\n"))
+    status = tmp_path / "status.json"
+    cmd = [
+        sys.executable, "-m", "runtime.cli", "fleet", "run", "--config", str(cfg),
+        "--robot", "a", "--role", "hub", "--key", str(write_key(tmp_path / "key")),
+        "--fleet", FLEET, "--listen", f"tcp/127.0.0.1:{free_ports(1)[0]}",
+        "--status", str(status),
+    ]  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    env.pop("NOTIFY_SOCKET", None)
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline and not sighup_state(proc.pid)[0]:
+            time.sleep(0.002)
+        assert not sighup_state(proc.pid)[1], "the member's handler is in already"
+        proc.send_signal(signal.SIGHUP)
+        deadline = time.monotonic() + 60.0  # the status file: the main loop has turned
+        while proc.poll() is None and time.monotonic() < deadline and not status.exists():
+            time.sleep(0.05)
+        assert proc.poll() is None, f"exit {proc.returncode}: {proc.stderr.read()}"
+        assert sighup_state(proc.pid) == (False, True)  # released, and handled from now on
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert code == 0, proc.stderr.read()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
@@ -70,6 +71,7 @@ def main_run(args: argparse.Namespace) -> int:
         print(f"relpose fleet run: {exc}", file=sys.stderr)
         return 2
     node.install_signal_handlers()
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGHUP})  # held by cli.main: now handled
     return node.run(duration_s=args.duration)
 
 
