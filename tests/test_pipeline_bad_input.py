@@ -255,7 +255,7 @@ def test_a_range_from_an_unknown_node_is_counted_and_left_out_of_every_stage(cas
 
 
 def test_odometry_max_speed_must_be_positive():
-    with pytest.raises(ValueError, match=r"estimator: odometry_max_speed: must be > 0"):
+    with pytest.raises(ValueError, match=r"^estimator\.odometry_max_speed: must be > 0"):
         PipelineOptions.from_mapping({"odometry_max_speed": [0.0, 1.0]})
     with pytest.raises(ValueError, match=r"estimator\.odometry_max_speed: 2 finite"):
         PipelineOptions.from_mapping({"odometry_max_speed": [1.0]})

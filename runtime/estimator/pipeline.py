@@ -136,8 +136,8 @@ class PipelineOptions:
                 kwargs[key] = _checked(cls, "estimator", key, value)
         try:
             opts = cls(**kwargs)
-        except ValueError as exc:
-            raise ValueError(f"estimator: {exc}") from None
+        except ValueError as exc:  # __post_init__'s messages start with the key
+            raise ValueError(f"estimator.{exc}") from None
         unknown = [s for s in opts.stages if s not in STAGES]
         if unknown:
             raise KeyError(
