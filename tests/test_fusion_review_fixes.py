@@ -77,9 +77,12 @@ def test_robots_back_ranging_only_each_other_rejoin_the_window():
     ]
     pipe = Pipeline(robots, PipelineOptions(stages=("ranging", "window", "pf"), particles=100))
     outs = [pipe.process(e) for e in epochs]
-    for out in outs[31:]:  # (the PF cannot: its frame is robot a's, which b-c do not reach)
-        assert ("window", "b", "c") in {(e.stage, e.robot_i, e.robot_j) for e in out}
-    late = [e for out in outs[-20:] for e in out if e.stage == "window"]
+    for out in outs[31:]:  # the PF's frame moves to b (a is reset with them, and away)
+        assert {("window", "b", "c"), ("pf", "b", "c")} <= {
+            (e.stage, e.robot_i, e.robot_j) for e in out
+        }
+    assert pipe.diagnostics()["pf.reference_moves"] == 1
+    late = [e for out in outs[-20:] for e in out if e.stage in ("window", "pf")]
     rel = between(paths["b"][0], paths["c"][0])  # T_b_c
     assert all(np.hypot(e.x_m - rel[0], e.y_m - rel[1]) < 0.2 for e in late if e.robot_j == "c")
     assert pipe.diagnostics().get("window.constraints_unanchored", 0) <= 1

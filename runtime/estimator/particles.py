@@ -433,6 +433,27 @@ class RelativeParticleFilter:
         self._misses[row] = 0
         self._count("initializations")
 
+    def _move_reference(self, constraints: Sequence[Constraint]) -> None:
+        """With nothing initialized but the reference and no measurement reaching it, the
+        frame moves to the first robot measured: relative poses do not depend on it, and
+        robots back ranging only each other (the reference away) are filtered again instead
+        of waiting for it (``reference_moves``)."""
+        if not constraints or np.count_nonzero(self._init) > 1:
+            return
+        measured = {r for m in constraints for r in (m.robot_i, m.robot_j)}
+        if self.reference in measured:
+            return
+        robot = min(measured, key=self._index.__getitem__)
+        row = self._index[robot]
+        self._X[:, row] = 0.0
+        self._trig[0, row], self._trig[1, row] = 1.0, 0.0
+        self._logw[row] = 0.0
+        self._misses[row] = 0
+        self._init[self._ref] = False
+        self._init[row] = True
+        self._ref, self.reference = row, robot
+        self._count("reference_moves")
+
     def initialize_from(self, constraints: Iterable[Constraint]) -> None:
         """Initialize robots reachable through a constraint from an initialized peer."""
         for m in constraints:  # a first measurement: its covariance without the inflation
@@ -466,6 +487,7 @@ class RelativeParticleFilter:
         peers' means x̂ are taken once, before any weight changes (order-independent).
         """
         good = self._valid(measurements)
+        self._move_reference(good)
         self.initialize_from(good)
         usable = []
         for m in good:
