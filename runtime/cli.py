@@ -97,7 +97,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         # A SIGHUP (a log rotation's reopen) would kill the service while it starts (imports,
         # devices: seconds), before its handler is in: held until then (runtime/commands/run.py,
         # runtime/commands/fleet.py)
-        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGHUP})
+        held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGHUP})
+        try:
+            return _main(argv)
+        finally:  # a start-up that failed leaves no SIGHUP held (in-process callers, children)
+            if signal.SIGHUP in signal.sigpending():  # a reopen for a service that never ran
+                signal.sigtimedwait({signal.SIGHUP}, 0)
+            signal.pthread_sigmask(signal.SIG_SETMASK, held)
+    return _main(argv)
+
+
+def _main(argv: Sequence[str]) -> int:
     args = build_parser().parse_args(argv)
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(log_formatter(sys.stderr, os.environ))

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from runtime.estimator.particles import RelativeParticleFilter
+from runtime.estimator.window import Constraint
 from runtime.estimator.pipeline import Pipeline, PipelineOptions, _relative_jacobians
 from runtime.geometry import between, compose, inverse, wrap_angle
 from tests.test_pipeline import make_epochs, robot, static_and_circling
@@ -192,3 +193,67 @@ def test_roughening_measures_the_heading_spread_across_pi():
         after = pf.particles("B")[:, 2]
         spreads[centre] = float(np.std(wrap_angle(after - centre)))
     assert spreads[math.pi - 0.005] == pytest.approx(spreads[0.0], rel=0.3)
+
+
+def test_a_lost_robot_ranged_by_one_peer_only_is_still_redrawn():
+    # A(ref) - C - B, no A-B ranges; B carried 3 m: B's only direction has a peer (C) that
+    # disagrees with B alone, so it counts (a first version of the rule above never redrew
+    # B and redrew the innocent C over and over instead).
+    cov = np.diag([0.05**2, 0.05**2, 0.02**2])
+    pf = RelativeParticleFilter(
+        ["A", "B", "C"],
+        np.random.default_rng(0),
+        particles=300,
+        use_covariance=True,
+        sigma_d_m=0.01,
+        sigma_theta_rad=0.005,
+    )
+    a, b, c = np.zeros(3), np.array([3.0, 0.0, 0.5]), np.array([0.0, 3.0, -0.5])
+
+    def measurements(b):
+        return [("A", "C", between(a, c), cov), ("B", "C", between(b, c), cov)]
+
+    t = 0.0
+    for _ in range(10):
+        t += 0.1
+        pf.step(t, {}, measurements(b))
+    moved = b + [3.0, 0.0, 0.0]
+    redrawn = []
+    for _ in range(12):
+        t += 0.1
+        out = pf.step(t, {}, measurements(moved))
+        redrawn += sorted(pf.reinitialized)
+    assert "B" in redrawn and redrawn.count("C") <= 1
+    np.testing.assert_allclose(out[("B", "C")].pose_i_j[:2], between(moved, c)[:2], atol=0.1)
+
+
+def test_a_lost_belief_is_redrawn_with_the_fixs_own_covariance():
+    cov = np.diag([0.05**2, 0.05**2, 0.02**2])
+    pf = RelativeParticleFilter(["A", "B"], np.random.default_rng(0), particles=2000,
+                                use_covariance=True, sigma_d_m=0.001, sigma_theta_rad=0.001)  # fmt: skip
+    t, b = 0.0, np.array([3.0, 0.0, 0.5])
+    for _ in range(5):
+        t += 0.1
+        pf.step(t, {}, [Constraint("A", "B", b, cov * 100.0, 100.0)])
+    for _ in range(3):  # carried 3 m: lost, redrawn at the third epoch
+        t += 0.1
+        pf.step(t, {}, [Constraint("A", "B", b + [3.0, 0.0, 0.0], cov * 100.0, 100.0)])
+    assert pf.reinitialized == {"B"}
+    assert np.std(pf.particles("B")[:, 0]) == pytest.approx(0.05, rel=0.15)
+
+
+def test_stages_that_take_the_ranges_say_no_ranging_when_none_is_usable():
+    # Placeholder zeros stay finite without a bias model: tight and range_pf dropped them all
+    # (ranges_invalid) yet their estimates carried no flag.
+    robots, _, epochs = static_and_circling(60)
+    bad = list(epochs)
+    for k in range(40, 50):
+        batch = bad[k].ranges[("a", "b")]
+        bad[k] = replace(bad[k], ranges={("a", "b"): replace(batch, range_m=0.0 * batch.range_m)})
+    stages = ("ranging", "window", "tight", "range_pf")
+    pipe = Pipeline(robots, PipelineOptions(stages=stages, particles=100), seed=0)
+    outs = [pipe.process(e) for e in bad]
+    for out in outs[40:50]:
+        fused = [e for e in out if e.stage in ("tight", "range_pf")]
+        assert fused and all("no_ranging" in e.quality for e in fused)
+    assert not any("no_ranging" in e.quality for e in outs[55] if e.stage == "tight")

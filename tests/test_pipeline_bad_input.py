@@ -193,6 +193,11 @@ def test_a_long_silence_then_time_going_back_a_little_is_still_skipped(case):
     pipe, outs = run(robots, bad)
     assert pipe.counters.get("time_resets", 0) == 0
     assert pipe.counters["epochs_time_not_advancing"] == 1
+    # nor is the first epoch after the silence, repeated (a review of the rule above)
+    bad = [*epochs[:K], later[0], replace(later[0], index=-1), *later[1:]]
+    pipe, outs = run(robots, bad)
+    assert pipe.counters.get("time_resets", 0) == 0
+    assert pipe.counters["epochs_time_not_advancing"] == 1
 
 
 def test_an_epoch_that_does_not_advance_time_is_counted_and_skipped(case):

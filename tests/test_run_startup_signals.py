@@ -100,3 +100,18 @@ def test_fleet_run_holds_a_sighup_during_start_up_too(tmp_path: Path) -> None:
             proc.kill()
             proc.wait()
     assert code == 0, proc.stderr.read()
+
+
+def test_a_start_up_that_fails_leaves_no_sighup_held(tmp_path: Path) -> None:
+    # cli.main held SIGHUP for `run` and only the running service released it: a config
+    # error left it blocked in an in-process caller and in every child it started later.
+    from runtime.cli import main
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("robots: [\n")
+    assert main(["run", "--config", str(bad)]) == 2
+    assert signal.SIGHUP not in signal.pthread_sigmask(signal.SIG_BLOCK, set())
+    child = subprocess.run(
+        ["grep", "SigBlk", "/proc/self/status"], capture_output=True, text=True, check=True
+    )
+    assert int(child.stdout.split()[1], 16) & (1 << (signal.SIGHUP - 1)) == 0

@@ -534,20 +534,26 @@ class RelativeParticleFilter:
         none of its particles; re-initialize a robot after ``reinit_after`` of them from its
         first measurement whose peer is not lost itself (the reference never is).
 
-        A direction whose peer has an unexplained direction of its own does not count: the
-        peer's mean may be what is wrong (one lost robot had made every robot that
-        measures it look lost, and all were redrawn)."""
-        suspects = rows[unexplained]
-        lost_now = set(rows[unexplained & ~np.isin(peers, suspects)].tolist())
+        A direction r ← p does not count when p has an unexplained direction towards a robot
+        other than r: p's mean may be what is wrong (one lost robot had made every robot that
+        measures it look lost, and all were redrawn), while a p that only r disagrees with
+        still counts against r (a lost robot ranged by one peer only is redrawn)."""
+        bad = [
+            (r, p)
+            for r, p, u in zip(rows.tolist(), peers.tolist(), unexplained.tolist(), strict=True)
+            if u
+        ]
+        lost_now = {r for r, p in bad if not any(q == p and o != r for q, o in bad)}
         for row in set(rows.tolist()):
             self._misses[row] = self._misses[row] + 1 if row in lost_now else 0
         lost = {int(r) for r in np.flatnonzero(self._misses >= self.reinit_after)}
         for m in measurements:
             i, j = self._index[m.robot_i], self._index[m.robot_j]
+            first = None if m.covariance is None else m.covariance / m.decorrelation
             if j in lost and i not in lost:
-                self._initialize(m.robot_j, means[i], m.pose_i_j, m.covariance)
+                self._initialize(m.robot_j, means[i], m.pose_i_j, first)
             elif i in lost and j not in lost:
-                pose_j_i, cov = _inverse_with_cov(m.pose_i_j, m.covariance)
+                pose_j_i, cov = _inverse_with_cov(m.pose_i_j, first)
                 self._initialize(m.robot_i, means[j], pose_j_i, cov)
             else:
                 continue

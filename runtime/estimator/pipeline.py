@@ -47,7 +47,7 @@ from runtime.estimator.ranging import (
     RangingQuality,
     solve_relative_poses,
 )
-from runtime.estimator.tight_window import PairRanges, TightWindowEstimator
+from runtime.estimator.tight_window import PairRanges, TightWindowEstimator, valid_pair_ranges
 from runtime.estimator.window import (
     Constraint,
     RelativeEstimate,
@@ -407,7 +407,9 @@ class Pipeline:
         if last is not None and epoch.t_ns <= last:
             # back to the timeline before a lone jump ahead: that epoch was the glitch (as
             # skipped epochs, one stamped 50 s ahead had blanked 50 s of output)
-            glitch = jumped_from is not None and epoch.t_ns > jumped_from
+            glitch = (
+                jumped_from is not None and jumped_from < epoch.t_ns <= jumped_from + TIME_JUMP_NS
+            )
             if last - epoch.t_ns <= TIME_RESET_NS and not glitch:
                 self.counters["epochs_time_not_advancing"] += 1  # skipped: no stage sees it
                 return None
@@ -508,7 +510,7 @@ class Pipeline:
             ]
             tight_out = self._tight.update(t_s, odometry, constraints, tight_ranges)
             out = []
-            emit(out, ranged.t_ns, "tight", tight_out, _with_ranges(ranged), lost)
+            emit(out, ranged.t_ns, "tight", tight_out, self._with_ranges(ranged), lost)
             tick("tight")
             yield out
         if self._range_pf is not None:
@@ -517,7 +519,7 @@ class Pipeline:
             )
             out = []
             reset = set(self.robots) if self._range_pf.reference in lost else lost
-            emit(out, ranged.t_ns, "range_pf", rpf_out, _with_ranges(ranged), reset)
+            emit(out, ranged.t_ns, "range_pf", rpf_out, self._with_ranges(ranged), reset)
             tick("range_pf")
             yield out
         if self._pf is not None:
@@ -537,6 +539,9 @@ class Pipeline:
             emit(out, ranged.t_ns, "odometry", dead_reckoned, ranged.ranged, lost | restarted)
             tick("odometry")
             yield out
+
+    def _with_ranges(self, ranged: RangedEpoch) -> set[tuple[str, str]]:
+        return _with_ranges(ranged, self.options.ranging.max_range_m)
 
     def _stale_robots(self, t_s: float, constraints: Sequence[Constraint]) -> set[str]:
         """Robots fixed by Eq. 1 again after more than ``STALE_RESET_S`` without a fix (the
@@ -877,7 +882,8 @@ LOST_AFTER = 3
 # the tight window and the particle filter forget it (estimates: ``reinitialized``).
 STALE_RESET_S = 60.0
 # An epoch this much before the previous one starts a new timeline (Pipeline.range_epoch),
-# as does one back before a jump ahead of more than TIME_JUMP_NS (the batcher's max_jump).
+# as does one back to within TIME_JUMP_NS (the batcher's max_jump) after the epoch before a
+# jump ahead of more than that.
 TIME_RESET_NS = int(STALE_RESET_S * 1e9)
 TIME_JUMP_NS = 10_000_000_000
 # The smallest variance an odometry increment may claim on each axis (σ 0.7 mm, 0.7 mrad per
@@ -917,10 +923,13 @@ def _innovation_d2(
     return d2 if math.isfinite(d2) else None
 
 
-def _with_ranges(ranged: RangedEpoch) -> set[tuple[str, str]]:
-    """The pairs with a usable range this epoch (the stages that take the ranges)."""
+def _with_ranges(ranged: RangedEpoch, max_range_m: float) -> set[tuple[str, str]]:
+    """The pairs with a range the stages that take the ranges use this epoch (by their own
+    check, :func:`valid_pair_ranges`)."""
     return {
-        (pr.robot_i, pr.robot_j) for pr in ranged.pair_ranges if np.isfinite(pr.range_m).any()
+        (pr.robot_i, pr.robot_j)
+        for pr in ranged.pair_ranges
+        if valid_pair_ranges(pr, (pr.robot_i, pr.robot_j), max_range_m)[0] is not None
     }
 
 
