@@ -251,8 +251,8 @@ def _gauge_matrix(problem: StaticProblem, slots: list[int]) -> FloatArray:
     return np.array(rows).reshape(len(rows), 2 * len(slots))
 
 
-def _geometry_multiplicity(obs: RangeObservations) -> FloatArray:
-    """How many rows share each row's geometry: the same directed node pair at the same
+def _geometry_index(obs: RangeObservations) -> IntArray:
+    """Each row's geometry, numbered from 0: the same directed node pair at the same
     relative pose and height difference, binned to 1 cm and 10 mrad (motion-capture jitter of
     a standing robot stays well inside a bin)."""
     key = np.column_stack(
@@ -263,8 +263,7 @@ def _geometry_multiplicity(obs: RangeObservations) -> FloatArray:
             np.round(obs.dz_m * 1e2),
         ]
     )
-    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    return counts[inverse.ravel()].astype(float)
+    return np.unique(key, axis=0, return_inverse=True)[1].ravel()
 
 
 def _undirected_geometries(obs: RangeObservations) -> int:
@@ -288,6 +287,14 @@ def _undirected_geometries(obs: RangeObservations) -> int:
         ]
     )
     return int(np.unique(key, axis=0).shape[0]) if obs.size else 0
+
+
+def _group_medians(values: FloatArray, group: IntArray) -> FloatArray:
+    """The median of ``values`` per group 0, 1, ... (every group non-empty)."""
+    count = np.bincount(group)
+    start = np.cumsum(count) - count
+    v = values[np.lexsort((values, group))]
+    return 0.5 * (v[start + (count - 1) // 2] + v[start + count // 2])
 
 
 def _robust_scale(res: FloatArray) -> float:
@@ -432,10 +439,13 @@ def solve_static_session(
         lead = [names[i] for i in np.argsort(-np.abs(full))[:4]]
         raise IdentifiabilityError(_describe(lead, obs))
     res = residual(sol.x)
+    inl = np.abs(res) <= 3.0 * max(_robust_scale(res), 1e-4)
     # Repeated rows of one geometry (a static pose recorded at 1 Hz) carry its systematic
-    # error again, not new information: they count once in the covariance, and in the
-    # redundancy that the residual scale is estimated from.
-    weight = 1.0 / _geometry_multiplicity(obs)
+    # error again, not new information: a geometry's rows share one error. The fit weights
+    # every row, so its covariance is the sandwich A⁻¹ (Σ_g J_gᵀ J_g) A⁻¹ (A = JᵀJ, J_g the
+    # sum of geometry g's rows of J), scaled by the spread of the geometries' median residuals;
+    # the redundancy counts geometries.
+    geo = _geometry_index(obs)
     n_geometries = _undirected_geometries(obs)
     if n_geometries <= p0.size:
         raise IdentifiabilityError(
@@ -444,11 +454,11 @@ def solve_static_session(
             "uncertainty or an outlier from; record more poses"
         )
     dof = math.sqrt(n_geometries / (n_geometries - p0.size))
-    sigma = max(_robust_scale(res), 1e-4)
-    inl = np.abs(res) <= 3.0 * sigma
-    sigma *= dof
-    _, sv_w, vt_w = np.linalg.svd(jac * np.sqrt(weight)[:, None], full_matrices=False)
-    cov = sigma**2 * (vt_w.T / sv_w**2) @ vt_w
+    sigma = max(_robust_scale(_group_medians(res, geo)), 1e-4) * dof
+    jac_g = np.zeros((int(geo.max()) + 1, p0.size))
+    np.add.at(jac_g, geo, jac)
+    spread = jac_g @ (vt.T / sv**2) @ vt  # J_g A⁻¹
+    cov = sigma**2 * spread.T @ spread
     xy, bias = unpack(sol.x)
     cov_v = basis @ cov[:n_off, :n_off] @ basis.T if n_off else np.zeros((v0.size, v0.size))
     std_v = np.sqrt(np.maximum(np.diag(cov_v), 0.0)).reshape(-1, 2)

@@ -13,12 +13,17 @@ from calibration.affine import PairAffine
 from calibration.facing import FacingPriorError, load_facing_prior
 from calibration.files import CalibrationError, resolve_calibrations, save_calibration
 from calibration.sessions import SEGMENT_TOPIC, median_per_group, session_observations
-from calibration.solve import make_observations
+from calibration.solve import (
+    StaticProblem,
+    concat_observations,
+    make_observations,
+    solve_static_session,
+)
 from drivers.linktrack import encode_node_frame2
 from drivers.recording import RecordingError, RecordingReader, RecordingWriter
 from runtime.cli import main
 from runtime.config import parse_fleet_config
-from runtime.geometry import wrap_angle
+from runtime.geometry import between, wrap_angle
 from tests.test_calibration_files import _cal
 
 LAYOUT = np.array([[0.3, 0.0], [-0.15, 0.26], [-0.15, -0.26]])
@@ -558,3 +563,49 @@ def test_a_pair_facing_each_other_counts_as_one_geometry_both_ways() -> None:
             [0, 10], [10, 0], [3.0, 3.0], np.array([between(a, b), between(b, a)]), 0.0, 0
         )
         assert _undirected_geometries(obs) == 1, heading
+
+
+# second calibration review
+
+
+SINGLE_BIAS_M = (0.10, -0.05, 0.02, 0.07)
+
+
+def _single_node_session(rng: np.random.Generator, rows_per_pose, *, both_ways: bool = False):
+    """Four single-node robots (node k on robot k, at its body origin) at static poses, with
+    ``rows_per_pose[g]`` rows per node pair at pose g: each geometry has its own error
+    (multipath, 1 cm) repeated in its rows, plus 2 mm noise per row. ``both_ways``: each row
+    also as the peer's range at the inverse pose."""
+    parts = []
+    for g, rows in enumerate(rows_per_pose):
+        world = np.column_stack([rng.uniform(-3, 3, (4, 2)), rng.uniform(-np.pi, np.pi, 4)])
+        for a in range(4):
+            for b in range(a + 1, 4):
+                t = between(world[a], world[b])
+                d = np.hypot(t[0], t[1]) + SINGLE_BIAS_M[a] + SINGLE_BIAS_M[b]
+                r = d + rng.normal(0, 0.01) + rng.normal(0, 0.002, rows)
+                parts.append(make_observations(a, b, r, t, 0.0, g))
+                if both_ways:
+                    parts.append(make_observations(b, a, r, between(world[b], world[a]), 0.0, g))
+    return concat_observations(parts)
+
+
+def _biases_only():
+    return StaticProblem(
+        nodes=(0, 1, 2, 3), initial_xy_m={k: (0.0, 0.0) for k in range(4)}, estimate_offsets=False
+    )
+
+
+@pytest.mark.parametrize("rows", [[60, 10, 10, 10, 10], [20] * 5], ids=["unequal", "equal"])
+def test_the_reported_std_is_the_spread_of_the_estimates(rows: list[int]) -> None:
+    """Monte Carlo over sessions with ``rows`` rows per pose: the fit weights every row, but
+    the covariance counted each geometry once and took the MAD of all rows as the scale; with
+    one long segment the std came out 0.6 times the estimates' spread."""
+    est, std = [], []
+    for seed in range(200):
+        obs = _single_node_session(np.random.default_rng(seed), rows)
+        res = solve_static_session(obs, _biases_only(), max_std_m=None)
+        est.append([res.bias_m[k] for k in range(4)])
+        std.append([res.bias_std_m[k] for k in range(4)])
+    ratio = np.mean(std, axis=0) / np.std(est, axis=0)
+    assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
