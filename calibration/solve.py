@@ -252,23 +252,10 @@ def _gauge_matrix(problem: StaticProblem, slots: list[int]) -> FloatArray:
 
 
 def _geometry_index(obs: RangeObservations) -> IntArray:
-    """Each row's geometry, numbered from 0: the same directed node pair at the same
-    relative pose and height difference, binned to 1 cm and 10 mrad (motion-capture jitter of
-    a standing robot stays well inside a bin)."""
-    key = np.column_stack(
-        [
-            obs.local_node,
-            obs.peer_node,
-            np.round(obs.pose_local_peer * 1e2),
-            np.round(obs.dz_m * 1e2),
-        ]
-    )
-    return np.unique(key, axis=0, return_inverse=True)[1].ravel()
-
-
-def _undirected_geometries(obs: RangeObservations) -> int:
-    """How many distinct geometries the rows hold, a pair's two directions counted once
-    (node b ranging node a at the inverse pose is the same distance: one constraint)."""
+    """Each row's geometry, numbered from 0: the node pair and the relative pose and height
+    difference, binned to 1 cm and 10 mrad (motion-capture jitter of a standing robot stays
+    well inside a bin); a pair's two directions are one geometry (node b ranging node a at
+    the inverse pose is the same distance)."""
     flip = obs.local_node > obs.peer_node
     pose = obs.pose_local_peer.copy()
     x, y, th = pose[flip, 0], pose[flip, 1], pose[flip, 2]
@@ -286,7 +273,7 @@ def _undirected_geometries(obs: RangeObservations) -> int:
             np.round(np.where(flip, -obs.dz_m, obs.dz_m) * 1e2),
         ]
     )
-    return int(np.unique(key, axis=0).shape[0]) if obs.size else 0
+    return np.unique(key, axis=0, return_inverse=True)[1].ravel()
 
 
 def _group_medians(values: FloatArray, group: IntArray) -> FloatArray:
@@ -446,7 +433,7 @@ def solve_static_session(
     # sum of geometry g's rows of J), scaled by the spread of the geometries' median residuals;
     # the redundancy counts geometries.
     geo = _geometry_index(obs)
-    n_geometries = _undirected_geometries(obs)
+    n_geometries = int(geo.max()) + 1
     if n_geometries <= p0.size:
         raise IdentifiabilityError(
             f"the session has {n_geometries} distinct geometries (node pair and relative pose) "
@@ -455,7 +442,7 @@ def solve_static_session(
         )
     dof = math.sqrt(n_geometries / (n_geometries - p0.size))
     sigma = max(_robust_scale(_group_medians(res, geo)), 1e-4) * dof
-    jac_g = np.zeros((int(geo.max()) + 1, p0.size))
+    jac_g = np.zeros((n_geometries, p0.size))
     np.add.at(jac_g, geo, jac)
     spread = jac_g @ (vt.T / sv**2) @ vt  # J_g A⁻¹
     cov = sigma**2 * spread.T @ spread

@@ -553,7 +553,7 @@ def test_a_static_session_with_no_redundancy_is_refused() -> None:
 
 
 def test_a_pair_facing_each_other_counts_as_one_geometry_both_ways() -> None:
-    from calibration.solve import _undirected_geometries
+    from calibration.solve import _geometry_index
     from runtime.geometry import between
 
     a = np.array([0.0, 0.0, 0.0])
@@ -562,7 +562,7 @@ def test_a_pair_facing_each_other_counts_as_one_geometry_both_ways() -> None:
         obs = make_observations(
             [0, 10], [10, 0], [3.0, 3.0], np.array([between(a, b), between(b, a)]), 0.0, 0
         )
-        assert _undirected_geometries(obs) == 1, heading
+        assert list(_geometry_index(obs)) == [0, 0], heading
 
 
 # second calibration review
@@ -609,3 +609,17 @@ def test_the_reported_std_is_the_spread_of_the_estimates(rows: list[int]) -> Non
         std.append([res.bias_std_m[k] for k in range(4)])
     ratio = np.mean(std, axis=0) / np.std(est, axis=0)
     assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
+
+
+def test_a_range_and_the_reverse_range_of_one_geometry_count_once() -> None:
+    """A→B and B→A at the inverse pose are one geometry in the redundancy count but were two
+    in the covariance: every std came out √2 too small."""
+    one = solve_static_session(
+        _single_node_session(np.random.default_rng(3), [5] * 5), _biases_only()
+    )
+    both = solve_static_session(
+        _single_node_session(np.random.default_rng(3), [5] * 5, both_ways=True), _biases_only()
+    )
+    for k in range(4):
+        assert both.bias_m[k] == pytest.approx(one.bias_m[k], abs=1e-9)
+        assert both.bias_std_m[k] == pytest.approx(one.bias_std_m[k], rel=1e-6)

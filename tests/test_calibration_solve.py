@@ -99,8 +99,9 @@ def test_two_robots_cross_pairs_only_is_reported() -> None:
     obs = _session(np.random.default_rng(3), robots=robots)
     with pytest.raises(IdentifiabilityError, match=r"odd cycle.*need at least 3 robots"):
         solve_static_session(obs, _problem(robots))
-    # without the biases the same session is fine
-    res = solve_static_session(obs, _problem(robots, estimate_bias=False))
+    # without the biases the same session has full rank (the unmodelled ±0.1 m biases stay
+    # in the residuals and fail the ±2 cm check: judged on its rank)
+    res = solve_static_session(obs, _problem(robots, estimate_bias=False), max_std_m=None)
     assert res.n_samples == obs.size
 
 
