@@ -23,7 +23,7 @@ alone cannot separate the layout's radius from a. Two ways out:
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -85,8 +85,12 @@ class FacingPrior:
         )
 
 
-def parse_facing_prior(text: str, source: str = "<string>") -> FacingPrior:
-    """Parse and validate a facing prior; errors name the file, the line and the key."""
+def parse_facing_prior(
+    text: str, source: str = "<string>", robots: Collection[str] | None = None
+) -> FacingPrior:
+    """Parse and validate a facing prior; errors name the file, the line and the key. With
+    ``robots`` (the fleet's), a pair naming another robot is refused: it would apply to no
+    range."""
     try:
         yt = YamlTree(text, source)
         top = yt.mapping(yt.root, "", ("schema", "source", "model", "pairs"), ("schema", "pairs"))
@@ -100,6 +104,12 @@ def parse_facing_prior(text: str, source: str = "<string>") -> FacingPrior:
             m = yt.mapping(item, where, fields, fields)
             a = yt.identifier(m["robot_local"][1], f"{where}.robot_local")
             b = yt.identifier(m["robot_peer"][1], f"{where}.robot_peer")
+            for name, rid in (("robot_local", a), ("robot_peer", b)):
+                if robots is not None and rid not in robots:
+                    known = ", ".join(sorted(robots))
+                    raise yt.error(
+                        m[name][1], f"{where}.{name}", f"unknown robot {rid!r} (known: {known})"
+                    )
             key = pair_key(a, b)
             if a == b or key in terms:
                 why = "equals robot_local" if a == b else "duplicate robot pair"
@@ -114,8 +124,9 @@ def parse_facing_prior(text: str, source: str = "<string>") -> FacingPrior:
     return FacingPrior(terms, src)
 
 
-def load_facing_prior(path: str | Path) -> FacingPrior:
-    """Read and validate a facing-prior file (UTF-8 YAML)."""
+def load_facing_prior(path: str | Path, robots: Collection[str] | None = None) -> FacingPrior:
+    """Read and validate a facing-prior file (UTF-8 YAML); ``robots`` as
+    :func:`parse_facing_prior`."""
     p = Path(path)
     try:
         data = p.read_bytes()
@@ -126,7 +137,7 @@ def load_facing_prior(path: str | Path) -> FacingPrior:
     except UnicodeDecodeError as exc:
         line = data.count(b"\n", 0, exc.start) + 1
         raise FacingPriorError(f"{p}:{line}: <file>: not UTF-8 text at byte {exc.start}") from None
-    return parse_facing_prior(text, str(p))
+    return parse_facing_prior(text, str(p), robots)
 
 
 def row_facing_cosines(

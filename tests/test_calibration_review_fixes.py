@@ -623,3 +623,25 @@ def test_a_range_and_the_reverse_range_of_one_geometry_count_once() -> None:
     for k in range(4):
         assert both.bias_m[k] == pytest.approx(one.bias_m[k], abs=1e-9)
         assert both.bias_std_m[k] == pytest.approx(one.bias_std_m[k], rel=1e-6)
+
+
+@pytest.mark.parametrize("action", ["solve", "check"])
+def test_a_facing_prior_for_a_robot_the_config_lacks_is_refused(
+    recordings: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], action: str
+) -> None:
+    """The prior's pair a-z applied to no range, and solve said "facing term from the prior"."""
+    prior = tmp_path / "prior.yaml"
+    prior.write_text(
+        "schema: relpose.facing-prior/v1\npairs:\n"
+        "  - {robot_local: a, robot_peer: b, mean_cos_m: 0.05, product_cos_m: 0.0}\n"
+        "  - {robot_local: a, robot_peer: z, mean_cos_m: 0.05, product_cos_m: 0.0}\n"
+    )
+    rec = str(recordings["abc"])
+    if action == "solve":
+        argv = ["solve", rec, "--out", str(tmp_path / "cal"), "--facing-prior", str(prior)]
+    else:
+        files = [str(p) for p in _abc_calibrations(tmp_path / "cal").values()]
+        argv = ["check", rec, "--calibration", *files, "--facing-prior", str(prior)]
+    rc, _, err = _run(capsys, "calibrate", *argv)
+    assert rc == 2
+    assert f"{prior}:4: pairs[1].robot_peer: unknown robot 'z' (known: a, b, c)" in err

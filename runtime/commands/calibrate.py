@@ -260,7 +260,7 @@ def _solve(args: argparse.Namespace) -> int:
         affine: dict[tuple[str, str], PairAffine] = {}
         robot_of = {n.id: rid for rid, r in config.robots.items() for n in r.nodes}
         kw = {"loss": args.loss, "f_scale_m": args.f_scale, "max_std_m": _max_std(args)}
-        prior = load_facing_prior(args.facing_prior) if args.facing_prior else None
+        prior = load_facing_prior(args.facing_prior, config.robots) if args.facing_prior else None
         pair_terms = args.per_pair_affine or args.per_pair_offset
         if (prior is not None or args.facing_free) and pair_terms:
             raise ValueError("the facing terms are not combined with the pair corrections")
@@ -588,7 +588,7 @@ def _check(args: argparse.Namespace) -> int:
     node_only = range_residuals(obs, pos, bias)
     if args.facing_prior:
         try:
-            prior = load_facing_prior(args.facing_prior)
+            prior = load_facing_prior(args.facing_prior, config.robots)
         except FacingPriorError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
