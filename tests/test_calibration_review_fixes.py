@@ -645,3 +645,15 @@ def test_a_facing_prior_for_a_robot_the_config_lacks_is_refused(
     rc, _, err = _run(capsys, "calibrate", *argv)
     assert rc == 2
     assert f"{prior}:4: pairs[1].robot_peer: unknown robot 'z' (known: a, b, c)" in err
+
+
+def test_facing_free_pairs_of_robot_ids_holding_a_dash() -> None:
+    """``r-1-r-2`` was split at the first '-' into 'r' and '1-r-2' and refused."""
+    from runtime.commands.calibrate import _facing_pairs
+
+    robots = ["r-1", "r-2", "base"]
+    assert _facing_pairs("r-1-r-2, base-r-1", robots) == [("r-1", "r-2"), ("base", "r-1")]
+    with pytest.raises(ValueError, match=r"'r-1-r-3' is not a pair A-B of two calibrated"):
+        _facing_pairs("r-1-r-3", robots)
+    with pytest.raises(ValueError, match=r"'a-b-c' is ambiguous \(robots 'a' and 'b-c', or 'a-b'"):
+        _facing_pairs("a-b-c", ["a", "b-c", "a-b", "c"])

@@ -145,16 +145,19 @@ def _robot_ids(text: str | None, config: FleetConfig) -> list[str]:
 
 
 def _facing_pairs(text: str, robots: list[str]) -> list[tuple[str, str]]:
-    """``1-2,1-3`` → [("1", "2"), ("1", "3")]; each robot must be calibrated."""
+    """``1-2,1-3`` → [("1", "2"), ("1", "3")]; each robot must be calibrated. Robot ids may
+    hold '-': the one split of an item into two calibrated robots is taken."""
     pairs = []
-    for item in text.split(","):
-        a, sep, b = item.strip().partition("-")
-        if not sep or a not in robots or b not in robots or a == b:
-            raise ValueError(
-                f"--facing-free: {item.strip()!r} is not a pair A-B of two calibrated robots "
-                f"({', '.join(robots)})"
-            )
-        pairs.append((a, b))
+    for item in (i.strip() for i in text.split(",")):
+        splits = [(item[:k], item[k + 1 :]) for k, ch in enumerate(item) if ch == "-"]
+        found = [(a, b) for a, b in splits if a in robots and b in robots and a != b]
+        if len(found) != 1:
+            why = "is not a pair A-B of two calibrated robots"
+            if found:
+                ways = ", or ".join(f"{a!r} and {b!r}" for a, b in found)
+                why = f"is ambiguous (robots {ways}): rename a robot"
+            raise ValueError(f"--facing-free: {item!r} {why} ({', '.join(robots)})")
+        pairs.append(found[0])
     return pairs
 
 
