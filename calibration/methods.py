@@ -36,6 +36,8 @@ FloatArray = NDArray[np.float64]
 
 # A rotation session must turn the robot through at least this angle (rad).
 MIN_ROTATION_SPAN_RAD = np.pi / 2
+# The left node must lie this far off the x axis (m) to tell a layout from its mirror image.
+MIN_LEFT_NODE_Y_M = 0.01
 
 
 def classical_mds_2d(dist_m: ArrayLike) -> FloatArray:
@@ -81,8 +83,9 @@ def solve_intra_robot(
 
     The body origin is taken at the node centroid (intra-robot ranges cannot place the
     odometry origin); ``x_axis_nodes`` (ids) lie, on average, on +x and ``left_node`` at
-    y > 0. Needs every node pair ranged; with biases, at least 6 nodes (3K - 3 unknowns
-    against K(K-1)/2 pairs). Raises :class:`IdentifiabilityError` otherwise.
+    y > 0. Needs every node pair ranged; with biases, at least 7 nodes (3K - 3 unknowns
+    against K(K-1)/2 pairs). Raises :class:`IdentifiabilityError` otherwise, and ValueError
+    when ``left_node`` lies within :data:`MIN_LEFT_NODE_Y_M` of the x axis.
     """
     ids = [int(n) for n in node_ids]
     col = {n: k for k, n in enumerate(ids)}
@@ -126,6 +129,12 @@ def solve_intra_robot(
         [col[n] for n in x_axis_nodes],
         None if left_node is None else col[left_node],
     )
+    if left_node is not None and abs(init[col[left_node], 1]) < MIN_LEFT_NODE_Y_M:
+        raise ValueError(
+            f"left node {left_node} lies {abs(init[col[left_node], 1]):.3f} m from the x axis "
+            f"(under {MIN_LEFT_NODE_Y_M} m): it cannot tell the layout from its mirror image; "
+            "choose a node off the axis through the x-axis node(s)"
+        )
     obs = make_observations(loc, peer, r, np.zeros(3), 0.0, 0)
     problem = StaticProblem(
         nodes=tuple(ids),

@@ -74,6 +74,16 @@ def test_intra_robot_layout_and_biases_within_1cm() -> None:
         assert abs(res.bias_m[n] - bias[k]) < 0.01
 
 
+def test_intra_robot_refuses_a_left_node_on_the_x_axis() -> None:
+    """With the only x-axis node as the left node its aligned y is rounding noise (1e-17 m),
+    and that noise picked the mirror image."""
+    xy, ids, bias, z = _octagon()
+    loc, peer, r = _intra_session(np.random.default_rng(3), xy, ids, bias, z)
+    with pytest.raises(ValueError, match=r"left node 20 lies 0\.000 m from the x axis") as info:
+        solve_intra_robot(ids, loc, peer, r, x_axis_nodes=(20,), left_node=20, z_offset_m=z)
+    assert not isinstance(info.value, IdentifiabilityError)
+
+
 def test_intra_robot_needs_redundancy_and_every_pair() -> None:
     z = dict.fromkeys(IDS, 0.0)
     loc, peer, r = _intra_session(np.random.default_rng(4), LAYOUT, IDS, BIAS, z)
