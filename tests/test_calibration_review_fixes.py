@@ -331,6 +331,7 @@ MAX_STD = ["--max-std", "0.1"]
             ["--method", "rotation", "--rotating-robot", "a", "--static-node", "3", "SECOND"],
             "--method rotation takes one recording, got 2",
         ),
+        (["--fix-offsets", "--initial", "zero"], "with --fix-offsets the offsets are not"),
     ],
 )
 def test_solve_refuses_flags_it_would_ignore(
@@ -657,3 +658,24 @@ def test_facing_free_pairs_of_robot_ids_holding_a_dash() -> None:
         _facing_pairs("r-1-r-3", robots)
     with pytest.raises(ValueError, match=r"'a-b-c' is ambiguous \(robots 'a' and 'b-c', or 'a-b'"):
         _facing_pairs("a-b-c", ["a", "b-c", "a-b", "c"])
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "message"),
+    [
+        ("--max-std", "nan", "must be finite"),
+        ("--max-std", "0", "must be > 0"),
+        ("--affine-min-span", "nan", "must be finite"),
+        ("--f-scale", "-0.05", "must be > 0"),
+        ("--f-scale", "inf", "must be finite"),
+        ("--bearing-deg", "nan", "must be finite"),
+    ],
+)
+def test_solve_numbers_that_would_disable_a_check_are_usage_errors(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], flag: str, value: str, message: str
+) -> None:
+    """``--max-std nan`` passed every std (nan > limit is false) and wrote the files."""
+    with pytest.raises(SystemExit) as info:
+        main(["calibrate", "solve", "x.mcap", "--out", str(tmp_path / "cal"), flag, value])
+    assert info.value.code == 2
+    assert f"argument {flag}: {message}" in capsys.readouterr().err

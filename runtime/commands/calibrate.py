@@ -58,6 +58,7 @@ from calibration.solve import (
     solve_static_session,
 )
 from drivers.recording import RecordingError, RecordingReader
+from runtime.commands.argtypes import finite_float, positive_float
 from runtime.commands.dataset import convert_murp_trial
 from runtime.commands.replay import out_dir_error, out_file_error
 from runtime.config import ConfigError, FleetConfig, load_fleet_config, parse_fleet_config
@@ -225,6 +226,11 @@ def _unused_flag(args: argparse.Namespace) -> str | None:
         return "--affine-from needs --per-pair-affine or --per-pair-offset"
     if args.affine_min_span is not None and not args.per_pair_affine:
         return "--affine-min-span needs --per-pair-affine (a range scale is fitted only there)"
+    if args.fix_offsets and args.initial is not None:
+        return (
+            "--initial sets where the offset estimate starts; with --fix-offsets the offsets "
+            "are not estimated but kept as configured"
+        )
     if args.method == "rotation" and len(args.recordings) > 1:
         return (
             f"--method rotation takes one recording, got {len(args.recordings)}: the static "
@@ -875,7 +881,9 @@ def add_solve_arguments(sol: argparse.ArgumentParser) -> None:
     )
     sol.add_argument("--rotating-robot", help="rotation: the robot turning in place")
     sol.add_argument("--static-node", type=int, help="rotation: id of the static peer node")
-    sol.add_argument("--bearing-deg", type=float, help="rotation: static node bearing at θ=0")
+    sol.add_argument(
+        "--bearing-deg", type=finite_float, help="rotation: static node bearing at θ=0"
+    )
     sol.add_argument("--bias-from", nargs="+", help="rotation: correct ranges by these biases")
     sol.add_argument(
         "--initial", choices=("config", "zero"), help="static: initial offsets (default config)"
@@ -883,10 +891,10 @@ def add_solve_arguments(sol: argparse.ArgumentParser) -> None:
     sol.add_argument("--fix-offsets", action="store_true", help="biases only")
     sol.add_argument("--no-bias", action="store_true", help="offsets only")
     sol.add_argument("--loss", default="soft_l1", help="scipy least_squares loss")
-    sol.add_argument("--f-scale", type=float, default=0.05, help="robust loss scale (m)")
+    sol.add_argument("--f-scale", type=positive_float, default=0.05, help="robust loss scale (m)")
     sol.add_argument(
         "--max-std",
-        type=float,
+        type=positive_float,
         help="static, intra: refuse a solve whose offset or bias std exceeds this (m; "
         f"default {DEFAULT_MAX_STD_M})",
     )
@@ -908,7 +916,7 @@ def add_solve_arguments(sol: argparse.ArgumentParser) -> None:
     )
     sol.add_argument(
         "--affine-min-span",
-        type=float,
+        type=positive_float,
         help="--per-pair-affine: refuse a range scale when the robot-centre distance spans "
         f"less (m; default {DEFAULT_MIN_SPAN_M})",
     )
