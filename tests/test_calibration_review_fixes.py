@@ -679,3 +679,21 @@ def test_solve_numbers_that_would_disable_a_check_are_usage_errors(
         main(["calibrate", "solve", "x.mcap", "--out", str(tmp_path / "cal"), flag, value])
     assert info.value.code == 2
     assert f"argument {flag}: {message}" in capsys.readouterr().err
+
+
+def test_a_solve_removes_the_outputs_of_an_earlier_solve_it_does_not_write(
+    recordings: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An earlier --facing-free solve's facing.yaml (or a static solve's residuals.csv under a
+    rotation or intra solve) stayed next to the new calibration."""
+    from runtime.commands.calibrate import _write_outputs
+
+    out = tmp_path / "cal"
+    out.mkdir()
+    (out / "facing.yaml").write_text("stale")
+    rc, _, err = _run(capsys, "calibrate", "solve", str(recordings["abc"]), "--out", str(out))
+    assert rc == 0, err
+    assert not (out / "facing.yaml").exists()
+    assert (out / "residuals.csv").read_text().startswith("local_node,")
+    _write_outputs(out, {})  # what a rotation or intra solve writes besides <robot>.yaml
+    assert not (out / "residuals.csv").exists()

@@ -380,14 +380,23 @@ def _solve(args: argparse.Namespace) -> int:
     return 0
 
 
+# The files a solve writes besides <robot>.yaml.
+_EXTRA_OUTPUTS = ("residuals.csv", "facing.yaml")
+
+
 def _write_outputs(
     out: Path, cals: Mapping[str, Calibration], extra: Mapping[str, str] | None = None
 ) -> None:
     """Write ``<robot>.yaml`` per calibration and the ``extra`` files (name → text) into
-    ``out``: every text is made before the first file is written, each file atomically."""
+    ``out``: every text is made before the first file is written, each file atomically. An
+    :data:`_EXTRA_OUTPUTS` file this solve does not write is removed (an earlier solve's would
+    read as this one's)."""
     texts = {f"{rid}.yaml": stamp(cal).to_yaml() for rid, cal in cals.items()}
     texts.update(extra or {})
     out.mkdir(parents=True, exist_ok=True)
+    for name in _EXTRA_OUTPUTS:
+        if name not in texts:
+            (out / name).unlink(missing_ok=True)
     for name, text in texts.items():
         write_text_atomic(out / name, text)
     for rid, cal in cals.items():
