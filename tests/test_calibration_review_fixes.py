@@ -13,12 +13,17 @@ from calibration.affine import PairAffine
 from calibration.facing import FacingPriorError, load_facing_prior
 from calibration.files import CalibrationError, resolve_calibrations, save_calibration
 from calibration.sessions import SEGMENT_TOPIC, median_per_group, session_observations
-from calibration.solve import make_observations
+from calibration.solve import (
+    StaticProblem,
+    concat_observations,
+    make_observations,
+    solve_static_session,
+)
 from drivers.linktrack import encode_node_frame2
 from drivers.recording import RecordingError, RecordingReader, RecordingWriter
 from runtime.cli import main
 from runtime.config import parse_fleet_config
-from runtime.geometry import wrap_angle
+from runtime.geometry import between, wrap_angle
 from tests.test_calibration_files import _cal
 
 LAYOUT = np.array([[0.3, 0.0], [-0.15, 0.26], [-0.15, -0.26]])
@@ -326,6 +331,7 @@ MAX_STD = ["--max-std", "0.1"]
             ["--method", "rotation", "--rotating-robot", "a", "--static-node", "3", "SECOND"],
             "--method rotation takes one recording, got 2",
         ),
+        (["--fix-offsets", "--initial", "zero"], "with --fix-offsets the offsets are not"),
     ],
 )
 def test_solve_refuses_flags_it_would_ignore(
@@ -548,7 +554,7 @@ def test_a_static_session_with_no_redundancy_is_refused() -> None:
 
 
 def test_a_pair_facing_each_other_counts_as_one_geometry_both_ways() -> None:
-    from calibration.solve import _undirected_geometries
+    from calibration.solve import _geometry_index
     from runtime.geometry import between
 
     a = np.array([0.0, 0.0, 0.0])
@@ -557,4 +563,137 @@ def test_a_pair_facing_each_other_counts_as_one_geometry_both_ways() -> None:
         obs = make_observations(
             [0, 10], [10, 0], [3.0, 3.0], np.array([between(a, b), between(b, a)]), 0.0, 0
         )
-        assert _undirected_geometries(obs) == 1, heading
+        assert list(_geometry_index(obs)) == [0, 0], heading
+
+
+# second calibration review
+
+
+SINGLE_BIAS_M = (0.10, -0.05, 0.02, 0.07)
+
+
+def _single_node_session(rng: np.random.Generator, rows_per_pose, *, both_ways: bool = False):
+    """Four single-node robots (node k on robot k, at its body origin) at static poses, with
+    ``rows_per_pose[g]`` rows per node pair at pose g: each geometry has its own error
+    (multipath, 1 cm) repeated in its rows, plus 2 mm noise per row. ``both_ways``: each row
+    also as the peer's range at the inverse pose."""
+    parts = []
+    for g, rows in enumerate(rows_per_pose):
+        world = np.column_stack([rng.uniform(-3, 3, (4, 2)), rng.uniform(-np.pi, np.pi, 4)])
+        for a in range(4):
+            for b in range(a + 1, 4):
+                t = between(world[a], world[b])
+                d = np.hypot(t[0], t[1]) + SINGLE_BIAS_M[a] + SINGLE_BIAS_M[b]
+                r = d + rng.normal(0, 0.01) + rng.normal(0, 0.002, rows)
+                parts.append(make_observations(a, b, r, t, 0.0, g))
+                if both_ways:
+                    parts.append(make_observations(b, a, r, between(world[b], world[a]), 0.0, g))
+    return concat_observations(parts)
+
+
+def _biases_only():
+    return StaticProblem(
+        nodes=(0, 1, 2, 3), initial_xy_m={k: (0.0, 0.0) for k in range(4)}, estimate_offsets=False
+    )
+
+
+@pytest.mark.parametrize("rows", [[60, 10, 10, 10, 10], [20] * 5], ids=["unequal", "equal"])
+def test_the_reported_std_is_the_spread_of_the_estimates(rows: list[int]) -> None:
+    """Monte Carlo over sessions with ``rows`` rows per pose: the fit weights every row, but
+    the covariance counted each geometry once and took the MAD of all rows as the scale; with
+    one long segment the std came out 0.6 times the estimates' spread."""
+    est, std = [], []
+    for seed in range(200):
+        obs = _single_node_session(np.random.default_rng(seed), rows)
+        res = solve_static_session(obs, _biases_only(), max_std_m=None)
+        est.append([res.bias_m[k] for k in range(4)])
+        std.append([res.bias_std_m[k] for k in range(4)])
+    ratio = np.mean(std, axis=0) / np.std(est, axis=0)
+    assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
+
+
+def test_a_range_and_the_reverse_range_of_one_geometry_count_once() -> None:
+    """A→B and B→A at the inverse pose are one geometry in the redundancy count but were two
+    in the covariance: every std came out √2 too small."""
+    one = solve_static_session(
+        _single_node_session(np.random.default_rng(3), [5] * 5), _biases_only()
+    )
+    both = solve_static_session(
+        _single_node_session(np.random.default_rng(3), [5] * 5, both_ways=True), _biases_only()
+    )
+    for k in range(4):
+        assert both.bias_m[k] == pytest.approx(one.bias_m[k], abs=1e-9)
+        assert both.bias_std_m[k] == pytest.approx(one.bias_std_m[k], rel=1e-6)
+
+
+@pytest.mark.parametrize("action", ["solve", "check"])
+def test_a_facing_prior_for_a_robot_the_config_lacks_is_refused(
+    recordings: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], action: str
+) -> None:
+    """The prior's pair a-z applied to no range, and solve said "facing term from the prior"."""
+    prior = tmp_path / "prior.yaml"
+    prior.write_text(
+        "schema: relpose.facing-prior/v1\npairs:\n"
+        "  - {robot_local: a, robot_peer: b, mean_cos_m: 0.05, product_cos_m: 0.0}\n"
+        "  - {robot_local: a, robot_peer: z, mean_cos_m: 0.05, product_cos_m: 0.0}\n"
+    )
+    rec = str(recordings["abc"])
+    if action == "solve":
+        argv = ["solve", rec, "--out", str(tmp_path / "cal"), "--facing-prior", str(prior)]
+    else:
+        files = [str(p) for p in _abc_calibrations(tmp_path / "cal").values()]
+        argv = ["check", rec, "--calibration", *files, "--facing-prior", str(prior)]
+    rc, _, err = _run(capsys, "calibrate", *argv)
+    assert rc == 2
+    assert f"{prior}:4: pairs[1].robot_peer: unknown robot 'z' (known: a, b, c)" in err
+
+
+def test_facing_free_pairs_of_robot_ids_holding_a_dash() -> None:
+    """``r-1-r-2`` was split at the first '-' into 'r' and '1-r-2' and refused."""
+    from runtime.commands.calibrate import _facing_pairs
+
+    robots = ["r-1", "r-2", "base"]
+    assert _facing_pairs("r-1-r-2, base-r-1", robots) == [("r-1", "r-2"), ("base", "r-1")]
+    with pytest.raises(ValueError, match=r"'r-1-r-3' is not a pair A-B of two calibrated"):
+        _facing_pairs("r-1-r-3", robots)
+    with pytest.raises(ValueError, match=r"'a-b-c' is ambiguous \(robots 'a' and 'b-c', or 'a-b'"):
+        _facing_pairs("a-b-c", ["a", "b-c", "a-b", "c"])
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "message"),
+    [
+        ("--max-std", "nan", "must be finite"),
+        ("--max-std", "0", "must be > 0"),
+        ("--affine-min-span", "nan", "must be finite"),
+        ("--f-scale", "-0.05", "must be > 0"),
+        ("--f-scale", "inf", "must be finite"),
+        ("--bearing-deg", "nan", "must be finite"),
+    ],
+)
+def test_solve_numbers_that_would_disable_a_check_are_usage_errors(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], flag: str, value: str, message: str
+) -> None:
+    """``--max-std nan`` passed every std (nan > limit is false) and wrote the files."""
+    with pytest.raises(SystemExit) as info:
+        main(["calibrate", "solve", "x.mcap", "--out", str(tmp_path / "cal"), flag, value])
+    assert info.value.code == 2
+    assert f"argument {flag}: {message}" in capsys.readouterr().err
+
+
+def test_a_solve_removes_the_outputs_of_an_earlier_solve_it_does_not_write(
+    recordings: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An earlier --facing-free solve's facing.yaml (or a static solve's residuals.csv under a
+    rotation or intra solve) stayed next to the new calibration."""
+    from runtime.commands.calibrate import _write_outputs
+
+    out = tmp_path / "cal"
+    out.mkdir()
+    (out / "facing.yaml").write_text("stale")
+    rc, _, err = _run(capsys, "calibrate", "solve", str(recordings["abc"]), "--out", str(out))
+    assert rc == 0, err
+    assert not (out / "facing.yaml").exists()
+    assert (out / "residuals.csv").read_text().startswith("local_node,")
+    _write_outputs(out, {})  # what a rotation or intra solve writes besides <robot>.yaml
+    assert not (out / "residuals.csv").exists()

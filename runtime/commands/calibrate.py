@@ -58,6 +58,7 @@ from calibration.solve import (
     solve_static_session,
 )
 from drivers.recording import RecordingError, RecordingReader
+from runtime.commands.argtypes import finite_float, positive_float
 from runtime.commands.dataset import convert_murp_trial
 from runtime.commands.replay import out_dir_error, out_file_error
 from runtime.config import ConfigError, FleetConfig, load_fleet_config, parse_fleet_config
@@ -145,16 +146,19 @@ def _robot_ids(text: str | None, config: FleetConfig) -> list[str]:
 
 
 def _facing_pairs(text: str, robots: list[str]) -> list[tuple[str, str]]:
-    """``1-2,1-3`` → [("1", "2"), ("1", "3")]; each robot must be calibrated."""
+    """``1-2,1-3`` → [("1", "2"), ("1", "3")]; each robot must be calibrated. Robot ids may
+    hold '-': the one split of an item into two calibrated robots is taken."""
     pairs = []
-    for item in text.split(","):
-        a, sep, b = item.strip().partition("-")
-        if not sep or a not in robots or b not in robots or a == b:
-            raise ValueError(
-                f"--facing-free: {item.strip()!r} is not a pair A-B of two calibrated robots "
-                f"({', '.join(robots)})"
-            )
-        pairs.append((a, b))
+    for item in (i.strip() for i in text.split(",")):
+        splits = [(item[:k], item[k + 1 :]) for k, ch in enumerate(item) if ch == "-"]
+        found = [(a, b) for a, b in splits if a in robots and b in robots and a != b]
+        if len(found) != 1:
+            why = "is not a pair A-B of two calibrated robots"
+            if found:
+                ways = ", or ".join(f"{a!r} and {b!r}" for a, b in found)
+                why = f"is ambiguous (robots {ways}): rename a robot"
+            raise ValueError(f"--facing-free: {item!r} {why} ({', '.join(robots)})")
+        pairs.append(found[0])
     return pairs
 
 
@@ -222,6 +226,11 @@ def _unused_flag(args: argparse.Namespace) -> str | None:
         return "--affine-from needs --per-pair-affine or --per-pair-offset"
     if args.affine_min_span is not None and not args.per_pair_affine:
         return "--affine-min-span needs --per-pair-affine (a range scale is fitted only there)"
+    if args.fix_offsets and args.initial is not None:
+        return (
+            "--initial sets where the offset estimate starts; with --fix-offsets the offsets "
+            "are not estimated but kept as configured"
+        )
     if args.method == "rotation" and len(args.recordings) > 1:
         return (
             f"--method rotation takes one recording, got {len(args.recordings)}: the static "
@@ -260,7 +269,7 @@ def _solve(args: argparse.Namespace) -> int:
         affine: dict[tuple[str, str], PairAffine] = {}
         robot_of = {n.id: rid for rid, r in config.robots.items() for n in r.nodes}
         kw = {"loss": args.loss, "f_scale_m": args.f_scale, "max_std_m": _max_std(args)}
-        prior = load_facing_prior(args.facing_prior) if args.facing_prior else None
+        prior = load_facing_prior(args.facing_prior, config.robots) if args.facing_prior else None
         pair_terms = args.per_pair_affine or args.per_pair_offset
         if (prior is not None or args.facing_free) and pair_terms:
             raise ValueError("the facing terms are not combined with the pair corrections")
@@ -371,14 +380,23 @@ def _solve(args: argparse.Namespace) -> int:
     return 0
 
 
+# The files a solve writes besides <robot>.yaml.
+_EXTRA_OUTPUTS = ("residuals.csv", "facing.yaml")
+
+
 def _write_outputs(
     out: Path, cals: Mapping[str, Calibration], extra: Mapping[str, str] | None = None
 ) -> None:
     """Write ``<robot>.yaml`` per calibration and the ``extra`` files (name → text) into
-    ``out``: every text is made before the first file is written, each file atomically."""
+    ``out``: every text is made before the first file is written, each file atomically. An
+    :data:`_EXTRA_OUTPUTS` file this solve does not write is removed (an earlier solve's would
+    read as this one's)."""
     texts = {f"{rid}.yaml": stamp(cal).to_yaml() for rid, cal in cals.items()}
     texts.update(extra or {})
     out.mkdir(parents=True, exist_ok=True)
+    for name in _EXTRA_OUTPUTS:
+        if name not in texts:
+            (out / name).unlink(missing_ok=True)
     for name, text in texts.items():
         write_text_atomic(out / name, text)
     for rid, cal in cals.items():
@@ -588,7 +606,7 @@ def _check(args: argparse.Namespace) -> int:
     node_only = range_residuals(obs, pos, bias)
     if args.facing_prior:
         try:
-            prior = load_facing_prior(args.facing_prior)
+            prior = load_facing_prior(args.facing_prior, config.robots)
         except FacingPriorError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
@@ -872,7 +890,9 @@ def add_solve_arguments(sol: argparse.ArgumentParser) -> None:
     )
     sol.add_argument("--rotating-robot", help="rotation: the robot turning in place")
     sol.add_argument("--static-node", type=int, help="rotation: id of the static peer node")
-    sol.add_argument("--bearing-deg", type=float, help="rotation: static node bearing at θ=0")
+    sol.add_argument(
+        "--bearing-deg", type=finite_float, help="rotation: static node bearing at θ=0"
+    )
     sol.add_argument("--bias-from", nargs="+", help="rotation: correct ranges by these biases")
     sol.add_argument(
         "--initial", choices=("config", "zero"), help="static: initial offsets (default config)"
@@ -880,10 +900,10 @@ def add_solve_arguments(sol: argparse.ArgumentParser) -> None:
     sol.add_argument("--fix-offsets", action="store_true", help="biases only")
     sol.add_argument("--no-bias", action="store_true", help="offsets only")
     sol.add_argument("--loss", default="soft_l1", help="scipy least_squares loss")
-    sol.add_argument("--f-scale", type=float, default=0.05, help="robust loss scale (m)")
+    sol.add_argument("--f-scale", type=positive_float, default=0.05, help="robust loss scale (m)")
     sol.add_argument(
         "--max-std",
-        type=float,
+        type=positive_float,
         help="static, intra: refuse a solve whose offset or bias std exceeds this (m; "
         f"default {DEFAULT_MAX_STD_M})",
     )
@@ -905,7 +925,7 @@ def add_solve_arguments(sol: argparse.ArgumentParser) -> None:
     )
     sol.add_argument(
         "--affine-min-span",
-        type=float,
+        type=positive_float,
         help="--per-pair-affine: refuse a range scale when the robot-centre distance spans "
         f"less (m; default {DEFAULT_MIN_SPAN_M})",
     )
