@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from runtime.estimator.particles import RelativeParticleFilter
-from runtime.estimator.window import Constraint
 from runtime.estimator.pipeline import Pipeline, PipelineOptions, _relative_jacobians
+from runtime.estimator.window import Constraint
 from runtime.geometry import between, compose, inverse, wrap_angle
 from tests.test_pipeline import make_epochs, robot, static_and_circling
 
@@ -172,7 +172,7 @@ def test_one_lost_robot_does_not_make_the_robots_measuring_it_lost():
     redrawn = []
     for _ in range(5):
         t += 0.1
-        pf.step(t, {}, measurements(b + [3.0, 0.0, 0.0]))
+        pf.step(t, {}, measurements(b + np.array([3.0, 0.0, 0.0])))
         redrawn += sorted(pf.reinitialized)
     assert redrawn == ["B"]
 
@@ -217,7 +217,7 @@ def test_a_lost_robot_ranged_by_one_peer_only_is_still_redrawn():
     for _ in range(10):
         t += 0.1
         pf.step(t, {}, measurements(b))
-    moved = b + [3.0, 0.0, 0.0]
+    moved = b + np.array([3.0, 0.0, 0.0])
     redrawn = []
     for _ in range(12):
         t += 0.1
@@ -229,15 +229,21 @@ def test_a_lost_robot_ranged_by_one_peer_only_is_still_redrawn():
 
 def test_a_lost_belief_is_redrawn_with_the_fixs_own_covariance():
     cov = np.diag([0.05**2, 0.05**2, 0.02**2])
-    pf = RelativeParticleFilter(["A", "B"], np.random.default_rng(0), particles=2000,
-                                use_covariance=True, sigma_d_m=0.001, sigma_theta_rad=0.001)  # fmt: skip
+    pf = RelativeParticleFilter(
+        ["A", "B"],
+        np.random.default_rng(0),
+        particles=2000,
+        use_covariance=True,
+        sigma_d_m=0.001,
+        sigma_theta_rad=0.001,
+    )
     t, b = 0.0, np.array([3.0, 0.0, 0.5])
     for _ in range(5):
         t += 0.1
         pf.step(t, {}, [Constraint("A", "B", b, cov * 100.0, 100.0)])
     for _ in range(3):  # carried 3 m: lost, redrawn at the third epoch
         t += 0.1
-        pf.step(t, {}, [Constraint("A", "B", b + [3.0, 0.0, 0.0], cov * 100.0, 100.0)])
+        pf.step(t, {}, [Constraint("A", "B", b + np.array([3.0, 0.0, 0.0]), cov * 100.0, 100.0)])
     assert pf.reinitialized == {"B"}
     assert np.std(pf.particles("B")[:, 0]) == pytest.approx(0.05, rel=0.15)
 

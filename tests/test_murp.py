@@ -296,7 +296,7 @@ def test_real_trial_13_data_gap_pf_redrawn_and_flagged(tmp_path: Path) -> None:
     after = [(e.t_ns - start) * 1e-9 for e in flagged if e.stage == "pf"]
     assert 127 <= min(after) <= 132
     rejoined = [(e.t_ns - start) * 1e-9 for e in flagged if e.stage == "window"]
-    assert 127 <= min(rejoined) and max(rejoined) <= 132
+    assert min(rejoined) >= 127 and max(rejoined) <= 132
     window = {(e.t_ns, e.robot_i, e.robot_j): e for e in est if e.stage == "window"}
     gaps = [
         np.hypot(e.x_m - w.x_m, e.y_m - w.y_m)

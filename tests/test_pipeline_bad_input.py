@@ -187,15 +187,15 @@ def test_an_epoch_stamped_seconds_ahead_does_not_blank_the_output_until_time_cat
 def test_a_long_silence_then_time_going_back_a_little_is_still_skipped(case):
     # A jump ahead followed by later epochs is a silence, not a glitch: an epoch that then
     # repeats an earlier time of the new timeline is skipped, as before.
-    robots, paths, epochs = case
+    robots, _, epochs = case
     later = [replace(e, t_ns=e.t_ns + 30 * 10**9) for e in epochs[K:]]
     bad = [*epochs[:K], *later[:5], replace(later[3], index=-1), *later[5:]]
-    pipe, outs = run(robots, bad)
+    pipe, _ = run(robots, bad)
     assert pipe.counters.get("time_resets", 0) == 0
     assert pipe.counters["epochs_time_not_advancing"] == 1
     # nor is the first epoch after the silence, repeated (a review of the rule above)
     bad = [*epochs[:K], later[0], replace(later[0], index=-1), *later[1:]]
-    pipe, outs = run(robots, bad)
+    pipe, _ = run(robots, bad)
     assert pipe.counters.get("time_resets", 0) == 0
     assert pipe.counters["epochs_time_not_advancing"] == 1
 

@@ -54,7 +54,8 @@ def test_a_node_without_a_position_does_not_make_the_cold_start_nan():
     bad[3] = np.nan
     res = solve_relative_pose(bad, nj, ii, jj, r, 0.1)
     assert res.pose is not None and np.allclose(res.pose, TRUTH, atol=1e-5)
-    assert res.n_dropped == int((ii == 3).sum()) and res.flags & RangingQuality.INVALID_RANGES_DROPPED
+    assert res.n_dropped == int((ii == 3).sum())
+    assert res.flags & RangingQuality.INVALID_RANGES_DROPPED
 
 
 def test_solve_with_bias_keeps_the_cold_starts_mirror_ambiguity():
@@ -76,5 +77,6 @@ def test_a_bias_near_the_outlier_bound_is_not_cut_by_the_global_median():
     e = np.where(loc == 4, 0.60, 0.0) + 0.05 + rng.normal(0.0, 0.1, loc.size)
     for per in ("pair", "node"):
         model = fit_constant_bias(loc, peer, e, per=per)
-        assert model.constant_bias([4] * 4, [11, 12, 13, 14]).mean() == pytest.approx(0.65, abs=0.01)
-        assert model.constant_bias([1] * 4, [11, 12, 13, 14]).mean() == pytest.approx(0.05, abs=0.01)
+        peers = [11, 12, 13, 14]
+        assert model.constant_bias([4] * 4, peers).mean() == pytest.approx(0.65, abs=0.01)
+        assert model.constant_bias([1] * 4, peers).mean() == pytest.approx(0.05, abs=0.01)

@@ -179,12 +179,20 @@ def test_read_splits_follow_each_port_kind_own_split_rate() -> None:
         return odo, uwb
 
     odo_whole, uwb_split = reads(
-        _scenario(**{"  max_range_m: 3.5": "  max_range_m: 3.5\n  split_rate: 1.0",
-                     "odometry:\n": "odometry:\n  split_rate: 0.0\n"})
+        _scenario(
+            **{
+                "  max_range_m: 3.5": "  max_range_m: 3.5\n  split_rate: 1.0",
+                "odometry:\n": "odometry:\n  split_rate: 0.0\n",
+            }
+        )
     )
     odo_split, uwb_whole = reads(
-        _scenario(**{"  max_range_m: 3.5": "  max_range_m: 3.5\n  split_rate: 0.0",
-                     "odometry:\n": "odometry:\n  split_rate: 1.0\n"})
+        _scenario(
+            **{
+                "  max_range_m: 3.5": "  max_range_m: 3.5\n  split_rate: 0.0",
+                "odometry:\n": "odometry:\n  split_rate: 1.0\n",
+            }
+        )
     )
     assert uwb_split > uwb_whole and odo_split > odo_whole
     frames = simulate(_scenario(), seed=2).odometry["a"].t_s.size

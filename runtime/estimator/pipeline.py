@@ -55,7 +55,7 @@ from runtime.estimator.window import (
     _valid_covariance,
     _valid_pose,
 )
-from runtime.geometry import compose, inverse, wrap_angle
+from runtime.geometry import compose, inverse
 
 
 @dataclass(frozen=True)
@@ -689,7 +689,8 @@ class Pipeline:
         """Append the stage's estimates with finite poses; quality: ``no_ranging`` (the pair
         is not in ``ranged``: no Eq. 1 fix this epoch, or for the stages that take the ranges
         no usable range), ``reinitialized`` (a robot in ``reinitialized``: its PF
-        belief was redrawn, or its window chain restarted, this epoch), ``odometry_rejected`` (a robot's increment, in ``out_of``, was rejected),
+        belief was redrawn, or its window chain restarted, this epoch), ``odometry_rejected``
+        (a robot's increment, in ``out_of``, was rejected),
         ``odometry_missing`` (a robot with odometry, in ``missing``, had no increment: not
         started yet, or silent past the batcher's timeout)."""
         for (a, b), rel in estimates.items():
@@ -791,9 +792,7 @@ class Pipeline:
                 self._last[(a, b)] = result.pose
                 self._last_t_s[(a, b)] = epoch.t_s
                 ranged.add((a, b))
-                constraints.append(
-                    Constraint(a, b, result.pose, result.covariance * scale, scale)
-                )
+                constraints.append(Constraint(a, b, result.pose, result.covariance * scale, scale))
         return constraints, pair_ranges, scales, ranged
 
     def _decorrelation(

@@ -494,6 +494,7 @@ class SlidingWindowEstimator:
         self.stale_reset_robots = frozenset()
         if self.stale_reset_s is None:
             return
+
         def stale(robot: str) -> bool:
             last = self._last_constraint_t.get(robot)
             return last is not None and t_s - last > self.stale_reset_s
