@@ -161,6 +161,7 @@ def test_a_ready_that_could_not_be_sent_is_sent_again(tmp_path):
         assert not service._ready
         listener.settimeout(0.5)
         got: list[str] = []
+        deadline = time.monotonic() + 25  # its own: a loaded host may have spent the first
         while time.monotonic() < deadline and "READY=1" not in got:
             with contextlib.suppress(TimeoutError):
                 got += listener.recv(65536).decode().split("\n")
