@@ -293,3 +293,19 @@ def test_replay_flags_degraded_epochs_as_the_live_session_with_or_without_a_fusi
     with open(out) as f:
         csv_rows = list(csv.DictReader(f))
     assert sorted({round(float(r["t"]) * 1e9) for r in csv_rows if r["degraded"] == "1"}) == flagged
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_a_write_error_during_the_replay_is_a_message_and_exit_3(tmp_path: Path, jobs: str):
+    # A full disk had ended the replay in a traceback with exit 1, the code of "nothing was
+    # estimated" (found in review).
+    recording = tmp_path / "r.mcap"
+    write_recording(recording, fleet_chunks(), [])
+    proc = cli.relpose(
+        "replay", str(recording), "--out", "/dev/full", "--no-progress", "--jobs", jobs,
+        timeout_s=120,
+    )  # fmt: skip
+    assert proc.returncode == 3, proc.stderr
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert "No space left on device" in proc.stderr and "/dev/full" in proc.stderr

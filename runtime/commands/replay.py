@@ -19,6 +19,7 @@ from runtime.config import ConfigError, FleetConfig, load_fleet_config, parse_fl
 from runtime.estimator.estimates import STAGES
 from runtime.fleet.hub import Hub
 from runtime.fleet.journal import is_journal, journal_hub, replay_journal
+from runtime.fusion_worker import FusionWorkerError
 from runtime.outputs import CsvOutput
 from runtime.session import Session, format_diagnostics
 
@@ -317,7 +318,8 @@ def unknown_events_warning(unknown: Counter[str]) -> str | None:
 
 
 def main(args: argparse.Namespace) -> int:
-    """Replay a recording through the session; exit 1 when nothing was estimated."""
+    """Replay a recording through the session; exit 1 when nothing was estimated, 2 on bad
+    input, 3 when the replay failed part way (a write error, the fusion process lost)."""
     problem = out_file_error(args.out)
     if problem:
         print(f"relpose replay: {problem}", file=sys.stderr)
@@ -340,6 +342,12 @@ def main(args: argparse.Namespace) -> int:
         return _replay_journal(args, recording, hub)
     try:
         return _replay(args, recording, session)
+    except (OSError, FusionWorkerError) as exc:  # a full disk, the fusion process killed
+        print(
+            f"relpose replay: stopped: {exc} ({args.out} holds the estimates written before)",
+            file=sys.stderr,
+        )
+        return 3
     finally:
         session.close()
 
