@@ -135,6 +135,31 @@ def test_a_failed_conversion_leaves_the_previous_outputs_as_they_were(
     monkeypatch.setattr(murp, "node_frames", full_disk)  # fails once the recording is begun
     assert "No space left on device" in convert_murp_trial(root, 7, out)
     assert (rec.read_bytes(), fleet.read_bytes()) == before
+    assert sorted(p.name for p in out.iterdir()) == ["fleet.yaml", "recording.mcap"]  # no .part
+
+
+@pytest.mark.parametrize(
+    ("column", "value", "message"),
+    [
+        (0, "-5", r"07_base-1_targ-2.*:2: column 't': -5.0 is negative"),
+        (9, "1e7", r"07_base-2_targ-1.*:4: column '1_1': 10000000.0 m is beyond"),
+    ],
+)
+def test_a_time_or_range_a_recording_cannot_hold_is_a_located_error(
+    synthetic, column, value, message
+):
+    # A negative time or a range past int24 millimetres had ended `dataset murp` in a
+    # traceback from the recording writer or the frame encoder (found in review).
+    root, _ = synthetic
+    path = trial_file(root, 7, 1, 2) if column == 0 else trial_file(root, 7, 2, 1)
+    lines = path.read_text().splitlines()
+    row = 1 if column == 0 else 3
+    fields = lines[row].split(",")
+    fields[column] = value
+    lines[row] = ",".join(fields)
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(MurpFormatError, match=message):
+        load_trial(root, 7)
 
 
 def test_a_byte_that_is_not_utf8_is_a_located_error(synthetic) -> None:

@@ -196,6 +196,21 @@ def _range_table(path: Path, header: list[str], data: FloatArray, suffix: str) -
     return out
 
 
+# NodeFrame2 carries a range as int24 millimetres.
+MAX_ENCODABLE_RANGE_M = 8388.607
+
+
+def _check_encodable(path: Path, lines: list[int], ranges: FloatArray) -> None:
+    """Ranges the NodeFrame2 of the recording can carry (|r| ≤ 8388.607 m, NaN: missing)."""
+    bad = np.argwhere(np.abs(ranges) > MAX_ENCODABLE_RANGE_M)
+    if bad.size:
+        k, i, j = (int(v) for v in bad[0])
+        raise MurpFormatError(
+            f"{path}:{lines[k]}: column '{i + 1}_{j + 1}': {ranges[k, i, j]} m is beyond the "
+            f"{MAX_ENCODABLE_RANGE_M} m a LinkTrack frame can carry"
+        )
+
+
 def load_trial(directory: str | Path, trial: int) -> MurpTrial:
     """Load trial ``trial`` from ``directory`` (which holds the ``NN/`` folders).
 
@@ -230,6 +245,8 @@ def load_trial(directory: str | Path, trial: int) -> MurpTrial:
             if np.any(np.diff(t) <= 0):
                 k = int(np.flatnonzero(np.diff(t) <= 0)[0]) + 1
                 raise MurpFormatError(f"{path}:{lines[k]}: column 't' is not strictly increasing")
+            if t[0] < 0:  # a recording's times are ≥ 0 (MCAP's log time)
+                raise MurpFormatError(f"{path}:{lines[0]}: column 't': {t[0]} is negative")
             if base not in poses:
                 x = _finite_column(path, header, data, lines, "A_x")
                 y = _finite_column(path, header, data, lines, "A_y")
@@ -237,6 +254,7 @@ def load_trial(directory: str | Path, trial: int) -> MurpTrial:
                 poses[base] = np.stack([x, y, wrap_angle(yaw)], axis=-1)
                 heights[base] = _finite_column(path, header, data, lines, "A_z")
             rng_m[(base, target)] = _range_table(path, header, data, "")
+            _check_encodable(path, lines, rng_m[(base, target)])
             std_m[(base, target)] = _range_table(path, header, data, "_std")
             true_m[(base, target)] = _range_table(path, header, data, "_t")
     assert t_s is not None
@@ -451,6 +469,27 @@ def write_trial_recording(
         "dataset": "MURP",
         "trial": f"{trial.trial:02d}",
     }
+    try:
+        _write_recording(part, text, metadata, config, trial, odometry)
+    except BaseException:  # a full disk, an interrupt: no half-written file left behind
+        part.unlink(missing_ok=True)
+        raise
+    os.replace(part, rec_path)
+    fleet_tmp = out_dir / ".fleet.yaml.part"
+    fleet_tmp.write_text(text, encoding="utf-8")
+    os.replace(fleet_tmp, fleet_path)
+    return rec_path, fleet_path
+
+
+def _write_recording(
+    part: Path,
+    text: str,
+    metadata: dict[str, str],
+    config: FleetConfig,
+    trial: MurpTrial,
+    odometry: dict[int, FloatArray],
+) -> None:
+    """The trial's recording (truth, odometry sentences, one NodeFrame2 per node per window)."""
     with RecordingWriter(
         part,
         metadata=metadata,
@@ -479,8 +518,3 @@ def write_trial_recording(
                 writer.write_chunk(odometry_device_name(a), t_ns, sentence)
             for nid, frame in node_frames(trial, k).items():
                 writer.write_chunk(uwb_device_name(nid // ANTENNAS_PER_AGENT + 1, nid), t_ns, frame)
-    os.replace(part, rec_path)
-    fleet_tmp = out_dir / ".fleet.yaml.part"
-    fleet_tmp.write_text(text, encoding="utf-8")
-    os.replace(fleet_tmp, fleet_path)
-    return rec_path, fleet_path
