@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import importlib
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -335,8 +336,24 @@ def write_session(
     device_dir = Path(device_dir) if device_dir is not None else (out_dir / "dev").absolute()
     text = fleet_yaml(session, device_dir)
     fleet_path = out_dir / "fleet.yaml"
-    fleet_path.write_text(text, encoding="utf-8")
     rec_path = out_dir / "recording.mcap"
+    # under temporary names, renamed when complete: a failed write (a full disk) leaves the
+    # previous session as it was, not a short recording that replays and scores
+    part = out_dir / ".recording.part.mcap"
+    try:
+        _write_recording(session, part, text, device_dir)
+    except BaseException:
+        part.unlink(missing_ok=True)
+        raise
+    fleet_part = out_dir / ".fleet.yaml.part"
+    fleet_part.write_text(text, encoding="utf-8")
+    os.replace(part, rec_path)
+    os.replace(fleet_part, fleet_path)
+    return rec_path, fleet_path
+
+
+def _write_recording(session: Session, path: Path, text: str, device_dir: Path) -> None:
+    """The session's recording: every device's chunks and the truth, in log-time order."""
     metadata = {
         "generator": "relpose sim",
         "scenario": session.scenario.name,
@@ -359,7 +376,7 @@ def write_session(
         index.append(ti)
     order = np.lexsort((np.array(index), np.array(kinds), np.array(times, dtype=np.int64)))
     with RecordingWriter(
-        rec_path,
+        path,
         metadata=metadata,
         config_yaml=text,
         flush_interval_s=math.inf,
@@ -385,4 +402,3 @@ def write_session(
             else:
                 t_ns, data = chunk_lists[kind][index[k]]
                 writer.write_chunk(names[kind], t_ns, data)
-    return rec_path, fleet_path

@@ -282,3 +282,22 @@ def test_bench_sim_prints_json() -> None:
     assert (out["robots"], out["nodes"], out["uwb_rate_hz"]) == (3, 12, 50.0)
     assert out["uwb_frames"] == 12 * 100
     assert out["total_s"] >= out["simulate_s"] > 0
+
+
+def test_a_failed_write_leaves_the_previous_session_as_it_was(tmp_path: Path, monkeypatch):
+    # A full disk had left a new fleet.yaml beside a short recording.mcap, which replay
+    # accepted with exit 0 (found in review): both are renamed into place when complete.
+    import sim.session as sim_session
+
+    sc = _scenario()
+    rec, fleet = write_session(simulate(sc, seed=7), tmp_path, device_dir="/dev/x")
+    before = rec.read_bytes(), fleet.read_bytes()
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(sim_session, "truth_messages", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        write_session(simulate(sc, seed=8), tmp_path, device_dir="/dev/y")
+    assert (rec.read_bytes(), fleet.read_bytes()) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fleet.yaml", "recording.mcap"]
