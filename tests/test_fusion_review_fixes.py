@@ -10,9 +10,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from runtime.batching import OdometryIncrement
 from runtime.estimator.particles import RelativeParticleFilter
-from runtime.estimator.pipeline import Pipeline, PipelineOptions, _relative_jacobians
-from runtime.estimator.window import Constraint
+from runtime.estimator.pipeline import Pipeline, PipelineOptions, _carried, _relative_jacobians
+from runtime.estimator.window import Constraint, RelativeEstimate
 from runtime.geometry import between, compose, inverse, wrap_angle
 from tests.test_pipeline import make_epochs, robot, static_and_circling
 
@@ -121,13 +122,11 @@ def test_relative_jacobians_match_finite_differences():
             np.testing.assert_allclose(jac, num, atol=2e-6)
 
 
-def test_fused_estimates_say_no_ranging_when_eq1_gave_no_usable_fix():
-    # A singular Eq. 1 (three ranges of one node pair) enters no stage, yet the fused
-    # estimates had carried an empty quality, as if a fix had been fused.
-    robots, _, epochs = static_and_circling(60)
-    bad = list(epochs)
-    for k in range(40, 50):
-        batch = bad[k].ranges[("a", "b")]
+def _three_ranges_of_one_node_pair(epochs, first=40, last=50):
+    """Epochs ``first`` to ``last`` with three ranges of one node pair only (Eq. 1 singular)."""
+    out = list(epochs)
+    for k in range(first, last):
+        batch = out[k].ranges[("a", "b")]
         keep = np.flatnonzero((batch.node_a == batch.node_a[0]) & (batch.node_b == batch.node_b[0]))
         keep = np.resize(keep, 3)
         few = replace(
@@ -138,7 +137,15 @@ def test_fused_estimates_say_no_ranging_when_eq1_gave_no_usable_fix():
             measured_by_a=batch.measured_by_a[keep],
             host_time_ns=batch.host_time_ns[keep],
         )
-        bad[k] = replace(bad[k], ranges={("a", "b"): few})
+        out[k] = replace(out[k], ranges={("a", "b"): few})
+    return out
+
+
+def test_fused_estimates_say_no_ranging_when_eq1_gave_no_usable_fix():
+    # A singular Eq. 1 (three ranges of one node pair) enters no stage, yet the fused
+    # estimates had carried an empty quality, as if a fix had been fused.
+    robots, _, epochs = static_and_circling(60)
+    bad = _three_ranges_of_one_node_pair(epochs)
     pipe = Pipeline(robots, PipelineOptions(stages=("ranging", "window", "pf")), seed=0)
     outs = [pipe.process(e) for e in bad]
     for out in outs[40:50]:
@@ -263,3 +270,37 @@ def test_stages_that_take_the_ranges_say_no_ranging_when_none_is_usable():
         fused = [e for e in out if e.stage in ("tight", "range_pf")]
         assert fused and all("no_ranging" in e.quality for e in fused)
     assert not any("no_ranging" in e.quality for e in outs[55] if e.stage == "tight")
+    # three ranges of one node pair: Eq. 1 is singular, but tight and range_pf use them
+    few = _three_ranges_of_one_node_pair(epochs)
+    pipe = Pipeline(robots, PipelineOptions(stages=stages, particles=100), seed=0)
+    outs = [pipe.process(e) for e in few]
+    for out in outs[40:50]:
+        assert all("no_ranging" in e.quality for e in out if e.stage == "window")
+        used = [e for e in out if e.stage in ("tight", "range_pf")]
+        assert used and not any("no_ranging" in e.quality for e in used)
+
+
+def test_the_lost_gate_carries_the_window_estimate_with_the_odometry_noise():
+    # Robot a turns 1.2 rad in a 1 s epoch with 0.05 rad of odometry noise, and the fixes
+    # show b where a one-σ heading error of that turn puts it (0.15 m at 3 m): consistent.
+    # With T̂'s covariance taken as it was, such fixes were 8σ off and b was "lost".
+    robots = {"a": robot(0), "b": robot(10)}
+    pipe = Pipeline(robots, PipelineOptions(stages=("ranging", "window")), seed=0)
+    prior = np.array([3.0, 0.0, 0.2])
+    turn = np.array([0.0, 0.0, 1.2])
+    ua = OdometryIncrement(turn, np.diag([1e-4, 1e-4, 0.05**2]), False, 1.0)
+    ub = OdometryIncrement(np.zeros(3), np.diag([1e-6, 1e-6, 1e-6]), False, 1.0)
+    fix = np.array(_carried(prior.tolist(), [0.0, 0.0, 1.25], [0.0, 0.0, 0.0]))
+    eq1 = np.diag([0.02**2, 0.02**2, 0.01**2])
+    for _ in range(5):
+        pipe._window_out = {("a", "b"): RelativeEstimate(prior, np.diag([4e-4, 4e-4, 2.5e-5]))}
+        assert (
+            pipe._lost_robots([Constraint("a", "b", fix, eq1 * 50.0, 50.0)], {"a": ua, "b": ub})
+            == set()
+        )
+    far = fix + np.array([1.0, 0.0, 0.0])  # a fix 1 m off is still gated out
+    lost = set()
+    for _ in range(3):
+        pipe._window_out = {("a", "b"): RelativeEstimate(prior, np.diag([4e-4, 4e-4, 2.5e-5]))}
+        lost |= pipe._lost_robots([Constraint("a", "b", far, eq1 * 50.0, 50.0)], {"a": ua, "b": ub})
+    assert lost == {"b"}

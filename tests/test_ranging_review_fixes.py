@@ -28,7 +28,8 @@ def test_the_bias_model_judges_validity_on_the_measured_range():
     assert np.isnan(far).all()
 
 
-def test_solve_with_bias_drops_the_readings_solve_relative_pose_drops():
+@pytest.mark.parametrize("facing", [None, FacingTerm(0.0, 0.0)])
+def test_solve_with_bias_drops_the_readings_solve_relative_pose_drops(facing):
     ni = nj = square_layout(0.5)
     ii, jj = all_pairs(4, 4)
     r = node_ranges(TRUTH, ni, nj, ii, jj)
@@ -36,7 +37,7 @@ def test_solve_with_bias_drops_the_readings_solve_relative_pose_drops():
     options = RangingOptions(max_range_m=100.0)
     ids_i, ids_j = [1, 2, 3, 4], [11, 12, 13, 14]
     for constant in (-0.12, 0.10):
-        model = RangeBiasModel(constant_m=constant, facing=FacingTerm(0.0, 0.0))
+        model = RangeBiasModel(constant_m=constant, facing=facing)
         res = solve_with_bias(ni, nj, ids_i, ids_j, ii, jj, r, 0.1, model, options=options)
         assert res.n_dropped == 3, constant
         assert res.flags & RangingQuality.INVALID_RANGES_DROPPED

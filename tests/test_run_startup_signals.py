@@ -32,6 +32,15 @@ def sighup_state(pid: int) -> tuple[bool, bool]:
     return bool(int(fields["SigBlk"], 16) & bit), bool(int(fields["SigCgt"], 16) & bit)
 
 
+def wait_until_held(proc: subprocess.Popen) -> None:
+    """Until cli.main holds SIGHUP back: a signal sent before that (the interpreter still
+    starting) has its default action, which no code of ours can prevent."""
+    deadline = time.monotonic() + 30.0
+    while not sighup_state(proc.pid)[0]:
+        assert proc.poll() is None and time.monotonic() < deadline, "SIGHUP never held"
+        time.sleep(0.002)
+
+
 def test_sighup_during_start_up_neither_kills_nor_is_lost(tmp_path: Path) -> None:
     cfg = tmp_path / "fleet.yaml"
     cfg.write_text(fleet_yaml(extra=f"outputs: {{jsonl: '{tmp_path / 'e.jsonl'}'}}\n"))
@@ -41,10 +50,7 @@ def test_sighup_during_start_up_neither_kills_nor_is_lost(tmp_path: Path) -> Non
     notify.settimeout(0.05)
     proc = start_service(cfg, notify_path)
     try:
-        # once cli.main holds SIGHUP back (or 1 s in, while the service still imports)
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline and not sighup_state(proc.pid)[0]:
-            time.sleep(0.002)
+        wait_until_held(proc)
         assert not sighup_state(proc.pid)[1], "the service's handler is in already"
         proc.send_signal(signal.SIGHUP)
         messages: list[str] = []
@@ -83,9 +89,7 @@ def test_fleet_run_holds_a_sighup_during_start_up_too(tmp_path: Path) -> None:
     env.pop("NOTIFY_SOCKET", None)
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline and not sighup_state(proc.pid)[0]:
-            time.sleep(0.002)
+        wait_until_held(proc)
         assert not sighup_state(proc.pid)[1], "the member's handler is in already"
         proc.send_signal(signal.SIGHUP)
         deadline = time.monotonic() + 60.0  # the status file: the main loop has turned
@@ -99,7 +103,9 @@ def test_fleet_run_holds_a_sighup_during_start_up_too(tmp_path: Path) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert code == 0, proc.stderr.read()
+    stderr = proc.stderr.read()
+    assert code == 0, stderr
+    assert "outputs reopened" in stderr  # the held SIGHUP was handled, not lost
 
 
 def test_a_start_up_that_fails_leaves_no_sighup_held(tmp_path: Path) -> None:
@@ -115,3 +121,28 @@ def test_a_start_up_that_fails_leaves_no_sighup_held(tmp_path: Path) -> None:
         ["grep", "SigBlk", "/proc/self/status"], capture_output=True, text=True, check=True
     )
     assert int(child.stdout.split()[1], 16) & (1 << (signal.SIGHUP - 1)) == 0
+
+
+def test_a_sighup_held_by_a_start_up_that_fails_is_not_fatal_later(tmp_path: Path) -> None:
+    # The start-up fails after a SIGHUP arrived (held): restoring the signal mask would
+    # deliver it with its default action and kill the process (exit 129) instead of exit 2.
+    # The config is a FIFO: the service waits in its open() until the SIGHUP has been sent.
+    fifo = tmp_path / "fleet.yaml"
+    os.mkfifo(fifo)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "runtime.cli", "run", "--config", str(fifo)],
+        cwd=Path(__file__).resolve().parents[1], stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        wait_until_held(proc)
+        proc.send_signal(signal.SIGHUP)
+        with fifo.open("w") as f:  # once the service opens it
+            f.write("robots: [\n")
+        code = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    stderr = proc.stderr.read()
+    assert code == 2, stderr
+    assert "fleet.yaml" in stderr

@@ -283,6 +283,7 @@ class FleetNode:
                     self._reopen = False
                     for out in self.outputs:
                         self._guarded_write("output", out.reopen)
+                    log.info("outputs reopened")
                 interval = self.notifier.watchdog_interval_s
                 now_ns = time.monotonic_ns()
                 if interval and self.healthy(now_ns) and now_ns - last_ping >= interval * 1e9:
