@@ -233,3 +233,36 @@ def test_calibrate_record_refuses_bad_out_and_prompt(tmp_path: Path) -> None:
 )
 def test_experiment_crlb_refuses_values_it_cannot_compute_with(args, message) -> None:
     assert message in clean_error(relpose("experiment", "crlb", *args, "--json"))
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (("sim", "paper_tc2", "--out", "{tmp}/s", "--duration", "inf"), "must be finite"),
+        (("sim", "paper_tc2", "--out", "{tmp}/s", "--duration", "nan"), "must be finite"),
+        (("sim", "paper_tc2", "--out", "{tmp}/s", "--live", "--speed", "0"), "must be > 0"),
+        (("bench", "decode", "--repeat", "0"), "argument --repeat: must be >= 1"),
+        (("bench", "decode", "--chunk-bytes", "0"), "argument --chunk-bytes: must be >= 1"),
+        (("demo", "--out", "{tmp}/file"), "exists and is not a folder"),
+        (("demo", "--scenario", "nonexist", "--out", "{tmp}/d"), "presets:"),
+    ],
+)
+def test_option_values_that_cannot_work_are_refused_before_any_work(tmp_path, args, message):
+    # Each had been a traceback, some after a recording was written (found in review).
+    (tmp_path / "file").write_text("")
+    proc = relpose(*(a.replace("{tmp}", str(tmp_path)) for a in args))
+    assert message in clean_error(proc)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]  # nothing made
+
+
+def test_decode_with_another_driver_does_not_take_the_recorded_drivers_options(
+    sim_dir: Path,
+) -> None:
+    # `--driver linktrack` on a MAVLink device had passed the recorded message_set option to
+    # the LinkTrack decoder: "unknown option", although the user gave none.
+    proc = relpose(
+        "decode", str(sim_dir / "recording.mcap"), "--device", "robot1-odom", "--driver",
+        "linktrack",
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "unknown option" not in proc.stderr

@@ -309,3 +309,21 @@ def test_a_write_error_during_the_replay_is_a_message_and_exit_3(tmp_path: Path,
     assert proc.returncode == 3, proc.stderr
     assert "Traceback" not in proc.stderr, proc.stderr
     assert "No space left on device" in proc.stderr and "/dev/full" in proc.stderr
+
+
+def test_a_config_whose_driver_differs_from_the_recording_is_warned_about(tmp_path: Path):
+    # The odometry device configured as MAVLink over a recording of $ODPOS lines: every byte
+    # was garbage, and the replay said nothing but its counters (found in review).
+    recording = tmp_path / "r.mcap"
+    write_recording(recording, fleet_chunks(), [])
+    config = tmp_path / "mavlink.yaml"
+    config.write_text(CONFIG_YAML.replace("driver: serial-odometry", "driver: mavlink"))
+    proc = cli.relpose(
+        "replay", str(recording), "--config", str(config), "--out", str(tmp_path / "e.csv"),
+        "--no-progress", timeout_s=120,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "odo (config: mavlink on b, recorded: serial-odometry on b)" in proc.stderr
+    assert "decoded to nothing (wrong driver?): odo (" in proc.stderr
+    plain = cli.relpose("replay", str(recording), "--out", str(tmp_path / "f.csv"), "--no-progress")
+    assert "warning" not in plain.stderr, plain.stderr

@@ -22,6 +22,7 @@ from collections.abc import Callable
 from typing import Any, TextIO
 
 from drivers.base import DRIVERS, OptionError, StreamDecoder, make_decoder
+from runtime.commands.argtypes import positive_int
 
 log = logging.getLogger("relpose.decode")
 
@@ -142,13 +143,15 @@ def _decode_recording(path: str, args: argparse.Namespace, out: _Output) -> None
             f"{path}: no device {', '.join(missing)} (recorded: {', '.join(reader.devices)})"
         )
     options = _options(args)
-    decoders = {
-        name: _decoder(
-            args.driver or reader.devices[name].driver,
-            reader.devices[name].options if options is None else options,
-        )
-        for name in names
-    }
+    decoders = {}
+    for name in names:
+        recorded = reader.devices[name]
+        driver = args.driver or recorded.driver
+        if options is None:  # the recorded options belong to the recorded driver only
+            options_now = recorded.options if driver == recorded.driver else {}
+        else:
+            options_now = options
+        decoders[name] = _decoder(driver, options_now)
     # as a replay decodes it: disconnect events marked, held frames stamped with their read
     # and given up at the end
     for device, host_time_ns, item in decode_recording(reader, names, decoders):
@@ -382,7 +385,9 @@ def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--megabytes", type=float, default=20.0, help="stream size per repetition")
-    p.add_argument("--repeat", type=int, default=5, help="repetitions (the median is reported)")
-    p.add_argument("--chunk-bytes", type=int, default=4096, help="bytes per feed() call")
+    p.add_argument(
+        "--repeat", type=positive_int, default=5, help="repetitions (the median is reported)"
+    )
+    p.add_argument("--chunk-bytes", type=positive_int, default=4096, help="bytes per feed() call")
     p.add_argument("--peers", type=int, default=12, help="peers per NodeFrame2")
     p.set_defaults(func=_run_bench)

@@ -21,12 +21,14 @@ from pathlib import Path
 import numpy as np
 
 from runtime.commands.argtypes import positive_float
+from runtime.commands.replay import out_dir_error
+from runtime.config import ConfigError
 from runtime.estimator.estimates import STAGES
 from runtime.evaluation import EstimateRows, TruthTrack, evaluate, format_table
 from runtime.geometry import between
 from runtime.service import Service
 from sim.live import LiveSimulation
-from sim.scenario import load_scenario
+from sim.scenario import Scenario, load_scenario
 from sim.session import simulate, truth_messages
 
 
@@ -91,6 +93,14 @@ def main(args: argparse.Namespace) -> int:
     """Simulate, play the fleet into ptys, run the service, score it. SIGINT, SIGTERM and
     SIGHUP stop it as `relpose run` stops (flush) wherever they come, and the time driven
     until then is scored; the exit code is then 128 + the signal."""
+    problem = out_dir_error(args.out)
+    try:
+        if problem:
+            raise ValueError(problem)
+        scenario = load_scenario(args.scenario).with_duration(args.seconds + 1.0)
+    except (ConfigError, ValueError, OSError) as exc:  # before anything is made
+        print(f"relpose demo: {exc}", file=sys.stderr)
+        return 2
     stopped_by: list[int] = []  # the signal that ended the run early
     service: list[Service] = []  # once built
 
@@ -102,16 +112,17 @@ def main(args: argparse.Namespace) -> int:
     previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM,
                                                           signal.SIGHUP)}  # fmt: skip
     try:
-        return _demo(args, stopped_by, service)
+        return _demo(args, scenario, stopped_by, service)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
 
 
-def _demo(args: argparse.Namespace, stopped_by: list[int], service: list[Service]) -> int:
+def _demo(
+    args: argparse.Namespace, scenario: Scenario, stopped_by: list[int], service: list[Service]
+) -> int:
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    scenario = load_scenario(args.scenario).with_duration(args.seconds + 1.0)
     print(f"simulating {scenario.name}: {len(scenario.robots)} robots, {args.seconds:.0f} s ...")
     code = 0
     with tempfile.TemporaryDirectory(prefix="relpose-demo-") as tmp:

@@ -8,7 +8,7 @@ import sys
 import tempfile
 import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -274,14 +274,16 @@ class Progress:
 
 
 def device_match_warnings(
-    recording_chunks: Counter[str], session: Session
+    recording_chunks: Counter[str], session: Session, recorded: Mapping[str, Any] | None = None
 ) -> tuple[list[str], bool]:
-    """Warnings about recording devices the config does not name and config devices that got
-    no data, and whether any recorded chunk reached a configured device."""
+    """Warnings about recording devices the config does not name, config devices that got
+    no data, devices whose config driver or robot differs from ``recorded`` (the recording's
+    device records) and devices whose data decoded to nothing; and whether any recorded
+    chunk reached a configured device."""
     config_devices = sorted(session.devices)
     unmatched = sorted(d for d in recording_chunks if d not in session.devices)
     silent = [d for d in config_devices if session.devices[d].chunks == 0]
-    recorded = ", ".join(sorted(recording_chunks)) or "none"
+    recorded_names = ", ".join(sorted(recording_chunks)) or "none"
     lines = []
     if unmatched:
         counts = ", ".join(f"{d} ({recording_chunks[d]} chunks)" for d in unmatched)
@@ -292,8 +294,25 @@ def device_match_warnings(
     if silent:
         lines.append(
             f"config devices without data in the recording: {', '.join(silent)}; "
-            f"recording devices: {recorded}"
+            f"recording devices: {recorded_names}"
         )
+    differ = []
+    for name in config_devices:
+        rec, cfg = (recorded or {}).get(name), session.devices[name].config
+        if rec is not None and (rec.driver, rec.robot) != (cfg.driver, cfg.robot):
+            differ.append(
+                f"{name} (config: {cfg.driver} on {cfg.robot}, recorded: {rec.driver} on "
+                f"{rec.robot})"
+            )
+    if differ:
+        lines.append(f"devices configured unlike the recording: {', '.join(differ)}")
+    nothing = [
+        f"{name} ({state.chunks} chunks)"
+        for name, state in sorted(session.devices.items())
+        if state.chunks and not state.measurements
+    ]
+    if nothing:
+        lines.append(f"devices whose data decoded to nothing (wrong driver?): {', '.join(nothing)}")
     return lines, len(silent) < len(config_devices)
 
 
@@ -381,7 +400,7 @@ def _replay(args: argparse.Namespace, recording: RecordingReader, session: Sessi
     finally:  # what was estimated before an error is in the file
         out.close()
     progress.done()
-    warnings, matched = device_match_warnings(recorded, session)
+    warnings, matched = device_match_warnings(recorded, session, recording.devices)
     unknown_line = unknown_events_warning(unknown_events)
     if unknown_line:
         warnings.append(unknown_line)

@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+from runtime.commands.argtypes import positive_float
 from runtime.commands.replay import out_dir_error
 from runtime.config import ConfigError
 from sim.live import LiveSimulation
@@ -62,7 +63,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--duration", type=float, default=None, help="override duration (s)")
+    p.add_argument("--duration", type=positive_float, default=None, help="override duration (s)")
     p.add_argument(
         "--device-dir",
         default=None,
@@ -71,5 +72,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--live", action="store_true", help="then play the devices live on ptys under DEVICE_DIR"
     )
-    p.add_argument("--speed", type=float, default=1.0, help="live playback speed factor")
+    p.add_argument("--speed", type=positive_float, default=1.0, help="live playback speed factor")
     p.set_defaults(func=_run)
