@@ -154,10 +154,8 @@ def test_fused_estimates_say_no_ranging_when_eq1_gave_no_usable_fix():
     assert not any("no_ranging" in e.quality for e in outs[55] if e.stage == "window")
 
 
-def test_one_lost_robot_does_not_make_the_robots_measuring_it_lost():
-    # B is carried 3 m away; C's measurement from the reference A still agrees with C, but
-    # T_C_B did not (B's mean is what is wrong), and C was redrawn with B.
-    cov = np.diag([0.05**2, 0.05**2, 0.02**2])
+def _three_robot_pf():
+    """A PF of robots A (the reference), B and C with covariance weights; a fix covariance."""
     pf = RelativeParticleFilter(
         ["A", "B", "C"],
         np.random.default_rng(0),
@@ -166,6 +164,13 @@ def test_one_lost_robot_does_not_make_the_robots_measuring_it_lost():
         sigma_d_m=0.01,
         sigma_theta_rad=0.005,
     )
+    return pf, np.diag([0.05**2, 0.05**2, 0.02**2])
+
+
+def test_one_lost_robot_does_not_make_the_robots_measuring_it_lost():
+    # B is carried 3 m away; C's measurement from the reference A still agrees with C, but
+    # T_C_B did not (B's mean is what is wrong), and C was redrawn with B.
+    pf, cov = _three_robot_pf()
     a, b, c = np.zeros(3), np.array([3.0, 0.0, 0.5]), np.array([0.0, 3.0, -0.5])
 
     def measurements(b):
@@ -206,15 +211,7 @@ def test_a_lost_robot_ranged_by_one_peer_only_is_still_redrawn():
     # A(ref) - C - B, no A-B ranges; B carried 3 m: B's only direction has a peer (C) that
     # disagrees with B alone, so it counts (a first version of the rule above never redrew
     # B and redrew the innocent C over and over instead).
-    cov = np.diag([0.05**2, 0.05**2, 0.02**2])
-    pf = RelativeParticleFilter(
-        ["A", "B", "C"],
-        np.random.default_rng(0),
-        particles=300,
-        use_covariance=True,
-        sigma_d_m=0.01,
-        sigma_theta_rad=0.005,
-    )
+    pf, cov = _three_robot_pf()
     a, b, c = np.zeros(3), np.array([3.0, 0.0, 0.5]), np.array([0.0, 3.0, -0.5])
 
     def measurements(b):

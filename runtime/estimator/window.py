@@ -440,6 +440,7 @@ class SlidingWindowEstimator:
         ``constraints`` are ``(robot_i, robot_j, T_i_j, covariance)`` from Eq. 1. A time that
         does not advance is ignored (counted) and the previous output is returned.
         """
+        self.rejoined = frozenset()
         try:
             t_s = float(t_s)
         except (TypeError, ValueError):
@@ -456,7 +457,6 @@ class SlidingWindowEstimator:
         if unknown:
             self._count("odometry_unknown_robot", len(unknown))
         good = self._constraints(constraints)
-        self.rejoined = frozenset()
         self._stale_resets(t_s, good)
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
