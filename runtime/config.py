@@ -817,10 +817,10 @@ def parse_fleet_config(text: str, source: str = "<string>") -> FleetConfig:
     estimator.update(_free_mapping(tree, m, "estimator", lines))
     if "estimator" in m and not _is_null(m["estimator"][1]):
         em = tree.mapping(m["estimator"][1], "estimator", None)
-        # at most an hour: the batcher counts in nanoseconds (1e300 s overflowed it)
         if "epoch_period_s" in em:
             # at most 1 kHz: a shorter period rounds to 0 ns in the batcher or only spins
-            # through empty epochs (LinkTrack nodes run at 50 Hz in the field, specs)
+            # through empty epochs (LinkTrack nodes run at 50 Hz in the field, specs); at
+            # most an hour, as the latency: the batcher counts in ns (1e300 s overflowed it)
             tree.number(
                 em["epoch_period_s"][1], "estimator.epoch_period_s",
                 positive=True, minimum=0.001, maximum=3600.0,

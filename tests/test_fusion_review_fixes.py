@@ -12,7 +12,7 @@ import pytest
 
 from runtime.batching import OdometryIncrement
 from runtime.estimator.particles import RelativeParticleFilter
-from runtime.estimator.pipeline import Pipeline, PipelineOptions, _carried, _relative_jacobians
+from runtime.estimator.pipeline import Pipeline, PipelineOptions, _carried
 from runtime.estimator.window import Constraint, RelativeEstimate
 from runtime.geometry import between, compose, inverse, wrap_angle
 from tests.test_pipeline import make_epochs, robot, static_and_circling
@@ -102,7 +102,7 @@ def test_dead_reckoning_starts_from_eq1s_own_covariance():
     np.testing.assert_allclose(odometry.covariance, ranging.covariance, rtol=1e-12)
 
 
-def test_relative_jacobians_match_finite_differences():
+def test_the_carried_pose_and_its_jacobians_match_compose_and_finite_differences():
     rng = np.random.default_rng(1)
     for _ in range(20):
         da, pose, db = rng.normal(size=3), 3.0 * rng.normal(size=3), rng.normal(size=3)
@@ -111,7 +111,9 @@ def test_relative_jacobians_match_finite_differences():
             return compose(compose(inverse(x), t), y)
 
         base = f(da, pose, db)
-        for which, jac in enumerate(_relative_jacobians(da, pose, db)):
+        carried, jacobians = _carried(da, pose, db)
+        np.testing.assert_allclose([*carried[:2], wrap_angle(carried[2])], base, atol=1e-12)
+        for which, jac in enumerate(jacobians):
             num = np.empty((3, 3))
             for k in range(3):
                 args = [da.copy(), pose.copy(), db.copy()]
@@ -287,7 +289,7 @@ def test_the_lost_gate_carries_the_window_estimate_with_the_odometry_noise():
     turn = np.array([0.0, 0.0, 1.2])
     ua = OdometryIncrement(turn, np.diag([1e-4, 1e-4, 0.05**2]), False, 1.0)
     ub = OdometryIncrement(np.zeros(3), np.diag([1e-6, 1e-6, 1e-6]), False, 1.0)
-    fix = np.array(_carried(prior.tolist(), [0.0, 0.0, 1.25], [0.0, 0.0, 0.0]))
+    fix = np.array(_carried(np.array([0.0, 0.0, 1.25]), prior, np.zeros(3))[0])
     eq1 = np.diag([0.02**2, 0.02**2, 0.01**2])
     for _ in range(5):
         pipe._window_out = {("a", "b"): RelativeEstimate(prior, np.diag([4e-4, 4e-4, 2.5e-5]))}

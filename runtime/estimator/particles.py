@@ -456,13 +456,22 @@ class RelativeParticleFilter:
 
     def initialize_from(self, constraints: Iterable[Constraint]) -> None:
         """Initialize robots reachable through a constraint from an initialized peer."""
-        for m in constraints:  # a first measurement: its covariance without the inflation
-            first = None if m.covariance is None else m.covariance / m.decorrelation
+        for m in constraints:
             if self.initialized(m.robot_i) and not self.initialized(m.robot_j):
-                self._initialize(m.robot_j, self._mean(m.robot_i)[0], m.pose_i_j, first)
+                self._initialize_via(m, m.robot_j, self._mean(m.robot_i)[0])
             elif self.initialized(m.robot_j) and not self.initialized(m.robot_i):
-                pose_j_i, cov = _inverse_with_cov(m.pose_i_j, first)
-                self._initialize(m.robot_i, self._mean(m.robot_j)[0], pose_j_i, cov)
+                self._initialize_via(m, m.robot_i, self._mean(m.robot_j)[0])
+
+    def _initialize_via(self, m: Constraint, robot: str, origin: FloatArray) -> None:
+        """Draw ``robot`` (m's robot_i or robot_j) through measurement ``m`` from its peer's
+        mean ``origin``, with the fix's own covariance: a first measurement, without the
+        decorrelation inflation."""
+        first = None if m.covariance is None else m.own_covariance
+        if robot == m.robot_j:
+            self._initialize(robot, origin, m.pose_i_j, first)
+        else:
+            pose_j_i, cov = _inverse_with_cov(m.pose_i_j, first)
+            self._initialize(robot, origin, pose_j_i, cov)
 
     def _all_stats(self) -> tuple[FloatArray, FloatArray]:
         """Mean and covariance of every robot's particles, (N, 3) and (N, 3, 3): the
@@ -549,12 +558,10 @@ class RelativeParticleFilter:
         lost = {int(r) for r in np.flatnonzero(self._misses >= self.reinit_after)}
         for m in measurements:
             i, j = self._index[m.robot_i], self._index[m.robot_j]
-            first = None if m.covariance is None else m.covariance / m.decorrelation
             if j in lost and i not in lost:
-                self._initialize(m.robot_j, means[i], m.pose_i_j, first)
+                self._initialize_via(m, m.robot_j, means[i])
             elif i in lost and j not in lost:
-                pose_j_i, cov = _inverse_with_cov(m.pose_i_j, first)
-                self._initialize(m.robot_i, means[j], pose_j_i, cov)
+                self._initialize_via(m, m.robot_i, means[j])
             else:
                 continue
             row = j if j in lost else i

@@ -583,16 +583,12 @@ class Pipeline:
             # T̂ and its covariance carried into this epoch's frames (with the increments'
             # noise: a 1 s epoch may turn a robot by 85°), against Eq. 1's own covariance
             da, db = np.asarray(ua.delta, float), np.asarray(ub.delta, float)
-            ja, jt, jb = _relative_jacobians(da, prior.pose_i_j, db)
+            pose, (ja, jt, jb) = _carried(da, prior.pose_i_j, db)
             carried = jt @ prior.covariance @ jt.T
             for jac, inc in ((ja, ua), (jb, ub)):
                 if inc.covariance is not None:
                     carried += jac @ np.asarray(inc.covariance, float) @ jac.T
-            d2 = _innovation_d2(
-                c.pose_i_j.tolist(),
-                _carried(prior.pose_i_j.tolist(), ua.delta.tolist(), ub.delta.tolist()),
-                (c.covariance / c.decorrelation + carried).tolist(),
-            )
+            d2 = _innovation_d2(c.pose_i_j.tolist(), pose, (c.own_covariance + carried).tolist())
             if d2 is None:
                 continue
             ok = d2 <= LOST_GATE_CHI2
@@ -839,7 +835,7 @@ class Pipeline:
             pair = (c.robot_i, c.robot_j)
             if pair not in self._dead_reckoning:  # a first fix: Eq. 1's own covariance
                 pose = np.asarray(c.pose_i_j, float)
-                cov = np.asarray(c.covariance, float) / c.decorrelation
+                cov = np.asarray(c.own_covariance, float)
                 self._dead_reckoning[pair] = (pose, cov)
                 started.add(pair)
                 if pair in self._dead_reckoned:  # a chain before: a restart
@@ -852,7 +848,7 @@ class Pipeline:
                 assert ua is not None and ub is not None  # pairs with a broken robot are gone
                 da, db = np.asarray(ua.delta, float), np.asarray(ub.delta, float)
                 new = compose(compose(inverse(da), pose), db)
-                ja, jt, jb = _relative_jacobians(da, pose, db)
+                ja, jt, jb = _carried(da, pose, db)[1]
                 qa, qb = np.asarray(ua.covariance, float), np.asarray(ub.covariance, float)
                 cov = jt @ cov @ jt.T + ja @ qa @ ja.T + jb @ qb @ jb.T
                 pose = new
@@ -890,15 +886,6 @@ TIME_JUMP_NS = 10_000_000_000
 # makes iSAM2's Cholesky find the window indeterminate, and it restarted every other epoch
 # (σ 0.003 per √s at 50 Hz did; a driver's 1e-12, a config σ of 0 always did).
 ODOMETRY_VARIANCE_FLOOR = 5e-7
-
-
-def _carried(pose: list[float], ua: list[float], ub: list[float]) -> list[float]:
-    """u_a⁻¹ · T · u_b on Python floats (T_i_j carried over one epoch's odometry)."""
-    (tx, ty, tt), (ax, ay, at), (bx, by, bt) = pose, ua, ub
-    ct, st = math.cos(tt), math.sin(tt)
-    qx, qy = tx + ct * bx - st * by - ax, ty + st * bx + ct * by - ay
-    ca, sa = math.cos(at), math.sin(at)
-    return [ca * qx + sa * qy, ca * qy - sa * qx, tt + bt - at]
 
 
 def _innovation_d2(
@@ -965,14 +952,15 @@ def _increment_problem(inc: OdometryIncrement | None, opts: PipelineOptions) -> 
     return None
 
 
-def _relative_jacobians(
+def _carried(
     da: np.ndarray, pose: np.ndarray, db: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Jacobians of u_a⁻¹ · T · u_b in (x, y, θ) with respect to u_a, T and u_b (3×3 each).
+) -> tuple[list[float], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """T_i_j carried over one epoch's odometry, u_a⁻¹ · T · u_b (θ not wrapped), and its
+    Jacobians in (x, y, θ) with respect to u_a, T and u_b (3×3 each).
 
     With q = T · u_b and r = u_a⁻¹ · q: r_xy = R(−θ_a)·(q_xy − a_xy), r_θ = θ_T + θ_b − θ_a.
     """
-    (ax, ay, at), (tx, ty, tt), (bx, by, _) = da.tolist(), pose.tolist(), db.tolist()
+    (ax, ay, at), (tx, ty, tt), (bx, by, bt) = da.tolist(), pose.tolist(), db.tolist()
     ct, st, ca, sa = math.cos(tt), math.sin(tt), math.cos(at), math.sin(at)
     qx, qy = tx + ct * bx - st * by - ax, ty + st * bx + ct * by - ay
     rx, ry = ca * qx + sa * qy, ca * qy - sa * qx
@@ -981,4 +969,4 @@ def _relative_jacobians(
     j_a = np.array([[-ca, -sa, ry], [sa, -ca, -rx], [0.0, 0.0, -1.0]])
     j_t = np.array([[ca, sa, ca * gx + sa * gy], [-sa, ca, ca * gy - sa * gx], [0.0, 0.0, 1.0]])
     j_b = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return j_a, j_t, j_b
+    return [rx, ry, tt + bt - at], (j_a, j_t, j_b)

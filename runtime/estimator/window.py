@@ -82,6 +82,11 @@ class Constraint(NamedTuple):
     covariance: FloatArray
     decorrelation: float = 1.0
 
+    @property
+    def own_covariance(self) -> FloatArray:
+        """Eq. 1's covariance of the fix, without the decorrelation inflation."""
+        return self.covariance / self.decorrelation
+
 
 class RelativeEstimate(NamedTuple):
     """Estimated T_i_j and its 3x3 covariance in the (x, y, θ) coordinates of T_i_j."""
