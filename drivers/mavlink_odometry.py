@@ -207,7 +207,17 @@ class MavlinkFrameParser:
             else:  # the parser buffer was empty when the frame was held
                 self.counts["bytes_discarded"] += 1
                 chunk = bytes(held.get_msgbuf())[1:] + chunk
-        msg = mav.parse_char(chunk)
+        self._drain(mav.parse_char(chunk), out)
+        # the reads that may still hold bytes of a frame to come (a frame is < 300 bytes)
+        keep = self._fed - mav.buf_len() - 300
+        while len(self._reads) > 1 and self._reads[0][0] < keep:
+            self._reads.pop(0)
+        return out
+
+    def _drain(self, msg: Any, out: list[Any]) -> None:
+        """Sort ``msg`` and every further message the buffered bytes give into ``out`` (their
+        read times into :attr:`arrivals_ns`), the held frame and the counters."""
+        mav = self._mav
         while msg is not None:
             kind = msg.get_type()
             end = self._fed - mav.buf_len()  # the stream offset after the message
@@ -221,18 +231,13 @@ class MavlinkFrameParser:
                     self._held, self._held_end = msg, end
                 elif mav.buf[mav.buf_index] in (_V1_MARKER, _V2_MARKER):
                     out.append(msg)
-                    arrivals.append(self._read_time(end))
+                    self.arrivals_ns.append(self._read_time(end))
                 else:
                     self._resync(bytes(msg.get_msgbuf()))
             else:
                 out.append(msg)
-                arrivals.append(self._read_time(end))
+                self.arrivals_ns.append(self._read_time(end))
             msg = mav.parse_char(b"")
-        # the reads that may still hold bytes of a frame to come (a frame is < 300 bytes)
-        keep = self._fed - mav.buf_len() - 300
-        while len(self._reads) > 1 and self._reads[0][0] < keep:
-            self._reads.pop(0)
-        return out
 
     def _read_time(self, end: int) -> int:
         """Time of the read that brought stream byte ``end - 1``."""
@@ -241,23 +246,25 @@ class MavlinkFrameParser:
                 return t
         return self._reads[-1][1]
 
-    def reset(self) -> None:
-        """A new stream (after a reconnect): drop the bytes of the frame the old stream left
-        unfinished, and a held unknown-id frame (counted in ``bytes_discarded``), so that they
-        cannot join the new stream's first bytes into a frame."""
-        mav = self._mav
-        dropped = mav.buf_len()
-        if self._held is not None:
-            dropped += len(self._held.get_msgbuf())
-            self._held = None
-        mav.buf, mav.buf_index = bytearray(), 0
-        mav.expected_length, mav.have_prefix_error = mavlink2.HEADER_LEN_V1 + 2, False
-        self.counts["bytes_discarded"] += dropped
-
     def flush(self) -> list[Any]:
-        """At the end of the input: release a held unknown-id frame."""
-        held, self._held = self._held, None
-        return [] if held is None else [held]
+        """At the end of the input (or of a stream, before a reconnect): the frames still
+        buffered behind the start byte of a frame that can no longer complete (a false start:
+        dropped and the rest rescanned, as after a bad CRC, so that no unfinished frame is
+        left to join a new stream's bytes), and a held unknown-id frame; their read times in
+        :attr:`arrivals_ns`."""
+        out: list[Any] = []
+        self.arrivals_ns = []
+        mav = self._mav
+        while mav.buf_len():
+            unfinished = bytes(mav.buf[mav.buf_index :])
+            mav.buf_index = len(mav.buf)  # taken out, as pymavlink takes out a rejected frame
+            self._resync(unfinished)
+            self._drain(mav.parse_char(b""), out)
+        if self._held is not None:
+            out.append(self._held)
+            self.arrivals_ns.append(self._read_time(self._held_end))
+            self._held = None
+        return out
 
     def _bad_data(self, msg: Any) -> None:
         reason = str(msg.reason)
@@ -332,6 +339,7 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
         self._continuity = Continuity(max_gap_s)
         key = None if signing_key_file is None else read_signing_key(signing_key_file)
         self._parser = MavlinkFrameParser(key, allow_unsigned)
+        self._released: list[OdometryItem] = []  # decoded at a reconnect, for the next feed
         self._wanted = _WANTED[message_set]
         self._last_pose: Pose | None = None
         self._pose: Pose = ZERO
@@ -365,21 +373,31 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
     def feed(self, chunk: bytes, host_time_ns: int) -> list[OdometryItem]:
         """Consume bytes (a serial chunk or one datagram); return the odometry items."""
         self._counts["bytes"] += len(chunk)
-        out: list[OdometryItem] = []
+        out, self._released = self._released, []
         parser = self._parser.counts
         crc, signing = parser["crc_errors"], parser["signature_rejected"]
-        messages = self._parser.feed(chunk, host_time_ns)
+        self._handle_all(self._parser.feed(chunk, host_time_ns), out)
+        if parser["signature_rejected"] != signing:
+            self._warn_once("signing")
+        if parser["crc_errors"] != crc and parser["crc_errors"] >= 10:
+            self._warn_once("crc")
+        return out
+
+    def finish(self, host_time_ns: int) -> list[OdometryItem]:
+        """The end of the stream: the items of the frames the parser still buffers behind a
+        false start byte (:meth:`MavlinkFrameParser.flush`). The decoder stays usable."""
+        out, self._released = self._released, []
+        self._handle_all(self._parser.flush(), out)
+        return out
+
+    def _handle_all(self, messages: list[Any], out: list[OdometryItem]) -> None:
+        """Handle the messages the parser just returned, each at its read time."""
         for msg, read_ns in zip(messages, self._parser.arrivals_ns, strict=True):
             try:
                 self._handle(msg, read_ns, out)
             except Exception as exc:  # a decoder never raises out of feed
                 self._counts["handler_errors"] += 1
                 self._warn_once("handler", f"skipped a {msg.get_type()} message: {exc!r}")
-        if parser["signature_rejected"] != signing:
-            self._warn_once("signing")
-        if parser["crc_errors"] != crc and parser["crc_errors"] >= 10:
-            self._warn_once("crc")
-        return out
 
     @property
     def frames_total(self) -> int:
@@ -456,11 +474,12 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
         return None
 
     def mark_discontinuity(self, reason: str = "marked") -> None:
-        """Make the next sample a discontinuity and drop the old stream's unfinished frame
-        (call after a reconnect)."""
+        """Make the next sample a discontinuity (call after a reconnect): the old stream's
+        frames still buffered behind a false start byte are decoded first and come with the
+        next feed, and its unfinished frame is dropped."""
+        self._handle_all(self._parser.flush(), self._released)
         self._continuity.mark(reason)
         self._pending_lpn = None
-        self._parser.reset()
 
     # -- internals -------------------------------------------------------------------------
 

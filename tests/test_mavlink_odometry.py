@@ -332,6 +332,52 @@ def test_a_reconnect_drops_the_old_streams_unfinished_frame():
     assert dec.counters()["crc_errors"] == 0
 
 
+# A false MAVLink 2 header claiming 255 bytes: the frames after it wait until bytes show it false.
+FALSE_START = bytes([0xFD, 0xFF, 0, 0, 0, 1, 1, 0x4B, 0x01, 0x00])
+
+
+def test_a_reconnect_keeps_the_old_streams_frames_behind_a_false_start():
+    """A complete frame waiting behind a false start when the port is lost was dropped with
+    the unfinished bytes at the reconnect (found in review: 244 bytes discarded, the
+    ODOMETRY at x = 0.1 lost); it comes with the next feed, before the new stream's."""
+    enc = MavlinkOdometryEncoder("odometry")
+    f0, f1, f2 = (enc.encode(0.1 * k, 0.1 * k, 0, 0) for k in range(3))
+    dec = MavlinkOdometryDecoder("odometry")
+    got = []
+    for data, t in ((f0, 100), (FALSE_START + f1, 200), (None, 0), (f2, 300)):
+        if data is None:
+            dec.mark_discontinuity("reconnect")
+            continue
+        got += [
+            (it.sample.host_time_ns, round(it.sample.x_m, 3), it.reason) for it in dec.feed(data, t)
+        ]
+    assert got == [(100, 0.0, "start"), (200, 0.1, None), (300, 0.2, "reconnect")]
+    assert dec.counters()["bytes_discarded"] == len(FALSE_START)
+
+
+def test_the_end_of_a_recording_keeps_the_frames_behind_a_false_start(tmp_path):
+    """decode_recording (relpose decode, fleet journals) and export_tlog at the end of the
+    input: the last frames behind a false start were lost (no finish, a flush that released
+    only a held unknown-id frame)."""
+    from drivers.recording import RecordingWriter
+
+    enc = MavlinkOdometryEncoder("odometry")
+    f0, f1 = (enc.encode(0.1 * k, 0.1 * k, 0, 0) for k in range(2))
+    rec = tmp_path / "ap.mcap"
+    with RecordingWriter(rec, metadata={"time_base": "unix"}) as writer:
+        writer.add_device("ap", driver="mavlink", robot="r1", port="/dev/null")
+        writer.write_chunk("ap", 100, f0)
+        writer.write_chunk("ap", 200, FALSE_START + f1)
+    decoded = list(decode_recording(RecordingReader(rec)))
+    assert [(it.sample.host_time_ns, round(it.sample.x_m, 3)) for _, _, it in decoded] == [
+        (100, 0.0),
+        (200, 0.1),
+    ]
+    out = tmp_path / "ap.tlog"
+    assert export_tlog(rec, out)["packets"] == 2
+    assert [packet for _, packet in iter_tlog(out)] == [f0, f1]
+
+
 # ------------------------------------------------------------------------------ diagnosis
 
 
