@@ -181,17 +181,22 @@ def export_tlog(
             "wall-clock time minus its monotonic time)"
         )
     parser = MavlinkFrameParser()
-    packets = stamp_us = 0
+    packets = 0
     with open(tlog_path, "wb") as out:
         for _, time_ns, data in reader.chunks([device]):
-            stamp_us = ((time_ns + unix_offset_ns) // 1000) & ~3
-            for msg in parser.feed(data):
-                out.write(_TS.pack(stamp_us) + bytes(msg.get_msgbuf()))
-                packets += 1
-        for msg in parser.flush():
-            out.write(_TS.pack(stamp_us) + bytes(msg.get_msgbuf()))
-            packets += 1
+            msgs = parser.feed(data, time_ns)
+            packets += _write_records(out, msgs, parser.arrivals_ns, unix_offset_ns)
+        msgs = parser.flush()
+        packets += _write_records(out, msgs, parser.arrivals_ns, unix_offset_ns)
     return {"packets": packets, **parser.counts}
+
+
+def _write_records(out: Any, msgs: list[Any], times_ns: list[int], offset_ns: int) -> int:
+    """Write a tlog record of each message, read at its ``times_ns`` + ``offset_ns``; the
+    number written."""
+    for msg, time_ns in zip(msgs, times_ns, strict=True):
+        out.write(_TS.pack(((time_ns + offset_ns) // 1000) & ~3) + bytes(msg.get_msgbuf()))
+    return len(msgs)
 
 
 class TlogSource:

@@ -829,6 +829,25 @@ def test_tlog_export_of_a_serial_recording_with_split_packets(tmp_path):
     assert all(t >= 1_700_000_000 * 10**9 for t, _ in records)
 
 
+def test_tlog_export_stamps_a_packet_behind_a_false_start_with_its_own_read(tmp_path):
+    """export_tlog stamped each packet with the chunk being parsed when the parser returned
+    it: a packet released only by a later chunk (behind a false start) got that chunk's
+    time, 1 s late here (found in review); it gets the time of the read that brought it."""
+    from drivers.recording import RecordingWriter
+
+    enc = MavlinkOdometryEncoder("odometry")
+    f0, f1, f2 = (enc.encode(0.1 * k, 0.1 * k, 0, 0) for k in range(3))
+    t0_ns = 1_750_000_000 * 10**9
+    rec = tmp_path / "ap.mcap"
+    with RecordingWriter(rec, metadata={"time_base": "unix"}) as writer:
+        writer.add_device("ap", driver="mavlink", robot="r1", port="/dev/null")
+        for k, data in enumerate((f0, FALSE_START + f1, f2)):
+            writer.write_chunk("ap", t0_ns + k * 10**9, data)
+    out = tmp_path / "ap.tlog"
+    assert export_tlog(rec, out)["packets"] == 3
+    assert list(iter_tlog(out)) == [(t0_ns + k * 10**9, f) for k, f in enumerate((f0, f1, f2))]
+
+
 def test_non_finite_positions_are_counted_and_skipped():
     enc = _enc()
     dec = MavlinkOdometryDecoder("local_position_ned")
