@@ -451,3 +451,38 @@ def test_a_hub_is_healthy_while_nothing_reaches_it_and_judged_by_its_epochs_afte
         assert node.healthy(fed + 10 * age)  # quiet again: nothing to estimate
     finally:
         node.link.close()
+
+
+def test_a_members_ready_and_watchdog_refused_by_a_full_notify_queue_are_sent_again(tmp_path):
+    """systemd's notify queue full at boot: the member's READY=1 and WATCHDOG=1 are refused
+    (EAGAIN). It sends them again (as the service does) instead of counting them sent:
+    systemd would kill a member that never said READY at TimeoutStartSec."""
+    path = str(tmp_path / "notify.sock")
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    listener.bind(path)
+    filler = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    filler.setblocking(False)
+    with contextlib.suppress(BlockingIOError):
+        while True:  # until the listener's queue is full
+            filler.sendto(b"X=1", path)
+    (port,) = free_ports(1)
+    options = NodeOptions(fleet="t", robot="a", role="hub", key=KEY, report_period_s=60.0,
+                          listen=(f"tcp/127.0.0.1:{port}",))  # fmt: skip
+    notifier = Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "60000000"})
+    node = FleetNode(fleet_config(), options, notifier=notifier)
+    thread = threading.Thread(target=node.run, daemon=True)
+    thread.start()
+    try:
+        time.sleep(0.5)  # READY and the first WATCHDOG tried (and refused) meanwhile
+        listener.settimeout(0.5)
+        got: list[str] = []
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and not {"READY=1", "WATCHDOG=1"} <= set(got):
+            with contextlib.suppress(TimeoutError):
+                got += listener.recv(65536).decode().split("\n")
+        assert "READY=1" in got and "WATCHDOG=1" in got
+    finally:
+        node.stop()
+        thread.join(10)
+        listener.close()
+        filler.close()

@@ -60,6 +60,7 @@ from runtime.outputs import Output
 from runtime.service import (
     DEFAULT_ROTATE_BYTES,
     DRAIN_BUDGET_S,
+    NOTIFY_RETRY_S,
     SHUTDOWN_BUDGET_S,
     build_recording,
     drain_queue,
@@ -155,6 +156,9 @@ class FleetNode:
         self.counters: Counter[str] = Counter()
         self._real_minus_mono_ns = time.time_ns() - time.monotonic_ns()
         self._caught_up = True  # the queue was empty after the last drain
+        self._ready = False  # READY=1 sent
+        self._last_ping_ns = 0  # monotonic time of the last WATCHDOG=1 sent
+        self._notify_retry_ns = 0  # no notification before this (one was refused)
         is_hub = options.role in ("hub", "both")
         if options.journal_path is not None and not is_hub:
             raise ValueError(f"--journal: member {options.robot} has role robot, not a hub")
@@ -265,9 +269,7 @@ class FleetNode:
             reader.start()
         deadline = None if duration_s is None else time.monotonic() + duration_s
         next_report = time.monotonic()
-        self.notifier.ready(f"fleet {self.options.fleet} member {self.options.robot} started")
         code = 0
-        last_ping = 0
         try:
             while not self._stop.is_set():
                 if deadline is not None and time.monotonic() >= deadline:
@@ -284,11 +286,7 @@ class FleetNode:
                     for out in self.outputs:
                         self._guarded_write("output", out.reopen)
                     log.info("outputs reopened")
-                interval = self.notifier.watchdog_interval_s
-                now_ns = time.monotonic_ns()
-                if interval and self.healthy(now_ns) and now_ns - last_ping >= interval * 1e9:
-                    self.notifier.watchdog()
-                    last_ping = now_ns
+                self._notify_systemd(time.monotonic_ns())
                 if time.monotonic() >= next_report:
                     next_report = time.monotonic() + self.options.report_period_s
                     self._real_minus_mono_ns = time.time_ns() - time.monotonic_ns()
@@ -300,6 +298,26 @@ class FleetNode:
             self.notifier.stopping()
             self._shutdown(estimate=code == 0)
         return code
+
+    def _notify_systemd(self, now_ns: int) -> None:
+        """READY=1 once, then WATCHDOG=1 every interval while healthy; one the notify socket
+        refused (its queue full at boot) is sent again ``NOTIFY_RETRY_S`` later, as the
+        service's (a READY never sent has systemd kill the member at TimeoutStartSec)."""
+        if now_ns < self._notify_retry_ns:
+            return
+        retry_ns = now_ns + int(NOTIFY_RETRY_S * 1e9)
+        if not self._ready:
+            started = f"fleet {self.options.fleet} member {self.options.robot} started"
+            self._ready = self.notifier.ready(started) or not self.notifier.enabled
+            if not self._ready:
+                self._notify_retry_ns = retry_ns
+                return
+        interval = self.notifier.watchdog_interval_s
+        if interval and now_ns - self._last_ping_ns >= interval * 1e9 and self.healthy(now_ns):
+            if self.notifier.watchdog():
+                self._last_ping_ns = now_ns
+            else:
+                self._notify_retry_ns = retry_ns
 
     def _advance_on_clock(self) -> None:
         """Let the hub close the epochs whose latency bound has passed, but none ahead of a
