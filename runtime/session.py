@@ -183,13 +183,20 @@ class Session:
         return _flat(self.flush_stages())
 
     def flush_stages(self) -> Iterator[list[PairEstimate]]:
-        """:meth:`flush`, stage by stage (see :meth:`feed_stages`). LinkTrack frames a decoder
-        still holds (behind an open data-frame candidate) go in first."""
+        """:meth:`flush`, stage by stage (see :meth:`feed_stages`). The frames a decoder still
+        holds (LinkTrack's behind an open data-frame candidate, MAVLink's behind a false start
+        byte) go in first."""
         for state in self.devices.values():
-            decoder = state.decoder
-            if isinstance(decoder, NLinkReader) and state.last_rx_ns is not None:
-                for block in decoder.finish_ranges(state.last_rx_ns):
+            decoder, t_ns = state.decoder, state.last_rx_ns
+            if t_ns is None:
+                continue
+            if isinstance(decoder, NLinkReader):
+                for block in decoder.finish_ranges(t_ns):
                     yield from self._route_block(state, block)
+            elif (finish := getattr(decoder, "finish", None)) is not None:
+                for item in finish(t_ns):
+                    if measurements := decoder.measurements(item, t_ns):
+                        yield from self._route(state, measurements)
         yield from self._run(self.batcher.flush())
         if self._fusion is not None:
             yield from self._fusion.drain()

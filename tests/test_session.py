@@ -159,3 +159,20 @@ def test_block_path_equals_the_record_path_on_a_simulated_fleet():
     assert Session(config, seed=3).feed_all(halves) == estimates
     state = by_bytes.devices[sorted(ranging)[0]]
     assert state.measurements > 0 and state.node_id_seen == state.config.node_id
+
+
+def test_flush_gives_up_the_odometry_frames_behind_a_false_start():
+    """A MAVLink frame the decoder still holds behind a false start byte at the end of a
+    replay reaches the batcher (flush had finished only the LinkTrack decoders)."""
+    from drivers.mavlink_odometry import MavlinkOdometryEncoder
+
+    config = fleet_config(extra="  - {name: ap, driver: mavlink, url: 'loop://ap', robot: a}\n")
+    enc = MavlinkOdometryEncoder("odometry")
+    f0, f1 = (enc.encode(0.1 * k, 0.1 * k, 0, 0) for k in range(2))
+    false_start = bytes([0xFD, 0xFF, 0, 0, 0, 1, 1, 0x4B, 0x01, 0x00])  # claims 255 bytes
+    session = Session(config)
+    session.feed("ap", 100_000_000, f0)
+    session.feed("ap", 120_000_000, false_start + f1)
+    assert session.devices["ap"].measurements == 1
+    session.flush()
+    assert session.devices["ap"].measurements == 2
