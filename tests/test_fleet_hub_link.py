@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import time
 
 import numpy as np
@@ -14,22 +13,18 @@ from runtime.cli import main as cli_main
 from runtime.commands.bench_fleet import bench_fleet
 from runtime.fleet.codec import DeviceHealth, RobotHealth, encode_health, encode_ranges
 from runtime.fleet.hub import Hub
-from runtime.fleet.link import FleetLink, check_id, estimate_key, measurement_key, zenoh_config
+from runtime.fleet.link import (
+    FleetLink,
+    check_id,
+    estimate_key,
+    free_ports,
+    measurement_key,
+    zenoh_config,
+)
 from runtime.session import Session
 from tests.fleet_fixtures import circle_path, fleet_config, linktrack_chunks
 
 KEY = bytes(range(32))
-
-
-def free_ports(n: int) -> list[int]:
-    socks = [socket.socket() for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def encoded_messages(config, chunks):

@@ -16,6 +16,7 @@ from drivers.fake import FakeSerialDevice
 from runtime.estimator.pipeline import PipelineOptions
 from runtime.fleet.auth import Opened
 from runtime.fleet.codec import encode_ranges
+from runtime.fleet.link import free_ports
 from runtime.fleet.node import FleetNode, NodeOptions
 from runtime.notify import Notifier
 from tests.fleet_fixtures import circle_path, fleet_config, linktrack_chunks
@@ -39,17 +40,6 @@ class Collect:
 
     def close(self) -> None:
         pass
-
-
-def free_ports(n: int) -> list[int]:
-    socks = [socket.socket() for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def wait_for(predicate, timeout_s: float) -> bool:

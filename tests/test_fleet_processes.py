@@ -7,7 +7,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -20,25 +19,13 @@ import zenoh
 
 from runtime.config import dump_yaml
 from runtime.fleet.auth import Signer
-from runtime.fleet.link import measurement_key, zenoh_config
+from runtime.fleet.link import free_ports, measurement_key, zenoh_config
 from sim.live import LiveSimulation
 from sim.scenario import load_scenario
 from sim.session import Session, simulate
 
 REPO = Path(__file__).resolve().parents[1]
 FLEET = "testfleet"
-
-
-def free_ports(n: int) -> list[int]:
-    """Ports free on 127.0.0.1 right now (bound together so they differ)."""
-    socks = [socket.socket() for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def make_session(duration_s: float, seed: int, device_dir: Path) -> Session:

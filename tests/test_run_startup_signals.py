@@ -74,7 +74,8 @@ def test_sighup_during_start_up_neither_kills_nor_is_lost(tmp_path: Path) -> Non
 def test_fleet_run_holds_a_sighup_during_start_up_too(tmp_path: Path) -> None:
     # `relpose fleet run` installs its handler once the member is built (zenoh, devices): a
     # SIGHUP before that had killed it as it did `relpose run`.
-    from tests.test_fleet_processes import FLEET, REPO, free_ports, write_key
+    from runtime.fleet.link import free_ports
+    from tests.test_fleet_processes import FLEET, REPO, write_key
 
     cfg = tmp_path / "fleet.yaml"
     cfg.write_text(fleet_yaml(extra=f"outputs: {{jsonl: '{tmp_path / 'e.jsonl'}'}}\n"))

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import threading
 import time
 from typing import Any
@@ -25,21 +24,10 @@ import numpy as np
 from drivers.records import OdometrySample, RangeSample
 from runtime.fleet.auth import Opened
 from runtime.fleet.codec import decode_odometry, decode_ranges, encode_odometry, encode_ranges
-from runtime.fleet.link import FleetLink, measurement_key
+from runtime.fleet.link import FleetLink, free_ports, measurement_key
 
 FLEET = "bench"
 _KEY = bytes(range(32))
-
-
-def _free_ports(n: int) -> list[int]:
-    socks = [socket.socket() for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def bench_fleet(
@@ -55,7 +43,7 @@ def bench_fleet(
     every robot, and for the last messages to arrive (only a failing run waits that long)."""
     if robots < 1 or rate_hz <= 0 or seconds <= 0 or nodes < 1:
         raise ValueError("robots, rate, seconds and nodes must be positive")
-    ports = _free_ports(robots + 1)
+    ports = free_ports(robots + 1)
     hub_ep = f"tcp/127.0.0.1:{ports[0]}"
     hub = FleetLink(FLEET, "hub", _KEY, listen=[hub_ep])
     latencies_ns: list[int] = []

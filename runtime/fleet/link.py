@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import logging
 import re
+import socket
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -29,6 +30,19 @@ log = logging.getLogger("relpose.fleet")
 MEASUREMENT_KINDS = ("ranges", "odometry", "health")
 _ID = re.compile(r"^[A-Za-z0-9_.\-]+$")
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic)/[^/\s]+:\d{1,5}$")
+
+
+def free_ports(n: int) -> list[int]:
+    """Ports free on 127.0.0.1 right now (bound together so they differ): for loopback
+    fleets in benchmarks and tests."""
+    socks = [socket.socket() for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
 
 
 def check_id(value: str, what: str) -> str:
