@@ -245,6 +245,7 @@ class OdometryDecoderBase:
 # fraction and exponent; Python's float() and int() would also take "1_000", " 5" or "inf".
 _NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
 _INTEGER = re.compile(r"[+-]?\d+")
+_CHECKSUM = re.compile(rb"[0-9A-Fa-f]{2}")
 
 
 def _number(field: str) -> float:
@@ -406,12 +407,11 @@ class SerialOdometryDecoder(OdometryDecoderBase):
         if star < 0 or len(text) - star != 3:
             self._counts["malformed"] += 1
             return None
-        body = text[1:star]
-        try:
-            given = int(text[star + 1 :], 16)
-        except ValueError:
+        body, digits = text[1:star], text[star + 1 :]
+        if not _CHECKSUM.fullmatch(digits):  # two hex digits (int() takes " F" and "+F")
             self._counts["malformed"] += 1
             return None
+        given = int(digits, 16)
         if given != nmea_checksum(body):
             self._counts["bad_checksum"] += 1
             return None

@@ -259,6 +259,17 @@ def test_numbers_follow_the_protocol_not_python_syntax(body):
     assert dec.counters()["malformed"] == (0 if accepted else 1)
 
 
+@pytest.mark.parametrize("digits", [" F", "+F", "F ", "-1"])
+def test_a_checksum_is_two_hex_digits(digits):
+    """The checksum field is two hex digits: int(" F", 16) and int("+F", 16) also read 15."""
+    body = "ODPOS,1.0,0,-2,1e-1"
+    assert nmea_checksum(body.encode()) == 15
+    dec = SerialOdometryDecoder(source="pose")
+    assert not dec.feed(f"${body}*{digits}\r\n".encode(), 0)
+    assert dec.counters()["malformed"] == 1
+    assert dec.feed(f"${body}*0F\r\n".encode(), 0)  # the same line, its checksum written right
+
+
 def test_a_reconnect_drops_the_old_streams_unfinished_line():
     # unplugged mid-line; the new stream starts mid-line too, and (as 1 in 128 splices do)
     # the joined text passes the checksum: it must not become the new chain's first pose
