@@ -203,7 +203,8 @@ def test_cli_refuses_an_exposed_key_and_an_unknown_robot(tmp_path, capsys):
         ("--window", "0", "--window 0.0: must be a finite number of seconds > 0"),
         ("--device-timeout", "-1", "--device-timeout -1.0: must be a finite number of seconds"),
         ("--clock-limit", "nan", "--clock-limit nan: must be a finite number"),
-        ("--latency", "-0.1", "--latency -0.1: must be a finite number of seconds >= 0.0"),
+        ("--latency", "-0.1", "--latency -0.1: must be a finite number of seconds > 0"),
+        ("--latency", "0", "--latency 0.0: must be a finite number of seconds > 0"),
         ("--duration", "0", "--duration 0.0: must be > 0"),
     ):
         assert cli_main([*base, "--robot", "a", flag, value]) == 2

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import socket
 import threading
@@ -157,6 +158,8 @@ def test_robot_and_hub_members_in_one_process(tmp_path):
         for d in devices.values():
             d.close()
         notify.close()
+    final = json.loads((tmp_path / "b.json").read_text())  # written at the stop
+    assert final["stopped"] is True and final["healthy"] is False
     # robot a received what hub b computed, from b only
     assert node_a.current_hub(time.monotonic_ns()) in (None, "b")
     sent = {(e.t_ns, e.stage) for e in out_b.estimates}

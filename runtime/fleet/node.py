@@ -100,18 +100,18 @@ class NodeOptions:
     journal_path: Path | None = None  # the hub's inputs (runtime/fleet/journal.py)
 
     def __post_init__(self) -> None:
-        """Times must be finite and positive (the latency bound may be 0): a window of 0
-        would call every message stale, a negative device timeout every robot degraded."""
-        for flag, value, low in (
-            ("--latency", self.latency_s, 0.0),
-            ("--device-timeout", self.device_timeout_s, None),
-            ("--window", self.window_s, None),
-            ("--clock-limit", self.clock_limit_s, None),
-            ("report period", self.report_period_s, None),
+        """Times must be finite and positive: a latency bound of 0 would refuse every record
+        as ahead of its arrival, a window of 0 call every message stale, a negative device
+        timeout every robot degraded."""
+        for flag, value in (
+            ("--latency", self.latency_s),
+            ("--device-timeout", self.device_timeout_s),
+            ("--window", self.window_s),
+            ("--clock-limit", self.clock_limit_s),
+            ("report period", self.report_period_s),
         ):
-            if not math.isfinite(value) or (value < low if low is not None else value <= 0):
-                bound = f">= {low}" if low is not None else "> 0"
-                raise ValueError(f"{flag} {value}: must be a finite number of seconds {bound}")
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{flag} {value}: must be a finite number of seconds > 0")
 
 
 class FleetNode:
@@ -539,8 +539,10 @@ class FleetNode:
             self.link.publish_errors,
         )  # fmt: skip
 
-    def status(self) -> dict[str, Any]:
-        """JSON-ready state of this member (the ``--status`` file)."""
+    def status(self, *, stopped: bool = False) -> dict[str, Any]:
+        """JSON-ready state of this member (the ``--status`` file); the last one, written at
+        the stop, says ``"stopped": true`` and not healthy, as the service's does (a monitor
+        must not read a stopped member's last report as a healthy one)."""
         health = self.robot_health()
         out: dict[str, Any] = {
             "fleet": self.options.fleet,
@@ -565,7 +567,8 @@ class FleetNode:
             },
             "received_estimates": len(self.received_estimates),
             "current_hub": self.current_hub(time.monotonic_ns()),
-            "healthy": self.healthy(time.monotonic_ns()),
+            "healthy": not stopped and self.healthy(time.monotonic_ns()),
+            "stopped": stopped,
         }
         if self.hub is not None:
             # Behind its queue, the hub reports what the data it has handled says (the same
@@ -577,7 +580,7 @@ class FleetNode:
             out["hub"]["behind_s"] = (now_ns - data_ns) / 1e9
         return out
 
-    def _report(self) -> None:
+    def _report(self, *, stopped: bool = False) -> None:
         if self.options.role != "hub":
             try:
                 payload = encode_health(self.robot_health())
@@ -588,7 +591,7 @@ class FleetNode:
                 self.link.put(
                     measurement_key(self.options.fleet, self.options.robot, "health"), payload
                 )
-        status = self.status()
+        status = self.status(stopped=stopped)
         flagged = status["clock_flagged"]
         if flagged:
             log.warning("clock offset above %.3f s: %s", self.options.clock_limit_s, flagged)
@@ -628,7 +631,7 @@ class FleetNode:
         if hub is not None and worked_off[0]:
             guarded("flushing the hub", lambda: self._emit(hub.flush(time.time_ns())))
         if self.options.status_path is not None:
-            guarded("writing the status file", self._report)
+            guarded("writing the status file", lambda: self._report(stopped=True))
         for out in self.outputs:
             guarded(f"closing output {type(out).__name__}", out.close)
         if self.recording is not None:
