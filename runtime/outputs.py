@@ -6,6 +6,7 @@ epoch. File writers can be reopened (SIGHUP, log rotation) and flush on close.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import ipaddress
 import json
@@ -57,7 +58,11 @@ class _FileOutput:
         return open(self.path, mode, encoding="utf-8", newline="")
 
     def reopen(self) -> None:
-        self._file.close()
+        # a full disk: the close fails on the rows still buffered (their writes failed and
+        # were counted) but closes the file all the same; the path is opened again anyway,
+        # or the output would stay on the closed file until the next SIGHUP
+        with contextlib.suppress(OSError):
+            self._file.close()
         self.path.parent.mkdir(parents=True, exist_ok=True)  # a rotation may move the folder
         self._file = self._open()
 
@@ -205,7 +210,12 @@ class TumOutput:
             f.flush()
 
     def reopen(self) -> None:
-        self.close()
+        # as _FileOutput.reopen: a close that a full disk fails still closes its file; every
+        # other file is closed and every key opened again at its next row all the same
+        for f in self._files.values():
+            with contextlib.suppress(OSError):
+                f.close()
+        self._files.clear()
 
     def close(self) -> None:
         for f in self._files.values():

@@ -1,3 +1,4 @@
+import contextlib
 import csv
 import itertools
 import json
@@ -165,6 +166,25 @@ def test_tum_reopen_after_rotation_names_the_boot_again(tmp_path):
     out.write([est(2.0)])
     out.close()
     assert (tmp_path / "tum" / "T_1_2.pf.tum").read_text().startswith("# boot_id A\n2.0")
+
+
+def test_tum_reopen_on_a_full_disk_opens_every_file_again(tmp_path):
+    """A file whose buffered row the full disk refuses fails its close: the reopen (SIGHUP)
+    must still close the others and open every key's path again, not leave the output
+    writing to closed files until the next SIGHUP."""
+    out = TumOutput(tmp_path / "tum", boot_id="A")
+    out.write([est(1.0), est(1.0, stage="window")])
+    out._files[("1", "2", "pf")].close()
+    full = out._files[("1", "2", "pf")] = open("/dev/full", "a", encoding="utf-8")
+    full.write("1.5 0 0 0 0 0 0 1\n")  # buffered: the disk refuses it at the close
+    with contextlib.suppress(OSError):  # the service counts a failed reopen, and goes on
+        out.reopen()
+    assert full.closed
+    out.write([est(2.0), est(2.0, stage="window")])
+    out.close()
+    for stage in ("pf", "window"):
+        rows = (tmp_path / "tum" / f"T_1_2.{stage}.tum").read_text().splitlines()
+        assert rows[-1].startswith("2.0"), stage
 
 
 def test_udp_datagram_received_and_split():

@@ -138,3 +138,29 @@ def test_swapped_cables_exit_2_and_leave_a_replayable_recording(tmp_path):
     assert "Traceback" not in stderr
     assert recorded_chunks(rec) > 0  # the evidence of the swap is kept
     assert csv_path.read_text().startswith("t,robot_i")  # the output was closed properly
+
+
+def test_sighup_while_the_disk_is_full_leaves_the_output_writing_once_it_has_room(tmp_path):
+    """A write to a full disk leaves the row in the file's buffer, so the close that SIGHUP's
+    reopen begins with fails too: the output must still reopen its path (and write there
+    once the disk has room), not stay on the closed file until the next SIGHUP."""
+    link, real = tmp_path / "est.jsonl", tmp_path / "est-real.jsonl"
+    link.symlink_to("/dev/full")  # the disk is full
+    done = []
+
+    def free_and_rotate(proc: subprocess.Popen, elapsed_s: float) -> None:
+        if elapsed_s > 1.5 and not done:
+            tmp = tmp_path / "est.jsonl.tmp"
+            tmp.symlink_to(real)  # room again: the path now leads to a writable file
+            tmp.replace(link)
+            proc.send_signal(signal.SIGHUP)
+            done.append(elapsed_s)
+
+    code, _, stderr, _ = run_service(
+        tmp_path, f"outputs: {{jsonl: '{link}'}}\n", 4.0, during=free_and_rotate
+    )
+    assert done
+    assert code == 0, stderr
+    assert "No space left on device" in stderr
+    assert "closed file" not in stderr
+    assert len(real.read_text().splitlines()) > 100  # written after the reopen
