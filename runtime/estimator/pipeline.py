@@ -510,7 +510,8 @@ class Pipeline:
             ]
             tight_out = self._tight.update(t_s, odometry, constraints, tight_ranges)
             out = []
-            emit(out, ranged.t_ns, "tight", tight_out, self._with_ranges(ranged), lost)
+            rejoined = lost | self._tight.rejoined  # its own chains restart as the window's
+            emit(out, ranged.t_ns, "tight", tight_out, self._with_ranges(ranged), rejoined)
             tick("tight")
             yield out
         if self._range_pf is not None:
