@@ -30,6 +30,63 @@ def test_a_chain_restarted_in_the_tight_window_says_reinitialized(case):
     outs = [pipe.process(ep) for ep in bad]
     assert pipe.diagnostics()["tight.chains_restarted"] == 1
     for stage in ("window", "tight"):
-        flagged = [k for k, out in enumerate(outs) for e in out if e.stage == stage and
-                   "reinitialized" in e.quality]  # fmt: skip
+        flagged = [
+            k for k, out in enumerate(outs) for e in out
+            if e.stage == stage and "reinitialized" in e.quality
+        ]  # fmt: skip
         assert flagged == [K], stage
+
+
+ALL = ("ranging", "window", "tight", "pf", "range_pf", "odometry")
+
+
+def _with_b_increment(epochs, change):
+    """The epochs with robot b's increments from epoch K on changed by ``change``."""
+    out = list(epochs)
+    for k in range(K, len(out)):
+        odometry = dict(out[k].odometry)
+        odometry["b"] = change(odometry["b"])
+        out[k] = replace(out[k], odometry=odometry)
+    return out
+
+
+def _run(robots, epochs):
+    pipe = Pipeline(robots, PipelineOptions(stages=ALL, particles=100), seed=3)
+    return pipe, [pipe.process(ep) for ep in epochs]
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        lambda u: replace(u, covariance=u.covariance.ravel()),
+        lambda u: replace(u, covariance=u.covariance.tolist()),
+        lambda u: replace(u, delta=u.delta.reshape(1, 3)),
+        lambda u: replace(u, delta=u.delta.reshape(3, 1)),
+    ],
+    ids=["flat-covariance", "list-covariance", "row-motion", "column-motion"],
+)
+def test_an_increment_the_checks_accept_reaches_every_stage_in_the_shapes_it_reads(case, change):
+    # The entry checks reshape (a flat 9-element covariance is a valid 3×3 one), but the
+    # increment went on as it came: the lost gate's J·Q·Jᵀ and the decorrelation's
+    # unpacking of the motion raised out of the pipeline.
+    robots, _, epochs = case
+    pipe, outs = _run(robots, _with_b_increment(epochs, change))
+    assert "odometry_invalid" not in pipe.counters
+    assert outs == _run(robots, epochs)[1]
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [{"delta": None}, {"delta": "x"}, {"duration_s": None}, {"covariance": [[1.0]]}],
+    ids=["no-motion", "bad-motion", "no-duration", "bad-covariance"],
+)
+def test_a_discontinuity_whose_motion_is_unusable_restarts_the_chains(case, changes):
+    # No check reads a discontinuity's motion (no chain uses it), but the decorrelation did:
+    # a caller's OdometryIncrement(None, None, True, 0.0) raised out of the pipeline.
+    robots, _, epochs = case
+    bad = _with_b_increment(epochs[: K + 1], lambda u: replace(u, discontinuity=True, **changes))
+    pipe, outs = _run(robots, bad)
+    assert pipe.diagnostics()["window.chains_restarted"] == 1
+    assert "odometry_invalid" not in pipe.counters
+    restarted = {e.stage for e in outs[K] if "reinitialized" in e.quality}
+    assert restarted == {"window", "tight", "odometry"}

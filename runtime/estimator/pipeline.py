@@ -611,19 +611,17 @@ class Pipeline:
     def _checked_odometry(
         self, raw: Mapping[str, OdometryIncrement | None]
     ) -> tuple[dict[str, OdometryIncrement | None], set[str]]:
-        """Each robot's increment with its noise (:meth:`_with_covariance`); one that is
-        malformed or implausible (:func:`_increment_problem`) is counted under that reason
-        and treated as missing. Returns the increments and the robots whose increment was
-        rejected."""
+        """Each robot's increment (:func:`_checked_increment`) with its noise
+        (:meth:`_with_covariance`); one that is malformed or implausible is counted under
+        that reason and treated as missing. Returns the increments and the robots whose
+        increment was rejected."""
         out: dict[str, OdometryIncrement | None] = {}
         rejected: set[str] = set()
         for robot in self.robots:
-            inc = raw.get(robot)
-            problem = _increment_problem(inc, self.options)
+            inc, problem = _checked_increment(raw.get(robot), self.options)
             if problem is not None:
                 self.counters[problem] += 1
                 rejected.add(robot)
-                inc = None
             out[robot] = self._with_covariance(inc)
         return out, rejected
 
@@ -925,32 +923,44 @@ def _no_motion_known(*increments: OdometryIncrement | None) -> bool:
     return any(inc is None or inc.discontinuity for inc in increments)
 
 
-def _increment_problem(inc: OdometryIncrement | None, opts: PipelineOptions) -> str | None:
-    """Why an increment cannot be used (``odometry_invalid``: a non-finite motion or
-    duration, or a covariance that is not symmetric positive definite;
+def _checked_increment(
+    inc: OdometryIncrement | None, opts: PipelineOptions
+) -> tuple[OdometryIncrement | None, str | None]:
+    """The increment in the forms the stages read (motion (3,), covariance 3×3 or None,
+    duration a float) and None; or None and why it cannot be used (``odometry_invalid``: a
+    non-finite motion or duration, or a covariance that is not symmetric positive definite;
     ``odometry_implausible``: faster than ``odometry_max_speed``, or with a standard deviation
-    above that bound, i.e. no information the speed bound does not give), or None. A missing
-    or discontinuous increment carries no motion to check."""
-    if inc is None or inc.discontinuity:
-        return None
+    above that bound, i.e. no information the speed bound does not give).
+
+    The checks take any shape that reshapes to those forms (a flat 9-element covariance, a
+    (1, 3) motion), which had then failed the lost gate's and the decorrelation's arithmetic.
+    A discontinuous increment carries no motion to check (no chain uses it): an unusable
+    motion or duration reads zero, an unusable covariance none."""
+    if inc is None:
+        return None, None
     delta = _valid_pose(inc.delta)
-    duration = float(inc.duration_s)
-    if delta is None or not (math.isfinite(duration) and duration >= 0.0):
-        return "odometry_invalid"
+    try:
+        duration = float(inc.duration_s)
+    except (TypeError, ValueError):
+        duration = math.nan
+    duration_ok = math.isfinite(duration) and duration >= 0.0
     cov = None if inc.covariance is None else _valid_covariance(inc.covariance, True)
-    if inc.covariance is not None and cov is None:
-        return "odometry_invalid"
+    if inc.discontinuity:
+        motion = np.zeros(3) if delta is None else delta
+        return OdometryIncrement(motion, cov, True, duration if duration_ok else 0.0), None
+    if delta is None or not duration_ok or (inc.covariance is not None and cov is None):
+        return None, "odometry_invalid"
     dt = max(duration, opts.epoch_period_s)
     dx, dy, dtheta = delta.tolist()
     max_v, max_w = opts.odometry_max_speed
     if math.hypot(dx, dy) > max_v * dt or abs(dtheta) > max_w * dt:
-        return "odometry_implausible"
+        return None, "odometry_implausible"
     if cov is not None:
         (vx, _, _), (_, vy, _), (_, _, vt) = cov.tolist()
         bound_xy, bound_t = (max_v * dt) ** 2, (max_w * dt) ** 2
         if vx > bound_xy or vy > bound_xy or vt > bound_t:
-            return "odometry_implausible"
-    return None
+            return None, "odometry_implausible"
+    return OdometryIncrement(delta, cov, False, duration), None
 
 
 def _carried(
