@@ -90,3 +90,21 @@ def test_a_discontinuity_whose_motion_is_unusable_restarts_the_chains(case, chan
     assert "odometry_invalid" not in pipe.counters
     restarted = {e.stage for e in outs[K] if "reinitialized" in e.quality}
     assert restarted == {"window", "tight", "odometry"}
+
+
+def test_dead_reckoning_says_reinitialized_only_when_its_chain_restarts():
+    # b carried 3 m at K while its increment is missing: the dead reckoning restarts at K,
+    # the window loses b 3 epochs later and restarts it. The dead-reckoned chain from K goes
+    # on (the gate judged T̂, not the odometry), but its estimates said reinitialized too.
+    from tests.test_pipeline_bad_input import carried_away
+
+    robots, _, epochs = carried_away(static_and_circling(50))
+    pipe, outs = _run(robots, epochs)
+    assert pipe.counters["window_lost_resets"] == 1
+    assert pipe.counters["odometry_restarts"] == 1
+    flagged = {
+        (k, e.stage) for k, out in enumerate(outs) for e in out if "reinitialized" in e.quality
+    }
+    k_lost = min(k for k, stage in flagged if stage == "window")
+    assert k_lost > K
+    assert [k for k, stage in sorted(flagged) if stage == "odometry"] == [K]
