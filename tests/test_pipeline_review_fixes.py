@@ -108,3 +108,33 @@ def test_dead_reckoning_says_reinitialized_only_when_its_chain_restarts():
     k_lost = min(k for k, stage in flagged if stage == "window")
     assert k_lost > K
     assert [k for k, stage in sorted(flagged) if stage == "odometry"] == [K]
+
+
+def test_the_range_pf_follows_robots_ranging_only_each_other_while_the_reference_is_away():
+    # b and c range each other, a (the reference) never: the PF moves its frame to b
+    # (reference_moves), but the range-weighted PF's own step never did, and had no estimate.
+    import math
+
+    import numpy as np
+
+    from runtime.geometry import between
+    from tests.test_pipeline import make_epochs, robot
+
+    n = 60
+    robots = {"a": robot(0), "b": robot(10), "c": robot(20)}
+    paths = {
+        "a": np.zeros((n, 3)),
+        "b": np.tile([3.0, 0.0, 0.5], (n, 1)),
+        "c": np.tile([0.0, 3.0, -0.5], (n, 1)),
+    }
+    epochs = make_epochs(robots, paths, np.random.default_rng(0))
+    epochs = [replace(e, ranges={("b", "c"): e.ranges[("b", "c")]}) for e in epochs]
+    options = PipelineOptions(stages=("ranging", "range_pf"), particles=200)
+    pipe = Pipeline(robots, options, seed=0)
+    outs = [pipe.process(e) for e in epochs]
+    assert pipe.diagnostics()["range_pf.reference_moves"] == 1
+    estimates = [e for out in outs[-20:] for e in out if e.stage == "range_pf"]
+    assert len(estimates) == 20 and {(e.robot_i, e.robot_j) for e in estimates} == {("b", "c")}
+    true = between(paths["b"][0], paths["c"][0])
+    errors = [math.hypot(e.x_m - true[0], e.y_m - true[1]) for e in estimates]
+    assert np.mean(errors) < 0.3, errors

@@ -117,11 +117,15 @@ class RangeParticleFilter(RelativeParticleFilter):
         ranges: Iterable[Any],
         initial: Any = None,
     ) -> dict[tuple[str, str], RelativeEstimate]:
-        """One epoch: predict (Eq. 4), initialize from ``initial`` constraints if given, weigh by
-        the ranges, resample, estimate. Never raises on bad input."""
+        """One epoch: predict (Eq. 4), initialize from ``initial`` constraints if given (the
+        frame moving to a robot they measure when they do not reach the reference, as the
+        parent's update does), weigh by the ranges, resample, estimate. Never raises on bad
+        input."""
         if self._advance(t_s, odometry):
             if initial is not None:
-                self.initialize_from(self._valid(initial))
+                good = self._valid(initial)
+                self._move_reference(good)
+                self.initialize_from(good)
             self.update_ranges(ranges)
             self._count("epochs")
         return self.estimates()
