@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import resource
@@ -215,6 +216,10 @@ def bench_latency(args: argparse.Namespace) -> int:
         host = HostLoad()
         chunks = _time_ordered(sim)
         t_first = chunks[0][1]
+        # the simulated session is ~10^5 objects: a full collection over them (75-150 ms)
+        # would stall this process's listener and be read as the service's latency
+        gc.collect()
+        gc.freeze()
         start = time.monotonic_ns()
         for name, t, data in chunks:
             due = start + (t - t_first)
@@ -232,6 +237,7 @@ def bench_latency(args: argparse.Namespace) -> int:
         proc.wait(timeout=10)
         log.close()
         listener.join(timeout=2)
+        gc.unfreeze()  # (when called in-process, e.g. by the tests)
         for dev in devices.values():
             dev.close()
     ranging = {d.name for d in config.devices if d.driver == "linktrack"}
