@@ -134,8 +134,8 @@ class FleetConfig:
     recording: dict[str, Any]
     source: str = "<string>"
     local_robot: str | None = None
-    # Line of every key below estimator/outputs/recording ("estimator.window" -> 12), so that
-    # the modules that interpret those free-form sections can report located errors.
+    # Line of every key below devices/estimator/outputs/recording ("estimator.window" -> 12),
+    # so that the modules that interpret those sections can report located errors.
     key_lines: dict[str, int] = field(default_factory=dict, compare=False, repr=False)
 
     def error(self, key: str, message: str) -> ConfigError:
@@ -813,6 +813,8 @@ def parse_fleet_config(text: str, source: str = "<string>") -> FleetConfig:
         if local_robot not in robots:
             raise tree.error(m["local_robot"][1], "local_robot", f"unknown robot {local_robot!r}")
     lines: dict[str, int] = {}
+    if devices:  # for the checks made when the devices are opened (runtime.service)
+        _record_lines(tree, m["devices"][1], "devices", lines)
     estimator = dict(ESTIMATOR_DEFAULTS)
     estimator.update(_free_mapping(tree, m, "estimator", lines))
     if "estimator" in m and not _is_null(m["estimator"][1]):

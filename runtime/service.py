@@ -232,7 +232,28 @@ def validate_config(config: FleetConfig) -> Session:
     """
     session = Session(config, strict_node_ids=True)
     check_sections(config)
+    check_one_port_each(config, config.devices)
     return session
+
+
+def check_one_port_each(config: FleetConfig, devices: Sequence[DeviceConfig]) -> None:
+    """Two of ``devices`` (this host's) whose paths exist and are one device (udev symlinks,
+    e.g. a by-id name and its ttyUSB): a located error, not a second reader retrying for ever
+    on the first's exclusive lock. Paths that do not exist yet are left to the readers."""
+    seen: dict[str, str] = {}
+    for device in devices:
+        if not device.url.startswith("/"):
+            continue
+        try:
+            real = os.path.realpath(device.url, strict=True)
+        except OSError:
+            continue
+        if real in seen:
+            i = config.devices.index(device)
+            raise config.error(
+                f"devices[{i}].url", f"{device.url} is {real}, the port of device {seen[real]!r}"
+            )
+        seen[real] = device.name
 
 
 def _opened(config: FleetConfig, key: str, factory: Callable[[Path], Any], path: Path) -> Any:
@@ -365,6 +386,7 @@ class Service:
         self.session = Session(
             config, seed=seed, strict_node_ids=True, device_timeout_ns=int(device_timeout_s * 1e9)
         )
+        check_one_port_each(config, config.devices)
         if outputs is None:
             built, stages = build_outputs(config)
             self.outputs = built

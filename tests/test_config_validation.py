@@ -185,6 +185,24 @@ def test_one_linktrack_port_per_node(tmp_path: Path) -> None:
     assert "already behind device 'r1-uwb0'" in err.message
 
 
+def test_two_paths_of_one_port_are_a_located_error(tmp_path: Path) -> None:
+    """A udev by-id name and the ttyUSB it points to, given to two devices: the second
+    reader had retried for ever on the first's lock ("is a second copy running?")."""
+    port = tmp_path / "ttyUSB0"
+    port.write_bytes(b"")
+    (tmp_path / "by-id").symlink_to(port)
+    extra = f"  - {{name: r2-uwb7, driver: linktrack, url: '{tmp_path / 'by-id'}', robot: r2}}\n"
+    path, text = _write(tmp_path, "url: loop://uwb0", f"url: '{port}'")
+    text = text.replace("estimator:\n", extra + "estimator:\n", 1)
+    path.write_text(text)
+    check = _first_error(lambda: validate_config(load_fleet_config(path)))
+    assert (check.key, check.line) == ("devices[3].url", _line_of(text, "r2-uwb7"))
+    assert f"is {port}, the port of device 'r1-uwb0'" in check.message
+    assert str(_first_error(lambda: Service(load_fleet_config(path)))) == str(check)
+    (tmp_path / "by-id").unlink()  # not there (yet): left to the port readers
+    validate_config(load_fleet_config(path))
+
+
 def test_cli_prints_the_error_without_a_traceback_and_exits_2(tmp_path: Path) -> None:
     """The cases that were tracebacks: a TypeError from the decoder, an OverflowError in UDP."""
     for old, new, key in (
