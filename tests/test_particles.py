@@ -220,6 +220,20 @@ def test_range_pf_baseline_tracks_from_ring_initialization():
     assert np.mean(rot) < 0.10
 
 
+def test_range_pf_ring_is_at_the_horizontal_distance_of_an_elevated_peer():
+    """The ring is in the plane: a peer whose nodes are 1.25 m higher (MURP's elevated robot)
+    put it at the 3-D range, 0.25 m too wide at 3 m."""
+    high = NODES + np.array([0.0, 0.0, 1.25])
+    t = np.array([3.0, 0.0, 0.0])
+    r = node_ranges(t, NODES, high, IDX_I, IDX_J)
+    pf = RangeParticleFilter(["1", "2"], np.random.default_rng(0), ring_sigma_m=0.01)
+    vague = 1e3  # σ of the ranges: the update leaves the ring as it was drawn
+    pf.step(0.0, {}, [PairRanges("1", "2", NODES, high, IDX_I, IDX_J, r, vague)])
+    assert pf.counters()["ring_initializations"] == 1 and "resamples" not in pf.counters()
+    radius = np.hypot(*pf.particles("2")[:, :2].T)  # about robot 1 at the origin
+    assert abs(np.mean(radius) - 3.0) < 0.1  # (the 3-D ranges average 3.26 m)
+
+
 def test_range_pf_counts_bad_ranges_and_uses_initial_constraints():
     pf = RangeParticleFilter(["1", "2"], np.random.default_rng(0), particles=200)
     t = np.array([2.0, 0.5, 0.3])

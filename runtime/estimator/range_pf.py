@@ -58,10 +58,14 @@ class RangeParticleFilter(RelativeParticleFilter):
         self.ring_sigma_m = float(ring_sigma_m)
 
     def _ring_initialize(self, robot: str, peer: str, ranges: PairRanges) -> None:
-        """Particles on a ring of the measured range around the peer, bearing/heading uniform."""
+        """Particles on a ring of the measured range around the peer, bearing/heading uniform:
+        the ring is in the plane, so each range counts by its horizontal part (nodes at other
+        heights: MURP's elevated robot has 1.25 m, which put the ring 0.25 m too wide at 3 m)."""
         centre = self._mean(peer)[0]
-        radius_m = float(np.mean(ranges.range_m))
-        spread_m = float(np.std(ranges.range_m)) + self.ring_sigma_m
+        dz = ranges.nodes_i[ranges.idx_i, 2] - ranges.nodes_j[ranges.idx_j, 2]
+        horizontal = np.sqrt(np.maximum(np.square(ranges.range_m) - np.square(dz), 0.0))
+        radius_m = float(np.mean(horizontal))
+        spread_m = float(np.std(horizontal)) + self.ring_sigma_m
         n = self.n_particles
         radius = np.abs(radius_m + spread_m * self.rng.standard_normal(n))
         bearing = self.rng.uniform(-math.pi, math.pi, n)
