@@ -255,6 +255,34 @@ def test_option_values_that_cannot_work_are_refused_before_any_work(tmp_path, ar
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]  # nothing made
 
 
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        # run: NaN and inf had been an OverflowError/ValueError traceback after the ports
+        # were opened; 0 and a negative time ran no epoch and exited 0
+        (("run", "--duration", "nan"), "argument --duration: must be finite, got 'nan'"),
+        (("run", "--duration", "inf"), "argument --duration: must be finite, got 'inf'"),
+        (("run", "--duration", "0"), "argument --duration: must be > 0, got '0'"),
+        (("run", "--ready-timeout", "-1"), "argument --ready-timeout: must be >= 0, got '-1'"),
+        (("run", "--ready-timeout", "nan"), "argument --ready-timeout: must be finite"),
+        # decode: NaN seconds was ignored (it ran until Ctrl-C), a baud rate < 1 retried the
+        # port for ever ("Not a valid baudrate")
+        (("decode", "/dev/relpose-none", "--seconds", "nan"), "argument --seconds: must be finite"),
+        (("decode", "/dev/relpose-none", "--seconds", "-1"), "argument --seconds: must be > 0"),
+        (("decode", "/dev/relpose-none", "--baudrate", "0"), "argument --baudrate: must be >= 1"),
+    ],
+)
+def test_run_and_decode_refuse_times_and_baud_rates_that_cannot_work(tmp_path, args, message):
+    (tmp_path / "fleet.yaml").write_text(
+        "robots:\n  - {id: a, body_height_m: 0.3, nodes: [{id: 0, offset_m: [0, 0, 0]}]}\n"
+        "devices:\n  - {name: u0, driver: linktrack, url: /dev/relpose-none, robot: a}\n"
+    )
+    extra = ("--config", str(tmp_path / "fleet.yaml")) if args[0] == "run" else ()
+    proc = cli.relpose(*args[:1], *extra, *args[1:], timeout_s=60)
+    assert message in clean_error(proc)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fleet.yaml"]
+
+
 def test_decode_with_another_driver_does_not_take_the_recorded_drivers_options(
     sim_dir: Path,
 ) -> None:

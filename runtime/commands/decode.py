@@ -22,7 +22,7 @@ from collections.abc import Callable
 from typing import Any, TextIO
 
 from drivers.base import DRIVERS, OptionError, StreamDecoder, make_decoder
-from runtime.commands.argtypes import positive_int
+from runtime.commands.argtypes import positive_float, positive_int
 
 log = logging.getLogger("relpose.decode")
 
@@ -280,9 +280,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help='decoder options as a JSON object, e.g. \'{"kinds": ["node_frame3"]}\'',
     )
     p.add_argument("--device", action="append", help="recordings: only this device (repeatable)")
-    p.add_argument("--baudrate", type=int, default=921600, help="ports: baud rate")
+    p.add_argument("--baudrate", type=positive_int, default=921600, help="ports: baud rate")
     p.add_argument(
-        "--seconds", type=float, default=None, help="ports: stop after this many seconds"
+        "--seconds", type=positive_float, default=None, help="ports: stop after this many seconds"
     )
     p.set_defaults(func=_run_decode)
 
