@@ -58,6 +58,19 @@ def test_replay_with_no_matching_device_warns_and_fails(sim_dir: Path, tmp_path:
     assert "nothing was estimated (no recorded device matches the config)" in err
 
 
+def test_replay_of_a_recording_without_device_data_says_so(sim_dir: Path, tmp_path: Path) -> None:
+    # A run whose devices were all absent records its devices and config but no chunk; the
+    # replay had said "no recorded device matches the config", though every device matched.
+    from drivers.recording import RecordingWriter
+
+    rec = tmp_path / "empty.mcap"
+    with RecordingWriter(rec, config_yaml=(sim_dir / "fleet.yaml").read_text()) as w:
+        w.add_device("robot1-uwb0", driver="linktrack", robot="robot1", port="/dev/null")
+    err = clean_error(relpose("replay", str(rec), "--out", str(tmp_path / "est.csv")), code=1)
+    assert "nothing was estimated (the recording holds no device data)" in err
+    assert "no recorded device matches" not in err
+
+
 def test_replay_with_one_renamed_device_warns_and_estimates(sim_dir: Path, tmp_path: Path) -> None:
     text = (sim_dir / "fleet.yaml").read_text().replace("name: robot2-uwb5", "name: r2-uwb5")
     (tmp_path / "fleet.yaml").write_text(text)

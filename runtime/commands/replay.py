@@ -409,11 +409,12 @@ def _replay(args: argparse.Namespace, recording: RecordingReader, session: Sessi
     print(f"relpose replay: {n} estimates -> {args.out}", file=sys.stderr)
     print(f"relpose replay: counters: {format_diagnostics(session.diagnostics())}", file=sys.stderr)
     if n == 0:
-        why = (
-            "no recorded device matches the config"
-            if not matched
-            else f"session counters: {dict(session.counters) or 'none'}"
-        )
+        if not recorded:  # e.g. a run whose devices were all unplugged
+            why = "the recording holds no device data"
+        elif not matched:
+            why = "no recorded device matches the config"
+        else:
+            why = f"session counters: {dict(session.counters) or 'none'}"
         print(f"relpose replay: error: nothing was estimated ({why})", file=sys.stderr)
         return 1
     return 0
