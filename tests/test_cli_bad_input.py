@@ -5,6 +5,7 @@ recording)."""
 from __future__ import annotations
 
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -294,6 +295,33 @@ def test_run_and_decode_refuse_times_and_baud_rates_that_cannot_work(tmp_path, a
     proc = cli.relpose(*args[:1], *extra, *args[1:], timeout_s=60)
     assert message in clean_error(proc)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fleet.yaml"]
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ("config", "check", "{sim}/fleet.yaml"),
+        ("eval", "{sim}/est.csv", "--truth", "{sim}/recording.mcap"),
+        ("eval", "{sim}/est.csv", "--truth", "{sim}/recording.mcap", "--json"),
+    ],
+)
+def test_a_reader_that_closes_stdout_gets_no_traceback(sim_dir: Path, tmp_path: Path, args):
+    # `relpose eval ... | head` had ended in a BrokenPipeError traceback (relpose decode
+    # alone handled it); the read end is closed before the command writes a byte.
+    proc = relpose("replay", str(sim_dir / "recording.mcap"), "--out", str(tmp_path / "est.csv"))
+    assert proc.returncode == 0, proc.stderr
+    argv = [a.replace("{sim}/est", f"{tmp_path}/est").replace("{sim}", str(sim_dir)) for a in args]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "runtime.cli", *argv],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(timeout=120) == 0, err
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err
 
 
 def test_decode_with_another_driver_does_not_take_the_recorded_drivers_options(
