@@ -16,7 +16,10 @@ one line when an outage starts and one when it ends, never one per retry.
 
 from __future__ import annotations
 
+import importlib.util
 import logging
+import pkgutil
+import re
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -65,6 +68,37 @@ def register_source(prefix: str, opener: Callable[[str, int], Any]) -> None:
     if not prefix:
         raise ValueError("register_source: empty prefix")
     _SOURCES[prefix] = opener
+
+
+_SCHEME = re.compile(r"([A-Za-z][A-Za-z0-9+.-]*):(//)?")
+
+
+def url_problem(url: str) -> str | None:
+    """Why :func:`open_port` can never open ``url``, judged by its form alone (no I/O), or
+    None. A ``NAME:`` prefix that no source registered (``udp:`` for ``udpin:``) and a
+    ``NAME://`` scheme that pyserial has no handler for would otherwise be taken for a file
+    name and retried for ever; a path (``/dev/...``, ``ttyACM0``) is never refused here."""
+    import drivers.net_sources  # noqa: F401  (registers udpin:, udpout:, tcp:, tlog:)
+
+    if url.startswith(tuple(_SOURCES)):
+        return None
+    m = _SCHEME.match(url)
+    if m is None:
+        return None
+    scheme = m.group(1).lower()
+    known = ", ".join(sorted(_SOURCES))
+    if m.group(2):  # pyserial: serial.urlhandler.protocol_<scheme>
+        if importlib.util.find_spec(f"serial.urlhandler.protocol_{scheme}") is not None:
+            return None
+        import serial.urlhandler
+
+        handlers = sorted(
+            m.name.removeprefix("protocol_")
+            for m in pkgutil.iter_modules(serial.urlhandler.__path__)
+            if m.name.startswith("protocol_")
+        )
+        return f"unknown URL scheme {scheme}:// (pyserial's: {', '.join(handlers)}; or {known})"
+    return f"unknown URL prefix {m.group(1)}: (known: {known}; pyserial URLs are NAME://...)"
 
 
 def open_port(url: str, baudrate: int = 921600, timeout_s: float = 0.05) -> ByteSource:

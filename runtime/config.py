@@ -51,6 +51,7 @@ from numpy.typing import NDArray
 
 from drivers.base import OptionError, make_decoder
 from drivers.net_sources import NETWORK_PREFIXES
+from drivers.ports import url_problem
 
 DRIVER_NAMES: tuple[str, ...] = ("linktrack", "mavlink", "serial-odometry")
 ESTIMATOR_DEFAULTS: dict[str, Any] = {"epoch_period_s": 0.02}
@@ -688,6 +689,9 @@ def _parse_devices(
         names.add(name)
         driver = tree.choice(m["driver"][1], f"{key}.driver", DRIVER_NAMES)
         url = tree.string(m["url"][1], f"{key}.url")
+        problem = url_problem(url)
+        if problem:
+            raise tree.error(m["url"][1], f"{key}.url", f"{url!r}: {problem}")
         same = _port_key(url)  # /dev/uwb0 and /dev//uwb0 are one port
         if same in urls:
             raise tree.error(m["url"][1], f"{key}.url", f"URL already used by {urls[same]!r}")

@@ -284,6 +284,8 @@ def test_option_values_that_cannot_work_are_refused_before_any_work(tmp_path, ar
         (("decode", "/dev/relpose-none", "--seconds", "nan"), "argument --seconds: must be finite"),
         (("decode", "/dev/relpose-none", "--seconds", "-1"), "argument --seconds: must be > 0"),
         (("decode", "/dev/relpose-none", "--baudrate", "0"), "argument --baudrate: must be >= 1"),
+        # a URL no source opens had been retried as a file name until Ctrl-C
+        (("decode", "udp:0.0.0.0:14550"), "udp:0.0.0.0:14550: unknown URL prefix udp:"),
     ],
 )
 def test_run_and_decode_refuse_times_and_baud_rates_that_cannot_work(tmp_path, args, message):

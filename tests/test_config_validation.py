@@ -78,6 +78,11 @@ CASES = [
      "devices[1].baudrate", "57600", "no baud rate"),
     ("odom2\n    robot: r2", "odom2\n    robot: r1  # 2nd", "devices[2].robot", "2nd",
      "one odometry source"),
+    # URLs no source can open (they had passed and been retried as file names for ever):
+    # MAVProxy's `udp:` for `udpin:`, a misspelt pyserial scheme
+    ('"udpin:127.0.0.1:14599"', '"udp:127.0.0.1:14599"', "devices[1].url", "udp:127",
+     "unknown URL prefix udp: (known: tcp:, tlog:, udpin:, udpout:"),
+    ("loop://odom2", "lop://odom2", "devices[2].url", "lop://", "unknown URL scheme lop://"),
     # estimator values: types, ranges, enums; nested keys at their own line
     ("epoch_period_s: 0.02", "epoch_period_s: 1.0e-10", "estimator.epoch_period_s", "1.0e-10",
      ">= 0.001"),

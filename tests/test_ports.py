@@ -461,3 +461,26 @@ def test_stop_all_waits_once_for_all_readers() -> None:
         release.set()
         for reader in readers:
             reader.stop(timeout_s=5)
+
+
+def test_url_problem_refuses_only_what_no_source_can_open() -> None:
+    # `udp:` (MAVProxy's spelling of udpin:) and an unknown pyserial scheme were taken for
+    # file names and retried for ever; paths, registered prefixes and pyserial URLs pass.
+    from drivers.ports import url_problem
+
+    assert "unknown URL prefix udp:" in (url_problem("udp:0.0.0.0:14550") or "")
+    assert "unknown URL scheme sockt://" in (url_problem("sockt://10.0.0.2:5760") or "")
+    for url in (
+        "/dev/ttyACM0",
+        "/dev/serial/by-path/pci-0000:00:14.0-usb-0:1.3:1.0",
+        "ttyACM0",
+        "udpin:0.0.0.0:14550",
+        "tcp:127.0.0.1:5760",
+        "tlog:/var/log/flight.tlog?speed=inf",
+        "loop://",
+        "LOOP://",
+        "socket://127.0.0.1:1",
+        "spy:///dev/ttyACM0?file=dump.txt",
+        "alt:///dev/ttyACM0?class=PosixPollSerial",
+    ):
+        assert url_problem(url) is None, url

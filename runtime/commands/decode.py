@@ -22,6 +22,7 @@ from collections.abc import Callable
 from typing import Any, TextIO
 
 from drivers.base import DRIVERS, OptionError, StreamDecoder, make_decoder
+from drivers.ports import url_problem
 from runtime.commands.argtypes import positive_float, positive_int
 
 log = logging.getLogger("relpose.decode")
@@ -223,6 +224,9 @@ def source_kind(source: str) -> str:
         mode = os.stat(source).st_mode
     except FileNotFoundError:
         if source.startswith("/dev/") or ":" in source:
+            problem = url_problem(source)  # `udp:...` for `udpin:...` would wait for ever
+            if problem:
+                raise ValueError(f"{source}: {problem}") from None
             return "port"
         raise ValueError(f"{source}: no such file, device or port URL") from None
     except OSError as exc:
