@@ -185,6 +185,15 @@ def test_key_expressions_and_config_validation():
         check_id("a/b", "robot id")
     with pytest.raises(ValueError, match="zenoh endpoint 'localhost'"):
         zenoh_config(["localhost"], [])
+    # out-of-range ports: a raw zenoh error without the endpoint (listen), a silent retry for
+    # ever (connect)
+    with pytest.raises(ValueError, match=r"'tcp/0.0.0.0:99999': port 99999 is not in 0-65535"):
+        zenoh_config(["tcp/0.0.0.0:99999"], [])
+    with pytest.raises(ValueError, match=r"'tcp/10.0.0.2:74470': port 74470 is not in 1-65535"):
+        zenoh_config([], ["tcp/10.0.0.2:74470"])
+    with pytest.raises(ValueError, match=r"'tcp/10.0.0.2:0': port 0 is not in 1-65535"):
+        zenoh_config([], ["tcp/10.0.0.2:0"])
+    zenoh_config(["tcp/127.0.0.1:0"], ["tcp/10.0.0.2:65535"])  # an ephemeral listen port
 
 
 def test_cli_refuses_an_exposed_key_and_an_unknown_robot(tmp_path, capsys):

@@ -57,6 +57,12 @@ def zenoh_config(listen: Sequence[str], connect: Sequence[str]) -> zenoh.Config:
             raise ValueError(
                 f"zenoh endpoint {ep!r}: expected PROTO/HOST:PORT, e.g. tcp/127.0.0.1:7447"
             )
+    # a port out of range: zenoh's own error names no endpoint on listen, and a connect
+    # endpoint is retried for ever, silently
+    for ep, lowest in [(ep, 0) for ep in listen] + [(ep, 1) for ep in connect]:
+        port = int(ep.rpartition(":")[2])
+        if not lowest <= port <= 65535:
+            raise ValueError(f"zenoh endpoint {ep!r}: port {port} is not in {lowest}-65535")
     cfg = zenoh.Config()
     cfg.insert_json5("mode", '"peer"')
     cfg.insert_json5("scouting/multicast/enabled", "false")
