@@ -150,6 +150,27 @@ def test_calibrate_solve_unknown_robot(sim_dir: Path, tmp_path: Path) -> None:
     assert "--robots: unknown robot '7' (known: robot1, robot2, robot3)" in err
 
 
+def test_calibrate_solve_that_cannot_determine_the_layout_says_what_it_read(
+    sim_dir: Path, tmp_path: Path
+) -> None:
+    # A recording without segment markers or /truth/<robot> (a plain relpose run) gives no
+    # pose to any range between robots; the refusal ("lacks pose diversity") had come alone,
+    # without the summary that counts those ranges.
+    from drivers.recording import RecordingReader, RecordingWriter
+
+    src = RecordingReader(sim_dir / "recording.mcap")
+    rec = tmp_path / "no-truth.mcap"
+    with RecordingWriter(rec, config_yaml=src.config_yaml) as w:
+        for d in src.devices.values():
+            w.add_device(d.name, driver=d.driver, robot=d.robot, port=d.port, options=d.options)
+        for device, t_ns, data in src.chunks():
+            w.write_chunk(device, t_ns, data)
+    err = clean_error(relpose("calibrate", "solve", str(rec), "--out", str(tmp_path / "c")), 3)
+    lines = err.strip().splitlines()
+    assert lines[-1].startswith("error: cannot calibrate:"), err
+    assert any(f"{rec}: " in line and " no known pose)" in line for line in lines[:-1]), err
+
+
 def test_calibrate_check_names_the_calibration_file(sim_dir: Path, tmp_path: Path) -> None:
     rec = str(sim_dir / "recording.mcap")
     cal = tmp_path / "r9.yaml"

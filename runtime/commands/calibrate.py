@@ -252,6 +252,7 @@ def _solve(args: argparse.Namespace) -> int:
         return _solve_intra(args)
     if args.method == "rotation":
         return _solve_rotation(args)
+    lines: list[str] = []
     try:
         config, obs, lines = _read(args.recordings, args.config, args.static)
         robots = _robot_ids(args.robots, config)
@@ -318,6 +319,8 @@ def _solve(args: argparse.Namespace) -> int:
         else:
             result = solve_static_session(obs, problem, **kw)
     except IdentifiabilityError as exc:
+        for line in lines:  # what was read: ranges without a known pose are counted there
+            print(line, file=sys.stderr)
         print(f"error: cannot calibrate: {exc}", file=sys.stderr)
         return 3
     except (ConfigError, RecordingError, ValueError, KeyError) as exc:
