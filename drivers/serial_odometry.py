@@ -32,6 +32,7 @@ log = logging.getLogger(__name__)
 POSE_SENTENCE = "ODPOS"
 TICKS_SENTENCE = "ODTCK"
 MAX_LINE_BYTES = 128
+MIN_LINE_BYTES = len(b"$ODTCK,0,0,0*00\n")  # the shortest valid sentence, bare line end
 
 
 # --------------------------------------------------------------------------- shared pieces
@@ -298,11 +299,22 @@ class SerialOdometryDecoder(OdometryDecoderBase):
         self.source = source
         self.ticks_per_m = None if ticks_per_m is None else float(ticks_per_m)
         self.wheel_base_m = None if wheel_base_m is None else float(wheel_base_m)
+        if ticks_bits is not None and not 2 <= ticks_bits <= 64:
+            # 0 made every difference 0 modulo 1 (a robot that never moves), < 0 a bare
+            # "negative shift count"
+            raise ValueError(
+                f"ticks_bits: must be 2 ... 64 (the counter width), got {ticks_bits!r}"
+            )
         self._tick_mod = None if ticks_bits is None else 1 << int(ticks_bits)
         if not max_wheel_speed_mps > 0:
             raise ValueError(f"max_wheel_speed_mps: must be > 0, got {max_wheel_speed_mps!r}")
         self.max_wheel_speed_mps = float(max_wheel_speed_mps)
         self._cov = parse_covariance(default_covariance) or None
+        if not max_line_bytes >= MIN_LINE_BYTES:  # shorter: every sentence is overlong
+            raise ValueError(
+                f"max_line_bytes: must be >= {MIN_LINE_BYTES} (the shortest sentence), "
+                f"got {max_line_bytes!r}"
+            )
         self._max_line = int(max_line_bytes)
         self._continuity = Continuity(max_gap_s)
         self._buf = bytearray()

@@ -275,3 +275,19 @@ def test_a_reconnect_drops_the_old_streams_unfinished_line():
     (first,) = _samples(dec, new)
     assert (first.t_s, first.x_m, first.discontinuity) == (9.0, 3.0, True)
     assert dec.counters()["partial_lines"] >= 1
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        # 0 bits made every tick difference 0 (modulo 1): a robot that never moved
+        ({"ticks_bits": 0}, "ticks_bits: must be 2 ... 64"),
+        ({"ticks_bits": -1}, "ticks_bits: must be 2 ... 64"),  # was "negative shift count"
+        # below the shortest sentence every line was dropped as overlong, silently
+        ({"max_line_bytes": 0}, "max_line_bytes: must be >= 16"),
+    ],
+)
+def test_counter_width_and_line_length_that_cannot_work_are_refused(options, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        SerialOdometryDecoder(source="ticks", ticks_per_m=1000, wheel_base_m=0.3, **options)
+    assert SerialOdometryDecoder(max_line_bytes=16, ticks_bits=2)  # the limits themselves
