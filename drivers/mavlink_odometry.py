@@ -328,6 +328,11 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
             raise ValueError(f"wheel_indices: expected two distinct indices 0..15, got {idx}")
         if message_set == "wheel_distance" and (wheel_base_m is None or not wheel_base_m > 0):
             raise ValueError("wheel_base_m: required and > 0 for message_set 'wheel_distance'")
+        for name, value in (("system_id", system_id), ("component_id", component_id)):
+            if value is not None and not 0 <= value <= 255:  # else no message ever matches
+                raise ValueError(f"{name}: MAVLink ids are 0 ... 255, got {value!r}")
+        if not attitude_max_age_s >= 0:  # < 0 or NaN: no ATTITUDE would ever pair with an LPN
+            raise ValueError(f"attitude_max_age_s: must be >= 0, got {attitude_max_age_s!r}")
         self.message_set = message_set
         self.system_id = system_id
         self.component_id = component_id

@@ -1105,3 +1105,20 @@ def test_an_attitude_from_another_sender_does_not_take_the_lock():
     samples = _decode_all(dec, data)
     assert dec.source == (1, 1) and len(samples) == 19
     assert all(s.theta_rad == 0.0 for s in samples)  # no yaw of the other sender's
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        # a source id beyond one byte matched no message: every packet filtered_source
+        ({"system_id": 300}, "system_id: MAVLink ids are 0 ... 255, got 300"),
+        ({"component_id": -1}, "component_id: MAVLink ids are 0 ... 255, got -1"),
+        # a negative (or NaN) pairing window paired no ATTITUDE with a LOCAL_POSITION_NED
+        ({"attitude_max_age_s": -0.1}, "attitude_max_age_s: must be >= 0"),
+        ({"attitude_max_age_s": float("nan")}, "attitude_max_age_s: must be >= 0"),
+    ],
+)
+def test_source_ids_and_pairing_window_that_match_nothing_are_refused(options, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        MavlinkOdometryDecoder(**options)
+    assert MavlinkOdometryDecoder(system_id=255, component_id=0, attitude_max_age_s=0.0)
