@@ -5,6 +5,7 @@ recording)."""
 from __future__ import annotations
 
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -56,6 +57,19 @@ def test_replay_with_no_matching_device_warns_and_fails(sim_dir: Path, tmp_path:
     assert "robot1-uwb0 (" in err and "config devices: other1-odom, other1-uwb0," in err
     assert "config devices without data in the recording: other1-odom, other1-uwb0," in err
     assert "nothing was estimated (no recorded device matches the config)" in err
+
+
+def test_replay_of_a_recording_without_device_data_says_so(sim_dir: Path, tmp_path: Path) -> None:
+    # A run whose devices were all absent records its devices and config but no chunk; the
+    # replay had said "no recorded device matches the config", though every device matched.
+    from drivers.recording import RecordingWriter
+
+    rec = tmp_path / "empty.mcap"
+    with RecordingWriter(rec, config_yaml=(sim_dir / "fleet.yaml").read_text()) as w:
+        w.add_device("robot1-uwb0", driver="linktrack", robot="robot1", port="/dev/null")
+    err = clean_error(relpose("replay", str(rec), "--out", str(tmp_path / "est.csv")), code=1)
+    assert "nothing was estimated (the recording holds no device data)" in err
+    assert "no recorded device matches" not in err
 
 
 def test_replay_with_one_renamed_device_warns_and_estimates(sim_dir: Path, tmp_path: Path) -> None:
@@ -134,6 +148,27 @@ def test_calibrate_solve_unknown_robot(sim_dir: Path, tmp_path: Path) -> None:
         )
     )
     assert "--robots: unknown robot '7' (known: robot1, robot2, robot3)" in err
+
+
+def test_calibrate_solve_that_cannot_determine_the_layout_says_what_it_read(
+    sim_dir: Path, tmp_path: Path
+) -> None:
+    # A recording without segment markers or /truth/<robot> (a plain relpose run) gives no
+    # pose to any range between robots; the refusal ("lacks pose diversity") had come alone,
+    # without the summary that counts those ranges.
+    from drivers.recording import RecordingReader, RecordingWriter
+
+    src = RecordingReader(sim_dir / "recording.mcap")
+    rec = tmp_path / "no-truth.mcap"
+    with RecordingWriter(rec, config_yaml=src.config_yaml) as w:
+        for d in src.devices.values():
+            w.add_device(d.name, driver=d.driver, robot=d.robot, port=d.port, options=d.options)
+        for device, t_ns, data in src.chunks():
+            w.write_chunk(device, t_ns, data)
+    err = clean_error(relpose("calibrate", "solve", str(rec), "--out", str(tmp_path / "c")), 3)
+    lines = err.strip().splitlines()
+    assert lines[-1].startswith("error: cannot calibrate:"), err
+    assert any(f"{rec}: " in line and " no known pose)" in line for line in lines[:-1]), err
 
 
 def test_calibrate_check_names_the_calibration_file(sim_dir: Path, tmp_path: Path) -> None:
@@ -253,6 +288,63 @@ def test_option_values_that_cannot_work_are_refused_before_any_work(tmp_path, ar
     proc = relpose(*(a.replace("{tmp}", str(tmp_path)) for a in args))
     assert message in clean_error(proc)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]  # nothing made
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        # run: NaN and inf had been an OverflowError/ValueError traceback after the ports
+        # were opened; 0 and a negative time ran no epoch and exited 0
+        (("run", "--duration", "nan"), "argument --duration: must be finite, got 'nan'"),
+        (("run", "--duration", "inf"), "argument --duration: must be finite, got 'inf'"),
+        (("run", "--duration", "0"), "argument --duration: must be > 0, got '0'"),
+        (("run", "--ready-timeout", "-1"), "argument --ready-timeout: must be >= 0, got '-1'"),
+        (("run", "--ready-timeout", "nan"), "argument --ready-timeout: must be finite"),
+        # decode: NaN seconds was ignored (it ran until Ctrl-C), a baud rate < 1 retried the
+        # port for ever ("Not a valid baudrate")
+        (("decode", "/dev/relpose-none", "--seconds", "nan"), "argument --seconds: must be finite"),
+        (("decode", "/dev/relpose-none", "--seconds", "-1"), "argument --seconds: must be > 0"),
+        (("decode", "/dev/relpose-none", "--baudrate", "0"), "argument --baudrate: must be >= 1"),
+        # a URL no source opens had been retried as a file name until Ctrl-C
+        (("decode", "udp:0.0.0.0:14550"), "udp:0.0.0.0:14550: unknown URL prefix udp:"),
+    ],
+)
+def test_run_and_decode_refuse_times_and_baud_rates_that_cannot_work(tmp_path, args, message):
+    (tmp_path / "fleet.yaml").write_text(
+        "robots:\n  - {id: a, body_height_m: 0.3, nodes: [{id: 0, offset_m: [0, 0, 0]}]}\n"
+        "devices:\n  - {name: u0, driver: linktrack, url: /dev/relpose-none, robot: a}\n"
+    )
+    extra = ("--config", str(tmp_path / "fleet.yaml")) if args[0] == "run" else ()
+    proc = cli.relpose(*args[:1], *extra, *args[1:], timeout_s=60)
+    assert message in clean_error(proc)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fleet.yaml"]
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ("config", "check", "{sim}/fleet.yaml"),
+        ("eval", "{sim}/est.csv", "--truth", "{sim}/recording.mcap"),
+        ("eval", "{sim}/est.csv", "--truth", "{sim}/recording.mcap", "--json"),
+    ],
+)
+def test_a_reader_that_closes_stdout_gets_no_traceback(sim_dir: Path, tmp_path: Path, args):
+    # `relpose eval ... | head` had ended in a BrokenPipeError traceback (relpose decode
+    # alone handled it); the read end is closed before the command writes a byte.
+    proc = relpose("replay", str(sim_dir / "recording.mcap"), "--out", str(tmp_path / "est.csv"))
+    assert proc.returncode == 0, proc.stderr
+    argv = [a.replace("{sim}/est", f"{tmp_path}/est").replace("{sim}", str(sim_dir)) for a in args]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "runtime.cli", *argv],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(timeout=120) == 0, err
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err
 
 
 def test_decode_with_another_driver_does_not_take_the_recorded_drivers_options(

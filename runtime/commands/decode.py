@@ -22,7 +22,8 @@ from collections.abc import Callable
 from typing import Any, TextIO
 
 from drivers.base import DRIVERS, OptionError, StreamDecoder, make_decoder
-from runtime.commands.argtypes import positive_int
+from drivers.ports import url_problem
+from runtime.commands.argtypes import positive_float, positive_int
 
 log = logging.getLogger("relpose.decode")
 
@@ -223,6 +224,9 @@ def source_kind(source: str) -> str:
         mode = os.stat(source).st_mode
     except FileNotFoundError:
         if source.startswith("/dev/") or ":" in source:
+            problem = url_problem(source)  # `udp:...` for `udpin:...` would wait for ever
+            if problem:
+                raise ValueError(f"{source}: {problem}") from None
             return "port"
         raise ValueError(f"{source}: no such file, device or port URL") from None
     except OSError as exc:
@@ -280,9 +284,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help='decoder options as a JSON object, e.g. \'{"kinds": ["node_frame3"]}\'',
     )
     p.add_argument("--device", action="append", help="recordings: only this device (repeatable)")
-    p.add_argument("--baudrate", type=int, default=921600, help="ports: baud rate")
+    p.add_argument("--baudrate", type=positive_int, default=921600, help="ports: baud rate")
     p.add_argument(
-        "--seconds", type=float, default=None, help="ports: stop after this many seconds"
+        "--seconds", type=positive_float, default=None, help="ports: stop after this many seconds"
     )
     p.set_defaults(func=_run_decode)
 
