@@ -175,8 +175,11 @@ def fit_pair_affine(
 
     ``residual_m`` = measured − predicted by the per-node model (offsets and b_k + b_l),
     ``center_distance_m`` the horizontal robot-centre distance of each row (from the known
-    poses). Raises :class:`IdentifiabilityError` naming the pair when it has fewer than 3
-    rows, or when ``estimate_scale`` and the centre distance spans less than ``min_span_m``.
+    poses). The fit regresses the residual on the predicted range q (residual = s·q + o,
+    then a = s/(1+s), c = o/(1+s)): the measured range carries the residual's own noise,
+    which as the regressor would read as a scale (errors in variables). Raises
+    :class:`IdentifiabilityError` naming the pair when it has fewer than 3 rows, or when
+    ``estimate_scale`` and the centre distance spans less than ``min_span_m``.
     Returns one :class:`PairAffine` per pair, keyed and oriented by :func:`pair_key`.
     """
     e = np.asarray(residual_m, dtype=float).ravel()
@@ -193,6 +196,7 @@ def fit_pair_affine(
             continue
         m = (key_arr == f"{key[0]}\x00{key[1]}") & finite
         ek, rk = e[m], r[m]
+        qk = rk - ek  # the predicted range, free of the range noise
         name = f"robot pair {key[0]}-{key[1]}"
         if ek.size < 3:
             raise IdentifiabilityError(
@@ -208,7 +212,7 @@ def fit_pair_affine(
                 "over a range of distances (e.g. one robot driving in and out) or fit the "
                 "offset only"
             )
-        cols = [rk, np.ones_like(rk)] if estimate_scale else [np.ones_like(rk)]
+        cols = [qk, np.ones_like(qk)] if estimate_scale else [np.ones_like(qk)]
         a = np.stack(cols, axis=1)
         x0 = np.linalg.lstsq(a, ek, rcond=None)[0]
         sol = least_squares(
@@ -224,8 +228,14 @@ def fit_pair_affine(
         inl = np.abs(res) <= 3.0 * sigma
         ai = a[inl] if inl.sum() > a.shape[1] else a
         cov = sigma**2 * np.linalg.pinv(ai.T @ ai)
+        if estimate_scale:  # (s, o) -> (a, c) = (s, o)/(1 + s), covariance by its Jacobian
+            s_, o_ = sol.x
+            g = np.array([[1.0, 0.0], [-o_, 1.0 + s_]]) / (1.0 + s_) ** 2
+            cov = g @ cov @ g.T
+            scale, offset = float(s_ / (1.0 + s_)), float(o_ / (1.0 + s_))
+        else:
+            scale, offset = 0.0, float(sol.x[0])
         std = np.sqrt(np.maximum(np.diag(cov), 0.0))
-        scale = float(sol.x[0]) if estimate_scale else 0.0
         if abs(scale) >= MAX_ABS_SCALE:
             raise IdentifiabilityError(
                 f"{name}: fitted range scale {scale:+.3f} is not a plausible calibration "
@@ -235,12 +245,12 @@ def fit_pair_affine(
             robot_local=key[0],
             robot_peer=key[1],
             range_scale=scale,
-            range_offset_m=float(sol.x[-1]),
+            range_offset_m=offset,
             range_scale_std=float(std[0]) if estimate_scale else math.nan,
             range_offset_std_m=float(std[-1]),
             n_samples=int(ek.size),
             center_distance_span_m=span,
             rmse_before_m=_rmse(ek),
-            rmse_after_m=_rmse(res),
+            rmse_after_m=_rmse(ek - (scale * rk + offset)),
         )
     return out

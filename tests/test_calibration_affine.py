@@ -82,7 +82,9 @@ def test_fit_recovers_known_affine_directly() -> None:
     for (ra, rb), (a, c) in rows.items():
         rr = rng.uniform(1.0, 9.0, n)
         ee = a * rr + c + rng.normal(0, 0.01, n)
-        ee[rng.random(n) < 0.05] += 2.0  # NLOS tail: the robust loss must ignore it
+        nlos = rng.random(n) < 0.05  # NLOS tail: the robust loss must ignore it
+        ee[nlos] += 2.0
+        rr[nlos] += 2.0  # on the measured range (the prediction rr - ee stays put)
         local += [rb] * n  # either direction names the same undirected pair
         peer += [ra] * n
         r.append(rr)
@@ -96,6 +98,21 @@ def test_fit_recovers_known_affine_directly() -> None:
         assert fits[key].range_offset_m == pytest.approx(c, abs=5e-3)
         assert fits[key].rmse_after_m < fits[key].rmse_before_m
         assert fits[key].range_scale_std < 1e-3
+
+
+def test_range_noise_is_not_read_as_a_scale() -> None:
+    """The scale is fitted against the model's predicted range, not the measured one: the
+    measured range carries the residual's own noise, and regressing on it had read 0.1 m of
+    range noise over 2-4 m as a +2.8 % scale (±0.12 %) where there is none (errors in
+    variables)."""
+    rng = np.random.default_rng(7)
+    n = 20000
+    for true_a, true_c in ((0.0, 0.0), (0.02, -0.05)):
+        d = rng.uniform(2.0, 4.0, n)
+        r = (d + true_c + rng.normal(0, 0.1, n)) / (1.0 - true_a)  # r - (a r + c) = d + noise
+        fit = fit_pair_affine(r - d, r, ["a"] * n, ["b"] * n, d)[("a", "b")]
+        assert abs(fit.range_scale - true_a) < 3 * fit.range_scale_std + 1e-4, fit
+        assert abs(fit.range_offset_m - true_c) < 3 * fit.range_offset_std_m + 1e-4, fit
 
 
 def test_joint_solve_recovers_known_affine_and_offsets() -> None:
