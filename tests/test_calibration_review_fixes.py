@@ -697,3 +697,31 @@ def test_a_solve_removes_the_outputs_of_an_earlier_solve_it_does_not_write(
     assert (out / "residuals.csv").read_text().startswith("local_node,")
     _write_outputs(out, {})  # what a rotation or intra solve writes besides <robot>.yaml
     assert not (out / "residuals.csv").exists()
+
+
+# second review
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["solve", "{bad}"],
+        ["solve", "{bad}", "--method", "intra"],
+        ["solve", "{bad}", "--method", "rotation", "--rotating-robot", "a",
+         "--static-node", "0", "--bearing-deg", "0"],
+        ["solve", "{good}", "--per-pair-offset", "--affine-from", "{bad}"],
+        ["check", "{bad}"],
+    ],
+)  # fmt: skip
+def test_an_unreadable_recording_is_an_error_message(
+    recordings: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], argv: list
+) -> None:
+    """A recording path that is a folder (or unreadable) ended calibrate in a traceback."""
+    bad = tmp_path / "folder.mcap"
+    bad.mkdir()
+    out = tmp_path / "cal"
+    args = [a.format(bad=bad, good=recordings["abc"]) for a in argv]
+    args += ["--out", str(out)] if args[0] == "solve" else []
+    rc, _, err = _run(capsys, "calibrate", *args)
+    assert rc == 2 and f"error: {bad}" in err, err
+    assert not out.exists()

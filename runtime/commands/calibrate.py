@@ -95,6 +95,15 @@ def _config(reader: RecordingReader, path: str | None) -> FleetConfig:
     return dataclasses.replace(config, robots=robots)
 
 
+def _reader(path: str) -> RecordingReader:
+    """The recording at ``path``; one that cannot be read (a folder, no permission) is a
+    :class:`RecordingError` naming it."""
+    try:
+        return RecordingReader(path)
+    except OSError as exc:
+        raise RecordingError(f"{exc.filename or path}: cannot read: {exc.strerror}") from None
+
+
 def _read(
     paths: list[str], config_path: str | None, static: bool
 ) -> tuple[FleetConfig, RangeObservations, list[str]]:
@@ -102,7 +111,7 @@ def _read(
     parts = []
     lines = []
     for k, path in enumerate(paths):
-        reader = RecordingReader(path)
+        reader = _reader(path)
         cfg = _config(reader, config_path)
         config = config or cfg
         obs, stats = session_observations(reader, cfg)
@@ -486,7 +495,7 @@ def _solve_rotation(args: argparse.Namespace) -> int:
         )
         return 2
     try:
-        reader = RecordingReader(args.recordings[0])
+        reader = _reader(args.recordings[0])
         config = _config(reader, args.config)
         if args.rotating_robot not in config.robots:
             known = ", ".join(sorted(config.robots))
