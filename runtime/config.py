@@ -309,11 +309,13 @@ class _Loader(yaml.SafeLoader):
 
 # Plain numbers that YAML 1.1 reads as strings and YAML 1.2 as floats (-.25, 3e-1, 1.0e1) are
 # floats; the resolvers of YAML 1.1 come first, and a quoted or tagged scalar keeps its type.
-_Loader.add_implicit_resolver(
-    _FLOAT_TAG,
-    re.compile(r"[-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)([eE][-+]?[0-9]+)?$"),
-    list("-+.0123456789"),
-)
+# The dumper knows them too, so that it quotes a string such as robot id '1e3'.
+for _cls in (_Loader, _FlowListDumper):
+    _cls.add_implicit_resolver(
+        _FLOAT_TAG,
+        re.compile(r"[-+]?(\.[0-9]+|[0-9]+(\.[0-9]*)?)([eE][-+]?[0-9]+)?$"),
+        list("-+.0123456789"),
+    )
 
 
 def _port_key(url: str) -> str:

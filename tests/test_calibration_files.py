@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
 import pytest
 
+from calibration.affine import PairAffine
 from calibration.files import (
     Calibration,
     CalibrationError,
@@ -60,6 +62,29 @@ def test_round_trip(tmp_path: Path) -> None:
     assert back.source_sha256 == "ab" * 32 and back.tool_version
     assert back.created_utc.endswith("Z")
     assert combined_bias_model([back]).constant_bias([1], [7]) == pytest.approx([0.08])
+
+
+@pytest.mark.parametrize("rid", ["1e3", "3e-1", "1.0e1"])
+def test_round_trip_of_a_robot_id_that_reads_as_a_number(rid: str) -> None:
+    """A robot id such as '1e3' was written unquoted and read back as the float 1000.0 (the
+    reader takes YAML 1.2 floats, the writer did not know them): neither the calibration file
+    nor the fleet config that calibrate record embeds could be read again."""
+    cal = dataclasses.replace(
+        _cal(robot=rid), pair_affine=(PairAffine(rid, "r2", 0.01, 0.02, n_samples=5),)
+    )
+    back = parse_calibration(cal.to_yaml())
+    assert back.robot_id == rid and back.pair_affine[0].robot_local == rid
+    fleet = parse_fleet_config(
+        f"""
+robots:
+  - {{id: '{rid}', body_height_m: 0.3, nodes: [{{id: 0, offset_m: [0, 0, 0]}}]}}
+devices:
+  - {{name: uwb0, driver: linktrack, url: /dev/relpose-test-absent, robot: '{rid}'}}
+""",
+        "fleet.yaml",
+    )
+    again = parse_fleet_config(fleet.to_yaml(), "again.yaml")
+    assert list(again.robots) == [rid] and again.devices[0].robot == rid
 
 
 def test_errors_name_file_and_key(tmp_path: Path) -> None:
