@@ -165,7 +165,14 @@ def test_a_ready_that_could_not_be_sent_is_sent_again(tmp_path):
         while time.monotonic() < deadline and "READY=1" not in got:
             with contextlib.suppress(TimeoutError):
                 got += listener.recv(65536).decode().split("\n")
-        assert "READY=1" in got and service._ready
+        assert "READY=1" in got
+        # the service thread marks itself ready only after its sendto() returned: the
+        # datagram can be here before that line has run (a loaded host switches threads
+        # in between), so wait for the flag too, with its own deadline
+        deadline = time.monotonic() + 10
+        while not service._ready and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert service._ready
     finally:
         service.stop()
         thread.join(10)
