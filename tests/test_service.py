@@ -316,9 +316,13 @@ def test_no_ready_while_nothing_decodes(tmp_path, notify_socket):
     messages: list[str] = []
     try:
         feeder.start()
-        time.sleep(5.0)
+        # the main loop runs (its first STATUS is out, however slow the start-up), then for
+        # longer than the ready timeout (1 s) after which a READY would go out without data
+        status = lambda: any(m.startswith("STATUS=") for m in messages)  # noqa: E731
+        assert wait_for(lambda: messages.extend(drain(notify)) or status(), 60), messages
+        time.sleep(3.0)
         messages.extend(drain(notify))
-        assert "READY=1" not in messages and any(m.startswith("STATUS=") for m in messages)
+        assert "READY=1" not in messages
         feeder.stop.set()  # the noise stops ...
         feeder.join(5)
         good = Feeder(devices, chunks)  # ... and frames come
