@@ -246,12 +246,13 @@ class MavlinkFrameParser:
                 return t
         return self._reads[-1][1]
 
-    def flush(self) -> list[Any]:
+    def flush(self, release_held: bool = True) -> list[Any]:
         """At the end of the input (or of a stream, before a reconnect): the frames still
         buffered behind the start byte of a frame that can no longer complete (a false start:
         dropped and the rest rescanned, as after a bad CRC, so that no unfinished frame is
         left to join a new stream's bytes), and a held unknown-id frame; their read times in
-        :attr:`arrivals_ns`."""
+        :attr:`arrivals_ns`. With ``release_held`` False (a reconnect) the held frame is
+        dropped (``bytes_discarded``): no byte of its own stream will vouch for it."""
         out: list[Any] = []
         self.arrivals_ns = []
         mav = self._mav
@@ -260,10 +261,12 @@ class MavlinkFrameParser:
             mav.buf_index = len(mav.buf)  # taken out, as pymavlink takes out a rejected frame
             self._resync(unfinished)
             self._drain(mav.parse_char(b""), out)
-        if self._held is not None:
+        if self._held is not None and not release_held:
+            self.counts["bytes_discarded"] += len(self._held.get_msgbuf())
+        elif self._held is not None:
             out.append(self._held)
             self.arrivals_ns.append(self._read_time(self._held_end))
-            self._held = None
+        self._held = None
         return out
 
     def _bad_data(self, msg: Any) -> None:
@@ -481,8 +484,8 @@ class MavlinkOdometryDecoder(OdometryDecoderBase):
     def mark_discontinuity(self, reason: str = "marked") -> None:
         """Make the next sample a discontinuity (call after a reconnect): the old stream's
         frames still buffered behind a false start byte are decoded first and come with the
-        next feed, and its unfinished frame is dropped."""
-        self._handle_all(self._parser.flush(), self._released)
+        next feed, and its unfinished frame and a held unknown-id frame are dropped."""
+        self._handle_all(self._parser.flush(release_held=False), self._released)
         self._continuity.mark(reason)
         self._pending_lpn = None
 

@@ -88,7 +88,11 @@ def url_problem(url: str) -> str | None:
     scheme = m.group(1).lower()
     known = ", ".join(sorted(_SOURCES))
     if m.group(2):  # pyserial: serial.urlhandler.protocol_<scheme>
-        if importlib.util.find_spec(f"serial.urlhandler.protocol_{scheme}") is not None:
+        try:  # (a dotted scheme names a submodule of a package that is not there)
+            found = importlib.util.find_spec(f"serial.urlhandler.protocol_{scheme}")
+        except (ImportError, ValueError):
+            found = None
+        if found is not None:
             return None
         import serial.urlhandler
 

@@ -11,6 +11,7 @@ import argparse
 import importlib
 import logging
 import os
+import select
 import signal
 import sys
 from collections.abc import Mapping, Sequence
@@ -112,17 +113,30 @@ def _main(argv: Sequence[str]) -> int:
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(log_formatter(sys.stderr, os.environ))
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, handlers=[handler])
+    code = 0
     try:
         code = int(args.func(args) or 0)
         sys.stdout.flush()  # here, not at exit, so that a closed pipe is caught below
     except BrokenPipeError:
+        if _stdout_open():  # another pipe or socket broke: not the reader going away
+            raise
         # stdout went away (`relpose eval ... | head`): the reader has what it wanted, so no
-        # traceback and, as `relpose decode` does, no error; later writes go to /dev/null
+        # traceback; the command's own code (0 if it was cut short by the pipe, as `relpose
+        # decode` does); later writes go to /dev/null
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         os.close(devnull)
-        return 0
     return code
+
+
+def _stdout_open() -> bool:
+    """Whether stdout still has a reader (a pipe whose reader closed polls as an error)."""
+    try:
+        poll = select.poll()
+        poll.register(sys.stdout.fileno(), select.POLLOUT)
+        return not any(events & (select.POLLERR | select.POLLHUP) for _, events in poll.poll(0))
+    except (OSError, ValueError):  # no file descriptor: nothing says it broke
+        return True
 
 
 if __name__ == "__main__":

@@ -211,16 +211,22 @@ class TumOutput:
 
     def reopen(self) -> None:
         # as _FileOutput.reopen: a close that a full disk fails still closes its file; every
-        # other file is closed and every key opened again at its next row all the same
-        for f in self._files.values():
-            with contextlib.suppress(OSError):
-                f.close()
-        self._files.clear()
+        # key is opened again at its next row all the same
+        with contextlib.suppress(OSError):
+            self.close()
 
     def close(self) -> None:
+        """Close every file, also after one whose close failed (a full disk: that file is
+        closed all the same); then raise the first failure."""
+        failure: OSError | None = None
         for f in self._files.values():
-            f.close()
+            try:
+                f.close()
+            except OSError as exc:
+                failure = failure or exc
         self._files.clear()
+        if failure is not None:
+            raise failure
 
 
 def _drop_cut_row(path: Path) -> None:

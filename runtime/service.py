@@ -232,7 +232,8 @@ def validate_config(config: FleetConfig) -> Session:
     """
     session = Session(config, strict_node_ids=True)
     check_sections(config)
-    check_one_port_each(config, config.devices)
+    for robot in config.robots:  # a fleet's robots are other hosts: each one's own ports
+        check_one_port_each(config, config.devices_of(robot))
     return session
 
 

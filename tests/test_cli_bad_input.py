@@ -347,6 +347,24 @@ def test_a_reader_that_closes_stdout_gets_no_traceback(sim_dir: Path, tmp_path: 
     assert "Traceback" not in err and "BrokenPipeError" not in err, err
 
 
+def test_a_broken_pipe_that_is_not_stdout_is_not_taken_for_a_reader_gone(monkeypatch):
+    """Only stdout's reader going away ends a command quietly: another pipe or socket that
+    breaks is the command's error (it had been exit 0)."""
+    import argparse
+
+    from runtime import cli as runtime_cli
+
+    def broken(args):
+        raise BrokenPipeError("a socket")
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--verbose", action="store_true")
+    parser.set_defaults(func=broken)
+    monkeypatch.setattr(runtime_cli, "build_parser", lambda: parser)
+    with pytest.raises(BrokenPipeError):
+        runtime_cli._main([])
+
+
 def test_decode_with_another_driver_does_not_take_the_recorded_drivers_options(
     sim_dir: Path,
 ) -> None:

@@ -196,14 +196,23 @@ def test_two_paths_of_one_port_are_a_located_error(tmp_path: Path) -> None:
     port = tmp_path / "ttyUSB0"
     port.write_bytes(b"")
     (tmp_path / "by-id").symlink_to(port)
-    extra = f"  - {{name: r2-uwb7, driver: linktrack, url: '{tmp_path / 'by-id'}', robot: r2}}\n"
+    extra = f"  - {{name: r1-uwb1, driver: linktrack, url: '{tmp_path / 'by-id'}', robot: r1}}\n"
     path, text = _write(tmp_path, "url: loop://uwb0", f"url: '{port}'")
     text = text.replace("estimator:\n", extra + "estimator:\n", 1)
     path.write_text(text)
     check = _first_error(lambda: validate_config(load_fleet_config(path)))
-    assert (check.key, check.line) == ("devices[3].url", _line_of(text, "r2-uwb7"))
+    assert (check.key, check.line) == ("devices[3].url", _line_of(text, "r1-uwb1"))
     assert f"is {port}, the port of device 'r1-uwb0'" in check.message
     assert str(_first_error(lambda: Service(load_fleet_config(path)))) == str(check)
+    # on another robot: another host's port in a fleet (config check), this host's for run
+    other = path.with_name("other.yaml")
+    other.write_text(
+        text.replace("name: r1-uwb1", "name: r2-uwb1").replace("robot: r1}", "robot: r2}")
+    )
+    validate_config(load_fleet_config(other))
+    assert "the port of device 'r1-uwb0'" in str(
+        _first_error(lambda: Service(load_fleet_config(other)))
+    )
     (tmp_path / "by-id").unlink()  # not there (yet): left to the port readers
     validate_config(load_fleet_config(path))
 

@@ -18,6 +18,18 @@ from runtime.geometry import between, compose, inverse, wrap_angle
 from tests.test_pipeline import make_epochs, robot, static_and_circling
 
 
+def three_standing(n: int):
+    """Robots a (the reference, at the origin), b and c standing 3 m from it and 4.2 m
+    apart: robots, paths and n epochs of every pair's ranges and odometry."""
+    robots = {"a": robot(0), "b": robot(10), "c": robot(20)}
+    paths = {
+        "a": np.zeros((n, 3)),
+        "b": np.tile([3.0, 0.0, 0.5], (n, 1)),
+        "c": np.tile([0.0, 3.0, -0.5], (n, 1)),
+    }
+    return robots, paths, make_epochs(robots, paths, np.random.default_rng(0))
+
+
 def _far_apart(distance_m: float, n: int = 300):
     """Two standing robots ``distance_m`` apart at 50 Hz, odometry from the start and the
     ranges from 1 s on (b's node powers up later), odometry without a driver covariance."""
@@ -65,13 +77,7 @@ def test_robots_back_ranging_only_each_other_rejoin_the_window():
     # b and c return after more than a minute and range only each other, while a stayed in
     # the graph on its odometry: their constraint linked to nothing in the graph, for good.
     n = 200
-    robots = {"a": robot(0), "b": robot(10), "c": robot(20)}
-    paths = {
-        "a": np.zeros((n, 3)),
-        "b": np.tile([3.0, 0.0, 0.5], (n, 1)),
-        "c": np.tile([0.0, 3.0, -0.5], (n, 1)),
-    }
-    epochs = make_epochs(robots, paths, np.random.default_rng(0))
+    robots, paths, epochs = three_standing(n)
     gap_ns = 70 * 10**9
     epochs = epochs[:30] + [
         replace(e, t_ns=e.t_ns + gap_ns, ranges={("b", "c"): e.ranges[("b", "c")]})

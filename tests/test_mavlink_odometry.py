@@ -414,6 +414,23 @@ def test_wrong_dialect_is_diagnosed_and_wanted_messages_still_decode():
     assert dec.counters()["unknown_msgid"] == 3  # and the last one is held back
 
 
+def test_a_reconnect_drops_a_held_unknown_id_frame():
+    """An unknown-id frame ending the old stream is held for the byte after it; a reconnect
+    drops it (counted in bytes_discarded) instead of releasing it: no byte of its own stream
+    vouches for it. The end of the input still releases it."""
+    apm = ardupilotmega.MAVLink(None, srcSystem=1, srcComponent=1)
+    ahrs = bytes(apm.ahrs_encode(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).pack(apm))  # id 163
+    dec = MavlinkOdometryDecoder("odometry")
+    dec.feed(ahrs, 0)
+    dec.mark_discontinuity("reconnect")
+    assert dec.counters()["bytes_discarded"] == len(ahrs)
+    assert dec.counters().get("unknown_msgid", 0) == 0
+    end = MavlinkOdometryDecoder("odometry")
+    end.feed(ahrs, 0)
+    end.finish(0)
+    assert end.counters()["unknown_msgid"] == 1 and not end.counters().get("bytes_discarded")
+
+
 def test_wanted_messages_missing_names_what_arrived():
     enc = _enc()
     dec = MavlinkOdometryDecoder("wheel_distance", wheel_base_m=0.3)
@@ -1121,4 +1138,4 @@ def test_an_attitude_from_another_sender_does_not_take_the_lock():
 def test_source_ids_and_pairing_window_that_match_nothing_are_refused(options, message) -> None:
     with pytest.raises(ValueError, match=message):
         MavlinkOdometryDecoder(**options)
-    assert MavlinkOdometryDecoder(system_id=255, component_id=0, attitude_max_age_s=0.0)
+    MavlinkOdometryDecoder(system_id=255, component_id=0, attitude_max_age_s=0.0)  # accepted

@@ -1,4 +1,3 @@
-import contextlib
 import csv
 import itertools
 import json
@@ -177,14 +176,25 @@ def test_tum_reopen_on_a_full_disk_opens_every_file_again(tmp_path):
     out._files[("1", "2", "pf")].close()
     full = out._files[("1", "2", "pf")] = open("/dev/full", "a", encoding="utf-8")
     full.write("1.5 0 0 0 0 0 0 1\n")  # buffered: the disk refuses it at the close
-    with contextlib.suppress(OSError):  # the service counts a failed reopen, and goes on
-        out.reopen()
+    out.reopen()
     assert full.closed
     out.write([est(2.0), est(2.0, stage="window")])
     out.close()
     for stage in ("pf", "window"):
         rows = (tmp_path / "tum" / f"T_1_2.{stage}.tum").read_text().splitlines()
         assert rows[-1].startswith("2.0"), stage
+
+
+def test_tum_close_on_a_full_disk_closes_every_file_then_says_so(tmp_path):
+    out = TumOutput(tmp_path / "tum", boot_id="A")
+    out.write([est(1.0), est(1.0, stage="window")])
+    out._files[("1", "2", "pf")].close()
+    full = out._files[("1", "2", "pf")] = open("/dev/full", "a", encoding="utf-8")
+    full.write("1.5 0 0 0 0 0 0 1\n")  # the first file: its close fails
+    other = out._files[("1", "2", "window")]
+    with pytest.raises(OSError):
+        out.close()
+    assert full.closed and other.closed and not out._files
 
 
 def test_udp_datagram_received_and_split():

@@ -118,16 +118,10 @@ def test_the_range_pf_follows_robots_ranging_only_each_other_while_the_reference
     import numpy as np
 
     from runtime.geometry import between
-    from tests.test_pipeline import make_epochs, robot
+    from tests.test_fusion_review_fixes import three_standing
 
     n = 60
-    robots = {"a": robot(0), "b": robot(10), "c": robot(20)}
-    paths = {
-        "a": np.zeros((n, 3)),
-        "b": np.tile([3.0, 0.0, 0.5], (n, 1)),
-        "c": np.tile([0.0, 3.0, -0.5], (n, 1)),
-    }
-    epochs = make_epochs(robots, paths, np.random.default_rng(0))
+    robots, paths, epochs = three_standing(n)
     epochs = [replace(e, ranges={("b", "c"): e.ranges[("b", "c")]}) for e in epochs]
     options = PipelineOptions(stages=("ranging", "range_pf"), particles=200)
     pipe = Pipeline(robots, options, seed=0)

@@ -470,6 +470,7 @@ def test_url_problem_refuses_only_what_no_source_can_open() -> None:
 
     assert "unknown URL prefix udp:" in (url_problem("udp:0.0.0.0:14550") or "")
     assert "unknown URL scheme sockt://" in (url_problem("sockt://10.0.0.2:5760") or "")
+    assert "unknown URL scheme a.b://" in (url_problem("a.b://x") or "")  # (had raised)
     for url in (
         "/dev/ttyACM0",
         "/dev/serial/by-path/pci-0000:00:14.0-usb-0:1.3:1.0",

@@ -301,4 +301,4 @@ def test_a_reconnect_drops_the_old_streams_unfinished_line():
 def test_counter_width_and_line_length_that_cannot_work_are_refused(options, message) -> None:
     with pytest.raises(ValueError, match=message):
         SerialOdometryDecoder(source="ticks", ticks_per_m=1000, wheel_base_m=0.3, **options)
-    assert SerialOdometryDecoder(max_line_bytes=16, ticks_bits=2)  # the limits themselves
+    SerialOdometryDecoder(max_line_bytes=16, ticks_bits=2)  # the limits themselves: accepted

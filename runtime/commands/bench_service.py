@@ -220,24 +220,26 @@ def bench_latency(args: argparse.Namespace) -> int:
         # would stall this process's listener and be read as the service's latency
         gc.collect()
         gc.freeze()
-        start = time.monotonic_ns()
-        for name, t, data in chunks:
-            due = start + (t - t_first)
-            delay = (due - time.monotonic_ns()) / 1e9
-            if delay > 0:
-                time.sleep(delay)
-            devices[name].write(data)
-            writes.append(time.monotonic_ns())
-            written_by.append(name)
-            if (t - t_first) / 1e9 > args.seconds:
-                break
-        time.sleep(0.5)
+        try:
+            start = time.monotonic_ns()
+            for name, t, data in chunks:
+                due = start + (t - t_first)
+                delay = (due - time.monotonic_ns()) / 1e9
+                if delay > 0:
+                    time.sleep(delay)
+                devices[name].write(data)
+                writes.append(time.monotonic_ns())
+                written_by.append(name)
+                if (t - t_first) / 1e9 > args.seconds:
+                    break
+            time.sleep(0.5)
+        finally:
+            gc.unfreeze()  # (when called in-process, e.g. by the tests)
         stop.set()
         proc.terminate()
         proc.wait(timeout=10)
         log.close()
         listener.join(timeout=2)
-        gc.unfreeze()  # (when called in-process, e.g. by the tests)
         for dev in devices.values():
             dev.close()
     ranging = {d.name for d in config.devices if d.driver == "linktrack"}

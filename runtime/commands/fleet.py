@@ -12,7 +12,7 @@ import zenoh
 from runtime.config import ConfigError, load_fleet_config
 from runtime.fleet.auth import KeyFileError, credential_path, load_key, write_key
 from runtime.fleet.node import ROLES, FleetNode, NodeOptions
-from runtime.service import build_outputs, state_path
+from runtime.service import build_outputs, check_one_port_each, state_path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -65,7 +65,8 @@ def main_run(args: argparse.Namespace) -> int:
             clock_limit_s=args.clock_limit, status_path=args.status, seed=args.seed,
             journal_path=None if args.journal is None else state_path(args.journal),
         )  # fmt: skip
-        outputs, stages = build_outputs(config)
+        check_one_port_each(config, config.devices_of(robot) if args.role != "hub" else ())
+        outputs, stages = build_outputs(config)  # (files it creates: after every check)
         node = FleetNode(config, options, outputs, output_stages=stages)
     except (ConfigError, ValueError, OSError, zenoh.ZError) as exc:
         print(f"relpose fleet run: {exc}", file=sys.stderr)

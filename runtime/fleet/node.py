@@ -63,7 +63,6 @@ from runtime.service import (
     NOTIFY_RETRY_S,
     SHUTDOWN_BUDGET_S,
     build_recording,
-    check_one_port_each,
     drain_queue,
     guarded,
     recorded_calibrations,
@@ -170,7 +169,6 @@ class FleetNode:
             if is_hub else None
         )  # fmt: skip
         local = config.devices_of(options.robot) if options.role != "hub" else ()
-        check_one_port_each(config, local)
         self.decoders: dict[str, StreamDecoder] = {
             d.name: make_decoder(d.driver, d.options) for d in local
         }
