@@ -141,9 +141,14 @@ class Session:
             for block in decoder.feed_ranges(data, host_time_ns):
                 yield from self._route_block(state, block)
             return
-        for item in decoder.feed(data, host_time_ns):
-            measurements = decoder.measurements(item, host_time_ns)
-            if measurements:
+        yield from self._route_items(state, decoder.feed(data, host_time_ns), host_time_ns)
+
+    def _route_items(
+        self, state: DeviceState, items: list[Any], t_ns: int
+    ) -> Iterator[list[PairEstimate]]:
+        """:meth:`_route` of the measurements of each item a record decoder gave."""
+        for item in items:
+            if measurements := state.decoder.measurements(item, t_ns):
                 yield from self._route(state, measurements)
 
     def disconnected(self, device: str) -> None:
@@ -194,9 +199,7 @@ class Session:
                 for block in decoder.finish_ranges(t_ns):
                     yield from self._route_block(state, block)
             elif (finish := getattr(decoder, "finish", None)) is not None:
-                for item in finish(t_ns):
-                    if measurements := decoder.measurements(item, t_ns):
-                        yield from self._route(state, measurements)
+                yield from self._route_items(state, finish(t_ns), t_ns)
         yield from self._run(self.batcher.flush())
         if self._fusion is not None:
             yield from self._fusion.drain()

@@ -962,6 +962,14 @@ def _checked_increment(
         bound_xy, bound_t = (max_v * dt) ** 2, (max_w * dt) ** 2
         if vx > bound_xy or vy > bound_xy or vt > bound_t:
             return None, "odometry_implausible"
+    raw_cov = inc.covariance
+    if (
+        isinstance(inc.delta, np.ndarray)
+        and inc.delta.shape == (3,)
+        and (raw_cov is None or (isinstance(raw_cov, np.ndarray) and raw_cov.shape == (3, 3)))
+        and isinstance(inc.duration_s, float)
+    ):
+        return inc, None  # already in the stages' forms (the batcher's): no per-epoch copy
     return OdometryIncrement(delta, cov, False, duration), None
 
 
