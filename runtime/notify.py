@@ -9,6 +9,10 @@ from __future__ import annotations
 
 import os
 import socket
+from collections.abc import Callable
+
+# a READY=1 or WATCHDOG=1 the notify socket refused (its queue full) is sent again this later
+RETRY_S = 0.1
 
 
 class Notifier:
@@ -59,3 +63,41 @@ class Notifier:
         if self._sock is not None:
             self._sock.close()
             self._sock = None
+
+
+class Heartbeat:
+    """READY=1 once, then WATCHDOG=1 every watchdog interval while healthy, over ``notifier``.
+
+    A datagram the notify socket refused (systemd's queue full at boot) is sent again
+    ``RETRY_S`` later, not on every turn of the caller's loop: a READY never sent has systemd
+    kill the unit at ``TimeoutStartSec``, a WATCHDOG missed at ``WatchdogSec``. Outside
+    systemd READY counts as sent. Times are the caller's monotonic nanoseconds.
+    """
+
+    def __init__(self, notifier: Notifier) -> None:
+        self.notifier = notifier
+        self.ready_sent = False
+        self._last_ping_ns: int | None = None
+        self._retry_ns = 0  # nothing is sent before this (one was refused)
+
+    def ready(self, now_ns: int, status: str) -> bool:
+        """Send READY=1 with ``status`` unless it went out; return whether it has."""
+        if not self.ready_sent and now_ns >= self._retry_ns:
+            self.ready_sent = self.notifier.ready(status) or not self.notifier.enabled
+            if not self.ready_sent:
+                self._retry_ns = now_ns + int(RETRY_S * 1e9)
+        return self.ready_sent
+
+    def watchdog(self, now_ns: int, healthy: Callable[[int], bool]) -> None:
+        """Send WATCHDOG=1 if an interval has passed since the last one and ``healthy(now_ns)``."""
+        interval = self.notifier.watchdog_interval_s
+        if not interval or now_ns < self._retry_ns:
+            return
+        if self._last_ping_ns is not None and now_ns - self._last_ping_ns < interval * 1e9:
+            return
+        if not healthy(now_ns):
+            return
+        if self.notifier.watchdog():
+            self._last_ping_ns = now_ns
+        else:
+            self._retry_ns = now_ns + int(RETRY_S * 1e9)

@@ -29,7 +29,7 @@ from drivers.ports import PortReader, oldest_in_flight_ns
 from drivers.recording import EVENT_DISCONNECTED, EVENTS_PREFIX, RecordingWriter
 from runtime.config import DeviceConfig, FleetConfig
 from runtime.estimator.estimates import STAGES, PairEstimate
-from runtime.notify import Notifier
+from runtime.notify import Heartbeat, Notifier
 from runtime.outputs import (
     CsvOutput,
     JsonLinesOutput,
@@ -52,8 +52,6 @@ SHUTDOWN_BUDGET_S = 0.75
 # (a node unplugged at boot would otherwise have systemd kill and restart the service for good:
 # TimeoutStartSec=30 in the unit).
 READY_TIMEOUT_S = 10.0
-# a READY=1 or WATCHDOG=1 the notify socket refused (its queue full) is sent again this later
-NOTIFY_RETRY_S = 0.1
 # decoder counters of input that decoded to nothing: bytes outside every valid frame
 # (LinkTrack, MAVLink; not their candidate-level counters, which a clean stream also moves
 # when a false header inside a frame not complete yet is tried) and rejected lines
@@ -433,7 +431,7 @@ class Service:
                 on_state=self._on_state,
                 frames_probe=self._frames_probe(d.name),
             )
-        self._ready = False
+        self.heartbeat = Heartbeat(self.notifier)
         self._gaps: set[str] = set()  # devices whose next chunk follows a lost one
 
     # -- threads -----------------------------------------------------------------------------
@@ -496,8 +494,6 @@ class Service:
             reader.start()
         deadline = None if duration_s is None else time.monotonic_ns() + int(duration_s * 1e9)
         next_report = time.monotonic_ns() + self.report_period_ns
-        last_ping = 0
-        next_ready_try = 0
         code, failure = 0, False
         try:
             while not self._stop.is_set():
@@ -523,33 +519,12 @@ class Service:
                 self._note_epochs_run(now)
                 # an epoch ran (the clock closes them, with data or not) on decoded data
                 if (
-                    not self._ready
+                    not self.heartbeat.ready_sent
                     and self.health.epochs_run
                     and self.health.last_data_ns
-                    and now >= next_ready_try
                 ):
-                    waited_s = (now - self.health.started_ns) / 1e9
-                    missing = [name for name, r in self.readers.items() if not r.stats()["opens"]]
-                    # a port absent at boot must not restart-loop us; a READY that could not
-                    # be sent (systemd's queue full at boot) is sent again NOTIFY_RETRY_S later
-                    if not missing or waited_s >= self.ready_timeout_s:
-                        if self.notifier.ready(self.summary()) or not self.notifier.enabled:
-                            self._ready = True
-                            log.info("ready: %s", self.summary())
-                            if missing:
-                                log.warning(
-                                    "ready after %.0f s without %s (not open yet; estimating "
-                                    "with the rest)", waited_s, ", ".join(missing),
-                                )  # fmt: skip
-                        else:
-                            next_ready_try = now + int(NOTIFY_RETRY_S * 1e9)
-                interval = self.notifier.watchdog_interval_s
-                due = interval and now - last_ping >= interval * 1e9
-                if due and self.healthy(now):
-                    if self.notifier.watchdog():
-                        last_ping = now
-                    else:  # tried again NOTIFY_RETRY_S later, not on every turn
-                        last_ping = now - int(interval * 1e9) + int(NOTIFY_RETRY_S * 1e9)
+                    self._try_ready(now)
+                self.heartbeat.watchdog(now, self.healthy)
                 if now >= next_report:
                     next_report = now + self.report_period_ns
                     self._report()
@@ -563,6 +538,21 @@ class Service:
             self.notifier.stopping()
             self._shutdown(estimate=code == 0 and not failure)
         return code
+
+    def _try_ready(self, now_ns: int) -> None:
+        """READY=1 once every port opened, or ``ready_timeout_s`` after start without some: a
+        port absent at boot must not have systemd restart-loop us."""
+        waited_s = (now_ns - self.health.started_ns) / 1e9
+        missing = [name for name, r in self.readers.items() if not r.stats()["opens"]]
+        if missing and waited_s < self.ready_timeout_s:
+            return
+        if self.heartbeat.ready(now_ns, self.summary()):
+            log.info("ready: %s", self.summary())
+            if missing:
+                log.warning(
+                    "ready after %.0f s without %s (not open yet; estimating with the rest)",
+                    waited_s, ", ".join(missing),
+                )  # fmt: skip
 
     def _advance_on_clock(self) -> None:
         """Close the epochs whose latency bound has passed on the clock, but none ahead of a

@@ -1,7 +1,7 @@
 import os
 import socket
 
-from runtime.notify import Notifier
+from runtime.notify import RETRY_S, Heartbeat, Notifier
 
 
 def test_notifier_sends_datagrams(tmp_path):
@@ -51,6 +51,71 @@ def test_a_supervisor_that_does_not_read_never_blocks_the_sender(tmp_path):
     assert sent[0] and not all(sent)
     n.close()
     rx.close()
+
+
+def _fill(n: Notifier) -> None:
+    """Send until the unread socket's queue refuses one more datagram."""
+    while n.status("fill"):
+        pass
+
+
+def _drain(rx: socket.socket) -> list[bytes]:
+    out = []
+    rx.setblocking(False)
+    try:
+        while True:
+            out.append(rx.recv(4096))
+    except BlockingIOError:
+        return out
+
+
+def test_heartbeat_sends_ready_once_and_retries_a_refused_one_later(tmp_path):
+    """A READY=1 the full queue refused goes out again RETRY_S later, not on every call."""
+    path = str(tmp_path / "notify.sock")
+    rx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    rx.bind(path)
+    n = Notifier({"NOTIFY_SOCKET": path})
+    beat = Heartbeat(n)
+    _fill(n)
+    t0 = 10**12
+    assert not beat.ready(t0, "up") and not beat.ready_sent
+    _drain(rx)
+    assert not beat.ready(t0 + int(RETRY_S * 1e9) - 1, "up")  # not yet due again
+    assert _drain(rx) == []
+    assert beat.ready(t0 + int(RETRY_S * 1e9), "up") and beat.ready_sent
+    assert beat.ready(t0 + int(RETRY_S * 1e9) + 1, "up")  # once only
+    assert _drain(rx) == [b"READY=1\nSTATUS=up"]
+    n.close()
+    rx.close()
+
+
+def test_heartbeat_pings_each_interval_while_healthy_and_retries_a_refused_ping(tmp_path):
+    path = str(tmp_path / "notify.sock")
+    rx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    rx.bind(path)
+    n = Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "2000000"})  # ping every 1 s
+    beat = Heartbeat(n)
+    t0 = 10**12
+    beat.watchdog(t0, lambda _: True)
+    beat.watchdog(t0 + 999_999_999, lambda _: True)  # within the interval
+    assert _drain(rx) == [b"WATCHDOG=1"]
+    beat.watchdog(t0 + 10**9, lambda _: False)  # due but unhealthy: nothing
+    assert _drain(rx) == []
+    _fill(n)
+    beat.watchdog(t0 + 10**9, lambda _: True)  # refused
+    _drain(rx)
+    beat.watchdog(t0 + 10**9 + int(RETRY_S * 1e9) - 1, lambda _: True)
+    assert _drain(rx) == []
+    beat.watchdog(t0 + 10**9 + int(RETRY_S * 1e9), lambda _: True)
+    assert _drain(rx) == [b"WATCHDOG=1"]
+    n.close()
+    rx.close()
+
+
+def test_heartbeat_outside_systemd_counts_ready_as_sent():
+    beat = Heartbeat(Notifier({}))
+    assert beat.ready(0, "up")
+    beat.watchdog(0, lambda _: 1 / 0)  # no watchdog: health is not even asked
 
 
 def test_logs_to_the_journal_carry_the_priority_and_no_time(tmp_path):

@@ -158,7 +158,7 @@ def test_a_ready_that_could_not_be_sent_is_sent_again(tmp_path):
             assert time.monotonic() < deadline
             time.sleep(0.01)
         time.sleep(0.3)  # READY tried (and refused) meanwhile
-        assert not service._ready
+        assert not service.heartbeat.ready_sent
         listener.settimeout(0.5)
         got: list[str] = []
         deadline = time.monotonic() + 25  # its own: a loaded host may have spent the first
@@ -170,9 +170,9 @@ def test_a_ready_that_could_not_be_sent_is_sent_again(tmp_path):
         # datagram can be here before that line has run (a loaded host switches threads
         # in between), so wait for the flag too, with its own deadline
         deadline = time.monotonic() + 10
-        while not service._ready and time.monotonic() < deadline:
+        while not service.heartbeat.ready_sent and time.monotonic() < deadline:
             time.sleep(0.01)
-        assert service._ready
+        assert service.heartbeat.ready_sent
     finally:
         service.stop()
         thread.join(10)

@@ -55,12 +55,11 @@ from runtime.fleet.codec import (
 from runtime.fleet.hub import Hub
 from runtime.fleet.journal import HubJournal
 from runtime.fleet.link import FleetLink, check_id, estimate_key, measurement_key
-from runtime.notify import Notifier
+from runtime.notify import Heartbeat, Notifier
 from runtime.outputs import Output
 from runtime.service import (
     DEFAULT_ROTATE_BYTES,
     DRAIN_BUDGET_S,
-    NOTIFY_RETRY_S,
     SHUTDOWN_BUDGET_S,
     build_recording,
     drain_queue,
@@ -156,9 +155,7 @@ class FleetNode:
         self.counters: Counter[str] = Counter()
         self._real_minus_mono_ns = time.time_ns() - time.monotonic_ns()
         self._caught_up = True  # the queue was empty after the last drain
-        self._ready = False  # READY=1 sent
-        self._last_ping_ns = 0  # monotonic time of the last WATCHDOG=1 sent
-        self._notify_retry_ns = 0  # no notification before this (one was refused)
+        self.heartbeat = Heartbeat(self.notifier)
         is_hub = options.role in ("hub", "both")
         if options.journal_path is not None and not is_hub:
             raise ValueError(f"--journal: member {options.robot} has role robot, not a hub")
@@ -300,24 +297,10 @@ class FleetNode:
         return code
 
     def _notify_systemd(self, now_ns: int) -> None:
-        """READY=1 once, then WATCHDOG=1 every interval while healthy; one the notify socket
-        refused (its queue full at boot) is sent again ``NOTIFY_RETRY_S`` later, as the
-        service's (a READY never sent has systemd kill the member at TimeoutStartSec)."""
-        if now_ns < self._notify_retry_ns:
-            return
-        retry_ns = now_ns + int(NOTIFY_RETRY_S * 1e9)
-        if not self._ready:
-            started = f"fleet {self.options.fleet} member {self.options.robot} started"
-            self._ready = self.notifier.ready(started) or not self.notifier.enabled
-            if not self._ready:
-                self._notify_retry_ns = retry_ns
-                return
-        interval = self.notifier.watchdog_interval_s
-        if interval and now_ns - self._last_ping_ns >= interval * 1e9 and self.healthy(now_ns):
-            if self.notifier.watchdog():
-                self._last_ping_ns = now_ns
-            else:
-                self._notify_retry_ns = retry_ns
+        """READY=1 once, then WATCHDOG=1 every interval while healthy (:class:`Heartbeat`)."""
+        started = f"fleet {self.options.fleet} member {self.options.robot} started"
+        if self.heartbeat.ready(now_ns, started):
+            self.heartbeat.watchdog(now_ns, self.healthy)
 
     def _advance_on_clock(self) -> None:
         """Let the hub close the epochs whose latency bound has passed, but none ahead of a
