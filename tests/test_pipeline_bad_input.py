@@ -167,6 +167,24 @@ def test_an_epoch_stamped_far_in_the_future_does_not_stop_every_later_one(case):
     assert_tracking(outs, paths, stages=("ranging", "window", "pf"))
 
 
+def test_after_a_time_reset_each_stages_first_estimate_of_a_pair_says_reinitialized(case):
+    """The new timeline's first estimate of every fused stage is flagged even when the reset
+    epoch itself has no ranges: the stages' first fixes come later, and had said nothing
+    (the dead reckoning alone flagged them, by its own history of chains); later estimates
+    of the same chain are not flagged."""
+    robots, paths, epochs = case
+    bad = list(epochs)
+    bad.insert(K, replace(bad[K], t_ns=bad[K].t_ns + 86_400 * 10**9))
+    for k in (K + 1, K + 2):  # the reset epoch and the next have odometry only
+        bad[k] = replace(bad[k], ranges={})
+    pipe, outs = run(robots, bad)
+    assert pipe.counters["time_resets"] == 1
+    for stage in FUSED:
+        chain = [e for out in outs[K + 1 :] for e in out if e.stage == stage]
+        assert "reinitialized" in chain[0].quality, (stage, chain[0])
+        assert not any("reinitialized" in e.quality for e in chain[1:20]), stage
+
+
 def test_an_epoch_stamped_seconds_ahead_does_not_blank_the_output_until_time_catches_up(case):
     """One epoch 50 s ahead, then the run's own times: those were less than a minute behind
     it, so every later epoch was skipped as not advancing until the clock caught up (50 s of

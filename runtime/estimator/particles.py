@@ -495,9 +495,7 @@ class RelativeParticleFilter:
         j's with T_j_i against x_j^(s)^-1 · x̂_i (Algorithm 1: each robot in its own frame); the
         peers' means x̂ are taken once, before any weight changes (order-independent).
         """
-        good = self._valid(measurements)
-        self._move_reference(good)
-        self.initialize_from(good)
+        good = self._first_fixes(measurements)
         usable = []
         for m in good:
             if self._init[self._index[m.robot_i]] and self._init[self._index[m.robot_j]]:
@@ -507,6 +505,14 @@ class RelativeParticleFilter:
         if usable:
             self._weigh_measurements(usable)
         self._resample_where_needed()
+
+    def _first_fixes(self, measurements: Any) -> list[Constraint]:
+        """The valid constraints of ``measurements``, after the frame moved to a robot they
+        measure (when none reaches the reference) and the robots they reach were initialized."""
+        good = self._valid(measurements)
+        self._move_reference(good)
+        self.initialize_from(good)
+        return good
 
     def _weigh_measurements(self, measurements: Sequence[Constraint]) -> None:
         """Both directions of every measurement (T_i_j for i, T_j_i for j; not the

@@ -313,6 +313,8 @@ class Pipeline:
         self._disagreements: dict[str, int] = {}  # epochs in a row no fix agreed with T̂
         self._fix_t_s: dict[str, float] = {}  # each robot's last Eq. 1 fix (no window stage)
         self._dead_reckoned: set[tuple[str, str]] = set()  # pairs dead-reckoned so far
+        # after a time reset, per stage the pairs estimated on the new timeline (None: none yet)
+        self._since_reset: dict[str, set[frozenset[str]]] | None = None
 
     def _make_stages(self) -> None:
         """The fusion stages, fresh (at the start, and for a new timeline)."""
@@ -469,6 +471,8 @@ class Pipeline:
             self._make_stages()
             lost = set(self.robots)
             self._dead_reckoning.clear()
+            self._dead_reckoned.clear()
+            self._since_reset = {}
             self._disagreements.clear()
             self._fix_t_s.clear()
             self._window_out = {}
@@ -689,14 +693,19 @@ class Pipeline:
         belief was redrawn, or its window chain restarted, this epoch), ``odometry_rejected``
         (a robot's increment, in ``out_of``, was rejected),
         ``odometry_missing`` (a robot with odometry, in ``missing``, had no increment: not
-        started yet, or silent past the batcher's timeout)."""
+        started yet, or silent past the batcher's timeout). After a time reset a stage's first
+        estimate of each pair says ``reinitialized`` too, in whatever epoch it comes."""
+        seen = None if self._since_reset is None else self._since_reset.setdefault(stage, set())
         for (a, b), rel in estimates.items():
             x, y, theta = np.asarray(rel.pose_i_j, dtype=float).tolist()
             if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(theta)):
                 continue
             cov = tuple(np.asarray(rel.covariance, dtype=float).ravel().tolist())
             quality = () if (a, b) in ranged else ("no_ranging",)
-            if a in reinitialized or b in reinitialized:
+            first = seen is not None and frozenset((a, b)) not in seen
+            if first:
+                seen.add(frozenset((a, b)))
+            if first or a in reinitialized or b in reinitialized:
                 quality += ("reinitialized",)
             if a in out_of or b in out_of:
                 quality += ("odometry_rejected",)

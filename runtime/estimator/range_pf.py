@@ -127,9 +127,7 @@ class RangeParticleFilter(RelativeParticleFilter):
         input."""
         if self._advance(t_s, odometry):
             if initial is not None:
-                good = self._valid(initial)
-                self._move_reference(good)
-                self.initialize_from(good)
+                self._first_fixes(initial)
             self.update_ranges(ranges)
             self._count("epochs")
         return self.estimates()
