@@ -22,10 +22,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
-from calibration.solve import IdentifiabilityError
+from calibration.solve import IdentifiabilityError, group_medians
 from runtime.estimator.bias import RangeBiasModel
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
 
 # Residuals farther than this from zero are left out of the before/after RMSE (NLOS tails).
 RMSE_INLIER_M = 0.5
@@ -159,6 +160,26 @@ def _rmse(e: FloatArray) -> float:
     return float(np.sqrt(np.mean(e[keep] ** 2))) if keep.any() else math.nan
 
 
+def _robust_scale(res: FloatArray) -> float:
+    return 1.4826 * float(np.median(np.abs(res - np.median(res))))
+
+
+def _grouped_covariance(a: FloatArray, res: FloatArray, geometry: IntArray) -> FloatArray:
+    """Covariance of the linear fit ``a @ p ≈ e`` whose rows of one geometry share one error:
+    the sandwich σ² A⁻¹ (Σ_g a_gᵀ a_g) A⁻¹ (A = aᵀa, a_g the sum of geometry g's rows), σ the
+    robust spread of the geometries' median residuals with their degrees of freedom (as
+    :func:`calibration.solve.solve_static_session`). Singleton geometries give σ² A⁻¹."""
+    _, group = np.unique(geometry, return_inverse=True)
+    group = group.ravel()
+    n_groups = int(group.max()) + 1
+    dof = math.sqrt(n_groups / (n_groups - a.shape[1])) if n_groups > a.shape[1] else 1.0
+    sigma = max(_robust_scale(group_medians(res, group)), 1e-4) * dof
+    a_g = np.zeros((n_groups, a.shape[1]))
+    np.add.at(a_g, group, a)
+    spread = a_g @ np.linalg.pinv(a.T @ a)  # a_g A⁻¹
+    return sigma**2 * spread.T @ spread
+
+
 def fit_pair_affine(
     residual_m: ArrayLike,
     range_m: ArrayLike,
@@ -170,6 +191,7 @@ def fit_pair_affine(
     min_span_m: float = DEFAULT_MIN_SPAN_M,
     loss: str = "soft_l1",
     f_scale_m: float = 0.05,
+    geometry: ArrayLike | None = None,
 ) -> dict[tuple[str, str], PairAffine]:
     """Robust fit of residual ≈ a · measured + c per undirected robot pair (module docstring).
 
@@ -177,7 +199,11 @@ def fit_pair_affine(
     ``center_distance_m`` the horizontal robot-centre distance of each row (from the known
     poses). The fit regresses the residual on the predicted range q (residual = s·q + o,
     then a = s/(1+s), c = o/(1+s)): the measured range carries the residual's own noise,
-    which as the regressor would read as a scale (errors in variables). Raises
+    which as the regressor would read as a scale (errors in variables). ``geometry`` numbers
+    each row's geometry (:func:`calibration.solve.geometry_index`; None: every row its own):
+    rows of one geometry share its error, so the standard deviations are the sandwich over
+    geometries, as the static solve's, not over rows (a static pose recorded at 1 Hz had
+    made them about 5× too small with 20 rows per geometry). Raises
     :class:`IdentifiabilityError` naming the pair when it has fewer than 3 rows, or when
     ``estimate_scale`` and the centre distance spans less than ``min_span_m``.
     Returns one :class:`PairAffine` per pair, keyed and oriented by :func:`pair_key`.
@@ -189,6 +215,9 @@ def fit_pair_affine(
     if not (e.size == r.size == dist.size == len(keys)):
         raise ValueError("fit_pair_affine: input lengths differ")
     finite = np.isfinite(e) & np.isfinite(r)
+    geo = np.arange(e.size) if geometry is None else np.asarray(geometry, dtype=np.intp).ravel()
+    if geo.size != e.size:
+        raise ValueError("fit_pair_affine: geometry has another length than the residuals")
     out: dict[tuple[str, str], PairAffine] = {}
     key_arr = np.array([f"{a}\x00{b}" for a, b in keys]) if keys else np.zeros(0, dtype=str)
     for key in sorted(set(keys)):
@@ -223,11 +252,9 @@ def fit_pair_affine(
             f_scale=f_scale_m,
         )
         res = ek - a @ sol.x
-        mad = float(np.median(np.abs(res - np.median(res))))
-        sigma = max(1.4826 * mad, 1e-4)
-        inl = np.abs(res) <= 3.0 * sigma
-        ai = a[inl] if inl.sum() > a.shape[1] else a
-        cov = sigma**2 * np.linalg.pinv(ai.T @ ai)
+        inl = np.abs(res) <= 3.0 * max(_robust_scale(res), 1e-4)
+        keep = inl if inl.sum() > a.shape[1] else np.ones_like(inl)
+        cov = _grouped_covariance(a[keep], res[keep], geo[m][keep])
         if estimate_scale:  # (s, o) -> (a, c) = (s, o)/(1 + s), covariance by its Jacobian
             s_, o_ = sol.x
             g = np.array([[1.0, 0.0], [-o_, 1.0 + s_]]) / (1.0 + s_) ** 2

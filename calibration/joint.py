@@ -32,6 +32,7 @@ from calibration.solve import (
     CalibrationResult,
     RangeObservations,
     StaticProblem,
+    geometry_index,
     solve_static_session,
 )
 
@@ -69,6 +70,7 @@ def affine_residual_fit(
         min_span_m=min_span_m,
         loss=loss,
         f_scale_m=f_scale_m,
+        geometry=geometry_index(obs)[cross],
     )
 
 

@@ -251,7 +251,7 @@ def _gauge_matrix(problem: StaticProblem, slots: list[int]) -> FloatArray:
     return np.array(rows).reshape(len(rows), 2 * len(slots))
 
 
-def _geometry_index(obs: RangeObservations) -> IntArray:
+def geometry_index(obs: RangeObservations) -> IntArray:
     """Each row's geometry, numbered from 0: the node pair and the relative pose and height
     difference, binned to 1 cm and 10 mrad (motion-capture jitter of a standing robot stays
     well inside a bin); a pair's two directions are one geometry (node b ranging node a at
@@ -276,7 +276,7 @@ def _geometry_index(obs: RangeObservations) -> IntArray:
     return np.unique(key, axis=0, return_inverse=True)[1].ravel()
 
 
-def _group_medians(values: FloatArray, group: IntArray) -> FloatArray:
+def group_medians(values: FloatArray, group: IntArray) -> FloatArray:
     """The median of ``values`` per group 0, 1, ... (every group non-empty)."""
     count = np.bincount(group)
     start = np.cumsum(count) - count
@@ -432,7 +432,7 @@ def solve_static_session(
     # every row, so its covariance is the sandwich A⁻¹ (Σ_g J_gᵀ J_g) A⁻¹ (A = JᵀJ, J_g the
     # sum of geometry g's rows of J), scaled by the spread of the geometries' median residuals;
     # the redundancy counts geometries.
-    geo = _geometry_index(obs)
+    geo = geometry_index(obs)
     n_geometries = int(geo.max()) + 1
     if n_geometries <= p0.size:
         raise IdentifiabilityError(
@@ -441,7 +441,7 @@ def solve_static_session(
             "uncertainty or an outlier from; record more poses"
         )
     dof = math.sqrt(n_geometries / (n_geometries - p0.size))
-    sigma = max(_robust_scale(_group_medians(res, geo)), 1e-4) * dof
+    sigma = max(_robust_scale(group_medians(res, geo)), 1e-4) * dof
     jac_g = np.zeros((n_geometries, p0.size))
     np.add.at(jac_g, geo, jac)
     spread = jac_g @ (vt.T / sv**2) @ vt  # J_g A⁻¹

@@ -115,6 +115,29 @@ def test_range_noise_is_not_read_as_a_scale() -> None:
         assert abs(fit.range_offset_m - true_c) < 3 * fit.range_offset_std_m + 1e-4, fit
 
 
+def test_standard_deviations_count_geometries_not_repeated_rows() -> None:
+    """20 rows of each geometry share its error (a pose held while recording at 1 Hz): the
+    reported scale and offset stds match their spread over a Monte Carlo when the fit is
+    told the geometries; counting rows they came out about √20 too small."""
+    rng = np.random.default_rng(11)
+    n_geo, rows = 40, 20
+    geometry = np.repeat(np.arange(n_geo), rows)
+    fits, naive = [], []
+    for _ in range(300):
+        d = np.repeat(rng.uniform(1.0, 5.0, n_geo), rows)
+        e = np.repeat(rng.normal(0.0, 0.05, n_geo), rows) + rng.normal(0.0, 0.005, d.size)
+        args = (e, d + e, ["a"] * d.size, ["b"] * d.size, d)
+        fits.append(fit_pair_affine(*args, geometry=geometry)[("a", "b")])
+        naive.append(fit_pair_affine(*args)[("a", "b")])
+    for attr in ("range_scale", "range_offset_m"):
+        spread = float(np.std([getattr(f, attr) for f in fits]))
+        std_name = "range_scale_std" if attr == "range_scale" else "range_offset_std_m"
+        reported = float(np.median([getattr(f, std_name) for f in fits]))
+        assert 0.75 < reported / spread < 1.33, (attr, reported, spread)
+        counted_rows = float(np.median([getattr(f, std_name) for f in naive]))
+        assert counted_rows / spread < 0.4, (attr, counted_rows, spread)
+
+
 def test_joint_solve_recovers_known_affine_and_offsets() -> None:
     obs = _session(np.random.default_rng(11))
     nodes = tuple(ROBOT_OF)

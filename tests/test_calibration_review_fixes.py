@@ -554,7 +554,7 @@ def test_a_static_session_with_no_redundancy_is_refused() -> None:
 
 
 def test_a_pair_facing_each_other_counts_as_one_geometry_both_ways() -> None:
-    from calibration.solve import _geometry_index
+    from calibration.solve import geometry_index
     from runtime.geometry import between
 
     a = np.array([0.0, 0.0, 0.0])
@@ -563,7 +563,7 @@ def test_a_pair_facing_each_other_counts_as_one_geometry_both_ways() -> None:
         obs = make_observations(
             [0, 10], [10, 0], [3.0, 3.0], np.array([between(a, b), between(b, a)]), 0.0, 0
         )
-        assert list(_geometry_index(obs)) == [0, 0], heading
+        assert list(geometry_index(obs)) == [0, 0], heading
 
 
 # second calibration review

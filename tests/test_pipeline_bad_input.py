@@ -172,7 +172,7 @@ def test_after_a_time_reset_each_stages_first_estimate_of_a_pair_says_reinitiali
     epoch itself has no ranges: the stages' first fixes come later, and had said nothing
     (the dead reckoning alone flagged them, by its own history of chains); later estimates
     of the same chain are not flagged."""
-    robots, paths, epochs = case
+    robots, _, epochs = case
     bad = list(epochs)
     bad.insert(K, replace(bad[K], t_ns=bad[K].t_ns + 86_400 * 10**9))
     for k in (K + 1, K + 2):  # the reset epoch and the next have odometry only
