@@ -8,6 +8,8 @@ callable taking the parsed namespace and returning the exit code.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import importlib
 import logging
 import os
@@ -15,7 +17,7 @@ import select
 import signal
 import sys
 from collections.abc import Mapping, Sequence
-from typing import TextIO
+from typing import NoReturn, TextIO
 
 # Modules that add top-level subcommands, in the order ``relpose --help`` lists them.
 COMMAND_MODULES: tuple[str, ...] = (
@@ -94,18 +96,40 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``relpose`` console script."""
     argv = sys.argv[1:] if argv is None else argv
     words = [a for a in argv if not a.startswith("-")]  # -v is the only top-level option
-    if words[:1] == ["run"] or words[:2] == ["fleet", "run"]:
+    command = (
+        "run" if words[:1] == ["run"] else "fleet run" if words[:2] == ["fleet", "run"] else None
+    )
+    if command is not None:
         # A SIGHUP (a log rotation's reopen) would kill the service while it starts (imports,
         # devices: seconds), before its handler is in: held until then (runtime/commands/run.py,
-        # runtime/commands/fleet.py)
+        # runtime/commands/fleet.py). A SIGTERM or SIGINT then stops the start-up at once,
+        # with a line and not a KeyboardInterrupt traceback; the service's own handlers
+        # replace these once it runs.
+        stop = functools.partial(_stop_start_up, command)
+        previous = {s: signal.signal(s, stop) for s in (signal.SIGTERM, signal.SIGINT)}
         held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGHUP})
         try:
             return _main(argv)
         finally:  # a start-up that failed leaves no SIGHUP held (in-process callers, children)
+            for s, handler in previous.items():
+                signal.signal(s, handler)
             if signal.SIGHUP in signal.sigpending():  # a reopen for a service that never ran
                 signal.sigtimedwait({signal.SIGHUP}, 0)
             signal.pthread_sigmask(signal.SIG_SETMASK, held)
     return _main(argv)
+
+
+def _stop_start_up(command: str, signum: int, frame: object) -> NoReturn:
+    """End a start-up stopped by a signal at once: no estimate is written yet (a recording
+    begun is crash-safe), and an exception raised here could land inside an extension
+    module's import (numpy, gtsam) and come out as an ImportError."""
+    code = 0 if signum == signal.SIGTERM else 128 + signum
+    with contextlib.suppress(OSError, ValueError):
+        sys.stderr.write(
+            f"relpose {command}: stopped by {signal.Signals(signum).name} while starting\n"
+        )
+        sys.stderr.flush()
+    os._exit(code)
 
 
 def _main(argv: Sequence[str]) -> int:

@@ -1,6 +1,7 @@
 """``relpose run`` as a subprocess while it starts: a SIGHUP (log rotation) that comes before
 the service has installed its handler (imports and devices take seconds) neither kills it nor
-is lost: it reopens the outputs once the service runs."""
+is lost: it reopens the outputs once the service runs. A SIGTERM or SIGINT then stops the
+start-up with one line, not a traceback."""
 
 from __future__ import annotations
 
@@ -147,3 +148,32 @@ def test_a_sighup_held_by_a_start_up_that_fails_is_not_fatal_later(tmp_path: Pat
     stderr = proc.stderr.read()
     assert code == 2, stderr
     assert "fleet.yaml" in stderr
+
+
+@pytest.mark.parametrize(
+    ("signum", "code"), [(signal.SIGTERM, 0), (signal.SIGINT, 128 + signal.SIGINT)]
+)
+def test_a_stop_during_start_up_exits_with_a_line_not_a_traceback(
+    tmp_path: Path, signum: int, code: int
+) -> None:
+    # Ctrl-C (or systemd's stop) while the service imported gtsam or opened its config had
+    # printed a KeyboardInterrupt traceback, or died by the signal. The config is a FIFO: the
+    # start-up waits in its open() until the signal has been sent.
+    fifo = tmp_path / "fleet.yaml"
+    os.mkfifo(fifo)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "runtime.cli", "run", "--config", str(fifo)],
+        cwd=Path(__file__).resolve().parents[1], stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        wait_until_held(proc)  # cli.main's handlers are in once it holds SIGHUP
+        proc.send_signal(signum)
+        got = proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    stderr = proc.stderr.read()
+    assert got == code, stderr
+    assert f"stopped by {signal.Signals(signum).name} while starting" in stderr
+    assert "Traceback" not in stderr
