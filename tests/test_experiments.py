@@ -20,6 +20,7 @@ from runtime.experiments.tables import (
     table2,
 )
 from tests.cli import relpose
+from tests.test_murp import synthetic  # noqa: F401  (fixture)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -226,6 +227,39 @@ def test_evaluate_recording_applies_a_calibration_folder(tmp_path):
     (tmp_path / "robot2.yaml").unlink()
     with pytest.raises(ValueError, match=r"robot2\.yaml"):
         evaluate_recording(rec, stages=("ranging",), calibration_dir=tmp_path)
+
+
+def test_evaluate_recording_applies_the_recordings_own_calibration(synthetic, tmp_path):  # noqa: F811
+    # A trial converted with `dataset murp --calibration` references calibration files in its
+    # embedded config; they are scored as replay applies them, offsets and range biases (the
+    # Session that decoded the epochs applied the offsets, and its bias model was dropped).
+    from calibration.files import Calibration, NodeCalibration, save_calibration
+    from runtime.config import parse_fleet_config
+    from runtime.datasets.murp import load_trial, write_trial_recording
+    from runtime.experiments.murp import evaluate_recording
+
+    root, _ = synthetic  # every range 0.1 m long
+    trial = load_trial(root, 7)
+    plain, fleet = write_trial_recording(trial, tmp_path / "plain")
+    cal = tmp_path / "cal"
+    cal.mkdir()
+    for rid, robot in parse_fleet_config(fleet.read_text(), str(fleet)).robots.items():
+        nodes = tuple(
+            NodeCalibration(n.id, n.offset_m, (0.0, 0.0, 0.0), 0.05, 0.01, 100) for n in robot.nodes
+        )
+        save_calibration(
+            Calibration(rid, nodes, "test", 0.05, 0.03, 100, "none", "0"), cal / f"{rid}.yaml"
+        )
+    calibrated, _ = write_trial_recording(trial, tmp_path / "calibrated", calibration_dir=cal)
+
+    def ranging_error(rec: Path, calibration_dir: Path | None = None) -> float:
+        ev = evaluate_recording(rec, stages=("ranging",), window=2, calibration_dir=calibration_dir)
+        (row,) = [r for r in ev.results if r.robot_i == "all"]
+        return row.stats.trans_mean_m
+
+    own, folder, none = ranging_error(calibrated), ranging_error(plain, cal), ranging_error(plain)
+    assert own == pytest.approx(folder, abs=1e-9)
+    assert own < 0.5 * none, (own, none)
 
 
 @pytest.mark.skipif(not (MURP / "13").is_dir(), reason="MURP data not present")

@@ -87,22 +87,22 @@ def evaluate_recording(
 ) -> RecordingEvaluation:
     """Run a recording (with its embedded fleet config) through the pipeline; score it.
 
-    ``calibration_dir`` holds ``<robot>.yaml`` calibration files (``relpose calibrate
-    solve``): their node offsets and range-bias model are applied, as the fleet config's
-    ``calibration:`` references would apply them.
+    The embedded config's ``calibration:`` references are applied (node offsets and
+    range-bias model, as ``relpose replay`` applies them); ``calibration_dir``, a folder of
+    ``<robot>.yaml`` calibration files (``relpose calibrate solve``), replaces them.
     """
     reader = RecordingReader(path)
     if not reader.config_yaml:
         raise ValueError(f"{path}: the recording has no embedded fleet config")
     config = parse_fleet_config(reader.config_yaml, f"{path}:config")
-    bias = None
     if calibration_dir is not None:
         refs = {
             r: replace(c, calibration=Path(calibration_dir) / f"{r}.yaml")
             for r, c in config.robots.items()
         }
-        config, cals = resolve_calibrations(replace(config, robots=refs))
-        bias = combined_bias_model(cals.values(), fleet_node_robots(config))
+        config = replace(config, robots=refs)
+    config, cals = resolve_calibrations(config)
+    bias = combined_bias_model(cals.values(), fleet_node_robots(config)) if cals else None
     opts = pipeline_options(config)
     known = tuple(s for s in stages if s in STAGES)
     opts = replace(opts, stages=known, window=window or opts.window)
