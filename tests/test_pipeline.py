@@ -100,6 +100,19 @@ def test_deterministic(two_robot_case):
     assert runs[0] == runs[1]
 
 
+def test_the_final_stage_does_not_depend_on_the_baselines_run_beside_it(two_robot_case):
+    """The pf's estimates are the same whether or not the range-weighted PF (which draws
+    random numbers too) runs in the same pipeline: the published all-stage figures are those
+    of the default pipeline that `relpose replay` and `relpose run` use."""
+    robots, _, epochs = two_robot_case
+    pf = {}
+    for stages in (("ranging", "window", "pf"), ("ranging", "window", "range_pf", "pf")):
+        pipe = Pipeline(robots, PipelineOptions(stages=stages, particles=200), seed=3)
+        pf[stages] = [e for ep in epochs[:80] for e in pipe.process(ep) if e.stage == "pf"]
+    default, with_range_pf = pf.values()
+    assert len(default) == 80 and default == with_range_pf
+
+
 def test_stages_are_yielded_before_the_next_stage_runs(two_robot_case):
     """process_stages hands out each stage's estimates before the next stage computes (the
     service writes T̂ before the PF runs); together they are exactly process()'s output."""

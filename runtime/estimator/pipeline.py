@@ -293,7 +293,10 @@ class Pipeline:
             (a, b) for n, a in enumerate(ids) for b in ids[n + 1 :]
         )
         self._known_pairs = frozenset(self.pairs)
-        self.rng = np.random.default_rng(seed)
+        # one stream per particle filter, so that the final stage's draws do not depend on
+        # whether the range-weighted baseline runs beside it (the pf's is the seed's own)
+        self._pf_rng = np.random.default_rng(seed)
+        self._range_pf_rng = np.random.default_rng([seed, 1])
         self.counters: Counter[str] = Counter()
         self.clock = clock
         self.stage_ms: dict[str, float] = {}  # per-stage time of the last epoch (with clock)
@@ -350,7 +353,7 @@ class Pipeline:
         self._pf = (
             RelativeParticleFilter(
                 ids,
-                self.rng,
+                self._pf_rng,
                 use_covariance=opts.pf_use_covariance,
                 covariance_scale=opts.pf_covariance_scale,
                 odometry_noise=opts.pf_odometry_noise,
@@ -360,7 +363,9 @@ class Pipeline:
             else None
         )
         self._range_pf = (
-            RangeParticleFilter(ids, self.rng, max_range_m=opts.ranging.max_range_m, **pf_args)
+            RangeParticleFilter(
+                ids, self._range_pf_rng, max_range_m=opts.ranging.max_range_m, **pf_args
+            )
             if "range_pf" in stages
             else None
         )
