@@ -9,14 +9,19 @@ reported one is
 with a constant scale λ = 1 + scale_sigma·s, a constant heading drift δ ~ N(0,
 heading_drift_rad_per_m²) per metre travelled, σ_t = noise_frac·|(dx, dy)| and
 σ_θ = noise_rad_per_rad·|dθ| + noise_rad_per_m·|(dx, dy)| (a robot at rest reports no motion,
-as wheel odometry does). For wheel formats (``wheel_distance``, ``ticks``) the error is
-applied to the arc length instead, and the increment is the chord of the perturbed arc (wheels
-cannot report sideways motion). Reported increments are composed from the origin: the odometry frame
-is the robot's start pose.
+as wheel odometry does), each times √(rate_hz / 20 Hz): the noise fractions are those of a
+sample at the reference rate of 20 Hz, and at another rate the per-sample σ scales so that the
+error accumulated over a path does not depend on the output rate (a white velocity error whose
+variance over a stretch is (σ-fraction)²/20 Hz · ∫v² dt; per-sample σ without the factor would
+shrink the error of a path as 1/√rate). For wheel formats (``wheel_distance``, ``ticks``) the
+error is applied to the arc length instead, and the increment is the chord of the perturbed arc
+(wheels cannot report sideways motion). Reported increments are composed from the origin: the
+odometry frame is the robot's start pose.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +32,9 @@ from sim.paths import Trajectory
 from sim.scenario import OdometryModel
 
 FloatArray = NDArray[np.float64]
+
+# the rate at which the noise fractions are per-sample values (the paper's odometry rate)
+NOISE_REFERENCE_RATE_HZ = 20.0
 
 
 @dataclass(frozen=True)
@@ -84,8 +92,12 @@ def simulate_odometry(
     g = rng.standard_normal((true_inc.shape[0], 3))
     e, f = g[:, :2], g[:, 2]
     dist = np.hypot(true_inc[:, 0], true_inc[:, 1])
-    sigma_t = model.noise_frac * dist
-    sigma_th = model.noise_rad_per_rad * np.abs(true_inc[:, 2]) + model.noise_rad_per_m * dist
+    # 1.0 exactly at the reference rate (the presets' 20 Hz): their outputs stay the same
+    gain = math.sqrt(model.rate_hz / NOISE_REFERENCE_RATE_HZ)
+    sigma_t = model.noise_frac * dist * gain
+    sigma_th = (
+        model.noise_rad_per_rad * np.abs(true_inc[:, 2]) + model.noise_rad_per_m * dist
+    ) * gain
     inc = np.empty_like(true_inc)
     inc[:, 2] = true_inc[:, 2] + drift * dist + sigma_th * f
     if model.format in WHEEL_FORMATS:

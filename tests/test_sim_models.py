@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from runtime.geometry import between
-from sim.paths import make_trajectory
-from sim.scenario import BodyConfig, PathConfig, load_scenario
+from sim.odometry_model import simulate_odometry
+from sim.paths import Trajectory, make_trajectory
+from sim.scenario import BodyConfig, OdometryModel, PathConfig, load_scenario
 from sim.session import simulate
 from sim.uwb_model import MultipathField, segment_blocked
 
@@ -147,3 +148,24 @@ def test_static_robot_odometry_reports_no_motion() -> None:
     moving = s.odometry["robot1"]
     true_inc = between(moving.true_pose[:-1], moving.true_pose[1:])
     assert np.abs(moving.increments - true_inc).max() < 0.01
+
+
+@pytest.mark.parametrize("rate_hz", [5.0, 20.0, 80.0])
+def test_odometry_white_error_over_a_path_does_not_depend_on_the_rate(rate_hz: float) -> None:
+    # a straight 20 s drive at 0.5 m/s; scale and drift off, only the white per-sample error
+    t = np.arange(0.0, 21.0, 0.01)
+    pose = np.column_stack([0.5 * t, np.zeros_like(t), np.zeros_like(t)])
+    traj = Trajectory(t, pose, np.full_like(t, 0.5), np.zeros_like(t))
+    model = OdometryModel(rate_hz=rate_hz, scale_sigma=0.0, heading_drift_rad_per_m=0.0)
+    end = []
+    for seed in range(400):
+        track = simulate_odometry("r", traj, model, 20.0, np.random.default_rng(seed))
+        moved = track.true_pose[-1, 0] - track.true_pose[0, 0]
+        end.append((track.increments[:, 0].sum() - moved, track.pose[-1, 2]))
+    err = np.array(end)
+    travel_s = track.t_s[-1] - track.t_s[0]
+    # white velocity error: variance (fraction x v)^2 / 20 Hz x time, whatever the rate
+    want_x = model.noise_frac * 0.5 * np.sqrt(travel_s / 20.0)
+    want_th = model.noise_rad_per_m * 0.5 * np.sqrt(travel_s / 20.0)
+    assert err[:, 0].std() == pytest.approx(want_x, rel=0.15)
+    assert err[:, 1].std() == pytest.approx(want_th, rel=0.15)
