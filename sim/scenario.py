@@ -130,6 +130,13 @@ class Scenario:
     odometry: OdometryModel = field(default_factory=OdometryModel)
     truth_rate_hz: float = 100.0
     source: str = "<string>"
+    # line of each sensor section's rate (of the section when the rate is not given, else 1),
+    # for errors found while simulating: {"uwb.rate_hz": line, "odometry.rate_hz": line}
+    lines: dict[str, int] = field(default_factory=dict, compare=False)
+
+    def line_of(self, key: str) -> int:
+        """The scenario file's line of ``key`` (1 when not known)."""
+        return self.lines.get(key, 1)
 
     def with_duration(self, duration_s: float) -> Scenario:
         """A copy with another duration."""
@@ -323,6 +330,12 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
     for rid in robots:
         if rid not in paths:
             raise tree.error(m["paths"][1], f"paths.{rid}", "robot has no path")
+    lines = {}
+    for section in ("uwb", "odometry"):
+        if section in m:
+            sub = m[section][1]
+            rate = tree.mapping(sub, section, None).get("rate_hz")
+            lines[f"{section}.rate_hz"] = (rate[1] if rate else sub).start_mark.line + 1
     return Scenario(
         name=name,
         duration_s=duration,
@@ -334,6 +347,7 @@ def parse_scenario(text: str, source: str = "<string>") -> Scenario:
         odometry=_parse_odometry(tree, m["odometry"][1] if "odometry" in m else None),
         truth_rate_hz=truth_rate,
         source=source,
+        lines=lines,
     )
 
 

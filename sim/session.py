@@ -22,11 +22,11 @@ import numpy as np
 from drivers.mavlink_odometry import MavlinkOdometryEncoder
 from drivers.recording import RecordingWriter
 from drivers.serial_odometry import encode_pose_sentence, encode_ticks_sentence, wheel_travel
-from runtime.config import DeviceConfig, FleetConfig, parse_fleet_config
+from runtime.config import ConfigError, DeviceConfig, FleetConfig, parse_fleet_config
 from sim.odometry_model import OdometryTrack, simulate_odometry
 from sim.paths import Trajectory, make_trajectories
 from sim.scenario import Scenario
-from sim.uwb_model import NodeRanges, UwbSimulation, simulate_ranges
+from sim.uwb_model import FleetLayout, NodeRanges, UwbSimulation, simulate_ranges
 
 HOST_BASE_NS = 1_000_000_000  # host receive times start 1 s into the recording's time base
 UWB_BAUD = 921600
@@ -227,6 +227,34 @@ def _odometry_device(robot: str, scenario: Scenario, url: str) -> DeviceConfig:
     )
 
 
+def _check_link(scenario: Scenario, section: str, what: str, bytes_per_s: float, baud: int) -> None:
+    """ConfigError at the section's rate when the port cannot carry the stream: a real serial
+    link delivers at most baud / 10 bytes per second (8N1), so more would arrive impossibly."""
+    capacity = baud / _BITS_PER_BYTE
+    if bytes_per_s > capacity:
+        rate = getattr(scenario, section).rate_hz
+        raise ConfigError(
+            scenario.source,
+            scenario.line_of(f"{section}.rate_hz"),
+            f"{section}.rate_hz",
+            f"{what} at {rate:g} Hz need {bytes_per_s * _BITS_PER_BYTE:.0f} bit/s, more than "
+            f"the {baud} baud port carries; at most {rate * capacity / bytes_per_s:.0f} Hz",
+        )
+
+
+def _check_uwb_link(scenario: Scenario) -> None:
+    """The largest frame a node can send (every node it may hear) must fit the UWB port."""
+    layout = FleetLayout.from_scenario(scenario)
+    same = layout.robot_index[:, None] == layout.robot_index[None, :]
+    hears = ~np.eye(len(layout.node_ids), dtype=bool) & (scenario.uwb.intra_robot | ~same)
+    peers = int(hears.sum(axis=1).max())
+    frame = _linktrack_encoder(scenario.uwb.frame)(
+        0, [(1, 0.0, 0.0, 0.0)] * peers, local_time_ms=0, system_time_ms=0
+    )
+    what = f"{scenario.uwb.frame} frames of {len(frame)} bytes ({peers} peers)"
+    _check_link(scenario, "uwb", what, len(frame) * scenario.uwb.rate_hz, UWB_BAUD)
+
+
 def _delivery_streams(seed: int, device: int) -> tuple[np.random.Generator, np.random.Generator]:
     """A device's own streams for its arrival jitter and its read splits."""
     jitter, split = (np.random.default_rng([seed, _STREAM_CLOCKS, device, k]) for k in (0, 1))
@@ -236,7 +264,11 @@ def _delivery_streams(seed: int, device: int) -> tuple[np.random.Generator, np.r
 def simulate(
     scenario: Scenario, seed: int = 0, device_dir: str | Path = "/dev/relpose-sim"
 ) -> Session:
-    """Run a scenario: truth, UWB ranging, odometry and every device's byte chunks."""
+    """Run a scenario: truth, UWB ranging, odometry and every device's byte chunks.
+
+    ConfigError (at the sensor's rate in the scenario file) when a device's stream would need
+    more than its serial port's baud rate."""
+    _check_uwb_link(scenario)
     trajectories = make_trajectories(scenario, np.random.default_rng([seed, _STREAM_PATHS]))
     uwb = simulate_ranges(scenario, trajectories, np.random.default_rng([seed, _STREAM_UWB]))
     # One stream per robot (odometry) and per device (delivery): a robot's odometry
@@ -273,6 +305,9 @@ def simulate(
         offsets[name] = off
         frames = _odometry_frames(track, scenario, off)
         sizes = np.array([len(f) for f in frames], dtype=float)
+        span_s = track.t_s[-1] - track.t_s[0] + 1.0 / om.rate_hz
+        what = f"{om.format} messages of {sizes.mean():.0f} bytes on average"
+        _check_link(scenario, "odometry", what, sizes.sum() / span_s, ODOMETRY_BAUD)
         jitter, split = _delivery_streams(seed, 1 + len(uwb.nodes) + i)
         host = _host_times(track.t_s, sizes, ODOMETRY_BAUD, om.latency_s, om.jitter_s, jitter)
         cfg = _odometry_device(rid, scenario, str(device_dir / name))

@@ -8,6 +8,7 @@ import pytest
 from runtime.config import ConfigError
 from sim.paths import make_trajectories
 from sim.scenario import load_scenario, parse_scenario
+from sim.session import simulate
 
 BASE = """\
 name: t
@@ -94,3 +95,48 @@ def test_path_leaving_the_area_is_reported_at_the_path() -> None:
 def test_unknown_preset_lists_the_presets() -> None:
     with pytest.raises(ConfigError, match=r"paper_tc1_0\.5"):
         load_scenario("no_such_preset")
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "line", "key", "words"),
+    [
+        # 3 nodes hearing 2 peers: NodeFrame3 of 36 bytes, 921600 baud carry 2560 of them a second
+        ("  rate_hz: 50", "  rate_hz: 3000", 23, "uwb.rate_hz", "at most 2560 Hz"),
+        # ODOMETRY is about 240 bytes: a 115200 baud port carries some 47 a second
+        (
+            "  format: odometry",
+            "  format: odometry\n  rate_hz: 60",
+            26,
+            "odometry.rate_hz",
+            "47 Hz",
+        ),
+    ],
+)
+def test_a_stream_the_serial_port_cannot_carry_is_an_error_at_its_rate(
+    old: str, new: str, line: int, key: str, words: str
+) -> None:
+    sc = parse_scenario(BASE.replace(old, new, 1), "scn.yaml").with_duration(2.0)
+    with pytest.raises(ConfigError) as info:
+        simulate(sc, seed=0)
+    assert (info.value.file, info.value.line, info.value.key) == ("scn.yaml", line, key)
+    assert "baud" in info.value.message and words in info.value.message
+
+
+def test_a_rate_not_given_is_located_at_its_section() -> None:
+    sc = parse_scenario(BASE, "scn.yaml")
+    assert sc.line_of("uwb.rate_hz") == 23  # given
+    assert sc.line_of("odometry.rate_hz") == 25  # the section's first key
+    assert parse_scenario(BASE.replace("odometry:\n  format: odometry\n", "")).lines == {
+        "uwb.rate_hz": 23
+    }
+
+
+def test_streams_the_ports_carry_simulate() -> None:
+    # just below each limit (NodeFrame3 2560 Hz; ODOMETRY 40 Hz, LOCAL_POSITION_NED 100 Hz)
+    for old, new in (
+        ("  rate_hz: 50", "  rate_hz: 2500"),
+        ("  format: odometry", "  format: odometry\n  rate_hz: 40"),
+        ("  format: odometry", "  format: local_position_ned\n  rate_hz: 100"),
+    ):
+        sc = parse_scenario(BASE.replace(old, new, 1), "scn.yaml").with_duration(1.0)
+        assert simulate(sc, seed=0).devices
