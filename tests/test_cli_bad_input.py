@@ -276,6 +276,9 @@ def test_experiment_crlb_refuses_values_it_cannot_compute_with(args, message) ->
         (("sim", "paper_tc2", "--out", "{tmp}/s", "--duration", "inf"), "must be finite"),
         (("sim", "paper_tc2", "--out", "{tmp}/s", "--duration", "nan"), "must be finite"),
         (("sim", "paper_tc2", "--out", "{tmp}/s", "--live", "--speed", "0"), "must be > 0"),
+        # a negative seed had stopped with numpy's "expected non-negative integer"
+        (("sim", "paper_tc2", "--out", "{tmp}/s", "--seed", "-1"), "argument --seed: must be >= 0"),
+        (("experiment", "table2", "--seed", "-3"), "argument --seed: must be >= 0, got '-3'"),
         (("bench", "decode", "--repeat", "0"), "argument --repeat: must be >= 1"),
         (("bench", "decode", "--chunk-bytes", "0"), "argument --chunk-bytes: must be >= 1"),
         (("demo", "--out", "{tmp}/file"), "exists and is not a folder"),

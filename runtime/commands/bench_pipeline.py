@@ -24,6 +24,7 @@ import time
 import numpy as np
 
 from runtime.batching import Epoch, OdometryIncrement, RangeBatch
+from runtime.commands.argtypes import nonnegative_int
 from runtime.commands.host_load import HostLoad
 from runtime.estimator.estimates import STAGES
 from runtime.estimator.pipeline import PipelineOptions, RobotNodes
@@ -223,6 +224,6 @@ def register_bench(sub: argparse._SubParsersAction) -> None:
         default="cpu",
         help="time stages by thread CPU time (default) or elapsed time",
     )
-    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="random seed")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=bench_pipeline)

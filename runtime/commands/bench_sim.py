@@ -8,6 +8,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from runtime.commands.argtypes import nonnegative_int
 from sim.scenario import load_scenario
 from sim.session import simulate, write_session
 
@@ -53,5 +54,5 @@ def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--scenario", default="random_waypoints", help="scenario (default preset)")
     p.add_argument("--duration", type=float, default=600.0, help="seconds (default 600)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=nonnegative_int, default=0)
     p.set_defaults(func=_bench)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.commands.argtypes import positive_float
+from runtime.commands.argtypes import nonnegative_int, positive_float
 from runtime.commands.replay import out_dir_error
 from runtime.config import ConfigError
 from runtime.estimator.estimates import STAGES
@@ -36,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="simulated 3-robot fleet on ptys through the real service")
     p.add_argument("--seconds", type=positive_float, default=30.0, help="how long the fleet drives")
     p.add_argument("--scenario", default="paper_tc2", help="simulator preset or file")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=nonnegative_int, default=1)
     p.add_argument("--out", default="out/demo", help="directory for estimates, table and plot")
     p.set_defaults(func=main)
 

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from runtime.commands.argtypes import finite_float, positive_float, positive_int
+from runtime.commands.argtypes import finite_float, nonnegative_int, positive_float, positive_int
 from runtime.estimator.crlb import (
     all_pairs,
     monte_carlo_efficiency,
@@ -132,7 +132,7 @@ def _register_crlb(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--heading-deg", type=finite_float, default=30.0, help="heading of j in i (deg)")
     p.add_argument("--height-diff", type=finite_float, default=0.0, help="height of j above i (m)")
     p.add_argument("--trials", type=positive_int, default=500, help="Monte-Carlo trials")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="random seed")
     p.add_argument("--loss", choices=("huber", "cauchy", "linear"), default="huber")
     p.add_argument(
         "--both-directions", action="store_true", help="range every pair twice (k→l, l→k)"
@@ -157,6 +157,6 @@ def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--side", type=positive_float, default=0.5, help="square side (m)")
     p.add_argument("--sigma", type=positive_float, default=0.05, help="range noise σ (m)")
     p.add_argument("--distance", type=positive_float, default=4.0, help="centre distance (m)")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="random seed")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_bench_ranging)

@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+from runtime.commands.argtypes import nonnegative_int
 from runtime.experiments.tables import (
     SPACINGS_M,
     TABLE_I_WINDOWS,
@@ -191,7 +192,7 @@ def _run_murp(args: argparse.Namespace) -> int:
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=None, help="seconds (default: preset's)")
-    p.add_argument("--seed", type=int, default=0, help="simulation and filter seed")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="simulation and filter seed")
     p.add_argument("--out", type=Path, default=Path("out/experiments"), help="PNG directory")
     p.add_argument("--no-plots", action="store_true", help="do not write PNG figures")
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
@@ -214,7 +215,7 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     m.add_argument("directory", type=Path, help="MURP folder holding the NN/ trial folders")
     m.add_argument("--trials", type=int, nargs="+", default=[13, 14, 15])
     m.add_argument("--window", type=int, default=None, help="window epochs (default: config)")
-    m.add_argument("--seed", type=int, default=0, help="filter seed")
+    m.add_argument("--seed", type=nonnegative_int, default=0, help="filter seed")
     m.add_argument(
         "--calibration",
         type=Path,
@@ -226,7 +227,7 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     n = sub.add_parser("nees", help="covariance consistency (NEES) of each stage on a preset")
     n.add_argument("--scenario", default="paper_tc2")
     n.add_argument("--duration", type=float, default=120.0)
-    n.add_argument("--seed", type=int, default=0, help="first seed")
+    n.add_argument("--seed", type=nonnegative_int, default=0, help="first seed")
     n.add_argument("--runs", type=int, default=1, help="Monte-Carlo runs: seeds SEED … SEED+RUNS−1")
     n.add_argument("--jobs", type=int, default=1, help="runs simulated in parallel processes")
     n.add_argument("--stages", nargs="+", default=["ranging", "window", "pf"])

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import zenoh
 
+from runtime.commands.argtypes import nonnegative_int
 from runtime.config import ConfigError, load_fleet_config
 from runtime.fleet.auth import KeyFileError, credential_path, load_key, write_key
 from runtime.fleet.node import ROLES, FleetNode, NodeOptions
@@ -34,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--window", type=float, default=5.0, help="replay timestamp window, s")
     run.add_argument("--clock-limit", type=float, default=0.05, help="flag clock offsets > S s")
     run.add_argument("--status", type=Path, default=None, help="write JSON status here each s")
-    run.add_argument("--seed", type=int, default=0, help="estimator random seed")
+    run.add_argument("--seed", type=nonnegative_int, default=0, help="estimator random seed")
     run.add_argument("--duration", type=float, default=None, help="stop after S seconds")
     run.add_argument(
         "--journal", default=None,

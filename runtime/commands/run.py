@@ -11,7 +11,7 @@ import sys
 from typing import NoReturn
 
 from calibration.files import CalibrationError
-from runtime.commands.argtypes import nonnegative_float, positive_float
+from runtime.commands.argtypes import nonnegative_float, nonnegative_int, positive_float
 from runtime.config import ConfigError, load_fleet_config
 from runtime.service import READY_TIMEOUT_S, Service
 from runtime.session import NodeIdMismatch
@@ -22,7 +22,7 @@ log = logging.getLogger("relpose.run")
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run the service on the configured devices")
     p.add_argument("--config", required=True, help="fleet configuration YAML")
-    p.add_argument("--seed", type=int, default=0, help="estimator random seed")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="estimator random seed")
     p.add_argument("--duration", type=positive_float, default=None, help="stop after S seconds")
     p.add_argument(
         "--ready-timeout", type=nonnegative_float, default=READY_TIMEOUT_S, metavar="S",

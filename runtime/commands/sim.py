@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from runtime.commands.argtypes import positive_float
+from runtime.commands.argtypes import nonnegative_int, positive_float
 from runtime.commands.replay import out_dir_error
 from runtime.config import ConfigError
 from sim.live import LiveSimulation
@@ -62,7 +62,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "scenario", help=f"scenario YAML file or preset name ({', '.join(preset_names())})"
     )
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (default 0)")
     p.add_argument("--duration", type=positive_float, default=None, help="override duration (s)")
     p.add_argument(
         "--device-dir",
