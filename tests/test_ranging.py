@@ -464,3 +464,67 @@ def test_correlated_error_covariance_matches_monte_carlo(rho):
     independent = solve_relative_pose(ni, nj, ii, jj, exact, sigma, options=plain).covariance
     if rho == 0.8:  # the independent model misses it: x (along the line of sight) grows
         assert reported[0, 0] > 1.2 * independent[0, 0]
+
+
+def test_the_ambiguity_flag_compares_the_runner_up_in_chi2_with_ambiguity_chi2():
+    # Three nodes, one 1 cm off the line of the other two: the mirror image of the truth is a
+    # distinct local minimum that fits almost, not exactly, as well. Its Δχ² is measured here
+    # by a warm start in that basin (loss "linear": χ² = 2·cost), and the flag must switch
+    # where ambiguity_chi2 crosses it (a cost difference compared with it flips at Δχ²/2).
+    ni = np.array([[0.3, 0.0, 0.3], [-0.3, 0.0, 0.3], [0.0, 0.01, 0.3]])
+    ii, jj = all_pairs(3, 3)
+    truth = np.array([2.0, 1.0, 0.4])
+    r = node_ranges(truth, ni, ni, ii, jj)
+    sigma = 0.0075
+    base = RangingOptions(loss="linear", correlated_fraction=0.0)
+    best = solve_relative_pose(ni, ni, ii, jj, r, sigma, options=base)
+    assert pose_error(best.pose, truth)[0] < 1e-6
+    mirrored = [truth[0], -truth[1], -truth[2]]
+    runner = solve_relative_pose(ni, ni, ii, jj, r, sigma, options=base, initial_guess=mirrored)
+    assert not runner.flags & RangingQuality.NO_PRIOR_INIT  # it stayed in the mirror's basin
+    assert pose_error(runner.pose, truth)[0] > 1.0
+    delta_chi2 = runner.chi2 - best.chi2
+    assert 1.0 < delta_chi2 < 10.0
+    for factor, ambiguous in ((0.8, False), (1.2, True)):
+        opt = RangingOptions(
+            loss="linear", correlated_fraction=0.0, ambiguity_chi2=factor * delta_chi2
+        )
+        res = solve_relative_pose(ni, ni, ii, jj, r, sigma, options=opt)
+        assert bool(res.flags & RangingQuality.MIRROR_AMBIGUOUS) == ambiguous, factor
+
+
+def test_the_procrustes_candidates_alone_find_the_truth():
+    # A one-point grid (one bearing and heading at two distances) and one LM iteration leave
+    # the cold start to the multilateration + Procrustes candidates: from exact ranges (and
+    # the known node heights) one of them is the truth, exactly.
+    rng = np.random.default_rng(12)
+    ii, jj = all_pairs(4, 4)
+    opt = RangingOptions(grid_bearings=1, grid_headings=1, max_iterations=1)
+    for _ in range(30):
+        # irregular layouts, off the body origin (a square about it hides the |C|² terms)
+        ni = square_layout(0.5, 0.3) + np.append(rng.uniform(-0.2, 0.2, 2), 0.0)
+        nj = square_layout(0.5, 0.3) + np.column_stack(
+            [rng.uniform(-0.1, 0.1, (4, 2)), np.zeros(4)]
+        )
+        truth = random_pose(rng, 1.5, 15.0)
+        r = node_ranges(truth, ni, nj, ii, jj)
+        res = solve_relative_pose(ni, nj, ii, jj, r, 0.05, options=opt)
+        assert max(pose_error(res.pose, truth)) < 1e-4, truth
+
+
+def test_outliers_are_counted_on_both_sides_of_the_fit():
+    # A range shorter than the fit (a reflection reaching the other node first, a bias
+    # over-correction) is as much an outlier as a longer one: n_outliers counts
+    # |measured − predicted| / σ > outlier_sigma at the returned pose.
+    ni = nj = square_layout(0.5, 0.3)
+    ii, jj = all_pairs(4, 4)
+    truth = np.array([3.0, 0.8, -0.7])
+    rng = np.random.default_rng(4)
+    r = node_ranges(truth, ni, nj, ii, jj) + rng.normal(0.0, 0.02, 16)
+    r[[2, 7]] -= 1.0  # short
+    r[11] += 1.0  # long
+    res = solve_relative_pose(ni, nj, ii, jj, r, 0.03)
+    u = (r - node_ranges(res.pose, ni, nj, ii, jj)) / 0.03
+    assert (u < -4.0).sum() == 2 and (u > 4.0).sum() == 1
+    assert res.n_outliers == 3
+    assert res.flags & RangingQuality.OUTLIERS_REJECTED
