@@ -470,3 +470,85 @@ def test_an_ill_conditioned_measurement_inverted_for_the_init_does_not_raise():
     out = pf.step(0.0, {}, [("b", "a", pose, cov)])
     assert pf.initialized("b") and pf.counters()["init_covariance_clipped"] == 1
     assert np.isfinite(out[("a", "b")].pose_i_j).all()
+
+
+def test_pair_estimate_across_the_heading_wrap_keeps_a_small_heading_variance():
+    # T_1_2 with θ near π: the particles' relative headings straddle ±π, and the estimate's
+    # θ deviations must be wrapped (else a particle at −π + ε deviates by 2π − 2ε)
+    pf = RelativeParticleFilter(["1", "2"], np.random.default_rng(5), particles=400)
+    pf.step(0.0, {}, [("1", "2", np.array([2.0, 0.5, np.pi - 0.05]), None)])
+    rel = between(pf.particles("1"), pf.particles("2"))
+    assert (rel[:, 2] > 0).any() and (rel[:, 2] < 0).any()
+    w = pf.weights("1") * pf.weights("2")
+    mean, cov = weighted_pose_stats(rel, w / w.sum())
+    est = pf.estimates()[("1", "2")]
+    np.testing.assert_allclose(est.pose_i_j, mean, atol=1e-12)
+    np.testing.assert_allclose(est.covariance, cov, atol=1e-12)
+    assert est.covariance[2, 2] < 0.2  # λ_θ = 0.1: the initial spread, not ~π²
+
+
+def test_without_odometry_the_particles_diffuse_by_the_speed_bound():
+    # Eq. 4's σ_d, σ_θ per step with odometry; without it σ = max(σ, max_speed · dt)
+    dt = 0.4
+    spread = {}
+    for odometry in ({"2": Increment(np.zeros(3))}, {}):
+        pf = RelativeParticleFilter(
+            ["1", "2"], np.random.default_rng(6), particles=4000, ess_threshold=0.0
+        )
+        pf.step(0.0, {}, [("1", "2", np.array([2.0, 0.0, 0.0]), None)])
+        before = pf.particles("2")
+        pf.predict(odometry, dt)
+        d = pf.particles("2") - before
+        d[:, 2] = wrap_angle(d[:, 2])
+        spread[bool(odometry)] = d.std(axis=0)
+    np.testing.assert_allclose(spread[True], [0.1, 0.1, 0.05], rtol=0.06)
+    np.testing.assert_allclose(spread[False], [0.5 * dt, 0.5 * dt, 1.0 * dt], rtol=0.06)
+
+
+def test_update_with_covariance_adds_the_peers_covariance_rotated_into_the_robots_frame():
+    # Eq. 6 with use_covariance: d² = eᵀ (Σ_meas + Rᵀ P R)⁻¹ e, e = T_2_3 − x_2^-1 x̂_3, with
+    # P the peer's particle covariance and R the rotation of robot 2's mean heading
+    # (d(x_2^-1 x_3)/d x_3); rebuilt here from the public particles and weights.
+    pf = RelativeParticleFilter(
+        ["1", "2", "3"], np.random.default_rng(7), particles=500, use_covariance=True,
+        ess_threshold=0.0,
+    )  # fmt: skip
+    pf.step(
+        0.0,
+        {},
+        [
+            ("1", "2", np.array([2.0, 0.0, 1.0]), np.diag([0.01, 0.01, 0.01])),
+            ("1", "3", np.array([0.0, 3.0, 0.0]), np.diag([0.09, 0.0025, 0.01])),
+        ],
+    )
+    parts2, w2 = pf.particles("2"), pf.weights("2")
+    mean2, _ = weighted_pose_stats(parts2, w2)
+    mean3, cov3 = weighted_pose_stats(pf.particles("3"), pf.weights("3"))
+    c, s = np.cos(mean2[2]), np.sin(mean2[2])
+    rot_t = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # Rᵀ
+    cov_meas = np.diag([0.04, 0.04, 0.02])
+    info = np.linalg.inv(cov_meas + rot_t @ cov3 @ rot_t.T)
+    t_23 = between(mean2, mean3) + np.array([0.1, -0.05, 0.02])
+    pf.update([("2", "3", t_23, cov_meas)])
+    e = t_23 - between(parts2, mean3)
+    e[:, 2] = wrap_angle(e[:, 2])
+    d2 = np.einsum("si,ij,sj->s", e, info, e)
+    expected = w2 * np.exp(-0.5 * (d2 - d2.min()))
+    np.testing.assert_allclose(pf.weights("2"), expected / expected.sum(), rtol=1e-9)
+
+
+def test_roughening_jitter_follows_gordons_k_e_n_to_the_minus_one_over_d():
+    # Roughening adds N(0, (K · E · S^(-1/3))²) per component after a resampling, E the
+    # resampled set's range in that component (d = 3 dimensions). Uniform weights: the
+    # systematic resampling keeps every particle once, in place, so the jitter is the change.
+    k, n = 0.2, 2000
+    pf = RelativeParticleFilter(
+        ["1", "2"], np.random.default_rng(8), particles=n, roughening=k, ess_threshold=2.0
+    )  # above 1: every update resamples
+    pf.step(0.0, {}, [("1", "2", np.array([2.0, 0.0, 0.0]), None)])
+    np.testing.assert_allclose(pf.weights("2"), 1.0 / n)
+    before = pf.particles("2")
+    pf.update([])
+    jitter = pf.particles("2") - before
+    expect = k * np.ptp(before[:, :2], axis=0) * n ** (-1.0 / 3.0)
+    np.testing.assert_allclose(jitter[:, :2].std(axis=0), expect, rtol=0.08)
