@@ -487,3 +487,45 @@ def test_tight_window_correlated_range_errors_weaken_the_common_mode():
     np.testing.assert_allclose(poses[0.8], poses[0.0], atol=1e-4)
     assert covs[0.8][0, 0] > 1.3 * covs[0.0][0, 0]
     assert covs[0.8][2, 2] < covs[0.0][2, 2]
+
+
+def test_robots_joining_as_robot_i_start_at_the_inverse_of_their_constraints():
+    # The reference "a" is in the graph; "b" joins through T_b_a and "c" through T_c_b (each
+    # the constraint's robot_i): their initial values are a · T_b_a⁻¹ and b · T_c_b⁻¹. With
+    # the loop closed by T_a_c, one iSAM2 step lands on the (consistent) truth only from there.
+    cov = np.diag(CON_SIGMA**2)
+    world = {"a": np.zeros(3), "b": np.array([3.0, 1.0, 2.5]), "c": np.array([-1.0, 4.0, -2.0])}
+    cons = [
+        (i, j, between(world[i], world[j]), cov) for i, j in (("b", "a"), ("c", "b"), ("a", "c"))
+    ]
+    out = SlidingWindowEstimator(["a", "b", "c"], window=3).update(0.0, {}, cons)
+    for pair in (("a", "b"), ("a", "c"), ("b", "c")):
+        np.testing.assert_allclose(
+            out[pair].pose_i_j, between(*(world[r] for r in pair)), atol=1e-9
+        )
+
+
+def test_an_asymmetric_covariance_is_used_as_its_symmetric_part():
+    # _valid_covariance symmetrizes (M + Mᵀ)/2: a constraint whose covariance came with
+    # rounding asymmetry gives the output of its symmetric part, not of one triangle.
+    sym = np.array([[0.010, 0.002, 0.001], [0.002, 0.020, 0.003], [0.001, 0.003, 0.005]])
+    skew = np.array([[0.0, 0.001, -0.0005], [-0.001, 0.0, 0.0008], [0.0005, -0.0008, 0.0]])
+    pose = np.array([2.0, -1.0, 0.3])
+    outs = []
+    for cov in (sym, sym + skew):
+        est = SlidingWindowEstimator(["a", "b"], window=3)
+        est.update(0.0, {}, [("a", "b", pose, cov)])
+        outs.append(est.update(0.1, {}, [("a", "b", pose + 0.01, cov)])[("a", "b")])
+    np.testing.assert_allclose(outs[1].pose_i_j, outs[0].pose_i_j, atol=1e-12)
+    np.testing.assert_allclose(outs[1].covariance, outs[0].covariance, atol=1e-12)
+
+
+def test_a_decorrelation_below_one_makes_a_constraint_invalid():
+    # The decorrelation inflates a covariance for errors correlated over several epochs: a
+    # factor below 1 (or not finite) would claim more than one fix's information.
+    pose, cov = np.array([2.0, 0.0, 0.0]), np.diag(CON_SIGMA**2)
+    est = SlidingWindowEstimator(["a", "b"], window=3)
+    est.update(0.0, {}, [("a", "b", pose, cov, 0.5), ("a", "b", pose, cov, float("inf"))])
+    assert est.counters()["constraints_invalid"] == 2
+    assert est.update(0.1, {}, [("a", "b", pose, cov, 2.0)])  # ≥ 1: taken
+    assert est.counters()["constraints_invalid"] == 2
