@@ -564,3 +564,73 @@ def test_a_dropped_sample_keeps_the_reset_it_announced(dropped):
     incs = [e.odometry["a"] for e in out if e.odometry["a"] is not None]
     assert all(abs(inc.delta[0]) < 1e-9 for inc in incs)
     assert sum(inc.discontinuity for inc in incs) == 1
+
+
+def test_a_range_at_the_end_of_an_emitted_epoch_is_late():
+    # Epoch k holds (t_k − period, t_k]: a range stamped exactly t_k belongs to epoch k, so
+    # once that epoch is out it is late, not taken into epoch k + 1.
+    b = EpochBatcher({0: "a", 10: "b"}, period_ns=20 * MS, latency_ns=0, early_close=False)
+    out = b.add_range(rng_sample(0, 10, 1.0, 1 * MS))
+    out += b.add_range(rng_sample(0, 10, 2.0, 45 * MS))
+    assert [e.t_ns for e in out] == [20 * MS, 40 * MS]
+    assert b.add_range(rng_sample(0, 10, 3.0, 40 * MS)) == []
+    assert b.counters["late_ranges"] == 1
+    (last,) = b.flush()
+    assert last.t_ns == 60 * MS and list(last.ranges[("a", "b")].range_m) == [2.0]
+
+
+def test_odometry_heading_is_interpolated_across_the_wrap():
+    # θ from π − 0.1 to −π + 0.1 in 100 ms is a 0.2 rad turn: each 20 ms epoch turns 0.04
+    b = EpochBatcher({}, ["a"], period_ns=20 * MS, latency_ns=0)
+    epochs = run(
+        b,
+        [
+            ("o", "a", odo(0, (0.0, 0.0, np.pi - 0.1))),
+            ("o", "a", odo(100 * MS, (0.0, 0.0, -np.pi + 0.1))),
+        ],
+    )
+    turns = [e.odometry["a"].delta[2] for e in epochs if e.odometry["a"].duration_s > 0]
+    np.testing.assert_allclose(turns, [0.04] * 5, atol=1e-9)
+
+
+def test_increment_covariance_is_the_samples_pro_rata_by_time():
+    # 10 Hz samples, each with covariance C for its 100 ms: a 20 ms epoch inside one
+    # interval carries C/5, and the increments' covariances add up to the samples'.
+    c = np.diag([1e-4, 2e-4, 5e-5])
+    b = EpochBatcher({}, ["a"], period_ns=20 * MS, latency_ns=0)
+    events = [("o", "a", odo(100 * MS * k, (0.01 * k, 0.0, 0.0), cov=c)) for k in range(5)]
+    incs = [e.odometry["a"] for e in run(b, events) if e.odometry["a"].duration_s > 0]
+    assert len(incs) == 20
+    for inc in incs:
+        np.testing.assert_allclose(inc.covariance, c / 5, rtol=1e-9)
+    np.testing.assert_allclose(sum(inc.covariance for inc in incs), 4 * c, rtol=1e-9)
+
+
+def test_a_gap_within_five_sample_intervals_is_no_silence():
+    # The silence limit is at least 5 of the source's own sample intervals: a 5 Hz source
+    # missing two samples (a 600 ms gap, past the 500 ms timeout) has not gone silent.
+    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=30 * MS)
+    out = []
+    for t in range(0, 3000, 20):
+        if t % 200 == 0 and not 1000 < t < 1600:
+            out += b.add_odometry("a", odo(t * MS, (1e-3 * t, 0.0, 0.0)))
+        _frames(b, t, 1, out)
+    out += b.flush()
+    incs = [e.odometry["a"] for e in out if 0 < e.t_ns <= 2800 * MS]
+    assert all(inc is not None and not inc.discontinuity for inc in incs)
+    assert b.counters["odometry_stale"] == 0
+    total = sum(e.odometry["a"].delta[0] for e in out if e.odometry["a"] is not None)
+    assert total == pytest.approx(2.8)  # nothing lost across the gap
+
+
+def test_one_late_frame_does_not_set_when_a_nodes_next_frame_is_due():
+    # Node 0 sends every 10 ms; one frame comes 7 ms late (68 instead of 61 ms). Its next
+    # frame is due by the median of its last intervals (10 ms), not by that one 17 ms gap:
+    # the epoch (60, 80] waits for the frame at 71 ms instead of closing at 68 and deferring it.
+    b = EpochBatcher({0: "a", 10: "b"}, period_ns=20 * MS, latency_ns=10 * MS)
+    out = []
+    for t in (1, 11, 21, 31, 41, 51, 68, 71, 81, 91, 101):
+        out += b.add_range(rng_sample(0, 10, float(t), t * MS))
+    by_end = {e.t_ns // MS: list(e.ranges[("a", "b")].range_m) for e in out}
+    assert by_end[80] == [68.0, 71.0]
+    assert b.counters["ranges_deferred"] == 0 and b.counters["late_ranges"] == 0
