@@ -275,3 +275,32 @@ def test_udp_to_a_broadcast_address_is_sent():
     assert [g["t_s"] for g in json.loads(rx.recv(65536))["estimates"]] == [1.0]
     out.close()
     rx.close()
+
+
+def test_tum_a_run_starting_at_the_last_rows_time_gets_its_own_file(tmp_path):
+    # evo needs strictly increasing times: a first row equal to the last one of this boot's
+    # file cannot go on in it
+    for times in ([100.0, 101.0], [101.0, 102.0]):
+        out = TumOutput(tmp_path, boot_id="A")
+        out.write([est(t) for t in times])
+        out.close()
+    assert tum_times(tmp_path / "T_1_2.pf.tum") == [100.0, 101.0]
+    assert tum_times(tmp_path / "T_1_2.pf.1.tum") == [101.0, 102.0]
+
+
+def test_udp_two_estimates_too_big_for_one_datagram_go_in_two():
+    one = len(json.dumps({"estimates": [est(0.0).to_json()]}).encode())
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(2)
+    out = UdpOutput("127.0.0.1", rx.getsockname()[1], max_datagram=one + 10)
+    out.write([est(0.0), est(1.0)])
+    sizes, got = [], []
+    while len(got) < 2:
+        data = rx.recv(65536)
+        sizes.append(len(data))
+        got += json.loads(data)["estimates"]
+    assert len(sizes) == 2 and max(sizes) <= one + 10
+    assert [g["t_s"] for g in got] == [0.0, 1.0]
+    out.close()
+    rx.close()
