@@ -230,6 +230,17 @@ def test_lpn_takes_the_closest_attitude_not_the_last_one_before_it():
     assert dec.counters()["unpaired"] == 0
 
 
+def test_a_waiting_lpn_takes_the_earlier_attitude_when_it_is_the_closer():
+    # ATTITUDE at 100 ms, LPN at 105 ms (waits), ATTITUDE at 190 ms: both within the 0.1 s
+    # pairing age, the one 5 ms away gives the yaw, not the newer one 85 ms away
+    enc = _enc()
+    dec = MavlinkOdometryDecoder("local_position_ned")
+    assert dec.feed(enc.attitude_encode(100, 0, 0, 0.3, 0, 0, 0).pack(enc), 1) == []
+    assert dec.feed(enc.local_position_ned_encode(105, 1.0, 0.0, 0, 0, 0, 0).pack(enc), 2) == []
+    (item,) = dec.feed(enc.attitude_encode(190, 0, 0, 0.9, 0, 0, 0).pack(enc), 3)
+    assert (item.sample.t_s, item.sample.theta_rad) == pytest.approx((0.105, -0.3))
+
+
 def test_odometry_enu_and_flu_frames_are_used_unflipped_and_others_diagnosed():
     enc = _enc()
     dec = MavlinkOdometryDecoder("odometry")
@@ -262,6 +273,58 @@ def test_covariance_from_velocity_covariance_else_default_else_none():
     assert _decode_all(plain, _odometry(enc, 0.0, 0, 0, 0))[0].covariance is None
     with pytest.raises(ValueError, match="default_covariance"):
         MavlinkOdometryDecoder(default_covariance=[1.0, 2.0])
+
+
+def _odometry_frames(enc, t_s, x, y, psi, frame, child, vcov) -> bytes:
+    return enc.odometry_encode(
+        round(t_s * 1e6), frame, child, x, y, 0.0, _yaw_q(psi), *[0.0] * 6, UNKNOWN_COV, vcov
+    ).pack(enc)
+
+
+def _vcov21(planar: np.ndarray) -> list[float]:
+    """A 21-float upper-triangle 6x6 velocity covariance with ``planar`` as its (vx, vy, ωz)
+    block and unit variances elsewhere."""
+    full = np.eye(6)
+    idx = [0, 1, 5]
+    full[np.ix_(idx, idx)] = planar
+    return [full[r, c] for r in range(6) for c in range(r, 6)]
+
+
+VCOV = np.array([[0.04, 0.01, 0.002], [0.01, 0.09, 0.003], [0.002, 0.003, 0.25]])
+
+
+def test_covariance_of_a_twist_in_body_ned_is_flipped_as_body_frd():
+    # spec table: BODY_NED (8) as child_frame_id means velocities as BODY_FRD
+    enc = _enc()
+    dec = MavlinkOdometryDecoder("odometry")
+    frames = [
+        _odometry_frames(enc, t, x, 0.0, 0.0, mavlink2.MAV_FRAME_LOCAL_NED, 8, _vcov21(VCOV))
+        for t, x in ((0.0, 0.0), (0.5, 0.1))
+    ]
+    s = _decode_all(dec, b"".join(frames))[1]
+    flip = np.diag([1.0, -1.0, -1.0])
+    np.testing.assert_allclose(
+        np.reshape(s.covariance, (3, 3)), 0.25 * flip @ VCOV @ flip, rtol=1e-6
+    )
+
+
+def test_covariance_of_a_twist_in_local_flu_is_rotated_into_the_body_frame():
+    # earth-fixed FLU axes: the body-frame increment is Rᵀ(θ) v dt, so Σ_inc = dt² Rᵀ Σ_v R
+    enc = _enc()
+    dec = MavlinkOdometryDecoder("odometry")
+    theta = math.pi / 4
+    flu = mavlink2.MAV_FRAME_LOCAL_FLU
+    frames = [
+        _odometry_frames(enc, t, x, 0.0, theta, flu, flu, _vcov21(VCOV))
+        for t, x in ((0.0, 0.0), (0.5, 0.1))
+    ]
+    s = _decode_all(dec, b"".join(frames))[1]
+    assert s.theta_rad == pytest.approx(theta)
+    c, sn = math.cos(theta), math.sin(theta)
+    rot = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])  # body → earth axes
+    np.testing.assert_allclose(
+        np.reshape(s.covariance, (3, 3)), 0.25 * rot.T @ VCOV @ rot, rtol=1e-6
+    )
 
 
 # ------------------------------------------------------------------------------ discontinuities
