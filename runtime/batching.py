@@ -15,7 +15,8 @@ before, so none is lost (a reset it carries neither). Odometry poses are interpo
 or after ``t_k`` exists yet the increment stops at the newest sample and the rest is carried
 into the next epoch, so increments always add up to the odometry's own motion; a source
 silent for longer than its timeout gives no increment at all (``odometry_stale``, below
-:meth:`EpochBatcher._increment`) and restarts the chain when it resumes. An epoch is
+:meth:`EpochBatcher._increment`) and restarts the chain when it resumes (a source slower than
+the timeout is not silent between its samples once two equal gaps told its rate). An epoch is
 emitted once data more than ``latency_ns`` past its end has been seen (or time advanced past it), or
 earlier, as soon as every active ranging node (one heard within the last ``active_epochs``
 periods) is done with it: it has reported after the epoch's end, or in the epoch with its
@@ -110,7 +111,8 @@ class _OdometryTrack:
     breaks: list[bool] = field(default_factory=list)  # break *before* sample i
     consumed_ns: int | None = None  # odometry time up to which increments were emitted
     read_ns: int | None = None  # the stamp of the newest sample as given (before spacing)
-    interval_ns: int = 0  # between its two newest samples
+    interval_ns: int = 0  # between its two newest samples, if that was no silence
+    gap_ns: int = 0  # between its two newest samples, whatever it was
     stale: bool = False  # silent past the timeout: no increments until it resumes
     silence_of: int | None = None  # the sample the last counted silence followed
     pending_break: bool = False  # a dropped sample carried a discontinuity: the next kept one
@@ -120,6 +122,7 @@ _TIME = itemgetter(0)
 _Block = tuple[int, int, int, np.ndarray, np.ndarray]
 
 
+STEADY_GAP_TOLERANCE = 0.2  # an odometry gap within 20 % of the one before is its rate
 _INTERVALS = 5  # frame intervals of a node whose median says when its next frame is due
 
 
@@ -258,8 +261,13 @@ class EpochBatcher:
             gap = t - track.times_ns[-1]
             # a gap longer than the silence limit is a silence, whether the epochs inside it
             # were closed before this sample came (live) or after (a replay); it is not the
-            # source's sample interval (which would lift the limit to 5 gaps)
-            after_silence = gap > self._silent_after(track)
+            # source's sample interval (which would lift the limit to 5 gaps), unless the
+            # gap before was the same: a source slower than the timeout (1 Hz against 0.5 s)
+            # learns its interval from its second steady gap, instead of every sample
+            # starting a new chain and all its motion being lost
+            steady = abs(gap - track.gap_ns) <= STEADY_GAP_TOLERANCE * track.gap_ns
+            track.gap_ns = gap
+            after_silence = gap > self._silent_after(track) and not steady
             if not after_silence:
                 track.interval_ns = gap
             elif track.silence_of != track.times_ns[-1]:  # not counted yet (epoch by epoch)

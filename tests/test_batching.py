@@ -634,3 +634,33 @@ def test_one_late_frame_does_not_set_when_a_nodes_next_frame_is_due():
     by_end = {e.t_ns // MS: list(e.ranges[("a", "b")].range_m) for e in out}
     assert by_end[80] == [68.0, 71.0]
     assert b.counters["ranges_deferred"] == 0 and b.counters["late_ranges"] == 0
+
+
+def test_odometry_slower_than_its_timeout_is_not_a_silence_between_samples():
+    """A 1 Hz source against the 0.5 s timeout: every gap had been judged a silence, so it
+    never learned its interval, every sample started a new chain and all of its motion was
+    lost (found by a mutation review). Two equal gaps tell its rate; from then on the chain
+    holds and the increments add up to its motion."""
+    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=30 * MS)
+    out = []
+    for t in range(0, 10_000, 20):
+        if t % 1000 == 0:
+            out += b.add_odometry("a", odo(t * MS, (1e-3 * t, 0.0, 0.0)))
+        _frames(b, t, 1, out)
+    out += b.flush()
+    incs = [e.odometry["a"] for e in out if e.t_ns > 2500 * MS]
+    assert all(inc is not None and not inc.discontinuity for inc in incs)
+    # its second gap equalled the first: the chain holds from the sample at 2 s to 9 s
+    assert sum(inc.delta[0] for inc in incs) == pytest.approx(7.0)
+    assert b.counters["odometry_stale"] == 2  # the gaps before its rate was known
+    # a real silence of that source is still one: 6 s without a sample (5 intervals is
+    # its limit), then back
+    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=30 * MS)
+    out = []
+    for t in range(0, 14_000, 20):
+        if t % 1000 == 0 and not 6000 < t < 12_000:
+            out += b.add_odometry("a", odo(t * MS, (1e-3 * t, 0.0, 0.0)))
+        _frames(b, t, 1, out)
+    out += b.flush()
+    after = [e.odometry["a"] for e in out if 11_000 * MS < e.t_ns <= 12_100 * MS]
+    assert any(inc is not None and inc.discontinuity for inc in after)
