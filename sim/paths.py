@@ -10,6 +10,7 @@ interpolates them at any time.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -150,13 +151,21 @@ def make_trajectory(
     return Trajectory(t, pose, v, w)
 
 
-def make_trajectories(scenario: Scenario, rng: np.random.Generator) -> dict[str, Trajectory]:
-    """Every robot's trajectory; ConfigError naming the path if a robot leaves the area."""
+def make_trajectories(
+    scenario: Scenario, rngs: Mapping[str, np.random.Generator]
+) -> dict[str, Trajectory]:
+    """Every robot's trajectory, each from its own generator in ``rngs`` (a robot's random
+    waypoints do not move when another's change); ConfigError naming the path if a robot
+    leaves the area."""
     out = {}
     (x0, x1), (y0, y1) = scenario.area_m
     for rid in scenario.robots:
         traj = make_trajectory(
-            scenario.paths[rid], scenario.duration_s, scenario.truth_rate_hz, scenario.area_m, rng
+            scenario.paths[rid],
+            scenario.duration_s,
+            scenario.truth_rate_hz,
+            scenario.area_m,
+            rngs[rid],
         )
         xs, ys = traj.pose[:, 0], traj.pose[:, 1]
         bad = (xs < x0) | (xs > x1) | (ys < y0) | (ys > y1)

@@ -269,11 +269,17 @@ def simulate(
     ConfigError (at the sensor's rate in the scenario file) when a device's stream would need
     more than its serial port's baud rate."""
     _check_uwb_link(scenario)
-    trajectories = make_trajectories(scenario, np.random.default_rng([seed, _STREAM_PATHS]))
+    # One stream per robot (paths, odometry) and per device (delivery): a robot's path and
+    # odometry constants and a device's timing do not depend on the others' paths or on how
+    # long they ran, so a longer simulation with the same seed has the same bytes over the
+    # shorter's span (the first robot's path stream is the former shared one: numpy seeds
+    # [s, 1] and [s, 1, 0] alike).
+    paths_rng = {
+        rid: np.random.default_rng([seed, _STREAM_PATHS, k])
+        for k, rid in enumerate(scenario.robots)
+    }
+    trajectories = make_trajectories(scenario, paths_rng)
     uwb = simulate_ranges(scenario, trajectories, np.random.default_rng([seed, _STREAM_UWB]))
-    # One stream per robot (odometry) and per device (delivery): a robot's odometry
-    # constants and a device's timing do not depend on how long the others ran, so a longer
-    # simulation with the same seed has the same bytes over the shorter's span.
     odometry = {
         rid: simulate_odometry(
             rid, trajectories[rid], scenario.odometry, scenario.duration_s,

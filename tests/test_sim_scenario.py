@@ -87,7 +87,7 @@ def test_path_leaving_the_area_is_reported_at_the_path() -> None:
     )
     sc = parse_scenario(text, "scn.yaml")
     with pytest.raises(ConfigError) as info:
-        make_trajectories(sc, np.random.default_rng(0))
+        make_trajectories(sc, {r: np.random.default_rng(0) for r in sc.robots})
     assert (info.value.line, info.value.key) == (16, "paths.a")
     assert "leaves the area" in info.value.message
 

@@ -169,6 +169,23 @@ def test_a_longer_run_with_the_same_seed_has_the_same_bytes_over_the_shorter_spa
         assert np.array_equal(a.t_s, b.t_s[:n]) and np.array_equal(a.pose, b.pose[:n]), rid
 
 
+def test_a_robots_random_path_does_not_move_when_anothers_changes() -> None:
+    # One path stream per robot: with one shared stream, r1's 41st waypoint shifted r2's and
+    # r3's whole paths (by up to 6.6 m). The first robot keeps the former shared stream.
+    from dataclasses import replace
+
+    from sim.paths import make_trajectories
+
+    sc = load_scenario("random_waypoints").with_duration(20.0)
+    more = replace(sc, paths={**sc.paths, "r1": replace(sc.paths["r1"], count=41)})
+    before, after = (simulate(s, seed=3).trajectories for s in (sc, more))
+    assert not np.array_equal(before["r1"].pose, after["r1"].pose)
+    for rid in ("r2", "r3"):
+        assert np.array_equal(before[rid].pose, after[rid].pose), rid
+    shared = make_trajectories(sc, dict.fromkeys(sc.robots, np.random.default_rng([3, 1])))
+    assert np.array_equal(shared["r1"].pose, before["r1"].pose)
+
+
 def test_read_splits_follow_each_port_kind_own_split_rate() -> None:
     # The odometry ports had taken the UWB model's split_rate: uwb.split_rate 0 left every
     # odometry frame whole only by accident, and 1.0 split every one of them.
