@@ -606,16 +606,22 @@ def test_increment_covariance_is_the_samples_pro_rata_by_time():
     np.testing.assert_allclose(sum(inc.covariance for inc in incs), 4 * c, rtol=1e-9)
 
 
+def _odometry_every(interval_ms, until_ms, gap_ms=(0, 0)):
+    """Robot a's odometry (1 m/s along x) every ``interval_ms`` but none strictly inside
+    ``gap_ms``, with 50 Hz ranges, up to ``until_ms``: the batcher and its epochs."""
+    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=30 * MS)
+    out = []
+    for t in range(0, until_ms, 20):
+        if t % interval_ms == 0 and not gap_ms[0] < t < gap_ms[1]:
+            out += b.add_odometry("a", odo(t * MS, (1e-3 * t, 0.0, 0.0)))
+        _frames(b, t, 1, out)
+    return b, out + b.flush()
+
+
 def test_a_gap_within_five_sample_intervals_is_no_silence():
     # The silence limit is at least 5 of the source's own sample intervals: a 5 Hz source
     # missing two samples (a 600 ms gap, past the 500 ms timeout) has not gone silent.
-    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=30 * MS)
-    out = []
-    for t in range(0, 3000, 20):
-        if t % 200 == 0 and not 1000 < t < 1600:
-            out += b.add_odometry("a", odo(t * MS, (1e-3 * t, 0.0, 0.0)))
-        _frames(b, t, 1, out)
-    out += b.flush()
+    b, out = _odometry_every(200, 3000, gap_ms=(1000, 1600))
     incs = [e.odometry["a"] for e in out if 0 < e.t_ns <= 2800 * MS]
     assert all(inc is not None and not inc.discontinuity for inc in incs)
     assert b.counters["odometry_stale"] == 0
@@ -641,13 +647,7 @@ def test_odometry_slower_than_its_timeout_is_not_a_silence_between_samples():
     never learned its interval, every sample started a new chain and all of its motion was
     lost (found by a mutation review). Two equal gaps tell its rate; from then on the chain
     holds and the increments add up to its motion."""
-    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=30 * MS)
-    out = []
-    for t in range(0, 10_000, 20):
-        if t % 1000 == 0:
-            out += b.add_odometry("a", odo(t * MS, (1e-3 * t, 0.0, 0.0)))
-        _frames(b, t, 1, out)
-    out += b.flush()
+    b, out = _odometry_every(1000, 10_000)
     incs = [e.odometry["a"] for e in out if e.t_ns > 2500 * MS]
     assert all(inc is not None and not inc.discontinuity for inc in incs)
     # its second gap equalled the first: the chain holds from the sample at 2 s to 9 s
@@ -655,12 +655,6 @@ def test_odometry_slower_than_its_timeout_is_not_a_silence_between_samples():
     assert b.counters["odometry_stale"] == 2  # the gaps before its rate was known
     # a real silence of that source is still one: 6 s without a sample (5 intervals is
     # its limit), then back
-    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=30 * MS)
-    out = []
-    for t in range(0, 14_000, 20):
-        if t % 1000 == 0 and not 6000 < t < 12_000:
-            out += b.add_odometry("a", odo(t * MS, (1e-3 * t, 0.0, 0.0)))
-        _frames(b, t, 1, out)
-    out += b.flush()
+    b, out = _odometry_every(1000, 14_000, gap_ms=(6000, 12_000))
     after = [e.odometry["a"] for e in out if 11_000 * MS < e.t_ns <= 12_100 * MS]
     assert any(inc is not None and inc.discontinuity for inc in after)

@@ -125,16 +125,23 @@ def test_a_start_up_that_fails_leaves_no_sighup_held(tmp_path: Path) -> None:
     assert int(child.stdout.split()[1], 16) & (1 << (signal.SIGHUP - 1)) == 0
 
 
-def test_a_sighup_held_by_a_start_up_that_fails_is_not_fatal_later(tmp_path: Path) -> None:
-    # The start-up fails after a SIGHUP arrived (held): restoring the signal mask would
-    # deliver it with its default action and kill the process (exit 129) instead of exit 2.
-    # The config is a FIFO: the service waits in its open() until the SIGHUP has been sent.
+def start_on_fifo(tmp_path: Path) -> tuple[Path, subprocess.Popen]:
+    """``relpose run`` on a config that is a FIFO: its start-up waits in the open() until
+    the test writes the config."""
     fifo = tmp_path / "fleet.yaml"
     os.mkfifo(fifo)
     proc = subprocess.Popen(
         [sys.executable, "-m", "runtime.cli", "run", "--config", str(fifo)],
         cwd=Path(__file__).resolve().parents[1], stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
+    return fifo, proc
+
+
+def test_a_sighup_held_by_a_start_up_that_fails_is_not_fatal_later(tmp_path: Path) -> None:
+    # The start-up fails after a SIGHUP arrived (held): restoring the signal mask would
+    # deliver it with its default action and kill the process (exit 129) instead of exit 2.
+    # The config is a FIFO: the service waits in its open() until the SIGHUP has been sent.
+    fifo, proc = start_on_fifo(tmp_path)
     try:
         wait_until_held(proc)
         proc.send_signal(signal.SIGHUP)
@@ -159,12 +166,7 @@ def test_a_stop_during_start_up_exits_with_a_line_not_a_traceback(
     # Ctrl-C (or systemd's stop) while the service imported gtsam or opened its config had
     # printed a KeyboardInterrupt traceback, or died by the signal. The config is a FIFO: the
     # start-up waits in its open() until the signal has been sent.
-    fifo = tmp_path / "fleet.yaml"
-    os.mkfifo(fifo)
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "runtime.cli", "run", "--config", str(fifo)],
-        cwd=Path(__file__).resolve().parents[1], stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+    _, proc = start_on_fifo(tmp_path)
     try:
         wait_until_held(proc)  # cli.main's handlers are in once it holds SIGHUP
         proc.send_signal(signum)
