@@ -506,8 +506,8 @@ class RecordingReader:
 
     The file is scanned record by record; a truncated tail (no footer) stops the scan at the
     last complete record and is reported in :attr:`truncated_at`. A chunk that fails to
-    decompress or its CRC is skipped and counted in :attr:`corrupt_chunks`; nothing raises on
-    bad bytes after the MCAP magic.
+    decompress or its CRC, or holds a message before its header's start time, is skipped and
+    counted in :attr:`corrupt_chunks`; nothing raises on bad bytes after the MCAP magic.
     """
 
     def __init__(self, path: str | os.PathLike[str] | Sequence[str | os.PathLike[str]]) -> None:
@@ -695,7 +695,11 @@ class RecordingReader:
             while i < len(refs) and (not heap or refs[i].start_ns <= heap[0][0]):
                 ref = refs[i]
                 i += 1
-                for k, rec in enumerate(self._chunk_records(ref)):
+                records = self._chunk_records(ref)
+                if any(isinstance(r, Message) and r.log_time < ref.start_ns for r in records):
+                    self._start_time_damaged(ref)
+                    continue
+                for k, rec in enumerate(records):
                     if not isinstance(rec, Message):
                         continue
                     topic = self._topics.get((ref.file_index, rec.channel_id))
@@ -706,6 +710,18 @@ class RecordingReader:
             if heap:
                 log_time, _, _, _, topic, data = heapq.heappop(heap)
                 yield topic, log_time, data
+
+    def _start_time_damaged(self, ref: _ChunkRef) -> None:
+        """Skip a chunk that holds a message before its header's start time. The merge loads
+        a chunk by that time (which no CRC covers): a damaged one, too late, would put the
+        chunk's messages after later ones, and the batcher would drop them as late."""
+        if (ref.file_index, ref.offset) not in self._corrupt:
+            self._corrupt.add((ref.file_index, ref.offset))
+            log.warning(
+                "%s: skipping chunk at byte %d: it holds messages before the start time in "
+                "its header (%d ns; damaged header)",
+                self.files[ref.file_index], ref.offset, ref.start_ns,
+            )  # fmt: skip
 
     def chunks(self, devices: Iterable[str] | None = None) -> Iterator[tuple[str, int, bytes]]:
         """``(device, host_time_ns, data)`` of the raw channels in log-time order (device
@@ -785,7 +801,8 @@ class RecordingReader:
 
     @property
     def corrupt_chunks(self) -> int:
-        """How many chunks were skipped because they failed to decompress or their CRC."""
+        """How many chunks were skipped because they failed to decompress or their CRC, or
+        because their header's start time is later than a message they hold."""
         return len(self._corrupt)
 
 

@@ -789,3 +789,28 @@ def test_decode_recording_drops_a_frame_cut_by_a_recorded_disconnect(tmp_path: P
         w.write_chunk("uwb0", 2000, new + after)
     decoded = [item for _, _, item in decode_recording(RecordingReader(path))]
     assert decoded == [decode_frame(new), decode_frame(after)]
+
+
+def test_a_chunk_whose_start_time_is_damaged_is_skipped_not_replayed_out_of_order(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """No CRC covers a chunk header's start time, and the merge loads a chunk by it: one
+    flipped bit making it later put the chunk's messages after later ones (a replay then
+    dropped them as late, silently). The chunk is skipped and reported instead."""
+    closed, sent = _two_device_recording(tmp_path / "closed.mcap")
+    spans = _chunk_spans(closed)
+    offset, _ = spans[2]
+    damaged = bytearray(closed)
+    damaged[offset + 9 + 4] ^= 0x01  # message_start_time (u64 after the 9-byte record head)
+    path = tmp_path / "damaged.mcap"
+    path.write_bytes(bytes(damaged))
+    r = RecordingReader(path)
+    with caplog.at_level("WARNING", logger="drivers.recording"):
+        got = list(r.chunks())
+    times = [t for _, t, _ in got]
+    assert times == sorted(times)
+    assert 0 < len(sent) - len(got) <= 8 and set(got) <= set(sent)
+    assert got == [m for m in sent if m in set(got)]  # only the damaged chunk's are missing
+    assert r.corrupt_chunks == 1
+    assert f"{path}: skipping chunk at byte {offset}" in caplog.text
+    assert list(RecordingReader(tmp_path / "closed.mcap").chunks()) == sent
