@@ -36,6 +36,7 @@ import re
 import struct
 import threading
 import time
+import zlib
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -636,6 +637,13 @@ class RecordingReader:
                     self._declared[(index, channel.id)] = channel
             elif opcode == Opcode.ATTACHMENT:
                 att = Attachment.read(stream)
+                (crc,) = struct.unpack_from("<I", body, stream.count - 4)
+                if crc and zlib.crc32(body[: stream.count - 4]) != crc:  # 0: not computed
+                    log.warning(
+                        "%s: attachment %r at byte %d fails its CRC (damaged): not used",
+                        file, att.name, offset,
+                    )  # fmt: skip
+                    return
                 name, text = att.name, att.data.decode("utf-8", "replace")
                 if name == CONFIG_ATTACHMENT and str(self.files[index]) not in self.configs:
                     self.configs[str(self.files[index])] = text

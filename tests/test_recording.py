@@ -814,3 +814,48 @@ def test_a_chunk_whose_start_time_is_damaged_is_skipped_not_replayed_out_of_orde
     assert r.corrupt_chunks == 1
     assert f"{path}: skipping chunk at byte {offset}" in caplog.text
     assert list(RecordingReader(tmp_path / "closed.mcap").chunks()) == sent
+
+
+def _record_offsets(image: bytes) -> list[int]:
+    """The offset of every top-level record of an MCAP file image."""
+    offsets, offset = [], 8
+    while offset + 9 <= len(image):
+        offsets.append(offset)
+        offset += 9 + int.from_bytes(image[offset + 1 : offset + 9], "little")
+    return offsets
+
+
+def test_a_damaged_config_attachment_fails_its_crc_and_is_not_used(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The attachment's CRC was not checked: one flipped bit in the embedded fleet.yaml (a
+    node offset 0.25 -> 0.21) replayed with another geometry and no word. A damaged config
+    or calibration is now refused (file, byte offset); an intact one still reads."""
+    config = "robots:\n  r1:\n    body_height_m: 0.25\n"
+    path = tmp_path / "run.mcap"
+    with RecordingWriter(path, config_yaml=config, calibrations={"r1": "bias_m: 0.25\n"}) as w:
+        w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
+        w.write_chunk("uwb0", 1000, b"abc")
+    intact = RecordingReader(path)
+    assert intact.config_yaml == config
+    assert intact.calibrations == {str(path): {"r1": "bias_m: 0.25\n"}}
+    image = path.read_bytes()
+    for text in (b"body_height_m: 0.25", b"bias_m: 0.25"):
+        damaged = bytearray(image)
+        at = damaged.index(text) + len(text) - 1
+        damaged[at] ^= 0x04  # '5' -> '1': still valid YAML, another value
+        bad = tmp_path / "bad.mcap"
+        bad.write_bytes(bytes(damaged))
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="drivers.recording"):
+            r = RecordingReader(bad)
+        head = max(k for k in _record_offsets(image) if k < at)  # the attachment record
+        assert image[head] == 0x09
+        assert (
+            f"{bad}: attachment" in caplog.text and f"at byte {head} fails its CRC" in caplog.text
+        )
+        if text.startswith(b"body"):
+            assert r.config_yaml is None and r.calibrations == {str(bad): {"r1": "bias_m: 0.25\n"}}
+        else:
+            assert r.config_yaml == config and r.calibrations == {}
+        assert list(r.chunks()) == [("uwb0", 1000, b"abc")]
