@@ -152,24 +152,34 @@ def part_path(path: str | os.PathLike[str], index: int) -> Path:
     return p.with_name(f"{p.stem}-{index:04d}{p.suffix or '.mcap'}")
 
 
-def _parts(p: Path) -> list[Path]:
-    """The rotated parts of ``p`` on disk, in order."""
+def _numbered_parts(p: Path) -> list[tuple[int, Path]]:
+    """The rotated parts of ``p`` on disk with their numbers, in order."""
     if not p.parent.is_dir():
         return []
     pattern = re.compile(re.escape(p.stem) + r"-(\d{4,})" + re.escape(p.suffix or ".mcap") + "$")
-    parts = sorted((int(m.group(1)), q) for q in p.parent.iterdir() if (m := pattern.match(q.name)))
-    return [q for _, q in parts]
+    return sorted((int(m.group(1)), q) for q in p.parent.iterdir() if (m := pattern.match(q.name)))
+
+
+def _parts(p: Path) -> list[Path]:
+    """The rotated parts of ``p`` on disk, in order."""
+    return [q for _, q in _numbered_parts(p)]
 
 
 def recording_files(path: str | os.PathLike[str]) -> list[Path]:
-    """The files of a recording: ``path`` itself, or its rotated parts in order."""
+    """The files of a recording: ``path`` itself, or its rotated parts in order (a warning
+    names the parts missing between them: the data they held is a gap in the replay)."""
     p = Path(path)
     if p.exists():
         return [p]
-    parts = _parts(p)
+    parts = _numbered_parts(p)
     if not parts:
         raise RecordingError(f"{p}: no such recording (nor rotated parts {part_path(p, 0).name})")
-    return parts
+    missing = sorted(set(range(parts[-1][0])) - {n for n, _ in parts})
+    if missing:
+        names = [part_path(p, n).name for n in missing]
+        shown = ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+        log.warning("%s: rotated parts missing: %s; their time is a gap in the recording", p, shown)
+    return [q for _, q in parts]
 
 
 def unused_path(path: str | os.PathLike[str]) -> Path:

@@ -859,3 +859,23 @@ def test_a_damaged_config_attachment_fails_its_crc_and_is_not_used(
         else:
             assert r.config_yaml == config and r.calibrations == {}
         assert list(r.chunks()) == [("uwb0", 1000, b"abc")]
+
+
+def test_a_missing_rotated_part_is_named_as_a_gap(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A part deleted or not copied (run-0001 of 0000..0003) replayed as one stream with a
+    hole in it and no word; the gap is named, the other parts still read in order."""
+    path = tmp_path / "run.mcap"
+    w, sent = _write_run(path, 1, 400, rotate_bytes=20_000)
+    assert len(w.files) >= 4
+    with caplog.at_level("WARNING", logger="drivers.recording"):
+        RecordingReader(path)
+    assert "missing" not in caplog.text
+    gone = RecordingReader([w.files[1]])
+    lost = set(gone.chunks())
+    w.files[1].unlink()
+    with caplog.at_level("WARNING", logger="drivers.recording"):
+        got = list(RecordingReader(path).chunks())
+    assert f"{path}: rotated parts missing: {w.files[1].name};" in caplog.text
+    assert lost and got == [m for m in sent if m not in lost]
