@@ -239,3 +239,53 @@ def test_the_child_dies_with_its_parent(tmp_path) -> None:
     if alive:
         os.kill(int(child.name), signal.SIGKILL)
     assert not alive
+
+
+@pytest.mark.parametrize("jobs", ["1", pytest.param("2", marks=needs_fork)])
+def test_ctrl_c_stops_a_replay_with_a_line_and_whole_rows(tmp_path: Path, jobs: str) -> None:
+    """SIGINT during a replay ended it in a KeyboardInterrupt traceback (found in review). It
+    now stops with one line and exit 130; the CSV holds whole rows, the first ones of the full
+    replay; the fusion process is gone with the replay."""
+    import subprocess
+    import sys
+    import time
+
+    proc = relpose("sim", "paper_tc2", "--duration", "12", "--out", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    recording = str(tmp_path / "recording.mcap")
+    full = tmp_path / "full.csv"
+    proc = relpose("replay", recording, "--out", str(full), "--no-progress", "--jobs", "1")
+    assert proc.returncode == 0, proc.stderr
+    out = tmp_path / f"cut{jobs}.csv"
+    child = subprocess.Popen(
+        [sys.executable, "-m", "runtime.cli", "replay", recording, "--out", str(out),
+         "--no-progress", "--jobs", jobs],
+        cwd=Path(__file__).resolve().parents[1], stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # even under nohup
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 60
+        while not out.exists() or out.read_text().count("\n") < 100:
+            assert child.poll() is None and time.monotonic() < deadline, "no rows"
+            time.sleep(0.02)
+        child.send_signal(signal.SIGINT)
+        _, err = child.communicate(timeout=30)
+    finally:
+        child.kill()
+    assert child.returncode == 130, err
+    assert "Traceback" not in err and f"stopped by SIGINT ({out} holds" in err, err
+    rows, expected = out.read_text(), full.read_text()
+    assert rows.endswith("\n") and expected.startswith(rows)
+    assert 100 <= rows.count("\n") < expected.count("\n")
+    lingering = [
+        p for p in Path("/proc").iterdir()
+        if p.name.isdigit() and str(out).encode() in _cmdline(p)
+    ]  # fmt: skip
+    assert not lingering
+
+
+def _cmdline(proc: Path) -> bytes:
+    try:
+        return (proc / "cmdline").read_bytes()
+    except OSError:  # ended meanwhile
+        return b""

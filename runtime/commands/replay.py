@@ -338,7 +338,19 @@ def unknown_events_warning(unknown: Counter[str]) -> str | None:
 
 def main(args: argparse.Namespace) -> int:
     """Replay a recording through the session; exit 1 when nothing was estimated, 2 on bad
-    input, 3 when the replay failed part way (a write error, the fusion process lost)."""
+    input, 3 when the replay failed part way (a write error, the fusion process lost), 130
+    when stopped by SIGINT (Ctrl-C: the estimates written before stay, whole rows)."""
+    try:
+        return _main(args)
+    except KeyboardInterrupt:  # the session is closed (its fusion process stopped) by now
+        print(
+            f"relpose replay: stopped by SIGINT ({args.out} holds the estimates written before)",
+            file=sys.stderr,
+        )
+        return 130
+
+
+def _main(args: argparse.Namespace) -> int:
     problem = out_file_error(args.out)
     if problem:
         print(f"relpose replay: {problem}", file=sys.stderr)
