@@ -83,7 +83,8 @@ JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
     "": ("relpose.Json", {"title": "relpose.Json", "type": "object"}),
 }
 
-_MAGIC = b"\x89MCAP0\r\n"
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # the first bytes of every MCAP file
+_MAGIC = MCAP_MAGIC
 _COMPRESSION = {
     "zstd": CompressionType.ZSTD,
     "lz4": CompressionType.LZ4,

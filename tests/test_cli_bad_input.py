@@ -379,3 +379,18 @@ def test_decode_with_another_driver_does_not_take_the_recorded_drivers_options(
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert "unknown option" not in proc.stderr
+
+
+def test_replay_refuses_to_write_over_another_recording(sim_dir: Path, tmp_path: Path) -> None:
+    """``--out`` naming a recording that is not an input (``run.mcap`` for ``run.1.mcap``, a
+    slip of the tab key) truncated it to a CSV (found in review)."""
+    rec, other = tmp_path / "run.1.mcap", tmp_path / "run.mcap"
+    rec.write_bytes((sim_dir / "recording.mcap").read_bytes())
+    other.write_bytes(rec.read_bytes())
+    err = clean_error(relpose("replay", str(rec), "--out", str(other)))
+    assert f"--out {other}: is an MCAP recording, not overwritten" in err
+    assert other.read_bytes() == rec.read_bytes()
+    csv = tmp_path / "est.csv"
+    csv.write_text("an older file\n")  # anything else is replaced as before
+    assert relpose("replay", str(rec), "--out", str(csv)).returncode == 0
+    assert csv.read_text().startswith("t,robot_i,robot_j,")

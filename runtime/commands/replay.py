@@ -13,7 +13,13 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from drivers.recording import EVENT_DISCONNECTED, RecordingError, RecordingReader, recording_files
+from drivers.recording import (
+    EVENT_DISCONNECTED,
+    MCAP_MAGIC,
+    RecordingError,
+    RecordingReader,
+    recording_files,
+)
 from runtime.commands.jobs import add_jobs_argument, resolve_jobs
 from runtime.config import ConfigError, FleetConfig, load_fleet_config, parse_fleet_config
 from runtime.estimator.estimates import STAGES
@@ -134,11 +140,26 @@ def _open_out(args: argparse.Namespace, recording: RecordingReader) -> CsvOutput
     if clash is not None:
         print(f"relpose replay: --out {args.out}: is an input ({clash})", file=sys.stderr)
         return None
+    if _is_recording(Path(args.out)):  # another run's recording: a slip of the tab key
+        print(
+            f"relpose replay: --out {args.out}: is an MCAP recording, not overwritten",
+            file=sys.stderr,
+        )
+        return None
     try:
         return CsvOutput(args.out, truncate=True)  # a new file each replay
     except OSError as exc:
         print(f"relpose replay: --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
         return None
+
+
+def _is_recording(path: Path) -> bool:
+    """Whether ``path`` is a file that starts with the MCAP magic."""
+    try:
+        with path.open("rb") as f:
+            return f.read(len(MCAP_MAGIC)) == MCAP_MAGIC
+    except OSError:  # absent, or not readable: the writer says what is wrong
+        return False
 
 
 def _kept_stages(args: argparse.Namespace, stages: tuple[str, ...]) -> set[str]:
