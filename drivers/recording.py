@@ -540,14 +540,29 @@ class RecordingReader:
         self._topics: dict[tuple[int, int], str] = {}  # (file, channel id) -> topic
         self._channels: dict[str, Channel] = {}
         self._declared: dict[tuple[int, int], Channel] = {}  # relpose.channel records
+        # channels of the summary section, per file; trusted when its CRC is (_verified)
+        self._summary_channels: dict[int, dict[int, Channel]] = {}
+        self._verified: set[int] = set()
         for index, file in enumerate(self.files):
             self._scan(index, file)
-            if str(file) in self.truncated_at or not any(i == index for i, _ in self._topics):
-                # A crashed writer left no summary, or part of one: the channels are inside
-                # the chunks (and declared in metadata records, for a chunk that is corrupt).
+            summary = self._summary_channels.get(index, {})
+            if index in self._verified:
+                for channel in summary.values():
+                    self._add_channel(index, channel)
+            if (
+                str(file) in self.truncated_at
+                or index not in self._verified
+                or not any(i == index for i, _ in self._topics)
+            ):
+                # A crashed writer left no summary, or part of one, or a damaged one: the
+                # channels are inside the chunks (and declared in metadata records, for a
+                # chunk that is corrupt), and those of the summary only fill in.
                 for ref in self._chunks:
                     if ref.file_index == index:
                         self._chunk_records(ref)
+                for channel in summary.values():
+                    if (index, channel.id) not in self._topics:
+                        self._add_channel(index, channel)
         for (index, _), channel in sorted(self._declared.items()):
             if (index, channel.id) not in self._topics:
                 self._add_channel(index, channel)
@@ -585,6 +600,7 @@ class RecordingReader:
                     return
                 raise RecordingError(f"{file}: not an MCAP file (bad magic at byte 0)")
             offset = len(_MAGIC)
+            summary_channels: dict[int, Channel] = {}  # after Data End: no CRC until the footer
             while True:
                 head = fh.read(9)
                 if len(head) < 9:
@@ -592,7 +608,11 @@ class RecordingReader:
                     break
                 opcode, length = struct.unpack("<BQ", head)
                 if opcode == Opcode.FOOTER and offset + 9 + length <= size:
+                    if self._summary_crc_ok(fh, file, offset, length):
+                        self._verified.add(index)
                     break
+                if opcode == Opcode.DATA_END:
+                    self._summary_channels[index] = summary_channels
                 ref = None
                 if offset + 9 + length <= size and opcode == Opcode.CHUNK:
                     ref = _chunk_ref(index, offset, length, fh.read(min(length, 4096)))
@@ -615,6 +635,12 @@ class RecordingReader:
                     continue
                 if ref is not None:
                     self._chunks.append(ref)
+                elif opcode == Opcode.CHANNEL and index in self._summary_channels:
+                    try:
+                        channel = Channel.read(ReadDataStream(io.BytesIO(fh.read(length))))
+                        summary_channels[channel.id] = channel
+                    except Exception as exc:  # malformed record body: skip
+                        log.warning("%s: bad channel record at byte %d: %s", file, offset, exc)
                 elif opcode in (Opcode.CHANNEL, Opcode.METADATA, Opcode.ATTACHMENT, Opcode.MESSAGE):
                     self._parse_top_level(index, file, offset, opcode, fh.read(length))
                 fh.seek(offset + 9 + length)
@@ -626,6 +652,31 @@ class RecordingReader:
                 self.truncated_at[str(file)],
                 sum(1 for c in self._chunks if c.file_index == index),
             )
+
+    @staticmethod
+    def _summary_crc_ok(fh: Any, file: Path, offset: int, length: int) -> bool:
+        """Whether the summary section matches the CRC in the footer at ``offset`` (true when
+        the writer computed none); the reader is left at the footer's body."""
+        body = fh.read(length)
+        if len(body) < 20:
+            return False
+        summary_start, _, crc = struct.unpack_from("<QQI", body)
+        if crc == 0:
+            return True
+        start = summary_start or offset
+        if not len(_MAGIC) <= start <= offset:
+            ok = False
+        else:
+            fh.seek(start)
+            ok = zlib.crc32(fh.read(offset - start) + struct.pack("<BQ", Opcode.FOOTER, length)
+                            + body[:16]) == crc  # fmt: skip
+        if not ok:
+            log.warning(
+                "%s: the summary fails the CRC in its footer at byte %d (damaged): channels "
+                "are read from the chunks",
+                file, offset,
+            )  # fmt: skip
+        return ok
 
     def _parse_top_level(
         self, index: int, file: Path, offset: int, opcode: int, body: bytes

@@ -879,3 +879,30 @@ def test_a_missing_rotated_part_is_named_as_a_gap(
         got = list(RecordingReader(path).chunks())
     assert f"{path}: rotated parts missing: {w.files[1].name};" in caplog.text
     assert lost and got == [m for m in sent if m not in lost]
+
+
+def test_a_damaged_summary_fails_its_crc_and_the_chunks_channels_are_used(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A closed file's channels were read from its summary without checking the footer's
+    CRC: one flipped bit in a topic there (/raw/uwb0 -> /raw/uwb1) gave uwb0's chunks to
+    uwb1, and the replay blamed the recording (a device without data). The summary is
+    checked; a damaged one yields to the channels inside the chunks (CRC-checked)."""
+    closed, sent = _two_device_recording(tmp_path / "closed.mcap")
+    end_of_data = sum(_chunk_spans(closed)[-1])
+    damaged = bytearray(closed)
+    at = damaged.index(b"/raw/uwb0", end_of_data) + len("/raw/uwb0") - 1
+    damaged[at] ^= 0x01  # '0' -> '1'
+    path = tmp_path / "damaged.mcap"
+    path.write_bytes(bytes(damaged))
+    with caplog.at_level("WARNING", logger="drivers.recording"):
+        r = RecordingReader(path)
+    assert set(r.devices) == {"uwb0", "uwb1"} and r.devices["uwb0"].port == "/dev/uwb0"
+    assert list(r.chunks()) == sent
+    footer = len(closed) - 8 - 29  # the footer record: 9 + 20 bytes before the closing magic
+    assert closed[footer] == 0x02
+    assert f"{path}: the summary fails the CRC in its footer at byte {footer}" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="drivers.recording"):
+        assert list(RecordingReader(tmp_path / "closed.mcap").chunks()) == sent
+    assert not caplog.text
