@@ -36,6 +36,7 @@ import re
 import struct
 import threading
 import time
+import zlib
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -82,7 +83,8 @@ JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
     "": ("relpose.Json", {"title": "relpose.Json", "type": "object"}),
 }
 
-_MAGIC = b"\x89MCAP0\r\n"
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # the first bytes of every MCAP file
+_MAGIC = MCAP_MAGIC
 _COMPRESSION = {
     "zstd": CompressionType.ZSTD,
     "lz4": CompressionType.LZ4,
@@ -151,24 +153,34 @@ def part_path(path: str | os.PathLike[str], index: int) -> Path:
     return p.with_name(f"{p.stem}-{index:04d}{p.suffix or '.mcap'}")
 
 
-def _parts(p: Path) -> list[Path]:
-    """The rotated parts of ``p`` on disk, in order."""
+def _numbered_parts(p: Path) -> list[tuple[int, Path]]:
+    """The rotated parts of ``p`` on disk with their numbers, in order."""
     if not p.parent.is_dir():
         return []
     pattern = re.compile(re.escape(p.stem) + r"-(\d{4,})" + re.escape(p.suffix or ".mcap") + "$")
-    parts = sorted((int(m.group(1)), q) for q in p.parent.iterdir() if (m := pattern.match(q.name)))
-    return [q for _, q in parts]
+    return sorted((int(m.group(1)), q) for q in p.parent.iterdir() if (m := pattern.match(q.name)))
+
+
+def _parts(p: Path) -> list[Path]:
+    """The rotated parts of ``p`` on disk, in order."""
+    return [q for _, q in _numbered_parts(p)]
 
 
 def recording_files(path: str | os.PathLike[str]) -> list[Path]:
-    """The files of a recording: ``path`` itself, or its rotated parts in order."""
+    """The files of a recording: ``path`` itself, or its rotated parts in order (a warning
+    names the parts missing between them: the data they held is a gap in the replay)."""
     p = Path(path)
     if p.exists():
         return [p]
-    parts = _parts(p)
+    parts = _numbered_parts(p)
     if not parts:
         raise RecordingError(f"{p}: no such recording (nor rotated parts {part_path(p, 0).name})")
-    return parts
+    missing = sorted(set(range(parts[-1][0])) - {n for n, _ in parts})
+    if missing:
+        names = [part_path(p, n).name for n in missing]
+        shown = ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+        log.warning("%s: rotated parts missing: %s; their time is a gap in the recording", p, shown)
+    return [q for _, q in parts]
 
 
 def unused_path(path: str | os.PathLike[str]) -> Path:
@@ -506,8 +518,8 @@ class RecordingReader:
 
     The file is scanned record by record; a truncated tail (no footer) stops the scan at the
     last complete record and is reported in :attr:`truncated_at`. A chunk that fails to
-    decompress or its CRC is skipped and counted in :attr:`corrupt_chunks`; nothing raises on
-    bad bytes after the MCAP magic.
+    decompress or its CRC, or holds a message before its header's start time, is skipped and
+    counted in :attr:`corrupt_chunks`; nothing raises on bad bytes after the MCAP magic.
     """
 
     def __init__(self, path: str | os.PathLike[str] | Sequence[str | os.PathLike[str]]) -> None:
@@ -528,14 +540,29 @@ class RecordingReader:
         self._topics: dict[tuple[int, int], str] = {}  # (file, channel id) -> topic
         self._channels: dict[str, Channel] = {}
         self._declared: dict[tuple[int, int], Channel] = {}  # relpose.channel records
+        # channels of the summary section, per file; trusted when its CRC is (_verified)
+        self._summary_channels: dict[int, dict[int, Channel]] = {}
+        self._verified: set[int] = set()
         for index, file in enumerate(self.files):
             self._scan(index, file)
-            if str(file) in self.truncated_at or not any(i == index for i, _ in self._topics):
-                # A crashed writer left no summary, or part of one: the channels are inside
-                # the chunks (and declared in metadata records, for a chunk that is corrupt).
+            summary = self._summary_channels.get(index, {})
+            if index in self._verified:
+                for channel in summary.values():
+                    self._add_channel(index, channel)
+            if (
+                str(file) in self.truncated_at
+                or index not in self._verified
+                or not any(i == index for i, _ in self._topics)
+            ):
+                # A crashed writer left no summary, or part of one, or a damaged one: the
+                # channels are inside the chunks (and declared in metadata records, for a
+                # chunk that is corrupt), and those of the summary only fill in.
                 for ref in self._chunks:
                     if ref.file_index == index:
                         self._chunk_records(ref)
+                for channel in summary.values():
+                    if (index, channel.id) not in self._topics:
+                        self._add_channel(index, channel)
         for (index, _), channel in sorted(self._declared.items()):
             if (index, channel.id) not in self._topics:
                 self._add_channel(index, channel)
@@ -573,6 +600,7 @@ class RecordingReader:
                     return
                 raise RecordingError(f"{file}: not an MCAP file (bad magic at byte 0)")
             offset = len(_MAGIC)
+            summary_channels: dict[int, Channel] = {}  # after Data End: no CRC until the footer
             while True:
                 head = fh.read(9)
                 if len(head) < 9:
@@ -580,7 +608,11 @@ class RecordingReader:
                     break
                 opcode, length = struct.unpack("<BQ", head)
                 if opcode == Opcode.FOOTER and offset + 9 + length <= size:
+                    if self._summary_crc_ok(fh, file, offset, length):
+                        self._verified.add(index)
                     break
+                if opcode == Opcode.DATA_END:
+                    self._summary_channels[index] = summary_channels
                 ref = None
                 if offset + 9 + length <= size and opcode == Opcode.CHUNK:
                     ref = _chunk_ref(index, offset, length, fh.read(min(length, 4096)))
@@ -603,6 +635,12 @@ class RecordingReader:
                     continue
                 if ref is not None:
                     self._chunks.append(ref)
+                elif opcode == Opcode.CHANNEL and index in self._summary_channels:
+                    try:
+                        channel = Channel.read(ReadDataStream(io.BytesIO(fh.read(length))))
+                        summary_channels[channel.id] = channel
+                    except Exception as exc:  # malformed record body: skip
+                        log.warning("%s: bad channel record at byte %d: %s", file, offset, exc)
                 elif opcode in (Opcode.CHANNEL, Opcode.METADATA, Opcode.ATTACHMENT, Opcode.MESSAGE):
                     self._parse_top_level(index, file, offset, opcode, fh.read(length))
                 fh.seek(offset + 9 + length)
@@ -614,6 +652,31 @@ class RecordingReader:
                 self.truncated_at[str(file)],
                 sum(1 for c in self._chunks if c.file_index == index),
             )
+
+    @staticmethod
+    def _summary_crc_ok(fh: Any, file: Path, offset: int, length: int) -> bool:
+        """Whether the summary section matches the CRC in the footer at ``offset`` (true when
+        the writer computed none); the reader is left at the footer's body."""
+        body = fh.read(length)
+        if len(body) < 20:
+            return False
+        summary_start, _, crc = struct.unpack_from("<QQI", body)
+        if crc == 0:
+            return True
+        start = summary_start or offset
+        if not len(_MAGIC) <= start <= offset:
+            ok = False
+        else:
+            fh.seek(start)
+            ok = zlib.crc32(fh.read(offset - start) + struct.pack("<BQ", Opcode.FOOTER, length)
+                            + body[:16]) == crc  # fmt: skip
+        if not ok:
+            log.warning(
+                "%s: the summary fails the CRC in its footer at byte %d (damaged): channels "
+                "are read from the chunks",
+                file, offset,
+            )  # fmt: skip
+        return ok
 
     def _parse_top_level(
         self, index: int, file: Path, offset: int, opcode: int, body: bytes
@@ -636,6 +699,13 @@ class RecordingReader:
                     self._declared[(index, channel.id)] = channel
             elif opcode == Opcode.ATTACHMENT:
                 att = Attachment.read(stream)
+                (crc,) = struct.unpack_from("<I", body, stream.count - 4)
+                if crc and zlib.crc32(body[: stream.count - 4]) != crc:  # 0: not computed
+                    log.warning(
+                        "%s: attachment %r at byte %d fails its CRC (damaged): not used",
+                        file, att.name, offset,
+                    )  # fmt: skip
+                    return
                 name, text = att.name, att.data.decode("utf-8", "replace")
                 if name == CONFIG_ATTACHMENT and str(self.files[index]) not in self.configs:
                     self.configs[str(self.files[index])] = text
@@ -695,7 +765,11 @@ class RecordingReader:
             while i < len(refs) and (not heap or refs[i].start_ns <= heap[0][0]):
                 ref = refs[i]
                 i += 1
-                for k, rec in enumerate(self._chunk_records(ref)):
+                records = self._chunk_records(ref)
+                if any(isinstance(r, Message) and r.log_time < ref.start_ns for r in records):
+                    self._start_time_damaged(ref)
+                    continue
+                for k, rec in enumerate(records):
                     if not isinstance(rec, Message):
                         continue
                     topic = self._topics.get((ref.file_index, rec.channel_id))
@@ -706,6 +780,18 @@ class RecordingReader:
             if heap:
                 log_time, _, _, _, topic, data = heapq.heappop(heap)
                 yield topic, log_time, data
+
+    def _start_time_damaged(self, ref: _ChunkRef) -> None:
+        """Skip a chunk that holds a message before its header's start time. The merge loads
+        a chunk by that time (which no CRC covers): a damaged one, too late, would put the
+        chunk's messages after later ones, and the batcher would drop them as late."""
+        if (ref.file_index, ref.offset) not in self._corrupt:
+            self._corrupt.add((ref.file_index, ref.offset))
+            log.warning(
+                "%s: skipping chunk at byte %d: it holds messages before the start time in "
+                "its header (%d ns; damaged header)",
+                self.files[ref.file_index], ref.offset, ref.start_ns,
+            )  # fmt: skip
 
     def chunks(self, devices: Iterable[str] | None = None) -> Iterator[tuple[str, int, bytes]]:
         """``(device, host_time_ns, data)`` of the raw channels in log-time order (device
@@ -785,7 +871,8 @@ class RecordingReader:
 
     @property
     def corrupt_chunks(self) -> int:
-        """How many chunks were skipped because they failed to decompress or their CRC."""
+        """How many chunks were skipped because they failed to decompress or their CRC, or
+        because their header's start time is later than a message they hold."""
         return len(self._corrupt)
 
 

@@ -789,3 +789,120 @@ def test_decode_recording_drops_a_frame_cut_by_a_recorded_disconnect(tmp_path: P
         w.write_chunk("uwb0", 2000, new + after)
     decoded = [item for _, _, item in decode_recording(RecordingReader(path))]
     assert decoded == [decode_frame(new), decode_frame(after)]
+
+
+def test_a_chunk_whose_start_time_is_damaged_is_skipped_not_replayed_out_of_order(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """No CRC covers a chunk header's start time, and the merge loads a chunk by it: one
+    flipped bit making it later put the chunk's messages after later ones (a replay then
+    dropped them as late, silently). The chunk is skipped and reported instead."""
+    closed, sent = _two_device_recording(tmp_path / "closed.mcap")
+    spans = _chunk_spans(closed)
+    offset, _ = spans[2]
+    damaged = bytearray(closed)
+    damaged[offset + 9 + 4] ^= 0x01  # message_start_time (u64 after the 9-byte record head)
+    path = tmp_path / "damaged.mcap"
+    path.write_bytes(bytes(damaged))
+    r = RecordingReader(path)
+    with caplog.at_level("WARNING", logger="drivers.recording"):
+        got = list(r.chunks())
+    times = [t for _, t, _ in got]
+    assert times == sorted(times)
+    assert 0 < len(sent) - len(got) <= 8 and set(got) <= set(sent)
+    assert got == [m for m in sent if m in set(got)]  # only the damaged chunk's are missing
+    assert r.corrupt_chunks == 1
+    assert f"{path}: skipping chunk at byte {offset}" in caplog.text
+    assert list(RecordingReader(tmp_path / "closed.mcap").chunks()) == sent
+
+
+def _record_offsets(image: bytes) -> list[int]:
+    """The offset of every top-level record of an MCAP file image."""
+    offsets, offset = [], 8
+    while offset + 9 <= len(image):
+        offsets.append(offset)
+        offset += 9 + int.from_bytes(image[offset + 1 : offset + 9], "little")
+    return offsets
+
+
+def test_a_damaged_config_attachment_fails_its_crc_and_is_not_used(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The attachment's CRC was not checked: one flipped bit in the embedded fleet.yaml (a
+    node offset 0.25 -> 0.21) replayed with another geometry and no word. A damaged config
+    or calibration is now refused (file, byte offset); an intact one still reads."""
+    config = "robots:\n  r1:\n    body_height_m: 0.25\n"
+    path = tmp_path / "run.mcap"
+    with RecordingWriter(path, config_yaml=config, calibrations={"r1": "bias_m: 0.25\n"}) as w:
+        w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
+        w.write_chunk("uwb0", 1000, b"abc")
+    intact = RecordingReader(path)
+    assert intact.config_yaml == config
+    assert intact.calibrations == {str(path): {"r1": "bias_m: 0.25\n"}}
+    image = path.read_bytes()
+    for text in (b"body_height_m: 0.25", b"bias_m: 0.25"):
+        damaged = bytearray(image)
+        at = damaged.index(text) + len(text) - 1
+        damaged[at] ^= 0x04  # '5' -> '1': still valid YAML, another value
+        bad = tmp_path / "bad.mcap"
+        bad.write_bytes(bytes(damaged))
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="drivers.recording"):
+            r = RecordingReader(bad)
+        head = max(k for k in _record_offsets(image) if k < at)  # the attachment record
+        assert image[head] == 0x09
+        assert (
+            f"{bad}: attachment" in caplog.text and f"at byte {head} fails its CRC" in caplog.text
+        )
+        if text.startswith(b"body"):
+            assert r.config_yaml is None and r.calibrations == {str(bad): {"r1": "bias_m: 0.25\n"}}
+        else:
+            assert r.config_yaml == config and r.calibrations == {}
+        assert list(r.chunks()) == [("uwb0", 1000, b"abc")]
+
+
+def test_a_missing_rotated_part_is_named_as_a_gap(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A part deleted or not copied (run-0001 of 0000..0003) replayed as one stream with a
+    hole in it and no word; the gap is named, the other parts still read in order."""
+    path = tmp_path / "run.mcap"
+    w, sent = _write_run(path, 1, 400, rotate_bytes=20_000)
+    assert len(w.files) >= 4
+    with caplog.at_level("WARNING", logger="drivers.recording"):
+        RecordingReader(path)
+    assert "missing" not in caplog.text
+    gone = RecordingReader([w.files[1]])
+    lost = set(gone.chunks())
+    w.files[1].unlink()
+    with caplog.at_level("WARNING", logger="drivers.recording"):
+        got = list(RecordingReader(path).chunks())
+    assert f"{path}: rotated parts missing: {w.files[1].name};" in caplog.text
+    assert lost and got == [m for m in sent if m not in lost]
+
+
+def test_a_damaged_summary_fails_its_crc_and_the_chunks_channels_are_used(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A closed file's channels were read from its summary without checking the footer's
+    CRC: one flipped bit in a topic there (/raw/uwb0 -> /raw/uwb1) gave uwb0's chunks to
+    uwb1, and the replay blamed the recording (a device without data). The summary is
+    checked; a damaged one yields to the channels inside the chunks (CRC-checked)."""
+    closed, sent = _two_device_recording(tmp_path / "closed.mcap")
+    end_of_data = sum(_chunk_spans(closed)[-1])
+    damaged = bytearray(closed)
+    at = damaged.index(b"/raw/uwb0", end_of_data) + len("/raw/uwb0") - 1
+    damaged[at] ^= 0x01  # '0' -> '1'
+    path = tmp_path / "damaged.mcap"
+    path.write_bytes(bytes(damaged))
+    with caplog.at_level("WARNING", logger="drivers.recording"):
+        r = RecordingReader(path)
+    assert set(r.devices) == {"uwb0", "uwb1"} and r.devices["uwb0"].port == "/dev/uwb0"
+    assert list(r.chunks()) == sent
+    footer = len(closed) - 8 - 29  # the footer record: 9 + 20 bytes before the closing magic
+    assert closed[footer] == 0x02
+    assert f"{path}: the summary fails the CRC in its footer at byte {footer}" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="drivers.recording"):
+        assert list(RecordingReader(tmp_path / "closed.mcap").chunks()) == sent
+    assert not caplog.text
