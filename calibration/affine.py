@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
-from calibration.solve import IdentifiabilityError, group_medians
+from calibration.solve import IdentifiabilityError, group_medians, robust_scale
 from runtime.estimator.bias import RangeBiasModel
 
 FloatArray = NDArray[np.float64]
@@ -160,10 +160,6 @@ def _rmse(e: FloatArray) -> float:
     return float(np.sqrt(np.mean(e[keep] ** 2))) if keep.any() else math.nan
 
 
-def _robust_scale(res: FloatArray) -> float:
-    return 1.4826 * float(np.median(np.abs(res - np.median(res))))
-
-
 def _grouped_covariance(a: FloatArray, res: FloatArray, geometry: IntArray) -> FloatArray:
     """Covariance of the linear fit ``a @ p ≈ e`` whose rows of one geometry share one error:
     the sandwich σ² A⁻¹ (Σ_g a_gᵀ a_g) A⁻¹ (A = aᵀa, a_g the sum of geometry g's rows), σ the
@@ -172,8 +168,8 @@ def _grouped_covariance(a: FloatArray, res: FloatArray, geometry: IntArray) -> F
     _, group = np.unique(geometry, return_inverse=True)
     group = group.ravel()
     n_groups = int(group.max()) + 1
-    dof = math.sqrt(n_groups / (n_groups - a.shape[1])) if n_groups > a.shape[1] else 1.0
-    sigma = max(_robust_scale(group_medians(res, group)), 1e-4) * dof
+    dof = math.sqrt(n_groups / (n_groups - a.shape[1]))  # more geometries than unknowns
+    sigma = max(robust_scale(group_medians(res, group)), 1e-4) * dof
     a_g = np.zeros((n_groups, a.shape[1]))
     np.add.at(a_g, group, a)
     spread = a_g @ np.linalg.pinv(a.T @ a)  # a_g A⁻¹
@@ -252,8 +248,15 @@ def fit_pair_affine(
             f_scale=f_scale_m,
         )
         res = ek - a @ sol.x
-        inl = np.abs(res) <= 3.0 * max(_robust_scale(res), 1e-4)
+        inl = np.abs(res) <= 3.0 * max(robust_scale(res), 1e-4)
         keep = inl if inl.sum() > a.shape[1] else np.ones_like(inl)
+        n_geometries = np.unique(geo[m][keep]).size
+        if n_geometries <= a.shape[1]:
+            raise IdentifiabilityError(
+                f"{name}: its ranges come from {n_geometries} distinct geometries (node pair "
+                f"and relative pose) for {a.shape[1]} unknowns: the fit is exact, so nothing "
+                "is left to tell its uncertainty from; record more poses"
+            )
         cov = _grouped_covariance(a[keep], res[keep], geo[m][keep])
         if estimate_scale:  # (s, o) -> (a, c) = (s, o)/(1 + s), covariance by its Jacobian
             s_, o_ = sol.x

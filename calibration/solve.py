@@ -284,7 +284,8 @@ def group_medians(values: FloatArray, group: IntArray) -> FloatArray:
     return 0.5 * (v[start + (count - 1) // 2] + v[start + count // 2])
 
 
-def _robust_scale(res: FloatArray) -> float:
+def robust_scale(res: FloatArray) -> float:
+    """1.4826 × the median absolute deviation: σ of the Gaussian part of ``res``."""
     mad = float(np.median(np.abs(res - np.median(res)))) if res.size else 0.0
     return 1.4826 * mad
 
@@ -426,7 +427,7 @@ def solve_static_session(
         lead = [names[i] for i in np.argsort(-np.abs(full))[:4]]
         raise IdentifiabilityError(_describe(lead, obs))
     res = residual(sol.x)
-    inl = np.abs(res) <= 3.0 * max(_robust_scale(res), 1e-4)
+    inl = np.abs(res) <= 3.0 * max(robust_scale(res), 1e-4)
     # Repeated rows of one geometry (a static pose recorded at 1 Hz) carry its systematic
     # error again, not new information: a geometry's rows share one error. The fit weights
     # every row, so its covariance is the sandwich A⁻¹ (Σ_g J_gᵀ J_g) A⁻¹ (A = JᵀJ, J_g the
@@ -441,7 +442,7 @@ def solve_static_session(
             "uncertainty or an outlier from; record more poses"
         )
     dof = math.sqrt(n_geometries / (n_geometries - p0.size))
-    sigma = max(_robust_scale(group_medians(res, geo)), 1e-4) * dof
+    sigma = max(robust_scale(group_medians(res, geo)), 1e-4) * dof
     jac_g = np.zeros((n_geometries, p0.size))
     np.add.at(jac_g, geo, jac)
     spread = jac_g @ (vt.T / sv**2) @ vt  # J_g A⁻¹

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import heapq
 import io
+import itertools
 import json
 import logging
 import operator
@@ -167,19 +168,30 @@ def _parts(p: Path) -> list[Path]:
 
 
 def recording_files(path: str | os.PathLike[str]) -> list[Path]:
-    """The files of a recording: ``path`` itself, or its rotated parts in order (a warning
-    names the parts missing between them: the data they held is a gap in the replay)."""
+    """The files of a recording: ``path`` itself, or its rotated parts in order. A warning
+    names the parts missing between two that are there (their time is a gap in the replay),
+    another a first part that is not part 0 (the parts before it were deleted, as a
+    retention policy does)."""
     p = Path(path)
     if p.exists():
         return [p]
     parts = _numbered_parts(p)
     if not parts:
         raise RecordingError(f"{p}: no such recording (nor rotated parts {part_path(p, 0).name})")
-    missing = sorted(set(range(parts[-1][0])) - {n for n, _ in parts})
-    if missing:
-        names = [part_path(p, n).name for n in missing]
-        shown = ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
-        log.warning("%s: rotated parts missing: %s; their time is a gap in the recording", p, shown)
+    numbers = [n for n, _ in parts]
+    if numbers[0] > 0:
+        log.warning("%s: the recording begins at %s; the parts before it are not there", p,
+                    parts[0][1].name)  # fmt: skip
+    gaps = [(a, b) for a, b in itertools.pairwise(numbers) if b > a + 1]
+    if gaps:
+        spans = [
+            part_path(p, a + 1).name if b == a + 2 else
+            f"{part_path(p, a + 1).name} ... {part_path(p, b - 1).name}"
+            for a, b in gaps[:5]
+        ]  # fmt: skip
+        more = f" and {len(gaps) - 5} more gaps" if len(gaps) > 5 else ""
+        log.warning("%s: rotated parts missing: %s%s; their time is a gap in the recording", p,
+                    ", ".join(spans), more)  # fmt: skip
     return [q for _, q in parts]
 
 
@@ -555,11 +567,14 @@ class RecordingReader:
                 or not any(i == index for i, _ in self._topics)
             ):
                 # A crashed writer left no summary, or part of one, or a damaged one: the
-                # channels are inside the chunks (and declared in metadata records, for a
-                # chunk that is corrupt), and those of the summary only fill in.
+                # channels are inside the chunks, then declared in metadata records (for a
+                # chunk that is corrupt), and those of the unchecked summary only fill in.
                 for ref in self._chunks:
                     if ref.file_index == index:
                         self._chunk_records(ref)
+                for (i, _), channel in sorted(self._declared.items()):
+                    if i == index and (index, channel.id) not in self._topics:
+                        self._add_channel(index, channel)
                 for channel in summary.values():
                     if (index, channel.id) not in self._topics:
                         self._add_channel(index, channel)

@@ -16,7 +16,8 @@ or after ``t_k`` exists yet the increment stops at the newest sample and the res
 into the next epoch, so increments always add up to the odometry's own motion; a source
 silent for longer than its timeout gives no increment at all (``odometry_stale``, below
 :meth:`EpochBatcher._increment`) and restarts the chain when it resumes (a source slower than
-the timeout is not silent between its samples once two equal gaps told its rate). An epoch is
+the timeout, down to 0.5 Hz, is not silent between its samples once two equal gaps told its
+rate). An epoch is
 emitted once data more than ``latency_ns`` past its end has been seen (or time advanced past it), or
 earlier, as soon as every active ranging node (one heard within the last ``active_epochs``
 periods) is done with it: it has reported after the epoch's end, or in the epoch with its
@@ -122,7 +123,8 @@ _TIME = itemgetter(0)
 _Block = tuple[int, int, int, np.ndarray, np.ndarray]
 
 
-STEADY_GAP_TOLERANCE = 0.2  # an odometry gap within 20 % of the one before is its rate
+STEADY_GAP_TOLERANCE = 0.2  # an odometry gap within 20 % of the one before is its rate,
+MAX_STEADY_GAP_NS = 2_000_000_000  # up to 0.5 Hz: longer ones are a device coming and going
 _INTERVALS = 5  # frame intervals of a node whose median says when its next frame is due
 
 
@@ -264,8 +266,13 @@ class EpochBatcher:
             # source's sample interval (which would lift the limit to 5 gaps), unless the
             # gap before was the same: a source slower than the timeout (1 Hz against 0.5 s)
             # learns its interval from its second steady gap, instead of every sample
-            # starting a new chain and all its motion being lost
-            steady = abs(gap - track.gap_ns) <= STEADY_GAP_TOLERANCE * track.gap_ns
+            # starting a new chain and all its motion being lost (not past 2 s: one sample
+            # every 8 s is a device in a reconnect loop, whose 40 s limit would have the
+            # robot stand still in between)
+            steady = (
+                gap <= MAX_STEADY_GAP_NS
+                and abs(gap - track.gap_ns) <= STEADY_GAP_TOLERANCE * track.gap_ns
+            )
             track.gap_ns = gap
             after_silence = gap > self._silent_after(track) and not steady
             if not after_silence:

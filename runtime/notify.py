@@ -66,7 +66,8 @@ class Notifier:
 
 
 class Heartbeat:
-    """READY=1 once, then WATCHDOG=1 every watchdog interval while healthy, over ``notifier``.
+    """READY=1 once, and WATCHDOG=1 every watchdog interval while healthy, over ``notifier``
+    (the caller decides whether pings wait for READY: the service's do not, a fleet member's do).
 
     A datagram the notify socket refused (systemd's queue full at boot) is sent again
     ``RETRY_S`` later, not on every turn of the caller's loop: a READY never sent has systemd

@@ -546,8 +546,9 @@ class Service:
         missing = [name for name, r in self.readers.items() if not r.stats()["opens"]]
         if missing and waited_s < self.ready_timeout_s:
             return
-        if self.heartbeat.ready(now_ns, self.summary()):
-            log.info("ready: %s", self.summary())
+        summary = self.summary()
+        if self.heartbeat.ready(now_ns, summary):
+            log.info("ready: %s", summary)
             if missing:
                 log.warning(
                     "ready after %.0f s without %s (not open yet; estimating with the rest)",

@@ -509,6 +509,25 @@ def test_a_source_back_for_one_sample_after_a_long_silence_is_silent_again_soon(
     assert b.counters["odometry_stale"] == 2
 
 
+def test_a_device_in_a_reconnect_loop_is_not_taken_for_a_slow_source():
+    """One sample every 8 s after a 20 Hz source died: two equal gaps, but past the 2 s a
+    slow source may have, so not its rate (a review of the steady-gap rule: it had lifted
+    the limit to 40 s, and the robot stood still in zero increments between samples)."""
+    b = EpochBatcher({0: "a", 10: "b"}, ["a"], period_ns=20 * MS, latency_ns=40 * MS)
+    t = 0
+    for _ in range(50):  # 20 Hz
+        b.add_odometry("a", odo(t, (1e-9 * t, 0.0, 0.0)))
+        t += 50 * MS
+    out = []
+    for _ in range(3):  # a sample every 8 s
+        t += 8000 * MS
+        out += b.add_odometry("a", odo(t, (1e-9 * t, 0.0, 0.0)))
+    for k in range(1, 500):  # the service's clock, 10 s without data
+        out += b.advance_to(t + k * 20 * MS)
+    given = [e.t_ns - t for e in out if e.t_ns > t and e.odometry["a"] is not None]
+    assert given and max(given) <= 600 * MS  # silent again well before 5 × 8 s
+
+
 def test_a_silence_of_every_device_is_batched_alike_live_and_in_a_replay():
     """A 3 s silence of every device (the robot moved 3 m meanwhile): live, the clock closes
     the epochs inside it before the next sample comes; in a replay that sample is in first.

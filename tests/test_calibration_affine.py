@@ -138,6 +138,18 @@ def test_standard_deviations_count_geometries_not_repeated_rows() -> None:
         assert counted_rows / spread < 0.4, (attr, counted_rows, spread)
 
 
+def test_a_pair_seen_in_one_geometry_has_no_uncertainty_to_report() -> None:
+    # 30 rows of one pose: their spread of geometry medians is zero, and the std had fallen
+    # to its 1e-4 m floor (28x below the rows' 2 cm noise), with no warning (a review)
+    rng = np.random.default_rng(3)
+    e = 0.05 + rng.normal(0.0, 0.02, 30)
+    d = np.full(30, 3.0)
+    with pytest.raises(IdentifiabilityError, match=r"1 distinct geometries .* record more poses"):
+        fit_pair_affine(
+            e, d + e, ["a"] * 30, ["b"] * 30, d, estimate_scale=False, geometry=np.zeros(30)
+        )
+
+
 def test_joint_solve_recovers_known_affine_and_offsets() -> None:
     obs = _session(np.random.default_rng(11))
     nodes = tuple(ROBOT_OF)

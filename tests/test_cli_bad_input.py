@@ -279,6 +279,7 @@ def test_experiment_crlb_refuses_values_it_cannot_compute_with(args, message) ->
         # a negative seed had stopped with numpy's "expected non-negative integer"
         (("sim", "paper_tc2", "--out", "{tmp}/s", "--seed", "-1"), "argument --seed: must be >= 0"),
         (("experiment", "table2", "--seed", "-3"), "argument --seed: must be >= 0, got '-3'"),
+        (("replay", "{tmp}/file", "--out", "{tmp}/e.csv", "--seed", "-2"), "--seed: must be >= 0"),
         (("bench", "decode", "--repeat", "0"), "argument --repeat: must be >= 1"),
         (("bench", "decode", "--chunk-bytes", "0"), "argument --chunk-bytes: must be >= 1"),
         (("demo", "--out", "{tmp}/file"), "exists and is not a folder"),
@@ -390,6 +391,10 @@ def test_replay_refuses_to_write_over_another_recording(sim_dir: Path, tmp_path:
     err = clean_error(relpose("replay", str(rec), "--out", str(other)))
     assert f"--out {other}: is an MCAP recording, not overwritten" in err
     assert other.read_bytes() == rec.read_bytes()
+    # a pipe is not opened to look for the magic (that read waited for a writer for ever):
+    # the CSV writer says what is wrong with it
+    err = clean_error(relpose("replay", str(rec), "--out", "/dev/stdout"))
+    assert "--out /dev/stdout:" in err and "is an MCAP recording" not in err
     csv = tmp_path / "est.csv"
     csv.write_text("an older file\n")  # anything else is replaced as before
     assert relpose("replay", str(rec), "--out", str(csv)).returncode == 0

@@ -261,7 +261,7 @@ def test_ctrl_c_stops_a_replay_with_a_line_and_whole_rows(tmp_path: Path, jobs: 
         [sys.executable, "-m", "runtime.cli", "replay", recording, "--out", str(out),
          "--no-progress", "--jobs", jobs],
         cwd=Path(__file__).resolve().parents[1], stderr=subprocess.PIPE, text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # even under nohup
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # a shell's & ignores it
     )  # fmt: skip
     try:
         deadline = time.monotonic() + 60

@@ -879,6 +879,18 @@ def test_a_missing_rotated_part_is_named_as_a_gap(
         got = list(RecordingReader(path).chunks())
     assert f"{path}: rotated parts missing: {w.files[1].name};" in caplog.text
     assert lost and got == [m for m in sent if m not in lost]
+    # a missing beginning is not a gap, and a stray high number costs no listing of every
+    # number below it (a set of range(20 241 225) had been built and 20 million named)
+    caplog.clear()
+    w.files[0].unlink()
+    w.files[-1].rename(part_path(path, 20_241_225))
+    with caplog.at_level("WARNING", logger="drivers.recording"):
+        RecordingReader(path)
+    assert f"the recording begins at {w.files[2].name}" in caplog.text
+    assert f"{part_path(path, len(w.files) - 1).name} ... {part_path(path, 20_241_224).name}" in (
+        caplog.text
+    )
+    assert len(caplog.text) < 2000
 
 
 def test_a_damaged_summary_fails_its_crc_and_the_chunks_channels_are_used(
@@ -906,3 +918,13 @@ def test_a_damaged_summary_fails_its_crc_and_the_chunks_channels_are_used(
     with caplog.at_level("WARNING", logger="drivers.recording"):
         assert list(RecordingReader(tmp_path / "closed.mcap").chunks()) == sent
     assert not caplog.text
+    # and with the first chunk (its Channel records) corrupt too, the channels declared in
+    # metadata records come before the damaged summary's (which had given uwb0's later
+    # chunks to uwb1)
+    (offset, length), *_ = _chunk_spans(closed)
+    damaged[offset + length - 20] ^= 0xFF
+    path.write_bytes(bytes(damaged))
+    r = RecordingReader(path)
+    assert r.corrupt_chunks == 1 and r.devices["uwb0"].port == "/dev/uwb0"
+    got = list(r.chunks())
+    assert 0 < len(got) < len(sent) and got == sent[len(sent) - len(got) :]

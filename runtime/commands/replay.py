@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import stat
 import sys
 import tempfile
 import time
@@ -20,6 +21,7 @@ from drivers.recording import (
     RecordingReader,
     recording_files,
 )
+from runtime.commands.argtypes import nonnegative_int
 from runtime.commands.jobs import add_jobs_argument, resolve_jobs
 from runtime.config import ConfigError, FleetConfig, load_fleet_config, parse_fleet_config
 from runtime.estimator.estimates import STAGES
@@ -42,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--all-stages", action="store_true", help="write every stage, not the last")
     p.add_argument(
         "--seed",
-        type=int,
+        type=nonnegative_int,
         default=None,
         help="estimator seed (default 0; a hub journal: the hub's)",
     )
@@ -154,8 +156,11 @@ def _open_out(args: argparse.Namespace, recording: RecordingReader) -> CsvOutput
 
 
 def _is_recording(path: Path) -> bool:
-    """Whether ``path`` is a file that starts with the MCAP magic."""
+    """Whether ``path`` is a regular file that starts with the MCAP magic (a pipe or FIFO is
+    not opened: reading one would wait for a writer)."""
     try:
+        if not stat.S_ISREG(path.stat().st_mode):
+            return False
         with path.open("rb") as f:
             return f.read(len(MCAP_MAGIC)) == MCAP_MAGIC
     except OSError:  # absent, or not readable: the writer says what is wrong
@@ -365,7 +370,12 @@ def main(args: argparse.Namespace) -> int:
         return _main(args)
     except KeyboardInterrupt:  # the session is closed (its fusion process stopped) by now
         print(
-            f"relpose replay: stopped by SIGINT ({args.out} holds the estimates written before)",
+            "relpose replay: stopped by SIGINT"
+            + (
+                f" ({args.out} holds the estimates written before)"
+                if Path(args.out).exists()
+                else ""
+            ),
             file=sys.stderr,
         )
         return 130

@@ -546,8 +546,6 @@ class Pipeline:
         if "odometry" in stages:
             out = []
             dead_reckoned, restarted = self._odometry(odometry, constraints)
-            if ranged.time_reset:  # every chain starts again; a lost or stale robot's goes on
-                restarted |= lost
             emit(out, ranged.t_ns, "odometry", dead_reckoned, ranged.ranged, restarted)
             tick("odometry")
             yield out

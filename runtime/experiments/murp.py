@@ -88,8 +88,10 @@ def evaluate_recording(
     """Run a recording (with its embedded fleet config) through the pipeline; score it.
 
     The embedded config's ``calibration:`` references are applied (node offsets and
-    range-bias model, as ``relpose replay`` applies them); ``calibration_dir``, a folder of
-    ``<robot>.yaml`` calibration files (``relpose calibrate solve``), replaces them.
+    range-bias model) from the files they name now, as ``dataset murp --calibration`` lays
+    them out beside the recording; unlike ``relpose replay``, not from the copies recorded
+    with a live run. ``calibration_dir``, a folder of ``<robot>.yaml`` calibration files
+    (``relpose calibrate solve``), replaces them.
     """
     reader = RecordingReader(path)
     if not reader.config_yaml:
