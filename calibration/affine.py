@@ -22,11 +22,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
-from calibration.solve import IdentifiabilityError, group_medians, robust_scale
+from calibration.solve import IdentifiabilityError, geometry_sandwich, robust_scale
 from runtime.estimator.bias import RangeBiasModel
 
 FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.intp]
 
 # Residuals farther than this from zero are left out of the before/after RMSE (NLOS tails).
 RMSE_INLIER_M = 0.5
@@ -160,22 +159,6 @@ def _rmse(e: FloatArray) -> float:
     return float(np.sqrt(np.mean(e[keep] ** 2))) if keep.any() else math.nan
 
 
-def _grouped_covariance(a: FloatArray, res: FloatArray, geometry: IntArray) -> FloatArray:
-    """Covariance of the linear fit ``a @ p ≈ e`` whose rows of one geometry share one error:
-    the sandwich σ² A⁻¹ (Σ_g a_gᵀ a_g) A⁻¹ (A = aᵀa, a_g the sum of geometry g's rows), σ the
-    robust spread of the geometries' median residuals with their degrees of freedom (as
-    :func:`calibration.solve.solve_static_session`). Singleton geometries give σ² A⁻¹."""
-    _, group = np.unique(geometry, return_inverse=True)
-    group = group.ravel()
-    n_groups = int(group.max()) + 1
-    dof = math.sqrt(n_groups / (n_groups - a.shape[1]))  # more geometries than unknowns
-    sigma = max(robust_scale(group_medians(res, group)), 1e-4) * dof
-    a_g = np.zeros((n_groups, a.shape[1]))
-    np.add.at(a_g, group, a)
-    spread = a_g @ np.linalg.pinv(a.T @ a)  # a_g A⁻¹
-    return sigma**2 * spread.T @ spread
-
-
 def fit_pair_affine(
     residual_m: ArrayLike,
     range_m: ArrayLike,
@@ -251,13 +234,15 @@ def fit_pair_affine(
         inl = np.abs(res) <= 3.0 * max(robust_scale(res), 1e-4)
         keep = inl if inl.sum() > a.shape[1] else np.ones_like(inl)
         n_geometries = np.unique(geo[m][keep]).size
-        if n_geometries <= a.shape[1]:
+        if n_geometries <= a.shape[1]:  # as the static solve refuses it
             raise IdentifiabilityError(
                 f"{name}: its ranges come from {n_geometries} distinct geometries (node pair "
                 f"and relative pose) for {a.shape[1]} unknowns: the fit is exact, so nothing "
                 "is left to tell its uncertainty from; record more poses"
             )
-        cov = _grouped_covariance(a[keep], res[keep], geo[m][keep])
+        group = np.unique(geo[m][keep], return_inverse=True)[1].ravel()
+        a_inv = np.linalg.pinv(a[keep].T @ a[keep])
+        cov = geometry_sandwich(a[keep], res[keep], group, lambda a_g, a_inv=a_inv: a_g @ a_inv)
         if estimate_scale:  # (s, o) -> (a, c) = (s, o)/(1 + s), covariance by its Jacobian
             s_, o_ = sol.x
             g = np.array([[1.0, 0.0], [-o_, 1.0 + s_]]) / (1.0 + s_) ** 2

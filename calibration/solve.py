@@ -18,7 +18,7 @@ message says what the session lacks. Pure: arrays in, arrays out.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -284,6 +284,26 @@ def group_medians(values: FloatArray, group: IntArray) -> FloatArray:
     return 0.5 * (v[start + (count - 1) // 2] + v[start + count // 2])
 
 
+def geometry_sandwich(
+    jac: FloatArray,
+    res: FloatArray,
+    geometry: IntArray,
+    times_inverse: Callable[[FloatArray], FloatArray],
+) -> FloatArray:
+    """Covariance of a least-squares fit whose rows of one geometry (numbered 0, 1, ...,
+    more of them than unknowns) share one error: the sandwich σ² A⁻¹ (Σ_g J_gᵀ J_g) A⁻¹
+    (A = JᵀJ, J_g the sum of geometry g's rows of J, ``times_inverse(M)`` = M A⁻¹), σ the
+    robust spread of the geometries' median residuals with their degrees of freedom.
+    Singleton geometries give σ² A⁻¹."""
+    n_geometries, n_unknowns = int(geometry.max()) + 1, jac.shape[1]
+    dof = math.sqrt(n_geometries / (n_geometries - n_unknowns))
+    sigma = max(robust_scale(group_medians(res, geometry)), 1e-4) * dof
+    jac_g = np.zeros((n_geometries, n_unknowns))
+    np.add.at(jac_g, geometry, jac)
+    spread = times_inverse(jac_g)  # J_g A⁻¹
+    return sigma**2 * spread.T @ spread
+
+
 def robust_scale(res: FloatArray) -> float:
     """1.4826 × the median absolute deviation: σ of the Gaussian part of ``res``."""
     mad = float(np.median(np.abs(res - np.median(res)))) if res.size else 0.0
@@ -441,12 +461,7 @@ def solve_static_session(
             f"for {p0.size} unknowns: the fit is exact, so nothing is left to tell its "
             "uncertainty or an outlier from; record more poses"
         )
-    dof = math.sqrt(n_geometries / (n_geometries - p0.size))
-    sigma = max(robust_scale(group_medians(res, geo)), 1e-4) * dof
-    jac_g = np.zeros((n_geometries, p0.size))
-    np.add.at(jac_g, geo, jac)
-    spread = jac_g @ (vt.T / sv**2) @ vt  # J_g A⁻¹
-    cov = sigma**2 * spread.T @ spread
+    cov = geometry_sandwich(jac, res, geo, lambda jac_g: jac_g @ (vt.T / sv**2) @ vt)
     xy, bias = unpack(sol.x)
     cov_v = basis @ cov[:n_off, :n_off] @ basis.T if n_off else np.zeros((v0.size, v0.size))
     std_v = np.sqrt(np.maximum(np.diag(cov_v), 0.0)).reshape(-1, 2)

@@ -85,7 +85,6 @@ JSON_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
 }
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"  # the first bytes of every MCAP file
-_MAGIC = MCAP_MAGIC
 _COMPRESSION = {
     "zstd": CompressionType.ZSTD,
     "lz4": CompressionType.LZ4,
@@ -607,14 +606,14 @@ class RecordingReader:
     def _scan(self, index: int, file: Path) -> None:
         size = file.stat().st_size
         with open(file, "rb") as fh:
-            magic = fh.read(len(_MAGIC))
-            if magic != _MAGIC:
-                if _MAGIC.startswith(magic):  # killed as it was created: an empty part
+            magic = fh.read(len(MCAP_MAGIC))
+            if magic != MCAP_MAGIC:
+                if MCAP_MAGIC.startswith(magic):  # killed as it was created: an empty part
                     self.truncated_at[str(file)] = 0
                     log.warning("%s: empty (%d bytes), no data", file, size)
                     return
                 raise RecordingError(f"{file}: not an MCAP file (bad magic at byte 0)")
-            offset = len(_MAGIC)
+            offset = len(MCAP_MAGIC)
             summary_channels: dict[int, Channel] = {}  # after Data End: no CRC until the footer
             while True:
                 head = fh.read(9)
@@ -679,7 +678,7 @@ class RecordingReader:
         if crc == 0:
             return True
         start = summary_start or offset
-        if not len(_MAGIC) <= start <= offset:
+        if not len(MCAP_MAGIC) <= start <= offset:
             ok = False
         else:
             fh.seek(start)

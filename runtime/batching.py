@@ -123,8 +123,10 @@ _TIME = itemgetter(0)
 _Block = tuple[int, int, int, np.ndarray, np.ndarray]
 
 
-STEADY_GAP_TOLERANCE = 0.2  # an odometry gap within 20 % of the one before is its rate,
-MAX_STEADY_GAP_NS = 2_000_000_000  # up to 0.5 Hz: longer ones are a device coming and going
+# an odometry gap within 20 % of the one before is the source's rate, up to 2 s (0.5 Hz):
+# longer steady gaps are a device coming and going
+STEADY_GAP_TOLERANCE = 0.2
+MAX_STEADY_GAP_NS = 2_000_000_000
 _INTERVALS = 5  # frame intervals of a node whose median says when its next frame is due
 
 

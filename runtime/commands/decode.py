@@ -27,7 +27,6 @@ from runtime.commands.argtypes import positive_float, positive_int
 
 log = logging.getLogger("relpose.decode")
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 RAW_CHUNK_BYTES = 65536
 
 
@@ -246,6 +245,8 @@ def _run_decode(args: argparse.Namespace) -> int:
     out = _Output(sys.stdout, args.jsonl)
     try:
         if source_kind(source) == "file":
+            from drivers.recording import MCAP_MAGIC  # mcap only when a file is decoded
+
             with open(source, "rb") as fh:
                 magic = fh.read(len(MCAP_MAGIC))
             if magic == MCAP_MAGIC:
