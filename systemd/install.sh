@@ -4,17 +4,26 @@
 # (and optionally start) the service.
 #   sudo systemd/install.sh [--config FILE] [--prefix /opt/relpose] [--no-start]
 #   systemd/install.sh --config-only --config FILE --etc DIR [--prefix P]
+#   sudo systemd/install.sh --uninstall [--prefix /opt/relpose]
 # --config-only copies and checks the configuration (and its calibration files) into --etc
 # (default /etc/relpose) with an existing $prefix/venv, and installs nothing else.
+# An installed file (configuration, calibration, unit) that differs from the new one is kept
+# beside it as FILE.bak-YYYYmmdd-HHMMSS before it is replaced. PYTHON=python3.11 picks the
+# interpreter of the venv (default python3). --uninstall stops, disables and removes the unit
+# and $prefix/venv and $prefix/docs; it keeps /etc/relpose, the recordings in /var/lib/relpose,
+# the udev rules and any drop-in in relpose.service.d.
+# INSTALL_ROOT (for the tests) puts /etc/relpose, the unit and the udev rules under a folder.
 set -euo pipefail
 umask 022  # a root umask of 027 or 077 would hide the venv and the config from the service
 
 src=$(cd "$(dirname "$0")/.." && pwd)
 prefix=/opt/relpose
-etc=/etc/relpose
+root=${INSTALL_ROOT:-}
+etc=$root/etc/relpose
 config=""
 start=1
 config_only=0
+uninstall=0
 while [ $# -gt 0 ]; do
   case "$1" in
     --prefix) prefix=$2; shift 2 ;;
@@ -22,6 +31,7 @@ while [ $# -gt 0 ]; do
     --etc) etc=$2; shift 2 ;;
     --no-start) start=0; shift ;;
     --config-only) config_only=1; shift ;;
+    --uninstall) uninstall=1; shift ;;
     *) echo "install.sh: unknown option $1" >&2; exit 2 ;;
   esac
 done
@@ -32,13 +42,27 @@ done
 }
 [ "$config_only" -eq 1 ] || [ "$(id -u)" -eq 0 ] \
   || { echo "install.sh: run as root (sudo)" >&2; exit 1; }
-[ "$config_only" -eq 1 ] || [ "$etc" = /etc/relpose ] \
+[ "$config_only" -eq 1 ] || [ "$etc" = "$root/etc/relpose" ] \
   || { echo "install.sh: --etc needs --config-only (the unit reads /etc/relpose)" >&2; exit 2; }
+
+unit=$root/etc/systemd/system/relpose.service
+rules=$root/etc/udev/rules.d/70-relpose.rules
+stamp=$(date +%Y%m%d-%H%M%S)
+
+# keep DST as DST.bak-STAMP if it exists and differs from SRC (an edit made in place there is
+# not lost to a rerun of the install); return 1 if DST already has SRC's content
+backup() {
+  [ -e "$2" ] || return 0
+  cmp -s "$1" "$2" && return 1
+  cp -p "$2" "$2.bak-$stamp"
+  echo "install.sh: $2 differs from the new one; the old one is kept as $2.bak-$stamp" >&2
+}
 
 # put SRC DST: install a config file (0644), creating folders; rerunning the install with the
 # installed file itself as --config is not an error (GNU install refuses "the same file")
 put() {
   [ "$1" -ef "$2" ] && return 0
+  backup "$1" "$2" || return 0
   install -D -m 0644 "$1" "$2"
 }
 
@@ -92,6 +116,28 @@ PY
   "$prefix/venv/bin/relpose" config check "$etc/relpose.yaml"
 }
 
+if [ "$uninstall" -eq 1 ]; then
+  systemctl disable --now relpose.service || true
+  if [ -e "$unit" ]; then
+    rm -f "$unit"
+    echo "removed $unit"
+  fi
+  systemctl daemon-reload || true
+  systemctl reset-failed relpose.service 2>/dev/null || true
+  if [ -e "$prefix/venv" ]; then
+    # only a venv: a --prefix given by mistake (/usr, /opt) must not be emptied
+    [ -f "$prefix/venv/pyvenv.cfg" ] \
+      || { echo "install.sh: $prefix/venv is not a venv; left alone" >&2; exit 1; }
+    rm -rf "$prefix/venv"
+    echo "removed $prefix/venv"
+  fi
+  rm -rf "$prefix/docs"
+  rmdir "$prefix" 2>/dev/null || true
+  echo "kept $etc (configuration), /var/lib/relpose (outputs and recordings; the files are in" \
+    "/var/lib/private/relpose), $rules and $unit.d/ if present: remove them by hand if unwanted"
+  exit 0
+fi
+
 if [ "$config_only" -eq 1 ]; then
   [ -n "$config" ] || { echo "install.sh: --config-only needs --config FILE" >&2; exit 2; }
   install_config "$config"
@@ -100,7 +146,8 @@ fi
 
 python=${PYTHON:-python3}
 "$python" -c 'import sys; sys.exit(sys.version_info < (3, 11))' \
-  || { echo "install.sh: needs Python >= 3.11 ($python)" >&2; exit 1; }
+  || { echo "install.sh: needs Python >= 3.11 ($python); name one:" \
+    "sudo PYTHON=python3.11 systemd/install.sh ..." >&2; exit 1; }
 # Debian and Ubuntu ship venv's pip bootstrap (ensurepip) in a package of its own
 "$python" -c 'import ensurepip, venv' 2>/dev/null || {
   version=$("$python" -c 'import sys; print(f"{sys.version_info[0]}.{sys.version_info[1]}")')
@@ -135,10 +182,13 @@ else
 fi
 
 echo "== unit and udev rules"
-unit=/etc/systemd/system/relpose.service
-sed "s#/opt/relpose#$prefix#g" "$src/systemd/relpose.service" > "$unit"
-rules=/etc/udev/rules.d/70-relpose.rules
-[ -e "$rules" ] || install -m 0644 "$src/systemd/70-relpose.rules" "$rules"
+sed "s#/opt/relpose#$prefix#g" "$src/systemd/relpose.service" > "$build/relpose.service"
+if backup "$build/relpose.service" "$unit"; then
+  [ ! -e "$unit.bak-$stamp" ] || echo "install.sh: put local settings of the unit in a" \
+    "drop-in (sudo systemctl edit relpose), which the install leaves alone" >&2
+  install -D -m 0644 "$build/relpose.service" "$unit"
+fi
+[ -e "$rules" ] || install -D -m 0644 "$src/systemd/70-relpose.rules" "$rules"
 if grep -q '^SUBSYSTEM=="tty", KERNELS=="1-1.3"' "$rules"; then
   echo "install.sh: warning: $rules still has the example rule for USB port 1-1.3 live" \
     "(an earlier template): edit or comment it out" >&2

@@ -184,3 +184,141 @@ def test_install_warns_and_finishes_when_the_service_is_not_ready(tmp_path: Path
     assert "installed; logs: journalctl -u relpose -f" in proc.stdout
     calls = (tmp_path / "systemctl.log").read_text().splitlines()
     assert calls == ["restart relpose.service", "--no-pager status relpose.service"]
+
+
+STUB_PYTHON = """#!/bin/sh
+# stands in for python3: the version and ensurepip checks pass; -m venv DIR makes a venv whose
+# pip does nothing and whose relpose and python are the test run's own
+case "$1" in
+  -c) exit 0 ;;
+  -m) mkdir -p "$3/bin" && touch "$3/pyvenv.cfg"
+      printf '#!/bin/sh\\nexit 0\\n' > "$3/bin/pip" && chmod +x "$3/bin/pip"
+      ln -sf {relpose} "$3/bin/relpose" && ln -sf {python} "$3/bin/python" ;;
+esac
+"""
+STUB_LOGGING = '#!/bin/sh\necho "$(basename "$0") $*" >> "$(dirname "$0")/calls.log"\n'
+
+
+def _full_install(tmp_path: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    """The whole install.sh under ``INSTALL_ROOT=tmp_path/root`` (/etc/relpose, the unit, the
+    rules), the venv in tmp_path/prefix, with stubs for python3 (no pip, no network), id (root),
+    systemctl, udevadm and systemd-analyze."""
+    stubs = tmp_path / "stubs"
+    if not stubs.exists():
+        stubs.mkdir()
+        exe = Path(sys.executable)
+        (stubs / "python3").write_text(
+            STUB_PYTHON.format(relpose=exe.with_name("relpose"), python=exe)
+        )
+        (stubs / "id").write_text("#!/bin/sh\necho 0\n")
+        for name in ("systemctl", "udevadm", "systemd-analyze"):
+            (stubs / name).write_text(STUB_LOGGING)
+        for stub in stubs.iterdir():
+            stub.chmod(0o755)
+    return subprocess.run(
+        ["bash", str(INSTALL), "--prefix", str(tmp_path / "prefix"), *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={
+            "PATH": f"{stubs}:/usr/bin:/bin",
+            "INSTALL_ROOT": str(tmp_path / "root"),
+            "PYTHON": str(stubs / "python3"),
+        },
+    )
+
+
+def _site(tmp_path: Path) -> Path:
+    site = tmp_path / "site"
+    (site / "cal").mkdir(parents=True)
+    (site / "cal" / "r2.yaml").write_text(CALIBRATION)
+    (site / "fleet.yaml").write_text(FLEET.format(ref="cal/r2.yaml"))
+    return site / "fleet.yaml"
+
+
+def test_full_install_places_what_the_unit_names(tmp_path: Path) -> None:
+    """The unit's ExecStart is the venv's relpose and it reads the installed config."""
+    proc = _full_install(tmp_path, "--config", str(_site(tmp_path)), "--no-start")
+    assert proc.returncode == 0, proc.stderr
+    root, prefix = tmp_path / "root", tmp_path / "prefix"
+    unit = (root / "etc/systemd/system/relpose.service").read_text()
+    exec_start = re.search(r"^ExecStart=(\S+) run --config (\S+)$", unit, re.M)
+    assert exec_start, unit
+    assert exec_start.group(1) == f"{prefix}/venv/bin/relpose"
+    assert (prefix / "venv/bin/relpose").exists()
+    assert exec_start.group(2) == "/etc/relpose/relpose.yaml"  # INSTALL_ROOT/etc/relpose here
+    assert (root / "etc/relpose/relpose.yaml").read_text() == FLEET.format(ref="cal/r2.yaml")
+    assert (root / "etc/udev/rules.d/70-relpose.rules").exists()
+    assert (prefix / "docs/deploy.md").exists()
+    calls = (tmp_path / "stubs/calls.log").read_text().splitlines()
+    assert "systemctl enable relpose.service" in calls
+    assert not any(c.startswith("systemctl restart") for c in calls)  # --no-start
+
+
+def test_install_again_keeps_what_was_edited_in_place(tmp_path: Path) -> None:
+    """A rerun with --config (the update path after a calibration) had overwritten an edit
+    made in /etc/relpose/relpose.yaml, and every rerun rewrote the unit, silently dropping a
+    DeviceAllow= uncommented there: both are now kept beside the new file, with a warning.
+    The user's udev rules are never replaced."""
+    config = _site(tmp_path)
+    assert _full_install(tmp_path, "--config", str(config), "--no-start").returncode == 0
+    etc = tmp_path / "root/etc"
+    installed = etc / "relpose/relpose.yaml"
+    unit = etc / "systemd/system/relpose.service"
+    rules = etc / "udev/rules.d/70-relpose.rules"
+    installed.write_text(installed.read_text() + "# edited on the robot\n")
+    unit.write_text(unit.read_text() + "DeviceAllow=char-ttyAMA rw\n")
+    rules.write_text("# my rules\n")
+    again = _full_install(tmp_path, "--config", str(config), "--no-start")
+    assert again.returncode == 0, again.stderr
+    assert installed.read_text() == config.read_text()
+    (kept_config,) = installed.parent.glob("relpose.yaml.bak-*")
+    assert kept_config.read_text().endswith("# edited on the robot\n")
+    (kept_unit,) = unit.parent.glob("relpose.service.bak-*")
+    assert kept_unit.read_text().endswith("DeviceAllow=char-ttyAMA rw\n")
+    assert "\nDeviceAllow=char-ttyAMA" not in unit.read_text()
+    err = " ".join(again.stderr.split())
+    assert f"{installed} differs from the new one; the old one is kept as {kept_config}" in err
+    assert "drop-in (sudo systemctl edit relpose)" in err
+    assert rules.read_text() == "# my rules\n"
+    # unchanged files: no further copies
+    third = _full_install(tmp_path, "--config", str(config), "--no-start")
+    assert third.returncode == 0, third.stderr
+    assert "differs" not in third.stderr
+    assert len(list(etc.rglob("*.bak-*"))) == 2
+
+
+def test_install_without_config_keeps_the_installed_one(tmp_path: Path) -> None:
+    config = _site(tmp_path)
+    assert _full_install(tmp_path, "--config", str(config), "--no-start").returncode == 0
+    installed = tmp_path / "root/etc/relpose/relpose.yaml"
+    installed.write_text(installed.read_text() + "# edited on the robot\n")
+    again = _full_install(tmp_path, "--no-start")
+    assert again.returncode == 0, again.stderr
+    assert installed.read_text().endswith("# edited on the robot\n")
+    assert not list(installed.parent.glob("*.bak-*"))
+
+
+def test_uninstall_removes_the_unit_and_venv_and_keeps_config_and_rules(tmp_path: Path) -> None:
+    assert _full_install(tmp_path, "--config", str(_site(tmp_path))).returncode == 0
+    proc = _full_install(tmp_path, "--uninstall")
+    assert proc.returncode == 0, proc.stderr
+    etc = tmp_path / "root/etc"
+    assert not (etc / "systemd/system/relpose.service").exists()
+    assert not (tmp_path / "prefix").exists()
+    assert (etc / "relpose/relpose.yaml").exists()
+    assert (etc / "relpose/cal/r2.yaml").exists()
+    assert (etc / "udev/rules.d/70-relpose.rules").exists()
+    calls = (tmp_path / "stubs/calls.log").read_text().splitlines()
+    assert calls[-3:-1] == ["systemctl disable --now relpose.service", "systemctl daemon-reload"]
+    # twice is fine
+    assert _full_install(tmp_path, "--uninstall").returncode == 0
+
+
+def test_uninstall_leaves_a_prefix_that_holds_no_venv_alone(tmp_path: Path) -> None:
+    (tmp_path / "prefix/venv").mkdir(parents=True)  # --prefix /usr by mistake, say
+    (tmp_path / "prefix/venv/keep").write_text("")
+    proc = _full_install(tmp_path, "--uninstall")
+    assert proc.returncode == 1
+    assert "is not a venv; left alone" in proc.stderr
+    assert (tmp_path / "prefix/venv/keep").exists()
