@@ -1,10 +1,13 @@
 """The pipeline on synthetic epochs: two and three robots, noisy ranges and odometry."""
 
+import itertools
+
 import numpy as np
 import pytest
 
 from runtime.batching import Epoch, OdometryIncrement, RangeBatch
-from runtime.estimator.pipeline import Pipeline, PipelineOptions, RobotNodes
+from runtime.estimator.pipeline import Pipeline, PipelineOptions, RobotNodes, spanning_pairs
+from runtime.estimator.window import RelativeEstimate
 from runtime.geometry import between, node_ranges, wrap_angle
 
 SQUARE = np.array([[0.25, 0.25], [-0.25, 0.25], [-0.25, -0.25], [0.25, -0.25]])
@@ -292,3 +295,51 @@ def test_a_robot_back_after_minutes_is_reinitialized_without_a_window_stage(stag
     fused = [e for e in outs[k_back] if e.stage != "ranging"]
     assert fused and all("reinitialized" in e.quality for e in fused)
     assert pipe.diagnostics()["stale_resets"] == 2
+
+
+def _pair(x: float) -> RelativeEstimate:
+    return RelativeEstimate(np.array([x, 0.0, 0.0]), np.eye(3))
+
+
+def test_spanning_pairs_take_one_pair_per_robot_from_the_reference():
+    order = ["1", "2", "3", "4"]
+    every = {(a, b): _pair(k) for k, (a, b) in enumerate(itertools.combinations(order, 2))}
+    assert list(spanning_pairs(every, "1", order)) == [("1", "2"), ("1", "3"), ("1", "4")]
+    # the reference moved to robot 3 (the PF's frame): the star is around it
+    assert list(spanning_pairs(every, "3", order)) == [("1", "3"), ("2", "3"), ("3", "4")]
+    # no pair (1, 4): robot 4 hangs on the first robot that reaches it
+    some = {p: e for p, e in every.items() if p != ("1", "4")}
+    assert list(spanning_pairs(some, "1", order)) == [("1", "2"), ("1", "3"), ("2", "4")]
+    # a reference in no pair (not in the window yet), and two parts: a tree of each part
+    parts = {("2", "3"): every[("2", "3")], ("3", "4"): every[("3", "4")]}
+    assert list(spanning_pairs(parts, "1", order)) == [("2", "3"), ("3", "4")]
+    apart = {("1", "2"): every[("1", "2")], ("3", "4"): every[("3", "4")]}
+    assert list(spanning_pairs(apart, "1", order)) == [("1", "2"), ("3", "4")]
+    assert spanning_pairs(every, "1", order)[("1", "3")] is every[("1", "3")]
+    assert spanning_pairs({}, "1", order) == {}
+
+
+def test_the_pf_weighs_each_robot_once_with_the_windows_joint_estimate():
+    # Every T̂ of the window comes from one joint estimate; weighing robot 2 with T̂_1_2 and
+    # T̂_2_3 counted the same information twice, and the PF came out more confident than
+    # with one pair per robot.
+    rng = np.random.default_rng(11)
+    robots = {"1": robot(0), "2": robot(10, 0.5), "3": robot(20)}
+    n = 150
+    paths = {
+        "1": circle(n, (0, 0), 1.0),
+        "2": circle(n, (5, 0), 1.5, phase=1.0),
+        "3": circle(n, (0, 5), 1.0, phase=2.0, speed=-0.02),
+    }
+    epochs = make_epochs(robots, paths, rng)
+    spread = {}
+    for mode in ("tree", "all"):
+        opts = PipelineOptions(stages=("window", "pf"), range_sigma_m=0.05, pf_window_pairs=mode)
+        pipe = Pipeline(robots, opts, seed=3)
+        out = [e for ep in epochs for e in pipe.process(ep)]
+        pf = [e for e in out if e.stage == "pf" and e.t_ns > 50e8]
+        assert {(e.robot_i, e.robot_j) for e in pf} == {("1", "2"), ("1", "3"), ("2", "3")}
+        spread[mode] = np.mean([np.trace(np.reshape(e.covariance, (3, 3))) for e in pf])
+        tr, _ = errors(out, paths, "pf", ("2", "3"))
+        assert tr[50:].mean() < 0.15
+    assert spread["tree"] > 1.3 * spread["all"]

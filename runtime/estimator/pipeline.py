@@ -89,6 +89,12 @@ class PipelineOptions:
     particles: int = 500
     # "window" (T̂, the text) or "ranging" (T̄, Algorithm 1)
     pf_input: Literal["window", "ranging"] = "window"
+    # Which of the window's T̂ weigh the particles: "tree", one pair per robot (each robot
+    # against the reference, as in the paper, where robot i filters T_i_j; a breadth-first
+    # tree where a pair with the reference is missing), or "all" pairs. Every T̂ comes from
+    # the window's one joint estimate (T̂_j_k = T̂_i_j⁻¹·T̂_i_k), so "all" weighs each of N
+    # robots N−1 times with the same information: overconfident with three robots and more.
+    pf_window_pairs: Literal["tree", "all"] = "tree"
     sigma_d_m: float = 0.1
     sigma_theta_rad: float = 0.05
     lambda_d: float = 1.0
@@ -533,8 +539,13 @@ class Pipeline:
             tick("range_pf")
             yield out
         if self._pf is not None:
-            source = window_out if self.options.pf_input == "window" else list(constraints)
-            pf_out = self._pf.step(t_s, odometry, source if source is not None else [])
+            if self.options.pf_input == "ranging":
+                source: Any = list(constraints)
+            elif window_out and self.options.pf_window_pairs == "tree":
+                source = spanning_pairs(window_out, self._pf.reference, list(self.robots))
+            else:
+                source = window_out if window_out is not None else []
+            pf_out = self._pf.step(t_s, odometry, source)
             redrawn = set(self._pf.reinitialized)
             self.counters["pf_reinitializations"] += len(redrawn)
             if lost:  # reset with the window (the reference: every robot restarts)
@@ -868,6 +879,38 @@ class Pipeline:
                 self._dead_reckoning[(a, b)] = (pose, cov)
             out[(a, b)] = RelativeEstimate(pose, cov)
         return out, restarted
+
+
+def spanning_pairs(
+    pairs: Mapping[tuple[str, str], RelativeEstimate], root: str, order: Sequence[str]
+) -> dict[tuple[str, str], RelativeEstimate]:
+    """A spanning forest of ``pairs`` (Eq. 5-6's measurements from the window's T̂), one
+    pair per robot: breadth first from ``root`` (the PF's reference), then from the first
+    robot in ``order`` of every part that does not hold it; neighbours in ``order``."""
+    rank = {r: k for k, r in enumerate(order)}
+    neighbours: dict[str, list[tuple[int, str, tuple[str, str]]]] = {}
+    for pair in pairs:
+        a, b = pair
+        neighbours.setdefault(a, []).append((rank[b], b, pair))
+        neighbours.setdefault(b, []).append((rank[a], a, pair))
+    starts = ([root] if root in neighbours else []) + sorted(neighbours, key=rank.__getitem__)
+    out: dict[tuple[str, str], RelativeEstimate] = {}
+    seen: set[str] = set()
+    for start in starts:
+        if start in seen:
+            continue
+        seen.add(start)
+        frontier = [start]
+        while frontier:
+            nxt = []
+            for robot in frontier:
+                for _, peer, pair in sorted(neighbours[robot]):
+                    if peer not in seen:
+                        seen.add(peer)
+                        out[pair] = pairs[pair]
+                        nxt.append(peer)
+            frontier = nxt
+    return out
 
 
 def _node_index(ids: Sequence[int]) -> Callable[[np.ndarray], np.ndarray]:
