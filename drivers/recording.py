@@ -277,6 +277,9 @@ class RecordingWriter:
         """Open the next part and write its head; a failure (disk full) closes what it opened,
         and the retry at the next write starts the part again."""
         target = self.path if self._rotate_bytes is None else part_path(self.path, self._part)
+        # the folder is made again if it went (removed or moved away while the recording
+        # ran): the next part would otherwise fail to open at every write for the rest of it
+        target.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(target, "wb")
         try:
             self._start_part()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -310,10 +311,11 @@ def write_until_failures(w: RecordingWriter, rng: random.Random, i: int, failure
 
 
 def test_a_part_that_cannot_be_opened_is_retried_at_the_next_write(tmp_path: Path) -> None:
-    """The folder removed under a rotating writer (an operator freeing space): the write that
-    rotates, and each one after it while the folder is gone, raises OSError (the service
-    counts it); once the folder is back the next write opens the part and the recording goes
-    on (it used to keep the closed part and raise ValueError forever, which no caller caught)."""
+    """The folder's path taken by a file under a rotating writer: the write that rotates, and
+    each one after it while the part cannot be opened there, raises OSError (the service
+    counts it); once the path is a folder again the next write opens the part and the
+    recording goes on (it used to keep the closed part and raise ValueError forever, which no
+    caller caught)."""
     folder = tmp_path / "rec"
     folder.mkdir()
     rng = random.Random(5)
@@ -328,7 +330,9 @@ def test_a_part_that_cannot_be_opened_is_retried_at_the_next_write(tmp_path: Pat
         part.rename(tmp_path / part.name)
     w.files[-1].unlink()
     folder.rmdir()
+    folder.write_bytes(b"")  # no folder can be made there
     i = write_until_failures(w, rng, i, 5)
+    folder.unlink()
     folder.mkdir()
     kept = []
     for k in range(10):
@@ -337,6 +341,33 @@ def test_a_part_that_cannot_be_opened_is_retried_at_the_next_write(tmp_path: Pat
         kept.append(("uwb0", i + k, data))
     w.close()
     assert list(RecordingReader(w.files[-1]).chunks())[-10:] == kept
+
+
+def test_a_folder_removed_under_a_rotating_writer_is_made_again(tmp_path: Path) -> None:
+    """The folder removed while the recording runs (an operator freeing space): the next part
+    makes it again, and not one write fails (before, every write failed for the rest of the
+    run, the part could not be opened in a folder that was gone)."""
+    folder = tmp_path / "rec"
+    folder.mkdir()
+    rng = random.Random(6)
+    w = RecordingWriter(folder / "r.mcap", config_yaml=CONFIG_YAML, rotate_bytes=20_000,
+                        chunk_bytes=4_000)  # fmt: skip
+    w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
+    i = 0
+    while len(w.files) == 1:
+        w.write_chunk("uwb0", i, rng.randbytes(200))
+        i += 1
+    shutil.rmtree(folder)
+    kept = []
+    for k in range(300):  # past the next rotation
+        data = rng.randbytes(200)
+        w.write_chunk("uwb0", i + k, data)
+        kept.append(("uwb0", i + k, data))
+    w.close()
+    made_again = w.files[2:]  # part 1 went with the folder
+    assert len(made_again) >= 2 and all(part.parent == folder for part in made_again)
+    got = list(RecordingReader(made_again).chunks())
+    assert len(got) > 100 and got == kept[-len(got) :]  # everything since part 2 began
 
 
 def test_a_part_whose_head_cannot_be_written_is_closed_and_listed_once(tmp_path: Path) -> None:

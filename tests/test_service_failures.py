@@ -5,6 +5,7 @@ the recording, which replays."""
 
 from __future__ import annotations
 
+import shutil
 import signal
 import socket
 import subprocess
@@ -164,3 +165,25 @@ def test_sighup_while_the_disk_is_full_leaves_the_output_writing_once_it_has_roo
     assert "No space left on device" in stderr
     assert "closed file" not in stderr
     assert len(real.read_text().splitlines()) > 100  # written after the reopen
+
+
+def test_a_recording_folder_removed_while_running_is_made_again(tmp_path):
+    """The recording's folder removed under the service (an operator freeing space): the
+    next part makes it again and the recording goes on, no write failing (before, every
+    write failed for the rest of the run: nothing more was recorded)."""
+    folder = tmp_path / "rec"
+    removed = []
+
+    def remove(proc: subprocess.Popen, elapsed_s: float) -> None:
+        if elapsed_s > 1.5 and not removed and folder.exists():
+            shutil.rmtree(folder)
+            removed.append(elapsed_s)
+
+    extra = f"recording: {{path: '{folder / 'raw.mcap'}', rotate_bytes: 20000}}\n"
+    code, _, stderr, _ = run_service(tmp_path, extra, seconds=4.0, during=remove)
+    assert removed
+    assert code == 0, stderr
+    assert "RecordingWriter" not in stderr  # no write failed
+    parts = sorted(folder.glob("raw-*.mcap"))
+    assert len(parts) >= 2  # rotated on in the folder made again
+    assert sum(1 for _ in RecordingReader(parts).chunks()) > 400  # 2 s of 8 nodes at 50 Hz
