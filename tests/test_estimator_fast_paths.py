@@ -251,6 +251,44 @@ def test_node_geometry_cache_follows_changed_node_positions():
     assert mixed.rms_residual_m > 1e-3
 
 
+def test_node_geometry_caches_stay_bounded_in_bytes_with_ever_new_long_epochs(monkeypatch):
+    """Long epochs (epoch_period_s of a second) hold hundreds of ranges in an order new every
+    epoch: the geometry caches must not keep an n x n kernel per epoch (a 1024-entry cache of
+    them grew the service by about 18 MB an epoch). Retained memory measured with
+    tracemalloc; the estimates are those of an uncached solve."""
+    import gc
+    import tracemalloc
+
+    monkeypatch.setattr(ranging_module, "GEOMETRY_CACHE_BYTES", 8 * 2**20, raising=False)
+    caches = (ranging_module._error_correlation, ranging_module._pair_geometry)
+    for cached in caches:
+        cached.cache_clear()
+    truth = np.array([2.0, 0.5, 0.3])
+    rng = np.random.default_rng(3)
+    opts = RangingOptions(correlated_fraction=0.5)
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        for _ in range(25):  # 25 epochs of 400 ranges (a 1.3 MB kernel each), new orders
+            order = rng.permutation(np.tile(np.arange(len(II)), 25))
+            ii, jj = II[order], JJ[order]
+            r = node_ranges(truth, NODES, NODES, ii, jj) + rng.normal(0, 0.03, len(ii))
+            solve_relative_pose(NODES, NODES, ii, jj, r, 0.05, initial_guess=truth, options=opts)
+        gc.collect()
+        retained = tracemalloc.get_traced_memory()[0] - before
+    finally:
+        tracemalloc.stop()
+        for cached in caches:
+            cached.cache_clear()
+    assert retained < 12 * 2**20, f"{retained / 2**20:.0f} MB retained"
+    # the bounded cache returns what an uncached computation gives
+    r = node_ranges(truth, NODES, NODES, ii, jj) + rng.normal(0, 0.03, len(ii))
+    first = solve_relative_pose(NODES, NODES, ii, jj, r, 0.05, initial_guess=truth, options=opts)
+    again = solve_relative_pose(NODES, NODES, ii, jj, r, 0.05, initial_guess=truth, options=opts)
+    np.testing.assert_array_equal(first.pose, again.pose)
+    np.testing.assert_array_equal(first.covariance, again.covariance)
+
+
 def test_pf_prediction_composes_odometry():
     """With no noise the prediction is exactly x · (dx, dy, dθ) (cached cos/sin of θ)."""
     pf = RelativeParticleFilter(

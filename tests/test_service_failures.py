@@ -187,3 +187,31 @@ def test_a_recording_folder_removed_while_running_is_made_again(tmp_path):
     parts = sorted(folder.glob("raw-*.mcap"))
     assert len(parts) >= 2  # rotated on in the folder made again
     assert sum(1 for _ in RecordingReader(parts).chunks()) > 400  # 2 s of 8 nodes at 50 Hz
+
+
+def vm_rss_mb(pid: int) -> float | None:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return next(int(line.split()[1]) / 1024 for line in f if line.startswith("VmRSS:"))
+    except (OSError, StopIteration):
+        return None
+
+
+def test_long_epochs_leave_the_services_memory_flat(tmp_path):
+    """Epochs of a second (estimator.epoch_period_s: 1.0, as the MURP config has) hold some
+    1600 ranges each in an order new every epoch: the service's memory must stay flat (the
+    Eq. 1 kernel cache kept an n x n matrix per epoch, about 18 MB more every second)."""
+    rss: list[tuple[float, float]] = []
+
+    def sample(proc: subprocess.Popen, elapsed_s: float) -> None:
+        mb = vm_rss_mb(proc.pid)
+        if mb is not None:
+            rss.append((elapsed_s, mb))
+
+    extra = "estimator: {epoch_period_s: 1.0}\n"
+    code, _, stderr, _ = run_service(tmp_path, extra, seconds=14.0, during=sample)
+    assert code == 0, stderr
+    settled = [mb for t, mb in rss if 3.0 <= t <= 4.0]  # a few epochs in
+    last = [mb for t, mb in rss if t >= 13.0]
+    assert settled and last, rss
+    assert max(last) - min(settled) < 80, rss  # 10 epochs: about 180 MB before

@@ -12,10 +12,12 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Sequence
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import IntFlag
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -118,8 +120,64 @@ class RelativePoseResult:
 
 GeometryKey = tuple[bytes, bytes, bytes, bytes]
 
+# What the per-geometry caches below may hold, in entries and in bytes (arrays and keys):
+# epochs of 20 ms repeat a few node-pair sets of 16 ranges (kB each), but epochs of a second
+# or more (estimator.epoch_period_s: 1.0) hold thousands of ranges in an order that is new
+# every epoch, and a 1000-entry cache of their n x n kernels grew the service by about
+# 18 MB an epoch, to gigabytes within minutes.
+GEOMETRY_CACHE_ENTRIES = 1024
+GEOMETRY_CACHE_BYTES = 32 * 2**20
 
-@functools.lru_cache(maxsize=1024)
+
+def _nbytes(value: object) -> int:
+    """The bytes of ``value``: an array, bytes, or a tuple of them (other values: 0)."""
+    if isinstance(value, np.ndarray):
+        return value.nbytes
+    if isinstance(value, bytes):
+        return len(value)
+    if isinstance(value, tuple):
+        return sum(_nbytes(v) for v in value)
+    return 0
+
+
+def _bounded_cache(func: Callable[..., FloatArray | tuple[FloatArray, ...]]) -> Callable[..., Any]:
+    """``functools.lru_cache`` bounded in bytes as well as in entries (the module's
+    ``GEOMETRY_CACHE_*``, read at each call): least recently used entries go first, and a
+    value bigger than the whole budget is returned uncached. Thread-safe; the same values."""
+    cache: OrderedDict[tuple[Any, ...], tuple[Any, int]] = OrderedDict()
+    lock = threading.Lock()
+    held = [0]
+
+    @functools.wraps(func)
+    def cached(*args: Any) -> Any:
+        with lock:
+            hit = cache.get(args)
+            if hit is not None:
+                cache.move_to_end(args)
+                return hit[0]
+        value = func(*args)
+        size = _nbytes(value) + _nbytes(args)
+        with lock:
+            if args in cache or size > GEOMETRY_CACHE_BYTES:
+                return value
+            cache[args] = (value, size)
+            held[0] += size
+            while len(cache) > GEOMETRY_CACHE_ENTRIES or held[0] > GEOMETRY_CACHE_BYTES:
+                _, (_, dropped) = cache.popitem(last=False)
+                held[0] -= dropped
+        return value
+
+    def cache_clear() -> None:
+        with lock:
+            cache.clear()
+            held[0] = 0
+
+    cached.cache_clear = cache_clear  # type: ignore[attr-defined]
+    cached.cache_bytes = lambda: held[0]  # type: ignore[attr-defined]
+    return cached
+
+
+@_bounded_cache
 def _pair_geometry(key: GeometryKey) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Node xy of both ends of each range (complex) and their squared height difference, for
     the node positions and index pairs in ``key`` (raw bytes of nodes_i, nodes_j, idx_i,
@@ -726,7 +784,7 @@ def solve_relative_poses(
     return out
 
 
-@functools.lru_cache(maxsize=1024)
+@_bounded_cache
 def _error_correlation(key: GeometryKey, rho: float, length_m: float) -> FloatArray:
     """R̃ = (1 − ρ)·I + ρ·K for the node pairs of ``key`` (see :func:`_pair_geometry`): the
     same node pairs recur epoch after epoch, so the kernel is cached (read-only)."""
