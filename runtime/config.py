@@ -819,6 +819,8 @@ def parse_fleet_config(text: str, source: str = "<string>") -> FleetConfig:
         if local_robot not in robots:
             raise tree.error(m["local_robot"][1], "local_robot", f"unknown robot {local_robot!r}")
     lines: dict[str, int] = {}
+    if "devices" in m:  # relpose run refuses a configuration without devices there
+        lines["devices"] = m["devices"][0].start_mark.line + 1
     if devices:  # for the checks made when the devices are opened (runtime.service)
         _record_lines(tree, m["devices"][1], "devices", lines)
     estimator = dict(ESTIMATOR_DEFAULTS)

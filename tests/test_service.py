@@ -346,6 +346,22 @@ def test_bad_config_names_file_line_and_key(tmp_path):
     assert f"{cfg}:3:" in proc.stderr and "body_hieght_m" in proc.stderr
 
 
+@pytest.mark.parametrize("devices", ["devices: []\n", ""])
+def test_a_config_without_devices_stops_start_up_with_a_located_error(tmp_path, devices):
+    """Nothing to read (``devices: []`` or no devices key): relpose run used to wait for
+    ever, never READY, until systemd's start timeout killed it and restarted it in a loop."""
+    robots = fleet_yaml().split("devices:")[0]
+    cfg = tmp_path / "fleet.yaml"
+    cfg.write_text(robots + devices)
+    proc = subprocess.run(
+        [sys.executable, "-m", "runtime.cli", "run", "--config", str(cfg)],
+        cwd=REPO, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    line = robots.count("\n") + 1 if devices else 1
+    assert f"{cfg}:{line}: devices: relpose run needs at least one device" in proc.stderr
+
+
 @pytest.mark.timeout(300)
 def test_kill_9_during_recording_leaves_a_replayable_file(tmp_path, notify_socket):
     notify_path, notify = notify_socket

@@ -42,6 +42,10 @@ def main(args: argparse.Namespace) -> int:
     so this is for the command line only, never to be called in-process."""
     try:
         config = load_fleet_config(args.config)
+        if not config.devices:  # nothing to read: it would wait for ever, never ready
+            raise config.error(
+                "devices", "relpose run needs at least one device, none is configured"
+            )
         service = Service(
             config,
             seed=args.seed,
