@@ -282,6 +282,25 @@ def test_experiment_crlb_refuses_values_it_cannot_compute_with(args, message) ->
         (("replay", "{tmp}/file", "--out", "{tmp}/e.csv", "--seed", "-2"), "--seed: must be >= 0"),
         (("bench", "decode", "--repeat", "0"), "argument --repeat: must be >= 1"),
         (("bench", "decode", "--chunk-bytes", "0"), "argument --chunk-bytes: must be >= 1"),
+        # these had been a ValueError traceback (table1, table2, bench sim/replay/memory/fleet/
+        # pipeline, decode --peers 300) or ran and reported nonsense (mavlink-udp with 0
+        # robots, decode --peers -1 or --megabytes -5, experiment murp --window 0 silently
+        # taking the config's window)
+        (("experiment", "table2", "--duration", "-1"), "argument --duration: must be > 0"),
+        (("experiment", "table1", "--windows", "0"), "argument --windows: must be >= 1"),
+        (("experiment", "murp", "{tmp}", "--window", "0"), "argument --window: must be >= 1"),
+        (("bench", "sim", "--duration", "-1"), "argument --duration: must be > 0"),
+        (("bench", "replay", "--duration", "0"), "argument --duration: must be > 0"),
+        (("bench", "memory", "--minutes", "nan"), "argument --minutes: must be finite"),
+        (("bench", "fleet", "--robots", "0"), "argument --robots: must be >= 1"),
+        (("bench", "mavlink-udp", "--robots", "0"), "argument --robots: must be >= 1"),
+        (("bench", "mavlink-udp", "--rate-hz", "0"), "argument --rate-hz: must be > 0"),
+        (("bench", "pipeline", "--robots", "0"), "argument --robots: must be >= 1"),
+        (("bench", "pipeline", "--epochs", "0"), "argument --epochs: must be >= 1"),
+        (("bench", "pipeline", "--warmup", "-1"), "argument --warmup: must be >= 0"),
+        (("bench", "decode", "--peers", "300"), "argument --peers: must be <= 255"),
+        (("bench", "decode", "--peers", "-1"), "argument --peers: must be >= 1"),
+        (("bench", "decode", "--megabytes", "-5"), "argument --megabytes: must be > 0"),
         (("demo", "--out", "{tmp}/file"), "exists and is not a folder"),
         (("demo", "--scenario", "nonexist", "--out", "{tmp}/d"), "presets:"),
     ],

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from drivers.records import OdometrySample, RangeSample
+from runtime.commands.argtypes import positive_float, positive_int
 from runtime.fleet.auth import Opened
 from runtime.fleet.codec import decode_odometry, decode_ranges, encode_odometry, encode_ranges
 from runtime.fleet.link import FleetLink, free_ports, measurement_key
@@ -162,10 +163,14 @@ def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
         "fleet", help="N robots publishing signed measurements to a hub over Zenoh: rate, p99"
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--robots", type=int, default=10, help="robots (default 10)")
-    p.add_argument("--rate-hz", type=float, default=50.0, help="epochs per second per robot")
-    p.add_argument("--seconds", type=float, default=5.0, help="stream duration (default 5)")
-    p.add_argument("--nodes", type=int, default=4, help="UWB nodes per robot (default 4)")
+    p.add_argument("--robots", type=positive_int, default=10, help="robots (default 10)")
+    p.add_argument(
+        "--rate-hz", type=positive_float, default=50.0, help="epochs per second per robot"
+    )
+    p.add_argument(
+        "--seconds", type=positive_float, default=5.0, help="stream duration (default 5)"
+    )
+    p.add_argument("--nodes", type=positive_int, default=4, help="UWB nodes per robot (default 4)")
     p.set_defaults(func=_run)
 
 

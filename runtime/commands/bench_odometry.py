@@ -20,6 +20,7 @@ import time
 from drivers.fake_odometry import SquarePath, UdpFakeAutopilot
 from drivers.mavlink_odometry import MESSAGE_SETS, MavlinkOdometryDecoder
 from drivers.ports import PortReader
+from runtime.commands.argtypes import positive_float, positive_int
 
 
 class _Robot:
@@ -132,9 +133,13 @@ def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
         "mavlink-udp", help="N robots streaming MAVLink odometry over UDP loopback: loss, rate"
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--robots", type=int, default=10, help="robots (default 10)")
-    p.add_argument("--rate-hz", type=float, default=50.0, help="epochs per second per robot")
-    p.add_argument("--seconds", type=float, default=10.0, help="stream duration (default 10)")
+    p.add_argument("--robots", type=positive_int, default=10, help="robots (default 10)")
+    p.add_argument(
+        "--rate-hz", type=positive_float, default=50.0, help="epochs per second per robot"
+    )
+    p.add_argument(
+        "--seconds", type=positive_float, default=10.0, help="stream duration (default 10)"
+    )
     p.add_argument(
         "--message-set", choices=MESSAGE_SETS, default="odometry", help="MAVLink message set"
     )

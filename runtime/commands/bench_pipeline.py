@@ -24,7 +24,7 @@ import time
 import numpy as np
 
 from runtime.batching import Epoch, OdometryIncrement, RangeBatch
-from runtime.commands.argtypes import nonnegative_int
+from runtime.commands.argtypes import nonnegative_int, positive_int
 from runtime.commands.host_load import HostLoad
 from runtime.estimator.estimates import STAGES
 from runtime.estimator.pipeline import PipelineOptions, RobotNodes
@@ -205,19 +205,21 @@ def bench_pipeline(args: argparse.Namespace) -> int:
 def register_bench(sub: argparse._SubParsersAction) -> None:
     """Add ``relpose bench pipeline``."""
     p = sub.add_parser("pipeline", help="per-stage and total per-epoch latency of the estimator")
-    p.add_argument("--robots", type=int, default=3, help="number of robots")
-    p.add_argument("--nodes", type=int, default=4, help="UWB nodes per robot")
-    p.add_argument("--window", type=int, default=30, help="sliding window (epochs)")
-    p.add_argument("--particles", type=int, default=500, help="particles per robot")
+    p.add_argument("--robots", type=positive_int, default=3, help="number of robots")
+    p.add_argument("--nodes", type=positive_int, default=4, help="UWB nodes per robot")
+    p.add_argument("--window", type=positive_int, default=30, help="sliding window (epochs)")
+    p.add_argument("--particles", type=positive_int, default=500, help="particles per robot")
     p.add_argument(
         "--stages",
         default="ranging,window,pf",
         help=f"comma-separated, of {','.join(STAGES)} (ranging always runs)",
     )
-    p.add_argument("--epochs", type=int, default=1000, help="timed epochs")
-    p.add_argument("--warmup", type=int, default=50, help="epochs run before timing")
+    p.add_argument("--epochs", type=positive_int, default=1000, help="timed epochs")
+    p.add_argument("--warmup", type=nonnegative_int, default=50, help="epochs run before timing")
     p.add_argument("--scaling", action="store_true", help="also 2 to 10 robots")
-    p.add_argument("--scaling-epochs", type=int, default=200, help="timed epochs per fleet size")
+    p.add_argument(
+        "--scaling-epochs", type=positive_int, default=200, help="timed epochs per fleet size"
+    )
     p.add_argument(
         "--clock",
         choices=("cpu", "wall"),

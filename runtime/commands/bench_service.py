@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.fake import FakeSerialDevice
-from runtime.commands.argtypes import nonnegative_int
+from runtime.commands.argtypes import nonnegative_int, positive_float
 from runtime.commands.host_load import HostLoad
 from runtime.commands.jobs import add_jobs_argument, resolve_jobs
 from runtime.experiments.stages import percentiles
@@ -44,21 +44,21 @@ from sim.session import simulate, write_session
 def register_bench(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("replay", help="replay speed of a simulated session (realtime factor)")
     p.add_argument("--scenario", default="paper_tc2")
-    p.add_argument("--duration", type=float, default=600.0, help="session length, s")
+    p.add_argument("--duration", type=positive_float, default=600.0, help="session length, s")
     p.add_argument("--seed", type=nonnegative_int, default=0)
     add_jobs_argument(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=bench_replay)
     m = sub.add_parser("memory", help="resident memory of relpose replay over a long session")
     m.add_argument("--scenario", default="paper_tc2")
-    m.add_argument("--minutes", type=float, default=60.0, help="simulated session length")
-    m.add_argument("--sample-s", type=float, default=2.0, help="wall time between samples")
+    m.add_argument("--minutes", type=positive_float, default=60.0, help="simulated session length")
+    m.add_argument("--sample-s", type=positive_float, default=2.0, help="wall time between samples")
     m.add_argument("--seed", type=nonnegative_int, default=0)
     m.add_argument("--json", action="store_true")
     m.set_defaults(func=bench_memory)
     q = sub.add_parser("latency", help="bytes on ptys to estimate on UDP, through relpose run")
     q.add_argument("--scenario", default="paper_tc2")
-    q.add_argument("--seconds", type=float, default=20.0, help="how long to play")
+    q.add_argument("--seconds", type=positive_float, default=20.0, help="how long to play")
     q.add_argument("--seed", type=nonnegative_int, default=0)
     q.add_argument("--service-log", help="keep the service's log in this file")
     q.add_argument("--json", action="store_true")

@@ -8,7 +8,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from runtime.commands.argtypes import nonnegative_int
+from runtime.commands.argtypes import nonnegative_int, positive_float
 from sim.scenario import load_scenario
 from sim.session import simulate, write_session
 
@@ -53,6 +53,6 @@ def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
     p = bench_subparsers.add_parser("sim", help="time generating a 10-min 3-robot session")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--scenario", default="random_waypoints", help="scenario (default preset)")
-    p.add_argument("--duration", type=float, default=600.0, help="seconds (default 600)")
+    p.add_argument("--duration", type=positive_float, default=600.0, help="seconds (default 600)")
     p.add_argument("--seed", type=nonnegative_int, default=0)
     p.set_defaults(func=_bench)

@@ -30,6 +30,14 @@ log = logging.getLogger("relpose.decode")
 RAW_CHUNK_BYTES = 65536
 
 
+def peer_count(text: str) -> int:
+    """Peers per frame for ``bench decode``: 1 to 255 (the frame's count is one byte)."""
+    value = positive_int(text)
+    if value > 255:
+        raise argparse.ArgumentTypeError(f"must be <= 255 (a one-byte count), got {text!r}")
+    return value
+
+
 class _Output:
     """Writes one line per decoded item; remembers a closed stdout (``| head``)."""
 
@@ -389,10 +397,12 @@ def register_bench(bench_subparsers: argparse._SubParsersAction) -> None:
         "decode", help="LinkTrack decode throughput on a NodeFrame2 stream (one core)"
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--megabytes", type=float, default=20.0, help="stream size per repetition")
+    p.add_argument(
+        "--megabytes", type=positive_float, default=20.0, help="stream size per repetition"
+    )
     p.add_argument(
         "--repeat", type=positive_int, default=5, help="repetitions (the median is reported)"
     )
     p.add_argument("--chunk-bytes", type=positive_int, default=4096, help="bytes per feed() call")
-    p.add_argument("--peers", type=int, default=12, help="peers per NodeFrame2")
+    p.add_argument("--peers", type=peer_count, default=12, help="peers per NodeFrame2 (1 to 255)")
     p.set_defaults(func=_run_bench)

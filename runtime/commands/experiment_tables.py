@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from runtime.commands.argtypes import nonnegative_int
+from runtime.commands.argtypes import nonnegative_int, positive_float, positive_int
 from runtime.experiments.tables import (
     SPACINGS_M,
     TABLE_I_WINDOWS,
@@ -191,7 +191,9 @@ def _run_murp(args: argparse.Namespace) -> int:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--duration", type=float, default=None, help="seconds (default: preset's)")
+    p.add_argument(
+        "--duration", type=positive_float, default=None, help="seconds (default: preset's)"
+    )
     p.add_argument("--seed", type=nonnegative_int, default=0, help="simulation and filter seed")
     p.add_argument("--out", type=Path, default=Path("out/experiments"), help="PNG directory")
     p.add_argument("--no-plots", action="store_true", help="do not write PNG figures")
@@ -206,15 +208,17 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--spacings", type=float, nargs="+", default=list(SPACINGS_M), choices=SPACINGS_M
     )
-    p.add_argument("--windows", type=int, nargs="+", default=list(TABLE_I_WINDOWS))
+    p.add_argument("--windows", type=positive_int, nargs="+", default=list(TABLE_I_WINDOWS))
     p.set_defaults(func=_run_table1)
     q = sub.add_parser("table2", help="paper Table II: test case 2, three robots, stage times")
     _common(q)
     q.set_defaults(func=_run_table2)
     m = sub.add_parser("murp", help="MURP trials through every stage, all pairs, vs truth")
     m.add_argument("directory", type=Path, help="MURP folder holding the NN/ trial folders")
-    m.add_argument("--trials", type=int, nargs="+", default=[13, 14, 15])
-    m.add_argument("--window", type=int, default=None, help="window epochs (default: config)")
+    m.add_argument("--trials", type=positive_int, nargs="+", default=[13, 14, 15])
+    m.add_argument(
+        "--window", type=positive_int, default=None, help="window epochs (default: config)"
+    )
     m.add_argument("--seed", type=nonnegative_int, default=0, help="filter seed")
     m.add_argument(
         "--calibration",
