@@ -30,6 +30,8 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 DEFAULT_LOSS = "soft_l1"
+# The robust losses scipy.optimize.least_squares knows (its `loss` argument).
+LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
 DEFAULT_F_SCALE_M = 0.05
 # Relative singular value below which a parameter direction counts as unobservable.
 RANK_TOLERANCE = 1e-6

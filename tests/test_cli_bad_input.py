@@ -301,6 +301,16 @@ def test_experiment_crlb_refuses_values_it_cannot_compute_with(args, message) ->
         (("bench", "decode", "--peers", "300"), "argument --peers: must be <= 255"),
         (("bench", "decode", "--peers", "-1"), "argument --peers: must be >= 1"),
         (("bench", "decode", "--megabytes", "-5"), "argument --megabytes: must be > 0"),
+        # a loss scipy does not know had been found by scipy, after the recordings were
+        # decoded (calibrate murp: after converting every trial into OUT/trials/)
+        (
+            ("calibrate", "solve", "{tmp}/file", "--out", "{tmp}", "--loss", "cauchyy"),
+            "argument --loss: invalid choice: 'cauchyy'",
+        ),
+        (
+            ("calibrate", "murp", "{tmp}", "--out", "{tmp}/cal", "--loss", "Cauchy"),
+            "argument --loss: invalid choice: 'Cauchy'",
+        ),
         (("demo", "--out", "{tmp}/file"), "exists and is not a folder"),
         (("demo", "--scenario", "nonexist", "--out", "{tmp}/d"), "presets:"),
     ],

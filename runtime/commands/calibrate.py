@@ -51,7 +51,9 @@ from calibration.problem import config_problem
 from calibration.record import DEFAULT_PROMPT, check_prompt, parse_poses, record_session
 from calibration.sessions import median_per_group, rotation_rows, session_observations
 from calibration.solve import (
+    DEFAULT_LOSS,
     DEFAULT_MAX_STD_M,
+    LOSSES,
     IdentifiabilityError,
     RangeObservations,
     concat_observations,
@@ -911,7 +913,9 @@ def add_solve_arguments(sol: argparse.ArgumentParser) -> None:
     )
     sol.add_argument("--fix-offsets", action="store_true", help="biases only")
     sol.add_argument("--no-bias", action="store_true", help="offsets only")
-    sol.add_argument("--loss", default="soft_l1", help="scipy least_squares loss")
+    sol.add_argument(
+        "--loss", choices=LOSSES, default=DEFAULT_LOSS, help="scipy least_squares loss"
+    )
     sol.add_argument("--f-scale", type=positive_float, default=0.05, help="robust loss scale (m)")
     sol.add_argument(
         "--max-std",
@@ -984,7 +988,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=",".join(str(t) for t in MURP_CALIBRATION_TRIALS),
         help="comma-separated trial numbers (default: the calibration trials 1-12)",
     )
-    mrp.add_argument("--loss", default="cauchy", help="scipy least_squares loss")
+    mrp.add_argument("--loss", choices=LOSSES, default="cauchy", help="scipy least_squares loss")
     mrp.add_argument(
         "--pair",
         choices=("affine", "offset", "none"),
