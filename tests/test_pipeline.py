@@ -143,15 +143,20 @@ def test_stages_are_yielded_before_the_next_stage_runs(two_robot_case):
     assert pipe.counters["epochs"] == 40
 
 
-def test_three_robots_all_pairs_and_odometry_only_fallback():
-    rng = np.random.default_rng(11)
+def three_robots_circling(n: int):
+    """Three robots on circles of their own, robot 2's nodes higher: robots and paths."""
     robots = {"1": robot(0), "2": robot(10, 0.5), "3": robot(20)}
-    n = 120
     paths = {
         "1": circle(n, (0, 0), 1.0),
         "2": circle(n, (5, 0), 1.5, phase=1.0),
         "3": circle(n, (0, 5), 1.0, phase=2.0, speed=-0.02),
     }
+    return robots, paths
+
+
+def test_three_robots_all_pairs_and_odometry_only_fallback():
+    rng = np.random.default_rng(11)
+    robots, paths = three_robots_circling(120)
     epochs = make_epochs(robots, paths, rng, drop_pair_after=90)
     pipe = Pipeline(robots, PipelineOptions(stages=("ranging", "window"), range_sigma_m=0.05))
     out = [e for ep in epochs for e in pipe.process(ep)]
@@ -323,15 +328,8 @@ def test_the_pf_weighs_each_robot_once_with_the_windows_joint_estimate():
     # Every T̂ of the window comes from one joint estimate; weighing robot 2 with T̂_1_2 and
     # T̂_2_3 counted the same information twice, and the PF came out more confident than
     # with one pair per robot.
-    rng = np.random.default_rng(11)
-    robots = {"1": robot(0), "2": robot(10, 0.5), "3": robot(20)}
-    n = 150
-    paths = {
-        "1": circle(n, (0, 0), 1.0),
-        "2": circle(n, (5, 0), 1.5, phase=1.0),
-        "3": circle(n, (0, 5), 1.0, phase=2.0, speed=-0.02),
-    }
-    epochs = make_epochs(robots, paths, rng)
+    robots, paths = three_robots_circling(150)
+    epochs = make_epochs(robots, paths, np.random.default_rng(11))
     spread = {}
     for mode in ("tree", "all"):
         opts = PipelineOptions(stages=("window", "pf"), range_sigma_m=0.05, pf_window_pairs=mode)

@@ -310,6 +310,20 @@ def write_until_failures(w: RecordingWriter, rng: random.Random, i: int, failure
     return i
 
 
+def rotated_once(folder: Path, rng: random.Random) -> tuple[RecordingWriter, int]:
+    """A writer rotating at 20 kB into ``folder`` (made here), written with 200-byte chunks of
+    ``uwb0`` up to its first rotation; the writer and the next stamp."""
+    folder.mkdir()
+    w = RecordingWriter(folder / "r.mcap", config_yaml=CONFIG_YAML, rotate_bytes=20_000,
+                        chunk_bytes=4_000)  # fmt: skip
+    w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
+    i = 0
+    while len(w.files) == 1:
+        w.write_chunk("uwb0", i, rng.randbytes(200))
+        i += 1
+    return w, i
+
+
 def test_a_part_that_cannot_be_opened_is_retried_at_the_next_write(tmp_path: Path) -> None:
     """The folder's path taken by a file under a rotating writer: the write that rotates, and
     each one after it while the part cannot be opened there, raises OSError (the service
@@ -317,16 +331,9 @@ def test_a_part_that_cannot_be_opened_is_retried_at_the_next_write(tmp_path: Pat
     recording goes on (it used to keep the closed part and raise ValueError forever, which no
     caller caught)."""
     folder = tmp_path / "rec"
-    folder.mkdir()
     rng = random.Random(5)
-    w = RecordingWriter(folder / "r.mcap", config_yaml=CONFIG_YAML, rotate_bytes=20_000,
-                        chunk_bytes=4_000)  # fmt: skip
-    w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
-    i = 0
-    while len(w.files) == 1:  # up to the first rotation, kept aside
-        w.write_chunk("uwb0", i, rng.randbytes(200))
-        i += 1
-    for part in w.files[:-1]:
+    w, i = rotated_once(folder, rng)
+    for part in w.files[:-1]:  # kept aside
         part.rename(tmp_path / part.name)
     w.files[-1].unlink()
     folder.rmdir()
@@ -348,15 +355,8 @@ def test_a_folder_removed_under_a_rotating_writer_is_made_again(tmp_path: Path) 
     makes it again, and not one write fails (before, every write failed for the rest of the
     run, the part could not be opened in a folder that was gone)."""
     folder = tmp_path / "rec"
-    folder.mkdir()
     rng = random.Random(6)
-    w = RecordingWriter(folder / "r.mcap", config_yaml=CONFIG_YAML, rotate_bytes=20_000,
-                        chunk_bytes=4_000)  # fmt: skip
-    w.add_device("uwb0", driver="linktrack", robot="r1", port="/dev/ttyACM0")
-    i = 0
-    while len(w.files) == 1:
-        w.write_chunk("uwb0", i, rng.randbytes(200))
-        i += 1
+    w, i = rotated_once(folder, rng)
     shutil.rmtree(folder)
     kept = []
     for k in range(300):  # past the next rotation
