@@ -117,6 +117,10 @@ PY
 }
 
 if [ "$uninstall" -eq 1 ]; then
+  # only a prefix that holds a venv is ours to empty: a --prefix given by mistake (/usr, a
+  # checkout) keeps its venv/ and docs/, and nothing is touched before that is known
+  [ ! -e "$prefix/venv" ] || [ -f "$prefix/venv/pyvenv.cfg" ] \
+    || { echo "install.sh: $prefix/venv is not a venv; left alone" >&2; exit 1; }
   systemctl disable --now relpose.service || true
   if [ -e "$unit" ]; then
     rm -f "$unit"
@@ -124,15 +128,11 @@ if [ "$uninstall" -eq 1 ]; then
   fi
   systemctl daemon-reload || true
   systemctl reset-failed relpose.service 2>/dev/null || true
-  if [ -e "$prefix/venv" ]; then
-    # only a venv: a --prefix given by mistake (/usr, /opt) must not be emptied
-    [ -f "$prefix/venv/pyvenv.cfg" ] \
-      || { echo "install.sh: $prefix/venv is not a venv; left alone" >&2; exit 1; }
-    rm -rf "$prefix/venv"
-    echo "removed $prefix/venv"
+  if [ -f "$prefix/venv/pyvenv.cfg" ]; then
+    rm -rf "$prefix/venv" "$prefix/docs"
+    echo "removed $prefix/venv and $prefix/docs"
+    rmdir "$prefix" 2>/dev/null || true
   fi
-  rm -rf "$prefix/docs"
-  rmdir "$prefix" 2>/dev/null || true
   echo "kept $etc (configuration), /var/lib/relpose (outputs and recordings; the files are in" \
     "/var/lib/private/relpose), $rules and $unit.d/ if present: remove them by hand if unwanted"
   exit 0

@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from runtime.batching import Epoch, OdometryIncrement, RangeBatch
-from runtime.estimator.pipeline import Pipeline, PipelineOptions, RobotNodes, spanning_pairs
+from runtime.estimator.pipeline import (
+    Pipeline,
+    PipelineOptions,
+    RobotNodes,
+    spanning_pairs,
+    window_measurements,
+)
 from runtime.estimator.window import RelativeEstimate
 from runtime.geometry import between, node_ranges, wrap_angle
 
@@ -324,20 +330,43 @@ def test_spanning_pairs_take_one_pair_per_robot_from_the_reference():
     assert spanning_pairs({}, "1", order) == {}
 
 
+def test_the_window_measurements_keep_every_pair_while_the_reference_is_not_in_the_window():
+    # The PF's lost rule tells a lost robot from its peer by a second pair: a tree rooted
+    # elsewhere (a window restarted without the reference) had redrawn the healthy hub too.
+    order = ["1", "2", "3", "4"]
+    every = {(a, b): _pair(k) for k, (a, b) in enumerate(itertools.combinations(order, 2))}
+    without_1 = {p: e for p, e in every.items() if "1" not in p}
+    assert window_measurements(without_1, "1", order, "tree") is without_1
+    assert list(window_measurements(every, "1", order, "tree")) == [
+        ("1", "2"),
+        ("1", "3"),
+        ("1", "4"),
+    ]
+    assert window_measurements(every, "1", order, "all") is every
+    assert window_measurements(None, "1", order, "tree") == {}
+    with pytest.raises(ValueError, match="pf_window_pairs"):
+        PipelineOptions(pf_window_pairs="star")
+
+
 def test_the_pf_weighs_each_robot_once_with_the_windows_joint_estimate():
     # Every T̂ of the window comes from one joint estimate; weighing robot 2 with T̂_1_2 and
     # T̂_2_3 counted the same information twice, and the PF came out more confident than
     # with one pair per robot.
     robots, paths = three_robots_circling(150)
     epochs = make_epochs(robots, paths, np.random.default_rng(11))
-    spread = {}
+    spread, directions = {}, {}
     for mode in ("tree", "all"):
         opts = PipelineOptions(stages=("window", "pf"), range_sigma_m=0.05, pf_window_pairs=mode)
         pipe = Pipeline(robots, opts, seed=3)
         out = [e for ep in epochs for e in pipe.process(ep)]
+        counters = pipe.diagnostics()
+        directions[mode] = counters["pf.directions"] / counters["pf.epochs"]
         pf = [e for e in out if e.stage == "pf" and e.t_ns > 50e8]
         assert {(e.robot_i, e.robot_j) for e in pf} == {("1", "2"), ("1", "3"), ("2", "3")}
         spread[mode] = np.mean([np.trace(np.reshape(e.covariance, (3, 3))) for e in pf])
         tr, _ = errors(out, paths, "pf", ("2", "3"))
         assert tr[50:].mean() < 0.15
+    # robots 2 and 3 each weighed once (T_2_1, T_3_1) instead of twice (and T_2_3, T_3_2)
+    assert directions["tree"] == pytest.approx(2.0, abs=0.05)
+    assert directions["all"] == pytest.approx(4.0, abs=0.1)
     assert spread["tree"] > 1.3 * spread["all"]

@@ -322,3 +322,15 @@ def test_uninstall_leaves_a_prefix_that_holds_no_venv_alone(tmp_path: Path) -> N
     assert proc.returncode == 1
     assert "is not a venv; left alone" in proc.stderr
     assert (tmp_path / "prefix/venv/keep").exists()
+    assert (
+        not (tmp_path / "stubs/calls.log").exists()
+        or "disable" not in (tmp_path / "stubs/calls.log").read_text()
+    )  # refused before the unit was touched
+
+
+def test_uninstall_empties_no_prefix_without_a_venv(tmp_path: Path) -> None:
+    (tmp_path / "prefix/docs").mkdir(parents=True)  # a checkout given as --prefix, say
+    (tmp_path / "prefix/docs/important.md").write_text("")
+    proc = _full_install(tmp_path, "--uninstall")
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "prefix/docs/important.md").exists()

@@ -528,6 +528,7 @@ class RelativeParticleFilter:
         rows = rows.ravel()
         keep = rows != self._ref
         rows, peers, poses = rows[keep], peers[keep], poses.reshape(-1, 3)[keep]
+        self._count("directions", rows.size)
         infos = None  # λ for every direction
         if cov_i_j is not None and cov_j_i is not None:
             cov = np.empty((n, 2, 3, 3))

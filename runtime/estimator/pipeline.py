@@ -90,10 +90,10 @@ class PipelineOptions:
     # "window" (T̂, the text) or "ranging" (T̄, Algorithm 1)
     pf_input: Literal["window", "ranging"] = "window"
     # Which of the window's T̂ weigh the particles: "tree", one pair per robot (each robot
-    # against the reference, as in the paper, where robot i filters T_i_j; a breadth-first
-    # tree where a pair with the reference is missing), or "all" pairs. Every T̂ comes from
-    # the window's one joint estimate (T̂_j_k = T̂_i_j⁻¹·T̂_i_k), so "all" weighs each of N
-    # robots N−1 times with the same information: overconfident with three robots and more.
+    # against the PF's reference, as in the paper, where robot i filters T_i_j; all pairs
+    # while the reference is not in the window), or "all" pairs. Every T̂ comes from the
+    # window's one joint estimate (T̂_j_k = T̂_i_j⁻¹·T̂_i_k), so "all" weighs each of N robots
+    # N−1 times with the same information.
     pf_window_pairs: Literal["tree", "all"] = "tree"
     sigma_d_m: float = 0.1
     sigma_theta_rad: float = 0.05
@@ -124,6 +124,10 @@ class PipelineOptions:
     def __post_init__(self) -> None:
         if not all(v > 0 for v in self.odometry_max_speed):
             raise ValueError(f"odometry_max_speed: must be > 0, got {self.odometry_max_speed!r}")
+        if self.pf_window_pairs not in ("tree", "all"):
+            raise ValueError(
+                f"pf_window_pairs: must be 'tree' or 'all', got {self.pf_window_pairs!r}"
+            )
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> PipelineOptions:
@@ -541,10 +545,10 @@ class Pipeline:
         if self._pf is not None:
             if self.options.pf_input == "ranging":
                 source: Any = list(constraints)
-            elif window_out and self.options.pf_window_pairs == "tree":
-                source = spanning_pairs(window_out, self._pf.reference, list(self.robots))
             else:
-                source = window_out if window_out is not None else []
+                source = window_measurements(
+                    window_out, self._pf.reference, list(self.robots), self.options.pf_window_pairs
+                )
             pf_out = self._pf.step(t_s, odometry, source)
             redrawn = set(self._pf.reinitialized)
             self.counters["pf_reinitializations"] += len(redrawn)
@@ -879,6 +883,23 @@ class Pipeline:
                 self._dead_reckoning[(a, b)] = (pose, cov)
             out[(a, b)] = RelativeEstimate(pose, cov)
         return out, restarted
+
+
+def window_measurements(
+    window_out: Mapping[tuple[str, str], RelativeEstimate] | None,
+    reference: str,
+    order: Sequence[str],
+    mode: str,
+) -> Mapping[tuple[str, str], RelativeEstimate]:
+    """The window's T̂ that weigh the PF (``pf_window_pairs``): with "tree", one pair per
+    robot (:func:`spanning_pairs` from the PF's reference) while the reference is in the
+    window; every pair otherwise (a window restarted without it, or "all"), since the PF's
+    lost rule tells a lost robot from its peer by a second pair."""
+    if not window_out:
+        return {}
+    if mode == "tree" and any(reference in pair for pair in window_out):
+        return spanning_pairs(window_out, reference, order)
+    return window_out
 
 
 def spanning_pairs(
