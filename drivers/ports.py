@@ -292,6 +292,13 @@ class PortReader:
                     down_since = time.monotonic()
                     if first:
                         log.warning("%s: cannot open %s (%s); retrying", self.name, self.url, exc)
+                elif attempts == 1 and not first:  # an outage's first failed reopen: why
+                    log.info(  # exc names the port
+                        "%s: cannot reopen yet (%s); retrying with backoff up to %.1f s",
+                        self.name,
+                        exc,
+                        self._backoff_s[1],
+                    )
                 self._stop.wait(delay_s)
                 delay_s = min(delay_s * 2.0, self._backoff_s[1])
                 continue

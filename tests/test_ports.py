@@ -113,6 +113,9 @@ def test_unplug_replug_loses_no_byte_sent_while_connected(
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1 and "lost" in warnings[0].getMessage()
     assert sum("reconnected" in r.getMessage() for r in caplog.records) == 1
+    # why the reopen failed, once for the outage (not at every attempt)
+    why = [r.getMessage() for r in caplog.records if "cannot reopen" in r.getMessage()]
+    assert len(why) == 1 and "uwb-link" in why[0], why
 
 
 def test_state_callback_reports_losses_not_the_stop(tmp_path: Path) -> None:
